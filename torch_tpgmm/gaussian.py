@@ -1,0 +1,218 @@
+"""Gaussian algebra in Cholesky form (thesis App. B, (3.2)-(3.3)).
+
+Pure tensor functions, batched over any leading dimensions and differentiable. A
+covariance is represented by its lower Cholesky factor ``L`` (``Sigma = L L^T``) wherever
+a solve is needed; nothing here inverts a covariance explicitly or forms a determinant.
+
+Shapes: ``D`` features, ``K`` components, ``P`` Gaussians in a product, ``...`` any
+leading (batch) dimensions, broadcast as usual.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+__all__ = [
+    "cholesky",
+    "log_prob",
+    "component_log_prob",
+    "mahalanobis",
+    "product",
+    "product_precision",
+    "linear_transform",
+    "condition",
+    "cholesky_from_unconstrained",
+    "unconstrained_from_cholesky",
+    "symmetrize",
+    "as_index",
+]
+
+
+def symmetrize(matrix: Tensor) -> Tensor:
+    """``(M + M^T) / 2`` over the last two dimensions."""
+    return 0.5 * (matrix + matrix.transpose(-1, -2))
+
+
+def cholesky(covariance: Tensor, name: str = "covariance") -> Tensor:
+    """Lower Cholesky factor of ``covariance (..., D, D)``.
+
+    Raises ``ValueError`` naming ``name`` when a matrix is not positive definite (rather
+    than returning NaN).
+    """
+    L, info = torch.linalg.cholesky_ex(symmetrize(covariance))
+    if bool((info != 0).any()):
+        raise ValueError(
+            f"{name}: {int((info != 0).sum())} matrix(es) are not symmetric positive definite"
+        )
+    return L
+
+
+def mahalanobis(diff: Tensor, scale_tril: Tensor) -> Tensor:
+    """Squared Mahalanobis distance ``diff^T Sigma^{-1} diff`` with ``Sigma = L L^T``.
+
+    diff (..., D), scale_tril (..., D, D) -> (...). One triangular solve.
+    """
+    sol = torch.linalg.solve_triangular(scale_tril, diff.unsqueeze(-1), upper=False)
+    return sol.squeeze(-1).pow(2).sum(-1)
+
+
+def _half_log_det(scale_tril: Tensor) -> Tensor:
+    """``log|Sigma| / 2 = sum(log diag L)``: (..., D, D) -> (...)."""
+    return scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+
+def log_prob(x: Tensor, mean: Tensor, scale_tril: Tensor) -> Tensor:
+    """Log-density of ``N(mean, L L^T)`` at ``x``.
+
+    x (..., D), mean (..., D), scale_tril (..., D, D) -> (...).
+    ``log N = -1/2 (D log 2 pi + log|Sigma| + (x-mu)^T Sigma^{-1} (x-mu))``.
+    """
+    D = x.shape[-1]
+    return -0.5 * (D * LOG_2PI + mahalanobis(x - mean, scale_tril)) - _half_log_det(scale_tril)
+
+
+def component_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
+    """Log-density of every row of ``X`` under every component.
+
+    X (..., N, D), means (..., K, D), scale_tril (..., K, D, D) -> (..., N, K).
+    One batched triangular solve per component with all N right-hand sides (the
+    E-step's hot path), so the cost is O(N K D^2).
+    """
+    D = X.shape[-1]
+    # (..., K, D, N): every datapoint against every component's mean
+    diff = X.unsqueeze(-3) - means.unsqueeze(-2)  # (..., K, N, D)
+    sol = torch.linalg.solve_triangular(scale_tril, diff.transpose(-1, -2), upper=False)
+    maha = sol.pow(2).sum(-2)  # (..., K, N)
+    out = -0.5 * (D * LOG_2PI + maha) - _half_log_det(scale_tril).unsqueeze(-1)
+    return out.transpose(-1, -2)
+
+
+def product_precision(
+    means: Tensor, precisions: Tensor, mask: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Product of Gaussians given in precision form (3.2)-(3.3).
+
+    means (..., P, D), precisions (..., P, D, D), mask (..., P) bool or None.
+    Returns the product's mean (..., D) and the lower Cholesky factor of its precision
+    ``Lambda = sum_j mask_j Lambda_j`` (..., D, D); ``mu = Lambda^{-1} sum_j Lambda_j mu_j``
+    is computed by a Cholesky solve. Entries where ``mask`` is False are never read.
+    """
+    if mask is not None:
+        m = mask.to(precisions.dtype)
+        precisions = torch.where(mask[..., None, None], precisions, torch.zeros_like(precisions))
+        means = torch.where(mask[..., None], means, torch.zeros_like(means))
+        if bool((m.sum(-1) == 0).any()):
+            raise ValueError("mask: every product needs at least one observed Gaussian")
+    lam = precisions.sum(-3)
+    eta = (precisions @ means.unsqueeze(-1)).sum(-3)  # (..., D, 1)
+    L_lam = cholesky(lam, "product precision (frames must be jointly full rank)")
+    mean = torch.cholesky_solve(eta, L_lam).squeeze(-1)
+    return mean, L_lam
+
+
+def product(
+    means: Tensor, covariances: Tensor, mask: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Product of P Gaussians ``prod_j N(mu_j, Sigma_j)`` (3.1)-(3.3), App. B.
+
+    means (..., P, D), covariances (..., P, D, D), mask (..., P) bool or None
+    -> mean (..., D), covariance (..., D, D).
+
+    ``Sigma = (sum_j Sigma_j^{-1})^{-1}``, ``mu = Sigma sum_j Sigma_j^{-1} mu_j``.
+    Each ``Sigma_j^{-1}`` comes from its Cholesky factor (``cholesky_inverse``), the
+    product's mean from a Cholesky solve. Masked-out Gaussians (mask False) are ignored
+    and may hold any value, NaN included.
+    """
+    if mask is not None:
+        eye = torch.eye(covariances.shape[-1], dtype=covariances.dtype, device=covariances.device)
+        covariances = torch.where(mask[..., None, None], covariances, eye)
+    L = cholesky(covariances, "covariances")
+    precisions = torch.cholesky_inverse(L)
+    mean, L_lam = product_precision(means, precisions, mask)
+    return mean, torch.cholesky_inverse(L_lam)
+
+
+def linear_transform(
+    mean: Tensor, covariance: Tensor, A: Tensor, b: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Image of ``N(mean, covariance)`` under ``x = A z + b``.
+
+    mean (..., Dj), covariance (..., Dj, Dj), A (..., D, Dj), b (..., D) or None
+    -> mean (..., D) ``= A mu + b``, covariance (..., D, D) ``= A Sigma A^T``.
+    """
+    out_mean = (A @ mean.unsqueeze(-1)).squeeze(-1)
+    if b is not None:
+        out_mean = out_mean + b
+    out_cov = symmetrize(A @ covariance @ A.transpose(-1, -2))
+    return out_mean, out_cov
+
+
+def as_index(dims: Sequence[int] | int | slice | Tensor, D: int, name: str) -> list[int]:
+    """Normalise an input/output dimension selection to a list of ints in [0, D)."""
+    if isinstance(dims, slice):
+        out = list(range(D))[dims]
+    elif isinstance(dims, int):
+        out = [dims]
+    elif isinstance(dims, Tensor):
+        out = [int(v) for v in dims.reshape(-1).tolist()]
+    else:
+        out = [int(v) for v in dims]
+    if len(out) == 0:
+        raise ValueError(f"{name}: empty selection of dimensions")
+    out = [v + D if v < 0 else v for v in out]
+    if any(v < 0 or v >= D for v in out):
+        raise ValueError(f"{name}: dimensions {out} out of range for D={D}")
+    if len(set(out)) != len(out):
+        raise ValueError(f"{name}: repeated dimensions {out}")
+    return out
+
+
+def condition(
+    mean: Tensor,
+    covariance: Tensor,
+    x_in: Tensor,
+    input_dims: Sequence[int],
+    output_dims: Sequence[int],
+) -> tuple[Tensor, Tensor]:
+    """Gaussian conditional ``p(x_O | x_I)`` (App. B).
+
+    mean (..., D), covariance (..., D, D), x_in (..., Di) -> mean (..., Do), cov (..., Do, Do):
+    ``mu_O + Sigma_OI Sigma_II^{-1} (x_I - mu_I)`` and
+    ``Sigma_OO - Sigma_OI Sigma_II^{-1} Sigma_IO``, by a Cholesky solve on ``Sigma_II``.
+    """
+    D = mean.shape[-1]
+    i = as_index(input_dims, D, "input_dims")
+    o = as_index(output_dims, D, "output_dims")
+    if set(i) & set(o):
+        raise ValueError("input_dims and output_dims overlap")
+    if x_in.shape[-1] != len(i):
+        raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
+    S_ii = covariance[..., i, :][..., :, i]
+    S_oi = covariance[..., o, :][..., :, i]
+    S_oo = covariance[..., o, :][..., :, o]
+    L_ii = cholesky(S_ii, "covariance[input_dims, input_dims]")
+    # K^T = Sigma_II^{-1} Sigma_IO  (Di, Do)
+    gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)
+    diff = (x_in - mean[..., i]).unsqueeze(-1)
+    out_mean = mean[..., o] + (gain_t.transpose(-1, -2) @ diff).squeeze(-1)
+    out_cov = symmetrize(S_oo - S_oi @ gain_t)
+    return out_mean, out_cov
+
+
+def cholesky_from_unconstrained(raw: Tensor) -> Tensor:
+    """Map an unconstrained square tensor to a lower Cholesky factor with positive diagonal.
+
+    raw (..., D, D) -> L (..., D, D): strictly-lower part kept, diagonal ``exp``-ed (the
+    same bijection as ``torch.distributions.transform_to(constraints.lower_cholesky)``).
+    """
+    return raw.tril(-1) + torch.diag_embed(raw.diagonal(dim1=-2, dim2=-1).exp())
+
+
+def unconstrained_from_cholesky(scale_tril: Tensor) -> Tensor:
+    """Inverse of :func:`cholesky_from_unconstrained`: L (..., D, D) -> raw (..., D, D)."""
+    return scale_tril.tril(-1) + torch.diag_embed(scale_tril.diagonal(dim1=-2, dim2=-1).log())

@@ -1,0 +1,401 @@
+"""Gaussian mixture model as an ``nn.Module``: EM, gradient refinement, GMR, sampling.
+
+Parameters (optionally with leading ``batch_shape`` for independent models fitted in one
+call):
+
+- ``logits (*b, K)`` -> ``weights = softmax(logits)`` (the priors ``pi_i``),
+- ``means (*b, K, D)``,
+- ``raw_scale_tril (*b, K, D, D)`` unconstrained -> lower Cholesky factor with positive
+  diagonal (``gaussian.cholesky_from_unconstrained``), ``covariances = L L^T``.
+
+EM (2.8)-(2.10 without transitions; Dempster et al.) writes the Cholesky factor
+directly; ``refine`` optimises the unconstrained tensors by gradient ascent on the
+log-likelihood. ``reg_covar`` is added to the diagonal of every covariance after each
+M-step (as in scikit-learn), so duplicated points cannot make a covariance singular.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from . import gaussian as G
+from . import init as initialisers
+from .gmr import conditional_mixture, COVARIANCE_TYPES
+from ._validation import check_data, check_positive_int, progress_bar
+
+__all__ = ["GMM", "em_m_step"]
+
+
+def em_m_step(
+    X: Tensor, resp: Tensor, reg_covar: float, covariance_type: str = "full"
+) -> tuple[Tensor, Tensor, Tensor]:
+    """GMM M-step from responsibilities.
+
+    X (*b, N, D), resp (*b, N, K) -> log_weights (*b, K), means (*b, K, D),
+    scale_tril (*b, K, D, D), with
+    ``pi_i = N_i / N``, ``mu_i = sum_n r_ni x_n / N_i``,
+    ``Sigma_i = sum_n r_ni (x_n - mu_i)(x_n - mu_i)^T / N_i + reg_covar I``.
+    ``N_i`` gets ``10 eps`` added, as in scikit-learn, so an empty component stays finite.
+    """
+    N, D = X.shape[-2], X.shape[-1]
+    eps = torch.finfo(X.dtype).eps
+    nk = resp.sum(-2) + 10 * eps  # (*b, K)
+    means = (resp.transpose(-1, -2) @ X) / nk.unsqueeze(-1)
+    diff = X.unsqueeze(-3) - means.unsqueeze(-2)  # (*b, K, N, D)
+    rt = resp.transpose(-1, -2).unsqueeze(-1)  # (*b, K, N, 1)
+    if covariance_type == "full":
+        cov = ((rt * diff).transpose(-1, -2) @ diff) / nk[..., None, None]
+        cov = cov + reg_covar * torch.eye(D, dtype=X.dtype, device=X.device)
+        L = G.cholesky(cov, "covariances (increase reg_covar)")
+    elif covariance_type == "diag":
+        var = (rt * diff.pow(2)).sum(-2) / nk.unsqueeze(-1) + reg_covar
+        L = torch.diag_embed(var.sqrt())
+    else:
+        raise ValueError(f"covariance_type: expected 'full' or 'diag', got {covariance_type!r}")
+    log_weights = nk.log() - torch.log(torch.as_tensor(float(N), dtype=X.dtype, device=X.device))
+    return log_weights, means, L
+
+
+class GMM(nn.Module):
+    """Gaussian mixture model ``p(x) = sum_i pi_i N(x | mu_i, Sigma_i)``.
+
+    Args:
+        n_components: K.
+        n_features: D.
+        batch_shape: leading dims of independent models (e.g. ``(64,)``): data for ``fit``
+            then has shape ``(*batch_shape, N, D)``.
+        dtype, device: of the parameters (default: torch defaults). ``fit`` moves the
+            module to the data's dtype and device.
+    """
+
+    def __init__(
+        self,
+        n_components: int,
+        n_features: int,
+        batch_shape: Sequence[int] = (),
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ):
+        super().__init__()
+        self.n_components = check_positive_int(n_components, "n_components")
+        self.n_features = check_positive_int(n_features, "n_features")
+        self.batch_shape = torch.Size(batch_shape)
+        kw = dict(dtype=dtype or torch.get_default_dtype(), device=device)
+        K, D, b = self.n_components, self.n_features, self.batch_shape
+        self.logits = nn.Parameter(torch.zeros(*b, K, **kw))
+        self.means = nn.Parameter(torch.zeros(*b, K, D, **kw))
+        self.raw_scale_tril = nn.Parameter(torch.zeros(*b, K, D, D, **kw))
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def log_weights(self) -> Tensor:
+        """(*b, K) ``log pi``."""
+        return torch.log_softmax(self.logits, -1)
+
+    @property
+    def weights(self) -> Tensor:
+        """(*b, K) priors ``pi``."""
+        return torch.softmax(self.logits, -1)
+
+    @property
+    def scale_tril(self) -> Tensor:
+        """(*b, K, D, D) lower Cholesky factors of the covariances."""
+        return G.cholesky_from_unconstrained(self.raw_scale_tril)
+
+    @property
+    def covariances(self) -> Tensor:
+        """(*b, K, D, D)."""
+        L = self.scale_tril
+        return L @ L.transpose(-1, -2)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.means.dtype
+
+    @torch.no_grad()
+    def set_parameters(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> "GMM":
+        """Write parameters in place (``log_weights`` (*b, K) need not be normalised)."""
+        self.logits.copy_(log_weights)
+        self.means.copy_(means)
+        self.raw_scale_tril.copy_(G.unconstrained_from_cholesky(scale_tril))
+        return self
+
+    @classmethod
+    def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor) -> "GMM":
+        """Build a GMM from ``weights (*b, K)``, ``means (*b, K, D)``, ``covariances (*b, K, D, D)``."""
+        weights, means, covariances = (torch.as_tensor(t) for t in (weights, means, covariances))
+        if means.dim() < 2:
+            raise ValueError(f"means: expected (*b, K, D), got {tuple(means.shape)}")
+        K, D = means.shape[-2:]
+        b = means.shape[:-2]
+        if weights.shape != (*b, K):
+            raise ValueError(f"weights: expected shape {(*b, K)}, got {tuple(weights.shape)}")
+        if covariances.shape != (*b, K, D, D):
+            raise ValueError(f"covariances: expected shape {(*b, K, D, D)}, got {tuple(covariances.shape)}")
+        for name, t in (("weights", weights), ("means", means), ("covariances", covariances)):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name}: contains NaN or Inf")
+        if bool((weights <= 0).any()):
+            raise ValueError("weights: must be positive")
+        L = G.cholesky(covariances, "covariances")
+        model = cls(K, D, batch_shape=b, dtype=means.dtype, device=means.device)
+        return model.set_parameters(weights.log(), means, L)
+
+    # ------------------------------------------------------------------ densities
+    def _check(self, X: Tensor, name: str = "X") -> Tensor:
+        return check_data(X, self.n_features, self.batch_shape, name=name, dtype=self.dtype)
+
+    def component_log_prob(self, X: Tensor) -> Tensor:
+        """``log pi_i + log N(x_n | mu_i, Sigma_i)``: X (*b, N, D) -> (*b, N, K)."""
+        return self.log_weights.unsqueeze(-2) + G.component_log_prob(X, self.means, self.scale_tril)
+
+    def log_prob(self, X: Tensor) -> Tensor:
+        """Log-density of each row: X (*b, N, D) -> (*b, N)."""
+        X = self._check(X)
+        return torch.logsumexp(self.component_log_prob(X), -1)
+
+    def score(self, X: Tensor) -> Tensor:
+        """Mean log-likelihood per datapoint: (*b,) tensor (a 0-dim tensor for one model)."""
+        return self.log_prob(X).mean(-1)
+
+    def predict_proba(self, X: Tensor) -> Tensor:
+        """Responsibilities ``gamma_ni``: X (*b, N, D) -> (*b, N, K)."""
+        X = self._check(X)
+        return torch.softmax(self.component_log_prob(X), -1)
+
+    # ------------------------------------------------------------------ EM
+    def _e_step(self, X: Tensor) -> tuple[Tensor, Tensor]:
+        lp = self.component_log_prob(X)
+        ll = torch.logsumexp(lp, -1, keepdim=True)
+        return lp - ll, ll.squeeze(-1).mean(-1)
+
+    def _initial_responsibilities(self, X, init, lengths, generator):
+        N, K = X.shape[-2], self.n_components
+        if init == "kbins":
+            R = initialisers.kbins(N, K, lengths, dtype=X.dtype, device=X.device)
+            return R.expand(*self.batch_shape, N, K)
+        if init == "kmeans":
+            return initialisers.kmeans(X, K, generator=generator)
+        if init == "random":
+            return initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, generator)
+        raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
+
+    def fit(
+        self,
+        X: Tensor,
+        init: str = "kbins",
+        max_iter: int = 100,
+        tol: float = 1e-6,
+        reg_covar: float = 1e-6,
+        lengths: Sequence[int] | None = None,
+        covariance_type: str = "full",
+        seed: int | None = None,
+        progress: bool = False,
+    ) -> "GMM":
+        """Fit by EM. X (*b, N, D); returns ``self``.
+
+        init: ``"kbins"`` (equal time slices of each demonstration given by ``lengths``;
+        one demonstration if None), ``"kmeans"`` (k-means++ and Lloyd), ``"random"``, or
+        ``"none"`` (warm start from the current parameters).
+        Stops after ``max_iter`` iterations or when the mean log-likelihood changes by less
+        than ``tol``. With a batch of models each stops on its own (its parameters are
+        frozen once converged), so a batched fit equals separate fits.
+
+        Sets ``n_iter_`` (int, or (*b,) tensor when batched), ``converged_``,
+        ``log_likelihood_history_`` ((n_iter, *b) tensor: mean log-likelihood per
+        datapoint after each iteration) and ``lower_bound_`` (the last value).
+        """
+        if not torch.is_tensor(X) or not X.is_floating_point():
+            raise ValueError("X: expected a floating-point tensor")
+        if X.dtype != self.dtype or X.device != self.means.device:
+            self.to(dtype=X.dtype, device=X.device)
+        X = self._check(X)
+        max_iter = check_positive_int(max_iter, "max_iter", allow_zero=True)
+        if not (tol >= 0):
+            raise ValueError(f"tol: must be >= 0, got {tol}")
+        if not (reg_covar >= 0):
+            raise ValueError(f"reg_covar: must be >= 0, got {reg_covar}")
+        N, K = X.shape[-2], self.n_components
+        if N < K:
+            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
+        lengths = initialisers.check_lengths(lengths, N)
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        self.reg_covar_ = float(reg_covar)
+        with torch.no_grad():
+            if init != "none":
+                R = self._initial_responsibilities(X, init, lengths, generator)
+                self.set_parameters(*em_m_step(X, R, reg_covar, covariance_type))
+            history = []
+            active = torch.ones(self.batch_shape, dtype=torch.bool, device=X.device)
+            n_iter = torch.zeros(self.batch_shape, dtype=torch.long, device=X.device)
+            prev = None
+            for it in progress_bar(range(max_iter + 1), progress, "EM"):
+                log_resp, ll = self._e_step(X)
+                if not bool(torch.isfinite(ll).all()):
+                    raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
+                if prev is not None:
+                    history.append(torch.where(active, ll, prev))
+                    newly = active & ((ll - prev).abs() < tol)
+                    prev = torch.where(active, ll, prev)
+                    active = active & ~newly
+                else:
+                    prev = ll
+                if it == max_iter or not bool(active.any()):
+                    break
+                lw, mu, L = em_m_step(X, log_resp.exp(), reg_covar, covariance_type)
+                a = active
+                self.set_parameters(
+                    torch.where(a[..., None], lw, self.logits),
+                    torch.where(a[..., None, None], mu, self.means),
+                    torch.where(a[..., None, None, None], L, self.scale_tril),
+                )
+                n_iter = n_iter + a.long()
+        self.log_likelihood_history_ = (
+            torch.stack(history) if history else torch.empty(0, *self.batch_shape, dtype=X.dtype)
+        )
+        self.converged_ = ~active if self.batch_shape else bool(~active)
+        self.n_iter_ = n_iter if self.batch_shape else int(n_iter)
+        self.lower_bound_ = prev
+        return self
+
+    # ------------------------------------------------------------------ gradient refinement
+    def refine(
+        self,
+        X: Tensor,
+        steps: int = 100,
+        lr: float = 1e-2,
+        optimizer: str = "adam",
+        sample_weight: Tensor | None = None,
+        progress: bool = False,
+    ) -> "GMM":
+        """Gradient ascent on the (optionally weighted) mean log-likelihood.
+
+        X (*b, N, D); sample_weight (*b, N) or None. Optimises ``logits``, ``means`` and
+        the unconstrained Cholesky tensor with Adam or L-BFGS, so every covariance stays
+        positive definite. The best parameters seen are kept, so the log-likelihood never
+        ends below where it started. Sets ``refine_history_`` (objective per step).
+        """
+        X = self._check(X)
+        steps = check_positive_int(steps, "steps", allow_zero=True)
+        if sample_weight is not None:
+            sample_weight = torch.as_tensor(sample_weight, dtype=X.dtype, device=X.device)
+            if sample_weight.shape != X.shape[:-1]:
+                raise ValueError(f"sample_weight: expected shape {tuple(X.shape[:-1])}, got {tuple(sample_weight.shape)}")
+            if not bool(torch.isfinite(sample_weight).all()) or bool((sample_weight < 0).any()):
+                raise ValueError("sample_weight: must be finite and non-negative")
+            w = sample_weight / sample_weight.sum(-1, keepdim=True)
+        else:
+            w = None
+
+        def objective():
+            lp = torch.logsumexp(self.component_log_prob(X), -1)
+            per_model = (lp * w).sum(-1) if w is not None else lp.mean(-1)
+            return per_model.sum()
+
+        run_refinement(self, objective, steps, lr, optimizer, progress)
+        return self
+
+    # ------------------------------------------------------------------ sampling / export
+    @torch.no_grad()
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Draw ``n`` samples: (*b, n, D)."""
+        n = check_positive_int(n, "n")
+        comp = torch.multinomial(
+            self.weights.reshape(-1, self.n_components).cpu().double(), n, replacement=True, generator=generator
+        ).to(self.means.device).reshape(*self.batch_shape, n)
+        mu = torch.gather(self.means, -2, comp.unsqueeze(-1).expand(*comp.shape, self.n_features))
+        L = self.scale_tril
+        Lsel = torch.gather(L, -3, comp[..., None, None].expand(*comp.shape, self.n_features, self.n_features))
+        eps = torch.randn(*comp.shape, self.n_features, 1, generator=generator, dtype=torch.float64).to(
+            dtype=self.dtype, device=self.means.device
+        )
+        return mu + (Lsel @ eps).squeeze(-1)
+
+    def as_distribution(self) -> torch.distributions.MixtureSameFamily:
+        """An equivalent ``torch.distributions.MixtureSameFamily`` (differentiable)."""
+        D = torch.distributions
+        return D.MixtureSameFamily(
+            D.Categorical(logits=self.log_weights),
+            D.MultivariateNormal(self.means, scale_tril=self.scale_tril),
+        )
+
+    # ------------------------------------------------------------------ GMR
+    def regress(
+        self,
+        x_in: Tensor,
+        input_dims: Sequence[int],
+        output_dims: Sequence[int],
+        covariance_type: str = "moment",
+        return_weights: bool = False,
+    ):
+        """GMR (2.29)-(2.31): ``p(x_O | x_I)``.
+
+        x_in (T, Di) or (*b, T, Di) -> mean (*b, T, Do), covariance (*b, T, Do, Do)
+        (and the weights h (*b, T, K) with ``return_weights``).
+        """
+        if covariance_type not in COVARIANCE_TYPES:
+            raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
+        x_in = torch.as_tensor(x_in)
+        if not x_in.is_floating_point():
+            raise ValueError("x_in: expected a floating-point tensor")
+        if x_in.dtype != self.dtype:
+            raise ValueError(f"x_in: dtype {x_in.dtype} does not match the model's {self.dtype}")
+        if x_in.dim() < 2:
+            raise ValueError(f"x_in: expected (T, Di), got shape {tuple(x_in.shape)}")
+        if not bool(torch.isfinite(x_in).all()):
+            raise ValueError("x_in: contains NaN or Inf")
+        cm = conditional_mixture(
+            None,
+            self.means.unsqueeze(-3),
+            self.covariances.unsqueeze(-4),
+            input_dims,
+            output_dims,
+            log_weights=self.log_weights.unsqueeze(-2),
+        )
+        if x_in.shape[-1] != cm.mean_in.shape[-1]:
+            raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={cm.mean_in.shape[-1]}")
+        return cm(x_in, covariance_type=covariance_type, return_weights=return_weights)
+
+    def extra_repr(self) -> str:
+        b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
+        return f"n_components={self.n_components}, n_features={self.n_features}{b}"
+
+
+def run_refinement(module: nn.Module, objective, steps: int, lr: float, optimizer: str, progress: bool):
+    """Maximise ``objective()`` over ``module``'s parameters; keep the best parameters seen.
+
+    Shared by GMM and TP-GMM. Records ``module.refine_history_`` (objective per step).
+    """
+    if not (lr > 0):
+        raise ValueError(f"lr: must be > 0, got {lr}")
+    params = [p for p in module.parameters() if p.requires_grad]
+    if optimizer == "adam":
+        opt = torch.optim.Adam(params, lr=lr)
+    elif optimizer == "lbfgs":
+        opt = torch.optim.LBFGS(params, lr=lr, max_iter=20, line_search_fn="strong_wolfe")
+    else:
+        raise ValueError(f"optimizer: expected 'adam' or 'lbfgs', got {optimizer!r}")
+    with torch.no_grad():
+        best = float(objective())
+    best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    history = [best]
+
+    def closure():
+        opt.zero_grad()
+        loss = -objective()
+        if torch.isfinite(loss):
+            loss.backward()
+        return loss
+
+    for _ in progress_bar(range(steps), progress, "refine"):
+        opt.step(closure)
+        with torch.no_grad():
+            value = float(objective())
+        history.append(value)
+        if value == value and value > best:  # finite and better
+            best = value
+            best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    module.load_state_dict(best_state)
+    module.refine_history_ = torch.tensor(history)

@@ -1,0 +1,146 @@
+"""Gaussian mixture regression (2.29)-(2.31), (3.8)-(3.9).
+
+Given a mixture ``sum_i pi_i N(mu_i, Sigma_i)`` over ``[x_I, x_O]``, GMR returns the
+conditional ``p(x_O | x_I)`` summarised by one Gaussian ``N(mu_hat, Sigma_hat)``:
+
+- weights ``h_i(x_I) = pi_i N(x_I | mu_i^I, Sigma_i^I) / sum_k pi_k N(x_I | mu_k^I, Sigma_k^I)``
+  (computed by ``softmax`` of log-densities);
+- per-component conditionals ``mu_i^O + Sigma_i^OI (Sigma_i^I)^{-1} (x_I - mu_i^I)`` and
+  ``Sigma_i^O - Sigma_i^OI (Sigma_i^I)^{-1} Sigma_i^IO`` (2.30), App. B;
+- ``mu_hat = sum_i h_i mu_i^{O|I}`` (2.30) and, by ``covariance_type``:
+  ``"moment"`` (default) exact moment matching, the law of total covariance
+  ``sum_i h_i (Sigma_i^{O|I} + mu_i mu_i^T) - mu_hat mu_hat^T``;
+  ``"weighted"`` ``sum_i h_i Sigma_i^{O|I}`` (the thesis's (4.8) form);
+  ``"weighted_squared"`` ``sum_i h_i^2 Sigma_i^{O|I}`` (the thesis's (2.31) form).
+
+Everything is batched: mixture parameters carry leading dims ``*B``, queries ``*Q``, and
+the two broadcast to ``*S``. With ``*B = (T,)`` and ``x_in (T, Di)`` this is the per-time-step
+GMR of TP-GMM; with ``*B = ()`` and ``x_in (T, Di)`` plain GMR of one model.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from . import gaussian as G
+
+COVARIANCE_TYPES = ("moment", "weighted", "weighted_squared")
+
+__all__ = ["regress", "ConditionalMixture", "conditional_mixture", "COVARIANCE_TYPES"]
+
+
+@dataclass
+class ConditionalMixture:
+    """The parts of GMR that do not depend on the query (precomputed once per model).
+
+    Shapes, with ``*B`` the mixture's batch dims:
+    log_weights (*B, K); mean_in (*B, K, Di); scale_tril_in (*B, K, Di, Di);
+    mean_out (*B, K, Do); gain (*B, K, Do, Di) = Sigma^OI (Sigma^I)^{-1};
+    covariance (*B, K, Do, Do) = Sigma^O - Sigma^OI (Sigma^I)^{-1} Sigma^IO.
+    """
+
+    log_weights: Tensor
+    mean_in: Tensor
+    scale_tril_in: Tensor
+    mean_out: Tensor
+    gain: Tensor
+    covariance: Tensor
+
+    def responsibilities(self, x_in: Tensor) -> Tensor:
+        """``log h_i(x_I)`` (before normalisation), x_in (*Q, Di) -> (*S, K)."""
+        lp = G.log_prob(x_in.unsqueeze(-2), self.mean_in, self.scale_tril_in)
+        return self.log_weights + lp
+
+    def __call__(
+        self, x_in: Tensor, covariance_type: str = "moment", return_weights: bool = False
+    ):
+        h = torch.softmax(self.responsibilities(x_in), dim=-1)  # (*S, K)
+        diff = (x_in.unsqueeze(-2) - self.mean_in).unsqueeze(-1)  # (*S, K, Di, 1)
+        mu_k = self.mean_out + (self.gain @ diff).squeeze(-1)  # (*S, K, Do)
+        mean = (h.unsqueeze(-1) * mu_k).sum(-2)
+        if covariance_type == "moment":
+            dev = mu_k - mean.unsqueeze(-2)
+            cov = (h[..., None, None] * (self.covariance + dev.unsqueeze(-1) * dev.unsqueeze(-2))).sum(-3)
+        elif covariance_type == "weighted":
+            cov = (h[..., None, None] * self.covariance).sum(-3)
+        elif covariance_type == "weighted_squared":
+            cov = (h.pow(2)[..., None, None] * self.covariance).sum(-3)
+        else:
+            raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
+        cov = G.symmetrize(cov)
+        if return_weights:
+            return mean, cov, h
+        return mean, cov
+
+
+def conditional_mixture(
+    weights: Tensor,
+    means: Tensor,
+    covariances: Tensor,
+    input_dims: Sequence[int],
+    output_dims: Sequence[int],
+    log_weights: Tensor | None = None,
+) -> ConditionalMixture:
+    """Precompute the query-independent parts of GMR.
+
+    weights (*B, K), means (*B, K, D), covariances (*B, K, D, D). ``log_weights`` may be
+    given instead of ``weights`` (pass ``weights=None``) for exactness in log space.
+    """
+    D = means.shape[-1]
+    i = G.as_index(input_dims, D, "input_dims")
+    o = G.as_index(output_dims, D, "output_dims")
+    if set(i) & set(o):
+        raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+    if covariances.shape[-2:] != (D, D):
+        raise ValueError(f"covariances: expected (..., K, {D}, {D}), got {tuple(covariances.shape)}")
+    if log_weights is None:
+        if weights is None:
+            raise ValueError("weights: give weights or log_weights")
+        log_weights = weights.log()
+    S_ii = covariances[..., i, :][..., :, i]
+    S_oi = covariances[..., o, :][..., :, i]
+    S_oo = covariances[..., o, :][..., :, o]
+    L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
+    gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)  # (*B, K, Di, Do)
+    cond_cov = G.symmetrize(S_oo - S_oi @ gain_t)
+    return ConditionalMixture(
+        log_weights=log_weights,
+        mean_in=means[..., i],
+        scale_tril_in=L_ii,
+        mean_out=means[..., o],
+        gain=gain_t.transpose(-1, -2),
+        covariance=cond_cov,
+    )
+
+
+def regress(
+    weights: Tensor,
+    means: Tensor,
+    covariances: Tensor,
+    x_in: Tensor,
+    input_dims: Sequence[int],
+    output_dims: Sequence[int],
+    covariance_type: str = "moment",
+    return_weights: bool = False,
+):
+    """GMR (2.29)-(2.31), (3.9): ``p(x_O | x_I)`` as ``(mean (*S, Do), covariance (*S, Do, Do))``.
+
+    weights (*B, K), means (*B, K, D), covariances (*B, K, D, D), x_in (*Q, Di); ``*S`` is
+    ``*B`` broadcast with ``*Q``. With ``return_weights`` also the GMR weights ``h (*S, K)``.
+    Differentiable w.r.t. ``x_in`` and every parameter.
+    """
+    if covariance_type not in COVARIANCE_TYPES:
+        raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
+    if not torch.is_tensor(x_in):
+        raise ValueError("x_in: expected a tensor")
+    if not bool(torch.isfinite(x_in).all()):
+        raise ValueError("x_in: contains NaN or Inf")
+    cm = conditional_mixture(weights, means, covariances, input_dims, output_dims)
+    if x_in.shape[-1] != cm.mean_in.shape[-1]:
+        raise ValueError(
+            f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={cm.mean_in.shape[-1]}"
+        )
+    return cm(x_in, covariance_type=covariance_type, return_weights=return_weights)
