@@ -1,0 +1,48 @@
+"""The thesis's comparison methods (Ch. 2, 3.2), behind one interface with ``TPGMM``.
+
+Frame-based models (Tables 3.2-3.4)::
+
+    model = Cls(n_components, n_frames, n_features, **options)
+    model.fit(X (N, D), frames, lengths=None)
+    mean, cov = model.regress(x_in (T, Di), frames, input_dims, output_dims)
+
+- ``MultiStreamGMR``: a GMM per frame, GMR in each frame, product of the projections (Table 3.2).
+- ``PGMM``: standard parametric GMM, centres linear in the task parameters (Table 3.3, (3.10)).
+- ``GPRTrajectoryDatabase``: a GMM per demonstration and GPR from task parameters to the
+  GMM parameters (Table 3.4, (3.11)-(3.13)).
+- ``HMM(n_states, n_features)``: Baum-Welch in log space and GMR weighted by the forward
+  variable ((2.1)-(2.10), (2.28)-(2.33)); ``.fit(X, lengths)``, ``.regress(x_in, input_dims, output_dims)``.
+- ``GaussianProcess``: SE-kernel GP regression with marginal-likelihood hyper-parameters
+  ((2.23)-(2.27)), shared with the DMP-GPR baseline.
+- ``ParametricDMP``, ``DMPGPR``: DMP-based baselines ((2.20)-(2.27)), defined in
+  ``parametric_dmp.py`` and ``dmp_gpr.py`` and imported on first access.
+
+Submodules are imported on first access, so ``import torch_tpgmm.baselines`` is cheap.
+"""
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "MultiStreamGMR": "torch_tpgmm.baselines.multistream",
+    "PGMM": "torch_tpgmm.baselines.pgmm",
+    "GPRTrajectoryDatabase": "torch_tpgmm.baselines.gpr_database",
+    "HMM": "torch_tpgmm.baselines.hmm",
+    "GaussianProcess": "torch_tpgmm.baselines.gpr",
+    "ParametricDMP": "torch_tpgmm.baselines.parametric_dmp",
+    "DMPGPR": "torch_tpgmm.baselines.dmp_gpr",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'torch_tpgmm.baselines' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(__all__) | set(globals()))
