@@ -276,7 +276,7 @@ class GaussianProcess(nn.Module):
                     if torch.isfinite(v):
                         v.backward()
                         if float(v.detach()) < best_val[0]:
-                            best_val[0] = float(v)
+                            best_val[0] = float(v.detach())
                             for b, p in zip(best, params):
                                 b.copy_(p.detach())
                         self.log_marginal_likelihood_history_.append(-float(v.detach()) / scale)
@@ -294,7 +294,7 @@ class GaussianProcess(nn.Module):
                     if not torch.isfinite(v):
                         break
                     if float(v.detach()) < best_val[0]:
-                        best_val[0] = float(v)
+                        best_val[0] = float(v.detach())
                         for b, p in zip(best, params):
                             b.copy_(p.detach())
                     self.log_marginal_likelihood_history_.append(-float(v.detach()) / scale)

@@ -1,0 +1,443 @@
+"""Hidden Markov model with Gaussian outputs, in log space (thesis 2.2.1 and 2.2.4).
+
+- Model (2.1): ``lambda = {Pi_k, A_T, mu_k, Sigma_k}``, K states, D features.
+- Likelihood (2.2)-(2.3) by the forward recursion (2.4); backward recursion (2.5);
+  expected counts (2.6) and state posteriors (2.7); M-step (2.8)-(2.10) (Baum-Welch).
+- Reproduction (2.28)-(2.33): GMR over the input/output split of each state's Gaussian,
+  with weights ``h_t`` given by the forward variable of the *input* marginals, as in the
+  multi-streams HMM approach of Calinon et al. (2010a).
+
+Everything is in log space (``logsumexp``); a covariance is kept as its Cholesky factor.
+The forward and backward recursions loop over time (they must), each step a batched
+tensor operation over sequences and states; emission densities, posteriors and the
+M-step are computed for all datapoints at once.
+
+Topologies: ``"left-right"`` (Fig. 2.3: state i may stay or move to i+1 .. i+max_jump,
+starts in state 0) and ``"ergodic"`` (all transitions allowed). Transitions that are zero
+at initialisation stay zero under Baum-Welch (their expected counts are exactly zero), so
+the topology is preserved.
+
+Shapes: sequences are given as rows ``X (N, D)`` with ``lengths`` (M demonstrations,
+``sum(lengths) = N``), as everywhere in the library, or as a batch ``X (M, T, D)`` of
+equal-length sequences.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .. import gaussian as G
+
+__all__ = ["HMM"]
+
+TOPOLOGIES = ("left-right", "ergodic")
+
+
+def _check_int(v, name: str, minimum: int = 1) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
+    return v
+
+
+def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int):
+    """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list."""
+    if not torch.is_tensor(X) or not X.is_floating_point():
+        raise ValueError("X: expected a floating-point tensor")
+    if not bool(torch.isfinite(X).all()):
+        raise ValueError("X: contains NaN or Inf")
+    if X.dim() == 3:
+        if lengths is not None:
+            raise ValueError("lengths: must be None when X is a batch (M, T, D) of sequences")
+        if X.shape[-1] != n_features:
+            raise ValueError(f"X: expected last dimension {n_features}, got {tuple(X.shape)}")
+        M, T = X.shape[:2]
+        if T < 1 or M < 1:
+            raise ValueError(f"X: empty batch of sequences {tuple(X.shape)}")
+        mask = torch.ones(M, T, dtype=torch.bool, device=X.device)
+        return X, mask, [T] * M
+    if X.dim() != 2 or X.shape[-1] != n_features:
+        raise ValueError(f"X: expected shape (N, {n_features}) or (M, T, {n_features}), got {tuple(X.shape)}")
+    N = X.shape[0]
+    if lengths is None:
+        lengths = [N]
+    if torch.is_tensor(lengths):
+        lengths = lengths.reshape(-1).tolist()
+    try:
+        lens = [int(v) for v in lengths]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"lengths: expected a sequence of ints, got {lengths!r}") from exc
+    if len(lens) == 0 or any(v <= 0 for v in lens) or any(int(v) != v for v in lengths):
+        raise ValueError(f"lengths: every sequence length must be a positive int, got {lens}")
+    if sum(lens) != N:
+        raise ValueError(f"lengths: sum {sum(lens)} != number of datapoints N={N}")
+    M, T = len(lens), max(lens)
+    L = torch.as_tensor(lens, device=X.device)
+    mask = torch.arange(T, device=X.device) < L.unsqueeze(-1)  # (M, T)
+    padded = X.new_zeros(M, T, X.shape[-1])
+    padded[mask] = X  # row-major order of mask matches concatenation order
+    return padded, mask, lens
+
+
+def _forward(log_init: Tensor, log_trans: Tensor, log_b: Tensor, mask: Tensor) -> Tensor:
+    """Forward variable in log space (2.4).
+
+    log_init (K,), log_trans (K, K) [from, to], log_b (M, T, K) emission log-densities,
+    mask (M, T) -> log_alpha (M, T, K); for padded steps alpha is carried over, so
+    ``logsumexp(log_alpha[:, -1])`` is the log-likelihood (2.3) of every sequence.
+    """
+    T = log_b.shape[1]
+    out = [log_init + log_b[:, 0]]
+    for t in range(1, T):
+        a = torch.logsumexp(out[-1].unsqueeze(-1) + log_trans, dim=-2) + log_b[:, t]
+        out.append(torch.where(mask[:, t, None], a, out[-1]))
+    return torch.stack(out, 1)
+
+
+def _backward(log_trans: Tensor, log_b: Tensor, mask: Tensor) -> Tensor:
+    """Backward variable in log space (2.5): -> log_beta (M, T, K), 0 at and after each end."""
+    M, T, K = log_b.shape
+    zero = log_b.new_zeros(M, K)
+    out = [zero]
+    for t in range(T - 2, -1, -1):
+        b = torch.logsumexp(log_trans + (log_b[:, t + 1] + out[-1]).unsqueeze(-2), dim=-1)
+        out.append(torch.where(mask[:, t + 1, None], b, zero))
+    return torch.stack(out[::-1], 1)
+
+
+class HMM(nn.Module):
+    """Gaussian HMM ``lambda = {Pi, A_T, mu_k, Sigma_k}`` (2.1), trained by Baum-Welch.
+
+    Args:
+        n_states: K. n_features: D.
+        topology: ``"left-right"`` (default) or ``"ergodic"``.
+        max_jump: for left-right, the largest forward jump ``j - i`` allowed (1 = Fig. 2.3).
+
+    Attributes (tensors): ``init_probs (K,)``, ``transitions (K, K)`` (row = from state,
+    rows sum to one), ``means (K, D)``, ``covariances (K, D, D)``, ``scale_tril (K, D, D)``;
+    their logs ``log_init``, ``log_transitions`` are the stored buffers.
+    After ``fit``: ``log_likelihood_history_`` (mean log-likelihood per datapoint, one
+    entry per E-step), ``n_iter_``, ``converged_``.
+    """
+
+    def __init__(
+        self,
+        n_states: int,
+        n_features: int,
+        topology: str = "left-right",
+        max_jump: int = 1,
+        dtype: Optional[torch.dtype] = None,
+        device=None,
+    ) -> None:
+        super().__init__()
+        self.n_states = _check_int(n_states, "n_states")
+        self.n_features = _check_int(n_features, "n_features")
+        if topology not in TOPOLOGIES:
+            raise ValueError(f"topology: expected one of {TOPOLOGIES}, got {topology!r}")
+        self.topology = topology
+        self.max_jump = _check_int(max_jump, "max_jump")
+        K, D = self.n_states, self.n_features
+        fk = dict(dtype=dtype or torch.get_default_dtype(), device=device)
+        self.register_buffer("log_init", torch.full((K,), -math.log(K), **fk))
+        self.register_buffer("log_transitions", self._initial_log_transitions(self.topology, 0.5, fk))
+        self.register_buffer("means", torch.zeros(K, D, **fk))
+        self.register_buffer("scale_tril", torch.eye(D, **fk).expand(K, D, D).clone())
+        if topology == "left-right":
+            self.log_init.copy_(self._left_right_init(fk))
+        self.log_likelihood_history_: list[float] = []
+
+    # ------------------------------------------------------------------ parameters
+    def _left_right_init(self, fk) -> Tensor:
+        v = torch.full((self.n_states,), -math.inf, **fk)
+        v[0] = 0.0
+        return v
+
+    def _allowed(self, device=None) -> Tensor:
+        K = self.n_states
+        if self.topology == "ergodic":
+            return torch.ones(K, K, dtype=torch.bool, device=device)
+        i = torch.arange(K, device=device)
+        d = i.unsqueeze(0) - i.unsqueeze(1)  # to - from
+        allowed = (d >= 0) & (d <= self.max_jump)
+        return allowed
+
+    def _initial_log_transitions(self, topology: str, stay: float, fk) -> Tensor:
+        """log of a transition matrix with ``stay`` on the diagonal, the rest spread over the
+        allowed transitions (a state with no way out is absorbing): (K, K)."""
+        K = self.n_states
+        allowed = self._allowed(fk.get("device"))
+        eye = torch.eye(K, dtype=torch.bool, device=fk.get("device"))
+        other = allowed & ~eye
+        n_other = other.sum(-1, keepdim=True)
+        P = torch.zeros(K, K, **fk)
+        P = torch.where(other, (1.0 - stay) / n_other.clamp_min(1).to(P.dtype), P)
+        diag = torch.where(n_other.squeeze(-1) > 0, torch.full((K,), stay, **fk), torch.ones(K, **fk))
+        P = P + torch.diag_embed(diag)
+        return P.log()
+
+    @property
+    def init_probs(self) -> Tensor:
+        return self.log_init.exp()
+
+    @property
+    def transitions(self) -> Tensor:
+        """(K, K), ``transitions[i, j] = P_{i -> j}``."""
+        return self.log_transitions.exp()
+
+    @property
+    def covariances(self) -> Tensor:
+        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.means.dtype
+
+    @classmethod
+    def from_parameters(cls, init_probs: Tensor, transitions: Tensor, means: Tensor, covariances: Tensor,
+                        topology: str = "ergodic") -> "HMM":
+        """Build an HMM from ``init_probs (K,)``, ``transitions (K, K)``, ``means (K, D)``, ``covariances (K, D, D)``."""
+        if means.dim() != 2:
+            raise ValueError(f"means: expected (K, D), got {tuple(means.shape)}")
+        K, D = means.shape
+        if init_probs.shape != (K,):
+            raise ValueError(f"init_probs: expected ({K},), got {tuple(init_probs.shape)}")
+        if transitions.shape != (K, K):
+            raise ValueError(f"transitions: expected ({K}, {K}), got {tuple(transitions.shape)}")
+        if covariances.shape != (K, D, D):
+            raise ValueError(f"covariances: expected ({K}, {D}, {D}), got {tuple(covariances.shape)}")
+        for name, p in (("init_probs", init_probs), ("transitions", transitions)):
+            if bool((p < 0).any()) or not bool(torch.isfinite(p).all()):
+                raise ValueError(f"{name}: must be finite and non-negative")
+        if not torch.allclose(transitions.sum(-1), torch.ones_like(transitions[:, 0]), atol=1e-6):
+            raise ValueError("transitions: rows must sum to one")
+        if abs(float(init_probs.sum()) - 1) > 1e-6:
+            raise ValueError("init_probs: must sum to one")
+        model = cls(K, D, topology=topology, dtype=means.dtype, device=means.device)
+        model.log_init.copy_(init_probs.log())
+        model.log_transitions.copy_(transitions.log())
+        model.means.copy_(means)
+        model.scale_tril.copy_(G.cholesky(covariances, "covariances"))
+        return model
+
+    # ------------------------------------------------------------------ inference
+    def _emission(self, Xp: Tensor) -> Tensor:
+        """Output log-densities ``log p_i(x_t)``: Xp (M, T, D) -> (M, T, K)."""
+        return G.component_log_prob(Xp, self.means, self.scale_tril)
+
+    def _posteriors(self, Xp: Tensor, mask: Tensor):
+        log_b = self._emission(Xp)
+        la = _forward(self.log_init, self.log_transitions, log_b, mask)
+        lb = _backward(self.log_transitions, log_b, mask)
+        ll = torch.logsumexp(la[:, -1], -1)  # (M,) (2.3)
+        return log_b, la, lb, ll
+
+    def log_likelihood(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+        """``log P(X_m | lambda)`` of every sequence (2.2)-(2.4): -> (M,)."""
+        Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
+        log_b = self._emission(Xp)
+        return torch.logsumexp(_forward(self.log_init, self.log_transitions, log_b, mask)[:, -1], -1)
+
+    def score(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+        """Mean log-likelihood per datapoint (0-dim tensor)."""
+        Xp, mask, lens = _pad_sequences(self._cast(X), lengths, self.n_features)
+        return self.log_likelihood(X, lengths).sum() / sum(lens)
+
+    def predict_proba(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+        """State posteriors ``gamma_{t,i}`` (2.7) of every datapoint: (N, K) (or (M, T, K) for batched X)."""
+        Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
+        _, la, lb, ll = self._posteriors(Xp, mask)
+        gamma = (la + lb - ll[:, None, None]).exp()
+        return gamma if X.dim() == 3 else gamma[mask]
+
+    def _cast(self, X: Tensor) -> Tensor:
+        if torch.is_tensor(X) and X.is_floating_point() and X.dtype != self.dtype:
+            raise ValueError(f"X: dtype {X.dtype} differs from the model's {self.dtype}")
+        return X
+
+    # ------------------------------------------------------------------ Baum-Welch
+    def fit(
+        self,
+        X: Tensor,
+        lengths: Optional[Sequence[int]] = None,
+        init: str = "kbins",
+        max_iter: int = 100,
+        tol: float = 1e-6,
+        reg_covar: float = 1e-6,
+        seed: Optional[int] = None,
+    ) -> "HMM":
+        """Baum-Welch (2.4)-(2.10). X (N, D) with ``lengths``, or X (M, T, D). Returns ``self``.
+
+        init: ``"kbins"`` (equal time slices of each sequence: state i <- slice i; natural
+        for left-right), ``"kmeans"`` (k-means++ and Lloyd on all points), ``"random"``
+        or ``"none"`` (warm start). Transitions start at stay probability ``1 - K / T_mean``
+        (bounded to [0.5, 0.99]) within the topology. Stops after ``max_iter`` M-steps or
+        when the mean log-likelihood per datapoint changes by less than ``tol``.
+        ``reg_covar * I`` is added to every covariance after each M-step (2.10).
+        """
+        from .. import init as initialisers
+        from ..gmm import em_m_step
+
+        if not torch.is_tensor(X) or not X.is_floating_point():
+            raise ValueError("X: expected a floating-point tensor")
+        if X.dtype != self.dtype or X.device != self.means.device:
+            self.to(dtype=X.dtype, device=X.device)
+        _check_int(max_iter, "max_iter", minimum=0)
+        if not (tol >= 0):
+            raise ValueError(f"tol: must be >= 0, got {tol!r}")
+        if not (reg_covar >= 0):
+            raise ValueError(f"reg_covar: must be >= 0, got {reg_covar!r}")
+        Xp, mask, lens = _pad_sequences(X, lengths, self.n_features)
+        K = self.n_states
+        Xflat = Xp[mask]  # (N, D)
+        N = Xflat.shape[0]
+        if N < K:
+            raise ValueError(f"X: {N} datapoints are fewer than n_states={K}")
+        fk = dict(dtype=X.dtype, device=X.device)
+        allowed = self._allowed(X.device)
+        with torch.no_grad():
+            if init != "none":
+                generator = torch.Generator().manual_seed(seed) if seed is not None else None
+                if init == "kbins":
+                    R = initialisers.kbins(N, K, lens, dtype=X.dtype, device=X.device)
+                elif init == "kmeans":
+                    R = initialisers.kmeans(Xflat, K, generator=generator)
+                elif init == "random":
+                    R = initialisers.random_responsibilities(Xflat.shape[:-1], K, X.dtype, X.device, generator)
+                else:
+                    raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
+                _, mu, L = em_m_step(Xflat, R, reg_covar)
+                self.means.copy_(mu)
+                self.scale_tril.copy_(L)
+                stay = min(max(1.0 - K / (N / len(lens)), 0.5), 0.99)
+                self.log_transitions.copy_(self._initial_log_transitions(self.topology, stay, fk))
+                if self.topology == "left-right":
+                    self.log_init.copy_(self._left_right_init(fk))
+                else:
+                    self.log_init.fill_(-math.log(K))
+            history: list[float] = []
+            self.converged_ = False
+            n_iter = 0
+            neg_inf = torch.tensor(-math.inf, **fk)
+            for it in range(max_iter + 1):
+                log_b, la, lb, ll = self._posteriors(Xp, mask)
+                if not bool(torch.isfinite(ll).all()):
+                    raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
+                history.append(float(ll.sum() / N))
+                if len(history) > 1 and abs(history[-1] - history[-2]) < tol:
+                    self.converged_ = True
+                    break
+                if it == max_iter:
+                    break
+                # E-step: gamma (2.7) and expected transition counts (2.6)
+                log_gamma = la + lb - ll[:, None, None]  # (M, T, K)
+                gamma = log_gamma.exp() * mask.unsqueeze(-1)
+                log_xi = (
+                    la[:, :-1, :, None] + self.log_transitions
+                    + (log_b[:, 1:] + lb[:, 1:]).unsqueeze(-2) - ll[:, None, None, None]
+                )  # (M, T-1, K, K)
+                log_xi = torch.where(mask[:, 1:, None, None], log_xi, neg_inf)
+                log_C = torch.logsumexp(log_xi.flatten(0, 1), 0)  # (K, K) (2.6)
+                # M-step (2.8): rows normalised; a state never left keeps its old row
+                row = torch.logsumexp(log_C, -1, keepdim=True)
+                new_T = torch.where(torch.isfinite(row), log_C - row, self.log_transitions)
+                new_T = torch.where(allowed, new_T, neg_inf)
+                self.log_transitions.copy_(new_T)
+                g0 = gamma[:, 0].sum(0) / len(lens)
+                self.log_init.copy_(g0.log())
+                # (2.9)-(2.10) via the shared weighted M-step
+                _, mu, L = em_m_step(Xflat, gamma[mask], reg_covar)
+                self.means.copy_(mu)
+                self.scale_tril.copy_(L)
+                n_iter += 1
+        self.log_likelihood_history_ = history
+        self.n_iter_ = n_iter
+        self.reg_covar_ = float(reg_covar)
+        return self
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, n_sequences: int, length: int, generator: Optional[torch.Generator] = None):
+        """Draw sequences: -> X (n_sequences, length, D), states (n_sequences, length) long."""
+        _check_int(n_sequences, "n_sequences")
+        _check_int(length, "length")
+        P0, P = self.init_probs, self.transitions
+        s = torch.multinomial(P0.expand(n_sequences, -1), 1, generator=generator).squeeze(-1)
+        states = [s]
+        for _ in range(length - 1):
+            s = torch.multinomial(P[s], 1, generator=generator).squeeze(-1)
+            states.append(s)
+        S = torch.stack(states, 1)
+        z = torch.randn(n_sequences, length, self.n_features, 1, dtype=self.dtype,
+                        device=self.means.device, generator=generator)
+        X = self.means[S] + (self.scale_tril[S] @ z).squeeze(-1)
+        return X, S
+
+    # ------------------------------------------------------------------ reproduction
+    def forward_weights(self, x_in: Tensor, input_dims: Sequence[int]) -> Tensor:
+        """Normalised forward variable of the input marginals, (2.32)-(2.33).
+
+        ``h_1 ∝ Pi_i N(x_1 | mu_i^I, Sigma_i^I)``,
+        ``h_t ∝ (sum_j h_{t-1,j} a_{ji}) N(x_t | mu_i^I, Sigma_i^I)``.
+        x_in (..., T, Di) -> h (..., T, K). Loops over T (tight, batched over ``...``).
+        """
+        D = self.n_features
+        i = G.as_index(input_dims, D, "input_dims")
+        if not torch.is_tensor(x_in) or not x_in.is_floating_point():
+            raise ValueError("x_in: expected a floating-point tensor")
+        if not bool(torch.isfinite(x_in).all()):
+            raise ValueError("x_in: contains NaN or Inf")
+        if x_in.dim() < 2 or x_in.shape[-1] != len(i):
+            raise ValueError(f"x_in: expected shape (..., T, {len(i)}), got {tuple(x_in.shape)}")
+        x_in = x_in.to(self.dtype)
+        S_ii = self.covariances[:, i][:, :, i]
+        L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
+        log_b = G.component_log_prob(x_in, self.means[:, i], L_ii)  # (..., T, K)
+        T = log_b.shape[-2]
+        la = self.log_init + log_b[..., 0, :]
+        out = [la - torch.logsumexp(la, -1, keepdim=True)]
+        for t in range(1, T):
+            la = torch.logsumexp(out[-1].unsqueeze(-1) + self.log_transitions, dim=-2) + log_b[..., t, :]
+            out.append(la - torch.logsumexp(la, -1, keepdim=True))
+        return torch.stack(out, -2).exp()
+
+    def regress(
+        self,
+        x_in: Tensor,
+        input_dims: Sequence[int],
+        output_dims: Sequence[int],
+        covariance_type: str = "moment",
+        return_weights: bool = False,
+    ):
+        """GMR weighted by the forward variable (2.29)-(2.33).
+
+        x_in (..., T, Di) (a sequence of inputs, in order) -> mean (..., T, Do),
+        covariance (..., T, Do, Do) [, h (..., T, K)]. Per state the Gaussian conditional
+        (2.30); ``mean = sum_i h_i mu_i^{O|I}``; covariance by ``covariance_type``:
+        ``"moment"`` (law of total covariance, the library default), ``"weighted"``
+        (``sum h_i Sigma_i^{O|I}``) or ``"weighted_squared"`` (``sum h_i^2 Sigma_i^{O|I}``, (2.31)).
+        """
+        from ..gmr import conditional_mixture, COVARIANCE_TYPES
+
+        if covariance_type not in COVARIANCE_TYPES:
+            raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
+        h = self.forward_weights(x_in, input_dims)
+        cm = conditional_mixture(self.init_probs, self.means, self.covariances, input_dims, output_dims)
+        x = x_in.to(self.dtype)
+        diff = (x.unsqueeze(-2) - cm.mean_in).unsqueeze(-1)  # (..., T, K, Di, 1)
+        mu_k = cm.mean_out + (cm.gain @ diff).squeeze(-1)  # (..., T, K, Do)
+        mean = (h.unsqueeze(-1) * mu_k).sum(-2)
+        if covariance_type == "moment":
+            dev = mu_k - mean.unsqueeze(-2)
+            cov = (h[..., None, None] * (cm.covariance + dev.unsqueeze(-1) * dev.unsqueeze(-2))).sum(-3)
+        elif covariance_type == "weighted":
+            cov = (h[..., None, None] * cm.covariance).sum(-3)
+        else:
+            cov = (h.pow(2)[..., None, None] * cm.covariance).sum(-3)
+        cov = G.symmetrize(cov)
+        if return_weights:
+            return mean, cov, h
+        return mean, cov
+
+    def extra_repr(self) -> str:
+        return f"n_states={self.n_states}, n_features={self.n_features}, topology={self.topology!r}"
