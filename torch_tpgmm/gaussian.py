@@ -76,20 +76,39 @@ def log_prob(x: Tensor, mean: Tensor, scale_tril: Tensor) -> Tensor:
     return -0.5 * (D * LOG_2PI + mahalanobis(x - mean, scale_tril)) - _half_log_det(scale_tril)
 
 
-def component_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
+def component_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor, centre: bool = True) -> Tensor:
     """Log-density of every row of ``X`` under every component.
 
     X (..., N, D), means (..., K, D), scale_tril (..., K, D, D) -> (..., N, K).
-    One batched triangular solve per component with all N right-hand sides (the
-    E-step's hot path), so the cost is O(N K D^2).
+
+    The E-step's hot path, written as two matrix products: with ``W_k = L_k^{-T}``
+    (a triangular solve on the identity, D x D per component), the whitened residuals
+    ``y_nk = W_k^T (x_n - mu_k)`` of all components come from one ``(N, D) @ (D, K D)``
+    product, and their squared norms from a second product with a block-summing matrix.
+    Data and means are first centred on the mean of the means, which keeps the
+    cancellation in ``W^T x - W^T mu`` small (``centre=False`` skips this for callers
+    whose data are already centred). Cost O(N K D^2), no reductions over tiny trailing
+    dimensions.
     """
     D = X.shape[-1]
-    # (..., K, D, N): every datapoint against every component's mean
-    diff = X.unsqueeze(-3) - means.unsqueeze(-2)  # (..., K, N, D)
-    sol = torch.linalg.solve_triangular(scale_tril, diff.transpose(-1, -2), upper=False)
-    maha = sol.pow(2).sum(-2)  # (..., K, N)
-    out = -0.5 * (D * LOG_2PI + maha) - _half_log_det(scale_tril).unsqueeze(-1)
-    return out.transpose(-1, -2)
+    K = means.shape[-2]
+    if centre:
+        c = means.mean(-2, keepdim=True).detach()  # (..., 1, D)
+        Xc, mc = X - c, means - c
+    else:
+        Xc, mc = X, means
+    eye = torch.eye(D, dtype=scale_tril.dtype, device=scale_tril.device)
+    W = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False).transpose(-1, -2)
+    batch = W.shape[:-3]
+    W_flat = W.transpose(-3, -2).reshape(*batch, D, K * D)  # (..., D, K D)
+    offset = (mc.unsqueeze(-2) @ W).reshape(*batch, 1, K * D)  # (..., 1, K D)
+    Y = torch.baddbmm(-offset, Xc, W_flat) if Xc.dim() == 3 and W_flat.dim() == 3 else Xc @ W_flat - offset
+    Y = Y.square_() if not Y.requires_grad else Y.square()  # (..., N, K D)
+    block_sum = torch.eye(K, dtype=X.dtype, device=X.device).repeat_interleave(D, 0).mul_(-0.5)  # (K D, K)
+    const = (-0.5 * D * LOG_2PI) - _half_log_det(scale_tril).unsqueeze(-2)  # (..., 1, K)
+    if Y.dim() == 2 and const.dim() == 2:
+        return torch.addmm(const, Y, block_sum)
+    return Y @ block_sum + const
 
 
 def product_precision(

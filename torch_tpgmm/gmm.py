@@ -29,7 +29,11 @@ __all__ = ["GMM", "em_m_step"]
 
 
 def em_m_step(
-    X: Tensor, resp: Tensor, reg_covar: float, covariance_type: str = "full"
+    X: Tensor,
+    resp: Tensor,
+    reg_covar: float,
+    covariance_type: str = "full",
+    second_moments: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """GMM M-step from responsibilities.
 
@@ -38,24 +42,48 @@ def em_m_step(
     ``pi_i = N_i / N``, ``mu_i = sum_n r_ni x_n / N_i``,
     ``Sigma_i = sum_n r_ni (x_n - mu_i)(x_n - mu_i)^T / N_i + reg_covar I``.
     ``N_i`` gets ``10 eps`` added, as in scikit-learn, so an empty component stays finite.
+
+    ``second_moments`` (*b, N, D*D), the flattened ``x_n x_n^T`` of *centred* data, lets
+    the full covariances come from one matrix product as ``E_i[x x^T] - mu_i mu_i^T``;
+    callers pass it in float64 only, where that subtraction loses nothing measurable
+    (float32 uses the two-pass form on residuals).
     """
     N, D = X.shape[-2], X.shape[-1]
     eps = torch.finfo(X.dtype).eps
-    nk = resp.sum(-2) + 10 * eps  # (*b, K)
-    means = (resp.transpose(-1, -2) @ X) / nk.unsqueeze(-1)
-    diff = X.unsqueeze(-3) - means.unsqueeze(-2)  # (*b, K, N, D)
-    rt = resp.transpose(-1, -2).unsqueeze(-1)  # (*b, K, N, 1)
-    if covariance_type == "full":
-        cov = ((rt * diff).transpose(-1, -2) @ diff) / nk[..., None, None]
-        cov = cov + reg_covar * torch.eye(D, dtype=X.dtype, device=X.device)
+    RT = resp.transpose(-1, -2).contiguous()  # (*b, K, N): component-major for speed
+    nk = RT.sum(-1) + 10 * eps  # (*b, K)
+    means = (RT @ X) / nk.unsqueeze(-1)
+    eye = torch.eye(D, dtype=X.dtype, device=X.device)
+    if covariance_type == "full" and second_moments is not None:
+        S2 = (RT @ second_moments).unflatten(-1, (D, D)) / nk[..., None, None]
+        cov = S2 - means.unsqueeze(-1) * means.unsqueeze(-2) + reg_covar * eye
         L = G.cholesky(cov, "covariances (increase reg_covar)")
-    elif covariance_type == "diag":
-        var = (rt * diff.pow(2)).sum(-2) / nk.unsqueeze(-1) + reg_covar
-        L = torch.diag_embed(var.sqrt())
+    elif covariance_type in ("full", "diag"):
+        diff_t = X.transpose(-1, -2).unsqueeze(-3) - means.unsqueeze(-1)  # (*b, K, D, N)
+        weighted = diff_t * RT.unsqueeze(-2)
+        if covariance_type == "full":
+            cov = (weighted @ diff_t.transpose(-1, -2)) / nk[..., None, None] + reg_covar * eye
+            L = G.cholesky(cov, "covariances (increase reg_covar)")
+        else:
+            var = (weighted * diff_t).sum(-1) / nk.unsqueeze(-1) + reg_covar
+            L = torch.diag_embed(var.sqrt())
     else:
         raise ValueError(f"covariance_type: expected 'full' or 'diag', got {covariance_type!r}")
     log_weights = nk.log() - torch.log(torch.as_tensor(float(N), dtype=X.dtype, device=X.device))
     return log_weights, means, L
+
+
+def em_e_step(X: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor, centre: bool = True):
+    """GMM E-step in log space: responsibilities (*b, N, K) and mean log-likelihood (*b,).
+
+    ``gamma_ni = pi_i N(x_n | mu_i, Sigma_i) / sum_k pi_k N(x_n | mu_k, Sigma_k)`` via
+    ``logsumexp``.
+    """
+    lp = G.component_log_prob(X, means, scale_tril, centre=centre)
+    lp = lp + log_weights.unsqueeze(-2)
+    ll = torch.logsumexp(lp, -1, keepdim=True)
+    resp = lp.sub_(ll).exp_() if not lp.requires_grad else (lp - ll).exp()
+    return resp, ll.squeeze(-1).mean(-1)
 
 
 class GMM(nn.Module):
@@ -166,11 +194,6 @@ class GMM(nn.Module):
         return torch.softmax(self.component_log_prob(X), -1)
 
     # ------------------------------------------------------------------ EM
-    def _e_step(self, X: Tensor) -> tuple[Tensor, Tensor]:
-        lp = self.component_log_prob(X)
-        ll = torch.logsumexp(lp, -1, keepdim=True)
-        return lp - ll, ll.squeeze(-1).mean(-1)
-
     def _initial_responsibilities(self, X, init, lengths, generator):
         N, K = X.shape[-2], self.n_components
         if init == "kbins":
@@ -223,40 +246,52 @@ class GMM(nn.Module):
         lengths = initialisers.check_lengths(lengths, N)
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         self.reg_covar_ = float(reg_covar)
+        batched = len(self.batch_shape) > 0
         with torch.no_grad():
+            # EM is translation-equivariant: run it on centred data (smaller rounding in the
+            # whitening products and the moment form of the covariances), shift back at the end.
+            shift = X.mean(-2, keepdim=True)  # (*b, 1, D)
+            Xc = X - shift
+            moments = None
+            if X.dtype == torch.float64 and covariance_type == "full":
+                moments = (Xc.unsqueeze(-1) * Xc.unsqueeze(-2)).flatten(-2)  # (*b, N, D*D)
             if init != "none":
                 R = self._initial_responsibilities(X, init, lengths, generator)
-                self.set_parameters(*em_m_step(X, R, reg_covar, covariance_type))
+                lw, mu, L = em_m_step(Xc, R, reg_covar, covariance_type, moments)
+            else:
+                lw, mu, L = self.log_weights, self.means - shift, self.scale_tril
             history = []
             active = torch.ones(self.batch_shape, dtype=torch.bool, device=X.device)
             n_iter = torch.zeros(self.batch_shape, dtype=torch.long, device=X.device)
             prev = None
             for it in progress_bar(range(max_iter + 1), progress, "EM"):
-                log_resp, ll = self._e_step(X)
+                resp, ll = em_e_step(Xc, lw, mu, L, centre=False)
                 if not bool(torch.isfinite(ll).all()):
                     raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
                 if prev is not None:
-                    history.append(torch.where(active, ll, prev))
+                    history.append(ll)
                     newly = active & ((ll - prev).abs() < tol)
-                    prev = torch.where(active, ll, prev)
+                    prev = ll
                     active = active & ~newly
                 else:
                     prev = ll
                 if it == max_iter or not bool(active.any()):
                     break
-                lw, mu, L = em_m_step(X, log_resp.exp(), reg_covar, covariance_type)
-                a = active
-                self.set_parameters(
-                    torch.where(a[..., None], lw, self.logits),
-                    torch.where(a[..., None, None], mu, self.means),
-                    torch.where(a[..., None, None, None], L, self.scale_tril),
-                )
-                n_iter = n_iter + a.long()
+                lw_new, mu_new, L_new = em_m_step(Xc, resp, reg_covar, covariance_type, moments)
+                if batched:  # converged members keep their parameters
+                    a = active
+                    lw = torch.where(a[..., None], lw_new, lw)
+                    mu = torch.where(a[..., None, None], mu_new, mu)
+                    L = torch.where(a[..., None, None, None], L_new, L)
+                else:
+                    lw, mu, L = lw_new, mu_new, L_new
+                n_iter = n_iter + active.long()
+            self.set_parameters(lw, mu + shift, L)
         self.log_likelihood_history_ = (
             torch.stack(history) if history else torch.empty(0, *self.batch_shape, dtype=X.dtype)
         )
-        self.converged_ = ~active if self.batch_shape else bool(~active)
-        self.n_iter_ = n_iter if self.batch_shape else int(n_iter)
+        self.converged_ = ~active if batched else bool(~active)
+        self.n_iter_ = n_iter if batched else int(n_iter)
         self.lower_bound_ = prev
         return self
 
