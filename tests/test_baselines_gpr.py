@@ -7,6 +7,16 @@ import torch
 from torch_tpgmm.baselines.gpr import GaussianProcess, se_kernel
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
 def _data(dtype=torch.float64, M=12, q=2, seed=0):
     g = torch.Generator().manual_seed(seed)
     Q = torch.rand(M, q, generator=g, dtype=dtype) * 4 - 2

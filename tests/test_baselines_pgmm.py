@@ -8,6 +8,16 @@ from torch_tpgmm.baselines import PGMM
 from torch_tpgmm.baselines.pgmm import task_parameter_vector
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
 def _frames(A, b, mask=None):
     try:
         import torch_tpgmm as tg

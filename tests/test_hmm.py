@@ -8,6 +8,16 @@ import torch
 from torch_tpgmm.baselines import HMM
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
 def _true_left_right(dtype=torch.float64):
     K, D = 4, 2
     P = torch.tensor([[0.9, 0.1, 0, 0], [0, 0.85, 0.15, 0], [0, 0, 0.9, 0.1], [0, 0, 0, 1.0]], dtype=dtype)

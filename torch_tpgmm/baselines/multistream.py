@@ -1,0 +1,181 @@
+"""Multi-streams GMR (thesis 2.2.4, Table 3.2; Calinon et al. 2007).
+
+Model fitting: for every candidate frame ``j`` a separate GMM (``K_j`` components) on the
+demonstrations projected into that frame, ``{A_{n,j}^{-1} (xi_n - b_{n,j})}_n``.
+Reproduction, at every step ``n``: GMR in each frame (2.29)-(2.31) at the input seen from
+that frame, projection of the resulting Gaussian back with ``A_{n,j}, b_{n,j}``, and the
+product of the ``P`` projected Gaussians (2.34)-(2.35).
+
+GMR in a frame needs the input expressed in that frame, so ``A`` must not mix the input
+and output coordinates (block-diagonal with respect to ``input_dims``/``output_dims``,
+as for the thesis's time-driven frames ``A = blockdiag(1, R)``); this is checked.
+
+All frames are handled at once: the per-frame mixtures are stacked into tensors
+``(P, K_max, ...)`` (a frame with fewer components gets zero-weight padding components),
+so reproduction is one batched GMR over ``(T, P)`` and one batched product.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence, Union
+
+import torch
+from torch import Tensor, nn
+
+from .. import gaussian as G
+from .pgmm import _check_int, check_data, check_frames, project
+
+__all__ = ["MultiStreamGMR"]
+
+
+class MultiStreamGMR(nn.Module):
+    """``MultiStreamGMR(n_components, n_frames, n_features)``: one GMM per frame (Table 3.2).
+
+    ``n_components`` is an int (the same ``K`` in every frame) or a sequence of ``K_j``.
+    After ``fit``: ``weights (P, K_max)``, ``means (P, K_max, Dj)``, ``covariances
+    (P, K_max, Dj, Dj)`` (local parameters; padding components have weight 0) and
+    ``gmms`` (the fitted per-frame ``tg.GMM`` modules).
+    """
+
+    def __init__(self, n_components: Union[int, Sequence[int]], n_frames: int, n_features: int,
+                 dtype: Optional[torch.dtype] = None, device=None) -> None:
+        super().__init__()
+        self.n_frames = _check_int(n_frames, "n_frames")
+        self.n_features = _check_int(n_features, "n_features")
+        if isinstance(n_components, int) and not isinstance(n_components, bool):
+            ks = [n_components] * self.n_frames
+        else:
+            try:
+                ks = [int(k) for k in n_components]
+            except TypeError:
+                raise ValueError(f"n_components: expected an int or a sequence of ints, got {n_components!r}") from None
+            if len(ks) != self.n_frames:
+                raise ValueError(f"n_components: expected {self.n_frames} values (one per frame), got {len(ks)}")
+        for k in ks:
+            _check_int(k, "n_components")
+        self.components_per_frame = ks
+        self.n_components = max(ks)
+        fk = dict(dtype=dtype or torch.get_default_dtype(), device=device)
+        P, K, D = self.n_frames, self.n_components, self.n_features
+        self.register_buffer("log_weights", torch.zeros(P, K, **fk))
+        self.register_buffer("means", torch.zeros(P, K, D, **fk))
+        self.register_buffer("covariances", torch.eye(D, **fk).expand(P, K, D, D).clone())
+        self.gmms = nn.ModuleList()
+        self._fitted = False
+
+    @property
+    def weights(self) -> Tensor:
+        """(P, K_max) priors of each frame's GMM (0 for padding)."""
+        return self.log_weights.exp()
+
+    @property
+    def dtype(self):
+        return self.means.dtype
+
+    def fit(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None, init: str = "kbins",
+            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: Optional[int] = None,
+            **gmm_options) -> "MultiStreamGMR":
+        """Table 3.2, model fitting. X (N, D); frames with batch (N,) or (). Returns ``self``.
+
+        The per-frame GMMs are ``tg.GMM`` fitted by EM with the given options (``init``
+        "kbins" uses the demonstration ``lengths``). When every frame has the same ``K``
+        the P mixtures are fitted as one batched ``tg.GMM``.
+        """
+        from ..gmm import GMM
+
+        if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.means.device):
+            self.to(dtype=X.dtype, device=X.device)
+        X = check_data(X, self.n_features)
+        N = X.shape[0]
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
+        if A.shape[:-3] not in (torch.Size([]), torch.Size([N])):
+            raise ValueError(f"frames: batch shape must be () or ({N},) for X with {N} rows, got {tuple(A.shape[:-3])}")
+        if A.shape[-1] != A.shape[-2]:
+            raise ValueError("frames.A: multi-streams GMR needs square frames (GMR in each frame)")
+        A, b = A.to(X.dtype), b.to(X.dtype)
+        Z = project(A, b, X).transpose(0, 1)  # (P, N, D)
+        if N < self.n_components:
+            raise ValueError(f"X: {N} datapoints are fewer than n_components={self.n_components}")
+        opts = dict(init=init, max_iter=max_iter, tol=tol, reg_covar=reg_covar, lengths=lengths, seed=seed, **gmm_options)
+        P, K, D = self.n_frames, self.n_components, self.n_features
+        self.gmms = nn.ModuleList()
+        if len(set(self.components_per_frame)) == 1:
+            gmm = GMM(K, D, batch_shape=(P,), dtype=X.dtype, device=X.device).fit(Z, **opts)
+            self.gmms.append(gmm)
+            with torch.no_grad():
+                self.log_weights = gmm.log_weights.detach().clone()
+                self.means = gmm.means.detach().clone()
+                self.covariances = gmm.covariances.detach().clone()
+        else:
+            lw = torch.full((P, K), -float("inf"), dtype=X.dtype, device=X.device)
+            mu = torch.zeros(P, K, D, dtype=X.dtype, device=X.device)
+            cov = torch.eye(D, dtype=X.dtype, device=X.device).expand(P, K, D, D).clone()
+            for j, Kj in enumerate(self.components_per_frame):  # a loop over frames, not datapoints
+                gmm = GMM(Kj, D, dtype=X.dtype, device=X.device).fit(Z[j], **opts)
+                self.gmms.append(gmm)
+                with torch.no_grad():
+                    lw[j, :Kj] = gmm.log_weights
+                    mu[j, :Kj] = gmm.means
+                    cov[j, :Kj] = gmm.covariances
+            self.log_weights, self.means, self.covariances = lw, mu, cov
+        self._fitted = True
+        return self
+
+    def score_frames(self, X: Tensor, frames) -> Tensor:
+        """Mean log-likelihood of the projected data under each frame's GMM: (P,)."""
+        if not self._fitted:
+            raise ValueError("X: the model is not fitted; call fit first")
+        X = check_data(X, self.n_features)
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
+        Z = project(A.to(X.dtype), b.to(X.dtype), X)  # (N, P, D)
+        L = torch.linalg.cholesky(self.covariances)
+        lp = G.log_prob(Z.unsqueeze(-2), self.means, L) + self.log_weights  # (N, P, K)
+        return torch.logsumexp(lp, -1).mean(0)
+
+    def regress(self, x_in: Tensor, frames, input_dims, output_dims, covariance_type: str = "moment",
+                return_frames: bool = False):
+        """Table 3.2, reproduction. x_in (T, Di) (or (Di,)), frames with batch (T,) or ().
+
+        Returns mean (T, Do), covariance (T, Do, Do) of the product (2.34)-(2.35) of the
+        per-frame GMR results mapped back to global coordinates; with ``return_frames``
+        also those per-frame Gaussians, means (T, P, Do) and covariances (T, P, Do, Do).
+        """
+        from ..gmr import regress as gmr_regress
+
+        if not self._fitted:
+            raise ValueError("x_in: the model is not fitted; call fit first")
+        if not torch.is_tensor(x_in) or not x_in.is_floating_point():
+            raise ValueError("x_in: expected a floating-point tensor")
+        if not bool(torch.isfinite(x_in).all()):
+            raise ValueError("x_in: contains NaN or Inf")
+        D = self.n_features
+        i = G.as_index(input_dims, D, "input_dims")
+        o = G.as_index(output_dims, D, "output_dims")
+        if set(i) & set(o):
+            raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+        if x_in.shape[-1] != len(i):
+            raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
+        if A.dim() > 4:
+            raise ValueError(f"frames: batch shape must be () or (T,), got {tuple(A.shape[:-3])}")
+        x = x_in.to(self.dtype)
+        A, b = A.to(self.dtype), b.to(self.dtype)
+        A_ii = A[..., i, :][..., :, i]
+        A_oo = A[..., o, :][..., :, o]
+        off = torch.cat([A[..., o, :][..., :, i].flatten(-2), A[..., i, :][..., :, o].flatten(-2)], -1)
+        scale = A.abs().amax((-1, -2), keepdim=False).unsqueeze(-1)
+        if bool((off.abs() > 1e-9 * scale.clamp_min(1.0)).any()):
+            raise ValueError("frames.A: must not mix input_dims and output_dims (block-diagonal) for multi-streams GMR")
+        # the input seen from each frame: A_II^{-1} (x_I - b_I)  -> (T, P, Di)
+        z_in = torch.linalg.solve(A_ii, (x.unsqueeze(-2) - b[..., i]).unsqueeze(-1)).squeeze(-1)
+        # GMR in every frame at once: mixture batch (P,), queries (T, P)
+        mu_l, cov_l = gmr_regress(self.weights, self.means, self.covariances, z_in, i, o,
+                                  covariance_type=covariance_type)
+        # back to global coordinates (linear transformation property), then the product
+        mu_g, cov_g = G.linear_transform(mu_l, cov_l, A_oo, b[..., o])
+        mean, cov = G.product(mu_g, cov_g)
+        if return_frames:
+            return mean, cov, mu_g, cov_g
+        return mean, cov
+
+    def extra_repr(self) -> str:
+        return f"components_per_frame={self.components_per_frame}, n_frames={self.n_frames}, n_features={self.n_features}"
