@@ -420,8 +420,11 @@ def run_refinement(module: nn.Module, objective, steps: int, lr: float, optimize
     def closure():
         opt.zero_grad()
         loss = -objective()
-        if torch.isfinite(loss):
-            loss.backward()
+        if not torch.isfinite(loss):
+            # a trial point where the objective overflows (float32 Cholesky diagonal): report
+            # it as +inf, never NaN, which crashes LBFGS's strong-Wolfe line search
+            return torch.full_like(loss.detach(), float("inf"))
+        loss.backward()
         return loss
 
     for _ in progress_bar(range(steps), progress, "refine"):
@@ -429,6 +432,8 @@ def run_refinement(module: nn.Module, objective, steps: int, lr: float, optimize
         with torch.no_grad():
             value = float(objective())
         history.append(value)
+        if optimizer == "lbfgs" and not value > history[-2]:
+            opt.state.clear()  # no progress (a failed line search): restart from steepest descent
         if value == value and value > best:  # finite and better
             best = value
             best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
