@@ -1,0 +1,94 @@
+"""GPR with a trajectory-models database (Table 3.4, (3.11)-(3.13))."""
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+import torch_tpgmm as tg
+from torch_tpgmm.baselines import GPRTrajectoryDatabase
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_baselines_multistream import _demos, _frames  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_interpolates_training_task_parameters(dtype):
+    X, frames, lengths, t = _demos(dtype, M=5, T=50)
+    model = GPRTrajectoryDatabase(4, 2, 3, noise_std=1e-5, optimize_noise=False).fit(X, frames, lengths=lengths)
+    assert model.database.shape == (5, model.n_theta) and model.database.dtype == dtype
+    start = torch.tensor([0, 50, 100, 150, 200])
+    theta = model.predict_parameters(_frames(frames.A[start], frames.b[start]))
+    tol = 2e-3 if dtype == torch.float32 else 1e-4
+    scale = model.database.abs().max()
+    assert (theta - model.database).abs().max() < tol * scale
+    # hence reproduction in a demonstrated situation is GMR of that demonstration's own GMM
+    m = 2
+    own = model.gmms[0]
+    mean, cov = model.regress(t[:, None], _frames(frames.A[start[m]], frames.b[start[m]]), [0], [1, 2])
+    from torch_tpgmm.gmr import regress
+    ref_m, ref_c = regress(own.weights[m], own.means[m], own.covariances[m], t[:, None], [0], [1, 2])
+    assert (mean - ref_m).abs().max() < 20 * tol
+    assert (cov - ref_c).abs().max() < 20 * tol * ref_c.abs().max() + 1e-6
+    # and close to the demonstration itself
+    assert (mean - X[m * 50:(m + 1) * 50, 1:]).norm(dim=-1).max() < 0.3
+
+
+def test_pack_unpack_roundtrip_and_spd_extrapolation():
+    X, frames, lengths, t = _demos(M=4, T=40)
+    model = GPRTrajectoryDatabase(3, 2, 3).fit(X, frames, lengths=lengths)
+    w, mu, cov = model.unpack(model.database)
+    g = model.gmms[0]
+    assert torch.allclose(w, g.weights, atol=1e-10)
+    assert torch.allclose(mu, g.means) and torch.allclose(cov, g.covariances, atol=1e-10)
+    # far outside the demonstrated task parameters: still a valid GMM, finite GMR
+    A = frames.A[0].clone()
+    b = frames.b[0].clone()
+    b[1, 1:] = torch.tensor([50.0, -40.0], dtype=b.dtype)
+    w, mu, cov = model.predict_gmm(_frames(A, b))
+    assert torch.allclose(w.sum(), torch.ones((), dtype=w.dtype))
+    assert (torch.linalg.eigvalsh(cov) > 0).all()
+    mean, c = model.regress(t[:, None], _frames(A, b), [0], [1, 2])
+    assert torch.isfinite(mean).all() and (torch.linalg.eigvalsh(c) > 0).all()
+    theta, var = model.predict_parameters(_frames(A, b), return_cov=True)
+    assert var.shape == () and var >= 0
+    # a GMM per reproduction step when the frames are given per step
+    m2, _ = model.regress(t[:, None], _frames(frames.A[:40], frames.b[:40]), [0], [1, 2])
+    m1, _ = model.regress(t[:, None], _frames(frames.A[0], frames.b[0]), [0], [1, 2])
+    assert m2.shape == (40, 2) and torch.allclose(m1, m2, atol=1e-8)
+
+
+def test_marginal_likelihood_is_optimised():
+    X, frames, lengths, t = _demos(M=6, T=30)
+    fixed = GPRTrajectoryDatabase(3, 2, 3, gp_steps=0).fit(X, frames, lengths=lengths)
+    opt = GPRTrajectoryDatabase(3, 2, 3, gp_steps=50).fit(X, frames, lengths=lengths)
+    assert opt.gp.log_marginal_likelihood() >= fixed.gp.log_marginal_likelihood() - 1e-8
+
+
+@pytest.mark.parametrize(
+    "call, arg",
+    [
+        (lambda X, fr, L: GPRTrajectoryDatabase(3, 2, 3, features="x"), "features"),
+        (lambda X, fr, L: GPRTrajectoryDatabase(3, 2, 3).fit(X, fr), "lengths"),
+        (lambda X, fr, L: GPRTrajectoryDatabase(3, 2, 3).fit(X, fr, lengths=[10, 10]), "lengths"),
+        (lambda X, fr, L: GPRTrajectoryDatabase(30, 2, 3).fit(X, fr, lengths=L), "lengths"),
+        (lambda X, fr, L: GPRTrajectoryDatabase(3, 2, 3).fit(X, _frames(fr.A[:3], fr.b[:3]), lengths=L), "frames"),
+        (lambda X, fr, L: GPRTrajectoryDatabase(3, 2, 3).regress(X[:3, :1], _frames(fr.A[0], fr.b[0]), [0], [1]), "fitted"),
+        (lambda X, fr, L: GPRTrajectoryDatabase(3, 2, 3).fit(X, fr, lengths=L).regress(
+            X[:3, :1] * float("inf"), _frames(fr.A[0], fr.b[0]), [0], [1]), "x_in"),
+    ],
+)
+def test_bad_input(call, arg):
+    X, frames, lengths, _ = _demos(M=2, T=20)
+    with pytest.raises(ValueError, match=arg):
+        call(X, frames, lengths)

@@ -1,0 +1,201 @@
+"""GPR with a trajectory-models database (thesis 3.2, Table 3.4, (3.11)-(3.13)).
+
+Model fitting: one GMM per demonstration ``m``, ``theta_m = {pi_{i,m}, mu_{i,m}, Sigma_{i,m}}``,
+all initialised by equal time slices (k-bins), so that component ``i`` of every
+demonstration covers the same phase of the movement ("corresponding components"); the
+query point ``q_m`` is the task-parameter vector of the demonstration (its frames,
+constant along it, concatenated). A Gaussian process with a squared-exponential kernel
+maps ``q`` to ``theta`` (3.11); its hyper-parameters maximise the marginal likelihood.
+
+Reproduction: the GP's posterior mean at the new query ``Q_d`` gives the GMM (3.12)
+(its covariance (3.13) is available from ``predict_parameters``), and GMR on that GMM
+retrieves the output at every step.
+
+Parameterisation of ``theta`` (so that any regressed value is a valid GMM): centred
+log-priors (``softmax`` maps back), means, and the log-Cholesky factor of each covariance
+(strictly-lower entries and log-diagonal, ``gaussian.unconstrained_from_cholesky``), so a
+predicted covariance is always symmetric positive definite.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .. import gaussian as G
+from .gpr import GaussianProcess
+from .pgmm import _Features, _check_int, check_data, check_frames, task_parameter_vector
+
+__all__ = ["GPRTrajectoryDatabase"]
+
+
+class GPRTrajectoryDatabase(nn.Module):
+    """``GPRTrajectoryDatabase(n_components, n_frames, n_features, features="pca", ard=False, ...)``.
+
+    Options: ``features`` ("pca": GP inputs are the whitened principal components of the
+    training query points; "raw": the concatenated frames as they are), ``ard`` (one
+    length-scale per input), ``noise_std`` (initial GP noise; ``None`` = from the data),
+    ``optimize_noise``, ``normalize_y`` (standardise each GMM parameter before the GP,
+    default True: priors, positions and log-variances live on different scales),
+    ``gp_steps`` (LBFGS iterations for the marginal likelihood).
+
+    After ``fit``: ``database`` (M, n_theta) GMM parameters of the demonstrations,
+    ``queries`` (M, q), ``gp`` (the fitted ``GaussianProcess``), ``gmms`` (the per-demo GMM).
+    """
+
+    def __init__(self, n_components: int, n_frames: int, n_features: int, features: str = "pca",
+                 ard: bool = False, noise_std: Optional[float] = None, optimize_noise: bool = True,
+                 normalize_y: bool = True, gp_steps: int = 100,
+                 dtype: Optional[torch.dtype] = None, device=None) -> None:
+        super().__init__()
+        self.n_components = _check_int(n_components, "n_components")
+        self.n_frames = _check_int(n_frames, "n_frames")
+        self.n_features = _check_int(n_features, "n_features")
+        if features not in ("pca", "raw"):
+            raise ValueError(f"features: expected 'pca' or 'raw', got {features!r}")
+        if noise_std is not None and not (noise_std > 0):
+            raise ValueError(f"noise_std: must be positive, got {noise_std!r}")
+        self.features, self.ard, self.noise_std = features, bool(ard), noise_std
+        self.optimize_noise, self.normalize_y = bool(optimize_noise), bool(normalize_y)
+        self.gp_steps = _check_int(gp_steps, "gp_steps", minimum=0)
+        fk = dict(dtype=dtype or torch.get_default_dtype(), device=device)
+        self.register_buffer("database", torch.zeros(0, self.n_theta, **fk))
+        self.register_buffer("queries", torch.zeros(0, 0, **fk))
+        self.gp: Optional[GaussianProcess] = None
+        self._feat: Optional[_Features] = None
+
+    @property
+    def n_theta(self) -> int:
+        """Length of a GMM's parameter vector: ``K (1 + D + D (D + 1) / 2)``."""
+        K, D = self.n_components, self.n_features
+        return K * (1 + D + D * (D + 1) // 2)
+
+    @property
+    def dtype(self):
+        return self.database.dtype
+
+    # ------------------------------------------------------------------ theta <-> GMM
+    def _tril_index(self, device=None):
+        D = self.n_features
+        return torch.tril_indices(D, D, device=device)
+
+    def pack(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
+        """GMM -> theta: (..., K), (..., K, D), (..., K, D, D) -> (..., n_theta)."""
+        lw = log_weights - log_weights.mean(-1, keepdim=True)
+        raw = G.unconstrained_from_cholesky(scale_tril)
+        r, c = self._tril_index(raw.device)
+        return torch.cat([lw, means.flatten(-2), raw[..., r, c].flatten(-2)], -1)
+
+    def unpack(self, theta: Tensor):
+        """theta (..., n_theta) -> weights (..., K), means (..., K, D), covariances (..., K, D, D) (SPD)."""
+        K, D = self.n_components, self.n_features
+        lw = theta[..., :K]
+        mu = theta[..., K:K + K * D].unflatten(-1, (K, D))
+        tri = theta[..., K + K * D:].unflatten(-1, (K, D * (D + 1) // 2))
+        raw = theta.new_zeros(*theta.shape[:-1], K, D, D)
+        r, c = self._tril_index(theta.device)
+        raw[..., r, c] = tri
+        L = G.cholesky_from_unconstrained(raw)
+        return torch.softmax(lw, -1), mu, L @ L.transpose(-1, -2)
+
+    # ------------------------------------------------------------------ fit
+    def fit(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None, max_iter: int = 100,
+            tol: float = 1e-6, reg_covar: float = 1e-6, **gmm_options) -> "GPRTrajectoryDatabase":
+        """Table 3.4, model fitting. X (N, D) with demo ``lengths``; frames with batch (N,)
+        (the frames at each demonstration's first datapoint are its query point) or (M,)
+        (one frame set per demonstration). Needs at least two demonstrations."""
+        from ..gmm import GMM
+        from .. import init as initialisers
+
+        if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.database.device):
+            self.to(dtype=X.dtype, device=X.device)
+        X = check_data(X, self.n_features)
+        N, K, D = X.shape[0], self.n_components, self.n_features
+        lens = initialisers.check_lengths(lengths, N)
+        M = len(lens)
+        if M < 2:
+            raise ValueError("lengths: GPR over a database needs at least two demonstrations")
+        if min(lens) < K:
+            raise ValueError(f"lengths: every demonstration needs at least n_components={K} points, got {min(lens)}")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
+        start = torch.tensor([0] + lens[:-1]).cumsum(0)
+        if A.shape[:-3] == torch.Size([N]):
+            A, b = A[start], b[start]
+        elif A.shape[:-3] != torch.Size([M]):
+            raise ValueError(f"frames: batch shape must be ({N},) (per datapoint) or ({M},) (per demonstration), got {tuple(A.shape[:-3])}")
+        Q = task_parameter_vector(A, b).to(X.dtype)  # (M, q)
+        opts = dict(init="kbins", max_iter=max_iter, tol=tol, reg_covar=reg_covar, **gmm_options)
+        if len(set(lens)) == 1:
+            gmm = GMM(K, D, batch_shape=(M,), dtype=X.dtype, device=X.device).fit(X.reshape(M, lens[0], D), **opts)
+            lw, mu, L = gmm.log_weights, gmm.means, gmm.scale_tril
+            self.gmms = nn.ModuleList([gmm])
+        else:
+            parts = []
+            for Xm in torch.split(X, lens):  # a loop over demonstrations
+                parts.append(GMM(K, D, dtype=X.dtype, device=X.device).fit(Xm, **opts))
+            self.gmms = nn.ModuleList(parts)
+            lw = torch.stack([g.log_weights for g in parts])
+            mu = torch.stack([g.means for g in parts])
+            L = torch.stack([g.scale_tril for g in parts])
+        with torch.no_grad():
+            theta = self.pack(lw.detach(), mu.detach(), L.detach())
+            self.database, self.queries = theta, Q
+            self._feat = _Features(Q.shape[-1], dtype=X.dtype, device=X.device).fit(Q, self.features)
+            F = self._feat(Q)
+        if F.shape[-1] == 0:  # all demonstrations have the same task parameters
+            F = torch.zeros(M, 1, dtype=X.dtype, device=X.device)
+            self._constant_query = True
+        else:
+            self._constant_query = False
+        self.gp = GaussianProcess(F.shape[-1], ard=self.ard, noise_std=self.noise_std,
+                                  normalize_y=self.normalize_y, dtype=X.dtype, device=X.device)
+        self.gp.fit(F, theta, steps=self.gp_steps, optimize=self.gp_steps > 0,
+                    optimize_noise=self.optimize_noise)
+        return self
+
+    # ------------------------------------------------------------------ prediction
+    def _query_features(self, frames) -> Tensor:
+        if self.gp is None:
+            raise ValueError("frames: the model is not fitted; call fit first")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
+        Q = task_parameter_vector(A, b).to(self.dtype)
+        if self._constant_query:
+            return torch.zeros(*Q.shape[:-1], 1, dtype=Q.dtype, device=Q.device)
+        return self._feat(Q)
+
+    def predict_parameters(self, frames, return_cov: bool = False):
+        """(3.12) [and (3.13)]: frames with batch (...) -> theta (..., n_theta) [, cov (...)]
+        (the GP's posterior variance at each query, in units of the standardised outputs;
+        ``gp.output_std ** 2`` scales it per parameter)."""
+        F = self._query_features(frames)
+        single = F.dim() == 1
+        Fq = F.unsqueeze(0) if single else F
+        with torch.no_grad():
+            theta, var = self.gp.predict(Fq, full_cov=False)
+        if single:
+            theta, var = theta.squeeze(0), var.squeeze(0)
+        return (theta, var) if return_cov else theta
+
+    def predict_gmm(self, frames):
+        """The GMM for new task parameters: weights (..., K), means (..., K, D), covariances (..., K, D, D)."""
+        return self.unpack(self.predict_parameters(frames))
+
+    def regress(self, x_in: Tensor, frames, input_dims, output_dims, covariance_type: str = "moment",
+                return_weights: bool = False):
+        """Table 3.4, reproduction: GMR (3.9) on the GMM predicted by (3.12).
+
+        x_in (T, Di), frames with batch () (one query point) or (T,) (a GMM per step)
+        -> mean (T, Do), covariance (T, Do, Do).
+        """
+        from ..gmr import regress as gmr_regress
+
+        if not torch.is_tensor(x_in):
+            raise ValueError("x_in: expected a tensor")
+        w, mu, cov = self.predict_gmm(frames)
+        return gmr_regress(w, mu, cov, x_in.to(self.dtype), input_dims, output_dims,
+                           covariance_type=covariance_type, return_weights=return_weights)
+
+    def extra_repr(self) -> str:
+        return (f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}, "
+                f"features={self.features!r}, ard={self.ard}")
