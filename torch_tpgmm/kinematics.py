@@ -1,0 +1,600 @@
+"""Differentiable robot kinematics for the thesis's robots (3.2, 4.2): batched FK, Jacobians, IK.
+
+The robots are the project's own URDFs in ``robots/`` (Barrett WAM 7-DOF with tool plate and
+tool link; COMAN upper body with two 4-DOF arms), written from the numbers in
+``robots/README.md``. The same files are loaded by PyBullet in :mod:`torch_tpgmm.sim`.
+
+Why not pytorch-kinematics' own FK: it parses URDF offsets in float32, which leaves about
+2e-8 m of error even after ``.to(torch.float64)``. Here the URDF is parsed in Python floats
+and every fixed transform is built directly in the dtype of ``q``, so float64 FK matches an
+exact DH computation to ~1e-15 m. A pytorch-kinematics chain of the same file is available
+as :attr:`Robot.chain` (for interoperability and as the peer in the benchmark).
+
+Shapes: ``q (..., n)`` with ``n = len(robot.joint_names)``. Poses are homogeneous
+``(..., 4, 4)`` for a robot with one end effector (WAM) and ``(..., E, 4, 4)`` for several
+(COMAN: ``E = 2``, order ``robot.end_links = ("RHand", "LHand")``). Jacobians are geometric,
+rows ``[v; omega]`` in the base frame, reference point at the end-effector origin:
+``(..., 6, n)`` or ``(..., E, 6, n)``.
+
+Locating the URDFs (``robots_dir()``): (1) the environment variable ``TORCH_TPGMM_ROBOTS``,
+(2) ``<package parent>/robots`` in a source checkout, (3) ``torch_tpgmm/robots`` shipped
+as package data in a wheel.
+"""
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+
+import torch
+
+__all__ = ["Robot", "load_robot", "robots_dir", "robot_path", "IKResult", "ROBOTS"]
+
+# name -> (file, default end-effector links)
+ROBOTS: Dict[str, Tuple[str, Tuple[str, ...]]] = {
+    "wam": ("wam.urdf", ("wam_tool",)),
+    "coman": ("coman.urdf", ("RHand", "LHand")),
+}
+
+
+# ----------------------------------------------------------------------------------------
+# locating files
+# ----------------------------------------------------------------------------------------
+def robots_dir() -> Path:
+    """Folder holding the URDFs: ``$TORCH_TPGMM_ROBOTS``, else ``<checkout>/robots``, else
+    the ``torch_tpgmm/robots`` package data of an installed wheel."""
+    env = os.environ.get("TORCH_TPGMM_ROBOTS")
+    if env:
+        p = Path(env).expanduser()
+        if not p.is_dir():
+            raise ValueError(f"TORCH_TPGMM_ROBOTS={env!r} is not a directory")
+        return p
+    checkout = Path(__file__).resolve().parent.parent / "robots"
+    if (checkout / "wam.urdf").is_file():
+        return checkout
+    try:
+        data = Path(str(resources.files("torch_tpgmm") / "robots"))
+        if (data / "wam.urdf").is_file():
+            return data
+    except (ModuleNotFoundError, TypeError):  # pragma: no cover
+        pass
+    raise FileNotFoundError(
+        "robot URDFs not found: set TORCH_TPGMM_ROBOTS, run from a source checkout with robots/, "
+        "or install a wheel that ships torch_tpgmm/robots")
+
+
+def robot_path(name: str) -> Path:
+    """Path of the URDF of a named robot ("wam" | "coman")."""
+    if name not in ROBOTS:
+        raise ValueError(f"name: unknown robot {name!r}; known: {sorted(ROBOTS)}")
+    p = robots_dir() / ROBOTS[name][0]
+    if not p.is_file():
+        raise FileNotFoundError(f"{p} does not exist")
+    return p
+
+
+# ----------------------------------------------------------------------------------------
+# URDF parsing (float64 Python numbers, no float32 round trip)
+# ----------------------------------------------------------------------------------------
+@dataclass
+class _Joint:
+    name: str
+    type: str          # revolute | continuous | prismatic | fixed
+    parent: str
+    child: str
+    xyz: Tuple[float, float, float]
+    rpy: Tuple[float, float, float]
+    axis: Tuple[float, float, float]
+    lower: float
+    upper: float
+
+
+def _floats(s: Optional[str], default) -> Tuple[float, ...]:
+    if s is None:
+        return tuple(default)
+    return tuple(float(v) for v in s.split())
+
+
+def _parse_urdf(text: str):
+    root = ET.fromstring(text)
+    if root.tag != "robot":
+        raise ValueError("urdf: root element is not <robot>")
+    links = [l.get("name") for l in root.findall("link")]
+    joints: List[_Joint] = []
+    for j in root.findall("joint"):
+        jt = j.get("type")
+        if jt not in ("revolute", "continuous", "prismatic", "fixed"):
+            raise ValueError(f"urdf: joint {j.get('name')!r} has unsupported type {jt!r}")
+        org = j.find("origin")
+        xyz = _floats(org.get("xyz") if org is not None else None, (0, 0, 0))
+        rpy = _floats(org.get("rpy") if org is not None else None, (0, 0, 0))
+        ax = j.find("axis")
+        axis = _floats(ax.get("xyz") if ax is not None else None, (1, 0, 0))
+        nrm = math.sqrt(sum(a * a for a in axis))
+        if jt != "fixed" and nrm == 0:
+            raise ValueError(f"urdf: joint {j.get('name')!r} has a zero axis")
+        axis = tuple(a / nrm for a in axis) if nrm > 0 else axis
+        lim = j.find("limit")
+        if jt in ("revolute", "prismatic"):
+            if lim is None:
+                raise ValueError(f"urdf: joint {j.get('name')!r} has no <limit>")
+            lower, upper = float(lim.get("lower", 0)), float(lim.get("upper", 0))
+        else:
+            lower, upper = -math.inf, math.inf
+        joints.append(_Joint(j.get("name"), jt, j.find("parent").get("link"), j.find("child").get("link"),
+                             xyz, rpy, axis, lower, upper))
+    children = {j.child for j in joints}
+    roots = [l for l in links if l not in children]
+    if len(roots) != 1:
+        raise ValueError(f"urdf: expected one root link, found {roots}")
+    return root.get("name"), links, joints, roots[0]
+
+
+def _origin_matrix(xyz, rpy) -> List[List[float]]:
+    """URDF origin: T = Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll), as nested float64 lists."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    R = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+         [-sp, cp * sr, cp * cr]]
+    return [R[0] + [xyz[0]], R[1] + [xyz[1]], R[2] + [xyz[2]], [0.0, 0.0, 0.0, 1.0]]
+
+
+class IKResult(NamedTuple):
+    """Result of :meth:`Robot.inverse_kinematics`.
+
+    q (..., n); converged (...) bool; position_error (..., E) m; orientation_error (..., E) rad
+    (zeros for position-only targets); n_iter: iterations run."""
+    q: torch.Tensor
+    converged: torch.Tensor
+    position_error: torch.Tensor
+    orientation_error: torch.Tensor
+    n_iter: int
+
+
+def _check_q(q, n: int, name: str = "q") -> torch.Tensor:
+    if not isinstance(q, torch.Tensor):
+        q = torch.as_tensor(q, dtype=torch.get_default_dtype())
+    if not q.is_floating_point():
+        q = q.to(torch.get_default_dtype())
+    if q.ndim == 0 or q.shape[-1] != n:
+        raise ValueError(f"{name}: expected shape (..., {n}), got {tuple(q.shape)}")
+    if not bool(torch.isfinite(q).all()):
+        raise ValueError(f"{name}: contains NaN or Inf")
+    return q
+
+
+class Robot:
+    """A kinematic tree from a URDF, with float64-exact batched FK, Jacobians and IK.
+
+    Parameters
+    ----------
+    urdf_path: the URDF file (the same one PyBullet loads).
+    end_links: link names whose poses ``forward_kinematics`` returns (one or more).
+    joint_names: the actuated joints, in the order ``q`` uses; default: every movable joint
+        in URDF order. A name that is not a movable joint of the URDF raises ValueError.
+        Movable joints left out are held at 0.
+    name: a label.
+    """
+
+    def __init__(self, urdf_path: Union[str, Path], end_links: Sequence[str],
+                 joint_names: Optional[Sequence[str]] = None, name: Optional[str] = None):
+        self.urdf_path = Path(urdf_path).resolve()
+        if not self.urdf_path.is_file():
+            raise ValueError(f"urdf_path: {self.urdf_path} does not exist")
+        self._urdf_text = self.urdf_path.read_text()
+        rname, links, joints, root = _parse_urdf(self._urdf_text)
+        self.name = name or rname
+        self.base_link = root
+        self.link_names: Tuple[str, ...] = tuple(links)
+        movable = [j for j in joints if j.type != "fixed"]
+        movable_names = [j.name for j in movable]
+        if joint_names is None:
+            joint_names = movable_names
+        joint_names = list(joint_names)
+        missing = [n for n in joint_names if n not in movable_names]
+        if missing:
+            raise ValueError(f"joint_names: {missing} are not movable joints of {self.urdf_path.name}; "
+                             f"available: {movable_names}")
+        if len(set(joint_names)) != len(joint_names):
+            raise ValueError(f"joint_names: duplicates in {joint_names}")
+        self.joint_names: Tuple[str, ...] = tuple(joint_names)
+        if isinstance(end_links, str):
+            end_links = (end_links,)
+        end_links = tuple(end_links)
+        if len(end_links) == 0:
+            raise ValueError("end_links: at least one link is needed")
+        bad = [l for l in end_links if l not in links]
+        if bad:
+            raise ValueError(f"end_links: {bad} are not links of {self.urdf_path.name}")
+        self.end_links: Tuple[str, ...] = end_links
+        self._joints = joints
+        self._by_child = {j.child: j for j in joints}
+        self._joint_by_name = {j.name: j for j in joints}
+        # joints on the paths root -> end links, in topological order
+        self._paths: Dict[str, List[_Joint]] = {}
+        for l in links:
+            path, cur = [], l
+            while cur in self._by_child:
+                j = self._by_child[cur]
+                path.append(j)
+                cur = j.parent
+            self._paths[l] = path[::-1]
+        lim = {j.name: (j.lower, j.upper) for j in movable}
+        self._lower64 = [lim[n][0] for n in self.joint_names]
+        self._upper64 = [lim[n][1] for n in self.joint_names]
+        self._consts: Dict = {}
+        self._chain = None
+        self._plans: Dict[Tuple[str, ...], list] = {}
+
+    # ------------------------------------------------------------------------------ info
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def n_end_effectors(self) -> int:
+        return len(self.end_links)
+
+    def joint_limits(self, dtype=torch.float64, device=None) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(lower (n,), upper (n,)) from the URDF (``inf`` for continuous joints)."""
+        return (torch.tensor(self._lower64, dtype=dtype, device=device),
+                torch.tensor(self._upper64, dtype=dtype, device=device))
+
+    @property
+    def lower(self) -> torch.Tensor:
+        return self.joint_limits()[0]
+
+    @property
+    def upper(self) -> torch.Tensor:
+        return self.joint_limits()[1]
+
+    def __repr__(self) -> str:
+        return (f"Robot({self.name!r}, joints={list(self.joint_names)}, end_links={list(self.end_links)}, "
+                f"urdf={str(self.urdf_path)!r})")
+
+    @property
+    def chain(self):
+        """pytorch-kinematics ``Chain`` of the same URDF (float64; its offsets went through float32)."""
+        if self._chain is None:
+            import pytorch_kinematics as pk
+            self._chain = pk.build_chain_from_urdf(self._urdf_text.encode()).to(dtype=torch.float64)
+        return self._chain
+
+    def serial_chain(self, end_link: Optional[str] = None):
+        """pytorch-kinematics ``SerialChain`` root -> ``end_link`` (float64)."""
+        import pytorch_kinematics as pk
+        return pk.build_serial_chain_from_urdf(self._urdf_text.encode(), end_link or self.end_links[0]
+                                               ).to(dtype=torch.float64)
+
+    # ------------------------------------------------------------------------------ limits
+    def check_limits(self, q: torch.Tensor, tol: float = 1e-9) -> None:
+        """Raise ValueError if any ``q (..., n)`` is outside the joint limits (+- tol)."""
+        q = _check_q(q, self.n_joints)
+        lo, hi = self.joint_limits(q.dtype, q.device)
+        bad = (q < lo - tol) | (q > hi + tol)
+        if bool(bad.any()):
+            idx = torch.nonzero(bad)[0]
+            j = int(idx[-1])
+            val = float(q[tuple(idx.tolist())])
+            raise ValueError(f"q: joint {self.joint_names[j]!r} = {val:.6g} outside its limits "
+                             f"[{self._lower64[j]:.6g}, {self._upper64[j]:.6g}] "
+                             f"({int(bad.sum())} value(s) out of range); use limits='clamp' or 'ignore'")
+
+    def clamp(self, q: torch.Tensor) -> torch.Tensor:
+        """Clamp ``q (..., n)`` into the joint limits (gradient 0 outside, 1 inside)."""
+        q = _check_q(q, self.n_joints)
+        lo, hi = self.joint_limits(q.dtype, q.device)
+        return torch.maximum(torch.minimum(q, hi), lo)
+
+    def _limits(self, q, limits: str):
+        if limits == "raise":
+            self.check_limits(q)
+            return q
+        if limits == "clamp":
+            return self.clamp(q)
+        if limits == "ignore":
+            return q
+        raise ValueError(f"limits: expected 'raise', 'clamp' or 'ignore', got {limits!r}")
+
+    # ------------------------------------------------------------------------------ FK core
+    def _const(self, dtype, device):
+        key = (dtype, device)
+        c = self._consts.get(key)
+        if c is None:
+            c = {
+                "origin": {j.name: torch.tensor(_origin_matrix(j.xyz, j.rpy), dtype=dtype, device=device)
+                           for j in self._joints},
+                "axis": {j.name: torch.tensor(j.axis, dtype=dtype, device=device) for j in self._joints},
+                "eye4": torch.eye(4, dtype=dtype, device=device),
+            }
+            c["aaT"] = {k: torch.outer(v, v) for k, v in c["axis"].items()}
+            c["skew"] = {k: torch.tensor([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]],
+                                         dtype=dtype, device=device) for k, v in c["axis"].items()}
+            self._consts[key] = c
+        return c
+
+    def _plan(self, links: Tuple[str, ...]):
+        plan = self._plans.get(links)
+        if plan is None:
+            seen, plan = set(), []
+            for l in links:
+                for j in self._paths[l]:
+                    if j.name not in seen:
+                        seen.add(j.name)
+                        plan.append(j)
+            self._plans[links] = plan
+        return plan
+
+    def _forward(self, q: torch.Tensor, links: Tuple[str, ...], want_joint_frames: bool = False):
+        """Link frames {name: (R (..., 3, 3), p (..., 3))} on the paths to ``links``.
+
+        Composition T_child = T_parent @ origin @ motion(q_j), written with products against the
+        constant origin / axis matrices only (batched 4x4 @ 4x4 products are slow on CPU):
+        R' = R Ro, p' = p + R to; revolute about unit axis a (Rodrigues):
+        R'' = cos(q) R'(I - a a^T) + sin(q) R'[a]_x + R' a a^T; prismatic: p'' = p' + q R' a.
+        With ``want_joint_frames`` also returns the pre-motion joint frames {joint: (R', p')}.
+        """
+        c = self._const(q.dtype, q.device)
+        idx = {n: i for i, n in enumerate(self.joint_names)}
+        batch = q.shape[:-1]
+        eye3 = c["eye4"][:3, :3]
+        F: Dict[str, Tuple[torch.Tensor, torch.Tensor]] = {
+            self.base_link: (eye3.expand(batch + (3, 3)), torch.zeros(batch + (3,), dtype=q.dtype, device=q.device))}
+        jf: Dict[str, Tuple[torch.Tensor, torch.Tensor]] = {}
+        for j in self._plan(links):
+            R, p = F[j.parent]
+            O = c["origin"][j.name]
+            if j.parent == self.base_link:
+                R1, p1 = O[:3, :3].expand(batch + (3, 3)), O[:3, 3].expand(batch + (3,))
+            else:
+                R1, p1 = R @ O[:3, :3], p + R @ O[:3, 3]
+            if j.type != "fixed" and j.name in idx:
+                if want_joint_frames:
+                    jf[j.name] = (R1, p1)
+                qj = q[..., idx[j.name]]
+                if j.type == "prismatic":
+                    p1 = p1 + qj[..., None] * (R1 @ c["axis"][j.name])
+                else:
+                    cq, sq = torch.cos(qj)[..., None, None], torch.sin(qj)[..., None, None]
+                    aaT = c["aaT"][j.name]
+                    R1 = cq * (R1 @ (eye3 - aaT)) + sq * (R1 @ c["skew"][j.name]) + R1 @ aaT
+            F[j.child] = (R1, p1)
+        return F, jf
+
+    @staticmethod
+    def _homogeneous(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """(R (..., 3, 3), p (..., 3)) -> (..., 4, 4)."""
+        top = torch.cat([R, p.unsqueeze(-1)], -1)
+        bottom = torch.zeros(R.shape[:-2] + (1, 4), dtype=R.dtype, device=R.device)
+        bottom[..., 0, 3] = 1.0
+        return torch.cat([top, bottom], -2)
+
+    # ------------------------------------------------------------------------------ public FK
+    def forward_kinematics(self, q: torch.Tensor, links: Optional[Sequence[str]] = None,
+                           limits: str = "raise") -> torch.Tensor:
+        """Poses of the end links (or of ``links``) in the base frame.
+
+        q (..., n) joint angles in ``joint_names`` order; dtype/device follow q.
+        limits: "raise" (default) raises ValueError if q leaves the URDF limits, "clamp" clamps
+        q into them first (documented clamping; zero gradient outside), "ignore" evaluates FK as is.
+        Returns (..., 4, 4) for one link, (..., E, 4, 4) for several.
+        """
+        q = self._limits(_check_q(q, self.n_joints), limits)
+        names = tuple(self.end_links if links is None else ([links] if isinstance(links, str) else links))
+        bad = [l for l in names if l not in self._paths]
+        if bad:
+            raise ValueError(f"links: unknown links {bad}")
+        F, _ = self._forward(q, names)
+        if len(names) == 1:
+            return self._homogeneous(*F[names[0]])
+        return self._homogeneous(torch.stack([F[l][0] for l in names], -3), torch.stack([F[l][1] for l in names], -2))
+
+    def positions(self, q: torch.Tensor, limits: str = "raise") -> torch.Tensor:
+        """End-effector positions: (..., 3) or (..., E, 3)."""
+        return self.forward_kinematics(q, limits=limits)[..., :3, 3]
+
+    def jacobian(self, q: torch.Tensor, limits: str = "raise", return_pose: bool = False):
+        """Geometric Jacobian of the end links: rows [v (3); omega (3)] in the base frame at the
+        end-effector origin, J (..., 6, n) or (..., E, 6, n); joints not on a link's path give
+        zero columns. With ``return_pose`` also returns the FK poses."""
+        q = self._limits(_check_q(q, self.n_joints), limits)
+        c = self._const(q.dtype, q.device)
+        F, jf = self._forward(q, self.end_links, want_joint_frames=True)
+        batch = q.shape[:-1]
+        Js = []
+        for l in self.end_links:
+            pe = F[l][1]
+            on_path = {j.name for j in self._paths[l]}
+            cols = []
+            for n in self.joint_names:
+                j = self._joint_by_name[n]
+                if n not in on_path:
+                    cols.append(torch.zeros(batch + (6,), dtype=q.dtype, device=q.device))
+                    continue
+                Rj, pj = jf[n]
+                z = Rj @ c["axis"][n]
+                if j.type == "prismatic":
+                    cols.append(torch.cat([z, torch.zeros_like(z)], -1))
+                else:
+                    cols.append(torch.cat([torch.linalg.cross(z, pe - pj), z], -1))
+            Js.append(torch.stack(cols, -1))
+        J = Js[0] if len(Js) == 1 else torch.stack(Js, -3)
+        if return_pose:
+            if len(self.end_links) == 1:
+                P = self._homogeneous(*F[self.end_links[0]])
+            else:
+                P = self._homogeneous(torch.stack([F[l][0] for l in self.end_links], -3),
+                                      torch.stack([F[l][1] for l in self.end_links], -2))
+            return J, P
+        return J
+
+    # ------------------------------------------------------------------------------ IK
+    def max_reach(self, link: Optional[str] = None) -> float:
+        """Upper bound of the distance from the first movable joint's origin to ``link``: the
+        sum of the joint-to-joint offsets on its path."""
+        path = self._paths[link or self.end_links[0]]
+        first = next((i for i, j in enumerate(path) if j.type != "fixed"), 0)
+        return float(sum(math.sqrt(sum(v * v for v in j.xyz)) for j in path[first + 1:]))
+
+    def inverse_kinematics(self, target: torch.Tensor, q0: Optional[torch.Tensor] = None,
+                           damping: float = 0.05, max_iter: int = 200, tol: float = 1e-6,
+                           rot_tol: float = 1e-5, orientation_weight: float = 1.0, max_step: float = 0.3,
+                           n_restarts: int = 5, seed: int = 0, on_failure: str = "raise") -> IKResult:
+        """Batched damped-least-squares IK, joint limits enforced by clamping every iteration.
+
+        target: positions (..., 3) / (..., E, 3), or poses (..., 4, 4) / (..., E, 4, 4) for all
+        end links (E > 1 for COMAN). Update (Wampler / Nakamura): dq = J^T (J J^T + damping^2 I)^{-1} e,
+        with e = [p* - p; w (R*, R)] (w: half the vee of R* R^T - R R*^T), step norm capped at max_step.
+        q0 (..., n) start (default: mid-range of the limits, 0 where continuous); targets not reached
+        after ``max_iter`` iterations are restarted (up to ``n_restarts`` times) from configurations
+        drawn uniformly within the limits with a generator seeded by ``seed`` (deterministic).
+        on_failure: "raise" -> ValueError if a target is out of reach (beyond :meth:`max_reach`) or
+        did not converge; "return" -> return the best (limit-respecting) q with ``converged`` False.
+        """
+        if on_failure not in ("raise", "return"):
+            raise ValueError(f"on_failure: expected 'raise' or 'return', got {on_failure!r}")
+        if not isinstance(target, torch.Tensor):
+            target = torch.as_tensor(target, dtype=torch.float64)
+        if not bool(torch.isfinite(target).all()):
+            raise ValueError("target: contains NaN or Inf")
+        E = self.n_end_effectors
+        pose = target.shape[-2:] == (4, 4)
+        if pose:
+            tgt = target if E > 1 else target.unsqueeze(-3)
+            if E > 1 and (target.ndim < 3 or target.shape[-3] != E):
+                raise ValueError(f"target: expected (..., {E}, 4, 4), got {tuple(target.shape)}")
+            p_t, R_t = tgt[..., :3, 3], tgt[..., :3, :3]
+        else:
+            if target.shape[-1] != 3:
+                raise ValueError(f"target: expected positions (..., 3) or poses (..., 4, 4), got {tuple(target.shape)}")
+            tgt = target if E > 1 else target.unsqueeze(-2)
+            if E > 1 and (target.ndim < 2 or target.shape[-2] != E):
+                raise ValueError(f"target: expected (..., {E}, 3), got {tuple(target.shape)}")
+            p_t, R_t = tgt, None
+        batch = p_t.shape[:-2]
+        dtype, device = target.dtype if target.is_floating_point() else torch.float64, target.device
+        p_t = p_t.to(dtype)
+        # reach check (clear error instead of a silent non-converged answer)
+        _, jf0 = self._forward(torch.zeros(self.n_joints, dtype=dtype, device=device), self.end_links,
+                               want_joint_frames=True)
+        far = torch.zeros(batch, dtype=torch.bool, device=device)
+        for e, l in enumerate(self.end_links):
+            first = next(j for j in self._paths[l] if j.type != "fixed")
+            base_pt = jf0[first.name][1]
+            far |= (p_t[..., e, :] - base_pt).norm(dim=-1) > self.max_reach(l) + 1e-9
+        if bool(far.any()) and on_failure == "raise":
+            raise ValueError(f"target: {int(far.sum())} of {far.numel()} target(s) are out of reach of "
+                             f"{self.name} (max reach {[round(self.max_reach(l), 4) for l in self.end_links]} m)")
+        lo, hi = self.joint_limits(dtype, device)
+        finite = torch.isfinite(lo) & torch.isfinite(hi)
+        if q0 is None:
+            mid = torch.where(finite, (lo + hi) / 2, torch.zeros_like(lo))
+            q = mid.expand(batch + (self.n_joints,)).clone()
+        else:
+            q = self.clamp(_check_q(q0, self.n_joints, "q0").to(dtype)).expand(batch + (self.n_joints,)).clone()
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        span_lo = torch.where(finite, lo, torch.full_like(lo, -math.pi))
+        span_hi = torch.where(finite, hi, torch.full_like(hi, math.pi))
+        n_iter = 0
+        with torch.no_grad():
+            for attempt in range(n_restarts + 1):
+                if attempt > 0:  # restart the joints of unconverged end links from seeded random configurations
+                    u = torch.rand(batch + (self.n_joints,), generator=gen, dtype=dtype).to(device)
+                    ee_bad = ~((pos_err < tol) & (rot_err < rot_tol))                      # (..., E)
+                    reset = (ee_bad.to(dtype) @ self._path_mask(dtype, device)) > 0        # (..., n)
+                    q = torch.where(reset, span_lo + (span_hi - span_lo) * u, q)
+                q, done, pos_err, rot_err, it = self._dls(q, p_t, R_t, lo, hi, damping, max_iter, tol, rot_tol,
+                                                         orientation_weight, max_step)
+                n_iter += it
+                if bool(done.all()):
+                    break
+        converged = done & ~far
+        if on_failure == "raise" and not bool(converged.all()):
+            raise ValueError(f"target: IK did not converge for {int((~converged).sum())} of {converged.numel()} "
+                             f"target(s) within joint limits after {n_iter} iterations (max position error "
+                             f"{float(pos_err.max()):.3g} m); pass on_failure='return' to get the best q")
+        return IKResult(q, converged, pos_err, rot_err, n_iter)
+
+    @staticmethod
+    def _dls_step(J, e, lam2, eye):
+        """dq = J^T (J J^T + lam2 I)^{-1} e; J (..., m, n), e (..., m) -> (..., n)."""
+        A = J @ J.transpose(-1, -2) + lam2 * eye
+        return (J.transpose(-1, -2) @ torch.linalg.solve(A, e.unsqueeze(-1))).squeeze(-1)
+
+    def _path_mask(self, dtype, device) -> torch.Tensor:
+        """(E, n) 1 where joint j moves end link e."""
+        return torch.tensor([[1.0 if n in {j.name for j in self._paths[l]} else 0.0 for n in self.joint_names]
+                             for l in self.end_links], dtype=dtype, device=device)
+
+    def _dls(self, q, p_t, R_t, lo, hi, damping, max_iter, tol, rot_tol, orientation_weight, max_step):
+        """max_iter damped-least-squares iterations from q; returns (q, done, pos_err, rot_err, iters)."""
+        E, pose = self.n_end_effectors, R_t is not None
+        batch = q.shape[:-1]
+        rows = 6 if pose else 3
+        eye = torch.eye(rows * E, dtype=q.dtype, device=q.device)
+        it = 0
+        for it in range(1, max_iter + 1):
+            J, P = self.jacobian(q, limits="ignore", return_pose=True)
+            if E == 1:
+                J, P = J.unsqueeze(-3), P.unsqueeze(-3)
+            ep = p_t - P[..., :3, 3]
+            if pose:
+                R = P[..., :3, :3]
+                eo = 0.5 * (torch.linalg.cross(R[..., :, 0], R_t[..., :, 0])
+                            + torch.linalg.cross(R[..., :, 1], R_t[..., :, 1])
+                            + torch.linalg.cross(R[..., :, 2], R_t[..., :, 2]))
+                err = torch.cat([ep, orientation_weight * eo], -1)
+                Jt = torch.cat([J[..., :3, :], orientation_weight * J[..., 3:, :]], -2)
+                pos_err, rot_err = ep.norm(dim=-1), self._rot_angle(R, R_t)
+            else:
+                err, Jt = ep, J[..., :3, :]
+                pos_err, rot_err = ep.norm(dim=-1), torch.zeros_like(ep[..., 0])
+            done = (pos_err < tol).all(-1) & (rot_err < rot_tol).all(-1)
+            if bool(done.all()) or it == max_iter:
+                break
+            Jf = Jt.reshape(batch + (rows * E, self.n_joints))
+            ef = err.reshape(batch + (rows * E,))
+            # damping shrinks near the target (Levenberg-Marquardt-like): lam^2 = damping^2 min(1, |e| / 5 cm)
+            lam2 = (damping ** 2 * torch.clamp(ef.norm(dim=-1) / 0.05, max=1.0))[..., None, None] + 1e-12
+            dq = self._dls_step(Jf, ef, lam2, eye)
+            # joints at a limit that the step pushes further out are removed (active set), one re-solve
+            blocked = ((q <= lo) & (dq < 0)) | ((q >= hi) & (dq > 0))
+            if bool(blocked.any()):
+                dq = self._dls_step(Jf * (~blocked).unsqueeze(-2).to(Jf.dtype), ef, lam2, eye)
+            nrm = dq.norm(dim=-1, keepdim=True)
+            dq = dq * torch.clamp(max_step / nrm.clamp_min(1e-300), max=1.0)
+            dq = torch.where(done.unsqueeze(-1), torch.zeros_like(dq), dq)
+            q = torch.maximum(torch.minimum(q + dq, hi), lo)
+        return q, done, pos_err, rot_err, it
+
+    @staticmethod
+    def _rot_angle(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
+        """Angle (rad) of R1^T R2, robust for small angles (..., 3, 3) -> (...)."""
+        D = R1.transpose(-1, -2) @ R2
+        s = 0.5 * torch.stack([D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0],
+                               D[..., 1, 0] - D[..., 0, 1]], -1).norm(dim=-1)
+        c = 0.5 * (D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+        return torch.atan2(s, c)
+
+
+def load_robot(name: str = "wam", end_links: Optional[Sequence[str]] = None,
+               joint_names: Optional[Sequence[str]] = None) -> Robot:
+    """Load a robot of the thesis: "wam" (Barrett WAM 7-DOF, end link ``wam_tool``; use
+    ``end_links=["wam_tool_plate"]`` for the tool plate) or "coman" (two 4-DOF arms, joints
+    RShSag, RShLat, RShYaw, RElbj, LShSag, LShLat, LShYaw, LElbj; end links RHand, LHand).
+    A path to another URDF is accepted too (then ``end_links`` is required)."""
+    if name in ROBOTS:
+        path = robot_path(name)
+        links = tuple(end_links) if end_links is not None else ROBOTS[name][1]
+        return Robot(path, links, joint_names=joint_names, name=name)
+    p = Path(name)
+    if p.suffix == ".urdf":
+        if end_links is None:
+            raise ValueError("end_links: required when loading a URDF file by path")
+        return Robot(p, end_links, joint_names=joint_names)
+    raise ValueError(f"name: unknown robot {name!r}; known: {sorted(ROBOTS)} or a .urdf path")
