@@ -21,6 +21,8 @@ __all__ = [
     "cholesky",
     "log_prob",
     "component_log_prob",
+    "component_mahalanobis",
+    "half_log_det",
     "mahalanobis",
     "product",
     "product_precision",
@@ -61,7 +63,7 @@ def mahalanobis(diff: Tensor, scale_tril: Tensor) -> Tensor:
     return sol.squeeze(-1).pow(2).sum(-1)
 
 
-def _half_log_det(scale_tril: Tensor) -> Tensor:
+def half_log_det(scale_tril: Tensor) -> Tensor:
     """``log|Sigma| / 2 = sum(log diag L)``: (..., D, D) -> (...)."""
     return scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
@@ -73,11 +75,11 @@ def log_prob(x: Tensor, mean: Tensor, scale_tril: Tensor) -> Tensor:
     ``log N = -1/2 (D log 2 pi + log|Sigma| + (x-mu)^T Sigma^{-1} (x-mu))``.
     """
     D = x.shape[-1]
-    return -0.5 * (D * LOG_2PI + mahalanobis(x - mean, scale_tril)) - _half_log_det(scale_tril)
+    return -0.5 * (D * LOG_2PI + mahalanobis(x - mean, scale_tril)) - half_log_det(scale_tril)
 
 
-def component_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor, centre: bool = True) -> Tensor:
-    """Log-density of every row of ``X`` under every component.
+def component_mahalanobis(X: Tensor, means: Tensor, scale_tril: Tensor, centre: bool = True) -> Tensor:
+    """Squared Mahalanobis distance of every row of ``X`` to every component.
 
     X (..., N, D), means (..., K, D), scale_tril (..., K, D, D) -> (..., N, K).
 
@@ -102,13 +104,22 @@ def component_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor, centre: boo
     batch = W.shape[:-3]
     W_flat = W.transpose(-3, -2).reshape(*batch, D, K * D)  # (..., D, K D)
     offset = (mc.unsqueeze(-2) @ W).reshape(*batch, 1, K * D)  # (..., 1, K D)
-    Y = torch.baddbmm(-offset, Xc, W_flat) if Xc.dim() == 3 and W_flat.dim() == 3 else Xc @ W_flat - offset
-    Y = Y.square_() if not Y.requires_grad else Y.square()  # (..., N, K D)
-    block_sum = torch.eye(K, dtype=X.dtype, device=X.device).repeat_interleave(D, 0).mul_(-0.5)  # (K D, K)
-    const = (-0.5 * D * LOG_2PI) - _half_log_det(scale_tril).unsqueeze(-2)  # (..., 1, K)
-    if Y.dim() == 2 and const.dim() == 2:
-        return torch.addmm(const, Y, block_sum)
-    return Y @ block_sum + const
+    Y = Xc @ W_flat - offset  # (..., N, K D)
+    Y = Y.square_() if not Y.requires_grad else Y.square()
+    block_sum = torch.eye(K, dtype=X.dtype, device=X.device).repeat_interleave(D, 0)  # (K D, K)
+    return Y @ block_sum
+
+
+def component_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor, centre: bool = True) -> Tensor:
+    """Log-density of every row of ``X`` under every component.
+
+    X (..., N, D), means (..., K, D), scale_tril (..., K, D, D) -> (..., N, K), via
+    :func:`component_mahalanobis` (two matrix products, no per-point solves).
+    """
+    D = X.shape[-1]
+    maha = component_mahalanobis(X, means, scale_tril, centre)
+    const = (-0.5 * D * LOG_2PI) - half_log_det(scale_tril).unsqueeze(-2)  # (..., 1, K)
+    return maha.mul(-0.5) + const
 
 
 def product_precision(

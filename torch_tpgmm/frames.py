@@ -1,0 +1,300 @@
+"""Task parameters as coordinate frames ``(A, b)`` (3.1, 4.1).
+
+A frame maps local to global coordinates, ``x = A z + b``; projecting into it is
+``z = A^{-1} (x - b)``, a solve (frames may be scaled or reflected, so never ``A^T``), or
+the least-squares solution when ``A`` is not square. Leading dimensions of ``A`` and
+``b`` are datapoints or time steps, so frames may move during a demonstration and during
+reproduction; ``mask`` says which frames are observed where (4.1): values of ``A`` and
+``b`` where the mask is False are never read and may be NaN.
+
+Shapes: ``A (..., P, D, Dj)``, ``b (..., P, D)``, ``mask (..., P)`` bool.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = ["Frames", "rotation_2d", "block_diag_frames"]
+
+
+def rotation_2d(angle: Tensor) -> Tensor:
+    """Rotation matrices ``[[cos, -sin], [sin, cos]]``: angle (...) -> (..., 2, 2)."""
+    angle = torch.as_tensor(angle)
+    c, s = angle.cos(), angle.sin()
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
+def block_diag_frames(blocks: Sequence[Tensor]) -> Tensor:
+    """Batched block-diagonal matrix of square blocks ``(..., d_k, d_k)`` -> (..., sum d, sum d)."""
+    batch = torch.broadcast_shapes(*(blk.shape[:-2] for blk in blocks))
+    blocks = [blk.expand(*batch, *blk.shape[-2:]) for blk in blocks]
+    D = sum(blk.shape[-1] for blk in blocks)
+    out = blocks[0].new_zeros(*batch, D, D)
+    i = 0
+    for blk in blocks:
+        d = blk.shape[-1]
+        out[..., i : i + d, i : i + d] = blk
+        i += d
+    return out
+
+
+class Frames:
+    """A set of P candidate frames, possibly moving and partially observed.
+
+    Args:
+        A: (..., P, D, Dj) local -> global linear part.
+        b: (..., P, D) origins.
+        mask: (..., P) bool, True where the frame is observed (default: all observed).
+
+    The leading dims ``...`` (``batch_shape``) index datapoints or time steps; ``()`` means
+    one set of frames for everything. Raises ``ValueError`` on wrong shapes, non-finite
+    or rank-deficient ``A`` or non-finite ``b`` where observed, or an entry (datapoint)
+    with no observed frame.
+    """
+
+    def __init__(self, A: Tensor, b: Tensor, mask: Tensor | None = None, validate: bool = True):
+        A = torch.as_tensor(A)
+        b = torch.as_tensor(b, dtype=A.dtype, device=A.device)
+        if not A.is_floating_point():
+            raise ValueError(f"A: expected a floating-point tensor, got {A.dtype}")
+        if A.dim() < 3:
+            raise ValueError(f"A: expected shape (..., P, D, Dj), got {tuple(A.shape)}")
+        P, D, Dj = A.shape[-3:]
+        if b.shape[-2:] != (P, D):
+            raise ValueError(f"b: expected shape (..., {P}, {D}) to match A, got {tuple(b.shape)}")
+        batch = torch.broadcast_shapes(A.shape[:-3], b.shape[:-2])
+        if mask is None:
+            mask = torch.ones(*batch, P, dtype=torch.bool, device=A.device)
+        else:
+            mask = torch.as_tensor(mask, device=A.device)
+            if mask.dtype != torch.bool:
+                if not bool(((mask == 0) | (mask == 1)).all()):
+                    raise ValueError("mask: expected booleans (or 0/1)")
+                mask = mask.bool()
+            if mask.shape[-1:] != (P,):
+                raise ValueError(f"mask: expected shape (..., {P}), got {tuple(mask.shape)}")
+            batch = torch.broadcast_shapes(batch, mask.shape[:-1])
+        self.A = A.expand(*batch, P, D, Dj)
+        self.b = b.expand(*batch, P, D)
+        self.mask = mask.expand(*batch, P)
+        if validate:
+            self._validate()
+
+    # ------------------------------------------------------------------ checks
+    def _validate(self):
+        m = self.mask
+        if self.mask.numel() and not bool(m.any(-1).all()):
+            raise ValueError("mask: some datapoints/time steps have no observed frame")
+        A_obs = torch.where(m[..., None, None], self.A, torch.zeros((), dtype=self.A.dtype))
+        b_obs = torch.where(m[..., None], self.b, torch.zeros((), dtype=self.b.dtype))
+        if not bool(torch.isfinite(A_obs).all()):
+            raise ValueError("A: contains NaN or Inf where the frame is observed")
+        if not bool(torch.isfinite(b_obs).all()):
+            raise ValueError("b: contains NaN or Inf where the frame is observed")
+        # rank check on the distinct frames only (cheap: frames are small)
+        sv = torch.linalg.svdvals(self.safe_A())
+        tol = max(self.dim, self.local_dim) * torch.finfo(self.A.dtype).eps * sv[..., :1].clamp_min(1e-300)
+        bad = (sv[..., -1:] <= tol).squeeze(-1) & m
+        if bool(bad.any()):
+            raise ValueError(f"A: {int(bad.sum())} observed frame(s) are singular (rank-deficient)")
+
+    # ------------------------------------------------------------------ shape info
+    @property
+    def n_frames(self) -> int:
+        return self.A.shape[-3]
+
+    @property
+    def dim(self) -> int:
+        """D, the global dimension."""
+        return self.A.shape[-2]
+
+    @property
+    def local_dim(self) -> int:
+        """Dj, the local dimension."""
+        return self.A.shape[-1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.A.shape[:-3]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.A.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.A.device
+
+    def __len__(self) -> int:
+        if not self.batch_shape:
+            raise TypeError("Frames without leading dimensions has no len()")
+        return self.batch_shape[0]
+
+    def __repr__(self) -> str:
+        return (
+            f"Frames(batch_shape={tuple(self.batch_shape)}, n_frames={self.n_frames}, "
+            f"D={self.dim}, Dj={self.local_dim}, observed={int(self.mask.sum())}/{self.mask.numel()})"
+        )
+
+    # ------------------------------------------------------------------ algebra
+    def safe_A(self) -> Tensor:
+        """A with unobserved entries replaced by ``eye(D, Dj)`` (never NaN): (..., P, D, Dj)."""
+        eye = torch.eye(self.dim, self.local_dim, dtype=self.dtype, device=self.device)
+        return torch.where(self.mask[..., None, None], self.A, eye)
+
+    def safe_b(self) -> Tensor:
+        """b with unobserved entries replaced by zeros: (..., P, D)."""
+        return torch.where(self.mask[..., None], self.b, torch.zeros((), dtype=self.dtype, device=self.device))
+
+    def inverse(self) -> Tensor:
+        """The projection matrices ``A^{-1}`` (or the pseudo-inverse ``A^+`` when ``Dj != D``).
+
+        (..., P, Dj, D); identity-like where unobserved. Computed by an LU solve
+        (square) or a least-squares solve (rectangular), never by transposition.
+        """
+        A = self.safe_A()
+        if self.dim == self.local_dim:
+            eye = torch.eye(self.dim, dtype=self.dtype, device=self.device).expand_as(A)
+            return torch.linalg.solve(A, eye)
+        return torch.linalg.pinv(A)
+
+    def project(self, x: Tensor) -> Tensor:
+        """Data seen from every frame, ``z_j = A_j^{-1} (x - b_j)``: x (..., D) -> (..., P, Dj).
+
+        Zeros where a frame is not observed.
+        """
+        x = torch.as_tensor(x, dtype=self.dtype, device=self.device)
+        if x.shape[-1] != self.dim:
+            raise ValueError(f"x: last dimension {x.shape[-1]} != frames' D={self.dim}")
+        diff = x.unsqueeze(-2) - self.safe_b()
+        z = (self.inverse() @ diff.unsqueeze(-1)).squeeze(-1)
+        return torch.where(self.mask[..., None], z, torch.zeros((), dtype=self.dtype, device=self.device))
+
+    def to_global(self, z: Tensor) -> Tensor:
+        """Local points back to global coordinates, ``x_j = A_j z_j + b_j``: (..., P, Dj) -> (..., P, D)."""
+        return (self.safe_A() @ z.unsqueeze(-1)).squeeze(-1) + self.safe_b()
+
+    def transform(self, C: Tensor, d: Tensor | None = None) -> "Frames":
+        """Frames after the global affine map ``x' = C x + d``: ``A' = C A``, ``b' = C b + d``."""
+        C = torch.as_tensor(C, dtype=self.dtype, device=self.device)
+        A = C @ self.safe_A()
+        b = (C @ self.safe_b().unsqueeze(-1)).squeeze(-1)
+        if d is not None:
+            b = b + torch.as_tensor(d, dtype=self.dtype, device=self.device)
+        return Frames(A, b, self.mask)
+
+    # ------------------------------------------------------------------ manipulation
+    def __getitem__(self, index) -> "Frames":
+        """Index the leading (datapoint / time) dimensions."""
+        if not self.batch_shape:
+            raise IndexError("Frames without leading dimensions cannot be indexed")
+        return Frames(self.A[index], self.b[index], self.mask[index], validate=False)
+
+    def select(self, frame_indices: Sequence[int]) -> "Frames":
+        """Keep only the frames ``frame_indices`` (along P)."""
+        idx = torch.as_tensor(list(frame_indices), dtype=torch.long, device=self.device)
+        return Frames(self.A.index_select(-3, idx), self.b.index_select(-2, idx), self.mask.index_select(-1, idx))
+
+    def with_mask(self, mask: Tensor) -> "Frames":
+        """Same frames, another observability mask (broadcast against (..., P))."""
+        mask = torch.as_tensor(mask, dtype=torch.bool, device=self.device)
+        return Frames(self.A, self.b, self.mask & mask)
+
+    def expand(self, *batch_shape: int) -> "Frames":
+        """Broadcast to leading dims ``batch_shape`` (e.g. one row per datapoint)."""
+        P, D, Dj = self.A.shape[-3:]
+        return Frames(
+            self.A.expand(*batch_shape, P, D, Dj), self.b.expand(*batch_shape, P, D),
+            self.mask.expand(*batch_shape, P), validate=False,
+        )
+
+    def repeat_interleave(self, lengths: Sequence[int]) -> "Frames":
+        """Per-demonstration frames (M, P, ...) -> per-datapoint frames (sum(lengths), P, ...)."""
+        rep = torch.as_tensor(list(lengths), device=self.device)
+        return Frames(
+            self.A.repeat_interleave(rep, 0), self.b.repeat_interleave(rep, 0),
+            self.mask.repeat_interleave(rep, 0), validate=False,
+        )
+
+    @staticmethod
+    def cat(frames: Sequence["Frames"], dim: int = 0) -> "Frames":
+        """Concatenate along a leading dimension (``dim >= 0``) or along P (``dim="frames"``)."""
+        if dim == "frames":
+            return Frames(
+                torch.cat([f.A for f in frames], -3), torch.cat([f.b for f in frames], -2),
+                torch.cat([f.mask for f in frames], -1),
+            )
+        return Frames(
+            torch.cat([f.A for f in frames], dim), torch.cat([f.b for f in frames], dim),
+            torch.cat([f.mask for f in frames], dim), validate=False,
+        )
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> "Frames":
+        return Frames(
+            self.A.to(dtype=dtype, device=device), self.b.to(dtype=dtype, device=device),
+            self.mask.to(device=device), validate=False,
+        )
+
+    def requires_grad_(self, flag: bool = True) -> "Frames":
+        """Make ``A`` and ``b`` leaf tensors that require grad (for gradients w.r.t. frames)."""
+        self.A = self.A.detach().clone().requires_grad_(flag)
+        self.b = self.b.detach().clone().requires_grad_(flag)
+        return self
+
+    # ------------------------------------------------------------------ builders
+    @classmethod
+    def from_poses(
+        cls,
+        position: Tensor,
+        rotation: Tensor | None = None,
+        n_leading: int = 1,
+        trailing: Tensor | None = None,
+        mask: Tensor | None = None,
+    ) -> "Frames":
+        """Frames of the thesis's form from object poses.
+
+        ``A = blockdiag(I_{n_leading}, R, I_r)``, ``b = (0, p, trailing)``:
+        with ``n_leading = 1`` and no ``trailing`` this is (3.2.1)'s
+        ``A = blockdiag(1, R), b = (0, p)`` (time passes through); with ``trailing``
+        the orientation angle ``alpha`` it is (4.2.1)'s ``A = blockdiag(1, R, 1)``,
+        ``b = (0, p, alpha)``. The other hand as a frame (3.16)-(3.19) is the same form
+        with the other hand's position and rotation.
+
+        position (..., P, d); rotation (..., P, d, d), or (..., P) angles when d = 2, or
+        None (identity); trailing (..., P, r) offsets of pass-through dimensions.
+        """
+        position = torch.as_tensor(position)
+        if not position.is_floating_point():
+            position = position.to(torch.get_default_dtype())
+        d = position.shape[-1]
+        kw = dict(dtype=position.dtype, device=position.device)
+        if rotation is None:
+            R = torch.eye(d, **kw).expand(*position.shape[:-1], d, d)
+        else:
+            R = torch.as_tensor(rotation, **kw)
+            if R.shape == position.shape[:-1] and d == 2:
+                R = rotation_2d(R)
+            if R.shape[-2:] != (d, d):
+                raise ValueError(f"rotation: expected (..., P, {d}, {d}) or angles (..., P), got {tuple(R.shape)}")
+        batch = torch.broadcast_shapes(position.shape[:-1], R.shape[:-2])
+        blocks = [torch.eye(n_leading, **kw).expand(*batch, n_leading, n_leading)] if n_leading else []
+        offsets = [torch.zeros(*batch, n_leading, **kw)] if n_leading else []
+        blocks.append(R.expand(*batch, d, d))
+        offsets.append(position.expand(*batch, d))
+        if trailing is not None:
+            trailing = torch.as_tensor(trailing, **kw)
+            if trailing.dim() == len(batch):
+                trailing = trailing.unsqueeze(-1)
+            r = trailing.shape[-1]
+            blocks.append(torch.eye(r, **kw).expand(*batch, r, r))
+            offsets.append(trailing.expand(*batch, r))
+        return cls(block_diag_frames(blocks), torch.cat(offsets, -1), mask)
+
+    @classmethod
+    def identity(cls, dim: int, n_frames: int = 1, batch_shape: Sequence[int] = (), dtype=None, device=None) -> "Frames":
+        """P identity frames at the origin (e.g. the fixed robot frame)."""
+        A = torch.eye(dim, dtype=dtype or torch.get_default_dtype(), device=device).expand(*batch_shape, n_frames, dim, dim)
+        return cls(A, A.new_zeros(*batch_shape, n_frames, dim))

@@ -1,0 +1,520 @@
+"""Task-parameterized GMM with moving and partially observable frames (Ch. 3, Ch. 4).
+
+Parameters: priors ``pi_i`` (``logits (K,)``), local centres ``Z^mu_{i,j}``
+(``means (P, K, Dj)``) and local covariances ``Z^Sigma_{i,j}`` (Cholesky-parameterised,
+``raw_scale_tril (P, K, Dj, Dj)``).
+
+For datapoint (or time step) ``n`` with frames ``{A_{n,j}, b_{n,j}}`` observed in ``V_n``,
+component ``i`` is the product of the linearly transformed local Gaussians
+(3.1)-(3.3) / (4.1)-(4.3):
+
+    N(mu_{n,i}, Sigma_{n,i}) ∝ prod_{j in V_n} N(A_{n,j} Z^mu_{i,j} + b_{n,j}, A_{n,j} Z^Sigma_{i,j} A_{n,j}^T).
+
+Products are formed in precision form. With ``M_{n,j,i} = L_{i,j}^{-1} A_{n,j}^{-1}``
+(``Z^Sigma = L L^T``) and ``u_{n,j,i} = L_{i,j}^{-1} (Z^mu_{i,j} + A_{n,j}^{-1} b_{n,j})``,
+``Lambda_{n,i} = sum_j M^T M`` and ``Lambda mu = sum_j M^T u``. The same algebra gives the
+product's log-density from the *local* Mahalanobis distances of the projected data
+``z_{n,j} = A_{n,j}^{-1}(x_n - b_{n,j})``:
+
+    (x - mu)^T Lambda (x - mu) = sum_j |L_{i,j}^{-1} (z_{n,j} - Z^mu_{i,j})|^2 - c_{n,i},
+    c_{n,i} = sum_j |u_{n,j,i}|^2 - |L_Lambda^{-1} Lambda mu|^2   (>= 0),
+
+so the E-step's per-datapoint work is the same two matrix products as a plain GMM's,
+and only the small per-frame-set quantities ``log|Lambda|`` and ``c`` need Cholesky
+factorisations. When frames are constant within a demonstration (frames given per
+demonstration with ``lengths``) or fixed, those are computed once per demonstration.
+
+Two E-steps (design.md):
+- ``"thesis"`` (3.4)/(4.4): responsibilities from the product density in global
+  coordinates; the M-step maximises each frame's weighted likelihood, so with two or
+  more frames the exact log-likelihood may dip slightly near convergence.
+- ``"tensor"`` (PbDlib's tensor GMM): responsibilities from ``prod_j N(z_{n,j} | Z^mu, Z^Sigma)``;
+  exact EM for a block-diagonal mixture on the stacked local data, hence monotone in that
+  objective (which ``log_likelihood_history_`` then records).
+
+M-step (3.5)-(3.6) / (4.5)-(4.6): frame ``j`` sums over ``W_j = {n : j in V_n}`` only.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from . import gaussian as G
+from . import init as initialisers
+from .frames import Frames
+from .gmm import GMM, em_m_step, run_refinement
+from .gmr import COVARIANCE_TYPES, conditional_mixture
+from ._validation import check_data, check_positive_int, check_tensor, progress_bar
+
+__all__ = ["TPGMM", "E_STEPS"]
+
+E_STEPS = ("thesis", "tensor")
+
+
+@dataclass
+class _Observations:
+    """Data prepared once per fit: projections and the frame sets they belong to.
+
+    Z (N, P, Dj) local projections (zeros where unobserved); mask (N, P);
+    group (N,) long: index of the frame set of each datapoint; A_inv (G, P, Dj, D);
+    b_local (G, P, Dj) = A^{-1} b; group_mask (G, P).
+    """
+
+    X: Tensor
+    Z: Tensor
+    mask: Tensor
+    group: Tensor
+    A_inv: Tensor
+    b_local: Tensor
+    group_mask: Tensor
+
+
+class TPGMM(nn.Module):
+    """Task-parameterized Gaussian mixture model (3.1)-(3.9), (4.1)-(4.9).
+
+    Args:
+        n_components: K.
+        n_frames: P, number of candidate frames.
+        n_features: D, global dimension of the data.
+        local_features: Dj (default D); frames may be ``D x Dj`` with ``Dj <= D``.
+    """
+
+    def __init__(
+        self,
+        n_components: int,
+        n_frames: int,
+        n_features: int,
+        local_features: int | None = None,
+        dtype: torch.dtype | None = None,
+        device=None,
+    ):
+        super().__init__()
+        self.n_components = check_positive_int(n_components, "n_components")
+        self.n_frames = check_positive_int(n_frames, "n_frames")
+        self.n_features = check_positive_int(n_features, "n_features")
+        self.local_features = check_positive_int(local_features or n_features, "local_features")
+        if self.local_features > self.n_features:
+            raise ValueError("local_features: must be <= n_features (frames are D x Dj with Dj <= D)")
+        K, P, Dj = self.n_components, self.n_frames, self.local_features
+        kw = dict(dtype=dtype or torch.get_default_dtype(), device=device)
+        self.logits = nn.Parameter(torch.zeros(K, **kw))
+        self.means = nn.Parameter(torch.zeros(P, K, Dj, **kw))
+        self.raw_scale_tril = nn.Parameter(torch.zeros(P, K, Dj, Dj, **kw))
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def log_weights(self) -> Tensor:
+        return torch.log_softmax(self.logits, -1)
+
+    @property
+    def weights(self) -> Tensor:
+        """(K,) priors ``pi_i``."""
+        return torch.softmax(self.logits, -1)
+
+    @property
+    def scale_tril(self) -> Tensor:
+        """(P, K, Dj, Dj) Cholesky factors of ``Z^Sigma``."""
+        return G.cholesky_from_unconstrained(self.raw_scale_tril)
+
+    @property
+    def covariances(self) -> Tensor:
+        """(P, K, Dj, Dj) local covariances ``Z^Sigma_{i,j}``."""
+        L = self.scale_tril
+        return L @ L.transpose(-1, -2)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.means.dtype
+
+    @torch.no_grad()
+    def set_parameters(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> "TPGMM":
+        self.logits.copy_(log_weights)
+        self.means.copy_(means)
+        self.raw_scale_tril.copy_(G.unconstrained_from_cholesky(scale_tril))
+        return self
+
+    @classmethod
+    def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor) -> "TPGMM":
+        """From ``weights (K,)``, local ``means (P, K, Dj)`` and ``covariances (P, K, Dj, Dj)``.
+
+        The global dimension D is taken equal to Dj.
+        """
+        weights, means, covariances = (torch.as_tensor(t) for t in (weights, means, covariances))
+        if means.dim() != 3:
+            raise ValueError(f"means: expected (P, K, Dj), got {tuple(means.shape)}")
+        P, K, Dj = means.shape
+        if weights.shape != (K,):
+            raise ValueError(f"weights: expected ({K},), got {tuple(weights.shape)}")
+        if covariances.shape != (P, K, Dj, Dj):
+            raise ValueError(f"covariances: expected {(P, K, Dj, Dj)}, got {tuple(covariances.shape)}")
+        for name, t in (("weights", weights), ("means", means), ("covariances", covariances)):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name}: contains NaN or Inf")
+        if bool((weights <= 0).any()):
+            raise ValueError("weights: must be positive")
+        model = cls(K, P, Dj, dtype=means.dtype, device=means.device)
+        return model.set_parameters(weights.log(), means, G.cholesky(covariances, "covariances"))
+
+    # ------------------------------------------------------------------ data preparation
+    def _check_frames(self, frames: Frames, name: str = "frames") -> Frames:
+        if not isinstance(frames, Frames):
+            raise ValueError(f"{name}: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
+        if frames.n_frames != self.n_frames:
+            raise ValueError(f"{name}: has {frames.n_frames} frames, the model {self.n_frames}")
+        if frames.dim != self.n_features or frames.local_dim != self.local_features:
+            raise ValueError(
+                f"{name}: A is {frames.dim} x {frames.local_dim}, the model needs "
+                f"{self.n_features} x {self.local_features}"
+            )
+        if frames.dtype != self.dtype:
+            raise ValueError(f"{name}: dtype {frames.dtype} does not match the model's {self.dtype}")
+        return frames
+
+    def _observations(self, X: Tensor, frames: Frames, lengths: Sequence[int] | None) -> _Observations:
+        """Align frames with the datapoints; project the data once."""
+        N = X.shape[0]
+        fb = frames.batch_shape
+        if len(fb) > 1:
+            raise ValueError(f"frames: expected leading shape (), (N,) or (M,), got {tuple(fb)}")
+        if len(fb) == 0:
+            group = torch.zeros(N, dtype=torch.long, device=X.device)
+            fr = frames.expand(1)
+        elif fb[0] == N:
+            group = torch.arange(N, device=X.device)
+            fr = frames
+        elif lengths is not None and fb[0] == len(lengths):
+            group = initialisers.demo_index(lengths, X.device)
+            fr = frames
+        else:
+            raise ValueError(
+                f"frames: leading dimension {fb[0]} matches neither N={N} datapoints nor the "
+                f"{len(lengths) if lengths is not None else 'unknown'} demonstrations in lengths"
+            )
+        A_inv = fr.inverse()  # (G, P, Dj, D)
+        b_local = (A_inv @ fr.safe_b().unsqueeze(-1)).squeeze(-1)  # (G, P, Dj)
+        mask = fr.mask[group]  # (N, P)
+        Z = (A_inv[group] @ X[:, None, :, None]).squeeze(-1) - b_local[group]
+        Z = torch.where(mask[..., None], Z, torch.zeros((), dtype=X.dtype, device=X.device))
+        return _Observations(X, Z, mask, group, A_inv, b_local, fr.mask)
+
+    # ------------------------------------------------------------------ the product (3.1)-(3.3)
+    def _product_terms(self, A_inv: Tensor, b_local: Tensor, mask: Tensor, means=None, scale_tril=None):
+        """Precision-form product over the observed frames, per frame set and component.
+
+        A_inv (G, P, Dj, D), b_local (G, P, Dj), mask (G, P) ->
+        L_lam (G, K, D, D) Cholesky of ``Lambda``, eta (G, K, D) ``= Lambda mu``,
+        c (G, K) (see module docstring).
+        """
+        means = self.means if means is None else means
+        scale_tril = self.scale_tril if scale_tril is None else scale_tril
+        Dj = scale_tril.shape[-1]
+        eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
+        L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P,K,Dj,Dj)
+        M = L_inv @ A_inv.unsqueeze(-3)  # (G, P, K, Dj, D)
+        u = (L_inv @ (means + b_local.unsqueeze(-2)).unsqueeze(-1)).squeeze(-1)  # (G, P, K, Dj)
+        m = mask.to(M.dtype)[..., None]  # (G, P, 1)
+        Mt = M.transpose(-1, -2) * m[..., None, None]  # masked (G, P, K, D, Dj)
+        lam = (Mt @ M).sum(-4)  # (G, K, D, D)
+        eta = (Mt @ u.unsqueeze(-1)).squeeze(-1).sum(-3)  # (G, K, D)
+        L_lam = G.cholesky(lam, "product precision (observed frames must be jointly full rank)")
+        w = torch.linalg.solve_triangular(L_lam, eta.unsqueeze(-1), upper=False).squeeze(-1)
+        c = (u.pow(2).sum(-1) * m).sum(-2) - w.pow(2).sum(-1)
+        return L_lam, eta, c
+
+    def product_parameters(self, frames: Frames) -> tuple[Tensor, Tensor, Tensor]:
+        """Differentiable product (3.1)-(3.3) / (4.1)-(4.3) for each entry of ``frames``.
+
+        frames with leading dims ``(*T)`` -> weights (K,), means (*T, K, D),
+        covariances (*T, K, D, D). Only observed frames enter each product.
+        """
+        frames = self._check_frames(frames)
+        T = frames.batch_shape
+        fr = frames.expand(1) if not T else frames
+        flat = Frames(fr.A.reshape(-1, *fr.A.shape[-3:]), fr.b.reshape(-1, *fr.b.shape[-2:]),
+                      fr.mask.reshape(-1, fr.n_frames), validate=False)
+        A_inv = flat.inverse()
+        b_local = (A_inv @ flat.safe_b().unsqueeze(-1)).squeeze(-1)
+        L_lam, eta, _ = self._product_terms(A_inv, b_local, flat.mask)
+        mean = torch.cholesky_solve(eta.unsqueeze(-1), L_lam).squeeze(-1)
+        cov = G.symmetrize(torch.cholesky_inverse(L_lam))
+        K, D = self.n_components, self.n_features
+        mean = mean.reshape(*T, K, D)
+        cov = cov.reshape(*T, K, D, D)
+        return self.weights, mean, cov
+
+    def product(self, frames: Frames) -> GMM:
+        """The per-time-step GMM of (3.1)-(3.3) / (4.1)-(4.3) as a ``GMM`` with ``batch_shape`` = frames' leading dims.
+
+        (The returned module holds copies; use :meth:`product_parameters` for gradients.)
+        """
+        w, mu, cov = self.product_parameters(frames)
+        T = mu.shape[:-2]
+        with torch.no_grad():
+            return GMM.from_parameters(w.detach().expand(*T, -1), mu.detach(), cov.detach())
+
+    # ------------------------------------------------------------------ likelihoods
+    def _local_mahalanobis(self, Z: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
+        """``|L_{i,j}^{-1}(z_{n,j} - Z^mu_{i,j})|^2``: Z (N, P, Dj) -> (N, P, K)."""
+        maha = G.component_mahalanobis(Z.transpose(0, 1), means, scale_tril)  # (P, N, K)
+        return maha.transpose(0, 1)
+
+    def _component_log_prob(self, obs: _Observations, e_step: str, params=None) -> Tensor:
+        """``log pi_i + log p(x_n | i)`` under the chosen E-step: (N, K)."""
+        log_w, means, L = params if params is not None else (self.log_weights, self.means, self.scale_tril)
+        m = obs.mask.to(obs.Z.dtype)
+        maha = self._local_mahalanobis(obs.Z, means, L)  # (N, P, K)
+        if e_step == "tensor":
+            Dj = L.shape[-1]
+            lp = -0.5 * (maha + Dj * G.LOG_2PI) - G.half_log_det(L).unsqueeze(0)  # (N, P, K)
+            return log_w + (lp * m.unsqueeze(-1)).sum(1)
+        L_lam, _, c = self._product_terms(obs.A_inv, obs.b_local, obs.group_mask, means, L)
+        half_logdet_lam = L_lam.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (G, K)
+        D = self.n_features
+        quad = (maha * m.unsqueeze(-1)).sum(1) - c[obs.group]  # (N, K)
+        return log_w - 0.5 * (D * G.LOG_2PI + quad) + half_logdet_lam[obs.group]
+
+    def _prepare(self, X: Tensor, frames: Frames, lengths=None) -> _Observations:
+        X = check_data(X, self.n_features, name="X", dtype=self.dtype)
+        frames = self._check_frames(frames)
+        if lengths is not None:
+            lengths = initialisers.check_lengths(lengths, X.shape[0])
+        return self._observations(X, frames, lengths)
+
+    def log_prob(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
+        """Exact log-density of each datapoint under its product model: (N,)."""
+        obs = self._prepare(X, frames, lengths)
+        return torch.logsumexp(self._component_log_prob(obs, "thesis"), -1)
+
+    def score(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
+        """Exact mean log-likelihood of the product model (a 0-dim tensor)."""
+        return self.log_prob(X, frames, lengths).mean()
+
+    def predict_proba(self, X: Tensor, frames: Frames, lengths=None, e_step: str = "thesis") -> Tensor:
+        """Responsibilities ``gamma_{n,i}`` (3.4)/(4.4): (N, K)."""
+        obs = self._prepare(X, frames, lengths)
+        return torch.softmax(self._component_log_prob(obs, e_step), -1)
+
+    # ------------------------------------------------------------------ EM
+    def _m_step(self, obs: _Observations, resp: Tensor, reg_covar: float, shift: Tensor, moments):
+        """(3.5)-(3.6) / (4.5)-(4.6): per-frame weighted moments over ``W_j`` only.
+
+        resp (N, K); returns log_weights (K,), means (P, K, Dj), scale_tril (P, K, Dj, Dj).
+        """
+        N = resp.shape[0]
+        w = resp.unsqueeze(0) * obs.mask.transpose(0, 1).unsqueeze(-1).to(resp.dtype)  # (P, N, K)
+        Zc = (obs.Z - shift).transpose(0, 1) * obs.mask.transpose(0, 1).unsqueeze(-1)  # (P, N, Dj)
+        _, mu, L = em_m_step(Zc, w, reg_covar, "full", moments)
+        eps = torch.finfo(resp.dtype).eps
+        log_w = (resp.sum(0) + 10 * eps).log() - torch.log(torch.tensor(float(N), dtype=resp.dtype))
+        return log_w, mu + shift.transpose(0, 1), L
+
+    def fit(
+        self,
+        X: Tensor,
+        frames: Frames,
+        init: str = "kbins",
+        max_iter: int = 100,
+        tol: float = 1e-6,
+        reg_covar: float = 1e-6,
+        lengths: Sequence[int] | None = None,
+        e_step: str = "thesis",
+        seed: int | None = None,
+        progress: bool = False,
+    ) -> "TPGMM":
+        """Fit by one EM over all frames. X (N, D); frames with leading dims (), (N,) or (M,).
+
+        Frames per demonstration (leading dim M = len(lengths)) are used as constant
+        within each demonstration (their products are then computed once per demo).
+        init: ``"kbins"`` (equal time intervals of each demonstration, 4.1), ``"kmeans"``
+        (k-means on the stacked local projections, so it is invariant to the global
+        coordinate system as EM is), ``"random"``, ``"none"`` (warm start).
+        ``reg_covar`` is added to every local covariance after each M-step.
+        Sets ``n_iter_``, ``converged_``, ``log_likelihood_history_`` (the E-step's
+        objective after each iteration: the exact product log-likelihood for
+        ``"thesis"``, the stacked-local likelihood for ``"tensor"``), ``lower_bound_``.
+        """
+        if e_step not in E_STEPS:
+            raise ValueError(f"e_step: expected one of {E_STEPS}, got {e_step!r}")
+        if not torch.is_tensor(X) or not X.is_floating_point():
+            raise ValueError("X: expected a floating-point tensor")
+        if X.dtype != self.dtype or X.device != self.means.device:
+            self.to(dtype=X.dtype, device=X.device)
+        X = check_data(X, self.n_features, name="X")
+        frames = self._check_frames(frames)
+        max_iter = check_positive_int(max_iter, "max_iter", allow_zero=True)
+        if not (tol >= 0):
+            raise ValueError(f"tol: must be >= 0, got {tol}")
+        if not (reg_covar >= 0):
+            raise ValueError(f"reg_covar: must be >= 0, got {reg_covar}")
+        N, K = X.shape[0], self.n_components
+        if N < K:
+            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
+        if lengths is not None:
+            lengths = initialisers.check_lengths(lengths, N)
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        with torch.no_grad():
+            obs = self._observations(X, frames, lengths)
+            seen = obs.mask.sum(0)  # (P,)
+            if bool((seen == 0).any()):
+                bad = [j for j in range(self.n_frames) if int(seen[j]) == 0]
+                raise ValueError(f"frames: frame(s) {bad} are never observed in the demonstrations")
+            mf = obs.mask.to(X.dtype)
+            shift = (obs.Z * mf[..., None]).sum(0) / seen[:, None].to(X.dtype)  # (P, Dj)
+            shift = shift.unsqueeze(1)  # (P, 1, Dj)
+            moments = None
+            if X.dtype == torch.float64:
+                Zc = (obs.Z - shift.transpose(0, 1)).transpose(0, 1) * mf.transpose(0, 1).unsqueeze(-1)
+                moments = (Zc.unsqueeze(-1) * Zc.unsqueeze(-2)).flatten(-2)  # (P, N, Dj*Dj)
+            shift_n = shift.transpose(0, 1)  # (1, P, Dj)
+            self.reg_covar_ = float(reg_covar)
+            if init != "none":
+                R = self._initial_responsibilities(obs, init, lengths, generator)
+                params = self._m_step(obs, R, reg_covar, shift_n, moments)
+            else:
+                params = (self.log_weights, self.means.detach().clone(), self.scale_tril)
+            history, prev, converged, n_iter = [], None, False, 0
+            for it in progress_bar(range(max_iter + 1), progress, "TP-GMM EM"):
+                lp = self._component_log_prob(obs, e_step, params)
+                ll_n = torch.logsumexp(lp, -1, keepdim=True)
+                ll = ll_n.mean()
+                if not bool(torch.isfinite(ll)):
+                    raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
+                if prev is not None:
+                    history.append(ll)
+                    if abs(float(ll - prev)) < tol:
+                        converged = True
+                prev = ll
+                if it == max_iter or converged:
+                    break
+                params = self._m_step(obs, (lp - ll_n).exp(), reg_covar, shift_n, moments)
+                n_iter += 1
+            self.set_parameters(*params)
+        self.log_likelihood_history_ = torch.stack(history) if history else torch.empty(0, dtype=X.dtype)
+        self.n_iter_ = n_iter
+        self.converged_ = converged
+        self.lower_bound_ = prev
+        self.e_step_ = e_step
+        return self
+
+    def _initial_responsibilities(self, obs: _Observations, init: str, lengths, generator) -> Tensor:
+        N, K = obs.X.shape[0], self.n_components
+        if init == "kbins":
+            return initialisers.kbins(N, K, lengths, dtype=obs.X.dtype, device=obs.X.device)
+        if init == "kmeans":
+            # stacked local projections; unobserved entries take the frame's mean
+            m = obs.mask[..., None]
+            mean = (obs.Z * m).sum(0) / m.sum(0).clamp_min(1)
+            Zs = torch.where(m, obs.Z, mean).reshape(N, -1)
+            scale = Zs.std(0).clamp_min(torch.finfo(Zs.dtype).eps)
+            return initialisers.kmeans(Zs / scale, K, generator=generator)
+        if init == "random":
+            return initialisers.random_responsibilities((N,), K, obs.X.dtype, obs.X.device, generator)
+        raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
+
+    def refine(
+        self,
+        X: Tensor,
+        frames: Frames,
+        steps: int = 100,
+        lr: float = 1e-2,
+        optimizer: str = "adam",
+        lengths: Sequence[int] | None = None,
+        progress: bool = False,
+    ) -> "TPGMM":
+        """Gradient ascent on the exact mean log-likelihood of the product model.
+
+        Keeps the best parameters seen, so it never ends below where it started (e.g.
+        EM's result with the thesis's E-step). Sets ``refine_history_``.
+        """
+        steps = check_positive_int(steps, "steps", allow_zero=True)
+        with torch.no_grad():
+            obs = self._prepare(X, frames, lengths)
+
+        def objective():
+            return torch.logsumexp(self._component_log_prob(obs, "thesis"), -1).mean()
+
+        run_refinement(self, objective, steps, lr, optimizer, progress)
+        return self
+
+    # ------------------------------------------------------------------ reproduction
+    def _check_query(self, x_in: Tensor, frames: Frames) -> Tensor:
+        x_in = check_tensor(x_in, "x_in", self.dtype)
+        if x_in.dim() < 1:
+            raise ValueError("x_in: expected (T, Di)")
+        return x_in
+
+    def regress(
+        self,
+        x_in: Tensor,
+        frames: Frames,
+        input_dims: Sequence[int],
+        output_dims: Sequence[int],
+        covariance_type: str = "moment",
+        return_weights: bool = False,
+    ):
+        """TP-GMR (3.8)-(3.9): ``p(x_O | x_I)`` under the product model of each step.
+
+        x_in (T, Di); frames with leading dims (T,) (moving frames) or () (fixed frames:
+        the product is computed once). Returns mean (T, Do), covariance (T, Do, Do)
+        (and GMR weights (T, K) with ``return_weights``). ``covariance_type``:
+        ``"moment"`` (exact moment matching, default), ``"weighted"`` (4.8),
+        ``"weighted_squared"`` (2.31). Differentiable w.r.t. x_in, A, b and the local
+        parameters.
+        """
+        if covariance_type not in COVARIANCE_TYPES:
+            raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
+        x_in = self._check_query(x_in, frames)
+        w, mu, cov = self.product_parameters(frames)
+        T = mu.shape[:-2]
+        if T and x_in.shape[:-1] and torch.broadcast_shapes(T, x_in.shape[:-1]) != x_in.shape[:-1]:
+            raise ValueError(f"x_in: leading shape {tuple(x_in.shape[:-1])} does not match frames' {tuple(T)}")
+        cm = conditional_mixture(None, mu, cov, input_dims, output_dims, log_weights=self.log_weights)
+        if x_in.shape[-1] != cm.mean_in.shape[-1]:
+            raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={cm.mean_in.shape[-1]}")
+        return cm(x_in, covariance_type=covariance_type, return_weights=return_weights)
+
+    def frame_importance(
+        self,
+        x_in: Tensor,
+        frames: Frames,
+        input_dims: Sequence[int],
+        output_dims: Sequence[int],
+    ) -> Tensor:
+        """Relative importance of each frame per step (4.7)-(4.9): (T, P), rows sum to 1.
+
+        ``F_{n,j} = |Sigma_{n,j}^{-1}| / sum_k |Sigma_{n,k}^{-1}|`` with
+        ``Sigma_{n,j} = sum_i h_i(x_I) (Sigma^O - Sigma^OI (Sigma^I)^{-1} Sigma^IO)`` of
+        ``Sigma_{n,i,j} = A_{n,j} Z^Sigma_{i,j} A_{n,j}^T`` (4.8)-(4.9), ``h_i`` the GMR
+        weights of the product model. Computed in log space; unobserved frames get 0.
+        """
+        if self.local_features != self.n_features:
+            raise ValueError("frame_importance: needs square frames (local_features == n_features)")
+        x_in = self._check_query(x_in, frames)
+        _, _, h = self.regress(x_in, frames, input_dims, output_dims, return_weights=True)  # (T, K)
+        fr = frames if frames.batch_shape else frames.expand(1)
+        A = fr.safe_A()  # (T, P, D, D)
+        cov_j = A.unsqueeze(-3) @ self.covariances @ A.unsqueeze(-3).transpose(-1, -2)  # (T, P, K, D, D)
+        cm = conditional_mixture(None, torch.zeros(*cov_j.shape[:-1], dtype=cov_j.dtype), cov_j, input_dims, output_dims,
+                                 log_weights=torch.zeros(cov_j.shape[:-2], dtype=cov_j.dtype))
+        sigma_nj = (h[:, None, :, None, None] * cm.covariance).sum(-3)  # (T, P, Do, Do)
+        logdet = 2 * G.half_log_det(G.cholesky(sigma_nj, "frame covariance (4.8)"))
+        logits = torch.where(fr.mask, -logdet, torch.full_like(logdet, -torch.inf))
+        out = torch.softmax(logits, -1)
+        return out if frames.batch_shape else out.expand(x_in.shape[0], -1)
+
+    def precision(
+        self,
+        x_in: Tensor,
+        frames: Frames,
+        input_dims: Sequence[int],
+        output_dims: Sequence[int],
+    ) -> Tensor:
+        """The precision measure of Fig. 4.8: ``1 / det(Sigma_hat_n)`` of the TP-GMR output, (T,)."""
+        _, cov = self.regress(x_in, frames, input_dims, output_dims)
+        return torch.exp(-2 * G.half_log_det(G.cholesky(cov, "GMR covariance")))
+
+    def extra_repr(self) -> str:
+        return f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}"
