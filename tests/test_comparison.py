@@ -1,0 +1,104 @@
+"""The Fig. 3.6 comparison harness (torch_tpgmm.experiments.comparison)."""
+import math
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torch_tpgmm.experiments import comparison as C
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_baselines_multistream import _demos  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _fixtures():
+    env = os.environ.get("TORCH_TPGMM_FIXTURES")
+    folder = Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+    if not (folder / "pbdlib-matlab" / "Data02.mat").is_file():
+        pytest.skip("shared fixtures (pbdlib-matlab/Data02.mat) not available")
+    return folder
+
+
+def _methods(K=3):
+    methods = C.default_methods(K, tpgmm_options=dict(max_iter=50))
+    try:
+        from torch_tpgmm.tpgmm import TPGMM  # noqa: F401
+    except Exception:  # the core TP-GMM is not in this tree yet
+        methods.pop("TP-GMM")
+    return methods
+
+
+def test_harness_on_synthetic_demos_without_fixtures():
+    X, frames, lengths, t = _demos(M=4, T=40)
+    demos = list(X.split(lengths))
+    start = torch.tensor([0, 40, 80, 120])
+    A, b = frames.A[start], frames.b[start]
+    new_A = torch.cat([A[:2], A[2:] * 1.0])
+    new_b = b.clone()
+    new_b[2:, 1, 1:] += 5.0  # far away: extrapolation
+    res = C.compare(demos, A, b, new_A, new_b, methods=_methods(), n_timing=1)
+    assert res.n_interp == 2 and res.n_extrap == 2
+    table = res.table()
+    assert table.count("| ") >= len(res.rows) + 1 and math.isfinite(res.demo_score)
+    for r in res.rows:
+        assert not r["errors"], r["errors"]
+        for key in ("rms", "rms_train", "loglik", "loglik_train", "step_us", "latency_ms", "score_interp", "score_extrap"):
+            assert math.isfinite(r[key]), (r["method"], key)
+        assert r["rms_train"] < 0.5
+
+
+def test_task_reference_and_interpolation_split():
+    folder = _fixtures()
+    data = C.load_pbdlib("Data02", folder)
+    assert len(data["demos"]) == 4 and data["A"].shape == (4, 2, 3, 3)
+    ref = C.TaskReference.from_demos(data["demos"], data["A"], data["b"], [1, 2])
+    # frame 1 (the start) dominates at the beginning, frame 2 (the target) at the end
+    assert ref.dominant[0] == 0 and ref.dominant[-1] == 1
+    # a demonstration scores well against its own situation
+    for m in range(4):
+        assert ref.score(data["demos"][m][:, 1:], data["A"][m], data["b"][m]) < 0.15
+    # taskParams2/3: the first 10 situations are inside the demonstrated range, the last 10 outside
+    for f in ("taskParams2", "taskParams3"):
+        A, b = data["new"][f]
+        mask = C.interpolation_mask(A, b, data["A"], data["b"])
+        assert mask[:10].all() and not mask[10:].any()
+
+
+def test_harness_on_data02_fast():
+    folder = _fixtures()
+    methods = _methods(3)
+    res = C.run_data02(folder, n_components=3, n_timing=1, methods=methods)
+    print("\n" + res.table())
+    rows = {r["method"]: r for r in res.rows}
+    assert res.n_interp == 20 and res.n_extrap == 20
+    for name, r in rows.items():
+        assert not r["errors"], (name, r["errors"][:2])
+        for key in ("rms", "rms_train", "loglik_train", "step_us", "score_interp", "score_extrap"):
+            assert math.isfinite(r[key]), (name, key)
+        assert r["rms_train"] < 0.2, name
+    # the thesis's qualitative finding (3.2.2): the frame-based products extrapolate far
+    # better than the standard PGMM, whose centres only move linearly with the parameters
+    assert rows["multi-streams GMR"]["score_extrap"] < rows["standard PGMM"]["score_extrap"]
+    if "TP-GMM" in rows:
+        assert rows["TP-GMM"]["score_extrap"] < rows["standard PGMM"]["score_extrap"]
+        assert rows["TP-GMM"]["score_extrap"] < rows["GPR + GMM database"]["score_extrap"]
+
+
+def test_bad_input():
+    X, frames, lengths, t = _demos(M=2, T=20)
+    demos = list(X.split(lengths))
+    with pytest.raises(ValueError, match="demos"):
+        C.compare(demos[:1], frames.A[:1], frames.b[:1])
+    with pytest.raises(ValueError, match="A"):
+        C.compare(demos, frames.A[:3], frames.b[:3])

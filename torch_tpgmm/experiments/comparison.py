@@ -1,0 +1,442 @@
+"""Comparison harness: TP-GMM against the thesis's baselines on the same demonstrations (Fig. 3.6).
+
+One function, :func:`compare`, fits every method on the same demonstrations and frames and
+reports, per method, the four measures of Fig. 3.6:
+
+1. ``rms``: RMS error of the reproduction in demonstrated situations. Leave-one-out:
+   each demonstration is left out in turn, the method is fitted on the others and
+   reproduces the left-out situation; the error is
+   ``sqrt(mean_t |x^O_t - mu^O_t|^2)`` against the left-out demonstration, averaged over
+   the folds. ``rms_train`` is the same with the method fitted on all demonstrations.
+2. ``loglik``: log-likelihood of the left-out demonstration under the regressed
+   distributions, ``mean_t log N(x^O_t | mu^O_t, Sigma^O_t)`` (per time step, averaged over
+   folds); ``loglik_train`` with the method fitted on all demonstrations.
+3. ``step_us``: time per reproduction step, microseconds: the median over ``n_timing``
+   runs of one batched ``regress`` over all T steps divided by T; ``latency_ms``: the
+   median time of a one-step ``regress`` call (what a control loop pays per step).
+4. ``score_interp`` / ``score_extrap``: task score in new situations (mean and std over
+   the situations), split into interpolation (every frame's task parameters
+   ``[vec(A_j), b_j]`` inside the bounding box of the demonstrated ones, enlarged by
+   ``margin`` of its range) and extrapolation (the others). There is no ground-truth
+   demonstration in a new situation, so the score is a distance to the *task*: at the
+   steps where one frame clearly matters (its across-demonstration spread of the local
+   path, in global units, is below ``dominance`` (default 0.05) times that of every other frame), the
+   reproduction should follow the demonstrations' mean local path in that frame, mapped
+   with the new frame: ``score = sqrt(mean_{t dominated} |mu^O_t - (A_j zbar_j(t) + b_j)^O|^2)``
+   (lower is better; e.g. for ``Data02``: start from frame 1 as demonstrated and reach
+   frame 2 along the demonstrated local path).
+
+Methods are factories ``f(n_frames, n_features) -> model`` with ``fit(X, frames, lengths=)``
+and ``regress(x_in, frames, input_dims, output_dims) -> (mean, cov)``; the defaults are
+TP-GMM and the three Fig. 3.6 baselines (multi-streams GMR, standard PGMM, GPR with a
+trajectory-models database), all with the same number of components.
+
+Fixture loader: :func:`load_pbdlib` reads PbDlib's ``Data02.mat`` (4 demonstrations,
+2 frames, rows time/x1/x2) and the ``taskParams*.mat`` frame sets. Run
+``python -m torch_tpgmm.experiments.comparison`` to print the table.
+"""
+from __future__ import annotations
+
+import math
+import os
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, Mapping, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = ["compare", "default_methods", "load_pbdlib", "fixtures_folder", "ComparisonResult",
+           "interpolation_mask", "TaskReference"]
+
+
+# ---------------------------------------------------------------------- data
+def fixtures_folder() -> Optional[Path]:
+    """``$TORCH_TPGMM_FIXTURES`` or ``<repo>/../shared/fixtures``; None if absent."""
+    env = os.environ.get("TORCH_TPGMM_FIXTURES")
+    candidates = [Path(env)] if env else []
+    candidates.append(Path(__file__).resolve().parents[3] / "shared" / "fixtures")
+    for c in candidates:
+        if c.is_dir():
+            return c
+    return None
+
+
+def _frames_from_struct(p, dtype):
+    ps = p if hasattr(p, "__len__") else [p]
+    import numpy as np
+
+    A = torch.tensor(np.stack([np.atleast_2d(q.A) for q in ps]), dtype=dtype)
+    b = torch.tensor(np.stack([np.atleast_1d(q.b) for q in ps]), dtype=dtype)
+    return A, b
+
+
+def load_pbdlib(name: str = "Data02", folder: Optional[Path] = None, dtype=torch.float64) -> dict:
+    """Load ``pbdlib-matlab/<name>.mat`` and every ``taskParams*.mat`` beside it.
+
+    Returns ``{"demos": [X_m (T_m, D)], "A": (M, P, D, D), "b": (M, P, D),
+    "new": {file_stem: (A (S, P, D, D), b (S, P, D))}}`` with data as rows (time, x1, x2).
+    Raises ``FileNotFoundError`` when the fixtures are absent.
+    """
+    import scipy.io as sio
+
+    folder = Path(folder) if folder is not None else fixtures_folder()
+    if folder is None:
+        raise FileNotFoundError("fixtures folder not found (set TORCH_TPGMM_FIXTURES)")
+    base = folder / "pbdlib-matlab" if (folder / "pbdlib-matlab").is_dir() else folder
+    d = sio.loadmat(str(base / f"{name}.mat"), squeeze_me=True, struct_as_record=False)
+    demos, As, bs = [], [], []
+    for m in d["s"]:
+        demos.append(torch.tensor(m.Data0.T, dtype=dtype).contiguous())
+        A, b = _frames_from_struct(m.p, dtype)
+        As.append(A)
+        bs.append(b)
+    new = {}
+    for f in sorted(base.glob("taskParams*.mat")):
+        t = sio.loadmat(str(f), squeeze_me=True, struct_as_record=False)["taskParams"]
+        t = t if hasattr(t, "__len__") else [t]
+        pairs = [_frames_from_struct(e.p, dtype) for e in t]
+        new[f.stem] = (torch.stack([a for a, _ in pairs]), torch.stack([b for _, b in pairs]))
+    return {"demos": demos, "A": torch.stack(As), "b": torch.stack(bs), "new": new}
+
+
+# ---------------------------------------------------------------------- methods
+def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None) -> Dict[str, Callable]:
+    """TP-GMM and the three Fig. 3.6 baselines, each ``f(n_frames, n_features) -> model``."""
+    from ..baselines import GPRTrajectoryDatabase, MultiStreamGMR, PGMM
+
+    K = n_components
+
+    def tpgmm(P, D):
+        from ..tpgmm import TPGMM
+
+        return _TPGMMAdapter(TPGMM(K, P, D), tpgmm_options or {})
+
+    return {
+        "TP-GMM": tpgmm,
+        "multi-streams GMR": lambda P, D: MultiStreamGMR(K, P, D),
+        "standard PGMM": lambda P, D: PGMM(K, P, D),
+        "GPR + GMM database": lambda P, D: GPRTrajectoryDatabase(K, P, D),
+    }
+
+
+class _TPGMMAdapter:
+    """Gives ``tg.TPGMM`` the baselines' ``fit(X, frames, lengths=)`` call (extra fit options)."""
+
+    def __init__(self, model, options):
+        self.model, self.options = model, options
+
+    def fit(self, X, frames, lengths=None):
+        self.model.fit(X, frames, lengths=lengths, **self.options)
+        return self
+
+    def regress(self, x_in, frames, input_dims, output_dims):
+        return self.model.regress(x_in, frames, input_dims, output_dims)
+
+
+def _make_frames(A: Tensor, b: Tensor):
+    try:
+        from ..frames import Frames
+
+        return Frames(A, b)
+    except ImportError:  # pragma: no cover - the core is always there in a release
+        from types import SimpleNamespace
+
+        return SimpleNamespace(A=A, b=b, mask=None)
+
+
+# ---------------------------------------------------------------------- task score
+def interpolation_mask(A_new: Tensor, b_new: Tensor, A_demo: Tensor, b_demo: Tensor, margin: float = 0.1) -> Tensor:
+    """True where a new frame set lies inside the demonstrated task-parameter box.
+
+    A_new (S, P, D, D), b_new (S, P, D); A_demo (M, P, D, D), b_demo (M, P, D) -> (S,) bool.
+    Per frame, ``q_j = [vec(A_j), b_j]`` must lie in ``[min - m, max + m]`` coordinate-wise
+    with ``m = margin * (max - min) + 1e-9``.
+    """
+    q_new = torch.cat([A_new.flatten(-2), b_new], -1)  # (S, P, q_j)
+    q_demo = torch.cat([A_demo.flatten(-2), b_demo], -1)
+    lo, hi = q_demo.amin(0), q_demo.amax(0)
+    m = margin * (hi - lo) + 1e-9
+    return ((q_new >= lo - m) & (q_new <= hi + m)).all(-1).all(-1)
+
+
+@dataclass
+class TaskReference:
+    """The demonstrations' mean local path in each frame and where each frame dominates.
+
+    local_mean (P, T, D): mean over demonstrations of ``A_j^{-1} (x_t - b_j)``;
+    spread (P, T): across-demonstration spread of the local path mapped to global units
+    (mean over demonstrations of ``trace(A_j C_j(t) A_j^T)``, ``C_j`` the local covariance);
+    dominant (T,) long: the frame that matters at each step, or -1 if none clearly does.
+    """
+
+    local_mean: Tensor
+    spread: Tensor
+    dominant: Tensor
+    output_dims: Sequence[int]
+
+    @classmethod
+    def from_demos(cls, demos: Sequence[Tensor], A: Tensor, b: Tensor, output_dims: Sequence[int],
+                   dominance: float = 0.05) -> "TaskReference":
+        T = demos[0].shape[0]
+        if any(d.shape[0] != T for d in demos):
+            raise ValueError("demos: the task reference needs time-aligned demonstrations of equal length")
+        X = torch.stack(list(demos))  # (M, T, D)
+        Z = torch.linalg.solve(A.unsqueeze(1), (X.unsqueeze(2) - b.unsqueeze(1)).unsqueeze(-1)).squeeze(-1)  # (M, T, P, D)
+        zbar = Z.mean(0)  # (T, P, D)
+        dev = Z - zbar  # (M, T, P, D)
+        o = list(output_dims)
+        g = (A.unsqueeze(1) @ dev.unsqueeze(-1)).squeeze(-1)[..., o]  # global-unit deviations (M, T, P, Do)
+        spread = g.pow(2).sum(-1).mean(0).transpose(0, 1)  # (P, T)
+        P = spread.shape[0]
+        dom = torch.full((T,), -1, dtype=torch.long)
+        best = spread.argmin(0)
+        if P == 1:
+            dom = best
+        else:
+            srt = spread.sort(0).values
+            clear = srt[0] < dominance * srt[1]
+            dom = torch.where(clear, best, dom)
+        return cls(local_mean=zbar.transpose(0, 1), spread=spread, dominant=dom, output_dims=o)
+
+    def expected(self, A: Tensor, b: Tensor) -> Tensor:
+        """Expected output path under new frames A (P, D, D), b (P, D): (T, Do), NaN where no frame dominates."""
+        g = (A.unsqueeze(1) @ self.local_mean.unsqueeze(-1)).squeeze(-1) + b.unsqueeze(1)  # (P, T, D)
+        g = g[..., list(self.output_dims)]
+        T = g.shape[1]
+        idx = self.dominant.clamp_min(0)
+        out = g[idx, torch.arange(T)]
+        return torch.where((self.dominant >= 0).unsqueeze(-1), out, torch.full_like(out, float("nan")))
+
+    def score(self, mean: Tensor, A: Tensor, b: Tensor) -> float:
+        """RMS distance to the expected path over the dominated steps (lower is better)."""
+        ref = self.expected(A.to(mean.dtype), b.to(mean.dtype))
+        ok = ~torch.isnan(ref[:, 0])
+        return float((mean[ok] - ref[ok]).pow(2).sum(-1).mean().sqrt())
+
+
+# ---------------------------------------------------------------------- harness
+@dataclass
+class ComparisonResult:
+    """``rows``: one dict per method with the measures described in the module docstring."""
+
+    rows: list = field(default_factory=list)
+    n_interp: int = 0
+    n_extrap: int = 0
+    demo_score: float = float("nan")  # the demonstrations' own task score in their situations (calibration)
+
+    def table(self, fmt: str = "markdown") -> str:
+        cols = [("method", "method", "{}"), ("rms", "RMS LOO", "{:.4f}"), ("rms_train", "RMS train", "{:.4f}"),
+                ("loglik", "loglik LOO", "{:.2f}"), ("loglik_train", "loglik train", "{:.2f}"),
+                ("step_us", "us/step (batched)", "{:.1f}"), ("latency_ms", "ms/step (1-step call)", "{:.3f}"),
+                ("score_interp", f"task interp (n={self.n_interp})", "{:.4f}"),
+                ("score_extrap", f"task extrap (n={self.n_extrap})", "{:.4f}")]
+        head = "| " + " | ".join(c[1] for c in cols) + " |"
+        sep = "|" + "|".join("---" for _ in cols) + "|"
+        lines = [head, sep]
+        for r in self.rows:
+            cells = []
+            for key, _, f in cols:
+                v = r.get(key)
+                if key.startswith("score") and v is not None and not (isinstance(v, float) and math.isnan(v)):
+                    sd = r.get(key + "_std", float("nan"))
+                    cells.append(f"{v:.4f} ± {sd:.4f}")
+                elif isinstance(v, float) and math.isnan(v):
+                    cells.append("n/a")
+                else:
+                    cells.append(f.format(v) if v is not None else "n/a")
+            lines.append("| " + " | ".join(cells) + " |")
+        if not math.isnan(self.demo_score):
+            lines.append(f"\n(task score of the demonstrations themselves in their own situations: {self.demo_score:.4f})")
+        return "\n".join(lines)
+
+
+def _gauss_loglik(x: Tensor, mean: Tensor, cov: Tensor) -> float:
+    from .. import gaussian as G
+
+    L, info = torch.linalg.cholesky_ex(G.symmetrize(cov))
+    if bool((info != 0).any()):
+        return float("nan")
+    return float(G.log_prob(x, mean, L).mean())
+
+
+def _median_time(fn, n: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(max(n, 1)):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def compare(
+    demos: Sequence[Tensor],
+    A: Tensor,
+    b: Tensor,
+    new_A: Optional[Tensor] = None,
+    new_b: Optional[Tensor] = None,
+    methods: Optional[Mapping[str, Callable]] = None,
+    input_dims: Sequence[int] = (0,),
+    output_dims: Optional[Sequence[int]] = None,
+    n_components: int = 3,
+    n_timing: int = 5,
+    margin: float = 0.1,
+    dominance: float = 0.05,
+    leave_one_out: bool = True,
+    verbose: bool = False,
+) -> ComparisonResult:
+    """Fit every method on the same demonstrations and measure the four Fig. 3.6 criteria.
+
+    demos: M demonstrations ``X_m (T, D)`` (time-aligned, equal length), A (M, P, D, D),
+    b (M, P, D): the frames of each demonstration (constant along it); new_A (S, P, D, D),
+    new_b (S, P, D): new situations (optional). ``methods``: name -> factory (default
+    :func:`default_methods` with ``n_components``). Input = ``input_dims`` (time), output
+    = the others. A method that raises gets NaN in the affected measures and its error in
+    ``row["errors"]``. Returns a :class:`ComparisonResult`.
+    """
+    demos = [torch.as_tensor(d) for d in demos]
+    M = len(demos)
+    if M < 2:
+        raise ValueError("demos: need at least two demonstrations")
+    D = demos[0].shape[-1]
+    if A.shape[0] != M or b.shape[0] != M:
+        raise ValueError(f"A: expected one frame set per demonstration ({M}), got {tuple(A.shape)}")
+    P = A.shape[1]
+    i = list(input_dims)
+    o = list(output_dims) if output_dims is not None else [d for d in range(D) if d not in i]
+    methods = dict(methods) if methods is not None else default_methods(n_components)
+    dtype = demos[0].dtype
+    A, b = A.to(dtype), b.to(dtype)
+    lengths = [d.shape[0] for d in demos]
+    ref = TaskReference.from_demos(demos, A, b, o, dominance=dominance)
+    result = ComparisonResult()
+    if all(d.shape[0] == lengths[0] for d in demos):
+        result.demo_score = statistics.fmean(ref.score(demos[m][:, o], A[m], b[m]) for m in range(M))
+    interp = None
+    if new_A is not None:
+        new_A, new_b = new_A.to(dtype), new_b.to(dtype)
+        interp = interpolation_mask(new_A, new_b, A, b, margin=margin)
+        result.n_interp, result.n_extrap = int(interp.sum()), int((~interp).sum())
+
+    def fit(factory, idx):
+        X = torch.cat([demos[m] for m in idx])
+        Af = torch.cat([A[m].expand(lengths[m], P, D, D) for m in idx])
+        bf = torch.cat([b[m].expand(lengths[m], P, D) for m in idx])
+        model = factory(P, D)
+        model.fit(X, _make_frames(Af, bf), lengths=[lengths[m] for m in idx])
+        return model
+
+    def reproduce(model, Am, bm, T, x_in):
+        with torch.no_grad():
+            return model.regress(x_in, _make_frames(Am, bm), i, o)
+
+    for name, factory in methods.items():
+        row = {"method": name, "errors": []}
+        t0 = time.perf_counter()
+        # 1-2: leave-one-out
+        rms, ll = [], []
+        if leave_one_out:
+            for m in range(M):
+                try:
+                    model = fit(factory, [k for k in range(M) if k != m])
+                    X = demos[m]
+                    mean, cov = reproduce(model, A[m], b[m], X.shape[0], X[:, i])
+                    rms.append(float((mean - X[:, o]).pow(2).sum(-1).mean().sqrt()))
+                    ll.append(_gauss_loglik(X[:, o], mean, cov))
+                except Exception as exc:  # a method failing is a result, not a crash
+                    row["errors"].append(f"LOO fold {m}: {type(exc).__name__}: {exc}")
+                    rms.append(float("nan"))
+                    ll.append(float("nan"))
+        row["rms"] = statistics.fmean(rms) if rms else float("nan")
+        row["loglik"] = statistics.fmean(ll) if ll else float("nan")
+        # fitted on all demonstrations
+        try:
+            model = fit(factory, list(range(M)))
+        except Exception as exc:
+            row["errors"].append(f"fit on all: {type(exc).__name__}: {exc}")
+            model = None
+        rt, lt = [], []
+        if model is not None:
+            for m in range(M):
+                try:
+                    X = demos[m]
+                    mean, cov = reproduce(model, A[m], b[m], X.shape[0], X[:, i])
+                    rt.append(float((mean - X[:, o]).pow(2).sum(-1).mean().sqrt()))
+                    lt.append(_gauss_loglik(X[:, o], mean, cov))
+                except Exception as exc:
+                    row["errors"].append(f"train situation {m}: {type(exc).__name__}: {exc}")
+            # 3: timing
+            try:
+                X = demos[0]
+                x_in = X[:, i].contiguous()
+                T = X.shape[0]
+                row["step_us"] = 1e6 * _median_time(lambda: reproduce(model, A[0], b[0], T, x_in), n_timing) / T
+                x1 = x_in[:1].contiguous()
+                row["latency_ms"] = 1e3 * _median_time(lambda: reproduce(model, A[0], b[0], 1, x1), n_timing)
+            except Exception as exc:
+                row["errors"].append(f"timing: {type(exc).__name__}: {exc}")
+            # 4: new situations
+            if new_A is not None:
+                x_in = demos[0][:, i]
+                scores = []
+                for s in range(new_A.shape[0]):
+                    try:
+                        mean, _ = reproduce(model, new_A[s], new_b[s], x_in.shape[0], x_in)
+                        scores.append(ref.score(mean, new_A[s], new_b[s]))
+                    except Exception as exc:
+                        row["errors"].append(f"new situation {s}: {type(exc).__name__}: {exc}")
+                        scores.append(float("nan"))
+                sc = torch.tensor(scores, dtype=torch.float64)
+                for key, sel in (("score_interp", interp), ("score_extrap", ~interp)):
+                    v = sc[sel]
+                    row[key] = float(v.mean()) if v.numel() else float("nan")
+                    row[key + "_std"] = float(v.std(correction=0)) if v.numel() else float("nan")
+                row["scores"] = scores
+        row["rms_train"] = statistics.fmean(rt) if rt else float("nan")
+        row["loglik_train"] = statistics.fmean(lt) if lt else float("nan")
+        row.setdefault("step_us", float("nan"))
+        row.setdefault("latency_ms", float("nan"))
+        row.setdefault("score_interp", float("nan"))
+        row.setdefault("score_extrap", float("nan"))
+        row["seconds"] = time.perf_counter() - t0
+        if verbose:
+            print(f"{name}: {row['seconds']:.1f} s, errors: {row['errors'][:2]}", flush=True)
+        result.rows.append(row)
+    return result
+
+
+def run_data02(folder: Optional[Path] = None, n_components: int = 3, n_timing: int = 5,
+               methods: Optional[Mapping[str, Callable]] = None, new_files: Sequence[str] = ("taskParams2", "taskParams3"),
+               verbose: bool = False) -> ComparisonResult:
+    """The harness on PbDlib's ``Data02.mat`` with the new frames of ``new_files``."""
+    data = load_pbdlib("Data02", folder)
+    pairs = [data["new"][f] for f in new_files if f in data["new"]]
+    new_A = torch.cat([p[0] for p in pairs]) if pairs else None
+    new_b = torch.cat([p[1] for p in pairs]) if pairs else None
+    return compare(data["demos"], data["A"], data["b"], new_A, new_b, methods=methods,
+                   n_components=n_components, n_timing=n_timing, verbose=verbose)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:  # pragma: no cover - CLI
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Fig. 3.6 comparison on PbDlib Data02.mat")
+    ap.add_argument("--fixtures", type=Path, default=None)
+    ap.add_argument("--components", type=int, default=3)
+    ap.add_argument("--timing-runs", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--verbose", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    res = run_data02(args.fixtures, args.components, args.timing_runs, verbose=args.verbose)
+    print(res.table())
+    for r in res.rows:
+        if r["errors"]:
+            print(f"{r['method']}: {len(r['errors'])} error(s), first: {r['errors'][0]}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
