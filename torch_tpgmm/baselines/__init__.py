@@ -17,23 +17,29 @@ Frame-based models (Tables 3.2-3.4)::
 - ``ParametricDMP``, ``DMPGPR``: DMP-based baselines ((2.20)-(2.27)), defined in
   ``parametric_dmp.py`` and ``dmp_gpr.py`` and imported on first access.
 
-Submodules are imported on first access, so ``import torch_tpgmm.baselines`` is cheap.
+``ParametricDMP`` and ``DMPGPR`` are imported on first access.
 """
 from __future__ import annotations
 
 import importlib
+import importlib.util
 
+from .gpr import GaussianProcess
+from .gpr_database import GPRTrajectoryDatabase
+from .hmm import HMM
+from .multistream import MultiStreamGMR
+from .pgmm import PGMM
+
+# defined by the DMP-based baselines' modules, imported on first access
 _LAZY = {
-    "MultiStreamGMR": "torch_tpgmm.baselines.multistream",
-    "PGMM": "torch_tpgmm.baselines.pgmm",
-    "GPRTrajectoryDatabase": "torch_tpgmm.baselines.gpr_database",
-    "HMM": "torch_tpgmm.baselines.hmm",
-    "GaussianProcess": "torch_tpgmm.baselines.gpr",
     "ParametricDMP": "torch_tpgmm.baselines.parametric_dmp",
     "DMPGPR": "torch_tpgmm.baselines.dmp_gpr",
 }
 
-__all__ = sorted(_LAZY)
+# only names whose module is present (so that ``from torch_tpgmm.baselines import *`` works
+# in a tree without the DMP-based baselines)
+__all__ = sorted(["GaussianProcess", "GPRTrajectoryDatabase", "HMM", "MultiStreamGMR", "PGMM"]
+                 + [n for n, m in _LAZY.items() if importlib.util.find_spec(m) is not None])
 
 
 def __getattr__(name: str):

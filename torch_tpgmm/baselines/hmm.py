@@ -394,11 +394,16 @@ class HMM(nn.Module):
         L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
         log_b = G.component_log_prob(x_in, self.means[:, i], L_ii)  # (..., T, K)
         T = log_b.shape[-2]
-        la = self.log_init + log_b[..., 0, :]
-        out = [la - torch.logsumexp(la, -1, keepdim=True)]
+        # forbidden transitions / initial states are -inf; a very negative finite value
+        # instead gives exactly the same weights (exp underflows to 0) and keeps the
+        # gradient finite where a whole column is -inf (logsumexp's backward is NaN there)
+        neg = torch.finfo(log_b.dtype).min / 8
+        log_trans = self.log_transitions.clamp_min(neg)
+        la = self.log_init.clamp_min(neg) + log_b[..., 0, :]
+        out = [(la - torch.logsumexp(la, -1, keepdim=True)).clamp_min(neg)]
         for t in range(1, T):
-            la = torch.logsumexp(out[-1].unsqueeze(-1) + self.log_transitions, dim=-2) + log_b[..., t, :]
-            out.append(la - torch.logsumexp(la, -1, keepdim=True))
+            la = torch.logsumexp(out[-1].unsqueeze(-1) + log_trans, dim=-2) + log_b[..., t, :]
+            out.append((la - torch.logsumexp(la, -1, keepdim=True)).clamp_min(neg))
         return torch.stack(out, -2).exp()
 
     def regress(
