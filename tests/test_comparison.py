@@ -102,3 +102,35 @@ def test_bad_input():
         C.compare(demos[:1], frames.A[:1], frames.b[:1])
     with pytest.raises(ValueError, match="A"):
         C.compare(demos, frames.A[:3], frames.b[:3])
+
+
+def test_step_time_vs_frames_runs():
+    pytest.importorskip("torch_tpgmm.tpgmm")
+    rows = C.step_time_vs_frames(n_frames=(2, 3), T=30, n_timing=1)
+    assert [r["P"] for r in rows] == [2, 3]
+    assert all(r["tpgmm_us"] > 0 and r["multistream_us"] > 0 and math.isfinite(r["ratio"]) for r in rows)
+
+
+class _FakeDMP:
+    """Stands in for a DMP-based baseline: replays the mean demonstration."""
+
+    def __init__(self, n_frames, n_features):
+        self.D = n_features
+
+    def fit(self, X, frames, lengths, dt):
+        self.mean = torch.stack(list(X.split(lengths))).mean(0)
+        return self
+
+    def reproduce(self, frames, n_steps, dt):
+        return self.mean[:n_steps]
+
+
+def test_reproduce_adapter_for_dmp_baselines():
+    X, frames, lengths, t = _demos(M=3, T=25)
+    demos = list(X.split(lengths))
+    start = torch.tensor([0, 25, 50])
+    methods = {"fake DMP": lambda P, D: C._ReproduceAdapter(_FakeDMP, P, D, 0.04, {})}
+    res = C.compare(demos, frames.A[start], frames.b[start], frames.A[start], frames.b[start], methods=methods, n_timing=1)
+    r = res.rows[0]
+    assert not r["errors"] and math.isfinite(r["rms"]) and math.isnan(r["loglik"])
+    assert "n/a" in res.table()

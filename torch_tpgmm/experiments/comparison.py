@@ -103,11 +103,28 @@ def load_pbdlib(name: str = "Data02", folder: Optional[Path] = None, dtype=torch
 
 
 # ---------------------------------------------------------------------- methods
-def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None) -> Dict[str, Callable]:
-    """TP-GMM and the three Fig. 3.6 baselines, each ``f(n_frames, n_features) -> model``."""
+def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None, include_dmp: bool = False,
+                    dt: Optional[float] = None, dmp_options: Optional[dict] = None) -> Dict[str, Callable]:
+    """TP-GMM and the three Fig. 3.6 baselines, each ``f(n_frames, n_features) -> model``.
+
+    With ``include_dmp`` (and ``dt``, the sampling period) also the DMP-based baselines of
+    Ch. 2 (``ParametricDMP``, ``DMPGPR``) when their modules are present; they reproduce a
+    whole trajectory without a covariance, so their log-likelihood is reported as n/a.
+    """
+    import importlib.util
+
     from ..baselines import GPRTrajectoryDatabase, MultiStreamGMR, PGMM
 
     K = n_components
+    extra = {}
+    if include_dmp:
+        if dt is None:
+            raise ValueError("dt: the DMP-based baselines need the sampling period")
+        for name, mod, cls in (("parametric DMP", "torch_tpgmm.baselines.parametric_dmp", "ParametricDMP"),
+                               ("DMP-GPR", "torch_tpgmm.baselines.dmp_gpr", "DMPGPR")):
+            if importlib.util.find_spec(mod) is not None:
+                extra[name] = (lambda mod=mod, cls=cls: lambda P, D: _ReproduceAdapter(
+                    getattr(importlib.import_module(mod), cls), P, D, dt, dmp_options or {}))()
 
     def tpgmm(P, D):
         from ..tpgmm import TPGMM
@@ -119,7 +136,36 @@ def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None)
         "multi-streams GMR": lambda P, D: MultiStreamGMR(K, P, D),
         "standard PGMM": lambda P, D: PGMM(K, P, D),
         "GPR + GMM database": lambda P, D: GPRTrajectoryDatabase(K, P, D),
+        **extra,
     }
+
+
+class _ReproduceAdapter:
+    """Gives a DMP-based baseline (``fit(X, frames, lengths, dt)``, ``reproduce(frames, n_steps, dt)``)
+    the ``regress`` call of the harness: the mean is the reproduced trajectory (its output
+    columns), the covariance is None."""
+
+    def __init__(self, cls, P, D, dt, options):
+        import inspect
+
+        params = inspect.signature(cls).parameters
+        opts = dict(options)
+        if "n_frames" in params:
+            opts.setdefault("n_frames", P)
+        if "n_features" in params:
+            opts.setdefault("n_features", D)
+        self.model, self.dt, self.D = cls(**opts), dt, D
+
+    def fit(self, X, frames, lengths=None):
+        self.model.fit(X, frames, lengths, self.dt)
+        return self
+
+    def regress(self, x_in, frames, input_dims, output_dims):
+        y = self.model.reproduce(frames, x_in.shape[0], self.dt)
+        y = torch.as_tensor(y)
+        if y.shape[-1] == self.D:
+            y = y[..., list(output_dims)]
+        return y, None
 
 
 class _TPGMMAdapter:
@@ -253,9 +299,11 @@ class ComparisonResult:
         return "\n".join(lines)
 
 
-def _gauss_loglik(x: Tensor, mean: Tensor, cov: Tensor) -> float:
+def _gauss_loglik(x: Tensor, mean: Tensor, cov: Optional[Tensor]) -> float:
     from .. import gaussian as G
 
+    if cov is None:
+        return float("nan")
     L, info = torch.linalg.cholesky_ex(G.symmetrize(cov))
     if bool((info != 0).any()):
         return float("nan")
@@ -410,14 +458,58 @@ def compare(
 
 def run_data02(folder: Optional[Path] = None, n_components: int = 3, n_timing: int = 5,
                methods: Optional[Mapping[str, Callable]] = None, new_files: Sequence[str] = ("taskParams2", "taskParams3"),
-               verbose: bool = False) -> ComparisonResult:
+               include_dmp: bool = False, verbose: bool = False) -> ComparisonResult:
     """The harness on PbDlib's ``Data02.mat`` with the new frames of ``new_files``."""
     data = load_pbdlib("Data02", folder)
+    if methods is None:
+        t = data["demos"][0][:, 0]
+        methods = default_methods(n_components, include_dmp=include_dmp, dt=float(t[1] - t[0]))
     pairs = [data["new"][f] for f in new_files if f in data["new"]]
     new_A = torch.cat([p[0] for p in pairs]) if pairs else None
     new_b = torch.cat([p[1] for p in pairs]) if pairs else None
     return compare(data["demos"], data["A"], data["b"], new_A, new_b, methods=methods,
                    n_components=n_components, n_timing=n_timing, verbose=verbose)
+
+
+def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components: int = 3, T: int = 200,
+                        M: int = 4, n_timing: int = 7, seed: int = 0, dtype=torch.float64) -> list:
+    """Time per reproduction step of TP-GMM and multi-streams GMR against the number of frames.
+
+    Synthetic time-driven demonstrations (D = 3: time and a 2-D position) with P random
+    frames ``A = blockdiag(1, s R)``, ``b = (0, p)``; both models fitted with ``n_components``
+    and timed on one batched reproduction of T steps (median of ``n_timing`` runs).
+    Returns rows ``{"P", "tpgmm_us", "multistream_us", "ratio"}`` (ratio = TP-GMM / multi-streams).
+    """
+    from ..baselines import MultiStreamGMR
+    from ..tpgmm import TPGMM
+
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0, 1, T, dtype=dtype)
+    rows = []
+    for P in n_frames:
+        ang = torch.rand(M, P, generator=g, dtype=dtype) * 6.28
+        c, s_ = torch.cos(ang), torch.sin(ang)
+        A = torch.zeros(M, P, 3, 3, dtype=dtype)
+        A[..., 0, 0] = 1
+        A[..., 1, 1], A[..., 1, 2], A[..., 2, 1], A[..., 2, 2] = c, -s_, s_, c
+        A[..., 1:, 1:] *= 0.5 + torch.rand(M, P, 1, 1, generator=g, dtype=dtype)
+        b = torch.zeros(M, P, 3, dtype=dtype)
+        b[..., 1:] = torch.rand(M, P, 2, generator=g, dtype=dtype) * 4 - 2
+        # the path visits the frame origins in turn
+        w = torch.softmax(-((t[:, None] - torch.linspace(0, 1, P, dtype=dtype)) ** 2) * 4 * P * P, -1)  # (T, P)
+        x = torch.einsum("tp,mpd->mtd", w, b[..., 1:]) + 0.05 * torch.randn(M, T, 2, generator=g, dtype=dtype)
+        X = torch.cat([t.expand(M, T)[..., None], x], -1).reshape(-1, 3)
+        Af, bf = A.repeat_interleave(T, 0), b.repeat_interleave(T, 0)
+        fr = _make_frames(Af, bf)
+        tp = TPGMM(n_components, P, 3).fit(X, fr, lengths=[T] * M)
+        ms = MultiStreamGMR(n_components, P, 3).fit(X, fr, lengths=[T] * M)
+        f0 = _make_frames(A[0], b[0])
+        x_in = t[:, None]
+        with torch.no_grad():
+            tt = _median_time(lambda: tp.regress(x_in, f0, [0], [1, 2]), n_timing) / T
+            tm = _median_time(lambda: ms.regress(x_in, f0, [0], [1, 2]), n_timing) / T
+        rows.append({"P": P, "tpgmm_us": 1e6 * tt, "multistream_us": 1e6 * tm, "ratio": tt / tm})
+    return rows
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:  # pragma: no cover - CLI
@@ -429,13 +521,19 @@ def main(argv: Optional[Sequence[str]] = None) -> None:  # pragma: no cover - CL
     ap.add_argument("--timing-runs", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--dmp", action="store_true", help="also the DMP-based baselines (if present)")
+    ap.add_argument("--frames-timing", action="store_true", help="also TP-GMM vs multi-streams time per step for P = 2..6")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    res = run_data02(args.fixtures, args.components, args.timing_runs, verbose=args.verbose)
+    res = run_data02(args.fixtures, args.components, args.timing_runs, include_dmp=args.dmp, verbose=args.verbose)
     print(res.table())
     for r in res.rows:
         if r["errors"]:
             print(f"{r['method']}: {len(r['errors'])} error(s), first: {r['errors'][0]}")
+    if args.frames_timing:
+        print("\n| P | TP-GMM us/step | multi-streams us/step | ratio TP-GMM/multi-streams |\n|---|---|---|---|")
+        for r in step_time_vs_frames(n_components=args.components, n_timing=args.timing_runs):
+            print(f"| {r['P']} | {r['tpgmm_us']:.2f} | {r['multistream_us']:.2f} | {r['ratio']:.2f} |")
 
 
 if __name__ == "__main__":  # pragma: no cover
