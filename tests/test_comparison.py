@@ -68,6 +68,14 @@ def test_task_reference_and_interpolation_split():
     # a demonstration scores well against its own situation
     for m in range(4):
         assert ref.score(data["demos"][m][:, 1:], data["A"][m], data["b"][m]) < 0.15
+    # path mode ignores timing: a demonstration scores (near) zero against its own path
+    # shape in its own situation only up to the demonstrations' spread, never more than time mode
+    for m in range(4):
+        sp = ref.score(data["demos"][m][:, 1:], data["A"][m], data["b"][m], mode="path")
+        st = ref.score(data["demos"][m][:, 1:], data["A"][m], data["b"][m], mode="time")
+        assert sp <= st + 1e-12
+    with pytest.raises(ValueError, match="mode"):
+        ref.score(data["demos"][0][:, 1:], data["A"][0], data["b"][0], mode="dtw")
     # taskParams2/3: the first 10 situations are inside the demonstrated range, the last 10 outside
     for f in ("taskParams2", "taskParams3"):
         A, b = data["new"][f]
@@ -102,6 +110,8 @@ def test_bad_input():
         C.compare(demos[:1], frames.A[:1], frames.b[:1])
     with pytest.raises(ValueError, match="A"):
         C.compare(demos, frames.A[:3], frames.b[:3])
+    with pytest.raises(ValueError, match="score_mode"):
+        C.compare(demos, frames.A[[0, 20]], frames.b[[0, 20]], score_mode="dtw")
 
 
 def test_step_time_vs_frames_runs():

@@ -24,7 +24,8 @@ reports, per method, the four measures of Fig. 3.6:
    reproduction should follow the demonstrations' mean local path in that frame, mapped
    with the new frame: ``score = sqrt(mean_{t dominated} |mu^O_t - (A_j zbar_j(t) + b_j)^O|^2)``
    (lower is better; e.g. for ``Data02``: start from frame 1 as demonstrated and reach
-   frame 2 along the demonstrated local path).
+   frame 2 along the demonstrated local path). ``score_mode="path"`` ignores timing: the
+   distance from each expected point to the nearest point of the reproduction.
 
 Methods are factories ``f(n_frames, n_features) -> model`` with ``fit(X, frames, lengths=)``
 and ``regress(x_in, frames, input_dims, output_dims) -> (mean, cov)``; the defaults are
@@ -256,11 +257,21 @@ class TaskReference:
         out = g[idx, torch.arange(T)]
         return torch.where((self.dominant >= 0).unsqueeze(-1), out, torch.full_like(out, float("nan")))
 
-    def score(self, mean: Tensor, A: Tensor, b: Tensor) -> float:
-        """RMS distance to the expected path over the dominated steps (lower is better)."""
+    def score(self, mean: Tensor, A: Tensor, b: Tensor, mode: str = "time") -> float:
+        """RMS distance to the expected path over the dominated steps (lower is better).
+
+        mode ``"time"``: ``|mu_t - r_t|`` at the same step (position *and* timing count);
+        ``"path"``: ``min_s |mu_s - r_t|``, the distance from each expected point to the
+        reproduced path (timing ignored: "does it go where the task requires").
+        """
+        if mode not in ("time", "path"):
+            raise ValueError(f"mode: expected 'time' or 'path', got {mode!r}")
         ref = self.expected(A.to(mean.dtype), b.to(mean.dtype))
         ok = ~torch.isnan(ref[:, 0])
-        return float((mean[ok] - ref[ok]).pow(2).sum(-1).mean().sqrt())
+        if mode == "time":
+            return float((mean[ok] - ref[ok]).pow(2).sum(-1).mean().sqrt())
+        d = torch.cdist(ref[ok], mean).amin(-1)
+        return float(d.pow(2).mean().sqrt())
 
 
 # ---------------------------------------------------------------------- harness
@@ -334,6 +345,7 @@ def compare(
     margin: float = 0.1,
     dominance: float = 0.05,
     leave_one_out: bool = True,
+    score_mode: str = "time",
     verbose: bool = False,
 ) -> ComparisonResult:
     """Fit every method on the same demonstrations and measure the four Fig. 3.6 criteria.
@@ -343,12 +355,15 @@ def compare(
     new_b (S, P, D): new situations (optional). ``methods``: name -> factory (default
     :func:`default_methods` with ``n_components``). Input = ``input_dims`` (time), output
     = the others. A method that raises gets NaN in the affected measures and its error in
-    ``row["errors"]``. Returns a :class:`ComparisonResult`.
+    ``row["errors"]``. ``score_mode``: "time" or "path" (see :meth:`TaskReference.score`).
+    Returns a :class:`ComparisonResult`.
     """
     demos = [torch.as_tensor(d) for d in demos]
     M = len(demos)
     if M < 2:
         raise ValueError("demos: need at least two demonstrations")
+    if score_mode not in ("time", "path"):
+        raise ValueError(f"score_mode: expected 'time' or 'path', got {score_mode!r}")
     D = demos[0].shape[-1]
     if A.shape[0] != M or b.shape[0] != M:
         raise ValueError(f"A: expected one frame set per demonstration ({M}), got {tuple(A.shape)}")
@@ -362,7 +377,7 @@ def compare(
     ref = TaskReference.from_demos(demos, A, b, o, dominance=dominance)
     result = ComparisonResult()
     if all(d.shape[0] == lengths[0] for d in demos):
-        result.demo_score = statistics.fmean(ref.score(demos[m][:, o], A[m], b[m]) for m in range(M))
+        result.demo_score = statistics.fmean(ref.score(demos[m][:, o], A[m], b[m], mode=score_mode) for m in range(M))
     interp = None
     if new_A is not None:
         new_A, new_b = new_A.to(dtype), new_b.to(dtype)
@@ -433,7 +448,7 @@ def compare(
                 for s in range(new_A.shape[0]):
                     try:
                         mean, _ = reproduce(model, new_A[s], new_b[s], x_in.shape[0], x_in)
-                        scores.append(ref.score(mean, new_A[s], new_b[s]))
+                        scores.append(ref.score(mean, new_A[s], new_b[s], mode=score_mode))
                     except Exception as exc:
                         row["errors"].append(f"new situation {s}: {type(exc).__name__}: {exc}")
                         scores.append(float("nan"))
@@ -458,7 +473,7 @@ def compare(
 
 def run_data02(folder: Optional[Path] = None, n_components: int = 3, n_timing: int = 5,
                methods: Optional[Mapping[str, Callable]] = None, new_files: Sequence[str] = ("taskParams2", "taskParams3"),
-               include_dmp: bool = False, verbose: bool = False) -> ComparisonResult:
+               include_dmp: bool = False, score_mode: str = "time", verbose: bool = False) -> ComparisonResult:
     """The harness on PbDlib's ``Data02.mat`` with the new frames of ``new_files``."""
     data = load_pbdlib("Data02", folder)
     if methods is None:
@@ -468,7 +483,7 @@ def run_data02(folder: Optional[Path] = None, n_components: int = 3, n_timing: i
     new_A = torch.cat([p[0] for p in pairs]) if pairs else None
     new_b = torch.cat([p[1] for p in pairs]) if pairs else None
     return compare(data["demos"], data["A"], data["b"], new_A, new_b, methods=methods,
-                   n_components=n_components, n_timing=n_timing, verbose=verbose)
+                   n_components=n_components, n_timing=n_timing, score_mode=score_mode, verbose=verbose)
 
 
 def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components: int = 3, T: int = 200,
@@ -521,11 +536,12 @@ def main(argv: Optional[Sequence[str]] = None) -> None:  # pragma: no cover - CL
     ap.add_argument("--timing-runs", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--score", choices=("time", "path"), default="time", help="task score: time-indexed or path distance")
     ap.add_argument("--dmp", action="store_true", help="also the DMP-based baselines (if present)")
     ap.add_argument("--frames-timing", action="store_true", help="also TP-GMM vs multi-streams time per step for P = 2..6")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    res = run_data02(args.fixtures, args.components, args.timing_runs, include_dmp=args.dmp, verbose=args.verbose)
+    res = run_data02(args.fixtures, args.components, args.timing_runs, include_dmp=args.dmp, score_mode=args.score, verbose=args.verbose)
     print(res.table())
     for r in res.rows:
         if r["errors"]:
