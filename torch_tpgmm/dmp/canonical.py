@@ -1,0 +1,49 @@
+"""Canonical systems of the DMP (thesis 5.1): the phase that drives the forcing term.
+
+- Discrete movements, (5.2): ``tau x' = -alpha_x x`` with ``x(0) = x0`` (default 1), so
+  ``x(t) = x0 exp(-alpha_x t / tau)`` in closed form.
+- Periodic movements, (5.5): ``tau phi' = 1``, so ``phi(t) = phi0 + t / tau`` and one
+  period of the oscillation lasts ``2 pi tau`` (``tau = period / (2 pi)``).
+
+Both are evaluated in closed form on a whole time grid (no integration, no loop): an
+open-loop rollout knows its phase in advance. Shapes broadcast: ``t (..., T)``,
+``tau (...)`` -> ``(..., T)``. Differentiable w.r.t. ``tau``, ``x0``/``phi0`` and ``t``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+TWO_PI = 2.0 * math.pi
+
+__all__ = ["discrete_phase", "periodic_phase", "time_grid", "TWO_PI"]
+
+
+def discrete_phase(t: Tensor, tau: Tensor | float, alpha_x: float, x0: Tensor | float = 1.0) -> Tensor:
+    """Closed-form solution of (5.2): ``x(t) = x0 exp(-alpha_x t / tau)``.
+
+    t (..., T), tau (...) or float, x0 (...) or float -> x (..., T).
+    """
+    tau = torch.as_tensor(tau, dtype=t.dtype, device=t.device)
+    x0 = torch.as_tensor(x0, dtype=t.dtype, device=t.device)
+    return x0.unsqueeze(-1) * torch.exp(-alpha_x * t / tau.unsqueeze(-1))
+
+
+def periodic_phase(t: Tensor, tau: Tensor | float, phi0: Tensor | float = 0.0, wrap: bool = True) -> Tensor:
+    """Closed-form solution of (5.5): ``phi(t) = phi0 + t / tau`` (wrapped to [0, 2 pi)).
+
+    t (..., T), tau (...) or float -> phi (..., T). ``wrap=False`` keeps the unwrapped angle.
+    """
+    tau = torch.as_tensor(tau, dtype=t.dtype, device=t.device)
+    phi0 = torch.as_tensor(phi0, dtype=t.dtype, device=t.device)
+    phi = phi0.unsqueeze(-1) + t / tau.unsqueeze(-1)
+    return torch.remainder(phi, TWO_PI) if wrap else phi
+
+
+def time_grid(n_steps: int, dt: Tensor, dtype=None, device=None) -> Tensor:
+    """``t_k = k dt`` for ``k = 0..n_steps-1``: dt (...) -> t (..., n_steps)."""
+    dt = torch.as_tensor(dt, dtype=dtype, device=device)
+    k = torch.arange(n_steps, dtype=dt.dtype, device=dt.device)
+    return dt.unsqueeze(-1) * k

@@ -1,0 +1,174 @@
+"""Open-loop integration of the DMP transformation system (5.1)/(5.4).
+
+Given the forcing term sampled on the rollout's time grid (the phase is known in closed
+form, :mod:`.canonical`), the transformation system
+
+    tau^2 y'' = alpha_z (beta_z (g - y) - tau y') + f(t)                      (5.1), (5.4)
+
+is *linear and time-invariant* in the error ``e = y - g``. Written in normalised time
+``u = t / tau`` with state ``s = [e, tau y']`` it is ``s' = A s + b f`` with
+``A = [[0, 1], [-alpha_z beta_z, -alpha_z]]`` and ``b = [0, 1]``, the same 2 x 2 system for
+every output dimension.
+
+**Integration scheme (stated):** exact discretisation of this linear system with the
+forcing held *first-order* (linear interpolation) between consecutive samples
+(first-order hold, FOH): ``s_{k+1} = Phi s_k + Gamma_0 f_k + Gamma_1 f_{k+1}`` with
+``Phi = exp(A h)``, ``h = dt / tau``, and ``Gamma_0``, ``Gamma_1`` read off one 4 x 4 matrix
+exponential of the augmented system. The only approximation is the FOH of ``f``
+(local error O(h^3 f'')); ``substeps > 1`` in :meth:`DMP.rollout` evaluates the forcing
+on a finer grid. Velocities are exact for that forcing; accelerations come from (5.1)
+at each sample.
+
+**No loop over time:** the recurrence is unrolled as ``s_k = Phi^k (s_0 - Gamma_1 f_0)
++ sum_{j<=k} K_{k-j} f_j`` with the two scalar kernels ``K_0 = Gamma_1``,
+``K_m = Phi^{m-1} Gamma_0 + Phi^m Gamma_1``; ``Phi^m = exp(A h m)`` is evaluated in
+closed form for all ``m`` at once (:func:`impulse_response`) and the causal convolution
+is done with real FFTs (O(T log T), zero-padded to a linear convolution). Everything is differentiable (forcing, start,
+start velocity, goal, tau) and batched over any leading dims.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = ["discretise", "impulse_response", "integrate", "integrate_recurrence"]
+
+
+def _system(alpha_z: float, beta_z: float, dtype, device) -> Tensor:
+    return torch.tensor([[0.0, 1.0], [-alpha_z * beta_z, -alpha_z]], dtype=dtype, device=device)
+
+
+def discretise(h: Tensor, alpha_z: float, beta_z: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact FOH discretisation of the normalised system over one step ``h = dt / tau``.
+
+    h (...) -> Phi (..., 2, 2), Gamma0 (..., 2), Gamma1 (..., 2), from
+    ``expm([[A h, b h, 0], [0, 0, 1], [0, 0, 0]]) = [[Phi, G_a, G_b], ...]`` and
+    ``Gamma0 = G_a - G_b``, ``Gamma1 = G_b``.
+    """
+    A = _system(alpha_z, beta_z, h.dtype, h.device)
+    M = torch.zeros(*h.shape, 4, 4, dtype=h.dtype, device=h.device)
+    hh = h[..., None, None]
+    M = M + torch.nn.functional.pad(A * hh, (0, 2, 0, 2))
+    Bh = torch.zeros(4, 4, dtype=h.dtype, device=h.device)
+    Bh[1, 2] = 1.0
+    M = M + Bh * hh
+    M[..., 2, 3] = 1.0
+    E = torch.linalg.matrix_exp(M)
+    Phi = E[..., :2, :2]
+    Ga, Gb = E[..., :2, 2], E[..., :2, 3]
+    return Phi, Ga - Gb, Gb
+
+
+def impulse_response(h: Tensor, n: int, alpha_z: float, beta_z: float) -> Tensor:
+    """``Phi^m = exp(A h m)`` for ``m = 0..n-1``: h (...) -> (..., n, 2, 2), in closed form.
+
+    For the 2 x 2 matrix ``A`` with ``mu = tr(A) / 2 = -alpha_z / 2`` and
+    ``q^2 = mu^2 - det(A) = alpha_z^2 / 4 - alpha_z beta_z``,
+    ``exp(A t) = e^{mu t} (C(t) I + S(t) (A - mu I))`` with ``C = cosh(q t)``,
+    ``S = sinh(q t) / q`` (overdamped), ``C = cos(|q| t)``, ``S = sin(|q| t) / |q|``
+    (underdamped) and ``C = 1``, ``S = t`` (critically damped, ``beta_z = alpha_z / 4``).
+    Elementwise, so O(n) and differentiable w.r.t. ``h``.
+    """
+    m = torch.arange(n, dtype=h.dtype, device=h.device)
+    t = h.unsqueeze(-1) * m  # (..., n)
+    mu = -0.5 * alpha_z
+    q2 = 0.25 * alpha_z**2 - alpha_z * beta_z
+    if abs(q2) <= 1e-12 * alpha_z**2:
+        C, S = torch.ones_like(t), t
+    elif q2 > 0:
+        q = math.sqrt(q2)
+        C, S = torch.cosh(q * t), torch.sinh(q * t) / q
+    else:
+        q = math.sqrt(-q2)
+        C, S = torch.cos(q * t), torch.sin(q * t) / q
+    e = torch.exp(mu * t)
+    # A - mu I = [[-mu, 1], [-alpha beta, -alpha - mu]]
+    p00 = e * (C - mu * S)
+    p01 = e * S
+    p10 = e * (-alpha_z * beta_z) * S
+    p11 = e * (C + (-alpha_z - mu) * S)
+    return torch.stack([torch.stack([p00, p01], -1), torch.stack([p10, p11], -1)], -2)
+
+
+def _fft_size(n: int) -> int:
+    """Smallest 2^a 3^b 5^c >= n (fast FFT lengths)."""
+    best = 1 << max(0, (n - 1).bit_length())
+    f5 = 1
+    while f5 < best:
+        f35 = f5
+        while f35 < best:
+            f = f35
+            while f < n:
+                f *= 2
+            best = min(best, f)
+            f35 *= 3
+        f5 *= 5
+    return best
+
+
+def _prepare(force, y0, goal, tau, dt, yd0):
+    like = force
+    tau = torch.as_tensor(tau, dtype=like.dtype, device=like.device)
+    dt = torch.as_tensor(dt, dtype=like.dtype, device=like.device)
+    if yd0 is None:
+        yd0 = torch.zeros_like(y0)
+    e0 = y0 - goal
+    v0 = tau.unsqueeze(-1) * yd0  # tau y'(0): velocity in normalised time
+    s0 = torch.stack(torch.broadcast_tensors(e0, v0), -1)  # (..., D, 2)
+    return tau, dt, s0
+
+
+def integrate(force: Tensor, y0: Tensor, goal: Tensor, tau, dt, alpha_z: float, beta_z: float,
+              yd0: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Roll out (5.1) for a forcing term sampled on ``t_k = k dt``.
+
+    force (..., T, D), y0 (..., D), goal (..., D), tau (...), dt (...) or float,
+    yd0 (..., D) (default 0) -> y, yd, ydd (..., T, D), all leading dims broadcast.
+    Scheme: exact FOH discretisation + FFT convolution (module docstring).
+    """
+    tau, dt, s0 = _prepare(force, y0, goal, tau, dt, yd0)
+    T = force.shape[-2]
+    h = dt / tau
+    P = impulse_response(h, T, alpha_z, beta_z)  # (..., T, 2, 2)
+    _, G0, G1 = discretise(h, alpha_z, beta_z)  # (..., 2)
+    # s_k = Phi^k (s_0 - G1 f_0) + sum_{j<=k} K_{k-j} f_j  with  K_0 = G1,
+    # K_m = Phi^{m-1} G0 + Phi^m G1: the FOH recurrence unrolled (two scalar kernels).
+    PG0 = (P @ G0.unsqueeze(-1).unsqueeze(-3)).squeeze(-1)  # (..., T, 2)
+    PG1 = (P @ G1.unsqueeze(-1).unsqueeze(-3)).squeeze(-1)
+    K = PG1 + torch.nn.functional.pad(PG0[..., :-1, :], (0, 0, 1, 0))  # (..., T, 2)
+    start = s0 - force[..., 0, :, None] * G1[..., None, :]  # (..., D, 2)
+    free = torch.einsum("...tab,...db->...tda", P, start)  # (..., T, D, 2)
+    nfft = _fft_size(2 * T - 1)  # linear (not circular) convolution of two length-T signals
+    Kf = torch.fft.rfft(K.transpose(-1, -2), n=nfft)  # (..., 2, F)   time as the last axis
+    ff = torch.fft.rfft(force.transpose(-1, -2), n=nfft)  # (..., D, F)
+    c = torch.fft.irfft(ff.unsqueeze(-2) * Kf.unsqueeze(-3), n=nfft)[..., :T]  # (..., D, 2, T)
+    s = free + c.permute(*range(c.dim() - 3), -1, -3, -2)
+    return _outputs(s, force, goal, tau, alpha_z, beta_z)
+
+
+def _outputs(s, force, goal, tau, alpha_z, beta_z):
+    e, v = s[..., 0], s[..., 1]
+    tau_ = tau[..., None, None]
+    y = e + goal.unsqueeze(-2)
+    yd = v / tau_
+    ydd = (alpha_z * (-beta_z * e - v) + force) / tau_**2
+    return y, yd, ydd
+
+
+def integrate_recurrence(force: Tensor, y0: Tensor, goal: Tensor, tau, dt, alpha_z: float, beta_z: float,
+                         yd0: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """The same exact FOH recurrence as :func:`integrate`, stepped in a Python loop.
+
+    Reference implementation for tests (slow for long rollouts; same shapes)."""
+    tau, dt, s0 = _prepare(force, y0, goal, tau, dt, yd0)
+    h = dt / tau
+    Phi, G0, G1 = discretise(h, alpha_z, beta_z)
+    T = force.shape[-2]
+    states = [s0.expand(*torch.broadcast_shapes(s0.shape, force.shape[:-2] + s0.shape[-2:]))]
+    for k in range(T - 1):
+        w = force[..., k, :, None] * G0[..., None, :] + force[..., k + 1, :, None] * G1[..., None, :]
+        states.append(torch.einsum("...ab,...db->...da", Phi, states[-1]) + w)
+    s = torch.stack(states, -3)
+    return _outputs(s, force, goal, tau, alpha_z, beta_z)

@@ -1,0 +1,437 @@
+"""The DMP module (thesis Ch. 5): discrete (5.1)-(5.3) and periodic (5.4)-(5.5) movement
+primitives whose forcing term is learned by WLS (5.6), GMR1 (5.8)-(5.9) or GMR2
+(5.10)-(5.11); periodic GMR uses the wrapped GMM/GMR (5.12)-(5.13).
+
+Vector form for ``D`` dimensions (footnote 1 of 5.1): every dimension shares the phase
+and the gains ``alpha_z``, ``beta_z`` (critically damped by default, ``beta_z = alpha_z/4``).
+A batch of independent DMPs is one module with ``batch_shape``: then every parameter has
+leading dims ``*b`` and ``fit`` takes one demonstration per member, ``y (*b, T, D)``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .. import gaussian as G
+from ..gmm import GMM
+from ..gmr import conditional_mixture
+from .._validation import check_positive_int
+from . import forcing as F
+from .canonical import TWO_PI, discrete_phase, periodic_phase, time_grid
+from .integrate import integrate
+
+__all__ = ["DMP", "n_parameters"]
+
+FORCINGS = ("wls", "gmr1", "gmr2")
+
+
+def n_parameters(forcing: str, n_basis: int, n_dims: int) -> int:
+    """Stored parameters as counted in 5.4.1: WLS ``N(2+D)`` (centres, widths, weights),
+    GMR1 ``N(3+D)-1`` (priors, centres in x and f, variances in x), GMR2 ``N(3+2D)-1``
+    (also the x-f covariances). Output variances are not counted (footnote 3)."""
+    N, D = n_basis, n_dims
+    if forcing == "wls":
+        return N * (2 + D)
+    if forcing == "gmr1":
+        return N * (3 + D) - 1
+    if forcing == "gmr2":
+        return N * (3 + 2 * D) - 1
+    raise ValueError(f"forcing: expected one of {FORCINGS}, got {forcing!r}")
+
+
+def _as_tensor(x, name: str, dtype=None, device=None) -> Tensor:
+    if torch.is_tensor(x):
+        t = x
+    else:
+        try:
+            t = torch.as_tensor(x)
+        except Exception as exc:  # noqa: BLE001
+            raise ValueError(f"{name}: expected a tensor or array, got {type(x).__name__}") from exc
+    if not t.is_floating_point():
+        t = t.to(dtype or torch.get_default_dtype())
+    if dtype is not None and t.dtype != dtype:
+        t = t.to(dtype)
+    if device is not None:
+        t = t.to(device)
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}: contains NaN or Inf")
+    return t
+
+
+def _positive(x, name: str, dtype, device) -> Tensor:
+    t = _as_tensor(x, name, dtype, device)
+    if bool((t <= 0).any()):
+        raise ValueError(f"{name}: must be > 0, got {t.tolist() if t.numel() < 8 else 'values <= 0'}")
+    return t
+
+
+class DMP(nn.Module):
+    """Dynamic movement primitive with a learned forcing term.
+
+    Args:
+        n_dims: D, dimension of ``y``.
+        n_basis: N, basis functions (WLS) or Gaussian components (GMR1/GMR2).
+        forcing: ``"wls"`` (5.6), ``"gmr1"`` (diagonal GMM, (5.8)-(5.9)) or ``"gmr2"``
+            (full GMM, local linear models (5.10)-(5.11)).
+        periodic: periodic DMP (5.4)-(5.5) with phase ``tau phi' = 1`` (one period lasts
+            ``2 pi tau``), von Mises basis for WLS and the wrapped GMM/GMR for GMR.
+        alpha_z, beta_z: gains of the transformation system (5.1); ``beta_z`` defaults to
+            ``alpha_z / 4`` (critically damped).
+        alpha_x: decay of the canonical system (5.2); default ``alpha_z / 3`` (Ijspeert
+            et al.'s reference code). Unused when periodic.
+        phase_factor: multiply the forcing by ``x`` as in (5.3). Default: True for WLS,
+            False for GMR (the thesis's (5.9)); see :mod:`torch_tpgmm.dmp.forcing`.
+        width_factor: WLS widths ``sigma_i = width_factor |c_{i+1} - c_i|`` (discrete) and the
+            matching overlap of the von Mises basis (periodic).
+        wls_solver: ``"local"`` (per-basis WLS (5.6), default) or ``"global"`` (one least
+            squares over all bases, as movement_primitives does).
+        n_offsets: lattice half-width ``u`` of the wrapped GMM in the phase (periodic GMR).
+        batch_shape: leading dims of independent DMPs.
+
+    After :meth:`fit`, the buffers ``y0``, ``yd0``, ``goal`` (``*b, D``) and ``tau``, ``dt``
+    (``*b``) hold the demonstration's start, start velocity, goal (anchor of the
+    oscillation when periodic), time constant and sampling step (means over several
+    demonstrations); :meth:`rollout` uses them unless told otherwise.
+    """
+
+    def __init__(
+        self,
+        n_dims: int,
+        n_basis: int,
+        forcing: str = "wls",
+        periodic: bool = False,
+        alpha_z: float = 25.0,
+        beta_z: float | None = None,
+        alpha_x: float | None = None,
+        phase_factor: bool | None = None,
+        width_factor: float = 0.55,
+        wls_solver: str = "local",
+        n_offsets: int = 1,
+        batch_shape: Sequence[int] = (),
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+    ):
+        super().__init__()
+        self.n_dims = check_positive_int(n_dims, "n_dims")
+        self.n_basis = check_positive_int(n_basis, "n_basis")
+        if forcing not in FORCINGS:
+            raise ValueError(f"forcing: expected one of {FORCINGS}, got {forcing!r}")
+        if wls_solver not in ("local", "global"):
+            raise ValueError(f"wls_solver: expected 'local' or 'global', got {wls_solver!r}")
+        for name, v in (("alpha_z", alpha_z), ("beta_z", beta_z), ("alpha_x", alpha_x), ("width_factor", width_factor)):
+            if v is not None and not (float(v) > 0 and math.isfinite(float(v))):
+                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+        self.forcing_type = forcing
+        self.periodic = bool(periodic)
+        self.alpha_z = float(alpha_z)
+        self.beta_z = float(beta_z) if beta_z is not None else self.alpha_z / 4
+        self.alpha_x = float(alpha_x) if alpha_x is not None else self.alpha_z / 3
+        self.phase_factor = (forcing == "wls") if phase_factor is None else bool(phase_factor)
+        if self.periodic:
+            self.phase_factor = False
+        self.width_factor = float(width_factor)
+        self.wls_solver = wls_solver
+        self.batch_shape = torch.Size(batch_shape)
+        kw = dict(dtype=dtype or torch.get_default_dtype(), device=device)
+        N, D, b = self.n_basis, self.n_dims, self.batch_shape
+        if forcing == "wls":
+            if self.periodic:
+                c = F.von_mises_centres(N, **kw)
+                overlap = math.exp(-1 / (2 * self.width_factor**2))
+                w = F.von_mises_widths(N, overlap, **kw)
+            else:
+                c = F.rbf_centres(N, self.alpha_x, **kw)
+                w = F.rbf_widths(c, self.width_factor)
+            self.register_buffer("centres", c)
+            self.register_buffer("widths", w)
+            self.weights = nn.Parameter(torch.zeros(*b, N, D, **kw))
+            self.gmm = None
+        else:
+            if self.periodic:
+                from ..wrapped import WrappedGMM
+
+                self.gmm = WrappedGMM(N, 1 + D, periods=[TWO_PI] + [0.0] * D, n_offsets=n_offsets, batch_shape=b, **kw)
+            else:
+                self.gmm = GMM(N, 1 + D, batch_shape=b, **kw)
+        for name in ("y0", "yd0", "goal"):
+            self.register_buffer(name, torch.zeros(*b, D, **kw))
+        self.register_buffer("tau", torch.ones(b, **kw))
+        self.register_buffer("dt", torch.full(b, 0.01, **kw))
+        self.fitted_ = False
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_parameters(self) -> int:
+        """Stored parameters as counted in 5.4.1 (per DMP of the batch)."""
+        return n_parameters(self.forcing_type, self.n_basis, self.n_dims)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.tau.dtype
+
+    # ------------------------------------------------------------------ data
+    def _parse_demos(self, y, dt, yd, ydd) -> tuple[list[Tensor], list[Tensor], list, list]:
+        """-> demos (each (*b, T_m, D)), dts (each (*b,)), yds, ydds (None or like the demo)."""
+        first = y[0] if isinstance(y, (list, tuple)) and len(y) else y
+        dtype = first.dtype if (torch.is_tensor(first) and first.is_floating_point()) else (
+            torch.float64 if isinstance(first, np.ndarray) and first.dtype == np.float64 else self.dtype)
+        if self.batch_shape:
+            if isinstance(y, (list, tuple)):
+                raise ValueError("y: a batched DMP takes one tensor (*batch_shape, T, D), not a list")
+            demos = [_as_tensor(y, "y", dtype)]
+            expect = len(self.batch_shape) + 2
+            if demos[0].dim() != expect or demos[0].shape[:-2] != self.batch_shape:
+                raise ValueError(f"y: expected shape ({', '.join(map(str, self.batch_shape))}, T, {self.n_dims}), "
+                                 f"got {tuple(demos[0].shape)}")
+            yds = [None if yd is None else _as_tensor(yd, "yd", dtype)]
+            ydds = [None if ydd is None else _as_tensor(ydd, "ydd", dtype)]
+            dts = [_positive(dt, "dt", dtype, demos[0].device).expand(self.batch_shape)]
+        else:
+            if isinstance(y, (list, tuple)):
+                raw = list(y)
+                if len(raw) == 0:
+                    raise ValueError("y: empty list of demonstrations")
+            else:
+                t = _as_tensor(y, "y", dtype)
+                raw = list(t) if t.dim() == 3 else [t]
+            demos = []
+            for m, d in enumerate(raw):
+                d = _as_tensor(d, f"y[{m}]" if len(raw) > 1 else "y", dtype)
+                if d.dim() != 2:
+                    raise ValueError(f"y: demonstration {m} must be (T, D), got shape {tuple(d.shape)}")
+                demos.append(d)
+            M = len(demos)
+
+            def per_demo(v, name):
+                if v is None:
+                    return [None] * M
+                if isinstance(v, (list, tuple)):
+                    if len(v) != M:
+                        raise ValueError(f"{name}: expected {M} entries (one per demonstration), got {len(v)}")
+                    return [_as_tensor(a, name, dtype) for a in v]
+                v = _as_tensor(v, name, dtype)
+                if M == 1:
+                    return [v]
+                if v.dim() == 3 and v.shape[0] == M:
+                    return list(v)
+                raise ValueError(f"{name}: with {M} demonstrations give a list or an (M, T, D) tensor")
+
+            yds, ydds = per_demo(yd, "yd"), per_demo(ydd, "ydd")
+            dt_t = _positive(dt, "dt", dtype, demos[0].device).reshape(-1)
+            if dt_t.numel() not in (1, M):
+                raise ValueError(f"dt: expected a number or {M} values (one per demonstration), got {dt_t.numel()}")
+            dts = [dt_t[m] if dt_t.numel() == M else dt_t[0] for m in range(M)]
+        for m, d in enumerate(demos):
+            if d.shape[-1] != self.n_dims:
+                raise ValueError(f"y: demonstration {m} has {d.shape[-1]} dimensions, expected n_dims={self.n_dims}")
+            if d.shape[-2] < 3:
+                raise ValueError(f"y: demonstration {m} has {d.shape[-2]} samples, too short to differentiate (needs >= 3)")
+            for name, v in (("yd", yds[m]), ("ydd", ydds[m])):
+                if v is not None and v.shape != d.shape:
+                    raise ValueError(f"{name}: shape {tuple(v.shape)} differs from y's {tuple(d.shape)}")
+        return demos, dts, yds, ydds
+
+    def targets(self, y, dt, yd=None, ydd=None, n_periods: float = 1.0):
+        """Phase and target force (5.7) of demonstrations.
+
+        Same inputs as :meth:`fit`. Returns a dict with ``s`` (*b, P) phases (``x`` or
+        ``phi``), ``f`` (*b, P, D) target forces, ``lengths`` (list), and the per-demo
+        ``y0``, ``yd0``, ``goal``, ``tau``, ``dt`` stacked along a leading demo dim.
+        """
+        demos, dts, yds, ydds = self._parse_demos(y, dt, yd, ydd)
+        if not (float(n_periods) > 0):
+            raise ValueError(f"n_periods: must be > 0, got {n_periods}")
+        s_all, f_all, out = [], [], {k: [] for k in ("y0", "yd0", "goal", "tau", "dt")}
+        for d, h, v, a in zip(demos, dts, yds, ydds):
+            T = d.shape[-2]
+            h = h.to(d)
+            if v is None or a is None:
+                v_, a_ = F.finite_differences(d, h, periodic=self.periodic)
+                v = v_ if v is None else v
+                a = a_ if a is None else a
+            t = time_grid(T, h)  # (*b, T)
+            if self.periodic:
+                period = T * h / n_periods
+                tau = period / TWO_PI
+                goal = d.mean(-2)
+                s = periodic_phase(t, tau)
+            else:
+                tau = (T - 1) * h
+                goal = d[..., -1, :]
+                s = discrete_phase(t, tau, self.alpha_x)
+            f = F.target_force(d, v, a, goal, tau, self.alpha_z, self.beta_z)
+            s_all.append(s)
+            f_all.append(f)
+            for k, val in (("y0", d[..., 0, :]), ("yd0", v[..., 0, :]), ("goal", goal), ("tau", tau), ("dt", h)):
+                out[k].append(val)
+        res = {k: torch.stack(v) for k, v in out.items()}
+        res["s"] = torch.cat(s_all, -1)
+        res["f"] = torch.cat(f_all, -2)
+        res["lengths"] = [s.shape[-1] for s in s_all]
+        return res
+
+    # ------------------------------------------------------------------ learning
+    def fit(
+        self,
+        y,
+        dt,
+        yd=None,
+        ydd=None,
+        n_periods: float = 1.0,
+        init: str = "kbins",
+        max_iter: int = 200,
+        tol: float = 1e-8,
+        reg_covar: float = 1e-6,
+        seed: int | None = None,
+    ) -> "DMP":
+        """Learn the forcing term from demonstrations; returns ``self``.
+
+        y: (T, D), a list of demos (T_m, D) or (M, T, D) (several demos of one DMP); with
+        ``batch_shape`` one demo per member, (*b, T, D). dt: sampling step (number, one
+        per demo, or (*b,)). yd, ydd: optional velocities/accelerations (else second-order
+        finite differences of ``y``). n_periods (periodic): periods covered by each demo,
+        sampled uniformly so that sample ``T`` would be phase ``2 pi n_periods``.
+
+        Steps: target force (5.7) with ``g`` = last sample (discrete) or the mean (periodic
+        anchor), ``tau`` = duration (discrete) or period / 2 pi (periodic); then WLS (5.6)
+        or EM on ``(phase, force)`` (GMR1 diagonal, GMR2 full; ``init`` k-bins in time by
+        default, ``reg_covar`` relative to the data's per-dimension variance: the GMM is
+        fitted on standardised data and mapped back exactly).
+        """
+        tg = self.targets(y, dt, yd, ydd, n_periods)
+        s, f = tg["s"], tg["f"]
+        if s.dtype != self.dtype or s.device != self.tau.device:
+            self.to(dtype=s.dtype, device=s.device)
+        with torch.no_grad():
+            for k in ("y0", "yd0", "goal", "tau", "dt"):
+                getattr(self, k).copy_(tg[k].mean(0).expand_as(getattr(self, k)))
+            if self.forcing_type == "wls":
+                solver = F.fit_wls if self.wls_solver == "local" else F.fit_global_ls
+                w = solver(s, f, self.centres, self.widths, periodic=self.periodic, phase_factor=self.phase_factor)
+                self.weights.copy_(w)
+            else:
+                self._fit_gmm(s, f, tg["lengths"], init, max_iter, tol, reg_covar, seed)
+        self.fitted_ = True
+        return self
+
+    def _fit_gmm(self, s, f, lengths, init, max_iter, tol, reg_covar, seed):
+        if self.phase_factor:
+            f = f / s.unsqueeze(-1)
+        Z = torch.cat([s.unsqueeze(-1), f], -1)  # (*b, P, 1 + D)
+        shift = Z.mean(-2, keepdim=True)
+        scale = Z.std(-2, keepdim=True).clamp_min(torch.finfo(Z.dtype).tiny ** 0.25)
+        if self.periodic:  # the phase keeps its units (the period is 2 pi)
+            shift[..., 0] = 0.0
+            scale[..., 0] = 1.0
+        cov_type = "diag" if self.forcing_type == "gmr1" else "full"
+        model = type(self.gmm)(
+            self.n_basis, 1 + self.n_dims, batch_shape=self.batch_shape, dtype=Z.dtype, device=Z.device,
+            **({"periods": self.gmm.period_values, "n_offsets": self.gmm.n_offsets} if self.periodic else {}),
+        )
+        model.fit((Z - shift) / scale, init=init, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
+                  lengths=lengths if not self.batch_shape else None, covariance_type=cov_type, seed=seed)
+        sc = scale.squeeze(-2)  # (*b, 1 + D)
+        means = model.means * sc.unsqueeze(-2) + shift
+        L = sc[..., None, :, None] * model.scale_tril
+        self.gmm.set_parameters(model.log_weights, means, L)
+        self.em_n_iter_ = model.n_iter_
+        self.em_log_likelihood_ = model.lower_bound_
+
+    # ------------------------------------------------------------------ forcing term
+    def forcing(self, s: Tensor, amplitude: Tensor | float | None = None) -> Tensor:
+        """Forcing term at phase values: s (..., T) (``x`` of (5.2) or ``phi`` of (5.5))
+        -> f (..., T, D); leading dims broadcast with ``batch_shape``.
+
+        WLS: (5.3) / (5.4); GMR1: (5.9); GMR2: (5.11) (discrete: GMR, periodic: wrapped
+        GMR (5.13)). ``amplitude`` (periodic ``r`` of (5.4), (...) or number) multiplies it.
+        """
+        s = _as_tensor(s, "s", self.dtype, self.tau.device) if not torch.is_tensor(s) else s
+        if s.dim() == 0:
+            s = s.reshape(1)
+        if self.forcing_type == "wls":
+            psi = F.forcing_basis(s, self.centres, self.widths, self.periodic)  # (..., T, N)
+            out = psi @ self.weights
+        elif self.periodic:
+            out = self.gmm.regress(s.unsqueeze(-1), [0], list(range(1, 1 + self.n_dims)))[0]
+        else:
+            cm = conditional_mixture(
+                None,
+                self.gmm.means.unsqueeze(-3),
+                self.gmm.covariances.unsqueeze(-4),
+                [0],
+                list(range(1, 1 + self.n_dims)),
+                log_weights=self.gmm.log_weights.unsqueeze(-2),
+            )
+            out = cm(s.unsqueeze(-1))[0]
+        if self.phase_factor:
+            out = out * s.unsqueeze(-1)
+        if amplitude is not None:
+            amp = torch.as_tensor(amplitude, dtype=out.dtype, device=out.device)
+            out = out * amp[..., None, None]
+        return out
+
+    # ------------------------------------------------------------------ rollout
+    def rollout(
+        self,
+        n_steps: int,
+        dt: Tensor | float | None = None,
+        y0: Tensor | None = None,
+        goal: Tensor | None = None,
+        tau: Tensor | float | None = None,
+        yd0: Tensor | None = None,
+        amplitude: Tensor | float | None = None,
+        phase0: Tensor | float = 0.0,
+        substeps: int = 1,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Open-loop rollout of (5.1)/(5.4): ``y, yd, ydd`` each (..., n_steps, D).
+
+        dt: step (number or (...); default the demonstration's). y0, yd0, goal (..., D),
+        tau (...), amplitude (...) (periodic ``r``), phase0 (periodic start phase):
+        defaults from :meth:`fit`. All leading dims broadcast with each other and with
+        ``batch_shape``, so one call rolls out many DMPs and/or many start/goal/tau
+        settings. Differentiable w.r.t. forcing parameters, y0, yd0, goal, tau, amplitude.
+
+        The phase is closed-form on the grid; the transformation system is integrated
+        exactly for a forcing that is piecewise linear between samples (first-order hold;
+        :mod:`torch_tpgmm.dmp.integrate`), the forcing evaluated every ``dt / substeps``.
+        """
+        n_steps = check_positive_int(n_steps, "n_steps")
+        substeps = check_positive_int(substeps, "substeps")
+        dev, dtype = self.tau.device, self.dtype
+        dt = self.dt if dt is None else _positive(dt, "dt", dtype, dev)
+        tau = self.tau if tau is None else _positive(tau, "tau", dtype, dev)
+        vecs = {}
+        for name, v, default in (("y0", y0, self.y0), ("goal", goal, self.goal), ("yd0", yd0, self.yd0)):
+            v = default if v is None else _as_tensor(v, name, dtype, dev)
+            if v.dim() == 0 or v.shape[-1] != self.n_dims:
+                raise ValueError(f"{name}: expected shape (..., {self.n_dims}), got {tuple(v.shape)}")
+            vecs[name] = v
+        if amplitude is not None:
+            amplitude = _as_tensor(amplitude, "amplitude", dtype, dev)
+        n_fine = (n_steps - 1) * substeps + 1
+        h = dt / substeps
+        t = time_grid(n_fine, h)  # (..., n_fine)
+        if self.periodic:
+            phase0 = _as_tensor(phase0, "phase0", dtype, dev)
+            s = periodic_phase(t, tau, phase0)
+        else:
+            s = discrete_phase(t, tau, self.alpha_x)
+        f = self.forcing(s, amplitude)  # (..., n_fine, D)
+        y, yd, ydd = integrate(f, vecs["y0"], vecs["goal"], tau, h, self.alpha_z, self.beta_z, vecs["yd0"])
+        if substeps > 1:
+            y, yd, ydd = y[..., ::substeps, :], yd[..., ::substeps, :], ydd[..., ::substeps, :]
+        return y, yd, ydd
+
+    def forward(self, n_steps: int, dt=None, **kwargs):
+        """Same as :meth:`rollout` (lets ``torch.func.functional_call`` roll out with other parameters)."""
+        return self.rollout(n_steps, dt, **kwargs)
+
+    def extra_repr(self) -> str:
+        b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
+        return (f"n_dims={self.n_dims}, n_basis={self.n_basis}, forcing={self.forcing_type!r}, "
+                f"periodic={self.periodic}, alpha_z={self.alpha_z}, beta_z={self.beta_z}, "
+                f"alpha_x={self.alpha_x}, phase_factor={self.phase_factor}{b}")
