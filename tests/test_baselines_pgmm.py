@@ -107,3 +107,22 @@ def test_bad_input(call, arg):
     X, frames, *_ = _linear_task(M=4, T=20)
     with pytest.raises(ValueError, match=arg):
         call(X, frames)
+
+
+def test_float32_matches_float64_with_few_redundant_task_parameters():
+    # 3 demonstrations, 2 frames (one fixed): most task-parameter directions carry only
+    # rounding noise, which must not be whitened into huge features in float32
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_baselines_multistream import _demos
+
+    out = {}
+    for dtype in (torch.float32, torch.float64):
+        X, frames, lengths, t = _demos(dtype, M=3, T=40, seed=3)
+        model = PGMM(3, 2, 3).fit(X, frames, lengths=lengths)
+        A, b = frames.A[0].clone(), frames.b[0].clone()
+        b[1, 1:] += 0.3
+        out[dtype], _ = model.regress(t[:, None], _frames(A, b), [0], [1, 2])
+    assert (out[torch.float32].double() - out[torch.float64]).abs().max() < 1e-3

@@ -113,14 +113,18 @@ class _Features(nn.Module):
             self.center = torch.zeros(q, dtype=Q.dtype, device=Q.device)
             self.W = torch.eye(q, dtype=Q.dtype, device=Q.device)
             return self
-        c = Q.mean(0)
-        _, S, Vh = torch.linalg.svd(Q - c, full_matrices=False)
+        # in float64 whatever the data's dtype: a direction of rounding-noise variance
+        # that survived the threshold would be whitened into a huge feature
+        Qd = Q.double()
+        c = Qd.mean(0)
+        _, S, Vh = torch.linalg.svd(Qd - c, full_matrices=False)
         n = Q.shape[0]
         std = S / math.sqrt(max(n, 1))
+        rtol = max(rtol, 1e3 * torch.finfo(Q.dtype).eps)
         keep = std > rtol * max(float(std.max()) if std.numel() else 0.0, 1e-300)
         keep &= std > 1e-12
-        self.center = c
-        self.W = Vh[keep].transpose(0, 1) / std[keep]  # (q, r): whitened principal directions
+        self.center = c.to(Q.dtype)
+        self.W = (Vh[keep].transpose(0, 1) / std[keep]).to(Q.dtype)  # (q, r): whitened principal directions
         return self
 
     def forward(self, Q: Tensor) -> Tensor:
