@@ -119,8 +119,10 @@ def test_float32_matches_float64_with_few_redundant_task_parameters():
     from test_baselines_multistream import _demos
 
     out = {}
+    X64, frames64, lengths, t64 = _demos(torch.float64, M=3, T=40, seed=3)
     for dtype in (torch.float32, torch.float64):
-        X, frames, lengths, t = _demos(dtype, M=3, T=40, seed=3)
+        X, t = X64.to(dtype), t64.to(dtype)
+        frames = _frames(frames64.A.to(dtype), frames64.b.to(dtype))
         model = PGMM(3, 2, 3).fit(X, frames, lengths=lengths)
         A, b = frames.A[0].clone(), frames.b[0].clone()
         b[1, 1:] += 0.3

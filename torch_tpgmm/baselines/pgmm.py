@@ -218,7 +218,8 @@ class PGMM(nn.Module):
         reg[:, -1, -1] = 0.0  # never shrink the offset
         # minimum-norm solution (pseudo-inverse): redundant task parameters (constant or
         # collinear entries) make the normal matrix singular
-        Z = XO @ torch.linalg.pinv(OO + reg, hermitian=True, rtol=1e-10)  # (K, D, r1)
+        rtol = max(1e-10, 1e3 * torch.finfo(X.dtype).eps)  # float32: rounding-level directions are rank-deficient
+        Z = XO @ torch.linalg.pinv(OO + reg, hermitian=True, rtol=rtol)  # (K, D, r1)
         mu = torch.einsum("kdr,nr->nkd", Z, Om)
         diff = X.unsqueeze(1) - mu  # (N, K, D)
         cov = torch.einsum("nk,nkd,nke->kde", R, diff, diff) / nk[:, None, None]
