@@ -121,3 +121,20 @@ def test_bad_input(call, arg):
     X, frames, *_ = _demos(M=2, T=20)
     with pytest.raises(ValueError, match=arg):
         call(X, frames)
+
+
+def test_temporal_variant_one_identity_frame_equals_hmm_regression():
+    X, frames, lengths, t = _demos(M=4, T=40)
+    eye = torch.eye(3, dtype=X.dtype)[None]
+    zero = torch.zeros(1, 3, dtype=X.dtype)
+    ms = MultiStreamGMR(4, 1, 3, temporal=True).fit(X, _frames(eye, zero), lengths=lengths)
+    hmm = tg.baselines.HMM(4, 3).fit(X, lengths=lengths)
+    m, c = ms.regress(t[:, None], _frames(eye, zero), [0], [1, 2])
+    r, rc = hmm.regress(t[:, None], [0], [1, 2])
+    assert (m - r).abs().max() < 1e-9 and (c - rc).abs().max() < 1e-9
+    # two frames: a valid product at every step
+    ms2 = MultiStreamGMR(4, 2, 3, temporal=True, topology="ergodic").fit(X, frames, lengths=lengths)
+    m2, c2 = ms2.regress(t[:, None], _frames(frames.A[0], frames.b[0]), [0], [1, 2])
+    assert torch.isfinite(m2).all() and (torch.linalg.eigvalsh(c2) > 0).all()
+    with pytest.raises(ValueError, match="topology"):
+        MultiStreamGMR(4, 2, 3, temporal=True, topology="ring")

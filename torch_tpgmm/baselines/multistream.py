@@ -31,14 +31,25 @@ class MultiStreamGMR(nn.Module):
     """``MultiStreamGMR(n_components, n_frames, n_features)``: one GMM per frame (Table 3.2).
 
     ``n_components`` is an int (the same ``K`` in every frame) or a sequence of ``K_j``.
+    ``temporal=True`` gives the multi-streams *HMM* approach of Calinon et al. (2010a)
+    (2.28)-(2.35): an HMM per frame (``topology`` "left-right" or "ergodic", Baum-Welch on
+    the projected demonstrations) and GMR weighted by each frame's forward variable
+    (2.32)-(2.33); ``x_in`` is then a sequence, in order.
     After ``fit``: ``weights (P, K_max)``, ``means (P, K_max, Dj)``, ``covariances
     (P, K_max, Dj, Dj)`` (local parameters; padding components have weight 0) and
     ``gmms`` (the fitted per-frame ``tg.GMM`` modules).
     """
 
     def __init__(self, n_components: Union[int, Sequence[int]], n_frames: int, n_features: int,
+                 temporal: bool = False, topology: str = "left-right",
                  dtype: Optional[torch.dtype] = None, device=None) -> None:
         super().__init__()
+        self.temporal = bool(temporal)
+        from .hmm import TOPOLOGIES
+
+        if topology not in TOPOLOGIES:
+            raise ValueError(f"topology: expected one of {TOPOLOGIES}, got {topology!r}")
+        self.topology = topology
         self.n_frames = _check_int(n_frames, "n_frames")
         self.n_features = _check_int(n_features, "n_features")
         if isinstance(n_components, int) and not isinstance(n_components, bool):
@@ -98,7 +109,23 @@ class MultiStreamGMR(nn.Module):
         opts = dict(init=init, max_iter=max_iter, tol=tol, reg_covar=reg_covar, lengths=lengths, seed=seed, **gmm_options)
         P, K, D = self.n_frames, self.n_components, self.n_features
         self.gmms = nn.ModuleList()
-        if len(set(self.components_per_frame)) == 1:
+        if self.temporal:
+            from .hmm import HMM
+
+            lw = torch.full((P, K), -float("inf"), dtype=X.dtype, device=X.device)
+            mu = torch.zeros(P, K, D, dtype=X.dtype, device=X.device)
+            cov = torch.eye(D, dtype=X.dtype, device=X.device).expand(P, K, D, D).clone()
+            for j, Kj in enumerate(self.components_per_frame):  # a loop over frames, not datapoints
+                hmm = HMM(Kj, D, topology=self.topology, dtype=X.dtype, device=X.device).fit(
+                    Z[j], lengths=lengths, init=init, max_iter=max_iter, tol=tol, reg_covar=reg_covar, seed=seed)
+                self.gmms.append(hmm)
+                with torch.no_grad():
+                    g = hmm.predict_proba(Z[j], lengths=lengths).mean(0)  # state occupancy as priors
+                    lw[j, :Kj] = g.clamp_min(1e-300).log()
+                    mu[j, :Kj] = hmm.means
+                    cov[j, :Kj] = hmm.covariances
+            self.log_weights, self.means, self.covariances = lw, mu, cov
+        elif len(set(self.components_per_frame)) == 1:
             gmm = GMM(K, D, batch_shape=(P,), dtype=X.dtype, device=X.device).fit(Z, **opts)
             self.gmms.append(gmm)
             with torch.no_grad():
@@ -167,9 +194,18 @@ class MultiStreamGMR(nn.Module):
             raise ValueError("frames.A: must not mix input_dims and output_dims (block-diagonal) for multi-streams GMR")
         # the input seen from each frame: A_II^{-1} (x_I - b_I)  -> (T, P, Di)
         z_in = torch.linalg.solve(A_ii, (x.unsqueeze(-2) - b[..., i]).unsqueeze(-1)).squeeze(-1)
-        # GMR in every frame at once: mixture batch (P,), queries (T, P)
-        mu_l, cov_l = gmr_regress(self.weights, self.means, self.covariances, z_in, i, o,
-                                  covariance_type=covariance_type)
+        if self.temporal:
+            # (2.29)-(2.33) in each frame, weights from that frame's forward variable
+            zt = z_in.expand(x.shape[0], self.n_frames, len(i)) if z_in.dim() == 3 else None
+            if zt is None:
+                raise ValueError("x_in: the temporal (HMM) variant needs a sequence x_in (T, Di)")
+            res = [hmm.regress(zt[:, j], i, o, covariance_type=covariance_type) for j, hmm in enumerate(self.gmms)]
+            mu_l = torch.stack([r[0] for r in res], -2)  # (T, P, Do)
+            cov_l = torch.stack([r[1] for r in res], -3)
+        else:
+            # GMR in every frame at once: mixture batch (P,), queries (T, P)
+            mu_l, cov_l = gmr_regress(self.weights, self.means, self.covariances, z_in, i, o,
+                                      covariance_type=covariance_type)
         # back to global coordinates (linear transformation property), then the product
         mu_g, cov_g = G.linear_transform(mu_l, cov_l, A_oo, b[..., o])
         mean, cov = G.product(mu_g, cov_g)
@@ -178,4 +214,5 @@ class MultiStreamGMR(nn.Module):
         return mean, cov
 
     def extra_repr(self) -> str:
-        return f"components_per_frame={self.components_per_frame}, n_frames={self.n_frames}, n_features={self.n_features}"
+        return (f"components_per_frame={self.components_per_frame}, n_frames={self.n_frames}, "
+                f"n_features={self.n_features}, temporal={self.temporal}")
