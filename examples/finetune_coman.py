@@ -1,0 +1,152 @@
+"""Fine-tune a bimanual COMAN skill through FK: keep both hands at a set distance during a clapping-like movement.
+
+Pipeline (4.2 humanoid setting, simulated):
+
+1. a scripted teacher guides both gravity-compensated arms of the COMAN upper body in PyBullet
+   through a clapping-like movement: the hands rise in front of the chest, meet (about 8 cm
+   apart) and open again (kinesthetic-like; seeded variations between demos);
+2. a GMM over [t, q] (8 joints, both arms) is fitted by EM; time-driven GMR reproduces q(t);
+3. new constraint: the hands must stay ``--distance`` m apart during the whole movement (as if
+   holding a ball) while the midpoint between them keeps the demonstrated path; the task loss
+   mean_t (||p_R - p_L|| - d*)^2 is minimised through FK by Adam on the GMM parameters, with the
+   midpoint deviation as regulariser;
+4. the fine-tuned skill is executed in PyBullet (computed-torque tracking of both arms) and the
+   worst deviation of the simulated hand distance from d* is measured; figures go to ``--out``.
+
+Run: ``python examples/finetune_coman.py --out /tmp/coman`` (``--quick`` for the test-sized run).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+Q_GUESS = [-0.3, -0.2, 0.0, -1.8, -0.3, 0.2, 0.0, -1.8]
+
+
+def make_demos(sim, n_demos, duration, sample_dt, rng):
+    """Clapping-like: midpoint rises and falls, the half-distance closes from 0.18 to ~0.04 m and reopens."""
+    demos = []
+    for _ in range(n_demos):
+        x_fwd, rise, close = 0.22 + 0.01 * rng.standard_normal(), 0.12 + 0.01 * rng.standard_normal(), \
+            0.04 + 0.005 * rng.standard_normal()
+
+        def teacher(t, x_fwd=x_fwd, rise=rise, close=close):
+            s = np.clip(t / duration, 0.0, 1.0)
+            bump = np.sin(np.pi * s) ** 2                         # 0 -> 1 -> 0, zero slope at the ends
+            h = 0.18 - (0.18 - close) * bump
+            z = 0.0 + rise * bump
+            return np.array([[x_fwd, -h, z], [x_fwd, h, z]])
+
+        q0 = sim.robot.inverse_kinematics(torch.as_tensor(teacher(0.0)),
+                                          q0=torch.tensor(Q_GUESS, dtype=torch.float64)).q.numpy()
+        demos.append(sim.record_demonstration(teacher, duration, q0, sample_dt=sample_dt,
+                                              hand_stiffness=1500.0, posture_stiffness=1.0, joint_damping=0.2))
+    return demos
+
+
+def run(out="finetune_coman_out", quick=False, seed=0, distance=0.20, steps=None, plot=True):
+    import torch_tpgmm.kinematics as K
+    from torch_tpgmm.robot_skills import fit_joint_skill, finetune, hand_distance_loss
+    from torch_tpgmm.sim import RobotSim
+
+    t_start = time.perf_counter()
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)     # small tensors: one thread is fastest on shared cores
+    try:
+        torch.manual_seed(seed)
+        rng = np.random.default_rng(seed)
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        robot = K.load_robot("coman")
+        sim = RobotSim(robot, dt=1e-3, seed=seed)
+        duration, sample_dt = 2.0, 0.02
+        demos = make_demos(sim, 3 if quick else 5, duration, sample_dt, rng)
+        t = torch.as_tensor(demos[0].t - demos[0].t[0])
+        skill = fit_joint_skill(robot, [torch.as_tensor(d.q) for d in demos], t, n_components=8, seed=seed)
+        with torch.no_grad():
+            q0_traj, poses0 = skill()
+        mid0 = poses0[..., :3, 3].mean(-2)
+
+        def task(q, poses):
+            return hand_distance_loss(poses, distance)
+
+        def reg(q, poses):
+            return ((poses[..., :3, 3].mean(-2) - mid0) ** 2).sum(-1).mean() + 1e-3 * ((q - q0_traj) ** 2).sum(-1).mean()
+
+        hist = finetune(skill, task, steps=steps or (250 if quick else 500), lr=2e-2, reg_weight=0.1, reg=reg)
+        with torch.no_grad():
+            q1_traj, poses1 = skill()
+
+        res = {}
+        for name, qt in (("before", q0_traj), ("after", q1_traj)):
+            ex = sim.track_joint_trajectory(qt.numpy(), float(t[1] - t[0]))
+            d = np.linalg.norm(ex.x[:, 0] - ex.x[:, 1], axis=-1)
+            res[name] = {"d": d, "t": ex.t, "max_dev": float(np.abs(d - distance).max()),
+                         "tracking_rms_m": ex.tracking_rms()}
+        sim.close()
+        d_model = (poses1[..., 0, :3, 3] - poses1[..., 1, :3, 3]).norm(dim=-1).numpy()
+        d_model0 = (poses0[..., 0, :3, 3] - poses0[..., 1, :3, 3]).norm(dim=-1).numpy()
+        metrics = {
+            "target_distance_m": distance,
+            "task_loss_before": hist.task_loss[0], "task_loss_after": hist.task_loss[-1],
+            "loss_reduction": hist.reduction,
+            "model_max_distance_error_m": float(np.abs(d_model - distance).max()),
+            "pybullet_max_distance_error_before_m": res["before"]["max_dev"],
+            "pybullet_max_distance_error_after_m": res["after"]["max_dev"],
+            "pybullet_tracking_rms_m": res["after"]["tracking_rms_m"],
+            "midpoint_rms_change_m": float(((poses1[..., :3, 3].mean(-2) - mid0) ** 2).sum(-1).mean().sqrt()),
+            "seconds": time.perf_counter() - t_start,
+        }
+        if plot:
+            import matplotlib
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+            fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+            tt = t.numpy()
+            for d in demos:
+                ax[0].plot(d.t - d.t[0], np.linalg.norm(d.x[:, 0] - d.x[:, 1], axis=-1), color="0.8", lw=1)
+            ax[0].plot(tt, d_model0, "b-", label="GMR before")
+            ax[0].plot(tt, d_model, "r-", label="GMR after fine-tuning")
+            ax[0].plot(res["after"]["t"], res["after"]["d"], "k--", lw=1, label="PyBullet (after)")
+            ax[0].axhline(distance, color="g", lw=0.8, label="target distance")
+            ax[0].set_xlabel("t (s)")
+            ax[0].set_ylabel("hand distance (m)")
+            ax[0].legend(fontsize=7)
+            for e, col in ((0, "b"), (1, "c")):
+                ax[1].plot(poses0[:, e, 1, 3], poses0[:, e, 2, 3], col + "-", lw=1)
+                ax[1].plot(poses1[:, e, 1, 3], poses1[:, e, 2, 3], "r-", lw=1.5)
+            ax[1].set_xlabel("y (m)")
+            ax[1].set_ylabel("z (m)")
+            ax[1].set_title("hand paths, front view (blue: before, red: after)")
+            ax[2].semilogy(hist.task_loss)
+            ax[2].set_xlabel("Adam step")
+            ax[2].set_ylabel("task loss (m^2)")
+            ax[2].set_title(f"reduction {100 * hist.reduction:.2f}%")
+            fig.tight_layout()
+            fig.savefig(out / "finetune_coman.png", dpi=100)
+            plt.close(fig)
+            metrics["figure"] = str(out / "finetune_coman.png")
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        return metrics
+    finally:
+        torch.set_num_threads(n_threads)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="finetune_coman_out")
+    ap.add_argument("--quick", action="store_true", help="reduced size (used by the tests)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--distance", type=float, default=0.20, help="hand distance to keep (m)")
+    ap.add_argument("--steps", type=int, default=None)
+    a = ap.parse_args(argv)
+    print(json.dumps(run(a.out, a.quick, a.seed, a.distance, a.steps), indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""Differentiable rollouts through the robots, gradchecks, and the two fine-tuning scripts."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+
+from torch_tpgmm import kinematics as K
+from torch_tpgmm.robot_skills import (JointSkill, finetune, gmr_fk_rollout, hand_distance_loss,
+                                      joint_limit_penalty, via_point_loss)
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+def small_gmm_params(n, K_=2, b=(), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    D = n + 1
+    w = torch.softmax(torch.randn(*b, K_, generator=g, dtype=torch.float64), -1)
+    mu = torch.randn(*b, K_, D, generator=g, dtype=torch.float64) * 0.3
+    mu[..., 0] = torch.linspace(0.2, 0.8, K_, dtype=torch.float64)
+    A = torch.randn(*b, K_, D, D, generator=g, dtype=torch.float64) * 0.2
+    cov = A @ A.transpose(-1, -2) + 0.05 * torch.eye(D, dtype=torch.float64)
+    return w, mu, cov
+
+
+@pytest.mark.parametrize("name", ["wam", "coman"])
+def test_gradcheck_gmr_fk_loss(name):
+    robot = K.load_robot(name)
+    w, mu, cov = small_gmm_params(robot.n_joints)
+    t = torch.linspace(0, 1, 5, dtype=torch.float64)
+    target = torch.tensor([0.3, 0.1, 0.4], dtype=torch.float64)
+
+    def loss(w, mu, cov):
+        cov = 0.5 * (cov + cov.transpose(-1, -2))
+        q, poses = gmr_fk_rollout(w, mu, cov, t, robot)
+        p = poses[..., :3, 3]
+        if name == "coman":
+            return hand_distance_loss(poses, 0.2) + (p[..., 2, :, :] ** 2).sum()
+        return via_point_loss(poses, 2, target) + (p ** 2).sum() * 1e-2
+    assert torch.autograd.gradcheck(loss, tuple(x.clone().requires_grad_(True) for x in (w, mu, cov)))
+
+
+def test_gradcheck_through_gmm_module_parameters():
+    from torch_tpgmm.gmm import GMM
+    robot = K.load_robot("wam")
+    w, mu, cov = small_gmm_params(7, K_=3)
+    gmm = GMM.from_parameters(w, mu, cov)
+    skill = JointSkill(gmm, robot, torch.linspace(0, 1, 4, dtype=torch.float64))
+    names = [n for n, _ in skill.named_parameters()]
+    assert set(names) == {"gmm.logits", "gmm.means", "gmm.raw_scale_tril"}
+    params = dict(skill.named_parameters())
+
+    def f(logits, means, raw):
+        out = torch.func.functional_call(skill, {"gmm.logits": logits, "gmm.means": means,
+                                                 "gmm.raw_scale_tril": raw}, ())
+        return via_point_loss(out[1], 1, torch.tensor([0.4, 0.0, 0.5], dtype=torch.float64))
+    args = tuple(params[k].detach().clone().requires_grad_(True)
+                 for k in ("gmm.logits", "gmm.means", "gmm.raw_scale_tril"))
+    assert torch.autograd.gradcheck(f, args)
+
+
+def test_batched_rollout_shapes_and_backward():
+    robot = K.load_robot("wam")
+    w, mu, cov = small_gmm_params(7, K_=4, b=(8,))
+    mu.requires_grad_(True)
+    t = torch.linspace(0, 1, 50, dtype=torch.float64)
+    q, poses = gmr_fk_rollout(w, mu, cov, t, robot)
+    assert q.shape == (8, 50, 7) and poses.shape == (8, 50, 4, 4)
+    poses[..., :3, 3].square().sum().backward()
+    assert mu.grad is not None and bool(torch.isfinite(mu.grad).all())
+    c = K.load_robot("coman")
+    q, poses = gmr_fk_rollout(*small_gmm_params(8, K_=3, b=(2, 3)), t, c)
+    assert poses.shape == (2, 3, 50, 2, 4, 4)
+
+
+def test_joint_limit_penalty_and_finetune_reduces_loss():
+    from torch_tpgmm.gmm import GMM
+    robot = K.load_robot("wam")
+    lo, hi = robot.joint_limits()
+    q = torch.stack([lo - 0.1, hi + 0.2, (lo + hi) / 2])[None]
+    assert float(joint_limit_penalty(q, robot)) == pytest.approx((7 * 0.01 + 7 * 0.04) / 3)
+    t = torch.linspace(0, 1, 30, dtype=torch.float64)
+    qs = 0.2 * torch.sin(3 * t[:, None] + torch.arange(7)) + torch.tensor([0, 0.8, 0, 1.6, 0, 0.6, 0.0])
+    gmm = GMM(4, 8, dtype=torch.float64).fit(torch.cat([t[:, None], qs], 1), init="kbins")
+    skill = JointSkill(gmm, robot, t)
+    via = skill()[1][15, :3, 3].detach() + 0.03
+    hist = finetune(skill, lambda q, p: via_point_loss(p, 15, via), steps=80, lr=2e-2, reg_weight=1e-3)
+    assert hist.reduction > 0.9
+
+
+def test_dmp_fk_gradcheck():
+    dmp_mod = pytest.importorskip("torch_tpgmm.dmp")
+    from torch_tpgmm.robot_skills import dmp_fk_rollout
+    robot = K.load_robot("wam")
+    dt = 0.02
+    s = torch.linspace(0, 1, 40, dtype=torch.float64)[:, None]
+    demo = torch.tensor([0, 0.8, 0, 1.6, 0, 0.6, 0.0], dtype=torch.float64) + 0.3 * (s * (3 - 2 * s)) * s
+    dmp = dmp_mod.DMP(7, 5, forcing="wls").to(torch.float64)
+    dmp.fit(demo, dt)
+    goal = demo[-1].clone().requires_grad_(True)
+    target = torch.tensor([0.4, 0.1, 0.5], dtype=torch.float64)
+
+    def loss(goal):
+        q, poses = dmp_fk_rollout(dmp, robot, 20, dt, y0=demo[0], goal=goal)
+        return ((poses[..., -1, :3, 3] - target) ** 2).sum()
+    assert torch.autograd.gradcheck(loss, (goal,))
+    params = [p for p in dmp.parameters() if p.is_floating_point()]
+    if params:
+        q, poses = dmp_fk_rollout(dmp, robot, 20, dt, y0=demo[0], goal=demo[-1])
+        poses[..., :3, 3].sum().backward()
+        assert any(p.grad is not None for p in params)
+
+
+def _load_example(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("name,key", [("finetune_wam", "pybullet_via_error_after_m"),
+                                      ("finetune_coman", "pybullet_max_distance_error_after_m")])
+def test_finetune_scripts(tmp_path, name, key):
+    pytest.importorskip("pybullet")
+    m = _load_example(name).run(out=tmp_path, quick=True)
+    print(name, {k: v for k, v in m.items() if not isinstance(v, str)})
+    assert m["loss_reduction"] >= 0.9
+    assert m[key] < 0.01
+    assert (tmp_path / f"{name}.png").is_file() and (tmp_path / "metrics.json").is_file()

@@ -1,0 +1,183 @@
+"""PyBullet harness: gravity compensation, computed torque, task-space impedance, pushes, demos."""
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pybullet")
+
+from torch_tpgmm import kinematics as K  # noqa: E402
+from torch_tpgmm.sim import RobotSim, damping_from_stiffness, resample, stiffness_from_covariance  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+Q_WAM = np.array([0.0, 0.6, 0.0, 1.8, 0.0, 0.3, 0.0])
+
+
+@pytest.fixture(scope="module")
+def wam_sim():
+    sim = RobotSim("wam", dt=1e-3)
+    yield sim
+    sim.close()
+
+
+def test_gravity_compensation_holds_pose(wam_sim):
+    g = np.random.default_rng(0)
+    worst = 0.0
+    for q in [Q_WAM, wam_sim.lower + (wam_sim.upper - wam_sim.lower) * g.random(7)]:
+        ex = wam_sim.hold(q, 2.0)
+        worst = max(worst, float(np.abs(ex.q - q).max()))
+    print("gravity-compensation drift over 2 s (rad):", worst)
+    assert worst < 1e-4
+    # without compensation the arm falls: the test is not vacuous
+    wam_sim.reset(Q_WAM)
+    for _ in range(200):
+        wam_sim.step(np.zeros(7))
+    assert np.abs(wam_sim.state()[0] - Q_WAM).max() > 1e-2
+
+
+def test_computed_torque_tracking(wam_sim):
+    t = np.linspace(0, 2, 101)
+    qt = Q_WAM + 0.3 * np.sin(np.pi * t)[:, None] * np.array([1, 0.5, 0.5, -0.5, 0.5, 0.5, 1])
+    ex = wam_sim.track_joint_trajectory(qt, t[1] - t[0])
+    assert np.abs(ex.q - ex.q_des).max() < 1e-3
+    assert ex.tracking_rms() < 1e-3
+
+
+def sweeping_gmr(sim, q0, n_demos=3, duration=2.0, seed=0):
+    """Record sweeping-like strokes with the scripted teacher, fit a GMM on [t, x], GMR mean + cov."""
+    from torch_tpgmm.gmm import GMM
+    rng = np.random.default_rng(seed)
+    x0 = sim.robot.positions(torch.as_tensor(q0)).numpy()
+    rows, lengths = [], []
+    for _ in range(n_demos):
+        amp = 0.12 + 0.02 * rng.standard_normal()
+
+        def teacher(t, amp=amp):   # back-and-forth strokes along y while advancing along x
+            return x0 + np.array([0.05 * t / duration, amp * np.sin(2 * np.pi * t / duration) ** 2 *
+                                  np.sign(np.sin(2 * np.pi * t / duration)), 0.0])
+        d = sim.record_demonstration(teacher, duration, q0, sample_dt=0.02)
+        rows.append(np.concatenate([d.t[:, None] - d.t[0], d.x[:, 0]], 1))
+        lengths.append(len(d.t))
+    X = torch.as_tensor(np.concatenate(rows))
+    gmm = GMM(8, 4, dtype=torch.float64).fit(X, init="kbins", lengths=lengths, reg_covar=1e-6, seed=seed)
+    t = torch.as_tensor(rows[0][:, 0])
+    mean, cov = gmm.regress(t[:, None], [0], [1, 2, 3])
+    return t.numpy(), mean.detach().numpy(), cov.detach().numpy()
+
+
+def test_impedance_tracks_reproduced_sweep_and_recovers_from_push(wam_sim):
+    t, mu, cov = sweeping_gmr(wam_sim, Q_WAM)
+    K_t = stiffness_from_covariance(cov, k_range=(400.0, 2500.0))
+    w = np.linalg.eigvalsh(K_t)
+    assert w.min() >= 400.0 - 1e-6 and w.max() <= 2500.0 + 1e-6
+    dt = t[1] - t[0]
+    q0 = wam_sim.robot.inverse_kinematics(torch.as_tensor(mu[0]), q0=torch.as_tensor(Q_WAM)).q.numpy()
+    ex = wam_sim.track_task_trajectory(mu, dt, stiffness=K_t, q0=q0)
+    rms = ex.tracking_rms()
+    print("impedance tracking RMS of the reproduced sweep (m):", rms)
+    assert rms < 0.01
+    # push the elbow for 0.2 s: the tool deviates, then returns to the path
+    wam_sim.pushes.clear()
+    wam_sim.add_push("wam_link4", [0.0, 0.0, -40.0], 0.8, 1.0)
+    wam_sim.add_push("wam_tool", [25.0, 25.0, 0.0], 0.8, 1.0)
+    exp = wam_sim.track_task_trajectory(mu, dt, stiffness=K_t, q0=q0, settle=0.3)
+    wam_sim.pushes.clear()
+    e = exp.tracking_error[:, 0]
+    ref = wam_sim.track_task_trajectory(mu, dt, stiffness=K_t, q0=q0, settle=0.3).tracking_error[:, 0]
+    during = e[(exp.t >= 0.8) & (exp.t < 1.05)].max()
+    late = exp.t >= 1.5
+    after = e[late].max()
+    extra = np.abs(e[late] - ref[late]).max()
+    print(f"push: max deviation {during:.4f} m; from 0.5 s after the push: max error {after:.5f} m, "
+          f"max difference to the unpushed run {extra:.2e} m, final {e[-1]:.2e} m")
+    assert during > 10 * rms and during > 0.01      # the push really moved the tool
+    assert extra < 1e-3 and after < 0.005 and e[-1] < 1e-3   # and it came back to the path
+
+
+def test_thesis_attractor_form_and_damping(wam_sim):
+    D = damping_from_stiffness(np.diag([100.0, 400.0, 900.0]), zeta=0.7)
+    assert np.allclose(np.diag(D), 2 * 0.7 * np.array([10.0, 20.0, 30.0]))
+    x0 = wam_sim.robot.positions(torch.as_tensor(Q_WAM)).numpy()
+    target = x0 + np.array([0.0, 0.05, 0.0])
+    ex = wam_sim.track_task_trajectory(np.stack([target, target]), 1.0, q0=Q_WAM, feedforward=False, settle=0.5)
+    assert ex.goal_error < 1e-3
+
+
+def test_demonstration_records_pose_joints_and_object_frames():
+    with RobotSim("wam", seed=3) as sim:
+        sim.add_object("dough", position=(0.6, 0.0, 0.0))
+        x0 = sim.robot.positions(torch.as_tensor(Q_WAM)).numpy()
+        demo = sim.record_demonstration(
+            lambda t: x0 + np.array([0.0, 0.1 * np.sin(np.pi * t), 0.0]), 1.0, Q_WAM, sample_dt=0.01,
+            object_motion=lambda t: {"dough": ((0.6, 0.1 * t, 0.0), None)})
+        assert demo.q.shape == (101, 7) and demo.pose.shape == (101, 1, 4, 4)
+        assert demo.A.shape == (101, 1, 3, 3) and demo.b.shape == (101, 1, 3)
+        assert demo.object_names == ["dough"]
+        assert np.allclose(demo.b[-1, 0], [0.6, 0.1, 0.0], atol=1e-3)
+        assert np.allclose(demo.A[:, 0], np.eye(3), atol=1e-6)
+        ref = x0 + np.stack([0 * demo.t, 0.1 * np.sin(np.pi * demo.t), 0 * demo.t], 1)
+        assert np.abs(demo.x[:, 0] - ref).max() < 0.02       # the teacher guided the tool
+        # FK of the recorded joints = recorded pose (same URDF in PyBullet and in kinematics)
+        st = sim.p.getLinkState(sim.body, sim.ee_indices[0], computeForwardKinematics=True, physicsClientId=sim.cid)
+        assert np.allclose(np.array(st[4]), sim.robot.positions(torch.as_tensor(sim.state()[0])).numpy(), atol=1e-6)
+
+
+def test_seeded_determinism():
+    def run(seed):
+        with RobotSim("wam", seed=seed, torque_noise=0.5) as sim:
+            return sim.hold(Q_WAM, 0.3).q
+    a, b, c = run(1), run(1), run(2)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_coman_two_hands():
+    with RobotSim("coman") as sim:
+        q = np.array([-0.3, -0.2, 0.0, -1.8, -0.3, 0.2, 0.0, -1.8])
+        ex = sim.hold(q, 1.0)
+        assert np.abs(ex.q - q).max() < 1e-4
+        x0 = sim.robot.positions(torch.as_tensor(q)).numpy()
+        t = np.linspace(0, 1, 51)
+        xs = x0[None] + 0.05 * np.sin(np.pi * t)[:, None, None] * np.array([[0, 1.0, 0], [0, -1.0, 0]])
+        ex = sim.track_task_trajectory(xs, t[1] - t[0], q0=q)
+        assert ex.x.shape == (len(ex.t), 2, 3)
+        assert ex.tracking_rms() < 0.005
+
+
+def test_joint_mapping_by_name_and_errors(tmp_path):
+    # a permuted joint order gives the same physics
+    names = ["wam_j7", "wam_j1", "wam_j2", "wam_j3", "wam_j4", "wam_j5", "wam_j6"]
+    perm = [6, 0, 1, 2, 3, 4, 5]
+    with RobotSim(K.load_robot("wam", joint_names=names)) as s1, RobotSim("wam") as s2:
+        e1, e2 = s1.hold(Q_WAM[perm], 0.2), s2.hold(Q_WAM, 0.2)
+        assert np.allclose(e1.q, e2.q[:, perm], atol=1e-12)
+        assert np.allclose(s1.gravity_torque(Q_WAM[perm]), s2.gravity_torque(Q_WAM)[perm])
+        with pytest.raises(ValueError, match="q"):
+            s2.reset(np.full(7, 3.5))
+        with pytest.raises(ValueError, match="q_traj"):
+            s2.track_joint_trajectory(np.full((3, 7), np.nan), 0.1)
+        ex = s2.track_joint_trajectory(np.full((3, 7), 3.5), 0.1)    # documented clamping
+        assert np.all(np.isfinite(ex.q)) and np.all(ex.q_des <= s2.upper + 1e-12)
+        with pytest.raises(ValueError, match="link"):
+            s2.add_push("nope", [1, 0, 0], 0, 1)
+    # the PyBullet model lacks a joint the robot names
+    bad = tmp_path / "wam.urdf"
+    shutil.copy(K.robot_path("wam"), bad)
+    bad.write_text(bad.read_text().replace('joint name="wam_j3"', 'joint name="renamed"'))
+    robot = K.load_robot("wam")
+    robot.urdf_path = bad
+    with pytest.raises(ValueError, match="wam_j3"):
+        RobotSim(robot)
+
+
+def test_gain_helpers_errors():
+    with pytest.raises(ValueError, match="covariance"):
+        stiffness_from_covariance(np.full((2, 3, 3), np.nan))
+    with pytest.raises(ValueError, match="k_range"):
+        stiffness_from_covariance(np.eye(3)[None], k_range=(10.0, 1.0))
+    cov = np.stack([np.diag([1e-4, 1e-2, 1.0]), np.diag([1e-3, 1e-3, 1e-3])])
+    Kt = stiffness_from_covariance(cov, k_range=(100.0, 1000.0))
+    assert np.allclose(np.diag(Kt[0]), [1000.0, 100.0 * 10 ** 0.5, 100.0])
+    y, yd, ydd = resample(np.stack([np.zeros(2), np.ones(2)]), 1.0, 11, 0.1)
+    assert np.allclose(y[:, 0], np.linspace(0, 1, 11)) and np.allclose(yd[:-1, 0], 1.0)

@@ -1,0 +1,584 @@
+"""PyBullet harness for the thesis's robots (3.2, 4.2): torque control, impedance, demos, replay.
+
+The simulation loads the same URDF as :mod:`torch_tpgmm.kinematics` (``robot.urdf_path``)
+with ``URDF_USE_INERTIA_FROM_FILE``, maps joints **by name** (PyBullet interleaves fixed joints
+in its indices), disables the default velocity motors and all default damping, and runs in
+``DIRECT`` mode unless ``gui=True``. Everything is deterministic: the only randomness (optional
+torque noise, scripted-teacher variations) comes from ``numpy.random.default_rng(seed)``.
+
+Controllers (torques ``tau (n,)``; ``g + c = ID(q, qd, 0)`` from PyBullet's inverse dynamics):
+
+* gravity compensation: ``tau = g(q)`` (+ optional joint damping ``-d qd``);
+* joint-space computed torque: ``tau = ID(q, qd, qdd* + Kp (q* - q) + Kd (qd* - qd))``;
+* task-space impedance (3.2.1, (3.15)): the end effector follows the virtual spring-damper
+  ``xdd = K (mu - x) + D (mud - xd) + mudd`` with attractor ``mu`` = GMR mean, stiffness ``K``
+  from the GMR precision (:func:`stiffness_from_covariance`, gains in 1/s^2) and damping
+  ``D = 2 zeta sqrtm(K)``; realised by operational-space inertia shaping
+  ``tau = J^T Lambda xdd + g + c + N^T M (Kn (q_rest - q) - Dn qd)``, Lambda = (J M^-1 J^T)^-1,
+  N^T = I - J^T Lambda J M^-1. ``feedforward=False`` gives the thesis's form
+  ``xdd = K (mu - x) - D xd`` exactly. The WAM also holds its tool orientation (the thesis's
+  wrench keeping the rolling pin perpendicular to the worktop) with a rotational spring.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .kinematics import Robot, load_robot
+
+__all__ = ["RobotSim", "Push", "Execution", "Demonstration", "stiffness_from_covariance",
+           "damping_from_stiffness", "resample"]
+
+
+# ----------------------------------------------------------------------------------------
+# gains from GMR covariances (3.2.1): stiffness inversely related to the variability
+# ----------------------------------------------------------------------------------------
+def stiffness_from_covariance(covariance, k_range: Tuple[float, float] = (100.0, 2500.0),
+                              reference: Optional[Tuple[float, float]] = None) -> np.ndarray:
+    """Stiffness ``K (T, D, D)`` from GMR output covariances ``covariance (T, D, D)``.
+
+    K_t = V diag(k) V^T with V, lambda the eigenvectors / eigenvalues of the precision
+    Sigma_t^{-1}; the eigenvalues are mapped log-linearly into ``k_range = (k_min, k_max)``
+    (1/s^2, i.e. natural frequencies sqrt(k) of 10-50 rad/s by default):
+    k = k_min (k_max/k_min)^s, s = (log lambda - log lambda_lo) / (log lambda_hi - log lambda_lo),
+    clipped to [0, 1], with (lambda_lo, lambda_hi) = ``reference`` or the smallest / largest
+    precision eigenvalue over the whole trajectory. High precision (low variability) -> stiff.
+    """
+    S = np.asarray(getattr(covariance, "detach", lambda: covariance)(), dtype=np.float64)
+    if S.ndim < 2 or S.shape[-1] != S.shape[-2]:
+        raise ValueError(f"covariance: expected (..., D, D), got {S.shape}")
+    if not np.all(np.isfinite(S)):
+        raise ValueError("covariance: contains NaN or Inf")
+    kmin, kmax = map(float, k_range)
+    if not (0 < kmin <= kmax):
+        raise ValueError(f"k_range: expected 0 < k_min <= k_max, got {k_range}")
+    w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
+    if np.any(w <= 0):
+        raise ValueError("covariance: not positive definite")
+    lam = 1.0 / w                                   # precision eigenvalues (same eigenvectors)
+    lo, hi = (lam.min(), lam.max()) if reference is None else reference
+    span = np.log(hi) - np.log(lo)
+    s = np.clip((np.log(lam) - np.log(lo)) / span, 0.0, 1.0) if span > 0 else np.ones_like(lam)
+    k = kmin * (kmax / kmin) ** s
+    return (V * k[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def damping_from_stiffness(K, zeta: float = 1.0) -> np.ndarray:
+    """D = 2 zeta sqrtm(K) (unit-mass spring-damper, damping ratio zeta per eigen-direction)."""
+    K = np.asarray(K, dtype=np.float64)
+    w, V = np.linalg.eigh(0.5 * (K + np.swapaxes(K, -1, -2)))
+    return 2.0 * zeta * (V * np.sqrt(np.clip(w, 0, None))[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def resample(y, dt_in: float, n_out: int, dt_out: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reference ``y (T, ...)`` sampled every ``dt_in`` -> position, velocity, acceleration at
+    ``n_out`` times ``k dt_out`` (finite differences on the input grid, then linear
+    interpolation; held constant, with zero velocity/acceleration, after the end)."""
+    y = np.asarray(y, dtype=np.float64)
+    T = y.shape[0]
+    if T < 2:
+        raise ValueError("trajectory: needs at least 2 samples")
+    yd = np.gradient(y, dt_in, axis=0)
+    ydd = np.gradient(yd, dt_in, axis=0)
+    t_in = np.arange(T) * dt_in
+    t_out = np.arange(n_out) * dt_out
+    u = np.clip(t_out / dt_in, 0, T - 1)
+    i0 = np.minimum(np.floor(u).astype(int), T - 2)
+    a = (u - i0).reshape((-1,) + (1,) * (y.ndim - 1))
+    after = (t_out > t_in[-1] + 1e-12).reshape(a.shape)
+    out = []
+    for z, zero_after in ((y, False), (yd, True), (ydd, True)):
+        v = (1 - a) * z[i0] + a * z[i0 + 1]
+        if zero_after:
+            v = np.where(after, 0.0, v)
+        out.append(v)
+    return out[0], out[1], out[2]
+
+
+@dataclass
+class Push:
+    """External force ``force (3,)`` N (world frame) on ``link`` at its frame origin, for
+    ``t_start <= t < t_end`` s."""
+    link: str
+    force: Sequence[float]
+    t_start: float
+    t_end: float
+
+
+@dataclass
+class Execution:
+    """What :meth:`RobotSim.track_joint_trajectory` / :meth:`track_task_trajectory` recorded,
+    one row per simulation step: t (T,), q, qd, tau (T, n), x (T, E, 3) end-link positions,
+    R (T, E, 3, 3) orientations, x_des (T, E, 3) the reference."""
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    tau: np.ndarray
+    x: np.ndarray
+    R: np.ndarray
+    x_des: np.ndarray
+    q_des: Optional[np.ndarray] = None
+
+    @property
+    def tracking_error(self) -> np.ndarray:
+        """Euclidean task-space error per step and end link (T, E) m."""
+        return np.linalg.norm(self.x - self.x_des, axis=-1)
+
+    def tracking_rms(self, t_min: float = 0.0) -> float:
+        m = self.t >= t_min
+        return float(np.sqrt(np.mean(self.tracking_error[m] ** 2)))
+
+    @property
+    def goal_error(self) -> float:
+        """Distance between the final position and the reference's end (m, max over end links)."""
+        return float(self.tracking_error[-1].max())
+
+
+@dataclass
+class Demonstration:
+    """A kinesthetic-like demonstration sampled every ``dt``: t (T,), q (T, n), pose (T, E, 4, 4)
+    end-link poses, frames ``A (T, P, 3, 3)``, ``b (T, P, 3)`` of the tracked objects (in
+    ``object_names`` order; ready for ``tg.Frames(A, b)``)."""
+    t: np.ndarray
+    q: np.ndarray
+    pose: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    object_names: List[str] = field(default_factory=list)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.pose[..., :3, 3]
+
+
+def _pb():
+    import pybullet
+    return pybullet
+
+
+class RobotSim:
+    """A robot in its own PyBullet physics client (DIRECT by default).
+
+    robot: "wam" | "coman" | a :class:`~torch_tpgmm.kinematics.Robot`.
+    dt: simulation step (s). gravity: (3,) m/s^2. seed: for the optional torque noise and the
+    scripted teacher. torque_noise: std (N m) of Gaussian noise added to every commanded torque.
+    """
+
+    def __init__(self, robot: Union[str, Robot] = "wam", dt: float = 1e-3, gui: bool = False, seed: int = 0,
+                 gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0):
+        p = _pb()
+        self.p = p
+        self.robot = load_robot(robot) if isinstance(robot, str) else robot
+        if not (dt > 0):
+            raise ValueError(f"dt: must be > 0, got {dt}")
+        self.dt = float(dt)
+        self.rng = np.random.default_rng(seed)
+        self.torque_noise = float(torque_noise)
+        self.cid = p.connect(p.GUI if gui else p.DIRECT)
+        p.resetSimulation(physicsClientId=self.cid)
+        p.setGravity(*gravity, physicsClientId=self.cid)
+        p.setTimeStep(self.dt, physicsClientId=self.cid)
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=self.cid)
+        self.body = p.loadURDF(str(self.robot.urdf_path), useFixedBase=True,
+                               flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=self.cid)
+        nj = p.getNumJoints(self.body, physicsClientId=self.cid)
+        info = [p.getJointInfo(self.body, i, physicsClientId=self.cid) for i in range(nj)]
+        self._jmap = {x[1].decode(): x[0] for x in info}
+        self._lmap = {x[12].decode(): x[0] for x in info}
+        self._lmap[self.robot.base_link] = -1
+        movable = [x[0] for x in info if x[2] != p.JOINT_FIXED]
+        missing = [n for n in self.robot.joint_names if n not in self._jmap]
+        if missing:
+            raise ValueError(f"robot.joint_names: {missing} not found in the PyBullet model of "
+                             f"{self.robot.urdf_path.name}; it has {sorted(self._jmap)}")
+        self.joint_indices = [self._jmap[n] for n in self.robot.joint_names]
+        if sorted(self.joint_indices) != sorted(movable):
+            raise ValueError("robot.joint_names: must name every movable joint of the URDF "
+                             "(PyBullet's inverse dynamics uses all of them)")
+        # PyBullet's dynamics calls take all DoFs in index order; q uses joint_names order
+        self._dof_order = np.argsort(self.joint_indices)      # pb dof k <- q[_dof_order[k]]
+        self._q_of_dof = np.argsort(self._dof_order)           # q[i] <- pb dof _q_of_dof[i]
+        self._same_order = bool(np.all(self._dof_order == np.arange(len(self._dof_order))))
+        missing_links = [l for l in self.robot.end_links if l not in self._lmap]
+        if missing_links:
+            raise ValueError(f"robot.end_links: {missing_links} not in the PyBullet model")
+        self.ee_indices = [self._lmap[l] for l in self.robot.end_links]
+        for i in range(-1, nj):
+            p.changeDynamics(self.body, i, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                             physicsClientId=self.cid)
+        p.setJointMotorControlArray(self.body, self.joint_indices, p.VELOCITY_CONTROL,
+                                    forces=[0.0] * len(self.joint_indices), physicsClientId=self.cid)
+        # link frame origin expressed in the link's COM frame (calculateJacobian's localPosition)
+        self._ee_local = []
+        for li in self.ee_indices:
+            st = p.getLinkState(self.body, li, physicsClientId=self.cid)
+            R = np.array(p.getMatrixFromQuaternion(st[3])).reshape(3, 3)
+            self._ee_local.append((-R.T @ np.array(st[2])).tolist())
+        self._step_count = 0
+        self._ee_cache = (-1, None, None)
+        self.pushes: List[Push] = []
+        self.objects: Dict[str, int] = {}
+        self.t = 0.0
+        lo, hi = self.robot.joint_limits()
+        self.lower, self.upper = lo.numpy(), hi.numpy()
+        self.n = len(self.joint_indices)
+        self.reset(np.clip(np.zeros(self.n), self.lower, self.upper))
+
+    # ------------------------------------------------------------------------------ basics
+    def close(self) -> None:
+        if self.cid is not None:
+            self.p.disconnect(self.cid)
+            self.cid = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):  # pragma: no cover
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _check_q(self, q, name="q", clamp=False):
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.n,):
+            raise ValueError(f"{name}: expected shape ({self.n},), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f"{name}: contains NaN or Inf")
+        if clamp:
+            return np.clip(q, self.lower, self.upper)
+        bad = (q < self.lower - 1e-9) | (q > self.upper + 1e-9)
+        if np.any(bad):
+            j = int(np.argmax(bad))
+            raise ValueError(f"{name}: joint {self.robot.joint_names[j]!r} = {q[j]:.6g} outside "
+                             f"[{self.lower[j]:.6g}, {self.upper[j]:.6g}]")
+        return q
+
+    def reset(self, q, qd=None) -> None:
+        """Teleport to joint angles ``q (n,)`` (must be within limits), velocities ``qd`` (default 0); t = 0."""
+        q = self._check_q(q)
+        qd = np.zeros(self.n) if qd is None else np.asarray(qd, dtype=np.float64)
+        for j, a, v in zip(self.joint_indices, q, qd):
+            self.p.resetJointState(self.body, j, float(a), float(v), physicsClientId=self.cid)
+        self.t = 0.0
+
+    def state(self) -> Tuple[np.ndarray, np.ndarray]:
+        """(q (n,), qd (n,)) in ``robot.joint_names`` order."""
+        st = self.p.getJointStates(self.body, self.joint_indices, physicsClientId=self.cid)
+        q, qd = np.empty(self.n), np.empty(self.n)
+        for i, s in enumerate(st):
+            q[i], qd[i] = s[0], s[1]
+        return q, qd
+
+    def _to_pb(self, v) -> list:
+        if self._same_order:
+            return np.asarray(v, dtype=np.float64).tolist()
+        return np.asarray(v, dtype=np.float64)[self._dof_order].tolist()
+
+    def _from_pb(self, v) -> np.ndarray:
+        if self._same_order:
+            return np.array(v, dtype=np.float64)
+        return np.asarray(v, dtype=np.float64)[self._q_of_dof]
+
+    def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
+        """tau = M(q) qdd + c(q, qd) + g(q) from PyBullet (lists, not numpy: robots.md pitfall)."""
+        return self._from_pb(self.p.calculateInverseDynamics(self.body, self._to_pb(q), self._to_pb(qd),
+                                                             self._to_pb(qdd), physicsClientId=self.cid))
+
+    def gravity_torque(self, q) -> np.ndarray:
+        z = np.zeros(self.n)
+        return self.inverse_dynamics(q, z, z)
+
+    def mass_matrix(self, q) -> np.ndarray:
+        M = np.array(self.p.calculateMassMatrix(self.body, self._to_pb(q), physicsClientId=self.cid))
+        return M if self._same_order else M[np.ix_(self._q_of_dof, self._q_of_dof)]
+
+    def end_effector(self, q, qd):
+        """Per end link: positions (E, 3), orientations (E, 3, 3), Jacobians (E, 6, n) rows
+        [v; omega] at the link origin, twists (E, 6). Assumes the sim is at (q, qd)."""
+        p = self.p
+        xs, Rs, Js = [], [], []
+        ql, z = self._to_pb(q), [0.0] * self.n
+        for li, loc in zip(self.ee_indices, self._ee_local):
+            st = p.getLinkState(self.body, li, computeForwardKinematics=True, physicsClientId=self.cid)
+            xs.append(st[4])
+            Rs.append(p.getMatrixFromQuaternion(st[5]))
+            jl, ja = p.calculateJacobian(self.body, li, loc, ql, z, z, physicsClientId=self.cid)
+            Js.append(jl + ja)
+        J = np.array(Js)
+        if not self._same_order:
+            J = J[:, :, self._q_of_dof]
+        X, RR = np.array(xs), np.array(Rs).reshape(-1, 3, 3)
+        self._ee_cache = (self._step_count, X, RR)
+        return X, RR, J, J @ qd
+
+    def add_push(self, link: str, force: Sequence[float], t_start: float, t_end: float) -> Push:
+        """Register an external force on ``link`` for the time window [t_start, t_end) s."""
+        if link not in self._lmap:
+            raise ValueError(f"link: {link!r} is not a link of {self.robot.name}")
+        f = np.asarray(force, dtype=np.float64)
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise ValueError(f"force: expected 3 finite numbers, got {force}")
+        if not t_end > t_start:
+            raise ValueError("t_end: must be greater than t_start")
+        push = Push(link, f.tolist(), float(t_start), float(t_end))
+        self.pushes.append(push)
+        return push
+
+    def step(self, tau) -> None:
+        """Apply torques ``tau (n,)`` (+ noise, + active pushes) for one step of ``dt``."""
+        p = self.p
+        tau = np.asarray(tau, dtype=np.float64)
+        if not np.all(np.isfinite(tau)):
+            raise ValueError("tau: contains NaN or Inf")
+        if self.torque_noise > 0:
+            tau = tau + self.rng.normal(0.0, self.torque_noise, self.n)
+        for push in self.pushes:
+            if push.t_start <= self.t < push.t_end:
+                li = self._lmap[push.link]
+                pos = (p.getLinkState(self.body, li, computeForwardKinematics=True, physicsClientId=self.cid)[4]
+                       if li >= 0 else p.getBasePositionAndOrientation(self.body, physicsClientId=self.cid)[0])
+                p.applyExternalForce(self.body, li, push.force, pos, p.WORLD_FRAME, physicsClientId=self.cid)
+        p.setJointMotorControlArray(self.body, self.joint_indices, p.TORQUE_CONTROL,
+                                    forces=[float(x) for x in tau], physicsClientId=self.cid)
+        p.stepSimulation(physicsClientId=self.cid)
+        self.t += self.dt
+        self._step_count += 1
+
+    # ------------------------------------------------------------------------------ controllers
+    def gravity_compensation(self, q, qd, damping: float = 0.0) -> np.ndarray:
+        """tau = g(q) - damping qd."""
+        return self.gravity_torque(q) - damping * qd
+
+    def computed_torque(self, q, qd, q_des, qd_des, qdd_des, kp: float = 400.0, kd: Optional[float] = None):
+        """tau = ID(q, qd, qdd* + kp (q* - q) + kd (qd* - qd)); kd default 2 sqrt(kp) (critical)."""
+        kd = 2.0 * np.sqrt(kp) if kd is None else kd
+        return self.inverse_dynamics(q, qd, qdd_des + kp * (q_des - q) + kd * (qd_des - qd))
+
+    def impedance(self, q, qd, x_des, xd_des=None, xdd_des=None, K=None, D=None, R_des=None,
+                  k_rot: float = 400.0, zeta: float = 1.0, q_rest=None, k_null: float = 25.0,
+                  feedforward: bool = True, orientation: Optional[bool] = None) -> np.ndarray:
+        """Task-space impedance torques (module docstring), one control step.
+
+        x_des, xd_des, xdd_des (E, 3) attractor and its derivatives (the GMR mean); K stiffness
+        (E, 3, 3), (3, 3) or scalar in 1/s^2 (default 900 I); D damping, default
+        ``2 zeta sqrtm(K)`` (pass it precomputed in loops); R_des (E, 3, 3) orientation targets
+        held with gain ``k_rot`` (1/s^2, damping ratio zeta) when ``orientation`` (default: when
+        R_des is given); q_rest (n,) null-space posture (default: current q), gain k_null 1/s^2.
+        feedforward=False: the thesis's (3.15) xdd = K (mu - x) - D xd."""
+        E = len(self.ee_indices)
+        orientation = (R_des is not None) if orientation is None else orientation
+        x, R, J, tw = self.end_effector(q, qd)
+        x_des = np.asarray(x_des, dtype=np.float64).reshape(E, 3)
+        if K is None:
+            K = 900.0
+        if np.ndim(K) == 0:
+            Kb = np.eye(3) * float(K)
+            K = np.broadcast_to(Kb, (E, 3, 3))
+            if D is None:
+                D = np.broadcast_to(2.0 * zeta * np.sqrt(Kb), (E, 3, 3))
+        elif np.shape(K) != (E, 3, 3):
+            K = np.broadcast_to(np.asarray(K, dtype=np.float64), (E, 3, 3))
+        if D is None:
+            D = damping_from_stiffness(K, zeta)
+        elif np.shape(D) != (E, 3, 3):
+            D = np.broadcast_to(np.asarray(D, dtype=np.float64), (E, 3, 3))
+        acc = np.empty(3 * E)
+        if feedforward and xd_des is not None:
+            vel_err = np.asarray(xd_des, dtype=np.float64).reshape(E, 3) - tw[:, :3]
+        else:
+            vel_err = -tw[:, :3]
+        for e in range(E):
+            a = K[e] @ (x_des[e] - x[e]) + D[e] @ vel_err[e]
+            if feedforward and xdd_des is not None:
+                a += np.asarray(xdd_des, dtype=np.float64).reshape(E, 3)[e]
+            acc[3 * e:3 * e + 3] = a
+        if orientation:
+            R_des = np.broadcast_to(np.asarray(R_des, dtype=np.float64), (E, 3, 3))
+            aro = np.empty(3 * E)
+            for e in range(E):
+                S = R_des[e] @ R[e].T   # 0.5 vee(S - S^T) = 0.5 sum_i r_i x r*_i
+                eo = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+                aro[3 * e:3 * e + 3] = k_rot * eo - 2.0 * zeta * np.sqrt(k_rot) * tw[e, 3:]
+            Jt = np.concatenate([J[:, :3, :].reshape(3 * E, self.n), J[:, 3:, :].reshape(3 * E, self.n)], 0)
+            a = np.concatenate([acc, aro])
+        else:
+            Jt, a = J[:, :3, :].reshape(3 * E, self.n), acc
+        M = self.mass_matrix(q)
+        bias = self.inverse_dynamics(q, qd, np.zeros(self.n))
+        MinvJT = np.linalg.solve(M, Jt.T)                          # (n, m)
+        A = Jt @ MinvJT
+        A.flat[::A.shape[0] + 1] += 1e-8
+        Lam = np.linalg.inv(A)
+        q_rest = q if q_rest is None else q_rest
+        tau0 = M @ (k_null * (q_rest - q) - 2.0 * np.sqrt(k_null) * qd)
+        # J^T Lam a + N^T tau0 with N^T = I - J^T Lam J M^-1
+        return Jt.T @ (Lam @ (a - MinvJT.T @ tau0)) + tau0 + bias
+
+    # ------------------------------------------------------------------------------ execution
+    def _record(self, n_steps, control, x_ref, q_ref=None) -> Execution:
+        E = len(self.ee_indices)
+        t = np.empty(n_steps)
+        Q, QD, TAU = (np.empty((n_steps, self.n)) for _ in range(3))
+        X, RR = np.empty((n_steps, E, 3)), np.empty((n_steps, E, 3, 3))
+        p = self.p
+        for k in range(n_steps):
+            q, qd = self.state()
+            tau = control(k, q, qd)
+            t[k], Q[k], QD[k], TAU[k] = self.t, q, qd, tau
+            if self._ee_cache[0] == self._step_count:   # the controller already read the end links
+                X[k], RR[k] = self._ee_cache[1], self._ee_cache[2]
+            else:
+                for e, li in enumerate(self.ee_indices):
+                    st = p.getLinkState(self.body, li, computeForwardKinematics=True, physicsClientId=self.cid)
+                    X[k, e] = st[4]
+                    RR[k, e] = np.reshape(p.getMatrixFromQuaternion(st[5]), (3, 3))
+            self.step(tau)
+        return Execution(t, Q, QD, TAU, X, RR, x_ref, q_ref)
+
+    def hold(self, q, duration: float, damping: float = 0.0) -> Execution:
+        """Start at rest at ``q`` and apply gravity compensation only for ``duration`` s."""
+        self.reset(q)
+        n = int(round(duration / self.dt))
+        T0 = self.robot.forward_kinematics(__import__("torch").as_tensor(np.asarray(q, dtype=np.float64)))
+        x0 = T0[..., :3, 3].numpy().reshape(1, -1, 3).repeat(n, 0)
+        return self._record(n, lambda k, q_, qd_: self.gravity_compensation(q_, qd_, damping), x0,
+                            np.repeat(np.asarray(q, dtype=np.float64)[None], n, 0))
+
+    def track_joint_trajectory(self, q_traj, dt_traj: float, kp: float = 400.0, kd: Optional[float] = None,
+                               settle: float = 0.0, clamp: bool = True) -> Execution:
+        """Computed-torque tracking of ``q_traj (T, n)`` sampled every ``dt_traj`` s, starting
+        at rest at ``q_traj[0]``, then ``settle`` s holding the last sample. Samples outside the
+        joint limits are clamped into them (``clamp=True``, documented) or raise ValueError."""
+        import torch
+        q_traj = np.asarray(getattr(q_traj, "detach", lambda: q_traj)(), dtype=np.float64)
+        if q_traj.ndim != 2 or q_traj.shape[1] != self.n:
+            raise ValueError(f"q_traj: expected (T, {self.n}), got {q_traj.shape}")
+        if not np.all(np.isfinite(q_traj)):
+            raise ValueError("q_traj: contains NaN or Inf")
+        q_traj = np.clip(q_traj, self.lower, self.upper) if clamp else np.stack([self._check_q(x, "q_traj") for x in q_traj])
+        n = int(round(((len(q_traj) - 1) * dt_traj + settle) / self.dt)) + 1
+        qs, qds, qdds = resample(q_traj, dt_traj, n, self.dt)
+        x_ref = self.robot.forward_kinematics(torch.as_tensor(qs), limits="clamp")[..., :3, 3].numpy().reshape(n, -1, 3)
+        self.reset(q_traj[0], qds[0])
+        return self._record(n, lambda k, q, qd: self.computed_torque(q, qd, qs[k], qds[k], qdds[k], kp, kd),
+                            x_ref, qs)
+
+    def track_task_trajectory(self, x_traj, dt_traj: float, stiffness=None, q0=None, R_des=None,
+                              settle: float = 0.0, **impedance_options) -> Execution:
+        """Task-space impedance execution of ``x_traj (T, 3)`` (or (T, E, 3)) sampled every
+        ``dt_traj`` s: the attractor is the reference (a GMR mean), ``stiffness`` (T, 3, 3) /
+        (T, E, 3, 3) gains in 1/s^2 (e.g. :func:`stiffness_from_covariance` of the GMR
+        covariances; default 900 I), interpolated per step. The robot starts at rest at ``q0``
+        (default: IK of the first point from the current posture). Pushes registered with
+        :meth:`add_push` act during the run."""
+        import torch
+        E = len(self.ee_indices)
+        x_traj = np.asarray(getattr(x_traj, "detach", lambda: x_traj)(), dtype=np.float64)
+        x_traj = x_traj.reshape(len(x_traj), E, 3)
+        if not np.all(np.isfinite(x_traj)):
+            raise ValueError("x_traj: contains NaN or Inf")
+        n = int(round(((len(x_traj) - 1) * dt_traj + settle) / self.dt)) + 1
+        xs, xds, xdds = resample(x_traj, dt_traj, n, self.dt)
+        zeta = impedance_options.pop("zeta", 1.0)
+        if stiffness is None:
+            stiffness = impedance_options.pop("K", 900.0)
+        if np.ndim(stiffness) == 0:
+            Ks = np.broadcast_to(np.eye(3) * float(stiffness), (n, E, 3, 3))
+        else:
+            Kt = np.asarray(stiffness, dtype=np.float64).reshape(len(x_traj), -1, 3, 3)
+            Ks = resample(np.broadcast_to(Kt, (len(x_traj), E, 3, 3)), dt_traj, n, self.dt)[0]
+        Ds = damping_from_stiffness(Ks, zeta)
+        if q0 is None:
+            cur = torch.as_tensor(self.state()[0])
+            q0 = self.robot.inverse_kinematics(torch.as_tensor(x_traj[0] if E > 1 else x_traj[0, 0]),
+                                               q0=cur).q.numpy()
+        self.reset(q0)
+        if R_des is None and impedance_options.get("orientation", E == 1):
+            R_des = self.end_effector(*self.state())[1]
+        q_rest = np.asarray(q0, dtype=np.float64)
+        return self._record(n, lambda k, q, qd: self.impedance(
+            q, qd, xs[k], xds[k], xdds[k], Ks[k], Ds[k], R_des=R_des, q_rest=q_rest, zeta=zeta,
+            **impedance_options), xs)
+
+    # ------------------------------------------------------------------------------ demos
+    def add_object(self, name: str, position=(0.0, 0.0, 0.0), rotation=None, size=(0.05, 0.05, 0.01)) -> int:
+        """A tracked object (visual-only box, no collision, no mass) whose pose is a task frame."""
+        p = self.p
+        if name in self.objects:
+            raise ValueError(f"name: object {name!r} exists")
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[s / 2 for s in size], physicsClientId=self.cid)
+        bid = p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis,
+                                basePosition=list(position), physicsClientId=self.cid)
+        self.objects[name] = bid
+        self.set_object_pose(name, position, rotation)
+        return bid
+
+    def set_object_pose(self, name: str, position, rotation=None) -> None:
+        from scipy.spatial.transform import Rotation
+        q = [0, 0, 0, 1] if rotation is None else Rotation.from_matrix(np.asarray(rotation)).as_quat().tolist()
+        self.p.resetBasePositionAndOrientation(self.objects[name], [float(v) for v in position], q,
+                                               physicsClientId=self.cid)
+
+    def object_frame(self, name: str) -> Tuple[np.ndarray, np.ndarray]:
+        """(A (3, 3), b (3,)) of a tracked object: x = A z + b."""
+        pos, orn = self.p.getBasePositionAndOrientation(self.objects[name], physicsClientId=self.cid)
+        return np.array(self.p.getMatrixFromQuaternion(orn)).reshape(3, 3), np.array(pos)
+
+    def record_demonstration(self, teacher: Callable[[float], np.ndarray], duration: float, q0,
+                             sample_dt: float = 0.01, object_motion: Optional[Callable[[float], Dict]] = None,
+                             hand_stiffness: float = 3000.0, hand_damping: Optional[float] = None,
+                             wrist_stiffness: float = 20.0, posture_stiffness: float = 2.0,
+                             joint_damping: float = 0.5) -> Demonstration:
+        """Kinesthetic-like demonstration from a scripted teacher.
+
+        The robot is gravity compensated (plus viscous joint damping ``joint_damping`` N m s/rad).
+        The teacher's hand pulls each end link towards ``teacher(t) (E, 3)`` (or (3,)) with an
+        external spring-damper force (``hand_stiffness`` N/m, damping default critical for 1 kg),
+        keeps the WAM's tool orientation with a torsional spring (``wrist_stiffness`` N m/rad),
+        and guides the posture lightly (``posture_stiffness`` N m/rad towards ``q0``, the elbow
+        hand). ``object_motion(t) -> {name: (position, rotation or None)}`` moves tracked objects.
+        Every ``sample_dt`` s the joint angles, end-link poses and object frames are recorded.
+        """
+        import torch
+        p = self.p
+        E = len(self.ee_indices)
+        self.reset(q0)
+        hd = 2.0 * np.sqrt(hand_stiffness) if hand_damping is None else hand_damping
+        n = int(round(duration / self.dt)) + 1
+        every = max(1, int(round(sample_dt / self.dt)))
+        names = list(self.objects)
+        R0 = self.end_effector(*self.state())[1]
+        q0 = np.asarray(q0, dtype=np.float64)
+        ts, qs, As, bs = [], [], [], []
+        for k in range(n):
+            if object_motion is not None:
+                for name, pose in object_motion(self.t).items():
+                    self.set_object_pose(name, *pose) if isinstance(pose, tuple) else self.set_object_pose(name, pose)
+            q, qd = self.state()
+            if k % every == 0:
+                ts.append(self.t)
+                qs.append(q)
+                fr = [self.object_frame(m) for m in names]
+                As.append(np.array([f[0] for f in fr]).reshape(len(names), 3, 3))
+                bs.append(np.array([f[1] for f in fr]).reshape(len(names), 3))
+            target = np.asarray(teacher(self.t), dtype=np.float64).reshape(E, 3)
+            x, R, J, tw = self.end_effector(q, qd)
+            for e, li in enumerate(self.ee_indices):
+                f = hand_stiffness * (target[e] - x[e]) - hd * tw[e, :3]
+                p.applyExternalForce(self.body, li, f.tolist(), x[e].tolist(), p.WORLD_FRAME,
+                                     physicsClientId=self.cid)
+                if E == 1:
+                    eo = 0.5 * sum(np.cross(R[e][:, i], R0[e][:, i]) for i in range(3))
+                    tq = wrist_stiffness * eo - 2.0 * np.sqrt(wrist_stiffness) * 0.1 * tw[e, 3:]
+                    p.applyExternalTorque(self.body, li, tq.tolist(), p.WORLD_FRAME, physicsClientId=self.cid)
+            tau = self.gravity_compensation(q, qd, joint_damping) + posture_stiffness * (q0 - q)
+            self.step(tau)
+        Q = np.array(qs)
+        pose = self.robot.forward_kinematics(torch.as_tensor(Q), limits="clamp").numpy().reshape(len(Q), E, 4, 4)
+        return Demonstration(np.array(ts), Q, pose, np.array(As), np.array(bs), names)
