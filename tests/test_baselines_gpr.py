@@ -119,6 +119,26 @@ def test_hyperparameter_gradient_through_module():
     for p in (gp.raw_lengthscale, gp.raw_signal_std, gp.raw_noise_std):
         assert p.grad is not None and torch.isfinite(p.grad).all()
 
+    # gradcheck of the module's own marginal likelihood in its raw hyper-parameters
+    class Wrap(torch.nn.Module):
+        def __init__(self, gp):
+            super().__init__()
+            self.gp = gp
+
+        def forward(self, Qx, Yx):
+            return self.gp.log_marginal_likelihood(Qx, Yx)
+
+    w = Wrap(gp)
+
+    def lml_of(ls, sf, sn):
+        return torch.func.functional_call(
+            w, {"gp.raw_lengthscale": ls, "gp.raw_signal_std": sf, "gp.raw_noise_std": sn}, (Q, Y))
+
+    raw = (gp.raw_lengthscale.detach().clone().requires_grad_(),
+           gp.raw_signal_std.detach().clone().requires_grad_(),
+           gp.raw_noise_std.detach().clone().requires_grad_())
+    assert torch.autograd.gradcheck(lml_of, raw)
+
 
 @pytest.mark.parametrize(
     "call, arg",
