@@ -29,7 +29,7 @@ from . import gaussian as G
 
 COVARIANCE_TYPES = ("moment", "weighted", "weighted_squared")
 
-__all__ = ["regress", "ConditionalMixture", "conditional_mixture", "COVARIANCE_TYPES"]
+__all__ = ["regress", "combine", "ConditionalMixture", "conditional_mixture", "COVARIANCE_TYPES"]
 
 
 @dataclass
@@ -60,20 +60,29 @@ class ConditionalMixture:
         h = torch.softmax(self.responsibilities(x_in), dim=-1)  # (*S, K)
         diff = (x_in.unsqueeze(-2) - self.mean_in).unsqueeze(-1)  # (*S, K, Di, 1)
         mu_k = self.mean_out + (self.gain @ diff).squeeze(-1)  # (*S, K, Do)
-        mean = (h.unsqueeze(-1) * mu_k).sum(-2)
-        if covariance_type == "moment":
-            dev = mu_k - mean.unsqueeze(-2)
-            cov = (h[..., None, None] * (self.covariance + dev.unsqueeze(-1) * dev.unsqueeze(-2))).sum(-3)
-        elif covariance_type == "weighted":
-            cov = (h[..., None, None] * self.covariance).sum(-3)
-        elif covariance_type == "weighted_squared":
-            cov = (h.pow(2)[..., None, None] * self.covariance).sum(-3)
-        else:
-            raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
-        cov = G.symmetrize(cov)
+        mean, cov = combine(h, mu_k, self.covariance, covariance_type)
         if return_weights:
             return mean, cov, h
         return mean, cov
+
+
+def combine(h: Tensor, means: Tensor, covariances: Tensor, covariance_type: str = "moment") -> tuple[Tensor, Tensor]:
+    """Summarise a conditional mixture by one Gaussian (2.30)-(2.31).
+
+    h (*S, K) weights, means (*S, K, Do), covariances (*S, K, Do, Do) (broadcastable)
+    -> mean (*S, Do), covariance (*S, Do, Do); ``covariance_type`` as in the module docstring.
+    """
+    mean = (h.unsqueeze(-1) * means).sum(-2)
+    if covariance_type == "moment":
+        dev = means - mean.unsqueeze(-2)
+        cov = (h[..., None, None] * (covariances + dev.unsqueeze(-1) * dev.unsqueeze(-2))).sum(-3)
+    elif covariance_type == "weighted":
+        cov = (h[..., None, None] * covariances).sum(-3)
+    elif covariance_type == "weighted_squared":
+        cov = (h.pow(2)[..., None, None] * covariances).sum(-3)
+    else:
+        raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
+    return mean, G.symmetrize(cov)
 
 
 def conditional_mixture(

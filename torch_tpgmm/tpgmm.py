@@ -46,12 +46,100 @@ from . import gaussian as G
 from . import init as initialisers
 from .frames import Frames
 from .gmm import GMM, em_m_step, run_refinement
-from .gmr import COVARIANCE_TYPES, conditional_mixture
+from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
 from ._validation import check_data, check_positive_int, check_tensor, progress_bar
 
 __all__ = ["TPGMM", "E_STEPS"]
 
 E_STEPS = ("thesis", "tensor")
+
+#: added to the corner of the augmented precision so that its Cholesky exists even when
+#: the frames agree exactly (c = 0, e.g. one frame); subtracted again afterwards.
+_AUG_JITTER = 1.0
+#: frame sets per chunk when the product features are built on the fly
+_FEATURE_CHUNK = 4096
+
+
+def product_features(A_inv: Tensor, b_local: Tensor, mask: Tensor) -> Tensor:
+    """Frame-only features of the augmented product precision (3.2)-(3.3).
+
+    With ``B_j = [A_j^{-1}, -A_j^{-1} b_j]`` (Dj x (D+1)) and ``C_{j,i} = B_j - Z^mu_{i,j} e^T``,
+    the augmented precision ``sum_j C^T Z^Sigma^{-1} C = [[Lambda, -eta], [-eta^T, sum_j |u_j|^2]]``
+    is linear in the per-component quantities ``(vec Q, Q Z^mu, Z^mu^T Q Z^mu)``, ``Q = Z^Sigma^{-1}``.
+    This returns the matrix of that linear map, so that every product of every frame
+    set is one GEMM with :func:`product_weights`.
+
+    A_inv (G, P, Dj, D), b_local (G, P, Dj), mask (G, P) -> F (G, (D+1)^2, P (Dj^2 + Dj + 1)).
+    """
+    G_, P, Dj, D = A_inv.shape
+    m = mask.to(A_inv.dtype)
+    B = torch.cat([A_inv, -b_local.unsqueeze(-1)], -1) * m[..., None, None]  # (G, P, Dj, D+1)
+    Bt = B.permute(0, 3, 1, 2)  # (G, a, P, c)
+    kron = Bt[:, :, None, :, :, None] * Bt[:, None, :, :, None, :]  # (G, a, b, P, c, d)
+    e = torch.zeros(D + 1, dtype=A_inv.dtype, device=A_inv.device)
+    e[-1] = 1.0
+    lin = -(Bt[:, :, None] * e[None, None, :, None, None] + Bt[:, None, :] * e[None, :, None, None, None])  # (G, a, b, P, c)
+    const = (e[:, None] * e[None, :])[None, :, :, None] * m[:, None, None, :]  # (G, a, b, P)
+    D1 = D + 1
+    return torch.cat(
+        [kron.reshape(G_, D1 * D1, -1), lin.reshape(G_, D1 * D1, -1), const.reshape(G_, D1 * D1, -1)], -1
+    )
+
+
+def product_weights(means: Tensor, scale_tril: Tensor) -> Tensor:
+    """Component-only factor of the augmented product precision (see :func:`product_features`).
+
+    means (P, K, Dj), scale_tril (P, K, Dj, Dj) -> W (P (Dj^2 + Dj + 1), K).
+    """
+    P, K, Dj = means.shape
+    Q = torch.cholesky_inverse(scale_tril)  # (P, K, Dj, Dj): Z^Sigma^{-1}
+    g = (Q @ means.unsqueeze(-1)).squeeze(-1)  # (P, K, Dj)
+    s = (means * g).sum(-1)  # (P, K)
+    return torch.cat(
+        [Q.permute(0, 2, 3, 1).reshape(P * Dj * Dj, K), g.permute(0, 2, 1).reshape(P * Dj, K), s], 0
+    )
+
+
+def augmented_product_precision(A_inv: Tensor, b_local: Tensor, mask: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
+    """The augmented product precision built directly from frames and components.
+
+    Same result as ``features @ weights`` (:func:`product_features`), without the
+    O(G P D^2 Dj^2) feature tensor: ``Y_{j,i} = L_{i,j}^{-1} C_{j,i}`` comes from one GEMM per
+    frame, the Gram ``sum_j Y^T Y`` from one batched product. Used for reproduction,
+    where frames are new at every call.
+
+    A_inv (G, P, Dj, D), b_local (G, P, Dj), mask (G, P), means (P, K, Dj),
+    scale_tril (P, K, Dj, Dj) -> (G, K, D+1, D+1).
+    """
+    G_, P, Dj, D = A_inv.shape
+    K = means.shape[1]
+    m = mask.to(A_inv.dtype)
+    eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
+    L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P, K, Dj, Dj)
+    B = torch.cat([A_inv, -b_local.unsqueeze(-1)], -1) * m[..., None, None]  # (G, P, Dj, D+1)
+    Bp = B.permute(1, 2, 0, 3).reshape(P, Dj, G_ * (D + 1))
+    Y = (L_inv.reshape(P, K * Dj, Dj) @ Bp).reshape(P, K, Dj, G_, D + 1)
+    v = (L_inv @ means.unsqueeze(-1)).squeeze(-1)  # (P, K, Dj)
+    Y[..., D] -= v.unsqueeze(-1) * m.transpose(0, 1)[:, None, None, :]  # Y is a fresh tensor
+    Yk = Y.permute(1, 3, 0, 2, 4).reshape(K, G_, P * Dj, D + 1)
+    return (Yk.transpose(-1, -2) @ Yk).transpose(0, 1)
+
+
+def augmented_product_cholesky(features: Tensor, weights: Tensor, D: int) -> Tensor:
+    """Cholesky factor of the augmented product precision, per frame set and component.
+
+    features (G, (D+1)^2, F), weights (F, K) -> L_aug (G, K, D+1, D+1) with
+    ``L_aug[..., :D, :D]`` the Cholesky factor of ``Lambda`` (3.2), last row
+    ``[-w^T, r]`` where ``L w = eta`` (so ``mu = L^{-T} w``, (3.3)) and
+    ``r^2 = c + jitter``, ``c = sum_j |u_j|^2 - |w|^2`` (module docstring).
+    """
+    G_ = features.shape[0]
+    K = weights.shape[-1]
+    lam = (features @ weights).reshape(G_, D + 1, D + 1, K).permute(0, 3, 1, 2)
+    jitter = torch.zeros(D + 1, D + 1, dtype=lam.dtype, device=lam.device)
+    jitter[D, D] = _AUG_JITTER
+    return G.cholesky(lam + jitter, "product precision (observed frames must be jointly full rank)")
+
 
 
 @dataclass
@@ -70,6 +158,7 @@ class _Observations:
     A_inv: Tensor
     b_local: Tensor
     group_mask: Tensor
+    features: Tensor | None = None
 
 
 class TPGMM(nn.Module):
@@ -198,31 +287,27 @@ class TPGMM(nn.Module):
         mask = fr.mask[group]  # (N, P)
         Z = (A_inv[group] @ X[:, None, :, None]).squeeze(-1) - b_local[group]
         Z = torch.where(mask[..., None], Z, torch.zeros((), dtype=X.dtype, device=X.device))
-        return _Observations(X, Z, mask, group, A_inv, b_local, fr.mask)
+        G_, P, Dj, D = A_inv.shape
+        features = None
+        if G_ * (D + 1) ** 2 * P * (Dj * Dj + Dj + 1) <= 2**25:  # <= 256 MiB in float64
+            features = product_features(A_inv, b_local, fr.mask)
+        return _Observations(X, Z, mask, group, A_inv, b_local, fr.mask, features)
 
     # ------------------------------------------------------------------ the product (3.1)-(3.3)
-    def _product_terms(self, A_inv: Tensor, b_local: Tensor, mask: Tensor, means=None, scale_tril=None):
-        """Precision-form product over the observed frames, per frame set and component.
+    def _augmented_cholesky(self, A_inv, b_local, mask, W=None, features=None, means=None, scale_tril=None) -> Tensor:
+        """Cholesky of the augmented product precision for G frame sets: (G, K, D+1, D+1).
 
-        A_inv (G, P, Dj, D), b_local (G, P, Dj), mask (G, P) ->
-        L_lam (G, K, D, D) Cholesky of ``Lambda``, eta (G, K, D) ``= Lambda mu``,
-        c (G, K) (see module docstring).
+        With precomputed ``features`` (EM: frames fixed during the fit) one GEMM with the
+        weights ``W``; otherwise built directly (:func:`augmented_product_precision`).
         """
-        means = self.means if means is None else means
-        scale_tril = self.scale_tril if scale_tril is None else scale_tril
-        Dj = scale_tril.shape[-1]
-        eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
-        L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P,K,Dj,Dj)
-        M = L_inv @ A_inv.unsqueeze(-3)  # (G, P, K, Dj, D)
-        u = (L_inv @ (means + b_local.unsqueeze(-2)).unsqueeze(-1)).squeeze(-1)  # (G, P, K, Dj)
-        m = mask.to(M.dtype)[..., None]  # (G, P, 1)
-        Mt = M.transpose(-1, -2) * m[..., None, None]  # masked (G, P, K, D, Dj)
-        lam = (Mt @ M).sum(-4)  # (G, K, D, D)
-        eta = (Mt @ u.unsqueeze(-1)).squeeze(-1).sum(-3)  # (G, K, D)
-        L_lam = G.cholesky(lam, "product precision (observed frames must be jointly full rank)")
-        w = torch.linalg.solve_triangular(L_lam, eta.unsqueeze(-1), upper=False).squeeze(-1)
-        c = (u.pow(2).sum(-1) * m).sum(-2) - w.pow(2).sum(-1)
-        return L_lam, eta, c
+        D = self.n_features
+        if features is not None:
+            return augmented_product_cholesky(features, W, D)
+        lam = augmented_product_precision(A_inv, b_local, mask, self.means if means is None else means,
+                                          self.scale_tril if scale_tril is None else scale_tril)
+        jitter = torch.zeros(D + 1, D + 1, dtype=lam.dtype, device=lam.device)
+        jitter[D, D] = _AUG_JITTER
+        return G.cholesky(lam + jitter, "product precision (observed frames must be jointly full rank)")
 
     def product_parameters(self, frames: Frames) -> tuple[Tensor, Tensor, Tensor]:
         """Differentiable product (3.1)-(3.3) / (4.1)-(4.3) for each entry of ``frames``.
@@ -237,9 +322,12 @@ class TPGMM(nn.Module):
                       fr.mask.reshape(-1, fr.n_frames), validate=False)
         A_inv = flat.inverse()
         b_local = (A_inv @ flat.safe_b().unsqueeze(-1)).squeeze(-1)
-        L_lam, eta, _ = self._product_terms(A_inv, b_local, flat.mask)
-        mean = torch.cholesky_solve(eta.unsqueeze(-1), L_lam).squeeze(-1)
-        cov = G.symmetrize(torch.cholesky_inverse(L_lam))
+        L_aug = self._augmented_cholesky(A_inv, b_local, flat.mask)
+        D = self.n_features
+        L = L_aug[..., :D, :D]
+        w = -L_aug[..., D, :D]
+        mean = torch.linalg.solve_triangular(L.transpose(-1, -2), w.unsqueeze(-1), upper=True).squeeze(-1)
+        cov = G.symmetrize(torch.cholesky_inverse(L))
         K, D = self.n_components, self.n_features
         mean = mean.reshape(*T, K, D)
         cov = cov.reshape(*T, K, D, D)
@@ -270,9 +358,13 @@ class TPGMM(nn.Module):
             Dj = L.shape[-1]
             lp = -0.5 * (maha + Dj * G.LOG_2PI) - G.half_log_det(L).unsqueeze(0)  # (N, P, K)
             return log_w + (lp * m.unsqueeze(-1)).sum(1)
-        L_lam, _, c = self._product_terms(obs.A_inv, obs.b_local, obs.group_mask, means, L)
-        half_logdet_lam = L_lam.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (G, K)
         D = self.n_features
+        L_aug = self._augmented_cholesky(
+            obs.A_inv, obs.b_local, obs.group_mask,
+            product_weights(means, L) if obs.features is not None else None, obs.features, means, L,
+        )
+        half_logdet_lam = L_aug.diagonal(dim1=-2, dim2=-1)[..., :D].log().sum(-1)  # (G, K)
+        c = L_aug[..., D, D].pow(2) - _AUG_JITTER  # (G, K)
         quad = (maha * m.unsqueeze(-1)).sum(1) - c[obs.group]  # (N, K)
         return log_w - 0.5 * (D * G.LOG_2PI + quad) + half_logdet_lam[obs.group]
 
@@ -467,14 +559,65 @@ class TPGMM(nn.Module):
         if covariance_type not in COVARIANCE_TYPES:
             raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
         x_in = self._check_query(x_in, frames)
-        w, mu, cov = self.product_parameters(frames)
-        T = mu.shape[:-2]
-        if T and x_in.shape[:-1] and torch.broadcast_shapes(T, x_in.shape[:-1]) != x_in.shape[:-1]:
+        frames = self._check_frames(frames)
+        D = self.n_features
+        i = G.as_index(input_dims, D, "input_dims")
+        o = G.as_index(output_dims, D, "output_dims")
+        if set(i) & set(o):
+            raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+        if x_in.shape[-1] != len(i):
+            raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
+        T = frames.batch_shape
+        if T and x_in.shape[:-1] and torch.broadcast_shapes(T, x_in.shape[:-1]) != torch.Size(x_in.shape[:-1]):
             raise ValueError(f"x_in: leading shape {tuple(x_in.shape[:-1])} does not match frames' {tuple(T)}")
-        cm = conditional_mixture(None, mu, cov, input_dims, output_dims, log_weights=self.log_weights)
-        if x_in.shape[-1] != cm.mean_in.shape[-1]:
-            raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={cm.mean_in.shape[-1]}")
-        return cm(x_in, covariance_type=covariance_type, return_weights=return_weights)
+        L = self._regression_cholesky(frames, o, i)  # (*T, K, Do+Di+1, Do+Di+1)
+        Do, Di = len(o), len(i)
+        L_oo, L_io, L_1o = L[..., :Do, :Do], L[..., Do:Do + Di, :Do], L[..., -1, :Do]
+        L_ii, L_1i = L[..., Do:Do + Di, Do:Do + Di], L[..., -1, Do:Do + Di]
+        x = x_in.unsqueeze(-2).unsqueeze(-1)  # (*Q, 1, Di, 1)
+        # marginal of the inputs: precision L_ii L_ii^T (Schur complement), residual L_ii^T x + l_1i
+        r_in = (L_ii.transpose(-1, -2) @ x).squeeze(-1) + L_1i
+        log_marg = G.half_log_det(L_ii) - 0.5 * (Di * G.LOG_2PI + r_in.pow(2).sum(-1))
+        h = torch.softmax(self.log_weights + log_marg, -1)  # (*S, K)
+        # conditional of the outputs: precision L_oo L_oo^T, mean -L_oo^{-T} (L_io^T x + l_1o)
+        rhs = (L_io.transpose(-1, -2) @ x).squeeze(-1) + L_1o  # (*S, K, Do)
+        mu_k = -torch.linalg.solve_triangular(L_oo.transpose(-1, -2), rhs.unsqueeze(-1), upper=True).squeeze(-1)
+        eye = torch.eye(Do, dtype=L.dtype, device=L.device)
+        W = torch.linalg.solve_triangular(L_oo, eye.expand_as(L_oo), upper=False)
+        cov_k = W.transpose(-1, -2) @ W
+        mean, cov = combine(h, mu_k, cov_k, covariance_type)
+        if return_weights:
+            return mean, cov, h
+        return mean, cov
+
+    def _regression_cholesky(self, frames: Frames, output_dims, input_dims) -> Tensor:
+        """Cholesky factor of the augmented product precision, variables ordered [O, I, 1].
+
+        With that order the factor holds GMR in precision form: ``L_oo`` factors the
+        conditional precision of the outputs, ``L_ii`` the marginal precision of the inputs
+        (the Schur complement), and the last row the linear terms. Unused dimensions
+        (neither input nor output) are marginalised first. (*T, K, Do+Di+1, Do+Di+1).
+        """
+        T = frames.batch_shape
+        fr = frames.expand(1) if not T else frames
+        P, D, Dj = fr.n_frames, self.n_features, self.local_features
+        flat = Frames(fr.A.reshape(-1, P, D, Dj), fr.b.reshape(-1, P, D), fr.mask.reshape(-1, P), validate=False)
+        A_inv = flat.inverse()
+        b_local = (A_inv @ flat.safe_b().unsqueeze(-1)).squeeze(-1)
+        lam = augmented_product_precision(A_inv, b_local, flat.mask, self.means, self.scale_tril)  # (G, K, D+1, D+1)
+        used = list(output_dims) + list(input_dims)
+        rest = [d for d in range(D) if d not in used]
+        order = torch.tensor(used + [D] + rest, device=lam.device)
+        lam = lam.index_select(-1, order).index_select(-2, order)
+        n = len(used) + 1
+        if rest:  # marginalise unused dims: Schur complement of their block
+            L_rr = G.cholesky(lam[..., n:, n:], "product precision")
+            S = torch.linalg.solve_triangular(L_rr, lam[..., n:, :n], upper=False)
+            lam = lam[..., :n, :n] - S.transpose(-1, -2) @ S
+        jitter = torch.zeros(n, n, dtype=lam.dtype, device=lam.device)
+        jitter[-1, -1] = _AUG_JITTER
+        L = G.cholesky(lam + jitter, "product precision (observed frames must be jointly full rank)")
+        return L.reshape(*(T if T else (1,)), *L.shape[-3:]) if T else L[0]
 
     def frame_importance(
         self,
