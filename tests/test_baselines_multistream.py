@@ -115,6 +115,8 @@ def test_components_per_frame():
         (lambda X, fr: MultiStreamGMR(3, 2, 3).regress(X[:4, :1], fr, [0], [1, 2]), "fitted"),
         (lambda X, fr: MultiStreamGMR(3, 2, 3).fit(X, fr).regress(X[:4, :1] * float("nan"), _frames(fr.A[0], fr.b[0]), [0], [1, 2]), "x_in"),
         (lambda X, fr: MultiStreamGMR(3, 2, 3).fit(X, fr).regress(X[:4, :1], _frames(torch.ones_like(fr.A[0]), fr.b[0]), [0], [1, 2]), "block-diagonal"),
+        (lambda X, fr: MultiStreamGMR(3, 2, 3).fit(X, SimpleNamespace(A=fr.A * 0, b=fr.b, mask=None)), "singular"),
+        (lambda X, fr: MultiStreamGMR(3, 2, 3).fit(X, fr).regress(X[:4, :1], SimpleNamespace(A=fr.A[0] * 0, b=fr.b[0], mask=None), [0], [1, 2]), "singular"),
     ],
 )
 def test_bad_input(call, arg):

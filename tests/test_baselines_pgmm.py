@@ -109,6 +109,14 @@ def test_bad_input(call, arg):
         call(X, frames)
 
 
+def test_constant_task_parameters_reduce_to_a_gmm():
+    X, frames, lengths, *_ = _linear_task(M=3, T=30)
+    A, b = frames.A[0], frames.b[0]
+    model = PGMM(3, 1, 2).fit(X, _frames(A, b), lengths=lengths)
+    assert model.coefficients.shape[-1] == 1  # only the offset: an ordinary GMM
+    assert torch.isfinite(model.centres(_frames(A, b))).all()
+
+
 def test_float32_matches_float64_with_few_redundant_task_parameters():
     # 3 demonstrations, 2 frames (one fixed): most task-parameter directions carry only
     # rounding noise, which must not be whitened into huge features in float32

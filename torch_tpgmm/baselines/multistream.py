@@ -193,7 +193,10 @@ class MultiStreamGMR(nn.Module):
         if bool((off.abs() > 1e-9 * scale.clamp_min(1.0)).any()):
             raise ValueError("frames.A: must not mix input_dims and output_dims (block-diagonal) for multi-streams GMR")
         # the input seen from each frame: A_II^{-1} (x_I - b_I)  -> (T, P, Di)
-        z_in = torch.linalg.solve(A_ii, (x.unsqueeze(-2) - b[..., i]).unsqueeze(-1)).squeeze(-1)
+        z_in, info = torch.linalg.solve_ex(A_ii, (x.unsqueeze(-2) - b[..., i]).unsqueeze(-1))
+        if bool((info != 0).any()) or not bool(torch.isfinite(z_in).all()):
+            raise ValueError("frames.A: a frame is singular on input_dims (cannot project the input into it)")
+        z_in = z_in.squeeze(-1)
         if self.temporal:
             # (2.29)-(2.33) in each frame, weights from that frame's forward variable
             zt = z_in.expand(x.shape[0], self.n_frames, len(i)) if z_in.dim() == 3 else None

@@ -94,7 +94,10 @@ def project(A: Tensor, b: Tensor, X: Tensor) -> Tensor:
     """
     diff = (X.unsqueeze(-2) - b).unsqueeze(-1)
     if A.shape[-1] == A.shape[-2]:
-        return torch.linalg.solve(A, diff).squeeze(-1)
+        z, info = torch.linalg.solve_ex(A, diff)
+        if bool((info != 0).any()) or not bool(torch.isfinite(z).all()):
+            raise ValueError("frames.A: a frame is singular (cannot project into it)")
+        return z.squeeze(-1)
     return torch.linalg.lstsq(A, diff).solution.squeeze(-1)
 
 
@@ -177,7 +180,7 @@ class PGMM(nn.Module):
     def _omega(self, Q: Tensor) -> Tensor:
         """``Omega = [features(Q); 1]``: (..., q) -> (..., r + 1)."""
         f = self._feat(Q)
-        return torch.cat([f, torch.ones_like(f[..., :1])], -1)
+        return torch.cat([f, f.new_ones(*f.shape[:-1], 1)], -1)  # (works with r = 0 features too)
 
     def raw_coefficients(self) -> Tensor:
         """``Z~_i`` of (3.10) on the raw vector ``[Q; 1]``: (K, D, q + 1)."""
