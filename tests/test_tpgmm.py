@@ -535,3 +535,42 @@ def test_regress_x_in_frames_length_mismatch_is_value_error(via_model, via_task)
     frames = via_point_ground_truth(via_task.situations, 100)[1][3]
     with pytest.raises(ValueError, match="x_in"):
         via_model.regress(via_task.X[:50, :1], frames, T_IN, X_OUT)
+
+
+# ---------------------------------------------------------------- the NumPy reference of bench/
+def _bench_modules():
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    if str(bench) not in sys.path:
+        sys.path.insert(0, str(bench))
+    import bench_tpgmm
+    import numpy_tpgmm
+
+    return numpy_tpgmm, bench_tpgmm
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_numpy_reference_gives_the_same_parameters(masked):
+    """bench/numpy_tpgmm.py, a literal (3.4)-(3.7) / (4.4)-(4.6), equals TPGMM.fit from the same init."""
+    from torch_tpgmm import init as initialisers
+
+    numpy_tpgmm, bench_tpgmm = _bench_modules()
+    X, fr, L = bench_tpgmm.sweeping_task(2, 60)  # P = 4, D = 5, frames moving at every step
+    mask = None
+    if masked:
+        m = torch.ones(X.shape[0], 4, dtype=torch.bool)
+        m[:60, 2] = False  # a dust spot unseen in demo 0
+        m[80:100, 3] = False  # another one hidden for a while in demo 1
+        A, b = fr.A.clone(), fr.b.clone()
+        A[~m], b[~m] = float("nan"), float("nan")
+        fr, mask = Frames(A, b, m), m.numpy()
+    K, n_iter = 4, 8
+    R = initialisers.kbins(X.shape[0], K, L, dtype=F64).numpy()
+    A_np = np.where(mask[..., None, None], fr.A.numpy(), np.eye(5)) if masked else fr.A.numpy()
+    b_np = np.where(mask[..., None], fr.b.numpy(), 0.0) if masked else fr.b.numpy()
+    (pi, mu, sig), hist = numpy_tpgmm.fit(X.numpy(), A_np, b_np, R, n_iter, mask=mask)
+    tp = TPGMM(K, 4, 5, dtype=F64).fit(X, fr, lengths=L, max_iter=n_iter, tol=0)
+    np.testing.assert_allclose(tp.weights.detach().numpy(), pi, atol=1e-10, rtol=0)
+    np.testing.assert_allclose(tp.means.detach().numpy(), mu, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(tp.covariances.detach().numpy(), sig, atol=1e-9, rtol=1e-9)
+    # ours records the log-likelihood after each M-step, i.e. E-steps 1..n; the reference 0..n-1
+    np.testing.assert_allclose(tp.log_likelihood_history_.numpy()[:-1], hist[1:], atol=1e-9, rtol=0)
