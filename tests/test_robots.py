@@ -89,27 +89,30 @@ def test_joint_limit_penalty_and_finetune_reduces_loss():
     assert hist.reduction > 0.9
 
 
-def test_dmp_fk_gradcheck():
+@pytest.mark.parametrize("forcing", ["wls", "gmr2"])
+def test_dmp_fk_gradcheck(forcing):
+    """DMP (5.1)-(5.3) rollout in joint space -> FK -> task loss: gradients w.r.t. the forcing
+    parameters (WLS weights / the GMR2 GMM's means) and the goal."""
     dmp_mod = pytest.importorskip("torch_tpgmm.dmp")
     from torch_tpgmm.robot_skills import dmp_fk_rollout
     robot = K.load_robot("wam")
     dt = 0.02
     s = torch.linspace(0, 1, 40, dtype=torch.float64)[:, None]
-    demo = torch.tensor([0, 0.8, 0, 1.6, 0, 0.6, 0.0], dtype=torch.float64) + 0.3 * (s * (3 - 2 * s)) * s
-    dmp = dmp_mod.DMP(7, 5, forcing="wls").to(torch.float64)
+    demo = (torch.tensor([0, 0.8, 0, 1.6, 0, 0.6, 0.0], dtype=torch.float64)
+            + 0.3 * s * s * (3 - 2 * s) + 0.05 * torch.sin(6 * s))
+    dmp = dmp_mod.DMP(7, 4, forcing=forcing, dtype=torch.float64)
     dmp.fit(demo, dt)
-    goal = demo[-1].clone().requires_grad_(True)
     target = torch.tensor([0.4, 0.1, 0.5], dtype=torch.float64)
+    pname = "weights" if forcing == "wls" else "gmm.means"
+    p0 = dict(dmp.named_parameters())[pname].detach().clone()
 
-    def loss(goal):
-        q, poses = dmp_fk_rollout(dmp, robot, 20, dt, y0=demo[0], goal=goal)
-        return ((poses[..., -1, :3, 3] - target) ** 2).sum()
-    assert torch.autograd.gradcheck(loss, (goal,))
-    params = [p for p in dmp.parameters() if p.is_floating_point()]
-    if params:
-        q, poses = dmp_fk_rollout(dmp, robot, 20, dt, y0=demo[0], goal=demo[-1])
-        poses[..., :3, 3].sum().backward()
-        assert any(p.grad is not None for p in params)
+    def loss(param, goal):
+        y, _, _ = torch.func.functional_call(dmp, {pname: param}, (15, dt), {"y0": demo[0], "goal": goal})
+        poses = robot.forward_kinematics(y, limits="ignore")
+        return ((poses[..., -1, :3, 3] - target) ** 2).sum() + 1e-2 * (poses[..., :3, 3] ** 2).sum()
+    assert torch.autograd.gradcheck(loss, (p0.requires_grad_(True), demo[-1].clone().requires_grad_(True)))
+    q, poses = dmp_fk_rollout(dmp, robot, 15, dt, y0=demo[0], goal=demo[-1])
+    assert q.shape == (15, 7) and poses.shape == (15, 4, 4)
 
 
 def _load_example(name):

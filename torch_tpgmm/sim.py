@@ -153,6 +153,21 @@ class Demonstration:
         return self.pose[..., :3, 3]
 
 
+try:
+    from scipy.linalg import lapack as _LAPACK
+except ImportError:  # pragma: no cover
+    _LAPACK = None
+
+
+def _spd_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Solve A X = B for symmetric positive definite A (LAPACK dposv: Cholesky; ~4x less
+    call overhead than numpy.linalg.solve on 7x7 systems); falls back to a general solve."""
+    if _LAPACK is None:
+        return np.linalg.solve(A, B)
+    _, x, info = _LAPACK.dposv(A, B)
+    return x if info == 0 else np.linalg.solve(A, B)
+
+
 def _pb():
     import pybullet
     return pybullet
@@ -217,6 +232,7 @@ class RobotSim:
             R = np.array(p.getMatrixFromQuaternion(st[3])).reshape(3, 3)
             self._ee_local.append((-R.T @ np.array(st[2])).tolist())
         self._step_count = 0
+        self._eye_cache: Dict[int, np.ndarray] = {}
         self._ee_cache = (-1, None, None)
         self.pushes: List[Push] = []
         self.objects: Dict[str, int] = {}
@@ -224,6 +240,7 @@ class RobotSim:
         lo, hi = self.robot.joint_limits()
         self.lower, self.upper = lo.numpy(), hi.numpy()
         self.n = len(self.joint_indices)
+        self._zeros = np.zeros(self.n)
         self.reset(np.clip(np.zeros(self.n), self.lower, self.upper))
 
     # ------------------------------------------------------------------------------ basics
@@ -378,47 +395,58 @@ class RobotSim:
         if K is None:
             K = 900.0
         if np.ndim(K) == 0:
-            Kb = np.eye(3) * float(K)
-            K = np.broadcast_to(Kb, (E, 3, 3))
+            Ks = np.eye(3) * float(K)
+            K = (Ks,) * E
             if D is None:
-                D = np.broadcast_to(2.0 * zeta * np.sqrt(Kb), (E, 3, 3))
-        elif np.shape(K) != (E, 3, 3):
-            K = np.broadcast_to(np.asarray(K, dtype=np.float64), (E, 3, 3))
+                D = (2.0 * zeta * np.sqrt(float(Ks[0, 0])) * np.eye(3),) * E
+        else:
+            K = np.asarray(K, dtype=np.float64).reshape(-1, 3, 3)
+            K = (K[0],) * E if len(K) == 1 else K
         if D is None:
-            D = damping_from_stiffness(K, zeta)
-        elif np.shape(D) != (E, 3, 3):
-            D = np.broadcast_to(np.asarray(D, dtype=np.float64), (E, 3, 3))
-        acc = np.empty(3 * E)
-        if feedforward and xd_des is not None:
-            vel_err = np.asarray(xd_des, dtype=np.float64).reshape(E, 3) - tw[:, :3]
+            D = damping_from_stiffness(np.stack(K), zeta)
+        elif np.ndim(D) == 2:
+            D = (np.asarray(D, dtype=np.float64),) * E
+        ff = feedforward and xd_des is not None
+        if ff:
+            xd_des = np.asarray(xd_des, dtype=np.float64).reshape(E, 3)
+        if feedforward and xdd_des is not None:
+            xdd_des = np.asarray(xdd_des, dtype=np.float64).reshape(E, 3)
         else:
-            vel_err = -tw[:, :3]
-        for e in range(E):
-            a = K[e] @ (x_des[e] - x[e]) + D[e] @ vel_err[e]
-            if feedforward and xdd_des is not None:
-                a += np.asarray(xdd_des, dtype=np.float64).reshape(E, 3)[e]
-            acc[3 * e:3 * e + 3] = a
+            xdd_des = None
+        parts = []
         if orientation:
-            R_des = np.broadcast_to(np.asarray(R_des, dtype=np.float64), (E, 3, 3))
-            aro = np.empty(3 * E)
-            for e in range(E):
-                S = R_des[e] @ R[e].T   # 0.5 vee(S - S^T) = 0.5 sum_i r_i x r*_i
-                eo = 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
-                aro[3 * e:3 * e + 3] = k_rot * eo - 2.0 * zeta * np.sqrt(k_rot) * tw[e, 3:]
-            Jt = np.concatenate([J[:, :3, :].reshape(3 * E, self.n), J[:, 3:, :].reshape(3 * E, self.n)], 0)
-            a = np.concatenate([acc, aro])
+            R_des = np.asarray(R_des, dtype=np.float64).reshape(-1, 3, 3)
+            c_rot = 2.0 * zeta * np.sqrt(k_rot)
+        for e in range(E):
+            v = tw[e, :3]
+            acc = K[e] @ (x_des[e] - x[e]) + D[e] @ ((xd_des[e] - v) if ff else -v)
+            if xdd_des is not None:
+                acc = acc + xdd_des[e]
+            parts.append(acc)
+            if orientation:
+                S = R_des[e if len(R_des) > 1 else 0] @ R[e].T   # 0.5 vee(S - S^T) = 0.5 sum_i r_i x r*_i
+                eo = np.array((S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]))
+                parts.append((0.5 * k_rot) * eo - c_rot * tw[e, 3:])
+        if orientation:
+            Jt = J.reshape(6 * E, self.n)                                  # rows per end link [v; w]
         else:
-            Jt, a = J[:, :3, :].reshape(3 * E, self.n), acc
+            Jt = J[:, :3, :].reshape(3 * E, self.n)
+        a = np.concatenate(parts) if len(parts) > 1 else parts[0]
         M = self.mass_matrix(q)
-        bias = self.inverse_dynamics(q, qd, np.zeros(self.n))
-        MinvJT = np.linalg.solve(M, Jt.T)                          # (n, m)
-        A = Jt @ MinvJT
-        A.flat[::A.shape[0] + 1] += 1e-8
-        Lam = np.linalg.inv(A)
+        bias = self.inverse_dynamics(q, qd, self._zeros)
+        MinvJT = _spd_solve(M, Jt.T)                                       # (n, m)
         q_rest = q if q_rest is None else q_rest
         tau0 = M @ (k_null * (q_rest - q) - 2.0 * np.sqrt(k_null) * qd)
-        # J^T Lam a + N^T tau0 with N^T = I - J^T Lam J M^-1
-        return Jt.T @ (Lam @ (a - MinvJT.T @ tau0)) + tau0 + bias
+        # J^T Lam (a - J M^-1 tau0) + tau0 = J^T Lam a + N^T tau0, N^T = I - J^T Lam J M^-1
+        m = Jt.shape[0]
+        F = _spd_solve(Jt @ MinvJT + self._eps_eye(m), a - MinvJT.T @ tau0)
+        return Jt.T @ F + tau0 + bias
+
+    def _eps_eye(self, m: int) -> np.ndarray:
+        e = self._eye_cache.get(m)
+        if e is None:
+            e = self._eye_cache[m] = 1e-8 * np.eye(m)
+        return e
 
     # ------------------------------------------------------------------------------ execution
     def _record(self, n_steps, control, x_ref, q_ref=None) -> Execution:
