@@ -1,0 +1,206 @@
+"""The README's main job: learn a task-parameterized skill and reproduce it in new situations.
+
+Steps (all on built-in data, headless):
+
+1. demonstrations of the reaching skill with frames that move during each demonstration
+   (``data.synthetic.reaching_task``);
+2. one TP-GMM fitted by EM (3.4)-(3.7), then refined by gradient on the exact
+   likelihood;
+3. TP-GMR reproductions (3.8)-(3.9) in the demonstrated situations, in new situations
+   inside the demonstrated range (interpolation) and beyond it (extrapolation), and with
+   the target frame occluded for part of the movement (Ch. 4), against the known ground
+   truth; a plain GMM on [t, x] (no task parameters) as the reference;
+4. figures (PNG) and ``metrics.json`` in the output folder.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from ..data.synthetic import reaching_ground_truth, reaching_task, sample_reaching_situations
+from ..frames import Frames
+from ..gmm import GMM
+from ..tpgmm import TPGMM
+
+__all__ = ["run"]
+
+
+def _rms(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """RMS Euclidean error over time: (..., T, d) -> (...)."""
+    return (a - b).pow(2).sum(-1).mean(-1).sqrt()
+
+
+def _median_ms(fn, repeats: int = 7) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * sorted(times)[len(times) // 2]
+
+
+def run(out: str | Path = "results", n_demos: int = 8, n_components: int = 8, seed: int = 0, quick: bool = False) -> dict:
+    """Run the demo; write figures and ``metrics.json`` into ``out``; return the metrics."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    dtype = torch.float64
+    n_steps = 100 if quick else 200
+    demos = reaching_task(n_demos=n_demos, n_steps=n_steps, moving=True, seed=seed, dtype=dtype)
+
+    # 2. learning ------------------------------------------------------------
+    t0 = time.perf_counter()
+    model = TPGMM(n_components, n_frames=2, n_features=3, dtype=dtype)
+    model.fit(demos.X, demos.frames, lengths=demos.lengths, init="kbins", max_iter=200, reg_covar=1e-4)
+    fit_s = time.perf_counter() - t0
+    ll_em = float(model.score(demos.X, demos.frames).detach())
+    # gradient refinement of the exact product likelihood (kept apart: it may reshape the
+    # local models of frames that are irrelevant in a phase, which the EM model keeps
+    # faithful to each frame's data — what the occlusion cases below rely on)
+    refined = copy.deepcopy(model).refine(demos.X, demos.frames, steps=30 if quick else 100, lr=5e-3)
+    ll_refined = float(refined.score(demos.X, demos.frames).detach())
+    plain = GMM(n_components, 3, dtype=dtype).fit(demos.X, lengths=demos.lengths)
+
+    t_in = demos.X[: n_steps, :1]  # the time input (T, 1)
+
+    def reproduce(frames: Frames):
+        with torch.no_grad():
+            mean, cov = model.regress(t_in.expand(*frames.batch_shape[:-1], n_steps, 1), frames, [0], [1, 2])
+        return mean, cov
+
+    # 3. reproductions -----------------------------------------------------------
+    gen = torch.Generator().manual_seed(seed + 1)
+    cases = {
+        "demonstrated": demos.situations,
+        "interpolation": sample_reaching_situations(20, gen, spread=1.0, dtype=dtype),
+        "extrapolation": sample_reaching_situations(20, gen, spread=1.5, dtype=dtype),
+    }
+    metrics: dict = {
+        "task": "2-D reaching with start and target frames moving during each demonstration",
+        "n_demos": n_demos, "n_steps": n_steps, "n_components": n_components,
+        "em_iterations": model.n_iter_, "em_converged": bool(model.converged_),
+        "fit_seconds": round(fit_s, 3),
+        "log_likelihood_em": round(ll_em, 4), "log_likelihood_refined": round(ll_refined, 4),
+        "reproduction": {},
+    }
+    with torch.no_grad():
+        plain_mean, _ = plain.regress(t_in, [0], [1, 2])
+    results = {}
+    for name, sit in cases.items():
+        X_true, frames = reaching_ground_truth(sit, n_steps, moving=True, dtype=dtype)
+        mean, cov = reproduce(frames)
+        err = _rms(mean, X_true[..., 1:])
+        goal = (mean[:, -1] - X_true[:, -1, 1:]).norm(dim=-1)
+        base = _rms(plain_mean.expand_as(mean), X_true[..., 1:])
+        results[name] = (X_true, frames, mean, cov)
+        with torch.no_grad():
+            mean_ref, _ = refined.regress(t_in.expand(*frames.batch_shape[:-1], n_steps, 1), frames, [0], [1, 2])
+        metrics["reproduction"][name] = {
+            "situations": int(X_true.shape[0]),
+            "rms_error_m_median": round(float(err.median()), 4),
+            "rms_error_m_max": round(float(err.max()), 4),
+            "goal_error_m_median": round(float(goal.median()), 4),
+            "plain_gmm_rms_error_m_median": round(float(base.median()), 4),
+            "refined_tpgmm_rms_error_m_median": round(float(_rms(mean_ref, X_true[..., 1:]).median()), 4),
+        }
+
+    # occlusion: the target frame is not seen during the first 60% of the movement (Ch. 4)
+    X_true, frames = reaching_ground_truth(cases["interpolation"], n_steps, moving=True, dtype=dtype)
+    seen = torch.ones(frames.mask.shape, dtype=torch.bool)
+    seen[:, : int(0.6 * n_steps), 1] = False
+    occluded = frames.with_mask(seen)
+    mean_occ, _ = reproduce(occluded)
+    metrics["reproduction"]["target_occluded_first_60pct"] = {
+        "rms_error_m_median": round(float(_rms(mean_occ, X_true[..., 1:]).median()), 4),
+        "goal_error_m_median": round(float((mean_occ[:, -1] - X_true[:, -1, 1:]).norm(dim=-1).median()), 4),
+    }
+    # only the start frame observed (Fig. 4.9): the reproduction is the demonstrations'
+    # average movement as seen from the start frame, carried by the new start frame
+    only_start = frames.with_mask(torch.tensor([True, False]))
+    mean_avg, _ = reproduce(only_start)
+    local = demos.frames.project(demos.X)[:, 0].reshape(n_demos, n_steps, 3).mean(0)  # (T, 3) in frame 1
+    expected = only_start.select([0]).to_global(local.unsqueeze(-2).expand(*frames.batch_shape, 1, 3))[..., 0, 1:]
+    metrics["reproduction"]["only_start_frame"] = {
+        "rms_to_average_demonstration_m_median": round(float(_rms(mean_avg, expected).median()), 4),
+        "rms_to_ground_truth_m_median": round(float(_rms(mean_avg, X_true[..., 1:]).median()), 4),
+    }
+
+    # frame importance (4.7)-(4.9) along the first new situation
+    imp = model.frame_importance(t_in, results["interpolation"][1][0], [0], [1, 2])
+    metrics["frame_importance"] = {
+        "start_frame_first_10pct": round(float(imp[: n_steps // 10, 0].mean()), 3),
+        "target_frame_last_10pct": round(float(imp[-(n_steps // 10):, 1].mean()), 3),
+    }
+    # timing of reproduction: whole trajectory and one control step (new frames each step)
+    fr1 = results["interpolation"][1][0]
+    metrics["timing_ms"] = {
+        "tp_gmr_full_trajectory": round(_median_ms(lambda: reproduce(fr1)), 3),
+        "tp_gmr_one_step": round(_median_ms(lambda: model.regress(t_in[:1], fr1[:1], [0], [1, 2])), 3),
+    }
+
+    _figures(out, demos, model, results, mean_occ, occluded, imp, t_in)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    torch.save(model.state_dict(), out / "tpgmm_reaching.pt")
+    return metrics
+
+
+def _figures(out: Path, demos, model, results, mean_occ, occluded, imp, t_in):
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from .. import plotting as plots
+
+    # demonstrations with their (moving) frames
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for m in range(demos.n_demos):
+        Xm, fm = demos.demo(m)
+        ax.plot(Xm[:, 1], Xm[:, 2], color=f"C{m}", lw=1.5)
+        plots.plot_frames(ax, fm[:: max(1, len(Xm) // 4)], scale=0.08, dims=(1, 2))
+    ax.set_title("Demonstrations and their moving frames")
+    ax.set_aspect("equal", "datalim")
+    fig.savefig(out / "demonstrations.png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+    # the model seen from each frame (Fig. 4.3 style)
+    fig, axs = plt.subplots(1, model.n_frames, figsize=(5 * model.n_frames, 4.5))
+    Z = demos.frames.project(demos.X)  # (N, P, 3)
+    for j, ax in enumerate(axs):
+        ax.plot(Z[:, j, 1], Z[:, j, 2], ".", ms=1.5, color="0.6")
+        with torch.no_grad():
+            plots.plot_gmm_ellipses(ax, model.means[j], model.covariances[j], dims=(1, 2), color="C3")
+        ax.set_title(f"seen from frame {j + 1}")
+        ax.set_aspect("equal", "datalim")
+    fig.savefig(out / "model_in_frames.png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+    # reproductions in new situations
+    fig, axs = plt.subplots(1, 3, figsize=(16, 5))
+    for ax, name in zip(axs, ["interpolation", "extrapolation"]):
+        X_true, frames, mean, cov = results[name]
+        for k in range(min(6, X_true.shape[0])):
+            ax.plot(X_true[k, :, 1], X_true[k, :, 2], "k--", lw=0.8)
+            ax.plot(mean[k, :, 0], mean[k, :, 1], color=f"C{k}", lw=1.8)
+            plots.plot_frames(ax, frames[k, ::50], scale=0.08, dims=(1, 2))
+        ax.set_title(f"TP-GMR, new situations: {name}\n(dashed: ground truth)")
+        ax.set_aspect("equal", "datalim")
+    X_true, frames, _, _ = results["interpolation"]
+    ax = axs[2]
+    for k in range(min(6, X_true.shape[0])):
+        ax.plot(X_true[k, :, 1], X_true[k, :, 2], "k--", lw=0.8)
+        ax.plot(mean_occ[k, :, 0], mean_occ[k, :, 1], color=f"C{k}", lw=1.8)
+    ax.set_title("target frame occluded\nfor the first 60% of the movement")
+    ax.set_aspect("equal", "datalim")
+    fig.savefig(out / "reproductions.png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+    # importance of the frames along one reproduction (Fig. 4.4 bottom)
+    fig, ax = plt.subplots(figsize=(6, 2.5))
+    plots.plot_frame_importance(ax, t_in[:, 0], imp, labels=["start frame", "target frame"])
+    fig.savefig(out / "frame_importance.png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
