@@ -21,6 +21,7 @@ the mean only (its covariance needs ``condition(...).to_mvn()`` per query, also 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -49,7 +50,13 @@ def demos_txy(n_demos: int, n_steps: int, seed: int = 0) -> tuple[torch.Tensor, 
     return torch.cat(rows), [n_steps] * n_demos
 
 
+MIN_TIMES: dict[int, float] = {}  # id(fn) -> best run, reported beside the medians
+
+
 def median_time(fn, repeats: int, warmup: int = 1) -> float:
+    """Median wall time of ``repeats`` runs after ``warmup`` runs (the minimum is kept in
+    ``MIN_TIMES`` under the last call's key ``-1``: on shared machines the best run is the
+    least disturbed one)."""
     for _ in range(warmup):
         fn()
     times = []
@@ -57,7 +64,19 @@ def median_time(fn, repeats: int, warmup: int = 1) -> float:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
+    MIN_TIMES[-1] = min(times)
     return statistics.median(times)
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else float("nan")
+
+
+def load_average() -> str:
+    try:
+        return "load average %.1f %.1f %.1f" % os.getloadavg()
+    except OSError:
+        return "load average n/a"
 
 
 def start_parameters(X, K, lengths):
@@ -90,7 +109,9 @@ def bench_em(X, lengths, K, n_iter, repeats):
     Xn = X.numpy()
     start = start_parameters(X, K, lengths)
     ours_total = median_time(lambda: ours_fit(X, start, n_iter), repeats)
+    ours_best = MIN_TIMES[-1]
     sk_total = median_time(lambda: sklearn_fit(Xn, start, n_iter), repeats)
+    sk_best = MIN_TIMES[-1]
     ours_1 = median_time(lambda: ours_fit(X, start, 1), repeats)
     ours_n1 = median_time(lambda: ours_fit(X, start, n_iter + 1), repeats)
     sk_1 = median_time(lambda: sklearn_fit(Xn, start, 1), repeats)
@@ -104,7 +125,7 @@ def bench_em(X, lengths, K, n_iter, repeats):
     )
     ms = 1e3 / n_iter
     res = dict(
-        ours_total=ours_total * ms, sk_total=sk_total * ms,
+        ours_total=ours_total * ms, sk_total=sk_total * ms, ours_best=ours_best * ms, sk_best=sk_best * ms,
         ours_marginal=max(ours_n1 - ours_1, 0.0) * ms, sk_marginal=max(sk_n1 - sk_1, 0.0) * ms,
         max_param_diff=diff, model=ours_fitted,
     )
@@ -121,11 +142,13 @@ def bench_gmr(model, n_query, repeats, with_condition_loop=True):
     idx = np.array([0])
     out = {}
     out["ours_regress"] = median_time(lambda: regress(w, mu, cov, tq, [0], [1, 2]), repeats)
+    out["ours_regress_best"] = MIN_TIMES[-1]
     cm = conditional_mixture(w, mu, cov, [0], [1, 2])
     out["ours_precomputed"] = median_time(lambda: cm(tq), repeats)
     with torch.no_grad():
         out["ours_module_nograd"] = median_time(lambda: model.regress(tq, [0], [1, 2]), repeats)
     out["gmr_predict"] = median_time(lambda: ref_model.predict(idx, tq_np), repeats)
+    out["gmr_predict_best"] = MIN_TIMES[-1]
     if with_condition_loop:
         def loop():
             return [ref_model.condition(idx, q).to_mvn() for q in tq_np]
@@ -134,6 +157,7 @@ def bench_gmr(model, n_query, repeats, with_condition_loop=True):
     mean, _ = regress(w, mu, cov, tq, [0], [1, 2])
     out["max_mean_diff"] = float(np.abs(mean.numpy() - ref_model.predict(idx, tq_np)).max())
     return {k: (v * 1e3 if not k.startswith("max") else v) for k, v in out.items()}
+
 
 
 def bench_scaling(K, sizes, n_iter, repeats, with_sklearn):
@@ -189,31 +213,32 @@ def main(argv=None):
     import gmr
 
     print(f"torch {torch.__version__} ({torch.get_num_threads()} threads), scikit-learn {sklearn.__version__}, "
-          f"gmr {gmr.__version__}, numpy {np.__version__}; float64 CPU; median of {repeats} runs")
+          f"gmr {gmr.__version__}, numpy {np.__version__}; float64 CPU; median of {repeats} runs; {load_average()}")
 
     X, lengths = demos_txy(n_demos, n_steps)
     em = bench_em(X, lengths, K, n_iter, repeats)
     print(f"\n== EM: N={X.shape[0]} ({n_demos} demos x {n_steps}), D=3, K={K}, full, {n_iter} iterations, same start ==")
-    print(f"{'':10s} {'total ms/it':>12s} {'marginal ms/it':>15s}")
-    print(f"{'ours':10s} {em['ours_total']:12.3f} {em['ours_marginal']:15.3f}")
-    print(f"{'sklearn':10s} {em['sk_total']:12.3f} {em['sk_marginal']:15.3f}")
-    r_tot = em["ours_total"] / em["sk_total"]
-    r_mar = em["ours_marginal"] / em["sk_marginal"] if em["sk_marginal"] > 0 else float("nan")
-    print(f"ratio ours/sklearn: total {r_tot:.3f} (1/{1 / r_tot:.1f}), marginal {r_mar:.3f} (1/{1 / r_mar:.1f}); "
+    print(f"{'':10s} {'total ms/it':>12s} {'marginal ms/it':>15s} {'best total ms/it':>17s}")
+    print(f"{'ours':10s} {em['ours_total']:12.3f} {em['ours_marginal']:15.3f} {em['ours_best']:17.3f}")
+    print(f"{'sklearn':10s} {em['sk_total']:12.3f} {em['sk_marginal']:15.3f} {em['sk_best']:17.3f}")
+    r_tot = _ratio(em["ours_total"], em["sk_total"])
+    r_mar = _ratio(em["ours_marginal"], em["sk_marginal"])
+    print(f"ratio ours/sklearn: total {r_tot:.3f} (1/{_ratio(1, r_tot):.1f}), marginal {r_mar:.3f} (1/{_ratio(1, r_mar):.1f}); "
           f"target <= 0.2 -> {'OK' if max(r_tot, r_mar) <= 0.2 else 'MISSED'}")
+    print(f"best-of ratio ours/sklearn: {_ratio(em['ours_best'], em['sk_best']):.3f}")
     print(f"max |ours - sklearn| over weights, means, covariances after {n_iter} iterations: {em['max_param_diff']:.2e}")
 
     n_query = 100 if tiny else 1000
     gm = bench_gmr(em["model"], n_query, repeats, with_condition_loop=not tiny)
     print(f"\n== GMR: {n_query} queries, K={K}, 1 input, 2 outputs, fixed model ==")
-    print(f"ours regress() (mean + covariance, from raw parameters): {gm['ours_regress']:.3f} ms")
+    print(f"ours regress() (mean + covariance, from raw parameters): {gm['ours_regress']:.3f} ms (best {gm['ours_regress_best']:.3f})")
     print(f"ours ConditionalMixture (precomputed, mean + covariance): {gm['ours_precomputed']:.3f} ms")
     print(f"ours GMM.regress under no_grad:                           {gm['ours_module_nograd']:.3f} ms")
-    print(f"gmr GMM.predict (mean only):                              {gm['gmr_predict']:.3f} ms")
+    print(f"gmr GMM.predict (mean only):                              {gm['gmr_predict']:.3f} ms (best {gm['gmr_predict_best']:.3f})")
     if "gmr_condition_loop" in gm:
         print(f"gmr condition().to_mvn() per query (mean + covariance):   {gm['gmr_condition_loop']:.1f} ms")
-    speed = gm["gmr_predict"] / gm["ours_regress"]
-    print(f"speed-up gmr.predict / ours regress(): {speed:.1f}x (ratio ours/theirs {1 / speed:.3f}); "
+    speed = _ratio(gm["gmr_predict"], gm["ours_regress"])
+    print(f"speed-up gmr.predict / ours regress(): {speed:.1f}x (ratio ours/theirs {_ratio(1, speed):.3f}); "
           f"target >= 5x -> {'OK' if speed >= 5 else 'MISSED'}; max |mean diff| {gm['max_mean_diff']:.1e}")
 
     rows = bench_scaling(K, sizes, scale_iter, scale_repeats, with_sklearn=not args.no_sklearn_scaling)
@@ -225,7 +250,7 @@ def main(argv=None):
     for r in rows:
         line = f"{r['N']:>10d} {r['iters']:>4d} {r['ours']:11.2f} {r['ours'] / (r['N'] / 1e4):12.3f}"
         if "sklearn" in r:
-            line += f" {r['sklearn']:14.2f} {r['ours'] / r['sklearn']:7.3f}"
+            line += f" {r['sklearn']:14.2f} {_ratio(r['ours'], r['sklearn']):7.3f}"
         print(line)
     if len(rows) > 1:
         slope = np.polyfit(np.log([r["N"] for r in rows]), np.log([max(r["ours"], 1e-9) for r in rows]), 1)[0]
@@ -233,6 +258,7 @@ def main(argv=None):
 
     if args.profile:
         profile_em(X, lengths, K, 20 if not tiny else 3)
+    print(f"\n{load_average()} at the end (2 shared cores: above ~1 the timings are disturbed)")
 
 
 if __name__ == "__main__":

@@ -151,6 +151,43 @@ def test_em_equals_sklearn_from_same_start(name, n_iter, request):
     np.testing.assert_allclose(gmm.score(X).item(), sk.score(X.numpy()), rtol=1e-9)
 
 
+def _tight_far_clusters(spread, sep, offset=0.0, n=300, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.tensor([[-sep, 0.0], [sep, 0.0], [0.0, sep]], dtype=torch.float64) + offset
+    return torch.cat([c[k] + spread * torch.randn(n, 2, generator=g, dtype=torch.float64) for k in range(3)])
+
+
+@pytest.mark.parametrize("spread,sep,offset", [(1.0, 10.0, 1e8), (0.1, 1.0, -1e6)])
+def test_em_covariances_relative_accuracy_large_offset(spread, sep, offset):
+    """Data far from the origin: covariances match scikit-learn's two-pass formula
+    *relatively* (1e-6 of their size)."""
+    X = _tight_far_clusters(spread, sep, offset)
+    start = GMM(3, 2, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, reg_covar=1e-9)
+    w0, m0, c0 = (p.detach().clone().numpy() for p in (start.weights, start.means, start.covariances))
+    gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=10, tol=0.0, reg_covar=1e-9)
+    sk = _sklearn_fit(X.numpy(), w0, m0, c0, 10, 1e-9)
+    scale = np.abs(sk.covariances_).max()
+    np.testing.assert_allclose(gmm.covariances.detach().numpy() / scale, sk.covariances_ / scale, atol=1e-6)
+    assert_monotone(gmm.log_likelihood_history_, 1e-9)
+
+
+@pytest.mark.xfail(
+    reason="EM's float64 M-step forms covariances in one pass, E_r[x x^T] - mu mu^T on globally centred "
+    "data: relative error ~ eps |mu_k - mean(X)|^2 / sigma_k^2 (2.6e-3 here; scikit-learn's two-pass form "
+    "is exact to 1e-13). Reported to the lead; remove this marker when fixed.",
+    strict=False,
+)
+@pytest.mark.parametrize("spread,sep,offset", [(1e-3, 1e3, 1e4), (1e-4, 1e2, 0.0), (1e-2, 1e3, 0.0)])
+def test_em_covariances_relative_accuracy_tight_far_clusters(spread, sep, offset):
+    X = _tight_far_clusters(spread, sep, offset)
+    start = GMM(3, 2, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, reg_covar=1e-9)
+    w0, m0, c0 = (p.detach().clone().numpy() for p in (start.weights, start.means, start.covariances))
+    gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=10, tol=0.0, reg_covar=1e-9)
+    sk = _sklearn_fit(X.numpy(), w0, m0, c0, 10, 1e-9)
+    scale = np.abs(sk.covariances_).max()
+    np.testing.assert_allclose(gmm.covariances.detach().numpy() / scale, sk.covariances_ / scale, atol=1e-6)
+
+
 def test_em_diag_equals_sklearn():
     X = blobs(300, D=3, K=3)
     start = GMM(3, 3, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, covariance_type="diag")
