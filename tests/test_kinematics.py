@@ -8,6 +8,8 @@ import torch
 import torch_tpgmm as tg
 from torch_tpgmm import kinematics as K
 
+pytestmark = pytest.mark.usefixtures("single_thread")
+
 # Barrett WAM standard DH (robots.md): a, alpha, d ; J1 0.346 m above the base; libbarrett tool plate
 DH = [(0, -math.pi / 2, 0), (0, math.pi / 2, 0), (0.045, -math.pi / 2, 0.55), (-0.045, math.pi / 2, 0),
       (0, -math.pi / 2, 0.3), (0, math.pi / 2, 0), (0, -math.pi / 2, 0.0609)]
@@ -174,3 +176,17 @@ def test_robots_dir_env(tmp_path, monkeypatch):
     assert K.robot_path("wam") == tmp_path / "wam.urdf"
     with pytest.raises(FileNotFoundError):
         K.robot_path("coman")
+
+
+def test_ik_float32_and_generated_urdfs_in_sync(wam):
+    Q = random_q(wam, 10, seed=7, dtype=torch.float32)
+    res = wam.inverse_kinematics(wam.positions(Q))
+    assert res.q.dtype == torch.float32 and bool(res.converged.all())
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("make_urdfs", K.robots_dir() / "make_urdfs.py")
+    if spec is None or not (K.robots_dir() / "make_urdfs.py").is_file():
+        pytest.skip("generator not shipped")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.wam_urdf() == K.robot_path("wam").read_text()
+    assert mod.coman_urdf() == K.robot_path("coman").read_text()

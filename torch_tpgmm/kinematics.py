@@ -442,8 +442,8 @@ class Robot:
         return float(sum(math.sqrt(sum(v * v for v in j.xyz)) for j in path[first + 1:]))
 
     def inverse_kinematics(self, target: torch.Tensor, q0: Optional[torch.Tensor] = None,
-                           damping: float = 0.05, max_iter: int = 200, tol: float = 1e-6,
-                           rot_tol: float = 1e-5, orientation_weight: float = 1.0, max_step: float = 0.3,
+                           damping: float = 0.05, max_iter: int = 200, tol: Optional[float] = None,
+                           rot_tol: Optional[float] = None, orientation_weight: float = 1.0, max_step: float = 0.3,
                            n_restarts: int = 5, seed: int = 0, on_failure: str = "raise") -> IKResult:
         """Batched damped-least-squares IK, joint limits enforced by clamping every iteration.
 
@@ -453,6 +453,8 @@ class Robot:
         q0 (..., n) start (default: mid-range of the limits, 0 where continuous); targets not reached
         after ``max_iter`` iterations are restarted (up to ``n_restarts`` times) from configurations
         drawn uniformly within the limits with a generator seeded by ``seed`` (deterministic).
+        tol / rot_tol: convergence thresholds on every end link's position (m) / orientation (rad)
+        error; default 1e-6 / 1e-5 in float64, 1e-4 / 1e-3 in float32 (dtype of ``target``).
         on_failure: "raise" -> ValueError if a target is out of reach (beyond :meth:`max_reach`) or
         did not converge; "return" -> return the best (limit-respecting) q with ``converged`` False.
         """
@@ -478,6 +480,9 @@ class Robot:
             p_t, R_t = tgt, None
         batch = p_t.shape[:-2]
         dtype, device = target.dtype if target.is_floating_point() else torch.float64, target.device
+        single = dtype in (torch.float32, torch.float16, torch.bfloat16)
+        tol = (1e-4 if single else 1e-6) if tol is None else tol
+        rot_tol = (1e-3 if single else 1e-5) if rot_tol is None else rot_tol
         p_t = p_t.to(dtype)
         # reach check (clear error instead of a silent non-converged answer)
         _, jf0 = self._forward(torch.zeros(self.n_joints, dtype=dtype, device=device), self.end_links,
@@ -501,18 +506,39 @@ class Robot:
         span_lo = torch.where(finite, lo, torch.full_like(lo, -math.pi))
         span_hi = torch.where(finite, hi, torch.full_like(hi, math.pi))
         n_iter = 0
+        # flatten the batch; iterate in blocks and keep only the unconverged targets active
+        B, E_, n = int(math.prod(batch)), self.n_end_effectors, self.n_joints
+        qf = q.reshape(B, n).clone()
+        ptf = p_t.reshape(B, E_, 3)
+        Rtf = None if R_t is None else R_t.reshape(B, E_, 3, 3)
+        done = torch.zeros(B, dtype=torch.bool, device=device)
+        pos_err = torch.full((B, E_), float("inf"), dtype=dtype, device=device)
+        rot_err = torch.zeros((B, E_), dtype=dtype, device=device)
+        active = torch.arange(B, device=device)
+        pmask = self._path_mask(dtype, device)
+        block = 25
         with torch.no_grad():
             for attempt in range(n_restarts + 1):
                 if attempt > 0:  # restart the joints of unconverged end links from seeded random configurations
-                    u = torch.rand(batch + (self.n_joints,), generator=gen, dtype=dtype).to(device)
-                    ee_bad = ~((pos_err < tol) & (rot_err < rot_tol))                      # (..., E)
-                    reset = (ee_bad.to(dtype) @ self._path_mask(dtype, device)) > 0        # (..., n)
-                    q = torch.where(reset, span_lo + (span_hi - span_lo) * u, q)
-                q, done, pos_err, rot_err, it = self._dls(q, p_t, R_t, lo, hi, damping, max_iter, tol, rot_tol,
-                                                         orientation_weight, max_step)
-                n_iter += it
-                if bool(done.all()):
+                    u = torch.rand((active.numel(), n), generator=gen, dtype=dtype).to(device)
+                    ee_bad = ~((pos_err[active] < tol) & (rot_err[active] < rot_tol))        # (A, E)
+                    reset = (ee_bad.to(dtype) @ pmask) > 0                                  # (A, n)
+                    qf[active] = torch.where(reset, span_lo + (span_hi - span_lo) * u, qf[active])
+                left = max_iter
+                while left > 0 and active.numel() > 0:
+                    it_blk = min(block, left)
+                    qa, da, pa, ra, it = self._dls(qf[active], ptf[active], None if Rtf is None else Rtf[active],
+                                                   lo, hi, damping, it_blk, tol, rot_tol, orientation_weight,
+                                                   max_step)
+                    qf[active], done[active], pos_err[active], rot_err[active] = qa, da, pa, ra
+                    active = active[~da]
+                    left -= it_blk
+                    n_iter += it
+                if active.numel() == 0:
                     break
+        q = qf.reshape(batch + (n,))
+        done = done.reshape(batch)
+        pos_err, rot_err = pos_err.reshape(batch + (E_,)), rot_err.reshape(batch + (E_,))
         converged = done & ~far
         if on_failure == "raise" and not bool(converged.all()):
             raise ValueError(f"target: IK did not converge for {int((~converged).sum())} of {converged.numel()} "
