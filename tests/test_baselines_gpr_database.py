@@ -1,12 +1,10 @@
 """GPR with a trajectory-models database (Table 3.4, (3.11)-(3.13))."""
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 import torch
 
-import torch_tpgmm as tg
 from torch_tpgmm.baselines import GPRTrajectoryDatabase
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -1,6 +1,5 @@
 """HMM: Baum-Welch (2.1)-(2.10) in log space, forward-variable GMR (2.28)-(2.33)."""
 import itertools
-import math
 
 import pytest
 import torch
