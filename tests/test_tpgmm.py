@@ -528,9 +528,6 @@ def test_bad_input_errors(via_model, via_task):
         TPGMM.from_parameters(via_model.weights, via_model.means, via_model.covariances[:, :2])
 
 
-@pytest.mark.xfail(raises=RuntimeError, strict=False,
-                   reason="tpgmm.regress: torch.broadcast_shapes raises RuntimeError before the ValueError check "
-                          "when x_in's T does not broadcast against the frames' T (reported to the lead)")
 def test_regress_x_in_frames_length_mismatch_is_value_error(via_model, via_task):
     frames = via_point_ground_truth(via_task.situations, 100)[1][3]
     with pytest.raises(ValueError, match="x_in"):

@@ -36,6 +36,7 @@ M-step (3.5)-(3.6) / (4.5)-(4.6): frame ``j`` sums over ``W_j = {n : j in V_n}``
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -159,6 +160,18 @@ class _Observations:
     b_local: Tensor
     group_mask: Tensor
     features: Tensor | None = None
+    # filled by fit(): fixed during EM
+    mask_f: Tensor | None = None  # (N, P) float
+    shift: Tensor | None = None  # (1, P, Dj) per-frame mean of the observed projections
+    centred: Tensor | None = None  # (P, N, Dj) centred projections, zero where unobserved
+    moments: Tensor | None = None  # (P, N, Dj*Dj) their outer products (float64 only)
+    weight_mask: Tensor | None = None  # (P, N, 1) float
+
+    identity_groups: bool = False  # frames given per datapoint: group n is datapoint n
+
+    def gather(self, per_group: Tensor) -> Tensor:
+        """Per-frame-set values (G, ...) to per-datapoint values (N, ...)."""
+        return per_group if self.identity_groups else per_group[self.group]
 
 
 class TPGMM(nn.Module):
@@ -291,7 +304,8 @@ class TPGMM(nn.Module):
         features = None
         if G_ * (D + 1) ** 2 * P * (Dj * Dj + Dj + 1) <= 2**25:  # <= 256 MiB in float64
             features = product_features(A_inv, b_local, fr.mask)
-        return _Observations(X, Z, mask, group, A_inv, b_local, fr.mask, features)
+        return _Observations(X, Z, mask, group, A_inv, b_local, fr.mask, features,
+                             identity_groups=bool(len(fb) == 1 and fb[0] == N))
 
     # ------------------------------------------------------------------ the product (3.1)-(3.3)
     def _augmented_cholesky(self, A_inv, b_local, mask, W=None, features=None, means=None, scale_tril=None) -> Tensor:
@@ -352,7 +366,7 @@ class TPGMM(nn.Module):
     def _component_log_prob(self, obs: _Observations, e_step: str, params=None) -> Tensor:
         """``log pi_i + log p(x_n | i)`` under the chosen E-step: (N, K)."""
         log_w, means, L = params if params is not None else (self.log_weights, self.means, self.scale_tril)
-        m = obs.mask.to(obs.Z.dtype)
+        m = obs.mask_f if obs.mask_f is not None else obs.mask.to(obs.Z.dtype)
         maha = self._local_mahalanobis(obs.Z, means, L)  # (N, P, K)
         if e_step == "tensor":
             Dj = L.shape[-1]
@@ -365,8 +379,8 @@ class TPGMM(nn.Module):
         )
         half_logdet_lam = L_aug.diagonal(dim1=-2, dim2=-1)[..., :D].log().sum(-1)  # (G, K)
         c = L_aug[..., D, D].pow(2) - _AUG_JITTER  # (G, K)
-        quad = (maha * m.unsqueeze(-1)).sum(1) - c[obs.group]  # (N, K)
-        return log_w - 0.5 * (D * G.LOG_2PI + quad) + half_logdet_lam[obs.group]
+        quad = (maha * m.unsqueeze(-1)).sum(1) - obs.gather(c)  # (N, K)
+        return log_w - 0.5 * (D * G.LOG_2PI + quad) + obs.gather(half_logdet_lam)
 
     def _prepare(self, X: Tensor, frames: Frames, lengths=None) -> _Observations:
         X = check_data(X, self.n_features, name="X", dtype=self.dtype)
@@ -390,18 +404,18 @@ class TPGMM(nn.Module):
         return torch.softmax(self._component_log_prob(obs, e_step), -1)
 
     # ------------------------------------------------------------------ EM
-    def _m_step(self, obs: _Observations, resp: Tensor, reg_covar: float, shift: Tensor, moments):
+    def _m_step(self, obs: _Observations, resp: Tensor, reg_covar: float):
         """(3.5)-(3.6) / (4.5)-(4.6): per-frame weighted moments over ``W_j`` only.
 
         resp (N, K); returns log_weights (K,), means (P, K, Dj), scale_tril (P, K, Dj, Dj).
+        Uses the centred projections prepared once by :meth:`fit`.
         """
         N = resp.shape[0]
-        w = resp.unsqueeze(0) * obs.mask.transpose(0, 1).unsqueeze(-1).to(resp.dtype)  # (P, N, K)
-        Zc = (obs.Z - shift).transpose(0, 1) * obs.mask.transpose(0, 1).unsqueeze(-1)  # (P, N, Dj)
-        _, mu, L = em_m_step(Zc, w, reg_covar, "full", moments)
+        w = resp.unsqueeze(0) * obs.weight_mask  # (P, N, K): zero outside W_j
+        _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments)
         eps = torch.finfo(resp.dtype).eps
-        log_w = (resp.sum(0) + 10 * eps).log() - torch.log(torch.tensor(float(N), dtype=resp.dtype))
-        return log_w, mu + shift.transpose(0, 1), L
+        log_w = (resp.sum(0) + 10 * eps).log() - math.log(N)
+        return log_w, mu + obs.shift.transpose(0, 1), L
 
     def fit(
         self,
@@ -454,17 +468,16 @@ class TPGMM(nn.Module):
                 bad = [j for j in range(self.n_frames) if int(seen[j]) == 0]
                 raise ValueError(f"frames: frame(s) {bad} are never observed in the demonstrations")
             mf = obs.mask.to(X.dtype)
-            shift = (obs.Z * mf[..., None]).sum(0) / seen[:, None].to(X.dtype)  # (P, Dj)
-            shift = shift.unsqueeze(1)  # (P, 1, Dj)
-            moments = None
+            obs.mask_f = mf
+            obs.weight_mask = mf.transpose(0, 1).unsqueeze(-1)  # (P, N, 1)
+            obs.shift = ((obs.Z * mf[..., None]).sum(0) / seen[:, None].to(X.dtype)).unsqueeze(0)  # (1, P, Dj)
+            obs.centred = ((obs.Z - obs.shift) * mf[..., None]).transpose(0, 1).contiguous()  # (P, N, Dj)
             if X.dtype == torch.float64:
-                Zc = (obs.Z - shift.transpose(0, 1)).transpose(0, 1) * mf.transpose(0, 1).unsqueeze(-1)
-                moments = (Zc.unsqueeze(-1) * Zc.unsqueeze(-2)).flatten(-2)  # (P, N, Dj*Dj)
-            shift_n = shift.transpose(0, 1)  # (1, P, Dj)
+                obs.moments = (obs.centred.unsqueeze(-1) * obs.centred.unsqueeze(-2)).flatten(-2)
             self.reg_covar_ = float(reg_covar)
             if init != "none":
                 R = self._initial_responsibilities(obs, init, lengths, generator)
-                params = self._m_step(obs, R, reg_covar, shift_n, moments)
+                params = self._m_step(obs, R, reg_covar)
             else:
                 params = (self.log_weights, self.means.detach().clone(), self.scale_tril)
             history, prev, converged, n_iter = [], None, False, 0
@@ -481,7 +494,7 @@ class TPGMM(nn.Module):
                 prev = ll
                 if it == max_iter or converged:
                     break
-                params = self._m_step(obs, (lp - ll_n).exp(), reg_covar, shift_n, moments)
+                params = self._m_step(obs, lp.sub_(ll_n).exp_(), reg_covar)
                 n_iter += 1
             self.set_parameters(*params)
         self.log_likelihood_history_ = torch.stack(history) if history else torch.empty(0, dtype=X.dtype)
@@ -568,7 +581,11 @@ class TPGMM(nn.Module):
         if x_in.shape[-1] != len(i):
             raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
         T = frames.batch_shape
-        if T and x_in.shape[:-1] and torch.broadcast_shapes(T, x_in.shape[:-1]) != torch.Size(x_in.shape[:-1]):
+        try:
+            ok = torch.broadcast_shapes(T, x_in.shape[:-1]) == torch.Size(x_in.shape[:-1]) if T else True
+        except RuntimeError:
+            ok = False
+        if not ok:
             raise ValueError(f"x_in: leading shape {tuple(x_in.shape[:-1])} does not match frames' {tuple(T)}")
         L = self._regression_cholesky(frames, o, i)  # (*T, K, Do+Di+1, Do+Di+1)
         Do, Di = len(o), len(i)
