@@ -172,3 +172,25 @@ def test_few_points_and_constant_inputs_no_nan():
     mean, cov = gp.predict(torch.tensor([[2.0, 1.0], [0.25, 3.0]], dtype=torch.float64))
     assert torch.isfinite(mean).all() and torch.isfinite(cov).all()
     assert math.isfinite(gp.log_marginal_likelihood().item())
+
+
+def test_matches_scikit_learn_gpr():
+    sk = pytest.importorskip("sklearn.gaussian_process")
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    Q, Y = _data(M=15)
+    Yc = Y - Y.mean(0)  # scikit-learn's normalize_y=False uses a zero prior mean
+    gp = GaussianProcess(2).fit(Q, Yc, steps=30)
+    ls = gp.lengthscale.detach().numpy()
+    sf2 = float(gp.signal_std.detach()) ** 2
+    sn2 = float(gp.noise_std.detach()) ** 2
+    kern = ConstantKernel(sf2, "fixed") * RBF(ls, "fixed") + WhiteKernel(sn2, "fixed")
+    ref = sk.GaussianProcessRegressor(kern, alpha=0.0, optimizer=None).fit(Q.numpy(), Yc.numpy())
+    assert abs(ref.log_marginal_likelihood_value_ - gp.log_marginal_likelihood().item()) < 1e-8
+    Qs, _ = _data(M=7, seed=3)
+    m_ref, c_ref = ref.predict(Qs.numpy(), return_cov=True)
+    m, c = gp.predict(Qs, include_noise=True)  # scikit-learn's WhiteKernel adds the noise to K(Q*, Q*)
+    assert torch.allclose(m.detach(), torch.as_tensor(m_ref), atol=1e-8)
+    c_ref = torch.as_tensor(c_ref)
+    c_ref = c_ref[..., 0] if c_ref.dim() == 3 else c_ref
+    assert torch.allclose(c.detach(), c_ref, atol=1e-8)

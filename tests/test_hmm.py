@@ -168,3 +168,13 @@ def test_no_nan_with_far_away_inputs():
     model = HMM(4, 2).fit(X)
     m, c = model.regress(torch.full((10, 1), 1e3, dtype=torch.float64), [0], [1])
     assert torch.isfinite(m).all() and torch.isfinite(c).all()
+
+
+def test_left_right_max_jump_topology():
+    model = HMM(5, 1, max_jump=2)
+    allowed = model._allowed()
+    assert allowed.sum().item() == 5 + 4 + 3 and not allowed[0, 3] and allowed[0, 2] and not allowed[2, 1]
+    X = torch.cat([torch.randn(20, 1) * 0.1 + k for k in range(5)]).double()
+    model.fit(X)
+    assert (model.transitions[~allowed] == 0).all()
+    assert torch.allclose(model.transitions.sum(-1), torch.ones(5, dtype=torch.float64))
