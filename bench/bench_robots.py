@@ -5,7 +5,7 @@
    (``SerialChain.jacobian(..., ret_eef_pose=True)``) on the same URDF and the same q;
 2. a differentiable rollout of 64 time-driven GMR skills x 200 steps in joint space through
    the WAM's FK, plus backward of a task-space loss to the GMM parameters: ours vs the same
-   GMR with pytorch-kinematics' FK;
+   GMR (mean only, :func:`torch_tpgmm.robot_skills.gmr_mean`) with pytorch-kinematics' FK;
 3. PyBullet WAM control loop, controller in the loop, 1 kHz: computed torque (one inverse-
    dynamics call per step) and the task-space impedance controller (mass matrix, Jacobian,
    inverse dynamics, operational-space inertia) vs a bare loop (constant torques) as the
@@ -111,9 +111,9 @@ def main(argv=None):
         return m.grad
 
     def pk_roll():
-        from torch_tpgmm.gmr import regress
+        from torch_tpgmm.robot_skills import gmr_mean
         m = mu.clone().requires_grad_(True)
-        q, _ = regress(w.unsqueeze(-2), m.unsqueeze(-3), cov.unsqueeze(-4), t.unsqueeze(-1), [0], list(range(1, 8)))
+        q = gmr_mean(w.unsqueeze(-2), m.unsqueeze(-3), cov.unsqueeze(-4), t.unsqueeze(-1), [0], list(range(1, 8)))
         T = sc.forward_kinematics(q.reshape(-1, 7)).get_matrix().reshape(n_traj, n_steps, 4, 4)
         loss = ((T[..., :3, 3] - target) ** 2).sum()
         loss.backward()

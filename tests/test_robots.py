@@ -131,3 +131,13 @@ def test_finetune_scripts(tmp_path, name, key):
     assert m["loss_reduction"] >= 0.9
     assert m[key] < 0.01
     assert (tmp_path / f"{name}.png").is_file() and (tmp_path / "metrics.json").is_file()
+
+
+def test_gmr_mean_equals_regress_mean():
+    from torch_tpgmm.gmr import regress
+    from torch_tpgmm.robot_skills import gmr_mean
+    w, mu, cov = small_gmm_params(7, K_=4, b=(3,))
+    x = torch.linspace(0, 1, 9, dtype=torch.float64)[:, None]
+    ref, _ = regress(w.unsqueeze(-2), mu.unsqueeze(-3), cov.unsqueeze(-4), x, [0], list(range(1, 8)))
+    ours = gmr_mean(w.unsqueeze(-2), mu.unsqueeze(-3), cov.unsqueeze(-4), x, [0], list(range(1, 8)))
+    assert torch.allclose(ours, ref, atol=1e-12)

@@ -21,8 +21,24 @@ from torch import Tensor, nn
 
 from .kinematics import Robot
 
-__all__ = ["JointSkill", "gmr_fk_rollout", "fit_joint_skill", "via_point_loss", "hand_distance_loss",
+__all__ = ["JointSkill", "gmr_mean", "gmr_fk_rollout", "fit_joint_skill", "via_point_loss", "hand_distance_loss",
            "joint_limit_penalty", "finetune", "FinetuneResult", "dmp_fk_rollout"]
+
+
+def gmr_mean(weights: Tensor, means: Tensor, covariances: Tensor, x_in: Tensor, input_dims, output_dims,
+             log_weights: Optional[Tensor] = None) -> Tensor:
+    """GMR mean only (2.30): ``sum_i h_i(x_I) (mu_i^O + Sigma_i^OI (Sigma_i^I)^-1 (x_I - mu_i^I))``.
+
+    Same shapes as :func:`torch_tpgmm.gmr.regress` (built from its
+    :func:`~torch_tpgmm.gmr.conditional_mixture`), without the output covariance, whose
+    (*S, K, Do, Do) moment-matching sum dominates the cost of a long batched rollout.
+    """
+    from .gmr import conditional_mixture
+    cm = conditional_mixture(weights, means, covariances, input_dims, output_dims, log_weights=log_weights)
+    h = torch.softmax(cm.responsibilities(x_in), dim=-1)                       # (*S, K)
+    diff = (x_in.unsqueeze(-2) - cm.mean_in).unsqueeze(-1)                     # (*S, K, Di, 1)
+    mu_k = cm.mean_out + (cm.gain @ diff).squeeze(-1)                          # (*S, K, Do)
+    return (h.unsqueeze(-1) * mu_k).sum(-2)
 
 
 def gmr_fk_rollout(weights: Tensor, means: Tensor, covariances: Tensor, t: Tensor, robot: Robot,
@@ -32,7 +48,6 @@ def gmr_fk_rollout(weights: Tensor, means: Tensor, covariances: Tensor, t: Tenso
     weights (*b, K), means (*b, K, 1 + n), covariances (*b, K, 1 + n, 1 + n), t (T,) ->
     (q (*b, T, n), poses (*b, T, 4, 4) or (*b, T, E, 4, 4)). GMR (2.30) mean only; input dim 0.
     """
-    from .gmr import regress
     n = robot.n_joints
     if means.shape[-1] != n + 1:
         raise ValueError(f"means: last dimension must be 1 + n_joints = {n + 1}, got {means.shape[-1]}")
@@ -41,7 +56,7 @@ def gmr_fk_rollout(weights: Tensor, means: Tensor, covariances: Tensor, t: Tenso
         raise ValueError(f"t: expected (T,), got {tuple(t.shape)}")
     # insert a unit dim so *b broadcasts with the T queries: S = (*b, T)
     w, m, c = weights.unsqueeze(-2), means.unsqueeze(-3), covariances.unsqueeze(-4)
-    q, _ = regress(w, m, c, t.to(means.dtype).unsqueeze(-1), [0], list(range(1, n + 1)))
+    q = gmr_mean(w, m, c, t.to(means.dtype).unsqueeze(-1), [0], list(range(1, n + 1)))
     return q, robot.forward_kinematics(q, limits=limits)
 
 
@@ -63,8 +78,12 @@ class JointSkill(nn.Module):
     def joint_trajectory(self, t: Optional[Tensor] = None, return_covariance: bool = False):
         """q(t) (*b, T, n) by GMR (2.30) [and its covariance (*b, T, n, n)]."""
         t = self.t if t is None else torch.as_tensor(t, dtype=self.gmm.dtype)
-        mean, cov = self.gmm.regress(t.unsqueeze(-1), [0], list(range(1, self.robot.n_joints + 1)))
-        return (mean, cov) if return_covariance else mean
+        out = list(range(1, self.robot.n_joints + 1))
+        if return_covariance:
+            return self.gmm.regress(t.unsqueeze(-1), [0], out)
+        g = self.gmm
+        return gmr_mean(None, g.means.unsqueeze(-3), g.covariances.unsqueeze(-4), t.unsqueeze(-1), [0], out,
+                        log_weights=g.log_weights.unsqueeze(-2))
 
     def forward(self, t: Optional[Tensor] = None, limits: str = "ignore"):
         """(q (*b, T, n), end-link poses (*b, T, [E,] 4, 4))."""
