@@ -136,3 +136,13 @@ def test_float32_matches_float64_with_few_redundant_task_parameters():
         b[1, 1:] += 0.3
         out[dtype], _ = model.regress(t[:, None], _frames(A, b), [0], [1, 2])
     assert (out[torch.float32].double() - out[torch.float64]).abs().max() < 1e-3
+
+
+def test_em_from_random_responsibilities_is_monotone_and_reaches_the_kbins_optimum():
+    X, frames, lengths, *_ = _linear_task(noise=0.2)
+    ref = PGMM(3, 1, 2, ridge=0.0).fit(X, frames, lengths=lengths, tol=1e-10)
+    model = PGMM(3, 1, 2, ridge=0.0).fit(X, frames, lengths=lengths, init="random", seed=0, tol=1e-10, max_iter=300)
+    h = torch.tensor(model.log_likelihood_history_, dtype=torch.float64)
+    assert model.n_iter_ > 5
+    assert (h[1:] - h[:-1]).min() > -1e-9
+    assert abs(h[-1] - ref.log_likelihood_history_[-1]) < 1e-6
