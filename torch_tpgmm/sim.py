@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+import torch
 
 from .kinematics import Robot, load_robot
 
@@ -473,7 +474,7 @@ class RobotSim:
         """Start at rest at ``q`` and apply gravity compensation only for ``duration`` s."""
         self.reset(q)
         n = int(round(duration / self.dt))
-        T0 = self.robot.forward_kinematics(__import__("torch").as_tensor(np.asarray(q, dtype=np.float64)))
+        T0 = self.robot.forward_kinematics(torch.as_tensor(np.asarray(q, dtype=np.float64)))
         x0 = T0[..., :3, 3].numpy().reshape(1, -1, 3).repeat(n, 0)
         return self._record(n, lambda k, q_, qd_: self.gravity_compensation(q_, qd_, damping), x0,
                             np.repeat(np.asarray(q, dtype=np.float64)[None], n, 0))
@@ -483,7 +484,6 @@ class RobotSim:
         """Computed-torque tracking of ``q_traj (T, n)`` sampled every ``dt_traj`` s, starting
         at rest at ``q_traj[0]``, then ``settle`` s holding the last sample. Samples outside the
         joint limits are clamped into them (``clamp=True``, documented) or raise ValueError."""
-        import torch
         q_traj = np.asarray(getattr(q_traj, "detach", lambda: q_traj)(), dtype=np.float64)
         if q_traj.ndim != 2 or q_traj.shape[1] != self.n:
             raise ValueError(f"q_traj: expected (T, {self.n}), got {q_traj.shape}")
@@ -505,7 +505,6 @@ class RobotSim:
         covariances; default 900 I), interpolated per step. The robot starts at rest at ``q0``
         (default: IK of the first point from the current posture). Pushes registered with
         :meth:`add_push` act during the run."""
-        import torch
         E = len(self.ee_indices)
         x_traj = np.asarray(getattr(x_traj, "detach", lambda: x_traj)(), dtype=np.float64)
         x_traj = x_traj.reshape(len(x_traj), E, 3)
@@ -573,7 +572,6 @@ class RobotSim:
         hand). ``object_motion(t) -> {name: (position, rotation or None)}`` moves tracked objects.
         Every ``sample_dt`` s the joint angles, end-link poses and object frames are recorded.
         """
-        import torch
         p = self.p
         E = len(self.ee_indices)
         self.reset(q0)
