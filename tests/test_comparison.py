@@ -144,3 +144,21 @@ def test_reproduce_adapter_for_dmp_baselines():
     r = res.rows[0]
     assert not r["errors"] and math.isfinite(r["rms"]) and math.isnan(r["loglik"])
     assert "n/a" in res.table()
+
+
+def test_harness_with_the_dmp_baselines_when_present():
+    folder = _fixtures()
+    import importlib.util
+
+    if importlib.util.find_spec("torch_tpgmm.baselines.dmp_gpr") is None and \
+            importlib.util.find_spec("torch_tpgmm.baselines.parametric_dmp") is None:
+        pytest.skip("DMP-based baselines not in this tree")
+    data = C.load_pbdlib("Data02", folder)
+    t = data["demos"][0][:, 0]
+    methods = {k: v for k, v in C.default_methods(3, include_dmp=True, dt=float(t[1] - t[0])).items() if "DMP" in k}
+    A, b = data["new"]["taskParams2"]
+    res = C.compare(data["demos"], data["A"], data["b"], A[:12], b[:12], methods=methods, n_timing=1,
+                    leave_one_out=False)
+    for r in res.rows:
+        assert not r["errors"], (r["method"], r["errors"][:2])
+        assert r["rms_train"] < 0.1 and math.isnan(r["loglik_train"]) and math.isfinite(r["score_interp"])
