@@ -57,14 +57,20 @@ def fixtures_dir() -> Path | None:
     return None
 
 
+CLOCK = {"clock": "wall"}
+
+
 def median_time(fn, repeats: int, warmup: int = 1) -> float:
+    """Median over ``repeats`` runs of wall time (``--clock wall``) or of this process's CPU
+    time (``--clock cpu``: less sensitive to other processes on shared cores)."""
+    timer = time.process_time if CLOCK["clock"] == "cpu" else time.perf_counter
     for _ in range(warmup):
         fn()
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = timer()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(timer() - t0)
     return statistics.median(ts)
 
 
@@ -186,13 +192,22 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="wall time, or process CPU time (robust to load from other processes)")
     args = ap.parse_args(argv)
+    CLOCK["clock"] = args.clock
     torch.set_num_threads(args.threads)
     tiny = args.tiny
     repeats = args.repeats or (2 if tiny else 7)
     n, n0 = (3, 1) if tiny else (30, 2)
     print(f"torch {torch.__version__}, numpy {np.__version__}, threads={torch.get_num_threads()}, float64, "
-          f"median of {repeats} runs{' (--tiny)' if tiny else ''}")
+          f"{args.clock} clock, median of {repeats} runs{' (--tiny)' if tiny else ''}")
+    try:
+        import os
+
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    except (AttributeError, OSError):
+        pass
 
     # (a) Data2
     X, fr, lengths, source = load_data2(1 if tiny else None)
