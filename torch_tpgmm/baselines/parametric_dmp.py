@@ -1,0 +1,239 @@
+"""Parametric DMP (Matsubara et al. 2011, 2012; thesis 2.2.2, (2.14)-(2.22)).
+
+The forcing term is a multifactor function ``f(x, s) = sum_j s_j b_j(x; w_j) = s^T b(x; W)``
+(2.20) of the DMP phase ``x`` and a style vector ``s``. Learning, the four steps of 2.2.2:
+
+1. **Alignment.** A nominal demonstration ``n`` is chosen (``nominal``; default the one of
+   median length) and every demonstration is time-scaled by ``T_n / T_m`` to its
+   ``C = C_n`` samples (linear interpolation over its own duration,
+   :func:`._dmp_common.time_scale`). All demonstrations then share the phase grid
+   ``x_c = exp(-alpha_x c / (C - 1))``.
+2. **Target forces** ``f^m_target (C, D)`` of each aligned demonstration (5.7) / (2.19),
+   with its own goal ``g_m`` (last sample) and time constant ``tau_m`` (its duration).
+3. **Style basis by SVD (2.21).** ``F_all = [f^1; ...; f^M] (M, C D)`` (each
+   demonstration's forces flattened over time and dimensions) ``= U Sigma V^T ~ S F_basis``
+   with ``S = U[:, :J] (M, J)`` (the style parameters of the demonstrations) and
+   ``F_basis = (Sigma V^T)[:J] (J, C D)``. ``J`` is the smallest number with
+   ``sum_{j<=J} delta_j / sum_m delta_m >= energy`` (the thesis's 0.9 criterion), unless
+   ``n_styles`` fixes it. ``F_all`` is *not* centred (as in (2.21)): the first basis
+   carries the common shape.
+4. **Basis functions (2.22).** Each basis target ``f^j_basis (C, D)`` is fitted as a
+   function of the phase by the DMP's WLS (5.6) on its normalised RBF basis (with the
+   phase factor of (5.3)), ``b_j(x; w_j) = x sum_i Psi_i(x) w_{j,i} / sum_i Psi_i(x)``,
+   ``W (J, N, D)``. (Matsubara et al. used GPR for this step; WLS keeps the forcing in the
+   form ``tg.DMP`` rolls out, and ``f(x, s)`` is then the WLS forcing with weights
+   ``sum_j s_j w_j``.)
+
+Task parameters -> style: a Gaussian process (SE kernel (2.27), marginal-likelihood
+hyper-parameters, :class:`~torch_tpgmm.baselines.gpr.GaussianProcess`) maps the query
+point ``q`` of each demonstration (frames at its first datapoint, flattened, then
+PCA-whitened with ``features="pca"``; :mod:`._dmp_common`) to ``[s_m, g_m, y0_m, yd0_m, tau_m]``:
+the style and the DMP's own meta-parameters (goal, start, start velocity, duration),
+which Matsubara et al. take as given. One kernel for all outputs, each output
+standardised (``normalize_y``).
+
+Reproduction: ``s*`` (and goal, start, duration) from the GP's posterior mean at the new
+query, forcing ``f(x, s*)``, then the DMP (5.1) rolled out by ``tg.DMP`` (batched,
+loop-free). ``time_dim`` handles a time-stamp column as in :class:`~.dmp_gpr.DMPGPR`.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from ..dmp import DMP
+from ..dmp import forcing as Fo
+from ._dmp_common import (check_dt, check_time_dim, detect_time_dim, insert_time, query_points, rollout_with,
+                          split_demos, time_scale)
+from .gpr import GaussianProcess
+from .pgmm import _check_int, _Features
+
+__all__ = ["ParametricDMP", "style_dimension"]
+
+
+def style_dimension(singular_values: Tensor, energy: float = 0.9) -> int:
+    """Smallest ``J`` with ``sum_{j<=J} delta_j / sum_m delta_m >= energy`` (2.21); (M,) -> int >= 1."""
+    total = singular_values.sum()
+    if not bool(total > 0):
+        return 1
+    ratio = singular_values.cumsum(0) / total
+    return int(min(int((ratio < energy - 1e-12).sum()) + 1, singular_values.numel()))
+
+
+class ParametricDMP(nn.Module):
+    """``ParametricDMP(n_frames, n_features, n_basis=25, energy=0.9, n_styles=None, ...)``.
+
+    Args:
+        n_frames: P. n_features: D, columns of ``X``.
+        n_basis: N, RBF basis functions of the DMP.
+        energy: singular-value criterion for ``J`` (2.21) (0.9 in the thesis; 1.0 keeps
+            every non-zero style direction).
+        n_styles: fix ``J`` instead (clipped to M).
+        nominal: index of the nominal demonstration for the alignment, or "median" (the
+            demonstration of median length).
+        alpha_z, beta_z, alpha_x: DMP gains. features, ard, noise_std, optimize_noise,
+            normalize_y, gp_steps: the GP (as in :class:`~.dmp_gpr.DMPGPR`). time_dim: as there.
+
+    After :meth:`fit`: ``n_styles_`` (J), ``singular_values_ (M,)``, ``styles (M, J)`` (S),
+    ``basis_targets (J, C, D)`` (F_basis), ``basis_weights (J, N, D)`` (W), ``gp``.
+    """
+
+    def __init__(self, n_frames: int, n_features: int, n_basis: int = 25, energy: float = 0.9,
+                 n_styles: Optional[int] = None, nominal="median", alpha_z: float = 25.0,
+                 beta_z: Optional[float] = None, alpha_x: Optional[float] = None, features: str = "pca",
+                 ard: bool = False, noise_std: Optional[float] = None, optimize_noise: bool = True,
+                 normalize_y: bool = True, gp_steps: int = 100, time_dim="auto",
+                 dtype: Optional[torch.dtype] = None, device=None) -> None:
+        super().__init__()
+        self.n_frames = _check_int(n_frames, "n_frames")
+        self.n_features = _check_int(n_features, "n_features")
+        self.n_basis = _check_int(n_basis, "n_basis")
+        if not (0 < float(energy) <= 1):
+            raise ValueError(f"energy: expected a number in (0, 1], got {energy!r}")
+        self.energy = float(energy)
+        self.n_styles = None if n_styles is None else _check_int(n_styles, "n_styles")
+        if nominal != "median" and (isinstance(nominal, bool) or not isinstance(nominal, int)):
+            raise ValueError(f"nominal: expected 'median' or a demonstration index, got {nominal!r}")
+        self.nominal = nominal
+        if features not in ("pca", "raw"):
+            raise ValueError(f"features: expected 'pca' or 'raw', got {features!r}")
+        if noise_std is not None and not (noise_std > 0):
+            raise ValueError(f"noise_std: must be positive, got {noise_std!r}")
+        self.features, self.ard, self.noise_std = features, bool(ard), noise_std
+        self.optimize_noise, self.normalize_y = bool(optimize_noise), bool(normalize_y)
+        self.gp_steps = _check_int(gp_steps, "gp_steps", minimum=0)
+        self.time_dim_option = check_time_dim(time_dim, n_features)
+        self.time_dim = None
+        self.dmp_options = dict(alpha_z=alpha_z, beta_z=beta_z, alpha_x=alpha_x)
+        self.n_dims = self.n_features
+        fk = dict(dtype=dtype or torch.get_default_dtype(), device=device)
+        self.dmp = None
+        for name in ("styles", "basis_targets", "basis_weights", "singular_values_", "queries"):
+            self.register_buffer(name, torch.zeros(0, **fk))
+        self.register_buffer("t0", torch.zeros((), **fk))
+        self.gp: Optional[GaussianProcess] = None
+        self._feat: Optional[_Features] = None
+
+    @property
+    def dtype(self):
+        return self.t0.dtype
+
+    def _dmp_columns(self, X: Tensor) -> Tensor:
+        if self.time_dim is None:
+            return X
+        return X[..., [d for d in range(self.n_features) if d != self.time_dim]]
+
+    # ------------------------------------------------------------------ fit
+    def fit(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None, dt: float = None) -> "ParametricDMP":
+        """Steps 1-4 of 2.2.2 and the GP from task parameters to style. X (N, D) with
+        ``lengths`` (M,), frames with batch (N,) or (M,), dt the sampling step. M >= 2."""
+        if dt is None:
+            raise ValueError("dt: the sampling step is required")
+        dt = check_dt(dt)
+        if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.t0.device):
+            self.to(dtype=X.dtype, device=X.device)
+        demos, lens = split_demos(X, self.n_features, lengths)
+        M = len(demos)
+        if M < 2:
+            raise ValueError("lengths: the parametric DMP needs at least two demonstrations")
+        Q = query_points(frames, self.n_frames, self.n_features, lens, X.dtype)
+        self.time_dim = detect_time_dim(demos, dt) if self.time_dim_option == "auto" else self.time_dim_option
+        self.n_dims = D = self.n_features - (self.time_dim is not None)
+        if self.time_dim is not None:
+            self.t0 = torch.stack([d[0, self.time_dim] for d in demos]).mean()
+        dmp = DMP(D, self.n_basis, forcing="wls", **self.dmp_options, dtype=X.dtype, device=X.device)
+        self.dmp = dmp
+        # 1. alignment to the nominal demonstration's C samples
+        if self.nominal == "median":
+            nominal = sorted(range(M), key=lambda m: lens[m])[(M - 1) // 2]
+        else:
+            if not -M <= self.nominal < M:
+                raise ValueError(f"nominal: index {self.nominal} out of range for {M} demonstrations")
+            nominal = self.nominal % M
+        C = lens[nominal]
+        aligned = [time_scale(self._dmp_columns(d), C) for d in demos]
+        dts = torch.tensor([dt * (T - 1) / (C - 1) for T in lens], dtype=X.dtype, device=X.device)
+        # 2. target forces (5.7) per demonstration, own goal and tau
+        tg = dmp.targets(aligned, dts)
+        f = tg["f"].reshape(M, C, D)
+        phase = tg["s"][:C]  # identical for every aligned demonstration
+        # 3. SVD style basis (2.21)
+        F_all = f.reshape(M, C * D)
+        U, Sv, Vh = torch.linalg.svd(F_all, full_matrices=False)
+        J = style_dimension(Sv, self.energy) if self.n_styles is None else min(self.n_styles, Sv.numel())
+        S = U[:, :J]  # (M, J)
+        F_basis = (Sv[:J, None] * Vh[:J]).reshape(J, C, D)
+        # 4. each basis target as a function of the phase (2.22), by the DMP's WLS (5.6)
+        W = Fo.fit_wls(phase.expand(J, C), F_basis, dmp.centres, dmp.widths, periodic=False,
+                       phase_factor=dmp.phase_factor)  # (J, N, D)
+        self.n_styles_, self.nominal_ = J, nominal
+        self.singular_values_, self.styles, self.basis_targets, self.basis_weights = Sv, S, F_basis, W
+        # GP: task parameters -> [style, goal, start, start velocity, tau]
+        meta = torch.cat([S, tg["goal"], tg["y0"], tg["yd0"], tg["tau"].unsqueeze(-1)], -1)
+        with torch.no_grad():
+            self.queries = Q
+            self._feat = _Features(Q.shape[-1], dtype=X.dtype, device=X.device).fit(Q, self.features)
+            Fq = self._feat(Q)
+        self._constant_query = Fq.shape[-1] == 0
+        if self._constant_query:
+            Fq = torch.zeros(M, 1, dtype=X.dtype, device=X.device)
+        self.gp = GaussianProcess(Fq.shape[-1], ard=self.ard, noise_std=self.noise_std,
+                                  normalize_y=self.normalize_y, dtype=X.dtype, device=X.device)
+        self.gp.fit(Fq, meta, steps=self.gp_steps, optimize=self.gp_steps > 0, optimize_noise=self.optimize_noise)
+        self.dt_ = dt
+        return self
+
+    # ------------------------------------------------------------------ reproduction
+    def predict_parameters(self, frames) -> dict:
+        """GP posterior mean at the frames' query point(s): dict(style (..., J), goal, y0,
+        yd0 (..., D), tau (...), weights (..., N, D) = sum_j s_j w_j); leading dims () or (S,)."""
+        if self.gp is None:
+            raise ValueError("frames: the model is not fitted; call fit first")
+        Q = query_points(frames, self.n_frames, self.n_features, None, self.dtype)
+        F = torch.zeros(*Q.shape[:-1], 1, dtype=Q.dtype, device=Q.device) if self._constant_query else self._feat(Q)
+        out = self.gp.predict(F.unsqueeze(0) if F.dim() == 1 else F, return_cov=False)
+        if F.dim() == 1:
+            out = out.squeeze(0)
+        J, D = self.n_styles_, self.n_dims
+        s = out[..., :J]
+        return dict(style=s, goal=out[..., J:J + D], y0=out[..., J + D:J + 2 * D], yd0=out[..., J + 2 * D:J + 3 * D],
+                    tau=out[..., -1], weights=torch.einsum("...j,jnd->...nd", s, self.basis_weights))
+
+    def forcing(self, phase: Tensor, style: Tensor) -> Tensor:
+        """``f(x, s) = s^T b(x; W)`` (2.20): phase (..., T), style (..., J) -> (..., T, D)."""
+        w = torch.einsum("...j,jnd->...nd", style, self.basis_weights)
+        psi = Fo.forcing_basis(phase, self.dmp.centres, self.dmp.widths, False)
+        return (psi @ w) * phase.unsqueeze(-1)
+
+    def reproduce(self, frames, n_steps: int, dt: float = None, y0: Optional[Tensor] = None,
+                  style: Optional[Tensor] = None, return_derivatives: bool = False):
+        """The DMP with the forcing ``f(x, s*)`` rolled out for ``n_steps``.
+
+        frames with batch () -> (n_steps, D); (S,) -> (S, n_steps, D). ``y0`` (..., D_dmp)
+        overrides the regressed start; ``style`` (..., J) overrides ``s*`` (e.g. a
+        demonstration's ``styles[m]``).
+        """
+        from .._validation import check_positive_int
+
+        n_steps = check_positive_int(n_steps, "n_steps")
+        dt = check_dt(self.dt_ if dt is None and self.gp is not None else dt)
+        p = self.predict_parameters(frames)
+        if style is not None:
+            style = torch.as_tensor(style, dtype=self.dtype, device=self.t0.device)
+            if style.shape[-1:] != (self.n_styles_,) or not bool(torch.isfinite(style).all()):
+                raise ValueError(f"style: expected a finite tensor (..., {self.n_styles_})")
+            p["weights"] = torch.einsum("...j,jnd->...nd", style, self.basis_weights)
+        if y0 is not None:
+            y0 = torch.as_tensor(y0, dtype=self.dtype, device=self.t0.device)
+            if y0.shape[-1:] != (self.n_dims,) or not bool(torch.isfinite(y0).all()):
+                raise ValueError(f"y0: expected a finite tensor (..., {self.n_dims})")
+            p["y0"] = y0
+        y, yd, ydd = rollout_with(self.dmp, p["weights"], p["y0"], p["yd0"], p["goal"], p["tau"], n_steps, dt)
+        y, yd, ydd = (insert_time(v, self.time_dim, self.t0, dt, k) for k, v in enumerate((y, yd, ydd)))
+        return (y, yd, ydd) if return_derivatives else y
+
+    def extra_repr(self) -> str:
+        return (f"n_frames={self.n_frames}, n_features={self.n_features}, n_basis={self.n_basis}, "
+                f"energy={self.energy}, n_styles={self.n_styles}, time_dim={self.time_dim_option!r}")
