@@ -61,16 +61,8 @@ def discretise(h: Tensor, alpha_z: float, beta_z: float) -> tuple[Tensor, Tensor
     return Phi, Ga - Gb, Gb
 
 
-def impulse_response(h: Tensor, n: int, alpha_z: float, beta_z: float) -> Tensor:
-    """``Phi^m = exp(A h m)`` for ``m = 0..n-1``: h (...) -> (..., n, 2, 2), in closed form.
-
-    For the 2 x 2 matrix ``A`` with ``mu = tr(A) / 2 = -alpha_z / 2`` and
-    ``q^2 = mu^2 - det(A) = alpha_z^2 / 4 - alpha_z beta_z``,
-    ``exp(A t) = e^{mu t} (C(t) I + S(t) (A - mu I))`` with ``C = cosh(q t)``,
-    ``S = sinh(q t) / q`` (overdamped), ``C = cos(|q| t)``, ``S = sin(|q| t) / |q|``
-    (underdamped) and ``C = 1``, ``S = t`` (critically damped, ``beta_z = alpha_z / 4``).
-    Elementwise, so O(n) and differentiable w.r.t. ``h``.
-    """
+def _impulse_entries(h: Tensor, n: int, alpha_z: float, beta_z: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Entries ``(p00, p01, p10, p11)`` of ``Phi^m = exp(A h m)``, each (..., n)."""
     m = torch.arange(n, dtype=h.dtype, device=h.device)
     t = h.unsqueeze(-1) * m  # (..., n)
     mu = -0.5 * alpha_z
@@ -84,11 +76,22 @@ def impulse_response(h: Tensor, n: int, alpha_z: float, beta_z: float) -> Tensor
         q = math.sqrt(-q2)
         C, S = torch.cos(q * t), torch.sin(q * t) / q
     e = torch.exp(mu * t)
+    eS = e * S
     # A - mu I = [[-mu, 1], [-alpha beta, -alpha - mu]]
-    p00 = e * (C - mu * S)
-    p01 = e * S
-    p10 = e * (-alpha_z * beta_z) * S
-    p11 = e * (C + (-alpha_z - mu) * S)
+    return e * C - mu * eS, eS, (-alpha_z * beta_z) * eS, e * C + (-alpha_z - mu) * eS
+
+
+def impulse_response(h: Tensor, n: int, alpha_z: float, beta_z: float) -> Tensor:
+    """``Phi^m = exp(A h m)`` for ``m = 0..n-1``: h (...) -> (..., n, 2, 2), in closed form.
+
+    For the 2 x 2 matrix ``A`` with ``mu = tr(A) / 2 = -alpha_z / 2`` and
+    ``q^2 = mu^2 - det(A) = alpha_z^2 / 4 - alpha_z beta_z``,
+    ``exp(A t) = e^{mu t} (C(t) I + S(t) (A - mu I))`` with ``C = cosh(q t)``,
+    ``S = sinh(q t) / q`` (overdamped), ``C = cos(|q| t)``, ``S = sin(|q| t) / |q|``
+    (underdamped) and ``C = 1``, ``S = t`` (critically damped, ``beta_z = alpha_z / 4``).
+    Elementwise, so O(n) and differentiable w.r.t. ``h``.
+    """
+    p00, p01, p10, p11 = _impulse_entries(h, n, alpha_z, beta_z)
     return torch.stack([torch.stack([p00, p01], -1), torch.stack([p10, p11], -1)], -2)
 
 
@@ -125,27 +128,38 @@ def integrate(force: Tensor, y0: Tensor, goal: Tensor, tau, dt, alpha_z: float, 
     """Roll out (5.1) for a forcing term sampled on ``t_k = k dt``.
 
     force (..., T, D), y0 (..., D), goal (..., D), tau (...), dt (...) or float,
-    yd0 (..., D) (default 0) -> y, yd, ydd (..., T, D), all leading dims broadcast.
+    yd0 (..., D) (default 0) -> y, yd, ydd (..., T, D), all leading dims broadcast
+    (returned as transposed views of time-last buffers; call ``.contiguous()`` if needed).
     Scheme: exact FOH discretisation + FFT convolution (module docstring).
     """
-    tau, dt, s0 = _prepare(force, y0, goal, tau, dt, yd0)
+    tau = torch.as_tensor(tau, dtype=force.dtype, device=force.device)
+    dt = torch.as_tensor(dt, dtype=force.dtype, device=force.device)
     T = force.shape[-2]
     h = dt / tau
-    P = impulse_response(h, T, alpha_z, beta_z)  # (..., T, 2, 2)
+    p00, p01, p10, p11 = (p.unsqueeze(-2) for p in _impulse_entries(h, T, alpha_z, beta_z))  # (..., 1, T)
     _, G0, G1 = discretise(h, alpha_z, beta_z)  # (..., 2)
+    g00, g01, g10, g11 = (g[..., None, None] for g in (G0[..., 0], G0[..., 1], G1[..., 0], G1[..., 1]))
+    # Time is the last axis from here on: (..., D, T).
     # s_k = Phi^k (s_0 - G1 f_0) + sum_{j<=k} K_{k-j} f_j  with  K_0 = G1,
     # K_m = Phi^{m-1} G0 + Phi^m G1: the FOH recurrence unrolled (two scalar kernels).
-    PG0 = (P @ G0.unsqueeze(-1).unsqueeze(-3)).squeeze(-1)  # (..., T, 2)
-    PG1 = (P @ G1.unsqueeze(-1).unsqueeze(-3)).squeeze(-1)
-    K = PG1 + torch.nn.functional.pad(PG0[..., :-1, :], (0, 0, 1, 0))  # (..., T, 2)
-    start = s0 - force[..., 0, :, None] * G1[..., None, :]  # (..., D, 2)
-    free = torch.einsum("...tab,...db->...tda", P, start)  # (..., T, D, 2)
+    pad = torch.nn.functional.pad
+    K0 = p00 * g10 + p01 * g11 + pad((p00 * g00 + p01 * g01)[..., :-1], (1, 0))  # (..., 1, T)
+    K1 = p10 * g10 + p11 * g11 + pad((p10 * g00 + p11 * g01)[..., :-1], (1, 0))
+    fT = force.transpose(-1, -2)  # (..., D, T)
+    e0 = (y0 - goal).unsqueeze(-1) - fT[..., :1] * g10  # (..., D, 1): s_0 - G1 f_0
+    v0 = (tau.unsqueeze(-1) * (torch.zeros_like(y0) if yd0 is None else yd0)).unsqueeze(-1) - fT[..., :1] * g11
     nfft = _fft_size(2 * T - 1)  # linear (not circular) convolution of two length-T signals
-    Kf = torch.fft.rfft(K.transpose(-1, -2), n=nfft)  # (..., 2, F)   time as the last axis
-    ff = torch.fft.rfft(force.transpose(-1, -2), n=nfft)  # (..., D, F)
-    c = torch.fft.irfft(ff.unsqueeze(-2) * Kf.unsqueeze(-3), n=nfft)[..., :T]  # (..., D, 2, T)
-    s = free + c.permute(*range(c.dim() - 3), -1, -3, -2)
-    return _outputs(s, force, goal, tau, alpha_z, beta_z)
+    ff = torch.fft.rfft(fT, n=nfft)  # (..., D, F)
+    Kf = torch.fft.rfft(torch.cat([K0, K1], -2), n=nfft)  # (..., 2, F)
+    ce = torch.fft.irfft(ff * Kf[..., :1, :], n=nfft)[..., :T]
+    cv = torch.fft.irfft(ff * Kf[..., 1:, :], n=nfft)[..., :T]
+    e = p00 * e0 + p01 * v0 + ce  # (..., D, T)
+    v = p10 * e0 + p11 * v0 + cv
+    tau_ = tau[..., None, None]
+    y = e + goal.unsqueeze(-1)
+    yd = v / tau_
+    ydd = (alpha_z * (-beta_z * e - v) + fT) / tau_**2
+    return y.transpose(-1, -2), yd.transpose(-1, -2), ydd.transpose(-1, -2)
 
 
 def _outputs(s, force, goal, tau, alpha_z, beta_z):

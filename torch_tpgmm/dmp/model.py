@@ -402,8 +402,8 @@ class DMP(nn.Module):
         n_steps = check_positive_int(n_steps, "n_steps")
         substeps = check_positive_int(substeps, "substeps")
         dev, dtype = self.tau.device, self.dtype
-        dt = self.dt if dt is None else _positive(dt, "dt", dtype, dev)
-        tau = self.tau if tau is None else _positive(tau, "tau", dtype, dev)
+        dt = self._shared(self.dt) if dt is None else _positive(dt, "dt", dtype, dev)
+        tau = self._shared(self.tau) if tau is None else _positive(tau, "tau", dtype, dev)
         vecs = {}
         for name, v, default in (("y0", y0, self.y0), ("goal", goal, self.goal), ("yd0", yd0, self.yd0)):
             v = default if v is None else _as_tensor(v, name, dtype, dev)
@@ -425,6 +425,15 @@ class DMP(nn.Module):
         if substeps > 1:
             y, yd, ydd = y[..., ::substeps, :], yd[..., ::substeps, :], ydd[..., ::substeps, :]
         return y, yd, ydd
+
+    @staticmethod
+    def _shared(buf: Tensor) -> Tensor:
+        """A stored (*b,) buffer whose entries are all equal as one 0-dim tensor, so that the
+        phase, the basis and the impulse response are computed once for the whole batch."""
+        if buf.dim() == 0:
+            return buf
+        first = buf.reshape(-1)[0]
+        return first if bool((buf == first).all()) else buf
 
     def forward(self, n_steps: int, dt=None, **kwargs):
         """Same as :meth:`rollout` (lets ``torch.func.functional_call`` roll out with other parameters)."""

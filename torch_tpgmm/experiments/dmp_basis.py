@@ -10,6 +10,8 @@ is the mean over its 7 demonstrations. All DMPs of one (learner, N) pair are fit
 rolled out as one batch (``DMP(batch_shape=(n_demos,))``).
 
 Periodic: the project's walking (12-D, 3 periods) and clapping (6-D, 5 periods) data.
+Fixture: the Chapter-5 code release's demonstration ``dmp-gmr-v1.0/Data.mat`` when
+``../shared/fixtures`` (or ``$TORCH_TPGMM_FIXTURES``) is there.
 
 One command produces the full table and the figures::
 
@@ -140,6 +142,36 @@ def periodic_experiment(names: Sequence[str] = ("walking", "clapping"), n_basis:
         "n_dims": dims,
         "seconds": time.perf_counter() - t0,
     }
+
+
+def fixture_experiment(fixtures_dir, n_basis: Sequence[int] = tuple(range(2, 21)), forcings: Sequence[str] = FORCINGS,
+                       max_iter: int = 100, tol: float = 1e-5, **dmp_kwargs) -> dict:
+    """The Chapter-5 code release's demonstration (``dmp-gmr-v1.0/Data.mat``, 2-D, 200
+    samples, recorded velocities and accelerations): ``rms`` (1, F, Nb)."""
+    from ..data.dmp import load_dmp_gmr_fixture
+
+    d = load_dmp_gmr_fixture(fixtures_dir)
+    y = d["pos"]
+    B, T, D = 1, y.shape[0], y.shape[1]
+    out = torch.empty(len(forcings), len(n_basis), dtype=y.dtype)
+    for a, forcing in enumerate(forcings):
+        for b, N in enumerate(n_basis):
+            dmp = DMP(D, N, forcing=forcing, dtype=y.dtype, **dmp_kwargs)
+            dmp.fit(y, d["dt"], yd=d["vel"], ydd=d["acc"], max_iter=max_iter, tol=tol)
+            with torch.no_grad():
+                out[a, b] = (dmp.rollout(T)[0] - y).pow(2).mean().sqrt()
+    return {"rms": out[None], "shapes": ["dmp-gmr-v1.0"], "n_basis": list(n_basis), "forcings": list(forcings),
+            "n_parameters": torch.tensor([[n_parameters(f, N, D) for N in n_basis] for f in forcings]), "n_dims": D}
+
+
+def _find_fixtures() -> Path | None:
+    import os
+
+    env = os.environ.get("TORCH_TPGMM_FIXTURES")
+    for c in ([Path(env)] if env else []) + [Path(__file__).resolve().parents[3] / "shared" / "fixtures"]:
+        if (c / "dmp-gmr-v1.0" / "Data.mat").exists():
+            return c
+    return None
 
 
 def equal_parameter_comparison(rms: torch.Tensor, n_params: torch.Tensor) -> dict:
@@ -273,18 +305,24 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if not args.no_periodic:
         per = periodic_experiment(n_basis=args.n_basis, progress=True, max_iter=args.max_iter, tol=args.tol)
         text += ["Periodic (project data): RMS error vs N", format_table(per, 3), json.dumps(summarise(per))]
+    fx = _find_fixtures()
+    fix = None
+    if fx is not None:
+        fix = fixture_experiment(fx, args.n_basis, max_iter=args.max_iter, tol=args.tol)
+        text += ["Fixture dmp-gmr-v1.0/Data.mat: RMS error vs N", format_table(fix, 3)]
     report = "\n".join(text)
     print(report)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "table.txt").write_text(report + "\n")
         (args.out / "results.json").write_text(json.dumps({"lasa": _to_json(res), "summary": summ,
-                                                           "periodic": _to_json(per) if per else None}))
+                                                           "periodic": _to_json(per) if per else None,
+                                                           "fixture": _to_json(fix) if fix else None}))
         if args.plot:
             plot(res, args.out, "lasa")
             if per is not None:
                 plot(per, args.out, "periodic")
-    return {"lasa": res, "summary": summ, "periodic": per}
+    return {"lasa": res, "summary": summ, "periodic": per, "fixture": fix}
 
 
 if __name__ == "__main__":
