@@ -571,3 +571,35 @@ def test_numpy_reference_gives_the_same_parameters(masked):
     np.testing.assert_allclose(tp.covariances.detach().numpy(), sig, atol=1e-9, rtol=1e-9)
     # ours records the log-likelihood after each M-step, i.e. E-steps 1..n; the reference 0..n-1
     np.testing.assert_allclose(tp.log_likelihood_history_.numpy()[:-1], hist[1:], atol=1e-9, rtol=0)
+
+
+# ---------------------------------------------------------------- frame layouts and the plain GMM
+def test_frame_layouts_give_the_same_model(via_task):
+    """Frames per demonstration (M,) with lengths (products once per demo), per datapoint (N,),
+    and fixed () give the same EM."""
+    fr_m = per_demo(via_task)
+    kw = dict(lengths=via_task.lengths, max_iter=20, tol=0)
+    a = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m, **kw)
+    b = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m.repeat_interleave(via_task.lengths), **kw)
+    for x, y in ((a.weights, b.weights), (a.means, b.means), (a.covariances, b.covariances)):
+        torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(a.log_likelihood_history_, b.log_likelihood_history_, atol=1e-10, rtol=0)
+    one = Frames(fr_m.A[2], fr_m.b[2])  # one fixed set of frames for every datapoint
+    c = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one, **kw)
+    d = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one.expand(via_task.X.shape[0]), **kw)
+    torch.testing.assert_close(c.means, d.means, atol=1e-10, rtol=1e-10)
+
+
+def test_one_identity_frame_is_a_plain_gmm(via_task):
+    X, L = via_task.X, via_task.lengths
+    tp = TPGMM(5, 1, 3, dtype=F64).fit(X, Frames.identity(3, dtype=F64), lengths=L, max_iter=30, tol=0)
+    gmm = tg.GMM(5, 3, dtype=F64).fit(X, init="kbins", lengths=L, max_iter=30, tol=0)
+    torch.testing.assert_close(tp.weights, gmm.weights, atol=1e-9, rtol=0)
+    torch.testing.assert_close(tp.means[0], gmm.means, atol=1e-9, rtol=0)
+    torch.testing.assert_close(tp.covariances[0], gmm.covariances, atol=1e-9, rtol=1e-9)
+    t = X[:100, :1]
+    with torch.no_grad():
+        m1, c1 = tp.regress(t, Frames.identity(3, dtype=F64), T_IN, X_OUT)
+        m2, c2 = gmm.regress(t, T_IN, X_OUT)
+    torch.testing.assert_close(m1, m2, atol=1e-9, rtol=0)
+    torch.testing.assert_close(c1, c2, atol=1e-9, rtol=1e-7)
