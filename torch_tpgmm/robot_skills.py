@@ -145,20 +145,22 @@ class FinetuneResult:
 
 def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], steps: int = 300,
              lr: float = 1e-2, reg_weight: float = 1.0, reg: Optional[Callable[[Tensor, Tensor], Tensor]] = None,
-             limit_weight: float = 100.0, tol: float = 0.0) -> FinetuneResult:
+             limit_weight: float = 100.0, tol: float = 0.0, final_lr_fraction: float = 0.05) -> FinetuneResult:
     """Gradient descent (Adam) on the skill's GMM parameters, through GMR and FK.
 
     task_loss(q (T, n), poses) -> scalar; the objective is
     ``task + reg_weight * reg + limit_weight * joint_limit_penalty`` with ``reg`` defaulting to
     the mean squared joint deviation from the skill's initial trajectory (rad^2). Stops early
     when the task loss falls below ``tol``. Returns the loss histories (task loss recorded
-    before each step and once at the end)."""
+    before each step and once at the end). The learning rate follows a cosine schedule from
+    ``lr`` to ``final_lr_fraction * lr`` (settles the last Adam steps)."""
     with torch.no_grad():
         q_ref = skill.joint_trajectory().detach().clone()
     if reg is None:
         def reg(q, poses):
             return ((q - q_ref) ** 2).sum(-1).mean()
     opt = torch.optim.Adam([p for p in skill.parameters() if p.requires_grad], lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps), eta_min=final_lr_fraction * lr)
     out = FinetuneResult()
     for _ in range(steps):
         opt.zero_grad()
@@ -171,6 +173,7 @@ def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], s
             break
         total.backward()
         opt.step()
+        sched.step()
     with torch.no_grad():
         q, poses = skill()
         out.task_loss.append(float(task_loss(q, poses)))
