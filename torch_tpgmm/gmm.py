@@ -45,8 +45,10 @@ def em_m_step(
 
     ``second_moments`` (*b, N, D*D), the flattened ``x_n x_n^T`` of *centred* data, lets
     the full covariances come from one matrix product as ``E_i[x x^T] - mu_i mu_i^T``;
-    callers pass it in float64 only, where that subtraction loses nothing measurable
-    (float32 uses the two-pass form on residuals).
+    callers pass it in float64 only, and the result is kept only when the cancellation
+    bound ``eps |E_i[x x^T]| / var_i`` is below 1e-10 — otherwise (tight clusters far from
+    the data's mean) the covariances are recomputed in two passes on residuals, as
+    float32 always does.
     """
     N, D = X.shape[-2], X.shape[-1]
     eps = torch.finfo(X.dtype).eps
@@ -54,23 +56,36 @@ def em_m_step(
     nk = RT.sum(-1) + 10 * eps  # (*b, K)
     means = (RT @ X) / nk.unsqueeze(-1)
     eye = torch.eye(D, dtype=X.dtype, device=X.device)
+    cov = None
     if covariance_type == "full" and second_moments is not None:
         S2 = (RT @ second_moments).unflatten(-1, (D, D)) / nk[..., None, None]
-        cov = S2 - means.unsqueeze(-1) * means.unsqueeze(-2) + reg_covar * eye
-        L = G.cholesky(cov, "covariances (increase reg_covar)")
-    elif covariance_type in ("full", "diag"):
+        cov = S2 - means.unsqueeze(-1) * means.unsqueeze(-2)
+        # the subtraction loses about eps * |E[x x^T]| / var of relative accuracy: keep the
+        # one-pass result only while that bound is far below 1e-10, per model (else two passes)
+        var = cov.diagonal(dim1=-2, dim2=-1)
+        scale = S2.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True)
+        ok = (var * (1e-10 / (16 * D * eps)) > scale).flatten(-2).all(-1)  # (*b,)
+        if not bool(ok.all()):
+            two_pass = _two_pass_covariances(X, means, RT, nk)
+            cov = torch.where(ok[..., None, None, None], cov, two_pass)
+    elif covariance_type == "full":
+        cov = _two_pass_covariances(X, means, RT, nk)
+    elif covariance_type == "diag":
         diff_t = X.transpose(-1, -2).unsqueeze(-3) - means.unsqueeze(-1)  # (*b, K, D, N)
-        weighted = diff_t * RT.unsqueeze(-2)
-        if covariance_type == "full":
-            cov = (weighted @ diff_t.transpose(-1, -2)) / nk[..., None, None] + reg_covar * eye
-            L = G.cholesky(cov, "covariances (increase reg_covar)")
-        else:
-            var = (weighted * diff_t).sum(-1) / nk.unsqueeze(-1) + reg_covar
-            L = torch.diag_embed(var.sqrt())
+        var = (diff_t.pow(2) * RT.unsqueeze(-2)).sum(-1) / nk.unsqueeze(-1) + reg_covar
+        L = torch.diag_embed(var.sqrt())
     else:
         raise ValueError(f"covariance_type: expected 'full' or 'diag', got {covariance_type!r}")
+    if cov is not None:
+        L = G.cholesky(cov + reg_covar * eye, "covariances (increase reg_covar)")
     log_weights = nk.log() - torch.log(torch.as_tensor(float(N), dtype=X.dtype, device=X.device))
     return log_weights, means, L
+
+
+def _two_pass_covariances(X: Tensor, means: Tensor, RT: Tensor, nk: Tensor) -> Tensor:
+    """``sum_n r_ni (x_n - mu_i)(x_n - mu_i)^T / N_i`` on residuals: (*b, K, D, D)."""
+    diff_t = X.transpose(-1, -2).unsqueeze(-3) - means.unsqueeze(-1)  # (*b, K, D, N)
+    return ((diff_t * RT.unsqueeze(-2)) @ diff_t.transpose(-1, -2)) / nk[..., None, None]
 
 
 def em_e_step(X: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor, centre: bool = True):
