@@ -50,7 +50,8 @@ def demos_txy(n_demos: int, n_steps: int, seed: int = 0) -> tuple[torch.Tensor, 
     return torch.cat(rows), [n_steps] * n_demos
 
 
-MIN_TIMES: dict[int, float] = {}  # id(fn) -> best run, reported beside the medians
+MIN_TIMES: dict[int, float] = {}  # best wall time of the last median_time call (key -1)
+CPU_TIMES: dict[int, float] = {}  # median process CPU time (all threads) of the last call
 
 
 def median_time(fn, repeats: int, warmup: int = 1) -> float:
@@ -59,12 +60,14 @@ def median_time(fn, repeats: int, warmup: int = 1) -> float:
     least disturbed one)."""
     for _ in range(warmup):
         fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     MIN_TIMES[-1] = min(times)
+    CPU_TIMES[-1] = statistics.median(cpu)
     return statistics.median(times)
 
 
@@ -109,9 +112,9 @@ def bench_em(X, lengths, K, n_iter, repeats):
     Xn = X.numpy()
     start = start_parameters(X, K, lengths)
     ours_total = median_time(lambda: ours_fit(X, start, n_iter), repeats)
-    ours_best = MIN_TIMES[-1]
+    ours_best, ours_cpu = MIN_TIMES[-1], CPU_TIMES[-1]
     sk_total = median_time(lambda: sklearn_fit(Xn, start, n_iter), repeats)
-    sk_best = MIN_TIMES[-1]
+    sk_best, sk_cpu = MIN_TIMES[-1], CPU_TIMES[-1]
     ours_1 = median_time(lambda: ours_fit(X, start, 1), repeats)
     ours_n1 = median_time(lambda: ours_fit(X, start, n_iter + 1), repeats)
     sk_1 = median_time(lambda: sklearn_fit(Xn, start, 1), repeats)
@@ -126,6 +129,7 @@ def bench_em(X, lengths, K, n_iter, repeats):
     ms = 1e3 / n_iter
     res = dict(
         ours_total=ours_total * ms, sk_total=sk_total * ms, ours_best=ours_best * ms, sk_best=sk_best * ms,
+        ours_cpu=ours_cpu * ms, sk_cpu=sk_cpu * ms,
         ours_marginal=max(ours_n1 - ours_1, 0.0) * ms, sk_marginal=max(sk_n1 - sk_1, 0.0) * ms,
         max_param_diff=diff, model=ours_fitted,
     )
@@ -142,13 +146,13 @@ def bench_gmr(model, n_query, repeats, with_condition_loop=True):
     idx = np.array([0])
     out = {}
     out["ours_regress"] = median_time(lambda: regress(w, mu, cov, tq, [0], [1, 2]), repeats)
-    out["ours_regress_best"] = MIN_TIMES[-1]
+    out["ours_regress_best"], out["ours_regress_cpu"] = MIN_TIMES[-1], CPU_TIMES[-1]
     cm = conditional_mixture(w, mu, cov, [0], [1, 2])
     out["ours_precomputed"] = median_time(lambda: cm(tq), repeats)
     with torch.no_grad():
         out["ours_module_nograd"] = median_time(lambda: model.regress(tq, [0], [1, 2]), repeats)
     out["gmr_predict"] = median_time(lambda: ref_model.predict(idx, tq_np), repeats)
-    out["gmr_predict_best"] = MIN_TIMES[-1]
+    out["gmr_predict_best"], out["gmr_predict_cpu"] = MIN_TIMES[-1], CPU_TIMES[-1]
     if with_condition_loop:
         def loop():
             return [ref_model.condition(idx, q).to_mvn() for q in tq_np]
@@ -218,23 +222,24 @@ def main(argv=None):
     X, lengths = demos_txy(n_demos, n_steps)
     em = bench_em(X, lengths, K, n_iter, repeats)
     print(f"\n== EM: N={X.shape[0]} ({n_demos} demos x {n_steps}), D=3, K={K}, full, {n_iter} iterations, same start ==")
-    print(f"{'':10s} {'total ms/it':>12s} {'marginal ms/it':>15s} {'best total ms/it':>17s}")
-    print(f"{'ours':10s} {em['ours_total']:12.3f} {em['ours_marginal']:15.3f} {em['ours_best']:17.3f}")
-    print(f"{'sklearn':10s} {em['sk_total']:12.3f} {em['sk_marginal']:15.3f} {em['sk_best']:17.3f}")
+    print(f"{'':10s} {'total ms/it':>12s} {'marginal ms/it':>15s} {'best total ms/it':>17s} {'CPU ms/it':>10s}")
+    print(f"{'ours':10s} {em['ours_total']:12.3f} {em['ours_marginal']:15.3f} {em['ours_best']:17.3f} {em['ours_cpu']:10.3f}")
+    print(f"{'sklearn':10s} {em['sk_total']:12.3f} {em['sk_marginal']:15.3f} {em['sk_best']:17.3f} {em['sk_cpu']:10.3f}")
     r_tot = _ratio(em["ours_total"], em["sk_total"])
     r_mar = _ratio(em["ours_marginal"], em["sk_marginal"])
     print(f"ratio ours/sklearn: total {r_tot:.3f} (1/{_ratio(1, r_tot):.1f}), marginal {r_mar:.3f} (1/{_ratio(1, r_mar):.1f}); "
           f"target <= 0.2 -> {'OK' if max(r_tot, r_mar) <= 0.2 else 'MISSED'}")
-    print(f"best-of ratio ours/sklearn: {_ratio(em['ours_best'], em['sk_best']):.3f}")
+    print(f"best-of ratio ours/sklearn: {_ratio(em['ours_best'], em['sk_best']):.3f}; "
+          f"CPU-time ratio (process time of all threads; robust to other load): {_ratio(em['ours_cpu'], em['sk_cpu']):.3f}")
     print(f"max |ours - sklearn| over weights, means, covariances after {n_iter} iterations: {em['max_param_diff']:.2e}")
 
     n_query = 100 if tiny else 1000
     gm = bench_gmr(em["model"], n_query, repeats, with_condition_loop=not tiny)
     print(f"\n== GMR: {n_query} queries, K={K}, 1 input, 2 outputs, fixed model ==")
-    print(f"ours regress() (mean + covariance, from raw parameters): {gm['ours_regress']:.3f} ms (best {gm['ours_regress_best']:.3f})")
+    print(f"ours regress() (mean + covariance, from raw parameters): {gm['ours_regress']:.3f} ms (best {gm['ours_regress_best']:.3f}, CPU {gm['ours_regress_cpu']:.3f})")
     print(f"ours ConditionalMixture (precomputed, mean + covariance): {gm['ours_precomputed']:.3f} ms")
     print(f"ours GMM.regress under no_grad:                           {gm['ours_module_nograd']:.3f} ms")
-    print(f"gmr GMM.predict (mean only):                              {gm['gmr_predict']:.3f} ms (best {gm['gmr_predict_best']:.3f})")
+    print(f"gmr GMM.predict (mean only):                              {gm['gmr_predict']:.3f} ms (best {gm['gmr_predict_best']:.3f}, CPU {gm['gmr_predict_cpu']:.3f})")
     if "gmr_condition_loop" in gm:
         print(f"gmr condition().to_mvn() per query (mean + covariance):   {gm['gmr_condition_loop']:.1f} ms")
     speed = _ratio(gm["gmr_predict"], gm["ours_regress"])
