@@ -185,12 +185,6 @@ def test_em_covariances_relative_accuracy_large_offset(spread, sep, offset):
     assert_monotone(gmm.log_likelihood_history_, 1e-9)
 
 
-@pytest.mark.xfail(
-    reason="EM's float64 M-step forms covariances in one pass, E_r[x x^T] - mu mu^T on globally centred "
-    "data: relative error ~ eps |mu_k - mean(X)|^2 / sigma_k^2 (2.6e-3 here; scikit-learn's two-pass form "
-    "is exact to 1e-13). Reported to the lead; remove this marker when fixed.",
-    strict=False,
-)
 @pytest.mark.parametrize("spread,sep,offset", [(1e-3, 1e3, 1e4), (1e-4, 1e2, 0.0), (1e-2, 1e3, 0.0)])
 def test_em_covariances_relative_accuracy_tight_far_clusters(spread, sep, offset):
     X = _tight_far_clusters(spread, sep, offset)
