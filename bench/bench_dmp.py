@@ -10,16 +10,24 @@ Same 3-D, 1000-step trajectory, 50 basis functions (per dimension):
    ours vs ``mp_pytorch`` (``MPFactory`` "dmp", per-step Euler loop in torch).
 
 Medians of several runs (after a warm-up), absolute times and the ratio ours/theirs, all
-in one process on the same data. float64 everywhere; ``--threads`` torch threads
-(default 1: these are small problems, and on a shared CPU OpenMP contention dominates).
+in one process on the same data. float64 everywhere; ``--threads`` threads for torch and
+for numpy's BLAS (default 1: these are small problems, and on a shared CPU OpenMP
+contention dominates). The load average is printed: on a loaded machine all times grow.
 
     python bench/bench_dmp.py [--tiny] [--repeats 15] [--threads 1]
 """
 from __future__ import annotations
 
+import os
+import sys
+
+# Same thread count for numpy's BLAS (movement-primitives) as for torch, set before import.
+_threads = sys.argv[sys.argv.index("--threads") + 1] if "--threads" in sys.argv[:-1] else "1"
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, _threads)
+
 import argparse
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -72,8 +80,9 @@ def main(argv=None):
     t = np.arange(T) * dt
     exec_time = float(t[-1])
     y = torch.from_numpy(Y)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, T={T}, D={D}, N={N}, batch={B}, "
-          f"median of {reps} runs")
+          f"median of {reps} runs, load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"{'':52s} {'ours':>13s} {'theirs':>13s}")
 
     # ----------------------------------------------------------------- movement-primitives
@@ -101,6 +110,13 @@ def main(argv=None):
         n = min(len(Yt), T)
         print(f"{'  reproduction RMS vs demo: ours / theirs':52s} {np.sqrt(((Yo - Y) ** 2).mean()):10.2e}    "
               f"{np.sqrt(((Yt[:n] - Y[:n]) ** 2).mean()):10.2e}")
+        glob = tg.DMP(D, N, forcing="wls", alpha_x=float(np.log(100.0)), wls_solver="global", dtype=torch.float64)
+        t_glob = median_time(lambda: glob.fit(y, dt), reps)
+        row("imitate: DMP.fit (global least squares, as theirs)", t_glob, t_imit)
+        with torch.no_grad():
+            Yg = glob.rollout(T, yd0=torch.zeros(D, dtype=torch.float64))[0].numpy()
+        print(f"{'  reproduction RMS, global LS: ours / theirs; ours-theirs':52s} {np.sqrt(((Yg - Y) ** 2).mean()):10.2e}    "
+              f"{np.sqrt(((Yt[:n] - Y[:n]) ** 2).mean()):10.2e}   {np.sqrt(((Yg[:n] - Yt[:n]) ** 2).mean()):.2e}")
     else:
         row("imitate: DMP.fit (WLS)", t_fit)
         row("open-loop rollout (differentiable)", t_roll)
