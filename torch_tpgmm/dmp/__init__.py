@@ -11,6 +11,7 @@ from .canonical import discrete_phase, periodic_phase, time_grid
 from .forcing import finite_differences, target_force
 from .integrate import integrate, integrate_recurrence
 from .model import DMP, n_parameters
+from .tp import PhaseTPGMM, phase_frames
 
 __all__ = [
     "DMP",
@@ -22,4 +23,6 @@ __all__ = [
     "target_force",
     "integrate",
     "integrate_recurrence",
+    "PhaseTPGMM",
+    "phase_frames",
 ]
