@@ -171,20 +171,6 @@ def test_em_covariances_relative_accuracy_large_offset(spread, sep, offset):
     assert_monotone(gmm.log_likelihood_history_, 1e-9)
 
 
-@pytest.mark.parametrize("spread,sep,offset", [(1.0, 10.0, 1e8), (0.1, 1.0, -1e6)])
-def test_em_covariances_relative_accuracy_large_offset(spread, sep, offset):
-    """Data far from the origin: covariances match scikit-learn's two-pass formula
-    *relatively* (1e-6 of their size)."""
-    X = _tight_far_clusters(spread, sep, offset)
-    start = GMM(3, 2, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, reg_covar=1e-9)
-    w0, m0, c0 = (p.detach().clone().numpy() for p in (start.weights, start.means, start.covariances))
-    gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=10, tol=0.0, reg_covar=1e-9)
-    sk = _sklearn_fit(X.numpy(), w0, m0, c0, 10, 1e-9)
-    scale = np.abs(sk.covariances_).max()
-    np.testing.assert_allclose(gmm.covariances.detach().numpy() / scale, sk.covariances_ / scale, atol=1e-6)
-    assert_monotone(gmm.log_likelihood_history_, 1e-9)
-
-
 @pytest.mark.parametrize("spread,sep,offset", [(1e-3, 1e3, 1e4), (1e-4, 1e2, 0.0), (1e-2, 1e3, 0.0)])
 def test_em_covariances_relative_accuracy_tight_far_clusters(spread, sep, offset):
     X = _tight_far_clusters(spread, sep, offset)
