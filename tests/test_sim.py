@@ -181,3 +181,17 @@ def test_gain_helpers_errors():
     assert np.allclose(np.diag(Kt[0]), [1000.0, 100.0 * 10 ** 0.5, 100.0])
     y, yd, ydd = resample(np.stack([np.zeros(2), np.ones(2)]), 1.0, 11, 0.1)
     assert np.allclose(y[:, 0], np.linspace(0, 1, 11)) and np.allclose(yd[:-1, 0], 1.0)
+
+
+def test_sim_jacobian_matches_kinematics():
+    for name in ("wam", "coman"):
+        with RobotSim(name) as sim:
+            g = np.random.default_rng(4)
+            for _ in range(3):
+                q = sim.lower + (sim.upper - sim.lower) * g.random(sim.n)
+                sim.reset(q)
+                x, R, J, _ = sim.end_effector(q, np.zeros(sim.n))
+                Jk = sim.robot.jacobian(torch.as_tensor(q)).numpy().reshape(-1, 6, sim.n)
+                Tk = sim.robot.forward_kinematics(torch.as_tensor(q)).numpy().reshape(-1, 4, 4)
+                assert np.abs(J - Jk).max() < 1e-5
+                assert np.abs(x - Tk[:, :3, 3]).max() < 1e-6

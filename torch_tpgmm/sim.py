@@ -226,12 +226,10 @@ class RobotSim:
                              physicsClientId=self.cid)
         p.setJointMotorControlArray(self.body, self.joint_indices, p.VELOCITY_CONTROL,
                                     forces=[0.0] * len(self.joint_indices), physicsClientId=self.cid)
-        # link frame origin expressed in the link's COM frame (calculateJacobian's localPosition)
-        self._ee_local = []
-        for li in self.ee_indices:
-            st = p.getLinkState(self.body, li, physicsClientId=self.cid)
-            R = np.array(p.getMatrixFromQuaternion(st[3])).reshape(3, 3)
-            self._ee_local.append((-R.T @ np.array(st[2])).tolist())
+        # calculateJacobian's localPosition: measured with PyBullet 3.2.7, the point is taken in
+        # the URDF link frame (not the COM frame its docs mention), so the link origin is (0, 0, 0);
+        # tests/test_sim.py::test_sim_jacobian_matches_kinematics guards this against kinematics.
+        self._ee_local = [[0.0, 0.0, 0.0] for _ in self.ee_indices]
         self._step_count = 0
         self._eye_cache: Dict[int, np.ndarray] = {}
         self._ee_cache = (-1, None, None)
