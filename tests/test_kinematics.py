@@ -1,5 +1,6 @@
 """Kinematics of the project's URDFs: DH agreement, PyBullet agreement, Jacobians, IK, bad input."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -190,3 +191,20 @@ def test_ik_float32_and_generated_urdfs_in_sync(wam):
     spec.loader.exec_module(mod)
     assert mod.wam_urdf() == K.robot_path("wam").read_text()
     assert mod.coman_urdf() == K.robot_path("coman").read_text()
+
+
+def test_robots_dir_fallbacks(tmp_path, monkeypatch):
+    """Without the env var and without a checkout next to the package, the wheel's package
+    data is used; when that is missing too, a clear FileNotFoundError."""
+    monkeypatch.delenv("TORCH_TPGMM_ROBOTS", raising=False)
+    monkeypatch.setattr(K, "__file__", str(tmp_path / "torch_tpgmm" / "kinematics.py"))
+    import importlib.resources as res
+    pkg = tmp_path / "pkg"
+    (pkg / "robots").mkdir(parents=True)
+    import shutil
+    shutil.copy(Path(__file__).resolve().parents[1] / "robots" / "wam.urdf", pkg / "robots" / "wam.urdf")
+    monkeypatch.setattr(res, "files", lambda name: pkg)
+    assert K.robots_dir() == pkg / "robots"
+    monkeypatch.setattr(res, "files", lambda name: tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match="TORCH_TPGMM_ROBOTS"):
+        K.robots_dir()
