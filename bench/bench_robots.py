@@ -6,10 +6,11 @@
 2. a differentiable rollout of 64 time-driven GMR skills x 200 steps in joint space through
    the WAM's FK, plus backward of a task-space loss to the GMM parameters: ours vs the same
    GMR (mean only, :func:`torch_tpgmm.robot_skills.gmr_mean`) with pytorch-kinematics' FK;
-3. PyBullet WAM control loop, controller in the loop, 1 kHz: computed torque (one inverse-
-   dynamics call per step) and the task-space impedance controller (mass matrix, Jacobian,
-   inverse dynamics, operational-space inertia) vs a bare loop (constant torques) as the
-   floor; simulated steps per second.
+3. PyBullet WAM control loop at 1 kHz with the controller in the loop and every step recorded:
+   ``track_joint_trajectory`` (computed torque: one inverse-dynamics call per step) and
+   ``track_task_trajectory`` (task-space impedance with stiffness from GMR-like covariances:
+   Jacobian, mass matrix, inverse dynamics, operational-space inertia per step) vs a bare loop
+   (read state, constant torques, step) as the floor; simulated steps per second.
 
 Medians of several runs (after a warm-up), absolute times, ratio ours/theirs, one process.
 ``--threads`` torch threads (default 1: small problems on a shared CPU).
@@ -40,6 +41,19 @@ def median_time(fn, repeats: int, warmup: int = 1) -> float:
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def median_cpu_time(fn, repeats: int, warmup: int = 1) -> float:
+    """Median process CPU time: on a shared, oversubscribed CPU the wall time also counts the
+    time the process waits for a core; CPU time shows the cost of the loop itself."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        fn()
+        ts.append(time.process_time() - t0)
     return statistics.median(ts)
 
 
@@ -137,43 +151,45 @@ def main(argv=None):
         return
     sim = RobotSim(robot, dt=1e-3)
     q0 = np.array([0.0, 0.6, 0.0, 1.8, 0.0, 0.3, 0.0])
-    tt = np.arange(sim_steps) * sim.dt
-    qt = q0 + 0.2 * np.sin(np.pi * tt)[:, None]
-    qdt = 0.2 * np.pi * np.cos(np.pi * tt)[:, None] * np.ones(7)
-    qddt = -0.2 * np.pi ** 2 * np.sin(np.pi * tt)[:, None] * np.ones(7)
+    T_ref = sim_steps // 10 + 1                      # reference sampled at 100 Hz, resampled to 1 kHz
+    tr = np.arange(T_ref) * 0.01
+    qt = q0 + 0.2 * np.sin(np.pi * tr)[:, None]
+    x0 = robot.positions(torch.as_tensor(q0)).numpy()
+    xt = x0 + 0.1 * np.sin(np.pi * tr)[:, None] * np.array([0, 1.0, 0])
+    from torch_tpgmm.sim import stiffness_from_covariance
+    cov = np.eye(3) * (1e-4 + 1e-3 * np.sin(np.pi * tr)[:, None, None] ** 2)   # GMR-like covariances
+    Kt = stiffness_from_covariance(cov)
     tau_g = sim.gravity_torque(q0)
+    n_sim = (T_ref - 1) * 10 + 1
 
     def bare():
         sim.reset(q0)
-        for k in range(sim_steps):
+        for k in range(n_sim):
             sim.state()
             sim.step(tau_g)
 
     def ct():
-        sim.reset(q0)
-        for k in range(sim_steps):
-            q, qd = sim.state()
-            sim.step(sim.computed_torque(q, qd, qt[k], qdt[k], qddt[k]))
-
-    x0, R0 = sim.end_effector(q0, np.zeros(7))[:2]
-    xs = x0 + 0.1 * np.sin(np.pi * tt)[:, None, None] * np.array([0, 1.0, 0])
-    Kimp = np.broadcast_to(900.0 * np.eye(3), (1, 3, 3))
-    Dimp = np.broadcast_to(60.0 * np.eye(3), (1, 3, 3))
+        return sim.track_joint_trajectory(qt, 0.01)
 
     def imp():
-        sim.reset(q0)
-        for k in range(sim_steps):
-            q, qd = sim.state()
-            sim.step(sim.impedance(q, qd, xs[k], K=Kimp, D=Dimp, R_des=R0, q_rest=q0))
+        return sim.track_task_trajectory(xt, 0.01, stiffness=Kt, q0=q0)
 
+    assert len(ct().t) == n_sim and len(imp().t) == n_sim
     r_reps = max(1, reps // 2) if not a.tiny else 1
     tb, tc, ti = (median_time(f, r_reps) for f in (bare, ct, imp))
+    cb, cc, ci = (median_cpu_time(f, r_reps) for f in (bare, ct, imp))
+    print(f"[check] impedance tracking RMS {imp().tracking_rms():.2e} m, computed-torque RMS {ct().tracking_rms():.2e} m")
     sim.close()
-    print(f"{'PyBullet WAM, bare loop (state + constant torque + step)':60s} {sim_steps / tb:10.0f} steps/s")
-    print(f"{'PyBullet WAM, computed-torque controller in the loop':60s} {sim_steps / tc:10.0f} steps/s "
-          f"  ratio to bare {tc / tb:5.2f}")
-    print(f"{'PyBullet WAM, task-space impedance controller in the loop':60s} {sim_steps / ti:10.0f} steps/s "
-          f"  ratio to bare {ti / tb:5.2f}")
+    try:
+        import os
+        load = f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    except OSError:  # pragma: no cover
+        load = ""
+    print(f"simulated steps per second, wall clock | per CPU second ({load})")
+    for name, tw, tcpu in (("PyBullet WAM 1 kHz, bare loop (state + constant torque + step)", tb, cb),
+                           ("PyBullet WAM, track_joint_trajectory (computed torque)", tc, cc),
+                           ("PyBullet WAM, track_task_trajectory (impedance, GMR gains)", ti, ci)):
+        print(f"{name:60s} {n_sim / tw:8.0f} | {n_sim / tcpu:8.0f} steps/s   time ratio to bare {tw / tb:5.2f}")
 
 
 if __name__ == "__main__":

@@ -240,6 +240,7 @@ class RobotSim:
         self.lower, self.upper = lo.numpy(), hi.numpy()
         self.n = len(self.joint_indices)
         self._zeros = np.zeros(self.n)
+        self._zeros_list = [0.0] * self.n
         self.reset(np.clip(np.zeros(self.n), self.lower, self.upper))
 
     # ------------------------------------------------------------------------------ basics
@@ -389,56 +390,77 @@ class RobotSim:
         feedforward=False: the thesis's (3.15) xdd = K (mu - x) - D xd."""
         E = len(self.ee_indices)
         orientation = (R_des is not None) if orientation is None else orientation
-        x, R, J, tw = self.end_effector(q, qd)
+        K6, D6 = self.impedance_gains(K, D, k_rot, zeta, orientation)
         x_des = np.asarray(x_des, dtype=np.float64).reshape(E, 3)
-        if K is None:
-            K = 900.0
-        if np.ndim(K) == 0:
-            Ks = np.eye(3) * float(K)
-            K = (Ks,) * E
-            if D is None:
-                D = (2.0 * zeta * np.sqrt(float(Ks[0, 0])) * np.eye(3),) * E
-        else:
-            K = np.asarray(K, dtype=np.float64).reshape(-1, 3, 3)
-            K = (K[0],) * E if len(K) == 1 else K
-        if D is None:
-            D = damping_from_stiffness(np.stack(K), zeta)
-        elif np.ndim(D) == 2:
-            D = (np.asarray(D, dtype=np.float64),) * E
-        ff = feedforward and xd_des is not None
-        if ff:
-            xd_des = np.asarray(xd_des, dtype=np.float64).reshape(E, 3)
+        v6 = a6 = None
+        if feedforward and xd_des is not None:
+            v6 = self._task_vector(np.asarray(xd_des, dtype=np.float64).reshape(E, 3), orientation)
         if feedforward and xdd_des is not None:
-            xdd_des = np.asarray(xdd_des, dtype=np.float64).reshape(E, 3)
-        else:
-            xdd_des = None
-        parts = []
-        if orientation:
-            R_des = np.asarray(R_des, dtype=np.float64).reshape(-1, 3, 3)
-            c_rot = 2.0 * zeta * np.sqrt(k_rot)
+            a6 = self._task_vector(np.asarray(xdd_des, dtype=np.float64).reshape(E, 3), orientation)
+        R_des = None if not orientation else np.broadcast_to(np.asarray(R_des, dtype=np.float64), (E, 3, 3))
+        return self._impedance_core(q, qd, x_des, v6, a6, K6, D6, R_des, q if q_rest is None else q_rest, k_null)
+
+    def _task_vector(self, v: np.ndarray, orientation: bool) -> np.ndarray:
+        """(E, 3) translational part -> task vector (6E,) [v_e; 0] per end link, or (3E,)."""
+        if not orientation:
+            return v.reshape(-1)
+        return np.concatenate([v, np.zeros_like(v)], 1).reshape(-1)
+
+    def impedance_gains(self, K=None, D=None, k_rot: float = 400.0, zeta: float = 1.0, orientation: bool = True):
+        """Block task-space gains (m, m), m = 6E (per end link [position; orientation]) or 3E:
+        K (scalar | (3, 3) | (E, 3, 3), 1/s^2, default 900), D default 2 zeta sqrtm(K); the
+        rotational block k_rot I and 2 zeta sqrt(k_rot) I. Accepts (..., ) leading dims on K/D
+        given as (..., E, 3, 3) for whole trajectories."""
+        E = len(self.ee_indices)
+        K = 900.0 if K is None else K
+        K = np.asarray(np.eye(3) * float(K) if np.ndim(K) == 0 else K, dtype=np.float64)
+        K = np.broadcast_to(K, K.shape[:-2] + (E, 3, 3)) if K.ndim < 3 or K.shape[-3] != E else K
+        D = damping_from_stiffness(K, zeta) if D is None else np.broadcast_to(np.asarray(D, dtype=np.float64), K.shape)
+        b = 6 if orientation else 3
+        lead = K.shape[:-3]
+        K6 = np.zeros(lead + (b * E, b * E))
+        D6 = np.zeros(lead + (b * E, b * E))
         for e in range(E):
-            v = tw[e, :3]
-            acc = K[e] @ (x_des[e] - x[e]) + D[e] @ ((xd_des[e] - v) if ff else -v)
-            if xdd_des is not None:
-                acc = acc + xdd_des[e]
-            parts.append(acc)
+            i = b * e
+            K6[..., i:i + 3, i:i + 3] = K[..., e, :, :]
+            D6[..., i:i + 3, i:i + 3] = D[..., e, :, :]
             if orientation:
-                S = R_des[e if len(R_des) > 1 else 0] @ R[e].T   # 0.5 vee(S - S^T) = 0.5 sum_i r_i x r*_i
-                eo = np.array((S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]))
-                parts.append((0.5 * k_rot) * eo - c_rot * tw[e, 3:])
-        if orientation:
-            Jt = J.reshape(6 * E, self.n)                                  # rows per end link [v; w]
-        else:
-            Jt = J[:, :3, :].reshape(3 * E, self.n)
-        a = np.concatenate(parts) if len(parts) > 1 else parts[0]
+                K6[..., i + 3:i + 6, i + 3:i + 6] = k_rot * np.eye(3)
+                D6[..., i + 3:i + 6, i + 3:i + 6] = 2.0 * zeta * np.sqrt(k_rot) * np.eye(3)
+        return K6, D6
+
+    def _impedance_core(self, q, qd, x_des, v6, a6, K6, D6, R_des, q_rest, k_null):
+        """One impedance step with prepared (m,) task vectors and (m, m) gains; see :meth:`impedance`.
+        Task error per end link [x* - x; 0.5 vee(R* R^T - R R*^T)] (= 0.5 sum_i r_i x r*_i)."""
+        p, body, cid = self.p, self.body, self.cid
+        ql, z = self._to_pb(q), self._zeros_list
+        errs, Js = [], []
+        for e, li in enumerate(self.ee_indices):
+            st = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)
+            jl, ja = p.calculateJacobian(body, li, self._ee_local[e], ql, z, z, physicsClientId=cid)
+            x = st[4]
+            xe = x_des[e]
+            if R_des is None:
+                errs += [xe[0] - x[0], xe[1] - x[1], xe[2] - x[2]]
+                Js += jl
+            else:
+                R = np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
+                S = R_des[e] @ R.T
+                errs += [xe[0] - x[0], xe[1] - x[1], xe[2] - x[2], 0.5 * (S[2, 1] - S[1, 2]),
+                         0.5 * (S[0, 2] - S[2, 0]), 0.5 * (S[1, 0] - S[0, 1])]
+                Js += jl + ja
+        Jt = np.array(Js)
+        if not self._same_order:
+            Jt = Jt[:, self._q_of_dof]
+        a = K6 @ np.array(errs) - D6 @ (Jt @ qd if v6 is None else Jt @ qd - v6)
+        if a6 is not None:
+            a = a + a6
         M = self.mass_matrix(q)
         bias = self.inverse_dynamics(q, qd, self._zeros)
         MinvJT = _spd_solve(M, Jt.T)                                       # (n, m)
-        q_rest = q if q_rest is None else q_rest
         tau0 = M @ (k_null * (q_rest - q) - 2.0 * np.sqrt(k_null) * qd)
         # J^T Lam (a - J M^-1 tau0) + tau0 = J^T Lam a + N^T tau0, N^T = I - J^T Lam J M^-1
-        m = Jt.shape[0]
-        F = _spd_solve(Jt @ MinvJT + self._eps_eye(m), a - MinvJT.T @ tau0)
+        F = _spd_solve(Jt @ MinvJT + self._eps_eye(Jt.shape[0]), a - MinvJT.T @ tau0)
         return Jt.T @ F + tau0 + bias
 
     def _eps_eye(self, m: int) -> np.ndarray:
@@ -511,25 +533,40 @@ class RobotSim:
         n = int(round(((len(x_traj) - 1) * dt_traj + settle) / self.dt)) + 1
         xs, xds, xdds = resample(x_traj, dt_traj, n, self.dt)
         zeta = impedance_options.pop("zeta", 1.0)
-        if stiffness is None:
-            stiffness = impedance_options.pop("K", 900.0)
-        if np.ndim(stiffness) == 0:
-            Ks = np.broadcast_to(np.eye(3) * float(stiffness), (n, E, 3, 3))
+        k_rot = impedance_options.pop("k_rot", 400.0)
+        k_null = impedance_options.pop("k_null", 25.0)
+        feedforward = impedance_options.pop("feedforward", True)
+        orientation = impedance_options.pop("orientation", E == 1)
+        if impedance_options:
+            raise ValueError(f"impedance_options: unknown {sorted(impedance_options)}")
+        if stiffness is None or np.ndim(stiffness) == 0:
+            K6, D6 = self.impedance_gains(900.0 if stiffness is None else stiffness, None, k_rot, zeta, orientation)
+            K6s, D6s = np.broadcast_to(K6, (n,) + K6.shape), np.broadcast_to(D6, (n,) + D6.shape)
         else:
             Kt = np.asarray(stiffness, dtype=np.float64).reshape(len(x_traj), -1, 3, 3)
             Ks = resample(np.broadcast_to(Kt, (len(x_traj), E, 3, 3)), dt_traj, n, self.dt)[0]
-        Ds = damping_from_stiffness(Ks, zeta)
+            K6s, D6s = self.impedance_gains(Ks, None, k_rot, zeta, orientation)
+        if feedforward:
+            V6 = np.stack([self._task_vector(v, orientation) for v in xds])
+            A6 = np.stack([self._task_vector(v, orientation) for v in xdds])
         if q0 is None:
             cur = torch.as_tensor(self.state()[0])
             q0 = self.robot.inverse_kinematics(torch.as_tensor(x_traj[0] if E > 1 else x_traj[0, 0]),
                                                q0=cur).q.numpy()
         self.reset(q0)
-        if R_des is None and impedance_options.get("orientation", E == 1):
-            R_des = self.end_effector(*self.state())[1]
+        if orientation:
+            R_des = self.end_effector(*self.state())[1] if R_des is None else \
+                np.broadcast_to(np.asarray(R_des, dtype=np.float64), (E, 3, 3))
+        else:
+            R_des = None
         q_rest = np.asarray(q0, dtype=np.float64)
-        return self._record(n, lambda k, q, qd: self.impedance(
-            q, qd, xs[k], xds[k], xdds[k], Ks[k], Ds[k], R_des=R_des, q_rest=q_rest, zeta=zeta,
-            **impedance_options), xs)
+        if feedforward:
+            def control(k, q, qd):
+                return self._impedance_core(q, qd, xs[k], V6[k], A6[k], K6s[k], D6s[k], R_des, q_rest, k_null)
+        else:
+            def control(k, q, qd):
+                return self._impedance_core(q, qd, xs[k], None, None, K6s[k], D6s[k], R_des, q_rest, k_null)
+        return self._record(n, control, xs)
 
     # ------------------------------------------------------------------------------ demos
     def add_object(self, name: str, position=(0.0, 0.0, 0.0), rotation=None, size=(0.05, 0.05, 0.01)) -> int:
