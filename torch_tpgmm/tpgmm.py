@@ -126,6 +126,36 @@ def augmented_product_precision(A_inv: Tensor, b_local: Tensor, mask: Tensor, me
     return (Yk.transpose(-1, -2) @ Yk).transpose(0, 1)
 
 
+def _logdet_and_residual(M: Tensor) -> tuple[Tensor, Tensor]:
+    """From an augmented precision ``[[Lambda, -eta], [-eta^T, s]]`` in structure-of-arrays layout.
+
+    M (D+1, D+1, B) -> ``log|Lambda| / 2`` (B,) and ``c = s - eta^T Lambda^{-1} eta`` (B,).
+    A column-by-column Cholesky on whole columns of B matrices at once (about 5 vector
+    operations per column), much faster than B separate LAPACK calls for the small
+    matrices of an E-step; the last pivot is ``c`` itself, so no jitter is needed.
+    Raises ``ValueError`` when ``Lambda`` is not positive definite.
+    """
+    n = M.shape[0]
+    cols = []  # cols[k]: column k of the factor below the diagonal, rows k..n-1, (n-k, B)
+    half_logdet = None
+    c = None
+    for j in range(n):
+        v = M[j:, j]  # (n-j, B)
+        if cols:
+            prev = torch.stack([col[j - k :] for k, col in enumerate(cols)])  # (j, n-j, B)
+            v = v - (prev * prev[:, :1]).sum(0)
+        if j == n - 1:
+            c = v[0]
+            break
+        pivot = v[0]
+        if not bool((pivot > 0).all()):
+            raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
+        d = pivot.sqrt()
+        cols.append(v / d)
+        half_logdet = d.log() if half_logdet is None else half_logdet + d.log()
+    return half_logdet, c
+
+
 def augmented_product_cholesky(features: Tensor, weights: Tensor, D: int) -> Tensor:
     """Cholesky factor of the augmented product precision, per frame set and component.
 
@@ -373,12 +403,16 @@ class TPGMM(nn.Module):
             lp = -0.5 * (maha + Dj * G.LOG_2PI) - G.half_log_det(L).unsqueeze(0)  # (N, P, K)
             return log_w + (lp * m.unsqueeze(-1)).sum(1)
         D = self.n_features
-        L_aug = self._augmented_cholesky(
-            obs.A_inv, obs.b_local, obs.group_mask,
-            product_weights(means, L) if obs.features is not None else None, obs.features, means, L,
-        )
-        half_logdet_lam = L_aug.diagonal(dim1=-2, dim2=-1)[..., :D].log().sum(-1)  # (G, K)
-        c = L_aug[..., D, D].pow(2) - _AUG_JITTER  # (G, K)
+        K = means.shape[1]
+        if obs.features is not None:  # frames fixed during EM: one GEMM for every product
+            G_ = obs.features.shape[0]
+            lam = obs.features.reshape(-1, obs.features.shape[-1]) @ product_weights(means, L)  # (G (D+1)^2, K)
+            lam = lam.view(G_, D + 1, D + 1, K)
+        else:
+            lam = augmented_product_precision(obs.A_inv, obs.b_local, obs.group_mask, means, L).permute(0, 2, 3, 1)
+            G_ = lam.shape[0]
+        soa = lam.permute(1, 2, 0, 3).reshape(D + 1, D + 1, G_ * K)
+        half_logdet_lam, c = (t.view(G_, K) for t in _logdet_and_residual(soa))
         quad = (maha * m.unsqueeze(-1)).sum(1) - obs.gather(c)  # (N, K)
         return log_w - 0.5 * (D * G.LOG_2PI + quad) + obs.gather(half_logdet_lam)
 
