@@ -195,3 +195,60 @@ def test_sim_jacobian_matches_kinematics():
                 Tk = sim.robot.forward_kinematics(torch.as_tensor(q)).numpy().reshape(-1, 4, 4)
                 assert np.abs(J - Jk).max() < 1e-5
                 assert np.abs(x - Tk[:, :3, 3]).max() < 1e-6
+
+
+def test_tpgmm_pipeline_reaches_moved_object():
+    """Record kinesthetic-like demos with a tracked object, learn a TP-GMM over [t, x] with the
+    robot-base and object frames, reproduce for a new object pose and execute it with the
+    impedance controller (stiffness from the TP-GMR covariance): the tool ends on the object."""
+    tp_mod = pytest.importorskip("torch_tpgmm.tpgmm")
+    from torch_tpgmm.frames import Frames
+    rng = np.random.default_rng(0)
+    T_home = torch.eye(4, dtype=torch.float64)
+    T_home[:3, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))
+    T_home[:3, 3] = torch.tensor([0.5, 0.0, 0.35], dtype=torch.float64)
+    with RobotSim("wam", seed=0) as sim:
+        q_home = sim.robot.inverse_kinematics(T_home, q0=torch.tensor([0, 0.8, 0, 1.6, 0, 0.6, 0.0],
+                                                                      dtype=torch.float64)).q.numpy()
+        x0 = sim.robot.positions(torch.as_tensor(q_home)).numpy()
+        sim.add_object("dough")
+        duration, above = 1.5, np.array([0.0, 0.0, 0.05])
+        rows, As, bs, lengths = [], [], [], []
+        for _ in range(4):
+            obj = np.array([0.6, 0.0, 0.15]) + rng.uniform([-0.08, -0.2, -0.03], [0.08, 0.2, 0.03])
+            sim.set_object_pose("dough", obj)
+
+            def teacher(t, obj=obj):
+                s = np.clip(t / duration, 0, 1)
+                s = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+                return x0 + s * (obj + above - x0)
+            d = sim.record_demonstration(teacher, duration + 0.3, q_home, sample_dt=0.02)
+            n = len(d.t)
+            rows.append(np.concatenate([d.t[:, None] - d.t[0], d.x[:, 0]], 1))
+            A = np.zeros((n, 2, 4, 4))
+            b = np.zeros((n, 2, 4))
+            A[:, 0] = np.eye(4)
+            A[:, 1, 0, 0] = 1.0
+            A[:, 1, 1:, 1:] = d.A[:, 0]
+            b[:, 1, 1:] = d.b[:, 0]
+            As.append(A)
+            bs.append(b)
+            lengths.append(n)
+        X = torch.as_tensor(np.concatenate(rows))
+        frames = Frames(torch.as_tensor(np.concatenate(As)), torch.as_tensor(np.concatenate(bs)))
+        tp = tp_mod.TPGMM(5, 2, 4, dtype=torch.float64).fit(X, frames, lengths=lengths, init="kbins")
+        new_obj = np.array([0.62, -0.12, 0.13])
+        t = torch.as_tensor(rows[0][:, 0])
+        A = torch.zeros(2, 4, 4, dtype=torch.float64)
+        A[0] = torch.eye(4)
+        A[1] = torch.eye(4)
+        b = torch.zeros(2, 4, dtype=torch.float64)
+        b[1, 1:] = torch.as_tensor(new_obj)
+        mu, cov = tp.regress(t[:, None], Frames(A, b), [0], [1, 2, 3])
+        K_t = stiffness_from_covariance(cov.detach().numpy(), k_range=(400.0, 2500.0))
+        ex = sim.track_task_trajectory(mu.detach().numpy(), float(t[1] - t[0]), stiffness=K_t, q0=q_home, settle=0.3)
+        final = ex.x[-1, 0]
+        err = float(np.linalg.norm(final - (new_obj + above)))
+        print(f"TP-GMM reproduction for a new object pose: final tool error {err:.4f} m, "
+              f"tracking RMS {ex.tracking_rms():.4f} m")
+        assert err < 0.01 and ex.tracking_rms() < 0.01
