@@ -440,13 +440,14 @@ def test_frame_importance_rows_sum_to_one_and_masked_frames_get_zero(via_model, 
 def test_precision_measure(via_model, via_task):
     frames = via_point_ground_truth(via_task.situations, 100)[1][2]
     t = via_task.X[:100, :1]
-    p = via_model.precision(t, frames, T_IN, X_OUT)
+    p = via_model.precision(t, frames, T_IN, X_OUT).detach()
     _, cov = via_model.regress(t, frames, T_IN, X_OUT)
+    cov = cov.detach()
     assert p.shape == (100,)
     torch.testing.assert_close(p, 1 / torch.linalg.det(cov), rtol=1e-9, atol=0)
     # Fig. 4.8: precision peaks where the movement passes the via point; hiding the via frame lowers it there
     assert float(p[45:55].max()) > 3 * float(p[20:30].min())
-    p_hidden = via_model.precision(t, frames.with_mask(torch.tensor([True, False, True])), T_IN, X_OUT)
+    p_hidden = via_model.precision(t, frames.with_mask(torch.tensor([True, False, True])), T_IN, X_OUT).detach()
     assert float(p_hidden[45:55].mean()) < 0.5 * float(p[45:55].mean())
 
 
