@@ -252,3 +252,17 @@ def test_tpgmm_pipeline_reaches_moved_object():
         print(f"TP-GMM reproduction for a new object pose: final tool error {err:.4f} m, "
               f"tracking RMS {ex.tracking_rms():.4f} m")
         assert err < 0.01 and ex.tracking_rms() < 0.01
+
+
+def test_object_frames_rotation_roundtrip():
+    c, s = np.cos(0.7), np.sin(0.7)
+    rots = [np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    with RobotSim("coman") as sim:
+        for i, R in enumerate(rots):
+            sim.add_object(f"o{i}", (0.1 * i, 0.2, 0.3), R)
+            A, b = sim.object_frame(f"o{i}")
+            assert np.allclose(A, R, atol=1e-12) and np.allclose(b, [0.1 * i, 0.2, 0.3])
+        with pytest.raises(ValueError, match="name"):
+            sim.set_object_pose("missing", (0, 0, 0))
+        with pytest.raises(ValueError, match="name"):
+            sim.add_object("o0")

@@ -169,6 +169,26 @@ def _spd_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return x if info == 0 else np.linalg.solve(A, B)
 
 
+def _quaternion_xyzw(R: np.ndarray) -> list:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (3, 3) (Shepperd's method)."""
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise ValueError(f"rotation: expected a finite (3, 3) matrix, got shape {R.shape}")
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax([R[0, 0], R[1, 1], R[2, 2]]))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = [0.0, 0.0, 0.0, (R[k, j] - R[j, k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (R[j, i] + R[i, j]) / s
+        q[k] = (R[k, i] + R[i, k]) / s
+    n = float(np.sqrt(sum(v * v for v in q)))
+    return [float(v) / n for v in q]
+
+
 def _pb():
     import pybullet
     return pybullet
@@ -582,8 +602,10 @@ class RobotSim:
         return bid
 
     def set_object_pose(self, name: str, position, rotation=None) -> None:
-        from scipy.spatial.transform import Rotation
-        q = [0, 0, 0, 1] if rotation is None else Rotation.from_matrix(np.asarray(rotation)).as_quat().tolist()
+        """Teleport a tracked object: position (3,), rotation (3, 3) matrix or None (identity)."""
+        if name not in self.objects:
+            raise ValueError(f"name: no object {name!r}; objects: {sorted(self.objects)}")
+        q = [0.0, 0.0, 0.0, 1.0] if rotation is None else _quaternion_xyzw(np.asarray(rotation, dtype=np.float64))
         self.p.resetBasePositionAndOrientation(self.objects[name], [float(v) for v in position], q,
                                                physicsClientId=self.cid)
 
