@@ -434,7 +434,14 @@ class RobotSim:
         E = len(self.ee_indices)
         K = 900.0 if K is None else K
         K = np.asarray(np.eye(3) * float(K) if np.ndim(K) == 0 else K, dtype=np.float64)
-        K = np.broadcast_to(K, K.shape[:-2] + (E, 3, 3)) if K.ndim < 3 or K.shape[-3] != E else K
+        if K.shape[-2:] != (3, 3):
+            raise ValueError(f"K: expected a scalar, (3, 3), (E, 3, 3) or (..., E, 3, 3), got {K.shape}")
+        if K.ndim == 2:
+            K = np.broadcast_to(K, (E, 3, 3))
+        elif K.shape[-3] != E:
+            if K.shape[-3] != 1:
+                raise ValueError(f"K: expected {E} end-link blocks, got shape {K.shape}")
+            K = np.broadcast_to(K, K.shape[:-3] + (E, 3, 3))
         D = damping_from_stiffness(K, zeta) if D is None else np.broadcast_to(np.asarray(D, dtype=np.float64), K.shape)
         b = 6 if orientation else 3
         lead = K.shape[:-3]
