@@ -21,7 +21,7 @@ EM time per iteration is ``(fit with n + n0 iterations - fit with n0 iterations)
 (``tol = 0``), i.e. the cost of one more E+M step without the fit's fixed costs; the
 fixed costs (checks, projection, init) are printed too. Every time is the median of
 ``--repeats`` runs. float64, CPU, ``torch.set_num_threads(--threads)`` (default 1: the
-machine's 2 cores are shared).
+machine's 2 cores are shared), the same limit for NumPy's BLAS (threadpoolctl).
 """
 from __future__ import annotations
 
@@ -197,10 +197,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     CLOCK["clock"] = args.clock
     torch.set_num_threads(args.threads)
+    try:  # the same thread budget for NumPy's BLAS (OpenBLAS uses every core by default)
+        import threadpoolctl
+
+        threadpoolctl.threadpool_limits(args.threads)
+    except ImportError:
+        pass
     tiny = args.tiny
     repeats = args.repeats or (2 if tiny else 7)
     n, n0 = (3, 1) if tiny else (30, 2)
-    print(f"torch {torch.__version__}, numpy {np.__version__}, threads={torch.get_num_threads()}, float64, "
+    print(f"torch {torch.__version__}, numpy {np.__version__}, threads={torch.get_num_threads()} (torch and NumPy's BLAS), float64, "
           f"{args.clock} clock, median of {repeats} runs{' (--tiny)' if tiny else ''}")
     try:
         import os
