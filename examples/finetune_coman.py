@@ -19,11 +19,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run from a checkout without installing
 
 Q_GUESS = [-0.3, -0.2, 0.0, -1.8, -0.3, 0.2, 0.0, -1.8]
 
