@@ -140,6 +140,16 @@ def test_float32_and_float64():
             assert all(bool(torch.isfinite(o).all()) for o in out)
 
 
+def test_constant_dimension_stays_finite():
+    y, dt = demo_curve(100, 2)
+    y = torch.cat([y, torch.full((100, 1), 0.5, dtype=DT64)], -1)  # a dimension that never moves
+    for dtype in (torch.float32, torch.float64):
+        for forcing in ("gmr1", "gmr2"):
+            out = tg.DMP(3, 4, forcing=forcing).fit(y.to(dtype), dt).rollout(100)[0]
+            assert bool(torch.isfinite(out).all())
+            assert float((out[:, 2] - 0.5).abs().max()) < 1e-4
+
+
 def test_fixture_dmp_gmr_release(fixtures_dir):
     from torch_tpgmm.data.dmp import load_dmp_gmr_fixture
 

@@ -323,7 +323,8 @@ class DMP(nn.Module):
             f = f / s.unsqueeze(-1)
         Z = torch.cat([s.unsqueeze(-1), f], -1)  # (*b, P, 1 + D)
         shift = Z.mean(-2, keepdim=True)
-        scale = Z.std(-2, keepdim=True).clamp_min(torch.finfo(Z.dtype).tiny ** 0.25)
+        scale = Z.std(-2, keepdim=True)
+        scale = torch.where(scale > 1e3 * torch.finfo(Z.dtype).tiny, scale, torch.ones_like(scale))  # constant dims
         if self.periodic:  # the phase keeps its units (the period is 2 pi)
             shift[..., 0] = 0.0
             scale[..., 0] = 1.0

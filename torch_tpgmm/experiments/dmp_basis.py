@@ -216,12 +216,19 @@ def summarise(result: dict, small_n: int = 6) -> dict:
         out["gmr2_best_pairs"] = int(((g2 < g1) & (g2 < w)).sum())
         out["gmr1_below_wls_pairs"] = int((g1 < w).sum())
         n_params = result["n_parameters"]
-        if isinstance(n_params, list):
-            n_params = n_params[0]
-        eq = equal_parameter_comparison(rms, n_params)
-        out["equal_params_budgets"] = [int(eq["budgets"][0]), int(eq["budgets"][-1])]
-        out["equal_params_wins"] = {f: int(eq["wins_per_budget"][k]) for k, f in enumerate(fs)}
-        out["equal_params_shape_majority"] = {f: int(eq["shape_majority"][k]) for k, f in enumerate(fs)}
+        # one parameter table for all shapes, or one per shape (periodic sets differ in D)
+        groups = [(rms, n_params)] if torch.is_tensor(n_params) else [(rms[k:k + 1], n) for k, n in enumerate(n_params)]
+        wins = torch.zeros(len(fs), dtype=torch.long)
+        majority = torch.zeros(len(fs), dtype=torch.long)
+        budgets = []
+        for r, n in groups:
+            eq = equal_parameter_comparison(r, n)
+            wins += eq["wins_per_budget"]
+            majority += eq["shape_majority"]
+            budgets.append([int(eq["budgets"][0]), int(eq["budgets"][-1])])
+        out["equal_params_budgets"] = budgets[0] if len(budgets) == 1 else budgets
+        out["equal_params_wins"] = {f: int(wins[k]) for k, f in enumerate(fs)}
+        out["equal_params_shape_majority"] = {f: int(majority[k]) for k, f in enumerate(fs)}
     return out
 
 
