@@ -604,3 +604,42 @@ def test_one_identity_frame_is_a_plain_gmm(via_task):
         m2, c2 = gmm.regress(t, T_IN, X_OUT)
     torch.testing.assert_close(m1, m2, atol=1e-9, rtol=0)
     torch.testing.assert_close(c1, c2, atol=1e-9, rtol=1e-7)
+
+
+# ---------------------------------------------------------------- literal (3.8)-(3.9), (4.7)-(4.9)
+def test_tpgmr_and_importance_equal_the_literal_formulas(via_model, via_task):
+    """TP-GMR equals plain GMR on the product GMM (3.8)-(3.9); frame importance equals
+    (4.7)-(4.9) computed literally from ``A Z^Sigma A^T`` and the GMR weights."""
+    tp = via_model
+    frames = via_point_ground_truth(via_task.situations, 100)[1][4][::7]  # 15 steps, moving frames
+    mask = torch.ones(15, 3, dtype=torch.bool)
+    mask[3:6, 1] = False
+    frames = frames.with_mask(mask)
+    t = via_task.X[:100:7, :1]
+    i, o = T_IN, X_OUT
+    with torch.no_grad():
+        mu, cov, h = tp.regress(t, frames, i, o, return_weights=True)
+        w, m_n, S_n = tp.product_parameters(frames)  # (15, K, D), (15, K, D, D)
+        # plain GMR, written out: h_i ∝ pi_i N(t | mu^I, S^I); mu_i = mu^O + S^OI (S^I)^-1 (t - mu^I)
+        SI, SOI, SO = S_n[..., i, :][..., :, i], S_n[..., o, :][..., :, i], S_n[..., o, :][..., :, o]
+        dt = (t[:, None, :] - m_n[..., i]).unsqueeze(-1)  # (15, K, Di, 1)
+        logh = w.log() + torch.distributions.MultivariateNormal(m_n[..., i], SI).log_prob(t[:, None, :])
+        h_ref = torch.softmax(logh, -1)
+        mu_k = m_n[..., o] + (SOI @ torch.linalg.solve(SI, dt)).squeeze(-1)
+        cov_k = SO - SOI @ torch.linalg.solve(SI, SOI.transpose(-1, -2))
+        mu_ref = (h_ref[..., None] * mu_k).sum(1)
+        dev = mu_k - mu_ref[:, None]
+        cov_ref = (h_ref[..., None, None] * (cov_k + dev[..., :, None] * dev[..., None, :])).sum(1)
+        torch.testing.assert_close(h, h_ref, atol=1e-10, rtol=0)
+        torch.testing.assert_close(mu, mu_ref, atol=1e-10, rtol=0)
+        torch.testing.assert_close(cov, cov_ref, atol=1e-12, rtol=1e-8)
+        # (4.9) Sigma_{n,i,j} = A Z^Sigma A^T; (4.8) Sigma_{n,j} = sum_i h_i (S^O - S^OI (S^I)^-1 S^IO); (4.7)
+        A = frames.safe_A()  # (15, P, D, D)
+        Snij = A[:, :, None] @ tp.covariances[None] @ A[:, :, None].transpose(-1, -2)  # (15, P, K, D, D)
+        cI, cOI, cO = Snij[..., i, :][..., :, i], Snij[..., o, :][..., :, i], Snij[..., o, :][..., :, o]
+        cond = cO - cOI @ torch.linalg.solve(cI, cOI.transpose(-1, -2))
+        Snj = (h_ref[:, None, :, None, None] * cond).sum(2)  # (15, P, Do, Do)
+        prec_det = 1 / torch.linalg.det(Snj) * mask
+        F_ref = prec_det / prec_det.sum(-1, keepdim=True)
+        F = tp.frame_importance(t, frames, i, o)
+        torch.testing.assert_close(F, F_ref, atol=1e-10, rtol=1e-8)
