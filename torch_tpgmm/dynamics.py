@@ -1,0 +1,636 @@
+"""Statistical dynamical systems: virtual spring-damper systems driven by TP-GMR (thesis 3.3, (3.14)-(3.19)).
+
+The end effector is a unit virtual mass pulled by a spring towards a moving attractor
+``y_hat`` and damped (3.15):
+
+    x'' = K^P (y_hat - x) - kV x'                                              (3.15)
+
+**Learning.** Each demonstration ``x, x', x''`` is turned into the attractor path that
+would have produced it with a diagonal stiffness ``kP`` and damping ``kV``
+(:func:`attractor_path`):
+
+    y = x'' / kP + x' kV / kP + x
+
+and a TP-GMM is fitted on ``[t, y]`` (time-driven) or ``[o, y]`` (time-invariant: the input
+is, e.g., an object's position) with the task's candidate frames (3.3, Fig. 3.8).
+
+**Reproduction.** At each step TP-GMR gives ``N(y_hat, Sigma_hat)`` of the attractor given
+the input; the stiffness comes from the GMR covariance by the bounded mapping of
+:func:`stiffness_from_covariance`:
+
+    K^P = V diag(k) V^T,   k = kP_min (kP_max / kP_min)^s,
+    s = clamp((log lambda - log lambda_lo) / (log lambda_hi - log lambda_lo), 0, 1)
+
+with ``V``, ``lambda`` the eigenvectors / eigenvalues of the precision ``Sigma_hat^{-1}`` and
+``[lambda_lo, lambda_hi]`` the range of precision eigenvalues met along the
+demonstrations (``mapping="log"``, default: log-linear, as ``sim.stiffness_from_covariance``;
+with the default bounds ``kP / 2``, ``2 kP`` the middle of the range gets ``kP``).
+``mapping="linear"``: ``k = kP_min + (kP_max - kP_min) s``, ``s = clamp((lambda - lambda_lo) /
+(lambda_hi - lambda_lo), 0, 1)``. Consistent
+demonstrations give stiff springs, variable ones soft springs; ``K^P`` is always
+symmetric with eigenvalues in ``[kP_min, kP_max]``. ``stiffness="constant"`` uses ``kP I``,
+the exact inverse of the attractor transform.
+
+**Integration (stated).** Semi-implicit (symplectic) Euler with the attractor and the
+stiffness held over each step (``substeps`` sub-steps of ``dt / substeps``):
+``x'' = K (y_hat - x) - kV x' + u``, ``x' <- x' + h x''``, ``x <- x + h x'``. Stable for
+``h sqrt(kP_max) < ~1.5`` and ``h kV < 2`` (checked). The loop over time is inherent (closed
+loop: the state feeds back); each step is a few batched tensor ops over any number of
+rollouts. For a single hand the attractor does not depend on the state, so TP-GMR for
+all steps and rollouts is one batched call before the loop.
+
+**Perturbations.** ``perturbation (..., T, d)``: an extra acceleration (a force on the unit
+mass) at each step, e.g. :func:`push` (a constant push during a time window).
+
+**Bimanual coupling (3.16)-(3.19).** :class:`BimanualSystem`: two hands, each with its own
+spring-damper system and TP-GMM whose last candidate frame is the *other hand*,
+``A = blockdiag(I_in, R_other)``, ``b = (0, x_other)`` (3.17)/(3.19), built at every step from
+the other hand's current state; both hands are integrated jointly, so pushing one hand
+moves the other where the demonstrations coupled them.
+
+Shapes: ``d`` output (position) dimensions, ``Di`` input dimensions, ``D = Di + d``; ``T``
+steps; ``...`` leading dims of independent rollouts.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .frames import Frames
+from .tpgmm import TPGMM
+from ._validation import check_positive_int, check_tensor
+
+__all__ = [
+    "attractor_path",
+    "demonstration_attractors",
+    "stiffness_from_covariance",
+    "push",
+    "Rollout",
+    "SpringDamperSystem",
+    "BimanualSystem",
+]
+
+MAPPINGS = ("log", "linear")
+
+
+# ----------------------------------------------------------------------------- pieces
+def _positive_float(v, name: str) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a positive number, got {v!r}") from None
+    if not (f > 0) or not math.isfinite(f):
+        raise ValueError(f"{name}: expected a positive finite number, got {v!r}")
+    return f
+
+
+def _gain(v, name: str, like: Tensor) -> Tensor:
+    g = torch.as_tensor(v, dtype=like.dtype, device=like.device)
+    if not bool(torch.isfinite(g).all()) or bool((g <= 0).any()):
+        raise ValueError(f"{name}: must be positive and finite, got {v!r}")
+    return g
+
+
+def attractor_path(x: Tensor, xd: Tensor, xdd: Tensor, kP, kV) -> Tensor:
+    """Virtual attractor of each datapoint (3.15): ``y = xdd / kP + xd kV / kP + x``.
+
+    x, xd, xdd (..., d); kP > 0, kV > 0 numbers or (d,) per-dimension gains -> y (..., d).
+    Differentiable.
+    """
+    x = check_tensor(x, "x")
+    xd = check_tensor(xd, "xd", x.dtype)
+    xdd = check_tensor(xdd, "xdd", x.dtype)
+    if xd.shape != x.shape or xdd.shape != x.shape:
+        raise ValueError(f"xd, xdd: shapes {tuple(xd.shape)}, {tuple(xdd.shape)} must equal x's {tuple(x.shape)}")
+    kP = _gain(kP, "kP", x)
+    kV = _gain(kV, "kV", x)
+    return xdd / kP + xd * (kV / kP) + x
+
+
+def demonstration_attractors(x: Tensor, lengths: Sequence[int], dt: float, kP, kV) -> tuple[Tensor, Tensor, Tensor]:
+    """Attractor paths of stacked demonstrations: x (N, d) with demo ``lengths`` ->
+    y (N, d), xd (N, d), xdd (N, d). Velocities and accelerations by second-order finite
+    differences within each demonstration (``dmp.forcing.finite_differences``)."""
+    from .dmp.forcing import finite_differences
+    from . import init as initialisers
+
+    x = check_tensor(x, "x")
+    if x.dim() != 2:
+        raise ValueError(f"x: expected (N, d), got {tuple(x.shape)}")
+    lens = initialisers.check_lengths(lengths, x.shape[0])
+    if min(lens) < 3:
+        raise ValueError(f"lengths: every demonstration needs >= 3 samples to differentiate, got {min(lens)}")
+    dt = _positive_float(dt, "dt")
+    vel, acc = [], []
+    for xm in torch.split(x, lens):  # a loop over demonstrations (not over time)
+        v, a = finite_differences(xm, torch.tensor(dt, dtype=x.dtype))
+        vel.append(v)
+        acc.append(a)
+    xd, xdd = torch.cat(vel), torch.cat(acc)
+    return attractor_path(x, xd, xdd, kP, kV), xd, xdd
+
+
+def precision_eigen(covariance: Tensor) -> tuple[Tensor, Tensor]:
+    """Eigenvalues of the precision ``Sigma^{-1}`` and the eigenvectors: cov (..., d, d) ->
+    lambda (..., d), V (..., d, d) (from ``eigh`` of ``Sigma``: ``lambda = 1 / w``)."""
+    cov = 0.5 * (covariance + covariance.transpose(-1, -2))
+    w, V = torch.linalg.eigh(cov)
+    tiny = torch.finfo(cov.dtype).tiny
+    return 1.0 / w.clamp_min(tiny), V
+
+
+def stiffness_from_covariance(covariance: Tensor, kP_min: float, kP_max: float, precision_range,
+                              mapping: str = "log") -> Tensor:
+    """Stiffness ``K^P (..., d, d)`` from GMR covariances ``(..., d, d)`` (module docstring).
+
+    ``K = V diag(k) V^T`` with ``V`` the eigenvectors of the precision and, for each precision
+    eigenvalue ``lambda`` normalised into ``s in [0, 1]`` by ``precision_range =
+    (lambda_lo, lambda_hi)`` (clamped), ``k = kP_min (kP_max / kP_min)^s`` (``"log"``: ``s``
+    from ``log lambda``) or ``k = kP_min + (kP_max - kP_min) s`` (``"linear"``: ``s`` from
+    ``lambda``). Eigenvalues of ``K`` lie in ``[kP_min, kP_max]``. Differentiable.
+    """
+    if mapping not in MAPPINGS:
+        raise ValueError(f"mapping: expected one of {MAPPINGS}, got {mapping!r}")
+    lo, hi = (float(v) for v in precision_range)
+    if not (0 < lo <= hi) or not math.isfinite(hi):
+        raise ValueError(f"precision_range: expected 0 < lo <= hi, got {precision_range!r}")
+    lam, V = precision_eigen(covariance)
+    if hi == lo:
+        s = torch.ones_like(lam)
+    elif mapping == "log":
+        s = (lam.log() - math.log(lo)) / (math.log(hi) - math.log(lo))
+    else:
+        s = (lam - lo) / (hi - lo)
+    s = s.clamp(0.0, 1.0)
+    k = kP_min * (kP_max / kP_min) ** s if mapping == "log" else kP_min + (kP_max - kP_min) * s
+    return (V * k.unsqueeze(-2)) @ V.transpose(-1, -2)
+
+
+def push(n_steps: int, dt: float, start: float, duration: float, acceleration, dtype=None, device=None) -> Tensor:
+    """A push: constant extra acceleration ``acceleration (d,)`` (or (..., d) for several
+    rollouts) during ``[start, start + duration)`` seconds, zero elsewhere -> (..., n_steps, d)."""
+    n_steps = check_positive_int(n_steps, "n_steps")
+    dt = _positive_float(dt, "dt")
+    duration = _positive_float(duration, "duration")
+    a = torch.as_tensor(acceleration, dtype=dtype or torch.get_default_dtype(), device=device)
+    if a.dim() == 0 or not bool(torch.isfinite(a).all()):
+        raise ValueError(f"acceleration: expected a finite (..., d) tensor, got {acceleration!r}")
+    t = dt * torch.arange(n_steps, dtype=a.dtype, device=a.device)
+    on = ((t >= start - 1e-9 * dt) & (t < start + duration - 1e-9 * dt)).to(a.dtype)
+    return on[:, None] * a.unsqueeze(-2)
+
+
+@dataclass
+class Rollout:
+    """State trajectory of a reproduction.
+
+    x, xd, xdd (..., T, d) position, velocity, acceleration at ``t_n = n dt``;
+    attractor (..., T, d) ``y_hat``; covariance (..., T, d, d) the GMR covariance;
+    stiffness (..., T, d, d) ``K^P``; t (T,).
+    """
+
+    x: Tensor
+    xd: Tensor
+    xdd: Tensor
+    attractor: Tensor
+    covariance: Tensor
+    stiffness: Tensor
+    t: Tensor
+
+
+# ----------------------------------------------------------------------------- one arm
+class SpringDamperSystem(nn.Module):
+    """A virtual spring-damper system (3.15) driven by a TP-GMM on ``[input, y]``.
+
+    Args:
+        model: a fitted ``tg.TPGMM`` on rows ``[input (Di), y (d)]`` (inputs first).
+        n_inputs: Di (1 for time-driven; e.g. 2 or 3 for an object's position).
+        kP, kV: the gains used to turn demonstrations into attractors (3.15); ``kV``
+            defaults to ``2 sqrt(kP)`` (critically damped with ``K = kP``).
+        kP_min, kP_max: stiffness bounds of the reproduction (default ``kP / 2``, ``2 kP``).
+        stiffness: "precision" (the mapping of :func:`stiffness_from_covariance`) or
+            "constant" (``kP I``).
+        mapping: "log" or "linear" normalisation of the precision.
+        precision_range: ``(lambda_lo, lambda_hi)``; None: set by :meth:`calibrate` (done by
+            :meth:`from_demonstrations`), else taken per rollout from its own covariances.
+    """
+
+    def __init__(self, model: TPGMM, n_inputs: int = 1, kP: float = 100.0, kV: Optional[float] = None,
+                 kP_min: Optional[float] = None, kP_max: Optional[float] = None, stiffness: str = "precision",
+                 mapping: str = "log", precision_range=None):
+        super().__init__()
+        if not isinstance(model, TPGMM):
+            raise ValueError(f"model: expected a torch_tpgmm.TPGMM, got {type(model).__name__}")
+        self.model = model
+        self.n_inputs = check_positive_int(n_inputs, "n_inputs")
+        if self.n_inputs >= model.n_features:
+            raise ValueError(f"n_inputs: {n_inputs} leaves no output dimension in a model of D={model.n_features}")
+        self.kP = _positive_float(kP, "kP")
+        self.kV = _positive_float(kV, "kV") if kV is not None else 2.0 * math.sqrt(self.kP)
+        self.kP_min = _positive_float(kP_min, "kP_min") if kP_min is not None else 0.5 * self.kP
+        self.kP_max = _positive_float(kP_max, "kP_max") if kP_max is not None else 2.0 * self.kP
+        if self.kP_min > self.kP_max:
+            raise ValueError(f"kP_min: {self.kP_min} > kP_max={self.kP_max}")
+        if stiffness not in ("precision", "constant"):
+            raise ValueError(f"stiffness: expected 'precision' or 'constant', got {stiffness!r}")
+        if mapping not in MAPPINGS:
+            raise ValueError(f"mapping: expected one of {MAPPINGS}, got {mapping!r}")
+        self.stiffness_mode, self.mapping = stiffness, mapping
+        self.precision_range = None
+        if precision_range is not None:
+            lo, hi = (float(v) for v in precision_range)
+            if not (0 < lo <= hi) or not math.isfinite(hi):
+                raise ValueError(f"precision_range: expected 0 < lo <= hi, got {precision_range!r}")
+            self.precision_range = (lo, hi)
+
+    # ------------------------------------------------------------------ dims
+    @property
+    def input_dims(self) -> list:
+        return list(range(self.n_inputs))
+
+    @property
+    def output_dims(self) -> list:
+        return list(range(self.n_inputs, self.model.n_features))
+
+    @property
+    def n_outputs(self) -> int:
+        return self.model.n_features - self.n_inputs
+
+    @property
+    def dtype(self):
+        return self.model.dtype
+
+    # ------------------------------------------------------------------ learning
+    @classmethod
+    def from_demonstrations(cls, inputs: Tensor, x: Tensor, frames: Frames, lengths: Sequence[int], dt: float,
+                            n_components: int, kP: float = 100.0, kV: Optional[float] = None,
+                            fit_options: Optional[dict] = None, **options) -> "SpringDamperSystem":
+        """Fit the TP-GMM on ``[inputs, y]`` with ``y`` the attractor path (3.15) of ``x``.
+
+        inputs (N, Di) (time stamps, or an object's position), x (N, d) positions, frames
+        with batch (N,) (or (M,) per demonstration) of dimension ``D = Di + d``, demo
+        ``lengths``, sampling step ``dt``. ``fit_options`` go to ``TPGMM.fit`` (default
+        ``init="kbins"``), the other options to the constructor. Calibrates the precision
+        range on the demonstrations.
+        """
+        inputs = check_tensor(inputs, "inputs")
+        if inputs.dim() == 1:
+            inputs = inputs.unsqueeze(-1)
+        x = check_tensor(x, "x", inputs.dtype)
+        if inputs.dim() != 2 or x.dim() != 2 or inputs.shape[0] != x.shape[0]:
+            raise ValueError(f"inputs, x: expected (N, Di) and (N, d) with the same N, got "
+                             f"{tuple(inputs.shape)} and {tuple(x.shape)}")
+        kV_ = kV if kV is not None else 2.0 * math.sqrt(_positive_float(kP, "kP"))
+        y, _, _ = demonstration_attractors(x, lengths, dt, kP, kV_)
+        Di, d = inputs.shape[1], x.shape[1]
+        if not isinstance(frames, Frames):
+            raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
+        model = TPGMM(n_components, frames.n_frames, Di + d, dtype=x.dtype, device=x.device)
+        opts = dict(init="kbins")
+        opts.update(fit_options or {})
+        model.fit(torch.cat([inputs, y], -1), frames, lengths=list(lengths), **opts)
+        system = cls(model, n_inputs=Di, kP=kP, kV=kV_, **options)
+        if system.precision_range is None:
+            system.calibrate(inputs, frames if frames.batch_shape == (x.shape[0],) else frames.repeat_interleave(lengths))
+        return system
+
+    @torch.no_grad()
+    def calibrate(self, inputs: Tensor, frames: Frames) -> tuple:
+        """Set ``precision_range`` to the min / max precision eigenvalue of the TP-GMR
+        covariance at the given inputs (N, Di) and frames (batch (N,) or ())."""
+        _, cov = self.model.regress(self._inputs(inputs), frames, self.input_dims, self.output_dims)
+        lam, _ = precision_eigen(cov)
+        self.precision_range = (float(lam.min()), float(lam.max()))
+        return self.precision_range
+
+    # ------------------------------------------------------------------ reproduction pieces
+    def _inputs(self, inputs: Tensor) -> Tensor:
+        inputs = check_tensor(inputs, "inputs", self.dtype)
+        if inputs.dim() >= 1 and inputs.shape[-1] != self.n_inputs and self.n_inputs == 1:
+            inputs = inputs.unsqueeze(-1)
+        if inputs.dim() < 1 or inputs.shape[-1] != self.n_inputs:
+            raise ValueError(f"inputs: expected (..., T, {self.n_inputs}), got {tuple(inputs.shape)}")
+        return inputs
+
+    def attractor(self, inputs: Tensor, frames: Frames) -> tuple[Tensor, Tensor]:
+        """TP-GMR of the attractor: inputs (..., T, Di), frames batch (..., T) or () ->
+        ``y_hat (..., T, d)``, ``Sigma_hat (..., T, d, d)`` (3.8)-(3.9)."""
+        return self.model.regress(self._inputs(inputs), frames, self.input_dims, self.output_dims)
+
+    def stiffness(self, covariance: Tensor) -> Tensor:
+        """``K^P (..., d, d)`` from GMR covariances (..., d, d) (the stated mapping)."""
+        if self.stiffness_mode == "constant":
+            eye = torch.eye(covariance.shape[-1], dtype=covariance.dtype, device=covariance.device)
+            return (self.kP * eye).expand(covariance.shape)
+        rng = self.precision_range
+        if rng is None:  # per rollout: the range of its own covariances
+            lam, _ = precision_eigen(covariance.detach())
+            rng = (float(lam.min()), float(lam.max()))
+        return stiffness_from_covariance(covariance, self.kP_min, self.kP_max, rng, self.mapping)
+
+    def _check_dt(self, dt, substeps: int) -> float:
+        dt = _positive_float(dt, "dt")
+        h = dt / substeps
+        kmax = self.kP if self.stiffness_mode == "constant" else self.kP_max
+        if h * math.sqrt(kmax) > 1.5 or h * self.kV > 2.0:
+            raise ValueError(f"dt: step {h:g} s is too long for kP_max={kmax:g}, kV={self.kV:g} "
+                             f"(needs dt/substeps * sqrt(kP_max) <= 1.5 and dt/substeps * kV <= 2); use substeps")
+        return dt
+
+    def acceleration(self, x: Tensor, xd: Tensor, attractor: Tensor, stiffness: Tensor,
+                     perturbation: Optional[Tensor] = None) -> Tensor:
+        """(3.15): ``x'' = K^P (y_hat - x) - kV x' (+ u)``; all (..., d), K (..., d, d)."""
+        a = (stiffness @ (attractor - x).unsqueeze(-1)).squeeze(-1) - self.kV * xd
+        return a if perturbation is None else a + perturbation
+
+    def rollout(self, n_steps: int, dt: float, frames: Frames, inputs: Optional[Tensor] = None,
+                x0: Optional[Tensor] = None, xd0: Optional[Tensor] = None, perturbation: Optional[Tensor] = None,
+                substeps: int = 1) -> Rollout:
+        """Reproduce by integrating (3.15) for ``n_steps`` steps of ``dt``.
+
+        frames: batch (T,) (moving), () (fixed) or (..., T) (one set per rollout).
+        inputs (..., T, Di): the driving input per step (default: time ``n dt``, for a
+        time-driven model). x0, xd0 (..., d): start (default the attractor at step 0, at
+        rest). perturbation (..., T, d): extra acceleration per step (e.g. :func:`push`).
+        Leading dims of x0 / inputs / frames / perturbation broadcast: one call runs many
+        rollouts. Returns a :class:`Rollout`. Differentiable w.r.t. x0, xd0, the
+        perturbation, the frames and the model.
+        """
+        n_steps = check_positive_int(n_steps, "n_steps")
+        substeps = check_positive_int(substeps, "substeps")
+        dt = self._check_dt(dt, substeps)
+        kw = dict(dtype=self.dtype, device=self.model.means.device)
+        t = dt * torch.arange(n_steps, **kw)
+        if inputs is None:
+            if self.n_inputs != 1:
+                raise ValueError("inputs: required for a model whose input is not time")
+            inputs = t[:, None]
+        inputs = self._inputs(inputs)
+        if inputs.shape[-2] != n_steps:
+            raise ValueError(f"inputs: expected {n_steps} steps along dim -2, got {inputs.shape[-2]}")
+        y_hat, cov = self.attractor(inputs, frames)  # one batched TP-GMR for every step
+        K = self.stiffness(cov)
+        d = self.n_outputs
+        x = y_hat[..., 0, :] if x0 is None else check_tensor(x0, "x0", self.dtype)
+        xd = torch.zeros_like(x) if xd0 is None else check_tensor(xd0, "xd0", self.dtype)
+        if x.shape[-1] != d or xd.shape[-1] != d:
+            raise ValueError(f"x0, xd0: expected (..., {d})")
+        u = None
+        if perturbation is not None:
+            u = check_tensor(perturbation, "perturbation", self.dtype)
+            if u.dim() < 2 or u.shape[-2:] != (n_steps, d):
+                raise ValueError(f"perturbation: expected (..., {n_steps}, {d}), got {tuple(u.shape)}")
+        h = dt / substeps
+        xs, xds, xdds = [], [], []
+        for n in range(n_steps):  # closed loop: the state feeds back
+            yn, Kn = y_hat[..., n, :], K[..., n, :, :]
+            un = None if u is None else u[..., n, :]
+            a = self.acceleration(x, xd, yn, Kn, un)
+            xs.append(x)
+            xds.append(xd)
+            xdds.append(a)
+            for s in range(substeps):
+                if s:
+                    a = self.acceleration(x, xd, yn, Kn, un)
+                xd = xd + h * a
+                x = x + h * xd
+        X, XD, XDD = (torch.stack(torch.broadcast_tensors(*v), -2) for v in (xs, xds, xdds))
+        return Rollout(x=X, xd=XD, xdd=XDD, attractor=y_hat, covariance=cov, stiffness=K, t=t)
+
+    def extra_repr(self) -> str:
+        return (f"n_inputs={self.n_inputs}, kP={self.kP}, kV={self.kV}, kP_range=({self.kP_min}, {self.kP_max}), "
+                f"stiffness={self.stiffness_mode!r}, mapping={self.mapping!r}, precision_range={self.precision_range}")
+
+
+# ----------------------------------------------------------------------------- two arms
+class BimanualSystem(nn.Module):
+    """Two spring-damper systems coupled through the other-hand frame (3.16)-(3.19).
+
+    Args:
+        left, right: :class:`SpringDamperSystem` of each hand (same inputs, same ``d``),
+            whose TP-GMM's candidate frame ``other_frame`` (default the last) is the
+            other hand, ``A = blockdiag(I_Di, R_other)``, ``b = (0, x_other)``.
+        other_frame: index of that frame among the P candidate frames.
+
+    The remaining P - 1 frames (box, torso, ...) are given to :meth:`rollout`.
+    """
+
+    def __init__(self, left: SpringDamperSystem, right: SpringDamperSystem, other_frame: int = -1):
+        super().__init__()
+        for name, s in (("left", left), ("right", right)):
+            if not isinstance(s, SpringDamperSystem):
+                raise ValueError(f"{name}: expected a SpringDamperSystem, got {type(s).__name__}")
+        if left.n_inputs != right.n_inputs or left.n_outputs != right.n_outputs:
+            raise ValueError("right: must have the same inputs and outputs as left")
+        if left.model.n_frames != right.model.n_frames:
+            raise ValueError("right: must have as many candidate frames as left")
+        P = left.model.n_frames
+        if isinstance(other_frame, bool) or not isinstance(other_frame, int) or not -P <= other_frame < P:
+            raise ValueError(f"other_frame: expected a frame index in [-{P}, {P}), got {other_frame!r}")
+        self.left, self.right = left, right
+        self.other_frame = other_frame % P
+
+    @property
+    def n_frames(self) -> int:
+        return self.left.model.n_frames
+
+    @classmethod
+    def from_demonstrations(cls, inputs: Tensor, x_left: Tensor, x_right: Tensor, frames: Optional[Frames],
+                            lengths: Sequence[int], dt: float, n_components: int, **options) -> "BimanualSystem":
+        """Fit both hands. inputs (N, Di), x_left, x_right (N, d), frames: the P - 1 shared
+        candidate frames per datapoint (batch (N,)) or None; the other-hand frame is
+        appended as the last frame of each hand. ``options`` go to
+        :meth:`SpringDamperSystem.from_demonstrations` (``n_components`` may be a pair)."""
+        inputs = check_tensor(inputs, "inputs")
+        if inputs.dim() == 1:
+            inputs = inputs.unsqueeze(-1)
+        Ks = n_components if isinstance(n_components, (tuple, list)) else (n_components, n_components)
+        systems = []
+        for x, other, K in ((x_left, x_right, Ks[0]), (x_right, x_left, Ks[1])):
+            oth = cls.other_hand_frames(check_tensor(other, "x_right" if other is x_right else "x_left"), inputs.shape[1])
+            fr = oth if frames is None else Frames.cat([frames, oth], dim="frames")
+            systems.append(SpringDamperSystem.from_demonstrations(inputs, x, fr, lengths, dt, K, **options))
+        return cls(*systems)
+
+    @staticmethod
+    def other_hand_frames(x_other: Tensor, n_inputs: int = 1, rotation: Optional[Tensor] = None) -> Frames:
+        """The other hand as a frame (3.17)/(3.19): x_other (..., d) [, rotation (..., d, d)]
+        -> Frames with batch (...) and one frame, ``A = blockdiag(I_Di, R)``, ``b = (0, x_other)``."""
+        d = x_other.shape[-1]
+        kw = dict(dtype=x_other.dtype, device=x_other.device)
+        D = n_inputs + d
+        batch = x_other.shape[:-1]
+        A = torch.eye(D, **kw).expand(*batch, 1, D, D)
+        if rotation is not None:
+            A = A.clone()
+            A[..., 0, n_inputs:, n_inputs:] = rotation
+        b = torch.cat([torch.zeros(*batch, n_inputs, **kw), x_other], -1).unsqueeze(-2)
+        return Frames(A, b, validate=False)
+
+    def _frames_at(self, fixed: Optional[Frames], n: int, x_other: Tensor, rotation: Optional[Tensor], n_inputs: int):
+        oth = self.other_hand_frames(x_other, n_inputs, rotation)
+        if fixed is None:
+            return oth
+        A, b, m = fixed.A, fixed.b, fixed.mask
+        if fixed.batch_shape:  # (..., T): the step's frames
+            A, b, m = A[..., n, :, :, :], b[..., n, :, :], m[..., n, :]
+        batch = torch.broadcast_shapes(A.shape[:-3], oth.batch_shape)
+        P1 = A.shape[-3]
+        parts_A = [A.expand(*batch, *A.shape[-3:]), oth.A.expand(*batch, *oth.A.shape[-3:])]
+        parts_b = [b.expand(*batch, *b.shape[-2:]), oth.b.expand(*batch, *oth.b.shape[-2:])]
+        parts_m = [m.expand(*batch, P1), torch.ones(*batch, 1, dtype=torch.bool, device=m.device)]
+        j = self.other_frame
+        if j != self.n_frames - 1:  # put the other hand at its index
+            order = list(range(P1))
+            order.insert(j, P1)
+            idx = torch.tensor(order, device=A.device)
+            cat = lambda xs, dim: torch.cat(xs, dim).index_select(dim, idx)  # noqa: E731
+        else:
+            cat = torch.cat
+        return Frames(cat(parts_A, -3), cat(parts_b, -2), cat(parts_m, -1), validate=False)
+
+    def rollout(self, n_steps: int, dt: float, frames: Optional[Frames] = None, inputs: Optional[Tensor] = None,
+                x0_left: Optional[Tensor] = None, x0_right: Optional[Tensor] = None,
+                perturbation_left: Optional[Tensor] = None, perturbation_right: Optional[Tensor] = None,
+                rotation_left: Optional[Tensor] = None, rotation_right: Optional[Tensor] = None,
+                substeps: int = 1) -> tuple[Rollout, Rollout]:
+        """Integrate both hands jointly.
+
+        frames: the P - 1 shared candidate frames with batch (T,), (..., T) or () (or None
+        when the other hand is the only frame). inputs (..., T, Di) (default time).
+        x0_left, x0_right (..., d): starts (default, at rest: the midpoint of the two hands'
+        attractors at step 0 from the shared frames only, the other-hand frame left out,
+        and their offset from the other-hand frames; one start given: the other hand's
+        attractor relative to it). perturbation_* (..., T, d): extra accelerations.
+        rotation_* (..., T, d, d): orientation of each hand (its frame's ``R``; default I).
+        At every step each hand's frames are completed with the other hand's *current*
+        position; TP-GMR of both hands, stiffness, and one semi-implicit Euler step of both.
+        Returns (left, right) :class:`Rollout`.
+        """
+        L, R = self.left, self.right
+        n_steps = check_positive_int(n_steps, "n_steps")
+        substeps = check_positive_int(substeps, "substeps")
+        dt = L._check_dt(dt, substeps)
+        R._check_dt(dt, substeps)
+        kw = dict(dtype=L.dtype, device=L.model.means.device)
+        t = dt * torch.arange(n_steps, **kw)
+        if inputs is None:
+            if L.n_inputs != 1:
+                raise ValueError("inputs: required for a model whose input is not time")
+            inputs = t[:, None]
+        inputs = L._inputs(inputs)
+        if inputs.shape[-2] != n_steps:
+            raise ValueError(f"inputs: expected {n_steps} steps along dim -2, got {inputs.shape[-2]}")
+        if frames is not None:
+            if not isinstance(frames, Frames):
+                raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
+            if frames.n_frames != self.n_frames - 1:
+                raise ValueError(f"frames: expected {self.n_frames - 1} shared frames (the other hand is added), "
+                                 f"got {frames.n_frames}")
+            if frames.batch_shape and frames.batch_shape[-1] != n_steps:
+                raise ValueError(f"frames: leading shape {tuple(frames.batch_shape)} must end with n_steps={n_steps}")
+        elif self.n_frames != 1:
+            raise ValueError(f"frames: the models have {self.n_frames} frames; give the {self.n_frames - 1} shared ones")
+        d, Di = L.n_outputs, L.n_inputs
+        us = []
+        for name, u in (("perturbation_left", perturbation_left), ("perturbation_right", perturbation_right)):
+            if u is not None:
+                u = check_tensor(u, name, L.dtype)
+                if u.dim() < 2 or u.shape[-2:] != (n_steps, d):
+                    raise ValueError(f"{name}: expected (..., {n_steps}, {d}), got {tuple(u.shape)}")
+            us.append(u)
+        rots = []
+        for name, r in (("rotation_left", rotation_left), ("rotation_right", rotation_right)):
+            if r is not None:
+                r = check_tensor(r, name, L.dtype)
+                if r.dim() < 3 or r.shape[-3:] != (n_steps, d, d):
+                    raise ValueError(f"{name}: expected (..., {n_steps}, {d}, {d}), got {tuple(r.shape)}")
+            rots.append(r)
+
+        def regress(system, n, x_other, rot_other, other_observed=True):
+            fr = self._frames_at(frames, n, x_other, None if rot_other is None else rot_other[..., n, :, :], Di)
+            if not other_observed:
+                if self.n_frames == 1:
+                    raise ValueError("x0_left, x0_right: give the starts when the other hand is the only frame")
+                keep = torch.ones(self.n_frames, dtype=torch.bool, device=fr.A.device)
+                keep[self.other_frame] = False
+                fr = Frames(fr.A, fr.b, fr.mask & keep, validate=False)
+            xi = inputs[..., n, :]
+            B = torch.broadcast_shapes(fr.batch_shape, xi.shape[:-1])
+            if not B:  # a single rollout: regress one query
+                mean, cov = system.model.regress(xi.reshape(1, Di), fr.expand(1), system.input_dims, system.output_dims)
+                return mean[0], cov[0]
+            return system.model.regress(xi.expand(*B, Di), fr.expand(*B), system.input_dims, system.output_dims)
+
+        # starts (default): each hand's attractor at step 0, at rest
+        xl = None if x0_left is None else check_tensor(x0_left, "x0_left", L.dtype)
+        xr = None if x0_right is None else check_tensor(x0_right, "x0_right", L.dtype)
+        if xl is None or xr is None:
+            # without the other-hand frame (mask False: the product over the remaining frames,
+            # which anchor the absolute position). Iterating with the other-hand frame would
+            # let the pair drift: the common mode of two mutually coupled hands is only
+            # weakly restored.
+            # Where both are free, the absolute placement (their midpoint) comes from those
+            # frames and the relative placement from the other-hand frames (the mean of the
+            # two hands' predictions of their offset).
+            gl = xl if xl is not None else regress(L, 0, torch.zeros(d, **kw), rots[1], other_observed=False)[0]
+            gr = xr if xr is not None else regress(R, 0, torch.zeros(d, **kw), rots[0], other_observed=False)[0]
+            if xl is None and xr is None:
+                rel = 0.5 * ((gr - regress(L, 0, gr, rots[1])[0]) + (regress(R, 0, gl, rots[0])[0] - gl))
+                mid = 0.5 * (gl + gr)
+                gl, gr = mid - 0.5 * rel, mid + 0.5 * rel
+            elif xl is None:
+                gl = regress(L, 0, xr, rots[1])[0]  # the given hand anchors the other one
+            elif xr is None:
+                gr = regress(R, 0, xl, rots[0])[0]
+            xl, xr = gl, gr
+        for name, v in (("x0_left", xl), ("x0_right", xr)):
+            if v.shape[-1] != d:
+                raise ValueError(f"{name}: expected (..., {d}), got {tuple(v.shape)}")
+        vl, vr = torch.zeros_like(xl), torch.zeros_like(xr)
+        h = dt / substeps
+        rec = {k: [] for k in ("xl", "vl", "al", "yl", "cl", "Kl", "xr", "vr", "ar", "yr", "cr", "Kr")}
+        for n in range(n_steps):  # closed loop: each hand's frames depend on the other's state
+            yl, cl = regress(L, n, xr, rots[1])
+            yr, cr = regress(R, n, xl, rots[0])
+            Kl, Kr = L.stiffness(cl), R.stiffness(cr)
+            ul = None if us[0] is None else us[0][..., n, :]
+            ur = None if us[1] is None else us[1][..., n, :]
+            al = L.acceleration(xl, vl, yl, Kl, ul)
+            ar = R.acceleration(xr, vr, yr, Kr, ur)
+            for k, v in (("xl", xl), ("vl", vl), ("al", al), ("yl", yl), ("cl", cl), ("Kl", Kl),
+                         ("xr", xr), ("vr", vr), ("ar", ar), ("yr", yr), ("cr", cr), ("Kr", Kr)):
+                rec[k].append(v)
+            for s in range(substeps):
+                if s:
+                    al = L.acceleration(xl, vl, yl, Kl, ul)
+                    ar = R.acceleration(xr, vr, yr, Kr, ur)
+                vl, vr = vl + h * al, vr + h * ar
+                xl, xr = xl + h * vl, xr + h * vr
+
+        def stack(key, matrix=False):
+            vals = torch.broadcast_tensors(*rec[key])
+            return torch.stack(vals, -3 if matrix else -2)
+
+        out = []
+        for side in ("l", "r"):
+            out.append(Rollout(x=stack("x" + side), xd=stack("v" + side), xdd=stack("a" + side),
+                               attractor=stack("y" + side), covariance=stack("c" + side, True),
+                               stiffness=stack("K" + side, True), t=t))
+        return out[0], out[1]
+
+    def frames_along(self, rollout_other: Rollout, frames: Optional[Frames], n_inputs: int = 1) -> Frames:
+        """The P candidate frames of one hand along a reproduction, built from the *other*
+        hand's recorded path: rollout_other.x (..., T, d) -> Frames with batch (..., T)
+        (e.g. for ``TPGMM.frame_importance``)."""
+        oth = self.other_hand_frames(rollout_other.x, n_inputs)
+        if frames is None:
+            return oth
+        batch = torch.broadcast_shapes(frames.batch_shape, oth.batch_shape)
+        A = torch.cat([frames.A.expand(*batch, *frames.A.shape[-3:]), oth.A.expand(*batch, *oth.A.shape[-3:])], -3)
+        b = torch.cat([frames.b.expand(*batch, *frames.b.shape[-2:]), oth.b.expand(*batch, *oth.b.shape[-2:])], -2)
+        return Frames(A, b, validate=False)
