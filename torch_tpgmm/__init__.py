@@ -25,7 +25,7 @@ _LAZY_ATTRS = {
 }
 _LAZY_MODULES = {
     "gaussian", "gmm", "gmr", "init", "frames", "tpgmm", "dmp", "wrapped", "dynamics",
-    "baselines", "kinematics", "sim", "plotting", "data", "tasks", "experiments",
+    "baselines", "kinematics", "sim", "plotting", "plotting_tp", "robot_skills", "data", "experiments",
 }
 
 __all__ = sorted(set(_LAZY_ATTRS) | _LAZY_MODULES)
