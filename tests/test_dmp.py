@@ -223,6 +223,21 @@ def test_translation_and_time_scaling():
     assert float((new_goal[-1] - torch.tensor([2.0, 1.0], dtype=DT64)).norm()) < 0.05
 
 
+def test_spatial_scaling_of_the_forcing():
+    y, dt = demo_curve(150, 3)  # dims 0 and 2 move from start to goal, dim 1 returns to its start
+    dmp = tg.DMP(3, 8, forcing="gmr2").fit(y, dt)
+    zero = torch.zeros(3, dtype=DT64)
+    base = dmp.rollout(150, yd0=zero)[0]
+    c = torch.tensor([2.0, -3.0, -0.5], dtype=DT64)
+    goal = dmp.y0 + c * (dmp.goal - dmp.y0)
+    scaled = dmp.rollout(150, goal=goal, yd0=zero, scale_forcing=True)[0]
+    expect = dmp.y0 + c * (base - dmp.y0)
+    expect[:, 1] = base[:, 1]  # a dimension that did not move in the demonstration is not scaled
+    torch.testing.assert_close(scaled, expect)
+    with pytest.raises(ValueError, match="scale_forcing"):
+        tg.DMP(2, 3, periodic=True).rollout(5, scale_forcing=True)
+
+
 # ----------------------------------------------------------------------------- batching
 def test_batched_rollouts_equal_separate():
     y, dt = demo_curve(120, 2)

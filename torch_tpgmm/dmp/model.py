@@ -387,6 +387,7 @@ class DMP(nn.Module):
         amplitude: Tensor | float | None = None,
         phase0: Tensor | float = 0.0,
         substeps: int = 1,
+        scale_forcing: bool = False,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Open-loop rollout of (5.1)/(5.4): ``y, yd, ydd`` each (..., n_steps, D).
 
@@ -399,6 +400,13 @@ class DMP(nn.Module):
         The phase is closed-form on the grid; the transformation system is integrated
         exactly for a forcing that is piecewise linear between samples (first-order hold;
         :mod:`torch_tpgmm.dmp.integrate`), the forcing evaluated every ``dt / substeps``.
+
+        Generalisation: a common shift of ``y0`` and ``goal`` shifts the movement (the
+        forcing of (5.1) is in absolute units); ``tau`` rescales time (``x(t/tau)``);
+        ``scale_forcing=True`` (discrete only) also multiplies the forcing per dimension by
+        ``(g - y0) / (g_demo - y0_demo)`` (Ijspeert et al. 2013's spatial scaling; 1 where the
+        demonstration did not move), so that ``y0 + c (y - y0)`` is reproduced when the
+        displacement is scaled by ``c``.
         """
         n_steps = check_positive_int(n_steps, "n_steps")
         substeps = check_positive_int(substeps, "substeps")
@@ -422,6 +430,13 @@ class DMP(nn.Module):
         else:
             s = discrete_phase(t, tau, self.alpha_x)
         f = self.forcing(s, amplitude)  # (..., n_fine, D)
+        if scale_forcing:
+            if self.periodic:
+                raise ValueError("scale_forcing: only for discrete DMPs (use amplitude for periodic ones)")
+            demo = self.goal - self.y0
+            moved = demo.abs() > 1e-12 * (1 + self.goal.abs())
+            ratio = (vecs["goal"] - vecs["y0"]) / torch.where(moved, demo, torch.ones_like(demo))
+            f = f * torch.where(moved, ratio, torch.ones_like(ratio)).unsqueeze(-2)
         y, yd, ydd = integrate(f, vecs["y0"], vecs["goal"], tau, h, self.alpha_z, self.beta_z, vecs["yd0"])
         if substeps > 1:
             y, yd, ydd = y[..., ::substeps, :], yd[..., ::substeps, :], ydd[..., ::substeps, :]
