@@ -261,3 +261,15 @@ def test_bad_input(demo, one_hand, bimanual):
         BimanualSystem(one_hand, "x")
     out = one_hand.rollout(T, DT, fr, perturbation=push(T, DT, 0.0, 0.2, [1e3, 0.0], dtype=torch.float64))
     assert torch.isfinite(out.x).all()
+
+
+def test_exports_and_gradcheck_of_rollouts(demo, one_hand, bimanual):
+    assert tg.SpringDamperSystem is SpringDamperSystem
+    T = 6
+    fr = demo.fixed_frames()[0][:T]
+    x0 = demo.x_left[0, 0].clone().requires_grad_()
+    u = (0.5 * torch.ones(T, 2, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x0, u: one_hand.rollout(T, DT, fr, x0=x0, perturbation=u).x, (x0, u))
+    xl = demo.x_left[0, 0].clone().requires_grad_()
+    assert torch.autograd.gradcheck(
+        lambda xl: torch.cat([r.x for r in bimanual.rollout(4, DT, frames=fr[:4], x0_left=xl)], -1), (xl,))

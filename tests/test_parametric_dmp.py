@@ -98,3 +98,14 @@ def test_bad_input():
         m.reproduce(tg.Frames(parts[0][1], parts[0][2]), 10, DT, style=torch.zeros(5))
     out = m.reproduce(tg.Frames(parts[0][1], parts[0][2] - 4.0), 40, DT)
     assert torch.isfinite(out).all()
+
+
+def test_exports_and_gradient_through_task_parameters():
+    import torch_tpgmm.baselines as B
+
+    assert tg.baselines.ParametricDMP is ParametricDMP and "ParametricDMP" in B.__all__ and "DMPGPR" in B.__all__
+    X, frames, lengths, parts = dataset([0.0, 0.5, 1.0], T=40)
+    model = ParametricDMP(2, 2, n_basis=8, gp_steps=10).fit(X, frames, lengths, DT)
+    _, A, b = parts[1]
+    bb = b.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda bb: model.reproduce(tg.Frames(A, bb), 10, DT), (bb,))
