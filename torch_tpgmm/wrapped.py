@@ -295,4 +295,4 @@ class WrappedGMM(GMM):
         return mean, cov
 
     def extra_repr(self) -> str:
-        return super().extra_repr() + f", periods={self.periods.tolist()}, n_offsets={self.n_offsets}"
+        return super().extra_repr() + f", periods={self.period_values}, n_offsets={self.n_offsets}"
