@@ -328,6 +328,12 @@ class DMP(nn.Module):
         if self.periodic:  # the phase keeps its units (the period is 2 pi)
             shift[..., 0] = 0.0
             scale[..., 0] = 1.0
+        if self.periodic and init == "kbins":
+            # k-bins in *phase* (not in time, which would mix several periods): EM does not
+            # depend on the order of the data, so sort by phase and slice
+            order = Z[..., 0].argsort(-1)
+            Z = torch.gather(Z, -2, order.unsqueeze(-1).expand_as(Z))
+            lengths = None
         cov_type = "diag" if self.forcing_type == "gmr1" else "full"
         model = type(self.gmm)(
             self.n_basis, 1 + self.n_dims, batch_shape=self.batch_shape, dtype=Z.dtype, device=Z.device,
