@@ -127,6 +127,11 @@ def test_batched_rollouts_match_single_ones(demo, one_hand):
     for r in (0, 5):
         single = one_hand.rollout(T, DT, fr, x0=x0[r], perturbation=U[r], substeps=2)
         assert torch.allclose(single.x, batch.x[r], atol=1e-12)
+    # one frame set per rollout: frames (R, T)
+    per = demo.fixed_frames()[:3, :T]
+    many = one_hand.rollout(T, DT, per)
+    assert many.x.shape == (3, T, 2)
+    assert torch.allclose(many.x[2], one_hand.rollout(T, DT, per[2]).x, atol=1e-12)
 
 
 def test_time_invariant_tracking_of_an_object():

@@ -319,7 +319,18 @@ class SpringDamperSystem(nn.Module):
     def attractor(self, inputs: Tensor, frames: Frames) -> tuple[Tensor, Tensor]:
         """TP-GMR of the attractor: inputs (..., T, Di), frames batch (..., T) or () ->
         ``y_hat (..., T, d)``, ``Sigma_hat (..., T, d, d)`` (3.8)-(3.9)."""
-        return self.model.regress(self._inputs(inputs), frames, self.input_dims, self.output_dims)
+        inputs = self._inputs(inputs)
+        if not isinstance(frames, Frames):
+            raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
+        fb = frames.batch_shape
+        if fb:  # x_in must carry every leading dim of the frames
+            try:
+                B = torch.broadcast_shapes(fb, inputs.shape[:-1])
+            except RuntimeError:
+                raise ValueError(f"inputs: leading shape {tuple(inputs.shape[:-1])} does not broadcast with the "
+                                 f"frames' {tuple(fb)}") from None
+            inputs = inputs.expand(*B, inputs.shape[-1])
+        return self.model.regress(inputs, frames, self.input_dims, self.output_dims)
 
     def stiffness(self, covariance: Tensor) -> Tensor:
         """``K^P (..., d, d)`` from GMR covariances (..., d, d) (the stated mapping)."""
