@@ -211,6 +211,9 @@ def test_bimanual_batched_rollouts(demo, bimanual):
     assert left.x.shape == (5, T, 2) and right.stiffness.shape == (5, T, 2, 2)
     l1, r1 = bimanual.rollout(T, DT, frames=fr, x0_left=x0l[3], x0_right=x0r[3])
     assert torch.allclose(l1.x, left.x[3], atol=1e-12) and torch.allclose(r1.x, right.x[3], atol=1e-12)
+    eye = torch.eye(2, dtype=torch.float64).expand(T, 2, 2)
+    l2, r2 = bimanual.rollout(T, DT, frames=fr, x0_left=x0l[3], x0_right=x0r[3], rotation_left=eye, rotation_right=eye)
+    assert torch.allclose(l2.x, l1.x, atol=1e-12) and torch.allclose(r2.x, r1.x, atol=1e-12)
     # importance along a reproduction, from the other hand's recorded path
     fr_l = bimanual.frames_along(r1, fr)
     imp = bimanual.left.model.frame_importance(demo.t[:T, None], fr_l, [0], [1, 2])

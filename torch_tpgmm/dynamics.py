@@ -471,28 +471,34 @@ class BimanualSystem(nn.Module):
     def other_hand_frames(x_other: Tensor, n_inputs: int = 1, rotation: Optional[Tensor] = None) -> Frames:
         """The other hand as a frame (3.17)/(3.19): x_other (..., d) [, rotation (..., d, d)]
         -> Frames with batch (...) and one frame, ``A = blockdiag(I_Di, R)``, ``b = (0, x_other)``."""
+        return Frames(*BimanualSystem._other_hand_Ab(x_other, n_inputs, rotation), validate=False)
+
+    @staticmethod
+    def _other_hand_Ab(x_other: Tensor, n_inputs: int, rotation: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+        """A (..., 1, D, D), b (..., 1, D) of the other-hand frame (3.17)/(3.19)."""
         d = x_other.shape[-1]
         kw = dict(dtype=x_other.dtype, device=x_other.device)
         D = n_inputs + d
         batch = x_other.shape[:-1]
         A = torch.eye(D, **kw).expand(*batch, 1, D, D)
         if rotation is not None:
-            A = A.clone()
+            batch = torch.broadcast_shapes(batch, rotation.shape[:-2])
+            A = A.expand(*batch, 1, D, D).clone()
             A[..., 0, n_inputs:, n_inputs:] = rotation
-        b = torch.cat([torch.zeros(*batch, n_inputs, **kw), x_other], -1).unsqueeze(-2)
-        return Frames(A, b, validate=False)
+        b = torch.cat([torch.zeros(*x_other.shape[:-1], n_inputs, **kw), x_other], -1).unsqueeze(-2)
+        return A, b
 
     def _frames_at(self, fixed: Optional[Frames], n: int, x_other: Tensor, rotation: Optional[Tensor], n_inputs: int):
-        oth = self.other_hand_frames(x_other, n_inputs, rotation)
+        oA, ob = self._other_hand_Ab(x_other, n_inputs, rotation)
         if fixed is None:
-            return oth
+            return Frames(oA, ob, validate=False)
         A, b, m = fixed.A, fixed.b, fixed.mask
         if fixed.batch_shape:  # (..., T): the step's frames
             A, b, m = A[..., n, :, :, :], b[..., n, :, :], m[..., n, :]
-        batch = torch.broadcast_shapes(A.shape[:-3], oth.batch_shape)
+        batch = torch.broadcast_shapes(A.shape[:-3], oA.shape[:-3], ob.shape[:-2])
         P1 = A.shape[-3]
-        parts_A = [A.expand(*batch, *A.shape[-3:]), oth.A.expand(*batch, *oth.A.shape[-3:])]
-        parts_b = [b.expand(*batch, *b.shape[-2:]), oth.b.expand(*batch, *oth.b.shape[-2:])]
+        parts_A = [A.expand(*batch, *A.shape[-3:]), oA.expand(*batch, *oA.shape[-3:])]
+        parts_b = [b.expand(*batch, *b.shape[-2:]), ob.expand(*batch, *ob.shape[-2:])]
         parts_m = [m.expand(*batch, P1), torch.ones(*batch, 1, dtype=torch.bool, device=m.device)]
         j = self.other_frame
         if j != self.n_frames - 1:  # put the other hand at its index
