@@ -127,6 +127,10 @@ def test_batched_rollouts_match_single_ones(demo, one_hand):
     for r in (0, 5):
         single = one_hand.rollout(T, DT, fr, x0=x0[r], perturbation=U[r], substeps=2)
         assert torch.allclose(single.x, batch.x[r], atol=1e-12)
+    X, _, _ = one_hand.integrate(batch.attractor, batch.stiffness, DT, x0=x0, perturbation=U, substeps=2)
+    assert torch.equal(X, batch.x)
+    with pytest.raises(ValueError, match="stiffness"):
+        one_hand.integrate(batch.attractor, batch.stiffness[:-1], DT)
     # one frame set per rollout: frames (R, T)
     per = demo.fixed_frames()[:3, :T]
     many = one_hand.rollout(T, DT, per)

@@ -358,6 +358,51 @@ class SpringDamperSystem(nn.Module):
         a = (stiffness @ (attractor - x).unsqueeze(-1)).squeeze(-1) - self.kV * xd
         return a if perturbation is None else a + perturbation
 
+    def integrate(self, attractor: Tensor, stiffness: Tensor, dt: float, x0: Optional[Tensor] = None,
+                  xd0: Optional[Tensor] = None, perturbation: Optional[Tensor] = None,
+                  substeps: int = 1) -> tuple[Tensor, Tensor, Tensor]:
+        """The closed loop of (3.15) for given attractors and stiffnesses (semi-implicit Euler).
+
+        attractor (..., T, d), stiffness (..., T, d, d), x0, xd0 (..., d) (default: the
+        attractor at step 0, at rest), perturbation (..., T, d) -> x, xd, xdd (..., T, d),
+        all leading dims broadcast (many rollouts at once).
+        """
+        substeps = check_positive_int(substeps, "substeps")
+        dt = self._check_dt(dt, substeps)
+        y_hat = check_tensor(attractor, "attractor", self.dtype)
+        K = check_tensor(stiffness, "stiffness", self.dtype)
+        d = self.n_outputs
+        if y_hat.dim() < 2 or y_hat.shape[-1] != d:
+            raise ValueError(f"attractor: expected (..., T, {d}), got {tuple(y_hat.shape)}")
+        n_steps = y_hat.shape[-2]
+        if K.dim() < 3 or K.shape[-3:] != (n_steps, d, d):
+            raise ValueError(f"stiffness: expected (..., {n_steps}, {d}, {d}), got {tuple(K.shape)}")
+        x = y_hat[..., 0, :] if x0 is None else check_tensor(x0, "x0", self.dtype)
+        xd = torch.zeros_like(x) if xd0 is None else check_tensor(xd0, "xd0", self.dtype)
+        if x.shape[-1] != d or xd.shape[-1] != d:
+            raise ValueError(f"x0, xd0: expected (..., {d})")
+        u = None
+        if perturbation is not None:
+            u = check_tensor(perturbation, "perturbation", self.dtype)
+            if u.dim() < 2 or u.shape[-2:] != (n_steps, d):
+                raise ValueError(f"perturbation: expected (..., {n_steps}, {d}), got {tuple(u.shape)}")
+        h = dt / substeps
+        xs, xds, xdds = [], [], []
+        for n in range(n_steps):  # closed loop: the state feeds back
+            yn, Kn = y_hat[..., n, :], K[..., n, :, :]
+            un = None if u is None else u[..., n, :]
+            a = self.acceleration(x, xd, yn, Kn, un)
+            xs.append(x)
+            xds.append(xd)
+            xdds.append(a)
+            for s in range(substeps):
+                if s:
+                    a = self.acceleration(x, xd, yn, Kn, un)
+                xd = xd + h * a
+                x = x + h * xd
+        X, XD, XDD = (torch.stack(torch.broadcast_tensors(*v), -2) for v in (xs, xds, xdds))
+        return X, XD, XDD
+
     def rollout(self, n_steps: int, dt: float, frames: Frames, inputs: Optional[Tensor] = None,
                 x0: Optional[Tensor] = None, xd0: Optional[Tensor] = None, perturbation: Optional[Tensor] = None,
                 substeps: int = 1) -> Rollout:
@@ -385,31 +430,7 @@ class SpringDamperSystem(nn.Module):
             raise ValueError(f"inputs: expected {n_steps} steps along dim -2, got {inputs.shape[-2]}")
         y_hat, cov = self.attractor(inputs, frames)  # one batched TP-GMR for every step
         K = self.stiffness(cov)
-        d = self.n_outputs
-        x = y_hat[..., 0, :] if x0 is None else check_tensor(x0, "x0", self.dtype)
-        xd = torch.zeros_like(x) if xd0 is None else check_tensor(xd0, "xd0", self.dtype)
-        if x.shape[-1] != d or xd.shape[-1] != d:
-            raise ValueError(f"x0, xd0: expected (..., {d})")
-        u = None
-        if perturbation is not None:
-            u = check_tensor(perturbation, "perturbation", self.dtype)
-            if u.dim() < 2 or u.shape[-2:] != (n_steps, d):
-                raise ValueError(f"perturbation: expected (..., {n_steps}, {d}), got {tuple(u.shape)}")
-        h = dt / substeps
-        xs, xds, xdds = [], [], []
-        for n in range(n_steps):  # closed loop: the state feeds back
-            yn, Kn = y_hat[..., n, :], K[..., n, :, :]
-            un = None if u is None else u[..., n, :]
-            a = self.acceleration(x, xd, yn, Kn, un)
-            xs.append(x)
-            xds.append(xd)
-            xdds.append(a)
-            for s in range(substeps):
-                if s:
-                    a = self.acceleration(x, xd, yn, Kn, un)
-                xd = xd + h * a
-                x = x + h * xd
-        X, XD, XDD = (torch.stack(torch.broadcast_tensors(*v), -2) for v in (xs, xds, xdds))
+        X, XD, XDD = self.integrate(y_hat, K, dt, x0, xd0, perturbation, substeps)
         return Rollout(x=X, xd=XD, xdd=XDD, attractor=y_hat, covariance=cov, stiffness=K, t=t)
 
     def extra_repr(self) -> str:
