@@ -66,7 +66,7 @@ def test_reproduces_training_demonstrations():
         rep = model.reproduce(tg.Frames(A, b), y.shape[0], DT)
         own, _, _ = dmp.rollout(y.shape[0], DT)  # the demonstration's own WLS DMP
         assert rep.shape == y.shape and torch.isfinite(rep).all()
-        assert rms(rep, own) < 1e-3  # the GP interpolates its database
+        assert rms(rep, own) < 1e-5  # the GP interpolates its database: measured 5e-7
         assert rms(rep, y) < 0.02  # the WLS DMP's own error, 0.010-0.015 with 25 bases
 
 
@@ -77,7 +77,7 @@ def test_interpolates_between_two_demonstrations():
     rep = model.reproduce(tg.Frames(A, b), y_half.shape[0], DT)
     # the DMP parameters are linear in the trajectory and the family is linear in q,
     # and a 2-point GP's mean at the midpoint is the mean of its outputs
-    assert rms(rep, own_dmp(y_half)) < 2e-3
+    assert rms(rep, own_dmp(y_half)) < 1e-6  # measured 8e-10 (the truth itself: 0.0125, the DMP's own error)
     assert rms(rep, y_half) < 0.02
     assert rms(rep, y_half) < 0.15 * rms(family(0.0)[0], y_half)
 

@@ -43,8 +43,8 @@ def test_reproduces_training_demonstrations():
     for m, (y, A, b) in enumerate(parts):
         rep = model.reproduce(tg.Frames(A, b), y.shape[0], DT)
         assert rep.shape == y.shape and torch.isfinite(rep).all()
-        assert rms(rep, own_dmp(y)) < 1e-3
-        assert rms(rep, y) < 0.02  # the WLS DMP's own error
+        assert rms(rep, own_dmp(y)) < 1e-5  # measured 6e-7
+        assert rms(rep, y) < 0.02  # the WLS DMP's own error (0.010-0.015)
         # the demonstration's own style gives the same movement
         own = model.reproduce(tg.Frames(A, b), y.shape[0], DT, style=model.styles[m])
         assert rms(own, rep) < 1e-3
