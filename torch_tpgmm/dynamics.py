@@ -29,7 +29,10 @@ with the default bounds ``kP / 2``, ``2 kP`` the middle of the range gets ``kP``
 (lambda_hi - lambda_lo), 0, 1)``. Consistent
 demonstrations give stiff springs, variable ones soft springs; ``K^P`` is always
 symmetric with eigenvalues in ``[kP_min, kP_max]``. ``stiffness="constant"`` uses ``kP I``,
-the exact inverse of the attractor transform.
+the exact inverse of the attractor transform. Where ``K^P != kP`` the reproduction departs
+from the demonstrations (the attractor was computed for ``kP``), as in the thesis; on the
+clapping task of :mod:`torch_tpgmm.data.bimanual` the hand-distance error is ~0.013 with the
+default mapping and ~0.003 with ``"constant"`` (amplitude 0.34).
 
 **Integration (stated).** Semi-implicit (symplectic) Euler with the attractor and the
 stiffness held over each step (``substeps`` sub-steps of ``dt / substeps``):
