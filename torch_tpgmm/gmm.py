@@ -25,7 +25,7 @@ from . import init as initialisers
 from .gmr import conditional_mixture, COVARIANCE_TYPES
 from ._validation import check_data, check_positive_int, progress_bar
 
-__all__ = ["GMM", "em_m_step"]
+__all__ = ["GMM", "em_m_step", "em_e_step", "em_e_step_quadratic", "quadratic_features"]
 
 
 def em_m_step(
@@ -34,10 +34,12 @@ def em_m_step(
     reg_covar: float,
     covariance_type: str = "full",
     second_moments: Tensor | None = None,
+    component_major: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """GMM M-step from responsibilities.
 
-    X (*b, N, D), resp (*b, N, K) -> log_weights (*b, K), means (*b, K, D),
+    X (*b, N, D), resp (*b, N, K) (or (*b, K, N) with ``component_major``)
+    -> log_weights (*b, K), means (*b, K, D),
     scale_tril (*b, K, D, D), with
     ``pi_i = N_i / N``, ``mu_i = sum_n r_ni x_n / N_i``,
     ``Sigma_i = sum_n r_ni (x_n - mu_i)(x_n - mu_i)^T / N_i + reg_covar I``.
@@ -52,7 +54,7 @@ def em_m_step(
     """
     N, D = X.shape[-2], X.shape[-1]
     eps = torch.finfo(X.dtype).eps
-    RT = resp.transpose(-1, -2).contiguous()  # (*b, K, N): component-major for speed
+    RT = resp if component_major else resp.transpose(-1, -2).contiguous()  # (*b, K, N)
     nk = RT.sum(-1) + 10 * eps  # (*b, K)
     means = (RT @ X) / nk.unsqueeze(-1)
     eye = torch.eye(D, dtype=X.dtype, device=X.device)
@@ -96,9 +98,55 @@ def em_e_step(X: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor,
     """
     lp = G.component_log_prob(X, means, scale_tril, centre=centre)
     lp = lp + log_weights.unsqueeze(-2)
-    ll = torch.logsumexp(lp, -1, keepdim=True)
-    resp = lp.sub_(ll).exp_() if not lp.requires_grad else (lp - ll).exp()
+    ll = G.logsumexp(lp, -1, keepdim=True)
+    resp = (lp - ll).clamp_min_(G._EXP_FLOOR).exp_()
     return resp, ll.squeeze(-1).mean(-1)
+
+
+def quadratic_features(Xc: Tensor) -> Tensor:
+    """Per-datapoint features ``[vec(x x^T); x; 1]`` of centred data, transposed: (*b, D^2+D+1, N).
+
+    With them every squared Mahalanobis distance of every component is one matrix product
+    (``x^T P x - 2 x^T P mu + mu^T P mu``, ``P = Sigma^{-1}``), see :func:`em_e_step_quadratic`.
+    """
+    ones = torch.ones(*Xc.shape[:-1], 1, dtype=Xc.dtype, device=Xc.device)
+    outer = (Xc.unsqueeze(-1) * Xc.unsqueeze(-2)).flatten(-2)
+    return torch.cat([outer, Xc, ones], -1).transpose(-1, -2).contiguous()
+
+
+#: largest accepted rounding bound (in squared Mahalanobis units) of the quadratic-form E-step
+_QUADRATIC_TOL = 1e-8
+
+
+def em_e_step_quadratic(features: Tensor, x_sq_max: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor):
+    """E-step in component-major layout from :func:`quadratic_features` (the fast path of EM).
+
+    features (*b, D^2+D+1, N), x_sq_max (*b,) = max_n |x_n|^2 -> responsibilities
+    (*b, K, N) and mean log-likelihood (*b,), or ``None`` when the rounding bound
+    ``eps (|x|^2 + |mu|^2) tr(P)`` of the expanded quadratic form exceeds ``_QUADRATIC_TOL``
+    (tight components far from the data's centre): the caller then uses :func:`em_e_step`.
+    One GEMM replaces the whitening of every datapoint; reductions run over the leading
+    component dimension, which is contiguous.
+    """
+    D = means.shape[-1]
+    eps = torch.finfo(means.dtype).eps
+    P = torch.cholesky_inverse(scale_tril)  # (*b, K, D, D)
+    bound = eps * (x_sq_max.unsqueeze(-1) + means.pow(2).sum(-1)) * P.diagonal(dim1=-2, dim2=-1).sum(-1)
+    if not bool((bound < _QUADRATIC_TOL).all()):
+        return None
+    Pm = (P @ means.unsqueeze(-1)).squeeze(-1)  # (*b, K, D)
+    c = (Pm * means).sum(-1, keepdim=True)
+    const = log_weights - 0.5 * D * G.LOG_2PI - G.half_log_det(scale_tril)  # (*b, K)
+    # log pi_i + log N(x_n | i) = const_i - maha_ni / 2, all in one GEMM (the constant
+    # rides on the feature row of ones)
+    weights = torch.cat([-0.5 * P.flatten(-2), Pm, const.unsqueeze(-1) - 0.5 * c], -1)  # (*b, K, D^2+D+1)
+    lp = weights @ features  # (*b, K, N)
+    # logsumexp and responsibilities from one set of exponentials
+    m = lp.amax(-2, keepdim=True)  # (*b, 1, N)
+    e = lp.sub_(m).clamp_min_(G._EXP_FLOOR).exp_()
+    total = e.sum(-2, keepdim=True)
+    ll = (total.log() + m).squeeze(-2)  # (*b, N)
+    return e.div_(total), ll.mean(-1)
 
 
 class GMM(nn.Module):
@@ -197,7 +245,7 @@ class GMM(nn.Module):
     def log_prob(self, X: Tensor) -> Tensor:
         """Log-density of each row: X (*b, N, D) -> (*b, N)."""
         X = self._check(X)
-        return torch.logsumexp(self.component_log_prob(X), -1)
+        return G.logsumexp(self.component_log_prob(X), -1)
 
     def score(self, X: Tensor) -> Tensor:
         """Mean log-likelihood per datapoint: (*b,) tensor (a 0-dim tensor for one model)."""
@@ -206,7 +254,7 @@ class GMM(nn.Module):
     def predict_proba(self, X: Tensor) -> Tensor:
         """Responsibilities ``gamma_ni``: X (*b, N, D) -> (*b, N, K)."""
         X = self._check(X)
-        return torch.softmax(self.component_log_prob(X), -1)
+        return G.softmax(self.component_log_prob(X), -1)
 
     # ------------------------------------------------------------------ EM
     def _initial_responsibilities(self, X, init, lengths, generator):
@@ -267,9 +315,12 @@ class GMM(nn.Module):
             # whitening products and the moment form of the covariances), shift back at the end.
             shift = X.mean(-2, keepdim=True)  # (*b, 1, D)
             Xc = X - shift
-            moments = None
+            moments = features = None
             if X.dtype == torch.float64 and covariance_type == "full":
                 moments = (Xc.unsqueeze(-1) * Xc.unsqueeze(-2)).flatten(-2)  # (*b, N, D*D)
+                if self.n_features <= 8:  # E-step by one GEMM on [x x^T, x, 1]
+                    features = quadratic_features(Xc)
+                    x_sq_max = Xc.pow(2).sum(-1).amax(-1)
             if init != "none":
                 R = self._initial_responsibilities(X, init, lengths, generator)
                 lw, mu, L = em_m_step(Xc, R, reg_covar, covariance_type, moments)
@@ -280,7 +331,12 @@ class GMM(nn.Module):
             n_iter = torch.zeros(self.batch_shape, dtype=torch.long, device=X.device)
             prev = None
             for it in progress_bar(range(max_iter + 1), progress, "EM"):
-                resp, ll = em_e_step(Xc, lw, mu, L, centre=False)
+                fast = em_e_step_quadratic(features, x_sq_max, lw, mu, L) if features is not None else None
+                if fast is not None:
+                    resp, ll = fast  # (*b, K, N)
+                else:
+                    resp, ll = em_e_step(Xc, lw, mu, L, centre=False)
+                    resp = resp.transpose(-1, -2).contiguous()
                 if not bool(torch.isfinite(ll).all()):
                     raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
                 if prev is not None:
@@ -292,7 +348,7 @@ class GMM(nn.Module):
                     prev = ll
                 if it == max_iter or not bool(active.any()):
                     break
-                lw_new, mu_new, L_new = em_m_step(Xc, resp, reg_covar, covariance_type, moments)
+                lw_new, mu_new, L_new = em_m_step(Xc, resp, reg_covar, covariance_type, moments, component_major=True)
                 if batched:  # converged members keep their parameters
                     a = active
                     lw = torch.where(a[..., None], lw_new, lw)
@@ -340,7 +396,7 @@ class GMM(nn.Module):
             w = None
 
         def objective():
-            lp = torch.logsumexp(self.component_log_prob(X), -1)
+            lp = G.logsumexp(self.component_log_prob(X), -1)
             per_model = (lp * w).sum(-1) if w is not None else lp.mean(-1)
             return per_model.sum()
 

@@ -57,7 +57,7 @@ class ConditionalMixture:
     def __call__(
         self, x_in: Tensor, covariance_type: str = "moment", return_weights: bool = False
     ):
-        h = torch.softmax(self.responsibilities(x_in), dim=-1)  # (*S, K)
+        h = G.softmax(self.responsibilities(x_in), dim=-1)  # (*S, K)
         diff = (x_in.unsqueeze(-2) - self.mean_in).unsqueeze(-1)  # (*S, K, Di, 1)
         mu_k = self.mean_out + (self.gain @ diff).squeeze(-1)  # (*S, K, Do)
         mean, cov = combine(h, mu_k, self.covariance, covariance_type)

@@ -426,7 +426,7 @@ class TPGMM(nn.Module):
     def log_prob(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
         """Exact log-density of each datapoint under its product model: (N,)."""
         obs = self._prepare(X, frames, lengths)
-        return torch.logsumexp(self._component_log_prob(obs, "thesis"), -1)
+        return G.logsumexp(self._component_log_prob(obs, "thesis"), -1)
 
     def score(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
         """Exact mean log-likelihood of the product model (a 0-dim tensor)."""
@@ -435,7 +435,7 @@ class TPGMM(nn.Module):
     def predict_proba(self, X: Tensor, frames: Frames, lengths=None, e_step: str = "thesis") -> Tensor:
         """Responsibilities ``gamma_{n,i}`` (3.4)/(4.4): (N, K)."""
         obs = self._prepare(X, frames, lengths)
-        return torch.softmax(self._component_log_prob(obs, e_step), -1)
+        return G.softmax(self._component_log_prob(obs, e_step), -1)
 
     # ------------------------------------------------------------------ EM
     def _m_step(self, obs: _Observations, resp: Tensor, reg_covar: float):
@@ -517,7 +517,7 @@ class TPGMM(nn.Module):
             history, prev, converged, n_iter = [], None, False, 0
             for it in progress_bar(range(max_iter + 1), progress, "TP-GMM EM"):
                 lp = self._component_log_prob(obs, e_step, params)
-                ll_n = torch.logsumexp(lp, -1, keepdim=True)
+                ll_n = G.logsumexp(lp, -1, keepdim=True)
                 ll = ll_n.mean()
                 if not bool(torch.isfinite(ll)):
                     raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
@@ -528,7 +528,7 @@ class TPGMM(nn.Module):
                 prev = ll
                 if it == max_iter or converged:
                     break
-                params = self._m_step(obs, lp.sub_(ll_n).exp_(), reg_covar)
+                params = self._m_step(obs, lp.sub_(ll_n).clamp_min_(G._EXP_FLOOR).exp_(), reg_covar)
                 n_iter += 1
             self.set_parameters(*params)
         self.log_likelihood_history_ = torch.stack(history) if history else torch.empty(0, dtype=X.dtype)
@@ -573,7 +573,7 @@ class TPGMM(nn.Module):
             obs = self._prepare(X, frames, lengths)
 
         def objective():
-            return torch.logsumexp(self._component_log_prob(obs, "thesis"), -1).mean()
+            return G.logsumexp(self._component_log_prob(obs, "thesis"), -1).mean()
 
         run_refinement(self, objective, steps, lr, optimizer, progress)
         return self
@@ -629,7 +629,7 @@ class TPGMM(nn.Module):
         # marginal of the inputs: precision L_ii L_ii^T (Schur complement), residual L_ii^T x + l_1i
         r_in = (L_ii.transpose(-1, -2) @ x).squeeze(-1) + L_1i
         log_marg = G.half_log_det(L_ii) - 0.5 * (Di * G.LOG_2PI + r_in.pow(2).sum(-1))
-        h = torch.softmax(self.log_weights + log_marg, -1)  # (*S, K)
+        h = G.softmax(self.log_weights + log_marg, -1)  # (*S, K)
         # conditional of the outputs: precision L_oo L_oo^T, mean -L_oo^{-T} (L_io^T x + l_1o)
         rhs = (L_io.transpose(-1, -2) @ x).squeeze(-1) + L_1o  # (*S, K, Do)
         mu_k = -torch.linalg.solve_triangular(L_oo.transpose(-1, -2), rhs.unsqueeze(-1), upper=True).squeeze(-1)
