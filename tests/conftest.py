@@ -117,3 +117,19 @@ def _restore_default_dtype():
     dtype = torch.get_default_dtype()
     yield
     torch.set_default_dtype(dtype)
+
+
+def load_mat_demos(fixtures_dir: Path, relpath: str, field: str = "Data0"):
+    """Demonstrations stored as a MATLAB struct array ``s(m).<field>`` (D x T, rows are
+    dimensions) or as one matrix ``<field>`` (D x N): rows X (N, D) float64 and lengths."""
+    import scipy.io
+
+    path = fixtures_dir / relpath
+    if not path.exists():
+        pytest.skip(f"{path} not available")
+    m = scipy.io.loadmat(str(path))
+    if "s" in m and field in (m["s"].dtype.names or ()):
+        demos = [np.asarray(d[field], dtype=np.float64).T for d in m["s"][0]]
+    else:
+        demos = [np.asarray(m[field], dtype=np.float64).T]
+    return torch.from_numpy(np.concatenate(demos)), [d.shape[0] for d in demos]

@@ -12,7 +12,7 @@ from torch.func import functional_call
 
 import torch_tpgmm as tg
 from torch_tpgmm.gmm import GMM, em_m_step
-from conftest import load_lasa, load_letter, make_demos_txy
+from conftest import load_lasa, load_letter, load_mat_demos, make_demos_txy
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -67,7 +67,14 @@ def _lasa(shape):
     return X, lengths, 6
 
 
-DATASETS = ["synthetic", "blobs", "duplicates", "letter-S", "letter-C", "letter-G", "lasa-Angle", "lasa-Sshape"]
+# real fixtures: (file, struct field, K): [t, x1, x2] demos; 7-D [t, pos, vel, acc]; one 6-D trajectory
+MAT_DATASETS = {
+    "pbdlib-Data02": ("pbdlib-matlab/Data02.mat", "Data0", 5),
+    "tpgmm-Data2": ("tpgmm-v1.1/Data2.mat", "Data0", 5),
+    "dmpgmr-Data": ("dmp-gmr-v1.0/Data.mat", "Data", 4),
+}
+DATASETS = ["synthetic", "blobs", "duplicates", "letter-S", "letter-C", "letter-G", "lasa-Angle", "lasa-Sshape",
+            *MAT_DATASETS]
 
 
 def get_dataset(name, request):
@@ -81,7 +88,19 @@ def get_dataset(name, request):
         return _letters(request.getfixturevalue("fixtures_dir"), name.split("-")[1])
     if name.startswith("lasa-"):
         return _lasa(name.split("-")[1])
+    if name in MAT_DATASETS:
+        relpath, field, K = MAT_DATASETS[name]
+        X, lengths = load_mat_demos(request.getfixturevalue("fixtures_dir"), relpath, field)
+        return X, lengths, K
     raise KeyError(name)
+
+
+# reg_covar for the float64 monotonicity test. EM with ``Sigma + reg_covar I`` after each M-step is
+# not exact EM for the likelihood (nor for any fixed penalised objective): where a component's
+# smallest variance is near reg_covar the log-likelihood can drop by O(reg_covar) per iteration
+# (scikit-learn drops identically: see test_em_decrease_from_reg_covar_matches_sklearn). The 7-D
+# [t, x, dx, ddx] data has such a component (condition number 1e7), so it is checked at 1e-10.
+REG_COVAR_F64 = {"tpgmm-Data2": 1e-10}
 
 
 @pytest.mark.parametrize("name", DATASETS)
@@ -89,12 +108,35 @@ def get_dataset(name, request):
 def test_em_log_likelihood_never_decreases_float64(name, init, request):
     X, lengths, K = get_dataset(name, request)
     gmm = GMM(K, X.shape[-1], dtype=torch.float64).fit(
-        X, init=init, lengths=lengths if init == "kbins" else None, max_iter=150, tol=0.0, seed=0
+        X, init=init, lengths=lengths if init == "kbins" else None, max_iter=150, tol=0.0, seed=0,
+        reg_covar=REG_COVAR_F64.get(name, 1e-6),
     )
     h = gmm.log_likelihood_history_
     assert h.dtype == torch.float64 and len(h) == gmm.n_iter_ == 150
     assert torch.isfinite(h).all()
     assert_monotone(h, 1e-9)
+
+
+def test_em_decrease_from_reg_covar_matches_sklearn(fixtures_dir):
+    """The only decreases seen: caused by reg_covar, shrinking with it, and scikit-learn's EM
+    from the same start makes exactly the same ones."""
+    X, lengths = load_mat_demos(fixtures_dir, "tpgmm-v1.1/Data2.mat", "Data0")
+    drops = {}
+    for reg in (1e-6, 1e-8, 1e-10):
+        gmm = GMM(5, 7, dtype=torch.float64).fit(X, lengths=lengths, max_iter=100, tol=0.0, reg_covar=reg)
+        h = gmm.log_likelihood_history_
+        drops[reg] = (h[:-1] - h[1:]).max().item()
+    assert drops[1e-6] > 1e-8 and drops[1e-8] < 1e-2 * drops[1e-6] and drops[1e-10] <= 1e-9
+    start = GMM(5, 7, dtype=torch.float64).fit(X, lengths=lengths, max_iter=0)
+    w0, m0, c0 = (p.detach().clone().numpy() for p in (start.weights, start.means, start.covariances))
+    ours = []
+    theirs = []
+    for n in (64, 65, 66, 67):
+        g = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=n, tol=0.0)
+        ours.append(g.score(X).item())
+        theirs.append(_sklearn_fit(X.numpy(), w0, m0, c0, n, 1e-6).score(X.numpy()))
+    assert min(np.diff(theirs)) < -1e-8  # scikit-learn decreases too ...
+    np.testing.assert_allclose(np.diff(ours), np.diff(theirs), rtol=1e-4, atol=1e-12)  # ... by the same amounts
 
 
 @pytest.mark.parametrize("name", DATASETS)
