@@ -269,6 +269,19 @@ def test_batch_of_dmps_equals_separate_dmps(forcing):
         torch.testing.assert_close(Yr[i], one.rollout(100)[0], atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.parametrize("forcing", ["wls", "gmr2"])
+def test_batch_of_periodic_dmps_equals_separate(forcing):
+    from torch_tpgmm.data.dmp import periodic_dataset
+
+    Y = torch.stack([periodic_dataset("clapping", n_periods=2, points_per_period=60, seed=s)["y"] for s in range(3)])
+    dt = periodic_dataset("clapping", n_periods=2, points_per_period=60)["dt"]
+    batch = tg.DMP(6, 4, forcing=forcing, periodic=True, batch_shape=(3,)).fit(Y, dt, n_periods=2)
+    Yr = batch.rollout(120)[0]
+    for i in range(3):
+        one = tg.DMP(6, 4, forcing=forcing, periodic=True).fit(Y[i], dt, n_periods=2)
+        torch.testing.assert_close(Yr[i], one.rollout(120)[0], atol=1e-6, rtol=1e-6)
+
+
 # ----------------------------------------------------------------------------- gradients
 def test_gradcheck_rollout_wls_weights_goal_start_tau():
     y, dt = demo_curve(40, 2)

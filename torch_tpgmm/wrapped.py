@@ -197,9 +197,9 @@ class WrappedGMM(GMM):
             if init != "none":
                 R = self._initial_responsibilities(X, init, lengths, generator)
                 self._write(*em_m_step(X, R, reg_covar, covariance_type))
+            active = torch.ones(self.batch_shape, dtype=torch.bool, device=X.device)
+            n_iter = torch.zeros(self.batch_shape, dtype=torch.long, device=X.device)
             prev = None
-            n_iter = 0
-            converged = False
             for it in range(max_iter + 1):
                 lp = self.lattice_log_prob(X)  # (*b, N, M, K)
                 ll_n = torch.logsumexp(lp.flatten(-2), -1)  # (*b, N)
@@ -207,23 +207,29 @@ class WrappedGMM(GMM):
                 if not bool(torch.isfinite(ll).all()):
                     raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
                 if prev is not None:
-                    history.append(ll)
-                    if bool(((ll - prev).abs() < tol).all()):
-                        converged = True
-                        prev = ll
-                        break
-                prev = ll
-                if it == max_iter:
+                    history.append(torch.where(active, ll, prev))
+                    newly = active & ((ll - prev).abs() < tol)
+                    prev = torch.where(active, ll, prev)
+                    active = active & ~newly
+                else:
+                    prev = ll
+                if it == max_iter or not bool(active.any()):
                     break
                 resp = (lp - ll_n[..., None, None]).exp().reshape(*X.shape[:-2], N * M, K)
                 lw, mu, L = em_m_step(Xr, resp, reg_covar, covariance_type)
-                self._write(lw, mu, L)
-                n_iter += 1
+                a = active  # members of a batch stop on their own: a batched fit equals separate fits
+                self._write(
+                    torch.where(a[..., None], lw, self.log_weights),
+                    torch.where(a[..., None, None], mu, self.means),
+                    torch.where(a[..., None, None, None], L, self.scale_tril),
+                )
+                n_iter = n_iter + a.long()
+        converged = ~active
         self.log_likelihood_history_ = (
             torch.stack(history) if history else torch.empty(0, *self.batch_shape, dtype=X.dtype)
         )
-        self.converged_ = converged
-        self.n_iter_ = n_iter
+        self.converged_ = converged if self.batch_shape else bool(converged)
+        self.n_iter_ = n_iter if self.batch_shape else int(n_iter)
         self.lower_bound_ = prev
         return self
 
