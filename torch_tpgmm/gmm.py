@@ -452,14 +452,12 @@ class GMM(nn.Module):
             raise ValueError(f"x_in: expected (T, Di), got shape {tuple(x_in.shape)}")
         if not bool(torch.isfinite(x_in).all()):
             raise ValueError("x_in: contains NaN or Inf")
-        cm = conditional_mixture(
-            None,
-            self.means.unsqueeze(-3),
-            self.covariances.unsqueeze(-4),
-            input_dims,
-            output_dims,
-            log_weights=self.log_weights.unsqueeze(-2),
-        )
+        if self.batch_shape:  # a query dim between the models' batch dims and K
+            cm = conditional_mixture(None, self.means.unsqueeze(-3), self.covariances.unsqueeze(-4),
+                                     input_dims, output_dims, log_weights=self.log_weights.unsqueeze(-2))
+        else:
+            cm = conditional_mixture(None, self.means, self.covariances, input_dims, output_dims,
+                                     log_weights=self.log_weights)
         if x_in.shape[-1] != cm.mean_in.shape[-1]:
             raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={cm.mean_in.shape[-1]}")
         return cm(x_in, covariance_type=covariance_type, return_weights=return_weights)

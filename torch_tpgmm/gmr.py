@@ -57,6 +57,8 @@ class ConditionalMixture:
     def __call__(
         self, x_in: Tensor, covariance_type: str = "moment", return_weights: bool = False
     ):
+        if self.log_weights.dim() == 1 and x_in.dim() == 2:
+            return self._call_gemm(x_in, covariance_type, return_weights)
         h = G.softmax(self.responsibilities(x_in), dim=-1)  # (*S, K)
         diff = (x_in.unsqueeze(-2) - self.mean_in).unsqueeze(-1)  # (*S, K, Di, 1)
         mu_k = self.mean_out + (self.gain @ diff).squeeze(-1)  # (*S, K, Do)
@@ -64,6 +66,52 @@ class ConditionalMixture:
         if return_weights:
             return mean, cov, h
         return mean, cov
+
+
+    def _call_gemm(self, x_in: Tensor, covariance_type: str, return_weights: bool):
+        """GMR of one mixture (no batch dims) at many queries x_in (Q, Di), by GEMMs.
+
+        Works in a query-last layout (the Q queries are the contiguous innermost dimension,
+        so every element-wise step vectorises and every sum over components runs over a
+        leading dimension). The input marginals come from whitening all queries against
+        all components in one product (``y = W^T (x - mu_I)``, ``W = L^{-T}``); the
+        per-component conditional means ``mu_k(x) = c_k + G_k x`` (2.30) from a second;
+        the moment matching works on deviations from the mean (law of total covariance).
+        """
+        K, Di = self.mean_in.shape
+        Do = self.mean_out.shape[-1]
+        dtype, dev = x_in.dtype, x_in.device
+        xT = x_in.t()  # (Di, Q)
+        eye = torch.eye(Di, dtype=dtype, device=dev)
+        W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)  # L^{-1}
+        offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
+        r = torch.addmm(-offset, W.reshape(K * Di, Di), xT).square_()  # (K Di, Q)
+        const = (self.log_weights - 0.5 * Di * G.LOG_2PI - G.half_log_det(self.scale_tril_in)).unsqueeze(-1)
+        if Di == 1:
+            logits = torch.add(const, r, alpha=-0.5)  # (K, Q)
+        else:
+            block = torch.eye(K, dtype=dtype, device=dev).repeat_interleave(Di, 1).mul_(-0.5)  # (K, K Di)
+            logits = torch.addmm(const, block, r)
+        h = G.softmax(logits, 0)  # (K, Q)
+        c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)  # (K, Do)
+        mu_k = torch.addmm(c.reshape(K * Do, 1), self.gain.reshape(K * Do, Di), xT).view(K, Do, -1)  # (K, Do, Q)
+        hk = h.unsqueeze(1)  # (K, 1, Q)
+        mean = (hk * mu_k).sum(0)  # (Do, Q)
+        cov_t = self.covariance.reshape(K, Do * Do).t()  # (Do*Do, K)
+        if covariance_type == "moment":
+            d = mu_k - mean
+            second = ((hk * d).unsqueeze(2) * d.unsqueeze(1)).sum(0)  # (Do, Do, Q)
+            cov = torch.addmm(second.view(Do * Do, -1), cov_t, h)
+        elif covariance_type == "weighted":
+            cov = cov_t @ h
+        elif covariance_type == "weighted_squared":
+            cov = cov_t @ (h * h)
+        else:
+            raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
+        cov = G.symmetrize(cov.t().reshape(-1, Do, Do))
+        if return_weights:
+            return mean.t(), cov, h.t()
+        return mean.t(), cov
 
 
 def combine(h: Tensor, means: Tensor, covariances: Tensor, covariance_type: str = "moment") -> tuple[Tensor, Tensor]:
@@ -109,20 +157,41 @@ def conditional_mixture(
         if weights is None:
             raise ValueError("weights: give weights or log_weights")
         log_weights = weights.log()
-    S_ii = covariances[..., i, :][..., :, i]
-    S_oi = covariances[..., o, :][..., :, i]
-    S_oo = covariances[..., o, :][..., :, o]
-    L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
-    gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)  # (*B, K, Di, Do)
+    si, so = _as_slice(i), _as_slice(o)  # views instead of gathers for contiguous ranges
+    S_ii = _block(covariances, si, si)
+    S_oi = _block(covariances, so, si)
+    S_oo = _block(covariances, so, so)
+    if len(i) == 1:  # scalar input (e.g. time): the Cholesky factor is a square root
+        if not bool((S_ii > 0).all()):
+            raise ValueError("covariances[input_dims, input_dims]: not positive")
+        L_ii = S_ii.sqrt()
+        gain_t = S_oi.transpose(-1, -2) / S_ii
+    else:
+        L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
+        gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)  # (*B, K, Di, Do)
     cond_cov = G.symmetrize(S_oo - S_oi @ gain_t)
     return ConditionalMixture(
         log_weights=log_weights,
-        mean_in=means[..., i],
+        mean_in=means[..., si],
         scale_tril_in=L_ii,
-        mean_out=means[..., o],
+        mean_out=means[..., so],
         gain=gain_t.transpose(-1, -2),
         covariance=cond_cov,
     )
+
+
+def _block(cov: Tensor, rows, cols) -> Tensor:
+    """``cov[..., rows, cols]`` as a block (not the paired gather advanced indexing does)."""
+    if isinstance(rows, slice) and isinstance(cols, slice):
+        return cov[..., rows, cols]
+    return cov[..., rows, :][..., :, cols]
+
+
+def _as_slice(dims: list[int]):
+    """A slice when ``dims`` is a contiguous increasing range, else the list (a gather)."""
+    if dims == list(range(dims[0], dims[0] + len(dims))):
+        return slice(dims[0], dims[0] + len(dims))
+    return dims
 
 
 def regress(
