@@ -147,12 +147,11 @@ def _logdet_and_residual(M: Tensor) -> tuple[Tensor, Tensor]:
         if j == n - 1:
             c = v[0]
             break
-        pivot = v[0]
-        if not bool((pivot > 0).all()):
-            raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
-        d = pivot.sqrt()
+        d = v[0].sqrt()  # NaN for a non-positive pivot, caught once below
         cols.append(v / d)
         half_logdet = d.log() if half_logdet is None else half_logdet + d.log()
+    if not bool(torch.isfinite(half_logdet).all()):
+        raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
     return half_logdet, c
 
 
