@@ -57,7 +57,8 @@ class ConditionalMixture:
     def __call__(
         self, x_in: Tensor, covariance_type: str = "moment", return_weights: bool = False
     ):
-        if self.log_weights.dim() == 1 and x_in.dim() == 2:
+        if (self.log_weights.dim() == 1 and self.mean_in.dim() == 2 and self.covariance.dim() == 3
+                and self.scale_tril_in.dim() == 3 and x_in.dim() == 2):
             return self._call_gemm(x_in, covariance_type, return_weights)
         h = G.softmax(self.responsibilities(x_in), dim=-1)  # (*S, K)
         diff = (x_in.unsqueeze(-2) - self.mean_in).unsqueeze(-1)  # (*S, K, Di, 1)
@@ -82,25 +83,27 @@ class ConditionalMixture:
         Do = self.mean_out.shape[-1]
         dtype, dev = x_in.dtype, x_in.device
         xT = x_in.t()  # (Di, Q)
-        eye = torch.eye(Di, dtype=dtype, device=dev)
-        W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)  # L^{-1}
-        offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
-        r = torch.addmm(-offset, W.reshape(K * Di, Di), xT).square_()  # (K Di, Q)
-        const = (self.log_weights - 0.5 * Di * G.LOG_2PI - G.half_log_det(self.scale_tril_in)).unsqueeze(-1)
-        if Di == 1:
-            logits = torch.add(const, r, alpha=-0.5)  # (K, Q)
+        half_logdet = G.half_log_det(self.scale_tril_in)
+        if Di == 1:  # scalar input (time): whitening is a scaling
+            inv_sigma = 1.0 / self.scale_tril_in.reshape(K, 1)
+            r = ((xT - self.mean_in) * inv_sigma).square_()  # (K, Q)
         else:
-            block = torch.eye(K, dtype=dtype, device=dev).repeat_interleave(Di, 1).mul_(-0.5)  # (K, K Di)
-            logits = torch.addmm(const, block, r)
-        h = G.softmax(logits, 0)  # (K, Q)
+            eye = torch.eye(Di, dtype=dtype, device=dev)
+            W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)
+            offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
+            y = torch.addmm(-offset, W.reshape(K * Di, Di), xT).square_()  # (K Di, Q)
+            r = y.view(K, Di, -1).sum(1)
+        const = (self.log_weights - half_logdet).unsqueeze(-1)  # (K, 1); 2 pi cancels in h
+        logits = torch.add(const, r, alpha=-0.5)  # (K, Q)
+        # exponents floored 700 below the max (see gaussian.logsumexp), then one softmax
+        h = torch.softmax(torch.maximum(logits, logits.amax(0) - 700.0), 0)  # (K, Q)
         c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)  # (K, Do)
         mu_k = torch.addmm(c.reshape(K * Do, 1), self.gain.reshape(K * Do, Di), xT).view(K, Do, -1)  # (K, Do, Q)
-        hk = h.unsqueeze(1)  # (K, 1, Q)
-        mean = (hk * mu_k).sum(0)  # (Do, Q)
-        cov_t = self.covariance.reshape(K, Do * Do).t()  # (Do*Do, K)
+        mean = (h.unsqueeze(1) * mu_k).sum(0)  # (Do, Q)
+        cov_t = self.covariance.reshape(K, Do * Do).t()  # (Do*Do, K), symmetric blocks
         if covariance_type == "moment":
-            d = mu_k - mean
-            second = ((hk * d).unsqueeze(2) * d.unsqueeze(1)).sum(0)  # (Do, Do, Q)
+            s = (mu_k - mean) * h.sqrt().unsqueeze(1)  # sqrt(h_k) (mu_k - mean): exactly symmetric outer products
+            second = (s.unsqueeze(2) * s.unsqueeze(1)).sum(0)  # (Do, Do, Q)
             cov = torch.addmm(second.view(Do * Do, -1), cov_t, h)
         elif covariance_type == "weighted":
             cov = cov_t @ h
@@ -108,7 +111,7 @@ class ConditionalMixture:
             cov = cov_t @ (h * h)
         else:
             raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
-        cov = G.symmetrize(cov.t().reshape(-1, Do, Do))
+        cov = cov.t().reshape(-1, Do, Do)
         if return_weights:
             return mean.t(), cov, h.t()
         return mean.t(), cov
