@@ -25,7 +25,7 @@ from . import init as initialisers
 from .gmr import conditional_mixture, COVARIANCE_TYPES
 from ._validation import check_data, check_positive_int, progress_bar
 
-__all__ = ["GMM", "em_m_step", "em_e_step", "em_e_step_quadratic", "quadratic_features"]
+__all__ = ["GMM", "CholeskyMixtureParameters", "em_m_step", "em_e_step", "em_e_step_quadratic", "quadratic_features"]
 
 
 def em_m_step(
@@ -149,7 +149,50 @@ def em_e_step_quadratic(features: Tensor, x_sq_max: Tensor, log_weights: Tensor,
     return e.div_(total), ll.mean(-1)
 
 
-class GMM(nn.Module):
+class CholeskyMixtureParameters:
+    """Parameter views shared by every mixture module (GMM, TP-GMM, wrapped GMM).
+
+    The module registers ``logits (..., K)``, ``means (..., K, D)`` and
+    ``raw_scale_tril (..., K, D, D)`` as parameters; these properties map them to priors
+    and Cholesky-parameterised covariances (positive diagonal by ``exp``, like
+    ``torch.distributions.transform_to(constraints.lower_cholesky)``).
+    """
+
+    @property
+    def log_weights(self) -> Tensor:
+        """(..., K) ``log pi``."""
+        return torch.log_softmax(self.logits, -1)
+
+    @property
+    def weights(self) -> Tensor:
+        """(..., K) priors ``pi``."""
+        return torch.softmax(self.logits, -1)
+
+    @property
+    def scale_tril(self) -> Tensor:
+        """(..., K, D, D) lower Cholesky factors of the covariances."""
+        return G.cholesky_from_unconstrained(self.raw_scale_tril)
+
+    @property
+    def covariances(self) -> Tensor:
+        """(..., K, D, D)."""
+        L = self.scale_tril
+        return L @ L.transpose(-1, -2)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.means.dtype
+
+    @torch.no_grad()
+    def set_parameters(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor):
+        """Write parameters in place (``log_weights`` need not be normalised); returns self."""
+        self.logits.copy_(log_weights)
+        self.means.copy_(means)
+        self.raw_scale_tril.copy_(G.unconstrained_from_cholesky(scale_tril))
+        return self
+
+
+class GMM(CholeskyMixtureParameters, nn.Module):
     """Gaussian mixture model ``p(x) = sum_i pi_i N(x | mu_i, Sigma_i)``.
 
     Args:
@@ -178,40 +221,6 @@ class GMM(nn.Module):
         self.logits = nn.Parameter(torch.zeros(*b, K, **kw))
         self.means = nn.Parameter(torch.zeros(*b, K, D, **kw))
         self.raw_scale_tril = nn.Parameter(torch.zeros(*b, K, D, D, **kw))
-
-    # ------------------------------------------------------------------ parameters
-    @property
-    def log_weights(self) -> Tensor:
-        """(*b, K) ``log pi``."""
-        return torch.log_softmax(self.logits, -1)
-
-    @property
-    def weights(self) -> Tensor:
-        """(*b, K) priors ``pi``."""
-        return torch.softmax(self.logits, -1)
-
-    @property
-    def scale_tril(self) -> Tensor:
-        """(*b, K, D, D) lower Cholesky factors of the covariances."""
-        return G.cholesky_from_unconstrained(self.raw_scale_tril)
-
-    @property
-    def covariances(self) -> Tensor:
-        """(*b, K, D, D)."""
-        L = self.scale_tril
-        return L @ L.transpose(-1, -2)
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.means.dtype
-
-    @torch.no_grad()
-    def set_parameters(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> "GMM":
-        """Write parameters in place (``log_weights`` (*b, K) need not be normalised)."""
-        self.logits.copy_(log_weights)
-        self.means.copy_(means)
-        self.raw_scale_tril.copy_(G.unconstrained_from_cholesky(scale_tril))
-        return self
 
     @classmethod
     def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor) -> "GMM":

@@ -46,7 +46,7 @@ from torch import Tensor, nn
 from . import gaussian as G
 from . import init as initialisers
 from .frames import Frames
-from .gmm import GMM, em_m_step, run_refinement
+from .gmm import GMM, CholeskyMixtureParameters, em_m_step, run_refinement
 from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
 from ._validation import check_data, check_positive_int, check_tensor, progress_bar
 
@@ -203,7 +203,7 @@ class _Observations:
         return per_group if self.identity_groups else per_group[self.group]
 
 
-class TPGMM(nn.Module):
+class TPGMM(CholeskyMixtureParameters, nn.Module):
     """Task-parameterized Gaussian mixture model (3.1)-(3.9), (4.1)-(4.9).
 
     Args:
@@ -234,38 +234,6 @@ class TPGMM(nn.Module):
         self.logits = nn.Parameter(torch.zeros(K, **kw))
         self.means = nn.Parameter(torch.zeros(P, K, Dj, **kw))
         self.raw_scale_tril = nn.Parameter(torch.zeros(P, K, Dj, Dj, **kw))
-
-    # ------------------------------------------------------------------ parameters
-    @property
-    def log_weights(self) -> Tensor:
-        return torch.log_softmax(self.logits, -1)
-
-    @property
-    def weights(self) -> Tensor:
-        """(K,) priors ``pi_i``."""
-        return torch.softmax(self.logits, -1)
-
-    @property
-    def scale_tril(self) -> Tensor:
-        """(P, K, Dj, Dj) Cholesky factors of ``Z^Sigma``."""
-        return G.cholesky_from_unconstrained(self.raw_scale_tril)
-
-    @property
-    def covariances(self) -> Tensor:
-        """(P, K, Dj, Dj) local covariances ``Z^Sigma_{i,j}``."""
-        L = self.scale_tril
-        return L @ L.transpose(-1, -2)
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.means.dtype
-
-    @torch.no_grad()
-    def set_parameters(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> "TPGMM":
-        self.logits.copy_(log_weights)
-        self.means.copy_(means)
-        self.raw_scale_tril.copy_(G.unconstrained_from_cholesky(scale_tril))
-        return self
 
     @classmethod
     def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor) -> "TPGMM":
