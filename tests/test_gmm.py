@@ -213,8 +213,13 @@ def test_em_covariances_relative_accuracy_large_offset(spread, sep, offset):
     assert_monotone(gmm.log_likelihood_history_, 1e-9)
 
 
-@pytest.mark.parametrize("spread,sep,offset", [(1e-3, 1e3, 1e4), (1e-4, 1e2, 0.0), (1e-2, 1e3, 0.0)])
+@pytest.mark.parametrize("spread,sep,offset", [(1e-3, 1e3, 1e4), (1e-4, 1e2, 0.0), (1e-2, 1e3, 0.0), (1e-3, 1e4, 0.0)])
 def test_em_covariances_relative_accuracy_tight_far_clusters(spread, sep, offset):
+    """Tight clusters far from the data mean (cancellation-prone for one-pass moments and for
+    quadratic-feature E-steps): covariances and the recorded log-likelihood stay exact."""
+    from scipy.special import logsumexp
+    from scipy.stats import multivariate_normal
+
     X = _tight_far_clusters(spread, sep, offset)
     start = GMM(3, 2, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, reg_covar=1e-9)
     w0, m0, c0 = (p.detach().clone().numpy() for p in (start.weights, start.means, start.covariances))
@@ -222,6 +227,11 @@ def test_em_covariances_relative_accuracy_tight_far_clusters(spread, sep, offset
     sk = _sklearn_fit(X.numpy(), w0, m0, c0, 10, 1e-9)
     scale = np.abs(sk.covariances_).max()
     np.testing.assert_allclose(gmm.covariances.detach().numpy() / scale, sk.covariances_ / scale, atol=1e-6)
+    w, m, c = (p.detach().numpy() for p in (gmm.weights, gmm.means, gmm.covariances))
+    comp = np.stack([np.log(w[k]) + multivariate_normal(m[k], c[k]).logpdf(X.numpy()) for k in range(3)], 1)
+    ref = logsumexp(comp, 1).mean()
+    np.testing.assert_allclose(gmm.log_likelihood_history_[-1].item(), ref, rtol=1e-10)
+    np.testing.assert_allclose(gmm.score(X).item(), ref, rtol=1e-10)
 
 
 def test_em_diag_equals_sklearn():
