@@ -83,11 +83,14 @@ class ConditionalMixture:
         Do = self.mean_out.shape[-1]
         dtype, dev = x_in.dtype, x_in.device
         xT = x_in.t()  # (Di, Q)
-        half_logdet = G.half_log_det(self.scale_tril_in)
         if Di == 1:  # scalar input (time): whitening is a scaling
-            inv_sigma = 1.0 / self.scale_tril_in.reshape(K, 1)
-            r = ((xT - self.mean_in) * inv_sigma).square_()  # (K, Q)
+            sigma = self.scale_tril_in.reshape(K, 1)
+            r = ((xT - self.mean_in) / sigma).square_()  # (K, Q)
+            half_logdet = sigma.log().squeeze(-1)
+            c = self.mean_out - self.gain[..., 0] * self.mean_in  # (K, Do)
         else:
+            half_logdet = G.half_log_det(self.scale_tril_in)
+            c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)  # (K, Do)
             eye = torch.eye(Di, dtype=dtype, device=dev)
             W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)
             offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
@@ -97,7 +100,6 @@ class ConditionalMixture:
         logits = torch.add(const, r, alpha=-0.5)  # (K, Q)
         # exponents floored 700 below the max (see gaussian.logsumexp), then one softmax
         h = torch.softmax(torch.maximum(logits, logits.amax(0) - 700.0), 0)  # (K, Q)
-        c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)  # (K, Do)
         mu_k = torch.addmm(c.reshape(K * Do, 1), self.gain.reshape(K * Do, Di), xT).view(K, Do, -1)  # (K, Do, Q)
         mean = (h.unsqueeze(1) * mu_k).sum(0)  # (Do, Q)
         cov_t = self.covariance.reshape(K, Do * Do).t()  # (Do*Do, K), symmetric blocks
@@ -169,10 +171,12 @@ def conditional_mixture(
             raise ValueError("covariances[input_dims, input_dims]: not positive")
         L_ii = S_ii.sqrt()
         gain_t = S_oi.transpose(-1, -2) / S_ii
+        v = S_oi / L_ii
+        cond_cov = S_oo - v @ v.transpose(-1, -2)  # v v^T: exactly symmetric
     else:
         L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
         gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)  # (*B, K, Di, Do)
-    cond_cov = G.symmetrize(S_oo - S_oi @ gain_t)
+        cond_cov = G.symmetrize(S_oo - S_oi @ gain_t)
     return ConditionalMixture(
         log_weights=log_weights,
         mean_in=means[..., si],
