@@ -1,7 +1,7 @@
 """Shared pieces of the DMP-based baselines (parametric DMP (2.20)-(2.22), DMP-GPR (2.23)-(2.27)).
 
 - :func:`split_demos`: ``X (N, D)`` with ``lengths`` -> list of demonstrations.
-- :func:`query_points`: the task-parameter vector ``q_m`` of each demonstration, built
+- :func:`query_points` (from :mod:`._query_gp`): the task-parameter vector ``q_m`` of each demonstration, built
   from its frames **at the demonstration's first datapoint**:
   ``q_m = [vec(A_{m,1}), b_{m,1}, ..., vec(A_{m,P}), b_{m,P}]`` (row-major ``vec``,
   ``pgmm.task_parameter_vector``, the same vector as the other baselines, Table 3.3/3.4).
@@ -11,19 +11,26 @@
   duration.
 - :func:`rollout_with`: a batched rollout of ``tg.DMP`` with per-query weights, start,
   start velocity, goal and time constant (``torch.func.functional_call`` on the weights).
+- :class:`GPDMPBase`: the options, fit preamble (demonstrations, time column) and
+  reproduction (GP query, rollout, time column back) of both models.
 """
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor
 
+from torch import nn
+
 from .. import init as initialisers
-from .pgmm import check_data, check_frames, task_parameter_vector
+from .._validation import check_positive_int
+from ..dmp import DMP
+from ._query_gp import QueryGPMixin, query_points
+from .pgmm import _check_int, check_data
 
 __all__ = ["split_demos", "query_points", "time_scale", "rollout_with", "check_dt", "check_lengths",
-           "check_time_dim", "detect_time_dim", "insert_time"]
+           "check_time_dim", "detect_time_dim", "insert_time", "GPDMPBase"]
 
 
 def check_dt(dt, name: str = "dt") -> float:
@@ -50,28 +57,6 @@ def split_demos(X: Tensor, n_features: int, lengths) -> tuple[list, list]:
     X = check_data(X, n_features)
     lens = check_lengths(lengths, X.shape[0])
     return list(torch.split(X, lens)), lens
-
-
-def query_points(frames, n_frames: int, n_features: int, lengths: Optional[Sequence[int]], dtype) -> Tensor:
-    """Task-parameter vectors of the demonstrations (or of new situations).
-
-    With ``lengths`` (fit): frames with batch ``(N,)`` (per datapoint: the first datapoint
-    of each demonstration is used) or ``(M,)`` (one set per demonstration) -> Q (M, q).
-    Without (reproduce): frames with batch ``()`` -> (q,), or ``(S,)`` -> (S, q) (one
-    query per frame set). ``q = P (D Dj + D)``.
-    """
-    A, b, _ = check_frames(frames, n_frames, n_features)
-    if lengths is not None:
-        N, M = sum(lengths), len(lengths)
-        start = torch.tensor([0] + list(lengths[:-1])).cumsum(0)
-        if A.shape[:-3] == torch.Size([N]):
-            A, b = A[start], b[start]
-        elif A.shape[:-3] != torch.Size([M]):
-            raise ValueError(f"frames: batch shape must be ({N},) (per datapoint) or ({M},) (per demonstration), "
-                             f"got {tuple(A.shape[:-3])}")
-    elif A.dim() > 4:
-        raise ValueError(f"frames: expected batch shape () or (S,) (one query per frame set), got {tuple(A.shape[:-3])}")
-    return task_parameter_vector(A, b).to(dtype)
 
 
 def time_scale(y: Tensor, n_samples: int) -> Tensor:
@@ -135,3 +120,77 @@ def insert_time(v: Tensor, time_dim, t0: Tensor, dt: float, order: int) -> Tenso
         t = torch.full((T,), 1.0 if order == 1 else 0.0, dtype=v.dtype, device=v.device)
     t = t.expand(*v.shape[:-1]).unsqueeze(-1)
     return torch.cat([v[..., :time_dim], t, v[..., time_dim:]], -1)
+
+
+class GPDMPBase(QueryGPMixin, nn.Module):
+    """Base of ``DMPGPR`` and ``ParametricDMP``: a WLS ``tg.DMP`` whose parameters come from
+    a GP on the task parameters (:class:`~._query_gp.QueryGPMixin`).
+
+    Sets ``n_frames, n_features, n_basis``, the GP options, ``time_dim_option`` (and
+    ``time_dim`` after fit), ``dmp_options``, ``n_dims`` and ``dmp`` (the template DMP).
+    Subclasses register the ``t0`` buffer (mean start time of the demonstrations).
+    """
+
+    def __init__(self, n_frames: int, n_features: int, n_basis: int, alpha_z, beta_z, alpha_x, features: str,
+                 ard: bool, noise_std, optimize_noise: bool, normalize_y: bool, gp_steps: int, time_dim) -> None:
+        super().__init__()
+        self.n_frames = _check_int(n_frames, "n_frames")
+        self.n_features = _check_int(n_features, "n_features")
+        self.n_basis = _check_int(n_basis, "n_basis")
+        self._init_query_gp(features, ard, noise_std, optimize_noise, normalize_y, gp_steps)
+        self.time_dim_option = check_time_dim(time_dim, n_features)
+        self.time_dim = None
+        self.dmp_options = dict(alpha_z=alpha_z, beta_z=beta_z, alpha_x=alpha_x)
+        self.n_dims = self.n_features
+        self.dmp = None  # template DMP (basis and gains), built at fit
+
+    @property
+    def dtype(self):
+        return self.t0.dtype
+
+    def _dmp_columns(self, X: Tensor) -> Tensor:
+        """X (..., D) -> (..., D_dmp): every column but the time column."""
+        if self.time_dim is None:
+            return X
+        return X[..., [d for d in range(self.n_features) if d != self.time_dim]]
+
+    def _start_fit(self, X: Tensor, lengths, dt, who: str):
+        """Checks and the common first steps of ``fit``: X (N, D) -> (demos [(T_m, D)], lengths,
+        dt); moves the module to X's dtype/device, finds the time column, sets ``n_dims``,
+        ``t0`` and the template ``dmp``. Needs M >= 2 demonstrations."""
+        if dt is None:
+            raise ValueError("dt: the sampling step is required")
+        dt = check_dt(dt)
+        if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.t0.device):
+            self.to(dtype=X.dtype, device=X.device)
+        demos, lens = split_demos(X, self.n_features, lengths)
+        if len(demos) < 2:
+            raise ValueError(f"lengths: {who} needs at least two demonstrations")
+        self.time_dim = detect_time_dim(demos, dt) if self.time_dim_option == "auto" else self.time_dim_option
+        self.n_dims = self.n_features - (self.time_dim is not None)
+        if self.time_dim is not None:
+            self.t0 = torch.stack([d[0, self.time_dim] for d in demos]).mean()
+        # template DMP: basis and gains; its weights are replaced at every rollout
+        self.dmp = DMP(self.n_dims, self.n_basis, forcing="wls", **self.dmp_options, dtype=X.dtype, device=X.device)
+        return demos, lens, dt
+
+    def _query_features(self, frames) -> Tensor:
+        """frames with batch () or (S,) -> GP inputs (r,) or (S, r)."""
+        self._check_gp_fitted()
+        return self._gp_features(query_points(frames, self.n_frames, self.n_features, None, self.dtype))
+
+    def _reproduce_args(self, n_steps, dt):
+        n_steps = check_positive_int(n_steps, "n_steps")
+        return n_steps, check_dt(self.dt_ if dt is None and self.gp is not None else dt)
+
+    def _rollout(self, p: dict, y0, n_steps: int, dt: float, return_derivatives: bool):
+        """Roll out the DMP (5.1) with p = dict(weights (..., N, D), y0, yd0, goal (..., D), tau (...));
+        ``y0`` (..., D_dmp) overrides p["y0"]. -> y (..., n_steps, D) [, yd, ydd], the time column put back."""
+        if y0 is not None:
+            y0 = torch.as_tensor(y0, dtype=self.dtype, device=self.t0.device)
+            if y0.shape[-1:] != (self.n_dims,) or not bool(torch.isfinite(y0).all()):
+                raise ValueError(f"y0: expected a finite tensor (..., {self.n_dims})")
+            p["y0"] = y0
+        y, yd, ydd = rollout_with(self.dmp, p["weights"], p["y0"], p["yd0"], p["goal"], p["tau"], n_steps, dt)
+        y, yd, ydd = (insert_time(v, self.time_dim, self.t0, dt, k) for k, v in enumerate((y, yd, ydd)))
+        return (y, yd, ydd) if return_derivatives else y

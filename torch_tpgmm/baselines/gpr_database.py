@@ -24,13 +24,13 @@ import torch
 from torch import Tensor, nn
 
 from .. import gaussian as G
-from .gpr import GaussianProcess
-from .pgmm import _Features, _check_int, check_data, check_frames, task_parameter_vector
+from ._query_gp import QueryGPMixin, query_points
+from .pgmm import _check_int, check_data
 
 __all__ = ["GPRTrajectoryDatabase"]
 
 
-class GPRTrajectoryDatabase(nn.Module):
+class GPRTrajectoryDatabase(QueryGPMixin, nn.Module):
     """``GPRTrajectoryDatabase(n_components, n_frames, n_features, features="pca", ard=False, ...)``.
 
     Options: ``features`` ("pca": GP inputs are the whitened principal components of the
@@ -52,18 +52,10 @@ class GPRTrajectoryDatabase(nn.Module):
         self.n_components = _check_int(n_components, "n_components")
         self.n_frames = _check_int(n_frames, "n_frames")
         self.n_features = _check_int(n_features, "n_features")
-        if features not in ("pca", "raw"):
-            raise ValueError(f"features: expected 'pca' or 'raw', got {features!r}")
-        if noise_std is not None and not (noise_std > 0):
-            raise ValueError(f"noise_std: must be positive, got {noise_std!r}")
-        self.features, self.ard, self.noise_std = features, bool(ard), noise_std
-        self.optimize_noise, self.normalize_y = bool(optimize_noise), bool(normalize_y)
-        self.gp_steps = _check_int(gp_steps, "gp_steps", minimum=0)
+        self._init_query_gp(features, ard, noise_std, optimize_noise, normalize_y, gp_steps)
         fk = dict(dtype=dtype or torch.get_default_dtype(), device=device)
         self.register_buffer("database", torch.zeros(0, self.n_theta, **fk))
         self.register_buffer("queries", torch.zeros(0, 0, **fk))
-        self.gp: Optional[GaussianProcess] = None
-        self._feat: Optional[_Features] = None
 
     @property
     def n_theta(self) -> int:
@@ -118,13 +110,7 @@ class GPRTrajectoryDatabase(nn.Module):
             raise ValueError("lengths: GPR over a database needs at least two demonstrations")
         if min(lens) < K:
             raise ValueError(f"lengths: every demonstration needs at least n_components={K} points, got {min(lens)}")
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        start = torch.tensor([0] + lens[:-1]).cumsum(0)
-        if A.shape[:-3] == torch.Size([N]):
-            A, b = A[start], b[start]
-        elif A.shape[:-3] != torch.Size([M]):
-            raise ValueError(f"frames: batch shape must be ({N},) (per datapoint) or ({M},) (per demonstration), got {tuple(A.shape[:-3])}")
-        Q = task_parameter_vector(A, b).to(X.dtype)  # (M, q)
+        Q = query_points(frames, self.n_frames, self.n_features, lens, X.dtype)  # (M, q)
         opts = dict(init="kbins", max_iter=max_iter, tol=tol, reg_covar=reg_covar, **gmm_options)
         if len(set(lens)) == 1:
             gmm = GMM(K, D, batch_shape=(M,), dtype=X.dtype, device=X.device).fit(X.reshape(M, lens[0], D), **opts)
@@ -140,41 +126,19 @@ class GPRTrajectoryDatabase(nn.Module):
             L = torch.stack([g.scale_tril for g in parts])
         with torch.no_grad():
             theta = self.pack(lw.detach(), mu.detach(), L.detach())
-            self.database, self.queries = theta, Q
-            self._feat = _Features(Q.shape[-1], dtype=X.dtype, device=X.device).fit(Q, self.features)
-            F = self._feat(Q)
-        if F.shape[-1] == 0:  # all demonstrations have the same task parameters
-            F = torch.zeros(M, 1, dtype=X.dtype, device=X.device)
-            self._constant_query = True
-        else:
-            self._constant_query = False
-        self.gp = GaussianProcess(F.shape[-1], ard=self.ard, noise_std=self.noise_std,
-                                  normalize_y=self.normalize_y, dtype=X.dtype, device=X.device)
-        self.gp.fit(F, theta, steps=self.gp_steps, optimize=self.gp_steps > 0,
-                    optimize_noise=self.optimize_noise)
+            self.database = theta
+        self._fit_query_gp(Q, theta)
         return self
 
     # ------------------------------------------------------------------ prediction
-    def _query_features(self, frames) -> Tensor:
-        if self.gp is None:
-            raise ValueError("frames: the model is not fitted; call fit first")
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        Q = task_parameter_vector(A, b).to(self.dtype)
-        if self._constant_query:
-            return torch.zeros(*Q.shape[:-1], 1, dtype=Q.dtype, device=Q.device)
-        return self._feat(Q)
-
     def predict_parameters(self, frames, return_cov: bool = False):
         """(3.12) [and (3.13)]: frames with batch (...) -> theta (..., n_theta) [, cov (...)]
         (the GP's posterior variance at each query, in units of the standardised outputs;
         ``gp.output_std ** 2`` scales it per parameter)."""
-        F = self._query_features(frames)
-        single = F.dim() == 1
-        Fq = F.unsqueeze(0) if single else F
+        self._check_gp_fitted()
+        F = self._gp_features(query_points(frames, self.n_frames, self.n_features, None, self.dtype, any_batch=True))
         with torch.no_grad():
-            theta, var = self.gp.predict(Fq, full_cov=False)
-        if single:
-            theta, var = theta.squeeze(0), var.squeeze(0)
+            theta, var = self._gp_predict(F, full_cov=False)
         return (theta, var) if return_cov else theta
 
     def predict_gmm(self, frames):

@@ -41,14 +41,11 @@ from __future__ import annotations
 from typing import Optional, Sequence
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from ..dmp import DMP
 from ..dmp import forcing as Fo
-from ._dmp_common import (check_dt, check_time_dim, detect_time_dim, insert_time, query_points, rollout_with,
-                          split_demos, time_scale)
-from .gpr import GaussianProcess
-from .pgmm import _check_int, _Features
+from ._dmp_common import GPDMPBase, query_points, time_scale
+from .pgmm import _check_int
 
 __all__ = ["ParametricDMP", "style_dimension"]
 
@@ -62,7 +59,7 @@ def style_dimension(singular_values: Tensor, energy: float = 0.9) -> int:
     return int(min(int((ratio < energy - 1e-12).sum()) + 1, singular_values.numel()))
 
 
-class ParametricDMP(nn.Module):
+class ParametricDMP(GPDMPBase):
     """``ParametricDMP(n_frames, n_features, n_basis=25, energy=0.9, n_styles=None, ...)``.
 
     Args:
@@ -86,10 +83,8 @@ class ParametricDMP(nn.Module):
                  ard: bool = False, noise_std: Optional[float] = None, optimize_noise: bool = True,
                  normalize_y: bool = True, gp_steps: int = 100, time_dim="auto",
                  dtype: Optional[torch.dtype] = None, device=None) -> None:
-        super().__init__()
-        self.n_frames = _check_int(n_frames, "n_frames")
-        self.n_features = _check_int(n_features, "n_features")
-        self.n_basis = _check_int(n_basis, "n_basis")
+        super().__init__(n_frames, n_features, n_basis, alpha_z, beta_z, alpha_x, features, ard, noise_std,
+                         optimize_noise, normalize_y, gp_steps, time_dim)
         if not (0 < float(energy) <= 1):
             raise ValueError(f"energy: expected a number in (0, 1], got {energy!r}")
         self.energy = float(energy)
@@ -97,54 +92,18 @@ class ParametricDMP(nn.Module):
         if nominal != "median" and (isinstance(nominal, bool) or not isinstance(nominal, int)):
             raise ValueError(f"nominal: expected 'median' or a demonstration index, got {nominal!r}")
         self.nominal = nominal
-        if features not in ("pca", "raw"):
-            raise ValueError(f"features: expected 'pca' or 'raw', got {features!r}")
-        if noise_std is not None and not (noise_std > 0):
-            raise ValueError(f"noise_std: must be positive, got {noise_std!r}")
-        self.features, self.ard, self.noise_std = features, bool(ard), noise_std
-        self.optimize_noise, self.normalize_y = bool(optimize_noise), bool(normalize_y)
-        self.gp_steps = _check_int(gp_steps, "gp_steps", minimum=0)
-        self.time_dim_option = check_time_dim(time_dim, n_features)
-        self.time_dim = None
-        self.dmp_options = dict(alpha_z=alpha_z, beta_z=beta_z, alpha_x=alpha_x)
-        self.n_dims = self.n_features
         fk = dict(dtype=dtype or torch.get_default_dtype(), device=device)
-        self.dmp = None
         for name in ("styles", "basis_targets", "basis_weights", "singular_values_", "queries"):
             self.register_buffer(name, torch.zeros(0, **fk))
         self.register_buffer("t0", torch.zeros((), **fk))
-        self.gp: Optional[GaussianProcess] = None
-        self._feat: Optional[_Features] = None
-
-    @property
-    def dtype(self):
-        return self.t0.dtype
-
-    def _dmp_columns(self, X: Tensor) -> Tensor:
-        if self.time_dim is None:
-            return X
-        return X[..., [d for d in range(self.n_features) if d != self.time_dim]]
 
     # ------------------------------------------------------------------ fit
     def fit(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None, dt: float = None) -> "ParametricDMP":
         """Steps 1-4 of 2.2.2 and the GP from task parameters to style. X (N, D) with
         ``lengths`` (M,), frames with batch (N,) or (M,), dt the sampling step. M >= 2."""
-        if dt is None:
-            raise ValueError("dt: the sampling step is required")
-        dt = check_dt(dt)
-        if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.t0.device):
-            self.to(dtype=X.dtype, device=X.device)
-        demos, lens = split_demos(X, self.n_features, lengths)
-        M = len(demos)
-        if M < 2:
-            raise ValueError("lengths: the parametric DMP needs at least two demonstrations")
+        demos, lens, dt = self._start_fit(X, lengths, dt, "the parametric DMP")
+        M, D, dmp = len(demos), self.n_dims, self.dmp
         Q = query_points(frames, self.n_frames, self.n_features, lens, X.dtype)
-        self.time_dim = detect_time_dim(demos, dt) if self.time_dim_option == "auto" else self.time_dim_option
-        self.n_dims = D = self.n_features - (self.time_dim is not None)
-        if self.time_dim is not None:
-            self.t0 = torch.stack([d[0, self.time_dim] for d in demos]).mean()
-        dmp = DMP(D, self.n_basis, forcing="wls", **self.dmp_options, dtype=X.dtype, device=X.device)
-        self.dmp = dmp
         # 1. alignment to the nominal demonstration's C samples
         if self.nominal == "median":
             nominal = sorted(range(M), key=lambda m: lens[m])[(M - 1) // 2]
@@ -172,16 +131,7 @@ class ParametricDMP(nn.Module):
         self.singular_values_, self.styles, self.basis_targets, self.basis_weights = Sv, S, F_basis, W
         # GP: task parameters -> [style, goal, start, start velocity, tau]
         meta = torch.cat([S, tg["goal"], tg["y0"], tg["yd0"], tg["tau"].unsqueeze(-1)], -1)
-        with torch.no_grad():
-            self.queries = Q
-            self._feat = _Features(Q.shape[-1], dtype=X.dtype, device=X.device).fit(Q, self.features)
-            Fq = self._feat(Q)
-        self._constant_query = Fq.shape[-1] == 0
-        if self._constant_query:
-            Fq = torch.zeros(M, 1, dtype=X.dtype, device=X.device)
-        self.gp = GaussianProcess(Fq.shape[-1], ard=self.ard, noise_std=self.noise_std,
-                                  normalize_y=self.normalize_y, dtype=X.dtype, device=X.device)
-        self.gp.fit(Fq, meta, steps=self.gp_steps, optimize=self.gp_steps > 0, optimize_noise=self.optimize_noise)
+        self._fit_query_gp(Q, meta)
         self.dt_ = dt
         return self
 
@@ -189,13 +139,7 @@ class ParametricDMP(nn.Module):
     def predict_parameters(self, frames) -> dict:
         """GP posterior mean at the frames' query point(s): dict(style (..., J), goal, y0,
         yd0 (..., D), tau (...), weights (..., N, D) = sum_j s_j w_j); leading dims () or (S,)."""
-        if self.gp is None:
-            raise ValueError("frames: the model is not fitted; call fit first")
-        Q = query_points(frames, self.n_frames, self.n_features, None, self.dtype)
-        F = torch.zeros(*Q.shape[:-1], 1, dtype=Q.dtype, device=Q.device) if self._constant_query else self._feat(Q)
-        out = self.gp.predict(F.unsqueeze(0) if F.dim() == 1 else F, return_cov=False)
-        if F.dim() == 1:
-            out = out.squeeze(0)
+        out = self._gp_predict(self._query_features(frames), return_cov=False)
         J, D = self.n_styles_, self.n_dims
         s = out[..., :J]
         return dict(style=s, goal=out[..., J:J + D], y0=out[..., J + D:J + 2 * D], yd0=out[..., J + 2 * D:J + 3 * D],
@@ -215,24 +159,14 @@ class ParametricDMP(nn.Module):
         overrides the regressed start; ``style`` (..., J) overrides ``s*`` (e.g. a
         demonstration's ``styles[m]``).
         """
-        from .._validation import check_positive_int
-
-        n_steps = check_positive_int(n_steps, "n_steps")
-        dt = check_dt(self.dt_ if dt is None and self.gp is not None else dt)
+        n_steps, dt = self._reproduce_args(n_steps, dt)
         p = self.predict_parameters(frames)
         if style is not None:
             style = torch.as_tensor(style, dtype=self.dtype, device=self.t0.device)
             if style.shape[-1:] != (self.n_styles_,) or not bool(torch.isfinite(style).all()):
                 raise ValueError(f"style: expected a finite tensor (..., {self.n_styles_})")
             p["weights"] = torch.einsum("...j,jnd->...nd", style, self.basis_weights)
-        if y0 is not None:
-            y0 = torch.as_tensor(y0, dtype=self.dtype, device=self.t0.device)
-            if y0.shape[-1:] != (self.n_dims,) or not bool(torch.isfinite(y0).all()):
-                raise ValueError(f"y0: expected a finite tensor (..., {self.n_dims})")
-            p["y0"] = y0
-        y, yd, ydd = rollout_with(self.dmp, p["weights"], p["y0"], p["yd0"], p["goal"], p["tau"], n_steps, dt)
-        y, yd, ydd = (insert_time(v, self.time_dim, self.t0, dt, k) for k, v in enumerate((y, yd, ydd)))
-        return (y, yd, ydd) if return_derivatives else y
+        return self._rollout(p, y0, n_steps, dt, return_derivatives)
 
     def extra_repr(self) -> str:
         return (f"n_frames={self.n_frames}, n_features={self.n_features}, n_basis={self.n_basis}, "

@@ -1,0 +1,103 @@
+"""What the GP-based baselines share: task-parameter query points -> features -> GP.
+
+``GPRTrajectoryDatabase`` (Table 3.4, (3.11)-(3.13)), ``DMPGPR`` (Table 2.1, (2.23)-(2.27))
+and ``ParametricDMP`` (2.2.2) all map the query point ``q_m`` of each demonstration (its
+frames, flattened by :func:`~.pgmm.task_parameter_vector`) to a parameter vector by one
+Gaussian process (:class:`~.gpr.GaussianProcess`, SE kernel (2.27), marginal-likelihood
+hyper-parameters). This module holds that pipeline once:
+
+- :func:`query_points`: the query points of the demonstrations (``lengths`` given) or of
+  new situations;
+- :class:`QueryGPMixin`: the GP options (``features``, ``ard``, ``noise_std``,
+  ``optimize_noise``, ``normalize_y``, ``gp_steps``), the fit (PCA-whitened or raw
+  features, a constant query handled as one zero feature) and the prediction at one
+  query (q,) or a batch (S, q).
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from .gpr import GaussianProcess
+from .pgmm import _check_int, _Features, check_frames, task_parameter_vector
+
+__all__ = ["query_points", "QueryGPMixin"]
+
+
+def query_points(frames, n_frames: int, n_features: int, lengths: Optional[Sequence[int]], dtype,
+                 any_batch: bool = False) -> Tensor:
+    """Task-parameter vectors of the demonstrations (or of new situations).
+
+    With ``lengths`` (fit): frames with batch ``(N,)`` (per datapoint: the first datapoint
+    of each demonstration is used) or ``(M,)`` (one set per demonstration) -> Q (M, q).
+    Without (reproduce): frames with batch ``()`` -> (q,), or ``(S,)`` -> (S, q) (one
+    query per frame set; with ``any_batch`` any batch ``(...)`` -> (..., q)).
+    ``q = P (D Dj + D)``.
+    """
+    A, b, _ = check_frames(frames, n_frames, n_features)
+    if lengths is not None:
+        N, M = sum(lengths), len(lengths)
+        start = torch.tensor([0] + list(lengths[:-1])).cumsum(0)
+        if A.shape[:-3] == torch.Size([N]):
+            A, b = A[start], b[start]
+        elif A.shape[:-3] != torch.Size([M]):
+            raise ValueError(f"frames: batch shape must be ({N},) (per datapoint) or ({M},) (per demonstration), "
+                             f"got {tuple(A.shape[:-3])}")
+    elif A.dim() > 4 and not any_batch:
+        raise ValueError(f"frames: expected batch shape () or (S,) (one query per frame set), got {tuple(A.shape[:-3])}")
+    return task_parameter_vector(A, b).to(dtype)
+
+
+class QueryGPMixin:
+    """GP from query points to parameter vectors, for an ``nn.Module`` subclass.
+
+    Sets ``features, ard, noise_std, optimize_noise, normalize_y, gp_steps`` and, after
+    :meth:`_fit_query_gp`, ``queries (M, q)``, ``_feat``, ``_constant_query`` and ``gp``.
+    """
+
+    def _init_query_gp(self, features: str, ard: bool, noise_std: Optional[float], optimize_noise: bool,
+                       normalize_y: bool, gp_steps: int) -> None:
+        if features not in ("pca", "raw"):
+            raise ValueError(f"features: expected 'pca' or 'raw', got {features!r}")
+        if noise_std is not None and not (noise_std > 0):
+            raise ValueError(f"noise_std: must be positive, got {noise_std!r}")
+        self.features, self.ard, self.noise_std = features, bool(ard), noise_std
+        self.optimize_noise, self.normalize_y = bool(optimize_noise), bool(normalize_y)
+        self.gp_steps = _check_int(gp_steps, "gp_steps", minimum=0)
+        self.gp: Optional[GaussianProcess] = None
+        self._feat: Optional[_Features] = None
+
+    def _fit_query_gp(self, Q: Tensor, Y: Tensor) -> GaussianProcess:
+        """Q (M, q) query points, Y (M, O) targets: features, then the GP fit (2.24)/(3.11)."""
+        M = Q.shape[0]
+        with torch.no_grad():
+            self.queries = Q
+            self._feat = _Features(Q.shape[-1], dtype=Q.dtype, device=Q.device).fit(Q, self.features)
+            F = self._feat(Q)
+        self._constant_query = F.shape[-1] == 0
+        if self._constant_query:  # every demonstration has the same task parameters
+            F = torch.zeros(M, 1, dtype=Q.dtype, device=Q.device)
+        self.gp = GaussianProcess(F.shape[-1], ard=self.ard, noise_std=self.noise_std,
+                                  normalize_y=self.normalize_y, dtype=Q.dtype, device=Q.device)
+        self.gp.fit(F, Y, steps=self.gp_steps, optimize=self.gp_steps > 0, optimize_noise=self.optimize_noise)
+        return self.gp
+
+    def _check_gp_fitted(self) -> None:
+        if self.gp is None:
+            raise ValueError("frames: the model is not fitted; call fit first")
+
+    def _gp_features(self, Q: Tensor) -> Tensor:
+        """Q (..., q) -> GP inputs (..., r) (one zero column for a constant query)."""
+        if self._constant_query:
+            return torch.zeros(*Q.shape[:-1], 1, dtype=Q.dtype, device=Q.device)
+        return self._feat(Q)
+
+    def _gp_predict(self, F: Tensor, **options):
+        """``gp.predict`` at F (S, r) or at one point F (r,) (outputs without the point dim)."""
+        single = F.dim() == 1
+        out = self.gp.predict(F.unsqueeze(0) if single else F, **options)
+        if not single:
+            return out
+        return tuple(o.squeeze(0) for o in out) if isinstance(out, tuple) else out.squeeze(0)
