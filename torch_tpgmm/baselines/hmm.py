@@ -30,16 +30,12 @@ import torch
 from torch import Tensor, nn
 
 from .. import gaussian as G
+from .. import init as initialisers
+from .pgmm import _check_int
 
 __all__ = ["HMM"]
 
 TOPOLOGIES = ("left-right", "ergodic")
-
-
-def _check_int(v, name: str, minimum: int = 1) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-        raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
-    return v
 
 
 def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int):
@@ -61,18 +57,9 @@ def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int)
     if X.dim() != 2 or X.shape[-1] != n_features:
         raise ValueError(f"X: expected shape (N, {n_features}) or (M, T, {n_features}), got {tuple(X.shape)}")
     N = X.shape[0]
-    if lengths is None:
-        lengths = [N]
-    if torch.is_tensor(lengths):
-        lengths = lengths.reshape(-1).tolist()
-    try:
-        lens = [int(v) for v in lengths]
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"lengths: expected a sequence of ints, got {lengths!r}") from exc
-    if len(lens) == 0 or any(v <= 0 for v in lens) or any(int(v) != v for v in lengths):
+    lens = initialisers.check_lengths(lengths, N)
+    if not lens or min(lens) <= 0:  # also X with no rows and lengths=None
         raise ValueError(f"lengths: every sequence length must be a positive int, got {lens}")
-    if sum(lens) != N:
-        raise ValueError(f"lengths: sum {sum(lens)} != number of datapoints N={N}")
     M, T = len(lens), max(lens)
     L = torch.as_tensor(lens, device=X.device)
     mask = torch.arange(T, device=X.device) < L.unsqueeze(-1)  # (M, T)
@@ -422,7 +409,7 @@ class HMM(nn.Module):
         ``"moment"`` (law of total covariance, the library default), ``"weighted"``
         (``sum h_i Sigma_i^{O|I}``) or ``"weighted_squared"`` (``sum h_i^2 Sigma_i^{O|I}``, (2.31)).
         """
-        from ..gmr import conditional_mixture, COVARIANCE_TYPES
+        from ..gmr import COVARIANCE_TYPES, combine, conditional_mixture
 
         if covariance_type not in COVARIANCE_TYPES:
             raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
@@ -431,15 +418,7 @@ class HMM(nn.Module):
         x = x_in.to(self.dtype)
         diff = (x.unsqueeze(-2) - cm.mean_in).unsqueeze(-1)  # (..., T, K, Di, 1)
         mu_k = cm.mean_out + (cm.gain @ diff).squeeze(-1)  # (..., T, K, Do)
-        mean = (h.unsqueeze(-1) * mu_k).sum(-2)
-        if covariance_type == "moment":
-            dev = mu_k - mean.unsqueeze(-2)
-            cov = (h[..., None, None] * (cm.covariance + dev.unsqueeze(-1) * dev.unsqueeze(-2))).sum(-3)
-        elif covariance_type == "weighted":
-            cov = (h[..., None, None] * cm.covariance).sum(-3)
-        else:
-            cov = (h.pow(2)[..., None, None] * cm.covariance).sum(-3)
-        cov = G.symmetrize(cov)
+        mean, cov = combine(h, mu_k, cm.covariance, covariance_type)
         if return_weights:
             return mean, cov, h
         return mean, cov
