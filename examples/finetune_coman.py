@@ -17,7 +17,6 @@ Run: ``python examples/finetune_coman.py --out /tmp/coman`` (``--quick`` for the
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -27,6 +26,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run from a checkout without installing
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _finetune_common as C  # noqa: E402
 
 Q_GUESS = [-0.3, -0.2, 0.0, -1.8, -0.3, 0.2, 0.0, -1.8]
 
@@ -58,13 +59,10 @@ def run(out="finetune_coman_out", quick=False, seed=0, distance=0.20, steps=None
     from torch_tpgmm.sim import RobotSim
 
     t_start = time.perf_counter()
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)     # small tensors: one thread is fastest on shared cores
-    try:
+    with C.one_torch_thread():
         torch.manual_seed(seed)
         rng = np.random.default_rng(seed)
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
+        out = C.output_folder(out)
         robot = K.load_robot("coman")
         sim = RobotSim(robot, dt=1e-3, seed=seed)
         duration, sample_dt = 2.0, 0.02
@@ -85,12 +83,12 @@ def run(out="finetune_coman_out", quick=False, seed=0, distance=0.20, steps=None
         with torch.no_grad():
             q1_traj, poses1 = skill()
 
-        res = {}
-        for name, qt in (("before", q0_traj), ("after", q1_traj)):
-            ex = sim.track_joint_trajectory(qt.numpy(), float(t[1] - t[0]))
+        def measure(ex):
             d = np.linalg.norm(ex.x[:, 0] - ex.x[:, 1], axis=-1)
-            res[name] = {"d": d, "t": ex.t, "max_dev": float(np.abs(d - distance).max()),
-                         "tracking_rms_m": ex.tracking_rms()}
+            return {"d": d, "t": ex.t, "max_dev": float(np.abs(d - distance).max()),
+                    "tracking_rms_m": ex.tracking_rms()}
+
+        res = C.execute(sim, {"before": q0_traj, "after": q1_traj}, float(t[1] - t[0]), measure)
         sim.close()
         d_model = (poses1[..., 0, :3, 3] - poses1[..., 1, :3, 3]).norm(dim=-1).numpy()
         d_model0 = (poses0[..., 0, :3, 3] - poses0[..., 1, :3, 3]).norm(dim=-1).numpy()
@@ -106,10 +104,7 @@ def run(out="finetune_coman_out", quick=False, seed=0, distance=0.20, steps=None
             "seconds": time.perf_counter() - t_start,
         }
         if plot:
-            import matplotlib
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-            fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+            fig, ax = C.new_figure()
             tt = t.numpy()
             for d in demos:
                 ax[0].plot(d.t - d.t[0], np.linalg.norm(d.x[:, 0] - d.x[:, 1], axis=-1), color="0.8", lw=1)
@@ -126,27 +121,14 @@ def run(out="finetune_coman_out", quick=False, seed=0, distance=0.20, steps=None
             ax[1].set_xlabel("y (m)")
             ax[1].set_ylabel("z (m)")
             ax[1].set_title("hand paths, front view (blue: before, red: after)")
-            ax[2].semilogy(hist.task_loss)
-            ax[2].set_xlabel("Adam step")
-            ax[2].set_ylabel("task loss (m^2)")
-            ax[2].set_title(f"reduction {100 * hist.reduction:.2f}%")
-            fig.tight_layout()
-            fig.savefig(out / "finetune_coman.png", dpi=100)
-            plt.close(fig)
-            metrics["figure"] = str(out / "finetune_coman.png")
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-        return metrics
-    finally:
-        torch.set_num_threads(n_threads)
+            C.plot_task_loss(ax[2], hist)
+            C.save_figure(fig, out, "finetune_coman", metrics)
+        return C.write_metrics(out, metrics)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="finetune_coman_out")
-    ap.add_argument("--quick", action="store_true", help="reduced size (used by the tests)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap = C.parser(__doc__.splitlines()[0], "finetune_coman_out")
     ap.add_argument("--distance", type=float, default=0.20, help="hand distance to keep (m)")
-    ap.add_argument("--steps", type=int, default=None)
     a = ap.parse_args(argv)
     print(json.dumps(run(a.out, a.quick, a.seed, a.distance, a.steps), indent=2))
 

@@ -15,7 +15,6 @@ Run: ``python examples/finetune_wam.py --out /tmp/wam`` (``--quick`` for the tes
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -25,6 +24,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run from a checkout without installing
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _finetune_common as C  # noqa: E402
 
 
 def make_demos(sim, q_home, n_demos, duration, sample_dt, rng):
@@ -51,12 +52,8 @@ def make_demos(sim, q_home, n_demos, duration, sample_dt, rng):
 
 
 def run(out="finetune_wam_out", quick=False, seed=0, lift=0.08, steps=None, plot=True):
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)     # small tensors: one thread is fastest on shared cores
-    try:
+    with C.one_torch_thread():
         return _run(out, quick, seed, lift, steps, plot)
-    finally:
-        torch.set_num_threads(n_threads)
 
 
 def _run(out, quick, seed, lift, steps, plot):
@@ -67,8 +64,7 @@ def _run(out, quick, seed, lift, steps, plot):
     t_start = time.perf_counter()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = C.output_folder(out)
     robot = K.load_robot("wam")
     sim = RobotSim(robot, dt=1e-3, seed=seed)
     # home: tool 0.6 m in front, 0.25 m above the J1-base level, pointing down
@@ -101,12 +97,12 @@ def _run(out, quick, seed, lift, steps, plot):
     x_after = poses1[:, :3, 3].numpy()
 
     # PyBullet validation: computed-torque execution of before / after joint trajectories
-    res = {}
-    for name, qt in (("before", q0_traj), ("after", q1_traj)):
-        ex = sim.track_joint_trajectory(qt.numpy(), float(t[1] - t[0]))
+    def measure(ex):
         k_sim = int(np.argmin(np.abs(ex.t - float(t[k_v]))))
-        res[name] = {"via_error_m": float(np.linalg.norm(ex.x[k_sim, 0] - via.numpy())),
-                     "tracking_rms_m": ex.tracking_rms(), "x": ex.x[:, 0]}
+        return {"via_error_m": float(np.linalg.norm(ex.x[k_sim, 0] - via.numpy())),
+                "tracking_rms_m": ex.tracking_rms(), "x": ex.x[:, 0]}
+
+    res = C.execute(sim, {"before": q0_traj, "after": q1_traj}, float(t[1] - t[0]), measure)
     sim.close()
     metrics = {
         "task_loss_before": hist.task_loss[0], "task_loss_after": hist.task_loss[-1],
@@ -120,10 +116,7 @@ def _run(out, quick, seed, lift, steps, plot):
         "seconds_demos": t_demos,
     }
     if plot:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+        fig, ax = C.new_figure()
         for d in demos:
             ax[0].plot(d.x[:, 0, 1], d.x[:, 0, 2], color="0.8", lw=1)
             ax[1].plot(d.x[:, 0, 1], d.x[:, 0, 0], color="0.8", lw=1)
@@ -137,25 +130,14 @@ def _run(out, quick, seed, lift, steps, plot):
         ax[0].set_title("tool path, side view")
         ax[1].set_title("tool path, top view")
         ax[0].legend(fontsize=7)
-        ax[2].semilogy(hist.task_loss)
-        ax[2].set_xlabel("Adam step")
-        ax[2].set_ylabel("task loss (m^2)")
-        ax[2].set_title(f"reduction {100 * hist.reduction:.2f}%")
-        fig.tight_layout()
-        fig.savefig(out / "finetune_wam.png", dpi=100)
-        plt.close(fig)
-        metrics["figure"] = str(out / "finetune_wam.png")
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return metrics
+        C.plot_task_loss(ax[2], hist)
+        C.save_figure(fig, out, "finetune_wam", metrics)
+    return C.write_metrics(out, metrics)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="finetune_wam_out")
-    ap.add_argument("--quick", action="store_true", help="reduced size (used by the tests)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap = C.parser(__doc__.splitlines()[0], "finetune_wam_out")
     ap.add_argument("--lift", type=float, default=0.08, help="via-point height above the learned path (m)")
-    ap.add_argument("--steps", type=int, default=None)
     a = ap.parse_args(argv)
     m = run(a.out, a.quick, a.seed, a.lift, a.steps)
     print(json.dumps(m, indent=2))
