@@ -18,35 +18,22 @@ contention dominates). The load average is printed: on a loaded machine all time
 """
 from __future__ import annotations
 
-import os
 import sys
-
-# Same thread count for numpy's BLAS (movement-primitives) as for torch, set before import.
-_threads = sys.argv[sys.argv.index("--threads") + 1] if "--threads" in sys.argv[:-1] else "1"
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_v, _threads)
-
-import argparse
-import statistics
-import time
 from pathlib import Path
 
-import numpy as np
-import torch
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import limit_blas_threads, load_average, median_time, row  # noqa: E402
+
+# Same thread count for numpy's BLAS (movement-primitives) as for torch, set before import.
+limit_blas_threads()
+
+import argparse  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch_tpgmm as tg  # noqa: E402
-
-
-def median_time(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def trajectory(T: int, D: int = 3):
@@ -54,13 +41,6 @@ def trajectory(T: int, D: int = 3):
     b = 10 * s**3 - 15 * s**4 + 6 * s**5
     cols = [b + 0.3 * np.sin(np.pi * b) ** 2, 0.5 * np.sin(2 * np.pi * b), 0.2 * b**2 - 0.1 * np.sin(3 * np.pi * b)]
     return np.stack(cols[:D], -1)
-
-
-def row(name, ours, theirs=None):
-    if theirs is None:
-        print(f"{name:52s} {ours * 1e3:10.2f} ms")
-    else:
-        print(f"{name:52s} {ours * 1e3:10.2f} ms {theirs * 1e3:10.2f} ms   ratio ours/theirs {ours / theirs:6.3f}")
 
 
 def main(argv=None):
@@ -80,9 +60,8 @@ def main(argv=None):
     t = np.arange(T) * dt
     exec_time = float(t[-1])
     y = torch.from_numpy(Y)
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, T={T}, D={D}, N={N}, batch={B}, "
-          f"median of {reps} runs, load average {load:.1f} on {os.cpu_count()} CPUs")
+          f"median of {reps} runs, {load_average()}")
     print(f"{'':52s} {'ours':>13s} {'theirs':>13s}")
 
     # ----------------------------------------------------------------- movement-primitives

@@ -24,15 +24,16 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import median_time  # noqa: E402
 
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse  # noqa: E402
 import math  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -42,16 +43,6 @@ import torch_tpgmm as tg  # noqa: E402
 from torch_tpgmm.baselines import DMPGPR  # noqa: E402
 from torch_tpgmm.data.bimanual import clapping_task  # noqa: E402
 from torch_tpgmm.dynamics import BimanualSystem, SpringDamperSystem, push  # noqa: E402
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(max(repeats, 1)):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def reaching(q: float, T: int, dt: float):

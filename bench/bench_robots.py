@@ -20,7 +20,7 @@ Medians of several runs (after a warm-up), absolute times, ratio ours/theirs, on
 from __future__ import annotations
 
 import argparse
-import statistics
+import functools
 import sys
 import time
 from pathlib import Path
@@ -28,40 +28,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import _common  # noqa: E402
+from _common import load_average, median_time  # noqa: E402
 from torch_tpgmm import kinematics as K  # noqa: E402
 from torch_tpgmm.robot_skills import gmr_fk_rollout  # noqa: E402
 
-
-def median_time(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
-def median_cpu_time(fn, repeats: int, warmup: int = 1) -> float:
-    """Median process CPU time: on a shared, oversubscribed CPU the wall time also counts the
-    time the process waits for a core; CPU time shows the cost of the loop itself."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        fn()
-        ts.append(time.process_time() - t0)
-    return statistics.median(ts)
-
-
-def row(name, ours, theirs=None, unit="ms"):
-    if theirs is None:
-        print(f"{name:60s} {ours * 1e3:10.3f} ms")
-    else:
-        print(f"{name:60s} {ours * 1e3:10.3f} ms {theirs * 1e3:10.3f} ms   ratio ours/theirs {ours / theirs:6.3f}")
+# process CPU time: the cost of the loop itself, without the waits for a core of a shared CPU
+median_cpu_time = functools.partial(median_time, timer=time.process_time)
+row = functools.partial(_common.row, width=60, digits=3)
 
 
 def gmm_batch(n_models, K_, n, seed=0):
@@ -180,11 +156,7 @@ def main(argv=None):
     cb, cc, ci = (median_cpu_time(f, r_reps) for f in (bare, ct, imp))
     print(f"[check] impedance tracking RMS {imp().tracking_rms():.2e} m, computed-torque RMS {ct().tracking_rms():.2e} m")
     sim.close()
-    try:
-        import os
-        load = f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
-    except OSError:  # pragma: no cover
-        load = ""
+    load = load_average()
     print(f"simulated steps per second, wall clock | per CPU second ({load})")
     for name, tw, tcpu in (("PyBullet WAM 1 kHz, bare loop (state + constant torque + step)", tb, cb),
                            ("PyBullet WAM, track_joint_trajectory (computed torque)", tc, cc),
