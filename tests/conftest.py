@@ -133,3 +133,16 @@ def load_mat_demos(fixtures_dir: Path, relpath: str, field: str = "Data0"):
     else:
         demos = [np.asarray(m[field], dtype=np.float64).T]
     return torch.from_numpy(np.concatenate(demos)), [d.shape[0] for d in demos]
+
+
+def frames_or_namespace(A: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None):
+    """``tg.Frames(A, b, mask)``, or a bare namespace with ``A, b, mask`` when ``Frames``
+    rejects the input (so that a model's own frame checks can be tested on it)."""
+    from types import SimpleNamespace
+
+    import torch_tpgmm as tg
+
+    try:
+        return tg.Frames(A, b, mask)
+    except Exception:  # noqa: BLE001
+        return SimpleNamespace(A=A, b=b, mask=mask)

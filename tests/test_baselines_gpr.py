@@ -7,14 +7,7 @@ import torch
 from torch_tpgmm.baselines.gpr import GaussianProcess, se_kernel
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _data(dtype=torch.float64, M=12, q=2, seed=0):

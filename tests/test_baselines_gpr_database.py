@@ -11,13 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_baselines_multistream import _demos, _frames  # noqa: E402
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

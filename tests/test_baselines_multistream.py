@@ -8,22 +8,9 @@ import torch_tpgmm as tg
 from torch_tpgmm import gaussian as G
 from torch_tpgmm.baselines import MultiStreamGMR
 
+from conftest import frames_or_namespace as _frames
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-
-def _frames(A, b, mask=None):
-    try:
-        return tg.Frames(A, b, mask)
-    except Exception:  # the core Frames may not be there yet
-        return SimpleNamespace(A=A, b=b, mask=mask)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _rot(theta, dtype):

@@ -1,30 +1,13 @@
 """Standard PGMM (Table 3.3, (3.10)) and its EM."""
-from types import SimpleNamespace
-
 import pytest
 import torch
 
 from torch_tpgmm.baselines import PGMM
 from torch_tpgmm.baselines.pgmm import task_parameter_vector
 
+from conftest import frames_or_namespace as _frames
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-
-def _frames(A, b, mask=None):
-    try:
-        import torch_tpgmm as tg
-
-        return tg.Frames(A, b, mask)
-    except Exception:  # the core Frames may not be there yet
-        return SimpleNamespace(A=A, b=b, mask=mask)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _linear_task(dtype=torch.float64, M=12, T=60, K=3, seed=0, noise=0.02):

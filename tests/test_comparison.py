@@ -1,6 +1,5 @@
 """The Fig. 3.6 comparison harness (torch_tpgmm.experiments.comparison)."""
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -10,22 +9,16 @@ import torch
 from torch_tpgmm.experiments import comparison as C
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from conftest import find_fixtures_dir  # noqa: E402
 from test_baselines_multistream import _demos  # noqa: E402
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _fixtures():
-    env = os.environ.get("TORCH_TPGMM_FIXTURES")
-    folder = Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "fixtures"
-    if not (folder / "pbdlib-matlab" / "Data02.mat").is_file():
+    folder = find_fixtures_dir()
+    if folder is None or not (folder / "pbdlib-matlab" / "Data02.mat").is_file():
         pytest.skip("shared fixtures (pbdlib-matlab/Data02.mat) not available")
     return folder
 

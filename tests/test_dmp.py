@@ -14,13 +14,7 @@ from torch_tpgmm.dmp.integrate import integrate, integrate_recurrence
 DT64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tests are small: one thread avoids OpenMP contention on shared CPUs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def demo_curve(T=200, D=2, dtype=DT64, seed=0):

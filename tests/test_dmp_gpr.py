@@ -10,12 +10,7 @@ from torch_tpgmm.baselines import DMPGPR
 DT = 0.01
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def family(q, T=100, time_column=False, dtype=torch.float64):

@@ -7,14 +7,7 @@ import torch
 from torch_tpgmm.baselines import HMM
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on shared cores (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _true_left_right(dtype=torch.float64):

@@ -8,12 +8,7 @@ from torch_tpgmm.baselines.parametric_dmp import style_dimension
 from test_dmp_gpr import DT, dataset, family, own_dmp, rms
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def test_style_dimension_criterion():

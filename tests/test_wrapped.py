@@ -13,13 +13,7 @@ DT64 = torch.float64
 TWO_PI = 2 * math.pi
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tests are small: one thread avoids OpenMP contention on shared CPUs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def straddling_data(n=300, seed=0):
