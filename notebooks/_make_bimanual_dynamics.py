@@ -7,6 +7,9 @@ from pathlib import Path
 import nbformat as nbf
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _nbbuild import notebook, write_and_run  # noqa: E402
+
 md = nbf.v4.new_markdown_cell
 code = nbf.v4.new_code_cell
 
@@ -131,26 +134,4 @@ if OUT is not None:
         plt.figure(i).savefig(OUT / f"bimanual_dynamics_{i}.png", dpi=100)"""),
 ]
 
-nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3",
-                                                                "language": "python"}})
-path = HERE / "bimanual_dynamics.ipynb"
-nbf.write(nb, path)
-print("wrote", path)
-if "--execute" in sys.argv:
-    import os
-    import time
-
-    from nbclient import NotebookClient
-
-    os.environ.setdefault("MPLBACKEND", "Agg")
-    run = nbf.read(path, as_version=4)
-    t0 = time.perf_counter()
-    NotebookClient(run, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}).execute()
-    print(f"executed in {time.perf_counter() - t0:.1f} s")
-    for c in run.cells:
-        if c.cell_type == "code":
-            for o in c.get("outputs", []):
-                if o.get("output_type") == "stream":
-                    print(o["text"], end="")
-                elif o.get("output_type") == "error":
-                    print("ERROR", o["ename"], o["evalue"])
+write_and_run(notebook(cells), HERE / "bimanual_dynamics.ipynb", execute="--execute" in sys.argv)

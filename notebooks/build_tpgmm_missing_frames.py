@@ -6,12 +6,15 @@
 from __future__ import annotations
 
 import argparse
-import time
+import sys
 from pathlib import Path
 
 import nbformat as nbf
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _nbbuild import notebook, write_and_run  # noqa: E402
+
 OUT = HERE / "tpgmm_missing_frames.ipynb"
 
 cells = [
@@ -110,37 +113,14 @@ print(f"mean log-likelihood: EM {em:.4f} -> refine {float(tp.score(task.X, task.
 
 
 def build() -> nbf.NotebookNode:
-    nb = nbf.v4.new_notebook()
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    nb.cells = [nbf.v4.new_markdown_cell(src) if kind == "md" else nbf.v4.new_code_cell(src) for kind, src in cells]
-    return nb
+    return notebook(cells)
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--execute", action="store_true")
     args = ap.parse_args()
-    nb = build()
-    nbf.write(nb, OUT)
-    print(f"wrote {OUT}")
-    if args.execute:
-        import os
-
-        import nbclient
-
-        os.environ.setdefault("MPLBACKEND", "Agg")
-        run = nbf.read(OUT, as_version=4)
-        t0 = time.perf_counter()
-        nbclient.NotebookClient(run, timeout=300, kernel_name="python3",
-                                resources={"metadata": {"path": str(HERE)}}).execute()
-        print(f"executed in {time.perf_counter() - t0:.1f} s")
-        for c in run.cells:
-            if c.cell_type == "code":
-                for o in c.get("outputs", []):
-                    if o.get("output_type") == "stream":
-                        print(o["text"], end="")
-                    if o.get("output_type") == "error":
-                        raise SystemExit("\n".join(o["traceback"]))
+    write_and_run(build(), OUT, execute=args.execute, raise_on_error=True)
 
 
 if __name__ == "__main__":
