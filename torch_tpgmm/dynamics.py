@@ -319,6 +319,19 @@ class SpringDamperSystem(nn.Module):
             raise ValueError(f"inputs: expected (..., T, {self.n_inputs}), got {tuple(inputs.shape)}")
         return inputs
 
+    def _step_inputs(self, n_steps: int, dt: float, inputs: Optional[Tensor]) -> tuple[Tensor, Tensor]:
+        """Time stamps ``t = n dt`` (T,) and the checked driving inputs (..., T, Di) (default
+        ``t[:, None]``, for a time-driven model)."""
+        t = dt * torch.arange(n_steps, dtype=self.dtype, device=self.model.means.device)
+        if inputs is None:
+            if self.n_inputs != 1:
+                raise ValueError("inputs: required for a model whose input is not time")
+            inputs = t[:, None]
+        inputs = self._inputs(inputs)
+        if inputs.shape[-2] != n_steps:
+            raise ValueError(f"inputs: expected {n_steps} steps along dim -2, got {inputs.shape[-2]}")
+        return t, inputs
+
     def attractor(self, inputs: Tensor, frames: Frames) -> tuple[Tensor, Tensor]:
         """TP-GMR of the attractor: inputs (..., T, Di), frames batch (..., T) or () ->
         ``y_hat (..., T, d)``, ``Sigma_hat (..., T, d, d)`` (3.8)-(3.9)."""
@@ -422,15 +435,7 @@ class SpringDamperSystem(nn.Module):
         n_steps = check_positive_int(n_steps, "n_steps")
         substeps = check_positive_int(substeps, "substeps")
         dt = self._check_dt(dt, substeps)
-        kw = dict(dtype=self.dtype, device=self.model.means.device)
-        t = dt * torch.arange(n_steps, **kw)
-        if inputs is None:
-            if self.n_inputs != 1:
-                raise ValueError("inputs: required for a model whose input is not time")
-            inputs = t[:, None]
-        inputs = self._inputs(inputs)
-        if inputs.shape[-2] != n_steps:
-            raise ValueError(f"inputs: expected {n_steps} steps along dim -2, got {inputs.shape[-2]}")
+        t, inputs = self._step_inputs(n_steps, dt, inputs)
         y_hat, cov = self.attractor(inputs, frames)  # one batched TP-GMR for every step
         K = self.stiffness(cov)
         X, XD, XDD = self.integrate(y_hat, K, dt, x0, xd0, perturbation, substeps)
@@ -558,14 +563,7 @@ class BimanualSystem(nn.Module):
         dt = L._check_dt(dt, substeps)
         R._check_dt(dt, substeps)
         kw = dict(dtype=L.dtype, device=L.model.means.device)
-        t = dt * torch.arange(n_steps, **kw)
-        if inputs is None:
-            if L.n_inputs != 1:
-                raise ValueError("inputs: required for a model whose input is not time")
-            inputs = t[:, None]
-        inputs = L._inputs(inputs)
-        if inputs.shape[-2] != n_steps:
-            raise ValueError(f"inputs: expected {n_steps} steps along dim -2, got {inputs.shape[-2]}")
+        t, inputs = L._step_inputs(n_steps, dt, inputs)
         if frames is not None:
             if not isinstance(frames, Frames):
                 raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
