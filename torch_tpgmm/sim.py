@@ -128,6 +128,7 @@ class Execution:
         return np.linalg.norm(self.x - self.x_des, axis=-1)
 
     def tracking_rms(self, t_min: float = 0.0) -> float:
+        """RMS of ``tracking_error`` over the samples with ``t >= t_min`` (m)."""
         m = self.t >= t_min
         return float(np.sqrt(np.mean(self.tracking_error[m] ** 2)))
 
@@ -328,10 +329,12 @@ class RobotSim:
                                                              self._to_pb(qdd), physicsClientId=self.cid))
 
     def gravity_torque(self, q) -> np.ndarray:
+        """Gravity compensation torque ``g(q)`` (n,): inverse dynamics at rest."""
         z = np.zeros(self.n)
         return self.inverse_dynamics(q, z, z)
 
     def mass_matrix(self, q) -> np.ndarray:
+        """Joint-space inertia ``M(q)`` (n, n), rows and columns in ``robot.joint_names`` order."""
         M = np.array(self.p.calculateMassMatrix(self.body, self._to_pb(q), physicsClientId=self.cid))
         return M if self._same_order else M[np.ix_(self._q_of_dof, self._q_of_dof)]
 

@@ -34,6 +34,7 @@ __all__ = ["split_demos", "query_points", "time_scale", "rollout_with", "check_d
 
 
 def check_dt(dt, name: str = "dt") -> float:
+    """``dt`` as a positive finite float (ValueError naming ``name`` otherwise)."""
     try:
         v = float(dt)
     except (TypeError, ValueError):
@@ -44,6 +45,8 @@ def check_dt(dt, name: str = "dt") -> float:
 
 
 def check_lengths(lengths, N: int, min_length: int = 3) -> list:
+    """Demonstration lengths summing to N (None: one demonstration), each >= ``min_length``
+    (finite differences of a DMP's targets (5.7) need three samples)."""
     if lengths is None:
         lengths = [N]
     lens = initialisers.check_lengths(lengths, N)

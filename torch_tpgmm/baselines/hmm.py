@@ -166,6 +166,7 @@ class HMM(nn.Module):
 
     @property
     def init_probs(self) -> Tensor:
+        """Initial state probabilities ``Pi`` (K,) (2.1)."""
         return self.log_init.exp()
 
     @property
@@ -175,6 +176,7 @@ class HMM(nn.Module):
 
     @property
     def covariances(self) -> Tensor:
+        """Output covariances ``Sigma_k = L_k L_k^T`` (K, D, D) (2.1)."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
     @property

@@ -167,10 +167,12 @@ class PGMM(nn.Module):
     # ------------------------------------------------------------------ parameters
     @property
     def weights(self) -> Tensor:
+        """Priors ``pi_i`` (K,)."""
         return self.log_weights.exp()
 
     @property
     def covariances(self) -> Tensor:
+        """``Sigma_i = L_i L_i^T`` (K, D, D), shared by every task parameter (3.10)."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
     @property
@@ -296,6 +298,7 @@ class PGMM(nn.Module):
         return torch.logsumexp(self.log_weights + G.log_prob(X.unsqueeze(-2), mu, self.scale_tril), -1)
 
     def score(self, X: Tensor, frames) -> Tensor:
+        """Mean log-likelihood per datapoint, ``mean_n log p(x_n | Q_n)`` under (3.10): scalar tensor."""
         return self.log_prob(X, frames).mean()
 
     def regress(self, x_in: Tensor, frames, input_dims, output_dims, covariance_type: str = "moment",

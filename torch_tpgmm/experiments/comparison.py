@@ -232,6 +232,8 @@ class TaskReference:
     @classmethod
     def from_demos(cls, demos: Sequence[Tensor], A: Tensor, b: Tensor, output_dims: Sequence[int],
                    dominance: float = 0.05) -> "TaskReference":
+        """From time-aligned demonstrations (each (T, D)) and their frames A (M, P, D, D), b (M, P, D).
+        A frame dominates step t when its spread is below ``dominance`` times the next smallest."""
         T = demos[0].shape[0]
         if any(d.shape[0] != T for d in demos):
             raise ValueError("demos: the task reference needs time-aligned demonstrations of equal length")
