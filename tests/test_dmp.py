@@ -73,6 +73,18 @@ def test_wls_matches_closed_form_5_6():
         torch.testing.assert_close(dmp.weights[i], wi[0], rtol=1e-7, atol=0)
 
 
+def test_wls_masked_member_gets_zero_weights_not_nan():
+    c = F.rbf_centres(5, 3.0, dtype=DT64)
+    w = F.rbf_widths(c)
+    s = torch.linspace(1.0, 0.05, 20, dtype=DT64).expand(2, 20)
+    f = torch.randn(2, 20, 3, dtype=DT64, generator=torch.Generator().manual_seed(0))
+    mask = torch.ones(2, 20, dtype=torch.bool)
+    mask[1] = False  # the second member is all padding
+    W = F.fit_wls(s, f, c, w, mask=mask)
+    assert torch.equal(W[1], torch.zeros(5, 3, dtype=DT64))
+    torch.testing.assert_close(W[0], F.fit_wls(s[0], f[0], c, w), rtol=1e-12, atol=0)
+
+
 def test_target_force_5_7():
     y, dt = demo_curve(100, 2)
     dmp = tg.DMP(2, 4, alpha_z=20.0, beta_z=4.0)

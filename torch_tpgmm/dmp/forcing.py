@@ -143,12 +143,16 @@ def fit_wls(s: Tensor, f: Tensor, centres: Tensor, widths: Tensor, periodic: boo
     maximum over the data, which leaves ``w_i`` unchanged and avoids underflow).
 
     s (*b, P) phases, f (*b, P, D) target forces, centres/widths (N,), mask (*b, P) bool
-    (False = padding) -> weights (*b, N, D).
+    (False = padding) -> weights (*b, N, D). A basis (or a batch member) that sees no
+    data gets weight 0.
     """
     logpsi = (von_mises_log_activations if periodic else rbf_log_activations)(s, centres, widths)  # (*b, P, N)
     if mask is not None:
         logpsi = logpsi.masked_fill(~mask.unsqueeze(-1), -math.inf)
-    psi = torch.exp(logpsi - logpsi.amax(-2, keepdim=True))
+    top = logpsi.amax(-2, keepdim=True)
+    # a member whose every sample is masked: max -inf; 0 keeps exp(-inf) = 0 (weights 0, not NaN)
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    psi = torch.exp(logpsi - top)
     X = s if (phase_factor and not periodic) else torch.ones_like(s)  # (*b, P)
     num = (psi * X.unsqueeze(-1)).transpose(-1, -2) @ f  # (*b, N, D)
     den = (psi * X.unsqueeze(-1).pow(2)).sum(-2)  # (*b, N)
