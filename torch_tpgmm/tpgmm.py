@@ -23,6 +23,11 @@ so the E-step's per-datapoint work is the same two matrix products as a plain GM
 and only the small per-frame-set quantities ``log|Lambda|`` and ``c`` need Cholesky
 factorisations. When frames are constant within a demonstration (frames given per
 demonstration with ``lengths``) or fixed, those are computed once per demonstration.
+When frames are given per datapoint, the E-step instead factors the augmented precision
+shifted to each datapoint (:func:`_thesis_log_prob_soa`): its Cholesky factor gives the
+product's Mahalanobis distance as a sum of squares, without the cancellation of
+``sum_j |.|^2 - c``, in a datapoint-last (structure-of-arrays) layout where every vector
+operation runs over N K entries.
 
 Two E-steps (design.md):
 - ``"thesis"`` (3.4)/(4.4): responsibilities from the product density in global
@@ -155,6 +160,90 @@ def _logdet_and_residual(M: Tensor) -> tuple[Tensor, Tensor]:
     return half_logdet, c
 
 
+def _gram_cholesky(Y: Tensor, n_cols: int) -> Tensor | list[Tensor]:
+    """Cholesky factor of the Gram ``sum_r Y_r^T Y_r`` in structure-of-arrays layout.
+
+    Y (R, *S, n, B) -> the first ``n_cols`` columns of the lower factor of the (n x n)
+    Gram of each of the ``*S x B`` matrices ``Y[:, s, :, b]`` (R x n). Returned as a
+    tensor ``C (n_cols, *S, n, B)`` with ``C[j, ..., r, :] = L[r, j]`` for ``r >= j``
+    (entries above the diagonal are not defined), or, when autograd records, as a list of
+    column tensors ``(*S, n - j, B)`` (rows ``j..n-1``). Each Gram column is one product
+    and one sum over the leading dimension, each factor column about four more vector
+    operations; the batch dimension ``B`` is innermost, so everything vectorises.
+    Non-positive pivots give NaN (callers check once).
+    """
+    n = Y.shape[-2]
+    if torch.is_grad_enabled() and Y.requires_grad:
+        cols: list[Tensor] = []
+        for j in range(n_cols):
+            v = (Y[..., j:, :] * Y[..., j : j + 1, :]).sum(0)
+            if j:
+                prev = torch.stack([c[..., j - k :, :] for k, c in enumerate(cols)])  # (j, *S, n-j, B)
+                v = v - (prev * prev[..., :1, :]).sum(0)
+            cols.append(v / v[..., :1, :].sqrt())
+        return cols
+    C = Y.new_empty(n_cols, *Y.shape[1:])
+    for j in range(n_cols):
+        v = (Y[..., j:, :] * Y[..., j : j + 1, :]).sum(0)
+        if j:
+            prev = C[:j, ..., j:, :]
+            v = v - (prev * prev[..., :1, :]).sum(0)
+        torch.div(v, v[..., :1, :].sqrt(), out=C[j, ..., j:, :])
+    return C
+
+
+def _column(C: Tensor | list[Tensor], j: int, rows: slice) -> Tensor:
+    """Rows ``rows`` (absolute indices) of column ``j`` of a :func:`_gram_cholesky` factor: (*S, r, B)."""
+    if isinstance(C, list):
+        start = rows.start - j
+        return C[j][..., start : start + (rows.stop - rows.start), :]
+    return C[j, ..., rows, :]
+
+
+def _thesis_log_prob_soa(Bz: Tensor, mask_t: Tensor | None, log_w: Tensor, means: Tensor, scale_tril: Tensor,
+                         check: bool = True) -> Tensor:
+    """Thesis E-step (3.4)/(4.4) for frames given per datapoint, in a datapoint-last layout.
+
+    Bz (P, Dj, D+1, N) = ``[A_{n,j}^{-1}, z_{n,j}]`` (zero where frame j is unobserved at n),
+    mask_t (P, 1, 1, N) float or None (all observed), log_w (K,), means (P, K, Dj),
+    scale_tril (P, K, Dj, Dj) -> ``log pi_i + log N(x_n | mu_{n,i}, Sigma_{n,i})`` (K, N).
+    ``check``: raise ``ValueError`` when a product precision is not positive definite
+    (else NaN propagates; EM checks its log-likelihood instead).
+
+    With ``Y_{n,j,i} = L_{i,j}^{-1} [A_{n,j}^{-1}, z_{n,j} - Z^mu_{i,j}]`` (one GEMM per frame)
+    the Gram ``sum_j Y^T Y = [[Lambda, -eta'], [-eta'^T, s']]`` is the augmented precision
+    of the product (3.2)-(3.3) shifted to ``x_n``; its Cholesky factor's last row ``w'``
+    (``L_Lambda w' = eta'``) gives the Mahalanobis distance ``(x_n - mu)^T Lambda (x_n - mu)
+    = |w'|^2`` directly (no cancellation) and its diagonal ``log|Lambda| / 2``.
+    """
+    P, Dj, n, N = Bz.shape
+    D = n - 1
+    K = means.shape[1]
+    eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
+    L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P, K, Dj, Dj)
+    Lr = L_inv.transpose(1, 2).reshape(P, Dj * K, Dj)  # rows (d, i)
+    Y = torch.bmm(Lr, Bz.reshape(P, Dj, n * N)).view(P, Dj, K, n, N)
+    v = (L_inv @ means.unsqueeze(-1)).squeeze(-1).transpose(1, 2).unsqueeze(-1)  # (P, Dj, K, 1): L^{-1} Z^mu
+    if mask_t is not None:
+        v = v * mask_t
+    last = Y[:, :, :, D, :] - v  # (P, Dj, K, N)
+    if torch.is_grad_enabled() and (last.requires_grad or Y.requires_grad):
+        Y = torch.cat([Y[:, :, :, :D, :], last.unsqueeze(3)], 3)
+    else:
+        Y[:, :, :, D, :] = last
+    C = _gram_cholesky(Y.view(P * Dj, K, n, N), D)
+    if isinstance(C, list):
+        w = torch.stack([c[:, -1, :] for c in C])  # (D, K, N)
+        diag = torch.stack([c[:, 0, :] for c in C])
+    else:
+        w = C[:, :, D, :]
+        diag = C.diagonal(dim1=0, dim2=2).movedim(-1, 0)  # (D, K, N)
+    half_logdet = diag.log().sum(0)
+    if check and not bool(torch.isfinite(half_logdet).all()):
+        raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
+    return (log_w.unsqueeze(-1) - 0.5 * D * G.LOG_2PI) + half_logdet - 0.5 * w.square().sum(0)
+
+
 def augmented_product_cholesky(features: Tensor, weights: Tensor, D: int) -> Tensor:
     """Cholesky factor of the augmented product precision, per frame set and component.
 
@@ -197,6 +286,8 @@ class _Observations:
     weight_mask: Tensor | None = None  # (P, N, 1) float
 
     identity_groups: bool = False  # frames given per datapoint: group n is datapoint n
+    Bz: Tensor | None = None  # (P, Dj, D+1, N) [A^{-1}, z] per datapoint (identity groups only)
+    mask_t: Tensor | None = None  # (P, 1, 1, N) float, None when every frame is observed
 
     def gather(self, per_group: Tensor) -> Tensor:
         """Per-frame-set values (G, ...) to per-datapoint values (N, ...)."""
@@ -298,11 +389,18 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         Z = (A_inv[group] @ X[:, None, :, None]).squeeze(-1) - b_local[group]
         Z = torch.where(mask[..., None], Z, torch.zeros((), dtype=X.dtype, device=X.device))
         G_, P, Dj, D = A_inv.shape
-        features = None
-        if G_ * (D + 1) ** 2 * P * (Dj * Dj + Dj + 1) <= 2**25:  # <= 256 MiB in float64
+        identity = bool(len(fb) == 1 and fb[0] == N)
+        features = Bz = mask_t = None
+        if identity:  # frames per datapoint: the datapoint-last E-step (no per-group products)
+            mf = mask.to(X.dtype)
+            A_m = A_inv if bool(mask.all()) else A_inv * mf[..., None, None]
+            Bz = torch.cat([A_m, Z.unsqueeze(-1)], -1).permute(1, 2, 3, 0).contiguous()  # (P, Dj, D+1, N)
+            if not bool(mask.all()):
+                mask_t = mf.t().reshape(P, 1, 1, N)
+        elif G_ * (D + 1) ** 2 * P * (Dj * Dj + Dj + 1) <= 2**25:  # <= 256 MiB in float64
             features = product_features(A_inv, b_local, fr.mask)
         return _Observations(X, Z, mask, group, A_inv, b_local, fr.mask, features,
-                             identity_groups=bool(len(fb) == 1 and fb[0] == N))
+                             identity_groups=identity, Bz=Bz, mask_t=mask_t)
 
     # ------------------------------------------------------------------ the product (3.1)-(3.3)
     def _augmented_cholesky(self, A_inv, b_local, mask, W=None, features=None, means=None, scale_tril=None) -> Tensor:
@@ -362,7 +460,17 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
 
     def _component_log_prob(self, obs: _Observations, e_step: str, params=None) -> Tensor:
         """``log pi_i + log p(x_n | i)`` under the chosen E-step: (N, K)."""
+        return self._component_log_prob_t(obs, e_step, params).t()
+
+    def _component_log_prob_t(self, obs: _Observations, e_step: str, params=None, check: bool = True) -> Tensor:
+        """As :meth:`_component_log_prob`, transposed: (K, N) (a view for the grouped paths)."""
         log_w, means, L = params if params is not None else (self.log_weights, self.means, self.scale_tril)
+        if e_step == "thesis" and obs.Bz is not None:
+            return _thesis_log_prob_soa(obs.Bz, obs.mask_t, log_w, means, L, check)
+        return self._component_log_prob_nk(obs, e_step, (log_w, means, L)).t()
+
+    def _component_log_prob_nk(self, obs: _Observations, e_step: str, params) -> Tensor:
+        log_w, means, L = params
         m = obs.mask_f if obs.mask_f is not None else obs.mask.to(obs.Z.dtype)
         maha = self._local_mahalanobis(obs.Z, means, L)  # (N, P, K)
         if e_step == "tensor":
@@ -408,14 +516,17 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
     def _m_step(self, obs: _Observations, resp: Tensor, reg_covar: float):
         """(3.5)-(3.6) / (4.5)-(4.6): per-frame weighted moments over ``W_j`` only.
 
-        resp (N, K); returns log_weights (K,), means (P, K, Dj), scale_tril (P, K, Dj, Dj).
-        Uses the centred projections prepared once by :meth:`fit`.
+        resp (K, N) (component-major); returns log_weights (K,), means (P, K, Dj),
+        scale_tril (P, K, Dj, Dj). Uses the centred projections prepared once by :meth:`fit`.
         """
-        N = resp.shape[0]
-        w = resp.unsqueeze(0) * obs.weight_mask  # (P, N, K): zero outside W_j
-        _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments)
+        N = resp.shape[-1]
+        if obs.weight_mask is None:  # every frame observed everywhere: W_j is every datapoint
+            w = resp.unsqueeze(0).expand(self.n_frames, *resp.shape)
+        else:
+            w = resp.unsqueeze(0) * obs.weight_mask  # (P, K, N): zero outside W_j
+        _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments, component_major=True)
         eps = torch.finfo(resp.dtype).eps
-        log_w = (resp.sum(0) + 10 * eps).log() - math.log(N)
+        log_w = (resp.sum(-1) + 10 * eps).log() - math.log(N)
         return log_w, mu + obs.shift.transpose(0, 1), L
 
     def fit(
@@ -470,7 +581,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
                 raise ValueError(f"frames: frame(s) {bad} are never observed in the demonstrations")
             mf = obs.mask.to(X.dtype)
             obs.mask_f = mf
-            obs.weight_mask = mf.transpose(0, 1).unsqueeze(-1)  # (P, N, 1)
+            obs.weight_mask = None if bool(obs.mask.all()) else mf.transpose(0, 1).unsqueeze(1)  # (P, 1, N)
             obs.shift = ((obs.Z * mf[..., None]).sum(0) / seen[:, None].to(X.dtype)).unsqueeze(0)  # (1, P, Dj)
             obs.centred = ((obs.Z - obs.shift) * mf[..., None]).transpose(0, 1).contiguous()  # (P, N, Dj)
             if X.dtype == torch.float64:
@@ -478,30 +589,35 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             self.reg_covar_ = float(reg_covar)
             if init != "none":
                 R = self._initial_responsibilities(obs, init, lengths, generator)
-                params = self._m_step(obs, R, reg_covar)
+                params = self._m_step(obs, R.t(), reg_covar)
             else:
                 params = (self.log_weights, self.means.detach().clone(), self.scale_tril)
             history, prev, converged, n_iter = [], None, False, 0
             for it in progress_bar(range(max_iter + 1), progress, "TP-GMM EM"):
-                lp = self._component_log_prob(obs, e_step, params)
-                ll_n = G.logsumexp(lp, -1, keepdim=True)
-                ll = ll_n.mean()
-                if not bool(torch.isfinite(ll)):
+                lp = self._component_log_prob_t(obs, e_step, params, check=False)  # (K, N)
+                top = lp.amax(0, keepdim=True)
+                e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()  # floored as in gaussian.logsumexp
+                tot = e.sum(0, keepdim=True)
+                ll = (tot.log() + top).mean()
+                llf = float(ll)
+                if not math.isfinite(llf):
+                    if e_step == "thesis" and obs.Bz is not None:  # raises if a product precision is not PD
+                        _thesis_log_prob_soa(obs.Bz, obs.mask_t, *params)
                     raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
                 if prev is not None:
                     history.append(ll)
-                    if abs(float(ll - prev)) < tol:
+                    if abs(llf - prev) < tol:
                         converged = True
-                prev = ll
+                prev, last = llf, ll
                 if it == max_iter or converged:
                     break
-                params = self._m_step(obs, lp.sub_(ll_n).clamp_min_(G._EXP_FLOOR).exp_(), reg_covar)
+                params = self._m_step(obs, e.div_(tot), reg_covar)
                 n_iter += 1
             self.set_parameters(*params)
         self.log_likelihood_history_ = torch.stack(history) if history else torch.empty(0, dtype=X.dtype)
         self.n_iter_ = n_iter
         self.converged_ = converged
-        self.lower_bound_ = prev
+        self.lower_bound_ = last
         self.e_step_ = e_step
         return self
 
