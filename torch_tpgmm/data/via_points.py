@@ -91,6 +91,8 @@ def via_point_task(
         if int(j) == 0 and demos:
             raise ValueError("missing: the fixed robot frame (0) is always observed")
         for m in demos:
+            if not 0 <= int(m) < n_demos:
+                raise ValueError(f"missing: demonstration index {m} out of range({n_demos}) for frame {j}")
             mask[int(m), :, int(j)] = False
     A = torch.where(mask[..., None, None], frames.A, torch.full_like(frames.A, float("nan")))
     b = torch.where(mask[..., None], frames.b, torch.full_like(frames.b, float("nan")))
