@@ -127,3 +127,13 @@ def test_temporal_variant_one_identity_frame_equals_hmm_regression():
     assert torch.isfinite(m2).all() and (torch.linalg.eigvalsh(c2) > 0).all()
     with pytest.raises(ValueError, match="topology"):
         MultiStreamGMR(4, 2, 3, temporal=True, topology="ring")
+
+
+def test_score_frames_is_each_frame_gmm_score_on_projected_data():
+    X, frames, lengths, t = _demos(M=3, T=40)
+    ms = MultiStreamGMR([3, 4], 2, 3).fit(X, frames, lengths=lengths)
+    s = ms.score_frames(X, frames)
+    assert s.shape == (2,) and bool(torch.isfinite(s).all())
+    for j, gmm in enumerate(ms.gmms):
+        Z = torch.linalg.solve(frames.A[:, j], (X - frames.b[:, j]).unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(s[j], gmm.score(Z), rtol=1e-9, atol=1e-9)
