@@ -89,6 +89,23 @@ def test_joint_limit_penalty_and_finetune_reduces_loss():
     assert hist.reduction > 0.9
 
 
+def test_finetune_rejects_non_finite_objective_and_bad_arguments():
+    from torch_tpgmm.gmm import GMM
+    robot = K.load_robot("wam")
+    t = torch.linspace(0, 1, 20, dtype=torch.float64)
+    qs = 0.2 * torch.sin(3 * t[:, None] + torch.arange(7)) + torch.tensor([0, 0.8, 0, 1.6, 0, 0.6, 0.0])
+    skill = JointSkill(GMM(3, 8, dtype=torch.float64).fit(torch.cat([t[:, None], qs], 1)), robot, t)
+    before = [p.detach().clone() for p in skill.parameters()]
+    with pytest.raises(ValueError, match="task_loss"):
+        finetune(skill, lambda q, p: (q * float("nan")).sum(), steps=5)
+    assert all(torch.equal(a, p) for a, p in zip(before, skill.parameters()))  # no NaN step taken
+    with pytest.raises(ValueError, match="lr"):
+        finetune(skill, lambda q, p: q.sum(), steps=5, lr=0.0)
+    with pytest.raises(ValueError, match="steps"):
+        finetune(skill, lambda q, p: q.sum(), steps=-1)
+    assert finetune(skill, lambda q, p: q.sum() * 0, steps=2).reduction == 0.0
+
+
 @pytest.mark.parametrize("forcing", ["wls", "gmr2"])
 def test_dmp_fk_gradcheck(forcing):
     """DMP (5.1)-(5.3) rollout in joint space -> FK -> task loss: gradients w.r.t. the forcing

@@ -13,6 +13,7 @@ Shapes: ``t (T,)``; batched models carry leading dims ``*b`` (GMM ``batch_shape`
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Sequence
 
@@ -139,8 +140,8 @@ class FinetuneResult:
 
     @property
     def reduction(self) -> float:
-        """1 - final / initial task loss."""
-        return 1.0 - self.task_loss[-1] / self.task_loss[0]
+        """1 - final / initial task loss (0 when the initial loss is already 0)."""
+        return 1.0 - self.task_loss[-1] / self.task_loss[0] if self.task_loss[0] != 0 else 0.0
 
 
 def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], steps: int = 300,
@@ -152,8 +153,14 @@ def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], s
     ``task + reg_weight * reg + limit_weight * joint_limit_penalty`` with ``reg`` defaulting to
     the mean squared joint deviation from the skill's initial trajectory (rad^2). Stops early
     when the task loss falls below ``tol``. Returns the loss histories (task loss recorded
-    before each step and once at the end). The learning rate follows a cosine schedule from
+    before each step and once at the end; a non-finite objective raises ``ValueError``
+    instead of stepping the parameters to NaN). The learning rate follows a cosine schedule from
     ``lr`` to ``final_lr_fraction * lr`` (settles the last Adam steps)."""
+    from ._validation import check_positive_int
+
+    steps = check_positive_int(steps, "steps", allow_zero=True)
+    if not (lr > 0):
+        raise ValueError(f"lr: must be > 0, got {lr!r}")
     with torch.no_grad():
         q_ref = skill.joint_trajectory().detach().clone()
     if reg is None:
@@ -169,6 +176,9 @@ def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], s
         total = lt + reg_weight * reg(q, poses) + limit_weight * joint_limit_penalty(q, skill.robot)
         out.task_loss.append(float(lt.detach()))
         out.total_loss.append(float(total.detach()))
+        if not math.isfinite(out.total_loss[-1]):  # an Adam step on it would make every parameter NaN
+            raise ValueError(f"task_loss: the objective is not finite ({out.total_loss[-1]}) at step {len(out.total_loss) - 1}"
+                             " (task loss, reg or the joint-limit penalty)")
         if out.task_loss[-1] < tol:
             break
         total.backward()
