@@ -42,7 +42,7 @@ from torch import Tensor
 from . import gaussian as G
 from . import init as initialisers
 from .gmm import GMM, em_m_step
-from .gmr import COVARIANCE_TYPES, conditional_mixture
+from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
 from ._validation import check_positive_int
 
 __all__ = ["WrappedGMM", "lattice", "wrap"]
@@ -287,15 +287,9 @@ class WrappedGMM(GMM):
         h = torch.softmax(logits.flatten(-2), -1).reshape(shape)  # joint over (m, i)
         diff = (xv.unsqueeze(-2) - cm.mean_in).unsqueeze(-1)  # (..., T, M_I, K, Di, 1)
         mu_k = cm.mean_out + (cm.gain @ diff).squeeze(-1)  # (..., T, M_I, K, Do)
-        mean = (h.unsqueeze(-1) * mu_k).sum((-3, -2))
-        if covariance_type == "moment":
-            dev = mu_k - mean[..., None, None, :]
-            cov = (h[..., None, None] * (cm.covariance + dev.unsqueeze(-1) * dev.unsqueeze(-2))).sum((-4, -3))
-        elif covariance_type == "weighted":
-            cov = (h[..., None, None] * cm.covariance).sum((-4, -3))
-        else:
-            cov = (h.pow(2)[..., None, None] * cm.covariance).sum((-4, -3))
-        cov = G.symmetrize(cov)
+        # (5.13): one mixture over the pairs (m, i), summarised as in (2.30)-(2.31)
+        cond_cov = cm.covariance.expand(*cm.covariance.shape[:-4], len(v), *cm.covariance.shape[-3:])
+        mean, cov = combine(h.flatten(-2), mu_k.flatten(-3, -2), cond_cov.flatten(-4, -3), covariance_type)
         if return_weights:
             return mean, cov, h.sum(-2)
         return mean, cov
