@@ -424,10 +424,10 @@ class RobotSim:
         return self._impedance_core(q, qd, x_des, v6, a6, K6, D6, R_des, q if q_rest is None else q_rest, k_null)
 
     def _task_vector(self, v: np.ndarray, orientation: bool) -> np.ndarray:
-        """(E, 3) translational part -> task vector (6E,) [v_e; 0] per end link, or (3E,)."""
-        if not orientation:
-            return v.reshape(-1)
-        return np.concatenate([v, np.zeros_like(v)], 1).reshape(-1)
+        """(..., E, 3) translational part -> task vector (..., 6E) [v_e; 0] per end link, or (..., 3E)."""
+        if orientation:
+            v = np.concatenate([v, np.zeros_like(v)], -1)
+        return v.reshape(v.shape[:-2] + (-1,))
 
     def impedance_gains(self, K=None, D=None, k_rot: float = 400.0, zeta: float = 1.0, orientation: bool = True):
         """Block task-space gains (m, m), m = 6E (per end link [position; orientation]) or 3E:
@@ -577,8 +577,7 @@ class RobotSim:
             Ks = resample(np.broadcast_to(Kt, (len(x_traj), E, 3, 3)), dt_traj, n, self.dt)[0]
             K6s, D6s = self.impedance_gains(Ks, None, k_rot, zeta, orientation)
         if feedforward:
-            V6 = np.stack([self._task_vector(v, orientation) for v in xds])
-            A6 = np.stack([self._task_vector(v, orientation) for v in xdds])
+            V6, A6 = self._task_vector(xds, orientation), self._task_vector(xdds, orientation)  # (n, m)
         if q0 is None:
             cur = torch.as_tensor(self.state()[0])
             q0 = self.robot.inverse_kinematics(torch.as_tensor(x_traj[0] if E > 1 else x_traj[0, 0]),
