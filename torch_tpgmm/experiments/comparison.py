@@ -54,13 +54,14 @@ __all__ = ["compare", "default_methods", "load_pbdlib", "fixtures_folder", "Comp
 
 
 # ---------------------------------------------------------------------- data
-def fixtures_folder() -> Optional[Path]:
-    """``$TORCH_TPGMM_FIXTURES`` or ``<repo>/../shared/fixtures``; None if absent."""
+def fixtures_folder(required: Optional[str] = None) -> Optional[Path]:
+    """``$TORCH_TPGMM_FIXTURES`` or ``<repo>/../shared/fixtures``, the first that exists (and
+    holds the file ``required``, a path relative to it, when given); None if neither does."""
     env = os.environ.get("TORCH_TPGMM_FIXTURES")
     candidates = [Path(env)] if env else []
     candidates.append(Path(__file__).resolve().parents[3] / "shared" / "fixtures")
     for c in candidates:
-        if c.is_dir():
+        if c.is_dir() if required is None else (c / required).exists():
             return c
     return None
 

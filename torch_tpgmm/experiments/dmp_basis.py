@@ -165,13 +165,9 @@ def fixture_experiment(fixtures_dir, n_basis: Sequence[int] = tuple(range(2, 21)
 
 
 def _find_fixtures() -> Path | None:
-    import os
+    from .comparison import fixtures_folder
 
-    env = os.environ.get("TORCH_TPGMM_FIXTURES")
-    for c in ([Path(env)] if env else []) + [Path(__file__).resolve().parents[3] / "shared" / "fixtures"]:
-        if (c / "dmp-gmr-v1.0" / "Data.mat").exists():
-            return c
-    return None
+    return fixtures_folder("dmp-gmr-v1.0/Data.mat")
 
 
 def equal_parameter_comparison(rms: torch.Tensor, n_params: torch.Tensor) -> dict:
