@@ -580,3 +580,19 @@ def test_gradcheck_log_prob_wrt_module_raw_parameters_and_inputs():
     lp = gmm.as_distribution().log_prob(X).sum()
     lp.backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in gmm.parameters())
+
+
+def test_streamed_em_equals_unstreamed(monkeypatch):
+    """EM over row chunks (used for large N) gives the same fit as the one-shot iteration."""
+    import torch_tpgmm.gmm as gmm_module
+
+    g = torch.Generator().manual_seed(3)
+    t = torch.rand(6000, generator=g, dtype=torch.float64)
+    X = torch.stack([t, torch.sin(6 * t), torch.cos(3 * t)], -1) + 0.05 * torch.randn(6000, 3, generator=g, dtype=torch.float64)
+    whole = GMM(6, 3).fit(X, max_iter=25, tol=0.0)
+    monkeypatch.setattr(gmm_module, "EM_CHUNK", 1000)
+    chunked = GMM(6, 3).fit(X, max_iter=25, tol=0.0)
+    torch.testing.assert_close(chunked.means, whole.means, rtol=0, atol=1e-10)
+    torch.testing.assert_close(chunked.covariances, whole.covariances, rtol=0, atol=1e-10)
+    torch.testing.assert_close(chunked.log_likelihood_history_, whole.log_likelihood_history_, rtol=0, atol=1e-10)
+    assert bool((chunked.log_likelihood_history_.diff() >= -1e-9).all())

@@ -15,6 +15,7 @@ M-step (as in scikit-learn), so duplicated points cannot make a covariance singu
 """
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -147,6 +148,59 @@ def em_e_step_quadratic(features: Tensor, x_sq_max: Tensor, log_weights: Tensor,
     total = e.sum(-2, keepdim=True)
     ll = (total.log() + m).squeeze(-2)  # (*b, N)
     return e.div_(total), ll.mean(-1)
+
+
+#: rows per chunk of the streamed EM iteration: the temporaries stay small (no fresh
+#: 100 MB allocations, and their page faults, at every iteration for N ~ 1e6)
+EM_CHUNK = 65536
+
+
+def em_iteration_streamed(
+    Xc: Tensor, features: Tensor, moments: Tensor, x_sq_max: Tensor,
+    log_weights: Tensor, means: Tensor, scale_tril: Tensor, reg_covar: float, chunk: int = EM_CHUNK,
+):
+    """One EM iteration over row chunks: the E-step of the current parameters and the
+    sufficient statistics of the M-step accumulated chunk by chunk (float64, full).
+
+    Xc (*b, N, D) centred data, features (*b, D^2+D+1, N) from :func:`quadratic_features`,
+    moments (*b, N, D^2). Returns ``(mean log-likelihood (*b,), (log_weights, means,
+    scale_tril))`` — the same numbers as :func:`em_e_step_quadratic` followed by
+    :func:`em_m_step` — or ``None`` when either rounding guard fails (the caller then runs
+    the unstreamed steps).
+    """
+    N, D = Xc.shape[-2], Xc.shape[-1]
+    eps = torch.finfo(Xc.dtype).eps
+    P = torch.cholesky_inverse(scale_tril)
+    bound = eps * (x_sq_max.unsqueeze(-1) + means.pow(2).sum(-1)) * P.diagonal(dim1=-2, dim2=-1).sum(-1)
+    if not bool((bound < _QUADRATIC_TOL).all()):
+        return None
+    Pm = (P @ means.unsqueeze(-1)).squeeze(-1)
+    c = (Pm * means).sum(-1, keepdim=True)
+    const = log_weights - 0.5 * D * G.LOG_2PI - G.half_log_det(scale_tril)
+    weights = torch.cat([-0.5 * P.flatten(-2), Pm, const.unsqueeze(-1) - 0.5 * c], -1)  # (*b, K, F)
+    nk = S1 = S2 = ll_sum = 0
+    for start in range(0, N, chunk):
+        sl = slice(start, start + chunk)
+        lp = weights @ features[..., sl]  # (*b, K, n)
+        m = lp.amax(-2, keepdim=True)
+        e = lp.sub_(m).clamp_min_(G._EXP_FLOOR).exp_()
+        total = e.sum(-2, keepdim=True)
+        ll_sum = ll_sum + (total.log() + m).sum((-2, -1))
+        R = e.div_(total)
+        nk = nk + R.sum(-1)
+        S1 = S1 + R @ Xc[..., sl, :]
+        S2 = S2 + R @ moments[..., sl, :]
+    nk = nk + 10 * eps
+    mu = S1 / nk.unsqueeze(-1)
+    S2 = S2.unflatten(-1, (D, D)) / nk[..., None, None]
+    cov = S2 - mu.unsqueeze(-1) * mu.unsqueeze(-2)
+    var = cov.diagonal(dim1=-2, dim2=-1)
+    scale = S2.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True)
+    if not bool((var * (1e-10 / (16 * D * eps)) > scale).all()):
+        return None
+    eye = torch.eye(D, dtype=Xc.dtype, device=Xc.device)
+    L = G.cholesky(cov + reg_covar * eye, "covariances (increase reg_covar)")
+    return ll_sum / N, (nk.log() - math.log(N), mu, L)
 
 
 class CholeskyMixtureParameters:
@@ -339,13 +393,20 @@ class GMM(CholeskyMixtureParameters, nn.Module):
             active = torch.ones(self.batch_shape, dtype=torch.bool, device=X.device)
             n_iter = torch.zeros(self.batch_shape, dtype=torch.long, device=X.device)
             prev = None
+            streamed = features is not None and X.shape[-2] > EM_CHUNK
             for it in progress_bar(range(max_iter + 1), progress, "EM"):
-                fast = em_e_step_quadratic(features, x_sq_max, lw, mu, L) if features is not None else None
-                if fast is not None:
-                    resp, ll = fast  # (*b, K, N)
+                step = resp = None
+                if streamed:
+                    step = em_iteration_streamed(Xc, features, moments, x_sq_max, lw, mu, L, reg_covar)
+                if step is not None:
+                    ll, new_params = step
                 else:
-                    resp, ll = em_e_step(Xc, lw, mu, L, centre=False)
-                    resp = resp.transpose(-1, -2).contiguous()
+                    fast = em_e_step_quadratic(features, x_sq_max, lw, mu, L) if features is not None else None
+                    if fast is not None:
+                        resp, ll = fast  # (*b, K, N)
+                    else:
+                        resp, ll = em_e_step(Xc, lw, mu, L, centre=False)
+                        resp = resp.transpose(-1, -2).contiguous()
                 if not bool(torch.isfinite(ll).all()):
                     raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
                 if prev is not None:
@@ -357,7 +418,10 @@ class GMM(CholeskyMixtureParameters, nn.Module):
                     prev = ll
                 if it == max_iter or not bool(active.any()):
                     break
-                lw_new, mu_new, L_new = em_m_step(Xc, resp, reg_covar, covariance_type, moments, component_major=True)
+                if step is not None:
+                    lw_new, mu_new, L_new = new_params
+                else:
+                    lw_new, mu_new, L_new = em_m_step(Xc, resp, reg_covar, covariance_type, moments, component_major=True)
                 if batched:  # converged members keep their parameters
                     a = active
                     lw = torch.where(a[..., None], lw_new, lw)
