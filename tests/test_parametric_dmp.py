@@ -104,3 +104,19 @@ def test_exports_and_gradient_through_task_parameters():
     _, A, b = parts[1]
     bb = b.clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda bb: model.reproduce(tg.Frames(A, bb), 10, DT), (bb,))
+
+
+def test_forcing_is_linear_in_style_and_checks_its_inputs():
+    X, frames, lengths, parts = dataset([0.0, 0.5, 1.0])
+    model = ParametricDMP(2, 2, energy=1.0, gp_steps=0).fit(X, frames, lengths, DT)
+    x = torch.linspace(1.0, 0.01, 30, dtype=torch.float64)
+    s1, s2 = model.styles[0], model.styles[1]
+    f = model.forcing(x, torch.stack([s1, s2, 2 * s1 - s2]))
+    assert f.shape == (3, 30, model.n_dims)
+    torch.testing.assert_close(f[2], 2 * f[0] - f[1], rtol=1e-10, atol=1e-10)  # (2.20): s^T b(x; W)
+    with pytest.raises(ValueError, match="style"):
+        model.forcing(x, torch.zeros(model.n_styles_ + 1, dtype=torch.float64))
+    with pytest.raises(ValueError, match="phase"):
+        model.forcing(torch.full((3,), float("nan"), dtype=torch.float64), s1)
+    with pytest.raises(ValueError, match="not fitted"):
+        ParametricDMP(2, 2).forcing(x, s1)

@@ -147,6 +147,13 @@ class ParametricDMP(GPDMPBase):
 
     def forcing(self, phase: Tensor, style: Tensor) -> Tensor:
         """``f(x, s) = s^T b(x; W)`` (2.20): phase (..., T), style (..., J) -> (..., T, D)."""
+        if self.gp is None:
+            raise ValueError("style: the model is not fitted; call fit first")
+        for name, v in (("phase", phase), ("style", style)):
+            if not torch.is_tensor(v) or not v.is_floating_point() or not bool(torch.isfinite(v).all()):
+                raise ValueError(f"{name}: expected a finite floating-point tensor")
+        if style.shape[-1:] != (self.n_styles_,):
+            raise ValueError(f"style: expected (..., {self.n_styles_}), got {tuple(style.shape)}")
         w = torch.einsum("...j,jnd->...nd", style, self.basis_weights)
         psi = Fo.forcing_basis(phase, self.dmp.centres, self.dmp.widths, False)
         return (psi @ w) * phase.unsqueeze(-1)
