@@ -160,78 +160,149 @@ def _logdet_and_residual(M: Tensor) -> tuple[Tensor, Tensor]:
     return half_logdet, c
 
 
-def _gram_cholesky(Y: Tensor, n_cols: int) -> Tensor | list[Tensor]:
-    """Cholesky factor of the Gram ``sum_r Y_r^T Y_r`` in structure-of-arrays layout.
+def _soa_cholesky(column, n_cols: int) -> Tensor | list[Tensor]:
+    """Left-looking Cholesky of small SPD matrices in structure-of-arrays layout.
 
-    Y (R, *S, n, B) -> the first ``n_cols`` columns of the lower factor of the (n x n)
-    Gram of each of the ``*S x B`` matrices ``Y[:, s, :, b]`` (R x n). Returned as a
-    tensor ``C (n_cols, *S, n, B)`` with ``C[j, ..., r, :] = L[r, j]`` for ``r >= j``
-    (entries above the diagonal are not defined), or, when autograd records, as a list of
-    column tensors ``(*S, n - j, B)`` (rows ``j..n-1``). Each Gram column is one product
-    and one sum over the leading dimension, each factor column about four more vector
-    operations; the batch dimension ``B`` is innermost, so everything vectorises.
-    Non-positive pivots give NaN (callers check once).
+    ``column(j)`` returns rows ``j..n-1`` of column ``j`` of the matrices, (*S, n - j, B)
+    with the batch ``B`` innermost. Returns the first ``n_cols`` columns of the lower
+    factor as a tensor ``C (n_cols, *S, n, B)`` with ``C[j, ..., r, :] = L[r, j]`` for
+    ``r >= j`` (entries above the diagonal are not defined), or, when autograd records,
+    as a list of column tensors (*S, n - j, B) (rows ``j..n-1``). About five vector
+    operations per column, each over all ``S x B`` matrices at once. Non-positive pivots
+    give NaN (callers check once).
     """
-    n = Y.shape[-2]
-    if torch.is_grad_enabled() and Y.requires_grad:
+    v = column(0)
+    if torch.is_grad_enabled() and v.requires_grad:
         cols: list[Tensor] = []
         for j in range(n_cols):
-            v = (Y[..., j:, :] * Y[..., j : j + 1, :]).sum(0)
             if j:
+                v = column(j)
                 prev = torch.stack([c[..., j - k :, :] for k, c in enumerate(cols)])  # (j, *S, n-j, B)
                 v = v - (prev * prev[..., :1, :]).sum(0)
             cols.append(v / v[..., :1, :].sqrt())
         return cols
-    C = Y.new_empty(n_cols, *Y.shape[1:])
+    C = v.new_empty(n_cols, *v.shape)
     for j in range(n_cols):
-        v = (Y[..., j:, :] * Y[..., j : j + 1, :]).sum(0)
         if j:
-            prev = C[:j, ..., j:, :]
-            v = v - (prev * prev[..., :1, :]).sum(0)
+            v = column(j)
+            if j <= 2:  # one fused multiply-subtract per previous column
+                for k in range(j):
+                    v = torch.addcmul(v, C[k, ..., j:, :], C[k, ..., j : j + 1, :], value=-1)
+            else:
+                prev = C[:j, ..., j:, :]
+                v = v - (prev * prev[..., :1, :]).sum(0)
         torch.div(v, v[..., :1, :].sqrt(), out=C[j, ..., j:, :])
     return C
 
 
-def _column(C: Tensor | list[Tensor], j: int, rows: slice) -> Tensor:
-    """Rows ``rows`` (absolute indices) of column ``j`` of a :func:`_gram_cholesky` factor: (*S, r, B)."""
-    if isinstance(C, list):
-        start = rows.start - j
-        return C[j][..., start : start + (rows.stop - rows.start), :]
-    return C[j, ..., rows, :]
+def _gram_cholesky(Y: Tensor, n_cols: int) -> Tensor | list[Tensor]:
+    """:func:`_soa_cholesky` of the Gram ``sum_r Y_r^T Y_r``: Y (R, *S, n, B).
+
+    Each Gram column is one product and one sum over the leading dimension R.
+    """
+    return _soa_cholesky(lambda j: (Y[..., j:, :] * Y[..., j : j + 1, :]).sum(0), n_cols)
+
+
+def _packed_lower(n: int) -> tuple[list[int], list[int], list[int]]:
+    """Column-major packed lower triangle of an n x n matrix: rows, cols, column offsets."""
+    rows = [r for j in range(n) for r in range(j, n)]
+    cols = [j for j in range(n) for r in range(j, n)]
+    offsets = [sum(n - i for i in range(j)) for j in range(n + 1)]
+    return rows, cols, offsets
+
+
+def _shifted_product_features(Bz: Tensor, mask_t: Tensor | None) -> Tensor:
+    """Per-datapoint features of the shifted augmented product precision (see :func:`_thesis_log_prob_soa`).
+
+    ``sum_j C_j^T Z^Sigma^{-1} C_j`` with ``C_j = Bz_j - Z^mu e^T`` is linear in the
+    per-component ``(Q_{cd} (c <= d), Q Z^mu, Z^mu^T Q Z^mu)``, ``Q = Z^Sigma^{-1}``; only the
+    lower triangle is formed, packed by columns (so each column of the matrix is a
+    contiguous block). Bz (P, Dj, n, N), mask_t (P, 1, 1, N) or None
+    -> F (P (Dj (Dj+1)/2 + Dj + 1), n (n+1)/2, N), to be multiplied by :func:`_packed_weights`.
+    """
+    P, Dj, n, N = Bz.shape
+    rows, cols, _ = _packed_lower(n)
+    dev = Bz.device
+    Br = Bz[:, :, rows, :]  # (P, Dj, E, N)
+    Bc = Bz[:, :, cols, :]
+    ci, di = torch.triu_indices(Dj, Dj, device=dev)  # c <= d
+    quad = Br[:, ci] * Bc[:, di]
+    off = ci != di
+    quad[:, off] += Br[:, di[off]] * Bc[:, ci[off]]
+    last_r = torch.tensor([r == n - 1 for r in rows], dtype=Bz.dtype, device=dev)  # (E,)
+    last_c = torch.tensor([c == n - 1 for c in cols], dtype=Bz.dtype, device=dev)
+    lin = -(Br * last_c[:, None] + Bc * last_r[:, None])  # (P, Dj, E, N)
+    m = mask_t.reshape(P, 1, 1, N) if mask_t is not None else Bz.new_ones(P, 1, 1, N)
+    const = (last_r * last_c)[None, None, :, None] * m  # (P, 1, E, N)
+    E = len(rows)
+    return torch.cat([quad, lin, const], 1).reshape(-1, E, N)
+
+
+_PACKED_WEIGHT_INDEX: dict = {}
+
+
+def _packed_weights(means: Tensor, scale_tril: Tensor) -> Tensor:
+    """Component factor of :func:`_shifted_product_features`: means (P, K, Dj), scale_tril -> W^T (K, P F).
+
+    ``(Q_{cd} (c <= d), Q Z^mu, Z^mu^T Q Z^mu)`` are entries of ``U^T U`` with
+    ``U = L^{-1} [I, Z^mu]`` (one triangular solve, one product, one gather).
+    """
+    P, K, Dj = means.shape
+    key = (Dj, means.device)
+    idx = _PACKED_WEIGHT_INDEX.get(key)
+    if idx is None:
+        n = Dj + 1
+        ci, di = torch.triu_indices(Dj, Dj).tolist()
+        flat = [c * n + d for c, d in zip(ci, di)] + [c * n + Dj for c in range(Dj)] + [Dj * n + Dj]
+        idx = _PACKED_WEIGHT_INDEX[key] = torch.tensor(flat, device=means.device)
+    eye = torch.eye(Dj, dtype=means.dtype, device=means.device).expand(P, K, Dj, Dj)
+    U = torch.linalg.solve_triangular(scale_tril, torch.cat([eye, means.unsqueeze(-1)], -1), upper=False)
+    M = (U.transpose(-1, -2) @ U).view(P, K, -1)  # (P, K, (Dj+1)^2): [[Q, Q mu], [mu^T Q, mu^T Q mu]]
+    return M.index_select(-1, idx).transpose(0, 1).reshape(K, -1)
 
 
 def _thesis_log_prob_soa(Bz: Tensor, mask_t: Tensor | None, log_w: Tensor, means: Tensor, scale_tril: Tensor,
-                         check: bool = True) -> Tensor:
+                         check: bool = True, features: Tensor | None = None) -> Tensor:
     """Thesis E-step (3.4)/(4.4) for frames given per datapoint, in a datapoint-last layout.
 
     Bz (P, Dj, D+1, N) = ``[A_{n,j}^{-1}, z_{n,j}]`` (zero where frame j is unobserved at n),
     mask_t (P, 1, 1, N) float or None (all observed), log_w (K,), means (P, K, Dj),
     scale_tril (P, K, Dj, Dj) -> ``log pi_i + log N(x_n | mu_{n,i}, Sigma_{n,i})`` (K, N).
+    (``z`` and ``Z^mu`` may both be shifted by the same per-frame offset.)
+    ``features``: :func:`_shifted_product_features` of Bz (then one GEMM forms every Gram).
     ``check``: raise ``ValueError`` when a product precision is not positive definite
     (else NaN propagates; EM checks its log-likelihood instead).
 
-    With ``Y_{n,j,i} = L_{i,j}^{-1} [A_{n,j}^{-1}, z_{n,j} - Z^mu_{i,j}]`` (one GEMM per frame)
-    the Gram ``sum_j Y^T Y = [[Lambda, -eta'], [-eta'^T, s']]`` is the augmented precision
-    of the product (3.2)-(3.3) shifted to ``x_n``; its Cholesky factor's last row ``w'``
-    (``L_Lambda w' = eta'``) gives the Mahalanobis distance ``(x_n - mu)^T Lambda (x_n - mu)
-    = |w'|^2`` directly (no cancellation) and its diagonal ``log|Lambda| / 2``.
+    With ``C_{n,j,i} = [A_{n,j}^{-1}, z_{n,j} - Z^mu_{i,j}]`` the matrix
+    ``sum_j C^T Z^Sigma_{i,j}^{-1} C = [[Lambda, -eta'], [-eta'^T, s']]`` is the augmented
+    precision of the product (3.2)-(3.3) shifted to ``x_n``; its Cholesky factor's last row
+    ``w'`` (``L_Lambda w' = eta'``) gives the Mahalanobis distance
+    ``(x_n - mu)^T Lambda (x_n - mu) = |w'|^2`` directly (no cancellation) and its diagonal
+    ``log|Lambda| / 2``. The matrix comes from one GEMM with the packed features, or (no
+    features) as the Gram of ``Y = L^{-1} C`` (one GEMM per frame).
     """
     P, Dj, n, N = Bz.shape
     D = n - 1
     K = means.shape[1]
-    eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
-    L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P, K, Dj, Dj)
-    Lr = L_inv.transpose(1, 2).reshape(P, Dj * K, Dj)  # rows (d, i)
-    Y = torch.bmm(Lr, Bz.reshape(P, Dj, n * N)).view(P, Dj, K, n, N)
-    v = (L_inv @ means.unsqueeze(-1)).squeeze(-1).transpose(1, 2).unsqueeze(-1)  # (P, Dj, K, 1): L^{-1} Z^mu
-    if mask_t is not None:
-        v = v * mask_t
-    last = Y[:, :, :, D, :] - v  # (P, Dj, K, N)
-    if torch.is_grad_enabled() and (last.requires_grad or Y.requires_grad):
-        Y = torch.cat([Y[:, :, :, :D, :], last.unsqueeze(3)], 3)
+    if features is not None:
+        E = features.shape[1]
+        gram = (_packed_weights(means, scale_tril) @ features.view(-1, E * N)).view(K, E, N)
+        _, _, off = _packed_lower(n)
+        C = _soa_cholesky(lambda j: gram[:, off[j] : off[j + 1], :], D)
     else:
-        Y[:, :, :, D, :] = last
-    C = _gram_cholesky(Y.view(P * Dj, K, n, N), D)
+        eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
+        L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P, K, Dj, Dj)
+        Lr = L_inv.transpose(1, 2).reshape(P, Dj * K, Dj)  # rows (d, i)
+        Y = torch.bmm(Lr, Bz.reshape(P, Dj, n * N)).view(P, Dj, K, n, N)
+        v = (L_inv @ means.unsqueeze(-1)).squeeze(-1).transpose(1, 2).unsqueeze(-1)  # (P, Dj, K, 1): L^{-1} Z^mu
+        if mask_t is not None:
+            v = v * mask_t
+        last = Y[:, :, :, D, :] - v  # (P, Dj, K, N)
+        if torch.is_grad_enabled() and (last.requires_grad or Y.requires_grad):
+            Y = torch.cat([Y[:, :, :, :D, :], last.unsqueeze(3)], 3)
+        else:
+            Y[:, :, :, D, :] = last
+        C = _gram_cholesky(Y.view(P * Dj, K, n, N), D)
     if isinstance(C, list):
         w = torch.stack([c[:, -1, :] for c in C])  # (D, K, N)
         diag = torch.stack([c[:, 0, :] for c in C])
@@ -241,7 +312,8 @@ def _thesis_log_prob_soa(Bz: Tensor, mask_t: Tensor | None, log_w: Tensor, means
     half_logdet = diag.log().sum(0)
     if check and not bool(torch.isfinite(half_logdet).all()):
         raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
-    return (log_w.unsqueeze(-1) - 0.5 * D * G.LOG_2PI) + half_logdet - 0.5 * w.square().sum(0)
+    lp = torch.add(half_logdet, w.square().sum(0), alpha=-0.5)
+    return lp.add_((log_w - 0.5 * D * G.LOG_2PI).unsqueeze(-1))
 
 
 def augmented_product_cholesky(features: Tensor, weights: Tensor, D: int) -> Tensor:
@@ -283,11 +355,14 @@ class _Observations:
     shift: Tensor | None = None  # (1, P, Dj) per-frame mean of the observed projections
     centred: Tensor | None = None  # (P, N, Dj) centred projections, zero where unobserved
     moments: Tensor | None = None  # (P, N, Dj*Dj) their outer products (float64 only)
-    weight_mask: Tensor | None = None  # (P, N, 1) float
+    weight_mask: Tensor | None = None  # (P, 1, N) float, None when every frame is observed everywhere
+    stats: Tensor | None = None  # [centred, packed centred moments]: (N, P S) unmasked, (P, N, S) masked (float64)
+    sym_index: Tensor | None = None  # (Dj*Dj,) packed-moment index of each full (c, d)
 
     identity_groups: bool = False  # frames given per datapoint: group n is datapoint n
     Bz: Tensor | None = None  # (P, Dj, D+1, N) [A^{-1}, z] per datapoint (identity groups only)
     mask_t: Tensor | None = None  # (P, 1, 1, N) float, None when every frame is observed
+    zshift: Tensor | None = None  # (P, Dj) per-frame offset subtracted from the z in Bz
 
     def gather(self, per_group: Tensor) -> Tensor:
         """Per-frame-set values (G, ...) to per-datapoint values (N, ...)."""
@@ -391,16 +466,23 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         G_, P, Dj, D = A_inv.shape
         identity = bool(len(fb) == 1 and fb[0] == N)
         features = Bz = mask_t = None
+        zshift = None
         if identity:  # frames per datapoint: the datapoint-last E-step (no per-group products)
             mf = mask.to(X.dtype)
+            # projections centred per frame (less cancellation in z - Z^mu); Z^mu gets the same shift
+            zshift = ((Z * mf[..., None]).sum(0) / mask.sum(0).clamp_min(1)[:, None].to(X.dtype))  # (P, Dj)
+            Zc = (Z - zshift) * mf[..., None]
             A_m = A_inv if bool(mask.all()) else A_inv * mf[..., None, None]
-            Bz = torch.cat([A_m, Z.unsqueeze(-1)], -1).permute(1, 2, 3, 0).contiguous()  # (P, Dj, D+1, N)
+            Bz = torch.cat([A_m, Zc.unsqueeze(-1)], -1).permute(1, 2, 3, 0).contiguous()  # (P, Dj, D+1, N)
             if not bool(mask.all()):
                 mask_t = mf.t().reshape(P, 1, 1, N)
+            n = D + 1
+            if N * (n * (n + 1) // 2) * P * (Dj * (Dj + 1) // 2 + Dj + 1) <= 2**24:  # <= 128 MiB in float64
+                features = _shifted_product_features(Bz, mask_t)
         elif G_ * (D + 1) ** 2 * P * (Dj * Dj + Dj + 1) <= 2**25:  # <= 256 MiB in float64
             features = product_features(A_inv, b_local, fr.mask)
         return _Observations(X, Z, mask, group, A_inv, b_local, fr.mask, features,
-                             identity_groups=identity, Bz=Bz, mask_t=mask_t)
+                             identity_groups=identity, Bz=Bz, mask_t=mask_t, zshift=zshift)
 
     # ------------------------------------------------------------------ the product (3.1)-(3.3)
     def _augmented_cholesky(self, A_inv, b_local, mask, W=None, features=None, means=None, scale_tril=None) -> Tensor:
@@ -462,11 +544,19 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         """``log pi_i + log p(x_n | i)`` under the chosen E-step: (N, K)."""
         return self._component_log_prob_t(obs, e_step, params).t()
 
-    def _component_log_prob_t(self, obs: _Observations, e_step: str, params=None, check: bool = True) -> Tensor:
-        """As :meth:`_component_log_prob`, transposed: (K, N) (a view for the grouped paths)."""
+    def _component_log_prob_t(self, obs: _Observations, e_step: str, params=None, check: bool = True,
+                              centred: bool = False) -> Tensor:
+        """As :meth:`_component_log_prob`, transposed: (K, N) (a view for the grouped paths).
+
+        ``centred``: the means in ``params`` are the local centres minus ``obs.shift`` (EM's
+        working representation; ``obs.shift`` equals ``obs.zshift`` when both exist).
+        """
         log_w, means, L = params if params is not None else (self.log_weights, self.means, self.scale_tril)
         if e_step == "thesis" and obs.Bz is not None:
-            return _thesis_log_prob_soa(obs.Bz, obs.mask_t, log_w, means, L, check)
+            mc = means if centred else means - obs.zshift.unsqueeze(1)
+            return _thesis_log_prob_soa(obs.Bz, obs.mask_t, log_w, mc, L, check, obs.features)
+        if centred:
+            means = means + obs.shift.transpose(0, 1)
         return self._component_log_prob_nk(obs, e_step, (log_w, means, L)).t()
 
     def _component_log_prob_nk(self, obs: _Observations, e_step: str, params) -> Tensor:
@@ -516,18 +606,46 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
     def _m_step(self, obs: _Observations, resp: Tensor, reg_covar: float):
         """(3.5)-(3.6) / (4.5)-(4.6): per-frame weighted moments over ``W_j`` only.
 
-        resp (K, N) (component-major); returns log_weights (K,), means (P, K, Dj),
-        scale_tril (P, K, Dj, Dj). Uses the centred projections prepared once by :meth:`fit`.
+        resp (K, N) (component-major); returns log_weights (K,), means (P, K, Dj) *centred*
+        (add ``obs.shift`` for the local centres ``Z^mu``), scale_tril (P, K, Dj, Dj).
+        Uses the centred projections prepared once by :meth:`fit`. Same arithmetic as
+        :func:`torch_tpgmm.gmm.em_m_step` (``pi_i = N_i / N``, weighted means, one-pass
+        covariances from the second moments while their cancellation bound allows, else
+        two passes, ``+ reg_covar I``), with the first and second moments of every frame
+        from one matrix product and one synchronisation.
         """
         N = resp.shape[-1]
-        if obs.weight_mask is None:  # every frame observed everywhere: W_j is every datapoint
-            w = resp.unsqueeze(0).expand(self.n_frames, *resp.shape)
-        else:
-            w = resp.unsqueeze(0) * obs.weight_mask  # (P, K, N): zero outside W_j
-        _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments, component_major=True)
         eps = torch.finfo(resp.dtype).eps
-        log_w = (resp.sum(-1) + 10 * eps).log() - math.log(N)
-        return log_w, mu + obs.shift.transpose(0, 1), L
+        masked = obs.weight_mask is not None
+        w = resp.unsqueeze(0) * obs.weight_mask if masked else resp.unsqueeze(0).expand(self.n_frames, *resp.shape)
+        if obs.stats is None:  # float32: two-pass covariances as in em_m_step
+            _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments, component_major=True)
+            log_w = (resp.sum(-1) + 10 * eps).log() - math.log(N)
+            return log_w, mu, L
+        P, _, Dj = obs.centred.shape
+        K = resp.shape[0]
+        if masked:
+            S = torch.bmm(w, obs.stats)  # (P, K, Dj + Dj (Dj+1)/2)
+            nk = w.sum(-1) + 10 * eps  # (P, K)
+            log_w = (resp.sum(-1) + 10 * eps).log() - math.log(N)
+        else:
+            S = (resp @ obs.stats).view(K, P, -1).transpose(0, 1)
+            nk1 = resp.sum(-1) + 10 * eps  # (K,)
+            log_w = nk1.log() - math.log(N)
+            nk = nk1.expand(P, K)
+        nk_ = nk.unsqueeze(-1)
+        mu = S[..., :Dj] / nk_  # (P, K, Dj)
+        S2 = S[..., Dj:].index_select(-1, obs.sym_index).view(P, K, Dj, Dj) / nk_.unsqueeze(-1)
+        cov = S2 - mu.unsqueeze(-1) * mu.unsqueeze(-2)  # exactly symmetric
+        var = cov.diagonal(dim1=-2, dim2=-1)
+        scale = S2.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True)
+        ok = (var * (1e-10 / (16 * Dj * eps)) > scale).flatten(-2)  # em_m_step's cancellation bound
+        cov.diagonal(dim1=-2, dim2=-1).add_(reg_covar)
+        L, info = torch.linalg.cholesky_ex(cov)
+        if not bool(torch.cat([ok, info == 0], -1).all()):
+            # rare: tight clusters (two passes needed) or a failed factorisation -> the reference path
+            _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments, component_major=True)
+        return log_w, mu, L
 
     def fit(
         self,
@@ -586,15 +704,25 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             obs.centred = ((obs.Z - obs.shift) * mf[..., None]).transpose(0, 1).contiguous()  # (P, N, Dj)
             if X.dtype == torch.float64:
                 obs.moments = (obs.centred.unsqueeze(-1) * obs.centred.unsqueeze(-2)).flatten(-2)
+                Dj = self.local_features
+                ci, di = torch.triu_indices(Dj, Dj, device=X.device)
+                packed = obs.centred[..., ci] * obs.centred[..., di]  # (P, N, Dj (Dj+1)/2)
+                stats = torch.cat([obs.centred, packed], -1)  # (P, N, Dj + Dj (Dj+1)/2)
+                obs.stats = stats.contiguous() if obs.weight_mask is not None else stats.transpose(0, 1).reshape(N, -1)
+                full = torch.zeros(Dj, Dj, dtype=torch.long)
+                full[ci, di] = torch.arange(len(ci))
+                full[di, ci] = torch.arange(len(ci))
+                obs.sym_index = full.flatten().to(X.device)
             self.reg_covar_ = float(reg_covar)
+            shift = obs.shift.transpose(0, 1)  # (P, 1, Dj)
             if init != "none":
                 R = self._initial_responsibilities(obs, init, lengths, generator)
                 params = self._m_step(obs, R.t(), reg_covar)
-            else:
-                params = (self.log_weights, self.means.detach().clone(), self.scale_tril)
+            else:  # the loop works with centred local means
+                params = (self.log_weights, self.means.detach() - shift, self.scale_tril)
             history, prev, converged, n_iter = [], None, False, 0
             for it in progress_bar(range(max_iter + 1), progress, "TP-GMM EM"):
-                lp = self._component_log_prob_t(obs, e_step, params, check=False)  # (K, N)
+                lp = self._component_log_prob_t(obs, e_step, params, check=False, centred=True)  # (K, N)
                 top = lp.amax(0, keepdim=True)
                 e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()  # floored as in gaussian.logsumexp
                 tot = e.sum(0, keepdim=True)
@@ -602,7 +730,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
                 llf = float(ll)
                 if not math.isfinite(llf):
                     if e_step == "thesis" and obs.Bz is not None:  # raises if a product precision is not PD
-                        _thesis_log_prob_soa(obs.Bz, obs.mask_t, *params)
+                        self._component_log_prob_t(obs, e_step, params, centred=True)
                     raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
                 if prev is not None:
                     history.append(ll)
@@ -613,7 +741,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
                     break
                 params = self._m_step(obs, e.div_(tot), reg_covar)
                 n_iter += 1
-            self.set_parameters(*params)
+            self.set_parameters(params[0], params[1] + shift, params[2])
         self.log_likelihood_history_ = torch.stack(history) if history else torch.empty(0, dtype=X.dtype)
         self.n_iter_ = n_iter
         self.converged_ = converged
