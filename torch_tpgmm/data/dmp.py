@@ -54,7 +54,7 @@ def load_lasa(shape: str, demos=None, step: int = 1, dtype=torch.float64) -> lis
         raise ValueError(f"step: expected an int >= 1, got {step!r}")
     raw = scipy.io.loadmat(str(path))["demos"][0]
     idx = range(len(raw)) if demos is None else list(demos)
-    bad = [i for i in idx if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < len(raw)]
+    bad = [i for i in idx if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -len(raw) <= i < len(raw)]
     if bad:
         raise ValueError(f"demos: indices {bad} are not in range({len(raw)})")
     out = []
