@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import operator
 import os
 from pathlib import Path
 
@@ -54,9 +55,14 @@ def load_lasa(shape: str, demos=None, step: int = 1, dtype=torch.float64) -> lis
         raise ValueError(f"step: expected an int >= 1, got {step!r}")
     raw = scipy.io.loadmat(str(path))["demos"][0]
     idx = range(len(raw)) if demos is None else list(demos)
-    bad = [i for i in idx if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -len(raw) <= i < len(raw)]
-    if bad:
-        raise ValueError(f"demos: indices {bad} are not in range({len(raw)})")
+    if demos is not None:
+        try:
+            idx = [operator.index(i) for i in idx]
+        except TypeError:
+            raise ValueError(f"demos: expected integer indices, got {demos!r}") from None
+        bad = [i for i in idx if not -len(raw) <= i < len(raw)]
+        if bad:
+            raise ValueError(f"demos: indices {bad} are not in range({len(raw)})")
     out = []
     for i in idx:
         d = raw[i]
