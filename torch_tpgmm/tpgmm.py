@@ -832,6 +832,8 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             ok = False
         if not ok:
             raise ValueError(f"x_in: leading shape {tuple(x_in.shape[:-1])} does not match frames' {tuple(T)}")
+        if self.local_features == D and len(T) <= 1 and x_in.dim() == 2 and (not T or x_in.shape[0] == T[0]):
+            return self._regress_soa(x_in, frames, o, i, covariance_type, return_weights)
         L = self._regression_cholesky(frames, o, i)  # (*T, K, Do+Di+1, Do+Di+1)
         Do, Di = len(o), len(i)
         L_oo, L_io, L_1o = L[..., :Do, :Do], L[..., Do:Do + Di, :Do], L[..., -1, :Do]
@@ -851,6 +853,97 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         if return_weights:
             return mean, cov, h
         return mean, cov
+
+    def _regress_soa(self, x_in: Tensor, frames: Frames, o: list[int], i: list[int], covariance_type: str,
+                     return_weights: bool):
+        """TP-GMR (3.8)-(3.9) in a time-last (structure-of-arrays) layout; same result as the general path.
+
+        frames (T,) or () (square), x_in (T, Di) (or (Q, Di) with fixed frames). The variables
+        are ordered [unused, O, I, 1] already in the projections: one solve per frame gives
+        ``[A^{-1}[:, order], A^{-1} b]``; ``Y = L^{-1} ([A^{-1}, -A^{-1} b] - Z^mu e^T)`` is one
+        GEMM per frame, the augmented precision its Gram (one batched product), and the
+        Cholesky factor of that Gram (column-vectorised, :func:`_soa_cholesky`) holds the
+        input marginal (``L_ii``, ``l_1i``) and the conditional (``L_oo``, ``L_io``, ``l_1o``)
+        of every component at every step. ``L_oo^{-1}``, the conditional means and
+        covariances and the moment matching are vector operations over ``K T``.
+        """
+        D, P, K = self.n_features, self.n_frames, self.n_components
+        Do, Di = len(o), len(i)
+        rest = [d for d in range(D) if d not in o and d not in i]
+        Dr = len(rest)
+        n = D + 1
+        order = rest + o + i
+        fr = frames if frames.batch_shape else frames.expand(1)
+        T = fr.batch_shape[0]
+        dtype, dev = self.dtype, self.means.device
+        eye = torch.eye(D, dtype=dtype, device=dev)
+        all_seen = bool(fr.mask.all())
+        A, b = (fr.A, fr.b) if all_seen else (fr.safe_A(), fr.safe_b())
+        rhs = torch.cat([eye[:, order].expand(T, P, D, D), -b.unsqueeze(-1)], -1)  # (T, P, D, D+1)
+        sol = torch.linalg.solve(A, rhs)  # B = [A^{-1}[:, order], -A^{-1} b]
+        m = fr.mask.to(dtype)  # (T, P)
+        # an extra row m_t e_{D+1}^T: with the column -L^{-1} Z^mu in the GEMM's left factor, the
+        # GEMM gives Y = L^{-1} (B - Z^mu e^T) directly (zero for unobserved frames)
+        extra = torch.zeros(T, P, 1, n, dtype=dtype, device=dev)
+        extra[..., 0, D] = 1.0 if all_seen else m
+        if all_seen:
+            Bx = torch.cat([sol, extra], 2)
+        else:
+            Bx = torch.cat([sol * m[..., None, None], extra], 2)
+        Bp = Bx.permute(1, 2, 0, 3).reshape(P, D + 1, T * n)  # (P, Dj+1, T (D+1))
+        L_loc = self.scale_tril
+        eye_j = torch.eye(D, dtype=dtype, device=dev)
+        L_inv = torch.linalg.solve_triangular(L_loc, eye_j.expand_as(L_loc), upper=False)  # (P, K, Dj, Dj)
+        v = L_inv @ self.means.unsqueeze(-1)  # (P, K, Dj, 1): L^{-1} Z^mu
+        Lr = torch.cat([L_inv, -v], -1).transpose(1, 2).reshape(P, D * K, D + 1)  # rows (d, k)
+        Y = torch.bmm(Lr, Bp).view(P, D, K, T, n)
+        Yk = Y.permute(2, 3, 0, 1, 4).reshape(K * T, P * D, n)  # (K T, R, n), one copy
+        gram = torch.bmm(Yk.transpose(1, 2), Yk).view(K, T, n, n)  # the augmented precision, order [rest, O, I, 1]
+        gs = gram.permute(2, 0, 3, 1)  # (col, K, row, T)
+        if not (torch.is_grad_enabled() and gram.requires_grad):
+            gs = gs.contiguous()
+        C = _soa_cholesky(lambda j: gs[j, :, j:, :], n - 1)
+        if isinstance(C, list):  # dense (n-1, K, n, T), zeros above the diagonal
+            C = torch.stack([torch.nn.functional.pad(c, (0, 0, j, 0)) for j, c in enumerate(C)])
+        else:  # only L_ii's strict upper part is read below
+            for c in range(1, Di):
+                C[Dr + Do + c, :, Dr + Do:Dr + Do + c, :] = 0.0
+        diag = C.diagonal(dim1=0, dim2=2)  # (K, T, n-1): diagonal of the factor
+        if not bool(torch.isfinite(diag).all()):
+            raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
+        o0, i0 = Dr, Dr + Do
+        xT = x_in.t().unsqueeze(0).unsqueeze(0)  # (1, 1, Di, Q)
+        # input marginal: precision L_ii L_ii^T, residual L_ii^T x + l_1i
+        L_ii = C[i0:i0 + Di, :, i0:i0 + Di, :]  # (c, K, r, T)
+        r_in = (L_ii * xT).sum(2) + C[i0:i0 + Di, :, n - 1, :]  # (Di, K, Q)
+        log_marg = diag[..., i0:i0 + Di].log().sum(-1) - 0.5 * (Di * G.LOG_2PI + r_in.square().sum(0))
+        h = G.softmax(self.log_weights.unsqueeze(-1) + log_marg, 0)  # (K, Q)
+        # conditional: precision L_oo L_oo^T, mean -L_oo^{-T} (L_io^T x + l_1o)
+        rhs_o = (C[o0:o0 + Do, :, i0:i0 + Di, :] * xT).sum(2) + C[o0:o0 + Do, :, n - 1, :]  # (Do, K, Q)
+        eye_o = torch.eye(Do, dtype=dtype, device=dev)
+        W = []  # rows of W = L_oo^{-1} (lower triangular), each (Do, K, T)
+        for r in range(Do):
+            row = eye_o[r].view(Do, 1, 1).expand(Do, K, T)
+            for c in range(r):  # row r of L_oo W = I
+                row = torch.addcmul(row, C[o0 + c, :, o0 + r, :], W[c], value=-1)
+            W.append(row / C[o0 + r, :, o0 + r, :])
+        W = torch.stack(W)  # (r, c, K, T)
+        mu_k = -(W * rhs_o.unsqueeze(1)).sum(0)  # (Do, K, Q): -W^T rhs
+        mean = (h * mu_k).sum(1)  # (Do, Q)
+        # sum_k h_k (W_k^T W_k [+ dev_k dev_k^T]) as one batched product over the steps
+        Q_ = h.shape[-1]
+        hw = h if covariance_type != "weighted_squared" else h.square()
+        Wt = W.expand(Do, Do, K, Q_)
+        left = Wt.permute(3, 0, 2, 1).reshape(Q_, Do * K, Do)  # rows (r, k)
+        right = (Wt * hw).permute(3, 0, 2, 1).reshape(Q_, Do * K, Do)
+        if covariance_type == "moment":
+            dev_k = (mu_k - mean.unsqueeze(1)).permute(2, 1, 0)  # (Q, K, Do)
+            left = torch.cat([left, dev_k], 1)
+            right = torch.cat([right, dev_k * h.t().unsqueeze(-1)], 1)
+        cov = G.symmetrize(torch.bmm(left.transpose(1, 2), right))  # (Q, Do, Do)
+        if return_weights:
+            return mean.t(), cov, h.t()
+        return mean.t(), cov
 
     def _regression_cholesky(self, frames: Frames, output_dims, input_dims) -> Tensor:
         """Cholesky factor of the augmented product precision, variables ordered [O, I, 1].
