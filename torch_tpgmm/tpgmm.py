@@ -826,13 +826,18 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         if x_in.shape[-1] != len(i):
             raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
         T = frames.batch_shape
-        try:
-            ok = torch.broadcast_shapes(T, x_in.shape[:-1]) == torch.Size(x_in.shape[:-1]) if T else True
-        except RuntimeError:
-            ok = False
+        if not T or tuple(T) == tuple(x_in.shape[:-1]):
+            ok = True
+        else:
+            try:
+                ok = torch.broadcast_shapes(T, x_in.shape[:-1]) == torch.Size(x_in.shape[:-1])
+            except RuntimeError:
+                ok = False
         if not ok:
             raise ValueError(f"x_in: leading shape {tuple(x_in.shape[:-1])} does not match frames' {tuple(T)}")
         if self.local_features == D and len(T) <= 1 and x_in.dim() == 2 and (not T or x_in.shape[0] == T[0]):
+            if (T[0] if T else 1) * self.n_components <= 64:  # a few steps (control loop): LAPACK on K T matrices
+                return self._regress_small(x_in, frames, o, i, covariance_type, return_weights)
             return self._regress_soa(x_in, frames, o, i, covariance_type, return_weights)
         L = self._regression_cholesky(frames, o, i)  # (*T, K, Do+Di+1, Do+Di+1)
         Do, Di = len(o), len(i)
@@ -848,6 +853,102 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         mu_k = -torch.linalg.solve_triangular(L_oo.transpose(-1, -2), rhs.unsqueeze(-1), upper=True).squeeze(-1)
         eye = torch.eye(Do, dtype=L.dtype, device=L.device)
         W = torch.linalg.solve_triangular(L_oo, eye.expand_as(L_oo), upper=False)
+        cov_k = W.transpose(-1, -2) @ W
+        mean, cov = combine(h, mu_k, cov_k, covariance_type)
+        if return_weights:
+            return mean, cov, h
+        return mean, cov
+
+    def _frame_free_parts(self, order: tuple[int, ...]):
+        """Parts of TP-GMR that do not depend on the frames, cached while the parameters are unchanged.
+
+        Returns ``Lr (P, Dj K, Dj+1)`` (rows (d, k) of ``[L^{-1}, -L^{-1} Z^mu]``),
+        ``log_weights (K,)`` and ``I[:, order] (D, D)``. The cache is keyed by the parameter
+        tensors and their version counters (any in-place update, e.g. an optimiser step or
+        ``set_parameters``, invalidates it) and is not used while autograd records through
+        the parameters.
+        """
+        params = (self.logits, self.means, self.raw_scale_tril)
+        recording = torch.is_grad_enabled() and any(t.requires_grad for t in params)
+        key = tuple((id(t), t._version) for t in params) + (order,)
+        cache = self.__dict__.get("_tpgmr_cache")
+        if not recording and cache is not None and cache[0] == key and all(a is b for a, b in zip(cache[1], params)):
+            return cache[2]
+        D, P, K = self.n_features, self.n_frames, self.n_components
+        dtype, dev = self.dtype, self.means.device
+        L_loc = self.scale_tril
+        eye = torch.eye(D, dtype=dtype, device=dev)
+        L_inv = torch.linalg.solve_triangular(L_loc, eye.expand_as(L_loc), upper=False)  # (P, K, Dj, Dj)
+        v = L_inv @ self.means.unsqueeze(-1)  # (P, K, Dj, 1): L^{-1} Z^mu
+        Lr = torch.cat([L_inv, -v], -1).transpose(1, 2).reshape(P, D * K, D + 1)  # rows (d, k)
+        parts = (Lr, self.log_weights, eye[:, list(order)])
+        if not recording:
+            self.__dict__["_tpgmr_cache"] = (key, params, parts)
+        return parts
+
+    def _augmented_gram(self, frames: Frames, order: list[int]) -> Tensor:
+        """The augmented product precision of every step, variables ordered ``order + [1]``.
+
+        frames (T,) -> (K, T, D+1, D+1). One solve gives ``B = [A^{-1}[:, order], -A^{-1} b]``
+        per frame; with an extra row ``m_t e_{D+1}^T`` and the column ``-L^{-1} Z^mu`` in the
+        left factor, one GEMM per frame gives ``Y = L^{-1} (B - Z^mu e^T)`` (zero for
+        unobserved frames) and one batched product the Gram ``sum_j Y^T Y`` (3.2)-(3.3).
+        """
+        D, P, K = self.n_features, self.n_frames, self.n_components
+        n = D + 1
+        T = frames.batch_shape[0]
+        dtype, dev = self.dtype, self.means.device
+        Lr, _, eye_perm = self._frame_free_parts(tuple(order))
+        all_seen = bool(frames.mask.all())
+        A, b = (frames.A, frames.b) if all_seen else (frames.safe_A(), frames.safe_b())
+        rhs = torch.cat([eye_perm.expand(T, P, D, D), -b.unsqueeze(-1)], -1)  # (T, P, D, D+1)
+        sol = torch.linalg.solve(A, rhs)
+        extra = torch.zeros(T, P, 1, n, dtype=dtype, device=dev)
+        if all_seen:
+            extra[..., 0, D] = 1.0
+            Bx = torch.cat([sol, extra], 2)
+        else:
+            m = frames.mask.to(dtype)  # (T, P)
+            extra[..., 0, D] = m
+            Bx = torch.cat([sol * m[..., None, None], extra], 2)
+        Bp = Bx.permute(1, 2, 0, 3).reshape(P, D + 1, T * n)  # (P, Dj+1, T (D+1))
+        Y = torch.bmm(Lr, Bp).view(P, D, K, T, n)
+        Yk = Y.permute(2, 3, 0, 1, 4).reshape(K * T, P * D, n)  # (K T, R, n)
+        return torch.bmm(Yk.transpose(1, 2), Yk).view(K, T, n, n)
+
+    def _regress_small(self, x_in: Tensor, frames: Frames, o: list[int], i: list[int], covariance_type: str,
+                       return_weights: bool):
+        """TP-GMR (3.8)-(3.9) for a few steps (e.g. one control step): :meth:`_augmented_gram`,
+        one batched LAPACK Cholesky of the K T augmented precisions (order [unused, O, I, 1],
+        jitter on the constant's pivot, which is not used), and the conditionals from the
+        factor's blocks by batched triangular solves. Same result as :meth:`_regress_soa`.
+        """
+        D = self.n_features
+        Do, Di = len(o), len(i)
+        rest = [d for d in range(D) if d not in o and d not in i]
+        Dr = len(rest)
+        fr = frames if frames.batch_shape else frames.expand(1)
+        gram = self._augmented_gram(fr, rest + o + i)  # (K, T, n, n)
+        n = D + 1
+        _, log_w, _ = self._frame_free_parts(tuple(rest + o + i))
+        jitter = torch.zeros(n, n, dtype=gram.dtype, device=gram.device)
+        jitter[-1, -1] = _AUG_JITTER
+        L, info = torch.linalg.cholesky_ex((gram + jitter).transpose(0, 1))  # (T, K, n, n)
+        if bool(info.any()):
+            raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
+        o0, i0 = Dr, Dr + Do
+        L_oo, L_io, L_1o = L[..., o0:i0, o0:i0], L[..., i0:i0 + Di, o0:i0], L[..., -1, o0:i0]
+        L_ii, L_1i = L[..., i0:i0 + Di, i0:i0 + Di], L[..., -1, i0:i0 + Di]
+        x = x_in.unsqueeze(-2).unsqueeze(-1)  # (Q, 1, Di, 1)
+        # input marginal: precision L_ii L_ii^T (Schur complement), residual L_ii^T x + l_1i
+        r_in = (L_ii.transpose(-1, -2) @ x).squeeze(-1) + L_1i
+        log_marg = G.half_log_det(L_ii) - 0.5 * (Di * G.LOG_2PI + r_in.square().sum(-1))
+        h = G.softmax(log_w + log_marg, -1)  # (Q, K)
+        # conditional: precision L_oo L_oo^T, mean -L_oo^{-T} (L_io^T x + l_1o)
+        rhs = (L_io.transpose(-1, -2) @ x).squeeze(-1) + L_1o  # (Q, K, Do)
+        eye = torch.eye(Do, dtype=L.dtype, device=L.device)
+        W = torch.linalg.solve_triangular(L_oo, eye.expand_as(L_oo), upper=False)  # L_oo^{-1}
+        mu_k = -(W.transpose(-1, -2) @ rhs.unsqueeze(-1)).squeeze(-1)
         cov_k = W.transpose(-1, -2) @ W
         mean, cov = combine(h, mu_k, cov_k, covariance_type)
         if return_weights:
@@ -876,29 +977,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         fr = frames if frames.batch_shape else frames.expand(1)
         T = fr.batch_shape[0]
         dtype, dev = self.dtype, self.means.device
-        eye = torch.eye(D, dtype=dtype, device=dev)
-        all_seen = bool(fr.mask.all())
-        A, b = (fr.A, fr.b) if all_seen else (fr.safe_A(), fr.safe_b())
-        rhs = torch.cat([eye[:, order].expand(T, P, D, D), -b.unsqueeze(-1)], -1)  # (T, P, D, D+1)
-        sol = torch.linalg.solve(A, rhs)  # B = [A^{-1}[:, order], -A^{-1} b]
-        m = fr.mask.to(dtype)  # (T, P)
-        # an extra row m_t e_{D+1}^T: with the column -L^{-1} Z^mu in the GEMM's left factor, the
-        # GEMM gives Y = L^{-1} (B - Z^mu e^T) directly (zero for unobserved frames)
-        extra = torch.zeros(T, P, 1, n, dtype=dtype, device=dev)
-        extra[..., 0, D] = 1.0 if all_seen else m
-        if all_seen:
-            Bx = torch.cat([sol, extra], 2)
-        else:
-            Bx = torch.cat([sol * m[..., None, None], extra], 2)
-        Bp = Bx.permute(1, 2, 0, 3).reshape(P, D + 1, T * n)  # (P, Dj+1, T (D+1))
-        L_loc = self.scale_tril
-        eye_j = torch.eye(D, dtype=dtype, device=dev)
-        L_inv = torch.linalg.solve_triangular(L_loc, eye_j.expand_as(L_loc), upper=False)  # (P, K, Dj, Dj)
-        v = L_inv @ self.means.unsqueeze(-1)  # (P, K, Dj, 1): L^{-1} Z^mu
-        Lr = torch.cat([L_inv, -v], -1).transpose(1, 2).reshape(P, D * K, D + 1)  # rows (d, k)
-        Y = torch.bmm(Lr, Bp).view(P, D, K, T, n)
-        Yk = Y.permute(2, 3, 0, 1, 4).reshape(K * T, P * D, n)  # (K T, R, n), one copy
-        gram = torch.bmm(Yk.transpose(1, 2), Yk).view(K, T, n, n)  # the augmented precision, order [rest, O, I, 1]
+        gram = self._augmented_gram(fr, order)  # (K, T, n, n)
         gs = gram.permute(2, 0, 3, 1)  # (col, K, row, T)
         if not (torch.is_grad_enabled() and gram.requires_grad):
             gs = gs.contiguous()
@@ -917,7 +996,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         L_ii = C[i0:i0 + Di, :, i0:i0 + Di, :]  # (c, K, r, T)
         r_in = (L_ii * xT).sum(2) + C[i0:i0 + Di, :, n - 1, :]  # (Di, K, Q)
         log_marg = diag[..., i0:i0 + Di].log().sum(-1) - 0.5 * (Di * G.LOG_2PI + r_in.square().sum(0))
-        h = G.softmax(self.log_weights.unsqueeze(-1) + log_marg, 0)  # (K, Q)
+        h = G.softmax(self._frame_free_parts(tuple(order))[1].unsqueeze(-1) + log_marg, 0)  # (K, Q)
         # conditional: precision L_oo L_oo^T, mean -L_oo^{-T} (L_io^T x + l_1o)
         rhs_o = (C[o0:o0 + Do, :, i0:i0 + Di, :] * xT).sum(2) + C[o0:o0 + Do, :, n - 1, :]  # (Do, K, Q)
         eye_o = torch.eye(Do, dtype=dtype, device=dev)
