@@ -161,6 +161,21 @@ class Frames:
             return torch.linalg.solve(A, eye)
         return torch.linalg.pinv(A)
 
+    def inverse_affine(self) -> tuple[Tensor, Tensor]:
+        """``A^{-1}`` and ``A^{-1} b`` of the inverse map ``z = A^{-1} x - A^{-1} b``, from one solve.
+
+        Square frames: one LU solve of ``A [M, c] = [I, b]`` (the homogeneous transform's
+        inverse); rectangular: the pseudo-inverse. (..., P, Dj, D) and (..., P, Dj);
+        identity / zero where unobserved.
+        """
+        A, b = self.safe_A(), self.safe_b()
+        if self.dim == self.local_dim:
+            eye = torch.eye(self.dim, dtype=self.dtype, device=self.device).expand_as(A)
+            sol = torch.linalg.solve(A, torch.cat([eye, b.unsqueeze(-1)], -1))
+            return sol[..., :-1], sol[..., -1]
+        A_inv = torch.linalg.pinv(A)
+        return A_inv, (A_inv @ b.unsqueeze(-1)).squeeze(-1)
+
     def project(self, x: Tensor) -> Tensor:
         """Data seen from every frame, ``z_j = A_j^{-1} (x - b_j)``: x (..., D) -> (..., P, Dj).
 

@@ -458,8 +458,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
                 f"frames: leading dimension {fb[0]} matches neither N={N} datapoints nor the "
                 f"{len(lengths) if lengths is not None else 'unknown'} demonstrations in lengths"
             )
-        A_inv = fr.inverse()  # (G, P, Dj, D)
-        b_local = (A_inv @ fr.safe_b().unsqueeze(-1)).squeeze(-1)  # (G, P, Dj)
+        A_inv, b_local = fr.inverse_affine()  # (G, P, Dj, D), (G, P, Dj): one solve
         mask = fr.mask[group]  # (N, P)
         Z = (A_inv[group] @ X[:, None, :, None]).squeeze(-1) - b_local[group]
         Z = torch.where(mask[..., None], Z, torch.zeros((), dtype=X.dtype, device=X.device))
@@ -511,8 +510,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         fr = frames.expand(1) if not T else frames
         flat = Frames(fr.A.reshape(-1, *fr.A.shape[-3:]), fr.b.reshape(-1, *fr.b.shape[-2:]),
                       fr.mask.reshape(-1, fr.n_frames), validate=False)
-        A_inv = flat.inverse()
-        b_local = (A_inv @ flat.safe_b().unsqueeze(-1)).squeeze(-1)
+        A_inv, b_local = flat.inverse_affine()
         L_aug = self._augmented_cholesky(A_inv, b_local, flat.mask)
         D = self.n_features
         L = L_aug[..., :D, :D]
@@ -1036,8 +1034,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         fr = frames.expand(1) if not T else frames
         P, D, Dj = fr.n_frames, self.n_features, self.local_features
         flat = Frames(fr.A.reshape(-1, P, D, Dj), fr.b.reshape(-1, P, D), fr.mask.reshape(-1, P), validate=False)
-        A_inv = flat.inverse()
-        b_local = (A_inv @ flat.safe_b().unsqueeze(-1)).squeeze(-1)
+        A_inv, b_local = flat.inverse_affine()
         lam = augmented_product_precision(A_inv, b_local, flat.mask, self.means, self.scale_tril)  # (G, K, D+1, D+1)
         used = list(output_dims) + list(input_dims)
         rest = [d for d in range(D) if d not in used]
