@@ -29,6 +29,14 @@ product's Mahalanobis distance as a sum of squares, without the cancellation of
 ``sum_j |.|^2 - c``, in a datapoint-last (structure-of-arrays) layout where every vector
 operation runs over N K entries.
 
+TP-GMR (3.8)-(3.9) orders the variables [unused, O, I, 1] already in the projections (one
+solve per frame gives ``[A^{-1}[:, order], -A^{-1} b]``), forms every step's augmented
+precision from one GEMM per frame and one batched Gram, and reads the input marginal and
+the output conditional off one Cholesky factor: column-vectorised over ``K T`` for long
+reproductions (:meth:`TPGMM._regress_soa`), batched LAPACK for a few steps such as one
+control step (:meth:`TPGMM._regress_small`), with the frame-independent parts cached while
+the parameters are unchanged.
+
 Two E-steps (design.md):
 - ``"thesis"`` (3.4)/(4.4): responsibilities from the product density in global
   coordinates; the M-step maximises each frame's weighted likelihood, so with two or
@@ -41,6 +49,7 @@ M-step (3.5)-(3.6) / (4.5)-(4.6): frame ``j`` sums over ``W_j = {n : j in V_n}``
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -203,6 +212,7 @@ def _gram_cholesky(Y: Tensor, n_cols: int) -> Tensor | list[Tensor]:
     return _soa_cholesky(lambda j: (Y[..., j:, :] * Y[..., j : j + 1, :]).sum(0), n_cols)
 
 
+@functools.lru_cache(maxsize=None)
 def _packed_lower(n: int) -> tuple[list[int], list[int], list[int]]:
     """Column-major packed lower triangle of an n x n matrix: rows, cols, column offsets."""
     rows = [r for j in range(n) for r in range(j, n)]
@@ -255,8 +265,10 @@ def _packed_weights(means: Tensor, scale_tril: Tensor) -> Tensor:
         ci, di = torch.triu_indices(Dj, Dj).tolist()
         flat = [c * n + d for c, d in zip(ci, di)] + [c * n + Dj for c in range(Dj)] + [Dj * n + Dj]
         idx = _PACKED_WEIGHT_INDEX[key] = torch.tensor(flat, device=means.device)
-    eye = torch.eye(Dj, dtype=means.dtype, device=means.device).expand(P, K, Dj, Dj)
-    U = torch.linalg.solve_triangular(scale_tril, torch.cat([eye, means.unsqueeze(-1)], -1), upper=False)
+    rhs = torch.zeros(P, K, Dj, Dj + 1, dtype=means.dtype, device=means.device)
+    rhs.diagonal(dim1=-2, dim2=-1).fill_(1.0)
+    rhs[..., Dj] = means
+    U = torch.linalg.solve_triangular(scale_tril, rhs, upper=False)  # [L^{-1}, L^{-1} Z^mu]
     M = (U.transpose(-1, -2) @ U).view(P, K, -1)  # (P, K, (Dj+1)^2): [[Q, Q mu], [mu^T Q, mu^T Q mu]]
     return M.index_select(-1, idx).transpose(0, 1).reshape(K, -1)
 
