@@ -1016,19 +1016,19 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             for c in range(r):  # row r of L_oo W = I
                 row = torch.addcmul(row, C[o0 + c, :, o0 + r, :], W[c], value=-1)
             W.append(row / C[o0 + r, :, o0 + r, :])
-        W = torch.stack(W)  # (r, c, K, T)
-        mu_k = -(W * rhs_o.unsqueeze(1)).sum(0)  # (Do, K, Q): -W^T rhs
+        Wm = torch.stack(W)  # (r, c, K, T)
+        mu_k = -(Wm * rhs_o.unsqueeze(1)).sum(0)  # (Do, K, Q): -W^T rhs
         mean = (h * mu_k).sum(1)  # (Do, Q)
         # sum_k h_k (W_k^T W_k [+ dev_k dev_k^T]) as one batched product over the steps
         Q_ = h.shape[-1]
-        hw = h if covariance_type != "weighted_squared" else h.square()
-        Wt = W.expand(Do, Do, K, Q_)
-        left = Wt.permute(3, 0, 2, 1).reshape(Q_, Do * K, Do)  # rows (r, k)
-        right = (Wt * hw).permute(3, 0, 2, 1).reshape(Q_, Do * K, Do)
+        rows = [w.expand(Do, K, Q_) for w in W]
         if covariance_type == "moment":
-            dev_k = (mu_k - mean.unsqueeze(1)).permute(2, 1, 0)  # (Q, K, Do)
-            left = torch.cat([left, dev_k], 1)
-            right = torch.cat([right, dev_k * h.t().unsqueeze(-1)], 1)
+            rows.append(mu_k - mean.unsqueeze(1))  # dev_k, weighted by h like the W rows
+        Z = torch.stack(rows)  # (r', c, K, Q)
+        hw = h if covariance_type != "weighted_squared" else h.square()
+        R_ = Z.shape[0]
+        left = Z.permute(3, 0, 2, 1).reshape(Q_, R_ * K, Do)  # rows (r', k)
+        right = (Z * hw).permute(3, 0, 2, 1).reshape(Q_, R_ * K, Do)
         cov = G.symmetrize(torch.bmm(left.transpose(1, 2), right))  # (Q, Do, Do)
         if return_weights:
             return mean.t(), cov, h.t()
