@@ -300,7 +300,15 @@ def _thesis_log_prob_soa(Bz: Tensor, mask_t: Tensor | None, log_w: Tensor, means
         E = features.shape[1]
         gram = (_packed_weights(means, scale_tril) @ features.view(-1, E * N)).view(K, E, N)
         _, _, off = _packed_lower(n)
-        C = _soa_cholesky(lambda j: gram[:, off[j] : off[j + 1], :], D)
+        if torch.is_grad_enabled() and gram.requires_grad:
+            C = _soa_cholesky(lambda j: gram[:, off[j] : off[j + 1], :], D)
+        else:  # the same left-looking factorisation, inlined (EM's hot loop)
+            C = gram.new_empty(D, K, n, N)
+            for j in range(D):
+                v = gram[:, off[j] : off[j + 1]]
+                for k in range(j):
+                    v = torch.addcmul(v, C[k, :, j:], C[k, :, j : j + 1], value=-1)
+                torch.div(v, v[:, :1].sqrt(), out=C[j, :, j:])
     else:
         eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
         L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P, K, Dj, Dj)
