@@ -1006,7 +1006,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             for c in range(1, Di):
                 C[Dr + Do + c, :, Dr + Do:Dr + Do + c, :] = 0.0
         diag = C.diagonal(dim1=0, dim2=2)  # (K, T, n-1): diagonal of the factor
-        if not bool(torch.isfinite(diag).all()):
+        if not bool(torch.isfinite(diag.sum())):  # NaN pivots propagate into the sum
             raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
         o0, i0 = Dr, Dr + Do
         xT = x_in.t().unsqueeze(0).unsqueeze(0)  # (1, 1, Di, Q)
