@@ -194,12 +194,8 @@ def _soa_cholesky(column, n_cols: int) -> Tensor | list[Tensor]:
     for j in range(n_cols):
         if j:
             v = column(j)
-            if j <= 2:  # one fused multiply-subtract per previous column
-                for k in range(j):
-                    v = torch.addcmul(v, C[k, ..., j:, :], C[k, ..., j : j + 1, :], value=-1)
-            else:
-                prev = C[:j, ..., j:, :]
-                v = v - (prev * prev[..., :1, :]).sum(0)
+            for k in range(j):  # one fused multiply-subtract per previous column (no temporaries)
+                v = torch.addcmul(v, C[k, ..., j:, :], C[k, ..., j : j + 1, :], value=-1)
         torch.div(v, v[..., :1, :].sqrt(), out=C[j, ..., j:, :])
     return C
 
