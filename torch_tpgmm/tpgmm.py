@@ -647,9 +647,9 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             nk1 = resp.sum(-1) + 10 * eps  # (K,)
             log_w = nk1.log() - math.log(N)
             nk = nk1.expand(P, K)
-        nk_ = nk.unsqueeze(-1)
-        mu = S[..., :Dj] / nk_  # (P, K, Dj)
-        S2 = S[..., Dj:].index_select(-1, obs.sym_index).view(P, K, Dj, Dj) / nk_.unsqueeze(-1)
+        Sn = S / nk.unsqueeze(-1)  # weighted first and (packed) second moments
+        mu = Sn[..., :Dj]  # (P, K, Dj)
+        S2 = Sn[..., Dj:].index_select(-1, obs.sym_index).view(P, K, Dj, Dj)
         cov = S2 - mu.unsqueeze(-1) * mu.unsqueeze(-2)  # exactly symmetric
         var = cov.diagonal(dim1=-2, dim2=-1)
         scale = S2.diagonal(dim1=-2, dim2=-1).amax(-1, keepdim=True)
