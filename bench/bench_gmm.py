@@ -54,18 +54,21 @@ MIN_TIMES: dict[int, float] = {}  # best wall time of the last median_time call 
 CPU_TIMES: dict[int, float] = {}  # median process CPU time (all threads) of the last call
 
 
-def median_time(fn, repeats: int, warmup: int = 1) -> float:
+def median_time(fn, repeats: int, warmup: int = 1, inner: int = 1) -> float:
     """Median wall time of ``repeats`` runs after ``warmup`` runs (the minimum is kept in
     ``MIN_TIMES`` under the last call's key ``-1``: on shared machines the best run is the
-    least disturbed one)."""
+    least disturbed one). Each run times ``inner`` calls and reports the time per call
+    (for sub-millisecond functions, where one call is at the timer's and the scheduler's
+    noise level)."""
     for _ in range(warmup):
         fn()
     times, cpu = [], []
     for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+        for _ in range(inner):
+            fn()
+        times.append((time.perf_counter() - t0) / inner)
+        cpu.append((time.process_time() - c0) / inner)
     MIN_TIMES[-1] = min(times)
     CPU_TIMES[-1] = statistics.median(cpu)
     return statistics.median(times)
@@ -142,7 +145,8 @@ def bench_em(X, lengths, K, n_iter, repeats):
     return res
 
 
-def bench_gmr(model, n_query, repeats, with_condition_loop=True):
+def bench_gmr(model, n_query, repeats, with_condition_loop=True, inner=20):
+    """GMR timings; every sample is the mean of ``inner`` calls (same for both libraries)."""
     import gmr
 
     w, mu, cov = (p.detach().clone() for p in (model.weights, model.means, model.covariances))
@@ -151,13 +155,13 @@ def bench_gmr(model, n_query, repeats, with_condition_loop=True):
     tq_np = tq.numpy()
     idx = np.array([0])
     out = {}
-    out["ours_regress"] = median_time(lambda: regress(w, mu, cov, tq, [0], [1, 2]), repeats)
+    out["ours_regress"] = median_time(lambda: regress(w, mu, cov, tq, [0], [1, 2]), repeats, inner=inner)
     out["ours_regress_best"], out["ours_regress_cpu"] = MIN_TIMES[-1], CPU_TIMES[-1]
     cm = conditional_mixture(w, mu, cov, [0], [1, 2])
-    out["ours_precomputed"] = median_time(lambda: cm(tq), repeats)
+    out["ours_precomputed"] = median_time(lambda: cm(tq), repeats, inner=inner)
     with torch.no_grad():
-        out["ours_module_nograd"] = median_time(lambda: model.regress(tq, [0], [1, 2]), repeats)
-    out["gmr_predict"] = median_time(lambda: ref_model.predict(idx, tq_np), repeats)
+        out["ours_module_nograd"] = median_time(lambda: model.regress(tq, [0], [1, 2]), repeats, inner=inner)
+    out["gmr_predict"] = median_time(lambda: ref_model.predict(idx, tq_np), repeats, inner=inner)
     out["gmr_predict_best"], out["gmr_predict_cpu"] = MIN_TIMES[-1], CPU_TIMES[-1]
     if with_condition_loop:
         def loop():
@@ -238,7 +242,7 @@ def main(argv=None):
     print(f"max |ours - sklearn| over weights, means, covariances after {n_iter} iterations: {em['max_param_diff']:.2e}")
 
     n_query = 100 if tiny else 1000
-    gm = bench_gmr(em["model"], n_query, repeats, with_condition_loop=not tiny)
+    gm = bench_gmr(em["model"], n_query, repeats, with_condition_loop=not tiny, inner=2 if tiny else 20)
     print(f"\n== GMR: {n_query} queries, K={K}, 1 input, 2 outputs, fixed model ==")
     print(f"ours regress() (mean + covariance, from raw parameters): {gm['ours_regress']:.3f} ms (best {gm['ours_regress_best']:.3f}, CPU {gm['ours_regress_cpu']:.3f})")
     print(f"ours ConditionalMixture (precomputed, mean + covariance): {gm['ours_precomputed']:.3f} ms")

@@ -84,9 +84,9 @@ class ConditionalMixture:
         dtype, dev = x_in.dtype, x_in.device
         xT = x_in.t()  # (Di, Q)
         if Di == 1:  # scalar input (time): whitening is a scaling
-            sigma = self.scale_tril_in.reshape(K, 1)
-            r = ((xT - self.mean_in) / sigma).square_()  # (K, Q)
-            half_logdet = sigma.log().squeeze(-1)
+            inv_sigma = self.scale_tril_in.reshape(K, 1).reciprocal()
+            r = torch.addcmul(-self.mean_in * inv_sigma, xT, inv_sigma).square_()  # ((x - mu) / sigma)^2, (K, Q)
+            half_logdet = -inv_sigma.log().squeeze(-1)
             c = self.mean_out - self.gain[..., 0] * self.mean_in  # (K, Do)
         else:
             half_logdet = G.half_log_det(self.scale_tril_in)
