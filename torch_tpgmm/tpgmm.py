@@ -71,8 +71,6 @@ E_STEPS = ("thesis", "tensor")
 #: added to the corner of the augmented precision so that its Cholesky exists even when
 #: the frames agree exactly (c = 0, e.g. one frame); subtracted again afterwards.
 _AUG_JITTER = 1.0
-#: frame sets per chunk when the product features are built on the fly
-_FEATURE_CHUNK = 4096
 
 
 def product_features(A_inv: Tensor, b_local: Tensor, mask: Tensor) -> Tensor:
