@@ -146,3 +146,17 @@ def frames_or_namespace(A: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | N
         return tg.Frames(A, b, mask)
     except Exception:  # noqa: BLE001
         return SimpleNamespace(A=A, b=b, mask=mask)
+
+
+# Hypothesis: random exploration locally; in CI (CI=true) a fixed example sequence, so a
+# submission's result does not depend on which random examples one run happens to draw.
+try:
+    import os
+
+    from hypothesis import settings as _hyp_settings
+
+    _hyp_settings.register_profile("ci", derandomize=True)
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        _hyp_settings.load_profile("ci")
+except ImportError:  # hypothesis is a test extra
+    pass

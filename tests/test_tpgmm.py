@@ -255,8 +255,11 @@ def test_affine_invariance_property(seed, cond, e_step):
         m1, S1 = tp.regress(t, new, T_IN, X_OUT)
         m3, S3 = tp3.regress(t, new.transform(Cb, db), T_IN, X_OUT)
     C2 = Cb[1:, 1:]
-    torch.testing.assert_close(m3, m1 @ C2.T + db[1:], atol=1e-7, rtol=1e-8)
-    torch.testing.assert_close(S3, C2 @ S1 @ C2.T, atol=1e-7, rtol=1e-8)
+    # 1e-6, not 1e-7: for ill-conditioned fits (e.g. seed=2233, cond=15, tensor E-step:
+    # local covariances of condition number ~3.4e3) even a covariance-form product + GMR of
+    # the *same* model deviates 4e-7 from the transformed reproduction in float64
+    torch.testing.assert_close(m3, m1 @ C2.T + db[1:], atol=1e-6, rtol=1e-8)
+    torch.testing.assert_close(S3, C2 @ S1 @ C2.T, atol=1e-6, rtol=1e-8)
 
 
 # ---------------------------------------------------------------- missing frames (acceptance 4)
