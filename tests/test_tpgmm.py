@@ -1,9 +1,10 @@
 """TP-GMM with moving and partially observable frames (issue 3 acceptance).
 
 Measured numbers (float64, single thread; see the report of issue 3) are quoted next to
-each assertion; bounds are those numbers with a small margin, not the issue's targets
-where the data do not allow them (Data02: the demonstrations disagree in the middle of
-the movement in both frames, so a K = 3 model cannot reproduce each one to 5 %).
+each assertion; bounds are those numbers with a small margin. Data02: the demonstrations
+disagree in the middle of the movement in both frames, so EM's K = 3 model (ours and
+PbDlib's, which gives the same numbers) reproduces them at 4-21 %; the issue's 5 % is
+reached by the same model after ``refine_reproduction``.
 """
 from __future__ import annotations
 
@@ -123,10 +124,82 @@ def test_data02_reproduces_each_demo_from_its_own_frames(data02, data02_k3, reco
     assert float(np.median(errs)) < 0.085
 
 
-@pytest.mark.xfail(reason="measured 4-21% per demo: the demos disagree mid-movement in both frames", strict=False)
-def test_data02_issue_target_5_percent(data02, data02_k3):
+# PbDlib's own pipeline (init_tensorGMM_timeBased, EM_tensorGMM, productTPGMM0, GMR as in
+# demo_TPGMR01), run on Data02 under GNU Octave 7 on this machine, K = 3: 10 EM iterations and
+# relative RMS per demo [0.2084 0.09129 0.05606 0.1089] (same metric as rel_rms). The issue's 5 %
+# is therefore out of reach of EM on these data; our tensor E-step gives the same numbers.
+PBDLIB_OCTAVE_DATA02_K3 = np.array([0.2084, 0.09129, 0.05606, 0.1089])
+
+
+def test_data02_tensor_e_step_matches_pbdlib_reference(data02):
     X, fr, lengths = data02
-    assert float(reproduction_errors(data02_k3, X, lambda m: fr[m], lengths).max()) < 0.05
+    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=1e-5)
+    errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
+    np.testing.assert_allclose(errs, PBDLIB_OCTAVE_DATA02_K3, atol=2e-4)
+
+
+@pytest.fixture(scope="module")
+def data02_k3_refined(data02, data02_k3):
+    X, fr, lengths = data02
+    tp = copy.deepcopy(data02_k3)
+    return tp.refine_reproduction(X, fr, T_IN, X_OUT, lengths=lengths, steps=20)
+
+
+def test_data02_issue_target_5_percent_after_reproduction_refinement(data02, data02_k3, data02_k3_refined,
+                                                                     record_property):
+    # the same K = 3 TP-GMM after refine_reproduction (weight 100, 20 L-BFGS steps from EM):
+    # measured [0.0442, 0.0342, 0.0286, 0.0213], mean log-likelihood 2.624 (EM) -> 2.307.
+    X, fr, lengths = data02
+    tp = data02_k3_refined
+    errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
+    record_property("data02_k3_refined_rel_rms", errs.round(4).tolist())
+    assert float(errs.max()) < 0.05, errs
+    em_score = float(data02_k3.score(X, fr, lengths).detach())
+    score = float(tp.score(X, fr, lengths).detach())
+    assert score > em_score - 0.5, (em_score, score)  # still a density of the demonstrations
+    h = tp.refine_history_
+    assert h.shape == (21,) and float(h.max()) == pytest.approx(float(h[1:].max()))
+    assert float(h.max()) >= float(h[0])
+    assert 0 < tp.unexplained_variance_ < 0.01
+    for j in range(2):  # local covariances stay positive definite
+        assert bool((torch.linalg.eigvalsh(tp.covariances.detach()[j]) > 0).all())
+
+
+def test_refine_reproduction_weight_zero_is_likelihood_refinement(data02, data02_k3):
+    X, fr, lengths = data02
+    a = copy.deepcopy(data02_k3).refine_reproduction(X, fr, T_IN, X_OUT, lengths=lengths, weight=0.0, steps=3)
+    b = copy.deepcopy(data02_k3).refine(X, fr, lengths=lengths, steps=3, lr=1.0, optimizer="lbfgs")
+    torch.testing.assert_close(a.refine_history_, b.refine_history_, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(a.means.detach(), b.means.detach())
+
+
+def test_refine_reproduction_moving_frames_float32():
+    task = reaching_task(n_demos=3, n_steps=40, moving=True, seed=0)
+    X = task.X.float()
+    fr = Frames(task.frames.A.float(), task.frames.b.float(), task.frames.mask)
+    tp = TPGMM(3, 2, 3, dtype=torch.float32).fit(X, fr, lengths=task.lengths, max_iter=30)
+    tp.refine_reproduction(X, fr, T_IN, X_OUT, steps=5)
+    assert math.isfinite(tp.unexplained_variance_)
+    assert float(tp.refine_history_[-1]) >= float(tp.refine_history_[0])
+    assert tp.means.dtype == torch.float32
+
+
+def test_refine_reproduction_rejects_bad_arguments(data02, data02_k3):
+    X, fr, lengths = data02
+    tp = copy.deepcopy(data02_k3)
+    with pytest.raises(ValueError, match="weight"):
+        tp.refine_reproduction(X, fr, T_IN, X_OUT, lengths=lengths, weight=-1.0)
+    with pytest.raises(ValueError, match="weight"):
+        tp.refine_reproduction(X, fr, T_IN, X_OUT, lengths=lengths, weight=float("nan"))
+    with pytest.raises(ValueError, match="output_dims"):
+        tp.refine_reproduction(X, fr, [0, 1], [1, 2], lengths=lengths)
+    with pytest.raises(ValueError, match="steps"):
+        tp.refine_reproduction(X, fr, T_IN, X_OUT, lengths=lengths, steps=-1)
+    Xc = X.clone()
+    Xc[:, 1:] = 0.5
+    with pytest.raises(ValueError, match="X"):
+        tp.refine_reproduction(Xc, fr, T_IN, X_OUT, lengths=lengths)
+    torch.testing.assert_close(tp.means, data02_k3.means)  # nothing changed by the refused calls
 
 
 def test_synthetic_moving_frames_reproduction_below_5_percent(record_property):

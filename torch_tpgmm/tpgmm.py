@@ -801,6 +801,66 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         run_refinement(self, objective, steps, lr, optimizer, progress)
         return self
 
+    def refine_reproduction(
+        self,
+        X: Tensor,
+        frames: Frames,
+        input_dims: Sequence[int],
+        output_dims: Sequence[int],
+        weight: float = 100.0,
+        steps: int = 30,
+        lr: float = 1.0,
+        optimizer: str = "lbfgs",
+        lengths: Sequence[int] | None = None,
+        progress: bool = False,
+    ) -> "TPGMM":
+        """Refine for reproduction: gradient ascent on ``score - weight * U``.
+
+        ``U = sum_n |x_{n,O} - mu_O(x_{n,I}, frames_n)|^2 / sum_n |x_{n,O} - mean(x_O)|^2``
+        is the fraction of the outputs' variance that TP-GMR (3.8)-(3.9) of the
+        demonstrations, each from its own frames, leaves unexplained; ``score`` is the
+        exact mean log-likelihood of the product model (as in :meth:`refine`). EM (and
+        :meth:`refine`) maximise the likelihood only, which does not make TP-GMR pass
+        close to every demonstration when the demonstrations disagree seen from every
+        frame (e.g. PbDlib's Data02); ``weight`` trades the density for the reproduction
+        (``weight = 0`` is :meth:`refine`). Keeps the best parameters seen, so the
+        objective never ends below its start. Sets ``refine_history_`` (objective per step)
+        and ``unexplained_variance_`` (``U`` at the end).
+
+        X (N, D); frames per datapoint (N,), per demonstration (M,) with ``lengths``, or
+        fixed (); ``input_dims``/``output_dims`` as for :meth:`regress`.
+        """
+        steps = check_positive_int(steps, "steps", allow_zero=True)
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"weight: must be finite and >= 0, got {weight}")
+        with torch.no_grad():
+            obs = self._prepare(X, frames, lengths)
+        i = G.as_index(input_dims, self.n_features, "input_dims")
+        o = G.as_index(output_dims, self.n_features, "output_dims")
+        if not i or not o or set(i) & set(o):
+            raise ValueError(f"input_dims {i} and output_dims {o}: need both, without overlap")
+        fr = self._check_frames(frames)
+        if not fr.batch_shape:
+            fr = fr.expand(1)
+        point_frames = fr[obs.group]  # (N,): frames of each datapoint (one product per step)
+        x_in, y = obs.X[:, i], obs.X[:, o]
+        total = (y - y.mean(0)).square().sum()
+        if not total > 0:
+            raise ValueError("X: the output dimensions are constant, nothing to reproduce")
+
+        def unexplained() -> Tensor:
+            mu, _ = self.regress(x_in, point_frames, i, o)
+            return (mu - y).square().sum() / total
+
+        def objective() -> Tensor:
+            value = G.logsumexp(self._component_log_prob(obs, "thesis"), -1).mean()
+            return value - weight * unexplained() if weight > 0 else value
+
+        run_refinement(self, objective, steps, lr, optimizer, progress)
+        with torch.no_grad():
+            self.unexplained_variance_ = float(unexplained())
+        return self
+
     # ------------------------------------------------------------------ reproduction
     def _check_query(self, x_in: Tensor, frames: Frames) -> Tensor:
         x_in = check_tensor(x_in, "x_in", self.dtype)

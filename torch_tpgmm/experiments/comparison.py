@@ -107,14 +107,17 @@ def load_pbdlib(name: str = "Data02", folder: Optional[Path] = None, dtype=torch
 # ---------------------------------------------------------------------- methods
 def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None, include_dmp: bool = False,
                     dt: Optional[float] = None, dmp_options: Optional[dict] = None,
-                    include_hmm: bool = False) -> Dict[str, Callable]:
+                    include_hmm: bool = False, include_refined: bool = False,
+                    refine_options: Optional[dict] = None) -> Dict[str, Callable]:
     """TP-GMM and the three Fig. 3.6 baselines, each ``f(n_frames, n_features) -> model``.
 
     With ``include_dmp`` (and ``dt``, the sampling period) also the DMP-based baselines of
     Ch. 2 (``ParametricDMP``, ``DMPGPR``) when their modules are present; they reproduce a
     whole trajectory without a covariance, so their log-likelihood is reported as n/a.
     With ``include_hmm`` also the multi-streams HMM approach (2.28)-(2.35)
-    (``MultiStreamGMR(temporal=True)``, left-right HMMs).
+    (``MultiStreamGMR(temporal=True)``, left-right HMMs). With ``include_refined`` also
+    TP-GMM refined for reproduction after EM (:meth:`TPGMM.refine_reproduction`, time
+    input in column 0, ``refine_options`` passed on).
     """
     import importlib.util
 
@@ -137,6 +140,15 @@ def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None,
         from ..tpgmm import TPGMM
 
         return _TPGMMAdapter(TPGMM(K, P, D), tpgmm_options or {})
+
+    if include_refined:
+        def tpgmm_refined(P, D):
+            from ..tpgmm import TPGMM
+
+            refine = {"input_dims": [0], "output_dims": list(range(1, D)), "steps": 20, **(refine_options or {})}
+            return _TPGMMAdapter(TPGMM(K, P, D), tpgmm_options or {}, refine)
+
+        extra = {"TP-GMM + reproduction refinement": tpgmm_refined, **extra}
 
     return {
         "TP-GMM": tpgmm,
@@ -176,13 +188,16 @@ class _ReproduceAdapter:
 
 
 class _TPGMMAdapter:
-    """Gives ``tg.TPGMM`` the baselines' ``fit(X, frames, lengths=)`` call (extra fit options)."""
+    """Gives ``tg.TPGMM`` the baselines' ``fit(X, frames, lengths=)`` call (extra fit options;
+    with ``refine``, :meth:`TPGMM.refine_reproduction` after EM with those options)."""
 
-    def __init__(self, model, options):
-        self.model, self.options = model, options
+    def __init__(self, model, options, refine: Optional[dict] = None):
+        self.model, self.options, self.refine = model, options, refine
 
     def fit(self, X, frames, lengths=None):
         self.model.fit(X, frames, lengths=lengths, **self.options)
+        if self.refine is not None:
+            self.model.refine_reproduction(X, frames, lengths=lengths, **self.refine)
         return self
 
     def regress(self, x_in, frames, input_dims, output_dims):
@@ -482,13 +497,13 @@ def compare(
 def run_data02(folder: Optional[Path] = None, n_components: int = 3, n_timing: int = 5,
                methods: Optional[Mapping[str, Callable]] = None, new_files: Sequence[str] = ("taskParams2", "taskParams3"),
                include_dmp: bool = False, include_hmm: bool = False, score_mode: str = "time",
-               verbose: bool = False) -> ComparisonResult:
+               verbose: bool = False, include_refined: bool = False) -> ComparisonResult:
     """The harness on PbDlib's ``Data02.mat`` with the new frames of ``new_files``."""
     data = load_pbdlib("Data02", folder)
     if methods is None:
         t = data["demos"][0][:, 0]
         methods = default_methods(n_components, include_dmp=include_dmp, dt=float(t[1] - t[0]),
-                                  include_hmm=include_hmm)
+                                  include_hmm=include_hmm, include_refined=include_refined)
     pairs = [data["new"][f] for f in new_files if f in data["new"]]
     new_A = torch.cat([p[0] for p in pairs]) if pairs else None
     new_b = torch.cat([p[1] for p in pairs]) if pairs else None
@@ -549,10 +564,12 @@ def main(argv: Optional[Sequence[str]] = None) -> None:  # pragma: no cover - CL
     ap.add_argument("--score", choices=("time", "path"), default="time", help="task score: time-indexed or path distance")
     ap.add_argument("--hmm", action="store_true", help="also the multi-streams HMM approach (2.28)-(2.35)")
     ap.add_argument("--dmp", action="store_true", help="also the DMP-based baselines (if present)")
+    ap.add_argument("--refined", action="store_true", help="also TP-GMM refined for reproduction after EM")
     ap.add_argument("--frames-timing", action="store_true", help="also TP-GMM vs multi-streams time per step for P = 2..6")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    res = run_data02(args.fixtures, args.components, args.timing_runs, include_dmp=args.dmp, include_hmm=args.hmm, score_mode=args.score, verbose=args.verbose)
+    res = run_data02(args.fixtures, args.components, args.timing_runs, include_dmp=args.dmp, include_hmm=args.hmm, score_mode=args.score, verbose=args.verbose,
+                     include_refined=args.refined)
     print(res.table())
     for r in res.rows:
         if r["errors"]:
