@@ -215,41 +215,75 @@ def _packed_lower(n: int) -> tuple[list[int], list[int], list[int]]:
     return rows, cols, offsets
 
 
-def _shifted_product_features(Bz: Tensor, mask_t: Tensor | None) -> Tensor:
+def _packed_ldl_log_density(lam: Tensor, row: Tensor) -> tuple[Tensor, Tensor]:
+    """``log|Lambda| / 2`` and ``|w'|^2`` of augmented precisions, by an entrywise LDL^T.
+
+    lam (S, D (D+1)/2, B): ``Lambda``'s lower triangle packed by columns (:func:`_packed_lower`),
+    row (S, D, B): the last row ``-eta'^T`` of ``[[Lambda, -eta'], [-eta'^T, s']]``, for S x B
+    matrices. Right-looking elimination of the D columns on the entries, each a (S, B)
+    tensor (one ``unbind`` per block, no strided copies): pivots ``d_j``
+    (``log|Lambda| = sum_j log d_j``) and ``|w'|^2 = sum_j l_{D,j}^2 d_j = eta'^T Lambda^{-1} eta'``
+    (nothing is subtracted from ``s'``, which is never needed, so no cancellation): the
+    quantities of :func:`_thesis_log_prob_soa`'s Cholesky, without square roots.
+    Returns (half_logdet (S, B), maha (S, B)); non-positive pivots give NaN in
+    half_logdet. Not for autograd (EM's hot loop runs under ``no_grad``).
+    """
+    D = row.shape[1]
+    rows, cols, _ = _packed_lower(D)
+    a = dict(zip(zip(rows, cols), lam.unbind(1)))  # (r, c) -> (S, B), r < D
+    a.update({(D, c): v for c, v in enumerate(row.unbind(1))})
+    pivots, maha = [], None
+    for j in range(D):
+        inv = a[(j, j)].reciprocal()
+        pivots.append(a[(j, j)])
+        below = [a[(r, j)] for r in range(j + 1, D + 1)]  # rows j+1..D of column j (updated)
+        scaled = [c * inv for c in below]  # l_{r,j}
+        m = below[-1] * scaled[-1]  # l_{D,j}^2 d_j
+        maha = m if maha is None else maha.add_(m)
+        for ri, r in enumerate(range(j + 1, D + 1)):  # trailing update of columns j+1..D-1
+            for ci, c in enumerate(range(j + 1, min(r, D - 1) + 1)):
+                a[(r, c)] = torch.addcmul(a[(r, c)], below[ri], scaled[ci], value=-1)
+    half_logdet = torch.stack(pivots).log_().sum(0).mul_(0.5)
+    return half_logdet, maha
+
+
+def _shifted_product_features(Bz: Tensor, mask_t: Tensor | None) -> tuple[Tensor, Tensor]:
     """Per-datapoint features of the shifted augmented product precision (see :func:`_thesis_log_prob_soa`).
 
-    ``sum_j C_j^T Z^Sigma^{-1} C_j`` with ``C_j = Bz_j - Z^mu e^T`` is linear in the
-    per-component ``(Q_{cd} (c <= d), Q Z^mu, Z^mu^T Q Z^mu)``, ``Q = Z^Sigma^{-1}``; only the
-    lower triangle is formed, packed by columns (so each column of the matrix is a
-    contiguous block). Bz (P, Dj, n, N), mask_t (P, 1, 1, N) or None
-    -> F (P (Dj (Dj+1)/2 + Dj + 1), n (n+1)/2, N), to be multiplied by :func:`_packed_weights`.
+    ``sum_j C_j^T Z^Sigma^{-1} C_j`` with ``C_j = Bz_j - Z^mu e^T = [A_j^{-1}, z_j - Z^mu]``
+    is linear in the per-component ``(Q_{cd} (c <= d), Q Z^mu)``, ``Q = Z^Sigma^{-1}``
+    (:func:`_packed_weights`). Only the entries that are used are formed: ``Lambda``'s lower
+    triangle packed by columns (quadratic in ``A^{-1}``: no linear part) and the last row
+    ``(z - Z^mu)^T Q A^{-1}`` (quadratic and linear); not ``s'``. Bz (P, Dj, n, N) (zero
+    where a frame is unobserved, so ``mask_t`` is not needed) ->
+    F_lam (P S, D (D+1)/2, N), F_row (P (S + Dj), D, N), ``S = Dj (Dj+1)/2``.
     """
     P, Dj, n, N = Bz.shape
-    rows, cols, _ = _packed_lower(n)
+    D = n - 1
+    rows, cols, _ = _packed_lower(D)
     dev = Bz.device
-    Br = Bz[:, :, rows, :]  # (P, Dj, E, N)
-    Bc = Bz[:, :, cols, :]
+    A = Bz[:, :, :D, :]  # (P, Dj, D, N): A^{-1}
+    z = Bz[:, :, D, :]  # (P, Dj, N)
     ci, di = torch.triu_indices(Dj, Dj, device=dev)  # c <= d
-    quad = Br[:, ci] * Bc[:, di]
     off = ci != di
-    quad[:, off] += Br[:, di[off]] * Bc[:, ci[off]]
-    last_r = torch.tensor([r == n - 1 for r in rows], dtype=Bz.dtype, device=dev)  # (E,)
-    last_c = torch.tensor([c == n - 1 for c in cols], dtype=Bz.dtype, device=dev)
-    lin = -(Br * last_c[:, None] + Bc * last_r[:, None])  # (P, Dj, E, N)
-    m = mask_t.reshape(P, 1, 1, N) if mask_t is not None else Bz.new_ones(P, 1, 1, N)
-    const = (last_r * last_c)[None, None, :, None] * m  # (P, 1, E, N)
-    E = len(rows)
-    return torch.cat([quad, lin, const], 1).reshape(-1, E, N)
+    Ar, Ac = A[:, :, rows, :], A[:, :, cols, :]  # (P, Dj, E, N)
+    quad = Ar[:, ci] * Ac[:, di]  # (P, S, E, N)
+    quad[:, off] += Ar[:, di[off]] * Ac[:, ci[off]]
+    qrow = z[:, ci, None, :] * A[:, di]  # (P, S, D, N)
+    qrow[:, off] += z[:, di[off], None, :] * A[:, ci[off]]
+    F_row = torch.cat([qrow, -A], 1)  # (P, S + Dj, D, N)
+    return quad.reshape(-1, len(rows), N), F_row.reshape(-1, D, N)
 
 
 _PACKED_WEIGHT_INDEX: dict = {}
 
 
-def _packed_weights(means: Tensor, scale_tril: Tensor) -> Tensor:
-    """Component factor of :func:`_shifted_product_features`: means (P, K, Dj), scale_tril -> W^T (K, P F).
+def _packed_weights(means: Tensor, scale_tril: Tensor) -> tuple[Tensor, Tensor]:
+    """Component factors of :func:`_shifted_product_features`: means (P, K, Dj), scale_tril ->
+    W_lam (K, P S) (``Q_{cd}``, c <= d) and W_row (K, P (S + Dj)) (``Q_{cd}``, ``Q Z^mu``).
 
-    ``(Q_{cd} (c <= d), Q Z^mu, Z^mu^T Q Z^mu)`` are entries of ``U^T U`` with
-    ``U = L^{-1} [I, Z^mu]`` (one triangular solve, one product, one gather).
+    These are entries of ``U^T U`` with ``U = L^{-1} [I, Z^mu]`` (one triangular solve,
+    one product, one gather).
     """
     P, K, Dj = means.shape
     key = (Dj, means.device)
@@ -257,25 +291,27 @@ def _packed_weights(means: Tensor, scale_tril: Tensor) -> Tensor:
     if idx is None:
         n = Dj + 1
         ci, di = torch.triu_indices(Dj, Dj).tolist()
-        flat = [c * n + d for c, d in zip(ci, di)] + [c * n + Dj for c in range(Dj)] + [Dj * n + Dj]
+        flat = [c * n + d for c, d in zip(ci, di)] + [c * n + Dj for c in range(Dj)]
         idx = _PACKED_WEIGHT_INDEX[key] = torch.tensor(flat, device=means.device)
-    rhs = torch.zeros(P, K, Dj, Dj + 1, dtype=means.dtype, device=means.device)
-    rhs.diagonal(dim1=-2, dim2=-1).fill_(1.0)
-    rhs[..., Dj] = means
+    rhs = torch.cat([torch.eye(Dj, dtype=means.dtype, device=means.device).expand(P, K, Dj, Dj),
+                     means.unsqueeze(-1)], -1)
     U = torch.linalg.solve_triangular(scale_tril, rhs, upper=False)  # [L^{-1}, L^{-1} Z^mu]
     M = (U.transpose(-1, -2) @ U).view(P, K, -1)  # (P, K, (Dj+1)^2): [[Q, Q mu], [mu^T Q, mu^T Q mu]]
-    return M.index_select(-1, idx).transpose(0, 1).reshape(K, -1)
+    W = M.index_select(-1, idx).transpose(0, 1)  # (K, P, S + Dj)
+    S = Dj * (Dj + 1) // 2
+    return W[..., :S].reshape(K, -1), W.reshape(K, -1)
 
 
 def _thesis_log_prob_soa(Bz: Tensor, mask_t: Tensor | None, log_w: Tensor, means: Tensor, scale_tril: Tensor,
-                         check: bool = True, features: Tensor | None = None) -> Tensor:
+                         check: bool = True, features: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """Thesis E-step (3.4)/(4.4) for frames given per datapoint, in a datapoint-last layout.
 
     Bz (P, Dj, D+1, N) = ``[A_{n,j}^{-1}, z_{n,j}]`` (zero where frame j is unobserved at n),
     mask_t (P, 1, 1, N) float or None (all observed), log_w (K,), means (P, K, Dj),
     scale_tril (P, K, Dj, Dj) -> ``log pi_i + log N(x_n | mu_{n,i}, Sigma_{n,i})`` (K, N).
     (``z`` and ``Z^mu`` may both be shifted by the same per-frame offset.)
-    ``features``: :func:`_shifted_product_features` of Bz (then one GEMM forms every Gram).
+    ``features``: :func:`_shifted_product_features` of Bz (then two GEMMs form the used
+    entries of every augmented precision).
     ``check``: raise ``ValueError`` when a product precision is not positive definite
     (else NaN propagates; EM checks its log-likelihood instead).
 
@@ -291,18 +327,19 @@ def _thesis_log_prob_soa(Bz: Tensor, mask_t: Tensor | None, log_w: Tensor, means
     D = n - 1
     K = means.shape[1]
     if features is not None:
-        E = features.shape[1]
-        gram = (_packed_weights(means, scale_tril) @ features.view(-1, E * N)).view(K, E, N)
-        _, _, off = _packed_lower(n)
-        if torch.is_grad_enabled() and gram.requires_grad:
-            C = _soa_cholesky(lambda j: gram[:, off[j] : off[j + 1], :], D)
-        else:  # the same left-looking factorisation, inlined (EM's hot loop)
-            C = gram.new_empty(D, K, n, N)
-            for j in range(D):
-                v = gram[:, off[j] : off[j + 1]]
-                for k in range(j):
-                    v = torch.addcmul(v, C[k, :, j:], C[k, :, j : j + 1], value=-1)
-                torch.div(v, v[:, :1].sqrt(), out=C[j, :, j:])
+        F_lam, F_row = features
+        W_lam, W_row = _packed_weights(means, scale_tril)
+        lam = (W_lam @ F_lam.view(F_lam.shape[0], -1)).view(K, -1, N)  # (K, D (D+1)/2, N)
+        row = (W_row @ F_row.view(F_row.shape[0], -1)).view(K, D, N)  # (K, D, N)
+        if torch.is_grad_enabled() and (lam.requires_grad or row.requires_grad):
+            _, _, off = _packed_lower(D)
+            C = _soa_cholesky(lambda j: torch.cat([lam[:, off[j] : off[j + 1]], row[:, j : j + 1]], 1), D)
+        else:  # EM's hot loop: the same quantities by an entrywise LDL^T (fewer, larger operations)
+            half_logdet, maha = _packed_ldl_log_density(lam, row)
+            if check and not bool(torch.isfinite(half_logdet).all()):
+                raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
+            lp = torch.add(half_logdet, maha, alpha=-0.5)
+            return lp.add_((log_w - 0.5 * D * G.LOG_2PI).unsqueeze(-1))
     else:
         eye = torch.eye(Dj, dtype=scale_tril.dtype, device=scale_tril.device)
         L_inv = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)  # (P, K, Dj, Dj)
@@ -363,7 +400,7 @@ class _Observations:
     A_inv: Tensor
     b_local: Tensor
     group_mask: Tensor
-    features: Tensor | None = None
+    features: Tensor | tuple[Tensor, Tensor] | None = None  # product_features (groups) or _shifted_product_features (per datapoint)
     # filled by fit(): fixed during EM
     mask_f: Tensor | None = None  # (N, P) float
     shift: Tensor | None = None  # (1, P, Dj) per-frame mean of the observed projections
