@@ -995,7 +995,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             self.__dict__["_tpgmr_cache"] = (key, params, parts)
         return parts
 
-    def _augmented_gram(self, frames: Frames, order: list[int]) -> Tensor:
+    def _augmented_gram(self, frames: Frames, order: list[int], parts=None) -> Tensor:
         """The augmented product precision of every step, variables ordered ``order + [1]``.
 
         frames (T,) -> (K, T, D+1, D+1). One solve gives ``B = [A^{-1}[:, order], -A^{-1} b]``
@@ -1007,7 +1007,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         n = D + 1
         T = frames.batch_shape[0]
         dtype, dev = self.dtype, self.means.device
-        Lr, _, eye_perm = self._frame_free_parts(tuple(order))
+        Lr, _, eye_perm = parts if parts is not None else self._frame_free_parts(tuple(order))
         all_seen = bool(frames.mask.all())
         A, b = (frames.A, frames.b) if all_seen else (frames.safe_A(), frames.safe_b())
         rhs = torch.cat([eye_perm.expand(T, P, D, D), -b.unsqueeze(-1)], -1)  # (T, P, D, D+1)
@@ -1037,22 +1037,23 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         rest = [d for d in range(D) if d not in o and d not in i]
         Dr = len(rest)
         fr = frames if frames.batch_shape else frames.expand(1)
-        gram = self._augmented_gram(fr, rest + o + i)  # (K, T, n, n)
+        parts = self._frame_free_parts(tuple(rest + o + i))
+        gram = self._augmented_gram(fr, rest + o + i, parts)  # (K, T, n, n)
         n = D + 1
-        _, log_w, _ = self._frame_free_parts(tuple(rest + o + i))
-        jitter = torch.zeros(n, n, dtype=gram.dtype, device=gram.device)
-        jitter[-1, -1] = _AUG_JITTER
-        L, info = torch.linalg.cholesky_ex((gram + jitter).transpose(0, 1))  # (T, K, n, n)
+        log_w = parts[1]
+        gram[..., -1, -1] += _AUG_JITTER  # the constant's pivot (a fresh tensor: in place is safe)
+        L, info = torch.linalg.cholesky_ex(gram.transpose(0, 1))  # (T, K, n, n)
         if bool(info.any()):
             raise ValueError("product precision (observed frames must be jointly full rank): not positive definite")
         o0, i0 = Dr, Dr + Do
         L_oo, L_io, L_1o = L[..., o0:i0, o0:i0], L[..., i0:i0 + Di, o0:i0], L[..., -1, o0:i0]
         L_ii, L_1i = L[..., i0:i0 + Di, i0:i0 + Di], L[..., -1, i0:i0 + Di]
         x = x_in.unsqueeze(-2).unsqueeze(-1)  # (Q, 1, Di, 1)
-        # input marginal: precision L_ii L_ii^T (Schur complement), residual L_ii^T x + l_1i
+        # input marginal: precision L_ii L_ii^T (Schur complement), residual L_ii^T x + l_1i;
+        # h (2.29) up to the constant -Di log(2 pi) / 2, which cancels (a few entries: plain softmax)
         r_in = (L_ii.transpose(-1, -2) @ x).squeeze(-1) + L_1i
-        log_marg = G.half_log_det(L_ii) - 0.5 * (Di * G.LOG_2PI + r_in.square().sum(-1))
-        h = G.softmax(log_w + log_marg, -1)  # (Q, K)
+        logits = torch.add(G.half_log_det(L_ii), r_in.square().sum(-1), alpha=-0.5).add_(log_w)
+        h = torch.softmax(logits, -1)  # (Q, K)
         # conditional: precision L_oo L_oo^T, mean -L_oo^{-T} (L_io^T x + l_1o)
         rhs = (L_io.transpose(-1, -2) @ x).squeeze(-1) + L_1o  # (Q, K, Do)
         eye = torch.eye(Do, dtype=L.dtype, device=L.device)
@@ -1086,7 +1087,8 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         fr = frames if frames.batch_shape else frames.expand(1)
         T = fr.batch_shape[0]
         dtype, dev = self.dtype, self.means.device
-        gram = self._augmented_gram(fr, order)  # (K, T, n, n)
+        parts = self._frame_free_parts(tuple(order))
+        gram = self._augmented_gram(fr, order, parts)  # (K, T, n, n)
         gs = gram.permute(2, 0, 3, 1)  # (col, K, row, T)
         if not (torch.is_grad_enabled() and gram.requires_grad):
             gs = gs.contiguous()
@@ -1105,7 +1107,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         L_ii = C[i0:i0 + Di, :, i0:i0 + Di, :]  # (c, K, r, T)
         r_in = (L_ii * xT).sum(2) + C[i0:i0 + Di, :, n - 1, :]  # (Di, K, Q)
         log_marg = diag[..., i0:i0 + Di].log().sum(-1) - 0.5 * (Di * G.LOG_2PI + r_in.square().sum(0))
-        h = G.softmax(self._frame_free_parts(tuple(order))[1].unsqueeze(-1) + log_marg, 0)  # (K, Q)
+        h = G.softmax(parts[1].unsqueeze(-1) + log_marg, 0)  # (K, Q)
         # conditional: precision L_oo L_oo^T, mean -L_oo^{-T} (L_io^T x + l_1o)
         rhs_o = (C[o0:o0 + Do, :, i0:i0 + Di, :] * xT).sum(2) + C[o0:o0 + Do, :, n - 1, :]  # (Do, K, Q)
         eye_o = torch.eye(Do, dtype=dtype, device=dev)
