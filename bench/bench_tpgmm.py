@@ -18,7 +18,7 @@
     step (one time step, new frames; target <= 0.3 ms).
 
 EM time per iteration is ``(fit with n + n0 iterations - fit with n0 iterations) / n``
-(``tol = 0``), i.e. the cost of one more E+M step without the fit's fixed costs; the
+(``tol = 0``; n = 200 for (a), 30 for (b)), i.e. the cost of one more E+M step without the fit's fixed costs; the
 fixed costs (checks, projection, init) are printed too. Every time is the median of
 ``--repeats`` runs. float64, CPU, ``torch.set_num_threads(--threads)`` (default 1: the
 machine's 2 cores are shared), the same limit for NumPy's BLAS (threadpoolctl).
@@ -206,6 +206,7 @@ def main(argv=None):
     tiny = args.tiny
     repeats = args.repeats or (2 if tiny else 7)
     n, n0 = (3, 1) if tiny else (30, 2)
+    n_a = 3 if tiny else 200  # (a): 0.5 ms/iteration is ~1/10 of a fit's fixed cost; 200 iterations resolve it
     print(f"torch {torch.__version__}, numpy {np.__version__}, threads={torch.get_num_threads()} (torch and NumPy's BLAS), float64, "
           f"{args.clock} clock, median of {repeats} runs{' (--tiny)' if tiny else ''}")
     try:
@@ -217,8 +218,8 @@ def main(argv=None):
 
     # (a) Data2
     X, fr, lengths, source = load_data2(1 if tiny else None)
-    ms, fixed = em_ms_per_iter(X, fr, lengths, 3, n, n0, repeats)
-    ms_t, _ = em_ms_per_iter(X, fr, lengths, 3, n, n0, repeats, e_step="tensor")
+    ms, fixed = em_ms_per_iter(X, fr, lengths, 3, n_a, n0, repeats)
+    ms_t, _ = em_ms_per_iter(X, fr, lengths, 3, n_a, n0, repeats, e_step="tensor")
     print(f"\n(a) EM on {source}: N={X.shape[0]}, P={fr.n_frames}, K=3, D={fr.dim}, frames per datapoint")
     print(f"    thesis E-step: {ms:.3f} ms/iteration (target <= 0.5; Octave release ~1900)  "
           f"[fixed cost of a fit with {n0} iterations: {fixed:.2f} ms]")
