@@ -719,3 +719,15 @@ def test_tpgmr_and_importance_equal_the_literal_formulas(via_model, via_task):
         F_ref = prec_det / prec_det.sum(-1, keepdim=True)
         F = tp.frame_importance(t, frames, i, o)
         torch.testing.assert_close(F, F_ref, atol=1e-10, rtol=1e-8)
+
+
+def test_fit_leaves_no_inference_tensors(data02):
+    # EM's loop runs under torch.inference_mode(); nothing it returns may be an inference
+    # tensor, or autograd on the fitted model (refine, fine-tuning) would fail.
+    X, fr, lengths = data02
+    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=5)
+    tensors = [tp.lower_bound_, tp.log_likelihood_history_, *tp.parameters(), *tp.buffers()]
+    assert not any(t.is_inference() for t in tensors)
+    loss = -tp.score(X, fr, lengths)
+    loss.backward()
+    assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in tp.parameters())

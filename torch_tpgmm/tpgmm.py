@@ -292,7 +292,8 @@ def _packed_weights(means: Tensor, scale_tril: Tensor) -> tuple[Tensor, Tensor]:
         n = Dj + 1
         ci, di = torch.triu_indices(Dj, Dj).tolist()
         flat = [c * n + d for c, d in zip(ci, di)] + [c * n + Dj for c in range(Dj)]
-        idx = _PACKED_WEIGHT_INDEX[key] = torch.tensor(flat, device=means.device)
+        with torch.inference_mode(False):  # a normal tensor even when first built in EM's loop
+            idx = _PACKED_WEIGHT_INDEX[key] = torch.tensor(flat, device=means.device)
     rhs = torch.cat([torch.eye(Dj, dtype=means.dtype, device=means.device).expand(P, K, Dj, Dj),
                      means.unsqueeze(-1)], -1)
     U = torch.linalg.solve_triangular(scale_tril, rhs, upper=False)  # [L^{-1}, L^{-1} Z^mu]
@@ -666,23 +667,26 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         N = resp.shape[-1]
         eps = torch.finfo(resp.dtype).eps
         masked = obs.weight_mask is not None
-        w = resp.unsqueeze(0) * obs.weight_mask if masked else resp.unsqueeze(0).expand(self.n_frames, *resp.shape)
+        def frame_weights():  # (P, K, N): responsibilities restricted to W_j
+            return resp.unsqueeze(0) * obs.weight_mask if masked else resp.unsqueeze(0).expand(self.n_frames, *resp.shape)
+
         if obs.stats is None:  # float32: two-pass covariances as in em_m_step
+            w = frame_weights()
             _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments, component_major=True)
             log_w = (resp.sum(-1) + 10 * eps).log() - math.log(N)
             return log_w, mu, L
         P, _, Dj = obs.centred.shape
         K = resp.shape[0]
         if masked:
+            w = frame_weights()
             S = torch.bmm(w, obs.stats)  # (P, K, Dj + Dj (Dj+1)/2)
             nk = w.sum(-1) + 10 * eps  # (P, K)
             log_w = (resp.sum(-1) + 10 * eps).log() - math.log(N)
-        else:
-            S = (resp @ obs.stats).view(K, P, -1).transpose(0, 1)
-            nk1 = resp.sum(-1) + 10 * eps  # (K,)
-            log_w = nk1.log() - math.log(N)
-            nk = nk1.expand(P, K)
-        Sn = S / nk.unsqueeze(-1)  # weighted first and (packed) second moments
+            Sn = S / nk.unsqueeze(-1)  # weighted first and (packed) second moments
+        else:  # the same moments, the responsibilities normalised before the product
+            nk1 = resp.sum(-1, keepdim=True) + 10 * eps  # (K, 1)
+            log_w = nk1.log().squeeze(-1) - math.log(N)
+            Sn = ((resp / nk1) @ obs.stats).view(K, P, -1).transpose(0, 1)
         mu = Sn[..., :Dj]  # (P, K, Dj)
         S2 = Sn[..., Dj:].index_select(-1, obs.sym_index).view(P, K, Dj, Dj)
         cov = S2 - mu.unsqueeze(-1) * mu.unsqueeze(-2)  # exactly symmetric
@@ -693,7 +697,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         L, info = torch.linalg.cholesky_ex(cov)
         if not bool(torch.cat([ok, info == 0], -1).all()):
             # rare: tight clusters (two passes needed) or a failed factorisation -> the reference path
-            _, mu, L = em_m_step(obs.centred, w, reg_covar, "full", obs.moments, component_major=True)
+            _, mu, L = em_m_step(obs.centred, frame_weights(), reg_covar, "full", obs.moments, component_major=True)
         return log_w, mu, L
 
     def fit(
@@ -770,31 +774,32 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
             else:  # the loop works with centred local means
                 params = (self.log_weights, self.means.detach() - shift, self.scale_tril)
             history, prev, converged, n_iter = [], None, False, 0
-            for it in progress_bar(range(max_iter + 1), progress, "TP-GMM EM"):
-                lp = self._component_log_prob_t(obs, e_step, params, check=False, centred=True)  # (K, N)
-                top = lp.amax(0, keepdim=True)
-                e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()  # floored as in gaussian.logsumexp
-                tot = e.sum(0, keepdim=True)
-                ll = (tot.log() + top).mean()
-                llf = float(ll)
-                if not math.isfinite(llf):
-                    if e_step == "thesis" and obs.Bz is not None:  # raises if a product precision is not PD
-                        self._component_log_prob_t(obs, e_step, params, centred=True)
-                    raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
-                if prev is not None:
-                    history.append(ll)
-                    if abs(llf - prev) < tol:
-                        converged = True
-                prev, last = llf, ll
-                if it == max_iter or converged:
-                    break
-                params = self._m_step(obs, e.div_(tot), reg_covar)
-                n_iter += 1
+            with torch.inference_mode():  # the hot loop: no autograd or version-counter bookkeeping per op
+                for it in progress_bar(range(max_iter + 1), progress, "TP-GMM EM"):
+                    lp = self._component_log_prob_t(obs, e_step, params, check=False, centred=True)  # (K, N)
+                    top = lp.amax(0, keepdim=True)
+                    e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()  # floored as in gaussian.logsumexp
+                    tot = e.sum(0, keepdim=True)
+                    ll = (tot.log() + top).mean()
+                    llf = float(ll)
+                    if not math.isfinite(llf):
+                        if e_step == "thesis" and obs.Bz is not None:  # raises if a product precision is not PD
+                            self._component_log_prob_t(obs, e_step, params, centred=True)
+                        raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
+                    if prev is not None:
+                        history.append(ll)
+                        if abs(llf - prev) < tol:
+                            converged = True
+                    prev, last = llf, ll
+                    if it == max_iter or converged:
+                        break
+                    params = self._m_step(obs, e.div_(tot), reg_covar)
+                    n_iter += 1
             self.set_parameters(params[0], params[1] + shift, params[2])
         self.log_likelihood_history_ = torch.stack(history) if history else torch.empty(0, dtype=X.dtype)
         self.n_iter_ = n_iter
         self.converged_ = converged
-        self.lower_bound_ = last
+        self.lower_bound_ = last.clone()  # a normal tensor (the loop's are inference tensors)
         self.e_step_ = e_step
         return self
 
