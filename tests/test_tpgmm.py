@@ -731,3 +731,19 @@ def test_fit_leaves_no_inference_tensors(data02):
     loss = -tp.score(X, fr, lengths)
     loss.backward()
     assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in tp.parameters())
+
+
+def test_regress_without_grad_returns_normal_tensors_and_keeps_autograd_through_frames(via_task, via_model):
+    # regress under no_grad runs in inference mode internally; its outputs and the cached
+    # frame-free parts must stay usable by autograd (frozen model, gradient w.r.t. frames)
+    tp = copy.deepcopy(via_model).requires_grad_(False)
+    X0, fr0 = via_task.demo(2)
+    t = X0[:, :1]
+    with torch.no_grad():
+        mean0, cov0 = tp.regress(t, fr0, [0], [1, 2])
+    assert not mean0.is_inference() and not cov0.is_inference()
+    b = fr0.b.clone().requires_grad_(True)
+    mean, _ = tp.regress(t, Frames(fr0.A, b, fr0.mask), [0], [1, 2])
+    ((mean - mean0) ** 2).sum().add(mean.sum()).backward()  # the no-grad result used as a target
+    assert b.grad is not None and bool(torch.isfinite(b.grad).all()) and float(b.grad.abs().sum()) > 0
+    torch.testing.assert_close(mean.detach(), mean0)

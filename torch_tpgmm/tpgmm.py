@@ -928,6 +928,15 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         ``"weighted_squared"`` (2.31). Differentiable w.r.t. x_in, A, b and the local
         parameters.
         """
+        if torch.is_grad_enabled():
+            return self._regress(x_in, frames, input_dims, output_dims, covariance_type, return_weights)
+        # no autograd wanted: run under inference mode (less dispatch per operation) and
+        # hand back normal tensors, which callers may still use in later autograd
+        with torch.inference_mode():
+            out = self._regress(x_in, frames, input_dims, output_dims, covariance_type, return_weights)
+        return tuple(t.clone() for t in out)
+
+    def _regress(self, x_in, frames, input_dims, output_dims, covariance_type, return_weights):
         if covariance_type not in COVARIANCE_TYPES:
             raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
         x_in = self._check_query(x_in, frames)
@@ -988,6 +997,16 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         cache = self.__dict__.get("_tpgmr_cache")
         if not recording and cache is not None and cache[0] == key and all(a is b for a, b in zip(cache[1], params)):
             return cache[2]
+        if recording:
+            return self._compute_frame_free_parts(order)
+        # cached: normal tensors (not inference tensors) even when called under inference
+        # mode, since a later call may differentiate w.r.t. frames or inputs through them
+        with torch.inference_mode(False), torch.no_grad():
+            parts = self._compute_frame_free_parts(order)
+        self.__dict__["_tpgmr_cache"] = (key, params, parts)
+        return parts
+
+    def _compute_frame_free_parts(self, order: tuple[int, ...]):
         D, P, K = self.n_features, self.n_frames, self.n_components
         dtype, dev = self.dtype, self.means.device
         L_loc = self.scale_tril
@@ -995,10 +1014,7 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         L_inv = torch.linalg.solve_triangular(L_loc, eye.expand_as(L_loc), upper=False)  # (P, K, Dj, Dj)
         v = L_inv @ self.means.unsqueeze(-1)  # (P, K, Dj, 1): L^{-1} Z^mu
         Lr = torch.cat([L_inv, -v], -1).transpose(1, 2).reshape(P, D * K, D + 1)  # rows (d, k)
-        parts = (Lr, self.log_weights, eye[:, list(order)])
-        if not recording:
-            self.__dict__["_tpgmr_cache"] = (key, params, parts)
-        return parts
+        return Lr, self.log_weights, eye[:, list(order)]
 
     def _augmented_gram(self, frames: Frames, order: list[int], parts=None) -> Tensor:
         """The augmented product precision of every step, variables ordered ``order + [1]``.
