@@ -229,3 +229,24 @@ def test_gradcheck_gmm_regress_wrt_raw_module_parameters():
         return functional_call(wrapper, {f"model.{n}": p for n, p in zip(names, v)}, (x,), strict=True)
 
     assert gradcheck(f, (x, *vals))
+
+
+def test_regress_without_autograd_returns_normal_tensors():
+    # with nothing to differentiate, GMR runs under inference mode internally; its results
+    # must still be usable in later autograd (e.g. as targets)
+    from torch_tpgmm.gmr import regress
+
+    g = torch.Generator().manual_seed(3)
+    K, D = 4, 3
+    w = torch.softmax(torch.randn(K, generator=g, dtype=torch.float64), 0)
+    mu = torch.randn(K, D, generator=g, dtype=torch.float64)
+    A = torch.randn(K, D, D, generator=g, dtype=torch.float64)
+    cov = A @ A.mT + 0.1 * torch.eye(D, dtype=torch.float64)
+    x = torch.linspace(-1, 1, 7, dtype=torch.float64)[:, None]
+    mean0, cov0 = regress(w, mu, cov, x, [0], [1, 2])
+    assert not mean0.is_inference() and not cov0.is_inference()
+    mu_g = mu.clone().requires_grad_(True)
+    mean, _ = regress(w, mu_g, cov, x, [0], [1, 2])
+    ((mean - mean0) ** 2 + mean).sum().backward()
+    assert mu_g.grad is not None and bool(torch.isfinite(mu_g.grad).all())
+    torch.testing.assert_close(mean.detach(), mean0)

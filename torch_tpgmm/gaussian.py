@@ -60,6 +60,11 @@ def logsumexp(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:
     return out if keepdim else out.squeeze(dim)
 
 
+def records_autograd(*tensors) -> bool:
+    """Whether autograd would record an operation on ``tensors`` (non-tensors are skipped)."""
+    return torch.is_grad_enabled() and any(getattr(t, "requires_grad", False) for t in tensors)
+
+
 def softmax(x: Tensor, dim: int) -> Tensor:
     """``softmax`` along ``dim`` with the exponent floor of :func:`logsumexp`."""
     e = (x - x.amax(dim, keepdim=True).detach()).clamp_min(_EXP_FLOOR).exp()

@@ -394,49 +394,51 @@ class GMM(CholeskyMixtureParameters, nn.Module):
             n_iter = torch.zeros(self.batch_shape, dtype=torch.long, device=X.device)
             prev = None
             streamed = features is not None and X.shape[-2] > EM_CHUNK
-            for it in progress_bar(range(max_iter + 1), progress, "EM"):
-                step = resp = None
-                if streamed:
-                    step = em_iteration_streamed(Xc, features, moments, x_sq_max, lw, mu, L, reg_covar)
-                if step is not None:
-                    ll, new_params = step
-                else:
-                    fast = em_e_step_quadratic(features, x_sq_max, lw, mu, L) if features is not None else None
-                    if fast is not None:
-                        resp, ll = fast  # (*b, K, N)
+            with torch.inference_mode():  # the hot loop: no autograd bookkeeping per operation
+                for it in progress_bar(range(max_iter + 1), progress, "EM"):
+                    step = resp = None
+                    if streamed:
+                        step = em_iteration_streamed(Xc, features, moments, x_sq_max, lw, mu, L, reg_covar)
+                    if step is not None:
+                        ll, new_params = step
                     else:
-                        resp, ll = em_e_step(Xc, lw, mu, L, centre=False)
-                        resp = resp.transpose(-1, -2).contiguous()
-                if not bool(torch.isfinite(ll).all()):
-                    raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
-                if prev is not None:
-                    history.append(ll)
-                    newly = active & ((ll - prev).abs() < tol)
-                    prev = ll
-                    active = active & ~newly
-                else:
-                    prev = ll
-                if it == max_iter or not bool(active.any()):
-                    break
-                if step is not None:
-                    lw_new, mu_new, L_new = new_params
-                else:
-                    lw_new, mu_new, L_new = em_m_step(Xc, resp, reg_covar, covariance_type, moments, component_major=True)
-                if batched:  # converged members keep their parameters
-                    a = active
-                    lw = torch.where(a[..., None], lw_new, lw)
-                    mu = torch.where(a[..., None, None], mu_new, mu)
-                    L = torch.where(a[..., None, None, None], L_new, L)
-                else:
-                    lw, mu, L = lw_new, mu_new, L_new
-                n_iter = n_iter + active.long()
+                        fast = em_e_step_quadratic(features, x_sq_max, lw, mu, L) if features is not None else None
+                        if fast is not None:
+                            resp, ll = fast  # (*b, K, N)
+                        else:
+                            resp, ll = em_e_step(Xc, lw, mu, L, centre=False)
+                            resp = resp.transpose(-1, -2).contiguous()
+                    if not bool(torch.isfinite(ll).all()):
+                        raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
+                    if prev is not None:
+                        history.append(ll)
+                        newly = active & ((ll - prev).abs() < tol)
+                        prev = ll
+                        active = active & ~newly
+                    else:
+                        prev = ll
+                    if it == max_iter or not bool(active.any()):
+                        break
+                    if step is not None:
+                        lw_new, mu_new, L_new = new_params
+                    else:
+                        lw_new, mu_new, L_new = em_m_step(Xc, resp, reg_covar, covariance_type, moments, component_major=True)
+                    if batched:  # converged members keep their parameters
+                        a = active
+                        lw = torch.where(a[..., None], lw_new, lw)
+                        mu = torch.where(a[..., None, None], mu_new, mu)
+                        L = torch.where(a[..., None, None, None], L_new, L)
+                    else:
+                        lw, mu, L = lw_new, mu_new, L_new
+                    n_iter = n_iter + active.long()
+            n_iter, active = n_iter.clone(), active.clone()  # normal tensors (the loop's are inference tensors)
             self.set_parameters(lw, mu + shift, L)
         self.log_likelihood_history_ = (
             torch.stack(history) if history else torch.empty(0, *self.batch_shape, dtype=X.dtype)
         )
         self.converged_ = ~active if batched else bool(~active)
         self.n_iter_ = n_iter if batched else int(n_iter)
-        self.lower_bound_ = prev
+        self.lower_bound_ = prev.clone()
         return self
 
     # ------------------------------------------------------------------ gradient refinement
@@ -514,6 +516,13 @@ class GMM(CholeskyMixtureParameters, nn.Module):
         x_in (T, Di) or (*b, T, Di) -> mean (*b, T, Do), covariance (*b, T, Do, Do)
         (and the weights h (*b, T, K) with ``return_weights``).
         """
+        if not G.records_autograd(self.logits, self.means, self.raw_scale_tril, x_in):
+            with torch.inference_mode():  # nothing to differentiate: less dispatch, normal tensors out
+                out = self._regress(x_in, input_dims, output_dims, covariance_type, return_weights)
+            return tuple(t.clone() for t in out)
+        return self._regress(x_in, input_dims, output_dims, covariance_type, return_weights)
+
+    def _regress(self, x_in, input_dims, output_dims, covariance_type, return_weights):
         if covariance_type not in COVARIANCE_TYPES:
             raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
         x_in = torch.as_tensor(x_in)

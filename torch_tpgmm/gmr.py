@@ -221,6 +221,16 @@ def regress(
         raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
     if not torch.is_tensor(x_in):
         raise ValueError("x_in: expected a tensor")
+    if not G.records_autograd(weights, means, covariances, x_in):
+        # nothing to differentiate: inference mode (less dispatch per operation), normal tensors out
+        with torch.inference_mode():
+            out = _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance_type,
+                           return_weights)
+        return tuple(t.clone() for t in out)
+    return _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance_type, return_weights)
+
+
+def _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance_type, return_weights):
     if not bool(torch.isfinite(x_in).all()):
         raise ValueError("x_in: contains NaN or Inf")
     cm = conditional_mixture(weights, means, covariances, input_dims, output_dims)

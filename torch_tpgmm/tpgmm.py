@@ -928,7 +928,8 @@ class TPGMM(CholeskyMixtureParameters, nn.Module):
         ``"weighted_squared"`` (2.31). Differentiable w.r.t. x_in, A, b and the local
         parameters.
         """
-        if torch.is_grad_enabled():
+        if G.records_autograd(self.logits, self.means, self.raw_scale_tril, x_in,
+                              getattr(frames, "A", None), getattr(frames, "b", None)):
             return self._regress(x_in, frames, input_dims, output_dims, covariance_type, return_weights)
         # no autograd wanted: run under inference mode (less dispatch per operation) and
         # hand back normal tensors, which callers may still use in later autograd
