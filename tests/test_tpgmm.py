@@ -148,7 +148,7 @@ def data02_k3_refined(data02, data02_k3):
 def test_data02_issue_target_5_percent_after_reproduction_refinement(data02, data02_k3, data02_k3_refined,
                                                                      record_property):
     # the same K = 3 TP-GMM after refine_reproduction (weight 100, 20 L-BFGS steps from EM):
-    # measured [0.0442, 0.0342, 0.0286, 0.0213], mean log-likelihood 2.624 (EM) -> 2.307.
+    # measured [0.0440, 0.0338, 0.0284, 0.0212], mean log-likelihood 2.624 (EM) -> 2.300.
     X, fr, lengths = data02
     tp = data02_k3_refined
     errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
