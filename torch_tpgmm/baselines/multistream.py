@@ -166,6 +166,15 @@ class MultiStreamGMR(nn.Module):
         per-frame GMR results mapped back to global coordinates; with ``return_frames``
         also those per-frame Gaussians, means (T, P, Do) and covariances (T, P, Do, Do).
         """
+        params = [getattr(self, n, None) for n in ("weights", "means", "covariances")]
+        if G.records_autograd(x_in, getattr(frames, "A", None), getattr(frames, "b", None), *params):
+            return self._regress(x_in, frames, input_dims, output_dims, covariance_type, return_frames)
+        # nothing to differentiate: inference mode as for TP-GMR (a like-for-like timing), normal tensors out
+        with torch.inference_mode():
+            out = self._regress(x_in, frames, input_dims, output_dims, covariance_type, return_frames)
+        return tuple(t.clone() for t in out)
+
+    def _regress(self, x_in, frames, input_dims, output_dims, covariance_type, return_frames):
         from ..gmr import regress as gmr_regress
 
         if not self._fitted:
