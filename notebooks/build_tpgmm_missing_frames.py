@@ -109,6 +109,34 @@ the best parameters seen, so it never ends below EM."""),
     ("code", """em = float(tp.score(task.X, task.frames, task.lengths).detach())
 tp.refine(task.X, task.frames, lengths=task.lengths, steps=5, lr=1.0, optimizer="lbfgs")
 print(f"mean log-likelihood: EM {em:.4f} -> refine {float(tp.score(task.X, task.frames, task.lengths).detach()):.4f}")"""),
+    ("md", """## Likelihood or reproduction
+EM and `refine` maximise the likelihood of the demonstrations; nothing makes TP-GMR pass
+close to each of them. `refine_reproduction` climbs the likelihood minus `weight` times
+the fraction of the output variance that TP-GMR, run on each demonstration from its own
+frames, leaves unexplained. It fits the demonstrations at hand better; whether it
+reproduces the *task* better is a separate question, answered here on new situations
+whose ground truth is known."""),
+    ("code", """import copy
+
+def errors(model, X_all, frames_all):
+    with torch.no_grad():
+        return torch.tensor([rel_rms(model.regress(X[:, :1], fr, [0], [1, 2])[0], X[:, 1:])
+                             for X, fr in zip(X_all, frames_all)])
+
+demos = [task.demo(m) for m in range(task.n_demos)]
+X_new, frames_new8 = via_point_ground_truth(sample_via_point_situations(8, torch.Generator().manual_seed(11)), 100)
+tp_r = copy.deepcopy(tp).refine_reproduction(task.X, task.frames, [0], [1, 2], lengths=task.lengths, steps=10)
+for name, m in [("EM + refine", tp), ("+ refine_reproduction", tp_r)]:
+    e_demo = errors(m, [d[0] for d in demos], [d[1] for d in demos])
+    e_new = errors(m, X_new, frames_new8)
+    print(f"{name:22s} demonstrations: mean {100 * e_demo.mean():.2f} %, worst {100 * e_demo.max():.2f} % | "
+          f"new situations (truth): mean {100 * e_new.mean():.2f} % | "
+          f"log-likelihood {float(m.score(task.X, task.frames, task.lengths).detach()):.3f}")"""),
+    ("md", """On this task, as on PbDlib's Data02 (README), the refined model reproduces the
+demonstrations more closely and new situations less well: with few demonstrations it fits
+them, not the task. It is the tool when the demonstrated movements themselves must be
+replayed closely from their frames; for generalisation, EM's likelihood is the better
+criterion."""),
 ]
 
 
