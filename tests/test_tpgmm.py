@@ -555,7 +555,7 @@ def test_float32(via_task):
     mu32, cov32 = tp32.regress(X[:100, :1], frames.to(torch.float32), T_IN, X_OUT)
     mu64, _ = tp64.regress(via_task.X[:100, :1], frames, T_IN, X_OUT)
     assert mu32.dtype == cov32.dtype == torch.float32
-    assert float((mu32.double() - mu64).abs().max()) < 1e-3
+    assert float((mu32.double() - mu64).abs().max().detach()) < 1e-3
     F = tp32.frame_importance(X[:100, :1], frames.to(torch.float32), T_IN, X_OUT)
     assert F.dtype == torch.float32
     tp32.refine(X, fr, lengths=via_task.lengths, steps=3)
