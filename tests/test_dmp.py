@@ -120,7 +120,7 @@ def test_gmr_beats_wls_for_few_basis_functions():
     rms = {}
     for forcing in ("wls", "gmr1", "gmr2"):
         dmp = tg.DMP(3, 4, forcing=forcing).fit(y, dt)
-        rms[forcing] = float((dmp.rollout(200)[0] - y).pow(2).mean().sqrt())
+        rms[forcing] = float((dmp.rollout(200)[0] - y).pow(2).mean().sqrt().detach())
     assert rms["gmr2"] < rms["gmr1"] < rms["wls"], rms
 
 
