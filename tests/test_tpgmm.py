@@ -747,3 +747,14 @@ def test_regress_without_grad_returns_normal_tensors_and_keeps_autograd_through_
     ((mean - mean0) ** 2).sum().add(mean.sum()).backward()  # the no-grad result used as a target
     assert b.grad is not None and bool(torch.isfinite(b.grad).all()) and float(b.grad.abs().sum()) > 0
     torch.testing.assert_close(mean.detach(), mean0)
+
+
+def test_refine_reproduction_with_missing_frames(via_task, via_model):
+    # frames per datapoint, the via frame unobserved (NaN poses) in two demonstrations
+    assert bool(torch.isnan(via_task.frames.A).any())
+    tp = copy.deepcopy(via_model)
+    before = reproduction_errors(tp, via_task.X, lambda m: via_task.demo(m)[1], via_task.lengths)
+    tp.refine_reproduction(via_task.X, via_task.frames, T_IN, X_OUT, lengths=via_task.lengths, steps=5)
+    after = reproduction_errors(tp, via_task.X, lambda m: via_task.demo(m)[1], via_task.lengths)
+    assert math.isfinite(tp.unexplained_variance_) and float(tp.refine_history_[-1]) > float(tp.refine_history_[0])
+    assert float(after.mean()) < float(before.mean())
