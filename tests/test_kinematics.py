@@ -197,7 +197,8 @@ def test_robots_dir_fallbacks(tmp_path, monkeypatch):
     """Without the env var and without a checkout next to the package, the wheel's package
     data is used; when that is missing too, a clear FileNotFoundError."""
     monkeypatch.delenv("TORCH_TPGMM_ROBOTS", raising=False)
-    monkeypatch.setattr(K, "__file__", str(tmp_path / "torch_tpgmm" / "kinematics.py"))
+    import torch_tpgmm.urdf as U     # robots_dir lives in the URDF module (re-exported by kinematics)
+    monkeypatch.setattr(U, "__file__", str(tmp_path / "torch_tpgmm" / "urdf.py"))
     import importlib.resources as res
     pkg = tmp_path / "pkg"
     (pkg / "robots").mkdir(parents=True)

@@ -22,13 +22,14 @@ _LAZY_ATTRS = {
     "DMP": "torch_tpgmm.dmp",
     "WrappedGMM": "torch_tpgmm.wrapped",
     "SpringDamperSystem": "torch_tpgmm.dynamics",
+    "BimanualSystem": "torch_tpgmm.bimanual",
     "ConvergenceWarning": "torch_tpgmm.exceptions",
     "NotFittedError": "torch_tpgmm.exceptions",
     "set_max_memory": "torch_tpgmm._linalg",
     "get_max_memory": "torch_tpgmm._linalg",
 }
 _LAZY_MODULES = {
-    "gaussian", "gmm", "gmr", "init", "frames", "tpgmm", "dmp", "wrapped", "dynamics",
+    "gaussian", "gmm", "gmr", "init", "frames", "tpgmm", "dmp", "wrapped", "dynamics", "bimanual",
     "baselines", "exceptions", "kinematics", "sim", "plotting", "plotting_tp", "robot_skills", "data", "experiments",
 }
 

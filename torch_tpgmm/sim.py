@@ -21,154 +21,17 @@ Controllers (torques ``tau (n,)``; ``g + c = ID(q, qd, 0)`` from PyBullet's inve
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 
+from .impedance import ImpedanceControl, damping_from_stiffness, stiffness_from_covariance
 from .kinematics import Robot, load_robot, orientation_error
+from .sim_records import Demonstration, Execution, Push, resample
 
 __all__ = ["RobotSim", "Push", "Execution", "Demonstration", "stiffness_from_covariance",
            "damping_from_stiffness", "resample"]
-
-
-# ----------------------------------------------------------------------------------------
-# gains from GMR covariances (3.2.1): stiffness inversely related to the variability
-# ----------------------------------------------------------------------------------------
-def stiffness_from_covariance(covariance, k_range: Tuple[float, float] = (100.0, 2500.0),
-                              reference: Optional[Tuple[float, float]] = None) -> np.ndarray:
-    """Stiffness ``K (T, D, D)`` from GMR output covariances ``covariance (T, D, D)``.
-
-    K_t = V diag(k) V^T with V, lambda the eigenvectors / eigenvalues of the precision
-    Sigma_t^{-1}; the eigenvalues are mapped log-linearly into ``k_range = (k_min, k_max)``
-    (1/s^2, i.e. natural frequencies sqrt(k) of 10-50 rad/s by default):
-    k = k_min (k_max/k_min)^s, s = (log lambda - log lambda_lo) / (log lambda_hi - log lambda_lo),
-    clipped to [0, 1], with (lambda_lo, lambda_hi) = ``reference`` or the smallest / largest
-    precision eigenvalue over the whole trajectory. High precision (low variability) -> stiff.
-    """
-    from .dynamics import precision_eigen, stiffness_from_covariance as _stiffness
-
-    S = np.asarray(getattr(covariance, "detach", lambda: covariance)(), dtype=np.float64)
-    if S.ndim < 2 or S.shape[-1] != S.shape[-2]:
-        raise ValueError(f"covariance: expected (..., D, D), got {S.shape}")
-    if not np.all(np.isfinite(S)):
-        raise ValueError("covariance: contains NaN or Inf")
-    kmin, kmax = map(float, k_range)
-    if not (0 < kmin <= kmax):
-        raise ValueError(f"k_range: expected 0 < k_min <= k_max, got {k_range}")
-    if np.any(np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2))) <= 0):
-        raise ValueError("covariance: not positive definite")
-    cov = torch.from_numpy(S)
-    if reference is None:   # the smallest / largest precision eigenvalue over the whole trajectory
-        lam, _ = precision_eigen(cov)
-        reference = (float(lam.min()), float(lam.max()))
-    # the one implementation of the map lives in the lower layer (dynamics, (3.15) gains)
-    return _stiffness(cov, kmin, kmax, reference, mapping="log").numpy()
-
-
-def damping_from_stiffness(K, zeta: float = 1.0) -> np.ndarray:
-    """D = 2 zeta sqrtm(K) (unit-mass spring-damper, damping ratio zeta per eigen-direction)."""
-    K = np.asarray(K, dtype=np.float64)
-    w, V = np.linalg.eigh(0.5 * (K + np.swapaxes(K, -1, -2)))
-    return 2.0 * zeta * (V * np.sqrt(np.clip(w, 0, None))[..., None, :]) @ np.swapaxes(V, -1, -2)
-
-
-def resample(y, dt_in: float, n_out: int, dt_out: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Reference ``y (T, ...)`` sampled every ``dt_in`` -> position, velocity, acceleration at
-    ``n_out`` times ``k dt_out`` (finite differences on the input grid, then linear
-    interpolation; held constant, with zero velocity/acceleration, after the end)."""
-    y = np.asarray(y, dtype=np.float64)
-    T = y.shape[0]
-    if T < 2:
-        raise ValueError("trajectory: needs at least 2 samples")
-    yd = np.gradient(y, dt_in, axis=0)
-    ydd = np.gradient(yd, dt_in, axis=0)
-    t_in = np.arange(T) * dt_in
-    t_out = np.arange(n_out) * dt_out
-    u = np.clip(t_out / dt_in, 0, T - 1)
-    i0 = np.minimum(np.floor(u).astype(int), T - 2)
-    a = (u - i0).reshape((-1,) + (1,) * (y.ndim - 1))
-    after = (t_out > t_in[-1] + 1e-12).reshape(a.shape)
-    out = []
-    for z, zero_after in ((y, False), (yd, True), (ydd, True)):
-        v = (1 - a) * z[i0] + a * z[i0 + 1]
-        if zero_after:
-            v = np.where(after, 0.0, v)
-        out.append(v)
-    return out[0], out[1], out[2]
-
-
-@dataclass
-class Push:
-    """External force ``force (3,)`` N (world frame) on ``link`` at its frame origin, for
-    ``t_start <= t < t_end`` s."""
-    link: str
-    force: Sequence[float]
-    t_start: float
-    t_end: float
-
-
-@dataclass
-class Execution:
-    """What :meth:`RobotSim.track_joint_trajectory` / :meth:`track_task_trajectory` recorded,
-    one row per simulation step: t (T,), q, qd, tau (T, n), x (T, E, 3) end-link positions,
-    R (T, E, 3, 3) orientations, x_des (T, E, 3) the reference."""
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    tau: np.ndarray
-    x: np.ndarray
-    R: np.ndarray
-    x_des: np.ndarray
-    q_des: Optional[np.ndarray] = None
-
-    @property
-    def tracking_error(self) -> np.ndarray:
-        """Euclidean task-space error per step and end link (T, E) m."""
-        return np.linalg.norm(self.x - self.x_des, axis=-1)
-
-    def tracking_rms(self, t_min: float = 0.0) -> float:
-        """RMS of ``tracking_error`` over the samples with ``t >= t_min`` (m)."""
-        m = self.t >= t_min
-        return float(np.sqrt(np.mean(self.tracking_error[m] ** 2)))
-
-    @property
-    def goal_error(self) -> float:
-        """Distance between the final position and the reference's end (m, max over end links)."""
-        return float(self.tracking_error[-1].max())
-
-
-@dataclass
-class Demonstration:
-    """A kinesthetic-like demonstration sampled every ``dt``: t (T,), q (T, n), pose (T, E, 4, 4)
-    end-link poses, frames ``A (T, P, 3, 3)``, ``b (T, P, 3)`` of the tracked objects (in
-    ``object_names`` order; ready for ``tg.Frames(A, b)``)."""
-    t: np.ndarray
-    q: np.ndarray
-    pose: np.ndarray
-    A: np.ndarray
-    b: np.ndarray
-    object_names: List[str] = field(default_factory=list)
-
-    @property
-    def x(self) -> np.ndarray:
-        return self.pose[..., :3, 3]
-
-
-try:
-    from scipy.linalg import lapack as _LAPACK
-except ImportError:  # pragma: no cover
-    _LAPACK = None
-
-
-def _spd_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Solve A X = B for symmetric positive definite A (LAPACK dposv: Cholesky; ~4x less
-    call overhead than numpy.linalg.solve on 7x7 systems); falls back to a general solve."""
-    if _LAPACK is None:
-        return np.linalg.solve(A, B)
-    _, x, info = _LAPACK.dposv(A, B)
-    return x if info == 0 else np.linalg.solve(A, B)
 
 
 def _quaternion_xyzw(R: np.ndarray) -> list:
@@ -196,7 +59,7 @@ def _pb():
     return pybullet
 
 
-class RobotSim:
+class RobotSim(ImpedanceControl):
     """A robot in its own PyBullet physics client (DIRECT by default).
 
     robot: "wam" | "coman" | a :class:`~torch_tpgmm.kinematics.Robot`.
@@ -403,103 +266,6 @@ class RobotSim:
         """tau = ID(q, qd, qdd* + kp (q* - q) + kd (qd* - qd)); kd default 2 sqrt(kp) (critical)."""
         kd = 2.0 * np.sqrt(kp) if kd is None else kd
         return self.inverse_dynamics(q, qd, qdd_des + kp * (q_des - q) + kd * (qd_des - qd))
-
-    def impedance(self, q, qd, x_des, xd_des=None, xdd_des=None, K=None, D=None, R_des=None,
-                  k_rot: float = 400.0, zeta: float = 1.0, q_rest=None, k_null: float = 25.0,
-                  feedforward: bool = True, orientation: Optional[bool] = None) -> np.ndarray:
-        """Task-space impedance torques (module docstring), one control step.
-
-        x_des, xd_des, xdd_des (E, 3) attractor and its derivatives (the GMR mean); K stiffness
-        (E, 3, 3), (3, 3) or scalar in 1/s^2 (default 900 I); D damping, default
-        ``2 zeta sqrtm(K)`` (pass it precomputed in loops); R_des (E, 3, 3) orientation targets
-        held with gain ``k_rot`` (1/s^2, damping ratio zeta) when ``orientation`` (default: when
-        R_des is given); q_rest (n,) null-space posture (default: current q), gain k_null 1/s^2.
-        feedforward=False: the thesis's (3.15) xdd = K (mu - x) - D xd."""
-        E = len(self.ee_indices)
-        orientation = (R_des is not None) if orientation is None else orientation
-        K6, D6 = self.impedance_gains(K, D, k_rot, zeta, orientation)
-        x_des = np.asarray(x_des, dtype=np.float64).reshape(E, 3)
-        v6 = a6 = None
-        if feedforward and xd_des is not None:
-            v6 = self._task_vector(np.asarray(xd_des, dtype=np.float64).reshape(E, 3), orientation)
-        if feedforward and xdd_des is not None:
-            a6 = self._task_vector(np.asarray(xdd_des, dtype=np.float64).reshape(E, 3), orientation)
-        R_des = None if not orientation else np.broadcast_to(np.asarray(R_des, dtype=np.float64), (E, 3, 3))
-        return self._impedance_core(q, qd, x_des, v6, a6, K6, D6, R_des, q if q_rest is None else q_rest, k_null)
-
-    def _task_vector(self, v: np.ndarray, orientation: bool) -> np.ndarray:
-        """(..., E, 3) translational part -> task vector (..., 6E) [v_e; 0] per end link, or (..., 3E)."""
-        if orientation:
-            v = np.concatenate([v, np.zeros_like(v)], -1)
-        return v.reshape(v.shape[:-2] + (-1,))
-
-    def impedance_gains(self, K=None, D=None, k_rot: float = 400.0, zeta: float = 1.0, orientation: bool = True):
-        """Block task-space gains (m, m), m = 6E (per end link [position; orientation]) or 3E:
-        K (scalar | (3, 3) | (E, 3, 3), 1/s^2, default 900), D default 2 zeta sqrtm(K); the
-        rotational block k_rot I and 2 zeta sqrt(k_rot) I. Accepts (..., ) leading dims on K/D
-        given as (..., E, 3, 3) for whole trajectories."""
-        E = len(self.ee_indices)
-        K = 900.0 if K is None else K
-        K = np.asarray(np.eye(3) * float(K) if np.ndim(K) == 0 else K, dtype=np.float64)
-        if K.shape[-2:] != (3, 3):
-            raise ValueError(f"K: expected a scalar, (3, 3), (E, 3, 3) or (..., E, 3, 3), got {K.shape}")
-        if K.ndim == 2:
-            K = np.broadcast_to(K, (E, 3, 3))
-        elif K.shape[-3] != E:
-            if K.shape[-3] != 1:
-                raise ValueError(f"K: expected {E} end-link blocks, got shape {K.shape}")
-            K = np.broadcast_to(K, K.shape[:-3] + (E, 3, 3))
-        D = damping_from_stiffness(K, zeta) if D is None else np.broadcast_to(np.asarray(D, dtype=np.float64), K.shape)
-        b = 6 if orientation else 3
-        lead = K.shape[:-3]
-        K6 = np.zeros(lead + (b * E, b * E))
-        D6 = np.zeros(lead + (b * E, b * E))
-        for e in range(E):
-            i = b * e
-            K6[..., i:i + 3, i:i + 3] = K[..., e, :, :]
-            D6[..., i:i + 3, i:i + 3] = D[..., e, :, :]
-            if orientation:
-                K6[..., i + 3:i + 6, i + 3:i + 6] = k_rot * np.eye(3)
-                D6[..., i + 3:i + 6, i + 3:i + 6] = 2.0 * zeta * np.sqrt(k_rot) * np.eye(3)
-        return K6, D6
-
-    def _impedance_core(self, q, qd, x_des, v6, a6, K6, D6, R_des, q_rest, k_null):
-        """One impedance step with prepared (m,) task vectors and (m, m) gains; see :meth:`impedance`.
-        Task error per end link [x* - x; 0.5 vee(R* R^T - R R*^T)] (= 0.5 sum_i r_i x r*_i)."""
-        p, body, cid = self.p, self.body, self.cid
-        ql, z = self._to_pb(q), self._zeros_list
-        errs, Js = [], []
-        for e, li in enumerate(self.ee_indices):
-            st = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)
-            jl, ja = p.calculateJacobian(body, li, self._ee_local[e], ql, z, z, physicsClientId=cid)
-            x = st[4]
-            xe = x_des[e]
-            if R_des is None:
-                errs += [xe[0] - x[0], xe[1] - x[1], xe[2] - x[2]]
-                Js += jl
-            else:
-                R = np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
-                errs += [xe[0] - x[0], xe[1] - x[1], xe[2] - x[2], *orientation_error(R, R_des[e]).tolist()]
-                Js += jl + ja
-        Jt = np.array(Js)
-        if not self._same_order:
-            Jt = Jt[:, self._q_of_dof]
-        a = K6 @ np.array(errs) - D6 @ (Jt @ qd if v6 is None else Jt @ qd - v6)
-        if a6 is not None:
-            a = a + a6
-        M = self.mass_matrix(q)
-        bias = self.inverse_dynamics(q, qd, self._zeros)
-        MinvJT = _spd_solve(M, Jt.T)                                       # (n, m)
-        tau0 = M @ (k_null * (q_rest - q) - 2.0 * np.sqrt(k_null) * qd)
-        # J^T Lam (a - J M^-1 tau0) + tau0 = J^T Lam a + N^T tau0, N^T = I - J^T Lam J M^-1
-        F = _spd_solve(Jt @ MinvJT + self._eps_eye(Jt.shape[0]), a - MinvJT.T @ tau0)
-        return Jt.T @ F + tau0 + bias
-
-    def _eps_eye(self, m: int) -> np.ndarray:
-        e = self._eye_cache.get(m)
-        if e is None:
-            e = self._eye_cache[m] = 1e-8 * np.eye(m)
-        return e
 
     # ------------------------------------------------------------------------------ execution
     def _record(self, n_steps, control, x_ref, q_ref=None) -> Execution:

@@ -34,7 +34,8 @@ from typing import Callable, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from ..dynamics import BimanualSystem, SpringDamperSystem, demonstration_attractors
+from ..bimanual import BimanualSystem
+from ..dynamics import SpringDamperSystem, demonstration_attractors
 from ..frames import Frames
 from ..tpgmm import TPGMM
 from ..sim import RobotSim

@@ -1,0 +1,251 @@
+"""Two arms coupled through the other-hand frame (thesis 3.3, (3.16)-(3.19)).
+
+:class:`BimanualSystem`: two hands, each with its own :class:`~torch_tpgmm.dynamics.SpringDamperSystem`
+and TP-GMM whose last candidate frame is the *other hand*, ``A = blockdiag(I_in, R_other)``,
+``b = (0, x_other)`` (3.17)/(3.19), built at every step from the other hand's current state;
+both hands are integrated jointly (semi-implicit Euler, as :mod:`torch_tpgmm.dynamics`), so
+pushing one hand moves the other where the demonstrations coupled them.
+
+Shapes: ``d`` output (position) dimensions, ``Di`` input dimensions, ``D = Di + d``; ``T``
+steps; ``...`` leading dims of independent rollouts.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .dynamics import Rollout, SpringDamperSystem
+from .frames import Frames
+from ._validation import check_positive_int, check_tensor
+
+__all__ = ["BimanualSystem"]
+
+
+class BimanualSystem(nn.Module):
+    """Two spring-damper systems coupled through the other-hand frame (3.16)-(3.19).
+
+    Args:
+        left, right: :class:`SpringDamperSystem` of each hand (same inputs, same ``d``),
+            whose TP-GMM's candidate frame ``other_frame`` (default the last) is the
+            other hand, ``A = blockdiag(I_Di, R_other)``, ``b = (0, x_other)``.
+        other_frame: index of that frame among the P candidate frames.
+
+    The remaining P - 1 frames (box, torso, ...) are given to :meth:`rollout`.
+    """
+
+    def __init__(self, left: SpringDamperSystem, right: SpringDamperSystem, other_frame: int = -1):
+        super().__init__()
+        for name, s in (("left", left), ("right", right)):
+            if not isinstance(s, SpringDamperSystem):
+                raise ValueError(f"{name}: expected a SpringDamperSystem, got {type(s).__name__}")
+        if left.n_inputs != right.n_inputs or left.n_outputs != right.n_outputs:
+            raise ValueError("right: must have the same inputs and outputs as left")
+        if left.model.n_frames != right.model.n_frames:
+            raise ValueError("right: must have as many candidate frames as left")
+        P = left.model.n_frames
+        if isinstance(other_frame, bool) or not isinstance(other_frame, int) or not -P <= other_frame < P:
+            raise ValueError(f"other_frame: expected a frame index in [-{P}, {P}), got {other_frame!r}")
+        self.left, self.right = left, right
+        self.other_frame = other_frame % P
+
+    @property
+    def n_frames(self) -> int:
+        return self.left.model.n_frames
+
+    @classmethod
+    def from_demonstrations(cls, inputs: Tensor, x_left: Tensor, x_right: Tensor, frames: Optional[Frames],
+                            lengths: Sequence[int], dt: float, n_components: int, **options) -> "BimanualSystem":
+        """Fit both hands. inputs (N, Di), x_left, x_right (N, d), frames: the P - 1 shared
+        candidate frames per datapoint (batch (N,)) or None; the other-hand frame is
+        appended as the last frame of each hand. ``options`` go to
+        :meth:`SpringDamperSystem.from_demonstrations` (``n_components`` may be a pair)."""
+        inputs = check_tensor(inputs, "inputs")
+        if inputs.dim() == 1:
+            inputs = inputs.unsqueeze(-1)
+        Ks = n_components if isinstance(n_components, (tuple, list)) else (n_components, n_components)
+        systems = []
+        for x, other, K in ((x_left, x_right, Ks[0]), (x_right, x_left, Ks[1])):
+            oth = cls.other_hand_frames(check_tensor(other, "x_right" if other is x_right else "x_left"), inputs.shape[1])
+            fr = oth if frames is None else Frames.cat([frames, oth], dim="frames")
+            systems.append(SpringDamperSystem.from_demonstrations(inputs, x, fr, lengths, dt, K, **options))
+        return cls(*systems)
+
+    @staticmethod
+    def other_hand_frames(x_other: Tensor, n_inputs: int = 1, rotation: Optional[Tensor] = None) -> Frames:
+        """The other hand as a frame (3.17)/(3.19): x_other (..., d) [, rotation (..., d, d)]
+        -> Frames with batch (...) and one frame, ``A = blockdiag(I_Di, R)``, ``b = (0, x_other)``."""
+        return Frames(*BimanualSystem._other_hand_Ab(x_other, n_inputs, rotation), validate=False)
+
+    @staticmethod
+    def _other_hand_Ab(x_other: Tensor, n_inputs: int, rotation: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+        """A (..., 1, D, D), b (..., 1, D) of the other-hand frame (3.17)/(3.19)."""
+        d = x_other.shape[-1]
+        kw = dict(dtype=x_other.dtype, device=x_other.device)
+        D = n_inputs + d
+        batch = x_other.shape[:-1]
+        A = torch.eye(D, **kw).expand(*batch, 1, D, D)
+        if rotation is not None:
+            batch = torch.broadcast_shapes(batch, rotation.shape[:-2])
+            A = A.expand(*batch, 1, D, D).clone()
+            A[..., 0, n_inputs:, n_inputs:] = rotation
+        b = torch.cat([torch.zeros(*x_other.shape[:-1], n_inputs, **kw), x_other], -1).unsqueeze(-2)
+        return A, b
+
+    def _frames_at(self, fixed: Optional[Frames], n: int, x_other: Tensor, rotation: Optional[Tensor], n_inputs: int):
+        oA, ob = self._other_hand_Ab(x_other, n_inputs, rotation)
+        if fixed is None:
+            return Frames(oA, ob, validate=False)
+        A, b, m = fixed.A, fixed.b, fixed.mask
+        if fixed.batch_shape:  # (..., T): the step's frames
+            A, b, m = A[..., n, :, :, :], b[..., n, :, :], m[..., n, :]
+        batch = torch.broadcast_shapes(A.shape[:-3], oA.shape[:-3], ob.shape[:-2])
+        P1 = A.shape[-3]
+        parts_A = [A.expand(*batch, *A.shape[-3:]), oA.expand(*batch, *oA.shape[-3:])]
+        parts_b = [b.expand(*batch, *b.shape[-2:]), ob.expand(*batch, *ob.shape[-2:])]
+        parts_m = [m.expand(*batch, P1), torch.ones(*batch, 1, dtype=torch.bool, device=m.device)]
+        j = self.other_frame
+        if j != self.n_frames - 1:  # put the other hand at its index
+            order = list(range(P1))
+            order.insert(j, P1)
+            idx = torch.tensor(order, device=A.device)
+            cat = lambda xs, dim: torch.cat(xs, dim).index_select(dim, idx)  # noqa: E731
+        else:
+            cat = torch.cat
+        return Frames(cat(parts_A, -3), cat(parts_b, -2), cat(parts_m, -1), validate=False)
+
+    def rollout(self, n_steps: int, dt: float, frames: Optional[Frames] = None, inputs: Optional[Tensor] = None,
+                x0_left: Optional[Tensor] = None, x0_right: Optional[Tensor] = None,
+                perturbation_left: Optional[Tensor] = None, perturbation_right: Optional[Tensor] = None,
+                rotation_left: Optional[Tensor] = None, rotation_right: Optional[Tensor] = None,
+                substeps: int = 1) -> tuple[Rollout, Rollout]:
+        """Integrate both hands jointly.
+
+        frames: the P - 1 shared candidate frames with batch (T,), (..., T) or () (or None
+        when the other hand is the only frame). inputs (..., T, Di) (default time).
+        x0_left, x0_right (..., d): starts (default, at rest: the midpoint of the two hands'
+        attractors at step 0 from the shared frames only, the other-hand frame left out,
+        and their offset from the other-hand frames; one start given: the other hand's
+        attractor relative to it). perturbation_* (..., T, d): extra accelerations.
+        rotation_* (..., T, d, d): orientation of each hand (its frame's ``R``; default I).
+        At every step each hand's frames are completed with the other hand's *current*
+        position; TP-GMR of both hands, stiffness, and one semi-implicit Euler step of both.
+        Returns (left, right) :class:`Rollout`.
+        """
+        L, R = self.left, self.right
+        n_steps = check_positive_int(n_steps, "n_steps")
+        substeps = check_positive_int(substeps, "substeps")
+        dt = L._check_dt(dt, substeps)
+        R._check_dt(dt, substeps)
+        kw = dict(dtype=L.dtype, device=L.model.means.device)
+        t, inputs = L._step_inputs(n_steps, dt, inputs)
+        if frames is not None:
+            if not isinstance(frames, Frames):
+                raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
+            if frames.n_frames != self.n_frames - 1:
+                raise ValueError(f"frames: expected {self.n_frames - 1} shared frames (the other hand is added), "
+                                 f"got {frames.n_frames}")
+            if frames.batch_shape and frames.batch_shape[-1] != n_steps:
+                raise ValueError(f"frames: leading shape {tuple(frames.batch_shape)} must end with n_steps={n_steps}")
+        elif self.n_frames != 1:
+            raise ValueError(f"frames: the models have {self.n_frames} frames; give the {self.n_frames - 1} shared ones")
+        d, Di = L.n_outputs, L.n_inputs
+        us = []
+        for name, u in (("perturbation_left", perturbation_left), ("perturbation_right", perturbation_right)):
+            if u is not None:
+                u = check_tensor(u, name, L.dtype)
+                if u.dim() < 2 or u.shape[-2:] != (n_steps, d):
+                    raise ValueError(f"{name}: expected (..., {n_steps}, {d}), got {tuple(u.shape)}")
+            us.append(u)
+        rots = []
+        for name, r in (("rotation_left", rotation_left), ("rotation_right", rotation_right)):
+            if r is not None:
+                r = check_tensor(r, name, L.dtype)
+                if r.dim() < 3 or r.shape[-3:] != (n_steps, d, d):
+                    raise ValueError(f"{name}: expected (..., {n_steps}, {d}, {d}), got {tuple(r.shape)}")
+            rots.append(r)
+
+        def regress(system, n, x_other, rot_other, other_observed=True):
+            fr = self._frames_at(frames, n, x_other, None if rot_other is None else rot_other[..., n, :, :], Di)
+            if not other_observed:
+                if self.n_frames == 1:
+                    raise ValueError("x0_left, x0_right: give the starts when the other hand is the only frame")
+                keep = torch.ones(self.n_frames, dtype=torch.bool, device=fr.A.device)
+                keep[self.other_frame] = False
+                fr = Frames(fr.A, fr.b, fr.mask & keep, validate=False)
+            xi = inputs[..., n, :]
+            B = torch.broadcast_shapes(fr.batch_shape, xi.shape[:-1])
+            if not B:  # a single rollout: regress one query
+                mean, cov = system.model.regress(xi.reshape(1, Di), fr.expand(1), system.input_dims, system.output_dims)
+                return mean[0], cov[0]
+            return system.model.regress(xi.expand(*B, Di), fr.expand(*B), system.input_dims, system.output_dims)
+
+        # starts (default): each hand's attractor at step 0, at rest
+        xl = None if x0_left is None else check_tensor(x0_left, "x0_left", L.dtype)
+        xr = None if x0_right is None else check_tensor(x0_right, "x0_right", L.dtype)
+        if xl is None or xr is None:
+            # without the other-hand frame (mask False: the product over the remaining frames,
+            # which anchor the absolute position). Iterating with the other-hand frame would
+            # let the pair drift: the common mode of two mutually coupled hands is only
+            # weakly restored.
+            # Where both are free, the absolute placement (their midpoint) comes from those
+            # frames and the relative placement from the other-hand frames (the mean of the
+            # two hands' predictions of their offset).
+            gl = xl if xl is not None else regress(L, 0, torch.zeros(d, **kw), rots[1], other_observed=False)[0]
+            gr = xr if xr is not None else regress(R, 0, torch.zeros(d, **kw), rots[0], other_observed=False)[0]
+            if xl is None and xr is None:
+                rel = 0.5 * ((gr - regress(L, 0, gr, rots[1])[0]) + (regress(R, 0, gl, rots[0])[0] - gl))
+                mid = 0.5 * (gl + gr)
+                gl, gr = mid - 0.5 * rel, mid + 0.5 * rel
+            elif xl is None:
+                gl = regress(L, 0, xr, rots[1])[0]  # the given hand anchors the other one
+            elif xr is None:
+                gr = regress(R, 0, xl, rots[0])[0]
+            xl, xr = gl, gr
+        for name, v in (("x0_left", xl), ("x0_right", xr)):
+            if v.shape[-1] != d:
+                raise ValueError(f"{name}: expected (..., {d}), got {tuple(v.shape)}")
+        vl, vr = torch.zeros_like(xl), torch.zeros_like(xr)
+        h = dt / substeps
+        rec = {k: [] for k in ("xl", "vl", "al", "yl", "cl", "Kl", "xr", "vr", "ar", "yr", "cr", "Kr")}
+        for n in range(n_steps):  # closed loop: each hand's frames depend on the other's state
+            yl, cl = regress(L, n, xr, rots[1])
+            yr, cr = regress(R, n, xl, rots[0])
+            Kl, Kr = L.stiffness(cl), R.stiffness(cr)
+            ul = None if us[0] is None else us[0][..., n, :]
+            ur = None if us[1] is None else us[1][..., n, :]
+            al = L.acceleration(xl, vl, yl, Kl, ul)
+            ar = R.acceleration(xr, vr, yr, Kr, ur)
+            for k, v in (("xl", xl), ("vl", vl), ("al", al), ("yl", yl), ("cl", cl), ("Kl", Kl),
+                         ("xr", xr), ("vr", vr), ("ar", ar), ("yr", yr), ("cr", cr), ("Kr", Kr)):
+                rec[k].append(v)
+            for s in range(substeps):
+                if s:
+                    al = L.acceleration(xl, vl, yl, Kl, ul)
+                    ar = R.acceleration(xr, vr, yr, Kr, ur)
+                vl, vr = vl + h * al, vr + h * ar
+                xl, xr = xl + h * vl, xr + h * vr
+
+        def stack(key, matrix=False):
+            vals = torch.broadcast_tensors(*rec[key])
+            return torch.stack(vals, -3 if matrix else -2)
+
+        out = []
+        for side in ("l", "r"):
+            out.append(Rollout(x=stack("x" + side), xd=stack("v" + side), xdd=stack("a" + side),
+                               attractor=stack("y" + side), covariance=stack("c" + side, True),
+                               stiffness=stack("K" + side, True), t=t))
+        return out[0], out[1]
+
+    def frames_along(self, rollout_other: Rollout, frames: Optional[Frames], n_inputs: int = 1) -> Frames:
+        """The P candidate frames of one hand along a reproduction, built from the *other*
+        hand's recorded path: rollout_other.x (..., T, d) -> Frames with batch (..., T)
+        (e.g. for ``TPGMM.frame_importance``)."""
+        oth = self.other_hand_frames(rollout_other.x, n_inputs)
+        if frames is None:
+            return oth
+        batch = torch.broadcast_shapes(frames.batch_shape, oth.batch_shape)
+        A = torch.cat([frames.A.expand(*batch, *frames.A.shape[-3:]), oth.A.expand(*batch, *oth.A.shape[-3:])], -3)
+        b = torch.cat([frames.b.expand(*batch, *frames.b.shape[-2:]), oth.b.expand(*batch, *oth.b.shape[-2:])], -2)
+        return Frames(A, b, validate=False)

@@ -1,0 +1,95 @@
+"""What the PyBullet harness records: pushes, executions, demonstrations, and reference resampling.
+
+Plain numpy containers (one row per simulation step) shared by :mod:`torch_tpgmm.sim` and the
+task layer; no PyBullet here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+__all__ = ["Push", "Execution", "Demonstration", "resample"]
+
+
+def resample(y, dt_in: float, n_out: int, dt_out: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reference ``y (T, ...)`` sampled every ``dt_in`` -> position, velocity, acceleration at
+    ``n_out`` times ``k dt_out`` (finite differences on the input grid, then linear
+    interpolation; held constant, with zero velocity/acceleration, after the end)."""
+    y = np.asarray(y, dtype=np.float64)
+    T = y.shape[0]
+    if T < 2:
+        raise ValueError("trajectory: needs at least 2 samples")
+    yd = np.gradient(y, dt_in, axis=0)
+    ydd = np.gradient(yd, dt_in, axis=0)
+    t_in = np.arange(T) * dt_in
+    t_out = np.arange(n_out) * dt_out
+    u = np.clip(t_out / dt_in, 0, T - 1)
+    i0 = np.minimum(np.floor(u).astype(int), T - 2)
+    a = (u - i0).reshape((-1,) + (1,) * (y.ndim - 1))
+    after = (t_out > t_in[-1] + 1e-12).reshape(a.shape)
+    out = []
+    for z, zero_after in ((y, False), (yd, True), (ydd, True)):
+        v = (1 - a) * z[i0] + a * z[i0 + 1]
+        if zero_after:
+            v = np.where(after, 0.0, v)
+        out.append(v)
+    return out[0], out[1], out[2]
+
+
+@dataclass
+class Push:
+    """External force ``force (3,)`` N (world frame) on ``link`` at its frame origin, for
+    ``t_start <= t < t_end`` s."""
+    link: str
+    force: Sequence[float]
+    t_start: float
+    t_end: float
+
+
+@dataclass
+class Execution:
+    """What :meth:`RobotSim.track_joint_trajectory` / :meth:`track_task_trajectory` recorded,
+    one row per simulation step: t (T,), q, qd, tau (T, n), x (T, E, 3) end-link positions,
+    R (T, E, 3, 3) orientations, x_des (T, E, 3) the reference."""
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    tau: np.ndarray
+    x: np.ndarray
+    R: np.ndarray
+    x_des: np.ndarray
+    q_des: Optional[np.ndarray] = None
+
+    @property
+    def tracking_error(self) -> np.ndarray:
+        """Euclidean task-space error per step and end link (T, E) m."""
+        return np.linalg.norm(self.x - self.x_des, axis=-1)
+
+    def tracking_rms(self, t_min: float = 0.0) -> float:
+        """RMS of ``tracking_error`` over the samples with ``t >= t_min`` (m)."""
+        m = self.t >= t_min
+        return float(np.sqrt(np.mean(self.tracking_error[m] ** 2)))
+
+    @property
+    def goal_error(self) -> float:
+        """Distance between the final position and the reference's end (m, max over end links)."""
+        return float(self.tracking_error[-1].max())
+
+
+@dataclass
+class Demonstration:
+    """A kinesthetic-like demonstration sampled every ``dt``: t (T,), q (T, n), pose (T, E, 4, 4)
+    end-link poses, frames ``A (T, P, 3, 3)``, ``b (T, P, 3)`` of the tracked objects (in
+    ``object_names`` order; ready for ``tg.Frames(A, b)``)."""
+    t: np.ndarray
+    q: np.ndarray
+    pose: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    object_names: List[str] = field(default_factory=list)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.pose[..., :3, 3]
