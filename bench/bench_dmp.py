@@ -72,7 +72,7 @@ def main(argv=None):
         print(f"movement_primitives not available ({exc}); absolute times only")
     ours = tg.DMP(D, N, forcing="wls", alpha_x=float(np.log(100.0)), dtype=torch.float64)
     t_fit = median_time(lambda: ours.fit(y, dt), reps)
-    ours.weights.requires_grad_(True)
+    ours.forcing_weights.requires_grad_(True)
 
     def roll():
         return ours.rollout(T)
@@ -117,7 +117,7 @@ def main(argv=None):
     batch = tg.DMP(D, N, forcing="wls", alpha_x=float(np.log(100.0)), batch_shape=(B,), dtype=torch.float64)
     batch.fit(y.expand(B, T, D), dt)
     with torch.no_grad():
-        batch.weights.add_(torch.randn(batch.weights.shape, generator=gen, dtype=torch.float64))
+        batch.forcing_weights.add_(torch.randn(batch.forcing_weights.shape, generator=gen, dtype=torch.float64))
     goal = (y[-1] + 0.05 * torch.randn(B, D, generator=gen, dtype=torch.float64)).requires_grad_(True)
 
     def ours_batch():

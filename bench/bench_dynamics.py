@@ -79,7 +79,7 @@ def bench_dmp_gpr(M: int, T: int, repeats: int) -> None:
 
     def rep_ours():
         with torch.no_grad():
-            ours["y"] = ours["m"].reproduce(fr_new, T, dt)
+            ours["y"] = ours["m"].rollout(fr_new, T, dt)
 
     tt = np.linspace(0, (T - 1) * dt, T)
     Q = qs.numpy()[:, None]

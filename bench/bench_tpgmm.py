@@ -166,14 +166,14 @@ def em_ms_per_iter(X, fr, lengths, K, n, n0, repeats, e_step="thesis"):
 
 def numpy_ms_per_iter(X, fr, lengths, K, n, n0, repeats):
     Xn, A, b = X.numpy(), fr.A.numpy(), fr.b.numpy()
-    R = initialisers.kbins(X.shape[0], K, lengths, dtype=F64).numpy()
+    R = initialisers.kbins(X.shape[0], K, lengths=lengths, dtype=F64).numpy()
     t_long = median_time(lambda: numpy_tpgmm.fit(Xn, A, b, R, n0 + n), repeats)
     t_short = median_time(lambda: numpy_tpgmm.fit(Xn, A, b, R, n0), repeats)
     return 1e3 * (t_long - t_short) / n
 
 
 def check_same_parameters(X, fr, lengths, K, n_iter=10):
-    R = initialisers.kbins(X.shape[0], K, lengths, dtype=F64).numpy()
+    R = initialisers.kbins(X.shape[0], K, lengths=lengths, dtype=F64).numpy()
     tp = TPGMM(K, fr.n_frames, fr.dim, dtype=F64).fit(X, fr, lengths=lengths, max_iter=n_iter, tol=0)
     # the fit keeps its best iterate: the reference after as many M-steps
     best = int(tp.log_likelihood_history_.argmax())

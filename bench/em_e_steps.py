@@ -92,7 +92,7 @@ def data02(path, max_iter):
             X = torch.cat([Xs[m] for m in tr])
             fr = tg.Frames(A[tr], b[tr])
             m, cpu = fit(3, 2, 3, X, fr, [200] * 3, e_step, nic, max_iter)
-            acc["train"] += float(m.score(X, fr, [200] * 3)) / 4
+            acc["train"] += float(m.score(X, fr, lengths=[200] * 3)) / 4
             ft = tg.Frames(A[held], b[held])
             acc["ll"] += float(m.score(Xs[held], ft)) / 4
             mu, _ = m.regress(Xs[held][:, T_IN], ft, T_IN, X_OUT)
@@ -109,7 +109,7 @@ def data02(path, max_iter):
         m, cpu = fit(3, 2, 3, X, fr, [200] * 4, e_step, nic, max_iter)
         err = sum(rms(m.regress(Xs[j][:, T_IN], tg.Frames(A[j], b[j]), T_IN, X_OUT)[0], Xs[j][:, X_OUT])
                   for j in range(4)) / 4
-        out.append(row("Data02 (4 demos, own frames)", e_step, nic, m, cpu, float(m.score(X, fr, [200] * 4)), None, err))
+        out.append(row("Data02 (4 demos, own frames)", e_step, nic, m, cpu, float(m.score(X, fr, lengths=[200] * 4)), None, err))
     return out
 
 
@@ -131,7 +131,7 @@ def big(max_iter, N=4000, P=8, D=7, K=20):
     out = []
     for e_step, nic in CONFIGS:
         m, cpu = fit(K, P, D, X, fr, [T] * M, e_step, nic, max_iter)
-        out.append(row(f"P={P}, D={D}, K={K}, N={N}", e_step, nic, m, cpu, float(m.score(X, fr, [T] * M)), None, None))
+        out.append(row(f"P={P}, D={D}, K={K}, N={N}", e_step, nic, m, cpu, float(m.score(X, fr, lengths=[T] * M)), None, None))
     return out
 
 

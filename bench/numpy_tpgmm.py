@@ -95,7 +95,7 @@ def _self_check(tiny: bool) -> None:
     task = reaching_task(n_demos=3 if tiny else 5, n_steps=50 if tiny else 200, moving=True)
     X, fr, L = task.X, task.frames, task.lengths
     K, n_iter = 4, 10
-    R = initialisers.kbins(X.shape[0], K, L, dtype=torch.float64).numpy()
+    R = initialisers.kbins(X.shape[0], K, lengths=L, dtype=torch.float64).numpy()
     (pi, mu, sig), _ = fit(X.numpy(), fr.A.numpy(), fr.b.numpy(), R, n_iter)
     tp = TPGMM(K, 2, 3, dtype=torch.float64).fit(X, fr, lengths=L, max_iter=n_iter, tol=0)
     err = max(np.abs(pi - tp.weights.detach().numpy()).max(), np.abs(mu - tp.means.detach().numpy()).max(),

@@ -133,7 +133,7 @@ def _run(out, quick, seed, radius, steps, plot):
     fr_demo = _stack_frames(dframes, lengths)
     model.fit(X, fr_demo, init="kbins", max_iter=200, tol=1e-6, reg_covar=1e-5, lengths=lengths, e_step="thesis")
     before = copy.deepcopy(model)
-    ll0 = float(model.score(X, fr_demo, lengths).detach())
+    ll0 = float(model.score(X, fr_demo, lengths=lengths).detach())
     starts = np.r_[0, np.cumsum(lengths)[:-1]]
     idx = np.concatenate([s0 + np.arange(0, n, LL_SUB) for s0, n in zip(starts, lengths)])
     X_ll, len_ll = X[idx], [len(range(0, n, LL_SUB)) for n in lengths]
@@ -173,12 +173,12 @@ def _run(out, quick, seed, radius, steps, plot):
         x = reproduce_model(model)
         lt = task_loss(x)
         keep = (((x - x_ref) * torch.tensor([1.0, 1.0, 1.0, 0.1], dtype=DT)) ** 2).sum(-1).mean()
-        return lt + W_KEEP * keep - W_LL * model.score(X_ll, fr_demo, len_ll), lt
+        return lt + W_KEEP * keep - W_LL * model.score(X_ll, fr_demo, lengths=len_ll), lt
 
     t1 = time.perf_counter()
     hist = finetune_parameters([model.means], objective, steps=steps or (100 if quick else 300), lr=LR)
     t_finetune = time.perf_counter() - t1
-    ll1 = float(model.score(X, fr_demo, lengths).detach())
+    ll1 = float(model.score(X, fr_demo, lengths=lengths).detach())
     with torch.no_grad():
         model_clear_train = head_clearance(reproduce_model(model, grad=False), c_train[:, None], radius,
                                            HEAD_WIDTH).min(-1).values

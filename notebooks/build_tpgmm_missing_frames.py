@@ -51,7 +51,7 @@ Each panel shows the data projected in one frame, `z = A^{-1}(x - b)`, and the l
 Gaussians `Z^mu_{i,j}, Z^Sigma_{i,j}`. The via frame has data from 4 demonstrations only,
 yet gets its parameters from them: its Gaussian at mid-movement is small (the via point),
 those far from it are wide."""),
-    ("code", """fig, axes = pt.plot_demos_in_frames(tp, task.X, task.frames, task.lengths, frame_labels=["robot", "via", "goal"])
+    ("code", """fig, axes = pt.plot_demos_in_frames(tp, task.X, task.frames, lengths=task.lengths, frame_labels=["robot", "via", "goal"])
 fig.tight_layout()"""),
     ("md", """## Fig. 4.4: reproductions in new situations, with and without the via frame
 New via and goal poses; the ground-truth movement of each situation is known
@@ -106,9 +106,9 @@ print("importance rows sum to 1:", bool(torch.allclose(F.sum(-1), torch.ones(100
 With two or more frames the thesis's M-step does not maximise the product likelihood
 exactly (design.md, "Two E-steps"); `refine` climbs it by gradient (here L-BFGS) and keeps
 the best parameters seen, so it never ends below EM."""),
-    ("code", """em = float(tp.score(task.X, task.frames, task.lengths).detach())
+    ("code", """em = float(tp.score(task.X, task.frames, lengths=task.lengths).detach())
 tp.refine(task.X, task.frames, lengths=task.lengths, steps=5, lr=1.0, optimizer="lbfgs")
-print(f"mean log-likelihood: EM {em:.4f} -> refine {float(tp.score(task.X, task.frames, task.lengths).detach()):.4f}")"""),
+print(f"mean log-likelihood: EM {em:.4f} -> refine {float(tp.score(task.X, task.frames, lengths=task.lengths).detach()):.4f}")"""),
     ("md", """## Likelihood or reproduction
 EM and `refine` maximise the likelihood of the demonstrations; nothing makes TP-GMR pass
 close to each of them. `refine_reproduction` climbs the likelihood minus `weight` times
@@ -131,7 +131,7 @@ for name, m in [("EM + refine", tp), ("+ refine_reproduction", tp_r)]:
     e_new = errors(m, X_new, frames_new8)
     print(f"{name:22s} demonstrations: mean {100 * e_demo.mean():.2f} %, worst {100 * e_demo.max():.2f} % | "
           f"new situations (truth): mean {100 * e_new.mean():.2f} % | "
-          f"log-likelihood {float(m.score(task.X, task.frames, task.lengths).detach()):.3f}")"""),
+          f"log-likelihood {float(m.score(task.X, task.frames, lengths=task.lengths).detach()):.3f}")"""),
     ("md", """On this task, as on PbDlib's Data02 (README), the refined model reproduces the
 demonstrations more closely and new situations less well: with few demonstrations it fits
 them, not the task. It is the tool when the demonstrated movements themselves must be

@@ -35,12 +35,12 @@ print("SHMM principal angles (deg):", ang.tolist())
 n = 12
 vh = torch.rand(n, 2, generator=machine[-1], dtype=ts.DT) * 2 - 1
 Xh = torch.cat([ts._sample(machine, vh[s], 1, T) for s in range(n)])
-v_hat = model.estimate_style(Xh, [T] * n)
+v_hat = model.estimate_style(Xh, lengths=[T] * n)
 Om = torch.cat([model.styles_, torch.ones(10, 1, dtype=ts.DT)], -1)
 pred = torch.cat([v_hat, torch.ones(n, 1, dtype=ts.DT)], -1) @ torch.linalg.lstsq(Om, v_true).solution
 print("SHMM held-out style correlations:", [float(torch.corrcoef(torch.stack([pred[:, k], vh[:, k]]))[0, 1]) for k in range(2)])
 s = StyleHMM(4, 2, 3, entropy_prior=0.0, cross_entropy_prior=0.0).fit(Xd, frd, lengths=ld, max_iter=15, tol=0)
-h = HMM(4, 3).fit(Xd, ld, max_iter=15, tol=0)
+h = HMM(4, 3).fit(Xd, lengths=ld, max_iter=15, tol=0)
 ref = HMM.from_parameters(s.init_probs, s.transitions, s.means, s.covariances, topology="left-right")
 print("SHMM no priors vs HMM: max history diff", float((torch.tensor(s.log_likelihood_history_) - torch.tensor(h.log_likelihood_history_)).abs().max()),
-      " v=0 log-lik diff", float((s.log_likelihood(Xd, ld) - ref.log_likelihood(Xd, ld)).abs().max()))
+      " v=0 log-lik diff", float((s.log_likelihood(Xd, lengths=ld) - ref.log_likelihood(Xd, lengths=ld)).abs().max()))

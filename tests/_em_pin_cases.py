@@ -57,7 +57,7 @@ def case_wrapped(dtype):
 
 def case_hmm(dtype):
     X, lengths = _demos_txy()
-    m = HMM(5, 3).fit(X.to(dtype), lengths, max_iter=30)
+    m = HMM(5, 3).fit(X.to(dtype), lengths=lengths, max_iter=30)
     return _params(m)
 
 

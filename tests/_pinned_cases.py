@@ -98,8 +98,8 @@ def compute() -> dict[str, torch.Tensor]:
         out[f"{tag}/regress/rest/mean"], out[f"{tag}/regress/rest/cov"] = mu, cov
         w, pm, pc = tp.product_parameters(fr_new[:50])
         out[f"{tag}/product/means"], out[f"{tag}/product/cov"] = pm.detach(), pc.detach()
-        out[f"{tag}/log_prob"] = tp.log_prob(X, cases["point"], lengths).detach()
-        out[f"{tag}/log_prob_demo"] = tp.log_prob(X, cases["demo"], lengths).detach()
+        out[f"{tag}/log_prob"] = tp.log_prob(X, cases["point"], lengths=lengths).detach()
+        out[f"{tag}/log_prob_demo"] = tp.log_prob(X, cases["demo"], lengths=lengths).detach()
     return out
 
 

@@ -37,7 +37,7 @@ def test_gmr1_equal_priors_variances_equals_normalised_rbf(phase_factor):
     sigma = 0.07
     with torch.no_grad():
         wls.widths.fill_(sigma)
-        wls.weights.copy_(w)
+        wls.forcing_weights.copy_(w)
     gmr = tg.DMP(D, N, forcing="gmr1", phase_factor=phase_factor, dtype=DT64)
     means = torch.cat([wls.centres[:, None], w], -1)
     var = torch.cat([torch.full((1,), sigma**2, dtype=DT64), torch.full((D,), 3.0, dtype=DT64)])
@@ -72,7 +72,7 @@ def test_wls_matches_closed_form_5_6():
         X = x[:, None]
         Gm = torch.diag(psi)
         wi = torch.linalg.solve(X.T @ Gm @ X, X.T @ Gm @ f)  # (5.6)
-        torch.testing.assert_close(dmp.weights[i], wi[0], rtol=1e-7, atol=0)
+        torch.testing.assert_close(dmp.forcing_weights[i], wi[0], rtol=1e-7, atol=0)
 
 
 def test_wls_masked_member_gets_zero_weights_not_nan():
@@ -298,10 +298,10 @@ def test_gradcheck_rollout_wls_weights_goal_start_tau():
     from torch.func import functional_call
 
     def fn(weights, goal, y0, tau):
-        out = functional_call(dmp, {"weights": weights}, (25,), {"y0": y0, "goal": goal, "tau": tau})
+        out = functional_call(dmp, {"forcing_weights": weights}, (25,), {"y0": y0, "goal": goal, "tau": tau})
         return out[0], out[1]
 
-    args = (dmp.weights.detach().clone().requires_grad_(), dmp.goal.clone().requires_grad_(),
+    args = (dmp.forcing_weights.detach().clone().requires_grad_(), dmp.goal.clone().requires_grad_(),
             dmp.y0.clone().requires_grad_(), dmp.tau.clone().requires_grad_())
     assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-5, rtol=1e-4)
 

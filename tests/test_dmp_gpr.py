@@ -58,7 +58,7 @@ def test_reproduces_training_demonstrations():
     model = DMPGPR(2, 2, noise_std=1e-4, optimize_noise=False, gp_steps=30).fit(X, frames, lengths=lengths, dt=DT)
     assert model.time_dim is None and model.database.shape == (4, model.n_theta)
     for (y, A, b), dmp in zip(parts, model.dmps):
-        rep = model.reproduce(tg.Frames(A, b), y.shape[0], DT)
+        rep = model.rollout(tg.Frames(A, b), y.shape[0], DT)
         own, _, _ = dmp.rollout(y.shape[0], DT)  # the demonstration's own WLS DMP
         assert rep.shape == y.shape and torch.isfinite(rep).all()
         assert rms(rep, own) < 1e-5  # the GP interpolates its database: measured 5e-7
@@ -69,7 +69,7 @@ def test_interpolates_between_two_demonstrations():
     X, frames, lengths, _ = dataset([0.0, 1.0])
     model = DMPGPR(2, 2, gp_steps=30).fit(X, frames, lengths=lengths, dt=DT)  # default: marginal likelihood incl. noise
     y_half, A, b = family(0.5)
-    rep = model.reproduce(tg.Frames(A, b), y_half.shape[0], DT)
+    rep = model.rollout(tg.Frames(A, b), y_half.shape[0], DT)
     # the DMP parameters are linear in the trajectory and the family is linear in q,
     # and a 2-point GP's mean at the midpoint is the mean of its outputs
     assert rms(rep, own_dmp(y_half)) < 1e-6  # measured 8e-10 (the truth itself: 0.0125, the DMP's own error)
@@ -82,21 +82,21 @@ def test_time_column_detected_and_regenerated():
     model = DMPGPR(2, 3, gp_steps=20).fit(X, frames, lengths=lengths, dt=DT)
     assert model.time_dim == 0 and model.n_dims == 2
     y, A, b = parts[1]
-    rep = model.reproduce(tg.Frames(A, b), 100, DT)
+    rep = model.rollout(tg.Frames(A, b), 100, DT)
     assert rep.shape == (100, 3)
     assert torch.allclose(rep[:, 0], y[:, 0])
     assert rms(rep[:, 1:], y[:, 1:]) < 0.02
-    batch = model.reproduce(tg.Frames(torch.stack([p[1] for p in parts]), torch.stack([p[2] for p in parts])), 100, DT)
+    batch = model.rollout(tg.Frames(torch.stack([p[1] for p in parts]), torch.stack([p[2] for p in parts])), 100, DT)
     assert batch.shape == (3, 100, 3) and torch.allclose(batch[1], rep)
     none = DMPGPR(2, 3, gp_steps=0, time_dim=None).fit(X, frames, lengths=lengths, dt=DT)
-    assert none.time_dim is None and none.reproduce(tg.Frames(A, b), 100, DT).shape == (100, 3)
+    assert none.time_dim is None and none.rollout(tg.Frames(A, b), 100, DT).shape == (100, 3)
 
 
 def test_float32_and_override_start():
     X, frames, lengths, parts = dataset([0.0, 0.5, 1.0], dtype=torch.float32)
     model = DMPGPR(2, 2, gp_steps=10).fit(X, frames, lengths=lengths, dt=DT)
     y, A, b = parts[2]
-    rep = model.reproduce(tg.Frames(A, b), 100, DT, y0=torch.tensor([0.1, -0.1]))
+    rep = model.rollout(tg.Frames(A, b), 100, DT, y0=torch.tensor([0.1, -0.1]))
     assert rep.dtype == torch.float32 and torch.isfinite(rep).all()
     assert torch.allclose(rep[0], torch.tensor([0.1, -0.1]), atol=1e-5)
     assert rms(rep[-10:], y[-10:]) < 0.03  # still reaches the goal
@@ -107,14 +107,14 @@ def test_gradient_through_task_parameters():
     model = DMPGPR(2, 2, n_basis=8, gp_steps=10).fit(X, frames, lengths=lengths, dt=DT)
     _, A, b = parts[1]
     bb = b.clone().requires_grad_()
-    assert torch.autograd.gradcheck(lambda bb: model.reproduce(tg.Frames(A, bb), 10, DT), (bb,))
+    assert torch.autograd.gradcheck(lambda bb: model.rollout(tg.Frames(A, bb), 10, DT), (bb,))
 
 
 def test_bad_input():
     X, frames, lengths, parts = dataset([0.0, 1.0], T=40)
     m = DMPGPR(2, 2, gp_steps=0)
     with pytest.raises(ValueError, match="frames"):
-        m.reproduce(tg.Frames(parts[0][1], parts[0][2]), 10, DT)
+        m.rollout(tg.Frames(parts[0][1], parts[0][2]), 10, DT)
     with pytest.raises(ValueError, match="dt"):
         m.fit(X, frames, lengths=lengths, dt=-0.1)
     with pytest.raises(ValueError, match="dt"):
@@ -135,8 +135,8 @@ def test_bad_input():
         DMPGPR(2, 2, n_basis=0)
     m.fit(X, frames, lengths=lengths, dt=DT)
     with pytest.raises(ValueError, match="n_steps"):
-        m.reproduce(tg.Frames(parts[0][1], parts[0][2]), 0, DT)
+        m.rollout(tg.Frames(parts[0][1], parts[0][2]), 0, DT)
     with pytest.raises(ValueError, match="y0"):
-        m.reproduce(tg.Frames(parts[0][1], parts[0][2]), 10, DT, y0=torch.zeros(3))
-    out = m.reproduce(tg.Frames(parts[0][1], parts[0][2] + 5.0), 10, DT)  # far extrapolation: finite
+        m.rollout(tg.Frames(parts[0][1], parts[0][2]), 10, DT, y0=torch.zeros(3))
+    out = m.rollout(tg.Frames(parts[0][1], parts[0][2] + 5.0), 10, DT)  # far extrapolation: finite
     assert torch.isfinite(out).all()

@@ -41,8 +41,8 @@ def _fits():
     Xw = torch.stack([phase % (2 * math.pi), torch.sin(phase)], -1)
     w = tg.WrappedGMM(4, 2, periods=[2 * math.pi, 0]).fit(Xw)
     out.append(("WrappedGMM", w, w.score(Xw)))
-    h = HMM(5, 3).fit(X, lengths)
-    out.append(("HMM", h, h.score(X, lengths)))
+    h = HMM(5, 3).fit(X, lengths=lengths)
+    out.append(("HMM", h, h.score(X, lengths=lengths)))
     readme = reaching_task(n_demos=6, n_steps=200, moving=True)  # the README example
     for e_step in ("thesis", "tensor"):
         t = tg.TPGMM(6, 2, 3).fit(readme.X, readme.frames, lengths=readme.lengths, e_step=e_step, max_iter=300)
@@ -91,7 +91,7 @@ def test_large_tpgmm_p8_d7_k20_returns_its_best():
     fr = tg.Frames(Q, b)
     m = _quiet(tg.TPGMM(20, P, D).fit, X, fr, lengths=[T] * M, max_iter=15)
     h = m.log_likelihood_history_
-    assert float(m.score(X, fr, [T] * M)) == pytest.approx(float(h.max()), rel=1e-12)
+    assert float(m.score(X, fr, lengths=[T] * M)) == pytest.approx(float(h.max()), rel=1e-12)
 
 
 # ------------------------------------------------------------------ stopping and warnings
@@ -178,7 +178,7 @@ def test_n_init_for_tpgmm_hmm_pgmm():
     assert float(many.best_log_likelihood_) >= float(one.best_log_likelihood_)
     X, lengths = _demos_txy()
     h = _quiet(HMM(4, 3, topology="ergodic").fit, X, lengths, init="random", seed=0, n_init=2, max_iter=20)
-    assert float(h.score(X, lengths)) == pytest.approx(float(h.log_likelihood_history_.max()), rel=1e-12)
+    assert float(h.score(X, lengths=lengths)) == pytest.approx(float(h.log_likelihood_history_.max()), rel=1e-12)
     p = _quiet(PGMM(3, 2, 3).fit, task.X, task.frames, init="random", seed=0, n_init=2, max_iter=20)
     assert float(p.score(task.X, task.frames)) == pytest.approx(float(p.log_likelihood_history_.max()), rel=1e-12)
 

@@ -55,4 +55,4 @@ def test_thesis_e_step_returns_the_best_iterate_of_the_old_loop():
         at_best = fit(best)
         assert torch.equal(m.means, at_best.means) and torch.equal(m.raw_scale_tril, at_best.raw_scale_tril)
         assert m.best_log_likelihood_.item() == h.max().item()
-        assert m.score(X, fr, lengths).item() == pytest.approx(h.max().item(), rel=1e-12)
+        assert m.score(X, fr, lengths=lengths).item() == pytest.approx(h.max().item(), rel=1e-12)

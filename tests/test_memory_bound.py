@@ -149,10 +149,10 @@ def test_e_steps_chunked_are_bit_identical(monkeypatch, per_demo):
     full = tg.TPGMM(K, P, D, dtype=torch.float64).fit(X, fr, **kw)
     with max_memory(1):
         part = tg.TPGMM(K, P, D, dtype=torch.float64).fit(X, fr, **kw)
-        lp = part.log_prob(X, fr, lengths)
+        lp = part.log_prob(X, fr, lengths=lengths)
     assert torch.equal(full.log_likelihood_history_, part.log_likelihood_history_)
     assert torch.equal(full.means, part.means) and torch.equal(full.covariances, part.covariances)
-    assert torch.equal(full.log_prob(X, fr, lengths), lp)
+    assert torch.equal(full.log_prob(X, fr, lengths=lengths), lp)
 
 
 def test_long_reproduction_peak_rss_is_bounded():

@@ -36,12 +36,12 @@ def test_reproduces_training_demonstrations():
         X, frames, lengths=lengths, dt=DT)
     assert model.n_styles_ == 2  # rank-2 forces: J = 2 even with energy = 1
     for m, (y, A, b) in enumerate(parts):
-        rep = model.reproduce(tg.Frames(A, b), y.shape[0], DT)
+        rep = model.rollout(tg.Frames(A, b), y.shape[0], DT)
         assert rep.shape == y.shape and torch.isfinite(rep).all()
         assert rms(rep, own_dmp(y)) < 1e-5  # measured 6e-7
         assert rms(rep, y) < 0.02  # the WLS DMP's own error (0.010-0.015)
         # the demonstration's own style gives the same movement
-        own = model.reproduce(tg.Frames(A, b), y.shape[0], DT, style=model.styles[m])
+        own = model.rollout(tg.Frames(A, b), y.shape[0], DT, style=model.styles[m])
         assert rms(own, rep) < 1e-3
 
 
@@ -53,7 +53,7 @@ def test_interpolates_between_two_demonstrations_and_unequal_lengths():
     model = ParametricDMP(2, 2, gp_steps=20).fit(X, frames, lengths=[100, 130], dt=DT)
     assert model.basis_targets.shape[1] == 100  # C of the nominal (median -> the shorter one)
     y_half, A, b = family(0.5, T=115)  # the mean duration
-    rep = model.reproduce(tg.Frames(A, b), 115, DT)
+    rep = model.rollout(tg.Frames(A, b), 115, DT)
     assert rms(rep, own_dmp(y_half)) < 5e-3
     assert rms(rep, y_half) < 0.02
     assert rms(rep, y_half) < 0.15 * rms(family(0.0, T=115)[0], y_half)
@@ -64,7 +64,7 @@ def test_time_column_and_float32():
     model = ParametricDMP(2, 3, gp_steps=10).fit(X, frames, lengths=lengths, dt=DT)
     assert model.time_dim == 0
     y, A, b = parts[1]
-    rep = model.reproduce(tg.Frames(A, b), 100, DT)
+    rep = model.rollout(tg.Frames(A, b), 100, DT)
     assert rep.dtype == torch.float32 and rep.shape == (100, 3)
     assert rms(rep[:, 1:], y[:, 1:]) < 0.02
 
@@ -79,7 +79,7 @@ def test_bad_input():
         ParametricDMP(2, 2, nominal=7).fit(X, frames, lengths=lengths, dt=DT)
     m = ParametricDMP(2, 2, gp_steps=0)
     with pytest.raises(ValueError, match="frames"):
-        m.reproduce(tg.Frames(parts[0][1], parts[0][2]), 10, DT)
+        m.rollout(tg.Frames(parts[0][1], parts[0][2]), 10, DT)
     with pytest.raises(ValueError, match="dt"):
         m.fit(X, frames, lengths=lengths, dt=float("nan"))
     Xi = X.clone()
@@ -90,8 +90,8 @@ def test_bad_input():
         m.fit(X, frames, lengths=[80], dt=DT)
     m.fit(X, frames, lengths=lengths, dt=DT)
     with pytest.raises(ValueError, match="style"):
-        m.reproduce(tg.Frames(parts[0][1], parts[0][2]), 10, DT, style=torch.zeros(5))
-    out = m.reproduce(tg.Frames(parts[0][1], parts[0][2] - 4.0), 40, DT)
+        m.rollout(tg.Frames(parts[0][1], parts[0][2]), 10, DT, style=torch.zeros(5))
+    out = m.rollout(tg.Frames(parts[0][1], parts[0][2] - 4.0), 40, DT)
     assert torch.isfinite(out).all()
 
 
@@ -103,7 +103,7 @@ def test_exports_and_gradient_through_task_parameters():
     model = ParametricDMP(2, 2, n_basis=8, gp_steps=10).fit(X, frames, lengths=lengths, dt=DT)
     _, A, b = parts[1]
     bb = b.clone().requires_grad_()
-    assert torch.autograd.gradcheck(lambda bb: model.reproduce(tg.Frames(A, bb), 10, DT), (bb,))
+    assert torch.autograd.gradcheck(lambda bb: model.rollout(tg.Frames(A, bb), 10, DT), (bb,))
 
 
 def test_forcing_is_linear_in_style_and_checks_its_inputs():

@@ -53,7 +53,7 @@ def fitted():
 def test_baum_welch_is_monotone():
     X, fr, lengths, _, _ = _data(M=6, T=60)
     m = ParametricHMM(4, 1, 2, ridge=0.0).fit(X, fr, lengths=lengths, init="random", seed=3, max_iter=40, tol=0)
-    h = torch.tensor(m.log_likelihood_history_, dtype=torch.float64)
+    h = m.log_likelihood_history_.to(torch.float64)
     assert len(h) == 41
     assert (h.diff() >= -1e-12 * h.abs().max()).all(), h.diff().min()
     assert h[-1] > h[0] + 0.5
@@ -87,10 +87,10 @@ def test_task_parameters_from_an_observed_movement(fitted):
     assert torch.allclose(Q[:, :4], torch.eye(2, dtype=Q.dtype).flatten().expand(2, 4), atol=1e-9)
     # the estimate maximises the likelihood: moving it lowers it
     fr = _frames_of(b_hat, 120)
-    ll = m.log_likelihood(X, fr, [120, 120]).sum()
+    ll = m.log_likelihood(X, fr, lengths=[120, 120]).sum()
     for delta in ([0.05, 0.0], [0.0, 0.05]):
         fr2 = _frames_of(b_hat + torch.tensor(delta, dtype=Q.dtype), 120)
-        assert m.log_likelihood(X, fr2, [120, 120]).sum() < ll
+        assert m.log_likelihood(X, fr2, lengths=[120, 120]).sum() < ll
 
 
 def test_independent_transitions_equal_pgmm():
@@ -105,7 +105,7 @@ def test_independent_transitions_equal_pgmm():
     assert (a.weights - b.weights).abs().max() < 1e-9
     assert torch.allclose(a.transitions, a.weights.expand(3, 3), atol=1e-12)
     # with tied transitions the HMM likelihood is the mixture's
-    assert abs(float(a.score(X, fr, lengths)) - float(b.score(X, fr))) < 1e-9
+    assert abs(float(a.score(X, fr, lengths=lengths)) - float(b.score(X, fr))) < 1e-9
 
 
 def test_regress_interface_and_gradcheck():
@@ -144,7 +144,7 @@ def test_state_dict_round_trip(fitted):
     m, X, fr, lengths, *_ = fitted
     fresh = ParametricHMM(4, 1, 2, dtype=torch.float64)
     fresh.load_state_dict(m.state_dict())
-    assert torch.equal(fresh.log_likelihood(X, fr, lengths), m.log_likelihood(X, fr, lengths))
+    assert torch.equal(fresh.log_likelihood(X, fr, lengths=lengths), m.log_likelihood(X, fr, lengths=lengths))
     assert torch.equal(fresh.transitions, m.transitions)
     f0 = _frames(fr.A[0], fr.b[0])
     x = torch.linspace(0, 3, 10, dtype=X.dtype)[:, None]
@@ -199,7 +199,7 @@ def test_task_parameters_of_the_training_demonstrations():
     """The reverse problem with rotated, translated frames: each demonstration's own features."""
     X, fr, lengths, t = _demos(M=4, T=30)
     m = ParametricHMM(3, 2, 3).fit(X, fr, lengths=lengths)
-    phi, Q = m.estimate_task_parameters(X, lengths)
+    phi, Q = m.estimate_task_parameters(X, lengths=lengths)
     Qt = torch.cat([fr.A.flatten(-2), fr.b], -1).flatten(-2)[::30]
     f = m._feat(Qt)
     assert (phi - f).norm(dim=-1).max() < 0.01 * f.norm(dim=-1).min()

@@ -45,8 +45,8 @@ def test_unfitted_models_raise_not_fitted(task):
                              lambda m: m.product_parameters(fr), lambda m: m.refine(task.X[:10], fr, steps=1),
                              lambda m: m.refine_reproduction(task.X[:10], fr, [0], [1, 2], steps=1),
                              lambda m: m.bic(task.X[:10], fr)]),
-        (HMM(3, 3, **F64), [lambda m: m.log_likelihood(X, [1000]), lambda m: m.score(X, [1000]),
-                     lambda m: m.predict_proba(X, [1000]), lambda m: m.regress(x_in, [0], [1, 2]),
+        (HMM(3, 3, **F64), [lambda m: m.log_likelihood(X, lengths=[1000]), lambda m: m.score(X, lengths=[1000]),
+                     lambda m: m.predict_proba(X, lengths=[1000]), lambda m: m.regress(x_in, [0], [1, 2]),
                      lambda m: m.sample(2, 5)]),
         (PGMM(3, 2, 3, **F64), [lambda m: m.regress(x_in, fr, [0], [1, 2]), lambda m: m.log_prob(task.X[:10], fr),
                          lambda m: m.centres(fr)]),
@@ -64,7 +64,7 @@ def test_unfitted_models_raise_not_fitted(task):
 
     for model in (DMPGPR(2, 3, **F64), ParametricDMP(2, 3, **F64)):
         with pytest.raises(NotFitted):
-            model.reproduce(fr[:1], 10, 0.01)
+            model.rollout(fr[:1], 10, 0.01)
     with pytest.raises(NotFitted):
         GPRTrajectoryDatabase(3, 2, 3, **F64).regress(x_in, fr[:1], [0], [1, 2])
 
@@ -91,7 +91,7 @@ def _fitted_models(task):
         (tg.WrappedGMM(3, 2, periods=[2 * math.pi, 0]).fit(Xw), lambda m: m.regress(Xw[:20, :1], [0], [1])[0]),
         (tg.TPGMM(4, 2, 3).fit(task.X, task.frames, lengths=task.lengths),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
-        (HMM(4, 3).fit(X, lengths), lambda m: m.regress(X[:50, :1], [0], [1, 2])[0]),
+        (HMM(4, 3).fit(X, lengths=lengths), lambda m: m.regress(X[:50, :1], [0], [1, 2])[0]),
         (PGMM(3, 2, 3).fit(task.X, task.frames, lengths=task.lengths),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
         (MultiStreamGMR([3, 2], 2, 3).fit(task.X, task.frames, lengths=task.lengths),

@@ -25,7 +25,7 @@ def fitted():
 
 def test_demos_in_frames(fitted, tmp_path):
     task, tp, _ = fitted
-    fig, axes = pt.plot_demos_in_frames(tp, task.X, task.frames, task.lengths,
+    fig, axes = pt.plot_demos_in_frames(tp, task.X, task.frames, lengths=task.lengths,
                                         frame_labels=["robot", "via", "goal"])
     assert len(axes) == 3
     assert "2/4" in axes[1].get_title() or "120/240" in axes[1].get_title()  # via frame partly observed
@@ -74,9 +74,9 @@ def test_bad_input(fitted):
     with pytest.raises(ValueError, match="dims"):
         pt.plot_reproductions(tp, t, [truth[0]], [0], [1, 2], dims=(0, 1))
     with pytest.raises(ValueError, match="frame_labels"):
-        pt.plot_demos_in_frames(tp, task.X, task.frames, task.lengths, frame_labels=["a"])
+        pt.plot_demos_in_frames(tp, task.X, task.frames, lengths=task.lengths, frame_labels=["a"])
     with pytest.raises(ValueError, match="frames"):
-        pt.plot_demos_in_frames(tp, task.X, truth[0], task.lengths)  # 60 frame rows for 240 datapoints
+        pt.plot_demos_in_frames(tp, task.X, truth[0], lengths=task.lengths)  # 60 frame rows for 240 datapoints
     fig, ax = plt.subplots()
     with pytest.raises(ValueError, match="precision"):
         pt.plot_precision(ax, t, -torch.ones(60))

@@ -134,10 +134,10 @@ def test_dmp_fk_gradcheck(wam):
     dmp.fit(demo, 0.025)
 
     def loss(w, goal):
-        q, poses = RS.dmp_fk_rollout(dmp, wam, 12, 0.1, goal=goal, parameters={"weights": w})
+        q, poses = RS.dmp_fk_rollout(dmp, wam, 12, 0.1, goal=goal, parameters={"forcing_weights": w})
         return (poses[..., 6, :3, 3] ** 2).sum() + poses[..., -1, 2, 3]
 
-    args = [dmp.weights.detach().clone().requires_grad_(True), demo[-1].clone().requires_grad_(True)]
+    args = [dmp.forcing_weights.detach().clone().requires_grad_(True), demo[-1].clone().requires_grad_(True)]
     assert torch.autograd.gradcheck(loss, args, atol=1e-6, rtol=1e-5)
 
 

@@ -121,7 +121,7 @@ def test_dmp_fk_gradcheck(forcing):
     dmp = dmp_mod.DMP(7, 4, forcing=forcing, dtype=torch.float64)
     dmp.fit(demo, dt)
     target = torch.tensor([0.4, 0.1, 0.5], dtype=torch.float64)
-    pname = "weights" if forcing == "wls" else "gmm.means"
+    pname = "forcing_weights" if forcing == "wls" else "gmm.means"
     p0 = dict(dmp.named_parameters())[pname].detach().clone()
 
     def loss(param, goal):

@@ -79,7 +79,7 @@ def test_held_out_styles_recovered(trained):
     n = 12
     vh = torch.rand(n, 2, generator=machine[-1], dtype=DT) * 2 - 1
     Xh = torch.cat([_sample(machine, vh[s], 1, T) for s in range(n)])
-    v_hat = model.estimate_style(Xh, [T] * n)
+    v_hat = model.estimate_style(Xh, lengths=[T] * n)
     # learned coordinates -> true ones by the training styles' affine map
     Om = torch.cat([model.styles_, torch.ones(10, 1, dtype=DT)], -1)
     to_true = torch.linalg.lstsq(Om, v_true).solution
@@ -88,15 +88,15 @@ def test_held_out_styles_recovered(trained):
         r = torch.corrcoef(torch.stack([pred[:, k], vh[:, k]]))[0, 1]
         assert r > 0.95, (k, r)
     # the estimate is a likelihood maximum: no training style explains a held-out sequence better
-    ll = model.log_likelihood(Xh, [T] * n, v_hat)
+    ll = model.log_likelihood(Xh, lengths=[T] * n, style=v_hat)
     for s in range(10):
-        assert (ll >= model.log_likelihood(Xh, [T] * n, model.styles_[s]) - 1e-6).all()
+        assert (ll >= model.log_likelihood(Xh, lengths=[T] * n, style=model.styles_[s]) - 1e-6).all()
 
 
 def test_reduces_to_hmm_without_priors_and_style():
     X, fr, lengths, t = _demos(M=4, T=40)
     s = StyleHMM(4, 2, 3, entropy_prior=0.0, cross_entropy_prior=0.0).fit(X, fr, lengths=lengths, max_iter=15, tol=0)
-    h = HMM(4, 3).fit(X, lengths, max_iter=15, tol=0)
+    h = HMM(4, 3).fit(X, lengths=lengths, max_iter=15, tol=0)
     hs, hh = (torch.as_tensor(x, dtype=torch.float64) for x in (s.log_likelihood_history_, h.log_likelihood_history_))
     assert hs.shape == hh.shape and (hs - hh).abs().max() < 1e-9
     assert (s.generic_means - h.means).abs().max() < 1e-9
@@ -104,7 +104,7 @@ def test_reduces_to_hmm_without_priors_and_style():
     assert (s.transitions - h.transitions).abs().max() < 1e-9
     # at v = 0 the style machine is the HMM of its style-free centre
     ref = HMM.from_parameters(s.init_probs, s.transitions, s.means, s.covariances, topology="left-right")
-    assert (s.log_likelihood(X, lengths) - ref.log_likelihood(X, lengths)).abs().max() < 1e-9
+    assert (s.log_likelihood(X, lengths=lengths) - ref.log_likelihood(X, lengths=lengths)).abs().max() < 1e-9
     mean, cov = s.regress(t[:, None], _frames(fr.A[0], fr.b[0]), [0], [1, 2], style=torch.zeros(s.n_style_dims_, dtype=DT))
     m2, c2 = ref.regress(t[:, None], [0], [1, 2])
     assert (mean - m2).abs().max() < 1e-9 and (cov - c2).abs().max() < 1e-9
@@ -146,7 +146,7 @@ def test_covariances_positive_for_any_style(trained):
     # a covariance above the floor is untouched
     base = model.covariances + torch.einsum("kdfe,e->kdf", model.W, v[0])
     assert torch.equal(S[0], model.style_parameters(v[0])[1]) and torch.allclose(S[0], base, atol=1e-15)
-    assert torch.isfinite(model.log_likelihood(trained[3][:100], None, v[1])).all()
+    assert torch.isfinite(model.log_likelihood(trained[3][:100], style=v[1])).all()
 
 
 def test_regress_interface_task_parameter_map_and_gradcheck():
@@ -166,7 +166,7 @@ def test_gradcheck_log_likelihood(trained):
     model, *_ = trained
     X = trained[3][:15].clone().requires_grad_()
     v = model.styles_[2].clone().requires_grad_()
-    assert torch.autograd.gradcheck(lambda x, v: model.log_likelihood(x, None, v), (X, v))
+    assert torch.autograd.gradcheck(lambda x, v: model.log_likelihood(x, style=v), (X, v))
 
 
 def test_float32():
@@ -182,7 +182,7 @@ def test_state_dict_round_trip(trained):
     fresh = StyleHMM(4, 1, 2, n_style_dims=2, dtype=DT)
     fresh.load_state_dict(model.state_dict())
     v = model.styles_[:3]
-    assert torch.equal(fresh.log_likelihood(X[:3 * T], [T] * 3, v), model.log_likelihood(X[:3 * T], [T] * 3, v))
+    assert torch.equal(fresh.log_likelihood(X[:3 * T], lengths=[T] * 3, style=v), model.log_likelihood(X[:3 * T], lengths=[T] * 3, style=v))
     x = torch.linspace(0, 3, 8, dtype=DT)[:, None]
     f = _no_frames(1)
     assert torch.equal(fresh.regress(x, f, [0], [1])[0], model.regress(x, f, [0], [1])[0])
@@ -210,7 +210,7 @@ def test_bad_input_names_the_argument(trained):
     with pytest.raises(ValueError, match="frames"):
         StyleHMM(4, 1, 2).fit(X[:N], _no_frames(7), lengths=[T, T])
     with pytest.raises(ValueError, match="style"):
-        model.log_likelihood(X[:T], None, torch.zeros(3, dtype=DT))
+        model.log_likelihood(X[:T], style=torch.zeros(3, dtype=DT))
     with pytest.raises(ValueError, match="style"):
         model.regress(X[:5, :1], _no_frames(1), [0], [1], style=torch.tensor([float("nan"), 0.0], dtype=DT))
     with pytest.raises(ValueError, match="frames"):

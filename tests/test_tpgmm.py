@@ -152,8 +152,8 @@ def test_data02_issue_target_5_percent_after_reproduction_refinement(data02, dat
     errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
     record_property("data02_k3_refined_rel_rms", errs.round(4).tolist())
     assert float(errs.max()) < 0.05, errs
-    em_score = float(data02_k3.score(X, fr, lengths).detach())
-    score = float(tp.score(X, fr, lengths).detach())
+    em_score = float(data02_k3.score(X, fr, lengths=lengths).detach())
+    score = float(tp.score(X, fr, lengths=lengths).detach())
     assert score > em_score - 0.5, (em_score, score)  # still a density of the demonstrations
     h = tp.refine_history_
     assert h.shape == (21,) and float(h.max()) == pytest.approx(float(h[1:].max()))
@@ -262,11 +262,11 @@ def test_thesis_e_step_dips_are_recorded_and_refine_recovers(data02, data02_k3, 
     print(f"Data02 K=3 thesis E-step: {int((d > 0).sum())} dips in {len(h)} iterations, largest {float(d.max()):.3g}")
     assert len(h) == tp.n_iter_ + 1  # the initial parameters, then each iteration
     # the fit hands back its best iterate: score equals the history's maximum (not its last entry)
-    torch.testing.assert_close(tp.score(X, fr, lengths).detach(), h.max().detach().to(F64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(tp.score(X, fr, lengths=lengths).detach(), h.max().detach().to(F64), atol=1e-12, rtol=0)
     assert tp.converged_ and float(h[-1]) < float(h.max())
-    em_score = float(tp.score(X, fr, lengths).detach())
+    em_score = float(tp.score(X, fr, lengths=lengths).detach())
     ref = copy.deepcopy(tp).refine(X, fr, lengths=lengths, steps=40, lr=1e-2)
-    final = float(ref.score(X, fr, lengths).detach())
+    final = float(ref.score(X, fr, lengths=lengths).detach())
     record_property("data02_k3_refine", (em_score, final))
     assert final >= em_score
     assert final > em_score + 1e-3, "refine should improve the thesis EM's product likelihood"
@@ -278,9 +278,9 @@ def test_refine_with_missing_frames_ends_at_least_at_em(via_task, record_propert
     tp = TPGMM(3, 3, 3, dtype=F64).fit(via_task.X, fr, lengths=via_task.lengths, max_iter=100)
     d = dips(tp.log_likelihood_history_)
     record_property("via_k3_dips", (int((d > 0).sum()), float(d.max())))  # measured: 11 dips, max 5.8e-4
-    em_score = float(tp.score(via_task.X, fr, via_task.lengths).detach())
+    em_score = float(tp.score(via_task.X, fr, lengths=via_task.lengths).detach())
     tp.refine(via_task.X, fr, lengths=via_task.lengths, steps=40, lr=1e-2)
-    final = float(tp.score(via_task.X, fr, via_task.lengths).detach())
+    final = float(tp.score(via_task.X, fr, lengths=via_task.lengths).detach())
     record_property("via_k3_refine", (em_score, final))  # measured: 3.759 -> 4.39 (50 Adam steps)
     assert final >= em_score and final > em_score + 1e-3
 
@@ -372,7 +372,7 @@ def test_missing_frame_gets_parameters_from_the_demos_that_have_it(via_task, via
         assert bool(torch.isfinite(t).all())
     # M-step (4.5)-(4.6): frame j's parameters are the responsibility-weighted moments over W_j
     one = copy.deepcopy(tp).fit(via_task.X, fr, lengths=via_task.lengths, init="none", max_iter=1, reg_covar=1e-6)
-    gamma = tp.predict_proba(via_task.X, fr, via_task.lengths).detach()  # (N, K)
+    gamma = tp.predict_proba(via_task.X, fr, lengths=via_task.lengths).detach()  # (N, K)
     Z = fr.repeat_interleave(via_task.lengths).project(via_task.X)  # (N, P, D), zeros where unobserved
     W = fr.repeat_interleave(via_task.lengths).mask  # (N, P)
     for j in range(3):
@@ -640,7 +640,7 @@ def test_numpy_reference_gives_the_same_parameters(masked):
         A[~m], b[~m] = float("nan"), float("nan")
         fr, mask = Frames(A, b, m), m.numpy()
     K, n_iter = 4, 8
-    R = initialisers.kbins(X.shape[0], K, L, dtype=F64).numpy()
+    R = initialisers.kbins(X.shape[0], K, lengths=L, dtype=F64).numpy()
     A_np = np.where(mask[..., None, None], fr.A.numpy(), np.eye(5)) if masked else fr.A.numpy()
     b_np = np.where(mask[..., None], fr.b.numpy(), 0.0) if masked else fr.b.numpy()
     _, hist = numpy_tpgmm.fit(X.numpy(), A_np, b_np, R, n_iter, mask=mask)
@@ -734,7 +734,7 @@ def test_fit_leaves_no_inference_tensors(data02):
     tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=5)
     tensors = [tp.lower_bound_, tp.log_likelihood_history_, *tp.parameters(), *tp.buffers()]
     assert not any(t.is_inference() for t in tensors)
-    loss = -tp.score(X, fr, lengths)
+    loss = -tp.score(X, fr, lengths=lengths)
     loss.backward()
     assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in tp.parameters())
 

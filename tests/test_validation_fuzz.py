@@ -221,7 +221,7 @@ def test_dmp_fit_tiny_dt():
     raises(lambda: tg.DMP(2, 5, dtype=F64).fit(y, 1e-300), "dt: values below")
     raises(lambda: tg.DMP(2, 5).fit(y.float(), 1e-12), "dt: values below")
     d = tg.DMP(2, 5, dtype=F64).fit(y, 1e-60)  # small but representable: finite weights
-    assert bool(torch.isfinite(d.weights).all())
+    assert bool(torch.isfinite(d.forcing_weights).all())
 
 
 def test_inverse_kinematics_max_iter_zero():

@@ -233,8 +233,21 @@ def record_fit(model: nn.Module, result: EMResult, max_iter: int, tol: float, n_
             f"improved by more than tol={tol:g} within the last n_iter_no_change={n_iter_no_change} iterations; "
             "the model holds the best iterate. Increase max_iter (or tol).",
             ConvergenceWarning,
-            stacklevel=3,
+            stacklevel=_outside_stacklevel(),
         )
+
+
+def _outside_stacklevel() -> int:
+    """``stacklevel`` (counted from the caller of this function) of the first frame outside
+    the package: the warning points at the user's ``fit`` call, whatever wraps ``fit``."""
+    import os
+    import sys
+
+    pkg = os.path.dirname(os.path.abspath(__file__)) + os.sep
+    frame, level = sys._getframe(1), 1
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(pkg):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _snapshot(module: nn.Module) -> dict:

@@ -244,34 +244,71 @@ def check_parameters(weights, means, covariances) -> tuple[Tensor, Tensor, Tenso
 
 
 # ---------------------------------------------------------------------- deprecations
-def keyword_only(n_positional: int, names: Sequence[str]):
-    """Make the arguments ``names`` of a method keyword-only (the vocabulary of
-    ``docs/DEVELOPING.md``: ``fit(X, [frames], *, lengths=...)``), keeping old positional
-    calls working with a ``DeprecationWarning``: positional arguments after the first
-    ``n_positional`` (``self`` not counted) are mapped onto ``names`` in order."""
+def keyword_only(n_positional: int, names: Sequence[str], method: bool = True):
+    """Make the arguments ``names`` keyword-only (the vocabulary of ``docs/DEVELOPING.md``:
+    ``fit(X, [frames], *, lengths=...)``), keeping old positional calls working for one
+    release with a ``DeprecationWarning``: positional arguments after the first
+    ``n_positional`` (``self`` not counted when ``method``) are mapped onto ``names``, the
+    old positional order of the keyword-only arguments."""
     import functools
     import warnings
 
+    names = tuple(names)
+    limit = n_positional + (1 if method else 0)
+
     def decorate(fn):
         @functools.wraps(fn)
-        def wrapper(self, *args, **kwargs):
-            if len(args) > n_positional:
-                extra = args[n_positional:]
+        def wrapper(*args, **kwargs):
+            if len(args) > limit:
+                extra = args[limit:]
                 if len(extra) > len(names):
                     raise TypeError(f"{fn.__qualname__}: too many positional arguments")
                 for name, value in zip(names, extra):
                     if name in kwargs:
                         raise TypeError(f"{fn.__qualname__}: got multiple values for argument {name!r}")
                     kwargs[name] = value
-                warnings.warn(f"{fn.__qualname__}: pass {', '.join(names[:len(extra)])} by keyword "
-                              f"({', '.join(f'{n}=...' for n in names[:len(extra)])}); positional use is deprecated",
+                used = names[:len(extra)]
+                warnings.warn(f"{fn.__qualname__}: pass {', '.join(used)} by keyword "
+                              f"({', '.join(f'{n}=...' for n in used)}); positional use is deprecated",
                               DeprecationWarning, stacklevel=2)
-                args = args[:n_positional]
-            return fn(self, *args, **kwargs)
+                args = args[:limit]
+            return fn(*args, **kwargs)
 
         return wrapper
 
     return decorate
+
+
+def deprecated_method(old: str, new: str):
+    """A deprecated alias of the method ``new`` (same arguments), warning on use."""
+    import functools
+    import warnings
+
+    def alias(self, *args, **kwargs):
+        warnings.warn(f"{type(self).__name__}.{old} is deprecated; use {new}", DeprecationWarning, stacklevel=2)
+        return getattr(self, new)(*args, **kwargs)
+
+    alias.__name__ = alias.__qualname__ = old
+    alias.__doc__ = f"Deprecated alias of :meth:`{new}` (``DeprecationWarning``)."
+    return alias
+
+
+def deprecated_attribute(old: str, new: str):
+    """A deprecated alias property of the attribute ``new`` (read and write), warning on use."""
+    import warnings
+
+    def _warn(self):
+        warnings.warn(f"{type(self).__name__}.{old} is deprecated; use {new}", DeprecationWarning, stacklevel=3)
+
+    def get(self):
+        _warn(self)
+        return getattr(self, new)
+
+    def set(self, value):
+        _warn(self)
+        setattr(self, new, value)
+
+    return property(get, set, doc=f"Deprecated alias of ``{new}`` (``DeprecationWarning``).")
 
 
 def deprecated_alias(new_value, old_value, new: str, old: str, default=None):

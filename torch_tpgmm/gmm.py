@@ -26,7 +26,7 @@ from . import init as initialisers
 from .gmr import conditional_mixture, COVARIANCE_TYPES
 from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit, run_refinement  # noqa: F401 (run_refinement: TPGMM)
 from ._persist import PersistentModel
-from ._validation import (check_data, check_model_dtype, check_parameters, check_positive_int, check_sample_weight,
+from ._validation import (keyword_only, check_data, check_model_dtype, check_parameters, check_positive_int, check_sample_weight,
                           check_x_in)
 
 __all__ = ["GMM", "CholeskyMixtureParameters", "em_m_step", "em_e_step", "em_e_step_quadratic", "quadratic_features"]
@@ -354,7 +354,7 @@ class GMM(PersistentModel, CholeskyMixtureParameters, nn.Module):
     def _initial_responsibilities(self, X, init, lengths, generator):
         N, K = X.shape[-2], self.n_components
         if init == "kbins":
-            R = initialisers.kbins(N, K, lengths, dtype=X.dtype, device=X.device)
+            R = initialisers.kbins(N, K, lengths=lengths, dtype=X.dtype, device=X.device)
             return R.expand(*self.batch_shape, N, K)
         if init == "kmeans":
             return initialisers.kmeans(X, K, generator=generator)
@@ -362,9 +362,12 @@ class GMM(PersistentModel, CholeskyMixtureParameters, nn.Module):
             return initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, generator)
         raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
 
+    @keyword_only(1, ("init", "max_iter", "tol", "reg_covar", "lengths", "covariance_type", "seed", "progress",
+                      "n_init", "n_iter_no_change"))
     def fit(
         self,
         X: Tensor,
+        *,
         init: str = "kbins",
         max_iter: int = 100,
         tol: float = 1e-6,

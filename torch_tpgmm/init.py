@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from ._linalg import chunk_slices, get_max_memory
-from ._validation import check_lengths  # re-exported: init.check_lengths is public
+from ._validation import check_lengths, keyword_only  # check_lengths re-exported: init.check_lengths is public
 
 __all__ = ["check_lengths", "kbins", "kmeans", "kmeans_plusplus", "random_responsibilities"]
 
@@ -29,7 +29,8 @@ def demo_index(lengths: Sequence[int], device=None) -> Tensor:
     )
 
 
-def kbins(N: int, n_components: int, lengths: Sequence[int] | None = None, dtype=None, device=None) -> Tensor:
+@keyword_only(2, ("lengths", "dtype", "device"), method=False)
+def kbins(N: int, n_components: int, *, lengths: Sequence[int] | None = None, dtype=None, device=None) -> Tensor:
     """Equal time slices of each demonstration: R (N, K), one-hot.
 
     Datapoint ``t`` of a demonstration of length ``T_m`` goes to slice

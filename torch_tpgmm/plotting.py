@@ -20,6 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
+from ._validation import keyword_only
+
 __all__ = [
     "plot_gmm_ellipses",
     "plot_gmr",
@@ -186,12 +188,14 @@ def _split_demos(demos, lengths):
     raise ValueError(f"demos: expected a list of (T, D) arrays, (M, T, D) or (N, D), got shape {arr.shape}")
 
 
+@keyword_only(5, ("lengths", "mark_start", "label"), method=False)
 def plot_trajectories(
     ax,
     demos,
     dims: Sequence[int] = (0, 1),
     color=None,
     alpha: float = 0.6,
+    *,
     lengths: Sequence[int] | None = None,
     mark_start: bool = True,
     label: str | None = None,

@@ -27,6 +27,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ._validation import keyword_only
+
 __all__ = [
     "FRAME_COLORS",
     "plot_demos_in_frames",
@@ -82,10 +84,12 @@ def _per_datapoint(frames, n: int, lengths):
     raise ValueError(f"frames: leading shape {tuple(fb)} matches neither {n} datapoints nor lengths")
 
 
+@keyword_only(3, ("lengths", "dims", "axes", "frame_labels", "n_std", "ncols"), method=False)
 def plot_demos_in_frames(
     model,
     X,
     frames,
+    *,
     lengths: Sequence[int] | None = None,
     dims: Sequence[int] = (1, 2),
     axes=None,

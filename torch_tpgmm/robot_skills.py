@@ -189,7 +189,7 @@ def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], s
 def dmp_fk_rollout(dmp: nn.Module, robot: Robot, n_steps: int, dt: float, y0=None, goal=None,
                    limits: str = "ignore", parameters: Optional[Dict[str, Tensor]] = None):
     """DMP rollout in joint space (5.1)-(5.3), then FK: (q (..., T, n), poses (..., T, [E,] 4, 4)).
-    ``parameters`` optionally replaces the DMP's tensors (e.g. ``{"weights": w}``; :func:`call_with`)."""
+    ``parameters`` optionally replaces the DMP's tensors (e.g. ``{"forcing_weights": w}``; :func:`call_with`)."""
     y, _, _ = call_with(dmp, parameters, "rollout", n_steps, dt, y0=y0, goal=goal)
     return y, robot.forward_kinematics(y, limits=limits)
 

@@ -66,7 +66,7 @@ from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit, run_ref
 from ._persist import PersistentModel
 from .gmm import GMM, CholeskyMixtureParameters, em_m_step
 from .tpgmr import TPGMRMixin, _constants
-from ._validation import check_data, check_model_dtype, check_parameters, check_positive_int
+from ._validation import check_data, check_model_dtype, check_parameters, check_positive_int, keyword_only
 
 __all__ = ["TPGMM", "E_STEPS"]
 
@@ -351,14 +351,16 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
             lengths = initialisers.check_lengths(lengths, X.shape[0])
         return _observations(X, frames, lengths)
 
-    def log_prob(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
+    @keyword_only(2, ("lengths",))
+    def log_prob(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Exact log-density of each datapoint under its product model: (N,)."""
         obs = self._prepare(X, frames, lengths)
         return G.logsumexp(self._component_log_prob(obs, "thesis"), -1)
 
-    def score(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
+    @keyword_only(2, ("lengths",))
+    def score(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Exact mean log-likelihood of the product model (a 0-dim tensor)."""
-        return self.log_prob(X, frames, lengths).mean()
+        return self.log_prob(X, frames, lengths=lengths).mean()
 
     @property
     def n_parameters(self) -> int:
@@ -367,18 +369,22 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
         K, P, Dj = self.n_components, self.n_frames, self.local_features
         return K - 1 + P * K * (Dj + Dj * (Dj + 1) // 2)
 
-    def bic(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
+    @keyword_only(2, ("lengths",))
+    def bic(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Bayesian information criterion of the product model, ``-2 N score + n_parameters log N``
         (scikit-learn's definition; lower is better): a 0-dim tensor."""
-        score = self.score(X, frames, lengths)  # validates X
+        score = self.score(X, frames, lengths=lengths)  # validates X
         return -2 * X.shape[0] * score + self.n_parameters * math.log(X.shape[0])
 
-    def aic(self, X: Tensor, frames: Frames, lengths=None) -> Tensor:
+    @keyword_only(2, ("lengths",))
+    def aic(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Akaike information criterion ``-2 N score + 2 n_parameters`` (scikit-learn's definition)."""
-        score = self.score(X, frames, lengths)
+        score = self.score(X, frames, lengths=lengths)
         return -2 * X.shape[0] * score + 2 * self.n_parameters
 
-    def predict_proba(self, X: Tensor, frames: Frames, lengths=None, e_step: str = "thesis") -> Tensor:
+    @keyword_only(2, ("lengths", "e_step"))
+    def predict_proba(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None,
+                      e_step: str = "thesis") -> Tensor:
         """Responsibilities ``gamma_{n,i}`` (3.4)/(4.4): (N, K)."""
         obs = self._prepare(X, frames, lengths)
         return G.softmax(self._component_log_prob(obs, e_step), -1)
@@ -431,10 +437,13 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
             _, mu, L = em_m_step(obs.centred, frame_weights(), reg_covar, "full", obs.moments, component_major=True)
         return log_w, mu, L
 
+    @keyword_only(2, ("init", "max_iter", "tol", "reg_covar", "lengths", "e_step", "seed", "progress", "n_init",
+                      "n_iter_no_change"))
     def fit(
         self,
         X: Tensor,
         frames: Frames,
+        *,
         init: str = "kbins",
         max_iter: int = 100,
         tol: float = 1e-6,
@@ -539,7 +548,7 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
     def _initial_responsibilities(self, obs: _Observations, init: str, lengths, generator) -> Tensor:
         N, K = obs.X.shape[0], self.n_components
         if init == "kbins":
-            return initialisers.kbins(N, K, lengths, dtype=obs.X.dtype, device=obs.X.device)
+            return initialisers.kbins(N, K, lengths=lengths, dtype=obs.X.dtype, device=obs.X.device)
         if init == "kmeans":
             # stacked local projections; unobserved entries take the frame's mean
             m = obs.mask[..., None]
@@ -551,10 +560,12 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
             return initialisers.random_responsibilities((N,), K, obs.X.dtype, obs.X.device, generator)
         raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
 
+    @keyword_only(2, ("steps", "lr", "optimizer", "lengths", "progress"))
     def refine(
         self,
         X: Tensor,
         frames: Frames,
+        *,
         steps: int = 100,
         lr: float = 1e-2,
         optimizer: str = "adam",

@@ -30,7 +30,7 @@ from torch import Tensor
 from . import gaussian as G
 from ._em import run_refinement
 from ._linalg import GEMM_PAD_COLUMNS, augmented_product_precision, cholesky_unit_corner, chunked, soa_cholesky
-from ._validation import check_float, check_positive_int, check_tensor
+from ._validation import check_float, check_positive_int, check_tensor, keyword_only
 from .frames import Frames
 from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
 
@@ -91,12 +91,14 @@ def _constants(X, frames):
 class TPGMRMixin:
     """TP-GMR (3.8)-(3.9), frame importance (4.7)-(4.9) and reproduction-aware refinement."""
 
+    @keyword_only(4, ("weight", "steps", "lr", "optimizer", "lengths", "progress"))
     def refine_reproduction(
         self,
         X: Tensor,
         frames: Frames,
         input_dims: Sequence[int],
         output_dims: Sequence[int],
+        *,
         weight: float = 100.0,
         steps: int = 30,
         lr: float = 1.0,

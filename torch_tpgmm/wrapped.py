@@ -44,7 +44,7 @@ from . import init as initialisers
 from .gmm import GMM, em_m_step
 from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
 from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
-from ._validation import check_positive_int, check_x_in
+from ._validation import check_positive_int, check_x_in, keyword_only
 
 __all__ = ["WrappedGMM", "lattice", "wrap"]
 
@@ -172,9 +172,12 @@ class WrappedGMM(GMM):
         raise NotImplementedError("a wrapped GMM has no torch.distributions equivalent; use log_prob")
 
     # ------------------------------------------------------------------ EM
+    @keyword_only(1, ("init", "max_iter", "tol", "reg_covar", "lengths", "covariance_type", "seed", "progress",
+                      "n_init", "n_iter_no_change"))
     def fit(
         self,
         X: Tensor,
+        *,
         init: str = "kbins",
         max_iter: int = 100,
         tol: float = 1e-6,

@@ -3,7 +3,7 @@
 Frame-based models (Tables 3.2-3.4)::
 
     model = Cls(n_components, n_frames, n_features, **options)
-    model.fit(X (N, D), frames, lengths=None)
+    model.fit(X (N, D), frames, *, lengths=None)
     mean, cov = model.regress(x_in (T, Di), frames, input_dims, output_dims)
 
 - ``MultiStreamGMR``: a GMM per frame, GMR in each frame, product of the projections (Table 3.2).
@@ -17,7 +17,7 @@ Frame-based models (Tables 3.2-3.4)::
   ``N(mu_i + U_i v, Sigma_i + W_i v)`` with a learned style ``v`` ((2.11)-(2.13), 2.2.1), the
   style of a new situation by a linear map from the task parameters.
 - ``HMM(n_states, n_features)``: Baum-Welch in log space and GMR weighted by the forward
-  variable ((2.1)-(2.10), (2.28)-(2.33)); ``.fit(X, lengths)``, ``.regress(x_in, input_dims, output_dims)``.
+  variable ((2.1)-(2.10), (2.28)-(2.33)); ``.fit(X, lengths=...)``, ``.regress(x_in, input_dims, output_dims)``.
 - ``GaussianProcess``: SE-kernel GP regression with marginal-likelihood hyper-parameters
   ((2.23)-(2.27)), shared with the DMP-GPR baseline.
 - ``ParametricDMP``, ``DMPGPR``: DMP-based baselines ((2.20)-(2.27)), defined in

@@ -62,7 +62,7 @@ def rollout_with(dmp, weights: Tensor, y0: Tensor, yd0: Tensor, goal: Tensor, ta
     (..., D), tau (...) -> y, yd, ydd (..., n_steps, D). Differentiable in every input."""
     from torch.func import functional_call
 
-    return functional_call(dmp, {"weights": weights}, (n_steps, dt),
+    return functional_call(dmp, {"forcing_weights": weights}, (n_steps, dt),
                            dict(y0=y0, yd0=yd0, goal=goal, tau=tau.clamp_min(1e-6)))
 
 

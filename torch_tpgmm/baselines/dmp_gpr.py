@@ -18,7 +18,7 @@ Stated choices:
   ``GPRTrajectoryDatabase``. ``features="raw"`` uses ``q`` as it is.
 - ``Theta_m = [tau_m, g_m, vec(w_m), y0_m, yd0_m]``: the paper's ``[tau, g, w]`` plus the
   start position and velocity (a rollout needs a start; on a robot it is the current
-  state, so :meth:`reproduce` accepts ``y0`` to override the regressed one).
+  state, so :meth:`rollout` accepts ``y0`` to override the regressed one).
 - One GP (one kernel) for all outputs; ``normalize_y=True`` (default) scales each
   output by its std across demonstrations, since ``tau``, positions and weights live
   on very different scales.
@@ -36,7 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from ..dmp import DMP
-from .._validation import deprecated_alias, keyword_only
+from .._validation import deprecated_alias, deprecated_method, keyword_only
 from ._dmp_common import GPDMPBase, query_points
 
 __all__ = ["DMPGPR"]
@@ -104,7 +104,7 @@ class DMPGPR(GPDMPBase):
             dmp = DMP(self.n_dims, self.n_basis, forcing="wls", **self.dmp_options, dtype=X.dtype,
                       device=X.device).fit(self._dmp_columns(d), dt)
             dmps.append(dmp)
-            thetas.append(self.pack(dmp.tau, dmp.goal, dmp.weights.detach(), dmp.y0, dmp.yd0))
+            thetas.append(self.pack(dmp.tau, dmp.goal, dmp.forcing_weights.detach(), dmp.y0, dmp.yd0))
         self.dmps = nn.ModuleList(dmps)
         theta = torch.stack(thetas)
         with torch.no_grad():
@@ -125,7 +125,7 @@ class DMPGPR(GPDMPBase):
         params = self.unpack(theta)
         return (params, var) if return_cov else params
 
-    def reproduce(self, frames, n_steps: int, dt: float = None, y0: Tensor | None = None,
+    def rollout(self, frames, n_steps: int, dt: float = None, y0: Tensor | None = None,
                   return_derivatives: bool = False):
         """Table 2.1, step 3: the DMP of the regressed parameters rolled out for ``n_steps``.
 
@@ -136,6 +136,8 @@ class DMPGPR(GPDMPBase):
         """
         n_steps, dt = self._reproduce_args(n_steps, dt)
         return self._rollout(self.predict_parameters(frames), y0, n_steps, dt, return_derivatives)
+
+    reproduce = deprecated_method("reproduce", "rollout")  # the old verb (one vocabulary: rollout)
 
     def extra_repr(self) -> str:
         return (f"n_frames={self.n_frames}, n_features={self.n_features}, n_basis={self.n_basis}, "

@@ -33,7 +33,7 @@ from .. import gaussian as G
 from .. import init as initialisers
 from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
-from .._validation import check_int, check_tensor, check_x_in
+from .._validation import check_int, check_tensor, check_x_in, keyword_only
 
 __all__ = ["HMM"]
 
@@ -234,18 +234,21 @@ class HMM(PersistentModel, nn.Module):
         ll = torch.logsumexp(la[:, -1], -1)  # (M,) (2.3)
         return log_b, la, lb, ll
 
-    def log_likelihood(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(1, ("lengths",))
+    def log_likelihood(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """``log P(X_m | lambda)`` of every sequence (2.2)-(2.4): -> (M,)."""
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         log_b = self._emission(Xp)
         return torch.logsumexp(_forward(self.log_init, self.log_transitions, log_b, mask)[:, -1], -1)
 
-    def score(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(1, ("lengths",))
+    def score(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """Mean log-likelihood per datapoint (0-dim tensor)."""
         Xp, mask, lens = _pad_sequences(self._cast(X), lengths, self.n_features)
-        return self.log_likelihood(X, lengths).sum() / sum(lens)
+        return self.log_likelihood(X, lengths=lengths).sum() / sum(lens)
 
-    def predict_proba(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(1, ("lengths",))
+    def predict_proba(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """State posteriors ``gamma_{t,i}`` (2.7) of every datapoint: (N, K) (or (M, T, K) for batched X)."""
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         _, la, lb, ll = self._posteriors(Xp, mask)
@@ -258,9 +261,12 @@ class HMM(PersistentModel, nn.Module):
         return X
 
     # ------------------------------------------------------------------ Baum-Welch
+    @keyword_only(1, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
+                      "progress"))
     def fit(
         self,
         X: Tensor,
+        *,
         lengths: Optional[Sequence[int]] = None,
         init: str = "kbins",
         max_iter: int = 100,
@@ -306,7 +312,7 @@ class HMM(PersistentModel, nn.Module):
             if init == "none":
                 return tuple(t.clone() for t in (self.log_init, self.log_transitions, self.means, self.scale_tril))
             if init == "kbins":
-                R = initialisers.kbins(N, K, lens, dtype=X.dtype, device=X.device)
+                R = initialisers.kbins(N, K, lengths=lens, dtype=X.dtype, device=X.device)
             elif init == "kmeans":
                 R = initialisers.kmeans(Xflat, K, generator=generator)
             else:

@@ -46,7 +46,7 @@ from torch import Tensor
 from ..exceptions import NotFittedError
 from ..dmp import forcing as Fo
 from ._dmp_common import GPDMPBase, query_points, time_scale
-from .._validation import check_int, keyword_only
+from .._validation import check_int, deprecated_method, keyword_only
 
 __all__ = ["ParametricDMP", "style_dimension"]
 
@@ -160,7 +160,7 @@ class ParametricDMP(GPDMPBase):
         psi = Fo.forcing_basis(phase, self.dmp.centres, self.dmp.widths, False)
         return (psi @ w) * phase.unsqueeze(-1)
 
-    def reproduce(self, frames, n_steps: int, dt: float = None, y0: Tensor | None = None,
+    def rollout(self, frames, n_steps: int, dt: float = None, y0: Tensor | None = None,
                   style: Tensor | None = None, return_derivatives: bool = False):
         """The DMP with the forcing ``f(x, s*)`` rolled out for ``n_steps``.
 
@@ -176,6 +176,8 @@ class ParametricDMP(GPDMPBase):
                 raise ValueError(f"style: expected a finite tensor (..., {self.n_styles_})")
             p["weights"] = torch.einsum("...j,jnd->...nd", style, self.basis_weights)
         return self._rollout(p, y0, n_steps, dt, return_derivatives)
+
+    reproduce = deprecated_method("reproduce", "rollout")  # the old verb (one vocabulary: rollout)
 
     def extra_repr(self) -> str:
         return (f"n_frames={self.n_frames}, n_features={self.n_features}, n_basis={self.n_basis}, "

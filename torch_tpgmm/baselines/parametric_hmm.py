@@ -36,7 +36,8 @@ from torch import Tensor
 
 from .. import gaussian as G
 from .hmm import HMM, TOPOLOGIES, _backward, _forward, _pad_sequences
-from .._validation import check_data, check_int as _check_int
+from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from .._validation import check_data, check_int as _check_int, keyword_only
 from .pgmm import PGMM, _Features, check_frames, task_parameter_vector
 
 __all__ = ["ParametricHMM", "e_step", "transition_m_step", "forward_gmr", "floored"]
@@ -146,7 +147,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     ``ParametricHMM(n_components, n_frames, n_features, topology="left-right", max_jump=1,
     transitions="hmm", features="pca", ridge=1e-8)``.
-    ``fit(X (N, D), frames (batch (N,) or ()), lengths=None)``;
+    ``fit(X (N, D), frames (batch (N,) or ()), *, lengths=None)``;
     ``regress(x_in (T, Di), frames (batch (T,) or ()), input_dims, output_dims)``.
 
     ``transitions="independent"`` ties every transition row and the initial distribution
@@ -156,7 +157,8 @@ class ParametricHMM(_ResizingStateDict, PGMM):
     Attributes after fit: ``coefficients (K, D, r + 1)`` (``[W_i, mu_bar_i]`` on the task-parameter
     features), ``covariances (K, D, D)``, ``init_probs (K,)``, ``transitions (K, K)``,
     ``weights (K,)`` (state occupancies), ``log_likelihood_history_`` (mean log-likelihood
-    per datapoint after each E-step; never decreases with ``ridge=0``), ``n_iter_``, ``converged_``.
+    per datapoint of the initial parameters and after each iteration, a tensor; never decreases
+    with ``ridge=0``), ``n_iter_``, ``converged_``, ``best_log_likelihood_``.
     """
 
     _config_keys = PGMM._config_keys + ("topology", "max_jump")
@@ -203,10 +205,14 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         Om = self._omega(task_parameter_vector(A, b).to(self.dtype))
         return Om if N is None else Om.expand(N, -1)
 
-    def _emission(self, Xp: Tensor, Omp: Tensor) -> Tensor:
-        """``log N(x_t | Z~_i Omega_t, Sigma_i)`` (2.36): Xp (M, T, D), Omp (M, T, r1) -> (M, T, K)."""
-        mu = torch.einsum("kdr,mtr->mtkd", self.coefficients, Omp)
-        return G.log_prob(Xp.unsqueeze(-2), mu, self.scale_tril)
+    def _emission(self, Xp: Tensor, Omp: Tensor, coefficients: Optional[Tensor] = None,
+                  scale_tril: Optional[Tensor] = None) -> Tensor:
+        """``log N(x_t | Z~_i Omega_t, Sigma_i)`` (2.36): Xp (M, T, D), Omp (M, T, r1) -> (M, T, K).
+
+        ``coefficients (K, D, r1)`` and ``scale_tril (K, D, D)`` default to the model's."""
+        Z = self.coefficients if coefficients is None else coefficients
+        mu = torch.einsum("kdr,mtr->mtkd", Z, Omp)
+        return G.log_prob(Xp.unsqueeze(-2), mu, self.scale_tril if scale_tril is None else scale_tril)
 
     # ------------------------------------------------------------------ extended Baum-Welch
     def _tied(self, log_w: Tensor):
@@ -214,27 +220,35 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         K = self.n_components
         return log_w.clone(), log_w.expand(K, K).clone()
 
-    def _m_step_all(self, Xflat, Omflat, gamma_flat, log_C, log_g0, reg_covar, allowed):
+    def _m_step_all(self, Xflat, Omflat, gamma_flat, log_C, log_g0, old_log_trans, reg_covar, allowed):
         """Closed-form M-step: ``[W_i, mu_bar_i]`` by weighted least squares, ``Sigma_i`` (PGMM's
-        M-step with the HMM posteriors), transitions (2.8), initial probabilities."""
+        M-step with the HMM posteriors), transitions (2.8), initial probabilities.
+
+        -> ``(log_weights (K,), coefficients (K, D, r1), scale_tril (K, D, D), log_init (K,),
+        log_transitions (K, K))``, the parameters of the EM driver."""
         log_w, Z, L = self._m_step(Xflat, Omflat, gamma_flat, reg_covar)
         if self.transition_model == "independent":
             log_init, log_trans = self._tied(log_w)
         else:
-            log_trans = transition_m_step(log_C, self.log_transitions, allowed)
+            log_trans = transition_m_step(log_C, old_log_trans, allowed)
             log_init = torch.logsumexp(log_g0, 0) - math.log(log_g0.shape[0])
-        self.log_weights, self.coefficients, self.scale_tril = log_w, Z, L
-        self.log_init, self.log_transitions = log_init, log_trans
+        return log_w, Z, L, log_init, log_trans
 
-    def fit(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None, init: str = "kbins",
-            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6,
-            seed: Optional[int] = None) -> "ParametricHMM":
+    @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
+                      "progress"))
+    def fit(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None, init: str = "kbins",
+            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: Optional[int] = None,
+            n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "ParametricHMM":
         """Extended Baum-Welch. X (N, D) with ``lengths``; frames with batch (N,) (or ()).
 
         init: ``"kbins"`` (state i <- time slice i of each demonstration), ``"kmeans"``,
         ``"random"``: initial responsibilities for one PGMM M-step; transitions then start
         at stay probability ``1 - K / T_mean`` (in [0.5, 0.99]) within the topology, as
-        :meth:`HMM.fit`. Returns ``self``.
+        :meth:`HMM.fit`. The loop is the EM driver's (:mod:`torch_tpgmm._em`): stopping,
+        best iterate, ``n_init`` and the recorded attributes (``log_likelihood_history_``:
+        (n_iter_ + 1,) tensor, the mean log-likelihood per datapoint of the initial
+        parameters and after each iteration; ``n_iter_``, ``converged_``,
+        ``best_log_likelihood_``). Returns ``self``.
         """
         from .. import init as initialisers
 
@@ -242,11 +256,10 @@ class ParametricHMM(_ResizingStateDict, PGMM):
             self.to(dtype=X.dtype, device=X.device)
         X = check_data(X, self.n_features)
         N, K = X.shape[0], self.n_components
-        _check_int(max_iter, "max_iter", minimum=0)
-        if not (tol >= 0):
-            raise ValueError(f"tol: must be >= 0, got {tol!r}")
-        if not (reg_covar >= 0):
-            raise ValueError(f"reg_covar: must be >= 0, got {reg_covar!r}")
+        max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
+            max_iter, tol, reg_covar, n_iter_no_change, n_init)
+        if init not in ("kbins", "kmeans", "random"):
+            raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
         if N < K:
             raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
@@ -261,45 +274,45 @@ class ParametricHMM(_ResizingStateDict, PGMM):
             Xp, Omp, mask, lens = _sequences(X, lens, self.n_features, Om)
             # mean task-parameter features of every demonstration (starts for the reverse problem)
             self.demo_features_ = (Omp[..., :-1].sum(1) / mask.sum(1, keepdim=True)).clone()
-            gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        shape = self._shape_hmm(X.dtype, X.device)
+        allowed = shape._allowed(X.device)
+
+        def initial():
             if init == "kbins":
-                R = initialisers.kbins(N, K, lens, **fk)
+                R = initialisers.kbins(N, K, lengths=lens, **fk)
             elif init == "kmeans":
                 R = initialisers.kmeans(X, K, generator=gen)
-            elif init == "random":
-                R = initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, gen)
             else:
-                raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
-            shape = self._shape_hmm(X.dtype, X.device)
-            allowed = shape._allowed(X.device)
+                R = initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, gen)
             log_w, Z, L = self._m_step(X, Om, R, reg_covar)
-            self.log_weights, self.coefficients, self.scale_tril = log_w, Z, L
             if self.transition_model == "independent":
-                self.log_init, self.log_transitions = self._tied(log_w)
+                log_init, log_trans = self._tied(log_w)
             else:
                 stay = min(max(1.0 - K / (N / len(lens)), 0.5), 0.99)
-                self.log_transitions = shape._initial_log_transitions(self.topology, stay, fk)
-                self.log_init = shape.log_init.clone() if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
-            history, self.converged_, n_iter = [], False, 0
-            for it in range(max_iter + 1):
-                gamma, log_C, log_g0, ll = e_step(self.log_init, self.log_transitions, self._emission(Xp, Omp), mask)
-                if not bool(torch.isfinite(ll).all()):
-                    raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
-                history.append(float(ll.sum() / N))
-                if len(history) > 1 and abs(history[-1] - history[-2]) < tol:
-                    self.converged_ = True
-                    break
-                if it == max_iter:
-                    break
-                self._m_step_all(X, Om, gamma[mask], log_C, log_g0, reg_covar, allowed)
-                n_iter += 1
-        self.log_likelihood_history_ = history
-        self.n_iter_ = n_iter
+                log_trans = shape._initial_log_transitions(self.topology, stay, fk)
+                log_init = shape.log_init.clone() if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
+            return log_w, Z, L, log_init, log_trans
+
+        def em_e_step(params):
+            _, Z, L, log_init, log_trans = params
+            gamma, log_C, log_g0, ll = e_step(log_init, log_trans, self._emission(Xp, Omp, Z, L), mask)
+            return ll.sum() / N, (gamma, log_C, log_g0, log_trans)
+
+        def em_m_step(state):
+            gamma, log_C, log_g0, log_trans = state
+            return self._m_step_all(X, Om, gamma[mask], log_C, log_g0, log_trans, reg_covar, allowed)
+
+        result = fit_em(initial, em_e_step, em_m_step, n_init=n_init, progress=progress, desc="extended Baum-Welch",
+                        max_iter=max_iter, tol=tol, n_iter_no_change=n_iter_no_change)
+        self.log_weights, self.coefficients, self.scale_tril, self.log_init, self.log_transitions = result.params
+        record_fit(self, result, max_iter, tol, n_iter_no_change)
         self.reg_covar_ = float(reg_covar)
         return self._mark_fitted()
 
     # ------------------------------------------------------------------ likelihood
-    def log_likelihood(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(2, ("lengths",))
+    def log_likelihood(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """``log P(X_m | lambda, phi)`` of every sequence (2.3)-(2.4) under (2.36): -> (M,).
 
         X (N, D) with ``lengths``; frames with batch (N,) or (). Differentiable w.r.t. X,
@@ -312,16 +325,18 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         la = _forward(floored(self.log_init), floored(self.log_transitions), self._emission(Xp, Omp), mask)
         return torch.logsumexp(la[:, -1], -1)
 
-    def score(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(2, ("lengths",))
+    def score(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """Mean log-likelihood per datapoint (0-dim tensor)."""
-        return self.log_likelihood(X, frames, lengths).sum() / X.shape[0]
+        return self.log_likelihood(X, frames, lengths=lengths).sum() / X.shape[0]
 
     def log_prob(self, X: Tensor, frames) -> Tensor:
         """Not defined datapoint by datapoint for an HMM: use :meth:`log_likelihood`."""
         raise NotImplementedError("ParametricHMM.log_prob: the likelihood is per sequence; use log_likelihood")
 
     # ------------------------------------------------------------------ the reverse problem
-    def estimate_task_parameters(self, X: Tensor, lengths: Optional[Sequence[int]] = None, max_iter: int = 100,
+    @keyword_only(1, ("lengths", "max_iter", "tol"))
+    def estimate_task_parameters(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None, max_iter: int = 100,
                                  tol: float = 1e-10):
         """Maximum-likelihood task parameters of observed movements (EM over ``phi``).
 

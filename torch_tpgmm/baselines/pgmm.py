@@ -35,7 +35,7 @@ from torch import Tensor, nn
 from .. import gaussian as G
 from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
-from .._validation import check_data, check_int
+from .._validation import check_data, check_int, keyword_only
 
 __all__ = ["PGMM", "check_frames", "task_parameter_vector"]
 
@@ -125,7 +125,7 @@ class PGMM(PersistentModel, nn.Module):
     """Standard PGMM, Table 3.3: ``mu_{n,i} = Z~_i [Q_n; 1]`` (3.10), constant ``Sigma_i``.
 
     ``PGMM(n_components, n_frames, n_features, features="pca"|"raw", ridge=1e-8)``.
-    ``fit(X (N, D), frames (batch (N,) or ()), lengths=None)``;
+    ``fit(X (N, D), frames (batch (N,) or ()), *, lengths=None)``;
     ``regress(x_in (T, Di), frames (batch (T,) or ()), input_dims, output_dims)``.
 
     Attributes after fit: ``weights (K,)``, ``coefficients (K, D, r + 1)`` (Z~ on the
@@ -226,7 +226,9 @@ class PGMM(PersistentModel, nn.Module):
         log_w = nk.log() - math.log(N)
         return log_w, Z, L
 
-    def fit(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None, init: str = "kbins",
+    @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
+                      "progress"))
+    def fit(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None, init: str = "kbins",
             max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: Optional[int] = None,
             n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "PGMM":
         """EM of Wilson and Bobick (Table 3.3). X (N, D); frames with batch (N,) (or () if constant).
@@ -261,7 +263,7 @@ class PGMM(PersistentModel, nn.Module):
 
         def initial():
             if init == "kbins":
-                R = initialisers.kbins(N, K, lengths, dtype=X.dtype, device=X.device)
+                R = initialisers.kbins(N, K, lengths=lengths, dtype=X.dtype, device=X.device)
             elif init == "kmeans":
                 R = initialisers.kmeans(X, K, generator=gen)
             else:

@@ -65,7 +65,8 @@ from .. import gaussian as G
 from .. import init as initialisers
 from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
-from .._validation import check_data, check_int as _check_int
+from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from .._validation import check_data, check_int as _check_int, keyword_only
 from .pgmm import _Features, check_frames, task_parameter_vector
 
 __all__ = ["StyleHMM", "prior_m_step"]
@@ -105,15 +106,16 @@ class StyleHMM(_ResizingStateDict, nn.Module):
     ``StyleHMM(n_components, n_frames, n_features, n_style_dims=None, topology="left-right",
     max_jump=1, entropy_prior=1.0, cross_entropy_prior=10.0, anneal=0.8, style_variance=0.99,
     min_eig_ratio=0.05, features="pca", ridge=1e-8)``.
-    ``fit(X (N, D), frames (batch (N,) or ()), lengths=None, styles=None)``;
+    ``fit(X (N, D), frames (batch (N,) or ()), *, lengths=None, styles=None)``;
     ``regress(x_in (T, Di), frames, input_dims, output_dims, style=None)``.
 
     Attributes after fit: ``means (K, D)``, ``covariances (K, D, D)`` (the style-free centre
     ``{mu_i, Sigma_i}``), ``U (K, D, d)``, ``W (K, D, D, d)``, ``styles_ (S, d)`` (the learned
     style of every training style), ``init_probs (K,)``, ``transitions (K, K)``,
     ``generic_means (K, D)``, ``generic_covariances (K, D, D)`` (stage 1), ``style_map (d, r + 1)``
-    (task-parameter features -> style), ``log_likelihood_history_`` (stage 1, mean
-    log-likelihood per datapoint per E-step), ``n_iter_``, ``converged_``.
+    (task-parameter features -> style), ``log_likelihood_history_`` (stage 1, (n_iter_ + 1,)
+    tensor: mean log-likelihood per datapoint of the initial parameters and after each
+    iteration), ``n_iter_``, ``converged_``, ``best_log_likelihood_``.
     """
 
     def __init__(self, n_components: int, n_frames: int, n_features: int, n_style_dims: Optional[int] = None,
@@ -229,7 +231,9 @@ class StyleHMM(_ResizingStateDict, nn.Module):
         L = G.cholesky(covariances, "covariances (of the style)")
         return G.component_log_prob(Xp, means, L)
 
-    def log_likelihood(self, X: Tensor, lengths: Optional[Sequence[int]] = None, style: Optional[Tensor] = None) -> Tensor:
+    @keyword_only(1, ("lengths", "style"))
+    def log_likelihood(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None,
+                       style: Optional[Tensor] = None) -> Tensor:
         """``log P(X_m | lambda(v_m))`` (2.3)-(2.4) of every sequence under (2.11): -> (M,).
 
         X (N, D) with ``lengths`` (or (M, T, D)); ``style`` (d,) for all sequences or (M, d),
@@ -251,7 +255,8 @@ class StyleHMM(_ResizingStateDict, nn.Module):
         la = _forward(floored(self.log_init), floored(self.log_transitions), log_b, mask)
         return torch.logsumexp(la[:, -1], -1)
 
-    def estimate_style(self, X: Tensor, lengths: Optional[Sequence[int]] = None, steps: int = 100,
+    @keyword_only(1, ("lengths", "steps", "n_starts"))
+    def estimate_style(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None, steps: int = 100,
                        n_starts: int = 8) -> Tensor:
         """Maximum-likelihood style of every sequence: argmax_v log P(X_m | lambda(v)) -> (M, d).
 
@@ -304,10 +309,11 @@ class StyleHMM(_ResizingStateDict, nn.Module):
             return v.view(n, M, d)[best, torch.arange(M, device=v.device)]
 
     # ------------------------------------------------------------------ training
-    def _generic_e_step(self, Xp, mask, means, covs):
+    @staticmethod
+    def _generic_e_step(Xp, mask, log_init, log_trans, means, covs):
         """E-step of the generic model (2.4)-(2.7): -> gamma (M, T, K), log_C (K, K), log_gamma0 (M, K), ll (M,)."""
         log_b = G.component_log_prob(Xp, means, G.cholesky(covs, "covariances (increase reg_covar)"))
-        return e_step(self.log_init, self.log_transitions, log_b, mask)
+        return e_step(log_init, log_trans, log_b, mask)
 
     def _style_specific(self, Xp, mask, Xflat, seq_style, n_styles, iters, reg_covar):
         """Stage 2: per-style output densities with the priors (2.12)-(2.13), generic transitions.
@@ -351,26 +357,28 @@ class StyleHMM(_ResizingStateDict, nn.Module):
         W = (0.5 * (W + W.transpose(-1, -2))).permute(1, 2, 3, 0)
         return centre[:KD].reshape(K, D), centre[KD:].reshape(K, D, D), U.contiguous(), W.contiguous(), v
 
-    def fit(self, X: Tensor, frames, lengths: Optional[Sequence[int]] = None, styles: Optional[Sequence[int]] = None,
-            init: str = "kbins", max_iter: int = 100, style_iter: int = 30, tol: float = 1e-6,
-            reg_covar: float = 1e-6, seed: Optional[int] = None) -> "StyleHMM":
+    @keyword_only(2, ("lengths", "styles", "init", "max_iter", "style_iter", "tol", "reg_covar", "seed"))
+    def fit(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None,
+            styles: Optional[Sequence[int]] = None, init: str = "kbins", max_iter: int = 100, style_iter: int = 30,
+            tol: float = 1e-6, reg_covar: float = 1e-6, seed: Optional[int] = None,
+            n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "StyleHMM":
         """Train the style machine (stages 1-3 of the module docstring) and the task-parameter map.
 
         X (N, D) with ``lengths`` (M sequences); frames with batch (N,) or (); ``styles``:
         one integer label per sequence (sequences with the same label share a style;
-        default: every sequence is its own style). ``max_iter``/``tol``: generic Baum-Welch;
-        ``style_iter``: iterations of the style-specific re-estimation. Returns ``self``.
+        default: every sequence is its own style). ``max_iter``/``tol``/``n_iter_no_change``:
+        the generic Baum-Welch of stage 1, run by the EM driver (:mod:`torch_tpgmm._em`:
+        stopping, best iterate, ``log_likelihood_history_`` with the initial parameters'
+        value first); ``style_iter``: iterations of the style-specific re-estimation. Returns ``self``.
         """
         if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.means.device):
             self.to(dtype=X.dtype, device=X.device)
         X = check_data(X, self.n_features)
         N, K = X.shape[0], self.n_components
-        _check_int(max_iter, "max_iter", minimum=0)
+        max_iter, tol, reg_covar, n_iter_no_change, _ = check_em_options(max_iter, tol, reg_covar, n_iter_no_change)
         _check_int(style_iter, "style_iter", minimum=0)
-        if not (tol >= 0):
-            raise ValueError(f"tol: must be >= 0, got {tol!r}")
-        if not (reg_covar >= 0):
-            raise ValueError(f"reg_covar: must be >= 0, got {reg_covar!r}")
+        if init not in ("kbins", "kmeans", "random"):
+            raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
         if N < K:
             raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
@@ -391,38 +399,43 @@ class StyleHMM(_ResizingStateDict, nn.Module):
         n_styles = int(seq_style.max()) + 1
         fk = dict(dtype=X.dtype, device=X.device)
         Q = task_parameter_vector(A, b).to(X.dtype).expand(N, -1)
-        with torch.no_grad():
-            # ---- stage 1: generic model, Baum-Welch with the entropy prior (annealed)
-            gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        # ---- stage 1: generic model, Baum-Welch with the entropy prior (annealed: the k-th
+        # M-step uses Z anneal^k, so the parameters carry k, the number of M-steps so far)
+        gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        shape = self._shape_hmm(X.dtype, X.device)
+        allowed = shape._allowed(X.device)
+
+        def initial():
             if init == "kbins":
-                R = initialisers.kbins(N, K, lens, **fk)
+                R = initialisers.kbins(N, K, lengths=lens, **fk)
             elif init == "kmeans":
                 R = initialisers.kmeans(X, K, generator=gen)
-            elif init == "random":
-                R = initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, gen)
             else:
-                raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
-            shape = self._shape_hmm(X.dtype, X.device)
-            allowed = shape._allowed(X.device)
+                R = initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, gen)
             means, covs = prior_m_step(X, R, self.entropy_prior, 0.0, reg_covar)
             stay = min(max(1.0 - K / (N / M), 0.5), 0.99)
-            self.log_transitions = shape._initial_log_transitions(self.topology, stay, fk)
-            self.log_init = shape.log_init.clone() if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
-            history, self.converged_, n_iter = [], False, 0
-            for it in range(max_iter + 1):
-                gamma, log_C, log_g0, ll = self._generic_e_step(Xp, mask, means, covs)
-                if not bool(torch.isfinite(ll).all()):
-                    raise ValueError("X: log-likelihood became non-finite (try a larger reg_covar)")
-                history.append(float(ll.sum() / N))
-                if len(history) > 1 and abs(history[-1] - history[-2]) < tol:
-                    self.converged_ = True
-                    break
-                if it == max_iter:
-                    break
-                self.log_transitions = transition_m_step(log_C, self.log_transitions, allowed)
-                self.log_init = torch.logsumexp(log_g0, 0) - math.log(M)
-                means, covs = prior_m_step(X, gamma[mask], self.entropy_prior * self.anneal ** (it + 1), 0.0, reg_covar)
-                n_iter += 1
+            log_trans = shape._initial_log_transitions(self.topology, stay, fk)
+            log_init = shape.log_init.clone() if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
+            return log_init, log_trans, means, covs, torch.zeros((), dtype=torch.long, device=X.device)
+
+        def em_e_step(params):
+            log_init, log_trans, means, covs, k = params
+            gamma, log_C, log_g0, ll = self._generic_e_step(Xp, mask, log_init, log_trans, means, covs)
+            return ll.sum() / N, (gamma, log_C, log_g0, log_trans, k)
+
+        def em_m_step(state):
+            gamma, log_C, log_g0, log_trans, k = state
+            new_trans = transition_m_step(log_C, log_trans, allowed)
+            log_init = torch.logsumexp(log_g0, 0) - math.log(M)
+            means, covs = prior_m_step(X, gamma[mask], self.entropy_prior * self.anneal ** (int(k) + 1), 0.0,
+                                       reg_covar)
+            return log_init, new_trans, means, covs, k + 1
+
+        result = fit_em(initial, em_e_step, em_m_step, progress=progress, desc="style machine (generic)",
+                        max_iter=max_iter, tol=tol, n_iter_no_change=n_iter_no_change)
+        self.log_init, self.log_transitions, means, covs, _ = result.params
+        record_fit(self, result, max_iter, tol, n_iter_no_change)
+        with torch.no_grad():
             self.generic_means = means
             self.generic_scale_tril = G.cholesky(covs, "covariances (increase reg_covar)")
             # ---- stage 2: style-specific models; stage 3: PCA
@@ -441,8 +454,6 @@ class StyleHMM(_ResizingStateDict, nn.Module):
             reg = self.ridge * n_styles * torch.eye(Om.shape[-1], **fk)
             reg[-1, -1] = 0.0
             self.style_map = (torch.linalg.pinv(Om.t() @ Om + reg, hermitian=True) @ Om.t() @ v).t()  # (d, r + 1)
-        self.log_likelihood_history_ = history
-        self.n_iter_ = n_iter
         self.reg_covar_ = float(reg_covar)
         return self
 

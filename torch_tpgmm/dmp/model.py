@@ -76,6 +76,13 @@ def _positive(x, name: str, dtype, device) -> Tensor:
     return t
 
 
+def _warn_weights(dmp) -> None:
+    import warnings
+
+    warnings.warn(f"{type(dmp).__name__}.weights is deprecated; use forcing_weights (the WLS forcing weights; "
+                  "a mixture's weights are its priors)", DeprecationWarning, stacklevel=3)
+
+
 class DMP(PersistentModel, nn.Module):
     """Dynamic movement primitive with a learned forcing term.
 
@@ -102,8 +109,13 @@ class DMP(PersistentModel, nn.Module):
     After :meth:`fit`, the buffers ``y0``, ``yd0``, ``goal`` (``*b, D``) and ``tau``, ``dt``
     (``*b``) hold the demonstration's start, start velocity, goal (anchor of the
     oscillation when periodic), time constant and sampling step (means over several
-    demonstrations); :meth:`rollout` uses them unless told otherwise.
+    demonstrations); :meth:`rollout` uses them unless told otherwise. The WLS forcing
+    weights ``w_i`` of (5.3)/(5.6) are the parameter ``forcing_weights`` (``*b, N, D``);
+    ``weights`` is its deprecated alias (a mixture's ``weights`` are its priors).
     """
+
+    #: state_dict keys of earlier releases -> their names now (read by ``load_state_dict``)
+    _renamed_keys = {"weights": "forcing_weights"}
 
     def __init__(
         self,
@@ -155,7 +167,7 @@ class DMP(PersistentModel, nn.Module):
                 w = F.rbf_widths(c, self.width_factor)
             self.register_buffer("centres", c)
             self.register_buffer("widths", w)
-            self.weights = nn.Parameter(torch.zeros(*b, N, D, **kw))
+            self.forcing_weights = nn.Parameter(torch.zeros(*b, N, D, **kw))
             self.gmm = None
         else:
             if self.periodic:
@@ -168,6 +180,26 @@ class DMP(PersistentModel, nn.Module):
             self.register_buffer(name, torch.zeros(*b, D, **kw))
         self.register_buffer("tau", torch.ones(b, **kw))
         self.register_buffer("dt", torch.full(b, 0.01, **kw))
+
+    @property
+    def weights(self) -> Tensor:
+        """Deprecated alias of ``forcing_weights`` (``DeprecationWarning``)."""
+        _warn_weights(self)
+        return self.forcing_weights
+
+    @weights.setter
+    def weights(self, value) -> None:
+        _warn_weights(self)
+        if isinstance(value, nn.Parameter) or "forcing_weights" not in self._parameters:
+            self.forcing_weights = value
+        else:  # a plain tensor in the parameter's place, as torch.func.functional_call swaps it
+            self._parameters["forcing_weights"] = value
+
+    def __setattr__(self, name, value) -> None:
+        if name == "weights":  # the deprecated alias (nn.Module would register a new parameter)
+            type(self).weights.fset(self, value)
+        else:
+            super().__setattr__(name, value)
 
     @property
     def fitted_(self) -> bool:
@@ -331,7 +363,7 @@ class DMP(PersistentModel, nn.Module):
             if self.forcing_type == "wls":
                 solver = F.fit_wls if self.wls_solver == "local" else F.fit_global_ls
                 w = solver(s, f, self.centres, self.widths, periodic=self.periodic, phase_factor=self.phase_factor)
-                self.weights.copy_(w)
+                self.forcing_weights.copy_(w)
             else:
                 self._fit_gmm(s, f, tg["lengths"], init, max_iter, tol, reg_covar, seed)
         self._mark_fitted()
@@ -381,7 +413,7 @@ class DMP(PersistentModel, nn.Module):
             s = s.reshape(1)
         if self.forcing_type == "wls":
             psi = F.forcing_basis(s, self.centres, self.widths, self.periodic)  # (..., T, N)
-            out = psi @ self.weights
+            out = psi @ self.forcing_weights
         elif self.periodic:
             out = self.gmm.regress(s.unsqueeze(-1), [0], list(range(1, 1 + self.n_dims)))[0]
         else:

@@ -190,7 +190,7 @@ class _ReproduceAdapter:
         return self
 
     def regress(self, x_in, frames, input_dims, output_dims):
-        y = self.model.reproduce(frames, x_in.shape[0], self.dt)
+        y = self.model.rollout(frames, x_in.shape[0], self.dt)
         y = torch.as_tensor(y)
         if y.shape[-1] == self.D:
             y = y[..., list(output_dims)]
