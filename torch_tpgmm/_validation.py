@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_float",
-           "check_positive_float", "check_tensor", "check_data", "check_lengths", "check_x_in",
+           "check_positive_float", "check_tensor", "check_data", "check_lengths", "check_sequences", "check_x_in",
            "check_sample_weight", "check_model_dtype", "check_parameters", "progress_bar"]
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
@@ -209,6 +209,26 @@ def check_lengths(lengths: Sequence[int] | Tensor | None, N: int, min_length: in
     if min(out) < min_length:
         raise ValueError(f"{name}: every demonstration needs at least {min_length} samples, got {min(out)}")
     return out
+
+
+def check_sequences(X, lengths: Sequence[int] | Tensor | None, n_features: int, name: str = "X"
+                    ) -> tuple[Tensor, list[int]]:
+    """Sequences as rows ``X (N, D)`` with ``lengths`` (:func:`check_lengths`; None: one
+    sequence), or a batch ``X (M, T, D)`` of equal-length sequences (``lengths`` must be
+    None) -> ``(X, lengths)``; ``X`` a finite float32/float64 tensor (:func:`check_tensor`)."""
+    X = check_tensor(X, name)
+    if X.dim() == 3:
+        if lengths is not None:
+            raise ValueError("lengths: must be None when X is a batch (M, T, D) of sequences")
+        if X.shape[-1] != n_features:
+            raise ValueError(f"{name}: expected last dimension {n_features}, got {tuple(X.shape)}")
+        M, T = X.shape[:2]
+        if T < 1 or M < 1:
+            raise ValueError(f"{name}: empty batch of sequences {tuple(X.shape)}")
+        return X, [T] * M
+    if X.dim() != 2 or X.shape[-1] != n_features:
+        raise ValueError(f"{name}: expected shape (N, {n_features}) or (M, T, {n_features}), got {tuple(X.shape)}")
+    return X, check_lengths(lengths, X.shape[0])
 
 
 def check_sample_weight(sample_weight, shape: Sequence[int], like: Tensor, name: str = "sample_weight") -> Tensor | None:

@@ -352,15 +352,8 @@ class GMM(PersistentModel, CholeskyMixtureParameters, nn.Module):
 
     # ------------------------------------------------------------------ EM
     def _initial_responsibilities(self, X, init, lengths, generator):
-        N, K = X.shape[-2], self.n_components
-        if init == "kbins":
-            R = initialisers.kbins(N, K, lengths=lengths, dtype=X.dtype, device=X.device)
-            return R.expand(*self.batch_shape, N, K)
-        if init == "kmeans":
-            return initialisers.kmeans(X, K, generator=generator)
-        if init == "random":
-            return initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, generator)
-        raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
+        R = initialisers.responsibilities(init, X, self.n_components, lengths=lengths, generator=generator)
+        return R.expand(*self.batch_shape, *R.shape) if init == "kbins" else R
 
     @keyword_only(1, ("init", "max_iter", "tol", "reg_covar", "lengths", "covariance_type", "seed", "progress",
                       "n_init", "n_iter_no_change"))

@@ -19,7 +19,10 @@ from torch import Tensor
 from ._linalg import chunk_slices, get_max_memory
 from ._validation import check_lengths, keyword_only  # check_lengths re-exported: init.check_lengths is public
 
-__all__ = ["check_lengths", "kbins", "kmeans", "kmeans_plusplus", "random_responsibilities"]
+__all__ = ["check_lengths", "kbins", "kmeans", "kmeans_plusplus", "random_responsibilities", "responsibilities"]
+
+#: the initialisers every EM fit offers (``init=``), besides a warm start
+INITS = ("kbins", "kmeans", "random")
 
 
 def demo_index(lengths: Sequence[int], device=None) -> Tensor:
@@ -171,6 +174,22 @@ def kmeans(
     final = (new if new is not None else _nearest(XT, C)).reshape(*batch, N, 1)
     # one-hot by scatter (one pass; one_hot builds an int64 (N, K) first, 5x slower here)
     return torch.zeros(*batch, N, n_components, dtype=X.dtype, device=X.device).scatter_(-1, final, 1.0)
+
+
+def responsibilities(init: str, X: Tensor, n_components: int, *, lengths: Sequence[int] | None = None,
+                     generator: torch.Generator | None = None) -> Tensor:
+    """Initial responsibilities of every EM fit: X (..., N, D) -> R (N, K) for ``"kbins"``
+    (:func:`kbins` over the rows, demonstrations given by ``lengths``; the caller expands
+    it over a batch), (..., N, K) for ``"kmeans"`` (:func:`kmeans` on X) and ``"random"``
+    (:func:`random_responsibilities`)."""
+    N = X.shape[-2]
+    if init == "kbins":
+        return kbins(N, n_components, lengths=lengths, dtype=X.dtype, device=X.device)
+    if init == "kmeans":
+        return kmeans(X, n_components, generator=generator)
+    if init == "random":
+        return random_responsibilities(X.shape[:-1], n_components, X.dtype, X.device, generator)
+    raise ValueError(f"init: expected one of {INITS}, got {init!r}")
 
 
 def random_responsibilities(

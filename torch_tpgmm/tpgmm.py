@@ -546,19 +546,14 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
         return self
 
     def _initial_responsibilities(self, obs: _Observations, init: str, lengths, generator) -> Tensor:
-        N, K = obs.X.shape[0], self.n_components
-        if init == "kbins":
-            return initialisers.kbins(N, K, lengths=lengths, dtype=obs.X.dtype, device=obs.X.device)
+        data = obs.X
         if init == "kmeans":
             # stacked local projections; unobserved entries take the frame's mean
             m = obs.mask[..., None]
             mean = (obs.Z * m).sum(0) / m.sum(0).clamp_min(1)
-            Zs = torch.where(m, obs.Z, mean).reshape(N, -1)
-            scale = Zs.std(0).clamp_min(torch.finfo(Zs.dtype).eps)
-            return initialisers.kmeans(Zs / scale, K, generator=generator)
-        if init == "random":
-            return initialisers.random_responsibilities((N,), K, obs.X.dtype, obs.X.device, generator)
-        raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
+            Zs = torch.where(m, obs.Z, mean).reshape(obs.X.shape[0], -1)
+            data = Zs / Zs.std(0).clamp_min(torch.finfo(Zs.dtype).eps)
+        return initialisers.responsibilities(init, data, self.n_components, lengths=lengths, generator=generator)
 
     @keyword_only(2, ("steps", "lr", "optimizer", "lengths", "progress"))
     def refine(

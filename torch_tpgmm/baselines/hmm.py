@@ -33,7 +33,7 @@ from .. import gaussian as G
 from .. import init as initialisers
 from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
-from .._validation import check_int, check_tensor, check_x_in, keyword_only
+from .._validation import check_int, check_sequences, check_tensor, check_x_in, keyword_only
 
 __all__ = ["HMM"]
 
@@ -41,27 +41,12 @@ TOPOLOGIES = ("left-right", "ergodic")
 
 
 def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int):
-    """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list."""
-    if not torch.is_tensor(X) or not X.is_floating_point():
-        raise ValueError("X: expected a floating-point tensor")
-    if not bool(torch.isfinite(X).all()):
-        raise ValueError("X: contains NaN or Inf")
+    """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list.
+
+    The checks are :func:`torch_tpgmm._validation.check_sequences`'s."""
+    X, lens = check_sequences(X, lengths, n_features)
     if X.dim() == 3:
-        if lengths is not None:
-            raise ValueError("lengths: must be None when X is a batch (M, T, D) of sequences")
-        if X.shape[-1] != n_features:
-            raise ValueError(f"X: expected last dimension {n_features}, got {tuple(X.shape)}")
-        M, T = X.shape[:2]
-        if T < 1 or M < 1:
-            raise ValueError(f"X: empty batch of sequences {tuple(X.shape)}")
-        mask = torch.ones(M, T, dtype=torch.bool, device=X.device)
-        return X, mask, [T] * M
-    if X.dim() != 2 or X.shape[-1] != n_features:
-        raise ValueError(f"X: expected shape (N, {n_features}) or (M, T, {n_features}), got {tuple(X.shape)}")
-    N = X.shape[0]
-    lens = initialisers.check_lengths(lengths, N)
-    if not lens or min(lens) <= 0:  # also X with no rows and lengths=None
-        raise ValueError(f"lengths: every sequence length must be a positive int, got {lens}")
+        return X, torch.ones(X.shape[:2], dtype=torch.bool, device=X.device), lens
     M, T = len(lens), max(lens)
     L = torch.as_tensor(lens, device=X.device)
     mask = torch.arange(T, device=X.device) < L.unsqueeze(-1)  # (M, T)
@@ -174,6 +159,16 @@ class HMM(PersistentModel, nn.Module):
         diag = torch.where(n_other.squeeze(-1) > 0, torch.full((K,), stay, **fk), torch.ones(K, **fk))
         P = P + torch.diag_embed(diag)
         return P.log()
+
+    def _initial_chain(self, N: int, M: int, fk) -> tuple[Tensor, Tensor]:
+        """Where Baum-Welch starts the chain for ``N`` datapoints in ``M`` sequences: ``log Pi``
+        (K,) (state 0 for left-right, uniform for ergodic) and ``log A`` (K, K) with stay
+        probability ``1 - K / T_mean`` (bounded to [0.5, 0.99]) within the topology."""
+        K = self.n_states
+        stay = min(max(1.0 - K / (N / M), 0.5), 0.99)
+        log_T = self._initial_log_transitions(self.topology, stay, fk)
+        log_pi = self._left_right_init(fk) if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
+        return log_pi, log_T
 
     @property
     def init_probs(self) -> Tensor:
@@ -311,17 +306,9 @@ class HMM(PersistentModel, nn.Module):
         def initial():
             if init == "none":
                 return tuple(t.clone() for t in (self.log_init, self.log_transitions, self.means, self.scale_tril))
-            if init == "kbins":
-                R = initialisers.kbins(N, K, lengths=lens, dtype=X.dtype, device=X.device)
-            elif init == "kmeans":
-                R = initialisers.kmeans(Xflat, K, generator=generator)
-            else:
-                R = initialisers.random_responsibilities(Xflat.shape[:-1], K, X.dtype, X.device, generator)
+            R = initialisers.responsibilities(init, Xflat, K, lengths=lens, generator=generator)
             _, mu, L = em_m_step(Xflat, R, reg_covar)
-            stay = min(max(1.0 - K / (N / len(lens)), 0.5), 0.99)
-            log_T = self._initial_log_transitions(self.topology, stay, fk)
-            log_pi = self._left_right_init(fk) if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
-            return log_pi, log_T, mu, L
+            return (*self._initial_chain(N, len(lens), fk), mu, L)
 
         def e_step(params):
             log_pi, log_T, mu, L = params

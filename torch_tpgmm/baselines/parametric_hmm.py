@@ -258,8 +258,8 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         N, K = X.shape[0], self.n_components
         max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
-        if init not in ("kbins", "kmeans", "random"):
-            raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
+        if init not in initialisers.INITS:
+            raise ValueError(f"init: expected one of {initialisers.INITS}, got {init!r}")
         if N < K:
             raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
@@ -279,19 +279,10 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         allowed = shape._allowed(X.device)
 
         def initial():
-            if init == "kbins":
-                R = initialisers.kbins(N, K, lengths=lens, **fk)
-            elif init == "kmeans":
-                R = initialisers.kmeans(X, K, generator=gen)
-            else:
-                R = initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, gen)
+            R = initialisers.responsibilities(init, X, K, lengths=lens, generator=gen)
             log_w, Z, L = self._m_step(X, Om, R, reg_covar)
-            if self.transition_model == "independent":
-                log_init, log_trans = self._tied(log_w)
-            else:
-                stay = min(max(1.0 - K / (N / len(lens)), 0.5), 0.99)
-                log_trans = shape._initial_log_transitions(self.topology, stay, fk)
-                log_init = shape.log_init.clone() if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
+            log_init, log_trans = self._tied(log_w) if self.transition_model == "independent" else \
+                shape._initial_chain(N, len(lens), fk)
             return log_w, Z, L, log_init, log_trans
 
         def em_e_step(params):

@@ -243,8 +243,8 @@ class PGMM(PersistentModel, nn.Module):
 
         max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
-        if init not in ("kbins", "kmeans", "random"):
-            raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
+        if init not in initialisers.INITS:
+            raise ValueError(f"init: expected one of {initialisers.INITS}, got {init!r}")
         X = check_data(X, self.n_features)
         N, K = X.shape[0], self.n_components
         if N < K:
@@ -262,13 +262,7 @@ class PGMM(PersistentModel, nn.Module):
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
 
         def initial():
-            if init == "kbins":
-                R = initialisers.kbins(N, K, lengths=lengths, dtype=X.dtype, device=X.device)
-            elif init == "kmeans":
-                R = initialisers.kmeans(X, K, generator=gen)
-            else:
-                R = initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, gen)
-            return self._m_step(X, Om, R, reg_covar)
+            return self._m_step(X, Om, initialisers.responsibilities(init, X, K, lengths=lengths, generator=gen), reg_covar)
 
         def e_step(params):
             log_R, ll = self._log_resp(X, Om, params)

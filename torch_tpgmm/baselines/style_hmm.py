@@ -377,8 +377,8 @@ class StyleHMM(_ResizingStateDict, nn.Module):
         N, K = X.shape[0], self.n_components
         max_iter, tol, reg_covar, n_iter_no_change, _ = check_em_options(max_iter, tol, reg_covar, n_iter_no_change)
         _check_int(style_iter, "style_iter", minimum=0)
-        if init not in ("kbins", "kmeans", "random"):
-            raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
+        if init not in initialisers.INITS:
+            raise ValueError(f"init: expected one of {initialisers.INITS}, got {init!r}")
         if N < K:
             raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
@@ -406,16 +406,9 @@ class StyleHMM(_ResizingStateDict, nn.Module):
         allowed = shape._allowed(X.device)
 
         def initial():
-            if init == "kbins":
-                R = initialisers.kbins(N, K, lengths=lens, **fk)
-            elif init == "kmeans":
-                R = initialisers.kmeans(X, K, generator=gen)
-            else:
-                R = initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, gen)
+            R = initialisers.responsibilities(init, X, K, lengths=lens, generator=gen)
             means, covs = prior_m_step(X, R, self.entropy_prior, 0.0, reg_covar)
-            stay = min(max(1.0 - K / (N / M), 0.5), 0.99)
-            log_trans = shape._initial_log_transitions(self.topology, stay, fk)
-            log_init = shape.log_init.clone() if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
+            log_init, log_trans = shape._initial_chain(N, M, fk)
             return log_init, log_trans, means, covs, torch.zeros((), dtype=torch.long, device=X.device)
 
         def em_e_step(params):
