@@ -211,7 +211,7 @@ def check_lengths(lengths: Sequence[int] | Tensor | None, N: int, min_length: in
     return out
 
 
-def check_sequences(X, lengths: Sequence[int] | Tensor | None, n_features: int, name: str = "X"
+def check_sequences(X, n_features: int, *, lengths: Sequence[int] | Tensor | None = None, name: str = "X"
                     ) -> tuple[Tensor, list[int]]:
     """Sequences as rows ``X (N, D)`` with ``lengths`` (:func:`check_lengths`; None: one
     sequence), or a batch ``X (M, T, D)`` of equal-length sequences (``lengths`` must be

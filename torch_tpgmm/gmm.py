@@ -392,14 +392,12 @@ class GMM(PersistentModel, CholeskyMixtureParameters, nn.Module):
         ``best_log_likelihood_`` and ``lower_bound_`` (the returned parameters' value).
         """
         # every check before the model changes (dtype/device follow X): a refused fit leaves it as it was
-        X = check_data(X, self.n_features, self.batch_shape, name="X")
+        X = check_data(X, self.n_features, self.batch_shape, name="X", min_points=self.n_components)
         max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
         if init not in ("kbins", "kmeans", "random", "none"):
             raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
         N, K = X.shape[-2], self.n_components
-        if N < K:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         lengths = initialisers.check_lengths(lengths, N)
         if X.dtype != self.dtype or X.device != self.means.device:
             self.to(dtype=X.dtype, device=X.device)

@@ -477,13 +477,11 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
         if e_step not in E_STEPS:
             raise ValueError(f"e_step: expected one of {E_STEPS}, got {e_step!r}")
         # every check before the model changes (dtype/device follow X): a refused fit leaves it as it was
-        X = check_data(X, self.n_features, name="X")
+        X = check_data(X, self.n_features, name="X", min_points=self.n_components)
         frames = self._check_frames(frames, dtype=X.dtype)
         max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
         N, K = X.shape[0], self.n_components
-        if N < K:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         if lengths is not None:
             lengths = initialisers.check_lengths(lengths, N)
         if init not in ("kbins", "kmeans", "random", "none"):

@@ -44,7 +44,7 @@ from . import init as initialisers
 from .gmm import GMM, em_m_step
 from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
 from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
-from ._validation import check_positive_int, check_x_in, keyword_only
+from ._validation import check_data, check_positive_int, check_tensor, check_x_in, keyword_only
 
 __all__ = ["WrappedGMM", "lattice", "wrap"]
 
@@ -197,18 +197,16 @@ class WrappedGMM(GMM):
         data order, k-means or random) are turned into parameters by an ordinary M-step on
         the wrapped data.
         """
-        if not torch.is_tensor(X) or not X.is_floating_point():
-            raise ValueError("X: expected a floating-point tensor")
+        X = check_tensor(X, "X")
         max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
         if covariance_type not in ("full", "diag"):
             raise ValueError(f"covariance_type: expected 'full' or 'diag', got {covariance_type!r}")
         if X.dtype != self.dtype or X.device != self.means.device:
             self.to(dtype=X.dtype, device=X.device)
-        X = self.wrap(self._check(X))
+        X = self.wrap(check_data(X, self.n_features, self.batch_shape, dtype=self.dtype, device=self.means.device,
+                                 min_points=self.n_components))
         N, D, K, M = X.shape[-2], X.shape[-1], self.n_components, self.n_lattice
-        if N < K:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         lengths = initialisers.check_lengths(lengths, N)
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         self.reg_covar_ = float(reg_covar)

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from .. import gaussian as G
 from .._persist import PersistentModel
 from ._query_gp import QueryGPMixin, query_points
-from .._validation import check_data, check_int, keyword_only
+from .._validation import as_tensor, check_data, check_int, keyword_only
 
 __all__ = ["GPRTrajectoryDatabase"]
 
@@ -169,8 +169,7 @@ class GPRTrajectoryDatabase(QueryGPMixin, PersistentModel, nn.Module):
         """
         from ..gmr import regress as gmr_regress
 
-        if not torch.is_tensor(x_in):
-            raise ValueError("x_in: expected a tensor")
+        x_in = as_tensor(x_in, "x_in")
         w, mu, cov = self.predict_gmm(frames)
         return gmr_regress(w, mu, cov, x_in.to(self.dtype), input_dims, output_dims,
                            covariance_type=covariance_type, return_weights=return_weights)

@@ -44,7 +44,7 @@ def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int)
     """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list.
 
     The checks are :func:`torch_tpgmm._validation.check_sequences`'s."""
-    X, lens = check_sequences(X, lengths, n_features)
+    X, lens = check_sequences(X, n_features, lengths=lengths)
     if X.dim() == 3:
         return X, torch.ones(X.shape[:2], dtype=torch.bool, device=X.device), lens
     M, T = len(lens), max(lens)

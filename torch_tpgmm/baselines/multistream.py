@@ -102,17 +102,13 @@ class MultiStreamGMR(PersistentModel, nn.Module):
 
         if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.means.device):
             self.to(dtype=X.dtype, device=X.device)
-        X = check_data(X, self.n_features)
+        X = check_data(X, self.n_features, min_points=self.n_components)
         N = X.shape[0]
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        if A.shape[:-3] not in (torch.Size([]), torch.Size([N])):
-            raise ValueError(f"frames: batch shape must be () or ({N},) for X with {N} rows, got {tuple(A.shape[:-3])}")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
         if A.shape[-1] != A.shape[-2]:
             raise ValueError("frames.A: multi-streams GMR needs square frames (GMR in each frame)")
         A, b = A.to(X.dtype), b.to(X.dtype)
         Z = project(A, b, X).transpose(0, 1)  # (P, N, D)
-        if N < self.n_components:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={self.n_components}")
         opts = dict(init=init, max_iter=max_iter, tol=tol, reg_covar=reg_covar, lengths=lengths, seed=seed, **gmm_options)
         P, K, D = self.n_frames, self.n_components, self.n_features
         self.gmms = nn.ModuleList()

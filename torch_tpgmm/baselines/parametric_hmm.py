@@ -37,7 +37,7 @@ from torch import Tensor
 from .. import gaussian as G
 from .hmm import HMM, TOPOLOGIES, _backward, _forward, _pad_sequences
 from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
-from .._validation import check_data, check_int as _check_int, keyword_only
+from .._validation import as_tensor, check_data, check_int as _check_int, check_x_in, keyword_only
 from .pgmm import PGMM, _Features, check_frames, task_parameter_vector
 
 __all__ = ["ParametricHMM", "e_step", "transition_m_step", "forward_gmr", "floored"]
@@ -90,12 +90,9 @@ def forward_gmr(log_init: Tensor, log_trans: Tensor, means: Tensor, covariances:
 
     if covariance_type not in COVARIANCE_TYPES:
         raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
-    if not torch.is_tensor(x_in) or not x_in.is_floating_point():
-        raise ValueError("x_in: expected a floating-point tensor")
-    if not bool(torch.isfinite(x_in).all()):
-        raise ValueError("x_in: contains NaN or Inf")
     i = G.as_index(input_dims, means.shape[-1], "input_dims")
-    if x_in.dim() != 2 or x_in.shape[-1] != len(i):
+    x_in = check_x_in(x_in, len(i))
+    if x_in.dim() != 2:
         raise ValueError(f"x_in: expected shape (T, {len(i)}), got {tuple(x_in.shape)}")
     x = x_in.to(means.dtype)
     cm = conditional_mixture(None, means, covariances, input_dims, output_dims, log_weights=log_init)
@@ -199,9 +196,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         """``Omega = [phi; 1]`` of every datapoint: -> (N, r + 1) (or (..., r + 1) for N=None)."""
         if self._feat is None:
             raise ValueError("frames: the model is not fitted; call fit first")
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        if N is not None and A.shape[:-3] not in (torch.Size([]), torch.Size([N])):
-            raise ValueError(f"frames: batch shape must be () or ({N},) for X with {N} rows, got {tuple(A.shape[:-3])}")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
         Om = self._omega(task_parameter_vector(A, b).to(self.dtype))
         return Om if N is None else Om.expand(N, -1)
 
@@ -254,17 +249,13 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
         if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.scale_tril.device):
             self.to(dtype=X.dtype, device=X.device)
-        X = check_data(X, self.n_features)
+        X = check_data(X, self.n_features, min_points=self.n_components)
         N, K = X.shape[0], self.n_components
         max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
         if init not in initialisers.INITS:
             raise ValueError(f"init: expected one of {initialisers.INITS}, got {init!r}")
-        if N < K:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        if A.shape[:-3] not in (torch.Size([]), torch.Size([N])):
-            raise ValueError(f"frames: batch shape must be () or ({N},) for X with {N} rows, got {tuple(A.shape[:-3])}")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
         Q = task_parameter_vector(A, b).to(X.dtype).expand(N, -1)
         lens = initialisers.check_lengths(lengths, N)
         fk = dict(dtype=X.dtype, device=X.device)
@@ -384,8 +375,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         x_in (T, Di) (the inputs in order, e.g. time), frames with batch (T,) or () ->
         mean (T, Do), covariance (T, Do, Do) [, h (T, K)].
         """
-        if not torch.is_tensor(x_in):
-            raise ValueError("x_in: expected a tensor")
+        x_in = as_tensor(x_in, "x_in")
         mu = self.centres(frames)  # (K, D) or (T, K, D)
         if mu.dim() == 3 and x_in.dim() == 2 and mu.shape[0] != x_in.shape[0]:
             raise ValueError(f"frames: batch shape {mu.shape[0]} != the {x_in.shape[0]} steps of x_in")

@@ -35,18 +35,20 @@ from torch import Tensor, nn
 from .. import gaussian as G
 from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
-from .._validation import check_data, check_int, keyword_only
+from .._validation import as_tensor, check_data, check_int, keyword_only
 
 __all__ = ["PGMM", "check_frames", "task_parameter_vector"]
 
 
 # ---------------------------------------------------------------------- frame helpers
-def check_frames(frames, n_frames: int, n_features: int, name: str = "frames", require_all: bool = True):
+def check_frames(frames, n_frames: int, n_features: int, name: str = "frames", require_all: bool = True,
+                 n_rows: Optional[int] = None):
     """Validate a ``tg.Frames``-like object and return ``(A (..., P, D, Dj), b (..., P, D), mask (..., P))``.
 
     Every entry of ``A`` and ``b`` must be finite where the frame is observed. With
     ``require_all`` (the baselines have no notion of a missing frame) every frame must be
-    observed.
+    observed. With ``n_rows = N`` the frames are those of data ``X (N, D)``: batch shape ()
+    (the same frames for every row) or (N,) (one set per row).
     """
     A = getattr(frames, "A", None)
     b = getattr(frames, "b", None)
@@ -65,6 +67,8 @@ def check_frames(frames, n_frames: int, n_features: int, name: str = "frames", r
         raise ValueError(f"{name}.mask: this model needs every frame observed at every step")
     if not bool(torch.isfinite(A[mask]).all()) or not bool(torch.isfinite(b[mask]).all()):
         raise ValueError(f"{name}: A or b contains NaN or Inf where the frame is observed")
+    if n_rows is not None and A.shape[:-3] not in (torch.Size([]), torch.Size([n_rows])):
+        raise ValueError(f"{name}: batch shape must be () or ({n_rows},) for X with {n_rows} rows, got {tuple(A.shape[:-3])}")
     return A, b, mask
 
 
@@ -245,13 +249,9 @@ class PGMM(PersistentModel, nn.Module):
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
         if init not in initialisers.INITS:
             raise ValueError(f"init: expected one of {initialisers.INITS}, got {init!r}")
-        X = check_data(X, self.n_features)
+        X = check_data(X, self.n_features, min_points=self.n_components)
         N, K = X.shape[0], self.n_components
-        if N < K:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        if A.shape[:-3] not in (torch.Size([]), torch.Size([N])):
-            raise ValueError(f"frames: batch shape must be () or ({N},) for X with {N} rows, got {tuple(A.shape[:-3])}")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
         lengths = initialisers.check_lengths(lengths, N)
         if X.dtype != self.dtype or X.device != self.scale_tril.device:
             self.to(dtype=X.dtype, device=X.device)
@@ -297,8 +297,7 @@ class PGMM(PersistentModel, nn.Module):
         from ..gmr import regress as gmr_regress
 
         mu = self.centres(frames)  # (..., K, D)
-        if not torch.is_tensor(x_in):
-            raise ValueError("x_in: expected a tensor")
+        x_in = as_tensor(x_in, "x_in")
         return gmr_regress(self.weights, mu, self.covariances, x_in.to(self.dtype), input_dims, output_dims,
                            covariance_type=covariance_type, return_weights=return_weights)
 

@@ -66,7 +66,7 @@ from .. import init as initialisers
 from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
 from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
-from .._validation import check_data, check_int as _check_int, keyword_only
+from .._validation import as_tensor, check_data, check_int as _check_int, keyword_only
 from .pgmm import _Features, check_frames, task_parameter_vector
 
 __all__ = ["StyleHMM", "prior_m_step"]
@@ -373,17 +373,13 @@ class StyleHMM(_ResizingStateDict, nn.Module):
         """
         if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.means.device):
             self.to(dtype=X.dtype, device=X.device)
-        X = check_data(X, self.n_features)
+        X = check_data(X, self.n_features, min_points=self.n_components)
         N, K = X.shape[0], self.n_components
         max_iter, tol, reg_covar, n_iter_no_change, _ = check_em_options(max_iter, tol, reg_covar, n_iter_no_change)
         _check_int(style_iter, "style_iter", minimum=0)
         if init not in initialisers.INITS:
             raise ValueError(f"init: expected one of {initialisers.INITS}, got {init!r}")
-        if N < K:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        if A.shape[:-3] not in (torch.Size([]), torch.Size([N])):
-            raise ValueError(f"frames: batch shape must be () or ({N},) for X with {N} rows, got {tuple(A.shape[:-3])}")
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
         Xp, mask, lens = _pad_sequences(X, lengths, self.n_features)
         M = len(lens)
         if styles is None:
@@ -474,8 +470,7 @@ class StyleHMM(_ResizingStateDict, nn.Module):
 
         x_in (T, Di) (inputs in order, e.g. time) -> mean (T, Do), covariance (T, Do, Do) [, h (T, K)].
         """
-        if not torch.is_tensor(x_in):
-            raise ValueError("x_in: expected a tensor")
+        x_in = as_tensor(x_in, "x_in")
         v = self.style_of(frames) if style is None else style
         return self.hmm(v).regress(x_in.to(self.dtype), input_dims, output_dims, covariance_type=covariance_type,
                                    return_weights=return_weights)
