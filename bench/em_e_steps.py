@@ -11,7 +11,7 @@ moving frames, K = 6 as the README example; 20 new situations) and the via-point
 demos, frame 1 unseen in two, K = 6; 20 new situations), and a P = 8, D = 7, K = 20,
 N = 4000 fit (training score only).
 
-    python bench/em_e_steps.py [--tiny] [--data02 .../pbdlib-matlab/Data02.mat]
+    python bench/em_e_steps.py [--tiny] [--data02 tests/data/pbdlib-matlab/Data02.mat]
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ torch only, so every tree sees the same numbers (float64, seed 0):
 
     python bench/em_instructions.py --tree before=/tmp/em_before --tree head=.
     python bench/em_instructions.py --worker gmm 2   # one fit (what runs under callgrind)
+    python bench/em_instructions.py --tiny           # the workers natively, no callgrind
 
 A tree is put first on ``PYTHONPATH``; the worker prints the fitted ``n_iter_`` so a run that
 stopped early is caught (the table then says so).
@@ -66,7 +67,7 @@ def _data(model: str):
     return X, tg.Frames(A, b), [T] * M
 
 
-def worker(model: str, iters: int) -> None:
+def worker(model: str, iters: int) -> int:
     import torch
 
     torch.set_num_threads(1)
@@ -89,6 +90,7 @@ def worker(model: str, iters: int) -> None:
         warnings.simplefilter("ignore")
         m.fit(*args, **opts)
     print(f"n_iter_={int(m.n_iter_)}")
+    return int(m.n_iter_)
 
 
 # ---------------------------------------------------------------------- the driver
@@ -112,10 +114,19 @@ def main() -> None:
     ap.add_argument("--tree", action="append", default=[], metavar="NAME=PATH",
                     help="a source tree to measure (repeatable); default: this repository")
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    ap.add_argument("--tiny", action="store_true",
+                    help="no callgrind: run every worker natively for 2 and 12 iterations (smoke test)")
     ap.add_argument("--worker", nargs=2, metavar=("MODEL", "ITERS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
         worker(a.worker[0], int(a.worker[1]))
+        return
+    if a.tiny:
+        for model in a.models:
+            for it in (2, 12):
+                if worker(model, it) != it:
+                    raise SystemExit(f"{model}: stopped before {it} iterations (tol=0 should run them all)")
+        print("tiny: every fit ran its full iteration count (no callgrind)")
         return
     trees = [t.split("=", 1) for t in a.tree] or [["head", os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]]
     per_iter: dict = {}
