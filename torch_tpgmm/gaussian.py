@@ -38,6 +38,7 @@ __all__ = [
     "unconstrained_from_cholesky",
     "symmetrize",
     "as_index",
+    "split_dims",
 ]
 
 
@@ -288,6 +289,15 @@ def as_index(dims: Sequence[int] | int | slice | Tensor, D: int, name: str) -> l
     return out
 
 
+def split_dims(input_dims, output_dims, D: int) -> tuple[list[int], list[int]]:
+    """:func:`as_index` of an input and an output selection that must not overlap -> (i, o)."""
+    i = as_index(input_dims, D, "input_dims")
+    o = as_index(output_dims, D, "output_dims")
+    if set(i) & set(o):
+        raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+    return i, o
+
+
 def condition(
     mean: Tensor,
     covariance: Tensor,
@@ -301,11 +311,7 @@ def condition(
     ``mu_O + Sigma_OI Sigma_II^{-1} (x_I - mu_I)`` and
     ``Sigma_OO - Sigma_OI Sigma_II^{-1} Sigma_IO``, by a Cholesky solve on ``Sigma_II``.
     """
-    D = mean.shape[-1]
-    i = as_index(input_dims, D, "input_dims")
-    o = as_index(output_dims, D, "output_dims")
-    if set(i) & set(o):
-        raise ValueError("input_dims and output_dims overlap")
+    i, o = split_dims(input_dims, output_dims, mean.shape[-1])
     if x_in.shape[-1] != len(i):
         raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
     _check("mean", mean)

@@ -173,10 +173,7 @@ def conditional_mixture(
     given instead of ``weights`` (pass ``weights=None``) for exactness in log space.
     """
     D = means.shape[-1]
-    i = G.as_index(input_dims, D, "input_dims")
-    o = G.as_index(output_dims, D, "output_dims")
-    if set(i) & set(o):
-        raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+    i, o = G.split_dims(input_dims, output_dims, D)
     if covariances.shape[-2:] != (D, D):
         raise ValueError(f"covariances: expected (..., K, {D}, {D}), got {tuple(covariances.shape)}")
     if log_weights is None:

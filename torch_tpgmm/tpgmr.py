@@ -127,10 +127,7 @@ class TPGMRMixin:
         X, frames = _constants(X, frames)
         with torch.no_grad():
             obs = self._prepare(X, frames, lengths)
-        i = G.as_index(input_dims, self.n_features, "input_dims")
-        o = G.as_index(output_dims, self.n_features, "output_dims")
-        if not i or not o or set(i) & set(o):
-            raise ValueError(f"input_dims {i} and output_dims {o}: need both, without overlap")
+        i, o = G.split_dims(input_dims, output_dims, self.n_features)
         fr = self._check_frames(frames)
         if not fr.batch_shape:
             fr = fr.expand(1)
@@ -194,10 +191,7 @@ class TPGMRMixin:
         x_in = self._check_query(x_in, frames)
         frames = self._check_frames(frames)
         D = self.n_features
-        i = G.as_index(input_dims, D, "input_dims")
-        o = G.as_index(output_dims, D, "output_dims")
-        if set(i) & set(o):
-            raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+        i, o = G.split_dims(input_dims, output_dims, D)
         if x_in.shape[-1] != len(i):
             raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
         T = frames.batch_shape

@@ -181,10 +181,7 @@ class MultiStreamGMR(PersistentModel, nn.Module):
 
         self._check_fitted("regress")
         D = self.n_features
-        i = G.as_index(input_dims, D, "input_dims")
-        o = G.as_index(output_dims, D, "output_dims")
-        if set(i) & set(o):
-            raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+        i, o = G.split_dims(input_dims, output_dims, D)
         x_in = check_x_in(x_in, len(i), min_dim=1)
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
         if A.dim() > 4:
