@@ -19,10 +19,10 @@ print("PHMM phi relative error:", ((Q[:, 4:6] - phi_true).norm(dim=-1) / phi_tru
 Xd, frd, ld, t = tp._demos(M=4, T=40)
 a = ParametricHMM(3, 2, 3, transitions="independent").fit(Xd, frd, lengths=ld, max_iter=25, tol=0)
 b = PGMM(3, 2, 3).fit(Xd, frd, lengths=ld, max_iter=25, tol=0)
-print("PHMM(independent) vs PGMM: max history diff", float((torch.tensor(a.log_likelihood_history_) - torch.tensor(b.log_likelihood_history_)).abs().max()),
+print("PHMM(independent) vs PGMM: max history diff", float((a.log_likelihood_history_ - b.log_likelihood_history_).abs().max()),
       "max coef diff", float((a.coefficients - b.coefficients).abs().max()))
 m0 = ParametricHMM(4, 1, 2, ridge=0.0).fit(*tp._data(M=6, T=60)[:2], lengths=[60] * 6, init="random", seed=3, max_iter=40, tol=0)
-print("PHMM Baum-Welch min step of the history:", float(torch.tensor(m0.log_likelihood_history_).diff().min()))
+print("PHMM Baum-Welch min step of the history:", float(m0.log_likelihood_history_.diff().min()))
 
 machine = ts._machine()
 S, reps, T = 10, 3, 100
@@ -42,5 +42,5 @@ print("SHMM held-out style correlations:", [float(torch.corrcoef(torch.stack([pr
 s = StyleHMM(4, 2, 3, entropy_prior=0.0, cross_entropy_prior=0.0).fit(Xd, frd, lengths=ld, max_iter=15, tol=0)
 h = HMM(4, 3).fit(Xd, lengths=ld, max_iter=15, tol=0)
 ref = HMM.from_parameters(s.init_probs, s.transitions, s.means, s.covariances, topology="left-right")
-print("SHMM no priors vs HMM: max history diff", float((torch.tensor(s.log_likelihood_history_) - torch.tensor(h.log_likelihood_history_)).abs().max()),
+print("SHMM no priors vs HMM: max history diff", float((s.log_likelihood_history_ - h.log_likelihood_history_).abs().max()),
       " v=0 log-lik diff", float((s.log_likelihood(Xd, lengths=ld) - ref.log_likelihood(Xd, lengths=ld)).abs().max()))

@@ -111,19 +111,19 @@ class _FakeDMP:
     def __init__(self, n_frames, n_features):
         self.D = n_features
 
-    def fit(self, X, frames, lengths, dt):
+    def fit(self, X, frames, *, lengths, dt):
         self.mean = torch.stack(list(X.split(lengths))).mean(0)
         return self
 
-    def reproduce(self, frames, n_steps, dt):
+    def rollout(self, frames, n_steps, dt):
         return self.mean[:n_steps]
 
 
-def test_reproduce_adapter_for_dmp_baselines():
+def test_rollout_adapter_for_dmp_baselines():
     X, frames, lengths, t = _demos(M=3, T=25)
     demos = list(X.split(lengths))
     start = torch.tensor([0, 25, 50])
-    methods = {"fake DMP": lambda P, D: C._ReproduceAdapter(_FakeDMP, P, D, 0.04, {})}
+    methods = {"fake DMP": lambda P, D: C._RolloutAdapter(_FakeDMP, P, D, 0.04, {})}
     res = C.compare(demos, frames.A[start], frames.b[start], frames.A[start], frames.b[start], methods=methods, n_timing=1)
     r = res.rows[0]
     assert not r["errors"] and math.isfinite(r["rms"]) and math.isnan(r["loglik"])

@@ -143,7 +143,7 @@ def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None,
         for name, mod, cls in (("parametric DMP", "torch_tpgmm.baselines.parametric_dmp", "ParametricDMP"),
                                ("DMP-GPR", "torch_tpgmm.baselines.dmp_gpr", "DMPGPR")):
             if importlib.util.find_spec(mod) is not None:
-                extra[name] = (lambda mod=mod, cls=cls: lambda P, D: _ReproduceAdapter(
+                extra[name] = (lambda mod=mod, cls=cls: lambda P, D: _RolloutAdapter(
                     getattr(importlib.import_module(mod), cls), P, D, dt, dmp_options or {}))()
 
     def tpgmm(P, D):
@@ -169,9 +169,9 @@ def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None,
     }
 
 
-class _ReproduceAdapter:
-    """Gives a DMP-based baseline (``fit(X, frames, lengths, dt)``, ``reproduce(frames, n_steps, dt)``)
-    the ``regress`` call of the harness: the mean is the reproduced trajectory (its output
+class _RolloutAdapter:
+    """Gives a DMP-based baseline (``fit(X, frames, *, lengths, dt)``, ``rollout(frames, n_steps, dt)``)
+    the ``regress`` call of the harness: the mean is the rolled-out trajectory (its output
     columns), the covariance is None."""
 
     def __init__(self, cls, P, D, dt, options):
@@ -185,7 +185,7 @@ class _ReproduceAdapter:
             opts.setdefault("n_features", D)
         self.model, self.dt, self.D = cls(**opts), dt, D
 
-    def fit(self, X, frames, lengths=None):
+    def fit(self, X, frames, *, lengths=None):
         self.model.fit(X, frames, lengths=lengths, dt=self.dt)
         return self
 
@@ -204,7 +204,7 @@ class _TPGMMAdapter:
     def __init__(self, model, options, refine: Optional[dict] = None):
         self.model, self.options, self.refine = model, options, refine
 
-    def fit(self, X, frames, lengths=None):
+    def fit(self, X, frames, *, lengths=None):
         self.model.fit(X, frames, lengths=lengths, **self.options)
         if self.refine is not None:
             self.model.refine_reproduction(X, frames, lengths=lengths, **self.refine)
