@@ -14,7 +14,8 @@ torch only, so every tree sees the same numbers (float64, seed 0):
 - GMM: K = 4, N = 300, D = 3 (4 demonstrations of 75, k-bins);
 - TPGMM: K = 3, P = 2 frames, D = 2, N = 200 (4 demonstrations of 50, one frame per datapoint);
 - HMM: K = 4 states, D = 2, 4 sequences of 50 (left-right, k-bins);
-- PGMM: K = 3, P = 2 frames, D = 2, N = 200 (4 demonstrations of 50).
+- PGMM: K = 3, P = 2 frames, D = 2, N = 200 (4 demonstrations of 50);
+- ParametricHMM (``phmm``): K = 3 left-right states on the PGMM's data.
 
     python bench/em_instructions.py --tree before=/tmp/em_before --tree head=.
     python bench/em_instructions.py --worker gmm 2   # one fit (what runs under callgrind)
@@ -34,7 +35,7 @@ import sys
 import tempfile
 import warnings
 
-MODELS = ("gmm", "tpgmm", "hmm", "pgmm")
+MODELS = ("gmm", "tpgmm", "hmm", "pgmm", "phmm")
 ITERS = (2, 202)
 
 
@@ -72,10 +73,11 @@ def worker(model: str, iters: int) -> int:
 
     torch.set_num_threads(1)
     import torch_tpgmm as tg
-    from torch_tpgmm.baselines import HMM, PGMM
+    from torch_tpgmm.baselines import HMM, PGMM, ParametricHMM
 
     X, frames, lengths = _data(model)
-    cls, K = {"gmm": (tg.GMM, 4), "tpgmm": (tg.TPGMM, 3), "hmm": (HMM, 4), "pgmm": (PGMM, 3)}[model]
+    cls, K = {"gmm": (tg.GMM, 4), "tpgmm": (tg.TPGMM, 3), "hmm": (HMM, 4), "pgmm": (PGMM, 3),
+              "phmm": (ParametricHMM, 3)}[model]
     if model == "gmm":
         m = cls(K, X.shape[-1], dtype=X.dtype)
     elif model == "hmm":
