@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_float",
-           "check_positive_float", "check_tensor", "check_data", "check_lengths", "check_x_in",
+           "check_positive_float", "check_tensor", "check_data", "check_lengths", "check_sequences", "check_x_in",
            "check_sample_weight", "check_model_dtype", "check_parameters", "progress_bar"]
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
@@ -211,6 +211,26 @@ def check_lengths(lengths: Sequence[int] | Tensor | None, N: int, min_length: in
     return out
 
 
+def check_sequences(X, n_features: int, *, lengths: Sequence[int] | Tensor | None = None, name: str = "X"
+                    ) -> tuple[Tensor, list[int]]:
+    """Sequences as rows ``X (N, D)`` with ``lengths`` (:func:`check_lengths`; None: one
+    sequence), or a batch ``X (M, T, D)`` of equal-length sequences (``lengths`` must be
+    None) -> ``(X, lengths)``; ``X`` a finite float32/float64 tensor (:func:`check_tensor`)."""
+    X = check_tensor(X, name)
+    if X.dim() == 3:
+        if lengths is not None:
+            raise ValueError("lengths: must be None when X is a batch (M, T, D) of sequences")
+        if X.shape[-1] != n_features:
+            raise ValueError(f"{name}: expected last dimension {n_features}, got {tuple(X.shape)}")
+        M, T = X.shape[:2]
+        if T < 1 or M < 1:
+            raise ValueError(f"{name}: empty batch of sequences {tuple(X.shape)}")
+        return X, [T] * M
+    if X.dim() != 2 or X.shape[-1] != n_features:
+        raise ValueError(f"{name}: expected shape (N, {n_features}) or (M, T, {n_features}), got {tuple(X.shape)}")
+    return X, check_lengths(lengths, X.shape[0])
+
+
 def check_sample_weight(sample_weight, shape: Sequence[int], like: Tensor, name: str = "sample_weight") -> Tensor | None:
     """Per-datapoint weights of ``shape`` (``(N,)``, or ``(*b, N)`` for batched models):
     finite, >= 0, not all zero for any model; cast to ``like``'s dtype and device."""
@@ -244,34 +264,71 @@ def check_parameters(weights, means, covariances) -> tuple[Tensor, Tensor, Tenso
 
 
 # ---------------------------------------------------------------------- deprecations
-def keyword_only(n_positional: int, names: Sequence[str]):
-    """Make the arguments ``names`` of a method keyword-only (the vocabulary of
-    ``docs/DEVELOPING.md``: ``fit(X, [frames], *, lengths=...)``), keeping old positional
-    calls working with a ``DeprecationWarning``: positional arguments after the first
-    ``n_positional`` (``self`` not counted) are mapped onto ``names`` in order."""
+def keyword_only(n_positional: int, names: Sequence[str], method: bool = True):
+    """Make the arguments ``names`` keyword-only (the vocabulary of ``docs/DEVELOPING.md``:
+    ``fit(X, [frames], *, lengths=...)``), keeping old positional calls working for one
+    release with a ``DeprecationWarning``: positional arguments after the first
+    ``n_positional`` (``self`` not counted when ``method``) are mapped onto ``names``, the
+    old positional order of the keyword-only arguments."""
     import functools
     import warnings
 
+    names = tuple(names)
+    limit = n_positional + (1 if method else 0)
+
     def decorate(fn):
         @functools.wraps(fn)
-        def wrapper(self, *args, **kwargs):
-            if len(args) > n_positional:
-                extra = args[n_positional:]
+        def wrapper(*args, **kwargs):
+            if len(args) > limit:
+                extra = args[limit:]
                 if len(extra) > len(names):
                     raise TypeError(f"{fn.__qualname__}: too many positional arguments")
                 for name, value in zip(names, extra):
                     if name in kwargs:
                         raise TypeError(f"{fn.__qualname__}: got multiple values for argument {name!r}")
                     kwargs[name] = value
-                warnings.warn(f"{fn.__qualname__}: pass {', '.join(names[:len(extra)])} by keyword "
-                              f"({', '.join(f'{n}=...' for n in names[:len(extra)])}); positional use is deprecated",
+                used = names[:len(extra)]
+                warnings.warn(f"{fn.__qualname__}: pass {', '.join(used)} by keyword "
+                              f"({', '.join(f'{n}=...' for n in used)}); positional use is deprecated",
                               DeprecationWarning, stacklevel=2)
-                args = args[:n_positional]
-            return fn(self, *args, **kwargs)
+                args = args[:limit]
+            return fn(*args, **kwargs)
 
         return wrapper
 
     return decorate
+
+
+def deprecated_method(old: str, new: str):
+    """A deprecated alias of the method ``new`` (same arguments), warning on use."""
+    import functools
+    import warnings
+
+    def alias(self, *args, **kwargs):
+        warnings.warn(f"{type(self).__name__}.{old} is deprecated; use {new}", DeprecationWarning, stacklevel=2)
+        return getattr(self, new)(*args, **kwargs)
+
+    alias.__name__ = alias.__qualname__ = old
+    alias.__doc__ = f"Deprecated alias of :meth:`{new}` (``DeprecationWarning``)."
+    return alias
+
+
+def deprecated_attribute(old: str, new: str):
+    """A deprecated alias property of the attribute ``new`` (read and write), warning on use."""
+    import warnings
+
+    def _warn(self):
+        warnings.warn(f"{type(self).__name__}.{old} is deprecated; use {new}", DeprecationWarning, stacklevel=3)
+
+    def get(self):
+        _warn(self)
+        return getattr(self, new)
+
+    def set(self, value):
+        _warn(self)
+        setattr(self, new, value)
+
+    return property(get, set, doc=f"Deprecated alias of ``{new}`` (``DeprecationWarning``).")
 
 
 def deprecated_alias(new_value, old_value, new: str, old: str, default=None):

@@ -26,7 +26,7 @@ from . import init as initialisers
 from .gmr import conditional_mixture, COVARIANCE_TYPES
 from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit, run_refinement  # noqa: F401 (run_refinement: TPGMM)
 from ._persist import PersistentModel
-from ._validation import (check_data, check_model_dtype, check_parameters, check_positive_int, check_sample_weight,
+from ._validation import (keyword_only, check_data, check_model_dtype, check_parameters, check_positive_int, check_sample_weight,
                           check_x_in)
 
 __all__ = ["GMM", "CholeskyMixtureParameters", "em_m_step", "em_e_step", "em_e_step_quadratic", "quadratic_features"]
@@ -352,19 +352,15 @@ class GMM(PersistentModel, CholeskyMixtureParameters, nn.Module):
 
     # ------------------------------------------------------------------ EM
     def _initial_responsibilities(self, X, init, lengths, generator):
-        N, K = X.shape[-2], self.n_components
-        if init == "kbins":
-            R = initialisers.kbins(N, K, lengths, dtype=X.dtype, device=X.device)
-            return R.expand(*self.batch_shape, N, K)
-        if init == "kmeans":
-            return initialisers.kmeans(X, K, generator=generator)
-        if init == "random":
-            return initialisers.random_responsibilities(X.shape[:-1], K, X.dtype, X.device, generator)
-        raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
+        R = initialisers.responsibilities(init, X, self.n_components, lengths=lengths, generator=generator)
+        return R.expand(*self.batch_shape, *R.shape) if init == "kbins" else R
 
+    @keyword_only(1, ("init", "max_iter", "tol", "reg_covar", "lengths", "covariance_type", "seed", "progress",
+                      "n_init", "n_iter_no_change"))
     def fit(
         self,
         X: Tensor,
+        *,
         init: str = "kbins",
         max_iter: int = 100,
         tol: float = 1e-6,
@@ -396,14 +392,12 @@ class GMM(PersistentModel, CholeskyMixtureParameters, nn.Module):
         ``best_log_likelihood_`` and ``lower_bound_`` (the returned parameters' value).
         """
         # every check before the model changes (dtype/device follow X): a refused fit leaves it as it was
-        X = check_data(X, self.n_features, self.batch_shape, name="X")
+        X = check_data(X, self.n_features, self.batch_shape, name="X", min_points=self.n_components)
         max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
             max_iter, tol, reg_covar, n_iter_no_change, n_init)
         if init not in ("kbins", "kmeans", "random", "none"):
             raise ValueError(f"init: expected 'kbins', 'kmeans', 'random' or 'none', got {init!r}")
         N, K = X.shape[-2], self.n_components
-        if N < K:
-            raise ValueError(f"X: {N} datapoints are fewer than n_components={K}")
         lengths = initialisers.check_lengths(lengths, N)
         if X.dtype != self.dtype or X.device != self.means.device:
             self.to(dtype=X.dtype, device=X.device)

@@ -30,7 +30,7 @@ from torch import Tensor
 from . import gaussian as G
 from ._em import run_refinement
 from ._linalg import GEMM_PAD_COLUMNS, augmented_product_precision, cholesky_unit_corner, chunked, soa_cholesky
-from ._validation import check_float, check_positive_int, check_tensor
+from ._validation import check_float, check_positive_int, check_tensor, keyword_only
 from .frames import Frames
 from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
 
@@ -91,12 +91,14 @@ def _constants(X, frames):
 class TPGMRMixin:
     """TP-GMR (3.8)-(3.9), frame importance (4.7)-(4.9) and reproduction-aware refinement."""
 
+    @keyword_only(4, ("weight", "steps", "lr", "optimizer", "lengths", "progress"))
     def refine_reproduction(
         self,
         X: Tensor,
         frames: Frames,
         input_dims: Sequence[int],
         output_dims: Sequence[int],
+        *,
         weight: float = 100.0,
         steps: int = 30,
         lr: float = 1.0,
@@ -125,10 +127,7 @@ class TPGMRMixin:
         X, frames = _constants(X, frames)
         with torch.no_grad():
             obs = self._prepare(X, frames, lengths)
-        i = G.as_index(input_dims, self.n_features, "input_dims")
-        o = G.as_index(output_dims, self.n_features, "output_dims")
-        if not i or not o or set(i) & set(o):
-            raise ValueError(f"input_dims {i} and output_dims {o}: need both, without overlap")
+        i, o = G.split_dims(input_dims, output_dims, self.n_features)
         fr = self._check_frames(frames)
         if not fr.batch_shape:
             fr = fr.expand(1)
@@ -192,10 +191,7 @@ class TPGMRMixin:
         x_in = self._check_query(x_in, frames)
         frames = self._check_frames(frames)
         D = self.n_features
-        i = G.as_index(input_dims, D, "input_dims")
-        o = G.as_index(output_dims, D, "output_dims")
-        if set(i) & set(o):
-            raise ValueError(f"input_dims {i} and output_dims {o} overlap")
+        i, o = G.split_dims(input_dims, output_dims, D)
         if x_in.shape[-1] != len(i):
             raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
         T = frames.batch_shape

@@ -33,7 +33,7 @@ from .. import gaussian as G
 from .. import init as initialisers
 from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
-from .._validation import check_int, check_tensor, check_x_in
+from .._validation import check_int, check_sequences, check_tensor, check_x_in, keyword_only
 
 __all__ = ["HMM"]
 
@@ -41,27 +41,12 @@ TOPOLOGIES = ("left-right", "ergodic")
 
 
 def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int):
-    """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list."""
-    if not torch.is_tensor(X) or not X.is_floating_point():
-        raise ValueError("X: expected a floating-point tensor")
-    if not bool(torch.isfinite(X).all()):
-        raise ValueError("X: contains NaN or Inf")
+    """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list.
+
+    The checks are :func:`torch_tpgmm._validation.check_sequences`'s."""
+    X, lens = check_sequences(X, n_features, lengths=lengths)
     if X.dim() == 3:
-        if lengths is not None:
-            raise ValueError("lengths: must be None when X is a batch (M, T, D) of sequences")
-        if X.shape[-1] != n_features:
-            raise ValueError(f"X: expected last dimension {n_features}, got {tuple(X.shape)}")
-        M, T = X.shape[:2]
-        if T < 1 or M < 1:
-            raise ValueError(f"X: empty batch of sequences {tuple(X.shape)}")
-        mask = torch.ones(M, T, dtype=torch.bool, device=X.device)
-        return X, mask, [T] * M
-    if X.dim() != 2 or X.shape[-1] != n_features:
-        raise ValueError(f"X: expected shape (N, {n_features}) or (M, T, {n_features}), got {tuple(X.shape)}")
-    N = X.shape[0]
-    lens = initialisers.check_lengths(lengths, N)
-    if not lens or min(lens) <= 0:  # also X with no rows and lengths=None
-        raise ValueError(f"lengths: every sequence length must be a positive int, got {lens}")
+        return X, torch.ones(X.shape[:2], dtype=torch.bool, device=X.device), lens
     M, T = len(lens), max(lens)
     L = torch.as_tensor(lens, device=X.device)
     mask = torch.arange(T, device=X.device) < L.unsqueeze(-1)  # (M, T)
@@ -175,6 +160,16 @@ class HMM(PersistentModel, nn.Module):
         P = P + torch.diag_embed(diag)
         return P.log()
 
+    def _initial_chain(self, N: int, M: int, fk) -> tuple[Tensor, Tensor]:
+        """Where Baum-Welch starts the chain for ``N`` datapoints in ``M`` sequences: ``log Pi``
+        (K,) (state 0 for left-right, uniform for ergodic) and ``log A`` (K, K) with stay
+        probability ``1 - K / T_mean`` (bounded to [0.5, 0.99]) within the topology."""
+        K = self.n_states
+        stay = min(max(1.0 - K / (N / M), 0.5), 0.99)
+        log_T = self._initial_log_transitions(self.topology, stay, fk)
+        log_pi = self._left_right_init(fk) if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
+        return log_pi, log_T
+
     @property
     def init_probs(self) -> Tensor:
         """Initial state probabilities ``Pi`` (K,) (2.1)."""
@@ -234,18 +229,21 @@ class HMM(PersistentModel, nn.Module):
         ll = torch.logsumexp(la[:, -1], -1)  # (M,) (2.3)
         return log_b, la, lb, ll
 
-    def log_likelihood(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(1, ("lengths",))
+    def log_likelihood(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """``log P(X_m | lambda)`` of every sequence (2.2)-(2.4): -> (M,)."""
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         log_b = self._emission(Xp)
         return torch.logsumexp(_forward(self.log_init, self.log_transitions, log_b, mask)[:, -1], -1)
 
-    def score(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(1, ("lengths",))
+    def score(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """Mean log-likelihood per datapoint (0-dim tensor)."""
         Xp, mask, lens = _pad_sequences(self._cast(X), lengths, self.n_features)
-        return self.log_likelihood(X, lengths).sum() / sum(lens)
+        return self.log_likelihood(X, lengths=lengths).sum() / sum(lens)
 
-    def predict_proba(self, X: Tensor, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    @keyword_only(1, ("lengths",))
+    def predict_proba(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
         """State posteriors ``gamma_{t,i}`` (2.7) of every datapoint: (N, K) (or (M, T, K) for batched X)."""
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         _, la, lb, ll = self._posteriors(Xp, mask)
@@ -258,9 +256,12 @@ class HMM(PersistentModel, nn.Module):
         return X
 
     # ------------------------------------------------------------------ Baum-Welch
+    @keyword_only(1, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
+                      "progress"))
     def fit(
         self,
         X: Tensor,
+        *,
         lengths: Optional[Sequence[int]] = None,
         init: str = "kbins",
         max_iter: int = 100,
@@ -305,17 +306,9 @@ class HMM(PersistentModel, nn.Module):
         def initial():
             if init == "none":
                 return tuple(t.clone() for t in (self.log_init, self.log_transitions, self.means, self.scale_tril))
-            if init == "kbins":
-                R = initialisers.kbins(N, K, lens, dtype=X.dtype, device=X.device)
-            elif init == "kmeans":
-                R = initialisers.kmeans(Xflat, K, generator=generator)
-            else:
-                R = initialisers.random_responsibilities(Xflat.shape[:-1], K, X.dtype, X.device, generator)
+            R = initialisers.responsibilities(init, Xflat, K, lengths=lens, generator=generator)
             _, mu, L = em_m_step(Xflat, R, reg_covar)
-            stay = min(max(1.0 - K / (N / len(lens)), 0.5), 0.99)
-            log_T = self._initial_log_transitions(self.topology, stay, fk)
-            log_pi = self._left_right_init(fk) if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
-            return log_pi, log_T, mu, L
+            return (*self._initial_chain(N, len(lens), fk), mu, L)
 
         def e_step(params):
             log_pi, log_T, mu, L = params
