@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -30,6 +31,7 @@ THREADS = limit_blas_threads()
 import torch  # noqa: E402
 
 from torch_tpgmm import init as initialisers  # noqa: E402
+from torch_tpgmm.exceptions import ConvergenceWarning  # noqa: E402
 from torch_tpgmm.gmm import GMM  # noqa: E402
 
 
@@ -82,8 +84,10 @@ def main(argv=None):
     inertia_ours = float(((X - (R.t() @ X / R.sum(0).unsqueeze(-1))[R.argmax(-1)]) ** 2).sum())
     print(f"    inertia ours {inertia_ours:.6g}, sklearn {km.inertia_:.6g} (sklearn: {km.n_iter_} Lloyd iterations)")
     gmm = GMM(K, D, dtype=torch.float64)
-    gmm.fit(X, init="kmeans", max_iter=1)
-    t_em = median_time(lambda: gmm.fit(X, init="none", max_iter=1, tol=0.0), repeats, timer=timer)
+    with warnings.catch_warnings():  # max_iter=1 on purpose: its ConvergenceWarning is expected
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        gmm.fit(X, init="kmeans", max_iter=1)
+        t_em = median_time(lambda: gmm.fit(X, init="none", max_iter=1, tol=0.0), repeats, timer=timer)
     row("one GMM EM iteration on the same data (warm start)", t_em)
 
 

@@ -54,3 +54,32 @@ def test_kmeans_identical_points_and_bad_tol():
     assert R.shape == (50, 3) and bool((R.sum(-1) == 1).all())
     with pytest.raises(ValueError, match="tol"):
         initialisers.kmeans(_blobs(100, 2), 3, tol=-1.0)
+
+
+@pytest.mark.parametrize("K", [2, 3, 10])
+def test_kmeans_same_result_with_any_workspace_and_memory_bound(K):
+    """K = 10, D = 3: the output doubles as the workspace; K = 2, 3: a separate workspace.
+    A tiny memory bound (many chunks; the candidates' distances recomputed instead of kept)
+    gives the same seeds and the same assignments."""
+    import torch_tpgmm as tg
+    X = torch.stack([_blobs(3000, 3, seed=s) for s in range(2)])
+    R = initialisers.kmeans(X, K, generator=torch.Generator().manual_seed(5))
+    C = initialisers.kmeans_plusplus(X, K, torch.Generator().manual_seed(5))
+    old = tg.set_max_memory(1 << 12)
+    try:
+        R_small = initialisers.kmeans(X, K, generator=torch.Generator().manual_seed(5))
+        C_small = initialisers.kmeans_plusplus(X, K, torch.Generator().manual_seed(5))
+    finally:
+        tg.set_max_memory(old)
+    assert torch.equal(R, R_small) and torch.equal(C, C_small)
+    # the one-hot output holds no leftover of the workspace
+    assert bool(((R == 0) | (R == 1)).all()) and bool((R.sum(-1) == 1).all())
+    # the seeds are datapoints of their own batch member
+    assert bool((C.unsqueeze(-2) == X.unsqueeze(-3)).all(-1).any(-1).all())
+
+
+def test_kmeans_float32_stays_float32():
+    X = _blobs(2000, 3).float()
+    R = initialisers.kmeans(X, 10, generator=torch.Generator().manual_seed(0))
+    assert R.dtype == torch.float32 and bool((R.sum(-1) == 1).all())
+    assert initialisers.kmeans_plusplus(X, 4, torch.Generator().manual_seed(0)).dtype == torch.float32

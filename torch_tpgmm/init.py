@@ -57,70 +57,112 @@ def kmeans_plusplus(X: Tensor, n_components: int, generator: torch.Generator | N
     ``n_local_trials`` candidates (default ``2 + int(log K)``, scikit-learn's choice) with
     probability proportional to the squared distance to the nearest seed so far (inverse
     CDF: one ``cumsum`` and one ``searchsorted``) and keeps the one that lowers the total
-    squared distance most. The candidates' distances come from one GEMM per step
-    (``|x|^2 - 2 x^T c + |c|^2``, clamped at 0), in a datapoint-last layout.
+    squared distance most. The candidates' squared distances
+    ``|x|^2 - 2 x^T c + |c|^2`` are one GEMM per chunk of datapoints on the augmented
+    datapoints ``[x; 1; |x|^2]`` (see :func:`_augmented`), clamped into ``[0, d2]`` by one
+    ``clamp`` (the minimum with the current distances ``d2``).
     """
     N, D = X.shape[-2:]
     Xf = X.reshape(-1, N, D)
-    XT = Xf.transpose(1, 2).contiguous()  # (B, D, N)
-    return _seed(Xf, XT, n_components, generator, n_local_trials).reshape(*X.shape[:-2], n_components, D)
+    W = _augmented(Xf, None)
+    L = n_local_trials or 2 + int(math.log(n_components))
+    B = Xf.shape[0]
+    keep = _new(Xf, B, L, N) if B * L * N * Xf.element_size() <= get_max_memory() and n_components > 1 else None
+    return _seed(Xf, W, n_components, generator, L, keep).reshape(*X.shape[:-2], n_components, D)
 
 
-def _seed(Xf: Tensor, XT: Tensor, n_components: int, generator, n_local_trials) -> Tensor:
-    """:func:`kmeans_plusplus` on Xf (B, N, D) and its transpose XT (B, D, N): centres (B, K, D)."""
+def _new(X: Tensor, *shape: int) -> Tensor:
+    return torch.empty(*shape, dtype=X.dtype, device=X.device)
+
+
+def _augmented(Xf: Tensor, out: Tensor | None) -> Tensor:
+    """Datapoints last, augmented: W (B, D + 2, N) = ``[x; 1; |x|^2]`` from Xf (B, N, D).
+
+    With ``c~ = [-2 c; |c|^2; 1]`` one GEMM ``c~^T W`` gives the squared distances
+    ``|x|^2 - 2 x^T c + |c|^2`` (the seeding); with ``[-2 c; |c|^2]`` against the first
+    ``D + 1`` rows, the scores whose argmin is the nearest centre (Lloyd). ``|x|^2`` is
+    filled chunk by chunk (no (B, D, N) temporary). ``out`` (B, D + 2, N) to fill, or None.
+    """
     B, N, D = Xf.shape
-    n_trials = n_local_trials or 2 + int(math.log(n_components))
+    W = _new(Xf, B, D + 2, N) if out is None else out
+    W[:, :D].copy_(Xf.transpose(1, 2))
+    W[:, D].fill_(1)
+    for s in chunk_slices(N, 2 * D * Xf.element_size() * B, align=1 << 10):
+        x = W[:, :D, s]
+        torch.sum(x * x, 1, out=W[:, D + 1, s])
+    return W
+
+
+def _seed(Xf: Tensor, W: Tensor, n_components: int, generator, n_trials: int, keep: Tensor | None) -> Tensor:
+    """:func:`kmeans_plusplus` on Xf (B, N, D) and W = :func:`_augmented` (B, D + 2, N): centres (B, K, D).
+
+    ``keep`` (B, L, N) (contiguous), when given, holds every candidate's new distances, so that
+    the chosen one's become ``d2`` without being recomputed; None recomputes them (bounded memory).
+    """
+    B, N, D = Xf.shape
     ar = torch.arange(B, device=Xf.device)
-    xn = XT.square().sum(1, keepdim=True)  # (B, 1, N)
     # chunks of 2^15 points keep the (B, L, chunk) candidate distances in cache
     steps = chunk_slices(N, max(4 * B * n_trials * Xf.element_size(), get_max_memory() >> 15))
+    zero = torch.zeros((), dtype=Xf.dtype, device=Xf.device)
 
-    def sq_dist(c: Tensor, s: slice) -> Tensor:  # c (B, L, D) -> (B, L, n) for the points s
-        out = torch.baddbmm(xn[..., s], c, XT[..., s], alpha=-2)
-        return out.add_(c.square().sum(-1, keepdim=True)).clamp_min_(0)
+    def aug(c: Tensor) -> Tensor:  # centres c (B, L, D) -> [-2 c, |c|^2, 1] (B, L, D + 2)
+        return torch.cat([-2 * c, c.square().sum(-1, keepdim=True), torch.ones_like(c[..., :1])], -1)
 
-    fits = B * n_trials * N * Xf.element_size() <= get_max_memory()
-    keep = torch.empty(B, n_trials, N, dtype=Xf.dtype, device=Xf.device) if fits and n_components > 1 else None
+    def new_d2(c: Tensor, d2: Tensor | None, out: Tensor) -> Tensor:
+        """min(d2, |x - c|^2), clamped at 0, for one centre per member c (B, D) into out (B, N)."""
+        ca = aug(c.unsqueeze(1))
+        for s in steps:
+            sq = torch.bmm(ca, W[..., s])[:, 0]
+            torch.clamp(sq, min=zero, max=None if d2 is None else d2[:, s], out=out[:, s])
+        return out
+
     first = torch.randint(N, (B,), generator=generator, device="cpu").to(Xf.device)
     centres = [Xf[ar, first]]
-    d2 = torch.cat([sq_dist(centres[0].unsqueeze(1), s)[:, 0] for s in steps], -1)  # (B, N)
+    d2 = new_d2(centres[0], None, _new(Xf, B, N))  # (B, N)
+    cdf = _new(Xf, B, N) if n_components > 1 else None
     for _ in range(1, n_components):
-        cdf = d2.cumsum(-1)  # (B, N)
+        torch.cumsum(d2, -1, out=cdf)  # (B, N)
         total = cdf[:, -1:]
         u = torch.rand(B, n_trials, generator=generator, dtype=Xf.dtype, device="cpu").to(Xf.device)
         cand = torch.searchsorted(cdf, u * total).clamp_max_(N - 1)  # (B, L)
         cand = torch.where(total > 0, cand, (u * N).long().clamp_max_(N - 1))  # all points equal: uniform
         c = Xf[ar.unsqueeze(-1), cand]  # (B, L, D)
+        ca = aug(c)
+        pot = 0
+        for s in steps:  # each candidate's potential sum_n min(d2_n, |x_n - c|^2) (B, L)
+            sq = torch.bmm(ca, W[..., s])  # (B, L, n)
+            out = keep[..., s] if keep is not None else sq
+            pot = pot + torch.clamp(sq, min=zero, max=d2[:, None, s], out=out).sum(-1)
+        best = pot.argmin(-1)  # (B,)
         if keep is None:  # (B, L, N) does not fit the bound: the chosen candidate's distances again
-            pot = sum(torch.minimum(sq_dist(c, s), d2[:, None, s]).sum(-1) for s in steps)  # (B, L)
-            best = pot.argmin(-1)
-            d2 = torch.cat([torch.minimum(sq_dist(c[ar, best].unsqueeze(1), s)[:, 0], d2[:, s]) for s in steps], -1)
+            d2 = new_d2(c[ar, best], d2, d2)  # in place: each element reads only itself
         else:  # each candidate's new distances kept: the chosen one's become d2
-            pot = sum(torch.minimum(sq_dist(c, s), d2[:, None, s], out=keep[..., s]).sum(-1) for s in steps)
-            best = pot.argmin(-1)
-            d2 = keep[ar, best]
+            torch.index_select(keep.view(B * n_trials, N), 0, ar * n_trials + best, out=d2)
         centres.append(c[ar, best])  # (B, D)
     return torch.stack(centres, 1)
 
 
-def _nearest(XT: Tensor, centres: Tensor) -> Tensor:
-    """Index of the nearest centre: XT (B, D, N), centres (B, K, D) -> (B, N) long.
+def _nearest(W: Tensor, centres: Tensor, out: Tensor | None = None) -> Tensor:
+    """Index of the nearest centre: W = :func:`_augmented` (B, D + 2, N), centres (B, K, D) -> (B, N) long.
 
     ``argmin_k |c_k|^2 - 2 c_k^T x_n`` (``|x_n|^2`` does not change the argmin): one GEMM per
-    chunk of datapoints, the K scores of a datapoint in a leading dimension so that the
-    argmin vectorises over N; chunks keep the (B, K, chunk) scores below the memory bound.
+    chunk of datapoints against ``[x; 1]``, the K scores of a datapoint in a leading dimension
+    so that the argmin vectorises over N; chunks keep the (B, K, chunk) scores below the
+    memory bound. ``out`` (B, N) long to write into, or None.
     """
-    B, K, _ = centres.shape
-    N = XT.shape[-1]
-    cn = centres.square().sum(-1, keepdim=True)  # (B, K, 1)
-    out = torch.empty(B, N, dtype=torch.long, device=XT.device)
+    B, K, D = centres.shape
+    N = W.shape[-1]
+    ca = torch.cat([-2 * centres, centres.square().sum(-1, keepdim=True)], -1)  # (B, K, D + 1)
+    Wx = W[:, : D + 1]
+    if out is None:
+        out = torch.empty(B, N, dtype=torch.long, device=W.device)
     # the first minimum (as argmin / min(dim)): K - max_k (K - k) [score_k == min]; the
     # value-only amin and amax vectorise over the points, min(dim) with indices does not
     # (2x faster in all at K = 10: 33 against 70 ms per 2e6 points, float64, one thread)
-    rank = torch.arange(K, 0, -1, dtype=torch.uint8 if K < 256 else torch.int32, device=XT.device).view(1, K, 1)
+    rank = torch.arange(K, 0, -1, dtype=torch.uint8 if K < 256 else torch.int32, device=W.device).view(1, K, 1)
     # chunks of at most 2^14 points keep the scores in cache (and below the memory bound)
-    for s in chunk_slices(N, max(2 * B * K * XT.element_size(), get_max_memory() >> 14)):
-        scores = torch.baddbmm(cn, centres, XT[..., s], alpha=-2)  # (B, K, n)
+    for s in chunk_slices(N, max(2 * B * K * W.element_size(), get_max_memory() >> 14)):
+        scores = torch.bmm(ca, Wx[..., s])  # (B, K, n)
         first = torch.amax((scores == scores.amin(1, keepdim=True)) * rank, 1)  # (B, n): K - index
         torch.sub(K, first, out=out[:, s])
     return out.clamp_max_(K - 1)  # (a NaN score, from non-finite data, matches no minimum)
@@ -138,38 +180,60 @@ def kmeans(
     X (..., N, D). Stops when no assignment changes, when the centres moved by at most
     ``tol`` times the mean variance of the data's dimensions (the sum of their squared
     shifts, scikit-learn's ``KMeans(tol=...)`` rule; per member of a batch, all must
-    meet it), or after ``n_iter`` updates. Empty clusters keep their previous centre. Each iteration is one GEMM per chunk of
-    datapoints (:func:`_nearest`) and one ``index_add`` for the new centres (no (N, K)
-    one-hot matrix, no ``cdist``): at N = 2e6, D = 3, K = 10 about 0.1 s per iteration on
-    one thread, against 1.3 s with ``cdist`` and a one-hot GEMM.
+    meet it), or after ``n_iter`` updates. Empty clusters keep their previous centre. Each
+    iteration is one GEMM per chunk of datapoints (:func:`_nearest`) and one ``bincount``
+    per dimension for the new centres (no (N, K) one-hot matrix, no ``cdist``).
+
+    Memory: the output R (..., N, K) is allocated first and, when it is large enough
+    (``K >= D + 2 + L``, e.g. K = 10 for D = 3), doubles as the workspace of the augmented
+    datapoints (:func:`_augmented`) and of the candidates' distances, before it is zeroed
+    and filled with the one-hot assignments: fresh pages cost as much as the arithmetic
+    here (at N = 2e6, about 0.6 ms per MB), so the workspace is faulted in once.
     """
     N, D = X.shape[-2:]
-    batch = X.shape[:-2]
-    Xf = X.reshape(-1, N, D)
-    B = Xf.shape[0]
-    XT = Xf.transpose(1, 2).contiguous()  # (B, D, N), shared with the seeding
-    C = _seed(Xf, XT, n_components, generator, None)
-    offset = (torch.arange(B, device=X.device) * n_components).unsqueeze(-1)  # (B, 1)
     if not (tol >= 0):
         raise ValueError(f"tol: must be >= 0, got {tol}")
-    threshold = tol * XT.var(-1).mean(-1)  # (B,)
+    batch = X.shape[:-2]
+    K = n_components
+    Xf = X.reshape(-1, N, D)
+    B = Xf.shape[0]
+    L = 2 + int(math.log(K))
+    R = _new(Xf, B, N, K)
+    flat = R.view(-1)
+    nW, nkeep = B * (D + 2) * N, (B * L * N if K > 1 else 0)
+    if nW + nkeep <= flat.numel():  # workspace carved out of the output (not yet written)
+        W = _augmented(Xf, flat[:nW].view(B, D + 2, N))
+        keep = flat[nW : nW + nkeep].view(B, L, N) if K > 1 else None
+    else:
+        W = _augmented(Xf, None)
+        keep = _new(Xf, B, L, N) if K > 1 and nkeep * Xf.element_size() <= get_max_memory() else None
+    C = _seed(Xf, W, K, generator, L, keep)
+    del keep
+    offset = (torch.arange(B, device=X.device) * K).unsqueeze(-1)  # (B, 1)
+    # tol times the mean (unbiased) variance of the dimensions, by chunks (no (B, D, N) temporary)
+    mean = W[:, :D].mean(-1, keepdim=True)  # (B, D, 1)
+    ss = sum(((W[:, :D, s] - mean) ** 2).sum((-1, -2)) for s in chunk_slices(N, 2 * B * D * X.element_size(), align=1 << 10))
+    threshold = tol * ss / ((N - 1) * D) if N > 1 else torch.full((B,), float("nan"), dtype=X.dtype, device=X.device)
+    buffers = [torch.empty(B, N, dtype=torch.long, device=X.device) for _ in range(2)]
     assign, new = None, None
-    for _ in range(n_iter):
-        new = _nearest(XT, C)
+    for it in range(n_iter):
+        new = _nearest(W, C, out=buffers[it % 2])
         if assign is not None and bool(torch.equal(new, assign)):
             break
         assign = new
         idx = (assign + offset).reshape(-1)
-        counts = torch.bincount(idx, minlength=B * n_components).view(B, n_components, 1).to(X.dtype)
-        sums = torch.stack([torch.bincount(idx, XT[:, d].reshape(-1), minlength=B * n_components) for d in range(D)], -1)
-        C_new = torch.where(counts > 0, sums.view(B, n_components, D) / counts.clamp_min(1), C)
+        counts = torch.bincount(idx, minlength=B * K).view(B, K, 1).to(X.dtype)
+        sums = torch.stack([torch.bincount(idx, W[:, d].reshape(-1), minlength=B * K) for d in range(D)], -1)
+        C_new = torch.where(counts > 0, sums.view(B, K, D) / counts.clamp_min(1), C)
         shift = (C_new - C).square().sum((-1, -2))  # (B,)
         C, new = C_new, None
         if bool((shift <= threshold).all()):
             break
-    final = (new if new is not None else _nearest(XT, C)).reshape(*batch, N, 1)
+    final = new if new is not None else _nearest(W, C, out=buffers[1] if assign is buffers[0] else buffers[0])
+    del W
     # one-hot by scatter (one pass; one_hot builds an int64 (N, K) first, 5x slower here)
-    return torch.zeros(*batch, N, n_components, dtype=X.dtype, device=X.device).scatter_(-1, final, 1.0)
+    R.zero_().scatter_(-1, final.unsqueeze(-1), 1.0)
+    return R.reshape(*batch, N, K)
 
 
 def random_responsibilities(
