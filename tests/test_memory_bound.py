@@ -167,3 +167,53 @@ def test_long_reproduction_peak_rss_is_bounded():
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["peak_rss_MB"] < 1024, r
     assert r["peak_rss_MB"] - r["rss_before_MB"] < 2 * _linalg.DEFAULT_MAX_MEMORY / 2**20, r
+
+
+def test_chunked_autograd_gradients_wrt_inputs_frames_and_parameters():
+    """Moving frames and inputs that require grad, regress and frame importance: chunked
+    (one autograd node recomputing chunk by chunk), the same values and the same gradients
+    w.r.t. x_in, A and b (bit for bit: each chunk's rows) and the parameters (to rounding:
+    summed over chunks)."""
+    P, D, K, T = 2, 3, 4, 400
+    res = []
+    for bound in (None, 1):
+        tp, fr0 = _model(P, D, K, torch.float64), _frames(T, P, D, torch.float64)
+        A, b = fr0.A.clone().requires_grad_(), fr0.b.clone().requires_grad_()
+        x = torch.linspace(0, 1, T, dtype=torch.float64)[:, None].requires_grad_()
+        fr = tg.Frames(A, b, fr0.mask)
+        with max_memory(bound or _linalg.DEFAULT_MAX_MEMORY):
+            mean, cov = tp.regress(x, fr, [0], [1, 2])
+            imp = tp.frame_importance(x, fr, [0], [1, 2])
+        (mean.square().sum() + cov.sum() + (imp[:, 0] * torch.arange(T)).sum()).backward()
+        res.append(([mean.detach(), cov.detach(), imp.detach(), x.grad, A.grad, b.grad],
+                    [tp.means.grad, tp.raw_scale_tril.grad, tp.logits.grad]))
+    (exact0, close0), (exact1, close1) = res
+    assert all(g is not None for g in exact0 + close0)
+    assert _equal(exact0, exact1)
+    for a, c in zip(close0, close1):
+        torch.testing.assert_close(a, c, rtol=1e-12, atol=1e-12)
+
+
+def test_chunked_autograd_detects_inputs_modified_in_place():
+    tp, fr = _model(2, 3, 4, torch.float64), _frames(400, 2, 3, torch.float64, mask=False)
+    x = torch.linspace(0, 1, 400, dtype=torch.float64)[:, None].requires_grad_()
+    with max_memory(1):
+        mean, _ = tp.regress(x, fr, [0], [1, 2])
+    with torch.no_grad():
+        x.add_(1.0)
+    with pytest.raises(RuntimeError, match="modified in place"):
+        mean.sum().backward()
+
+
+def test_long_reproduction_with_frame_importance_under_autograd_is_bounded():
+    """1e4 moving steps, P = 8, D = 7, K = 20, regress and frame importance with autograd on
+    (the default user call): the forward keeps no per-chunk graph or output pieces between
+    the chunks' temporaries (with per-chunk torch.utils.checkpoint the heap fragmented:
+    +161 MB over the frames at 1e4 steps, +392 MB at 2e4, 3.3 GB peak at 1e5)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    code = "import sys; sys.path.insert(0, 'bench'); import bench_memory, json; " \
+           "print(json.dumps(bench_memory.run(10000, 8, 7, 20, importance=True, autograd=True)))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["peak_rss_MB"] - r["rss_before_MB"] < 2 * _linalg.DEFAULT_MAX_MEMORY / 2**20, r

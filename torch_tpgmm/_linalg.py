@@ -100,28 +100,59 @@ def chunk_slices(n: int, bytes_per_item: int, max_memory: int | None = None, ali
     return [slice(s, e) for s, e in zip(starts, starts[1:] + [n])]
 
 
-def chunked(fn, n_rows: int, bytes_per_row: int, args_for, record: bool, dim: int = 0):
-    """``fn(*args_for(s))`` on the chunks of :func:`chunk_slices`, outputs concatenated along ``dim``.
+def chunked(fn, n_rows: int, bytes_per_row: int, sliced, record: bool, dim: int = 0, build=None, whole=()):
+    """``fn(*build(parts))`` on the chunks of :func:`chunk_slices`, outputs joined along ``dim``.
 
-    ``fn`` returns a tuple of tensors (or a tensor) whose ``dim`` follows the rows. ``record``
-    (autograd records through the inputs): each chunk runs under
-    :func:`torch.utils.checkpoint.checkpoint`, so that its temporaries are not kept for the
-    backward pass but recomputed chunk by chunk (the forward values are the same).
+    ``sliced``: tensors (or None) whose ``dim`` follows the rows; each chunk gets their
+    rows ``s`` (``narrow``, a view) as ``parts``; ``build(parts)`` makes ``fn``'s arguments
+    (default: ``parts`` themselves). ``fn`` returns a tuple of tensors (or a tensor) whose
+    ``dim`` follows the rows. Each chunk's outputs are copied into preallocated outputs
+    at once, so that no chunk's pieces stay behind between the next chunks' temporaries
+    (heap fragmentation raised the peak RSS by ~1.7x the chunk bound; same values as cat).
+
+    ``record`` (autograd records through ``sliced`` or ``whole``, the tensors ``fn`` reads
+    through its closure, e.g. the model's parameters): the forward is the same computation
+    in grad mode with nothing saved and each chunk's graph dropped with it (bit-identical
+    values to the unchunked recorded call), wrapped in one autograd node whose backward
+    recomputes chunk by chunk and sums the gradients (activation checkpointing by chunks).
+    Nothing of a chunk outlives it in the forward, not even autograd's per-chunk nodes:
+    with ``torch.utils.checkpoint`` per chunk, the kept nodes and outputs, interleaved with
+    the next chunks' temporaries, fragmented the heap (1e5 TP-GMR steps with frame
+    importance: 3.3 GB peak RSS instead of 0.76 GB). First-order gradients only.
     """
     steps = chunk_slices(n_rows, bytes_per_row)
+    sliced = tuple(sliced)
+    build = build or (lambda parts: parts)
     if len(steps) == 1:
-        return fn(*args_for(steps[0]))
+        return fn(*build(sliced))
     if record:
-        from torch.utils.checkpoint import checkpoint
+        whole = tuple(t for t in whole if torch.is_tensor(t))
+        flat = tuple(t for t in sliced if t is not None) + whole
+        spec = [fn, steps, sliced, build, whole, dim, None]  # forward sets spec[-1]: fn returned one tensor
+        out = _ChunkedRecorded.apply(spec, *flat)
+        return out[0] if spec[-1] else out
+    return _run_chunks(fn, steps, sliced, build, dim, n_rows)
 
-        outs = [checkpoint(fn, *args_for(s), use_reentrant=False) for s in steps]
-        if torch.is_tensor(outs[0]):
-            return torch.cat(outs, dim)
-        return tuple(torch.cat(parts, dim) for parts in zip(*outs))
-    # no autograd: each chunk's outputs are copied into preallocated outputs at once, so
-    # that no chunk's pieces stay behind between the next chunks' temporaries (heap
-    # fragmentation raised the peak RSS by ~1.7x the chunk bound; same values as cat)
-    first = fn(*args_for(steps[0]))
+
+def _narrow(sliced, s: slice, dim: int):
+    return [None if t is None else t.narrow(dim, s.start, s.stop - s.start) for t in sliced]
+
+
+def _run_chunks(fn, steps, sliced, build, dim, n_rows, graph_mode: bool = False):
+    """Every chunk's outputs copied into preallocated outputs (see :func:`chunked`).
+
+    ``graph_mode``: each chunk runs in grad mode, as autograd would record it (some paths
+    choose their layout by grad mode; the values are those of the unchunked recorded call),
+    with saved-tensor hooks that keep nothing; its nodes die with its outputs.
+    """
+    def run(s):
+        args = build(_narrow(sliced, s, dim))
+        if not graph_mode:
+            return fn(*args)
+        with torch.enable_grad(), torch.autograd.graph.saved_tensors_hooks(_drop, _dropped):
+            return fn(*args)
+
+    first = run(steps[0])
     single = torch.is_tensor(first)
     first = (first,) if single else tuple(first)
     outs = []
@@ -130,12 +161,76 @@ def chunked(fn, n_rows: int, bytes_per_row: int, args_for, record: bool, dim: in
         shape[dim] = n_rows
         outs.append(t.new_empty(shape))
     for s, part in zip(steps, [first] + [None] * (len(steps) - 1)):
-        part = part if part is not None else fn(*args_for(s))
+        part = part if part is not None else run(s)
         part = (part,) if torch.is_tensor(part) else part
-        for o, t in zip(outs, part):
-            o.narrow(dim, s.start, s.stop - s.start).copy_(t)
+        with torch.no_grad():
+            for o, t in zip(outs, part):
+                o.narrow(dim, s.start, s.stop - s.start).copy_(t)
         del part
     return outs[0] if single else tuple(outs)
+
+
+def _drop(t: Tensor) -> None:
+    return None
+
+
+def _dropped(_) -> Tensor:
+    raise RuntimeError("chunked: the forward pass keeps no tensors for backward (its node recomputes them)")
+
+
+class _ChunkedRecorded(torch.autograd.Function):
+    """The autograd node of :func:`chunked` when autograd records (see there)."""
+
+    @staticmethod
+    def forward(ctx, spec, *flat):
+        fn, steps, sliced, build, whole, dim, _ = spec
+        ctx.spec = spec
+        ctx.versions = [t._version for t in flat]  # the backward recomputes from these tensors
+        out = _run_chunks(fn, steps, sliced, build, dim, sum(s.stop - s.start for s in steps), graph_mode=True)
+        spec[-1] = torch.is_tensor(out)
+        return (out,) if spec[-1] else tuple(out)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, *grad_out):
+        fn, steps, sliced, build, whole, dim, _ = ctx.spec
+        present = [t for t in sliced if t is not None]
+        if [t._version for t in present + list(whole)] != ctx.versions:
+            raise RuntimeError("chunked: an input of this computation was modified in place before backward "
+                               "(the backward recomputes the chunks from the inputs)")
+        g_sliced = [torch.zeros_like(t) if t.requires_grad else None for t in present]
+        g_whole = [None] * len(whole)
+        for s in steps:
+            n = s.stop - s.start
+            with torch.enable_grad():
+                parts, leaves = [], []
+                for t in sliced:
+                    if t is None:
+                        parts.append(None)
+                        continue
+                    p = t.narrow(dim, s.start, n).detach().requires_grad_(t.requires_grad)
+                    parts.append(p)
+                    leaves.append(p)
+                out = fn(*build(parts))
+                out = (out,) if torch.is_tensor(out) else tuple(out)
+                pairs = [(o, g.narrow(dim, s.start, n)) for o, g in zip(out, grad_out)
+                         if g is not None and o.requires_grad]
+                targets = [p for p in leaves if p.requires_grad] + [w for w in whole if w.requires_grad]
+                if not pairs or not targets:
+                    continue
+                grads = torch.autograd.grad([o for o, _ in pairs], targets, [g for _, g in pairs], allow_unused=True)
+            it = iter(grads)
+            for j, p in enumerate(leaves):
+                if p.requires_grad:
+                    g = next(it)
+                    if g is not None:
+                        g_sliced[j].narrow(dim, s.start, n).copy_(g)
+            for j, w in enumerate(whole):
+                if w.requires_grad:
+                    g = next(it)
+                    if g is not None:
+                        g_whole[j] = g if g_whole[j] is None else g_whole[j] + g
+        return (None, *g_sliced, *g_whole)
 
 
 def product_features(A_inv: Tensor, b_local: Tensor, mask: Tensor) -> Tensor:
@@ -454,8 +549,7 @@ def thesis_log_prob_soa(Bz: Tensor, mask_t: Tensor | None, log_w: Tensor, means:
         per_point = Bz.element_size() * (3 * P * Dj * K * n + 2 * K * n * n + P * Dj * n)
         record = torch.is_grad_enabled() and any(t.requires_grad for t in (Bz, log_w, means, scale_tril))
         fn = functools.partial(_thesis_log_prob_gram, log_w=log_w, means=means, scale_tril=scale_tril, check=check)
-        return chunked(fn, N, per_point, lambda s: (Bz[..., s], None if mask_t is None else mask_t[..., s]),
-                       record, dim=-1)
+        return chunked(fn, N, per_point, (Bz, mask_t), record, dim=-1, whole=(log_w, means, scale_tril))
     return _log_prob_from_factor(C, D, log_w, check)
 
 

@@ -299,7 +299,7 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
         per_point = Z.element_size() * P * means.shape[1] * (2 * Dj + 1)  # the whitened residuals (P, n, K Dj)
         record = torch.is_grad_enabled() and any(t.requires_grad for t in (Z, means, scale_tril))
         maha = chunked(lambda z: G.component_mahalanobis(z, means, scale_tril), N, per_point,
-                       lambda s: (Zt[:, s],), record, dim=1)  # (P, N, K), in chunks of datapoints
+                       (Zt,), record, dim=1, whole=(means, scale_tril))  # (P, N, K), in chunks of datapoints
         return maha.transpose(0, 1)
 
     def _component_log_prob(self, obs: _Observations, e_step: str, params=None) -> Tensor:

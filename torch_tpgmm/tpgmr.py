@@ -220,8 +220,14 @@ class TPGMRMixin:
             self.n_frames, D, self.n_components, len(o), len(i), x_in.element_size())
         split = len(T) == x_in.dim() - 1 and T[0] == rows and rows > 1  # frames move along dim 0
         record = G.records_autograd(self.logits, self.means, self.raw_scale_tril, x_in, frames.A, frames.b)
+        def build(p):  # x_in's rows and (moving) the frames' rows of one chunk
+            return p[0], (Frames(p[1], p[2], p[3], validate=False) if split else frames)
+
+        moving = (frames.A, frames.b, frames.mask) if split else (None, None, None)
+        fixed = () if split else (frames.A, frames.b)
         return chunked(lambda x, fr: run(x, fr, o, i, covariance_type, return_weights), rows, per_row,
-                       lambda s: (x_in[s], frames[s] if split else frames), record)
+                       (x_in, *moving), record, build=build,
+                       whole=(self.logits, self.means, self.raw_scale_tril, *fixed))
 
     def _regress_general(self, x_in, frames, o, i, covariance_type, return_weights):
         """TP-GMR (3.8)-(3.9) for any batch shape and non-square frames, from
@@ -480,8 +486,13 @@ class TPGMRMixin:
         if h.dim() == 2:  # bounded memory: chunks of steps (bit-identical per row)
             record = G.records_autograd(self.logits, self.means, self.raw_scale_tril, h, fr.A)
             moving = fr.batch_shape[0] == h.shape[0] > 1
+            def build(p):  # h's rows and (moving) the frames' rows of one chunk
+                return p[0], (Frames(p[1], p[2], p[3], validate=False) if moving else fr)
+
+            rows = (fr.A, fr.b, fr.mask) if moving else (None, None, None)
             out = chunked(lambda hs, frs: self._frame_importance(hs, frs, input_dims, output_dims, per_dimension),
-                          h.shape[0], per_step, lambda s: (h[s], fr[s] if moving else fr), record)
+                          h.shape[0], per_step, (h, *rows), record, build=build,
+                          whole=(self.logits, self.means, self.raw_scale_tril, *(() if moving else (fr.A,))))
         else:
             out = self._frame_importance(h, frames, input_dims, output_dims, per_dimension)
         return out.expand(*h.shape[:-1], self.n_frames, *((Do,) if per_dimension else ()))
