@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import torch_tpgmm as tg
-from torch_tpgmm.baselines import HMM, PGMM, MultiStreamGMR
+from torch_tpgmm.baselines import DMPGPR, HMM, PGMM, MultiStreamGMR, ParametricDMP, ParametricHMM, StyleHMM
 from torch_tpgmm.data.synthetic import reaching_task
 
 from _em_pin_cases import _demos_txy
@@ -100,6 +100,19 @@ def _fitted_models(task):
         (tg.DMP(2, 8, alpha_z=12.0).fit(y, 0.01), lambda m: m.rollout(100)[0]),
         (tg.DMP(2, 6, forcing="gmr2").fit(y, 0.01), lambda m: m.rollout(100)[0]),
         (tg.DMP(2, 6, forcing="gmr1", periodic=True, n_offsets=2).fit(y, 0.01), lambda m: m.rollout(100)[0]),
+        # baselines: the time column (task.X[:, 0] grows by task.dt) is detected by fit and saved
+        (DMPGPR(2, 3, n_basis=8, alpha_z=20.0, gp_steps=5).fit(task.X, task.frames, lengths=task.lengths, dt=task.dt),
+         lambda m: m.reproduce(task.frames[0], 40)),
+        (ParametricDMP(2, 3, n_basis=8, energy=0.95, gp_steps=5).fit(task.X, task.frames, lengths=task.lengths,
+                                                                      dt=task.dt),
+         lambda m: m.reproduce(task.frames[0], 40)),
+        (_quiet(StyleHMM(4, 2, 3, anneal=0.7).fit, task.X, task.frames, lengths=task.lengths, max_iter=10, style_iter=5),
+         lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
+        (_quiet(ParametricHMM(4, 2, 3, max_jump=2).fit, task.X, task.frames, lengths=task.lengths, max_iter=10),
+         lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
+        (_quiet(ParametricHMM(4, 2, 3, transitions="independent").fit, task.X, task.frames, lengths=task.lengths,
+                max_iter=10),
+         lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
     ]
 
 
@@ -114,8 +127,11 @@ def test_save_load_round_trip_bit_exact(fitted, tmp_path):
         model.save(path)
         loaded = type(model).load(path)
         assert loaded.is_fitted and loaded._config() == model._config()
-        for (k, a), (k2, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
-            assert k == k2
+        # the same keys (sub-models built before loading may register in another order) and values
+        sd, sd_loaded = model.state_dict(), loaded.state_dict()
+        assert set(sd) == set(sd_loaded), type(model).__name__
+        for k, a in sd.items():
+            b = sd_loaded[k]
             assert torch.equal(a, b) if torch.is_tensor(a) else a == b, (type(model).__name__, k)
         with torch.no_grad():
             assert torch.equal(out(model), out(loaded)), type(model).__name__
@@ -161,6 +177,59 @@ def test_wrong_shape_or_nan_on_load_names_the_key(fitted, tmp_path):
     torch.save({"x": torch.zeros(1)}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a file written"):
         tg.GMM.load(tmp_path / "other.pt")
+
+
+def test_baselines_keep_hyperparameters_fitted_attributes_and_check_keys(fitted, task):
+    """DMPGPR / ParametricDMP / StyleHMM / ParametricHMM: the hyperparameters, the attributes
+    set by fit (time column, transition model, ...) travel with the weights; a wrong shape or
+    a NaN on load is a ValueError naming the key; files are read with weights_only=True."""
+    by = {}
+    for m, _ in fitted:
+        by.setdefault(type(m).__name__, []).append(m)
+    dmp_gpr, pdmp, style = by["DMPGPR"][0], by["ParametricDMP"][0], by["StyleHMM"][0]
+    phmm, tied = by["ParametricHMM"]
+    assert dmp_gpr.time_dim == 0 and pdmp.time_dim == 0  # the time column was found
+    for m in (dmp_gpr, pdmp):
+        fresh = type(m)(2, 3, n_basis=8, **({"energy": 0.95} if m is pdmp else {"alpha_z": 20.0}), gp_steps=5, **F64)
+        fresh.load_state_dict(m.state_dict())
+        assert fresh.is_fitted and fresh.time_dim == 0 and fresh.dt_ == m.dt_ and fresh.n_dims == 2
+        if m is pdmp:
+            assert (fresh.n_styles_, fresh.nominal_) == (m.n_styles_, m.nominal_)
+    with pytest.raises(ValueError, match="alpha_z"):
+        DMPGPR(2, 3, n_basis=8, gp_steps=5, **F64).load_state_dict(dmp_gpr.state_dict())
+    with pytest.raises(ValueError, match="energy"):
+        ParametricDMP(2, 3, n_basis=8, gp_steps=5, **F64).load_state_dict(pdmp.state_dict())
+    with pytest.raises(ValueError, match="anneal"):
+        StyleHMM(4, 2, 3, **F64).load_state_dict(style.state_dict())
+    with pytest.raises(ValueError, match="transitions"):
+        ParametricHMM(4, 2, 3, **F64).load_state_dict(tied.state_dict())
+    with pytest.raises(ValueError, match="max_jump"):
+        ParametricHMM(4, 2, 3, **F64).load_state_dict(phmm.state_dict())
+    fresh = ParametricHMM(4, 2, 3, max_jump=2, **F64)
+    fresh.load_state_dict(phmm.state_dict())
+    assert torch.equal(fresh.transitions, phmm.transitions) and torch.equal(fresh.init_probs, phmm.init_probs)
+    fresh = StyleHMM(4, 2, 3, anneal=0.7, **F64)
+    fresh.load_state_dict(style.state_dict())
+    assert fresh.n_iter_ == style.n_iter_ and fresh.log_likelihood_history_ == style.log_likelihood_history_
+    # wrong shape / NaN -> ValueError naming the key
+    cases = [(dmp_gpr, lambda: DMPGPR(2, 3, n_basis=8, alpha_z=20.0, gp_steps=5, **F64), "database"),
+             (pdmp, lambda: ParametricDMP(2, 3, n_basis=8, energy=0.95, gp_steps=5, **F64), "t0"),
+             (style, lambda: StyleHMM(4, 2, 3, anneal=0.7, **F64), "means"),
+             (phmm, lambda: ParametricHMM(4, 2, 3, max_jump=2, **F64), "log_transitions")]
+    for model, make, key in cases:
+        sd = dict(model.state_dict())
+        sd[key] = sd[key].clone()
+        sd[key].view(-1)[0] = float("nan")
+        with pytest.raises(ValueError, match=f"'{key}' contains NaN"):
+            make().load_state_dict(sd)
+    sd = dict(style.state_dict())
+    sd["means"] = sd["means"][:, :2]
+    with pytest.raises(ValueError, match="'means' has shape"):
+        StyleHMM(4, 2, 3, anneal=0.7, **F64).load_state_dict(sd)
+    sd = dict(phmm.state_dict())
+    sd["log_transitions"] = sd["log_transitions"][:3]
+    with pytest.raises(ValueError, match="'log_transitions' has shape"):
+        ParametricHMM(4, 2, 3, max_jump=2, **F64).load_state_dict(sd)
 
 
 def test_unfitted_state_loads_as_unfitted():

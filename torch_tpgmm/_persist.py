@@ -6,8 +6,9 @@ back from attributes of the same names, plain Python values) and inherits:
 - ``_check_fitted(method)``: raises :class:`~torch_tpgmm.exceptions.NotFittedError` on a
   model built by its constructor and never fitted (``fit``, ``from_parameters``,
   ``load_state_dict`` of a fitted model's state and ``load`` mark it fitted);
-- ``get_extra_state`` / ``set_extra_state``: the hyperparameters and the fitted flag travel
-  in the ``state_dict`` (key ``_extra_state``); loading into a model built with other
+- ``get_extra_state`` / ``set_extra_state``: the hyperparameters, the fitted flag and the
+  plain attributes that ``fit`` sets (``_fitted_attrs``) travel in the ``state_dict`` (key
+  ``_extra_state``); loading into a model built with other
   hyperparameters is a ``ValueError`` naming the hyperparameter;
 - ``load_state_dict``: a missing key, a wrong shape or a NaN / +inf value is a
   ``ValueError`` naming the key (not torch's ``RuntimeError``); buffers whose shape is set
@@ -55,6 +56,8 @@ class PersistentModel:
     _config_keys: tuple[str, ...] = ()
     #: state_dict keys whose shape is set by ``fit`` (resized on load instead of rejected)
     _free_shape_keys: tuple[str, ...] = ()
+    #: plain (non-tensor) attributes set by ``fit`` that travel in the extra state
+    _fitted_attrs: tuple[str, ...] = ()
     _fitted: bool = False
 
     # ------------------------------------------------------------------ fitted state
@@ -79,7 +82,10 @@ class PersistentModel:
 
     # ------------------------------------------------------------------ state_dict
     def get_extra_state(self) -> dict:
-        return {"class": type(self).__name__, "config": self._config(), "fitted": bool(self._fitted)}
+        state = {"class": type(self).__name__, "config": self._config(), "fitted": bool(self._fitted)}
+        if self._fitted_attrs:
+            state["fitted_attrs"] = {k: _plain(getattr(self, k, None)) for k in self._fitted_attrs}
+        return state
 
     def set_extra_state(self, state) -> None:
         if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
@@ -91,6 +97,9 @@ class PersistentModel:
                     f"state_dict: hyperparameter {k!r} is {v!r} in the state but {mine[k]!r} in this "
                     f"{type(self).__name__}; build the model with the same arguments, or use {type(self).__name__}.load(path)"
                 )
+        for k, v in (state.get("fitted_attrs") or {}).items():
+            if k in self._fitted_attrs:
+                setattr(self, k, v)
         self._fitted = bool(state.get("fitted", False))
 
     def _before_load(self, state_dict) -> None:
@@ -110,6 +119,10 @@ class PersistentModel:
                 continue
             if isinstance(parent, nn.ModuleList) and last.isdigit() and int(last) == len(parent):
                 parent.append(_REGISTRY[v["class"]]._from_config(v["config"], dtype))
+            elif isinstance(parent, nn.Module) and not isinstance(parent, nn.ModuleList) \
+                    and last not in parent._modules and getattr(parent, last, 0) is None:
+                # a sub-model that fit creates (an attribute None until then)
+                setattr(parent, last, _REGISTRY[v["class"]]._from_config(v["config"], dtype))
         for key, value in state_dict.items():
             if not torch.is_tensor(value):
                 continue

@@ -24,6 +24,7 @@ from torch import Tensor
 from torch import nn
 
 from .._validation import check_data, check_int, check_lengths, check_positive_float, check_positive_int
+from .._persist import PersistentModel, _plain
 from ..dmp import DMP
 from ._query_gp import QueryGPMixin, query_points
 
@@ -105,14 +106,39 @@ def insert_time(v: Tensor, time_dim, t0: Tensor, dt: float, order: int) -> Tenso
     return torch.cat([v[..., :time_dim], t, v[..., time_dim:]], -1)
 
 
-class GPDMPBase(QueryGPMixin, nn.Module):
+class GPDMPBase(QueryGPMixin, PersistentModel, nn.Module):
     """Base of ``DMPGPR`` and ``ParametricDMP``: a WLS ``tg.DMP`` whose parameters come from
     a GP on the task parameters (:class:`~._query_gp.QueryGPMixin`).
 
     Sets ``n_frames, n_features, n_basis``, the GP options, ``time_dim_option`` (and
     ``time_dim`` after fit), ``dmp_options``, ``n_dims`` and ``dmp`` (the template DMP).
     Subclasses register the ``t0`` buffer (mean start time of the demonstrations).
+
+    Saving and loading (:class:`~torch_tpgmm._persist.PersistentModel`): the constructor's
+    arguments (``_config``), the fitted plain attributes (``_fitted_attrs``: the time
+    column, the DMP's dimension, the sampling step) and the ``state_dict`` (buffers, the
+    template DMP, the feature map and the GP, rebuilt before loading) round-trip bit for bit.
     """
+
+    _fitted_attrs = ("time_dim", "n_dims", "dt_")
+    _free_shape_keys = ("database", "queries", "W", "center")
+    #: constructor arguments besides the shared ones (subclasses)
+    _extra_config: tuple[str, ...] = ()
+
+    @property
+    def _fitted(self) -> bool:  # fitted once the GP from task parameters exists
+        return self.gp is not None
+
+    @_fitted.setter
+    def _fitted(self, value) -> None:
+        pass
+
+    def _config(self) -> dict:
+        c = dict(n_frames=self.n_frames, n_features=self.n_features, n_basis=self.n_basis, **self.dmp_options,
+                 features=self.features, ard=self.ard, noise_std=self.noise_std, optimize_noise=self.optimize_noise,
+                 normalize_y=self.normalize_y, gp_steps=self.gp_steps, time_dim=self.time_dim_option)
+        c.update({k: getattr(self, k) for k in self._extra_config})
+        return {k: _plain(v) for k, v in c.items()}
 
     def __init__(self, n_frames: int, n_features: int, n_basis: int, alpha_z, beta_z, alpha_x, features: str,
                  ard: bool, noise_std, optimize_noise: bool, normalize_y: bool, gp_steps: int, time_dim) -> None:

@@ -73,6 +73,7 @@ class DMPGPR(GPDMPBase):
         self.register_buffer("database", torch.zeros(0, 0, **fk))
         self.register_buffer("queries", torch.zeros(0, 0, **fk))
         self.register_buffer("t0", torch.zeros((), **fk))
+        self.dmps = nn.ModuleList()  # the per-demonstration DMPs, built at fit
 
     # ------------------------------------------------------------------ Theta <-> DMP
     @property

@@ -78,6 +78,10 @@ class ParametricDMP(GPDMPBase):
     ``basis_targets (J, C, D)`` (F_basis), ``basis_weights (J, N, D)`` (W), ``gp``.
     """
 
+    _fitted_attrs = GPDMPBase._fitted_attrs + ("n_styles_", "nominal_")
+    _free_shape_keys = GPDMPBase._free_shape_keys + ("styles", "basis_targets", "basis_weights", "singular_values_")
+    _extra_config = ("energy", "n_styles", "nominal")
+
     def __init__(self, n_frames: int, n_features: int, n_basis: int = 25, energy: float = 0.9,
                  n_styles: int | None = None, nominal="median", alpha_z: float = 25.0,
                  beta_z: float | None = None, alpha_x: float | None = None, features: str = "pca",

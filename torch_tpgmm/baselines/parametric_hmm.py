@@ -178,6 +178,10 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         self.register_buffer("log_transitions", shape.log_transitions.clone())
         self.register_buffer("demo_features_", torch.zeros(0, 0, dtype=self.log_weights.dtype, device=device))
 
+    def _config(self) -> dict:
+        # the transition model travels too (the attribute ``transitions`` is the matrix)
+        return {**super()._config(), "transitions": self.transition_model}
+
     def _shape_hmm(self, dtype, device) -> HMM:
         """An HMM of the same topology: its initial transitions and allowed-transition mask."""
         return HMM(self.n_components, self.n_features, self.topology, self.max_jump, dtype=dtype, device=device)

@@ -65,6 +65,7 @@ from .. import gaussian as G
 from .. import init as initialisers
 from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
+from .._persist import PersistentModel
 from .._validation import check_data, check_int as _check_int
 from .pgmm import _Features, check_frames, task_parameter_vector
 
@@ -99,7 +100,7 @@ def prior_m_step(X: Tensor, R: Tensor, entropy: float, cross_entropy: float, reg
     return mu, cov + reg_covar * torch.eye(D, dtype=X.dtype, device=X.device)
 
 
-class StyleHMM(_ResizingStateDict, nn.Module):
+class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
     """Style machine (2.11): output densities ``N(mu_i + U_i v, Sigma_i + W_i v)``.
 
     ``StyleHMM(n_components, n_frames, n_features, n_style_dims=None, topology="left-right",
@@ -115,6 +116,28 @@ class StyleHMM(_ResizingStateDict, nn.Module):
     (task-parameter features -> style), ``log_likelihood_history_`` (stage 1, mean
     log-likelihood per datapoint per E-step), ``n_iter_``, ``converged_``.
     """
+
+    # saving / loading (PersistentModel): the constructor's arguments, the fitted plain
+    # attributes and the state_dict; the sizes of U, W, the styles and the style map are set by fit
+    _config_keys = ("n_components", "n_frames", "n_features", "n_style_dims", "topology", "max_jump",
+                    "entropy_prior", "cross_entropy_prior", "anneal", "style_variance", "min_eig_ratio",
+                    "features", "ridge")
+    _free_shape_keys = ("U", "W", "styles_", "style_map", "center")
+    _fitted_attrs = ("log_likelihood_history_", "n_iter_", "converged_", "reg_covar_")
+
+    @property
+    def _fitted(self) -> bool:  # fitted once the task-parameter feature map exists (the end of fit)
+        return self._feat is not None
+
+    @_fitted.setter
+    def _fitted(self, value) -> None:
+        pass
+
+    def _before_load(self, state_dict) -> None:
+        if self._feat is None and "_feat.center" in state_dict:  # the feature map is built by fit
+            c = state_dict["_feat.center"]
+            self._feat = _Features(c.shape[-1], dtype=c.dtype, device=c.device)
+        super()._before_load(state_dict)
 
     def __init__(self, n_components: int, n_frames: int, n_features: int, n_style_dims: Optional[int] = None,
                  topology: str = "left-right", max_jump: int = 1, entropy_prior: float = 1.0,
