@@ -267,3 +267,54 @@ def test_gpr_trajectory_database_round_trip(task, tmp_path):
     x, fr = task.X[:30, :1], task.frames[0]
     with torch.no_grad():
         assert torch.equal(m.regress(x, fr, [0], [1, 2])[0], loaded.regress(x, fr, [0], [1, 2])[0])
+
+
+def test_dynamical_systems_round_trip_bit_exact(tmp_path):
+    """SpringDamperSystem and BimanualSystem: the TP-GMM(s), the gains, the stiffness mapping
+    and the calibrated precision range round-trip; rollouts bit-identical; other gains on
+    load and a NaN / wrong shape in a hand's TP-GMM are ValueErrors naming them."""
+    from torch_tpgmm.bimanual import BimanualSystem
+    from torch_tpgmm.data.bimanual import clapping_task
+    from torch_tpgmm.dynamics import SpringDamperSystem
+
+    dt = 0.01
+    demo = clapping_task(n_demos=3, n_steps=80, dt=dt, seed=0)
+    M, T = demo.n_demos, demo.n_steps
+    t = demo.t.expand(M, T).reshape(-1, 1)
+    fr = demo.fixed_frames()
+    flat = tg.Frames(fr.A.reshape(M * T, *fr.A.shape[2:]), fr.b.reshape(M * T, *fr.b.shape[2:]))
+    one = _quiet(SpringDamperSystem.from_demonstrations, t, demo.x_left.reshape(-1, 2), flat, demo.lengths, dt, 4,
+                 kP=80.0, mapping="linear")
+    both = _quiet(BimanualSystem.from_demonstrations, t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
+                  flat, demo.lengths, dt, 4)
+    assert one.precision_range is not None and one.is_fitted and both.is_fitted
+    one.save(tmp_path / "one.pt")
+    both.save(tmp_path / "both.pt")
+    one_l, both_l = SpringDamperSystem.load(tmp_path / "one.pt"), BimanualSystem.load(tmp_path / "both.pt")
+    assert one_l.precision_range == one.precision_range and isinstance(one_l.precision_range, tuple)
+    assert (one_l.kP, one_l.kV, one_l.mapping) == (80.0, one.kV, "linear")
+    with torch.no_grad():
+        a, b = one.rollout(T, dt, fr[1]), one_l.rollout(T, dt, fr[1])
+        assert torch.equal(a.x, b.x) and torch.equal(a.xd, b.xd)
+        for r, s in zip(both.rollout(T, dt, frames=fr[2]), both_l.rollout(T, dt, frames=fr[2])):
+            assert torch.equal(r.x, s.x)
+    # state_dict into systems built by hand (unfitted TP-GMMs of the same shape)
+    fresh = SpringDamperSystem(tg.TPGMM(4, fr.n_frames, 3, **F64), kP=80.0, mapping="linear")
+    assert not fresh.is_fitted
+    fresh.load_state_dict(one.state_dict())
+    assert fresh.is_fitted and fresh.precision_range == one.precision_range
+    with torch.no_grad():
+        assert torch.equal(fresh.rollout(T, dt, fr[1]).x, a.x)
+    with pytest.raises(ValueError, match="kP"):
+        SpringDamperSystem(tg.TPGMM(4, fr.n_frames, 3, **F64)).load_state_dict(one.state_dict())
+    sd = dict(both.state_dict())
+    sd["right.model.means"] = sd["right.model.means"].clone()
+    sd["right.model.means"][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="'right.model.means' contains NaN"):
+        BimanualSystem.load(tmp_path / "both.pt").load_state_dict(sd)
+    sd = dict(one.state_dict())
+    sd["model.logits"] = sd["model.logits"][:3]
+    with pytest.raises(ValueError, match="'model.logits' has shape"):
+        SpringDamperSystem.load(tmp_path / "one.pt").load_state_dict(sd)
+    with pytest.raises(ValueError, match="holds a SpringDamperSystem"):
+        BimanualSystem.load(tmp_path / "one.pt")

@@ -16,6 +16,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor, nn
 
+from ._persist import PersistentModel
 from .dynamics import Rollout, SpringDamperSystem
 from .frames import Frames
 from ._validation import check_positive_int, check_tensor
@@ -23,7 +24,7 @@ from ._validation import check_positive_int, check_tensor
 __all__ = ["BimanualSystem"]
 
 
-class BimanualSystem(nn.Module):
+class BimanualSystem(PersistentModel, nn.Module):
     """Two spring-damper systems coupled through the other-hand frame (3.16)-(3.19).
 
     Args:
@@ -34,6 +35,24 @@ class BimanualSystem(nn.Module):
 
     The remaining P - 1 frames (box, torso, ...) are given to :meth:`rollout`.
     """
+
+    # saving / loading (PersistentModel): both hands' configurations and the coupling frame,
+    # the hands' calibrations and TP-GMMs in the state_dict
+    @property
+    def _fitted(self) -> bool:
+        return self.left.is_fitted and self.right.is_fitted
+
+    @_fitted.setter
+    def _fitted(self, value) -> None:
+        pass
+
+    def _config(self) -> dict:
+        return dict(left=self.left._config(), right=self.right._config(), other_frame=self.other_frame)
+
+    @classmethod
+    def _from_config(cls, config: dict, dtype):
+        return cls(SpringDamperSystem._from_config(config["left"], dtype),
+                   SpringDamperSystem._from_config(config["right"], dtype), other_frame=config["other_frame"])
 
     def __init__(self, left: SpringDamperSystem, right: SpringDamperSystem, other_frame: int = -1):
         super().__init__()

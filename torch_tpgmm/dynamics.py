@@ -63,6 +63,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor, nn
 
+from ._persist import PersistentModel
 from .frames import Frames
 from .tpgmm import TPGMM
 from ._validation import check_positive_float, check_positive_int, check_tensor
@@ -196,7 +197,7 @@ class Rollout:
 
 
 # ----------------------------------------------------------------------------- one arm
-class SpringDamperSystem(nn.Module):
+class SpringDamperSystem(PersistentModel, nn.Module):
     """A virtual spring-damper system (3.15) driven by a TP-GMM on ``[input, y]``.
 
     Args:
@@ -211,6 +212,35 @@ class SpringDamperSystem(nn.Module):
         precision_range: ``(lambda_lo, lambda_hi)``; None: set by :meth:`calibrate` (done by
             :meth:`from_demonstrations`), else taken per rollout from its own covariances.
     """
+
+    # saving / loading (PersistentModel): the TP-GMM's and the gains' configuration, the
+    # calibrated precision range (set by calibrate, so an attribute of the fit) and the TP-GMM
+    _fitted_attrs = ("precision_range",)
+
+    @property
+    def _fitted(self) -> bool:  # fitted when its TP-GMM is
+        return self.model.is_fitted
+
+    @_fitted.setter
+    def _fitted(self, value) -> None:
+        pass
+
+    def _config(self) -> dict:
+        return dict(model=self.model._config(), n_inputs=self.n_inputs, kP=self.kP, kV=self.kV, kP_min=self.kP_min,
+                    kP_max=self.kP_max, stiffness=self.stiffness_mode, mapping=self.mapping)
+
+    @classmethod
+    def _from_config(cls, config: dict, dtype):
+        config = dict(config)
+        return cls(TPGMM._from_config(config.pop("model"), dtype), **config)
+
+    def set_extra_state(self, state) -> None:
+        super().set_extra_state(state)
+        if self.precision_range is not None:
+            lo, hi = (float(v) for v in self.precision_range)
+            if not (0 < lo <= hi) or not math.isfinite(hi):
+                raise ValueError(f"state_dict: precision_range: expected 0 < lo <= hi, got {self.precision_range!r}")
+            self.precision_range = (lo, hi)
 
     def __init__(self, model: TPGMM, n_inputs: int = 1, kP: float = 100.0, kV: Optional[float] = None,
                  kP_min: Optional[float] = None, kP_max: Optional[float] = None, stiffness: str = "precision",
