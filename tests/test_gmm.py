@@ -17,6 +17,11 @@ from conftest import load_lasa, load_letter, load_mat_demos, make_demos_txy
 pytestmark = pytest.mark.usefixtures("single_thread")
 
 
+def at_max_iter():
+    """A fit stopped by ``max_iter`` on purpose (a fixed number of EM iterations): it must say so."""
+    return pytest.warns(tg.ConvergenceWarning, match="reached max_iter")
+
+
 def blobs(n=300, D=2, K=3, seed=0, dtype=torch.float64):
     g = torch.Generator().manual_seed(seed)
     centres = 4 * torch.randn(K, D, generator=g, dtype=torch.float64)
@@ -109,10 +114,11 @@ REG_COVAR_F64 = {"tpgmm-Data2": 1e-10, "pbdlib-Data02": 1e-10}
 @pytest.mark.parametrize("init", ["kbins", "kmeans", "random"])
 def test_em_log_likelihood_never_decreases_float64(name, init, request):
     X, lengths, K = get_dataset(name, request)
-    gmm = GMM(K, X.shape[-1], dtype=torch.float64).fit(
-        X, init=init, lengths=lengths if init == "kbins" else None, max_iter=150, tol=0.0, seed=0,
-        reg_covar=REG_COVAR_F64.get(name, 1e-6), n_iter_no_change=151,  # never stop: all 150 iterations
-    )
+    with at_max_iter():
+        gmm = GMM(K, X.shape[-1], dtype=torch.float64).fit(
+            X, init=init, lengths=lengths if init == "kbins" else None, max_iter=150, tol=0.0, seed=0,
+            reg_covar=REG_COVAR_F64.get(name, 1e-6), n_iter_no_change=151,  # never stop: all 150 iterations
+        )
     h = gmm.log_likelihood_history_
     assert h.dtype == torch.float64 and len(h) == gmm.n_iter_ + 1 == 151  # the initial parameters, then each iteration
     assert torch.isfinite(h).all()
@@ -125,8 +131,9 @@ def test_em_decrease_from_reg_covar_matches_sklearn(fixtures_dir):
     X, lengths = load_mat_demos(fixtures_dir, "tpgmm-v1.1/Data2.mat", "Data0")
     drops = {}
     for reg in (1e-6, 1e-8, 1e-10):
-        gmm = GMM(5, 7, dtype=torch.float64).fit(X, lengths=lengths, max_iter=100, tol=0.0, reg_covar=reg,
-                                                 n_iter_no_change=101)
+        with at_max_iter():
+            gmm = GMM(5, 7, dtype=torch.float64).fit(X, lengths=lengths, max_iter=100, tol=0.0, reg_covar=reg,
+                                                     n_iter_no_change=101)
         h = gmm.log_likelihood_history_
         # EM hands back its best iterate, not the last (score's path differs from the E-step's by rounding)
         assert gmm.score(X).item() == pytest.approx(h.max().item(), rel=1e-13)
@@ -137,8 +144,9 @@ def test_em_decrease_from_reg_covar_matches_sklearn(fixtures_dir):
     ours = []
     theirs = []
     for n in (64, 65, 66, 67):
-        g = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(
-            X, init="none", max_iter=n, tol=0.0, n_iter_no_change=n + 1)
+        with at_max_iter():
+            g = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(
+                X, init="none", max_iter=n, tol=0.0, n_iter_no_change=n + 1)
         ours.append(g.log_likelihood_history_[-1].item())  # the last iterate (the model keeps the best)
         theirs.append(_sklearn_fit(X.numpy(), w0, m0, c0, n, 1e-6).score(X.numpy()))
     assert min(np.diff(theirs)) < -1e-8  # scikit-learn decreases too ...
@@ -149,7 +157,9 @@ def test_em_decrease_from_reg_covar_matches_sklearn(fixtures_dir):
 def test_em_log_likelihood_never_decreases_float32(name, request):
     X, lengths, K = get_dataset(name, request)
     X = X.float()
-    gmm = GMM(K, X.shape[-1]).fit(X, init="kbins", lengths=lengths, max_iter=100, tol=0.0, reg_covar=1e-6)
+    with at_max_iter():  # all 100 iterations (tol = 0, n_iter_no_change = 101)
+        gmm = GMM(K, X.shape[-1]).fit(X, init="kbins", lengths=lengths, max_iter=100, tol=0.0, reg_covar=1e-6,
+                                      n_iter_no_change=101)
     h = gmm.log_likelihood_history_
     assert h.dtype == torch.float32 and gmm.means.dtype == torch.float32
     assert torch.isfinite(h).all()
@@ -188,7 +198,8 @@ def test_em_equals_sklearn_from_same_start(name, n_iter, request):
     m0 = start.means.detach().clone().numpy()
     c0 = start.covariances.detach().clone().numpy()
     gmm = GMM.from_parameters(torch.from_numpy(w0), torch.from_numpy(m0), torch.from_numpy(c0))
-    gmm.fit(X, init="none", max_iter=n_iter, tol=0.0, reg_covar=reg)
+    with at_max_iter():
+        gmm.fit(X, init="none", max_iter=n_iter, tol=0.0, reg_covar=reg)
     sk = _sklearn_fit(X.numpy(), w0, m0, c0, n_iter, reg)
     assert gmm.n_iter_ == n_iter
     np.testing.assert_allclose(gmm.weights.detach().numpy(), sk.weights_, rtol=0, atol=1e-6)
@@ -212,7 +223,9 @@ def test_em_covariances_relative_accuracy_large_offset(spread, sep, offset):
     X = _tight_far_clusters(spread, sep, offset)
     start = GMM(3, 2, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, reg_covar=1e-9)
     w0, m0, c0 = (p.detach().clone().numpy() for p in (start.weights, start.means, start.covariances))
-    gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=10, tol=0.0, reg_covar=1e-9)
+    with at_max_iter():
+        gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=10, tol=0.0,
+                                                                           reg_covar=1e-9)
     sk = _sklearn_fit(X.numpy(), w0, m0, c0, 10, 1e-9)
     scale = np.abs(sk.covariances_).max()
     np.testing.assert_allclose(gmm.covariances.detach().numpy() / scale, sk.covariances_ / scale, atol=1e-6)
@@ -229,7 +242,9 @@ def test_em_covariances_relative_accuracy_tight_far_clusters(spread, sep, offset
     X = _tight_far_clusters(spread, sep, offset)
     start = GMM(3, 2, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, reg_covar=1e-9)
     w0, m0, c0 = (p.detach().clone().numpy() for p in (start.weights, start.means, start.covariances))
-    gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=10, tol=0.0, reg_covar=1e-9)
+    with at_max_iter():
+        gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0))).fit(X, init="none", max_iter=10, tol=0.0,
+                                                                           reg_covar=1e-9)
     sk = _sklearn_fit(X.numpy(), w0, m0, c0, 10, 1e-9)
     scale = np.abs(sk.covariances_).max()
     np.testing.assert_allclose(gmm.covariances.detach().numpy() / scale, sk.covariances_ / scale, atol=1e-6)
@@ -245,7 +260,8 @@ def test_em_diag_equals_sklearn():
     start = GMM(3, 3, dtype=torch.float64).fit(X, init="kmeans", max_iter=0, seed=0, covariance_type="diag")
     w0, m0, c0 = (t.detach().clone().numpy() for t in (start.weights, start.means, start.covariances))
     gmm = GMM.from_parameters(*map(torch.from_numpy, (w0, m0, c0)))
-    gmm.fit(X, init="none", max_iter=20, tol=0.0, covariance_type="diag")
+    with at_max_iter():
+        gmm.fit(X, init="none", max_iter=20, tol=0.0, covariance_type="diag")
     sk = _sklearn_fit(X.numpy(), w0, m0, c0, 20, 1e-6, "diag")
     cov = gmm.covariances.detach()
     assert torch.equal(cov, torch.diag_embed(cov.diagonal(dim1=-2, dim2=-1)))
@@ -286,15 +302,19 @@ def test_fit_attributes_and_tolerance():
     assert h.shape == (gmm.n_iter_ + 1,)
     assert abs(h[-1] - h[-2]) < 1e-4
     torch.testing.assert_close(h[-1], gmm.score(X))
-    gmm2 = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=3, tol=0.0)
+    with at_max_iter():
+        gmm2 = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=3, tol=0.0)
     assert gmm2.converged_ is False and gmm2.n_iter_ == 3
 
 
 def test_warm_start_continues():
     X, lengths = make_demos_txy()
-    a = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=20, tol=0.0)
-    b = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=10, tol=0.0)
-    b.fit(X, init="none", max_iter=10, tol=0.0)
+    with at_max_iter():  # 20 iterations = 10 + 10
+        a = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=20, tol=0.0)
+    with at_max_iter():
+        b = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=10, tol=0.0)
+    with at_max_iter():
+        b.fit(X, init="none", max_iter=10, tol=0.0)
     torch.testing.assert_close(a.means, b.means, atol=1e-12, rtol=0)
     torch.testing.assert_close(a.covariances, b.covariances, atol=1e-12, rtol=0)
 
@@ -302,20 +322,26 @@ def test_warm_start_continues():
 def test_seeded_inits_are_reproducible():
     X = blobs(300, D=2, K=3)
     for init in ("kmeans", "random"):
-        a = GMM(3, 2, dtype=torch.float64).fit(X, init=init, seed=5, max_iter=5)
-        b = GMM(3, 2, dtype=torch.float64).fit(X, init=init, seed=5, max_iter=5)
-        assert torch.equal(a.means, b.means)
+        # to convergence (k-means: 1 iteration, random: 155)
+        a = GMM(3, 2, dtype=torch.float64).fit(X, init=init, seed=5, max_iter=300)
+        b = GMM(3, 2, dtype=torch.float64).fit(X, init=init, seed=5, max_iter=300)
+        assert a.converged_ and torch.equal(a.means, b.means)
 
 
 # ---------------------------------------------------------------- batching
 def test_batch_of_64_equals_64_separate_fits():
     B, N, K = 64, 120, 3
     data = torch.stack([blobs(N, D=2, K=3, seed=s) for s in range(B)])
-    batched = GMM(K, 2, batch_shape=(B,), dtype=torch.float64).fit(data, init="kbins", max_iter=60, tol=1e-7)
+    with at_max_iter():  # some members reach max_iter on purpose
+        batched = GMM(K, 2, batch_shape=(B,), dtype=torch.float64).fit(data, init="kbins", max_iter=60, tol=1e-7)
     assert batched.means.shape == (B, K, 2) and batched.n_iter_.shape == (B,)
     assert len(set(batched.n_iter_.tolist())) > 1, "the test should mix models converging at different iterations"
     for b in range(B):
-        single = GMM(K, 2, dtype=torch.float64).fit(data[b], init="kbins", max_iter=60, tol=1e-7)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", tg.ConvergenceWarning)
+            single = GMM(K, 2, dtype=torch.float64).fit(data[b], init="kbins", max_iter=60, tol=1e-7)
+        # the warning exactly when max_iter stopped this member
+        assert any(issubclass(w.category, tg.ConvergenceWarning) for w in caught) == (not bool(batched.converged_[b]))
         assert single.n_iter_ == int(batched.n_iter_[b])
         assert single.converged_ == bool(batched.converged_[b])
         torch.testing.assert_close(batched.weights[b], single.weights, atol=1e-10, rtol=0)
@@ -330,7 +356,8 @@ def test_batch_of_64_equals_64_separate_fits():
 
 def test_batched_log_prob_gmr_and_sample_shapes():
     data = torch.stack([blobs(60, D=3, K=2, seed=s) for s in range(4)]).reshape(2, 2, 60, 3)
-    gmm = GMM(2, 3, batch_shape=(2, 2), dtype=torch.float64).fit(data, max_iter=5)
+    gmm = GMM(2, 3, batch_shape=(2, 2), dtype=torch.float64).fit(data)
+    assert bool(gmm.converged_.all())
     assert gmm.log_prob(data).shape == (2, 2, 60)
     assert gmm.sample(7).shape == (2, 2, 7, 3)
     x = torch.linspace(-1, 1, 9, dtype=torch.float64)[:, None]
@@ -371,7 +398,8 @@ def test_refine_raises_log_likelihood_and_keeps_pd(optimizer, steps, lr, dtype):
 
 def test_refine_from_em_never_ends_below():
     X, lengths = make_demos_txy()
-    gmm = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=30)
+    with at_max_iter():  # a model EM has not finished: refine has room
+        gmm = GMM(5, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=30)
     before = gmm.score(X).item()
     gmm.refine(X, steps=20, lr=0.5)  # a large step size that overshoots
     assert gmm.score(X).item() >= before
@@ -387,7 +415,8 @@ def test_refine_sample_weight_and_batch():
     start = _poor_start(X, 2)
     assert gmm.refine_history_[0].item() == pytest.approx(start.score(X[:100]).item(), rel=1e-6)
     data = torch.stack([blobs(100, D=2, K=2, seed=s) for s in range(3)])
-    b = GMM(2, 2, batch_shape=(3,), dtype=torch.float64).fit(data, max_iter=3)
+    with at_max_iter():  # an unfinished EM: refine has room
+        b = GMM(2, 2, batch_shape=(3,), dtype=torch.float64).fit(data, max_iter=3)
     before = b.score(data)
     b.refine(data, steps=30, lr=0.02)
     assert (b.score(data) >= before).all()
@@ -395,7 +424,9 @@ def test_refine_sample_weight_and_batch():
 
 # ---------------------------------------------------------------- bad input
 def _fitted():
-    return GMM(2, 3, dtype=torch.float64).fit(blobs(50, D=3, K=2), max_iter=2)
+    g = GMM(2, 3, dtype=torch.float64).fit(blobs(50, D=3, K=2))
+    assert g.converged_  # a fitted model that converged (no ConvergenceWarning in the bad-input cases)
+    return g
 
 
 X_OK = blobs(50, D=3, K=2)
@@ -478,7 +509,8 @@ def test_duplicated_points_without_regularisation_raise_not_nan():
 # ---------------------------------------------------------------- I/O, export, sampling
 def test_state_dict_round_trip_exact(tmp_path):
     data = torch.stack([blobs(80, D=3, K=2, seed=s) for s in range(2)])
-    gmm = GMM(3, 3, batch_shape=(2,), dtype=torch.float64).fit(data, init="kmeans", seed=0, max_iter=10)
+    gmm = GMM(3, 3, batch_shape=(2,), dtype=torch.float64).fit(data, init="kmeans", seed=0, max_iter=300)
+    assert bool(gmm.converged_.all())
     path = tmp_path / "gmm.pt"
     torch.save(gmm.state_dict(), path)
     fresh = GMM(3, 3, batch_shape=(2,), dtype=torch.float64)
@@ -501,7 +533,8 @@ def test_state_dict_round_trip_exact(tmp_path):
 @pytest.mark.parametrize("batch", [(), (3,)])
 def test_as_distribution_log_prob_equals_log_prob(batch):
     data = torch.stack([blobs(50, D=2, K=2, seed=s) for s in range(3)]) if batch else blobs(50, D=2, K=2)
-    gmm = GMM(4, 2, batch_shape=batch, dtype=torch.float64).fit(data, init="kmeans", seed=0, max_iter=5)
+    with at_max_iter():  # 4 components for 2 blobs: EM is slow; 5 iterations are enough here
+        gmm = GMM(4, 2, batch_shape=batch, dtype=torch.float64).fit(data, init="kmeans", seed=0, max_iter=5)
     dist = gmm.as_distribution()
     assert isinstance(dist, torch.distributions.MixtureSameFamily)
     ref = dist.log_prob(data.transpose(0, -2)).transpose(0, -1) if batch else dist.log_prob(data)
@@ -545,8 +578,10 @@ def test_from_parameters_round_trip_and_predict_proba():
 
 def test_float32_fit_matches_float64():
     X, lengths = make_demos_txy()
-    g64 = GMM(4, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=20, tol=0.0)
-    g32 = GMM(4, 3).fit(X.float(), lengths=lengths, max_iter=20, tol=0.0)
+    with at_max_iter():  # the same 20 iterations in both precisions
+        g64 = GMM(4, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=20, tol=0.0)
+    with at_max_iter():
+        g32 = GMM(4, 3).fit(X.float(), lengths=lengths, max_iter=20, tol=0.0)
     assert g32.means.dtype == torch.float32 and g32.log_prob(X.float()).dtype == torch.float32
     torch.testing.assert_close(g32.means.double(), g64.means, atol=2e-3, rtol=2e-3)
     torch.testing.assert_close(g32.score(X.float()).double(), g64.score(X), atol=1e-3, rtol=1e-4)
@@ -554,7 +589,8 @@ def test_float32_fit_matches_float64():
 
 def test_fit_moves_module_to_data_dtype():
     X = blobs(60, D=2, K=2)
-    gmm = GMM(2, 2, dtype=torch.float32).fit(X, max_iter=2)
+    gmm = GMM(2, 2, dtype=torch.float32).fit(X)
+    assert gmm.converged_
     assert gmm.means.dtype == torch.float64
 
 
@@ -573,7 +609,8 @@ class _Method(torch.nn.Module):
 
 def test_gradcheck_log_prob_wrt_module_raw_parameters_and_inputs():
     X = blobs(12, D=2, K=2)
-    gmm = GMM(2, 2, dtype=torch.float64).fit(X, max_iter=3)
+    with at_max_iter():  # any parameters will do for gradcheck: 3 iterations
+        gmm = GMM(2, 2, dtype=torch.float64).fit(X, max_iter=3)
     params = {k: v.detach().clone().requires_grad_() for k, v in gmm.named_parameters()}
     names = list(params)
     assert set(names) == {"logits", "means", "raw_scale_tril"}
@@ -598,9 +635,11 @@ def test_streamed_em_equals_unstreamed(monkeypatch):
     g = torch.Generator().manual_seed(3)
     t = torch.rand(6000, generator=g, dtype=torch.float64)
     X = torch.stack([t, torch.sin(6 * t), torch.cos(3 * t)], -1) + 0.05 * torch.randn(6000, 3, generator=g, dtype=torch.float64)
-    whole = GMM(6, 3).fit(X, max_iter=25, tol=0.0)
+    with at_max_iter():  # the same 25 iterations streamed and not
+        whole = GMM(6, 3).fit(X, max_iter=25, tol=0.0)
     monkeypatch.setattr(gmm_module, "EM_CHUNK", 1000)
-    chunked = GMM(6, 3).fit(X, max_iter=25, tol=0.0)
+    with at_max_iter():
+        chunked = GMM(6, 3).fit(X, max_iter=25, tol=0.0)
     torch.testing.assert_close(chunked.means, whole.means, rtol=0, atol=1e-10)
     torch.testing.assert_close(chunked.covariances, whole.covariances, rtol=0, atol=1e-10)
     torch.testing.assert_close(chunked.log_likelihood_history_, whole.log_likelihood_history_, rtol=0, atol=1e-10)
