@@ -13,6 +13,9 @@ import torch
 
 import torch_tpgmm as tg
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from conftest import fit_warns_iff_not_converged  # noqa: E402  (few EM iterations on purpose: warned iff not converged)
+
 DATA = Path(__file__).resolve().parent / "data" / "pinned_tpgmm.pt"
 
 
@@ -68,16 +71,19 @@ def compute() -> dict[str, torch.Tensor]:
         }
         for name, fr in cases.items():
             for e_step in ("thesis", "tensor"):
-                tp = tg.TPGMM(4, fr.n_frames, 3, dtype=dtype).fit(X, fr, lengths=lengths, max_iter=15, e_step=e_step)
+                tp = fit_warns_iff_not_converged(lambda: tg.TPGMM(4, fr.n_frames, 3, dtype=dtype).fit(
+                    X, fr, lengths=lengths, max_iter=15, e_step=e_step))
                 key = f"{tag}/{name}/{e_step}"
                 out[key + "/weights"] = tp.weights.detach().clone()
                 out[key + "/means"] = tp.means.detach().clone()
                 out[key + "/covariances"] = tp.covariances.detach().clone()
                 out[key + "/history"] = tp.log_likelihood_history_.clone()
-            tp = tg.TPGMM(4, fr.n_frames, 3, dtype=dtype).fit(X, fr, lengths=lengths, max_iter=5, init="kmeans", seed=0)
+            tp = fit_warns_iff_not_converged(lambda: tg.TPGMM(4, fr.n_frames, 3, dtype=dtype).fit(
+                X, fr, lengths=lengths, max_iter=5, init="kmeans", seed=0))
             out[f"{tag}/{name}/kmeans/means"] = tp.means.detach().clone()
         # reproduction with the point-frames model: small (T K <= 64), time-last, general, fixed frames
-        tp = tg.TPGMM(4, 2, 3, dtype=dtype).fit(X, cases["point"], lengths=lengths, max_iter=15)
+        tp = fit_warns_iff_not_converged(lambda: tg.TPGMM(4, 2, 3, dtype=dtype).fit(
+            X, cases["point"], lengths=lengths, max_iter=15))
         fr_new = _frames_3d(300, 2, dtype, 7, mask=True)
         t_in = torch.linspace(0, 1, 300, dtype=dtype)[:, None]
         for name, sl in (("small", slice(0, 10)), ("soa", slice(0, 300))):

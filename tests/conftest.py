@@ -149,3 +149,33 @@ try:
         _hyp_settings.load_profile("ci")
 except ImportError:  # hypothesis is a test extra
     pass
+
+
+def at_max_iter():
+    """A fit stopped by ``max_iter`` on purpose (a fixed number of EM iterations) must say so:
+    ``with at_max_iter(): model.fit(...)`` asserts its ConvergenceWarning."""
+    import torch_tpgmm as tg
+
+    return pytest.warns(tg.ConvergenceWarning, match="reached max_iter")
+
+
+def fit_warns_iff_not_converged(fit):
+    """``fit()`` -> a fitted model (or a tuple starting with it), for fits whose data decide
+    whether ``max_iter`` is reached: asserts the ConvergenceWarning is raised exactly when
+    the model did not converge (any member of a batch)."""
+    import warnings
+
+    import torch_tpgmm as tg
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", tg.ConvergenceWarning)
+        out = fit()
+    model = out[0] if isinstance(out, tuple) else out
+    converged = model.converged_
+    converged = bool(converged.all()) if hasattr(converged, "all") else bool(converged)
+    warned = [w for w in caught if issubclass(w.category, tg.ConvergenceWarning)]
+    assert bool(warned) == (not converged), (converged, [str(w.message) for w in warned])
+    for w in caught:  # other warnings pass through
+        if not issubclass(w.category, tg.ConvergenceWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return out

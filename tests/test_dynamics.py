@@ -8,6 +8,7 @@ import torch_tpgmm as tg
 from torch_tpgmm.data.bimanual import FRAME_NAMES, clapping_task
 from torch_tpgmm.dynamics import (BimanualSystem, SpringDamperSystem, attractor_path, demonstration_attractors,
                                   push, stiffness_from_covariance)
+from conftest import at_max_iter
 
 DT = 0.01
 
@@ -42,8 +43,9 @@ def one_hand(demo):
 def bimanual(demo):
     M, T = demo.n_demos, demo.n_steps
     t = demo.t.expand(M, T).reshape(-1, 1)
-    return BimanualSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
-                                              _flat(demo.fixed_frames(), M, T), demo.lengths, DT, 10)
+    with at_max_iter():  # a hand's TP-GMM (K = 10) reaches the default max_iter = 100
+        return BimanualSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
+                                                  _flat(demo.fixed_frames(), M, T), demo.lengths, DT, 10)
 
 
 # ----------------------------------------------------------------------------- pieces

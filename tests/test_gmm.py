@@ -12,14 +12,9 @@ from torch.func import functional_call
 
 import torch_tpgmm as tg
 from torch_tpgmm.gmm import GMM, em_m_step
-from conftest import load_lasa, load_letter, load_mat_demos, make_demos_txy
+from conftest import at_max_iter, load_lasa, load_letter, load_mat_demos, make_demos_txy
 
 pytestmark = pytest.mark.usefixtures("single_thread")
-
-
-def at_max_iter():
-    """A fit stopped by ``max_iter`` on purpose (a fixed number of EM iterations): it must say so."""
-    return pytest.warns(tg.ConvergenceWarning, match="reached max_iter")
 
 
 def blobs(n=300, D=2, K=3, seed=0, dtype=torch.float64):

@@ -10,7 +10,7 @@ from torch.func import functional_call
 from torch_tpgmm import gaussian as G
 from torch_tpgmm.gmm import GMM
 from torch_tpgmm.gmr import conditional_mixture, regress
-from conftest import make_demos_txy
+from conftest import at_max_iter, make_demos_txy
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -106,7 +106,8 @@ def test_conditional_mixture_and_covariance_equal_gmr_condition(K, D, inputs):
 def test_gmm_regress_equals_gmr_on_fitted_model():
     gmr = pytest.importorskip("gmr")
     X, lengths = make_demos_txy()
-    gmm = GMM(8, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=50)
+    with at_max_iter():
+        gmm = GMM(8, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=50)
     w, mu, cov = (p.detach().numpy() for p in (gmm.weights, gmm.means, gmm.covariances))
     tq = torch.linspace(0, 1, 100, dtype=torch.float64)[:, None]
     with torch.no_grad():
@@ -248,7 +249,8 @@ def test_gradcheck_regress_inputs_and_parameters(ctype):
 
 def test_gradcheck_gmm_regress_wrt_raw_module_parameters():
     X, lengths = make_demos_txy(n_demos=2, n_steps=40)
-    gmm = GMM(3, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=5)
+    with at_max_iter():
+        gmm = GMM(3, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=5)
     names = [n for n, _ in gmm.named_parameters()]
     vals = [p.detach().clone().requires_grad_() for _, p in gmm.named_parameters()]
 

@@ -16,6 +16,7 @@ import torch
 
 import torch_tpgmm as tg
 from torch_tpgmm import _linalg
+from conftest import at_max_iter
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -146,9 +147,11 @@ def test_e_steps_chunked_are_bit_identical(monkeypatch, per_demo):
     lengths = [200, 200, 200]
     fr = _frames(3 if per_demo else N, P, D, torch.float64, seed=4)
     kw = dict(max_iter=5, init="random", seed=0, lengths=lengths)
-    full = tg.TPGMM(K, P, D, dtype=torch.float64).fit(X, fr, **kw)
+    with at_max_iter():
+        full = tg.TPGMM(K, P, D, dtype=torch.float64).fit(X, fr, **kw)
     with max_memory(1):
-        part = tg.TPGMM(K, P, D, dtype=torch.float64).fit(X, fr, **kw)
+        with at_max_iter():
+            part = tg.TPGMM(K, P, D, dtype=torch.float64).fit(X, fr, **kw)
         lp = part.log_prob(X, fr, lengths)
     assert torch.equal(full.log_likelihood_history_, part.log_likelihood_history_)
     assert torch.equal(full.means, part.means) and torch.equal(full.covariances, part.covariances)

@@ -7,6 +7,7 @@ from torch_tpgmm.baselines import HMM, PGMM, ParametricHMM
 from torch_tpgmm.exceptions import NotFittedError
 
 from test_baselines_multistream import _demos, _frames
+from conftest import at_max_iter
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -97,7 +98,8 @@ def test_independent_transitions_equal_pgmm():
     """One state per time slice at the start (k-bins) and no transitions: PGMM exactly."""
     X, fr, lengths, t = _demos(M=4, T=40)
     a = ParametricHMM(3, 2, 3, transitions="independent").fit(X, fr, lengths=lengths, max_iter=25, tol=0)
-    b = PGMM(3, 2, 3).fit(X, fr, lengths=lengths, max_iter=25, tol=0)
+    with at_max_iter():
+        b = PGMM(3, 2, 3).fit(X, fr, lengths=lengths, max_iter=25, tol=0)
     ha, hb = (torch.as_tensor(h, dtype=torch.float64) for h in (a.log_likelihood_history_, b.log_likelihood_history_))
     assert ha.shape == hb.shape and (ha - hb).abs().max() < 1e-9
     assert (a.coefficients - b.coefficients).abs().max() < 1e-9

@@ -12,6 +12,7 @@ from torch_tpgmm.baselines import DMPGPR, HMM, PGMM, MultiStreamGMR, ParametricD
 from torch_tpgmm.data.synthetic import reaching_task
 
 from _em_pin_cases import _demos_txy
+from conftest import at_max_iter
 
 NotFitted = tg.NotFittedError
 F64 = dict(dtype=torch.float64)
@@ -85,6 +86,8 @@ def _fitted_models(task):
     Xw = torch.stack([phase % (2 * math.pi), torch.sin(phase)], -1)
     y = torch.stack([torch.linspace(0, 1, 100), torch.sin(torch.linspace(0, 3, 100))], -1).double()
     ms_temporal = _quiet(MultiStreamGMR(3, 2, 3, temporal=True).fit, task.X, task.frames, lengths=task.lengths)
+    with at_max_iter():  # a stream's GMM (3 components) reaches max_iter=100 here
+        ms_two = MultiStreamGMR([3, 2], 2, 3).fit(task.X, task.frames, lengths=task.lengths)
     return [
         (tg.GMM(4, 3, batch_shape=(2,)).fit(torch.stack([X, X + 1]), lengths=lengths),
          lambda m: m.log_prob(torch.stack([X, X + 1]))),
@@ -94,7 +97,7 @@ def _fitted_models(task):
         (HMM(4, 3).fit(X, lengths), lambda m: m.regress(X[:50, :1], [0], [1, 2])[0]),
         (PGMM(3, 2, 3).fit(task.X, task.frames, lengths=task.lengths),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
-        (MultiStreamGMR([3, 2], 2, 3).fit(task.X, task.frames, lengths=task.lengths),
+        (ms_two,
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
         (ms_temporal, lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
         (tg.DMP(2, 8, alpha_z=12.0).fit(y, 0.01), lambda m: m.rollout(100)[0]),
@@ -283,10 +286,11 @@ def test_dynamical_systems_round_trip_bit_exact(tmp_path):
     t = demo.t.expand(M, T).reshape(-1, 1)
     fr = demo.fixed_frames()
     flat = tg.Frames(fr.A.reshape(M * T, *fr.A.shape[2:]), fr.b.reshape(M * T, *fr.b.shape[2:]))
-    one = _quiet(SpringDamperSystem.from_demonstrations, t, demo.x_left.reshape(-1, 2), flat, demo.lengths, dt, 4,
-                 kP=80.0, mapping="linear")
-    both = _quiet(BimanualSystem.from_demonstrations, t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
-                  flat, demo.lengths, dt, 4)
+    one = SpringDamperSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), flat, demo.lengths, dt, 4,
+                                                 kP=80.0, mapping="linear")
+    both = BimanualSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
+                                              flat, demo.lengths, dt, 4)
+    assert one.model.converged_ and both.left.model.converged_ and both.right.model.converged_
     assert one.precision_range is not None and one.is_fitted and both.is_fitted
     one.save(tmp_path / "one.pt")
     both.save(tmp_path / "both.pt")

@@ -9,6 +9,7 @@ from torch_tpgmm.baselines import HMM, StyleHMM
 from torch_tpgmm.baselines.style_hmm import prior_m_step
 
 from test_baselines_multistream import _demos, _frames
+from conftest import at_max_iter
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -96,7 +97,8 @@ def test_held_out_styles_recovered(trained):
 def test_reduces_to_hmm_without_priors_and_style():
     X, fr, lengths, t = _demos(M=4, T=40)
     s = StyleHMM(4, 2, 3, entropy_prior=0.0, cross_entropy_prior=0.0).fit(X, fr, lengths=lengths, max_iter=15, tol=0)
-    h = HMM(4, 3).fit(X, lengths, max_iter=15, tol=0)
+    with at_max_iter():
+        h = HMM(4, 3).fit(X, lengths, max_iter=15, tol=0)
     hs, hh = (torch.as_tensor(x, dtype=torch.float64) for x in (s.log_likelihood_history_, h.log_likelihood_history_))
     assert hs.shape == hh.shape and (hs - hh).abs().max() < 1e-9
     assert (s.generic_means - h.means).abs().max() < 1e-9

@@ -26,6 +26,7 @@ from torch_tpgmm.data.via_points import via_point_ground_truth, via_point_task
 from torch_tpgmm.frames import Frames
 from torch_tpgmm.tpgmm import TPGMM
 from test_frames import load_data02
+from conftest import at_max_iter, fit_warns_iff_not_converged
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 F64 = torch.float64
@@ -175,7 +176,8 @@ def test_refine_reproduction_moving_frames_float32():
     task = reaching_task(n_demos=3, n_steps=40, moving=True, seed=0)
     X = task.X.float()
     fr = Frames(task.frames.A.float(), task.frames.b.float(), task.frames.mask)
-    tp = TPGMM(3, 2, 3, dtype=torch.float32).fit(X, fr, lengths=task.lengths, max_iter=30)
+    with at_max_iter():
+        tp = TPGMM(3, 2, 3, dtype=torch.float32).fit(X, fr, lengths=task.lengths, max_iter=30)
     tp.refine_reproduction(X, fr, T_IN, X_OUT, steps=5)
     assert math.isfinite(tp.unexplained_variance_)
     assert float(tp.refine_history_[-1]) >= float(tp.refine_history_[0])
@@ -204,7 +206,8 @@ def test_synthetic_moving_frames_reproduction_below_5_percent(record_property):
     # frames move during every demonstration (per-datapoint frames); K = 8, thesis E-step.
     # measured max over demos: 4.47 % (seed 0); K = 3: 5.99 %, K = 5: 5.29 %.
     task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=0)
-    tp = TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100)
+    with at_max_iter():
+        tp = TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100)
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
     record_property("reaching_k8_rel_rms", errs.round(4).tolist())
     assert float(errs.max()) < 0.05, errs
@@ -214,7 +217,8 @@ def test_synthetic_moving_frames_reproduction_below_5_percent(record_property):
 def test_synthetic_moving_frames_other_situations(seed, bound):
     # other random situations: measured max 5.91 % (seed 1), 4.96 % (seed 3), 7.45 % (seed 2)
     task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=seed)
-    tp = TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100)
+    tp = fit_warns_iff_not_converged(  # seed 1 reaches max_iter, seed 3 converges
+        lambda: TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100))
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
     assert float(errs.max()) < bound and float(errs.mean()) < 0.05, errs
 
@@ -223,13 +227,15 @@ def test_synthetic_moving_frames_other_situations(seed, bound):
 def test_em_monotone_with_one_frame(data02):
     X, fr, lengths = data02
     for j in range(2):
-        tp = TPGMM(4, 1, 3, dtype=F64).fit(X, fr.select([j]), lengths=lengths, max_iter=100, tol=0,
-                                           n_iter_no_change=101)  # never stop on a rounding-level dip
+        with at_max_iter():
+            tp = TPGMM(4, 1, 3, dtype=F64).fit(X, fr.select([j]), lengths=lengths, max_iter=100, tol=0,
+                                               n_iter_no_change=101)  # never stop on a rounding-level dip
         assert tp.n_iter_ == 100
         assert_monotone(tp.log_likelihood_history_)
     # moving frame, one frame
     task = reaching_task(n_demos=4, n_steps=60, moving=True)
-    tp = TPGMM(5, 1, 3, dtype=F64).fit(task.X, task.frames.select([1]), lengths=task.lengths, max_iter=60, tol=0)
+    with at_max_iter():
+        tp = TPGMM(5, 1, 3, dtype=F64).fit(task.X, task.frames.select([1]), lengths=task.lengths, max_iter=60, tol=0)
     assert_monotone(tp.log_likelihood_history_)
 
 
@@ -243,12 +249,14 @@ def test_em_monotone_with_tensor_e_step(data02, via_task):
     tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=0)
     assert float(dips(tp.log_likelihood_history_).max()) < 1e-6  # the default reg_covar's dips
     # with missing frames and moving (per-datapoint) frames
-    tp = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, via_task.frames, lengths=via_task.lengths, e_step="tensor",
-                                       max_iter=60, tol=0, reg_covar=1e-10)
+    with at_max_iter():
+        tp = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, via_task.frames, lengths=via_task.lengths, e_step="tensor",
+                                           max_iter=60, tol=0, reg_covar=1e-10)
     assert_monotone(tp.log_likelihood_history_)
     task = reaching_task(n_demos=4, n_steps=60, moving=True)
-    tp = TPGMM(5, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, e_step="tensor", max_iter=60, tol=0,
-                                       reg_covar=1e-10)
+    with at_max_iter():
+        tp = TPGMM(5, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, e_step="tensor", max_iter=60, tol=0,
+                                           reg_covar=1e-10)
     assert_monotone(tp.log_likelihood_history_)
 
 
@@ -308,8 +316,10 @@ def test_affine_invariance_property(seed, cond, e_step):
     X, fr, lengths = _SMALL
     C, d = _random_affine(seed, 3, cond)
     kw = dict(lengths=lengths, max_iter=15, tol=0, e_step=e_step)
-    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, **kw)
-    tp2 = TPGMM(3, 2, 3, dtype=F64).fit(X @ C.T + d, fr.transform(C, d), **kw)
+    with at_max_iter():
+        tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, **kw)
+    with at_max_iter():
+        tp2 = TPGMM(3, 2, 3, dtype=F64).fit(X @ C.T + d, fr.transform(C, d), **kw)
     torch.testing.assert_close(tp2.weights, tp.weights, atol=1e-8, rtol=0)
     torch.testing.assert_close(tp2.means, tp.means, atol=1e-8, rtol=0)
     torch.testing.assert_close(tp2.covariances, tp.covariances, atol=1e-8, rtol=0)
@@ -323,7 +333,8 @@ def test_affine_invariance_property(seed, cond, e_step):
     # TP-GMR: a map that keeps time (the input) transforms the reproduced movement
     Cb = torch.block_diag(torch.ones(1, 1, dtype=F64), C[1:, 1:] + 0.5 * torch.eye(2, dtype=F64) * C[1:, 1:].norm())
     db = torch.cat([torch.zeros(1, dtype=F64), d[1:]])
-    tp3 = TPGMM(3, 2, 3, dtype=F64).fit(X @ Cb.T + db, fr.transform(Cb, db), **kw)
+    with at_max_iter():
+        tp3 = TPGMM(3, 2, 3, dtype=F64).fit(X @ Cb.T + db, fr.transform(Cb, db), **kw)
     t = X[:40, :1]
     with torch.no_grad():
         m1, S1 = tp.regress(t, new, T_IN, X_OUT)
@@ -550,8 +561,10 @@ def test_fixed_frames_product_once_and_time_invariant_input(via_model, via_task)
 def test_float32(via_task):
     X = via_task.X.float()
     fr = per_demo(via_task).to(torch.float32)
-    tp32 = TPGMM(4, 3, 3, dtype=torch.float32).fit(X, fr, lengths=via_task.lengths, max_iter=30)
-    tp64 = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths, max_iter=30)
+    with at_max_iter():
+        tp32 = TPGMM(4, 3, 3, dtype=torch.float32).fit(X, fr, lengths=via_task.lengths, max_iter=30)
+    with at_max_iter():
+        tp64 = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths, max_iter=30)
     assert tp32.means.dtype == torch.float32
     frames = via_point_ground_truth(via_task.situations, 100)[1][3]
     mu32, cov32 = tp32.regress(X[:100, :1], frames.to(torch.float32), T_IN, X_OUT)
@@ -644,7 +657,8 @@ def test_numpy_reference_gives_the_same_parameters(masked):
     A_np = np.where(mask[..., None, None], fr.A.numpy(), np.eye(5)) if masked else fr.A.numpy()
     b_np = np.where(mask[..., None], fr.b.numpy(), 0.0) if masked else fr.b.numpy()
     _, hist = numpy_tpgmm.fit(X.numpy(), A_np, b_np, R, n_iter, mask=mask)
-    tp = TPGMM(K, 4, 5, dtype=F64).fit(X, fr, lengths=L, max_iter=n_iter, tol=0)
+    with at_max_iter():
+        tp = TPGMM(K, 4, 5, dtype=F64).fit(X, fr, lengths=L, max_iter=n_iter, tol=0)
     # ours records the initial parameters' log-likelihood and that after each M-step (E-steps
     # 0..n); the reference 0..n-1
     h = tp.log_likelihood_history_.numpy()
@@ -662,21 +676,27 @@ def test_frame_layouts_give_the_same_model(via_task):
     and fixed () give the same EM."""
     fr_m = per_demo(via_task)
     kw = dict(lengths=via_task.lengths, max_iter=20, tol=0)
-    a = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m, **kw)
-    b = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m.repeat_interleave(via_task.lengths), **kw)
+    with at_max_iter():
+        a = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m, **kw)
+    with at_max_iter():
+        b = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m.repeat_interleave(via_task.lengths), **kw)
     for x, y in ((a.weights, b.weights), (a.means, b.means), (a.covariances, b.covariances)):
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(a.log_likelihood_history_, b.log_likelihood_history_, atol=1e-10, rtol=0)
     one = Frames(fr_m.A[2], fr_m.b[2])  # one fixed set of frames for every datapoint
-    c = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one, **kw)
-    d = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one.expand(via_task.X.shape[0]), **kw)
+    with at_max_iter():
+        c = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one, **kw)
+    with at_max_iter():
+        d = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one.expand(via_task.X.shape[0]), **kw)
     torch.testing.assert_close(c.means, d.means, atol=1e-10, rtol=1e-10)
 
 
 def test_one_identity_frame_is_a_plain_gmm(via_task):
     X, L = via_task.X, via_task.lengths
-    tp = TPGMM(5, 1, 3, dtype=F64).fit(X, Frames.identity(3, dtype=F64), lengths=L, max_iter=30, tol=0)
-    gmm = tg.GMM(5, 3, dtype=F64).fit(X, init="kbins", lengths=L, max_iter=30, tol=0)
+    with at_max_iter():
+        tp = TPGMM(5, 1, 3, dtype=F64).fit(X, Frames.identity(3, dtype=F64), lengths=L, max_iter=30, tol=0)
+    with at_max_iter():
+        gmm = tg.GMM(5, 3, dtype=F64).fit(X, init="kbins", lengths=L, max_iter=30, tol=0)
     torch.testing.assert_close(tp.weights, gmm.weights, atol=1e-9, rtol=0)
     torch.testing.assert_close(tp.means[0], gmm.means, atol=1e-9, rtol=0)
     torch.testing.assert_close(tp.covariances[0], gmm.covariances, atol=1e-9, rtol=1e-9)
@@ -731,7 +751,8 @@ def test_fit_leaves_no_inference_tensors(data02):
     # EM's loop runs under torch.inference_mode(); nothing it returns may be an inference
     # tensor, or autograd on the fitted model (refine, fine-tuning) would fail.
     X, fr, lengths = data02
-    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=5)
+    with at_max_iter():
+        tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=5)
     tensors = [tp.lower_bound_, tp.log_likelihood_history_, *tp.parameters(), *tp.buffers()]
     assert not any(t.is_inference() for t in tensors)
     loss = -tp.score(X, fr, lengths)

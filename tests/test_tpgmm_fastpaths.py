@@ -13,6 +13,7 @@ import torch
 from torch_tpgmm import gaussian as G
 from torch_tpgmm.frames import Frames
 from torch_tpgmm.tpgmm import TPGMM
+from conftest import fit_warns_iff_not_converged
 
 F64 = torch.float64
 
@@ -30,7 +31,9 @@ def _random_frames(g, N, P, D, p_missing=0.0):
 def _fitted(g, N=240, P=3, D=4, K=3, p_missing=0.3):
     fr = _random_frames(g, N, P, D, p_missing)
     X = torch.randn(N, D, generator=g, dtype=F64)
-    return TPGMM(K, P, D, dtype=F64).fit(X, fr, max_iter=5, init="kmeans", seed=0), X, fr
+    # 5 iterations: converged or stopped by max_iter depending on the data (warned exactly then)
+    tp = fit_warns_iff_not_converged(lambda: TPGMM(K, P, D, dtype=F64).fit(X, fr, max_iter=5, init="kmeans", seed=0))
+    return tp, X, fr
 
 
 def test_thesis_e_step_equals_explicit_product():

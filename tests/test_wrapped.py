@@ -8,6 +8,7 @@ import torch
 
 import torch_tpgmm as tg
 from torch_tpgmm.wrapped import WrappedGMM, lattice
+from conftest import at_max_iter
 
 DT64 = torch.float64
 TWO_PI = 2 * math.pi
@@ -74,8 +75,10 @@ def test_wrapped_em_monotone_and_wraps_means():
 
 def test_no_periodic_dimension_is_plain_gmm():
     X, _ = straddling_data(150)
-    w = WrappedGMM(3, 2, periods=[0.0, 0.0]).fit(X, init="kbins", max_iter=30, tol=0)
-    p = tg.GMM(3, 2).fit(X, init="kbins", max_iter=30, tol=0)
+    with at_max_iter():
+        w = WrappedGMM(3, 2, periods=[0.0, 0.0]).fit(X, init="kbins", max_iter=30, tol=0)
+    with at_max_iter():
+        p = tg.GMM(3, 2).fit(X, init="kbins", max_iter=30, tol=0)
     torch.testing.assert_close(w.means, p.means, atol=1e-9, rtol=1e-9)
     torch.testing.assert_close(w.covariances, p.covariances, atol=1e-9, rtol=1e-9)
     q = torch.linspace(-1, 7, 50, dtype=DT64)[:, None]
@@ -145,7 +148,8 @@ def _wgmr(w, means, raw, x):
 def test_batched_wrapped_em():
     X, _ = straddling_data(120)
     Xb = torch.stack([X, X.flip(0)])
-    wb = WrappedGMM(2, 2, periods=[TWO_PI, 0.0], batch_shape=(2,)).fit(Xb, init="kbins", max_iter=40)
+    with at_max_iter():
+        wb = WrappedGMM(2, 2, periods=[TWO_PI, 0.0], batch_shape=(2,)).fit(Xb, init="kbins", max_iter=40)
     assert wb.means.shape == (2, 2, 2)
     assert bool(torch.isfinite(wb.score(Xb)).all())
 
