@@ -8,10 +8,11 @@ import pytest
 import torch
 
 import torch_tpgmm as tg
-from torch_tpgmm.baselines import HMM, PGMM, MultiStreamGMR
+from torch_tpgmm.baselines import DMPGPR, HMM, PGMM, MultiStreamGMR, ParametricDMP, ParametricHMM, StyleHMM
 from torch_tpgmm.data.synthetic import reaching_task
 
 from _em_pin_cases import _demos_txy
+from conftest import at_max_iter
 
 NotFitted = tg.NotFittedError
 F64 = dict(dtype=torch.float64)
@@ -85,6 +86,8 @@ def _fitted_models(task):
     Xw = torch.stack([phase % (2 * math.pi), torch.sin(phase)], -1)
     y = torch.stack([torch.linspace(0, 1, 100), torch.sin(torch.linspace(0, 3, 100))], -1).double()
     ms_temporal = _quiet(MultiStreamGMR(3, 2, 3, temporal=True).fit, task.X, task.frames, lengths=task.lengths)
+    with at_max_iter():  # a stream's GMM (3 components) reaches max_iter=100 here
+        ms_two = MultiStreamGMR([3, 2], 2, 3).fit(task.X, task.frames, lengths=task.lengths)
     return [
         (tg.GMM(4, 3, batch_shape=(2,)).fit(torch.stack([X, X + 1]), lengths=lengths),
          lambda m: m.log_prob(torch.stack([X, X + 1]))),
@@ -94,12 +97,25 @@ def _fitted_models(task):
         (HMM(4, 3).fit(X, lengths=lengths), lambda m: m.regress(X[:50, :1], [0], [1, 2])[0]),
         (PGMM(3, 2, 3).fit(task.X, task.frames, lengths=task.lengths),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
-        (MultiStreamGMR([3, 2], 2, 3).fit(task.X, task.frames, lengths=task.lengths),
+        (ms_two,
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
         (ms_temporal, lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
         (tg.DMP(2, 8, alpha_z=12.0).fit(y, 0.01), lambda m: m.rollout(100)[0]),
         (tg.DMP(2, 6, forcing="gmr2").fit(y, 0.01), lambda m: m.rollout(100)[0]),
         (tg.DMP(2, 6, forcing="gmr1", periodic=True, n_offsets=2).fit(y, 0.01), lambda m: m.rollout(100)[0]),
+        # baselines: the time column (task.X[:, 0] grows by task.dt) is detected by fit and saved
+        (DMPGPR(2, 3, n_basis=8, alpha_z=20.0, gp_steps=5).fit(task.X, task.frames, lengths=task.lengths, dt=task.dt),
+         lambda m: m.reproduce(task.frames[0], 40)),
+        (ParametricDMP(2, 3, n_basis=8, energy=0.95, gp_steps=5).fit(task.X, task.frames, lengths=task.lengths,
+                                                                      dt=task.dt),
+         lambda m: m.reproduce(task.frames[0], 40)),
+        (_quiet(StyleHMM(4, 2, 3, anneal=0.7).fit, task.X, task.frames, lengths=task.lengths, max_iter=10, style_iter=5),
+         lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
+        (_quiet(ParametricHMM(4, 2, 3, max_jump=2).fit, task.X, task.frames, lengths=task.lengths, max_iter=10),
+         lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
+        (_quiet(ParametricHMM(4, 2, 3, transitions="independent").fit, task.X, task.frames, lengths=task.lengths,
+                max_iter=10),
+         lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
     ]
 
 
@@ -108,15 +124,29 @@ def fitted(task):
     return _fitted_models(task)
 
 
+def _same(a, b) -> bool:
+    """Equal values, tensors bit for bit (extra states hold tensors, e.g. EM histories)."""
+    if torch.is_tensor(a) or torch.is_tensor(b):
+        return torch.is_tensor(a) and torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
 def test_save_load_round_trip_bit_exact(fitted, tmp_path):
     for i, (model, out) in enumerate(fitted):
         path = tmp_path / f"m{i}.pt"
         model.save(path)
         loaded = type(model).load(path)
         assert loaded.is_fitted and loaded._config() == model._config()
-        for (k, a), (k2, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
-            assert k == k2
-            assert torch.equal(a, b) if torch.is_tensor(a) else a == b, (type(model).__name__, k)
+        # the same keys (sub-models built before loading may register in another order) and values
+        sd, sd_loaded = model.state_dict(), loaded.state_dict()
+        assert set(sd) == set(sd_loaded), type(model).__name__
+        for k, a in sd.items():
+            b = sd_loaded[k]
+            assert _same(a, b), (type(model).__name__, k)
         with torch.no_grad():
             assert torch.equal(out(model), out(loaded)), type(model).__name__
         # state_dict into a fresh instance built with the same arguments
@@ -163,6 +193,59 @@ def test_wrong_shape_or_nan_on_load_names_the_key(fitted, tmp_path):
         tg.GMM.load(tmp_path / "other.pt")
 
 
+def test_baselines_keep_hyperparameters_fitted_attributes_and_check_keys(fitted, task):
+    """DMPGPR / ParametricDMP / StyleHMM / ParametricHMM: the hyperparameters, the attributes
+    set by fit (time column, transition model, ...) travel with the weights; a wrong shape or
+    a NaN on load is a ValueError naming the key; files are read with weights_only=True."""
+    by = {}
+    for m, _ in fitted:
+        by.setdefault(type(m).__name__, []).append(m)
+    dmp_gpr, pdmp, style = by["DMPGPR"][0], by["ParametricDMP"][0], by["StyleHMM"][0]
+    phmm, tied = by["ParametricHMM"]
+    assert dmp_gpr.time_dim == 0 and pdmp.time_dim == 0  # the time column was found
+    for m in (dmp_gpr, pdmp):
+        fresh = type(m)(2, 3, n_basis=8, **({"energy": 0.95} if m is pdmp else {"alpha_z": 20.0}), gp_steps=5, **F64)
+        fresh.load_state_dict(m.state_dict())
+        assert fresh.is_fitted and fresh.time_dim == 0 and fresh.dt_ == m.dt_ and fresh.n_dims == 2
+        if m is pdmp:
+            assert (fresh.n_styles_, fresh.nominal_) == (m.n_styles_, m.nominal_)
+    with pytest.raises(ValueError, match="alpha_z"):
+        DMPGPR(2, 3, n_basis=8, gp_steps=5, **F64).load_state_dict(dmp_gpr.state_dict())
+    with pytest.raises(ValueError, match="energy"):
+        ParametricDMP(2, 3, n_basis=8, gp_steps=5, **F64).load_state_dict(pdmp.state_dict())
+    with pytest.raises(ValueError, match="anneal"):
+        StyleHMM(4, 2, 3, **F64).load_state_dict(style.state_dict())
+    with pytest.raises(ValueError, match="transitions"):
+        ParametricHMM(4, 2, 3, **F64).load_state_dict(tied.state_dict())
+    with pytest.raises(ValueError, match="max_jump"):
+        ParametricHMM(4, 2, 3, **F64).load_state_dict(phmm.state_dict())
+    fresh = ParametricHMM(4, 2, 3, max_jump=2, **F64)
+    fresh.load_state_dict(phmm.state_dict())
+    assert torch.equal(fresh.transitions, phmm.transitions) and torch.equal(fresh.init_probs, phmm.init_probs)
+    fresh = StyleHMM(4, 2, 3, anneal=0.7, **F64)
+    fresh.load_state_dict(style.state_dict())
+    assert fresh.n_iter_ == style.n_iter_ and _same(fresh.log_likelihood_history_, style.log_likelihood_history_)
+    # wrong shape / NaN -> ValueError naming the key
+    cases = [(dmp_gpr, lambda: DMPGPR(2, 3, n_basis=8, alpha_z=20.0, gp_steps=5, **F64), "database"),
+             (pdmp, lambda: ParametricDMP(2, 3, n_basis=8, energy=0.95, gp_steps=5, **F64), "t0"),
+             (style, lambda: StyleHMM(4, 2, 3, anneal=0.7, **F64), "means"),
+             (phmm, lambda: ParametricHMM(4, 2, 3, max_jump=2, **F64), "log_transitions")]
+    for model, make, key in cases:
+        sd = dict(model.state_dict())
+        sd[key] = sd[key].clone()
+        sd[key].view(-1)[0] = float("nan")
+        with pytest.raises(ValueError, match=f"'{key}' contains NaN"):
+            make().load_state_dict(sd)
+    sd = dict(style.state_dict())
+    sd["means"] = sd["means"][:, :2]
+    with pytest.raises(ValueError, match="'means' has shape"):
+        StyleHMM(4, 2, 3, anneal=0.7, **F64).load_state_dict(sd)
+    sd = dict(phmm.state_dict())
+    sd["log_transitions"] = sd["log_transitions"][:3]
+    with pytest.raises(ValueError, match="'log_transitions' has shape"):
+        ParametricHMM(4, 2, 3, max_jump=2, **F64).load_state_dict(sd)
+
+
 def test_unfitted_state_loads_as_unfitted():
     sd = tg.GMM(2, 3).state_dict()
     m = tg.GMM(2, 3)
@@ -198,3 +281,55 @@ def test_gpr_trajectory_database_round_trip(task, tmp_path):
     x, fr = task.X[:30, :1], task.frames[0]
     with torch.no_grad():
         assert torch.equal(m.regress(x, fr, [0], [1, 2])[0], loaded.regress(x, fr, [0], [1, 2])[0])
+
+
+def test_dynamical_systems_round_trip_bit_exact(tmp_path):
+    """SpringDamperSystem and BimanualSystem: the TP-GMM(s), the gains, the stiffness mapping
+    and the calibrated precision range round-trip; rollouts bit-identical; other gains on
+    load and a NaN / wrong shape in a hand's TP-GMM are ValueErrors naming them."""
+    from torch_tpgmm.bimanual import BimanualSystem
+    from torch_tpgmm.data.bimanual import clapping_task
+    from torch_tpgmm.dynamics import SpringDamperSystem
+
+    dt = 0.01
+    demo = clapping_task(n_demos=3, n_steps=80, dt=dt, seed=0)
+    M, T = demo.n_demos, demo.n_steps
+    t = demo.t.expand(M, T).reshape(-1, 1)
+    fr = demo.fixed_frames()
+    flat = tg.Frames(fr.A.reshape(M * T, *fr.A.shape[2:]), fr.b.reshape(M * T, *fr.b.shape[2:]))
+    one = SpringDamperSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), flat, demo.lengths, dt, 4,
+                                                 kP=80.0, mapping="linear")
+    both = BimanualSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
+                                              flat, demo.lengths, dt, 4)
+    assert one.model.converged_ and both.left.model.converged_ and both.right.model.converged_
+    assert one.precision_range is not None and one.is_fitted and both.is_fitted
+    one.save(tmp_path / "one.pt")
+    both.save(tmp_path / "both.pt")
+    one_l, both_l = SpringDamperSystem.load(tmp_path / "one.pt"), BimanualSystem.load(tmp_path / "both.pt")
+    assert one_l.precision_range == one.precision_range and isinstance(one_l.precision_range, tuple)
+    assert (one_l.kP, one_l.kV, one_l.mapping) == (80.0, one.kV, "linear")
+    with torch.no_grad():
+        a, b = one.rollout(T, dt, fr[1]), one_l.rollout(T, dt, fr[1])
+        assert torch.equal(a.x, b.x) and torch.equal(a.xd, b.xd)
+        for r, s in zip(both.rollout(T, dt, frames=fr[2]), both_l.rollout(T, dt, frames=fr[2])):
+            assert torch.equal(r.x, s.x)
+    # state_dict into systems built by hand (unfitted TP-GMMs of the same shape)
+    fresh = SpringDamperSystem(tg.TPGMM(4, fr.n_frames, 3, **F64), kP=80.0, mapping="linear")
+    assert not fresh.is_fitted
+    fresh.load_state_dict(one.state_dict())
+    assert fresh.is_fitted and fresh.precision_range == one.precision_range
+    with torch.no_grad():
+        assert torch.equal(fresh.rollout(T, dt, fr[1]).x, a.x)
+    with pytest.raises(ValueError, match="kP"):
+        SpringDamperSystem(tg.TPGMM(4, fr.n_frames, 3, **F64)).load_state_dict(one.state_dict())
+    sd = dict(both.state_dict())
+    sd["right.model.means"] = sd["right.model.means"].clone()
+    sd["right.model.means"][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="'right.model.means' contains NaN"):
+        BimanualSystem.load(tmp_path / "both.pt").load_state_dict(sd)
+    sd = dict(one.state_dict())
+    sd["model.logits"] = sd["model.logits"][:3]
+    with pytest.raises(ValueError, match="'model.logits' has shape"):
+        SpringDamperSystem.load(tmp_path / "one.pt").load_state_dict(sd)
+    with pytest.raises(ValueError, match="holds a SpringDamperSystem"):
+        BimanualSystem.load(tmp_path / "one.pt")
