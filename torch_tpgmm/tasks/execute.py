@@ -123,14 +123,15 @@ def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
     return t, mean, cov
 
 
-def _lean_controller(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
+def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
     """The impedance step of :meth:`RobotSim._impedance_core` (one end link, position and orientation,
     operational-space inertia shaping with a null-space posture spring) with fewer small numpy calls:
-    the PyBullet C++ calls (link state, ``calculateJacobian``, ``calculateMassMatrix``,
-    ``calculateInverseDynamics``) as lists, the feed-forward term ``D6 v6 + a6`` of every step
-    precomputed, the two SPD solves straight through LAPACK ``dposv``. Same numbers as the core to
-    rounding (``tests/test_tasks_infra.py``); ~3x cheaper per step (``bench/bench_tasks.py``).
-    flange (T, 3), V6 / A6 (T, 6) or None, K6 / D6 (T, 6, 6), R (T, 3, 3); returns ``f(k, q, qd) -> tau (n,)``."""
+    the PyBullet C++ calls (``calculateJacobian``, ``calculateMassMatrix``, ``calculateInverseDynamics``)
+    as lists, the feed-forward term ``D6 v6 + a6`` of every step precomputed, the two SPD solves
+    straight through LAPACK ``dposv``. Same numbers as the core to rounding (``tests/test_tasks_infra.py``).
+    flange (T, 3), V6 / A6 (T, 6) or None, K6 / D6 (T, 6, 6), R (T, 3, 3). Returns
+    ``torque(k, q, qd, ql, qdl, st) -> tau (n,)`` with q / qd (n,) arrays, ql / qdl the same as
+    lists and ``st`` the tool link's ``getLinkState`` (forward kinematics computed) at q."""
     from scipy.linalg import lapack
     p, body, cid = sim.p, sim.body, sim.cid
     li, loc, n = sim.ee_indices[0], list(sim._ee_local[0]), sim.n
@@ -146,30 +147,81 @@ def _lean_controller(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
     q_rest = np.asarray(q_rest, dtype=np.float64)
     kn, dn = float(k_null), 2.0 * float(np.sqrt(k_null))
     eps = 1e-8 * np.eye(6)
-    dposv, getls, jac = lapack.dposv, p.getLinkState, p.calculateJacobian
+    dposv, jac = lapack.dposv, p.calculateJacobian
     mass, invdyn, quat = p.calculateMassMatrix, p.calculateInverseDynamics, p.getMatrixFromQuaternion
+    array, solve_general = np.array, np.linalg.solve
 
-    def solve(A, B):
-        _, X, info = dposv(A, B)
-        return X if info == 0 else np.linalg.solve(A, B)
+    def torque(k, q, qd, ql, qdl, st):
+        jl, ja = jac(body, li, loc, ql, z, z, physicsClientId=cid)
+        J = array(jl + ja)                                              # (6, n) [v; omega]
+        S = (Rd[k] @ array(quat(st[5])).reshape(3, 3).T).tolist()       # R* R^T
+        x, xe = st[4], xs[k]
+        e = array([xe[0] - x[0], xe[1] - x[1], xe[2] - x[2], 0.5 * (S[2][1] - S[1][2]),
+                   0.5 * (S[0][2] - S[2][0]), 0.5 * (S[1][0] - S[0][1])])
+        a = K6[k] @ e - D6[k] @ (J @ qd) + ff[k]
+        M = array(mass(body, ql, physicsClientId=cid))
+        bias = array(invdyn(body, ql, qdl, z, physicsClientId=cid))
+        JT = J.T
+        _, MinvJT, info = dposv(M, JT)                                  # (n, 6)
+        if info:
+            MinvJT = solve_general(M, JT)
+        tau0 = M @ (kn * (q_rest - q) - dn * qd)
+        L = J @ MinvJT + eps
+        _, F, info = dposv(L, a - MinvJT.T @ tau0)
+        if info:
+            F = solve_general(L, a - MinvJT.T @ tau0)
+        return JT @ F + tau0 + bias
+    return torque
+
+
+def _lean_controller(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
+    """:func:`_lean_kernel` as a controller ``f(k, q, qd) -> tau (n,)`` (reads the tool link's state
+    itself); ~3x cheaper per step than :meth:`RobotSim._impedance_core` (``bench/bench_tasks.py``)."""
+    p, body, cid, li = sim.p, sim.body, sim.cid, sim.ee_indices[0]
+    torque = _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null)
 
     def f(k, q, qd):
-        ql = q.tolist()
-        st = getls(body, li, computeForwardKinematics=True, physicsClientId=cid)
-        jl, ja = jac(body, li, loc, ql, z, z, physicsClientId=cid)
-        J = np.array(jl + ja)                                           # (6, n) [v; omega]
-        S = (Rd[k] @ np.array(quat(st[5])).reshape(3, 3).T).tolist()    # R* R^T
-        x, xe = st[4], xs[k]
-        e = np.array([xe[0] - x[0], xe[1] - x[1], xe[2] - x[2], 0.5 * (S[2][1] - S[1][2]),
-                      0.5 * (S[0][2] - S[2][0]), 0.5 * (S[1][0] - S[0][1])])
-        a = K6[k] @ e - D6[k] @ (J @ qd) + ff[k]
-        M = np.array(mass(body, ql, physicsClientId=cid))
-        bias = np.array(invdyn(body, ql, qd.tolist(), z, physicsClientId=cid))
-        MinvJT = solve(M, J.T)                                          # (n, 6)
-        tau0 = M @ (kn * (q_rest - q) - dn * qd)
-        F = solve(J @ MinvJT + eps, a - MinvJT.T @ tau0)
-        return J.T @ F + tau0 + bias
+        st = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)
+        return torque(k, q, qd, q.tolist(), qd.tolist(), st)
     return f
+
+
+def _lean_stepper(scene: Scene, torque, Q: np.ndarray, qd_max: float):
+    """One whole 1 kHz step of :func:`reproduce` for :func:`_lean_kernel`'s torques, with the PyBullet
+    calls cut to one of each: ``getJointStates`` (q, qd as lists and arrays; q stored in ``Q[k]``), the
+    joint-speed check, the torque, the tool body moved onto the tool link from the same
+    ``getLinkState`` the controller read (:meth:`Scene.sync_tool` would read it again: same state),
+    the torques and ``stepSimulation`` (:meth:`RobotSim.step` without its checks, which are done
+    here: finite torques; only used without torque noise and pushes). Same numbers as
+    ``sim.state`` + controller + ``scene.step``. Returns ``advance(k) -> ""`` or the reason to stop."""
+    import math
+    sim = scene.sim
+    p, body, cid, li, idx = sim.p, sim.body, sim.cid, sim.ee_indices[0], list(sim.joint_indices)
+    getjs, getls, reset_base = p.getJointStates, p.getLinkState, p.resetBasePositionAndOrientation
+    motors, step, TORQUE = p.setJointMotorControlArray, p.stepSimulation, p.TORQUE_CONTROL
+    tool = None if scene.tool is None else scene.tool.body
+    array, absolute, isfinite, dt = np.array, np.abs, math.isfinite, sim.dt
+
+    def advance(k):
+        js = getjs(body, idx, physicsClientId=cid)
+        ql, qdl = [s[0] for s in js], [s[1] for s in js]
+        q, qd = array(ql), array(qdl)
+        Q[k] = q
+        vmax = absolute(qd).max()
+        if not vmax <= qd_max:      # NaN fails too
+            return f"joint speed {vmax:.3g} rad/s above qd_max at t = {k * dt:.3f} s"
+        st = getls(body, li, computeForwardKinematics=True, physicsClientId=cid)
+        forces = torque(k, q, qd, ql, qdl, st).tolist()
+        if not isfinite(sum(forces)):
+            return f"t = {k * dt:.3f} s: tau: contains NaN or Inf"
+        if tool is not None:
+            reset_base(tool, st[4], st[5], physicsClientId=cid)
+        motors(body, idx, TORQUE, forces=forces, physicsClientId=cid)
+        step(physicsClientId=cid)
+        sim.t += dt
+        sim._step_count += 1
+        return ""
+    return advance
 
 
 def _controller(sim, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, lean: bool = True):
@@ -201,6 +253,33 @@ def _controller(sim, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, lean: bo
         return sim.impedance(q, qd, flange[k], vel[k] if ff else None, acc[k] if ff else None, K=K[k], D=Dm[k],
                              R_des=R[k], k_rot=k_rot, q_rest=q_rest, k_null=k_null, feedforward=ff)
     return public
+
+
+def _stepper(scene: Scene, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, Q: np.ndarray, qd_max: float):
+    """``advance(k) -> ""`` or the reason to stop: one 1 kHz step of :func:`reproduce` (read the joint
+    state into ``Q[k]``, check the joint speeds, impedance torque, tool sync, physics step). The lean
+    path (:func:`_lean_stepper`) for one end link without torque noise or pushes, else the sim's
+    public calls (``sim.state``, :func:`_controller`, ``scene.step``)."""
+    sim = scene.sim
+    if (getattr(sim, "_impedance_core", None) is not None and len(sim.ee_indices) == 1
+            and getattr(sim, "_same_order", False) and not sim.pushes and sim.torque_noise == 0):
+        K6, D6 = sim.impedance_gains(K[:, None], Dm[:, None], k_rot, 1.0, True)
+        V6 = None if vel is None else sim._task_vector(vel[:, None], True)
+        A6 = None if acc is None else sim._task_vector(acc[:, None], True)
+        return _lean_stepper(scene, _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null), Q, qd_max)
+    ctrl = _controller(sim, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null)
+
+    def advance(k):
+        q, qd = sim.state()
+        Q[k] = q
+        if not np.all(np.isfinite(qd)) or np.abs(qd).max() > qd_max:
+            return f"joint speed {np.abs(qd).max():.3g} rad/s above qd_max at t = {k * sim.dt:.3f} s"
+        try:
+            scene.step(ctrl(k, q, qd))
+        except ValueError as e:
+            return f"t = {k * sim.dt:.3f} s: {e}"
+        return ""
+    return advance
 
 
 def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=None,
@@ -243,33 +322,26 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     if q0 is None:
         q0 = start_posture(scene, pos[0], float(yaw[0]))
     q0 = np.asarray(q0, dtype=np.float64)
-    step_torque = _controller(sim, flange, vel, acc, K, Dm, R, k_rot, q0, k_null)
-    t_prep = time.perf_counter() - t0
     sim.reset(q0)
     n = len(t)
     Q = np.empty((n, sim.n))
+    advance = _stepper(scene, flange, vel, acc, K, Dm, R, k_rot, q0, k_null, Q, qd_max)
+    t_prep = time.perf_counter() - t0
     snaps = sorted(int(round(s / sim.dt)) for s in snapshot_times)
     images, image_times = [], []
     followed, message = True, ""
     t1 = time.perf_counter()
     k = 0
     for k in range(n):
-        q, qd = sim.state()
-        Q[k] = q
         if snaps and k == snaps[0]:
             from .render import snapshot
             snaps.pop(0)
             scene.sync_tool()
             images.append(snapshot(scene, camera))
             image_times.append(k * sim.dt)
-        if not np.all(np.isfinite(qd)) or np.abs(qd).max() > qd_max:
-            followed, message = False, f"joint speed {np.abs(qd).max():.3g} rad/s above qd_max at t = {k * sim.dt:.3f} s"
-            break
-        tau = step_torque(k, q, qd)
-        try:
-            scene.step(tau)
-        except ValueError as e:
-            followed, message = False, f"t = {k * sim.dt:.3f} s: {e}"
+        message = advance(k)
+        if message:
+            followed = False
             break
     else:
         k = n
