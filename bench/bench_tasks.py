@@ -1,20 +1,32 @@
-"""Bench: the WAM reproduction loop of the dust-sweeping task (TP-GMR + impedance + PyBullet step).
+"""Bench: the WAM reproduction loop of both thesis tasks (TP-GMR + impedance + PyBullet step at 1 kHz).
 
-``python bench/bench_tasks.py [--tiny] [--metrics DIR/metrics.json]``
+``python bench/bench_tasks.py [--tiny] [--repeats R] [--metrics DIR/metrics.json]``
 
-A TP-GMM (P = 4, D = 4 + t, K = 6) is fitted to the teacher's scripted paths in 6 situations (no
-recording: this bench times the reproduction), then one reproduction is executed at 1 kHz and
-every part of a control step is timed in process CPU time, first without the loose dust bodies
-(the reproduction loop itself), then with them (15 per dust area, as the main job's new situations): TP-GMR of the step (one ``regress``
-call per step, as an online controller would do it; ``tasks.execute`` computes all steps in one
-batched call instead and its per-step share is printed too), the impedance torque, the tool sync
-and ``p.stepSimulation``. Real-time factor = simulated time / CPU time. With ``--metrics`` it also
-prints the main job's split (recording, fitting, reproduction, rendering) from a run's metrics.json.
-Medians are of a shared, oversubscribed 2-core machine: quote them as such.
+TP-GMMs are fitted to the teachers' scripted paths (no recording: this bench times the
+reproduction): dust sweeping (P = 4, D = 4 + t, K = 6, 6 situations, 2 with a dust area absent) and
+pizza dough (P = 2, D = 3 + t, K = 6, 4 situations). Then :func:`torch_tpgmm.tasks.execute.reproduce`
+is run exactly as the experiments run it, in a new situation, in process CPU time, median of
+``R`` runs (default 3):
+
+- sweeping without loose dust (``experiments.sweeping``: every kind but ``new_all_frames``);
+- sweeping with the loose dust bodies (15 per area, ``new_all_frames``, where ``dust_in_pan_fraction``
+  is measured), asleep except near the broom (:meth:`Scene.update_loose`);
+- pizza (``experiments.pizza``: ``PizzaScene.execute``, the dough with collision geometry).
+
+In every configuration the TP-GMR of all control steps is one batched call before the loop
+(``reproduce``; the time input is open loop, the same numbers as one call per step). Real-time
+factor = simulated time / CPU time of the whole ``reproduce`` call. Then one instrumented run per
+configuration splits a step: TP-GMR (the per-step :class:`OnlineTPGMR` call an online controller
+would make, and the batched call's share per step), impedance (joint-state read + torque),
+PyBullet (tool sync + torques + ``stepSimulation`` + the loose bodies' sleep management), and the
+real-time factor with per-step TP-GMR. With ``--metrics`` it also prints the main job's split
+(recording, fitting, reproduction, rendering) from a run's metrics.json. Shared, oversubscribed
+2-core machine: quote the medians as such.
 """
 from __future__ import annotations
 
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -28,97 +40,176 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import torch_tpgmm as tg  # noqa: E402
-from torch_tpgmm.tasks.execute import OnlineTPGMR, _controller, attractor  # noqa: E402
-from torch_tpgmm.tasks.teacher import minimum_jerk, start_posture  # noqa: E402
+from torch_tpgmm.tasks import execute as ex  # noqa: E402
+from torch_tpgmm.tasks import pizza as pz  # noqa: E402
 from torch_tpgmm.tasks.sweeping import SweepingTask  # noqa: E402
-from torch_tpgmm.sim import damping_from_stiffness  # noqa: E402
-from torch_tpgmm.dynamics import stiffness_from_covariance  # noqa: E402
+from torch_tpgmm.tasks.teacher import minimum_jerk  # noqa: E402
+
+clock = time.process_time
 
 
-def _time_loop(task, model, sit, dust: bool, tiny: bool) -> None:
-    """Time one reproduction in ``sit`` part by part (module docstring), with or without the loose dust."""
-    task.build(sit, dust_bodies=dust)
-    fr = task.frames(sit.observed)
-    duration = 0.5 if tiny else task.duration
-    sc, sim = task.scene, task.scene.sim
-
-    c0 = time.process_time()
-    t, mean, cov = attractor(model, fr, duration, sim.dt)
-    batched_gmr = time.process_time() - c0
-    lam = 1.0 / np.linalg.eigvalsh(cov[:, :3, :3])
-    K = stiffness_from_covariance(torch.as_tensor(cov[:, :3, :3]), 200.0, 1600.0, (lam.min(), lam.max())).numpy()
-    flange, R = sc.flange_target(mean[:, :3], mean[:, 3])
-    vel = np.gradient(flange, sim.dt, axis=0)
-    acc = np.gradient(vel, sim.dt, axis=0)
-    q0 = start_posture(sc, mean[0, :3], float(mean[0, 3]))
-    ctrl = _controller(sim, flange, vel, acc, K, damping_from_stiffness(K), R, 1600.0, q0, 25.0)
-    sim.reset(q0)
-    n = len(t)
-    tt = torch.as_tensor(t)[:, None]
-    online = OnlineTPGMR(model, fr)
-    c0 = time.process_time()
-    for k in range(n):
-        online(t[k])
-    online_gmr = time.process_time() - c0
-    parts = np.zeros(4)   # gmr, state, torque, step
-    clock = time.process_time
-    for k in range(n):
-        a = clock()
-        online(t[k])
-        b = clock()
-        q, qd = sim.state()
-        c = clock()
-        tau = ctrl(k, q, qd)
-        d = clock()
-        sc.step(tau)
-        e = clock()
-        parts += (b - a, c - b, d - c, e - d)
-    per = 1e6 * parts / n
-    total_online = per.sum()
-    total_batched = per[1:].sum() + 1e6 * batched_gmr / n
-    nb = sum(len(v) for v in sc.loose.values())
-    print(f"-- {'with' if dust else 'without'} loose dust bodies ({nb}); steps: {n} (1 kHz, {n * sim.dt:.1f} s simulated)")
-    reg = time.process_time()
-    for k in range(min(n, 100)):
-        model.regress(tt[k:k + 1], fr, [0], [1, 2, 3, 4])
-    reg = (time.process_time() - reg) / min(n, 100)
-    print(f"  TP-GMR, OnlineTPGMR call per step   {per[0]:8.1f} us/step (alone: {1e6 * online_gmr / n:.1f})")
-    print(f"  TP-GMR, one model.regress per step  {1e6 * reg:8.1f} us/step (not used in the loop)")
-    print(f"  TP-GMR, batched (tasks.execute)     {1e6 * batched_gmr / n:8.1f} us/step")
-    print(f"  read joint states                   {per[1]:8.1f} us/step")
-    print(f"  impedance torque                    {per[2]:8.1f} us/step")
-    print(f"  tool sync + PyBullet step           {per[3]:8.1f} us/step")
-    print(f"real-time factor, online TP-GMR:  {1e6 * sim.dt / total_online:5.2f}x "
-          f"(control step share {(per[0] + per[2]) / total_online:.0%})")
-    print(f"real-time factor, batched TP-GMR: {1e6 * sim.dt / total_batched:5.2f}x "
-          f"(control step share {(1e6 * batched_gmr / n + per[2]) / total_batched:.0%})")
-
-
-def main() -> int:
-    tiny = "--tiny" in sys.argv
-    torch.set_num_threads(1)
-    print(f"bench_tasks: {load_average()} (shared machine; process CPU times)")
-    task = SweepingTask(seed=0, n_dust_bodies=2 if tiny else 15)
+def _sweeping(tiny: bool):
+    task = SweepingTask(seed=0, n_dust_bodies=15)
     demos = task.sample_demonstrations(6, 2)
     Xs, frs, lengths = [], [], []
     rng = np.random.default_rng(0)
     for sit in demos:
         task.build(sit, dust_bodies=False)
         path = minimum_jerk(task.waypoints(sit, rng), task.durations, 0.01)
-        t = np.arange(len(path)) * 0.01
-        Xs.append(np.c_[t, path])
+        Xs.append(np.c_[np.arange(len(path)) * 0.01, path])
         frs.append(task.frames(sit.observed))
         lengths.append(len(path))
     frames = tg.Frames(torch.stack([f.A for f in frs]), torch.stack([f.b for f in frs]), torch.stack([f.mask for f in frs]))
     model = tg.TPGMM(6, 4, 5, dtype=torch.float64).fit(torch.as_tensor(np.concatenate(Xs)), frames, init="kbins",
                                                        max_iter=50, reg_covar=1e-5, lengths=lengths)
     sit = task.sample_new(demos, 1, "interpolation")[0]
-    for dust in (False, True):
-        _time_loop(task, model, sit, dust, tiny)
+    duration = 1.0 if tiny else task.duration
+
+    def make(dust: bool):
+        def run():
+            task.dust_rng = np.random.default_rng(7)    # the same dust layout every run
+            task.build(sit, dust_bodies=dust)
+            fr = task.frames(sit.observed)
+            return lambda: ex.reproduce(task.scene, model, fr, duration)
+        return run
+    return task.scene, model, lambda: task.frames(sit.observed), make(False), make(True)
+
+
+def _pizza(tiny: bool):
+    scene = pz.PizzaScene(seed=0)
+    doughs = pz.sample_situations("demo", 4, seed=0)
+    rng = np.random.default_rng(0)
+    duration = 3.0 if tiny else pz.DURATION
+    Xs, As, bs = [], [], []
+    for d in doughs:
+        W, dur = pz.teacher_waypoints(d, rng, duration=duration)
+        path = minimum_jerk(W, dur, pz.SAMPLE_DT)[:, :3]
+        Xs.append(np.c_[np.arange(len(path)) * pz.SAMPLE_DT, path])
+        A, b = pz.frames_from_poses(np.array([[d[0], d[1], pz.TABLE_Z + pz.DOUGH_THICKNESS / 2]]),
+                                    pz.yaw_rotation(d[2])[None])
+        As.append(A.expand(len(path), 2, 4, 4))
+        bs.append(b.expand(len(path), 2, 4))
+    model = tg.TPGMM(6, 2, 4, dtype=torch.float64).fit(torch.as_tensor(np.concatenate(Xs)), tg.Frames(torch.cat(As), torch.cat(bs)),
+                                                       init="kbins", max_iter=50, reg_covar=1e-5, lengths=[len(x) for x in Xs])
+    new = pz.sample_situations("interp", 1, 1, doughs)[0]
+
+    def frames():
+        A, b = scene.dough_frames()
+        return tg.Frames(A, b)
+
+    def run():
+        scene.set_dough(new)
+        fr = frames()
+        return lambda: scene.execute(model, fr, duration=duration)
+    return scene.scene, model, frames, run
+
+
+def _instrumented_stepper(online, parts):
+    """An instrumented copy of ``execute._lean_stepper`` (the same calls, in the same order) that
+    also calls the per-step TP-GMR and accumulates CPU times into ``parts`` (gmr, impedance, pybullet)."""
+    import math
+
+    def stepper(scene, torque, Q, qd_max):
+        sim = scene.sim
+        p, body, cid, li, idx = sim.p, sim.body, sim.cid, sim.ee_indices[0], list(sim.joint_indices)
+        tool = None if scene.tool is None else scene.tool.body
+
+        def advance(k):
+            a = clock()
+            online(k * sim.dt)
+            b = clock()
+            js = p.getJointStates(body, idx, physicsClientId=cid)
+            ql, qdl = [s[0] for s in js], [s[1] for s in js]
+            q, qd = np.array(ql), np.array(qdl)
+            Q[k] = q
+            vmax = np.abs(qd).max()
+            if not vmax <= qd_max:
+                return f"joint speed {vmax:.3g}"
+            st = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)
+            forces = torque(k, q, qd, ql, qdl, st).tolist()
+            if not math.isfinite(sum(forces)):
+                return "tau: contains NaN or Inf"
+            c = clock()
+            if tool is not None:
+                p.resetBasePositionAndOrientation(tool, st[4], st[5], physicsClientId=cid)
+            p.setJointMotorControlArray(body, idx, p.TORQUE_CONTROL, forces=forces, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            sim.t += sim.dt
+            sim._step_count += 1
+            parts[:3] += (b - a, c - b, clock() - c)
+            return ""
+        return advance
+    return stepper
+
+
+def _split(name, scene, model, frames_of, run, whole_rtf):
+    """One instrumented reproduction: per-step parts (us) and shares; prints a block."""
+    prepare = run()
+    online = ex.OnlineTPGMR(model, frames_of())
+    parts = np.zeros(4)      # gmr (online), impedance, pybullet, loose-body management
+    orig_stepper, orig_update = ex._lean_stepper, type(scene).update_loose
+
+    def update(self, *a, **k):
+        c = clock()
+        orig_update(self, *a, **k)
+        parts[3] += clock() - c
+    ex._lean_stepper = _instrumented_stepper(online, parts)
+    type(scene).update_loose = update
+    try:
+        rep = prepare()
+    finally:
+        ex._lean_stepper, type(scene).update_loose = orig_stepper, orig_update
+    n = rep.timings["steps"]
+    c = clock()
+    ex.attractor(model, frames_of(), (n - 1) * 1e-3, 1e-3)
+    batched = (clock() - c) / n
+    per = 1e6 * parts / n
+    gmr_b = 1e6 * batched
+    imp, pyb = per[1], per[2] + per[3]
+    tot_online, tot_batched = per[0] + imp + pyb, gmr_b + imp + pyb
+    nb = sum(len(v) for v in scene.loose.values())
+    print(f"-- {name}: {n} steps (1 kHz, {n * 1e-3:.1f} s simulated), loose bodies {nb}, followed {rep.followed}")
+    print(f"   real-time factor of the whole reproduce() as the experiment runs it (batched TP-GMR): {whole_rtf:5.2f}x")
+    print(f"   TP-GMR  per-step OnlineTPGMR {per[0]:7.1f} us/step | batched (reproduce) {gmr_b:6.1f} us/step")
+    print(f"   impedance (joint states + torque)          {imp:7.1f} us/step")
+    print(f"   PyBullet (tool sync + step + loose sleep)  {pyb:7.1f} us/step (of which loose-body management {per[3]:.1f})")
+    print(f"   instrumented, batched TP-GMR:  {1e6 * 1e-3 / tot_batched:5.2f}x  shares TP-GMR {gmr_b / tot_batched:4.0%}, "
+          f"impedance {imp / tot_batched:4.0%}, PyBullet {pyb / tot_batched:4.0%}")
+    print(f"   instrumented, per-step TP-GMR: {1e6 * 1e-3 / tot_online:5.2f}x  shares TP-GMR {per[0] / tot_online:4.0%}, "
+          f"impedance {imp / tot_online:4.0%}, PyBullet {pyb / tot_online:4.0%}")
+
+
+def _whole(run, repeats):
+    """Median CPU real-time factor of whole reproductions (a warm-up run first)."""
+    rtf = []
+    for r in range(repeats + 1):
+        go = run()
+        c = clock()
+        rep = go()
+        if r:
+            rtf.append(rep.timings["steps"] * 1e-3 / (clock() - c))
+    return statistics.median(rtf), rtf
+
+
+def main() -> int:
+    tiny = "--tiny" in sys.argv
+    repeats = int(sys.argv[sys.argv.index("--repeats") + 1]) if "--repeats" in sys.argv[:-1] else (1 if tiny else 3)
+    torch.set_num_threads(1)
+    print(f"bench_tasks: {load_average()} (shared machine; process CPU times, medians of {repeats} runs)")
+    sc, model, frames_of, run_clean, run_dust = _sweeping(tiny)
+    for name, run in (("sweeping, no loose dust", run_clean), ("sweeping, loose dust (new_all_frames)", run_dust)):
+        med, all_ = _whole(run, repeats)
+        _split(name, sc, model, frames_of, run, med)
+        print(f"   whole-reproduction runs: {', '.join(f'{x:.2f}x' for x in all_)}")
+    sc.close()
+    psc, pmodel, pframes, prun = _pizza(tiny)
+    med, all_ = _whole(prun, repeats)
+    _split("pizza (PizzaScene.execute)", psc, pmodel, pframes, prun, med)
+    print(f"   whole-reproduction runs: {', '.join(f'{x:.2f}x' for x in all_)}")
+    psc.close()
     if "--metrics" in sys.argv[:-1]:
         m = json.loads(Path(sys.argv[sys.argv.index("--metrics") + 1]).read_text())
         print("main job split (s):", json.dumps(m.get("timings_s", {})))
-    task.scene.close()
     return 0
 
 

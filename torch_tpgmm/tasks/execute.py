@@ -125,10 +125,17 @@ def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
 
 def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
     """The impedance step of :meth:`RobotSim._impedance_core` (one end link, position and orientation,
-    operational-space inertia shaping with a null-space posture spring) with fewer small numpy calls:
+    operational-space inertia shaping with a null-space posture spring) with few small numpy calls:
     the PyBullet C++ calls (``calculateJacobian``, ``calculateMassMatrix``, ``calculateInverseDynamics``)
-    as lists, the feed-forward term ``D6 v6 + a6`` of every step precomputed, the two SPD solves
-    straight through LAPACK ``dposv``. Same numbers as the core to rounding (``tests/test_tasks_infra.py``).
+    as lists, the feed-forward term ``D6 v6 + a6`` of every step precomputed, the orientation error
+    ``0.5 vee(R* R^T - R R*^T)`` from the six entries it needs, the two SPD solves straight through
+    LAPACK ``dposv``, and the posture term without a third solve: with ``tau0 = M y``,
+    ``y = k_null (q_rest - q) - d_null qd``, ``J M^-1 tau0 = J y`` and ``tau0 + c + g`` is one inverse
+    dynamics call at ``qdd = y``::
+
+        tau = J^T F + ID(q, qd, y),   (J M^-1 J^T + 1e-8 I) F = K6 e + D6 (v6 - J qd) + a6 - J y
+
+    Same numbers as the core to rounding (1e-15 relative, ``tests/test_tasks_infra.py``).
     flange (T, 3), V6 / A6 (T, 6) or None, K6 / D6 (T, 6, 6), R (T, 3, 3). Returns
     ``torque(k, q, qd, ql, qdl, st) -> tau (n,)`` with q / qd (n,) arrays, ql / qdl the same as
     lists and ``st`` the tool link's ``getLinkState`` (forward kinematics computed) at q."""
@@ -143,9 +150,10 @@ def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
     if A6 is not None:
         ff += A6
     xs = np.ascontiguousarray(flange).tolist()
-    K6, D6, Rd = np.ascontiguousarray(K6), np.ascontiguousarray(D6), np.ascontiguousarray(R)
-    q_rest = np.asarray(q_rest, dtype=np.float64)
+    K6, D6 = np.ascontiguousarray(K6), np.ascontiguousarray(D6)
+    Rd = np.ascontiguousarray(R).tolist()
     kn, dn = float(k_null), 2.0 * float(np.sqrt(k_null))
+    kq = (kn * np.asarray(q_rest, dtype=np.float64)).tolist()
     eps = 1e-8 * np.eye(6)
     dposv, jac = lapack.dposv, p.calculateJacobian
     mass, invdyn, quat = p.calculateMassMatrix, p.calculateInverseDynamics, p.getMatrixFromQuaternion
@@ -154,23 +162,26 @@ def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
     def torque(k, q, qd, ql, qdl, st):
         jl, ja = jac(body, li, loc, ql, z, z, physicsClientId=cid)
         J = array(jl + ja)                                              # (6, n) [v; omega]
-        S = (Rd[k] @ array(quat(st[5])).reshape(3, 3).T).tolist()       # R* R^T
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = quat(st[5])                # R, rows
+        (d0, d1, d2), (d3, d4, d5), (d6, d7, d8) = Rd[k]                # R*, rows; S = R* R^T
         x, xe = st[4], xs[k]
-        e = array([xe[0] - x[0], xe[1] - x[1], xe[2] - x[2], 0.5 * (S[2][1] - S[1][2]),
-                   0.5 * (S[0][2] - S[2][0]), 0.5 * (S[1][0] - S[0][1])])
-        a = K6[k] @ e - D6[k] @ (J @ qd) + ff[k]
+        e = array([xe[0] - x[0], xe[1] - x[1], xe[2] - x[2],
+                   0.5 * ((d6 * r3 + d7 * r4 + d8 * r5) - (d3 * r6 + d4 * r7 + d5 * r8)),
+                   0.5 * ((d0 * r6 + d1 * r7 + d2 * r8) - (d6 * r0 + d7 * r1 + d8 * r2)),
+                   0.5 * ((d3 * r0 + d4 * r1 + d5 * r2) - (d0 * r3 + d1 * r4 + d2 * r5))])
+        yl = [a - kn * b - dn * c for a, b, c in zip(kq, ql, qdl)]     # M^-1 tau0: the posture spring
+        Jqy = J @ array([qdl, yl]).T                                     # (6, 2): J qd, J y
+        rhs = K6[k] @ e - D6[k] @ Jqy[:, 0] + ff[k] - Jqy[:, 1]          # a - J M^-1 tau0
         M = array(mass(body, ql, physicsClientId=cid))
-        bias = array(invdyn(body, ql, qdl, z, physicsClientId=cid))
         JT = J.T
-        _, MinvJT, info = dposv(M, JT)                                  # (n, 6)
+        _, X, info = dposv(M, JT)                                        # M^-1 J^T (n, 6)
         if info:
-            MinvJT = solve_general(M, JT)
-        tau0 = M @ (kn * (q_rest - q) - dn * qd)
-        L = J @ MinvJT + eps
-        _, F, info = dposv(L, a - MinvJT.T @ tau0)
+            X = solve_general(M, JT)
+        L = J @ X + eps
+        _, F, info = dposv(L, rhs)
         if info:
-            F = solve_general(L, a - MinvJT.T @ tau0)
-        return JT @ F + tau0 + bias
+            F = solve_general(L, rhs)
+        return JT @ F + array(invdyn(body, ql, qdl, yl, physicsClientId=cid))   # + M y + c + g
     return torque
 
 
@@ -330,6 +341,7 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     snaps = sorted(int(round(s / sim.dt)) for s in snapshot_times)
     images, image_times = [], []
     followed, message = True, ""
+    manage_loose = bool(getattr(scene, "_asleep", None))   # sleeping loose bodies (Scene.update_loose)
     t1 = time.perf_counter()
     k = 0
     for k in range(n):
@@ -339,6 +351,8 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
             scene.sync_tool()
             images.append(snapshot(scene, camera))
             image_times.append(k * sim.dt)
+        if manage_loose and k % 10 == 0:
+            scene.update_loose()
         message = advance(k)
         if message:
             followed = False

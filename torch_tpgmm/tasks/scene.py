@@ -29,6 +29,8 @@ from ..sim import RobotSim
 __all__ = ["Scene", "SceneObject", "Tool", "tool_rotation", "tool_yaw", "rot_z", "yaw_of"]
 
 _DOWN = np.diag([-1.0, 1.0, -1.0])
+_LOOSE_GROUP = 0x40                      # collision filter group of the loose bodies
+_ALL_BUT_LOOSE = 0x7FFFFFFF ^ _LOOSE_GROUP
 
 
 def rot_z(yaw) -> np.ndarray:
@@ -121,6 +123,7 @@ class Scene:
         self.reach = (float(reach[0]), float(reach[1]))
         self.objects: Dict[str, SceneObject] = {}
         self.loose: Dict[str, List[int]] = {}
+        self._asleep: Dict[int, Optional[tuple]] = {}   # managed loose body -> its position while asleep, None awake
         self.tool: Optional[Tool] = None
         self._tool_link = self.sim.ee_indices[0]
         p, cid = self.p, self.cid
@@ -199,6 +202,7 @@ class Scene:
         self.p.removeBody(self.objects.pop(name).body, physicsClientId=self.cid)
         for b in self.loose.pop(name, []):
             self.p.removeBody(b, physicsClientId=self.cid)
+            self._asleep.pop(b, None)
 
     def clear(self) -> None:
         """Remove every object and loose body (the table and the tool stay)."""
@@ -225,10 +229,17 @@ class Scene:
 
     # ------------------------------------------------------------------------------ loose bodies
     def add_loose_bodies(self, name: str, n: int, rng: np.random.Generator, size: float = 0.01,
-                         mass: float = 0.002, color=(0.2, 0.2, 0.2, 1.0), shape: str = "sphere") -> List[int]:
+                         mass: float = 0.002, color=(0.2, 0.2, 0.2, 1.0), shape: str = "sphere",
+                         collide_each_other: bool = False, sleep: bool = True) -> List[int]:
         """``n`` small bodies ("sphere" of diameter ``size`` m, or "box" of edge ``size``; ``mass`` kg)
         dropped inside the ellipse ``name``. Spheres: rolling and spinning friction keep them where
-        they lie; a sphere-table contact costs PyBullet ~4 us per step against ~13 us for a box."""
+        they lie. They collide with the table, the objects and the tool; with each other only if
+        ``collide_each_other`` (default off: every grain is pushed by the tool itself, and the
+        particle pairs were ~60 % of the dust's cost per physics step). ``sleep``: they start asleep
+        (PyBullet skips them) and :meth:`update_loose` wakes those the tool comes near and puts those
+        at rest far from it back to sleep; the tool is the only thing that can move a resting grain
+        on the static table, so this changes no result beyond the solver's resting jitter (30 grains
+        cost ~100 us per step awake, ~3 us asleep)."""
         if shape not in ("sphere", "box"):
             raise ValueError(f"shape: expected 'sphere' or 'box', got {shape!r}")
         obj = self.objects[name]
@@ -259,8 +270,49 @@ class Scene:
         for i in ids:
             p.changeDynamics(i, -1, lateralFriction=0.4, rollingFriction=0.002 if shape == "sphere" else 0.0,
                              spinningFriction=0.002 if shape == "sphere" else 0.0, physicsClientId=cid)
+            if not collide_each_other:   # own filter group, masked out of its own mask
+                p.setCollisionFilterGroupMask(i, -1, _LOOSE_GROUP, _ALL_BUT_LOOSE, physicsClientId=cid)
+        if sleep:
+            for i, w in zip(ids, world.tolist()):
+                p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING | p.ACTIVATION_STATE_SLEEP,
+                                 physicsClientId=cid)
+                self._asleep[i] = tuple(w)
         self.loose.setdefault(name, []).extend(ids)
         return ids
+
+    def update_loose(self, wake_radius: float = 0.12, wake_height: float = 0.04, rest_speed: float = 2e-3,
+                     rest_spin: float = 0.5) -> None:
+        """Sleep management of the loose bodies put down with ``sleep`` (call every ~10 physics steps):
+        a sleeping body whose horizontal distance to the tool point is below ``wake_radius`` m while
+        the tool point is less than ``wake_height`` m above it is woken (sleep disabled); an awake body
+        farther away at rest (speed below ``rest_speed`` m/s, spin below ``rest_spin`` rad/s) is put to
+        sleep. The radii cover the broom's half width (0.08 m), ~1 cm of tracking error and 10 steps
+        (10 ms) of tool motion."""
+        if not self._asleep:
+            return
+        import math
+        p, cid = self.p, self.cid
+        if self.tool is None:
+            tx = ty = tz = math.inf
+        else:
+            st = p.getLinkState(self.sim.body, self._tool_link, computeForwardKinematics=True, physicsClientId=cid)
+            tx, ty, tz = np.array(st[4]) + np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3) @ (
+                self.tool.mount @ self.tool.offset)
+        hypot = math.hypot
+        for i, pos in self._asleep.items():
+            if pos is not None:     # asleep at pos
+                if tz - pos[2] < wake_height and hypot(tx - pos[0], ty - pos[1]) < wake_radius:
+                    p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_WAKE_UP
+                                     | p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=cid)
+                    self._asleep[i] = None
+                continue
+            v, w = p.getBaseVelocity(i, physicsClientId=cid)
+            if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] < rest_speed ** 2 and w[0] * w[0] + w[1] * w[1] + w[2] * w[2] < rest_spin ** 2:
+                pos = p.getBasePositionAndOrientation(i, physicsClientId=cid)[0]
+                if not (tz - pos[2] < wake_height and hypot(tx - pos[0], ty - pos[1]) < wake_radius):
+                    p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING
+                                     | p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
+                    self._asleep[i] = pos
 
     def loose_positions(self) -> Dict[str, np.ndarray]:
         """World positions (n, 3) of the loose bodies, per object they were put on."""
