@@ -34,7 +34,12 @@ Measures (``metrics.json -> methods -> name``):
   1 kHz step of every reproduction the robot followed; per method ``tracking_rms_m`` too.
 - ``failed_reproductions``: per method, the reproductions the robot could not start (attractor
   out of reach) or follow (:func:`~torch_tpgmm.tasks.execute.reproduce`'s checks), with the
-  reason; they score 0 elongation (the dough was not rolled) and are not in ``reproductions.npz``.
+  reason (after trying up to ``START_BRANCHES`` start postures of the same pin pose: another wrist
+  branch, the pin turned by pi, another IK solution; ``start_posture_retries`` lists the
+  reproductions that needed another one) and a diagnosis (``cause``: the attractor outside the task's reachable workspace, jumping,
+  or an execution failure on a smooth reachable attractor; ``attractor``: its radius / height range,
+  largest 10 ms jump and the arm's wrist angle and joint-limit margin when it stopped, see
+  :func:`_diagnose`); they score 0 elongation (the dough was not rolled) and are not in ``reproductions.npz``.
 
 Timings were measured on a shared 2-core machine (noisy; medians, wall clock).
 """
@@ -58,6 +63,7 @@ from ..tasks import pizza as pz
 __all__ = ["METHODS", "MethodSpec", "register_method", "default_method_names", "run", "main"]
 
 REQUIRED = ("TP-GMM", "multi-streams GMR", "standard PGMM", "GPR + GMM database")
+START_BRANCHES = 4   # start postures tried (PizzaScene.start_postures: the same pin pose) until one is followed
 
 
 # ------------------------------------------------------------------------------ method registry
@@ -155,6 +161,35 @@ def _regress(model, t: torch.Tensor, A: torch.Tensor, b: torch.Tensor):
     return mean, cov
 
 
+def _diagnose(mean: Optional[np.ndarray], rep, sim) -> dict:
+    """Why a reproduction failed: the method's attractor (100 Hz mean (T, 3)) against the task's
+    workspace and the arm's state when it stopped. Returns ``{"cause": str, "attractor": {...}}``:
+    ``radius_m`` (min, max) horizontal distance from the robot's axis (the task's reachable band is
+    ``REACH_RADIUS``), ``z_min_m`` (the worktop is at ``TABLE_Z``), ``max_step_m`` the largest jump
+    between 100 Hz samples; ``wrist_q6_rad`` |q6| when the arm stopped (0: joints 5 and 7 aligned, the
+    WAM's wrist singularity) and ``joint_limit_margin_rad`` its smallest distance to a joint limit.
+    cause: "attractor outside the reachable workspace", "attractor jumps" (> 5 cm in 10 ms), else
+    "execution" (a smooth, reachable attractor the controller could not follow: see the arm's state)."""
+    if mean is None or not np.all(np.isfinite(mean)):
+        return {"cause": "no attractor (the method's regression failed or is not finite)", "attractor": None}
+    m = np.asarray(mean, dtype=np.float64)
+    r = np.hypot(m[:, 0], m[:, 1])
+    step = float(np.linalg.norm(np.diff(m, axis=0), axis=1).max()) if len(m) > 1 else 0.0
+    att = {"radius_m": [float(r.min()), float(r.max())], "z_min_m": float(m[:, 2].min()), "max_step_m": step}
+    if rep is not None and len(rep.q):
+        q = rep.q[-1]
+        att["wrist_q6_rad"] = float(abs(q[5])) if len(q) == 7 else None
+        att["joint_limit_margin_rad"] = float(np.minimum(q - sim.lower, sim.upper - q).min())
+    tol = 0.02
+    if r.min() < pz.REACH_RADIUS[0] - tol or r.max() > pz.REACH_RADIUS[1] + tol or m[:, 2].min() < pz.TABLE_Z - 0.005:
+        cause = "attractor outside the reachable workspace"
+    elif step > 0.05:
+        cause = "attractor jumps"
+    else:
+        cause = "execution"
+    return {"cause": cause, "attractor": att}
+
+
 # ------------------------------------------------------------------------------ experiment
 def run(out, quick: bool = False, seed: int = 0, methods: Optional[Sequence[str]] = None,
         n_new: Optional[int] = None, n_timing: int = 5, snapshots: bool = True, verbose: bool = True) -> dict:
@@ -210,7 +245,7 @@ def run(out, quick: bool = False, seed: int = 0, methods: Optional[Sequence[str]
         t_fit_total += row["fit_s"]
         scores = {"same": [], "interp": [], "extrap": []}
         rms, rms_att, ll, track = [], [], [], []
-        failed = []
+        failed, retried = [], []
         if model is not None:
             A0, b0 = sit_frames[0]
             try:
@@ -226,22 +261,28 @@ def run(out, quick: bool = False, seed: int = 0, methods: Optional[Sequence[str]
             tp = _tpgmm_of(model)
             sub = int(round(pz.SAMPLE_DT / scene.sim.dt))
             for s, ((kind, d), (A, b)) in enumerate(zip(situations, sit_frames)):
+                mean = None
                 try:
                     mean, cov = _regress(model, t_grid, A, b)
                     scene.set_dough(d)
                     t2 = time.perf_counter()
                     # TP-GMM: TP-GMR at every 1 kHz control step; the others: their regressed
                     # trajectory (100 Hz) interpolated to the control rate
-                    rep = (scene.execute(tp, Frames(A, b), duration=duration) if tp is not None
-                           else scene.execute((mean, cov)))
+                    rep = (scene.execute(tp, Frames(A, b), duration=duration, branches=START_BRANCHES) if tp is not None
+                           else scene.execute((mean, cov), branches=START_BRANCHES))
                     t_exec_total += time.perf_counter() - t2
                 except ValueError as exc:  # e.g. the attractor's start is out of the robot's reach
                     rep, msg = None, f"{type(exc).__name__}: {exc}"
+                if rep is not None and rep.timings.get("start_branch", 0):
+                    retried.append({"situation": s, "kind": kind, "start_branch": rep.timings["start_branch"],
+                                    "followed": rep.followed, "earlier": rep.timings["branch_messages"]})
                 if rep is not None and not rep.followed:
                     msg = f"not followed: {rep.message}"
+                    if rep.timings.get("branch_messages"):
+                        msg += f" (and from {len(rep.timings['branch_messages'])} other start postures)"
                 if rep is None or not rep.followed:
                     row["errors"].append(f"{kind} situation {s}: {msg}")
-                    failed.append({"situation": s, "kind": kind, "reason": msg})
+                    failed.append({"situation": s, "kind": kind, "reason": msg, **_diagnose(mean, rep, scene.sim)})
                     scores[kind].append(0.0)  # the dough was not rolled
                     continue
                 path = rep.x[::sub, :3]
@@ -266,6 +307,7 @@ def run(out, quick: bool = False, seed: int = 0, methods: Optional[Sequence[str]
         row["elongation_same_mean"] = _mean_std(scores["same"])[0]
         row["tracking_rms_m"] = float(np.sqrt(np.mean(np.square(track)))) if track else None
         row["failed_reproductions"] = failed
+        row["start_posture_retries"] = retried
         row.setdefault("ms_per_step", None)
         row.setdefault("ms_per_step_online", None)
         if spec.note:
@@ -283,6 +325,8 @@ def run(out, quick: bool = False, seed: int = 0, methods: Optional[Sequence[str]
         "tracking_rms_m": float(math.sqrt(all_track_sq / all_track_n)) if all_track_n else None,
         "n_reproductions": {k: sum(r["kind"] == k for r in records) for k in ("same", "interp", "extrap")},
         "n_failed_reproductions": sum(len(r["failed_reproductions"]) for r in results.values()),
+        "failed_by_cause": {c: sum(f["cause"] == c for r in results.values() for f in r["failed_reproductions"])
+                            for c in sorted({f["cause"] for r in results.values() for f in r["failed_reproductions"]})},
         "fk_check_max_abs_m": fk_err,
         "demo_elongation_mean": float(np.mean(demo_scores)),
         "settings": {**pz.SETTINGS, "duration_s": duration, "sample_dt_s": pz.SAMPLE_DT, "control_dt_s": scene.sim.dt,

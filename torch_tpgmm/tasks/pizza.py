@@ -426,6 +426,36 @@ class PizzaScene:
             return best, float(yaw)
         raise err
 
+    def start_postures(self, x, yaw: float) -> List[Tuple[np.ndarray, float]]:
+        """Every start posture found for the tool point ``x (3,)`` with the pin at ``yaw`` (the pin is
+        symmetric: ``yaw + pi`` is the same task): :meth:`posture`'s choice first, then :meth:`posture`
+        at ``yaw + pi`` (IK may land on another arm configuration), then for each their other wrist
+        branch (q5 -/+ pi, -q6, q7 +/- pi) and the pin turned (q7 +/- pi, yaw + pi); within the joint
+        limits, duplicates dropped. ValueError naming ``x`` if no IK converges."""
+        out: List[Tuple[np.ndarray, float]] = []
+        err, firsts = None, []
+        for y0 in (yaw, yaw + np.pi):
+            try:
+                firsts.append(self.posture(x, y0))
+            except ValueError as e:
+                err = e
+        variants = list(firsts)
+        for q, y in firsts:
+            wrist = q.copy()
+            wrist[4] += -np.pi if wrist[4] > self.sim.lower[4] + np.pi else np.pi
+            wrist[5], wrist[6] = -wrist[5], _wrap(wrist[6] + np.pi)
+            for c in (q, wrist):
+                turned = c.copy()
+                turned[6] = c[6] - np.pi if c[6] > 0 else c[6] + np.pi
+                variants += [(wrist, y), (turned, _wrap(y + np.pi))] if c is q else [(turned, _wrap(y + np.pi))]
+        for cand, ycand in variants:
+            if np.all(cand >= self.sim.lower) and np.all(cand <= self.sim.upper) and \
+                    not any(np.abs(cand - o).max() < 1e-3 for o, _ in out):
+                out.append((cand, float(ycand)))
+        if not out:
+            raise err
+        return out
+
     def _margin(self, q, j: int) -> float:
         """Distance (rad) of joint ``j`` (0-based) of ``q (7,)`` to its nearer limit."""
         return float(min(q[j] - self.sim.lower[j], self.sim.upper[j] - q[j]))
@@ -449,7 +479,8 @@ class PizzaScene:
         return PizzaDemo(t=t, q=rec.q, x=rec.x[:, :3], A=A, b=b, dough=self.dough.copy(), waypoints=W,
                          durations=dur, pose=rec.pose)
 
-    def execute(self, model, frames=None, duration: Optional[float] = None, **options) -> Reproduction:
+    def execute(self, model, frames=None, duration: Optional[float] = None, branches: int = 1,
+                **options) -> Reproduction:
         """Reproduce on the WAM with the shared executor :func:`~.execute.reproduce`: the
         attractor and its precision-derived stiffness (3.14)-(3.15) at every 1 kHz control step,
         task-space impedance, the pin horizontal with its yaw along the dough's major axis.
@@ -458,7 +489,11 @@ class PizzaScene:
         step), or a regressed trajectory ``(mean (T, 3), cov (T, 3, 3) | None)`` sampled every
         ``SAMPLE_DT`` s (any method's output; linearly interpolated to the control rate; without a
         covariance the stiffness is constant). frames: ``Frames`` of the current situation (default
-        :meth:`dough_frames`). Raises ValueError naming ``attractor`` on NaN/Inf.
+        :meth:`dough_frames`). branches: how many start postures of :meth:`start_postures` (the same
+        pin pose, another arm / wrist configuration) to try, in order, until the robot follows (1: the
+        first only); the returned reproduction's ``timings["start_branch"]`` is the one used and
+        ``timings["branch_messages"]`` why the earlier ones were not followed. Raises ValueError
+        naming ``attractor`` on NaN/Inf.
         """
         if self.dough is None:
             raise ValueError("dough: no dough in the scene (call set_dough first)")
@@ -474,8 +509,18 @@ class PizzaScene:
             duration = DURATION if duration is None else duration
             with torch.no_grad():
                 start = model.regress(torch.zeros(1, 1, dtype=model.means.dtype), frames, [0], [1, 2, 3])[0][0]
-        q0, yaw = self.posture(np.asarray(start, dtype=np.float64), float(self.dough[2]))
-        return reproduce(self.scene, _FixedYaw(model, yaw), frames, duration, q0=q0, **options)
+        x0 = np.asarray(start, dtype=np.float64)
+        cands = [self.posture(x0, float(self.dough[2]))] if branches <= 1 else \
+            self.start_postures(x0, float(self.dough[2]))[:branches]
+        messages = []
+        for i, (q0, yaw) in enumerate(cands):
+            rep = reproduce(self.scene, _FixedYaw(model, yaw), frames, duration, q0=q0, **options)
+            rep.timings["start_branch"] = i
+            rep.timings["branch_messages"] = list(messages)
+            if rep.followed:
+                break
+            messages.append(rep.message)
+        return rep
 
     def snapshot(self, q, camera: Optional[Camera] = None) -> np.ndarray:
         """Headless render (TinyRenderer) of the robot at joint angles ``q`` with the pin: (H, W, 3) uint8."""
