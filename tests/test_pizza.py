@@ -216,3 +216,21 @@ def test_registry_has_the_fig_3_6_methods():
         assert name in ex.METHODS
     with pytest.raises(ValueError, match="methods"):
         ex.run("/nonexistent-never-written", methods=["nope"], verbose=False)
+
+
+def test_start_postures_hold_the_same_pin_pose(scene):
+    """Every start posture PizzaScene.start_postures offers puts the pin's lowest line at the same point
+    with the same (symmetric: mod pi) yaw, tool perpendicular to the worktop; the first is posture()'s."""
+    from torch_tpgmm.tasks.scene import tool_yaw
+    x, yaw = np.array([0.312, -0.034, 0.351]), 0.454
+    cands = scene.start_postures(x, yaw)
+    assert len(cands) >= 2
+    q_first, y_first = scene.posture(x, yaw)
+    np.testing.assert_allclose(cands[0][0], q_first, atol=1e-12)
+    for q, y in cands:
+        T = scene.sim.robot.forward_kinematics(torch.as_tensor(q)).numpy().reshape(4, 4)
+        pt, yw = scene.scene.tool_point(T)
+        np.testing.assert_allclose(pt, x, atol=2e-3)
+        assert abs(math.remainder(float(yw) - yaw, math.pi)) < 2e-2 and abs(math.remainder(y - yaw, math.pi)) < 1e-9
+        assert np.all(q >= scene.sim.lower) and np.all(q <= scene.sim.upper)
+    assert len({tuple(np.round(q, 3)) for q, _ in cands}) == len(cands)

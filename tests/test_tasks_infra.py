@@ -145,3 +145,67 @@ def test_lean_controller_equals_the_sims_impedance_kernel(scene):
             ref = sim._impedance_core(q, qd, flange[k][None], V6[k] if ff else None, A6[k] if ff else None,
                                       K6[k], D6[k], R[k][None], q0, 25.0)
             np.testing.assert_allclose(f(k, q, qd), ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+def test_lean_step_equals_the_sims_public_step(scene):
+    """reproduce's lean 1 kHz step (one getJointStates, the controller's link state reused for the tool
+    sync, stepSimulation without RobotSim.step's checks) gives the same executed path as the public
+    path (sim.state, the controller, scene.step), which a registered push (never active) forces."""
+    from torch_tpgmm.sim_records import Push
+    W = np.array([[0.45, 0.0, 0.10, np.pi / 2], [0.55, -0.1, 0.04, 1.8]])
+    t = np.arange(31) * 0.01
+    X = torch.as_tensor(np.c_[t, minimum_jerk(W, [0.3], 0.01)])
+    fr = tg.Frames(torch.eye(5, dtype=torch.float64)[None], torch.zeros(1, 5, dtype=torch.float64))
+    model = tg.TPGMM(2, 1, 5, dtype=torch.float64).fit(X, fr, init="kbins", max_iter=200, reg_covar=1e-5)
+    lean = reproduce(scene, model, fr, 0.3)
+    scene.sim.pushes.append(Push(scene.sim.robot.end_links[0], [0.0, 0.0, 0.0], 1e9, 2e9))
+    try:
+        public = reproduce(scene, model, fr, 0.3)
+    finally:
+        scene.sim.pushes.clear()
+    assert lean.followed and public.followed
+    np.testing.assert_allclose(lean.q, public.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(lean.x, public.x, rtol=0, atol=1e-12)
+
+
+def test_loose_bodies_sleep_until_the_tool_comes_near(scene):
+    """Loose bodies start asleep (PyBullet does not move them), do not collide with each other, and
+    Scene.update_loose wakes those within reach of the tool point and leaves the far ones asleep."""
+    p, cid = scene.p, scene.cid
+    scene.clear()
+    q0 = start_posture(scene, np.array([0.55, 0.0, 0.012]), np.pi / 2)
+    scene.sim.reset(q0)
+    scene.sync_tool()
+    scene.add_ellipse("near", 0.55, 0.0, 0.0, 0.10, 0.06)
+    scene.add_ellipse("far", 0.45, 0.30, 0.0, 0.10, 0.06)
+    rng = np.random.default_rng(0)
+    near = scene.add_loose_bodies("near", 4, rng)
+    far = scene.add_loose_bodies("far", 4, rng)
+    p.stepSimulation(physicsClientId=cid)              # forced sleep acts from the next step on
+    start = {i: p.getBasePositionAndOrientation(i, physicsClientId=cid)[0] for i in near + far}
+    for _ in range(50):
+        p.stepSimulation(physicsClientId=cid)
+    assert all(p.getBasePositionAndOrientation(i, physicsClientId=cid)[0] == start[i] for i in near + far)  # asleep
+    scene.update_loose()
+    assert all(scene._asleep[i] is None for i in near) and all(scene._asleep[i] is not None for i in far)
+    for _ in range(300):
+        p.stepSimulation(physicsClientId=cid)
+    z = [p.getBasePositionAndOrientation(i, physicsClientId=cid)[0][2] for i in near]
+    assert np.allclose(z, 0.005, atol=2e-4)            # awake: settled on the table (0.1 mm drop)
+    # grain-table contact kept; no grain-grain contact (their own filter group): two grains put 5 mm
+    # apart (diameter 1 cm) stay overlapped
+    assert all(any(c[2] == scene.table for c in p.getContactPoints(i, physicsClientId=cid)) for i in near)
+    a, b = far[0], far[1]
+    for i in (a, b):
+        p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_WAKE_UP | p.ACTIVATION_STATE_DISABLE_SLEEPING,
+                         physicsClientId=cid)
+    scene.sim.reset(q0)                                 # the arm (unpowered here) stays clear for 20 steps
+    pa = np.array(p.getBasePositionAndOrientation(a, physicsClientId=cid)[0])
+    p.resetBasePositionAndOrientation(b, (pa + [0.005, 0.0, 0.0]).tolist(), [0, 0, 0, 1], physicsClientId=cid)
+    for _ in range(20):
+        p.stepSimulation(physicsClientId=cid)
+    assert not p.getContactPoints(a, b, physicsClientId=cid)
+    d = np.subtract(p.getBasePositionAndOrientation(a, physicsClientId=cid)[0], p.getBasePositionAndOrientation(b, physicsClientId=cid)[0])
+    assert np.linalg.norm(d) < 0.007
+    scene.clear()
+    assert not scene._asleep
