@@ -122,9 +122,8 @@ def _instrumented_stepper(online, parts):
             ql, qdl = [s[0] for s in js], [s[1] for s in js]
             q, qd = np.array(ql), np.array(qdl)
             Q[k] = q
-            vmax = np.abs(qd).max()
-            if not vmax <= qd_max:
-                return f"joint speed {vmax:.3g}"
+            if not all(-qd_max <= v <= qd_max for v in qdl):
+                return "joint speed above qd_max"
             st = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)
             forces = torque(k, q, qd, ql, qdl, st).tolist()
             if not math.isfinite(sum(forces)):

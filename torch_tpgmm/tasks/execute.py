@@ -218,9 +218,8 @@ def _lean_stepper(scene: Scene, torque, Q: np.ndarray, qd_max: float):
         ql, qdl = [s[0] for s in js], [s[1] for s in js]
         q, qd = array(ql), array(qdl)
         Q[k] = q
-        vmax = absolute(qd).max()
-        if not vmax <= qd_max:      # NaN fails too
-            return f"joint speed {vmax:.3g} rad/s above qd_max at t = {k * dt:.3f} s"
+        if not all(-qd_max <= v <= qd_max for v in qdl):      # NaN fails too
+            return f"joint speed {absolute(qd).max():.3g} rad/s above qd_max at t = {k * dt:.3f} s"
         st = getls(body, li, computeForwardKinematics=True, physicsClientId=cid)
         forces = torque(k, q, qd, ql, qdl, st).tolist()
         if not isfinite(sum(forces)):

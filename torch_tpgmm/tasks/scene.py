@@ -236,10 +236,10 @@ class Scene:
         they lie. They collide with the table, the objects and the tool; with each other only if
         ``collide_each_other`` (default off: every grain is pushed by the tool itself, and the
         particle pairs were ~60 % of the dust's cost per physics step). ``sleep``: they start asleep
-        (PyBullet skips them) and :meth:`update_loose` wakes those the tool comes near and puts those
-        at rest far from it back to sleep; the tool is the only thing that can move a resting grain
-        on the static table, so this changes no result beyond the solver's resting jitter (30 grains
-        cost ~100 us per step awake, ~3 us asleep)."""
+        and out of the collision detection, and :meth:`update_loose` wakes those the tool comes near
+        and puts those at rest away from it back to sleep; with grains not colliding with each other
+        the tool is the only thing that can move a resting grain on the static table, so this changes
+        nothing but the solver's resting jitter (30 grains cost ~100 us per step awake, ~5 us asleep)."""
         if shape not in ("sphere", "box"):
             raise ValueError(f"shape: expected 'sphere' or 'box', got {shape!r}")
         obj = self.objects[name]
@@ -274,20 +274,21 @@ class Scene:
                 p.setCollisionFilterGroupMask(i, -1, _LOOSE_GROUP, _ALL_BUT_LOOSE, physicsClientId=cid)
         if sleep:
             for i, w in zip(ids, world.tolist()):
-                p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING | p.ACTIVATION_STATE_SLEEP,
-                                 physicsClientId=cid)
-                self._asleep[i] = tuple(w)
+                self._sleep(i, w)
         self.loose.setdefault(name, []).extend(ids)
         return ids
 
-    def update_loose(self, wake_radius: float = 0.12, wake_height: float = 0.04, rest_speed: float = 2e-3,
+    def update_loose(self, wake_radius: float = 0.12, wake_height: float = 0.015, rest_speed: float = 2e-3,
                      rest_spin: float = 0.5) -> None:
-        """Sleep management of the loose bodies put down with ``sleep`` (call every ~10 physics steps):
-        a sleeping body whose horizontal distance to the tool point is below ``wake_radius`` m while
-        the tool point is less than ``wake_height`` m above it is woken (sleep disabled); an awake body
-        farther away at rest (speed below ``rest_speed`` m/s, spin below ``rest_spin`` rad/s) is put to
-        sleep. The radii cover the broom's half width (0.08 m), ~1 cm of tracking error and 10 steps
-        (10 ms) of tool motion."""
+        """Sleep management of the loose bodies put down with ``sleep`` (call every ~10 physics steps).
+        A sleeping body is out of the simulation (asleep, and no collision at all: filter mask 0, so the
+        broadphase skips it; ~1 us per step instead of ~3.5 us awake). It is woken (collisions back,
+        sleep disabled) when the tool point is within ``wake_radius`` m of it horizontally and less than
+        ``wake_height`` m above it; an awake body outside that zone and at rest (speed below
+        ``rest_speed`` m/s, spin below ``rest_spin`` rad/s) is put back to sleep. The zone covers what the
+        broom head can touch (its half diagonal 0.081 m + the grain's radius horizontally; its lowest
+        point is the tool point, a grain's top 5 mm above its centre) plus 3 cm horizontally and 1 cm
+        vertically, i.e. 10 steps of tool motion at up to 3 m/s (1 m/s downwards)."""
         if not self._asleep:
             return
         import math
@@ -298,21 +299,29 @@ class Scene:
             st = p.getLinkState(self.sim.body, self._tool_link, computeForwardKinematics=True, physicsClientId=cid)
             tx, ty, tz = np.array(st[4]) + np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3) @ (
                 self.tool.mount @ self.tool.offset)
-        hypot = math.hypot
+        r2 = wake_radius * wake_radius
         for i, pos in self._asleep.items():
             if pos is not None:     # asleep at pos
-                if tz - pos[2] < wake_height and hypot(tx - pos[0], ty - pos[1]) < wake_radius:
+                if tz - pos[2] < wake_height and (tx - pos[0]) ** 2 + (ty - pos[1]) ** 2 < r2:
+                    p.setCollisionFilterGroupMask(i, -1, _LOOSE_GROUP, _ALL_BUT_LOOSE, physicsClientId=cid)
                     p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_WAKE_UP
                                      | p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=cid)
                     self._asleep[i] = None
                 continue
+            pos = p.getBasePositionAndOrientation(i, physicsClientId=cid)[0]
+            if tz - pos[2] < wake_height and (tx - pos[0]) ** 2 + (ty - pos[1]) ** 2 < r2:
+                continue            # the tool may touch it: stays awake
             v, w = p.getBaseVelocity(i, physicsClientId=cid)
             if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] < rest_speed ** 2 and w[0] * w[0] + w[1] * w[1] + w[2] * w[2] < rest_spin ** 2:
-                pos = p.getBasePositionAndOrientation(i, physicsClientId=cid)[0]
-                if not (tz - pos[2] < wake_height and hypot(tx - pos[0], ty - pos[1]) < wake_radius):
-                    p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING
-                                     | p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
-                    self._asleep[i] = pos
+                self._sleep(i, pos)
+
+    def _sleep(self, body: int, pos) -> None:
+        """Put a loose body to sleep and out of the collision detection (:meth:`update_loose`)."""
+        p, cid = self.p, self.cid
+        p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING | p.ACTIVATION_STATE_SLEEP,
+                         physicsClientId=cid)
+        p.setCollisionFilterGroupMask(body, -1, 0, 0, physicsClientId=cid)
+        self._asleep[body] = tuple(pos)
 
     def loose_positions(self) -> Dict[str, np.ndarray]:
         """World positions (n, 3) of the loose bodies, per object they were put on."""
