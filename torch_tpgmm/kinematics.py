@@ -46,7 +46,7 @@ __all__ = ["Robot", "load_robot", "build_chain", "orientation_error", "robots_di
            "ROBOTS"]
 
 from .ik import IKResult, InverseKinematics, _check_q, orientation_error
-from .urdf import ROBOTS, _Joint, _parse_urdf, _pk_chain_class, build_chain, robot_path, robots_dir
+from .urdf import ROBOTS, _Joint, _parse_urdf, _pk_chain_class, _pk_features, build_chain, robot_path, robots_dir
 
 
 class Robot(InverseKinematics):
@@ -222,6 +222,10 @@ class Robot(InverseKinematics):
         if sc is None:
             import pytorch_kinematics as pk
             sc = pk.SerialChain(self.chain_for(dtype, device), link, dtype=dtype, device=device)
+            # SerialChain resets its root frame's joint to a default ``Joint()`` (float32 axis);
+            # pytorch-kinematics < 0.10 then multiplies float32 by float64 in ``jacobian``. Casting
+            # every frame to the chain's dtype touches only that default axis (the others already are)
+            sc.to(dtype=dtype, device=device)
             idx = [self.joint_names.index(n) if n in self.joint_names else -1
                    for n in sc.get_joint_parameter_names()]
             sc = self._serials[key] = (sc, idx)
@@ -256,9 +260,11 @@ class Robot(InverseKinematics):
 
     def _chain_fk(self, ch, th: torch.Tensor, analytical_grad: bool, names: Optional[Sequence[str]]):
         """``ch.forward_kinematics(th)`` restricted to ``names``: {name: (B, 4, 4)}."""
-        if not analytical_grad and th.requires_grad and hasattr(ch, "forward_kinematics_tensor"):
-            # pytorch-kinematics >= 0.8: the analytical backward is first order only; plain autograd
-            # through the same kernel gives correct higher derivatives (same values)
+        feat = _pk_features()
+        if not analytical_grad and th.requires_grad and feat["analytical_grad"]:
+            # pytorch-kinematics >= 0.10: the analytical backward is first order only; plain autograd
+            # through the same kernel gives correct higher derivatives (same values). Older
+            # versions have no analytical backward: their forward_kinematics is plain autograd.
             allT = ch.forward_kinematics_tensor(th, analytical_grad=False)
             names = names if names is not None else [ch.idx_to_frame[i] for i in range(allT.shape[0])]
             return {l: allT[ch.frame_to_idx[l]] for l in names}
@@ -336,6 +342,8 @@ class Robot(InverseKinematics):
         J = (Js[0] if len(Js) == 1 else torch.stack(Js, 1)).reshape(batch + Js[0].shape[1:] if len(Js) == 1
                                                                     else batch + (len(Js), 6, n))
         if return_pose:   # the serial chain's end pose: the same products as Chain FK (tests check equality)
+            if not _pk_features()["jacobian_pose_is_fk"]:   # pytorch-kinematics 0.7 / 0.8: composed end to base
+                return J, self.forward_kinematics(q, limits="ignore")
             P = Ps[0] if len(Ps) == 1 else torch.stack(Ps, 1)
             return J, P.reshape(batch + P.shape[1:])
         return J

@@ -136,6 +136,33 @@ def _pk_chain_class():
     return pk.Chain
 
 
+def _pk_features() -> Dict[str, bool]:
+    """What the installed pytorch-kinematics offers (the project allows >= 0.7; tested 0.7.6,
+    0.8.0, 0.9.1, 0.10.0):
+
+    - ``fk_tensor``: ``Chain.forward_kinematics_tensor`` (>= 0.9), all frames as one tensor;
+    - ``analytical_grad``: its ``analytical_grad`` switch (>= 0.10; before, FK has only plain autograd);
+    - ``jacobian_pose_is_fk``: ``SerialChain.jacobian(..., ret_eef_pose=True)`` returns the FK
+      products of ``forward_kinematics`` (>= 0.9, ``jacobian_tensor``); 0.7 / 0.8 compose the pose
+      end to base inside ``calc_jacobian`` (equal to ~1e-16, not bit for bit).
+    """
+    global _PK_FEATURES
+    if _PK_FEATURES is None:
+        import inspect
+
+        import pytorch_kinematics as pk
+        fk_t = getattr(pk.Chain, "forward_kinematics_tensor", None)
+        _PK_FEATURES = {
+            "fk_tensor": fk_t is not None,
+            "analytical_grad": fk_t is not None and "analytical_grad" in inspect.signature(fk_t).parameters,
+            "jacobian_pose_is_fk": hasattr(pk.SerialChain, "jacobian_tensor"),
+        }
+    return _PK_FEATURES
+
+
+_PK_FEATURES: Optional[Dict[str, bool]] = None
+
+
 def build_chain(urdf_text: str, dtype=torch.float64, device=None):
     """pytorch-kinematics ``Chain`` of a URDF with every joint origin and axis built from the
     URDF's numbers in float64 (module docstring: "Float64 build").
