@@ -14,12 +14,13 @@
    ``track_task_trajectory`` (task-space impedance with stiffness from GMR-like covariances:
    Jacobian, mass matrix, inverse dynamics, operational-space inertia per step) vs a bare loop
    (read state, constant torques, step) as the floor; simulated steps per second;
-4. ``--scripts``: wall time of the fine-tuning examples in ``--quick`` mode.
+4. wall time of the fine-tuning examples in ``--quick`` mode (skipped by ``--tiny`` unless
+   ``--scripts``, and by ``--no-scripts``).
 
 Medians of several runs (after a warm-up), absolute times, ratio ours/theirs, one process.
 ``--threads`` torch threads (default 1: small problems on a shared CPU).
 
-    python bench/bench_robots.py [--tiny] [--repeats 7] [--threads 1] [--scripts]
+    python bench/bench_robots.py [--tiny] [--repeats 7] [--threads 1] [--scripts | --no-scripts]
 """
 from __future__ import annotations
 
@@ -44,16 +45,19 @@ median_cpu_time = functools.partial(median_time, timer=time.process_time)
 row = functools.partial(_common.row, width=60, digits=3)
 
 
-def interleaved_cpu(fns, repeats: int):
-    """Median process CPU time of each of ``fns``, called in turn ``repeats`` times (after a warm-up)."""
+def interleaved_cpu(fns, repeats: int, timer=time.process_time):
+    """Median process CPU time of each of ``fns``, called in turn ``repeats`` times (after a
+    warm-up), the order reversed every other round (a slow drift of the shared CPU then hits
+    every function alike)."""
     for f in fns:
         f()
     ts = [[] for _ in fns]
-    for _ in range(repeats):
-        for i, f in enumerate(fns):
-            t0 = time.process_time()
-            f()
-            ts[i].append(time.process_time() - t0)
+    for r in range(repeats):
+        order = range(len(fns)) if r % 2 == 0 else range(len(fns) - 1, -1, -1)
+        for i in order:
+            t0 = timer()
+            fns[i]()
+            ts[i].append(timer() - t0)
     return [float(np.median(t)) for t in ts]
 
 
@@ -73,7 +77,9 @@ def main(argv=None):
     ap.add_argument("--tiny", action="store_true", help="small sizes, few repeats (smoke test)")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--scripts", action="store_true", help="also time the fine-tuning examples (--quick)")
+    ap.add_argument("--scripts", action="store_true", help="also time the fine-tuning examples (--quick); "
+                    "on by default except with --tiny")
+    ap.add_argument("--no-scripts", action="store_true", help="skip the fine-tuning examples' wall times")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     reps = a.repeats or (2 if a.tiny else 7)
@@ -91,15 +97,17 @@ def main(argv=None):
     import pytorch_kinematics as pk
     sc = pk.build_serial_chain_from_urdf(robot.urdf_path.read_bytes(), "wam_tool").to(dtype=torch.float64)
     # process CPU time (a shared CPU), ours and theirs interleaved call by call; each call is a few ms
-    ours_fk, theirs_fk, ours_fkj, theirs = interleaved_cpu(
+    ours_fk, theirs_fk, ours_fkj, theirs, raw_fkj = interleaved_cpu(
         [lambda: robot.forward_kinematics(Q), lambda: sc.forward_kinematics(Q),
-         lambda: robot.jacobian(Q, return_pose=True), lambda: sc.jacobian(Q, ret_eef_pose=True)], 5 * reps)
+         lambda: robot.jacobian(Q, return_pose=True), lambda: sc.jacobian(Q, ret_eef_pose=True),
+         lambda: robot.serial_chain().jacobian(Q, ret_eef_pose=True)], 15 * reps)
     J1, T1 = robot.jacobian(Q, return_pose=True)
     J2, T2 = sc.jacobian(Q, ret_eef_pose=True)
     print(f"[check] max |T_ours - T_pk default| = {float((T1 - T2).abs().max()):.2e} m "
           f"(the default build parses offsets in float32), max |J_ours - J_pk| = {float((J1 - J2).abs().max()):.2e}")
     row(f"FK, {n_cfg} WAM configs, CPU time (ours | pk default build)", ours_fk, theirs_fk)
     row(f"FK + Jacobian, {n_cfg} WAM configs, CPU time (ours | pk default build)", ours_fkj, theirs)
+    row(f"  of which the float64 chain alone (its SerialChain.jacobian | pk default)", raw_fkj, theirs)
 
     # 2. differentiable rollout -----------------------------------------------------------
     w, mu, cov = gmm_batch(n_traj, 6, 7)
@@ -121,11 +129,21 @@ def main(argv=None):
         loss.backward()
         return m.grad
 
-    ours_r = median_time(ours_roll, reps)
-    theirs_r = median_time(pk_roll, reps)
+    def autograd_roll():
+        robot.fk_backward = "autograd"
+        try:
+            return ours_roll()
+        finally:
+            robot.fk_backward = "jacobian"
+
+    ours_r, theirs_r, auto_r = interleaved_cpu([ours_roll, pk_roll, autograd_roll], reps)
     gdiff = float((ours_roll() - pk_roll()).abs().max())
-    print(f"[check] max |grad_ours - grad_pk| = {gdiff:.2e}")
+    print(f"[check] max |grad_ours - grad_pk| = {gdiff:.2e}, max |grad_ours - grad_autograd| = "
+          f"{float((ours_roll() - autograd_roll()).abs().max()):.2e}")
+    print("rollouts: process CPU time, interleaved; ours = FK backward by the chain's Jacobian "
+          "(every order), pk = pytorch-kinematics' analytical backward (first order only)")
     row(f"GMR rollout {n_traj}x{n_steps} -> FK -> loss + backward (ours | pk FK)", ours_r, theirs_r)
+    row(f"  the same, FK backward by plain autograd (robot.fk_backward='autograd' | pk FK)", auto_r, theirs_r)
 
     # TP-GMR: a joint-space TP-GMM [t, q] with 2 frames, one frame set per reproduction
     import torch_tpgmm as tg
@@ -149,7 +167,15 @@ def main(argv=None):
         loss.backward()
         return bb.grad
 
-    row(f"TP-GMR {n_traj} reproductions x {n_steps} -> FK -> loss + backward (ours)", median_time(tp_roll, reps))
+    def tp_roll_autograd():
+        robot.fk_backward = "autograd"
+        try:
+            return tp_roll()
+        finally:
+            robot.fk_backward = "jacobian"
+
+    tp_j, tp_a = interleaved_cpu([tp_roll, tp_roll_autograd], reps)
+    row(f"TP-GMR {n_traj} reproductions x {n_steps} -> FK -> loss + backward (ours | autograd FK)", tp_j, tp_a)
 
     # 3. PyBullet control loop --------------------------------------------------------------
     try:
@@ -196,7 +222,7 @@ def main(argv=None):
         print(f"{name:60s} {n_sim / tw:8.0f} | {n_sim / tcpu:8.0f} steps/s   time ratio to bare {tw / tb:5.2f}")
 
     # 4. fine-tuning scripts ----------------------------------------------------------------
-    if a.scripts:
+    if (a.scripts or not a.tiny) and not a.no_scripts:
         import importlib.util
         import tempfile
         ex = Path(__file__).resolve().parents[1] / "examples"

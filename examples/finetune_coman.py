@@ -32,7 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run from a chec
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _finetune_common as C  # noqa: E402
 
-LL_WEIGHT, LR = 1e-5, 6e-3   # LR: 3e-3 left 5.9 mm (--quick) after 800 steps, 6e-3 gives 3.9 mm
+# --quick, model's worst hand-distance error after fine-tuning (CPU s of Adam): LR 6e-3, 800 steps
+# 5.4 mm; 6e-3, 1600: 3.0 mm (but likelihood drop 84); 8e-3, 1200: 3.9 mm; 8e-3, 1600: 2.9 mm (drop 21)
+LL_WEIGHT, LR, STEPS = 1e-5, 8e-3, 1600
 Q_GUESS = [-0.3, -0.2, 0.0, -1.8, -0.3, 0.2, 0.0, -1.8]
 
 
@@ -88,7 +90,7 @@ def run(out="finetune_coman_out", quick=False, seed=0, distance=0.20, steps=None
             return (((poses[..., :3, 3].mean(-2) - mid0) ** 2).sum(-1).mean() + 1e-3 * ((q - q0_traj) ** 2).sum(-1).mean()
                     - LL_WEIGHT * skill.gmm.score(X_demo))
 
-        hist = finetune(skill, task, steps=steps or 800, lr=LR, reg_weight=0.1, reg=reg)
+        hist = finetune(skill, task, steps=steps or STEPS, lr=LR, reg_weight=0.1, reg=reg)
         with torch.no_grad():
             q1_traj, poses1 = skill()
             S1 = skill.joint_trajectory(return_covariance=True)[1]

@@ -87,7 +87,7 @@ def _run(out, quick, seed, lift, steps, plot):
         lt = via_point_loss(poses, k_v, via)
         return lt - LL_WEIGHT * log_likelihood(q), lt
 
-    hist = finetune_parameters([dmp.weights], objective, steps=steps or (250 if quick else 400), lr=LR)
+    hist = finetune_parameters([dmp.weights], objective, steps=steps or 400, lr=LR)   # --quick at 250 steps: 3.4 mm, 400: 2.3 mm
     with torch.no_grad():
         q1_traj, poses1 = rollout()
     ll1 = float(log_likelihood(q1_traj))

@@ -16,10 +16,17 @@ Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on
    the objective adds ``w_keep * mean |x - x_before|^2`` (the reproduction stays where it was
    away from the ball, so the dust areas and the pan are still reached) and
    ``-w_ll * (mean log-likelihood of the demonstrations)`` (the likelihood term keeping the
-   skill close to them). Adam on the TP-GMM's local means (P, K, D): gradients through the
+   skill close to them) and a worktop term ``W_TABLE * mean_s sum_t near_st relu(z_st - x3_st)^2``,
+   ``z_st = min(table_z, x3 before fine-tuning)``, ``near_st``: the reproduction before
+   fine-tuning within ``NEAR`` m of the ball (beside a ball lying on the table, lowering the
+   broom below the ball's centre also raises its clearance, i.e. pressing it into the table). Adam on the TP-GMM's local means (P, K, D): gradients through the
    product of Gaussians (3.1)-(3.3)/(4.1)-(4.3) and GMR;
 3. validation in *new* situations (interpolation and extrapolation, none used in fine-tuning,
-   all frames observed): the skill is executed before and after fine-tuning by the task's own
+   all frames observed). A sampled candidate is a test situation only if the robot can execute
+   the skill *before* fine-tuning there (``Reproduction.followed``: an extrapolated dust area
+   near the inner reach limit drives the WAM's wrist joint 6 into its limit and the impedance
+   execution loses its attractor); the others are counted and listed in the metrics
+   (``n_test_candidates_not_executable_before``). In each test situation the skill is executed before and after fine-tuning by the task's own
    controller, :func:`torch_tpgmm.tasks.execute.reproduce` (TP-GMR attractor at 1 kHz, stiffness
    from the precision, task-space impedance, broom perpendicular to the worktop with the model's
    yaw); measured on the executed path: the broom head's minimum clearance to the ball and the
@@ -51,6 +58,7 @@ N_HEAD = 9                 # points along the broom head for its clearance
 SUB = 4                    # fine-tuning time grid: every SUB-th 100 Hz sample (25 Hz, ~1 cm of broom travel)
 LL_SUB = 4                 # the likelihood term of the objective on every LL_SUB-th demonstration sample
 MARGIN, W_KEEP, W_LL, LR = 0.015, 1.0, 1e-3, 5e-3
+W_TABLE, NEAR = 10.0, 0.06   # worktop term: weight, and where it acts (reference within NEAR m of the ball)
 
 
 def obstacle_of(sit, radius, pan_size, table_z=0.0, gap=0.005):
@@ -142,8 +150,10 @@ def _run(out, quick, seed, radius, steps, plot):
     n_train, n_test = (4, 3) if quick else (12, 10)
     train = (sample_situations(task, demos, n_train // 2, radius, "interpolation")
              + sample_situations(task, demos, n_train - n_train // 2, radius, "extrapolation"))
-    test = (sample_situations(task, demos, n_test - n_test // 2, radius, "interpolation")
-            + sample_situations(task, demos, n_test // 2, radius, "extrapolation"))
+    # test candidates, 3 per wanted test situation and region; a candidate is tested only if the
+    # skill *before* fine-tuning can be executed there (see step 3)
+    want = {"interpolation": n_test - n_test // 2, "extrapolation": n_test // 2}
+    test = [c for reg, k in want.items() for c in sample_situations(task, demos, 3 * k, radius, reg)]
 
     def frames_of(cases):
         fs = []
@@ -169,11 +179,18 @@ def _run(out, quick, seed, radius, steps, plot):
         clear = head_clearance(x, c_train[:, None], radius, HEAD_WIDTH)                 # (S, T)
         return (torch.relu(MARGIN - clear) ** 2).sum(-1).mean()
 
+    z_floor = torch.clamp(x_ref[..., 2], max=task.scene.table_z)                          # (S, T)
+    near = (head_clearance(x_ref, c_train[:, None], radius, HEAD_WIDTH) < NEAR).to(DT)  # (S, T)
+
     def objective():
         x = reproduce_model(model)
         lt = task_loss(x)
         keep = (((x - x_ref) * torch.tensor([1.0, 1.0, 1.0, 0.1], dtype=DT)) ** 2).sum(-1).mean()
-        return lt + W_KEEP * keep - W_LL * model.score(X_ll, fr_demo, len_ll), lt
+        # worktop: the clearance to a ball lying on the table also grows by lowering a broom that
+        # is beside it below the ball's centre, i.e. by pressing it into the table; near the ball
+        # this term keeps the attractor's tool point above the worktop (or no lower than it was)
+        below = (near * torch.relu(z_floor - x[..., 2]) ** 2).sum(-1).mean()
+        return lt + W_KEEP * keep + W_TABLE * below - W_LL * model.score(X_ll, fr_demo, len_ll), lt
 
     t1 = time.perf_counter()
     hist = finetune_parameters([model.means], objective, steps=steps or (100 if quick else 300), lr=LR)
@@ -186,25 +203,47 @@ def _run(out, quick, seed, radius, steps, plot):
     # 3. PyBullet: the task's impedance execution, before and after, in the test situations
     t2 = time.perf_counter()
     res = {"before": [], "after": []}
+    tested, not_executable = [], []
     for (sit, c, region), fr in zip(test, f_test):
+        if sum(r == region for _, _, r in tested) == want[region]:
+            continue
         task.build(sit, dust_bodies=False)
         for key, m in (("before", before), ("after", model)):
             rep = reproduce(task.scene, m, fr, task.duration)
+            if key == "before" and not rep.followed:
+                # the robot cannot execute the original skill here (e.g. a wrist joint limit near the
+                # inner reach limit): not a test of the fine-tuning; counted in the metrics
+                not_executable.append({"region": region, "message": rep.message})
+                break
+            if key == "before":
+                tested.append((sit, c, region))
             cl = head_clearance(torch.as_tensor(rep.x), torch.as_tensor(c), radius, HEAD_WIDTH).numpy()
             ok = success(rep.x, sit, task.radius, task.yaw_tol, task.scene.table_z)
             res[key].append({"clearance": float(cl.min()), "clearance_t": cl[::10], "success": ok["success"],
                              "success_detail": {"dust_visit_times_s": [None if v is None or not np.isfinite(v) else v * 1e-3
                                                                        for v in ok["visits"]],
                                                 "in_pan": ok["in_pan"], "order_ok": ok["order_ok"]},
-                             "followed": rep.followed, "tracking_rms_m": rep.tracking_rms, "x": rep.x[::10],
+                             "followed": rep.followed, "message": rep.message, "tracking_rms_m": rep.tracking_rms,
+                             "attractor_zmin": float(rep.attractor[:, 2].min() - task.scene.table_z), "x": rep.x[::10],
                              "region": region})
     t_exec = time.perf_counter() - t2
     task.scene.close()
+    if any(sum(r == reg for _, _, r in tested) < k for reg, k in want.items()):
+        raise RuntimeError(f"only {len(tested)} of {n_test} test situations executable before fine-tuning: "
+                           f"{not_executable}")
+    test = tested
 
     metrics = {
         "task": "dust sweeping (4.2), TP-GMM P=4, K=6, D=4+t",
         "obstacle_radius_m": radius, "margin_m": MARGIN, "broom_head_width_m": HEAD_WIDTH,
         "n_demos": len(recs), "n_train_situations": len(train), "n_test_situations": len(test),
+        "n_test_candidates_not_executable_before": len(not_executable),
+        "test_candidates_not_executable_before": not_executable,
+        "worktop_weight": W_TABLE,
+        "attractor_min_height_above_table_before_m": min(float(r["attractor_zmin"]) for r in res["before"]),
+        "attractor_min_height_above_table_after_m": min(float(r["attractor_zmin"]) for r in res["after"]),
+        "pybullet_tracking_rms_before_m": max(r["tracking_rms_m"] for r in res["before"]),
+        "pybullet_tracking_rms_after_per_situation_m": [r["tracking_rms_m"] for r in res["after"]],
         "test_regions": [r["region"] for r in res["after"]],
         "task_loss_before": hist.task_loss[0], "task_loss_after": hist.task_loss[-1],
         "loss_reduction": hist.reduction,

@@ -120,6 +120,31 @@ def test_fk_gradcheck_and_float32(wam):
     assert torch.allclose(T32.double(), wam.forward_kinematics(q.detach()), atol=1e-5)
 
 
+@pytest.mark.parametrize("name", ["wam", "coman"])
+def test_fk_jacobian_backward_gradcheck_and_equals_autograd(name):
+    """The end links' FK backward by the chain's Jacobian (default): gradcheck, gradgradcheck
+    (rotation and position entries), gradients equal to plain autograd through the FK kernel,
+    values equal bit for bit to FK without grad."""
+    r = K.load_robot(name)
+    assert r.fk_backward == "jacobian"
+    q = random_q(r, 3, seed=11).requires_grad_(True)
+    W = torch.randn((3,) + r.forward_kinematics(q.detach()).shape[1:], generator=torch.Generator().manual_seed(0),
+                    dtype=torch.float64)
+
+    def f(x):
+        T = r.forward_kinematics(x, limits="ignore")
+        return (T * W).sum() + (T[..., :3, 3] ** 2).sum()
+    assert torch.autograd.gradcheck(f, (q,))
+    assert torch.autograd.gradgradcheck(f, (q,))
+    T = r.forward_kinematics(q)
+    assert T.grad_fn is not None and torch.equal(T.detach(), r.forward_kinematics(q.detach()))
+    g_jac = torch.autograd.grad(f(q), q)[0]
+    r.fk_backward = "autograd"
+    g_auto = torch.autograd.grad(f(q), q)[0]
+    assert torch.allclose(g_jac, g_auto, atol=1e-12, rtol=0)
+    assert not torch.equal(g_jac, torch.zeros_like(g_jac))
+
+
 def test_matches_pytorch_kinematics(wam):
     pytest.importorskip("pytorch_kinematics")
     q = random_q(wam, 50, seed=4)

@@ -143,7 +143,7 @@ def _load_example(name):
 # (script, metric, bound, stated bound on the drop of the demonstrations' mean log-likelihood)
 @pytest.mark.parametrize("name,key,bound,ll_drop", [
     ("finetune_wam", "pybullet_via_error_after_m", 0.005, 5.0),
-    ("finetune_coman", "pybullet_max_distance_error_after_m", 0.01, 60.0),  # quick: 5.4 mm measured (target 5 mm)
+    ("finetune_coman", "pybullet_max_distance_error_after_m", 0.005, 60.0),
     ("finetune_dmp_wam", "pybullet_via_error_after_m", 0.005, 10.0),
 ])
 def test_finetune_scripts(tmp_path, name, key, bound, ll_drop):
@@ -170,11 +170,12 @@ def test_finetune_tpgmm_sweeping_obstacle(tmp_path):
     assert all(a for a, b in zip(m["success_after"], m["success_before"]) if b) and any(m["success_after"])
     assert m["demo_log_likelihood_drop"] < 1.0
     assert (tmp_path / "finetune_tpgmm_wam.png").is_file() and (tmp_path / "metrics.json").is_file()
-    # known open defect (issue 12/13): with the merged EM driver (best iterate) the quick-mode skill
-    # presses the broom into the table after fine-tuning and the impedance execution lags its
-    # attractor (4.6 cm RMS measured); recorded as an expected failure until the task is fixed
-    if not (m["all_followed"] and m["pybullet_tracking_rms_after_m"] < 0.01):
-        pytest.xfail(f"tracking after fine-tuning {m['pybullet_tracking_rms_after_m']:.3f} m RMS (target < 0.01)")
+    # the impedance execution follows its attractor in every test situation, before and after
+    # (candidates where the skill before fine-tuning cannot be executed are not test situations:
+    # counted in the metrics, at most one per wanted situation in quick mode)
+    assert m["all_followed"] and m["pybullet_tracking_rms_after_m"] < 0.01
+    assert m["n_test_candidates_not_executable_before"] <= m["n_test_situations"]
+    assert len(m["pybullet_clearance_after_per_situation_m"]) == m["n_test_situations"] == 3
 
 
 def test_gmr_mean_equals_regress_mean():

@@ -49,6 +49,43 @@ from .ik import IKResult, InverseKinematics, _check_q, orientation_error
 from .urdf import ROBOTS, _Joint, _parse_urdf, _pk_chain_class, _pk_features, build_chain, robot_path, robots_dir
 
 
+class _JacobianBackwardFK(torch.autograd.Function):
+    """End-link pose ``T (B, 4, 4)`` of a serial chain at ``th (B, n_l)`` whose backward is the
+    chain's geometric Jacobian ``J = [Jv; Jw] (B, 6, n_l)`` (base frame, at the end-link origin):
+    with ``dp/dq_j = Jv_j`` and ``dR/dq_j = [Jw_j]_x R``,
+
+        dL/dq_j = Jv_j . G_p + Jw_j . m,   m = (M32 - M23, M13 - M31, M21 - M12),  M = G_R R^T,
+
+    for the upstream gradient ``G = dL/dT`` (``G_p = G[:3, 3]``, ``G_R = G[:3, :3]``; the constant
+    bottom row has no gradient). The forward is the chain's FK without a graph (the same values,
+    bit for bit); the backward recomputes ``J, R`` at ``th``, by plain autograd-traceable torch ops
+    when a graph of the backward is requested (``create_graph``), so derivatives of every order
+    stay correct (tests: gradcheck and gradgradcheck). Cost: one FK forward + one Jacobian in the
+    backward, instead of recording and replaying the FK kernel's graph."""
+
+    @staticmethod
+    def forward(ctx, th, robot, sc, link):
+        ctx.save_for_backward(th)
+        ctx.robot, ctx.sc = robot, sc
+        return robot._chain_fk(sc, th.detach(), False, [link])[link]
+
+    @staticmethod
+    def backward(ctx, G):
+        th, = ctx.saved_tensors
+        sc = ctx.sc
+        if torch.is_grad_enabled() and _pk_features()["analytical_grad"]:
+            # pytorch-kinematics >= 0.10: its FK tensor carries a first-order-only backward by
+            # default; the Jacobian of a recorded backward must come from plain autograd
+            J, T = sc.jacobian_tensor(th, ret_eef_pose=True,
+                                      all_transforms=sc.forward_kinematics_tensor(th, analytical_grad=False))
+        else:
+            J, T = sc.jacobian(th, ret_eef_pose=True)
+        M = G[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2)
+        m = torch.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
+        g = (J[:, :3] * G[:, :3, 3, None]).sum(1) + (J[:, 3:] * m[:, :, None]).sum(1)
+        return g, None, None, None
+
+
 class Robot(InverseKinematics):
     """A kinematic tree from a URDF, with float64-exact batched FK, Jacobians and IK.
 
@@ -113,6 +150,11 @@ class Robot(InverseKinematics):
         self._chain_index: Optional[List[int]] = None
         self._frame_indices: Dict = {}
         self._limit_cache: Dict = {}
+        #: backward of the end links' FK when q requires grad (``analytical_grad=False``):
+        #: "jacobian" (default) the chain's geometric Jacobian (:class:`_JacobianBackwardFK`),
+        #: "autograd" plain autograd through pytorch-kinematics' FK kernel. Same values and
+        #: gradients (to rounding), both correct at every order; "jacobian" is ~2x faster.
+        self.fk_backward = "jacobian"
 
     # ------------------------------------------------------------------------------ info
     @property
@@ -190,6 +232,25 @@ class Robot(InverseKinematics):
         q = _check_q(q, self.n_joints)
         lo, hi = self._limit_tensors(q.dtype, q.device)
         return torch.maximum(torch.minimum(q, hi), lo)
+
+    def _checked(self, q, limits: str) -> torch.Tensor:
+        """``_check_q`` + ``_limits`` in one pass for the hot FK / Jacobian calls: with
+        ``limits="raise"`` a single fused test ``lo' <= q <= hi'`` (limits widened by the 1e-9
+        tolerance; continuous joints bounded by the dtype's largest finite value, so NaN and
+        Inf fail it too); only when it fails are the detailed checks run for their message."""
+        if limits != "raise" or not isinstance(q, torch.Tensor) or not q.is_floating_point() \
+                or q.ndim == 0 or q.shape[-1] != self.n_joints:
+            return self._limits(_check_q(q, self.n_joints), limits)
+        key = ("raise", q.dtype, q.device)
+        lim = self._limit_cache.get(key)
+        if lim is None:
+            lo, hi = self._limit_tensors(q.dtype, q.device)
+            big = torch.finfo(q.dtype).max
+            lim = self._limit_cache[key] = ((lo - 1e-9).clamp(min=-big), (hi + 1e-9).clamp(max=big))
+        if not bool(((q >= lim[0]) & (q <= lim[1])).all()):
+            self._raise_outside(_check_q(q, self.n_joints))
+            raise ValueError("q: outside the joint limits")   # pragma: no cover (float32 rounding of lo - 1e-9)
+        return q
 
     def _limits(self, q, limits: str):
         if limits == "raise":
@@ -290,12 +351,15 @@ class Robot(InverseKinematics):
         q (..., n) joint angles in ``joint_names`` order; dtype/device follow q.
         limits: "raise" (default) raises ValueError if q leaves the URDF limits, "clamp" clamps
         q into them first (documented clamping; zero gradient outside), "ignore" evaluates FK as is.
-        analytical_grad: when q requires grad, False (default) differentiates pytorch-kinematics'
-        FK kernel by plain autograd (correct at every order); True uses its analytical backward
-        (first order only: second derivatives through it are silently zero). Same values.
+        analytical_grad: when q requires grad, False (default) gives the end links' poses a
+        backward by the chain's geometric Jacobian (:class:`_JacobianBackwardFK`; or plain
+        autograd through pytorch-kinematics' FK kernel with ``robot.fk_backward = "autograd"``,
+        and always for other ``links``): correct at every order. True uses pytorch-kinematics'
+        own analytical backward (>= 0.10; first order only: second derivatives through it are
+        silently zero; older versions have only plain autograd). Same values.
         Returns (..., 4, 4) for one link, (..., E, 4, 4) for several.
         """
-        q = self._limits(_check_q(q, self.n_joints), limits)
+        q = self._checked(q, limits)
         names = tuple(self.end_links if links is None else ([links] if isinstance(links, str) else links))
         bad = [l for l in names if l not in self.link_names]
         if bad:
@@ -305,10 +369,15 @@ class Robot(InverseKinematics):
             # each end link by its SerialChain (the same products as Chain FK on its path: equal
             # bit for bit, tests check; only the path's frames are computed)
             th = q.reshape(-1, self.n_joints)
+            jac_bw = (self.fk_backward == "jacobian" and not analytical_grad and th.requires_grad
+                      and torch.is_grad_enabled())
             F = {}
             for l in names:
                 sc, idx = self._serial_for(l, q.dtype, q.device)
-                F[l] = self._chain_fk(sc, self._serial_q(th, idx), analytical_grad, [l])[l]
+                if jac_bw:
+                    F[l] = _JacobianBackwardFK.apply(self._serial_q(th, idx), self, sc, l)
+                else:
+                    F[l] = self._chain_fk(sc, self._serial_q(th, idx), analytical_grad, [l])[l]
         else:
             F = self._fk_frames(q, analytical_grad, names)
         if len(names) == 1:
@@ -325,7 +394,7 @@ class Robot(InverseKinematics):
         frame at the end-link origin, J (..., 6, n) or (..., E, 6, n); joints not on a link's
         path give zero columns. With ``return_pose`` also returns the FK poses
         (:meth:`forward_kinematics`)."""
-        q = self._limits(_check_q(q, self.n_joints), limits)
+        q = self._checked(q, limits)
         batch, n = q.shape[:-1], self.n_joints
         th = q.reshape(-1, n)
         Js, Ps = [], []
@@ -335,6 +404,9 @@ class Robot(InverseKinematics):
             keep = [i for i, k in enumerate(idx) if k >= 0]
             Jl, Pl = sc.jacobian(self._serial_q(th, idx), ret_eef_pose=True)                       # (B, 6, n_l), (B, 4, 4)
             Ps.append(Pl)
+            if cols == list(range(n)):      # the link's path has every joint, in order: no copy
+                Js.append(Jl)
+                continue
             J = th.new_zeros((th.shape[0], 6, n))
             if keep:
                 J = J.index_copy(2, torch.tensor(cols, device=q.device), Jl[:, :, keep])
