@@ -58,28 +58,39 @@ class _JacobianBackwardFK(torch.autograd.Function):
 
     for the upstream gradient ``G = dL/dT`` (``G_p = G[:3, 3]``, ``G_R = G[:3, :3]``; the constant
     bottom row has no gradient). The forward is the chain's FK without a graph (the same values,
-    bit for bit); the backward recomputes ``J, R`` at ``th``, by plain autograd-traceable torch ops
-    when a graph of the backward is requested (``create_graph``), so derivatives of every order
-    stay correct (tests: gradcheck and gradgradcheck). Cost: one FK forward + one Jacobian in the
-    backward, instead of recording and replaying the FK kernel's graph."""
+    bit for bit) keeping every frame's transform (pytorch-kinematics >= 0.9), from which the
+    backward takes ``J, R``; when a graph of the backward is requested (``create_graph``) it
+    recomputes them from ``th`` by plain autograd-traceable torch ops, so derivatives of every
+    order stay correct (tests: gradcheck and gradgradcheck). Cost: one FK forward + the Jacobian
+    products in the backward, instead of recording and replaying the FK kernel's graph."""
 
     @staticmethod
     def forward(ctx, th, robot, sc, link):
-        ctx.save_for_backward(th)
         ctx.robot, ctx.sc = robot, sc
+        feat = _pk_features()
+        if feat["jacobian_pose_is_fk"]:
+            # pytorch-kinematics >= 0.9: every frame's transform, kept for the backward's Jacobian
+            # (``jacobian_tensor(all_transforms=...)``: no second FK in a first-order backward)
+            allT = sc.forward_kinematics_tensor(th.detach())
+            ctx.save_for_backward(th, allT)
+            return allT[sc.frame_to_idx[link]]
+        ctx.save_for_backward(th)
         return robot._chain_fk(sc, th.detach(), False, [link])[link]
 
     @staticmethod
     def backward(ctx, G):
-        th, = ctx.saved_tensors
+        th, *allT = ctx.saved_tensors
         sc = ctx.sc
-        if torch.is_grad_enabled() and _pk_features()["analytical_grad"]:
-            # pytorch-kinematics >= 0.10: its FK tensor carries a first-order-only backward by
-            # default; the Jacobian of a recorded backward must come from plain autograd
+        feat = _pk_features()
+        if torch.is_grad_enabled() and feat["analytical_grad"]:
+            # a recorded backward (create_graph) needs J as a function of th: pytorch-kinematics
+            # >= 0.10 gives its FK tensor a first-order-only backward by default, so plain autograd
             J, T = sc.jacobian_tensor(th, ret_eef_pose=True,
                                       all_transforms=sc.forward_kinematics_tensor(th, analytical_grad=False))
-        else:
+        elif torch.is_grad_enabled() or not allT:
             J, T = sc.jacobian(th, ret_eef_pose=True)
+        else:
+            J, T = sc.jacobian_tensor(th, ret_eef_pose=True, all_transforms=allT[0])
         M = G[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2)
         m = torch.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
         g = (J[:, :3] * G[:, :3, 3, None]).sum(1) + (J[:, 3:] * m[:, :, None]).sum(1)
@@ -322,11 +333,16 @@ class Robot(InverseKinematics):
     def _chain_fk(self, ch, th: torch.Tensor, analytical_grad: bool, names: Optional[Sequence[str]]):
         """``ch.forward_kinematics(th)`` restricted to ``names``: {name: (B, 4, 4)}."""
         feat = _pk_features()
-        if not analytical_grad and th.requires_grad and feat["analytical_grad"]:
-            # pytorch-kinematics >= 0.10: the analytical backward is first order only; plain autograd
-            # through the same kernel gives correct higher derivatives (same values). Older
-            # versions have no analytical backward: their forward_kinematics is plain autograd.
-            allT = ch.forward_kinematics_tensor(th, analytical_grad=False)
+        if feat["fk_tensor"]:
+            # pytorch-kinematics >= 0.9: ``forward_kinematics`` is this kernel's output wrapped in
+            # ``Transform3d(matrix=...)`` per frame; the tensor itself is taken here (the same
+            # values; no wrappers). >= 0.10: with q requiring grad, ``analytical_grad=False`` is
+            # plain autograd through the kernel (correct higher derivatives), True its first-order
+            # analytical backward. 0.9 has plain autograd only.
+            if feat["analytical_grad"]:
+                allT = ch.forward_kinematics_tensor(th, analytical_grad=analytical_grad)
+            else:
+                allT = ch.forward_kinematics_tensor(th)
             names = names if names is not None else [ch.idx_to_frame[i] for i in range(allT.shape[0])]
             return {l: allT[ch.frame_to_idx[l]] for l in names}
         if names is None:
