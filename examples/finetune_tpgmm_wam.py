@@ -16,18 +16,20 @@ Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on
    the objective adds ``w_keep * mean |x - x_before|^2`` (the reproduction stays where it was
    away from the ball, so the dust areas and the pan are still reached) and
    ``-w_ll * (mean log-likelihood of the demonstrations)`` (the likelihood term keeping the
-   skill close to them) and a worktop term ``W_TABLE * mean_s sum_t near_st relu(z_st - x3_st)^2``,
-   ``z_st = min(table_z, x3 before fine-tuning)``, ``near_st``: the reproduction before
-   fine-tuning within ``NEAR`` m of the ball (beside a ball lying on the table, lowering the
-   broom below the ball's centre also raises its clearance, i.e. pressing it into the table). Adam on the TP-GMM's local means (P, K, D): gradients through the
-   product of Gaussians (3.1)-(3.3)/(4.1)-(4.3) and GMR;
+   skill close to them) and a worktop term
+   ``W_TABLE * mean_s sum_t near_st relu(z_st - x3_st)^2``, ``z_st = min(table_z, x3 before
+   fine-tuning)``, ``near_st``: the reproduction before fine-tuning within ``NEAR`` m of the
+   ball (beside a ball lying on the table, lowering the broom below the ball's centre also
+   raises its clearance, i.e. pressing it into the table). Adam on the TP-GMM's local means
+   (P, K, D): gradients through the product of Gaussians (3.1)-(3.3)/(4.1)-(4.3) and GMR;
 3. validation in *new* situations (interpolation and extrapolation, none used in fine-tuning,
    all frames observed). A sampled candidate is a test situation only if the robot can execute
    the skill *before* fine-tuning there (``Reproduction.followed``: an extrapolated dust area
    near the inner reach limit drives the WAM's wrist joint 6 into its limit and the impedance
    execution loses its attractor); the others are counted and listed in the metrics
-   (``n_test_candidates_not_executable_before``). In each test situation the skill is executed before and after fine-tuning by the task's own
-   controller, :func:`torch_tpgmm.tasks.execute.reproduce` (TP-GMR attractor at 1 kHz, stiffness
+   (``n_test_candidates_not_executable_before``). In each test situation the skill is executed
+   before and after fine-tuning by the task's own controller,
+   :func:`torch_tpgmm.tasks.execute.reproduce` (TP-GMR attractor at 1 kHz, stiffness
    from the precision, task-space impedance, broom perpendicular to the worktop with the model's
    yaw); measured on the executed path: the broom head's minimum clearance to the ball and the
    task's success test (:func:`torch_tpgmm.tasks.sweeping.success`: both dust areas passed over
@@ -189,16 +191,19 @@ def _run(out, quick, seed, radius, steps, plot):
         # worktop: the clearance to a ball lying on the table also grows by lowering a broom that
         # is beside it below the ball's centre, i.e. by pressing it into the table; near the ball
         # this term keeps the attractor's tool point above the worktop (or no lower than it was)
-        below = (near * torch.relu(z_floor - x[..., 2]) ** 2).sum(-1).mean()
-        return lt + W_KEEP * keep + W_TABLE * below - W_LL * model.score(X_ll, fr_demo, len_ll), lt
+        return lt + W_KEEP * keep + W_TABLE * worktop(x) - W_LL * model.score(X_ll, fr_demo, len_ll), lt
+
+    def worktop(x):
+        return (near * torch.relu(z_floor - x[..., 2]) ** 2).sum(-1).mean()
 
     t1 = time.perf_counter()
     hist = finetune_parameters([model.means], objective, steps=steps or (100 if quick else 300), lr=LR)
     t_finetune = time.perf_counter() - t1
     ll1 = float(model.score(X, fr_demo, lengths).detach())
     with torch.no_grad():
-        model_clear_train = head_clearance(reproduce_model(model, grad=False), c_train[:, None], radius,
-                                           HEAD_WIDTH).min(-1).values
+        x_after = reproduce_model(model, grad=False)
+        model_clear_train = head_clearance(x_after, c_train[:, None], radius, HEAD_WIDTH).min(-1).values
+        worktop_after = float(worktop(x_after))
 
     # 3. PyBullet: the task's impedance execution, before and after, in the test situations
     t2 = time.perf_counter()
@@ -239,7 +244,7 @@ def _run(out, quick, seed, radius, steps, plot):
         "n_demos": len(recs), "n_train_situations": len(train), "n_test_situations": len(test),
         "n_test_candidates_not_executable_before": len(not_executable),
         "test_candidates_not_executable_before": not_executable,
-        "worktop_weight": W_TABLE,
+        "worktop_weight": W_TABLE, "worktop_term_after_m2": worktop_after,
         "attractor_min_height_above_table_before_m": min(float(r["attractor_zmin"]) for r in res["before"]),
         "attractor_min_height_above_table_after_m": min(float(r["attractor_zmin"]) for r in res["after"]),
         "pybullet_tracking_rms_before_m": max(r["tracking_rms_m"] for r in res["before"]),

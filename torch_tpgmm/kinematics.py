@@ -20,8 +20,10 @@ link offset by ``None`` (URDF links carry no frame offset), and only then constr
 ``pytorch_kinematics.Chain(root, dtype=torch.float64)`` so that all of the chain's
 precomputed tensors come from the float64 numbers. It uses only ``build_chain_from_urdf``,
 ``Frame.joint.offset / axis``, ``Frame.link.offset``, ``Transform3d(matrix=...)`` and
-``Chain(root, dtype=, device=)``, which exist in every pytorch-kinematics >= 0.7. WAM FK then
-equals an exact DH computation to ~1e-15 m. Other dtypes / devices use a converted copy.
+``Chain(root, dtype=, device=)``, which exist in every pytorch-kinematics >= 0.7 (tested:
+0.7.6, 0.8.0, 0.9.1, 0.10.0; what differs between them is detected by feature,
+``urdf._pk_features``). WAM FK then equals an exact DH computation to ~1e-15 m. Other dtypes /
+devices use a converted copy.
 
 Shapes: ``q (..., n)`` with ``n = len(robot.joint_names)``. Poses are homogeneous
 ``(..., 4, 4)`` for a robot with one end effector (WAM) and ``(..., E, 4, 4)`` for several
