@@ -5,14 +5,19 @@ scripted demonstrations, then reproduced for ``--seconds`` of simulated time. Re
 medians over ``--repeats`` runs, in CPU time (``time.process_time``, one thread) and wall
 time, per control step:
 
-* ``tpgmr``: state read-out + the per-step TP-GMR of both hands (``StepTPGMR.regress``,
-  the other hand's executed position as a frame) + stiffness from the precision;
-* ``impedance``: the virtual spring-damper update and the task-space impedance of both arms
-  (Jacobians, mass matrix, inverse dynamics, operational-space solve);
-* ``pybullet``: ``RobotSim.step`` (torques, pushes, ``stepSimulation``);
-* real-time factor = 1 ms / (CPU time per step), required >= 5;
+* the whole closed loop (``BimanualController.run``): real-time factor = 1 ms / (CPU time
+  per step), required >= 5;
+* its split, in CPU time: ``tpgmr``: the per-step TP-GMR of both hands
+  (``StepTPGMR.regress``, the other hand's executed position as a frame) + the stiffness
+  from the precision (``BlockStiffness``); ``impedance``: the rest of
+  ``BimanualController.law`` (the virtual spring-damper update (3.15) and the task-space
+  impedance of both arms: ``RobotSim.task_dynamics`` = Jacobians, mass matrix, inverse
+  dynamics, then the operational-space solve); both replayed on the run's recorded states
+  (warm caches: a slight under-estimate); ``pybullet``: the remainder of the loop (state
+  read-out, records, ``RobotSim.step`` with ``stepSimulation``);
 * beside it, the general ``TPGMM.regress`` for one query (what the per-step evaluation
-  replaces) and the one-off precomputation of ``StepTPGMR`` for the whole run.
+  replaces), the one-off precomputation of ``StepTPGMR`` for the run, and a bare
+  ``stepSimulation`` of the scene (the machine's current speed).
 
     python bench/bench_humanoid.py [--tiny] [--repeats 3] [--seconds 2]
 """
@@ -73,7 +78,7 @@ def main(argv=None) -> int:
     general_us = 1e6 * (time.process_time() - c0) / k
     c0 = time.process_time()
     for i in range(k):
-        reg.regress(i % T, demos[0].x[0][[1, 0]])
+        reg.regress(i % T, demos[0].x[0][::-1])
     step_us = 1e6 * (time.process_time() - c0) / k
 
     q0 = H.start_posture(sim.robot, np.mean([d.x[0] for d in demos], 0))
@@ -83,8 +88,19 @@ def main(argv=None) -> int:
         c0, w0 = time.process_time(), time.perf_counter()
         run = ctl.run(reg, q0, box_path=None)
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
-        rows.append((cpu / T, wall / T, run.timing["tpgmr_and_state_s"] / T, run.timing["impedance_s"] / T,
-                     run.timing["pybullet_step_s"] / T, run.tracking_rms()))
+        # replay the recorded states: the law's CPU time, and its TP-GMR + stiffness part
+        X, XD = run.x.reshape(T, 6), run.xd.reshape(T, 6)
+        XV, VV = run.x_ref.reshape(T, 6), run.xd_ref.reshape(T, 6)
+        QL, QDL = run.q.tolist(), run.qd.tolist()
+        c0 = time.process_time()
+        for i in range(T):
+            ctl.law(reg, i, QL[i], QDL[i], run.q[i], run.qd[i], X[i], XD[i], XV[i], VV[i], q0)
+        law = time.process_time() - c0
+        c0 = time.process_time()
+        for i in range(T):
+            ctl._stiffness(reg.regress(i, X[i].reshape(2, 3)[::-1])[1])
+        gmr = time.process_time() - c0
+        rows.append((cpu / T, wall / T, gmr / T, (law - gmr) / T, (cpu - law) / T, run.tracking_rms()))
     r = np.median(np.array(rows), 0)
     # the machine's current speed: a bare PyBullet step of the same scene (CPU time)
     c0 = time.process_time()
@@ -94,8 +110,9 @@ def main(argv=None) -> int:
     print(f"humanoid DS-GMR at 1 kHz, {T} steps x {repeats} runs (medians; shared 2-core machine, one thread)")
     print(f"  per step: CPU {1e6 * r[0]:.0f} us, wall {1e6 * r[1]:.0f} us -> real-time factor "
           f"{1e-3 / r[0]:.1f}x (CPU), {1e-3 / r[1]:.1f}x (wall); required >= 5x")
-    print(f"  split (wall, per step): state + TP-GMR + stiffness {1e6 * r[2]:.0f} us, DS + impedance "
-          f"{1e6 * r[3]:.0f} us, PyBullet step {1e6 * r[4]:.0f} us")
+    print(f"  split (CPU, per step): TP-GMR + stiffness {1e6 * r[2]:.0f} us, DS + impedance (Jacobians, mass "
+          f"matrix, inverse dynamics, solve) {1e6 * r[3]:.0f} us, state read-out + records + PyBullet step "
+          f"{1e6 * r[4]:.0f} us")
     print(f"  TP-GMR of one hand: general TPGMM.regress {general_us:.0f} us (CPU) vs per-step StepTPGMR.regress "
           f"of both hands {step_us:.0f} us; precomputation for the run {1e3 * pre_cpu:.0f} ms CPU "
           f"({1e3 * pre_wall:.0f} ms wall)")

@@ -19,7 +19,7 @@ import torch_tpgmm as tg
 from torch_tpgmm.dynamics import BimanualSystem, SpringDamperSystem
 from torch_tpgmm.frames import Frames
 from torch_tpgmm.tasks import humanoid as H
-from torch_tpgmm.tasks.humanoid_control import StepTPGMR, SimulationError, Broom, stiffness_np
+from torch_tpgmm.tasks.humanoid_control import BimanualController, BlockStiffness, Broom, SimulationError, StepTPGMR
 from torch_tpgmm.dynamics import stiffness_from_covariance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,20 +103,87 @@ def test_step_tpgmr_equals_tpgmr():
     shared = H.bimanual_frames(box, np.broadcast_to(np.eye(3), (T, 3, 3)))
     reg = StepTPGMR([system.right, system.left], t, shared, other_frame=-1)
     xo = np.array([[0.25, 0.12, 0.01], [0.24, -0.13, -0.02]])
+    # uncoupled: the other hand as a fixed shared frame, every step's moments precomputed
+    fixed = [Frames.cat([shared, BimanualSystem.other_hand_frames(torch.as_tensor(xo[h]).expand(T, 3), 1)],
+                        dim="frames") for h in range(2)]
+    unc = [StepTPGMR([s], t, fixed[h], other_frame=None) for h, s in enumerate((system.right, system.left))]
     for n in (0, 17, 49):
         mean, cov = reg.regress(n, xo)
         for h, s in enumerate((system.right, system.left)):
-            fr = Frames.cat([shared[n:n + 1], BimanualSystem.other_hand_frames(torch.as_tensor(xo[h:h + 1]), 1)],
-                            dim="frames")
-            m_ref, c_ref = s.model.regress(t[n:n + 1], fr, [0], [1, 2, 3])
+            m_ref, c_ref = s.model.regress(t[n:n + 1], fixed[h][n:n + 1], [0], [1, 2, 3])
             np.testing.assert_allclose(mean[h], m_ref.detach().numpy()[0], atol=1e-12)
             np.testing.assert_allclose(cov[h], c_ref.detach().numpy()[0], atol=1e-14)
-        K, sK = stiffness_np(cov, np.array([50.0, 50.0]), np.array([200.0, 200.0]),
-                             np.array(system.right.precision_range[:1] + system.left.precision_range[:1]),
-                             np.array(system.right.precision_range[1:] + system.left.precision_range[1:]))
-        K_ref = stiffness_from_covariance(torch.as_tensor(cov[0]), 50.0, 200.0, system.right.precision_range)
-        np.testing.assert_allclose(K[0], K_ref.numpy(), rtol=1e-10)
-        np.testing.assert_allclose(sK[0] @ sK[0], K[0], rtol=1e-10)
+            m_u, c_u = unc[h].regress(n, None)
+            np.testing.assert_allclose(m_u[0], m_ref.detach().numpy()[0], atol=1e-12)
+            np.testing.assert_allclose(c_u[0], c_ref.detach().numpy()[0], atol=1e-14)
+
+
+def test_block_stiffness_equals_dynamics():
+    """The NumPy stiffness map of the control loop equals dynamics.stiffness_from_covariance
+    (log mapping) to 1e-12, inside and outside (clipped) the precision range."""
+    rng = np.random.default_rng(3)
+    k_min, k_max = np.array([200.0, 50.0]), np.array([800.0, 400.0])
+    lo, hi = np.array([1e2, 3e3]), np.array([1e5, 2e6])
+    stiff = BlockStiffness(k_min, k_max, lo, hi)
+    for _ in range(20):
+        Q, _ = np.linalg.qr(rng.standard_normal((2, 3, 3)))
+        w = 10.0 ** rng.uniform(-7, -1.5, (2, 3))                      # some eigenvalues clipped
+        cov = (Q * w[:, None, :]) @ Q.transpose(0, 2, 1)
+        K6, S6 = stiff(cov)
+        for h in range(2):
+            K_ref = stiffness_from_covariance(torch.as_tensor(cov[h]), k_min[h], k_max[h], (lo[h], hi[h])).numpy()
+            blk = slice(3 * h, 3 * h + 3)
+            np.testing.assert_allclose(K6[blk, blk], K_ref, rtol=0, atol=1e-12 * np.abs(K_ref).max())
+            np.testing.assert_allclose(S6[blk, blk] @ S6[blk, blk], K_ref, rtol=0, atol=1e-12 * np.abs(K_ref).max())
+        assert np.all(K6[:3, 3:] == 0) and np.all(S6[3:, :3] == 0)
+    with pytest.raises(ValueError, match="k_min"):
+        BlockStiffness(k_min, k_min / 2, lo, hi)
+
+
+def test_control_law_equals_reference():
+    """The loop's law (per-step TP-GMR, NumPy stiffness, stacked operational-space solve) gives
+    the torques of the plain formulas with the general functions (TPGMM.regress,
+    dynamics.stiffness_from_covariance, RobotSim.end_effector / mass_matrix /
+    inverse_dynamics) on the states of a recorded reproduction, to ~1e-12."""
+    from torch_tpgmm.sim import RobotSim
+    system = _toy_bimanual()
+    hands = (system.right, system.left)
+    T = 300
+    t = torch.as_tensor(1e-3 * np.arange(T) + 0.2)[:, None]
+    box = np.random.default_rng(4).uniform(0, 1, 3) + 0.1 * H.s_path(T)       # within the toy's boxes
+    shared = H.bimanual_frames(box, np.broadcast_to(np.eye(3), (T, 3, 3)))
+    reg = StepTPGMR(hands, t, shared, other_frame=-1)
+    sim = RobotSim("coman")
+    q0 = H.Q_READY
+    ctl = BimanualController(sim, hands)
+    run = ctl.run(reg, q0)
+    assert np.ptp(run.x, 0).max() > 0.01                                       # the hands moved
+    worst = 0.0
+    for n in range(0, T, 23):
+        q, qd = run.q[n], run.qd[n]
+        x, xd, xv, vv = (a[n].reshape(6) for a in (run.x, run.xd, run.x_ref, run.xd_ref))
+        tau = ctl.law(reg, n, q.tolist(), qd.tolist(), q, qd, x, xd, xv, vv, q0)[0]
+        # reference: the same law with the general functions
+        y, K, S = np.zeros(6), np.zeros((6, 6)), np.zeros((6, 6))
+        for h, s in enumerate(hands):
+            fr = Frames.cat([shared[n:n + 1], BimanualSystem.other_hand_frames(torch.as_tensor(run.x[n, 1 - h][None]), 1)],
+                            dim="frames")
+            m, c = s.model.regress(t[n:n + 1], fr, [0], [1, 2, 3])
+            Kh = stiffness_from_covariance(c[0].detach(), s.kP_min, s.kP_max, s.precision_range).numpy()
+            w, V = np.linalg.eigh(Kh)
+            blk = slice(3 * h, 3 * h + 3)
+            y[blk], K[blk, blk], S[blk, blk] = m.detach().numpy()[0], Kh, (V * np.sqrt(w)) @ V.T
+        av = K @ (y - xv) - np.repeat([s.kV for s in hands], 3) * vv
+        a6 = av + ctl.kr_scale * (K @ (xv - x)) + 2.0 * np.sqrt(ctl.kr_scale) * (S @ (vv - xd))
+        sim.reset(q, qd)
+        J = sim.end_effector(q, qd)[2][:, :3].reshape(6, sim.n)
+        M, bias = sim.mass_matrix(q), sim.inverse_dynamics(q, qd, np.zeros(sim.n))
+        tau0 = M @ (ctl.k_null * (q0 - q) - 2.0 * np.sqrt(ctl.k_null) * qd)
+        MinvJT = np.linalg.solve(M, J.T)
+        tau_ref = J.T @ np.linalg.solve(J @ MinvJT + 1e-8 * np.eye(6), a6 - MinvJT.T @ tau0) + tau0 + bias
+        worst = max(worst, float(np.abs(tau - tau_ref).max() / np.abs(tau_ref).max()))
+    sim.close()
+    assert worst < 1e-11, worst
 
 
 def test_step_tpgmr_wrong_frame_set():

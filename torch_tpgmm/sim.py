@@ -21,6 +21,7 @@ Controllers (torques ``tau (n,)``; ``g + c = ID(q, qd, 0)`` from PyBullet's inve
 """
 from __future__ import annotations
 
+import math
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -187,6 +188,29 @@ class RobotSim(ImpedanceControl):
             return np.array(v, dtype=np.float64)
         return np.asarray(v, dtype=np.float64)[self._q_of_dof]
 
+    def task_dynamics(self, q, qd) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The terms of a task-space controller at ``(q, qd)`` (n,) in one go, for control loops:
+        the end links' positional Jacobians at their origins stacked (3E, n) (rows
+        ``[v_1; ...; v_E]``), the joint-space inertia ``M(q)`` (n, n) and the bias
+        ``g(q) + c(q, qd) = ID(q, qd, 0)`` (n,), all in ``robot.joint_names`` order (the sim's
+        own state is not used). ``q``, ``qd``: lists of floats (fastest) or arrays."""
+        p, body, cid, z = self.p, self.body, self.cid, self._zeros_list
+        if self._same_order:
+            ql = q if type(q) is list else np.asarray(q, dtype=np.float64).tolist()
+            qdl = qd if type(qd) is list else np.asarray(qd, dtype=np.float64).tolist()
+        else:
+            ql, qdl = self._to_pb(q), self._to_pb(qd)
+        rows = ()
+        for li, loc in zip(self.ee_indices, self._ee_local):
+            rows += p.calculateJacobian(body, li, loc, ql, z, z, physicsClientId=cid)[0]
+        J = np.array(rows)
+        M = np.array(p.calculateMassMatrix(body, ql, physicsClientId=cid))
+        bias = np.array(p.calculateInverseDynamics(body, ql, qdl, z, physicsClientId=cid))
+        if not self._same_order:
+            o = self._q_of_dof
+            J, M, bias = J[:, o], M[np.ix_(o, o)], bias[o]
+        return J, M, bias
+
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
         """tau = M(q) qdd + c(q, qd) + g(q) from PyBullet (lists, not numpy: robots.md pitfall)."""
         return self._from_pb(self.p.calculateInverseDynamics(self.body, self._to_pb(q), self._to_pb(qd),
@@ -241,18 +265,19 @@ class RobotSim(ImpedanceControl):
         if tau.shape != (self.n,):
             raise ValueError(f"tau: expected shape ({self.n},) (one torque per joint of robot.joint_names), "
                              f"got {tau.shape}")
-        if not np.all(np.isfinite(tau)):
+        taul = tau.tolist()
+        if not math.isfinite(sum(taul)) and not np.all(np.isfinite(tau)):   # (a scalar check first: fast)
             raise ValueError("tau: contains NaN or Inf")
         if self.torque_noise > 0:
-            tau = tau + self.rng.normal(0.0, self.torque_noise, self.n)
+            taul = (tau + self.rng.normal(0.0, self.torque_noise, self.n)).tolist()
         for push in self.pushes:
             if push.t_start <= self.t < push.t_end:
                 li = self._lmap[push.link]
                 pos = (p.getLinkState(self.body, li, computeForwardKinematics=True, physicsClientId=self.cid)[4]
                        if li >= 0 else p.getBasePositionAndOrientation(self.body, physicsClientId=self.cid)[0])
                 p.applyExternalForce(self.body, li, push.force, pos, p.WORLD_FRAME, physicsClientId=self.cid)
-        p.setJointMotorControlArray(self.body, self.joint_indices, p.TORQUE_CONTROL,
-                                    forces=[float(x) for x in tau], physicsClientId=self.cid)
+        p.setJointMotorControlArray(self.body, self.joint_indices, p.TORQUE_CONTROL, forces=taul,
+                                    physicsClientId=self.cid)
         p.stepSimulation(physicsClientId=self.cid)
         self.t += self.dt
         self._step_count += 1

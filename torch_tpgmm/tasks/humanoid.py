@@ -308,32 +308,46 @@ def rest_hands(robot) -> np.ndarray:
     return robot.forward_kinematics(torch.as_tensor(Q_REST))[..., :3, 3].numpy()
 
 
-def tracking_demo_box(rng: np.random.Generator, n_visits: int = 7, move: float = 0.5, sweep: float = 1.6,
-                      dt: float = 1e-3) -> np.ndarray:
+def tracking_demo_box(rng: np.random.Generator, n_visits: int = 6, move: float = 0.5, sweep: float = 1.6,
+                      dt: float = 1e-3, x_amplitude: float = 0.1, z_amplitude: float = 0.04) -> np.ndarray:
     """The box of the tracking demonstration: it visits the robot's right (``y`` in
     [-0.38, -0.11]), the middle band ([-0.09, 0.09]) and its left ([0.11, 0.38]) in random
-    order (every zone at least twice for ``n_visits >= 6``), moving there in ``move`` s and
-    then slowly across the zone in ``sweep`` s (random direction, x and z drifting by a few
-    cm): positions (T, 3) every ``dt``."""
+    order, moving there in ``move`` s and then slowly across the zone in ``sweep`` s (random
+    direction): positions (T, 3) every ``dt``.
+
+    Balanced coverage (what makes the hand selection robust to the seed): the visits are
+    whole random permutations of the three zones (``n_visits`` is rounded up to a multiple
+    of 3, so every zone gets the same time), and during a sweep the box's ``x`` and ``z``
+    swing as ``0.5 +- x_amplitude cos(2 pi f_x u)``, ``0.05 +- z_amplitude cos(2 pi f_z u)``
+    (``u`` the sweep's progress, ``{f_x, f_z} = {2, 3}`` in random order, random signs and
+    +-10 % amplitudes). Whole cosine cycles are uncorrelated with ``u`` and with each other,
+    so every zone's data have the same ``x`` / ``z`` spread and no ``x``-``y`` tilt: the
+    three Gaussians of the K = 3 model then differ (to sampling) in ``y`` only and the
+    GMR weights switch where the zones meet, at the rule's band edges ``|y| = 0.1``. (With
+    a third visit of one zone and random straight sweeps, the zones' random ``x`` / ``z``
+    means and tilts moved the switch by up to 7 cm: 91 % hand-selection accuracy on seed 2.)"""
+    if n_visits < 3:
+        raise ValueError(f"n_visits: expected >= 3 (every zone once), got {n_visits}")
     # each zone reaches within 1 cm of the rule's band edges |y| = 0.1: the demonstration shows
     # where the rule switches (zones ending 3-4 cm short of it left the switch to the tails
     # of the Gaussians, 3 cm late)
     zones = np.array([[-0.38, -0.11], [-0.09, 0.09], [0.11, 0.38]])
-    order = list(rng.permutation(3)) + list(rng.permutation(3))
-    while len(order) < n_visits:
-        order.append(int(rng.integers(3)))
-    order = order[:n_visits]
+    order = [int(z) for _ in range(-(-n_visits // 3)) for z in rng.permutation(3)]
     n_move, n_sweep = int(round(move / dt)), int(round(sweep / dt))
     cur = np.array([0.5, 0.0, 0.05])
     segs = [np.repeat(cur[None], n_move // 2, 0)]
+    u = np.linspace(0, 1, n_sweep)
     for z in order:
-        ys = zones[int(z)][:: (1 if rng.random() < 0.5 else -1)]
-        a = np.array([0.5 + rng.uniform(-0.1, 0.1), ys[0], 0.05 + rng.uniform(-0.04, 0.04)])
-        b = np.array([0.5 + rng.uniform(-0.1, 0.1), ys[1], 0.05 + rng.uniform(-0.04, 0.04)])
+        ys = zones[z][:: (1 if rng.random() < 0.5 else -1)]
+        fx, fz = rng.permutation([2, 3])
+        ax = x_amplitude * rng.choice([-1.0, 1.0]) * rng.uniform(0.9, 1.1)
+        az = z_amplitude * rng.choice([-1.0, 1.0]) * rng.uniform(0.9, 1.1)
+        sweep_path = np.stack([0.5 + ax * np.cos(2 * np.pi * fx * u), ys[0] + (ys[1] - ys[0]) * u,
+                               0.05 + az * np.cos(2 * np.pi * fz * u)], -1)
         s = _smooth(np.linspace(0, 1, n_move))[:, None]
-        segs.append(cur + (a - cur) * s)
-        segs.append(a + (b - a) * np.linspace(0, 1, n_sweep)[:, None])
-        cur = b
+        segs.append(cur + (sweep_path[0] - cur) * s)
+        segs.append(sweep_path)
+        cur = sweep_path[-1]
     return np.concatenate(segs)
 
 
@@ -355,10 +369,18 @@ def tracking_teacher(robot, box: np.ndarray, dt: float = 1e-3, rng=None, wiggle:
 
 
 def learn_tracking(sim: RobotSim, box: np.ndarray, n_components: int = 3, kP: float = 400.0,
-                   seed: int = 0) -> tuple:
+                   seed: int = 0, kP_min: Optional[float] = None) -> tuple:
     """One continuous demonstration of the tracking skill (box path (T, 3) every ``sim.dt``),
     then a time-invariant SpringDamperSystem per hand on ``[o, y]`` (o = box position, D = 6)
-    with the torso as the only frame. Returns ((right, left) systems, Demonstration)."""
+    with the torso as the only frame. Returns ((right, left) systems, Demonstration).
+
+    Stiffness from the precision in ``[kP_min, 2 kP]`` with ``kP_min`` default ``kP`` (not the
+    systems' default ``kP / 2``): when the hands switch, the GMR covariance is the mixture's
+    (large: the two components' attractors are 20 cm apart), the stiffness drops to its
+    floor, and below the gain ``kP`` the attractors were computed with (3.15) the
+    overdamped spring (``kV = 2 sqrt(kP)``) lags them by ``~kV / K`` (0.2 s at ``kP / 2``): the
+    executed switch came 2-4 cm of box travel after the attractor's (hand selection 95.3 %
+    on seed 2 against 98.4 % with the floor at ``kP``)."""
     rng = np.random.default_rng(seed)
     targets = tracking_teacher(sim.robot, box, sim.dt)
     wig = _wiggle(rng, 0.002, len(box) * sim.dt)
@@ -392,7 +414,7 @@ def learn_tracking(sim: RobotSim, box: np.ndarray, n_components: int = 3, kP: fl
         else:
             model = TPGMM(n_components, 1, 6, dtype=X.dtype).fit(X, frames, init="kmeans", max_iter=200,
                                                                    reg_covar=1e-5, seed=seed)
-        system = SpringDamperSystem(model, n_inputs=3, kP=kP)
+        system = SpringDamperSystem(model, n_inputs=3, kP=kP, kP_min=kP if kP_min is None else kP_min)
         system.calibrate(o, frames)
         systems.append(system)
     return tuple(systems), demo

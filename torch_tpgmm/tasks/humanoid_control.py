@@ -27,10 +27,21 @@ the other hand's frame, hence the other hand's attractor (Fig. 3.11).
 precision of each component therefore does not depend on ``x_other`` and its mean is affine
 in it: ``mu_i(n, x_o) = m_i(n) + S_i(n) x_o`` (3.2)-(3.3). Everything else is known before
 the run (the box path is given), so :class:`StepTPGMR` precomputes, for all steps at once in
-one batched torch call, the conditional means, gains and covariances of every component, and
-the per-step work is a handful of small NumPy operations: the input residual and the GMR
-weights ``h_i`` (whose input mean moves with ``x_o``), the component means, and the moment-
-matched covariance (3.9). It equals ``TPGMM.regress`` to rounding (tests check it).
+one batched torch call, the conditional means, gains and covariances of every component, as
+one affine map per step: ``A[n] @ [1, x_o]`` gives the scaled input residuals and every
+component's ``[y_i, Sigma_c,i]`` of both hands. The per-step work is that product, the GMR
+weights ``h_i`` (a softmax over K on Python floats) and the moment matching (3.9), a dozen
+NumPy calls; it equals ``TPGMM.regress`` to rounding (tests check it). Without the other-hand
+frame (tracking) nothing depends on the state and every step's moments are computed before
+the loop.
+
+**Per step in the loop** (``BimanualController.run``): one ``getJointStates``, one
+``getLinkStates``, :meth:`BimanualController.law` (TP-GMR, :class:`BlockStiffness`, the
+virtual systems, ``RobotSim.task_dynamics``: both Jacobians, ``M``, ``g + c``; two LAPACK
+``dposv``), ``RobotSim.step``. ``bench/bench_humanoid.py`` measures it (~200 us CPU per step
+on the shared 2-core machine, >= 5x real time) and
+``tests/test_humanoid.py::test_control_law_equals_reference`` checks the torques against the
+plain formulas with the general functions.
 
 Shapes: ``T`` steps, ``H = 2`` hands in ``robot.end_links`` order (``RHand``, ``LHand``),
 ``K`` components, ``Di`` input dims, ``d = 3`` output dims.
@@ -38,16 +49,23 @@ Shapes: ``T`` steps, ``H = 2`` hands in ``robot.end_links`` order (``RHand``, ``
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import List, Optional, Sequence
 
 import numpy as np
 import torch
 
+from scipy.linalg import lapack as _LAPACK
+
 from ..dynamics import SpringDamperSystem
 from ..frames import Frames
+from ..impedance import _spd_solve
 
-__all__ = ["StepTPGMR", "HumanoidRun", "BimanualController", "Broom", "SimulationError",
+_IDENTITY_QUAT = [0.0, 0.0, 0.0, 1.0]
+_exp = math.exp
+
+__all__ = ["StepTPGMR", "BlockStiffness", "HumanoidRun", "BimanualController", "Broom", "SimulationError",
            "arm_dofs"]
 
 
@@ -116,18 +134,47 @@ class StepTPGMR:
         self.coupled = other_frame is not None
         parts = [self._precompute(s, inputs, shared, other_frame) for s in systems]
         stack = lambda i: np.ascontiguousarray(np.stack([p[i] for p in parts], 1))  # noqa: E731  (T, H, ...)
-        self.c, self.e0, self.E, self.y0, self.G, self.Sc = (stack(i) for i in range(6))
-        H, W = self.n_hands, Di + d
-        self.ey0 = np.ascontiguousarray(np.concatenate([self.e0, self.y0], -1))          # (T, H, K, Di + d)
-        self.EG = np.ascontiguousarray(np.concatenate([-self.E, self.G], -2))            # (T, H, K, Di + d, d)
-        # the same gains block-diagonal over the hands: [e; y] of all hands = ey0 + EGb x_o
-        # in one 2-D matrix-vector product per step (batched 3-D matmuls cost more calls' worth)
-        self.ey0_flat = self.ey0.reshape(T, H * K * W)
-        self.EGb = np.zeros((T, H, K * W, H, d))
+        c, e0, E, y0, G, Sc = (stack(i) for i in range(6))
+        H = self.n_hands
+        # One affine map per step, v = A[n] @ [1, x_o(0), ..., x_o(H-1)], gives every hand's
+        # scaled input residuals e / sqrt(2) (rows (H, K, Di)) and, per component, its
+        # conditional mean and covariance [y (d), Sigma_c (d * d)] (rows (H, K, d + d d)); hand
+        # h's rows depend on x_o(h) only (block structure), Sigma_c is constant (column 0).
+        self._n_e, W = H * K * Di, d + d * d
+        r2 = math.sqrt(0.5)
+        A = np.zeros((T, H, K, Di + W, 1 + H * d))
+        A[..., :Di, 0], A[..., Di:Di + d, 0] = r2 * e0, y0
+        A[..., Di + d:, 0] = Sc.reshape(T, H, K, d * d)
         for h in range(H):
-            self.EGb[:, h, :, h, :] = self.EG[:, h].reshape(T, K * W, d)
-        self.EGb = self.EGb.reshape(T, H * K * W, H * d)
-        self.Sc_flat = np.ascontiguousarray(self.Sc.reshape(T, H, K, d * d))
+            A[:, h, :, :Di, 1 + h * d:1 + (h + 1) * d] = -r2 * E[:, h]
+            A[:, h, :, Di:Di + d, 1 + h * d:1 + (h + 1) * d] = G[:, h]
+        self.c = c                                                                     # (T, H, K)
+        A = np.concatenate([A[..., :Di, :].reshape(T, self._n_e, -1),
+                            A[..., Di:, :].reshape(T, H * K * W, -1)], 1)               # (T, R, 1 + H d)
+        self._dims = (H, K, Di, d, self._n_e)
+        if self.coupled:
+            self.A = np.ascontiguousarray(A)
+            self._z = np.ones(1 + H * d)
+        else:   # nothing depends on the state: every step's moments at once, vectorised
+            self.A = None
+            self._mean, self._cov = self._moments(c, A[..., 0])
+
+    def _moments(self, c: np.ndarray, v: np.ndarray):
+        """GMR moments (3.8)-(3.9) of N steps from ``c (N, H, K)`` and the affine map's output
+        ``v (N, R)``: weights ``h_i ∝ exp(c_i - |e_i|^2 / 2)`` (softmax over K), means
+        ``sum_i h_i y_i`` (N, H, d), covariances ``sum_i h_i (Sigma_c,i + (y_i - mean)(y_i - mean)^T)``
+        (N, H, d, d)."""
+        N, (H, K, Di, d, ne) = v.shape[0], self._dims
+        ee = v[:, :ne] * v[:, :ne]
+        lh = c - (ee.reshape(N, H, K) if Di == 1 else ee.reshape(N, H, K, Di).sum(-1))  # (N, H, K)
+        h = np.exp(lh - lh.max(-1, keepdims=True))
+        h /= h.sum(-1, keepdims=True)
+        hv = h.reshape(N, H, 1, K)
+        W = v[:, ne:].reshape(N, H, K, d + d * d)                                       # [y, Sigma_c]
+        r = hv @ W                                                                      # (N, H, 1, d + d d)
+        dy = W[..., :d] - r[..., :d]                                                    # (N, H, K, d)
+        cov = r[:, :, 0, d:].reshape(N, H, d, d) + (dy.swapaxes(-1, -2) * hv) @ dy
+        return r[:, :, 0, :d], cov
 
     @torch.no_grad()
     def _precompute(self, system: SpringDamperSystem, inputs, shared, other_frame):
@@ -171,73 +218,74 @@ class StepTPGMR:
         return tuple(v.detach().cpu().numpy().astype(np.float64) for v in (c, e0, E, y0, G, 0.5 * (Sc + Sc.transpose(-1, -2))))
 
     def regress(self, n: int, x_other: np.ndarray):
-        """Mean (H, d) and moment-matched covariance (H, d, d) (3.8)-(3.9) at step ``n``."""
-        Di, H, K, d = self.n_inputs, self.n_hands, self.n_components, self.n_outputs
-        if self.coupled:   # [e; y] = [e0; y0] + [-E; G] x_o, all hands in one product
-            ey = (self.ey0_flat[n] + self.EGb[n] @ x_other.reshape(-1)).reshape(H, K, Di + d)
-            e, y = ey[..., :Di], ey[..., Di:]
-        else:
-            e, y = self.e0[n], self.y0[n]
-        lh = self.c[n] - 0.5 * (e * e).sum(-1)                                          # (H, K)
-        h = np.exp(lh - lh.max(-1, keepdims=True))
-        h /= h.sum(-1, keepdims=True)
-        hv = h[:, None, :]
-        mean = (hv @ y)[:, 0]                                                           # (H, d)
-        dy = y - mean[:, None, :]
-        cov = (hv @ self.Sc_flat[n])[:, 0].reshape(H, d, d) + (dy.transpose(0, 2, 1) * hv) @ dy
-        return mean, cov
-
-
-from scipy.linalg import lapack as _LAPACK  # noqa: E402
+        """Mean (H, d) and moment-matched covariance (H, d, d) (3.8)-(3.9) at step ``n``;
+        ``x_other (H, d)``, row h the hand serving as hand h's frame (ignored when uncoupled)."""
+        if self.A is None:
+            return self._mean[n], self._cov[n]
+        # :meth:`_moments` for one step, with the K-softmax on Python floats (fewer calls)
+        H, K, Di, d, ne = self._dims
+        z = self._z
+        z[1:] = x_other.reshape(-1)
+        v = self.A[n] @ z
+        ee = v[:ne] * v[:ne]
+        lh = (self.c[n] - (ee.reshape(H, K) if Di == 1 else ee.reshape(H, K, Di).sum(-1))).tolist()
+        rows = []
+        for row in lh:
+            m = max(row)
+            ex = [_exp(a - m) for a in row]
+            tot = sum(ex)
+            rows.append([b / tot for b in ex])
+        hv = np.array(rows).reshape(H, 1, K)
+        W = v[ne:].reshape(H, K, d + d * d)                                           # [y, Sigma_c]
+        r = hv @ W                                                                    # (H, 1, d + d d)
+        dy = W[..., :d] - r[..., :d]
+        return r[:, 0, :d], r[:, 0, d:].reshape(H, d, d) + (dy.swapaxes(-1, -2) * hv) @ dy
 
 
 class BlockStiffness:
-    """``dynamics.stiffness_from_covariance`` (log mapping) in NumPy for one step of H hands,
-    as one block-diagonal (H d, H d) matrix (the impedance then works on the stacked (H d,)
-    vectors with 2-D products). Per-hand bounds ``k_min, k_max, lo, hi`` (H,) with ``lo < hi``
-    (a constant stiffness: ``k_min = k_max``). The precision has the eigenvectors of ``cov``
-    and eigenvalues ``1 / w``; ``s = clip((log(1/w) - log lo) / (log hi - log lo), 0, 1)``,
+    """The stiffness map of ``dynamics.stiffness_from_covariance`` (``mapping="log"``) in NumPy,
+    for one step of H hands at once, as block-diagonal (H d, H d) matrices (the impedance then
+    works on the stacked (H d,) vectors with 2-D products). It stays beside the torch map for
+    speed only (one control step: ~15 us here against ~200 us for the torch call);
+    ``tests/test_humanoid.py::test_block_stiffness_equals_dynamics`` checks it equals
+    ``dynamics.stiffness_from_covariance`` to 1e-12 (relative).
+
+    Per-hand bounds ``k_min, k_max, lo, hi`` (H,) with ``lo < hi`` (a constant stiffness:
+    ``k_min = k_max``). The precision has the eigenvectors of ``cov`` and eigenvalues
+    ``1 / w``; ``s = clip((log(1/w) - log lo) / (log hi - log lo), 0, 1)``,
     ``k = k_min (k_max / k_min)^s``; ``K = V diag(k) V^T``, ``sqrtm(K) = V diag(sqrt k) V^T``.
     One LAPACK ``dsyev`` per hand (``np.linalg.eigh`` costs about twice as much on 3 x 3)."""
 
     def __init__(self, k_min, k_max, lo, hi, d: int = 3):
         k_min, k_max, lo, hi = (np.asarray(v, dtype=np.float64) for v in (k_min, k_max, lo, hi))
+        if k_min.ndim != 1 or not (k_min.shape == k_max.shape == lo.shape == hi.shape):
+            raise ValueError("k_min, k_max, lo, hi: expected (H,) each")
+        if not (np.all(k_min > 0) and np.all(k_max >= k_min) and np.all(lo > 0) and np.all(hi > lo)):
+            raise ValueError("k_min, k_max, lo, hi: expected 0 < k_min <= k_max and 0 < lo < hi")
         self.n_hands, self.d = len(k_min), d
         rep = lambda v: np.repeat(v, d)  # noqa: E731
-        self.log_lo, self.inv_span = rep(np.log(lo)), rep(1.0 / (np.log(hi) - np.log(lo)))
-        self.k_min, self.log_ratio = rep(k_min), rep(np.log(k_max / k_min))
+        # s = log(w) a + b (clipped), log k = log k_min + s log(k_max / k_min); sqrt: halves
+        self._a, self._b = rep(-1.0 / (np.log(hi) - np.log(lo))), rep(-np.log(lo) / (np.log(hi) - np.log(lo)))
+        self._log_ratio = rep(np.log(k_max / k_min)) * np.array([[1.0], [0.5]])         # (2, H d)
+        self._k_min = np.stack([rep(k_min), rep(np.sqrt(k_min))])                       # (2, H d)
         self._V = np.zeros((self.n_hands * d, self.n_hands * d))
+        self._Vt = self._V.T                                                            # a view: follows _V
         self._w = np.empty(self.n_hands * d)
+        self._blocks = [(slice(h * d, (h + 1) * d), h) for h in range(self.n_hands)]
 
     def __call__(self, cov: np.ndarray):
         """cov (H, d, d) -> K (H d, H d), sqrtm(K) (H d, H d), block-diagonal."""
-        V, w, d = self._V, self._w, self.d
-        for h in range(self.n_hands):
-            wh, Vh, info = _LAPACK.dsyev(cov[h])
+        V, w, syev = self._V, self._w, _LAPACK.dsyev
+        for sl, h in self._blocks:
+            wh, Vh, info = syev(cov[h])
             if info != 0 or not wh[0] > 0:
                 raise SimulationError(f"covariance: hand {h} not positive definite (eigenvalues {wh})")
-            V[h * d:(h + 1) * d, h * d:(h + 1) * d] = Vh
-            w[h * d:(h + 1) * d] = wh
-        s = np.minimum(np.maximum((-np.log(w) - self.log_lo) * self.inv_span, 0.0), 1.0)
-        k = self.k_min * np.exp(self.log_ratio * s)
-        Vt = V.T
-        return (V * k) @ Vt, (V * np.sqrt(k)) @ Vt
-
-
-def stiffness_np(cov: np.ndarray, k_min: np.ndarray, k_max: np.ndarray, lo: np.ndarray, hi: np.ndarray):
-    """:class:`BlockStiffness` per hand: cov (H, d, d), bounds (H,) -> K (H, d, d), sqrtm(K) (H, d, d)."""
-    H, d = cov.shape[0], cov.shape[-1]
-    K6, S6 = BlockStiffness(k_min, k_max, lo, hi, d)(cov)
-    blocks = lambda M: np.stack([M[h * d:(h + 1) * d, h * d:(h + 1) * d] for h in range(H)])  # noqa: E731
-    return blocks(K6), blocks(S6)
-
-
-def _spd_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """A X = B for a symmetric positive definite A (LAPACK dposv: one Cholesky)."""
-    _, x, info = _LAPACK.dposv(A, B)
-    if info != 0:
-        raise SimulationError(f"impedance: matrix not positive definite (LAPACK info {info})")
-    return x
+            V[sl, sl] = Vh
+            w[sl] = wh
+        s = np.minimum(np.maximum(np.log(w) * self._a + self._b, 0.0), 1.0)
+        k = self._k_min * np.exp(self._log_ratio * s)                                   # (2, H d): k, sqrt k
+        KS = (V * k[:, None, :]) @ self._Vt
+        return KS[0], KS[1]
 
 
 # ----------------------------------------------------------------------------------------
@@ -373,8 +421,6 @@ class BimanualController:
         self.kr_scale, self.k_null = float(kr_scale), float(k_null)
         self.dofs = arm_dofs(sim.robot.joint_names)
         self._eps6 = 1e-8 * np.eye(6)
-        self._origin = [0.0, 0.0, 0.0]
-        self._identity_quat = [0.0, 0.0, 0.0, 1.0]
         self._d_null = 2.0 * math.sqrt(self.k_null)
         s = self.systems
         self.kV = np.array([x.kV for x in s])
@@ -385,6 +431,9 @@ class BimanualController:
         self.lo = np.array([1.0 if c else x.precision_range[0] for x, c in zip(s, const)])
         self.hi = np.array([2.0 if c else max(x.precision_range[1], x.precision_range[0] * (1 + 1e-12))
                             for x, c in zip(s, const)])
+        self._stiffness = BlockStiffness(self.k_min, self.k_max, self.lo, self.hi)
+        self._kV6 = np.repeat(self.kV, 3)
+        self._dr = 2.0 * math.sqrt(self.kr_scale)                  # K_r = kr K^P, D_r = 2 sqrtm(K_r)
 
     def hands(self):
         """Executed hand positions (2, 3) and velocities (2, 3) from PyBullet."""
@@ -398,40 +447,52 @@ class BimanualController:
         docstring): one 8-DOF operational-space solve on the stacked (6, n) Jacobian of both
         hands (the arms' blocks are decoupled, so this equals two per-arm solves, with fewer
         calls); returns (tau, J)."""
-        sim = self.sim
-        ql = sim._to_pb(q)
-        return self._torques(ql, sim._to_pb(qd), np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64),
-                             np.asarray(a_des, dtype=np.float64).reshape(6), np.asarray(q_rest, dtype=np.float64))
+        q, qd = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
+        return self._torques(q.tolist(), qd.tolist(), q, qd, np.asarray(a_des, dtype=np.float64).reshape(6),
+                             np.asarray(q_rest, dtype=np.float64))
 
     def _torques(self, ql: list, qdl: list, q, qd, a6, q_rest):
-        """:meth:`torques` on PyBullet-ordered lists ``ql, qdl`` and arrays ``q, qd (n,)``, ``a6 (6,)``."""
-        sim = self.sim
-        p, cid, body, z = sim.p, sim.cid, sim.body, sim._zeros_list
-        J = np.array(p.calculateJacobian(body, sim.ee_indices[0], self._origin, ql, z, z, physicsClientId=cid)[0]
-                     + p.calculateJacobian(body, sim.ee_indices[1], self._origin, ql, z, z, physicsClientId=cid)[0])
-        M = np.array(p.calculateMassMatrix(body, ql, physicsClientId=cid))
-        bias = np.array(p.calculateInverseDynamics(body, ql, qdl, z, physicsClientId=cid))   # g(q) + c(q, q')
-        if not sim._same_order:
-            J, M, bias = J[:, sim._q_of_dof], M[np.ix_(sim._q_of_dof, sim._q_of_dof)], bias[sim._q_of_dof]
+        """:meth:`torques` on lists ``ql, qdl`` and arrays ``q, qd (n,)`` (``robot.joint_names``
+        order), ``a6 (6,)``."""
+        J, M, bias = self.sim.task_dynamics(ql, qdl)                              # (6, n), (n, n), g + c
         tau0 = M @ (self.k_null * (q_rest - q) - self._d_null * qd)
         MinvJT = _spd_solve(M, J.T)                                               # (n, 6)
         F = _spd_solve(J @ MinvJT + self._eps6, a6 - MinvJT.T @ tau0)
         return J.T @ F + tau0 + bias, J
 
+    def law(self, regressor: StepTPGMR, n: int, ql: list, qdl: list, q, qd, x, xd, xv, vv, q_rest):
+        """The control law of step ``n`` (module docstring, items 1-4) at the measured state:
+        joints ``ql, qdl`` (lists) and ``q, qd`` (n,) arrays (``robot.joint_names`` order), hands
+        ``x, xd`` (6,) stacked (right, left), virtual systems ``xv, vv`` (6,), posture ``q_rest``.
+        Returns torques ``tau (n,)``, the virtual acceleration ``av (6,)`` of (3.15), the
+        attractor ``y (6,)``, covariance (2, 3, 3) and stiffness ``K^P`` (6, 6) (block-diagonal).
+        A pure function of its arguments (PyBullet's dynamics calls take the state as input)."""
+        y, cov = regressor.regress(n, x.reshape(2, 3)[::-1])        # (3.8)-(3.9), other hand's frame
+        y = y.reshape(6)
+        Kp, sqrtKp = self._stiffness(cov)                          # (6, 6) block-diagonal
+        av = Kp @ (y - xv) - self._kV6 * vv                                       # (3.15)
+        a6 = av + self.kr_scale * (Kp @ (xv - x)) + self._dr * (sqrtKp @ (vv - xd))
+        tau, _ = self._torques(ql, qdl, q, qd, a6, q_rest)
+        return tau, av, y, cov, Kp
+
     def run(self, regressor: StepTPGMR, q0, q_rest=None, box_path: Optional[np.ndarray] = None,
             broom_floor_z: Optional[float] = None, record_every: int = 1) -> HumanoidRun:
         """Run ``regressor.n_steps`` steps from rest at ``q0`` (n,). ``box_path (T, 3)`` moves
         the tracked object "box" (if the sim has one) for the pictures; ``broom_floor_z``
-        attaches a :class:`Broom`. Pushes registered with ``sim.add_push`` act during the run.
-        Raises :class:`SimulationError` on a NaN state or torque, or a lost constraint.
+        attaches a :class:`Broom`. Pushes registered with ``sim.add_push`` act during the run
+        (``RobotSim.step`` applies them, with the torque noise). Raises
+        :class:`SimulationError` on a NaN state or torque, or a lost constraint.
 
-        The loop calls PyBullet directly (one ``getJointStates``, one ``getLinkStates``, the
-        dynamics calls on lists, one ``setJointMotorControlArray``, ``stepSimulation``) and does
-        what ``RobotSim.step`` does (torque noise, pushes, ``sim.t``); both hands' vectors are
-        stacked (6,) with block-diagonal (6, 6) stiffness and damping."""
+        Per step: one ``getJointStates``, one ``getLinkStates``, :meth:`law` (TP-GMR, stiffness,
+        the virtual systems and ``RobotSim.task_dynamics``), ``RobotSim.step``; both hands'
+        vectors are stacked (6,) with block-diagonal (6, 6) stiffness and damping. ``timing``
+        holds the wall time (``time.perf_counter``) of the two parts: ``control_s`` (state
+        read-out and :meth:`law`) and ``record_and_step_s`` (records, box, ``RobotSim.step``)."""
         sim = self.sim
         if regressor.n_hands != 2 or regressor.n_outputs != 3:
             raise ValueError("regressor: expected two hands with 3 outputs")
+        if record_every < 1:
+            raise ValueError(f"record_every: expected >= 1, got {record_every}")
         T = regressor.n_steps
         if box_path is not None:
             box_path = np.asarray(box_path, dtype=np.float64)
@@ -441,7 +502,6 @@ class BimanualController:
         q_rest = np.asarray(q0 if q_rest is None else q_rest, dtype=np.float64)
         broom = Broom.attach(sim, broom_floor_z) if broom_floor_z is not None else None
         p, cid, body, jidx, ee = sim.p, sim.cid, sim.body, sim.joint_indices, sim.ee_indices
-        pb_order = None if sim._same_order else sim._dof_order
         x, _ = self.hands()
         xv, vv = x.reshape(6).copy(), np.zeros(6)                  # virtual systems (3.15), stacked
         dt = sim.dt
@@ -453,35 +513,22 @@ class BimanualController:
         r_q, r_qd, r_x, r_xd, r_xv, r_vv, r_y, r_cov, r_K = (rec[k] for k in keys)
         tt = np.empty(n_rec)
         brooms = np.empty((n_rec, 3, 3)) if broom is not None else None
-        stiff = BlockStiffness(self.k_min, self.k_max, self.lo, self.hi)
-        kV6 = np.repeat(self.kV, 3)
-        kr, dr = self.kr_scale, 2.0 * math.sqrt(self.kr_scale)             # K_r = kr K^P, D_r = 2 sqrtm(K_r)
-        swap = [3, 4, 5, 0, 1, 2]                                          # the other hand's position
-        pushes = [(sim._lmap[u.link], u) for u in sim.pushes]
-        noise = sim.torque_noise
-        t_gmr = t_ctl = t_sim = 0.0
-        clock = __import__("time").perf_counter
-        has_box = box_path is not None and "box" in sim.objects
-        box_id = sim.objects.get("box")
+        law, step, isfinite = self.law, sim.step, math.isfinite
+        t_gmr = t_sim = 0.0
+        clock = time.perf_counter                                  # (thread_time costs ~1 us a call)
+        box_id = sim.objects.get("box") if box_path is not None else None
+        box_list = box_path.tolist() if box_id is not None else None
         for n in range(T):
             c0 = clock()
             js = p.getJointStates(body, jidx, physicsClientId=cid)
             ls = p.getLinkStates(body, ee, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=cid)
             ql, qdl = [s[0] for s in js], [s[1] for s in js]
-            q, qd = np.array(ql), np.array(qdl)
             x, xd = np.array(ls[0][4] + ls[1][4]), np.array(ls[0][6] + ls[1][6])      # (6,)
-            if not math.isfinite(sum(ql) + sum(qdl) + x.sum()):                     # one scalar check
+            if not isfinite(sum(ql) + sum(qdl) + sum(ls[0][4]) + sum(ls[1][4])):    # one scalar check
                 raise SimulationError(f"simulation step failed at t = {sim.t:.3f} s: non-finite state")
-            if pb_order is not None:
-                ql, qdl = q[pb_order].tolist(), qd[pb_order].tolist()
-            y, cov = regressor.regress(n, x[swap])                   # (3.8)-(3.9), other hand's frame
-            y = y.reshape(6)
-            Kp, sqrtKp = stiff(cov)                                  # (6, 6) block-diagonal
+            q, qd = np.array(ql), np.array(qdl)
+            tau, av, y, cov, Kp = law(regressor, n, ql, qdl, q, qd, x, xd, xv, vv, q_rest)
             c1 = clock()
-            av = Kp @ (y - xv) - kV6 * vv                                        # (3.15)
-            a6 = av + kr * (Kp @ (xv - x)) + dr * (sqrtKp @ (vv - xd))
-            tau, _ = self._torques(ql, qdl, q, qd, a6, q_rest)
-            c2 = clock()
             if n % record_every == 0:
                 i = n // record_every
                 tt[i] = sim.t
@@ -489,31 +536,18 @@ class BimanualController:
                 r_K[i, 0], r_K[i, 1] = Kp[:3, :3], Kp[3:, 3:]
                 if broom is not None:
                     brooms[i] = broom.check(sim, x.reshape(2, 3), sim.t)
-            if has_box:
-                p.resetBasePositionAndOrientation(box_id, box_path[n].tolist(), self._identity_quat,
-                                                  physicsClientId=cid)
-            if noise > 0:
-                tau = tau + sim.rng.normal(0.0, noise, sim.n)
-            for li, u in pushes:                                     # as RobotSim.step
-                if u.t_start <= sim.t < u.t_end:
-                    pos = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)[4] \
-                        if li >= 0 else p.getBasePositionAndOrientation(body, physicsClientId=cid)[0]
-                    p.applyExternalForce(body, li, u.force, pos, p.WORLD_FRAME, physicsClientId=cid)
-            taul = tau.tolist()                                    # joint_indices order = q order
-            if not math.isfinite(sum(taul)):
-                raise SimulationError(f"impedance: non-finite torque at t = {sim.t:.3f} s")
-            p.setJointMotorControlArray(body, jidx, p.TORQUE_CONTROL, forces=taul, physicsClientId=cid)
-            p.stepSimulation(physicsClientId=cid)
-            sim.t += dt
-            sim._step_count += 1
+            if box_id is not None:
+                p.resetBasePositionAndOrientation(box_id, box_list[n], _IDENTITY_QUAT, physicsClientId=cid)
+            try:
+                step(tau)                                          # + torque noise and pushes
+            except ValueError as err:
+                raise SimulationError(f"impedance: non-finite torque at t = {sim.t:.3f} s") from err
             vv = vv + dt * av                                          # semi-implicit Euler of (3.15)
             xv = xv + dt * vv
-            c3 = clock()
+            c2 = clock()
             t_gmr += c1 - c0
-            t_ctl += c2 - c1
-            t_sim += c3 - c2
+            t_sim += c2 - c1
         for k in ("x", "xd", "x_ref", "xd_ref", "attractor"):
             rec[k] = rec[k].reshape(n_rec, 2, 3)
         return HumanoidRun(t=tt, inputs=regressor.inputs[::record_every], broom=brooms,
-                           timing=dict(tpgmr_and_state_s=t_gmr, impedance_s=t_ctl, pybullet_step_s=t_sim, steps=T),
-                           **rec)
+                           timing=dict(control_s=t_gmr, record_and_step_s=t_sim, steps=T), **rec)
