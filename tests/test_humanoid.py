@@ -6,10 +6,8 @@ against ``TPGMM.regress``, the per-direction frame importance, and the bad-input
 """
 from __future__ import annotations
 
+import functools
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,17 +20,19 @@ from torch_tpgmm.tasks import humanoid as H
 from torch_tpgmm.tasks.humanoid_control import BimanualController, BlockStiffness, Broom, SimulationError, StepTPGMR
 from torch_tpgmm.dynamics import stiffness_from_covariance
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
+    """One ``--quick`` run of the experiment's command line, in this process (its ``main``: the
+    flags and the output contract are the same; no second interpreter and imports)."""
+    from torch_tpgmm.experiments.humanoid import main
     out = tmp_path_factory.mktemp("humanoid")
-    env = dict(__import__("os").environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1",
-               PYTHONPATH=str(ROOT) + __import__("os").pathsep + __import__("os").environ.get("PYTHONPATH", ""))
-    proc = subprocess.run([sys.executable, "-m", "torch_tpgmm.experiments.humanoid", "--out", str(out), "--quick"],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    threads = torch.get_num_threads()
+    try:
+        assert main(["--out", str(out), "--quick"]) == 0
+    finally:
+        torch.set_num_threads(threads)
     return out, json.loads((out / "metrics.json").read_text())
 
 
@@ -76,6 +76,7 @@ def test_acceptance(quick_run):
 
 
 # ---------------------------------------------------------------------------- units
+@functools.lru_cache(maxsize=None)
 def _toy_bimanual(seed=0):
     """A small time-driven bimanual model in 3-D (torso, box, other hand), fitted directly."""
     g = torch.Generator().manual_seed(seed)

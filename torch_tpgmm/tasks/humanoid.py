@@ -112,10 +112,13 @@ def _wiggle(rng: np.random.Generator, amplitude: float, duration: float, n: int 
     """Smooth human-like deviation t -> (2, 3): a few low-frequency sines per hand and axis,
     vanishing (with their first three derivatives) at t = 0 and t = duration."""
     a = amplitude * rng.standard_normal((n, 2, 3)) / np.arange(1, n + 1)[:, None, None]
+    a2, freq = a.reshape(n, 6), np.pi * np.arange(1, n + 1)
 
-    def f(t):
-        u = np.clip(t / duration, 0.0, 1.0)
-        return np.einsum("kej,k->ej", a, np.sin(np.pi * np.arange(1, n + 1) * u) ** 4)
+    def f(t):   # a scalar t (the teachers call it every 1 ms step: a few calls) or an array (...)
+        if np.ndim(t) == 0:
+            return ((np.sin(freq * min(max(t / duration, 0.0), 1.0)) ** 4) @ a2).reshape(2, 3)
+        u = np.clip(np.asarray(t, dtype=np.float64) / duration, 0.0, 1.0)
+        return ((np.sin(freq * u[..., None]) ** 4) @ a2).reshape(u.shape + (2, 3))
     return f
 
 
@@ -364,7 +367,7 @@ def tracking_teacher(robot, box: np.ndarray, dt: float = 1e-3, rng=None, wiggle:
     act = _teacher_switch(tracking_rule(box), dt)[..., None]
     tgt = act * pointing_targets(box) + (1 - act) * rest_hands(robot)
     if rng is not None:
-        tgt = tgt + _wiggle(rng, wiggle, len(box) * dt)(dt * np.arange(len(box))[:, None, None]).squeeze()
+        tgt = tgt + _wiggle(rng, wiggle, len(box) * dt)(dt * np.arange(len(box)))
     return tgt
 
 

@@ -505,12 +505,12 @@ class BimanualController:
         x, _ = self.hands()
         xv, vv = x.reshape(6).copy(), np.zeros(6)                  # virtual systems (3.15), stacked
         dt = sim.dt
-        keys = ("q", "qd", "x", "xd", "x_ref", "xd_ref", "attractor", "covariance", "stiffness")
-        n_rec = (T + record_every - 1) // record_every
-        shapes = dict(q=(sim.n,), qd=(sim.n,), x=(6,), xd=(6,), x_ref=(6,), xd_ref=(6,), attractor=(6,),
-                      covariance=(2, 3, 3), stiffness=(2, 3, 3))
+        keys = ("x_ref", "xd_ref", "attractor", "covariance", "stiffness")
+        n_rec, nq = (T + record_every - 1) // record_every, sim.n
+        shapes = dict(x_ref=(6,), xd_ref=(6,), attractor=(6,), covariance=(2, 3, 3), stiffness=(2, 3, 3))
         rec = {k: np.empty((n_rec,) + shapes[k]) for k in keys}
-        r_q, r_qd, r_x, r_xd, r_xv, r_vv, r_y, r_cov, r_K = (rec[k] for k in keys)
+        r_xv, r_vv, r_y, r_cov, r_K = (rec[k] for k in keys)
+        r_state = np.empty((n_rec, 2 * nq + 12))                   # [q, qd, x, xd] per recorded step
         tt = np.empty(n_rec)
         brooms = np.empty((n_rec, 3, 3)) if broom is not None else None
         law, step, isfinite = self.law, sim.step, math.isfinite
@@ -523,16 +523,17 @@ class BimanualController:
             js = p.getJointStates(body, jidx, physicsClientId=cid)
             ls = p.getLinkStates(body, ee, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=cid)
             ql, qdl = [s[0] for s in js], [s[1] for s in js]
-            x, xd = np.array(ls[0][4] + ls[1][4]), np.array(ls[0][6] + ls[1][6])      # (6,)
-            if not isfinite(sum(ql) + sum(qdl) + sum(ls[0][4]) + sum(ls[1][4])):    # one scalar check
+            hands = ls[0][4] + ls[1][4] + ls[0][6] + ls[1][6]
+            if not isfinite(sum(ql) + sum(qdl) + sum(hands)):                        # one scalar check
                 raise SimulationError(f"simulation step failed at t = {sim.t:.3f} s: non-finite state")
-            q, qd = np.array(ql), np.array(qdl)
+            state = np.array(ql + qdl + list(hands))                 # [q, qd, x (6,), xd (6,)]: one array
+            q, qd, x, xd = state[:nq], state[nq:2 * nq], state[2 * nq:2 * nq + 6], state[2 * nq + 6:]
             tau, av, y, cov, Kp = law(regressor, n, ql, qdl, q, qd, x, xd, xv, vv, q_rest)
             c1 = clock()
             if n % record_every == 0:
                 i = n // record_every
                 tt[i] = sim.t
-                r_q[i], r_qd[i], r_x[i], r_xd[i], r_xv[i], r_vv[i], r_y[i], r_cov[i] = q, qd, x, xd, xv, vv, y, cov
+                r_state[i], r_xv[i], r_vv[i], r_y[i], r_cov[i] = state, xv, vv, y, cov
                 r_K[i, 0], r_K[i, 1] = Kp[:3, :3], Kp[3:, 3:]
                 if broom is not None:
                     brooms[i] = broom.check(sim, x.reshape(2, 3), sim.t)
@@ -547,7 +548,10 @@ class BimanualController:
             c2 = clock()
             t_gmr += c1 - c0
             t_sim += c2 - c1
+        rec.update(q=r_state[:, :nq], qd=r_state[:, nq:2 * nq], x=r_state[:, 2 * nq:2 * nq + 6],
+                   xd=r_state[:, 2 * nq + 6:])
         for k in ("x", "xd", "x_ref", "xd_ref", "attractor"):
-            rec[k] = rec[k].reshape(n_rec, 2, 3)
+            rec[k] = np.ascontiguousarray(rec[k]).reshape(n_rec, 2, 3)
+        rec["q"], rec["qd"] = np.ascontiguousarray(rec["q"]), np.ascontiguousarray(rec["qd"])
         return HumanoidRun(t=tt, inputs=regressor.inputs[::record_every], broom=brooms,
                            timing=dict(control_s=t_gmr, record_and_step_s=t_sim, steps=T), **rec)
