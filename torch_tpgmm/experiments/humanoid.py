@@ -286,7 +286,7 @@ def run(out="results/humanoid", quick: bool = False, seed: int = 0) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
-    cfg = dict(clap_demos=5, clap_duration=4.0, claps=2, track_visits=6, track_duration=10.0, sweep_demos=5, sweep_duration=4.0)
+    cfg = dict(clap_demos=5, clap_duration=4.0, claps=1, track_visits=6, track_duration=10.0, sweep_demos=5, sweep_duration=4.0)
     if quick:
         cfg = dict(clap_demos=4, clap_duration=3.0, claps=1, track_visits=6, track_duration=6.0, sweep_demos=4,
                    sweep_duration=3.0)

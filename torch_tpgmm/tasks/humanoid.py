@@ -127,18 +127,28 @@ def _wiggle(rng: np.random.Generator, amplitude: float, duration: float, n: int 
 # ----------------------------------------------------------------------------------------
 def clapping_teacher(rng: np.random.Generator, duration: float = 3.0, n_claps: int = 1, d_open: float = 0.30,
                      d_closed: float = 0.07, rise: float = 0.05, centre=(0.24, 0.0, 0.0),
-                     centre_std=(0.01, 0.015, 0.01), wiggle: float = 0.003) -> tuple:
+                     centre_std=(0.01, 0.015, 0.01), wiggle: float = 0.003, profile: float = 1.0) -> tuple:
     """A clapping demonstrator: t -> hand targets (2, 3) (right, left). The hands close to
     ``d_closed`` (centre to centre; the hand spheres touch at 0.06) ``n_claps`` times
     around a centre drawn around ``centre``, rising by ``rise``; smooth per-demonstration
-    wiggles of ``wiggle`` m. Returns (teacher, contact distance)."""
+    wiggles of ``wiggle`` m. Returns (teacher, contact distance).
+
+    Hand distance ``d_open - a (d_open - d_closed) (1 - |cos(pi n_claps u)|^profile)``
+    (``u = t / duration``, ``a`` the demonstration's amplitude, ``1 +- 2 %``). With the default
+    ``profile = 1`` the hands approach at a nearly constant speed and meet in a V, as in a
+    real clap (the teacher's spring rounds the turn). This is the shape K = 4 time-driven
+    components reproduce at the clap: each phase (closing, opening) is nearly linear in
+    ``t``, as each component's conditional mean is. A slow, rounded approach
+    (``sin^4``, the first version) put the clap where two linear pieces met and extrapolated
+    below the rounded valley: the reproduced hands came 1.7-2.0 cm closer than demonstrated
+    (quick mode, seeds 0-2; 0.1-0.5 cm with the V)."""
     c = np.asarray(centre) + rng.standard_normal(3) * np.asarray(centre_std)
     amp = 1.0 + 0.02 * rng.standard_normal()
     wig = _wiggle(rng, wiggle, duration)
 
     def teacher(t):
         u = min(max(t / duration, 0.0), 1.0)
-        sep = d_open - amp * (d_open - d_closed) * math.sin(math.pi * n_claps * u) ** 4
+        sep = d_open - amp * (d_open - d_closed) * (1.0 - abs(math.cos(math.pi * n_claps * u)) ** profile)
         h = rise * math.sin(math.pi * u) ** 4
         off = np.array([[0.0, -sep / 2, h], [0.0, sep / 2, h]])
         return c + off + wig(t)

@@ -246,7 +246,7 @@ class BlockStiffness:
     """The stiffness map of ``dynamics.stiffness_from_covariance`` (``mapping="log"``) in NumPy,
     for one step of H hands at once, as block-diagonal (H d, H d) matrices (the impedance then
     works on the stacked (H d,) vectors with 2-D products). It stays beside the torch map for
-    speed only (one control step: ~15 us here against ~200 us for the torch call);
+    speed only (one step of both hands: ~15 us CPU against ~190 us for two torch calls);
     ``tests/test_humanoid.py::test_block_stiffness_equals_dynamics`` checks it equals
     ``dynamics.stiffness_from_covariance`` to 1e-12 (relative).
 
