@@ -67,6 +67,31 @@ def test_bad_input_raises_naming_it(task):
         reproduce(task.scene, model, task.frames([True] * 4), 0.1)
 
 
+def test_unreachable_start_is_reported_not_raised(task):
+    # a [t, x] model whose attractor starts 1.4 m from the base (beyond the WAM's reach): no IK
+    # solution for the start; the reproduction runs from the closest posture and is flagged
+    from torch_tpgmm.tasks.execute import REASONS
+    t = np.arange(21) * 0.01
+    x = np.c_[np.full(21, 1.4), np.zeros(21), np.full(21, 0.1)]
+    fr = tg.Frames(torch.eye(4, dtype=torch.float64)[None], torch.zeros(1, 4, dtype=torch.float64))
+    model = tg.TPGMM(1, 1, 4, dtype=torch.float64).fit(torch.as_tensor(np.c_[t, x]), fr, init="kbins", max_iter=5,
+                                                      reg_covar=1e-6)
+    rep = reproduce(task.scene, model, fr, 0.05)
+    assert not rep.followed and rep.reason == "start_unreachable" and rep.reason in REASONS
+    assert "start pose unreachable" in rep.message and "tracking error" in rep.message
+    assert len(rep.t) >= 1 and np.isfinite(rep.x).all() and np.isfinite(rep.max_error) and rep.max_error > 0.3
+
+
+def test_joint_limit_contact_is_named():
+    from torch_tpgmm.tasks.execute import _limit_contact
+    lo, hi = -np.ones(3), np.ones(3)
+    Q = np.zeros((10, 3))
+    assert _limit_contact(Q, lo, hi, 0.01) == ""
+    Q[4:, 1] = -1.0
+    msg = _limit_contact(Q, lo, hi, 0.01)
+    assert "joint 2 at its lower limit -1 rad from t = 0.040 s" == msg
+
+
 def test_success_definition(task):
     sit = _sit()
     r, tol = task.radius, task.yaw_tol

@@ -182,7 +182,8 @@ def _metrics(task, model, recs, results, timings) -> dict:
     rms_ro = float(np.sqrt(np.mean(np.sum((ex - mean_demo[: len(ex)]) ** 2, -1))))
     extent = float((mean_demo.max(0) - mean_demo.min(0)).max())
     dust_in, dust_all = (sum(x["dust"][i] for x in results if x["kind"] == DUST_KIND) for i in (0, 1))
-    not_followed = [dict(index=i, kind=x["kind"], message=x["rep"].message, max_error_m=x["rep"].max_error)
+    not_followed = [dict(index=i, kind=x["kind"], region=x["region"], reason=x["rep"].reason, message=x["rep"].message,
+                         max_error_m=x["rep"].max_error, executed_s=float(x["rep"].t[-1]))
                     for i, x in enumerate(results) if not x["rep"].followed]
     by_region = {}
     for kind in ("new_all_frames", "new_one_missing"):

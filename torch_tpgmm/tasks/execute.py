@@ -15,9 +15,14 @@ turned to the model's yaw (rotational spring ``k_rot``). The time input is open 
 of all control steps is computed in one batched call before the loop (identical numbers to one
 call per step; ``bench/bench_tasks.py`` times both).
 
-A reproduction the robot cannot follow (non-finite torques, joint speeds above ``qd_max``, or a
-tracking error above ``follow_tol``) is stopped or flagged: ``Reproduction.followed`` False with
-the reason and the numbers, never a silent NaN.
+A reproduction the robot cannot follow is stopped or flagged, never an exception that aborts the
+caller's job and never a silent NaN: ``Reproduction.followed`` False, ``reason`` one of
+``REASONS`` and ``message`` with the numbers. Reasons: ``"start_unreachable"`` (no IK solution for
+the attractor's start with the tool perpendicular to the worktop: the robot starts from the
+closest posture IK finds and the reproduction is executed and flagged), ``"joint_speed"``
+(non-finite or above ``qd_max``: stopped), ``"simulation"`` (the physics step refused the
+torques: stopped), ``"joint_limit"`` (a tracking error above ``follow_tol`` while a joint sat at
+its limit), ``"tracking_error"`` (above ``follow_tol`` otherwise).
 """
 from __future__ import annotations
 
@@ -35,7 +40,10 @@ from ..tpgmm import TPGMM
 from .scene import Scene
 from .teacher import start_posture
 
-__all__ = ["Reproduction", "attractor", "reproduce", "OnlineTPGMR"]
+__all__ = ["Reproduction", "attractor", "reproduce", "OnlineTPGMR", "REASONS"]
+
+REASONS = ("start_unreachable", "joint_speed", "simulation", "joint_limit", "tracking_error")
+LIMIT_TOL = 1e-3                 # rad: a joint within this of its limit sits at the limit
 
 
 class OnlineTPGMR:
@@ -78,7 +86,8 @@ class Reproduction:
     """One executed reproduction, one row per 1 kHz control step: t (T,) s, q (T, n),
     x (T, Do) executed tool point (``[x1, x2, x3(, yaw)]``, FK of q), attractor (T, Do) the
     TP-GMR mean, covariance (T, Do, Do), stiffness (T, 3, 3) 1/s^2; error (T,) m position
-    tracking error; followed / message: whether the robot could follow; timings (s)."""
+    tracking error; followed / reason / message: whether the robot could follow, and if not why
+    (one of ``REASONS``) with the numbers; timings (s)."""
     t: np.ndarray
     q: np.ndarray
     x: np.ndarray
@@ -91,6 +100,7 @@ class Reproduction:
     images: List[np.ndarray] = field(default_factory=list)
     image_times: List[float] = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+    reason: str = ""
 
     @property
     def tracking_rms(self) -> float:
@@ -240,8 +250,11 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     acc = np.gradient(vel, sim.dt, axis=0)
     if not feedforward:
         vel = acc = None
+    followed, reason, message = True, "", ""
     if q0 is None:
-        q0 = start_posture(scene, pos[0], float(yaw[0]))
+        q0, message = _start_posture_or_closest(scene, pos[0], float(yaw[0]))
+        if message:
+            followed, reason = False, "start_unreachable"
     q0 = np.asarray(q0, dtype=np.float64)
     step_torque = _controller(sim, flange, vel, acc, K, Dm, R, k_rot, q0, k_null)
     t_prep = time.perf_counter() - t0
@@ -250,7 +263,6 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     Q = np.empty((n, sim.n))
     snaps = sorted(int(round(s / sim.dt)) for s in snapshot_times)
     images, image_times = [], []
-    followed, message = True, ""
     t1 = time.perf_counter()
     k = 0
     for k in range(n):
@@ -263,13 +275,14 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
             images.append(snapshot(scene, camera))
             image_times.append(k * sim.dt)
         if not np.all(np.isfinite(qd)) or np.abs(qd).max() > qd_max:
-            followed, message = False, f"joint speed {np.abs(qd).max():.3g} rad/s above qd_max at t = {k * sim.dt:.3f} s"
+            message = _join(message, f"joint speed {np.abs(qd).max():.3g} rad/s above qd_max at t = {k * sim.dt:.3f} s")
+            followed, reason = False, reason or "joint_speed"
             break
         tau = step_torque(k, q, qd)
         try:
             scene.step(tau)
         except ValueError as e:
-            followed, message = False, f"t = {k * sim.dt:.3f} s: {e}"
+            followed, reason, message = False, reason or "simulation", _join(message, f"t = {k * sim.dt:.3f} s: {e}")
             break
     else:
         k = n
@@ -281,7 +294,42 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     yw += 2 * np.pi * np.round((yaw[0] - yw[0]) / (2 * np.pi))
     x = np.c_[xt, yw] if mean.shape[1] == 4 else xt
     err = np.linalg.norm(xt - pos[:m], axis=-1)
-    if followed and err.max() > follow_tol:
-        followed, message = False, f"tracking error {err.max():.3g} m above follow_tol {follow_tol} m"
+    if err.max() > follow_tol:
+        limit = _limit_contact(Q[:m], sim.lower, sim.upper, sim.dt)
+        message = _join(message, f"tracking error {err.max():.3g} m above follow_tol {follow_tol} m at "
+                                 f"t = {int(err.argmax()) * sim.dt:.3f} s" + (f" ({limit})" if limit else ""))
+        followed, reason = False, reason or ("joint_limit" if limit else "tracking_error")
     return Reproduction(t[:m], Q[:m], x, mean[:m], cov[:m], K[:m], err, followed, message, images, image_times,
-                        {"prepare_s": t_prep, "loop_s": t_loop, "steps": m})
+                        {"prepare_s": t_prep, "loop_s": t_loop, "steps": m}, reason)
+
+
+def _join(a: str, b: str) -> str:
+    return f"{a}; {b}" if a else b
+
+
+def _start_posture_or_closest(scene: Scene, x, yaw: float):
+    """(q0 (n,), "") from :func:`~.teacher.start_posture` for the tool point ``x (3,)`` and ``yaw``;
+    if that pose has no IK solution: (the closest posture the IK finds, within the joint limits;
+    a message with its position / orientation residuals)."""
+    try:
+        return start_posture(scene, x, yaw), ""
+    except ValueError as e:
+        p, R = scene.flange_target(np.asarray(x, dtype=np.float64), yaw)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, p
+        res = scene.sim.robot.inverse_kinematics(torch.as_tensor(T), q0=torch.tensor([0.0, 0.9, 0.0, 1.6, 0.0, 0.6, 0.0],
+                                                 dtype=torch.float64), on_failure="return")
+        return res.q.numpy(), (f"start pose unreachable ({e}); started from the closest IK posture "
+                               f"({float(res.position_error.max()):.3g} m, {float(res.orientation_error.max()):.3g} rad off)")
+
+
+def _limit_contact(Q, lower, upper, dt: float) -> str:
+    """Which joints of the executed postures ``Q (T, n)`` sat at a limit (within ``LIMIT_TOL`` rad)
+    and from when: "" if none."""
+    lo, hi = Q <= lower + LIMIT_TOL, Q >= upper - LIMIT_TOL
+    out = []
+    for j in np.flatnonzero((lo | hi).any(0)):
+        k = int(np.argmax(lo[:, j] | hi[:, j]))
+        side = "lower" if lo[k, j] else "upper"
+        out.append(f"joint {j + 1} at its {side} limit {(lower if lo[k, j] else upper)[j]:.3g} rad from t = {k * dt:.3f} s")
+    return ", ".join(out)
