@@ -7,7 +7,8 @@ import torch
 
 import torch_tpgmm as tg
 from torch_tpgmm.tasks import reproduce
-from torch_tpgmm.tasks.sweeping import FRAME_NAMES, PAN_SIZE, Situation, SweepingTask, frames_from_scene, success
+from torch_tpgmm.tasks.sweeping import (DUST_REACH_MIN, FRAME_NAMES, PAN_SIZE, SWEEP_MARGIN, Situation, SweepingTask,
+                                        frames_from_scene, success)
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +126,7 @@ def test_floor_plan_keeps_the_broom_on_the_table(task):
         np.testing.assert_allclose(0.5 * (W[a, :2] + W[b, :2]), [x, y], atol=1e-12)   # centred on the area
         step = W[b, :2] - W[a, :2]
         assert abs(step @ [np.cos(yaw), np.sin(yaw)]) < 1e-12             # across the minor axis
-        assert abs(np.linalg.norm(step) - (minor + 0.06)) < 1e-12
+        assert abs(np.linalg.norm(step) - (minor + 2 * SWEEP_MARGIN)) < 1e-12
         np.testing.assert_allclose(W[[a, b], 3], yaw, atol=1e-12)          # head along the major axis
     np.testing.assert_allclose(W[-1], [*sit.pan[:2], 0.015, sit.pan[2]], atol=1e-12)
     W1 = floor.waypoints(sit.without(0), np.random.default_rng(0), vary=False)   # dust 1 absent
@@ -148,6 +149,14 @@ def test_sampler_regions(task):
         hull = Delaunay(pts)
         assert all(hull.find_simplex(s.dust[j, :2][None])[0] >= 0 for s in interp)
         assert all(hull.find_simplex(s.dust[j, :2][None])[0] < 0 for s in extrap)
+    # the reachability rule: every sampled dust centre at least DUST_REACH_MIN from the base axis
+    for s in demos + interp + extrap:
+        r = np.hypot(*s.dust[:, :2].T)
+        assert np.all(r[np.isfinite(r)] >= DUST_REACH_MIN)
+    near = _sit()
+    near.dust[0, :2] = [0.45, -0.15]                     # 0.474 m: the sweep would end 0.43 m from the base
+    with pytest.raises(ValueError, match="dust1.*reachable"):
+        task.build(near)
 
 
 def test_quick_experiment_output_contract(tmp_path):

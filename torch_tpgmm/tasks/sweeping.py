@@ -36,12 +36,24 @@ PAN_SIZE = (0.18, 0.24)          # local x (short, broom yaw) and y (m)
 HEAD_WIDTH = 0.16                # broom head length along the tool y axis (m)
 MAJOR_RANGE, MINOR_RANGE = (0.12, 0.16), (0.05, 0.07)
 CONTACT_HEIGHT = 0.02            # "over the dust": tool point at most this high above the table (m)
-START = np.array([0.42, 0.0, 0.12, np.pi / 2])
+# the broom's initial pose: 0.50 m in front of the base, where the WAM holds the broom upright with its elbow
+# (q4) and wrist (q6) >= 0.5 rad from their limits (at 0.42 m: 0.23 / 0.29 rad, and the attractor's start,
+# extrapolated back from the first Gaussian, came within 0.01 rad of them)
+START = np.array([0.50, 0.0, 0.12, np.pi / 2])
 NOMINAL = {"pan": np.array([0.52, 0.30, np.pi / 2]),
            "dust1": np.array([0.55, -0.24, np.pi / 2]), "dust2": np.array([0.64, 0.02, np.pi / 2])}
 DEMO_SPREAD = np.array([0.08, 0.08, 0.4])        # +- (x, y, yaw) of the demonstration region
 PAN_SPREAD = np.array([0.04, 0.04, 0.1])
 H_UP, H_LOW, H_PAN = 0.04, 0.002, 0.015
+SWEEP_MARGIN = 0.015              # the sweep starts / ends this far (m) beyond the area's minor half-axis
+# Reachability rule of the sampler (every region): every object's bounding circle inside the scene's
+# annulus (0.35..0.85 m from the base axis) and every dust area's centre at least DUST_REACH_MIN m
+# from it. The sweep crosses the area towards the robot and ends <= ~5 cm nearer the base than the
+# centre; nearer than ~0.47 m, with the broom upright at the table, the impedance controller drove the
+# WAM's wrist (q6) onto its -1.6 rad limit and lost the attractor by 6-16 cm (measured, seed 0:
+# dust 1 at 0.47 and 0.51 m), while IK and the teacher keep >= 0.4 rad there: the null-space
+# resolution of the reproduction differs from the teacher's.
+DUST_REACH_MIN = 0.52
 PLANS = ("lift", "floor")         # teacher plans (:meth:`SweepingTask.waypoints`)
 
 
@@ -63,9 +75,12 @@ class Situation:
         return Situation(self.pan.copy(), d)
 
 
-def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01) -> Optional[str]:
+def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01,
+                    dust_reach_min: float = DUST_REACH_MIN) -> Optional[str]:
     """The first problem of a situation (None if fine): wrong shapes, objects outside the reachable
-    annulus ``reach`` (m from the base axis), overlapping objects (bounding circles + ``margin``)."""
+    annulus ``reach`` (m from the base axis; bounding circles), a dust area whose centre is nearer
+    than ``dust_reach_min`` m to the base axis (the broom could not be swept across it, see
+    ``DUST_REACH_MIN``), overlapping objects (bounding circles + ``margin``)."""
     pan, dust = np.asarray(sit.pan, dtype=np.float64), np.asarray(sit.dust, dtype=np.float64)
     if pan.shape != (3,) or not np.all(np.isfinite(pan)):
         return f"situation.pan: expected 3 finite numbers [x, y, yaw], got {pan}"
@@ -80,7 +95,7 @@ def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01) ->
         circles.append((f"dust{j + 1}", dust[j, :2], 0.5 * dust[j, 3]))
     for name, c, r in circles:
         d = float(np.hypot(*c))
-        if d - r < reach[0] or d + r > reach[1]:
+        if d - r < reach[0] or d + r > reach[1] or (name != "pan" and d < dust_reach_min):
             return f"situation.{name}: at ({c[0]:.3f}, {c[1]:.3f}) m is outside the reachable workspace"
     for i, (na, ca, ra) in enumerate(circles):
         for nb, cb, rb in circles[i + 1:]:
@@ -152,8 +167,15 @@ class SweepingTask:
         if plan not in PLANS:
             raise ValueError(f"plan: expected one of {PLANS}, got {plan!r}")
         self.plan = plan
-        # segment durations (s) of the waypoints of :meth:`waypoints`
-        self.durations = (np.array([0.3] + [0.9, 0.3, 0.5, 0.3] * 2 + [0.9, 0.4, 0.3]) if plan == "lift"
+        # segment durations (s) of the waypoints of :meth:`waypoints`. "lift": hold, then per dust area
+        # approach / down / sweep / up, then above the pan / into it / hold. The sweep is slow (1.2 s
+        # across ~8-10 cm, as a broom is pushed over dust) and takes most of its Gaussian's time span
+        # (K = 6 for ~6 phases): the GMR's linear trend in time then keeps the attractor on the
+        # table over the area, and the sweep's position given the time is precise in the dust frame
+        # (the per-segment timing variation moves it by ~1 cm instead of ~2.5 cm with a 0.5 s sweep),
+        # so the other frames pull less in new situations (README: measured 35/90 -> 79/90 success
+        # in extrapolated situations, 3 seeds, attractor only)
+        self.durations = (np.array([0.3] + [0.9, 0.3, 1.2, 0.3] + [0.8, 0.3, 1.2, 0.3] + [0.8, 0.4, 0.3]) if plan == "lift"
                           else np.array([0.3, 0.9, 0.4, 0.6, 0.8, 0.6, 1.0, 0.4]))
         self.duration = float(self.durations.sum())
         self.radius = 0.5 * MINOR_RANGE[0]
@@ -280,7 +302,7 @@ class SweepingTask:
         for j in range(2):
             if sit.observed[2 + j]:
                 c, yaw, minor = sit.dust[j, :2], sit.dust[j, 2] + g(0.03), sit.dust[j, 4]
-                half = (0.5 * minor + 0.03) * (1.0 + g(0.1))
+                half = (0.5 * minor + SWEEP_MARGIN) * (1.0 + g(0.1))
                 R = rot_z(sit.dust[j, 2])[:2, :2]
                 lat = g(0.005)
                 a = np.r_[c + R @ [lat, -half], H_UP + g(0.004), yaw]
@@ -300,7 +322,7 @@ class SweepingTask:
         """Begin and end (4,) of the sweep across dust area ``j``'s minor axis, on the table, yaw
         along its major axis (the "lift" plan's down / sweep waypoints)."""
         c, yaw, minor = sit.dust[j, :2], sit.dust[j, 2] + g(0.03), sit.dust[j, 4]
-        half = (0.5 * minor + 0.03) * (1.0 + g(0.1))
+        half = (0.5 * minor + SWEEP_MARGIN) * (1.0 + g(0.1))
         R = rot_z(sit.dust[j, 2])[:2, :2]
         lat = g(0.005)
         return (np.r_[c + R @ [lat, -half], H_LOW + abs(g(0.0015)), yaw],
