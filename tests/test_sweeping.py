@@ -7,7 +7,8 @@ import torch
 
 import torch_tpgmm as tg
 from torch_tpgmm.tasks import reproduce
-from torch_tpgmm.tasks.sweeping import FRAME_NAMES, PAN_SIZE, Situation, SweepingTask, frames_from_scene, success
+from torch_tpgmm.tasks.sweeping import (DUST_REACH_MIN, FRAME_NAMES, PAN_SIZE, SWEEP_MARGIN, Situation, SweepingTask,
+                                        frames_from_scene, success)
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +68,31 @@ def test_bad_input_raises_naming_it(task):
         reproduce(task.scene, model, task.frames([True] * 4), 0.1)
 
 
+def test_unreachable_start_is_reported_not_raised(task):
+    # a [t, x] model whose attractor starts 1.4 m from the base (beyond the WAM's reach): no IK
+    # solution for the start; the reproduction runs from the closest posture and is flagged
+    from torch_tpgmm.tasks.execute import REASONS
+    t = np.arange(21) * 0.01
+    x = np.c_[np.full(21, 1.4), np.zeros(21), np.full(21, 0.1)]
+    fr = tg.Frames(torch.eye(4, dtype=torch.float64)[None], torch.zeros(1, 4, dtype=torch.float64))
+    model = tg.TPGMM(1, 1, 4, dtype=torch.float64).fit(torch.as_tensor(np.c_[t, x]), fr, init="kbins", max_iter=5,
+                                                      reg_covar=1e-6)
+    rep = reproduce(task.scene, model, fr, 0.05)
+    assert not rep.followed and rep.reason == "start_unreachable" and rep.reason in REASONS
+    assert "start pose unreachable" in rep.message and "tracking error" in rep.message
+    assert len(rep.t) >= 1 and np.isfinite(rep.x).all() and np.isfinite(rep.max_error) and rep.max_error > 0.3
+
+
+def test_joint_limit_contact_is_named():
+    from torch_tpgmm.tasks.execute import _limit_contact
+    lo, hi = -np.ones(3), np.ones(3)
+    Q = np.zeros((10, 3))
+    assert _limit_contact(Q, lo, hi, 0.01) == ""
+    Q[4:, 1] = -1.0
+    msg = _limit_contact(Q, lo, hi, 0.01)
+    assert "joint 2 at its lower limit -1 rad from t = 0.040 s" == msg
+
+
 def test_success_definition(task):
     sit = _sit()
     r, tol = task.radius, task.yaw_tol
@@ -100,7 +126,7 @@ def test_floor_plan_keeps_the_broom_on_the_table(task):
         np.testing.assert_allclose(0.5 * (W[a, :2] + W[b, :2]), [x, y], atol=1e-12)   # centred on the area
         step = W[b, :2] - W[a, :2]
         assert abs(step @ [np.cos(yaw), np.sin(yaw)]) < 1e-12             # across the minor axis
-        assert abs(np.linalg.norm(step) - (minor + 0.06)) < 1e-12
+        assert abs(np.linalg.norm(step) - (minor + 2 * SWEEP_MARGIN)) < 1e-12
         np.testing.assert_allclose(W[[a, b], 3], yaw, atol=1e-12)          # head along the major axis
     np.testing.assert_allclose(W[-1], [*sit.pan[:2], 0.015, sit.pan[2]], atol=1e-12)
     W1 = floor.waypoints(sit.without(0), np.random.default_rng(0), vary=False)   # dust 1 absent
@@ -123,6 +149,14 @@ def test_sampler_regions(task):
         hull = Delaunay(pts)
         assert all(hull.find_simplex(s.dust[j, :2][None])[0] >= 0 for s in interp)
         assert all(hull.find_simplex(s.dust[j, :2][None])[0] < 0 for s in extrap)
+    # the reachability rule: every sampled dust centre at least DUST_REACH_MIN from the base axis
+    for s in demos + interp + extrap:
+        r = np.hypot(*s.dust[:, :2].T)
+        assert np.all(r[np.isfinite(r)] >= DUST_REACH_MIN)
+    near = _sit()
+    near.dust[0, :2] = [0.45, -0.15]                     # 0.474 m: the sweep would end 0.43 m from the base
+    with pytest.raises(ValueError, match="dust1.*reachable"):
+        task.build(near)
 
 
 def test_quick_experiment_output_contract(tmp_path):
