@@ -145,7 +145,7 @@ def test_control_law_equals_reference():
     """The loop's law (per-step TP-GMR, NumPy stiffness, stacked operational-space solve) gives
     the torques of the plain formulas with the general functions (TPGMM.regress,
     dynamics.stiffness_from_covariance, RobotSim.end_effector / mass_matrix /
-    inverse_dynamics) on the states of a recorded reproduction, to ~1e-12."""
+    inverse_dynamics) on the states of a recorded reproduction, to 1e-12."""
     from torch_tpgmm.sim import RobotSim
     system = _toy_bimanual()
     hands = (system.right, system.left)
@@ -184,7 +184,7 @@ def test_control_law_equals_reference():
         tau_ref = J.T @ np.linalg.solve(J @ MinvJT + 1e-8 * np.eye(6), a6 - MinvJT.T @ tau0) + tau0 + bias
         worst = max(worst, float(np.abs(tau - tau_ref).max() / np.abs(tau_ref).max()))
     sim.close()
-    assert worst < 1e-11, worst
+    assert worst < 1e-12, worst                 # 3e-15 measured
 
 
 def test_step_tpgmr_wrong_frame_set():
