@@ -29,7 +29,8 @@ in it: ``mu_i(n, x_o) = m_i(n) + S_i(n) x_o`` (3.2)-(3.3). Everything else is kn
 the run (the box path is given), so :class:`StepTPGMR` precomputes, for all steps at once in
 one batched torch call, the conditional means, gains and covariances of every component, as
 one affine map per step: ``A[n] @ [1, x_o]`` gives the scaled input residuals and every
-component's ``[y_i, Sigma_c,i]`` of both hands. The per-step work is that product, the GMR
+component's conditional mean ``y_i`` of both hands (their covariances ``Sigma_c,i`` do not
+depend on ``x_o``). The per-step work is that product, the GMR
 weights ``h_i`` (a softmax over K on Python floats) and the moment matching (3.9), a dozen
 NumPy calls; it equals ``TPGMM.regress`` to rounding (tests check it). Without the other-hand
 frame (tracking) nothing depends on the state and every step's moments are computed before
@@ -137,44 +138,49 @@ class StepTPGMR:
         c, e0, E, y0, G, Sc = (stack(i) for i in range(6))
         H = self.n_hands
         # One affine map per step, v = A[n] @ [1, x_o(0), ..., x_o(H-1)], gives every hand's
-        # scaled input residuals e / sqrt(2) (rows (H, K, Di)) and, per component, its
-        # conditional mean and covariance [y (d), Sigma_c (d * d)] (rows (H, K, d + d d)); hand
-        # h's rows depend on x_o(h) only (block structure), Sigma_c is constant (column 0).
-        self._n_e, W = H * K * Di, d + d * d
+        # scaled input residuals e / sqrt(2) (rows (H, K, Di)) and every component's
+        # conditional mean y (rows (H, K, d)); hand h's rows depend on x_o(h) only (block
+        # structure). The conditional covariances Sigma_c (T, H, K, d d) do not depend on x_o.
+        self._n_e = H * K * Di
         r2 = math.sqrt(0.5)
-        A = np.zeros((T, H, K, Di + W, 1 + H * d))
-        A[..., :Di, 0], A[..., Di:Di + d, 0] = r2 * e0, y0
-        A[..., Di + d:, 0] = Sc.reshape(T, H, K, d * d)
+        A = np.zeros((T, H, K, Di + d, 1 + H * d))
+        A[..., :Di, 0], A[..., Di:, 0] = r2 * e0, y0
         for h in range(H):
             A[:, h, :, :Di, 1 + h * d:1 + (h + 1) * d] = -r2 * E[:, h]
-            A[:, h, :, Di:Di + d, 1 + h * d:1 + (h + 1) * d] = G[:, h]
+            A[:, h, :, Di:, 1 + h * d:1 + (h + 1) * d] = G[:, h]
         self.c = c                                                                     # (T, H, K)
+        self.Sc = np.ascontiguousarray(Sc.reshape(T, H, K, d * d))
         A = np.concatenate([A[..., :Di, :].reshape(T, self._n_e, -1),
-                            A[..., Di:, :].reshape(T, H * K * W, -1)], 1)               # (T, R, 1 + H d)
+                            A[..., Di:, :].reshape(T, H * K * d, -1)], 1)               # (T, R, 1 + H d)
         self._dims = (H, K, Di, d, self._n_e)
         if self.coupled:
             self.A = np.ascontiguousarray(A)
             self._z = np.ones(1 + H * d)
         else:   # nothing depends on the state: every step's moments at once, vectorised
             self.A = None
-            self._mean, self._cov = self._moments(c, A[..., 0])
+            self._mean, self._cov = self._moments(c, A[..., 0], self.Sc)
 
-    def _moments(self, c: np.ndarray, v: np.ndarray):
-        """GMR moments (3.8)-(3.9) of N steps from ``c (N, H, K)`` and the affine map's output
-        ``v (N, R)``: weights ``h_i ∝ exp(c_i - |e_i|^2 / 2)`` (softmax over K), means
-        ``sum_i h_i y_i`` (N, H, d), covariances ``sum_i h_i (Sigma_c,i + (y_i - mean)(y_i - mean)^T)``
-        (N, H, d, d)."""
+    def _moments(self, c: np.ndarray, v: np.ndarray, Sc: np.ndarray):
+        """GMR moments (3.8)-(3.9) of N steps from ``c (N, H, K)``, the affine map's output
+        ``v (N, R)`` and the components' conditional covariances ``Sc (N, H, K, d d)``: weights
+        ``h_i ∝ exp(c_i - |e_i|^2 / 2)`` (softmax over K), means ``sum_i h_i y_i`` (N, H, d),
+        covariances ``sum_i h_i (Sigma_c,i + (y_i - mean)(y_i - mean)^T)`` (N, H, d, d)."""
         N, (H, K, Di, d, ne) = v.shape[0], self._dims
         ee = v[:, :ne] * v[:, :ne]
         lh = c - (ee.reshape(N, H, K) if Di == 1 else ee.reshape(N, H, K, Di).sum(-1))  # (N, H, K)
         h = np.exp(lh - lh.max(-1, keepdims=True))
         h /= h.sum(-1, keepdims=True)
-        hv = h.reshape(N, H, 1, K)
-        W = v[:, ne:].reshape(N, H, K, d + d * d)                                       # [y, Sigma_c]
-        r = hv @ W                                                                      # (N, H, 1, d + d d)
-        dy = W[..., :d] - r[..., :d]                                                    # (N, H, K, d)
-        cov = r[:, :, 0, d:].reshape(N, H, d, d) + (dy.swapaxes(-1, -2) * hv) @ dy
-        return r[:, :, 0, :d], cov
+        return self._mix(h.reshape(N, H, 1, K), v[:, ne:].reshape(N, H, K, d), Sc)
+
+    @staticmethod
+    def _mix(hv: np.ndarray, y: np.ndarray, Sc: np.ndarray):
+        """Moment matching (3.9): weights ``hv (..., H, 1, K)``, component means ``y (..., H, K, d)``
+        and covariances ``Sc (..., H, K, d d)`` -> mean (..., H, d), covariance (..., H, d, d)."""
+        d = y.shape[-1]
+        mean = hv @ y                                                                   # (..., H, 1, d)
+        dy = y - mean
+        cov = (hv @ Sc).reshape(hv.shape[:-2] + (d, d)) + (dy.swapaxes(-1, -2) * hv) @ dy
+        return mean[..., 0, :], cov
 
     @torch.no_grad()
     def _precompute(self, system: SpringDamperSystem, inputs, shared, other_frame):
@@ -235,11 +241,7 @@ class StepTPGMR:
             ex = [_exp(a - m) for a in row]
             tot = sum(ex)
             rows.append([b / tot for b in ex])
-        hv = np.array(rows).reshape(H, 1, K)
-        W = v[ne:].reshape(H, K, d + d * d)                                           # [y, Sigma_c]
-        r = hv @ W                                                                    # (H, 1, d + d d)
-        dy = W[..., :d] - r[..., :d]
-        return r[:, 0, :d], r[:, 0, d:].reshape(H, d, d) + (dy.swapaxes(-1, -2) * hv) @ dy
+        return self._mix(np.array(rows).reshape(H, 1, K), v[ne:].reshape(H, K, d), self.Sc[n])
 
 
 class BlockStiffness:
