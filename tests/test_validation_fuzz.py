@@ -18,6 +18,7 @@ from torch_tpgmm import gaussian as G
 from torch_tpgmm import gmr
 from torch_tpgmm.baselines import DMPGPR, MultiStreamGMR, ParametricDMP
 from torch_tpgmm.baselines._dmp_common import detect_time_dim
+from conftest import at_max_iter
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 F64 = torch.float64
@@ -33,7 +34,8 @@ def _data(N=120, D=3, seed=0, dtype=F64):
 
 @pytest.fixture(scope="module")
 def gmm():
-    return tg.GMM(3, 3, dtype=F64).fit(_data(), max_iter=20)
+    with at_max_iter():
+        return tg.GMM(3, 3, dtype=F64).fit(_data(), max_iter=20)
 
 
 def _tp_data(dtype=F64, M=3, T=40):
@@ -193,7 +195,8 @@ def test_singular_frame_with_validate_false(tp):
 
 def test_refine_with_zero_sample_weight(gmm):
     X = _data()
-    g = tg.GMM(3, 3, dtype=F64).fit(X, max_iter=5)
+    with at_max_iter():
+        g = tg.GMM(3, 3, dtype=F64).fit(X, max_iter=5)
     raises(lambda: g.refine(X, steps=2, sample_weight=torch.zeros(len(X), dtype=F64)), "sample_weight: all weights are zero")
     raises(lambda: g.refine(X, steps=2, sample_weight=-torch.ones(len(X), dtype=F64)), "sample_weight")
     raises(lambda: g.refine(X, steps=2, sample_weight=torch.ones(3, dtype=F64)), "sample_weight: expected shape")
@@ -212,7 +215,8 @@ def test_refine_inputs_that_require_grad(tp):
     m3 = tg.TPGMM.from_parameters(model.weights.detach(), model.means.detach(), model.covariances.detach())
     m3.refine(X, fr, steps=3, lengths=lengths)
     assert torch.equal(m1.refine_history_, m3.refine_history_)
-    g = tg.GMM(3, 3, dtype=F64).fit(_data(), max_iter=5)
+    with at_max_iter():
+        g = tg.GMM(3, 3, dtype=F64).fit(_data(), max_iter=5)
     g.refine(_data().requires_grad_(True), steps=2)
 
 
@@ -308,8 +312,10 @@ def test_device_mismatch_names_the_argument(gmm, tp):
 # ---------------------------------------------------------------------- numpy: accepted, converted
 def test_numpy_arrays_accepted_and_converted(gmm, tp):
     X = _data()
-    a = tg.GMM(3, 3, dtype=F64).fit(X.numpy(), max_iter=5)
-    b = tg.GMM(3, 3, dtype=F64).fit(X, max_iter=5)
+    with at_max_iter():
+        a = tg.GMM(3, 3, dtype=F64).fit(X.numpy(), max_iter=5)
+    with at_max_iter():
+        b = tg.GMM(3, 3, dtype=F64).fit(X, max_iter=5)
     assert torch.equal(a.means, b.means)
     assert torch.equal(gmm.log_prob(X.numpy()), gmm.log_prob(X))
     m_np, _ = gmm.regress(X[:, :1].numpy(), [0], [1, 2])
