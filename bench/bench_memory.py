@@ -28,7 +28,7 @@ import torch_tpgmm as tg
 torch.set_num_threads(1)
 T, P, D, K, check, importance = (int(a) for a in sys.argv[1:7])
 autograd = len(sys.argv) > 7 and sys.argv[7] == "1"
-torch.set_grad_enabled(autograd)  # the parameters require grad: with autograd the graph is kept
+torch.set_grad_enabled(autograd)  # the parameters require grad: with autograd a graph is recorded
 g = torch.Generator().manual_seed(0)
 tp = tg.TPGMM(K, P, D, dtype=torch.float64)
 with torch.no_grad():
@@ -83,8 +83,9 @@ def main(argv=None):
     ap.add_argument("--check", action="store_true", help="also compare with 1e3-step chunks")
     ap.add_argument("--no-importance", action="store_true", help="TP-GMR only (no frame importance)")
     ap.add_argument("--autograd", action="store_true",
-                    help="grad mode on (the model's parameters require grad, so the outputs keep their "
-                         "graph: the peak then grows with the steps, ~4.5 kB per step for regress)")
+                    help="grad mode on, the default user call (the model's parameters require grad: the "
+                         "chunks are recorded as one autograd node that recomputes them in backward, so the "
+                         "peak stays bounded as without autograd)")
     args = ap.parse_args(argv)
     if args.tiny:
         r = run(2000, 2, 3, 4, check=True)
