@@ -120,12 +120,11 @@ def _instrumented_stepper(online, parts):
             b = clock()
             js = p.getJointStates(body, idx, physicsClientId=cid)
             ql, qdl = [s[0] for s in js], [s[1] for s in js]
-            q, qd = np.array(ql), np.array(qdl)
-            Q[k] = q
+            Q[k] = ql
             if not all(-qd_max <= v <= qd_max for v in qdl):
                 return "joint speed above qd_max"
             st = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)
-            forces = torque(k, q, qd, ql, qdl, st).tolist()
+            forces = torque(k, None, None, ql, qdl, st).tolist()
             if not math.isfinite(sum(forces)):
                 return "tau: contains NaN or Inf"
             c = clock()

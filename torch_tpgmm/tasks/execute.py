@@ -137,8 +137,9 @@ def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
 
     Same numbers as the core to rounding (1e-15 relative, ``tests/test_tasks_infra.py``).
     flange (T, 3), V6 / A6 (T, 6) or None, K6 / D6 (T, 6, 6), R (T, 3, 3). Returns
-    ``torque(k, q, qd, ql, qdl, st) -> tau (n,)`` with q / qd (n,) arrays, ql / qdl the same as
-    lists and ``st`` the tool link's ``getLinkState`` (forward kinematics computed) at q."""
+    ``torque(k, q, qd, ql, qdl, st) -> tau (n,)`` with ql / qdl the joint angles / speeds as lists
+    (q / qd, the same as arrays, are not used: the signature is the controllers') and ``st`` the tool
+    link's ``getLinkState`` (forward kinematics computed) at q."""
     from scipy.linalg import lapack
     p, body, cid = sim.p, sim.body, sim.cid
     li, loc, n = sim.ee_indices[0], list(sim._ee_local[0]), sim.n
@@ -216,12 +217,11 @@ def _lean_stepper(scene: Scene, torque, Q: np.ndarray, qd_max: float):
     def advance(k):
         js = getjs(body, idx, physicsClientId=cid)
         ql, qdl = [s[0] for s in js], [s[1] for s in js]
-        q, qd = array(ql), array(qdl)
-        Q[k] = q
+        Q[k] = ql
         if not all(-qd_max <= v <= qd_max for v in qdl):      # NaN fails too
-            return f"joint speed {absolute(qd).max():.3g} rad/s above qd_max at t = {k * dt:.3f} s"
+            return f"joint speed {absolute(array(qdl)).max():.3g} rad/s above qd_max at t = {k * dt:.3f} s"
         st = getls(body, li, computeForwardKinematics=True, physicsClientId=cid)
-        forces = torque(k, q, qd, ql, qdl, st).tolist()
+        forces = torque(k, None, None, ql, qdl, st).tolist()
         if not isfinite(sum(forces)):
             return f"t = {k * dt:.3f} s: tau: contains NaN or Inf"
         if tool is not None:
