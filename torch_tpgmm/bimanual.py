@@ -11,7 +11,7 @@ steps; ``...`` leading dims of independent rollouts.
 """
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -74,7 +74,7 @@ class BimanualSystem(PersistentModel, nn.Module):
         return self.left.model.n_frames
 
     @classmethod
-    def from_demonstrations(cls, inputs: Tensor, x_left: Tensor, x_right: Tensor, frames: Optional[Frames],
+    def from_demonstrations(cls, inputs: Tensor, x_left: Tensor, x_right: Tensor, frames: Frames | None,
                             lengths: Sequence[int], dt: float, n_components: int, **options) -> "BimanualSystem":
         """Fit both hands. inputs (N, Di), x_left, x_right (N, d), frames: the P - 1 shared
         candidate frames per datapoint (batch (N,)) or None; the other-hand frame is
@@ -92,13 +92,13 @@ class BimanualSystem(PersistentModel, nn.Module):
         return cls(*systems)
 
     @staticmethod
-    def other_hand_frames(x_other: Tensor, n_inputs: int = 1, rotation: Optional[Tensor] = None) -> Frames:
+    def other_hand_frames(x_other: Tensor, n_inputs: int = 1, rotation: Tensor | None = None) -> Frames:
         """The other hand as a frame (3.17)/(3.19): x_other (..., d) [, rotation (..., d, d)]
         -> Frames with batch (...) and one frame, ``A = blockdiag(I_Di, R)``, ``b = (0, x_other)``."""
         return Frames(*BimanualSystem._other_hand_Ab(x_other, n_inputs, rotation), validate=False)
 
     @staticmethod
-    def _other_hand_Ab(x_other: Tensor, n_inputs: int, rotation: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+    def _other_hand_Ab(x_other: Tensor, n_inputs: int, rotation: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """A (..., 1, D, D), b (..., 1, D) of the other-hand frame (3.17)/(3.19)."""
         d = x_other.shape[-1]
         kw = dict(dtype=x_other.dtype, device=x_other.device)
@@ -112,7 +112,7 @@ class BimanualSystem(PersistentModel, nn.Module):
         b = torch.cat([torch.zeros(*x_other.shape[:-1], n_inputs, **kw), x_other], -1).unsqueeze(-2)
         return A, b
 
-    def _frames_at(self, fixed: Optional[Frames], n: int, x_other: Tensor, rotation: Optional[Tensor], n_inputs: int):
+    def _frames_at(self, fixed: Frames | None, n: int, x_other: Tensor, rotation: Tensor | None, n_inputs: int):
         oA, ob = self._other_hand_Ab(x_other, n_inputs, rotation)
         if fixed is None:
             return Frames(oA, ob, validate=False)
@@ -134,10 +134,10 @@ class BimanualSystem(PersistentModel, nn.Module):
             cat = torch.cat
         return Frames(cat(parts_A, -3), cat(parts_b, -2), cat(parts_m, -1), validate=False)
 
-    def rollout(self, n_steps: int, dt: float, frames: Optional[Frames] = None, inputs: Optional[Tensor] = None,
-                x0_left: Optional[Tensor] = None, x0_right: Optional[Tensor] = None,
-                perturbation_left: Optional[Tensor] = None, perturbation_right: Optional[Tensor] = None,
-                rotation_left: Optional[Tensor] = None, rotation_right: Optional[Tensor] = None,
+    def rollout(self, n_steps: int, dt: float, frames: Frames | None = None, inputs: Tensor | None = None,
+                x0_left: Tensor | None = None, x0_right: Tensor | None = None,
+                perturbation_left: Tensor | None = None, perturbation_right: Tensor | None = None,
+                rotation_left: Tensor | None = None, rotation_right: Tensor | None = None,
                 substeps: int = 1) -> tuple[Rollout, Rollout]:
         """Integrate both hands jointly.
 
@@ -257,7 +257,7 @@ class BimanualSystem(PersistentModel, nn.Module):
                                stiffness=stack("K" + side, True), t=t))
         return out[0], out[1]
 
-    def frames_along(self, rollout_other: Rollout, frames: Optional[Frames], n_inputs: int = 1) -> Frames:
+    def frames_along(self, rollout_other: Rollout, frames: Frames | None, n_inputs: int = 1) -> Frames:
         """The P candidate frames of one hand along a reproduction, built from the *other*
         hand's recorded path: rollout_other.x (..., T, d) -> Frames with batch (..., T)
         (e.g. for ``TPGMM.frame_importance``)."""

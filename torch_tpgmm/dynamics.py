@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -242,8 +242,8 @@ class SpringDamperSystem(PersistentModel, nn.Module):
                 raise ValueError(f"state_dict: precision_range: expected 0 < lo <= hi, got {self.precision_range!r}")
             self.precision_range = (lo, hi)
 
-    def __init__(self, model: TPGMM, n_inputs: int = 1, kP: float = 100.0, kV: Optional[float] = None,
-                 kP_min: Optional[float] = None, kP_max: Optional[float] = None, stiffness: str = "precision",
+    def __init__(self, model: TPGMM, n_inputs: int = 1, kP: float = 100.0, kV: float | None = None,
+                 kP_min: float | None = None, kP_max: float | None = None, stiffness: str = "precision",
                  mapping: str = "log", precision_range=None):
         super().__init__()
         if not isinstance(model, TPGMM):
@@ -290,8 +290,8 @@ class SpringDamperSystem(PersistentModel, nn.Module):
     # ------------------------------------------------------------------ learning
     @classmethod
     def from_demonstrations(cls, inputs: Tensor, x: Tensor, frames: Frames, lengths: Sequence[int], dt: float,
-                            n_components: int, kP: float = 100.0, kV: Optional[float] = None,
-                            fit_options: Optional[dict] = None, **options) -> "SpringDamperSystem":
+                            n_components: int, kP: float = 100.0, kV: float | None = None,
+                            fit_options: dict | None = None, **options) -> "SpringDamperSystem":
         """Fit the TP-GMM on ``[inputs, y]`` with ``y`` the attractor path (3.15) of ``x``.
 
         inputs (N, Di) (time stamps, or an object's position), x (N, d) positions, frames
@@ -339,7 +339,7 @@ class SpringDamperSystem(PersistentModel, nn.Module):
             raise ValueError(f"inputs: expected (..., T, {self.n_inputs}), got {tuple(inputs.shape)}")
         return inputs
 
-    def _step_inputs(self, n_steps: int, dt: float, inputs: Optional[Tensor]) -> tuple[Tensor, Tensor]:
+    def _step_inputs(self, n_steps: int, dt: float, inputs: Tensor | None) -> tuple[Tensor, Tensor]:
         """Time stamps ``t = n dt`` (T,) and the checked driving inputs (..., T, Di) (default
         ``t[:, None]``, for a time-driven model)."""
         t = dt * torch.arange(n_steps, dtype=self.dtype, device=self.model.means.device)
@@ -389,13 +389,13 @@ class SpringDamperSystem(PersistentModel, nn.Module):
         return dt
 
     def acceleration(self, x: Tensor, xd: Tensor, attractor: Tensor, stiffness: Tensor,
-                     perturbation: Optional[Tensor] = None) -> Tensor:
+                     perturbation: Tensor | None = None) -> Tensor:
         """(3.15): ``x'' = K^P (y_hat - x) - kV x' (+ u)``; all (..., d), K (..., d, d)."""
         a = (stiffness @ (attractor - x).unsqueeze(-1)).squeeze(-1) - self.kV * xd
         return a if perturbation is None else a + perturbation
 
-    def integrate(self, attractor: Tensor, stiffness: Tensor, dt: float, x0: Optional[Tensor] = None,
-                  xd0: Optional[Tensor] = None, perturbation: Optional[Tensor] = None,
+    def integrate(self, attractor: Tensor, stiffness: Tensor, dt: float, x0: Tensor | None = None,
+                  xd0: Tensor | None = None, perturbation: Tensor | None = None,
                   substeps: int = 1) -> tuple[Tensor, Tensor, Tensor]:
         """The closed loop of (3.15) for given attractors and stiffnesses (semi-implicit Euler).
 
@@ -439,8 +439,8 @@ class SpringDamperSystem(PersistentModel, nn.Module):
         X, XD, XDD = (torch.stack(torch.broadcast_tensors(*v), -2) for v in (xs, xds, xdds))
         return X, XD, XDD
 
-    def rollout(self, n_steps: int, dt: float, frames: Frames, inputs: Optional[Tensor] = None,
-                x0: Optional[Tensor] = None, xd0: Optional[Tensor] = None, perturbation: Optional[Tensor] = None,
+    def rollout(self, n_steps: int, dt: float, frames: Frames, inputs: Tensor | None = None,
+                x0: Tensor | None = None, xd0: Tensor | None = None, perturbation: Tensor | None = None,
                 substeps: int = 1) -> Rollout:
         """Reproduce by integrating (3.15) for ``n_steps`` steps of ``dt``.
 

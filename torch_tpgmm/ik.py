@@ -7,7 +7,7 @@ it uses the robot's chains, limits and Jacobians); :class:`IKResult` is what it 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 
@@ -53,9 +53,9 @@ class InverseKinematics:
     """:meth:`inverse_kinematics` of :class:`~torch_tpgmm.kinematics.Robot` (batched DLS with
     joint limits, failures reported per target)."""
 
-    def inverse_kinematics(self, target: torch.Tensor, q0: Optional[torch.Tensor] = None,
-                           damping: float = 0.05, max_iter: int = 200, tol: Optional[float] = None,
-                           rot_tol: Optional[float] = None, orientation_weight: float = 1.0, max_step: float = 0.3,
+    def inverse_kinematics(self, target: torch.Tensor, q0: torch.Tensor | None = None,
+                           damping: float = 0.05, max_iter: int = 200, tol: float | None = None,
+                           rot_tol: float | None = None, orientation_weight: float = 1.0, max_step: float = 0.3,
                            n_restarts: int = 10, seed: int = 0, on_failure: str = "raise") -> IKResult:
         """Batched damped-least-squares IK, joint limits enforced by clamping every iteration.
 

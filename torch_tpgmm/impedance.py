@@ -13,7 +13,7 @@ realised by operational-space inertia shaping
 """
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Tuple
 
 import numpy as np
 import torch
@@ -24,7 +24,7 @@ __all__ = ["stiffness_from_covariance", "damping_from_stiffness", "ImpedanceCont
 
 
 def stiffness_from_covariance(covariance, k_range: Tuple[float, float] = (100.0, 2500.0),
-                              reference: Optional[Tuple[float, float]] = None) -> np.ndarray:
+                              reference: Tuple[float, float] | None = None) -> np.ndarray:
     """Stiffness ``K (T, D, D)`` from GMR output covariances ``covariance (T, D, D)``.
 
     K_t = V diag(k) V^T with V, lambda the eigenvectors / eigenvalues of the precision
@@ -86,7 +86,7 @@ class ImpedanceControl:
 
     def impedance(self, q, qd, x_des, xd_des=None, xdd_des=None, K=None, D=None, R_des=None,
                   k_rot: float = 400.0, zeta: float = 1.0, q_rest=None, k_null: float = 25.0,
-                  feedforward: bool = True, orientation: Optional[bool] = None) -> np.ndarray:
+                  feedforward: bool = True, orientation: bool | None = None) -> np.ndarray:
         """Task-space impedance torques (module docstring), one control step.
 
         x_des, xd_des, xdd_des (E, 3) attractor and its derivatives (the GMR mean); K stiffness

@@ -40,7 +40,7 @@ from __future__ import annotations
 import copy
 import math
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Sequence, Tuple
 
 import torch
 
@@ -111,8 +111,8 @@ class Robot(InverseKinematics):
     name: a label.
     """
 
-    def __init__(self, urdf_path: Union[str, Path], end_links: Sequence[str],
-                 joint_names: Optional[Sequence[str]] = None, name: Optional[str] = None):
+    def __init__(self, urdf_path: str | Path, end_links: Sequence[str],
+                 joint_names: Sequence[str] | None = None, name: str | None = None):
         self.urdf_path = Path(urdf_path).resolve()
         if not self.urdf_path.is_file():
             raise ValueError(f"urdf_path: {self.urdf_path} does not exist")
@@ -160,7 +160,7 @@ class Robot(InverseKinematics):
         self._chain = None
         self._chains: Dict = {}
         self._serials: Dict = {}
-        self._chain_index: Optional[List[int]] = None
+        self._chain_index: List[int] | None = None
         self._frame_indices: Dict = {}
         self._limit_cache: Dict = {}
         #: backward of the end links' FK when q requires grad (``analytical_grad=False``):
@@ -212,7 +212,7 @@ class Robot(InverseKinematics):
         self.chain
         return list(self._chain_index)
 
-    def serial_chain(self, end_link: Optional[str] = None):
+    def serial_chain(self, end_link: str | None = None):
         """pytorch-kinematics ``SerialChain`` base -> ``end_link`` (float64 build)."""
         return self._serial_for(end_link or self.end_links[0], torch.float64, "cpu")[0]
 
@@ -317,7 +317,7 @@ class Robot(InverseKinematics):
                               th[:, [self._chain_index[i] for i in cols]])
 
     def _fk_frames(self, q: torch.Tensor, analytical_grad: bool = False,
-                   names: Optional[Sequence[str]] = None) -> Dict[str, torch.Tensor]:
+                   names: Sequence[str] | None = None) -> Dict[str, torch.Tensor]:
         """{frame (= link) name: (B, 4, 4)} of ``names`` (default every frame) by the robot's
         ``Chain.forward_kinematics``."""
         return self._chain_fk(self.chain_for(q.dtype, q.device), self._chain_q(q), analytical_grad, names)
@@ -332,7 +332,7 @@ class Robot(InverseKinematics):
             out[:, keep] = th[:, [idx[i] for i in keep]]
         return out
 
-    def _chain_fk(self, ch, th: torch.Tensor, analytical_grad: bool, names: Optional[Sequence[str]]):
+    def _chain_fk(self, ch, th: torch.Tensor, analytical_grad: bool, names: Sequence[str] | None):
         """``ch.forward_kinematics(th)`` restricted to ``names``: {name: (B, 4, 4)}."""
         feat = _pk_features()
         if feat["fk_tensor"]:
@@ -360,7 +360,7 @@ class Robot(InverseKinematics):
         return {l: out[l].get_matrix() for l in names}
 
     # ------------------------------------------------------------------------------ public FK
-    def forward_kinematics(self, q: torch.Tensor, links: Optional[Sequence[str]] = None,
+    def forward_kinematics(self, q: torch.Tensor, links: Sequence[str] | None = None,
                            limits: str = "raise", analytical_grad: bool = False) -> torch.Tensor:
         """Poses of the end links (or of ``links``) in the base frame, computed by the
         pytorch-kinematics chain (:attr:`chain`): equal bit for bit to
@@ -439,15 +439,15 @@ class Robot(InverseKinematics):
         return J
 
     # ------------------------------------------------------------------------------ IK
-    def max_reach(self, link: Optional[str] = None) -> float:
+    def max_reach(self, link: str | None = None) -> float:
         """Upper bound of the distance from the first movable joint's origin to ``link``: the
         sum of the joint-to-joint offsets on its path."""
         path = self._paths[link or self.end_links[0]]
         first = next((i for i, j in enumerate(path) if j.type != "fixed"), 0)
         return float(sum(math.sqrt(sum(v * v for v in j.xyz)) for j in path[first + 1:]))
 
-def load_robot(name: str = "wam", end_links: Optional[Sequence[str]] = None,
-               joint_names: Optional[Sequence[str]] = None) -> Robot:
+def load_robot(name: str = "wam", end_links: Sequence[str] | None = None,
+               joint_names: Sequence[str] | None = None) -> Robot:
     """Load a robot of the thesis: "wam" (Barrett WAM 7-DOF, end link ``wam_tool``; use
     ``end_links=["wam_tool_plate"]`` for the tool plate) or "coman" (two 4-DOF arms, joints
     RShSag, RShLat, RShYaw, RElbj, LShSag, LShLat, LShYaw, LElbj; end links RHand, LHand).

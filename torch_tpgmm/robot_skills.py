@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -40,7 +40,7 @@ __all__ = ["JointSkill", "gmr_mean", "gmr_fk_rollout", "fit_joint_skill", "via_p
 
 
 def gmr_mean(weights: Tensor, means: Tensor, covariances: Tensor, x_in: Tensor, input_dims, output_dims,
-             log_weights: Optional[Tensor] = None) -> Tensor:
+             log_weights: Tensor | None = None) -> Tensor:
     """GMR mean only (2.30): ``sum_i h_i(x_I) (mu_i^O + Sigma_i^OI (Sigma_i^I)^-1 (x_I - mu_i^I))``.
 
     Same shapes as :func:`torch_tpgmm.gmr.regress`: the library's
@@ -62,7 +62,6 @@ def gmr_fk_rollout(weights: Tensor, means: Tensor, covariances: Tensor, t: Tenso
     n = robot.n_joints
     if means.shape[-1] != n + 1:
         raise ValueError(f"means: last dimension must be 1 + n_joints = {n + 1}, got {means.shape[-1]}")
-    b = weights.shape[:-1]
     if t.dim() != 1:
         raise ValueError(f"t: expected (T,), got {tuple(t.shape)}")
     # insert a unit dim so *b broadcasts with the T queries: S = (*b, T)
@@ -86,7 +85,7 @@ class JointSkill(nn.Module):
         self.robot = robot
         self.register_buffer("t", torch.as_tensor(t, dtype=gmm.dtype))
 
-    def joint_trajectory(self, t: Optional[Tensor] = None, return_covariance: bool = False):
+    def joint_trajectory(self, t: Tensor | None = None, return_covariance: bool = False):
         """q(t) (*b, T, n) by GMR (2.30) [and its covariance (*b, T, n, n)]."""
         t = self.t if t is None else torch.as_tensor(t, dtype=self.gmm.dtype)
         out = list(range(1, self.robot.n_joints + 1))
@@ -96,7 +95,7 @@ class JointSkill(nn.Module):
         return gmr_mean(None, g.means.unsqueeze(-3), g.covariances.unsqueeze(-4), t.unsqueeze(-1), [0], out,
                         log_weights=g.log_weights.unsqueeze(-2))
 
-    def forward(self, t: Optional[Tensor] = None, limits: str = "ignore"):
+    def forward(self, t: Tensor | None = None, limits: str = "ignore"):
         """(q (*b, T, n), end-link poses (*b, T, [E,] 4, 4))."""
         q = self.joint_trajectory(t)
         return q, self.robot.forward_kinematics(q, limits=limits)
@@ -155,7 +154,7 @@ class FinetuneResult:
 
 
 def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], steps: int = 300,
-             lr: float = 1e-2, reg_weight: float = 1.0, reg: Optional[Callable[[Tensor, Tensor], Tensor]] = None,
+             lr: float = 1e-2, reg_weight: float = 1.0, reg: Callable[[Tensor, Tensor], Tensor] | None = None,
              limit_weight: float = 100.0, tol: float = 0.0, final_lr_fraction: float = 0.05) -> FinetuneResult:
     """Gradient descent (Adam) on the skill's GMM parameters, through GMR and FK.
 
@@ -187,7 +186,7 @@ def finetune(skill: JointSkill, task_loss: Callable[[Tensor, Tensor], Tensor], s
 
 
 def dmp_fk_rollout(dmp: nn.Module, robot: Robot, n_steps: int, dt: float, y0=None, goal=None,
-                   limits: str = "ignore", parameters: Optional[Dict[str, Tensor]] = None):
+                   limits: str = "ignore", parameters: Dict[str, Tensor] | None = None):
     """DMP rollout in joint space (5.1)-(5.3), then FK: (q (..., T, n), poses (..., T, [E,] 4, 4)).
     ``parameters`` optionally replaces the DMP's tensors (e.g. ``{"forcing_weights": w}``; :func:`call_with`)."""
     y, _, _ = call_with(dmp, parameters, "rollout", n_steps, dt, y0=y0, goal=goal)
@@ -245,7 +244,7 @@ def task_covariance(robot: Robot, q: Tensor, joint_covariance: Tensor) -> Tensor
 # TP-GMR, dynamical systems, DMPs -> FK
 # ----------------------------------------------------------------------------------------
 def tpgmr_fk_rollout(model: nn.Module, x_in: Tensor, frames, robot: Robot, input_dims, output_dims,
-                     space: str = "task", q0: Optional[Tensor] = None, parameters: Optional[Dict[str, Tensor]] = None,
+                     space: str = "task", q0: Tensor | None = None, parameters: Dict[str, Tensor] | None = None,
                      ik_damping: float = 1e-2, limits: str = "ignore"):
     """TP-GMR (3.1)-(3.3), (3.8)-(3.9) composed with the robot.
 
@@ -290,7 +289,7 @@ class _Method(nn.Module):
         return getattr(self.module, self.name)(*args, **kwargs)
 
 
-def call_with(module: nn.Module, parameters: Optional[Dict[str, Tensor]], method: str, *args, **kwargs):
+def call_with(module: nn.Module, parameters: Dict[str, Tensor] | None, method: str, *args, **kwargs):
     """``module.<method>(*args, **kwargs)`` with some of its parameters / buffers replaced by
     ``parameters`` ({name: tensor}, names as in ``module.named_parameters()``), through
     ``torch.func.functional_call`` (the module is left unchanged): gradients w.r.t. explicit
@@ -302,9 +301,9 @@ def call_with(module: nn.Module, parameters: Optional[Dict[str, Tensor]], method
 
 
 def ds_fk_rollout(system: nn.Module, robot: Robot, n_steps: int, dt: float, frames, q0: Tensor,
-                  inputs: Optional[Tensor] = None, x0: Optional[Tensor] = None, perturbation: Optional[Tensor] = None,
+                  inputs: Tensor | None = None, x0: Tensor | None = None, perturbation: Tensor | None = None,
                   substeps: int = 1, ik_damping: float = 1e-2, limits: str = "ignore",
-                  parameters: Optional[Dict[str, Tensor]] = None):
+                  parameters: Dict[str, Tensor] | None = None):
     """Spring-damper system (3.15) of :class:`~torch_tpgmm.dynamics.SpringDamperSystem`, then
     the robot: the end link follows the integrated ``x (..., T, 3)`` (:func:`task_to_joint`
     from ``q0``), FK gives the poses. Returns (rollout, q (..., T, n), poses (..., T, 4, 4)).

@@ -22,7 +22,7 @@ Controllers (torques ``tau (n,)``; ``g + c = ID(q, qd, 0)`` from PyBullet's inve
 from __future__ import annotations
 
 import math
-from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -68,7 +68,7 @@ class RobotSim(ImpedanceControl):
     scripted teacher. torque_noise: std (N m) of Gaussian noise added to every commanded torque.
     """
 
-    def __init__(self, robot: Union[str, Robot] = "wam", dt: float = 1e-3, gui: bool = False, seed: int = 0,
+    def __init__(self, robot: str | Robot = "wam", dt: float = 1e-3, gui: bool = False, seed: int = 0,
                  gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0):
         p = _pb()
         self.p = p
@@ -287,7 +287,7 @@ class RobotSim(ImpedanceControl):
         """tau = g(q) - damping qd."""
         return self.gravity_torque(q) - damping * qd
 
-    def computed_torque(self, q, qd, q_des, qd_des, qdd_des, kp: float = 400.0, kd: Optional[float] = None):
+    def computed_torque(self, q, qd, q_des, qd_des, qdd_des, kp: float = 400.0, kd: float | None = None):
         """tau = ID(q, qd, qdd* + kp (q* - q) + kd (qd* - qd)); kd default 2 sqrt(kp) (critical)."""
         kd = 2.0 * np.sqrt(kp) if kd is None else kd
         return self.inverse_dynamics(q, qd, qdd_des + kp * (q_des - q) + kd * (qd_des - qd))
@@ -322,7 +322,7 @@ class RobotSim(ImpedanceControl):
         return self._record(n, lambda k, q_, qd_: self.gravity_compensation(q_, qd_, damping), x0,
                             np.repeat(np.asarray(q, dtype=np.float64)[None], n, 0))
 
-    def track_joint_trajectory(self, q_traj, dt_traj: float, kp: float = 400.0, kd: Optional[float] = None,
+    def track_joint_trajectory(self, q_traj, dt_traj: float, kp: float = 400.0, kd: float | None = None,
                                settle: float = 0.0, clamp: bool = True) -> Execution:
         """Computed-torque tracking of ``q_traj (T, n)`` sampled every ``dt_traj`` s, starting
         at rest at ``q_traj[0]``, then ``settle`` s holding the last sample. Samples outside the
@@ -417,8 +417,8 @@ class RobotSim(ImpedanceControl):
         return np.array(self.p.getMatrixFromQuaternion(orn)).reshape(3, 3), np.array(pos)
 
     def record_demonstration(self, teacher: Callable[[float], np.ndarray], duration: float, q0,
-                             sample_dt: float = 0.01, object_motion: Optional[Callable[[float], Dict]] = None,
-                             hand_stiffness: float = 3000.0, hand_damping: Optional[float] = None,
+                             sample_dt: float = 0.01, object_motion: Callable[[float], Dict] | None = None,
+                             hand_stiffness: float = 3000.0, hand_damping: float | None = None,
                              wrist_stiffness: float = 20.0, posture_stiffness: float = 2.0,
                              joint_damping: float = 0.5) -> Demonstration:
         """Kinesthetic-like demonstration from a scripted teacher.

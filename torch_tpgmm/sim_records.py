@@ -6,7 +6,7 @@ task layer; no PyBullet here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
 
@@ -60,7 +60,7 @@ class Execution:
     x: np.ndarray
     R: np.ndarray
     x_des: np.ndarray
-    q_des: Optional[np.ndarray] = None
+    q_des: np.ndarray | None = None
 
     @property
     def tracking_error(self) -> np.ndarray:

@@ -13,7 +13,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 
@@ -78,7 +78,7 @@ class _Joint:
     upper: float
 
 
-def _floats(s: Optional[str], default) -> Tuple[float, ...]:
+def _floats(s: str | None, default) -> Tuple[float, ...]:
     if s is None:
         return tuple(default)
     return tuple(float(v) for v in s.split())
@@ -160,7 +160,7 @@ def _pk_features() -> Dict[str, bool]:
     return _PK_FEATURES
 
 
-_PK_FEATURES: Optional[Dict[str, bool]] = None
+_PK_FEATURES: Dict[str, bool] | None = None
 
 
 def build_chain(urdf_text: str, dtype=torch.float64, device=None):

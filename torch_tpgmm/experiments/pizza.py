@@ -52,7 +52,7 @@ import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Sequence
 
 import numpy as np
 import torch
@@ -113,7 +113,7 @@ def default_method_names(quick: bool = False) -> List[str]:
 
 
 # ------------------------------------------------------------------------------ helpers
-def _gauss_loglik(x: np.ndarray, mean: np.ndarray, cov: Optional[np.ndarray]) -> Optional[float]:
+def _gauss_loglik(x: np.ndarray, mean: np.ndarray, cov: np.ndarray | None) -> float | None:
     """mean_t log N(x_t | mean_t, cov_t): x, mean (T, 3), cov (T, 3, 3); None without cov."""
     if cov is None:
         return None
@@ -161,7 +161,7 @@ def _regress(model, t: torch.Tensor, A: torch.Tensor, b: torch.Tensor):
     return mean, cov
 
 
-def _diagnose(mean: Optional[np.ndarray], rep, sim) -> dict:
+def _diagnose(mean: np.ndarray | None, rep, sim) -> dict:
     """Why a reproduction failed: the method's attractor (100 Hz mean (T, 3)) against the task's
     workspace and the arm's state when it stopped. Returns ``{"cause": str, "attractor": {...}}``:
     ``radius_m`` (min, max) horizontal distance from the robot's axis (the task's reachable band is
@@ -191,8 +191,8 @@ def _diagnose(mean: Optional[np.ndarray], rep, sim) -> dict:
 
 
 # ------------------------------------------------------------------------------ experiment
-def run(out, quick: bool = False, seed: int = 0, methods: Optional[Sequence[str]] = None,
-        n_new: Optional[int] = None, n_timing: int = 5, snapshots: bool = True, verbose: bool = True) -> dict:
+def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None = None,
+        n_new: int | None = None, n_timing: int = 5, snapshots: bool = True, verbose: bool = True) -> dict:
     """Run the experiment, write every output into ``out``; return the metrics dict."""
     names = default_method_names(quick) if methods is None else list(methods)
     unknown = [m for m in names if m not in METHODS]
@@ -386,7 +386,7 @@ def table(metrics: dict) -> str:
     return "\n".join(rows)
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m torch_tpgmm.experiments.pizza", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="output folder")

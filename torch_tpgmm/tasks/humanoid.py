@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -191,7 +191,7 @@ def start_posture(robot, x, q_guess=Q_READY, tol: float = 0.03) -> np.ndarray:
 
 
 def record_bimanual_demos(sim: RobotSim, teachers: Sequence[Callable], duration: float,
-                          box_paths: Optional[Sequence[tuple]] = None) -> list:
+                          box_paths: Sequence[tuple] | None = None) -> list:
     """Record one demonstration per teacher (``RobotSim.record_demonstration``), the box
     "box" moving along ``box_paths[m] = (positions (T, 3), rotations (T, 3, 3))`` sampled at
     1 kHz. Returns a list of ``sim.Demonstration`` (sampled every :data:`DT_SAMPLE`)."""
@@ -253,7 +253,7 @@ class BimanualTask:
 
 
 def reproduce_bimanual(sim: RobotSim, task: BimanualTask, box_path, box_rotation=None, pushes=(),
-                       broom_floor_z: Optional[float] = None, kr_scale: float = 9.0,
+                       broom_floor_z: float | None = None, kr_scale: float = 9.0,
                        record_every: int = 1) -> HumanoidRun:
     """Reproduce a time-driven skill at 1 kHz with the box on ``box_path (T, 3)`` (T = steps
     of ``sim.dt``; checked against :data:`BOX_WORKSPACE`), ``box_rotation (T, 3, 3)``
@@ -382,7 +382,7 @@ def tracking_teacher(robot, box: np.ndarray, dt: float = 1e-3, rng=None, wiggle:
 
 
 def learn_tracking(sim: RobotSim, box: np.ndarray, n_components: int = 3, kP: float = 400.0,
-                   seed: int = 0, kP_min: Optional[float] = None) -> tuple:
+                   seed: int = 0, kP_min: float | None = None) -> tuple:
     """One continuous demonstration of the tracking skill (box path (T, 3) every ``sim.dt``),
     then a time-invariant SpringDamperSystem per hand on ``[o, y]`` (o = box position, D = 6)
     with the torso as the only frame. Returns ((right, left) systems, Demonstration).

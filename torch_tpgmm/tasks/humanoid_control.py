@@ -52,7 +52,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence
+from typing import List, Sequence
 
 import numpy as np
 import torch
@@ -103,8 +103,8 @@ class StepTPGMR:
     position of the hand that serves as hand ``h``'s frame.
     """
 
-    def __init__(self, systems: Sequence[SpringDamperSystem], inputs: torch.Tensor, shared: Optional[Frames],
-                 other_frame: Optional[int] = -1):
+    def __init__(self, systems: Sequence[SpringDamperSystem], inputs: torch.Tensor, shared: Frames | None,
+                 other_frame: int | None = -1):
         if len(systems) == 0:
             raise ValueError("systems: at least one hand")
         s0 = systems[0]
@@ -388,7 +388,7 @@ class HumanoidRun:
     covariance: np.ndarray
     stiffness: np.ndarray
     inputs: np.ndarray
-    broom: Optional[np.ndarray] = None
+    broom: np.ndarray | None = None
     timing: dict = field(default_factory=dict)
 
     def tracking_rms(self, hands: Sequence[int] = (0, 1), t_min: float = 0.0) -> float:
@@ -477,8 +477,8 @@ class BimanualController:
         tau, _ = self._torques(ql, qdl, q, qd, a6, q_rest)
         return tau, av, y, cov, Kp
 
-    def run(self, regressor: StepTPGMR, q0, q_rest=None, box_path: Optional[np.ndarray] = None,
-            broom_floor_z: Optional[float] = None, record_every: int = 1) -> HumanoidRun:
+    def run(self, regressor: StepTPGMR, q0, q_rest=None, box_path: np.ndarray | None = None,
+            broom_floor_z: float | None = None, record_every: int = 1) -> HumanoidRun:
         """Run ``regressor.n_steps`` steps from rest at ``q0`` (n,). ``box_path (T, 3)`` moves
         the tracked object "box" (if the sim has one) for the pictures; ``broom_floor_z``
         attaches a :class:`Broom`. Pushes registered with ``sim.add_push`` act during the run

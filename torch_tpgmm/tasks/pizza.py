@@ -39,9 +39,8 @@ from below):
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -244,7 +243,7 @@ def frames_from_poses(positions, rotations, dtype=torch.float64):
 NOMINAL_SEGMENTS = np.array([2.2, 0.6, 0.6, 1.0, 1.0, 1.0, 0.6, 1.0])  # s, scaled to the duration
 
 
-def teacher_waypoints(dough, rng: Optional[np.random.Generator] = None, variability: float = 1.0,
+def teacher_waypoints(dough, rng: np.random.Generator | None = None, variability: float = 1.0,
                       duration: float = DURATION) -> Tuple[np.ndarray, np.ndarray]:
     """The teacher's plan for one dough: waypoints (W, 4) ``[x1, x2, x3, yaw]`` of the tool point
     (the pin's lowest line, :mod:`.scene` conventions) and segment durations (W - 1,) s.
@@ -323,7 +322,7 @@ class PizzaDemo:
     dough: np.ndarray
     waypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     durations: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    pose: Optional[np.ndarray] = None
+    pose: np.ndarray | None = None
 
     @property
     def data(self) -> torch.Tensor:
@@ -359,7 +358,7 @@ class PizzaScene:
         # over the dough and joint 6 stays away from 0 (joints 5 and 7 aligned) in this workspace
         self.scene.add_tool("rolling_pin", length=TOOL_LENGTH, width=PIN_LENGTH, tilt=0.0)
         self.sim, self.p, self.cid = self.scene.sim, self.scene.p, self.scene.cid
-        self.dough: Optional[np.ndarray] = None
+        self.dough: np.ndarray | None = None
 
     def close(self) -> None:
         self.scene.close()
@@ -460,7 +459,7 @@ class PizzaScene:
         """Distance (rad) of joint ``j`` (0-based) of ``q (7,)`` to its nearer limit."""
         return float(min(q[j] - self.sim.lower[j], self.sim.upper[j] - q[j]))
 
-    def record_demonstration(self, dough, rng: Optional[np.random.Generator] = None, variability: float = 1.0,
+    def record_demonstration(self, dough, rng: np.random.Generator | None = None, variability: float = 1.0,
                              noise: float = 0.002, duration: float = DURATION) -> PizzaDemo:
         """One kinesthetic demonstration for ``dough``: the teacher's hand guides the
         gravity-compensated WAM along the minimum-jerk plan (:func:`teacher_waypoints`, +
@@ -479,7 +478,7 @@ class PizzaScene:
         return PizzaDemo(t=t, q=rec.q, x=rec.x[:, :3], A=A, b=b, dough=self.dough.copy(), waypoints=W,
                          durations=dur, pose=rec.pose)
 
-    def execute(self, model, frames=None, duration: Optional[float] = None, branches: int = 1,
+    def execute(self, model, frames=None, duration: float | None = None, branches: int = 1,
                 **options) -> Reproduction:
         """Reproduce on the WAM with the shared executor :func:`~.execute.reproduce`: the
         attractor and its precision-derived stiffness (3.14)-(3.15) at every 1 kHz control step,
@@ -522,7 +521,7 @@ class PizzaScene:
             messages.append(rep.message)
         return rep
 
-    def snapshot(self, q, camera: Optional[Camera] = None) -> np.ndarray:
+    def snapshot(self, q, camera: Camera | None = None) -> np.ndarray:
         """Headless render (TinyRenderer) of the robot at joint angles ``q`` with the pin: (H, W, 3) uint8."""
         for j, a in zip(self.sim.joint_indices, q):
             self.p.resetJointState(self.sim.body, j, float(a), 0.0, physicsClientId=self.cid)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -28,7 +28,7 @@ class Camera:
     fov: float = 50.0
 
 
-def snapshot(scene, camera: Optional[Camera] = None) -> np.ndarray:
+def snapshot(scene, camera: Camera | None = None) -> np.ndarray:
     """RGB image (height, width, 3) uint8 of ``scene`` (anything with ``p`` and ``cid``)."""
     cam = camera or Camera()
     p, cid = scene.p, scene.cid
@@ -40,7 +40,7 @@ def snapshot(scene, camera: Optional[Camera] = None) -> np.ndarray:
     return np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3].copy()
 
 
-def save_strip(images: Sequence[np.ndarray], path, times: Optional[Sequence[float]] = None, title: str = "") -> Path:
+def save_strip(images: Sequence[np.ndarray], path, times: Sequence[float] | None = None, title: str = "") -> Path:
     """A row of images as one PNG; each panel titled with its time (s)."""
     import matplotlib
     import matplotlib.pyplot as plt
