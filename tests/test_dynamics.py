@@ -62,7 +62,7 @@ def test_attractor_path_inverts_the_spring_damper():
                          0.5 * torch.cos(3 * t) + (-4.5 * torch.cos(3 * t) - 1.5 * kV * torch.sin(3 * t)) / kP], -1)
     assert (y - y_ref).abs().max() < 1e-14
     # from positions only (finite differences, O(dt^2)), two demonstrations: measured 4.7e-5
-    y2, xd2, xdd2 = demonstration_attractors(torch.cat([x, x]), [300, 300], DT, kP, kV)
+    y2, xd2, xdd2 = demonstration_attractors(torch.cat([x, x]), lengths=[300, 300], dt=DT, kP=kP, kV=kV)
     assert (y2[5:295] - y[5:295]).abs().max() < 1e-4
     assert (y2[305:595] - y[5:295]).abs().max() < 1e-4
     xx = x.clone().requires_grad_()
@@ -285,7 +285,7 @@ def test_bad_input(demo, one_hand, bimanual):
     with pytest.raises(ValueError, match="xd"):
         attractor_path(torch.zeros(3), torch.zeros(2), torch.zeros(3), 1.0, 1.0)
     with pytest.raises(ValueError, match="lengths"):
-        demonstration_attractors(torch.zeros(10, 2), [5, 4], DT, 1.0, 1.0)
+        demonstration_attractors(torch.zeros(10, 2), lengths=[5, 4], dt=DT, kP=1.0, kV=1.0)
     with pytest.raises(ValueError, match="precision_range"):
         stiffness_from_covariance(torch.eye(2), 1.0, 2.0, (0.0, 1.0))
     with pytest.raises(ValueError, match="frames"):

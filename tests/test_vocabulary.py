@@ -55,11 +55,11 @@ def test_frames_n_features_aliases():
 
 
 # ---------------------------------------------------------------------- lengths, keyword-only everywhere
-#: public functions whose subject is the lengths themselves (the first argument), and the
-#: one public function of a module owned by another branch (docs/DEVELOPING.md, "still to align")
+#: public functions whose subject is the lengths themselves (the first argument); OWNED_ELSEWHERE
+#: would list public functions of modules still being aligned (none left)
 LENGTHS_AS_SUBJECT = {"torch_tpgmm._validation.check_lengths", "torch_tpgmm.init.demo_index",
                       "torch_tpgmm.frames.Frames.repeat_interleave"}
-OWNED_ELSEWHERE = {"torch_tpgmm.dynamics.demonstration_attractors"}
+OWNED_ELSEWHERE: set = set()
 
 
 def _public_callables():

@@ -301,7 +301,6 @@ def keyword_only(n_positional: int, names: Sequence[str], method: bool = True):
 
 def deprecated_method(old: str, new: str):
     """A deprecated alias of the method ``new`` (same arguments), warning on use."""
-    import functools
     import warnings
 
     def alias(self, *args, **kwargs):

@@ -66,7 +66,7 @@ from torch import Tensor, nn
 from ._persist import PersistentModel
 from .frames import Frames
 from .tpgmm import TPGMM
-from ._validation import check_positive_float, check_positive_int, check_tensor
+from ._validation import check_positive_float, check_positive_int, check_tensor, keyword_only
 
 __all__ = [
     "attractor_path",
@@ -105,7 +105,8 @@ def attractor_path(x: Tensor, xd: Tensor, xdd: Tensor, kP, kV) -> Tensor:
     return xdd / kP + xd * (kV / kP) + x
 
 
-def demonstration_attractors(x: Tensor, lengths: Sequence[int], dt: float, kP, kV) -> tuple[Tensor, Tensor, Tensor]:
+@keyword_only(1, ("lengths", "dt", "kP", "kV"), method=False)
+def demonstration_attractors(x: Tensor, *, lengths: Sequence[int], dt: float, kP, kV) -> tuple[Tensor, Tensor, Tensor]:
     """Attractor paths of stacked demonstrations: x (N, d) with demo ``lengths`` ->
     y (N, d), xd (N, d), xdd (N, d). Velocities and accelerations by second-order finite
     differences within each demonstration (``dmp.forcing.finite_differences``)."""
@@ -308,7 +309,7 @@ class SpringDamperSystem(PersistentModel, nn.Module):
             raise ValueError(f"inputs, x: expected (N, Di) and (N, d) with the same N, got "
                              f"{tuple(inputs.shape)} and {tuple(x.shape)}")
         kV_ = kV if kV is not None else 2.0 * math.sqrt(check_positive_float(kP, "kP"))
-        y, _, _ = demonstration_attractors(x, lengths, dt, kP, kV_)
+        y, _, _ = demonstration_attractors(x, lengths=lengths, dt=dt, kP=kP, kV=kV_)
         Di, d = inputs.shape[1], x.shape[1]
         if not isinstance(frames, Frames):
             raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")

@@ -11,7 +11,6 @@ Shapes: ``A (..., P, D, Dj)``, ``b (..., P, D)``, ``mask (..., P)`` bool.
 """
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch

@@ -15,7 +15,6 @@ on machines without a display).
 """
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np

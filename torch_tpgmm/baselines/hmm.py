@@ -24,7 +24,7 @@ equal-length sequences.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -40,7 +40,7 @@ __all__ = ["HMM"]
 TOPOLOGIES = ("left-right", "ergodic")
 
 
-def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int):
+def _pad_sequences(X: Tensor, lengths: Sequence[int] | None, n_features: int):
     """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list.
 
     The checks are :func:`torch_tpgmm._validation.check_sequences`'s."""
@@ -55,8 +55,8 @@ def _pad_sequences(X: Tensor, lengths: Optional[Sequence[int]], n_features: int)
     return padded, mask, lens
 
 
-def _forward(log_init: Tensor, log_trans: Tensor, log_b: Tensor, mask: Optional[Tensor] = None,
-             floor: Optional[float] = None) -> Tensor:
+def _forward(log_init: Tensor, log_trans: Tensor, log_b: Tensor, mask: Tensor | None = None,
+             floor: float | None = None) -> Tensor:
     """Forward variable in log space (2.4); normalised per step with ``floor`` (2.32)-(2.33).
 
     log_init (K,), log_trans (K, K) [from, to], log_b (..., T, K) emission log-densities,
@@ -112,7 +112,7 @@ class HMM(PersistentModel, nn.Module):
         n_features: int,
         topology: str = "left-right",
         max_jump: int = 1,
-        dtype: Optional[torch.dtype] = None,
+        dtype: torch.dtype | None = None,
         device=None,
     ) -> None:
         super().__init__()
@@ -230,20 +230,20 @@ class HMM(PersistentModel, nn.Module):
         return log_b, la, lb, ll
 
     @keyword_only(1, ("lengths",))
-    def log_likelihood(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    def log_likelihood(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> Tensor:
         """``log P(X_m | lambda)`` of every sequence (2.2)-(2.4): -> (M,)."""
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         log_b = self._emission(Xp)
         return torch.logsumexp(_forward(self.log_init, self.log_transitions, log_b, mask)[:, -1], -1)
 
     @keyword_only(1, ("lengths",))
-    def score(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    def score(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Mean log-likelihood per datapoint (0-dim tensor)."""
         Xp, mask, lens = _pad_sequences(self._cast(X), lengths, self.n_features)
         return self.log_likelihood(X, lengths=lengths).sum() / sum(lens)
 
     @keyword_only(1, ("lengths",))
-    def predict_proba(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    def predict_proba(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> Tensor:
         """State posteriors ``gamma_{t,i}`` (2.7) of every datapoint: (N, K) (or (M, T, K) for batched X)."""
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         _, la, lb, ll = self._posteriors(Xp, mask)
@@ -262,12 +262,12 @@ class HMM(PersistentModel, nn.Module):
         self,
         X: Tensor,
         *,
-        lengths: Optional[Sequence[int]] = None,
+        lengths: Sequence[int] | None = None,
         init: str = "kbins",
         max_iter: int = 100,
         tol: float = 1e-6,
         reg_covar: float = 1e-6,
-        seed: Optional[int] = None,
+        seed: int | None = None,
         n_init: int = 1,
         n_iter_no_change: int = N_ITER_NO_CHANGE,
         progress: bool = False,
@@ -349,7 +349,7 @@ class HMM(PersistentModel, nn.Module):
         return self
 
     # ------------------------------------------------------------------ sampling
-    def sample(self, n_sequences: int, length: int, generator: Optional[torch.Generator] = None):
+    def sample(self, n_sequences: int, length: int, generator: torch.Generator | None = None):
         """Draw sequences: -> X (n_sequences, length, D), states (n_sequences, length) long."""
         self._check_fitted("sample")
         check_int(n_sequences, "n_sequences")

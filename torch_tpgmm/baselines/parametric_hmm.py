@@ -29,7 +29,7 @@ Module functions shared with :mod:`~torch_tpgmm.baselines.style_hmm`: :func:`e_s
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -163,7 +163,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     def __init__(self, n_components: int, n_frames: int, n_features: int, topology: str = "left-right",
                  max_jump: int = 1, transitions: str = "hmm", features: str = "pca", ridge: float = 1e-8,
-                 dtype: Optional[torch.dtype] = None, device=None) -> None:
+                 dtype: torch.dtype | None = None, device=None) -> None:
         super().__init__(n_components, n_frames, n_features, features=features, ridge=ridge, dtype=dtype,
                          device=device)
         if topology not in TOPOLOGIES:
@@ -196,7 +196,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         return self.log_transitions.exp()
 
     # ------------------------------------------------------------------ inputs
-    def _omega_of(self, frames, N: Optional[int] = None) -> Tensor:
+    def _omega_of(self, frames, N: int | None = None) -> Tensor:
         """``Omega = [phi; 1]`` of every datapoint: -> (N, r + 1) (or (..., r + 1) for N=None)."""
         if self._feat is None:
             raise ValueError("frames: the model is not fitted; call fit first")
@@ -204,8 +204,8 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         Om = self._omega(task_parameter_vector(A, b).to(self.dtype))
         return Om if N is None else Om.expand(N, -1)
 
-    def _emission(self, Xp: Tensor, Omp: Tensor, coefficients: Optional[Tensor] = None,
-                  scale_tril: Optional[Tensor] = None) -> Tensor:
+    def _emission(self, Xp: Tensor, Omp: Tensor, coefficients: Tensor | None = None,
+                  scale_tril: Tensor | None = None) -> Tensor:
         """``log N(x_t | Z~_i Omega_t, Sigma_i)`` (2.36): Xp (M, T, D), Omp (M, T, r1) -> (M, T, K).
 
         ``coefficients (K, D, r1)`` and ``scale_tril (K, D, D)`` default to the model's."""
@@ -235,8 +235,8 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
                       "progress"))
-    def fit(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None, init: str = "kbins",
-            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: Optional[int] = None,
+    def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, init: str = "kbins",
+            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "ParametricHMM":
         """Extended Baum-Welch. X (N, D) with ``lengths``; frames with batch (N,) (or ()).
 
@@ -298,7 +298,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     # ------------------------------------------------------------------ likelihood
     @keyword_only(2, ("lengths",))
-    def log_likelihood(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    def log_likelihood(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """``log P(X_m | lambda, phi)`` of every sequence (2.3)-(2.4) under (2.36): -> (M,).
 
         X (N, D) with ``lengths``; frames with batch (N,) or (). Differentiable w.r.t. X,
@@ -312,7 +312,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         return torch.logsumexp(la[:, -1], -1)
 
     @keyword_only(2, ("lengths",))
-    def score(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None) -> Tensor:
+    def score(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Mean log-likelihood per datapoint (0-dim tensor)."""
         return self.log_likelihood(X, frames, lengths=lengths).sum() / X.shape[0]
 
@@ -322,7 +322,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     # ------------------------------------------------------------------ the reverse problem
     @keyword_only(1, ("lengths", "max_iter", "tol"))
-    def estimate_task_parameters(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None, max_iter: int = 100,
+    def estimate_task_parameters(self, X: Tensor, *, lengths: Sequence[int] | None = None, max_iter: int = 100,
                                  tol: float = 1e-10):
         """Maximum-likelihood task parameters of observed movements (EM over ``phi``).
 

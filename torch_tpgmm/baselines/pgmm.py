@@ -27,7 +27,7 @@ This module also holds the frame helpers shared by the frame-based baselines.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -42,7 +42,7 @@ __all__ = ["PGMM", "check_frames", "task_parameter_vector"]
 
 # ---------------------------------------------------------------------- frame helpers
 def check_frames(frames, n_frames: int, n_features: int, name: str = "frames", require_all: bool = True,
-                 n_rows: Optional[int] = None):
+                 n_rows: int | None = None):
     """Validate a ``tg.Frames``-like object and return ``(A (..., P, D, Dj), b (..., P, D), mask (..., P))``.
 
     Every entry of ``A`` and ``b`` must be finite where the frame is observed. With
@@ -140,7 +140,7 @@ class PGMM(PersistentModel, nn.Module):
     _free_shape_keys = ("coefficients", "W")  # (K, D, r + 1) and (q, r): r is set by fit
 
     def __init__(self, n_components: int, n_frames: int, n_features: int, features: str = "pca",
-                 ridge: float = 1e-8, dtype: Optional[torch.dtype] = None, device=None) -> None:
+                 ridge: float = 1e-8, dtype: torch.dtype | None = None, device=None) -> None:
         super().__init__()
         self.n_components = check_int(n_components, "n_components")
         self.n_frames = check_int(n_frames, "n_frames")
@@ -155,7 +155,7 @@ class PGMM(PersistentModel, nn.Module):
         self.register_buffer("log_weights", torch.full((K,), -math.log(K), **fk))
         self.register_buffer("coefficients", torch.zeros(K, D, 1, **fk))
         self.register_buffer("scale_tril", torch.eye(D, **fk).expand(K, D, D).clone())
-        self._feat: Optional[_Features] = None
+        self._feat: _Features | None = None
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -232,8 +232,8 @@ class PGMM(PersistentModel, nn.Module):
 
     @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
                       "progress"))
-    def fit(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None, init: str = "kbins",
-            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: Optional[int] = None,
+    def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, init: str = "kbins",
+            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "PGMM":
         """EM of Wilson and Bobick (Table 3.3). X (N, D); frames with batch (N,) (or () if constant).
 

@@ -56,7 +56,7 @@ above that floor exactly unchanged.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -74,7 +74,7 @@ __all__ = ["StyleHMM", "prior_m_step"]
 
 
 def prior_m_step(X: Tensor, R: Tensor, entropy: float, cross_entropy: float, reg_covar: float,
-                 ref_means: Optional[Tensor] = None, ref_covariances: Optional[Tensor] = None):
+                 ref_means: Tensor | None = None, ref_covariances: Tensor | None = None):
     """Output-density M-step with entropy and cross-entropy priors, (2.12)-(2.13).
 
     X (N, D), R (*b, N, K) posteriors, ``entropy = Z >= 0``, ``cross_entropy = Z' >= 0``,
@@ -141,11 +141,11 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
             self._feat = _Features(c.shape[-1], dtype=c.dtype, device=c.device)
         super()._before_load(state_dict)
 
-    def __init__(self, n_components: int, n_frames: int, n_features: int, n_style_dims: Optional[int] = None,
+    def __init__(self, n_components: int, n_frames: int, n_features: int, n_style_dims: int | None = None,
                  topology: str = "left-right", max_jump: int = 1, entropy_prior: float = 1.0,
                  cross_entropy_prior: float = 10.0, anneal: float = 0.8, style_variance: float = 0.99,
                  min_eig_ratio: float = 0.05, features: str = "pca", ridge: float = 1e-8,
-                 dtype: Optional[torch.dtype] = None, device=None) -> None:
+                 dtype: torch.dtype | None = None, device=None) -> None:
         super().__init__()
         self.n_components = _check_int(n_components, "n_components")
         self.n_frames = _check_int(n_frames, "n_frames")
@@ -182,7 +182,7 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
         self.register_buffer("style_map", torch.zeros(0, 1, **fk))
         self.register_buffer("generic_means", torch.zeros(K, D, **fk))
         self.register_buffer("generic_scale_tril", torch.eye(D, **fk).expand(K, D, D).clone())
-        self._feat: Optional[_Features] = None
+        self._feat: _Features | None = None
         self.log_likelihood_history_: list[float] = []
 
     def _shape_hmm(self, dtype, device) -> HMM:
@@ -216,7 +216,7 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
     def generic_covariances(self) -> Tensor:
         return self.generic_scale_tril @ self.generic_scale_tril.transpose(-1, -2)
 
-    def _check_style(self, v, batch: Optional[int] = None) -> Tensor:
+    def _check_style(self, v, batch: int | None = None) -> Tensor:
         d = self.n_style_dims_
         if not torch.is_tensor(v) or not v.is_floating_point():
             raise ValueError("style: expected a floating-point tensor")
@@ -255,8 +255,8 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
         return G.component_log_prob(Xp, means, L)
 
     @keyword_only(1, ("lengths", "style"))
-    def log_likelihood(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None,
-                       style: Optional[Tensor] = None) -> Tensor:
+    def log_likelihood(self, X: Tensor, *, lengths: Sequence[int] | None = None,
+                       style: Tensor | None = None) -> Tensor:
         """``log P(X_m | lambda(v_m))`` (2.3)-(2.4) of every sequence under (2.11): -> (M,).
 
         X (N, D) with ``lengths`` (or (M, T, D)); ``style`` (d,) for all sequences or (M, d),
@@ -279,7 +279,7 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
         return torch.logsumexp(la[:, -1], -1)
 
     @keyword_only(1, ("lengths", "steps", "n_starts"))
-    def estimate_style(self, X: Tensor, *, lengths: Optional[Sequence[int]] = None, steps: int = 100,
+    def estimate_style(self, X: Tensor, *, lengths: Sequence[int] | None = None, steps: int = 100,
                        n_starts: int = 8) -> Tensor:
         """Maximum-likelihood style of every sequence: argmax_v log P(X_m | lambda(v)) -> (M, d).
 
@@ -381,9 +381,9 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
         return centre[:KD].reshape(K, D), centre[KD:].reshape(K, D, D), U.contiguous(), W.contiguous(), v
 
     @keyword_only(2, ("lengths", "styles", "init", "max_iter", "style_iter", "tol", "reg_covar", "seed"))
-    def fit(self, X: Tensor, frames, *, lengths: Optional[Sequence[int]] = None,
-            styles: Optional[Sequence[int]] = None, init: str = "kbins", max_iter: int = 100, style_iter: int = 30,
-            tol: float = 1e-6, reg_covar: float = 1e-6, seed: Optional[int] = None,
+    def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None,
+            styles: Sequence[int] | None = None, init: str = "kbins", max_iter: int = 100, style_iter: int = 30,
+            tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "StyleHMM":
         """Train the style machine (stages 1-3 of the module docstring) and the task-parameter map.
 
@@ -487,7 +487,7 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
         # renormalised: exp of the stored logs sums to one only to rounding (float32)
         return HMM.from_parameters(P0 / P0.sum(), P / P.sum(-1, keepdim=True), mu, S, topology=self.topology)
 
-    def regress(self, x_in: Tensor, frames, input_dims, output_dims, style: Optional[Tensor] = None,
+    def regress(self, x_in: Tensor, frames, input_dims, output_dims, style: Tensor | None = None,
                 covariance_type: str = "moment", return_weights: bool = False):
         """Synthesis by HMM-GMR (2.29)-(2.33) at the style of the frames (or the given ``style (d,)``).
 

@@ -13,7 +13,6 @@ Data rows are ``[t, x1, x2]``; frames are given per datapoint with a mask (N, P)
 from __future__ import annotations
 
 import torch
-from torch import Tensor
 
 from ..frames import Frames, rotation_2d
 from .synthetic import TaskDemos

@@ -16,7 +16,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .. import gaussian as G
 from ..gmm import GMM
 from ..gmr import conditional_mixture
 from .._persist import PersistentModel

@@ -44,7 +44,7 @@ import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Mapping, Optional, Sequence
+from typing import Callable, Dict, Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -54,7 +54,7 @@ __all__ = ["compare", "default_methods", "load_pbdlib", "fixtures_folder", "Comp
 
 
 # ---------------------------------------------------------------------- data
-def fixtures_folder(required: Optional[str] = None) -> Optional[Path]:
+def fixtures_folder(required: str | None = None) -> Path | None:
     """The data sets shipped with the repository, ``<repo>/tests/data`` (origin and licence of
     each file in its README), or ``$TORCH_TPGMM_FIXTURES`` when set: the first that exists (and
     holds the file ``required``, a path relative to it, when given); None if neither does
@@ -77,7 +77,7 @@ def _frames_from_struct(p, dtype):
     return A, b
 
 
-def load_pbdlib(name: str = "Data02", folder: Optional[Path] = None, dtype=torch.float64) -> dict:
+def load_pbdlib(name: str = "Data02", folder: Path | None = None, dtype=torch.float64) -> dict:
     """Load ``pbdlib-matlab/<name>.mat`` and every ``taskParams*.mat`` beside it.
 
     Returns ``{"demos": [X_m (T_m, D)], "A": (M, P, D, D), "b": (M, P, D),
@@ -108,10 +108,10 @@ def load_pbdlib(name: str = "Data02", folder: Optional[Path] = None, dtype=torch
 
 
 # ---------------------------------------------------------------------- methods
-def default_methods(n_components: int = 3, tpgmm_options: Optional[dict] = None, include_dmp: bool = False,
-                    dt: Optional[float] = None, dmp_options: Optional[dict] = None,
+def default_methods(n_components: int = 3, tpgmm_options: dict | None = None, include_dmp: bool = False,
+                    dt: float | None = None, dmp_options: dict | None = None,
                     include_hmm: bool = False, include_refined: bool = False,
-                    refine_options: Optional[dict] = None, include_hmm_models: bool = False) -> Dict[str, Callable]:
+                    refine_options: dict | None = None, include_hmm_models: bool = False) -> Dict[str, Callable]:
     """TP-GMM and the three Fig. 3.6 baselines, each ``f(n_frames, n_features) -> model``.
 
     With ``include_dmp`` (and ``dt``, the sampling period) also the DMP-based baselines of
@@ -201,7 +201,7 @@ class _TPGMMAdapter:
     """Gives ``tg.TPGMM`` the baselines' ``fit(X, frames, lengths=)`` call (extra fit options;
     with ``refine``, :meth:`TPGMM.refine_reproduction` after EM with those options)."""
 
-    def __init__(self, model, options, refine: Optional[dict] = None):
+    def __init__(self, model, options, refine: dict | None = None):
         self.model, self.options, self.refine = model, options, refine
 
     def fit(self, X, frames, *, lengths=None):
@@ -343,7 +343,7 @@ class ComparisonResult:
         return "\n".join(lines)
 
 
-def _gauss_loglik(x: Tensor, mean: Tensor, cov: Optional[Tensor]) -> float:
+def _gauss_loglik(x: Tensor, mean: Tensor, cov: Tensor | None) -> float:
     from .. import gaussian as G
 
     if cov is None:
@@ -368,11 +368,11 @@ def compare(
     demos: Sequence[Tensor],
     A: Tensor,
     b: Tensor,
-    new_A: Optional[Tensor] = None,
-    new_b: Optional[Tensor] = None,
-    methods: Optional[Mapping[str, Callable]] = None,
+    new_A: Tensor | None = None,
+    new_b: Tensor | None = None,
+    methods: Mapping[str, Callable] | None = None,
     input_dims: Sequence[int] = (0,),
-    output_dims: Optional[Sequence[int]] = None,
+    output_dims: Sequence[int] | None = None,
     n_components: int = 3,
     n_timing: int = 5,
     margin: float = 0.1,
@@ -504,8 +504,8 @@ def compare(
     return result
 
 
-def run_data02(folder: Optional[Path] = None, n_components: int = 3, n_timing: int = 5,
-               methods: Optional[Mapping[str, Callable]] = None, new_files: Sequence[str] = ("taskParams2", "taskParams3"),
+def run_data02(folder: Path | None = None, n_components: int = 3, n_timing: int = 5,
+               methods: Mapping[str, Callable] | None = None, new_files: Sequence[str] = ("taskParams2", "taskParams3"),
                include_dmp: bool = False, include_hmm: bool = False, score_mode: str = "time",
                verbose: bool = False, include_refined: bool = False,
                include_hmm_models: bool = False) -> ComparisonResult:
@@ -564,7 +564,7 @@ def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components:
     return rows
 
 
-def main(argv: Optional[Sequence[str]] = None) -> None:  # pragma: no cover - CLI
+def main(argv: Sequence[str] | None = None) -> None:  # pragma: no cover - CLI
     import argparse
 
     ap = argparse.ArgumentParser(description="Fig. 3.6 comparison on PbDlib Data02.mat")

@@ -40,7 +40,6 @@ import torch
 from ..sim import RobotSim
 from ..tasks import humanoid as H
 from ..tasks import render
-from ..tasks.humanoid_control import HumanoidRun
 
 __all__ = ["run", "snapshot", "main"]
 

@@ -415,7 +415,8 @@ def learn_tracking(sim: RobotSim, box: np.ndarray, n_components: int = 3, kP: fl
     zone = np.digitize(demo.b[:, 0, 1], [-0.1, 0.1]) if n_components == 3 else None
     systems = []
     for h in range(2):
-        y, _, _ = demonstration_attractors(torch.as_tensor(demo.x[:, h]), [len(o)], DT_SAMPLE, kP, 2 * math.sqrt(kP))
+        y, _, _ = demonstration_attractors(torch.as_tensor(demo.x[:, h]), lengths=[len(o)], dt=DT_SAMPLE, kP=kP,
+                                           kV=2 * math.sqrt(kP))
         X = torch.cat([o, y], -1)
         if zone is not None:
             lab = torch.as_tensor(zone)
