@@ -167,14 +167,11 @@ def test_quick_experiment_output_contract(tmp_path):
     for k in ["same_all_frames", "same_one_missing", "new_all_frames", "new_one_missing"]:
         assert 0.0 <= m["success_rate"][k] <= 1.0 and m["n_reproductions"][k] >= 1
     assert m["success_rate"]["same_all_frames"] == 1.0
-    # quick mode, seed 0, with the merged EM driver: one demonstrated-situation reproduction presses the
-    # broom into the table (attractor at contact height) and is flagged, 14.5 cm off: reported, not NaN
-    assert m["tracking_rms_m"] < 0.01 and m["n_not_followed"] <= 1
-    assert all(np.isfinite(r["max_error_m"]) for r in m["not_followed"])
+    assert m["tracking_rms_m"] < 0.01 and m["n_not_followed"] == 0, m["not_followed"]
     assert m["missing_frame_importance_max"] == 0.0
     assert sorted(m["importance_peak_order"]) == sorted(FRAME_NAMES) and m["importance_peak_order"][0] == "robot"
-    # Fig. 4.9: the target is 5 % of the extent; this task reaches 6.1 % (seed 0)
-    assert m["robot_frame_only_rms_to_mean_demo_m"] < 0.07 * m["mean_demo_extent_m"]
+    # Fig. 4.9: within 5 % of the extent of the mean demonstration (the target)
+    assert m["robot_frame_only_rms_to_mean_demo_m"] < 0.05 * m["mean_demo_extent_m"]
     assert 0.0 <= m["dust_in_pan_fraction"] <= 1.0
     assert m["success_rate"]["same_one_missing"] == 1.0
     # loose dust (3 per area in --quick) only in the new all-frames reproductions, where it is measured
