@@ -154,7 +154,7 @@ def test_sampler_regions(task):
         r = np.hypot(*s.dust[:, :2].T)
         assert np.all(r[np.isfinite(r)] >= DUST_REACH_MIN)
     near = _sit()
-    near.dust[0, :2] = [0.45, -0.15]                     # 0.474 m: the sweep would end 0.43 m from the base
+    near.dust[0, :2] = [0.45, -0.15]                     # 0.474 m: the wrist hit its limit there
     with pytest.raises(ValueError, match="dust1.*reachable"):
         task.build(near)
 

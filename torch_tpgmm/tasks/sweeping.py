@@ -49,11 +49,12 @@ SWEEP_MARGIN = 0.015              # the sweep starts / ends this far (m) beyond 
 # Reachability rule of the sampler (every region): every object's bounding circle inside the scene's
 # annulus (0.35..0.85 m from the base axis) and every dust area's centre at least DUST_REACH_MIN m
 # from it. The sweep crosses the area towards the robot and ends <= ~5 cm nearer the base than the
-# centre; nearer than ~0.47 m, with the broom upright at the table, the impedance controller drove the
-# WAM's wrist (q6) onto its -1.6 rad limit and lost the attractor by 6-16 cm (measured, seed 0:
-# dust 1 at 0.47 and 0.51 m), while IK and the teacher keep >= 0.4 rad there: the null-space
-# resolution of the reproduction differs from the teacher's.
-DUST_REACH_MIN = 0.52
+# centre; with the broom upright at the table the impedance controller drove the WAM's wrist (q6)
+# onto its -1.6 rad limit and lost the attractor by 5-16 cm for dust 1 centred 0.47, 0.51 and 0.54 m
+# from the base (measured, seed 0), while IK and the teacher keep >= 0.4 rad there (the null-space
+# resolution of the reproduction differs from the teacher's); dust 2 centred 0.52-0.53 m away got an
+# attractor hovering 2.2 cm above the table (the robot frame's pull through the x-z coupling).
+DUST_REACH_MIN = 0.58
 PLANS = ("lift", "floor")         # teacher plans (:meth:`SweepingTask.waypoints`)
 
 
