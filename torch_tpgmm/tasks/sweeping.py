@@ -173,7 +173,7 @@ class SweepingTask:
         # across ~8-10 cm, as a broom is pushed over dust) and takes most of its Gaussian's time span
         # (K = 6 for ~6 phases): the GMR's linear trend in time then keeps the attractor on the
         # table over the area, and the sweep's position given the time is precise in the dust frame
-        # (the per-segment timing variation moves it by ~1 cm instead of ~2.5 cm with a 0.5 s sweep),
+        # (estimated: the per-segment timing variation moves it by ~1 cm, ~2.5 cm with a 0.5 s sweep),
         # so the other frames pull less in new situations (README: measured 35/90 -> 79/90 success
         # in extrapolated situations, 3 seeds, attractor only)
         self.durations = (np.array([0.3] + [0.9, 0.3, 1.2, 0.3] + [0.8, 0.3, 1.2, 0.3] + [0.8, 0.4, 0.3]) if plan == "lift"
