@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence
+from typing import List, Sequence
 
 import numpy as np
 import torch
@@ -305,7 +305,7 @@ def _stepper(scene: Scene, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, Q:
 def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=None,
               kP_range=(200.0, 1600.0), precision_range=None, k_rot: float = 1600.0, k_null: float = 25.0,
               feedforward: bool = True, follow_tol: float = 0.05, qd_max: float = 20.0,
-              camera=None, snapshot_times: Sequence[float] = (), yaw: Optional[float] = None) -> Reproduction:
+              camera=None, snapshot_times: Sequence[float] = (), yaw: float | None = None) -> Reproduction:
     """Execute the TP-GMR reproduction for ``frames`` on ``scene``'s robot (module docstring).
 
     model: TP-GMM on ``[t, x1, x2, x3]`` or ``[t, x1, x2, x3, yaw]`` (tool point, yaw in rad).

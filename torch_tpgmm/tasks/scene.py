@@ -20,7 +20,7 @@ loose bodies through contact without loading the robot's dynamics.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
 
@@ -115,7 +115,7 @@ class Scene:
     within which objects must lie (:meth:`check_reachable`).
     """
 
-    def __init__(self, sim: Optional[RobotSim] = None, dt: float = 1e-3, seed: int = 0, table_z: float = 0.0,
+    def __init__(self, sim: RobotSim | None = None, dt: float = 1e-3, seed: int = 0, table_z: float = 0.0,
                  reach: Tuple[float, float] = (0.35, 0.85)):
         self.sim = RobotSim("wam", dt=dt, seed=seed) if sim is None else sim
         self.p, self.cid = self.sim.p, self.sim.cid
@@ -123,8 +123,8 @@ class Scene:
         self.reach = (float(reach[0]), float(reach[1]))
         self.objects: Dict[str, SceneObject] = {}
         self.loose: Dict[str, List[int]] = {}
-        self._asleep: Dict[int, Optional[tuple]] = {}   # managed loose body -> its position while asleep, None awake
-        self.tool: Optional[Tool] = None
+        self._asleep: Dict[int, tuple | None] = {}   # managed loose body -> its position while asleep, None awake
+        self.tool: Tool | None = None
         self._tool_link = self.sim.ee_indices[0]
         p, cid = self.p, self.cid
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.8, 0.8, 0.02], physicsClientId=cid)

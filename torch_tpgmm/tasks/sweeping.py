@@ -20,7 +20,7 @@ width)`` (the head's ends then stay within the area's minor half-axis) from the 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -77,7 +77,7 @@ class Situation:
 
 
 def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01,
-                    dust_reach_min: float = DUST_REACH_MIN) -> Optional[str]:
+                    dust_reach_min: float = DUST_REACH_MIN) -> str | None:
     """The first problem of a situation (None if fine): wrong shapes, objects outside the reachable
     annulus ``reach`` (m from the base axis; bounding circles), a dust area whose centre is nearer
     than ``dust_reach_min`` m to the base axis (the broom could not be swept across it, see
@@ -158,7 +158,7 @@ class SweepingTask:
     n_frames, n_features, n_components, n_demos = 4, 5, 6, 6
     frame_names = FRAME_NAMES
 
-    def __init__(self, scene: Optional[Scene] = None, seed: int = 0, n_dust_bodies: int = 6, plan: str = "lift"):
+    def __init__(self, scene: Scene | None = None, seed: int = 0, n_dust_bodies: int = 6, plan: str = "lift"):
         self.scene = Scene(seed=seed) if scene is None else scene
         if self.scene.tool is None:
             self.scene.add_tool("broom", length=0.15, width=HEAD_WIDTH)
@@ -350,7 +350,7 @@ class SweepingTask:
             W[2] = W[3] + np.r_[0, 0, H_UP - W[3][2], 0]
         return np.array(W)
 
-    def demonstrate(self, sit: Situation, rng: Optional[np.random.Generator] = None) -> Recording:
+    def demonstrate(self, sit: Situation, rng: np.random.Generator | None = None) -> Recording:
         """One kinesthetic demonstration in ``sit`` (builds the scene, varies timing and amplitude,
         adds a smooth tremor, records through FK at 100 Hz)."""
         rng = self.rng if rng is None else rng

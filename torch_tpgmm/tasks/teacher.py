@@ -12,7 +12,6 @@ states through FK** (:meth:`Robot.forward_kinematics`): the data are what the ro
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 import torch
