@@ -59,7 +59,7 @@ DT = torch.float64
 N_HEAD = 9                 # points along the broom head for its clearance
 SUB = 4                    # fine-tuning time grid: every SUB-th 100 Hz sample (25 Hz, ~1 cm of broom travel)
 LL_SUB = 4                 # the likelihood term of the objective on every LL_SUB-th demonstration sample
-MARGIN, W_KEEP, W_LL, LR = 0.015, 1.0, 1e-3, 5e-3
+MARGIN, W_KEEP, W_LL, LR = 0.03, 1.0, 1e-3, 5e-3
 W_TABLE, NEAR = 10.0, 0.06   # worktop term: weight, and where it acts (reference within NEAR m of the ball)
 
 
@@ -149,7 +149,7 @@ def _run(out, quick, seed, radius, steps, plot):
     X_ll, len_ll = X[idx], [len(range(0, n, LL_SUB)) for n in lengths]
 
     # 2. fine-tuning situations and their frames
-    n_train, n_test = (4, 3) if quick else (12, 10)
+    n_train, n_test = (8, 3) if quick else (12, 10)
     train = (sample_situations(task, demos, n_train // 2, radius, "interpolation")
              + sample_situations(task, demos, n_train - n_train // 2, radius, "extrapolation"))
     # test candidates, 3 per wanted test situation and region; a candidate is tested only if the
