@@ -82,7 +82,10 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     lengths = [len(r.t) for r in recs]
     frames_demo = _stack_frames(dframes, lengths)
     model = TPGMM(task.n_components, task.n_frames, task.n_features, dtype=torch.float64)
-    model.fit(X, frames_demo, init="kbins", max_iter=200, tol=1e-6, reg_covar=1e-5, lengths=lengths, e_step="thesis")
+    # reg_covar 1e-6 (the library default; was 1e-5 = a 3.2 mm sd added to every local variance, which
+    # diluted the dust frames' mm-precise sweep height and position and let the other frames pull the
+    # sweep 0.5-1 cm off the area; attractor check, README: seed 1 14 -> 18/20 new, all frames)
+    model.fit(X, frames_demo, init="kbins", max_iter=200, tol=1e-6, reg_covar=1e-6, lengths=lengths, e_step="thesis")
     timings["fitting_s"] = time.perf_counter() - t0
     timings["fitting_cpu_s"] = time.process_time() - cpu0 - timings["recording_cpu_s"]
     say(f"fitted in {timings['fitting_s']:.2f} s ({model.n_iter_} EM iterations)")
