@@ -55,7 +55,8 @@ fx = demo.fixed_frames()  # box and torso, per datapoint (M, T)
 fixed = tg.Frames(fx.A.reshape(M * T, 2, 3, 3), fx.b.reshape(M * T, 2, 3))
 t0 = time.perf_counter()
 system = BimanualSystem.from_demonstrations(t_all, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
-                                            fixed, demo.lengths, dt, n_components=10)
+                                            fixed, demo.lengths, dt, n_components=10,
+                                            fit_options=dict(max_iter=300))  # EM converges in ~120 iterations
 print(f"fitted both hands in {time.perf_counter() - t0:.2f} s")
 print(system.left)"""),
     code("""fig, ax = plt.subplots(1, 2, figsize=(9, 2.8), sharey=True)
