@@ -21,7 +21,7 @@ def _fixtures():
 
 
 def _methods(K=3):
-    return C.default_methods(K, tpgmm_options=dict(max_iter=50))
+    return C.default_methods(K)  # the library's EM defaults: every fit of these tests converges
 
 
 def test_harness_on_synthetic_demos_without_fixtures():

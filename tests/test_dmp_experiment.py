@@ -7,6 +7,8 @@ import math
 import pytest
 import torch
 
+from conftest import at_max_iter
+
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -46,7 +48,8 @@ def test_lasa_table_subset_gmr_beats_wls_for_small_n():
 def test_periodic_table_small():
     from torch_tpgmm.experiments.dmp_basis import periodic_experiment
 
-    res = periodic_experiment(names=["clapping"], n_basis=[3, 8], max_iter=40, tol=1e-4)
+    with at_max_iter():  # max_iter=40 to keep the test short: one of the six fits stops there
+        res = periodic_experiment(names=["clapping"], n_basis=[3, 8], max_iter=40, tol=1e-4)
     rms = res["rms"]  # (1, 3, 2)
     assert rms.shape == (1, 3, 2)
     assert bool((rms[0, :, 1] < rms[0, :, 0]).all())  # more basis functions help every learner

@@ -53,7 +53,8 @@ def fitted():
 
 def test_baum_welch_is_monotone():
     X, fr, lengths, _, _ = _data(M=6, T=60)
-    m = ParametricHMM(4, 1, 2, ridge=0.0).fit(X, fr, lengths=lengths, init="random", seed=3, max_iter=40, tol=0)
+    with at_max_iter():  # tol=0: a fixed 40 iterations on purpose
+        m = ParametricHMM(4, 1, 2, ridge=0.0).fit(X, fr, lengths=lengths, init="random", seed=3, max_iter=40, tol=0)
     h = m.log_likelihood_history_.to(torch.float64)
     assert len(h) == 41
     assert (h.diff() >= -1e-12 * h.abs().max()).all(), h.diff().min()
@@ -97,7 +98,8 @@ def test_task_parameters_from_an_observed_movement(fitted):
 def test_independent_transitions_equal_pgmm():
     """One state per time slice at the start (k-bins) and no transitions: PGMM exactly."""
     X, fr, lengths, t = _demos(M=4, T=40)
-    a = ParametricHMM(3, 2, 3, transitions="independent").fit(X, fr, lengths=lengths, max_iter=25, tol=0)
+    with at_max_iter():
+        a = ParametricHMM(3, 2, 3, transitions="independent").fit(X, fr, lengths=lengths, max_iter=25, tol=0)
     with at_max_iter():
         b = PGMM(3, 2, 3).fit(X, fr, lengths=lengths, max_iter=25, tol=0)
     ha, hb = (torch.as_tensor(h, dtype=torch.float64) for h in (a.log_likelihood_history_, b.log_likelihood_history_))

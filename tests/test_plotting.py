@@ -30,7 +30,7 @@ def ax():
 @pytest.fixture(scope="module")
 def fitted():
     X, lengths = make_demos_txy()
-    gmm = GMM(6, 3, dtype=torch.float64).fit(X, lengths=lengths, max_iter=50)
+    gmm = GMM(6, 3, dtype=torch.float64).fit(X, lengths=lengths)  # converges (53 iterations)
     return X, lengths, gmm
 
 

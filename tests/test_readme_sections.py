@@ -21,7 +21,15 @@ def test_your_own_demonstrations_block_runs():
     blocks = re.findall(r"```python\n(.*?)```", _section("Your own demonstrations"), re.S)
     assert len(blocks) == 1
     namespace: dict = {}
-    exec(compile(blocks[0], "README.md (Your own demonstrations)", "exec"), namespace)  # noqa: S102
+    import warnings
+
+    import torch_tpgmm as tg
+
+    with warnings.catch_warnings():
+        # a new user's first fit, with the defaults, converges (192 iterations; it warned at max_iter=100)
+        warnings.simplefilter("error", tg.ConvergenceWarning)
+        exec(compile(blocks[0], "README.md (Your own demonstrations)", "exec"), namespace)  # noqa: S102
+    assert namespace["model"].converged_
     mean, cov, new = namespace["mean"], namespace["cov"], namespace["new"]
     assert mean.shape == (100, 2) and cov.shape == (100, 2, 2)
     # the reproduction starts at the new start frame and ends at the new goal frame

@@ -236,6 +236,7 @@ def test_tpgmm_pipeline_reaches_moved_object():
         X = torch.as_tensor(np.concatenate(rows))
         frames = Frames(torch.as_tensor(np.concatenate(As)), torch.as_tensor(np.concatenate(bs)))
         tp = tp_mod.TPGMM(5, 2, 4, dtype=torch.float64).fit(X, frames, lengths=lengths, init="kbins")
+        assert tp.converged_  # the library defaults converge here (no ConvergenceWarning)
         new_obj = np.array([0.62, -0.12, 0.13])
         t = torch.as_tensor(rows[0][:, 0])
         A = torch.zeros(2, 4, 4, dtype=torch.float64)

@@ -96,7 +96,8 @@ def test_held_out_styles_recovered(trained):
 
 def test_reduces_to_hmm_without_priors_and_style():
     X, fr, lengths, t = _demos(M=4, T=40)
-    s = StyleHMM(4, 2, 3, entropy_prior=0.0, cross_entropy_prior=0.0).fit(X, fr, lengths=lengths, max_iter=15, tol=0)
+    with at_max_iter():  # tol=0: a fixed 15 iterations on purpose, compared step by step
+        s = StyleHMM(4, 2, 3, entropy_prior=0.0, cross_entropy_prior=0.0).fit(X, fr, lengths=lengths, max_iter=15, tol=0)
     with at_max_iter():
         h = HMM(4, 3).fit(X, lengths=lengths, max_iter=15, tol=0)
     hs, hh = (torch.as_tensor(x, dtype=torch.float64) for x in (s.log_likelihood_history_, h.log_likelihood_history_))
@@ -222,7 +223,7 @@ def test_bad_input_names_the_argument(trained):
 @pytest.mark.parametrize("cls", [StyleHMM, tg.baselines.ParametricHMM])
 def test_ergodic_topology(cls):
     X, fr, lengths, t = _demos(M=4, T=30)
-    m = cls(3, 2, 3, topology="ergodic").fit(X, fr, lengths=lengths, max_iter=20)
+    m = cls(3, 2, 3, topology="ergodic").fit(X, fr, lengths=lengths)  # converges (104 and 63 iterations)
     assert (m.transitions > 0).all() and torch.allclose(m.transitions.sum(-1), torch.ones(3, dtype=DT))
     mean, cov = m.regress(t[:, None], _frames(fr.A[0], fr.b[0]), [0], [1, 2])
     assert torch.isfinite(mean).all() and (torch.linalg.eigvalsh(cov) > 0).all()

@@ -65,7 +65,7 @@ def test_reproduce_follows_attractor_and_renders(scene, tmp_path):
     x = minimum_jerk(W, [1.0], 0.01)
     X = torch.as_tensor(np.c_[t, x])
     fr = tg.Frames(torch.eye(5, dtype=torch.float64)[None], torch.zeros(1, 5, dtype=torch.float64))
-    model = tg.TPGMM(3, 1, 5, dtype=torch.float64).fit(X, fr, init="kbins", max_iter=30, reg_covar=1e-5)
+    model = tg.TPGMM(3, 1, 5, dtype=torch.float64).fit(X, fr, init="kbins", reg_covar=1e-5)  # converges (32 iterations)
     rep = reproduce(scene, model, fr, 1.0, camera=Camera(width=80, height=60), snapshot_times=[0.0, 0.5])
     assert rep.followed and rep.tracking_rms < 0.005
     assert np.abs(rep.x[:, 3] - rep.attractor[:, 3]).max() < 0.05

@@ -51,7 +51,7 @@ from . import gaussian as G
 from ._validation import check_float, check_positive_float, check_positive_int, progress_bar
 from .exceptions import ConvergenceWarning
 
-__all__ = ["EMResult", "check_em_options", "run_em", "fit_em", "record_fit", "run_refinement"]
+__all__ = ["MAX_ITER", "N_ITER_NO_CHANGE", "EMResult", "check_em_options", "run_em", "fit_em", "record_fit", "run_refinement"]
 
 Params = tuple  # a tuple of tensors, each (*b, ...)
 
@@ -68,6 +68,15 @@ class EMResult(NamedTuple):
 
 #: default patience of the no-improvement rule (see the module docstring)
 N_ITER_NO_CHANGE = 20
+
+#: default ``max_iter`` of every EM fit (GMM, WrappedGMM, TPGMM, HMM, PGMM, ParametricHMM,
+#: StyleHMM, the baselines' inner fits and DMP's GMR forcing). With the default ``tol=1e-6``
+#: nats per datapoint, fits on ordinary demonstration data need 110-215 iterations (measured:
+#: the README's "your own demonstrations" TP-GMM 192, MultiStreamGMR's per-frame GMMs 123,
+#: GPRTrajectoryDatabase's per-demonstration GMMs 117, StyleHMM 120, DMP GMR2 forcing 215), so
+#: the former 100 (200 for DMP) stopped them early and warned. A fit that converges earlier is
+#: unchanged (the driver stops at ``tol``), so only fits that were cut short are affected.
+MAX_ITER = 500
 
 
 def check_em_options(max_iter, tol, reg_covar, n_iter_no_change=N_ITER_NO_CHANGE, n_init=1) -> tuple[int, float, float, int, int]:

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from . import gaussian as G
 from . import init as initialisers
 from .gmr import conditional_mixture, COVARIANCE_TYPES
-from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit, run_refinement  # noqa: F401 (run_refinement: TPGMM)
+from ._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit, run_refinement  # noqa: F401 (run_refinement: TPGMM)
 from ._persist import PersistentModel
 from ._validation import (keyword_only, check_data, check_model_dtype, check_parameters, check_positive_int, check_sample_weight,
                           check_x_in)
@@ -362,7 +362,7 @@ class GMM(PersistentModel, CholeskyMixtureParameters, nn.Module):
         X: Tensor,
         *,
         init: str = "kbins",
-        max_iter: int = 100,
+        max_iter: int = MAX_ITER,
         tol: float = 1e-6,
         reg_covar: float = 1e-6,
         lengths: Sequence[int] | None = None,

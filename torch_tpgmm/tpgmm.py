@@ -62,7 +62,7 @@ from ._linalg import (augmented_product_cholesky, augmented_product_precision, c
                       logdet_and_residual, product_features, product_weights, shifted_product_features,
                       thesis_log_prob_soa)
 from .frames import Frames
-from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit, run_refinement
+from ._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit, run_refinement
 from ._persist import PersistentModel
 from .gmm import GMM, CholeskyMixtureParameters, em_m_step
 from .tpgmr import TPGMRMixin, _constants
@@ -445,7 +445,7 @@ class TPGMM(PersistentModel, TPGMRMixin, CholeskyMixtureParameters, nn.Module):
         frames: Frames,
         *,
         init: str = "kbins",
-        max_iter: int = 100,
+        max_iter: int = MAX_ITER,
         tol: float = 1e-6,
         reg_covar: float = 1e-6,
         lengths: Sequence[int] | None = None,

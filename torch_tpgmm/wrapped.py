@@ -43,7 +43,7 @@ from . import gaussian as G
 from . import init as initialisers
 from .gmm import GMM, em_m_step
 from .gmr import COVARIANCE_TYPES, combine, conditional_mixture
-from ._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from ._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from ._validation import check_data, check_positive_int, check_tensor, check_x_in, keyword_only
 
 __all__ = ["WrappedGMM", "lattice", "wrap"]
@@ -179,7 +179,7 @@ class WrappedGMM(GMM):
         X: Tensor,
         *,
         init: str = "kbins",
-        max_iter: int = 100,
+        max_iter: int = MAX_ITER,
         tol: float = 1e-6,
         reg_covar: float = 1e-6,
         lengths: Sequence[int] | None = None,

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from .. import gaussian as G
+from .._em import MAX_ITER
 from .._persist import PersistentModel
 from ._query_gp import QueryGPMixin, query_points
 from .._validation import as_tensor, check_data, check_int, keyword_only
@@ -107,7 +108,7 @@ class GPRTrajectoryDatabase(QueryGPMixin, PersistentModel, nn.Module):
 
     # ------------------------------------------------------------------ fit
     @keyword_only(2, ("lengths", "max_iter", "tol", "reg_covar"))
-    def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, max_iter: int = 100,
+    def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, max_iter: int = MAX_ITER,
             tol: float = 1e-6, reg_covar: float = 1e-6, **gmm_options) -> "GPRTrajectoryDatabase":
         """Table 3.4, model fitting. X (N, D) with demo ``lengths``; frames with batch (N,)
         (the frames at each demonstration's first datapoint are its query point) or (M,)

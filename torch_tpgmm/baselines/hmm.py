@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from .. import gaussian as G
 from .. import init as initialisers
-from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from .._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
 from .._validation import check_int, check_sequences, check_tensor, check_x_in, keyword_only
 
@@ -264,7 +264,7 @@ class HMM(PersistentModel, nn.Module):
         *,
         lengths: Sequence[int] | None = None,
         init: str = "kbins",
-        max_iter: int = 100,
+        max_iter: int = MAX_ITER,
         tol: float = 1e-6,
         reg_covar: float = 1e-6,
         seed: int | None = None,

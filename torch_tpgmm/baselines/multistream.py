@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from .. import gaussian as G
+from .._em import MAX_ITER
 from .._persist import PersistentModel
 from .._validation import check_data, check_int, check_x_in, keyword_only
 from .pgmm import check_frames, project
@@ -90,16 +91,26 @@ class MultiStreamGMR(PersistentModel, nn.Module):
 
     @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed"))
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, init: str = "kbins",
-            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
+            max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             **gmm_options) -> "MultiStreamGMR":
         """Table 3.2, model fitting. X (N, D); frames with batch (N,) or (). Returns ``self``.
 
         The per-frame GMMs are ``tg.GMM`` fitted by EM with the given options (``init``
-        "kbins" uses the demonstration ``lengths``). When every frame has the same ``K``
-        the P mixtures are fitted as one batched ``tg.GMM``.
+        "kbins" uses the demonstration ``lengths``; ``max_iter``, ``tol`` and the other
+        ``tg.GMM.fit`` options are forwarded, the defaults are GMM's). When every frame has
+        the same ``K`` the P mixtures are fitted as one batched ``tg.GMM``. With
+        ``temporal=True`` the per-frame HMMs get the same options (``n_init``,
+        ``n_iter_no_change``, ``progress`` included; a GMM-only option is a ``ValueError``).
         """
         from ..gmm import GMM
 
+        # the EM options an HMM shares with a GMM go to the temporal variant's HMMs as well
+        shared = ("n_init", "n_iter_no_change", "progress")
+        unknown = sorted(k for k in gmm_options if k not in shared)
+        if self.temporal and unknown:
+            raise ValueError(f"{unknown[0]}: not an option of the temporal (HMM) variant; it takes "
+                             f"lengths, init, max_iter, tol, reg_covar, seed and {', '.join(shared)}")
+        hmm_options = {k: gmm_options[k] for k in shared if k in gmm_options}
         if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.means.device):
             self.to(dtype=X.dtype, device=X.device)
         X = check_data(X, self.n_features, min_points=self.n_components)
@@ -120,7 +131,8 @@ class MultiStreamGMR(PersistentModel, nn.Module):
             cov = torch.eye(D, dtype=X.dtype, device=X.device).expand(P, K, D, D).clone()
             for j, Kj in enumerate(self.components_per_frame):  # a loop over frames, not datapoints
                 hmm = HMM(Kj, D, topology=self.topology, dtype=X.dtype, device=X.device).fit(
-                    Z[j], lengths=lengths, init=init, max_iter=max_iter, tol=tol, reg_covar=reg_covar, seed=seed)
+                    Z[j], lengths=lengths, init=init, max_iter=max_iter, tol=tol, reg_covar=reg_covar, seed=seed,
+                    **hmm_options)
                 self.gmms.append(hmm)
                 with torch.no_grad():
                     g = hmm.predict_proba(Z[j], lengths=lengths).mean(0)  # state occupancy as priors

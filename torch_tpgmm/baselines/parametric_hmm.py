@@ -36,7 +36,7 @@ from torch import Tensor
 
 from .. import gaussian as G
 from .hmm import HMM, TOPOLOGIES, _backward, _forward, _pad_sequences
-from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from .._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._validation import as_tensor, check_data, check_int as _check_int, check_x_in, keyword_only
 from .pgmm import PGMM, _Features, check_frames, task_parameter_vector
 
@@ -236,7 +236,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
     @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
                       "progress"))
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, init: str = "kbins",
-            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
+            max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "ParametricHMM":
         """Extended Baum-Welch. X (N, D) with ``lengths``; frames with batch (N,) (or ()).
 

@@ -33,7 +33,7 @@ import torch
 from torch import Tensor, nn
 
 from .. import gaussian as G
-from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from .._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
 from .._validation import as_tensor, check_data, check_int, keyword_only
 
@@ -233,7 +233,7 @@ class PGMM(PersistentModel, nn.Module):
     @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
                       "progress"))
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, init: str = "kbins",
-            max_iter: int = 100, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
+            max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "PGMM":
         """EM of Wilson and Bobick (Table 3.3). X (N, D); frames with batch (N,) (or () if constant).
 

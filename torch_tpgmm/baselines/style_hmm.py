@@ -65,7 +65,7 @@ from .. import gaussian as G
 from .. import init as initialisers
 from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
-from .._em import N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from .._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
 from .._persist import PersistentModel
 from .._validation import as_tensor, check_data, check_int as _check_int, keyword_only
 from .pgmm import _Features, check_frames, task_parameter_vector
@@ -382,7 +382,7 @@ class StyleHMM(_ResizingStateDict, PersistentModel, nn.Module):
 
     @keyword_only(2, ("lengths", "styles", "init", "max_iter", "style_iter", "tol", "reg_covar", "seed"))
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None,
-            styles: Sequence[int] | None = None, init: str = "kbins", max_iter: int = 100, style_iter: int = 30,
+            styles: Sequence[int] | None = None, init: str = "kbins", max_iter: int = MAX_ITER, style_iter: int = 30,
             tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "StyleHMM":
         """Train the style machine (stages 1-3 of the module docstring) and the task-parameter map.

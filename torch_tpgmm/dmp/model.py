@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from ..gmm import GMM
 from ..gmr import conditional_mixture
+from .._em import MAX_ITER
 from .._persist import PersistentModel
 from .._validation import check_dtype, check_finite, check_positive_int
 from . import forcing as F
@@ -333,7 +334,7 @@ class DMP(PersistentModel, nn.Module):
         ydd=None,
         n_periods: float = 1.0,
         init: str = "kbins",
-        max_iter: int = 200,
+        max_iter: int = MAX_ITER,
         tol: float = 1e-8,
         reg_covar: float = 1e-6,
         seed: int | None = None,
