@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+import torch_tpgmm as tg
 from torch_tpgmm.experiments import pizza as ex
 from torch_tpgmm.tasks import pizza as pz
 
@@ -16,7 +17,12 @@ CONTRACT = ("rms_same_m", "loglik_same", "ms_per_step", "elongation_interp_mean"
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pizza")
-    metrics = ex.run(out, quick=True, verbose=False)
+    # the GPR database keeps the README table's EM budget (ex.GPR_DATABASE_FIT, max_iter=100),
+    # which one of its per-demonstration GMMs reaches on the quick run's demonstrations
+    with pytest.warns(tg.ConvergenceWarning, match=r"GMM.fit: EM reached max_iter=100 \(1 of \d models\)") as rec:
+        metrics = ex.run(out, quick=True, verbose=False)
+    cw = [w for w in rec if issubclass(w.category, tg.ConvergenceWarning)]
+    assert len(cw) == 1, [str(w.message) for w in cw]  # the other methods' EM converges
     return out, metrics
 
 

@@ -50,7 +50,7 @@ import json
 import math
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Sequence
 
@@ -71,18 +71,28 @@ START_BRANCHES = 4   # start postures tried (PizzaScene.start_postures: the same
 class MethodSpec:
     """A comparison method: ``factory(n_frames, n_features, dt) -> model`` with
     ``fit(X, frames, lengths=)`` and ``regress(x_in, frames, input_dims, output_dims) -> (mean, cov or None)``.
-    ``whole_trajectory``: the method rolls out a whole trajectory (no per-step call)."""
+    ``whole_trajectory``: the method rolls out a whole trajectory (no per-step call).
+    ``fit_options``: extra keyword arguments of its ``fit`` (e.g. an EM budget)."""
     factory: Callable
     whole_trajectory: bool = False
     note: str = ""
+    fit_options: dict = field(default_factory=dict)
 
 
 METHODS: Dict[str, MethodSpec] = {}
 
 
-def register_method(name: str, factory: Callable, whole_trajectory: bool = False, note: str = "") -> None:
-    """Add (or replace) a method of the comparison."""
-    METHODS[name] = MethodSpec(factory, whole_trajectory, note)
+def register_method(name: str, factory: Callable, whole_trajectory: bool = False, note: str = "",
+                    fit_options: dict | None = None) -> None:
+    """Add (or replace) a method of the comparison (``fit_options`` go to its ``fit``)."""
+    METHODS[name] = MethodSpec(factory, whole_trajectory, note, dict(fit_options or {}))
+
+
+#: the README table's EM budget for the GPR database's per-demonstration GMMs: the table was
+#: measured when the library's default ``max_iter`` was 100, and on this task 2 of the 4 GMMs
+#: reach it (the library default is now 500; with it the row would move). Every other
+#: method's EM converges below 100 iterations here, so the library default leaves it as it was.
+GPR_DATABASE_FIT = {"max_iter": 100}
 
 
 def _register_defaults() -> None:
@@ -94,7 +104,8 @@ def _register_defaults() -> None:
     for name, f in base.items():
         dmp = name in ("parametric DMP", "DMP-GPR")
         register_method(name, (lambda f=f: lambda P, D, dt: f(P, D))(), whole_trajectory=dmp,
-                        note="no covariance: log-likelihood n/a, constant stiffness" if dmp else "")
+                        note="no covariance: log-likelihood n/a, constant stiffness" if dmp else "",
+                        fit_options=GPR_DATABASE_FIT if name == "GPR + GMM database" else None)
     # the HMM-based parametric models (branch hmm-models), same interface as PGMM
     for name, cls in (("style HMM", "StyleHMM"), ("parametric HMM", "ParametricHMM")):
         try:
@@ -237,7 +248,7 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
         t1 = time.perf_counter()
         try:
             model = spec.factory(pz.SETTINGS["n_frames"], pz.SETTINGS["n_features"], pz.SAMPLE_DT)
-            model.fit(X, frames, lengths=lengths)
+            model.fit(X, frames, lengths=lengths, **spec.fit_options)
         except Exception as exc:  # a method failing is a result, not a crash
             row["errors"].append(f"fit: {type(exc).__name__}: {exc}")
             model = None

@@ -232,7 +232,9 @@ def learn_bimanual(demos: list, n_components: int, kP: float = 100.0, **options)
     lengths = [len(d.t) for d in demos]
     frames = bimanual_frames(b, A)
     inputs = torch.as_tensor(t)[:, None]
-    fit = dict(init="kbins", max_iter=100, reg_covar=1e-5)
+    # the library's EM budget (max_iter=500): the full humanoid run's fits converge within 100
+    # iterations (so its numbers are those of the former max_iter=100), the quick run's need more
+    fit = dict(init="kbins", reg_covar=1e-5)
     fit.update(options.pop("fit_options", {}))
     return BimanualSystem.from_demonstrations(inputs, torch.as_tensor(x[:, 1]), torch.as_tensor(x[:, 0]), frames,
                                               lengths, DT_SAMPLE, n_components, kP=kP, fit_options=fit, **options)
