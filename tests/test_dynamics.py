@@ -1,5 +1,6 @@
 """Statistical dynamical systems (3.14)-(3.19): attractors, stiffness, pushes, bimanual coupling."""
 import math
+import warnings
 
 import pytest
 import torch
@@ -8,7 +9,7 @@ import torch_tpgmm as tg
 from torch_tpgmm.data.bimanual import FRAME_NAMES, clapping_task
 from torch_tpgmm.dynamics import (BimanualSystem, SpringDamperSystem, attractor_path, demonstration_attractors,
                                   push, stiffness_from_covariance)
-from conftest import at_max_iter
+from torch_tpgmm.exceptions import ConvergenceWarning
 
 DT = 0.01
 
@@ -43,9 +44,14 @@ def one_hand(demo):
 def bimanual(demo):
     M, T = demo.n_demos, demo.n_steps
     t = demo.t.expand(M, T).reshape(-1, 1)
-    with at_max_iter():  # a hand's TP-GMM (K = 10) reaches the default max_iter = 100
-        return BimanualSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
-                                                  _flat(demo.fixed_frames(), M, T), demo.lengths, DT, 10)
+    # a hand's TP-GMM (K = 10) needs more than 100 iterations: it converges with the default max_iter
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        system = BimanualSystem.from_demonstrations(t, demo.x_left.reshape(-1, 2), demo.x_right.reshape(-1, 2),
+                                                    _flat(demo.fixed_frames(), M, T), demo.lengths, DT, 10)
+    assert system.left.model.converged_ and system.right.model.converged_
+    assert max(system.left.model.n_iter_, system.right.model.n_iter_) > 100
+    return system
 
 
 # ----------------------------------------------------------------------------- pieces

@@ -23,9 +23,9 @@ def task():
     return reaching_task(n_demos=4, n_steps=50, moving=True)
 
 
-def _quiet(f, *a, **k):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", tg.ConvergenceWarning)
+def _at_max_iter(f, *a, **k):
+    """``f(*a, **k)``, a fit stopped by a small ``max_iter`` on purpose (asserts its warning)."""
+    with at_max_iter():
         return f(*a, **k)
 
 
@@ -85,8 +85,9 @@ def _fitted_models(task):
     phase = torch.linspace(0, 4 * math.pi, 300, dtype=torch.float64)
     Xw = torch.stack([phase % (2 * math.pi), torch.sin(phase)], -1)
     y = torch.stack([torch.linspace(0, 1, 100), torch.sin(torch.linspace(0, 3, 100))], -1).double()
-    ms_temporal = _quiet(MultiStreamGMR(3, 2, 3, temporal=True).fit, task.X, task.frames, lengths=task.lengths)
-    with at_max_iter():  # a stream's GMM (3 components) reaches max_iter=100 here
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", tg.ConvergenceWarning)  # the default max_iter is enough for both
+        ms_temporal = MultiStreamGMR(3, 2, 3, temporal=True).fit(task.X, task.frames, lengths=task.lengths)
         ms_two = MultiStreamGMR([3, 2], 2, 3).fit(task.X, task.frames, lengths=task.lengths)
     return [
         (tg.GMM(4, 3, batch_shape=(2,)).fit(torch.stack([X, X + 1]), lengths=lengths),
@@ -109,12 +110,13 @@ def _fitted_models(task):
         (ParametricDMP(2, 3, n_basis=8, energy=0.95, gp_steps=5).fit(task.X, task.frames, lengths=task.lengths,
                                                                       dt=task.dt),
          lambda m: m.reproduce(task.frames[0], 40)),
-        (_quiet(StyleHMM(4, 2, 3, anneal=0.7).fit, task.X, task.frames, lengths=task.lengths, max_iter=10, style_iter=5),
+        (_at_max_iter(StyleHMM(4, 2, 3, anneal=0.7).fit, task.X, task.frames, lengths=task.lengths, max_iter=10,
+                      style_iter=5),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
-        (_quiet(ParametricHMM(4, 2, 3, max_jump=2).fit, task.X, task.frames, lengths=task.lengths, max_iter=10),
+        (_at_max_iter(ParametricHMM(4, 2, 3, max_jump=2).fit, task.X, task.frames, lengths=task.lengths, max_iter=10),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
-        (_quiet(ParametricHMM(4, 2, 3, transitions="independent").fit, task.X, task.frames, lengths=task.lengths,
-                max_iter=10),
+        (_at_max_iter(ParametricHMM(4, 2, 3, transitions="independent").fit, task.X, task.frames,
+                      lengths=task.lengths, max_iter=10),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
     ]
 
@@ -274,8 +276,10 @@ def test_gaussian_process_round_trip(tmp_path):
 def test_gpr_trajectory_database_round_trip(task, tmp_path):
     from torch_tpgmm.baselines import GPRTrajectoryDatabase
 
-    m = _quiet(GPRTrajectoryDatabase(3, 2, 3, gp_steps=5, dtype=torch.float64).fit, task.X, task.frames,
-               lengths=task.lengths)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", tg.ConvergenceWarning)  # its GMMs converge with the default max_iter
+        m = GPRTrajectoryDatabase(3, 2, 3, gp_steps=5, dtype=torch.float64).fit(task.X, task.frames,
+                                                                               lengths=task.lengths)
     m.save(tmp_path / "db.pt")
     loaded = GPRTrajectoryDatabase.load(tmp_path / "db.pt")
     x, fr = task.X[:30, :1], task.frames[0]
