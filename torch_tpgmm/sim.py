@@ -21,6 +21,7 @@ Controllers (torques ``tau (n,)``; ``g + c = ID(q, qd, 0)`` from PyBullet's inve
 """
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Callable, Dict, List, Sequence, Tuple
 
@@ -194,22 +195,42 @@ class RobotSim(ImpedanceControl):
         ``[v_1; ...; v_E]``), the joint-space inertia ``M(q)`` (n, n) and the bias
         ``g(q) + c(q, qd) = ID(q, qd, 0)`` (n,), all in ``robot.joint_names`` order (the sim's
         own state is not used). ``q``, ``qd``: lists of floats (fastest) or arrays."""
+        J, M = self.jacobians_and_inertia(q)
+        bias = np.array(self.inverse_dynamics_list(q, qd, self._zeros_list))
+        return J, M, bias
+
+    def jacobians_and_inertia(self, q) -> Tuple[np.ndarray, np.ndarray]:
+        """The end links' positional Jacobians at their origins stacked (3E, n) (rows
+        ``[v_1; ...; v_E]``) and the joint-space inertia ``M(q)`` (n, n) at ``q`` (n,) (a list
+        of floats is fastest), ``robot.joint_names`` order; both are views of one array made
+        from PyBullet's ``calculateJacobian`` (per end link) and ``calculateMassMatrix``."""
         p, body, cid, z = self.p, self.body, self.cid, self._zeros_list
-        if self._same_order:
-            ql = q if type(q) is list else np.asarray(q, dtype=np.float64).tolist()
-            qdl = qd if type(qd) is list else np.asarray(qd, dtype=np.float64).tolist()
-        else:
-            ql, qdl = self._to_pb(q), self._to_pb(qd)
+        ql = self._list_pb(q)
         rows = ()
         for li, loc in zip(self.ee_indices, self._ee_local):
             rows += p.calculateJacobian(body, li, loc, ql, z, z, physicsClientId=cid)[0]
-        J = np.array(rows)
-        M = np.array(p.calculateMassMatrix(body, ql, physicsClientId=cid))
-        bias = np.array(p.calculateInverseDynamics(body, ql, qdl, z, physicsClientId=cid))
+        rows += tuple(p.calculateMassMatrix(body, ql, physicsClientId=cid))
+        n = len(ql)      # (fromiter on the flattened rows: ~2x faster than np.array on nested lists)
+        JM = np.fromiter(itertools.chain.from_iterable(rows), np.float64, len(rows) * n).reshape(len(rows), n)
         if not self._same_order:
             o = self._q_of_dof
-            J, M, bias = J[:, o], M[np.ix_(o, o)], bias[o]
-        return J, M, bias
+            JM = JM[:, o][np.r_[np.arange(3 * len(self.ee_indices)), 3 * len(self.ee_indices) + o]]
+        E3 = 3 * len(self.ee_indices)
+        return JM[:E3], JM[E3:]
+
+    def inverse_dynamics_list(self, q, qd, qdd) -> list:
+        """``tau = M(q) qdd + c(q, qd) + g(q)`` (n,) as a list, from PyBullet's recursive
+        Newton-Euler; ``q, qd, qdd`` (n,) lists of floats (fastest) or arrays, ``robot.joint_names``
+        order. The control-loop form of :meth:`inverse_dynamics` (no array conversions)."""
+        tau = self.p.calculateInverseDynamics(self.body, self._list_pb(q), self._list_pb(qd), self._list_pb(qdd),
+                                              physicsClientId=self.cid)
+        return tau if self._same_order else [tau[i] for i in self._q_of_dof]
+
+    def _list_pb(self, v) -> list:
+        """A list in PyBullet's DOF order from ``v`` (n,) in ``robot.joint_names`` order (lists pass as they are)."""
+        if self._same_order and type(v) is list:
+            return v
+        return self._to_pb(v)
 
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
         """tau = M(q) qdd + c(q, qd) + g(q) from PyBullet (lists, not numpy: robots.md pitfall)."""
@@ -259,17 +280,22 @@ class RobotSim(ImpedanceControl):
         return push
 
     def step(self, tau) -> None:
-        """Apply torques ``tau (n,)`` (+ noise, + active pushes) for one step of ``dt``."""
+        """Apply torques ``tau (n,)`` (+ noise, + active pushes) for one step of ``dt``. A list
+        of ``n`` floats (``robot.joint_names`` order) is taken as it is (the control loops' form)."""
         p = self.p
-        tau = np.asarray(tau, dtype=np.float64)
-        if tau.shape != (self.n,):
-            raise ValueError(f"tau: expected shape ({self.n},) (one torque per joint of robot.joint_names), "
-                             f"got {tau.shape}")
-        taul = tau.tolist()
-        if not math.isfinite(sum(taul)) and not np.all(np.isfinite(tau)):   # (a scalar check first: fast)
-            raise ValueError("tau: contains NaN or Inf")
+        if type(tau) is list and len(tau) == self.n:
+            taul = tau
+        else:
+            tau = np.asarray(tau, dtype=np.float64)
+            if tau.shape != (self.n,):
+                raise ValueError(f"tau: expected shape ({self.n},) (one torque per joint of robot.joint_names), "
+                                 f"got {tau.shape}")
+            taul = tau.tolist()
+        if not math.isfinite(sum(taul)):        # (one scalar check: inf - inf and NaN propagate)
+            if not np.all(np.isfinite(np.asarray(taul, dtype=np.float64))):
+                raise ValueError("tau: contains NaN or Inf")
         if self.torque_noise > 0:
-            taul = (tau + self.rng.normal(0.0, self.torque_noise, self.n)).tolist()
+            taul = (np.asarray(taul, dtype=np.float64) + self.rng.normal(0.0, self.torque_noise, self.n)).tolist()
         for push in self.pushes:
             if push.t_start <= self.t < push.t_end:
                 li = self._lmap[push.link]

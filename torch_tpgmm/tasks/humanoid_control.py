@@ -49,6 +49,7 @@ Shapes: ``T`` steps, ``H = 2`` hands in ``robot.end_links`` order (``RHand``, ``
 """
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -149,7 +150,7 @@ class StepTPGMR:
             A[:, h, :, :Di, 1 + h * d:1 + (h + 1) * d] = -r2 * E[:, h]
             A[:, h, :, Di:, 1 + h * d:1 + (h + 1) * d] = G[:, h]
         self.c = c                                                                     # (T, H, K)
-        self.Sc = np.ascontiguousarray(Sc.reshape(T, H, K, d * d))
+        self.Sc = np.ascontiguousarray(Sc.reshape(T, H * K, d * d))                       # (T, H K, d d)
         A = np.concatenate([A[..., :Di, :].reshape(T, self._n_e, -1),
                             A[..., Di:, :].reshape(T, H * K * d, -1)], 1)               # (T, R, 1 + H d)
         self._dims = (H, K, Di, d, self._n_e)
@@ -162,7 +163,7 @@ class StepTPGMR:
 
     def _moments(self, c: np.ndarray, v: np.ndarray, Sc: np.ndarray):
         """GMR moments (3.8)-(3.9) of N steps from ``c (N, H, K)``, the affine map's output
-        ``v (N, R)`` and the components' conditional covariances ``Sc (N, H, K, d d)``: weights
+        ``v (N, R)`` and the components' conditional covariances ``Sc (N, H K, d d)``: weights
         ``h_i ∝ exp(c_i - |e_i|^2 / 2)`` (softmax over K), means ``sum_i h_i y_i`` (N, H, d),
         covariances ``sum_i h_i (Sigma_c,i + (y_i - mean)(y_i - mean)^T)`` (N, H, d, d)."""
         N, (H, K, Di, d, ne) = v.shape[0], self._dims
@@ -170,17 +171,24 @@ class StepTPGMR:
         lh = c - (ee.reshape(N, H, K) if Di == 1 else ee.reshape(N, H, K, Di).sum(-1))  # (N, H, K)
         h = np.exp(lh - lh.max(-1, keepdims=True))
         h /= h.sum(-1, keepdims=True)
-        return self._mix(h.reshape(N, H, 1, K), v[:, ne:].reshape(N, H, K, d), Sc)
+        W = np.zeros((N, H, H, K))
+        W[:, np.arange(H), np.arange(H)] = h
+        mean, cov = self._mix(W.reshape(N, H, H * K), v[:, ne:].reshape(N, H * K, d), Sc)
+        return mean, cov.reshape(N, H, d, d)
 
     @staticmethod
-    def _mix(hv: np.ndarray, y: np.ndarray, Sc: np.ndarray):
-        """Moment matching (3.9): weights ``hv (..., H, 1, K)``, component means ``y (..., H, K, d)``
-        and covariances ``Sc (..., H, K, d d)`` -> mean (..., H, d), covariance (..., H, d, d)."""
-        d = y.shape[-1]
-        mean = hv @ y                                                                   # (..., H, 1, d)
-        dy = y - mean
-        cov = (hv @ Sc).reshape(hv.shape[:-2] + (d, d)) + (dy.swapaxes(-1, -2) * hv) @ dy
-        return mean[..., 0, :], cov
+    def _mix(W: np.ndarray, y: np.ndarray, Sc: np.ndarray, out_mean=None, out_cov=None):
+        """Moment matching (3.9) of H hands at once with block weights: ``W (..., H, H K)`` row h
+        holds hand h's GMR weights on its own K components and zeros elsewhere, component means
+        ``y (..., H K, d)`` and covariances ``Sc (..., H K, d d)`` -> mean ``W y`` (..., H, d) and
+        covariance ``W (Sc + dy dy^T)`` (..., H, d d), ``dy = y - mean`` of the component's hand
+        (2-D products; ``out_*`` optional outputs)."""
+        H, d = W.shape[-2], y.shape[-1]
+        mean = np.matmul(W, y, out=out_mean)                                            # (..., H, d)
+        dy = y.reshape(y.shape[:-2] + (H, -1, d)) - mean[..., None, :]                  # (..., H, K, d)
+        O = (dy[..., :, None] * dy[..., None, :]).reshape(Sc.shape)                     # (..., H K, d d)
+        O += Sc
+        return mean, np.matmul(W, O, out=out_cov)
 
     @torch.no_grad()
     def _precompute(self, system: SpringDamperSystem, inputs, shared, other_frame):
@@ -223,71 +231,108 @@ class StepTPGMR:
         c = w.log() - torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)                # (T, K)
         return tuple(v.detach().cpu().numpy().astype(np.float64) for v in (c, e0, E, y0, G, 0.5 * (Sc + Sc.transpose(-1, -2))))
 
-    def regress(self, n: int, x_other: np.ndarray):
+    def regress(self, n: int, x_other: np.ndarray | None):
         """Mean (H, d) and moment-matched covariance (H, d, d) (3.8)-(3.9) at step ``n``;
         ``x_other (H, d)``, row h the hand serving as hand h's frame (ignored when uncoupled)."""
         if self.A is None:
             return self._mean[n], self._cov[n]
-        # :meth:`_moments` for one step, with the K-softmax on Python floats (fewer calls)
-        H, K, Di, d, ne = self._dims
         z = self._z
-        z[1:] = x_other.reshape(-1)
-        v = self.A[n] @ z
-        ee = v[:ne] * v[:ne]
-        lh = (self.c[n] - (ee.reshape(H, K) if Di == 1 else ee.reshape(H, K, Di).sum(-1))).tolist()
-        rows = []
-        for row in lh:
+        z[1:] = np.asarray(x_other, dtype=np.float64).reshape(-1)
+        return self.regress_affine(n, z)
+
+    def regress_affine(self, n: int, z: np.ndarray, out_mean=None, out_cov=None):
+        """:meth:`regress` from ``z = [1, x_other (H d,)]`` (1 + H d,) as a flat array (the
+        control loop passes a view of its state array); the K-softmax on Python floats (fewer
+        calls than NumPy on K = 4). Returns mean (H, d) and covariance (H, d, d) (written into
+        ``out_mean (H, d)``, ``out_cov (H, d d)`` if given)."""
+        H, K, Di, d, ne = self._dims
+        if self.A is None:
+            mean, cov = self._mean[n], self._cov[n]
+            if out_mean is not None:
+                out_mean[...] = mean
+            if out_cov is not None:
+                out_cov[...] = cov.reshape(H, d * d)
+            return mean, cov
+        v = self.A[n] @ z                                                               # (R,)
+        e = v[:ne]
+        e = e * e
+        lh = (self.c[n] - (e.reshape(H, K) if Di == 1 else e.reshape(H, K, Di).sum(-1))).tolist()
+        rows, zeros = [], [0.0] * K
+        for h, row in enumerate(lh):
             m = max(row)
             ex = [_exp(a - m) for a in row]
             tot = sum(ex)
-            rows.append([b / tot for b in ex])
-        return self._mix(np.array(rows).reshape(H, 1, K), v[ne:].reshape(H, K, d), self.Sc[n])
+            rows.append(zeros * h + [b / tot for b in ex] + zeros * (H - 1 - h))
+        mean, cov = self._mix(np.array(rows), v[ne:].reshape(H * K, d), self.Sc[n], out_mean, out_cov)
+        return mean, cov.reshape(H, d, d)
 
 
 class BlockStiffness:
     """The stiffness map of ``dynamics.stiffness_from_covariance`` (``mapping="log"``) in NumPy,
     for one step of H hands at once, as block-diagonal (H d, H d) matrices (the impedance then
     works on the stacked (H d,) vectors with 2-D products). It stays beside the torch map for
-    speed only (one step of both hands: ~15 us CPU against ~190 us for two torch calls);
+    speed only (one step of both hands: ~10 us CPU against ~190 us for two torch calls);
     ``tests/test_humanoid.py::test_block_stiffness_equals_dynamics`` checks it equals
     ``dynamics.stiffness_from_covariance`` to 1e-12 (relative).
 
     Per-hand bounds ``k_min, k_max, lo, hi`` (H,) with ``lo < hi`` (a constant stiffness:
     ``k_min = k_max``). The precision has the eigenvectors of ``cov`` and eigenvalues
     ``1 / w``; ``s = clip((log(1/w) - log lo) / (log hi - log lo), 0, 1)``,
-    ``k = k_min (k_max / k_min)^s``; ``K = V diag(k) V^T``, ``sqrtm(K) = V diag(sqrt k) V^T``.
-    One LAPACK ``dsyev`` per hand (``np.linalg.eigh`` costs about twice as much on 3 x 3)."""
+    ``k = k_min (k_max / k_min)^s``; ``K = V diag(k) V^T``, and a power of it
+    ``K^p = V diag(k^p) V^T`` (``p = 1/2``: ``sqrtm(K)``). One LAPACK ``dsyev`` per hand
+    (``np.linalg.eigh`` costs about twice as much on 3 x 3).
 
-    def __init__(self, k_min, k_max, lo, hi, d: int = 3):
+    powers: the exponents ``p`` of the matrices returned (default ``(1, 1/2)``: ``K, sqrtm(K)``).
+    """
+
+    def __init__(self, k_min, k_max, lo, hi, d: int = 3, powers: Sequence[float] = (1.0, 0.5)):
         k_min, k_max, lo, hi = (np.asarray(v, dtype=np.float64) for v in (k_min, k_max, lo, hi))
         if k_min.ndim != 1 or not (k_min.shape == k_max.shape == lo.shape == hi.shape):
             raise ValueError("k_min, k_max, lo, hi: expected (H,) each")
         if not (np.all(k_min > 0) and np.all(k_max >= k_min) and np.all(lo > 0) and np.all(hi > lo)):
             raise ValueError("k_min, k_max, lo, hi: expected 0 < k_min <= k_max and 0 < lo < hi")
-        self.n_hands, self.d = len(k_min), d
+        pw = np.asarray(powers, dtype=np.float64)
+        if pw.ndim != 1 or not len(pw) or not np.all(np.isfinite(pw)):
+            raise ValueError(f"powers: expected a non-empty sequence of finite exponents, got {powers}")
+        self.n_hands, self.d, self.powers = len(k_min), d, tuple(pw.tolist())
         rep = lambda v: np.repeat(v, d)  # noqa: E731
-        # s = log(w) a + b (clipped), log k = log k_min + s log(k_max / k_min); sqrt: halves
+        # s = log(w) a + b (clipped), log k^p = p log k_min + p s log(k_max / k_min)
         self._a, self._b = rep(-1.0 / (np.log(hi) - np.log(lo))), rep(-np.log(lo) / (np.log(hi) - np.log(lo)))
-        self._log_ratio = rep(np.log(k_max / k_min)) * np.array([[1.0], [0.5]])         # (2, H d)
-        self._k_min = np.stack([rep(k_min), rep(np.sqrt(k_min))])                       # (2, H d)
+        self._log_ratio = rep(np.log(k_max / k_min)) * pw[:, None]                      # (P, H d)
+        self._k_min = rep(k_min)[None, :] ** pw[:, None]                                 # (P, H d)
         self._V = np.zeros((self.n_hands * d, self.n_hands * d))
-        self._Vt = self._V.T                                                            # a view: follows _V
         self._w = np.empty(self.n_hands * d)
+        self._kp = np.empty((len(pw), self.n_hands * d))
         self._blocks = [(slice(h * d, (h + 1) * d), h) for h in range(self.n_hands)]
 
-    def __call__(self, cov: np.ndarray):
-        """cov (H, d, d) -> K (H d, H d), sqrtm(K) (H d, H d), block-diagonal."""
-        V, w, syev = self._V, self._w, _LAPACK.dsyev
+    def spectrum(self, cov: np.ndarray, out_V: np.ndarray | None = None, out_k: np.ndarray | None = None):
+        """cov (H, d, d) -> eigenvectors ``V`` (H d, H d) block-diagonal (columns) and the
+        stiffness eigenvalues' powers ``k^p`` (P, H d), one row per power. Both are buffers of
+        this object (or ``out_V``, whose off-diagonal blocks must be zero and are not written,
+        and ``out_k``), overwritten by the next call (copy them to keep them). Raises
+        :class:`SimulationError` if a covariance is not positive definite."""
+        V, w, syev = (self._V if out_V is None else out_V), self._w, _LAPACK.dsyev
         for sl, h in self._blocks:
             wh, Vh, info = syev(cov[h])
             if info != 0 or not wh[0] > 0:
                 raise SimulationError(f"covariance: hand {h} not positive definite (eigenvalues {wh})")
             V[sl, sl] = Vh
             w[sl] = wh
-        s = np.minimum(np.maximum(np.log(w) * self._a + self._b, 0.0), 1.0)
-        k = self._k_min * np.exp(self._log_ratio * s)                                   # (2, H d): k, sqrt k
-        KS = (V * k[:, None, :]) @ self._Vt
-        return KS[0], KS[1]
+        s = np.log(w)
+        s *= self._a
+        s += self._b
+        np.maximum(s, 0.0, out=s)
+        np.minimum(s, 1.0, out=s)
+        kp = np.multiply(self._log_ratio, s, out=self._kp if out_k is None else out_k)
+        np.exp(kp, out=kp)
+        kp *= self._k_min
+        return V, kp
+
+    def __call__(self, cov: np.ndarray):
+        """cov (H, d, d) -> one block-diagonal (H d, H d) matrix ``K^p`` per power (default
+        ``K``, ``sqrtm(K)``)."""
+        V, kp = self.spectrum(cov)
+        return tuple((V * kp[:, None, :]) @ V.T)
 
 
 # ----------------------------------------------------------------------------------------
@@ -433,9 +478,18 @@ class BimanualController:
         self.lo = np.array([1.0 if c else x.precision_range[0] for x, c in zip(s, const)])
         self.hi = np.array([2.0 if c else max(x.precision_range[1], x.precision_range[0] * (1 + 1e-12))
                             for x, c in zip(s, const)])
-        self._stiffness = BlockStiffness(self.k_min, self.k_max, self.lo, self.hi)
+        # the rows of D = [y - x_v; x_v - x; x_v' - x'] are multiplied by K, K, sqrtm(K)
+        self._stiffness = BlockStiffness(self.k_min, self.k_max, self.lo, self.hi, powers=(1.0, 1.0, 0.5))
         self._kV6 = np.repeat(self.kV, 3)
         self._dr = 2.0 * math.sqrt(self.kr_scale)                  # K_r = kr K^P, D_r = 2 sqrtm(K_r)
+        self._coef = np.array([1.0, self.kr_scale, self._dr])      # a6 = coef @ (K D) - kV x_v'
+        n = sim.n
+        self._nq = n
+        self._Cu = np.hstack([-self.k_null * np.eye(n), -self._d_null * np.eye(n)])   # u = Cu [q; q'] + k q_rest
+        self._D = np.empty((3, 6))
+        # the state array of a step: [q, q', x (6,), x' (6,), 1, x_other (6,)]
+        self._xx = slice(2 * n, 2 * n + 12)
+        self._z = slice(2 * n + 12, 2 * n + 19)
 
     def hands(self):
         """Executed hand positions (2, 3) and velocities (2, 3) from PyBullet."""
@@ -446,21 +500,58 @@ class BimanualController:
 
     def torques(self, q, qd, a_des, q_rest):
         """Impedance torques (n,) for desired hand accelerations ``a_des (2, 3)`` (module
-        docstring): one 8-DOF operational-space solve on the stacked (6, n) Jacobian of both
-        hands (the arms' blocks are decoupled, so this equals two per-arm solves, with fewer
-        calls); returns (tau, J)."""
+        docstring, item 4); returns (tau (n,), J (6, n))."""
         q, qd = np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64)
-        return self._torques(q.tolist(), qd.tolist(), q, qd, np.asarray(a_des, dtype=np.float64).reshape(6),
-                             np.asarray(q_rest, dtype=np.float64))
+        ql, qdl = q.tolist(), qd.tolist()
+        J, M = self.sim.jacobians_and_inertia(ql)
+        tau = self._impedance(ql, qdl, np.concatenate([q, qd]), J, M,
+                              np.asarray(a_des, dtype=np.float64).reshape(6),
+                              self.k_null * np.asarray(q_rest, dtype=np.float64))
+        return np.array(tau), J
 
-    def _torques(self, ql: list, qdl: list, q, qd, a6, q_rest):
-        """:meth:`torques` on lists ``ql, qdl`` and arrays ``q, qd (n,)`` (``robot.joint_names``
-        order), ``a6 (6,)``."""
-        J, M, bias = self.sim.task_dynamics(ql, qdl)                              # (6, n), (n, n), g + c
-        tau0 = M @ (self.k_null * (q_rest - q) - self._d_null * qd)
-        MinvJT = _spd_solve(M, J.T)                                               # (n, 6)
-        F = _spd_solve(J @ MinvJT + self._eps6, a6 - MinvJT.T @ tau0)
-        return J.T @ F + tau0 + bias, J
+    def _impedance(self, ql: list, qdl: list, qqd: np.ndarray, J, M, a6, ku) -> list:
+        """Operational-space impedance torques (a list, ``robot.joint_names`` order) of both arms
+        at once, from the stacked (6, n) Jacobian ``J`` and ``M`` (n, n) (the arms' blocks are
+        decoupled, so this equals two per-arm solves, with fewer calls): the posture
+        acceleration ``u = k_n (q_rest - q) - d_n q'`` (``ku = k_n q_rest``, ``qqd = [q, q']``),
+        ``F = (J M^-1 J^T + eps)^-1 (a6 - J u)``, ``tau = ID(q, q', u + M^-1 J^T F)``, which is
+        ``J^T F + M u + g + c`` (module docstring, item 4) with one inverse-dynamics call."""
+        u = self._Cu @ qqd
+        u += ku
+        X = _spd_solve(M, J.T)                                                    # M^-1 J^T (n, 6)
+        L = J @ X
+        L += self._eps6
+        F = _spd_solve(L, a6 - J @ u)
+        return self.sim.inverse_dynamics_list(ql, qdl, (u + X @ F).tolist())
+
+    @staticmethod
+    def _buffer():
+        """One step's outputs in one array (90,), so that a record is one copy: views
+        ``vb`` (3, 6) = [y, x_v, x_v'], ``cov`` (2, 9), ``V`` (6, 6) (off-diagonal blocks 0),
+        ``k`` (3, 6) (the stiffness eigenvalues: rows k, k, sqrt k); returns (buf, views)."""
+        buf = np.zeros(90)
+        vb, cov, V, k = buf[:18].reshape(3, 6), buf[18:36].reshape(2, 9), buf[36:72].reshape(6, 6), buf[72:].reshape(3, 6)
+        return buf, (vb, vb[0].reshape(2, 3), cov, cov.reshape(2, 3, 3), V, k)
+
+    def _law(self, regressor: StepTPGMR, n: int, ql: list, qdl: list, state: np.ndarray, views, ku):
+        """The control law of step ``n`` on the step's state array ``state`` = [q, q', x (6,),
+        x' (6,), 1, x_other (6,)] and the buffer views of :meth:`_buffer` (``vb[1:]``: the
+        virtual systems; written: the attractor ``vb[0]``, ``cov``, ``V``, ``k``). Returns tau
+        (list) and ``av (6,)`` of (3.15)."""
+        vb, y23, cov9, cov, V, k = views
+        regressor.regress_affine(n, state[self._z], y23, cov9)    # (3.8)-(3.9), other hand's frame
+        self._stiffness.spectrum(cov, V, k)                        # K^P = V diag(k[0]) V^T, sqrtm: k[2]
+        D = self._D
+        np.subtract(vb[0], vb[1], out=D[0])                        # y - x_v
+        np.subtract(vb[1:], state[self._xx].reshape(2, 6), out=D[1:])   # x_v - x, x_v' - x'
+        R = D @ V
+        R *= k
+        R = R @ V.T                                                # rows K (y - x_v), K (x_v - x), sqrtm(K) (..)
+        kvv = self._kV6 * vb[2]
+        av = R[0] - kvv                                            # (3.15)
+        a6 = self._coef @ R - kvv                                  # av + K_r (x_v - x) + D_r (x_v' - x')
+        J, M = self.sim.jacobians_and_inertia(ql)
+        return self._impedance(ql, qdl, state[:2 * self._nq], J, M, a6, ku), av
 
     def law(self, regressor: StepTPGMR, n: int, ql: list, qdl: list, q, qd, x, xd, xv, vv, q_rest):
         """The control law of step ``n`` (module docstring, items 1-4) at the measured state:
@@ -468,14 +559,16 @@ class BimanualController:
         ``x, xd`` (6,) stacked (right, left), virtual systems ``xv, vv`` (6,), posture ``q_rest``.
         Returns torques ``tau (n,)``, the virtual acceleration ``av (6,)`` of (3.15), the
         attractor ``y (6,)``, covariance (2, 3, 3) and stiffness ``K^P`` (6, 6) (block-diagonal).
-        A pure function of its arguments (PyBullet's dynamics calls take the state as input)."""
-        y, cov = regressor.regress(n, x.reshape(2, 3)[::-1])        # (3.8)-(3.9), other hand's frame
-        y = y.reshape(6)
-        Kp, sqrtKp = self._stiffness(cov)                          # (6, 6) block-diagonal
-        av = Kp @ (y - xv) - self._kV6 * vv                                       # (3.15)
-        a6 = av + self.kr_scale * (Kp @ (xv - x)) + self._dr * (sqrtKp @ (vv - xd))
-        tau, _ = self._torques(ql, qdl, q, qd, a6, q_rest)
-        return tau, av, y, cov, Kp
+        A pure function of its arguments (PyBullet's dynamics calls take the state as input);
+        :meth:`run` evaluates the same law step by step."""
+        x = np.asarray(x, dtype=np.float64).reshape(6)
+        state = np.concatenate([np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64), x,
+                                np.asarray(xd, dtype=np.float64).reshape(6), [1.0], x[3:], x[:3]])
+        buf, views = self._buffer()
+        vb, _, _, cov, V, k = views
+        vb[1], vb[2] = xv, vv
+        tau, av = self._law(regressor, n, list(ql), list(qdl), state, views, self.k_null * np.asarray(q_rest, dtype=np.float64))
+        return np.array(tau), av, vb[0].copy(), cov.copy(), (V * k[0]) @ V.T
 
     def run(self, regressor: StepTPGMR, q0, q_rest=None, box_path: np.ndarray | None = None,
             broom_floor_z: float | None = None, record_every: int = 1) -> HumanoidRun:
@@ -485,11 +578,14 @@ class BimanualController:
         (``RobotSim.step`` applies them, with the torque noise). Raises
         :class:`SimulationError` on a NaN state or torque, or a lost constraint.
 
-        Per step: one ``getJointStates``, one ``getLinkStates``, :meth:`law` (TP-GMR, stiffness,
-        the virtual systems and ``RobotSim.task_dynamics``), ``RobotSim.step``; both hands'
-        vectors are stacked (6,) with block-diagonal (6, 6) stiffness and damping. ``timing``
+        Per step: one ``getJointStates`` and one ``getLinkStates`` (both hands) made into one
+        state array, the law (:meth:`law`: TP-GMR, the stiffness spectrum, the virtual systems,
+        ``RobotSim.jacobians_and_inertia``, the operational-space solve and one inverse-dynamics
+        call), ``RobotSim.step``; both hands' vectors are stacked (6,) and the stiffness and
+        damping act through the eigenvectors of both hands at once (block-diagonal). The
+        stiffness matrices are recorded as their spectra and formed after the loop. ``timing``
         holds the wall time (``time.perf_counter``) of the two parts: ``control_s`` (state
-        read-out and :meth:`law`) and ``record_and_step_s`` (records, box, ``RobotSim.step``)."""
+        read-out and the law) and ``record_and_step_s`` (records, box, ``RobotSim.step``)."""
         sim = self.sim
         if regressor.n_hands != 2 or regressor.n_outputs != 3:
             raise ValueError("regressor: expected two hands with 3 outputs")
@@ -502,58 +598,67 @@ class BimanualController:
                 raise ValueError(f"box_path: expected ({T}, 3), got {box_path.shape}")
         sim.reset(q0)
         q_rest = np.asarray(q0 if q_rest is None else q_rest, dtype=np.float64)
+        ku = self.k_null * q_rest
         broom = Broom.attach(sim, broom_floor_z) if broom_floor_z is not None else None
         p, cid, body, jidx, ee = sim.p, sim.cid, sim.body, sim.joint_indices, sim.ee_indices
         x, _ = self.hands()
-        xv, vv = x.reshape(6).copy(), np.zeros(6)                  # virtual systems (3.15), stacked
+        buf, views = self._buffer()
+        vb = views[0]                                              # [y, x_v, x_v'] (3.15), stacked hands
+        vb[1] = x.reshape(6)
+        xv, vv = vb[1], vb[2]
         dt = sim.dt
-        keys = ("x_ref", "xd_ref", "attractor", "covariance", "stiffness")
         n_rec, nq = (T + record_every - 1) // record_every, sim.n
-        shapes = dict(x_ref=(6,), xd_ref=(6,), attractor=(6,), covariance=(2, 3, 3), stiffness=(2, 3, 3))
-        rec = {k: np.empty((n_rec,) + shapes[k]) for k in keys}
-        r_xv, r_vv, r_y, r_cov, r_K = (rec[k] for k in keys)
-        r_state = np.empty((n_rec, 2 * nq + 12))                   # [q, qd, x, xd] per recorded step
+        n_state = 2 * nq + 12
+        r_state = np.empty((n_rec, n_state))                       # [q, qd, x, xd] per recorded step
+        r_buf = np.empty((n_rec, buf.size))                        # the law's outputs (:meth:`_buffer`)
         tt = np.empty(n_rec)
         brooms = np.empty((n_rec, 3, 3)) if broom is not None else None
-        law, step, isfinite = self.law, sim.step, math.isfinite
+        fromiter, chain = np.fromiter, itertools.chain
+        n_all = n_state + 7
+        law, step, isfinite = self._law, sim.step, math.isfinite
         t_gmr = t_sim = 0.0
         clock = time.perf_counter                                  # (thread_time costs ~1 us a call)
         box_id = sim.objects.get("box") if box_path is not None else None
         box_list = box_path.tolist() if box_id is not None else None
+        one = (1.0,)
         for n in range(T):
             c0 = clock()
             js = p.getJointStates(body, jidx, physicsClientId=cid)
-            ls = p.getLinkStates(body, ee, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=cid)
+            lr, ll = p.getLinkStates(body, ee, computeLinkVelocity=1, computeForwardKinematics=1,
+                                     physicsClientId=cid)
             ql, qdl = [s[0] for s in js], [s[1] for s in js]
-            hands = ls[0][4] + ls[1][4] + ls[0][6] + ls[1][6]
+            hands = lr[4] + ll[4] + lr[6] + ll[6] + one + ll[4] + lr[4]   # x, x', 1, the other hands
             if not isfinite(sum(ql) + sum(qdl) + sum(hands)):                        # one scalar check
                 raise SimulationError(f"simulation step failed at t = {sim.t:.3f} s: non-finite state")
-            state = np.array(ql + qdl + list(hands))                 # [q, qd, x (6,), xd (6,)]: one array
-            q, qd, x, xd = state[:nq], state[nq:2 * nq], state[2 * nq:2 * nq + 6], state[2 * nq + 6:]
-            tau, av, y, cov, Kp = law(regressor, n, ql, qdl, q, qd, x, xd, xv, vv, q_rest)
+            state = fromiter(chain(ql, qdl, hands), float, n_all)  # one array per step
+            tau, av = law(regressor, n, ql, qdl, state, views, ku)
             c1 = clock()
             if n % record_every == 0:
                 i = n // record_every
                 tt[i] = sim.t
-                r_state[i], r_xv[i], r_vv[i], r_y[i], r_cov[i] = state, xv, vv, y, cov
-                r_K[i, 0], r_K[i, 1] = Kp[:3, :3], Kp[3:, 3:]
+                r_state[i], r_buf[i] = state[:n_state], buf
                 if broom is not None:
-                    brooms[i] = broom.check(sim, x.reshape(2, 3), sim.t)
+                    brooms[i] = broom.check(sim, state[2 * nq:2 * nq + 6].reshape(2, 3), sim.t)
             if box_id is not None:
                 p.resetBasePositionAndOrientation(box_id, box_list[n], _IDENTITY_QUAT, physicsClientId=cid)
             try:
                 step(tau)                                          # + torque noise and pushes
             except ValueError as err:
                 raise SimulationError(f"impedance: non-finite torque at t = {sim.t:.3f} s") from err
-            vv = vv + dt * av                                          # semi-implicit Euler of (3.15)
-            xv = xv + dt * vv
+            av *= dt                                               # semi-implicit Euler of (3.15)
+            vv += av
+            xv += dt * vv
             c2 = clock()
             t_gmr += c1 - c0
             t_sim += c2 - c1
-        rec.update(q=r_state[:, :nq], qd=r_state[:, nq:2 * nq], x=r_state[:, 2 * nq:2 * nq + 6],
-                   xd=r_state[:, 2 * nq + 6:])
-        for k in ("x", "xd", "x_ref", "xd_ref", "attractor"):
-            rec[k] = np.ascontiguousarray(rec[k]).reshape(n_rec, 2, 3)
+        r_vb, r_V, r_k = r_buf[:, :18].reshape(n_rec, 3, 6), r_buf[:, 36:72].reshape(n_rec, 6, 6), r_buf[:, 72:78]
+        K = (r_V * r_k[:, None, :]) @ r_V.transpose(0, 2, 1)                         # (n_rec, 6, 6)
+        rec = dict(q=r_state[:, :nq], qd=r_state[:, nq:2 * nq], x=r_state[:, 2 * nq:2 * nq + 6],
+                   xd=r_state[:, 2 * nq + 6:], attractor=r_vb[:, 0], x_ref=r_vb[:, 1], xd_ref=r_vb[:, 2],
+                   covariance=np.ascontiguousarray(r_buf[:, 18:36]).reshape(n_rec, 2, 3, 3),
+                   stiffness=np.stack([K[:, :3, :3], K[:, 3:, 3:]], 1))
+        for k_ in ("x", "xd", "x_ref", "xd_ref", "attractor"):
+            rec[k_] = np.ascontiguousarray(rec[k_]).reshape(n_rec, 2, 3)
         rec["q"], rec["qd"] = np.ascontiguousarray(rec["q"]), np.ascontiguousarray(rec["qd"])
         return HumanoidRun(t=tt, inputs=regressor.inputs[::record_every], broom=brooms,
                            timing=dict(control_s=t_gmr, record_and_step_s=t_sim, steps=T), **rec)
