@@ -8,11 +8,11 @@ time, per control step:
 * the whole closed loop (``BimanualController.run``): real-time factor = 1 ms / (CPU time
   per step), required >= 5;
 * its split, in CPU time: ``tpgmr``: the per-step TP-GMR of both hands
-  (``StepTPGMR.regress``, the other hand's executed position as a frame) + the stiffness
-  from the precision (``BlockStiffness``); ``impedance``: the rest of
-  ``BimanualController.law`` (the virtual spring-damper update (3.15) and the task-space
-  impedance of both arms: ``RobotSim.task_dynamics`` = Jacobians, mass matrix, inverse
-  dynamics, then the operational-space solve); both replayed on the run's recorded states
+  (``StepTPGMR.regress_affine``, the other hand's executed position as a frame) + the
+  stiffness spectrum from the precision (``BlockStiffness.spectrum``); ``impedance``: the rest of
+  the law (the loop's kernel ``BimanualController._law``: the virtual spring-damper update
+  (3.15) and the task-space impedance of both arms: ``RobotSim.jacobians_and_inertia`` =
+  Jacobians and mass matrix, the operational-space solve, one inverse-dynamics call); both replayed on the run's recorded states
   (warm caches: a slight under-estimate); ``pybullet``: the remainder of the loop (state
   read-out, records, ``RobotSim.step`` with ``stepSimulation``);
 * beside it, the general ``TPGMM.regress`` for one query (what the per-step evaluation
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     general_us = 1e6 * (time.process_time() - c0) / k
     c0 = time.process_time()
     for i in range(k):
-        reg.regress(i % T, demos[0].x[0][::-1])
+        reg.regress(i % T, demos[0].x[0][::-1])     # (the loop calls regress_affine on its state array)
     step_us = 1e6 * (time.process_time() - c0) / k
 
     q0 = H.start_posture(sim.robot, np.mean([d.x[0] for d in demos], 0))
@@ -89,16 +89,24 @@ def main(argv=None) -> int:
         run = ctl.run(reg, q0, box_path=None)
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
         # replay the recorded states: the law's CPU time, and its TP-GMR + stiffness part
-        X, XD = run.x.reshape(T, 6), run.xd.reshape(T, 6)
-        XV, VV = run.x_ref.reshape(T, 6), run.xd_ref.reshape(T, 6)
+        # (the loop's own kernel ``_law`` on its state array and buffer, as ``run`` calls it)
+        X = run.x.reshape(T, 6)
+        states = [np.concatenate([run.q[i], run.qd[i], X[i], run.xd[i].reshape(6), [1.0], X[i, 3:], X[i, :3]])
+                  for i in range(T)]
+        bufs = [ctl._buffer() for _ in range(T)]
+        for i, (_, views) in enumerate(bufs):
+            views[0][1], views[0][2] = run.x_ref[i].reshape(6), run.xd_ref[i].reshape(6)
         QL, QDL = run.q.tolist(), run.qd.tolist()
+        ku = ctl.k_null * q0
         c0 = time.process_time()
         for i in range(T):
-            ctl.law(reg, i, QL[i], QDL[i], run.q[i], run.qd[i], X[i], XD[i], XV[i], VV[i], q0)
+            ctl._law(reg, i, QL[i], QDL[i], states[i], bufs[i][1], ku)
         law = time.process_time() - c0
         c0 = time.process_time()
         for i in range(T):
-            ctl._stiffness(reg.regress(i, X[i].reshape(2, 3)[::-1])[1])
+            vb, y23, cov9, cov, V, k = bufs[i][1]
+            reg.regress_affine(i, states[i][ctl._z], y23, cov9)
+            ctl._stiffness.spectrum(cov, V, k[:3])
         gmr = time.process_time() - c0
         rows.append((cpu / T, wall / T, gmr / T, (law - gmr) / T, (cpu - law) / T, run.tracking_rms()))
     r = np.median(np.array(rows), 0)

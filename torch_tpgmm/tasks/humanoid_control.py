@@ -184,11 +184,12 @@ class StepTPGMR:
         covariance ``W (Sc + dy dy^T)`` (..., H, d d), ``dy = y - mean`` of the component's hand
         (2-D products; ``out_*`` optional outputs)."""
         H, d = W.shape[-2], y.shape[-1]
-        mean = np.matmul(W, y, out=out_mean)                                            # (..., H, d)
+        mm = np.dot if W.ndim == 2 else np.matmul      # (np.dot: ~2x less call overhead on 2-D)
+        mean = mm(W, y, out=out_mean)                                                   # (..., H, d)
         dy = y.reshape(y.shape[:-2] + (H, -1, d)) - mean[..., None, :]                  # (..., H, K, d)
         O = (dy[..., :, None] * dy[..., None, :]).reshape(Sc.shape)                     # (..., H K, d d)
         O += Sc
-        return mean, np.matmul(W, O, out=out_cov)
+        return mean, mm(W, O, out=out_cov)
 
     @torch.no_grad()
     def _precompute(self, system: SpringDamperSystem, inputs, shared, other_frame):
@@ -253,7 +254,7 @@ class StepTPGMR:
             if out_cov is not None:
                 out_cov[...] = cov.reshape(H, d * d)
             return mean, cov
-        v = self.A[n] @ z                                                               # (R,)
+        v = self.A[n].dot(z)                                                            # (R,)
         e = v[:ne]
         e = e * e
         lh = (self.c[n] - (e.reshape(H, K) if Di == 1 else e.reshape(H, K, Di).sum(-1))).tolist()
@@ -311,14 +312,13 @@ class BlockStiffness:
         this object (or ``out_V``, whose off-diagonal blocks must be zero and are not written,
         and ``out_k``), overwritten by the next call (copy them to keep them). Raises
         :class:`SimulationError` if a covariance is not positive definite."""
-        V, w, syev = (self._V if out_V is None else out_V), self._w, _LAPACK.dsyev
+        V, s, syev, log = (self._V if out_V is None else out_V), self._w, _LAPACK.dsyev, np.log
         for sl, h in self._blocks:
             wh, Vh, info = syev(cov[h])
             if info != 0 or not wh[0] > 0:
                 raise SimulationError(f"covariance: hand {h} not positive definite (eigenvalues {wh})")
             V[sl, sl] = Vh
-            w[sl] = wh
-        s = np.log(w)
+            log(wh, out=s[sl])                                                          # log w
         s *= self._a
         s += self._b
         np.maximum(s, 0.0, out=s)
@@ -482,11 +482,13 @@ class BimanualController:
         self._stiffness = BlockStiffness(self.k_min, self.k_max, self.lo, self.hi, powers=(1.0, 1.0, 0.5))
         self._kV6 = np.repeat(self.kV, 3)
         self._dr = 2.0 * math.sqrt(self.kr_scale)                  # K_r = kr K^P, D_r = 2 sqrtm(K_r)
-        self._coef = np.array([1.0, self.kr_scale, self._dr])      # a6 = coef @ (K D) - kV x_v'
+        # [av; a6] = C2 R, R rows K (y - x_v), K (x_v - x), sqrtm(K) (x_v' - x'), kV x_v' (the
+        # damping kV I = V diag(kV) V^T acts through the same eigenvectors)
+        self._C2 = np.array([[1.0, 0.0, 0.0, -1.0], [1.0, self.kr_scale, self._dr, -1.0]])
         n = sim.n
         self._nq = n
         self._Cu = np.hstack([-self.k_null * np.eye(n), -self._d_null * np.eye(n)])   # u = Cu [q; q'] + k q_rest
-        self._D = np.empty((3, 6))
+        self._D = np.empty((4, 6))
         # the state array of a step: [q, q', x (6,), x' (6,), 1, x_other (6,)]
         self._xx = slice(2 * n, 2 * n + 12)
         self._z = slice(2 * n + 12, 2 * n + 19)
@@ -516,21 +518,22 @@ class BimanualController:
         acceleration ``u = k_n (q_rest - q) - d_n q'`` (``ku = k_n q_rest``, ``qqd = [q, q']``),
         ``F = (J M^-1 J^T + eps)^-1 (a6 - J u)``, ``tau = ID(q, q', u + M^-1 J^T F)``, which is
         ``J^T F + M u + g + c`` (module docstring, item 4) with one inverse-dynamics call."""
-        u = self._Cu @ qqd
+        u = self._Cu.dot(qqd)                     # (np.dot: ~2x less call overhead than @ on 2-D)
         u += ku
         X = _spd_solve(M, J.T)                                                    # M^-1 J^T (n, 6)
-        L = J @ X
+        L = J.dot(X)
         L += self._eps6
-        F = _spd_solve(L, a6 - J @ u)
-        return self.sim.inverse_dynamics_list(ql, qdl, (u + X @ F).tolist())
+        F = _spd_solve(L, a6 - J.dot(u))
+        return self.sim.inverse_dynamics_list(ql, qdl, (u + X.dot(F)).tolist())
 
-    @staticmethod
-    def _buffer():
-        """One step's outputs in one array (90,), so that a record is one copy: views
+    def _buffer(self):
+        """One step's outputs in one array (96,), so that a record is one copy: views
         ``vb`` (3, 6) = [y, x_v, x_v'], ``cov`` (2, 9), ``V`` (6, 6) (off-diagonal blocks 0),
-        ``k`` (3, 6) (the stiffness eigenvalues: rows k, k, sqrt k); returns (buf, views)."""
-        buf = np.zeros(90)
-        vb, cov, V, k = buf[:18].reshape(3, 6), buf[18:36].reshape(2, 9), buf[36:72].reshape(6, 6), buf[72:].reshape(3, 6)
+        ``k`` (4, 6) (the gains along the eigenvectors: rows k, k, sqrt k of the stiffness, and
+        the constant damping kV); returns (buf, views)."""
+        buf = np.zeros(96)
+        vb, cov, V, k = buf[:18].reshape(3, 6), buf[18:36].reshape(2, 9), buf[36:72].reshape(6, 6), buf[72:].reshape(4, 6)
+        k[3] = self._kV6
         return buf, (vb, vb[0].reshape(2, 3), cov, cov.reshape(2, 3, 3), V, k)
 
     def _law(self, regressor: StepTPGMR, n: int, ql: list, qdl: list, state: np.ndarray, views, ku):
@@ -540,16 +543,15 @@ class BimanualController:
         (list) and ``av (6,)`` of (3.15)."""
         vb, y23, cov9, cov, V, k = views
         regressor.regress_affine(n, state[self._z], y23, cov9)    # (3.8)-(3.9), other hand's frame
-        self._stiffness.spectrum(cov, V, k)                        # K^P = V diag(k[0]) V^T, sqrtm: k[2]
+        self._stiffness.spectrum(cov, V, k[:3])                    # K^P = V diag(k[0]) V^T, sqrtm: k[2]
         D = self._D
         np.subtract(vb[0], vb[1], out=D[0])                        # y - x_v
-        np.subtract(vb[1:], state[self._xx].reshape(2, 6), out=D[1:])   # x_v - x, x_v' - x'
-        R = D @ V
-        R *= k
-        R = R @ V.T                                                # rows K (y - x_v), K (x_v - x), sqrtm(K) (..)
-        kvv = self._kV6 * vb[2]
-        av = R[0] - kvv                                            # (3.15)
-        a6 = self._coef @ R - kvv                                  # av + K_r (x_v - x) + D_r (x_v' - x')
+        np.subtract(vb[1:], state[self._xx].reshape(2, 6), out=D[1:3])  # x_v - x, x_v' - x'
+        D[3] = vb[2]                                               # x_v'
+        R = D.dot(V)
+        R *= k                                                     # k rows: k, k, sqrt k, kV
+        R = R.dot(V.T)             # rows K (y - x_v), K (x_v - x), sqrtm(K) (x_v' - x'), kV x_v'
+        av, a6 = self._C2.dot(R)   # (3.15); av + K_r (x_v - x) + D_r (x_v' - x')
         J, M = self.sim.jacobians_and_inertia(ql)
         return self._impedance(ql, qdl, state[:2 * self._nq], J, M, a6, ku), av
 
