@@ -284,3 +284,42 @@ def test_step_rejects_wrong_torque_size_and_gains_come_from_dynamics(wam_sim):
     assert np.allclose(K_sim, K_dyn, rtol=1e-12, atol=1e-9)
     w = np.linalg.eigvalsh(K_sim)
     assert w.min() >= 100.0 - 1e-9 and w.max() <= 2500.0 + 1e-9
+
+
+def test_control_loop_dynamics_terms_equal_the_general_calls():
+    """RobotSim.jacobians_and_inertia / inverse_dynamics_list / task_dynamics (the control
+    loops' forms, lists in and out) equal end_effector, mass_matrix and inverse_dynamics, also
+    with a permuted joint order; step() takes a list and an array alike."""
+    names = ["wam_j7", "wam_j1", "wam_j2", "wam_j3", "wam_j4", "wam_j5", "wam_j6"]
+    for robot in ("wam", "coman", K.load_robot("wam", joint_names=names)):
+        with RobotSim(robot) as sim:
+            g = np.random.default_rng(5)
+            for _ in range(3):
+                q = sim.lower + (sim.upper - sim.lower) * g.random(sim.n)
+                qd, qdd = g.normal(size=sim.n), g.normal(size=sim.n)
+                sim.reset(q, qd)
+                J_ref = sim.end_effector(q, qd)[2][:, :3].reshape(-1, sim.n)
+                J, M = sim.jacobians_and_inertia(q.tolist())
+                assert J.shape == (3 * len(sim.ee_indices), sim.n) and M.shape == (sim.n, sim.n)
+                np.testing.assert_allclose(J, J_ref, rtol=0, atol=1e-14)
+                np.testing.assert_allclose(M, sim.mass_matrix(q), rtol=0, atol=1e-14)
+                tau = sim.inverse_dynamics_list(q.tolist(), qd.tolist(), qdd.tolist())
+                assert isinstance(tau, list)
+                np.testing.assert_allclose(tau, sim.inverse_dynamics(q, qd, qdd), rtol=0, atol=1e-12)
+                J2, M2, bias = sim.task_dynamics(q, qd)
+                np.testing.assert_allclose(bias, sim.inverse_dynamics(q, qd, np.zeros(sim.n)), rtol=0, atol=1e-12)
+                assert np.array_equal(J2, J) and np.array_equal(M2, M)
+            # step: a list and an array give the same motion; a NaN in a list is refused
+            q0 = 0.5 * (sim.lower + sim.upper)
+            runs = []
+            for as_list in (False, True):
+                sim.reset(q0)
+                for _ in range(20):
+                    tau = sim.gravity_torque(sim.state()[0]) + 0.1
+                    sim.step(tau.tolist() if as_list else tau)
+                runs.append(sim.state()[0])
+            assert np.array_equal(runs[0], runs[1])
+            with pytest.raises(ValueError, match="tau"):
+                sim.step([float("nan")] + [0.0] * (sim.n - 1))
+            with pytest.raises(ValueError, match="tau"):
+                sim.step([0.0] * (sim.n - 1))

@@ -224,7 +224,7 @@ class RobotSim(ImpedanceControl):
         order. The control-loop form of :meth:`inverse_dynamics` (no array conversions)."""
         tau = self.p.calculateInverseDynamics(self.body, self._list_pb(q), self._list_pb(qd), self._list_pb(qdd),
                                               physicsClientId=self.cid)
-        return tau if self._same_order else [tau[i] for i in self._q_of_dof]
+        return list(tau) if self._same_order else [tau[i] for i in self._q_of_dof]
 
     def _list_pb(self, v) -> list:
         """A list in PyBullet's DOF order from ``v`` (n,) in ``robot.joint_names`` order (lists pass as they are)."""
@@ -281,9 +281,10 @@ class RobotSim(ImpedanceControl):
 
     def step(self, tau) -> None:
         """Apply torques ``tau (n,)`` (+ noise, + active pushes) for one step of ``dt``. A list
-        of ``n`` floats (``robot.joint_names`` order) is taken as it is (the control loops' form)."""
+        or tuple of ``n`` floats (``robot.joint_names`` order) is taken as it is (the control
+        loops' form)."""
         p = self.p
-        if type(tau) is list and len(tau) == self.n:
+        if type(tau) in (list, tuple) and len(tau) == self.n:
             taul = tau
         else:
             tau = np.asarray(tau, dtype=np.float64)

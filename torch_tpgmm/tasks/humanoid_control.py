@@ -32,17 +32,35 @@ one affine map per step: ``A[n] @ [1, x_o]`` gives the scaled input residuals an
 component's conditional mean ``y_i`` of both hands (their covariances ``Sigma_c,i`` do not
 depend on ``x_o``). The per-step work is that product, the GMR
 weights ``h_i`` (a softmax over K on Python floats) and the moment matching (3.9), a dozen
-NumPy calls; it equals ``TPGMM.regress`` to rounding (tests check it). Without the other-hand
+NumPy calls (:meth:`StepTPGMR.regress_affine`); it equals ``TPGMM.regress`` to rounding
+(tests check it). Without the other-hand
 frame (tracking) nothing depends on the state and every step's moments are computed before
 the loop.
 
-**Per step in the loop** (``BimanualController.run``): one ``getJointStates``, one
-``getLinkStates``, :meth:`BimanualController.law` (TP-GMR, :class:`BlockStiffness`, the
-virtual systems, ``RobotSim.task_dynamics``: both Jacobians, ``M``, ``g + c``; two LAPACK
-``dposv``), ``RobotSim.step``. ``bench/bench_humanoid.py`` measures it (~200 us CPU per step
-on the shared 2-core machine, >= 5x real time) and
+**Per step in the loop** (``BimanualController.run``), PyBullet: one ``getJointStates``, one
+``getLinkStates`` (both hands), two ``calculateJacobian``, one ``calculateMassMatrix``, one
+``calculateInverseDynamics``, one ``RobotSim.step``; in between a fixed, short sequence of
+small NumPy calls on preallocated buffers (the speed is Python call overhead, so the count
+matters, not the flops):
+
+- the state read-out is one array ``[q, q', x, x', 1, x_other]``; the affine map reads its tail;
+- moment matching (3.9) of both hands at once with block weights (2-D products);
+- the stiffness acts through its eigenvectors: with ``D = [y - x_v; x_v - x; x_v' - x'; x_v']``
+  (4, 6) and ``V`` the block-diagonal eigenvectors of both hands' covariances,
+  ``R = ((D V) * k) V^T`` gives ``K^P (y - x_v)``, ``K^P (x_v - x)``, ``sqrtm(K^P) (x_v' - x')``
+  and ``kV x_v'`` (the damping ``kV I = V diag(kV) V^T``) in three products, and
+  ``[x_v''; a] = C R`` in one;
+- the operational-space solve ``F = (J M^-1 J^T + eps)^-1 (a - J u)`` with the posture
+  acceleration ``u = k_n (q_rest - q) - d_n q'`` (two LAPACK ``dposv``), and the torque
+  ``tau = ID(q, q', u + M^-1 J^T F) = J^T F + M u + g + c`` from one inverse-dynamics call;
+- one copy of the step's outputs into the record (the stiffness is recorded as its spectrum
+  and formed after the loop).
+
+``bench/bench_humanoid.py`` measures the loop and its split, and
 ``tests/test_humanoid.py::test_control_law_equals_reference`` checks the torques against the
-plain formulas with the general functions.
+plain formulas with the general functions (``TPGMM.regress``,
+``dynamics.stiffness_from_covariance``, ``RobotSim.end_effector`` / ``mass_matrix`` /
+``inverse_dynamics``) to 1e-12.
 
 Shapes: ``T`` steps, ``H = 2`` hands in ``robot.end_links`` order (``RHand``, ``LHand``),
 ``K`` components, ``Di`` input dims, ``d = 3`` output dims.
