@@ -7,8 +7,8 @@ import torch
 
 import torch_tpgmm as tg
 from torch_tpgmm.tasks import reproduce
-from torch_tpgmm.tasks.sweeping import (DUST_REACH_MIN, FRAME_NAMES, PAN_SIZE, SWEEP_MARGIN, Situation, SweepingTask,
-                                        frames_from_scene, success)
+from torch_tpgmm.tasks.sweeping import (DUST_REACH_MIN, FRAME_NAMES, PAN_SIZE, SWEEP_MARGIN, SWEEP_SLICES, Situation,
+                                        SweepingTask, frames_from_scene, success)
 
 
 @pytest.fixture(scope="module")
@@ -136,6 +136,23 @@ def test_floor_plan_keeps_the_broom_on_the_table(task):
         np.testing.assert_allclose(W1[m, :2], W1[1, :2] + f * d, atol=1e-12)
     with pytest.raises(ValueError, match="plan"):
         SweepingTask(scene=task.scene, plan="hover")
+
+
+def test_sweeps_are_centred_in_their_kbins_slices(task):
+    # the teacher's phases fill the k-bins initialisation's equal time slices (4.1): each sweep of the
+    # nominal timeline lies in one slice, centred, so that EM starts with one component per sweep
+    d = task.durations
+    edges = np.r_[0.0, np.cumsum(d)]
+    T, K = task.duration, task.n_components
+    assert d.shape == (12,) and abs(T - edges[-1]) < 1e-12
+    t = np.arange(int(round(T / 0.01)) + 1) * 0.01                        # a recording at 100 Hz
+    slice_of = tg.init.kbins(len(t), K, lengths=[len(t)]).argmax(-1).numpy()
+    for seg, k in SWEEP_SLICES.items():
+        a, b = edges[seg], edges[seg + 1]
+        assert abs(b - a - 1.2) < 1e-12                                   # the slow sweep stays 1.2 s
+        assert abs(0.5 * (a + b) - (k + 0.5) * T / K) < 1e-9
+        inside = (t > a + 1e-9) & (t < b - 1e-9)
+        assert inside.sum() > 100 and np.all(slice_of[inside] == k)
 
 
 def test_sampler_regions(task):

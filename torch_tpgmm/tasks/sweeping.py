@@ -56,6 +56,9 @@ SWEEP_MARGIN = 0.015              # the sweep starts / ends this far (m) beyond 
 # attractor hovering 2.2 cm above the table (the robot frame's pull through the x-z coupling).
 DUST_REACH_MIN = 0.58
 PLANS = ("lift", "floor")         # teacher plans (:meth:`SweepingTask.waypoints`)
+# "lift" plan: the sweep segments (indices into ``SweepingTask.durations``) and the k-bins slice
+# (0-based, of K = 6 equal time slices) each is centred in
+SWEEP_SLICES = {3: 1, 7: 3}
 
 
 @dataclass
@@ -175,9 +178,21 @@ class SweepingTask:
         # table over the area, and the sweep's position given the time is precise in the dust frame
         # (estimated: the per-segment timing variation moves it by ~1 cm, ~2.5 cm with a 0.5 s sweep),
         # so the other frames pull less in new situations (README: measured 35/90 -> 79/90 success
-        # in extrapolated situations, 3 seeds, attractor only)
-        self.durations = (np.array([0.3] + [0.9, 0.3, 1.2, 0.3] + [0.8, 0.3, 1.2, 0.3] + [0.8, 0.4, 0.3]) if plan == "lift"
-                          else np.array([0.3, 0.9, 0.4, 0.6, 0.8, 0.6, 1.0, 0.4]))
+        # in extrapolated situations, 3 seeds, attractor only).
+        # The six phases (hold + approach, dust 1, transit, dust 2, to the pan, into it + hold) fill
+        # the six equal time slices of the k-bins initialisation (4.1, "equal time intervals"),
+        # T/6 = 1.3 s each, every sweep centred in its slice (:data:`SWEEP_SLICES`). With the phases off the
+        # slices (first hold 0.3 s, pan phase 1.5 s: T = 7.1 s, sweep centres 0.3 and 0.6 s after
+        # their slice centres) the dust-1 sweep began in slice 2 and ended in slice 3 with the lift
+        # and the transit, and on 2 of 5 seeds the thesis E-step's EM settled with one component
+        # over approach + the sweep's start (time centre 1.5 s) and one over its end + lift +
+        # transit (mean log-likelihood 7.013 vs 7.333 from slices on the phases, seed 4; 7.287 vs
+        # 7.591, seed 1): no component's dust-1 frame then pinned the sweep (conditional sd 0.9 cm
+        # vs 0.3-0.5 cm) and the attractor passed 3.8-8.8 cm beside dust 1 (seed 4). Attractor
+        # check, new situations with all frames, seeds 0-4: 20/18/20/13/14 -> 20/20/20/18/18;
+        # seeds 5-9: 85/100 -> 94/100. The motions keep their durations.
+        self.durations = (np.array([0.15] + [0.9, 0.3, 1.2, 0.3] + [0.8, 0.3, 1.2, 0.3] + [1.0, 0.6, 0.75])
+                          if plan == "lift" else np.array([0.3, 0.9, 0.4, 0.6, 0.8, 0.6, 1.0, 0.4]))
         self.duration = float(self.durations.sum())
         self.radius = 0.5 * MINOR_RANGE[0]
         self.yaw_tol = float(np.arcsin(MINOR_RANGE[0] / HEAD_WIDTH))
