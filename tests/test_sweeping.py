@@ -204,3 +204,54 @@ def test_quick_experiment_output_contract(tmp_path):
     sd = torch.load(tmp_path / "model_state_dict.pt")
     model = tg.TPGMM(6, 4, 5, dtype=torch.float64)
     model.load_state_dict(sd)
+
+
+def test_yaw_excess_and_seed_spec():
+    from torch_tpgmm.experiments.sweeping_check import parse_seeds, yaw_excess
+    demos = [_sit(), _sit(), _sit().without(1)]
+    demos[1].dust[:, 2] += 0.2                       # dust 1 yaws 1.7 .. 1.9, dust 2 yaws 1.4 .. 1.6 (demos 0, 1)
+    new = _sit()
+    new.dust[0, 2], new.dust[1, 2] = 1.8, 1.25       # dust 1 inside, dust 2 0.15 below its range
+    assert abs(yaw_excess(new, demos) - 0.15) < 1e-12
+    assert yaw_excess(new.without(1), demos) == 0.0   # only observed areas count
+    new.dust[0, 2] = 2.2
+    assert abs(yaw_excess(new, demos) - 0.3) < 1e-12
+    assert parse_seeds("0-4") == [0, 1, 2, 3, 4] and parse_seeds("0,3,5-6") == [0, 3, 5, 6]
+    for bad in ("4-0", "-1", "a"):
+        with pytest.raises(ValueError, match="seeds"):
+            parse_seeds(bad)
+
+
+def test_attractor_check_agrees_with_the_executed_reproduction(capsys):
+    # the CLI of the README's "attractor check" in its --quick mode (seed 0, the experiment's quick cases);
+    # one new extrapolated situation is then executed in PyBullet as the experiment does: the attractor the
+    # check tests is the one the robot follows, and the experiment's success test gives the same verdict
+    from torch_tpgmm.experiments import sweeping_check as sc
+    from torch_tpgmm.experiments.sweeping import case_success
+    with pytest.raises(SystemExit) as e:
+        sc.main(["--help"])
+    assert e.value.code == 0 and "attractor" in capsys.readouterr().out
+    r = sc.check_seed(0, quick=True, close=False)
+    try:
+        assert [c["kind"] for c in r["cases"]] == (["same_all_frames"] * 2 + ["same_one_missing"]
+                                                 + ["new_all_frames"] * 2 + ["new_one_missing"] * 2)
+        assert r["counts"]["same_all_frames"] == [2, 2] and r["counts"]["same_one_missing"] == [1, 1]
+        assert r["by_region"]["new_all_frames_extrapolation"][1] == 1
+        assert all(c["attractor"].shape == (int(round(7.8 / 1e-3)) + 1, 4) for c in r["cases"])
+        c = next(c for c in r["cases"] if c["kind"] == "new_all_frames" and c["region"] == "extrapolation")
+        task = r["task"]
+        task.build(c["situation"], dust_bodies=False)
+        rep = reproduce(task.scene, r["model"], c["frames"], task.duration)
+        np.testing.assert_allclose(rep.attractor, c["attractor"], rtol=0, atol=1e-12)
+        assert rep.followed, rep.message
+        assert case_success(task, c["kind"], c["situation"], rep.x)["success"] == c["success"]
+    finally:
+        r["task"].scene.close()
+    line, text = sc.seed_line(r), sc.summary([r])
+    assert line.startswith("seed 0: demonstrated all frames 2/2, one missing 1/1; new all frames ")
+    assert "(interpolation " in line and "new one frame missing" in line
+    assert text.splitlines()[0].startswith("seeds 0: same_all_frames 2/2")
+    table = sc.yaw_table([r])
+    assert len(table) == len(sc.YAW_BINS) and sum(c["extrapolation"][1] + c["interpolation"][1] for *_, c in table) == 2
+    assert len(text.splitlines()) == 2 + len(sc.YAW_BINS)
+    json.dumps(sc.to_json([r]))

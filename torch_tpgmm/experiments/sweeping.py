@@ -30,11 +30,13 @@ from ..tasks.render import Camera, save_gif, save_strip
 from ..tasks.sweeping import FRAME_NAMES, PAN_SIZE, Situation, SweepingTask, success
 from ..tpgmm import TPGMM
 
-__all__ = ["run", "main", "KINDS"]
+__all__ = ["run", "main", "KINDS", "record_demonstrations", "fit_model", "reproduction_cases", "case_frames",
+           "case_success"]
 
 KINDS = ("same_all_frames", "same_one_missing", "new_all_frames", "new_one_missing", "robot_frame_only")
 DUST_KIND = "new_all_frames"     # the reproductions with loose dust bodies (dust_in_pan_fraction)
 REC_EVERY = 10                   # 1 kHz control steps per 100 Hz sample in reproductions.npz
+N_NEW, N_NEW_QUICK = 20, 2         # new situations per run (half interpolation, half extrapolation)
 COLORS = {"robot": "k", "pan": "tab:blue", "dust1": "tab:red", "dust2": "tab:green"}
 
 
@@ -52,32 +54,22 @@ def _robot_only(frames: Frames) -> Frames:
     return Frames(A, b, torch.tensor([True, False, False, False]))
 
 
-def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = None, render: bool = True,
-        progress: bool = False, layout: str = "uniform", plan: str = "lift") -> dict:
-    """Run the experiment (module docstring); write everything into ``out``; return the metrics.
-    layout: how the teacher places the objects in the demonstrations (:meth:`SweepingTask.sample_demonstrations`);
-    plan: the teacher's movement plan (:meth:`SweepingTask.waypoints`)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    timings = {}
-    cpu0 = time.process_time()
-    say = print if progress else (lambda *a, **k: None)
-    task = SweepingTask(seed=seed, n_dust_bodies=3 if quick else 15, plan=plan)
-    n_new = (2 if quick else 20) if n_new is None else n_new
-
-    # 1. demonstrations --------------------------------------------------------------------
-    t0 = time.perf_counter()
+def record_demonstrations(task: SweepingTask, layout: str = "uniform"):
+    """Step 1: the teacher's ``task.n_demos`` situations (2 with one dust area absent) and their
+    kinesthetic recordings. Returns (demos: list of Situation, recs: list of Recording with t (T_m,)
+    and x (T_m, 4) at 100 Hz, dframes: list of Frames (4, 5, 5) / (4, 5) from the built scene)."""
     demos = task.sample_demonstrations(task.n_demos, n_missing=2, layout=layout)
     recs, dframes = [], []
     for sit in demos:
         recs.append(task.demonstrate(sit))
         dframes.append(task.frames(sit.observed))
-    timings["recording_s"] = time.perf_counter() - t0
-    timings["recording_cpu_s"] = time.process_time() - cpu0
-    say(f"recorded {len(recs)} demonstrations in {timings['recording_s']:.1f} s")
+    return demos, recs, dframes
 
-    # 2. model -------------------------------------------------------------------------------
-    t0 = time.perf_counter()
+
+def fit_model(task: SweepingTask, recs, dframes):
+    """Step 2: TP-GMM (P = 4 frames, D = 5 = [t, x1, x2, x3, yaw], K = ``task.n_components``) fitted
+    by EM (4.1)-(4.4) on the stacked recordings X (sum_m T_m, 5). Returns (model, frames_demo:
+    Frames with leading dim M, lengths: list of T_m)."""
     X = torch.as_tensor(np.concatenate([np.c_[r.t, r.x] for r in recs]))
     lengths = [len(r.t) for r in recs]
     frames_demo = _stack_frames(dframes, lengths)
@@ -86,12 +78,14 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     # diluted the dust frames' mm-precise sweep height and position and let the other frames pull the
     # sweep 0.5-1 cm off the area; attractor check, README: seed 1 14 -> 18/20 new, all frames)
     model.fit(X, frames_demo, init="kbins", max_iter=200, tol=1e-6, reg_covar=1e-6, lengths=lengths, e_step="thesis")
-    timings["fitting_s"] = time.perf_counter() - t0
-    timings["fitting_cpu_s"] = time.process_time() - cpu0 - timings["recording_cpu_s"]
-    say(f"fitted in {timings['fitting_s']:.2f} s ({model.n_iter_} EM iterations)")
+    return model, frames_demo, lengths
 
-    # 3. reproductions ------------------------------------------------------------------------
-    cases = []   # (kind, situation, region)
+
+def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = False) -> list:
+    """Step 3's cases, in the experiment's order: list of (kind, situation, region) with kind in
+    ``KINDS``; the ``n_new`` new situations (half interpolation, half extrapolation) are drawn from
+    ``task.rng`` here, after the demonstrations."""
+    cases = []
     same_idx = list(range(len(demos))) if not quick else [0, len(demos) - 1]
     for i in same_idx:
         cases.append(("same_all_frames", demos[i], "demonstrated"))
@@ -106,6 +100,54 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     for n, (sit, reg) in enumerate(zip(new, regions)):
         cases.append(("new_one_missing", sit.without(n % 2), reg))
     cases.append(("robot_frame_only", demos[0], "demonstrated"))
+    return cases
+
+
+def case_frames(task: SweepingTask, kind: str, sit: Situation, dust_bodies: bool = False) -> Frames:
+    """Build the scene of one case and return the frames the reproduction is given: (4, 5, 5) /
+    (4, 5) read from the PyBullet poses, only the robot frame for ``robot_frame_only``."""
+    task.build(sit, dust_bodies=dust_bodies)
+    frames = task.frames(sit.observed)
+    return _robot_only(frames) if kind == "robot_frame_only" else frames
+
+
+def case_success(task: SweepingTask, kind: str, sit: Situation, x) -> dict | None:
+    """The experiment's success test of a path x (T, 4) ``[x1, x2, x3, yaw]`` in case (kind, sit):
+    :func:`torch_tpgmm.tasks.sweeping.success`; None for ``robot_frame_only`` (no dust frame given)."""
+    if kind == "robot_frame_only":
+        return None
+    return success(x, sit, task.radius, task.yaw_tol, task.scene.table_z)
+
+
+def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = None, render: bool = True,
+        progress: bool = False, layout: str = "uniform", plan: str = "lift") -> dict:
+    """Run the experiment (module docstring); write everything into ``out``; return the metrics.
+    layout: how the teacher places the objects in the demonstrations (:meth:`SweepingTask.sample_demonstrations`);
+    plan: the teacher's movement plan (:meth:`SweepingTask.waypoints`)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    cpu0 = time.process_time()
+    say = print if progress else (lambda *a, **k: None)
+    task = SweepingTask(seed=seed, n_dust_bodies=3 if quick else 15, plan=plan)
+    n_new = (N_NEW_QUICK if quick else N_NEW) if n_new is None else n_new
+
+    # 1. demonstrations --------------------------------------------------------------------
+    t0 = time.perf_counter()
+    demos, recs, dframes = record_demonstrations(task, layout)
+    timings["recording_s"] = time.perf_counter() - t0
+    timings["recording_cpu_s"] = time.process_time() - cpu0
+    say(f"recorded {len(recs)} demonstrations in {timings['recording_s']:.1f} s")
+
+    # 2. model -------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    model, frames_demo, lengths = fit_model(task, recs, dframes)
+    timings["fitting_s"] = time.perf_counter() - t0
+    timings["fitting_cpu_s"] = time.process_time() - cpu0 - timings["recording_cpu_s"]
+    say(f"fitted in {timings['fitting_s']:.2f} s ({model.n_iter_} EM iterations)")
+
+    # 3. reproductions ------------------------------------------------------------------------
+    cases = reproduction_cases(task, demos, n_new, quick)
 
     cam = Camera(target=(0.45, 0.05, 0.15), distance=1.35, yaw=45.0, pitch=-35.0)
     snap_case = next(i for i, c in enumerate(cases) if c[0] == "new_all_frames")
@@ -117,10 +159,7 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     for r, (kind, sit, region) in enumerate(cases):
         # loose dust only where dust_in_pan_fraction is measured (new situations, all frames): each
         # body costs PyBullet ~4 us per 1 kHz step
-        task.build(sit, dust_bodies=kind == DUST_KIND)
-        frames = task.frames(sit.observed)
-        if kind == "robot_frame_only":
-            frames = _robot_only(frames)
+        frames = case_frames(task, kind, sit, dust_bodies=kind == DUST_KIND)
         want = render and r == snap_case
         rep = reproduce(task.scene, model, frames, task.duration, camera=cam if want else None,
                         snapshot_times=snap_times if want else ())
@@ -130,7 +169,7 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
                        title="TP-GMM reproduction in a new situation (PyBullet TinyRenderer)")
             save_gif(rep.images, out / "sweeping.gif", fps=4)
             t_render += time.perf_counter() - t1
-        ok = success(rep.x, sit, task.radius, task.yaw_tol, task.scene.table_z) if kind != "robot_frame_only" else None
+        ok = case_success(task, kind, sit, rep.x)
         n_in, n_dust = task.dust_in_pan()
         imp = model.frame_importance(t_grid, frames, [0], [1, 2, 3, 4]).detach().numpy()
         prec = model.precision(t_grid, frames, [0], [1, 2, 3, 4]).detach().numpy()
