@@ -175,6 +175,10 @@ class StepTPGMR:
         if self.coupled:
             self.A = np.ascontiguousarray(A)
             self._z = np.ones(1 + H * d)
+            # block weights (H, H K) of one step (:meth:`_mix`), zero off the diagonal blocks,
+            # and a writable view (H, K) of those blocks (row h: columns h K .. h K + K - 1)
+            self._W = np.zeros((H, H * K))
+            self._W_diag = np.lib.stride_tricks.as_strided(self._W, shape=(H, K), strides=(8 * (H * K + K), 8))
         else:   # nothing depends on the state: every step's moments at once, vectorised
             self.A = None
             self._mean, self._cov = self._moments(c, A[..., 0], self.Sc)
@@ -276,13 +280,14 @@ class StepTPGMR:
         e = v[:ne]
         e = e * e
         lh = (self.c[n] - (e.reshape(H, K) if Di == 1 else e.reshape(H, K, Di).sum(-1))).tolist()
-        rows, zeros = [], [0.0] * K
-        for h, row in enumerate(lh):
+        rows = []
+        for row in lh:
             m = max(row)
             ex = [_exp(a - m) for a in row]
             tot = sum(ex)
-            rows.append(zeros * h + [b / tot for b in ex] + zeros * (H - 1 - h))
-        mean, cov = self._mix(np.array(rows), v[ne:].reshape(H * K, d), self.Sc[n], out_mean, out_cov)
+            rows.append([b / tot for b in ex])
+        self._W_diag[...] = rows                   # the diagonal blocks of the block weights W
+        mean, cov = self._mix(self._W, v[ne:].reshape(H * K, d), self.Sc[n], out_mean, out_cov)
         return mean, cov.reshape(H, d, d)
 
 
