@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     n_demos, dur, seconds, repeats = (2, 1.0, 0.3, 1) if a.tiny else (4, 3.0, a.seconds, a.repeats)
-    sim = RobotSim("coman")
+    sim = RobotSim("coman", collision=False)      # as the humanoid experiments run it
     rng = np.random.default_rng(0)
     n = int(round(dur / sim.dt))
     teach = [H.clapping_teacher(rng, dur)[0] for _ in range(n_demos)]

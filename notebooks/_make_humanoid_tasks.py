@@ -33,7 +33,7 @@ from torch_tpgmm.tasks import humanoid as H
 
 torch.set_num_threads(1)
 FAST = True   # False: all three skills, as `python -m torch_tpgmm.experiments.humanoid`
-sim = RobotSim("coman")
+sim = RobotSim("coman", collision=False)  # nothing touches the robot: no collision shapes
 rng = np.random.default_rng(0)
 dur, n_demos = (2.5, 3) if FAST else (4.0, 5)
 n = int(round(dur / sim.dt))

@@ -323,3 +323,21 @@ def test_control_loop_dynamics_terms_equal_the_general_calls():
                 sim.step([float("nan")] + [0.0] * (sim.n - 1))
             with pytest.raises(ValueError, match="tau"):
                 sim.step([0.0] * (sim.n - 1))
+
+
+def test_robot_without_collision_shapes_moves_the_same():
+    """collision=False loads the URDF without collision shapes: no shapes on any link, the same
+    inertia and, with nothing touching the robot, the same motion to the bit."""
+    runs = []
+    for collision in (True, False):
+        with RobotSim("coman", collision=collision) as sim:
+            shapes = sum(len(sim.p.getCollisionShapeData(sim.body, li, physicsClientId=sim.cid))
+                         for li in range(-1, sim.p.getNumJoints(sim.body, physicsClientId=sim.cid)))
+            assert (shapes > 0) == collision and sim.collision == collision
+            sim.reset(0.5 * (sim.lower + sim.upper))
+            for n in range(200):
+                q, qd = sim.state()
+                sim.step(sim.gravity_torque(q) + np.sin(0.02 * n) - 0.5 * qd)
+            runs.append((sim.state(), sim.mass_matrix(q)))
+    assert np.array_equal(runs[0][0][0], runs[1][0][0]) and np.array_equal(runs[0][0][1], runs[1][0][1])
+    assert np.array_equal(runs[0][1], runs[1][1])

@@ -67,10 +67,16 @@ class RobotSim(ImpedanceControl):
     robot: "wam" | "coman" | a :class:`~torch_tpgmm.kinematics.Robot`.
     dt: simulation step (s). gravity: (3,) m/s^2. seed: for the optional torque noise and the
     scripted teacher. torque_noise: std (N m) of Gaussian noise added to every commanded torque.
+    collision: give the robot's links their URDF collision shapes (default). ``False`` loads
+    the URDF without them (``URDF_IGNORE_COLLISION_SHAPES``): nothing can touch the robot
+    (constraints, e.g. a held tool, still act), the dynamics are unchanged (inertia from the
+    file; the same motion to the bit when nothing touches it) and a step skips the robot's
+    collision detection (~4 us of a ~30 us COMAN step). The COMAN tasks use it: nothing in
+    them collides with the robot.
     """
 
     def __init__(self, robot: str | Robot = "wam", dt: float = 1e-3, gui: bool = False, seed: int = 0,
-                 gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0):
+                 gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0, collision: bool = True):
         p = _pb()
         self.p = p
         self.robot = load_robot(robot) if isinstance(robot, str) else robot
@@ -84,8 +90,9 @@ class RobotSim(ImpedanceControl):
         p.setGravity(*gravity, physicsClientId=self.cid)
         p.setTimeStep(self.dt, physicsClientId=self.cid)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=self.cid)
-        self.body = p.loadURDF(str(self.robot.urdf_path), useFixedBase=True,
-                               flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=self.cid)
+        self.collision = bool(collision)
+        flags = p.URDF_USE_INERTIA_FROM_FILE | (0 if self.collision else p.URDF_IGNORE_COLLISION_SHAPES)
+        self.body = p.loadURDF(str(self.robot.urdf_path), useFixedBase=True, flags=flags, physicsClientId=self.cid)
         nj = p.getNumJoints(self.body, physicsClientId=self.cid)
         info = [p.getJointInfo(self.body, i, physicsClientId=self.cid) for i in range(nj)]
         self._jmap = {x[1].decode(): x[0] for x in info}

@@ -71,7 +71,7 @@ def _floor(sim: RobotSim, z: float) -> None:
 
 # ----------------------------------------------------------------------------------------
 def _clapping(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", seed=seed)
+    sim = RobotSim("coman", seed=seed, collision=False)    # nothing touches the robot
     rng = np.random.default_rng(seed)
     dur = cfg["clap_duration"]
     n = int(round(dur / sim.dt))
@@ -125,7 +125,7 @@ def _clapping(out: Path, cfg: dict, seed: int) -> tuple:
 
 
 def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", seed=seed)
+    sim = RobotSim("coman", seed=seed, collision=False)    # nothing touches the robot
     rng = np.random.default_rng(seed + 1)
     demo_box = H.tracking_demo_box(rng, n_visits=cfg["track_visits"])
     systems, demo = H.learn_tracking(sim, demo_box, seed=seed)
@@ -161,7 +161,7 @@ def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
 
 
 def _sweeping(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", seed=seed)
+    sim = RobotSim("coman", seed=seed, collision=False)    # nothing touches the robot
     rng = np.random.default_rng(seed + 1)
     dur = cfg["sweep_duration"]
     n = int(round(dur / sim.dt))
