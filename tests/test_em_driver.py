@@ -177,7 +177,7 @@ def test_n_init_for_tpgmm_hmm_pgmm():
     many = _quiet(tg.TPGMM(4, 2, 3).fit, task.X, task.frames, init="random", seed=0, n_init=3, max_iter=30)
     assert float(many.best_log_likelihood_) >= float(one.best_log_likelihood_)
     X, lengths = _demos_txy()
-    h = _quiet(HMM(4, 3, topology="ergodic").fit, X, lengths, init="random", seed=0, n_init=2, max_iter=20)
+    h = _quiet(HMM(4, 3, topology="ergodic").fit, X, lengths=lengths, init="random", seed=0, n_init=2, max_iter=20)
     assert float(h.score(X, lengths=lengths)) == pytest.approx(float(h.log_likelihood_history_.max()), rel=1e-12)
     p = _quiet(PGMM(3, 2, 3).fit, task.X, task.frames, init="random", seed=0, n_init=2, max_iter=20)
     assert float(p.score(task.X, task.frames)) == pytest.approx(float(p.log_likelihood_history_.max()), rel=1e-12)

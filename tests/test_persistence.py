@@ -106,10 +106,10 @@ def _fitted_models(task):
         (tg.DMP(2, 6, forcing="gmr1", periodic=True, n_offsets=2).fit(y, 0.01), lambda m: m.rollout(100)[0]),
         # baselines: the time column (task.X[:, 0] grows by task.dt) is detected by fit and saved
         (DMPGPR(2, 3, n_basis=8, alpha_z=20.0, gp_steps=5).fit(task.X, task.frames, lengths=task.lengths, dt=task.dt),
-         lambda m: m.reproduce(task.frames[0], 40)),
+         lambda m: m.rollout(task.frames[0], 40)),
         (ParametricDMP(2, 3, n_basis=8, energy=0.95, gp_steps=5).fit(task.X, task.frames, lengths=task.lengths,
                                                                       dt=task.dt),
-         lambda m: m.reproduce(task.frames[0], 40)),
+         lambda m: m.rollout(task.frames[0], 40)),
         (_at_max_iter(StyleHMM(4, 2, 3, anneal=0.7).fit, task.X, task.frames, lengths=task.lengths, max_iter=10,
                       style_iter=5),
          lambda m: m.regress(task.X[:30, :1], task.frames[:30], [0], [1, 2])[0]),
