@@ -191,11 +191,6 @@ class RobotSim(ImpedanceControl):
             return np.asarray(v, dtype=np.float64).tolist()
         return np.asarray(v, dtype=np.float64)[self._dof_order].tolist()
 
-    def _from_pb(self, v) -> np.ndarray:
-        if self._same_order:
-            return np.array(v, dtype=np.float64)
-        return np.asarray(v, dtype=np.float64)[self._q_of_dof]
-
     def task_dynamics(self, q, qd) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The terms of a task-space controller at ``(q, qd)`` (n,) in one go, for control loops:
         the end links' positional Jacobians at their origins stacked (3E, n) (rows
@@ -217,12 +212,11 @@ class RobotSim(ImpedanceControl):
         for li, loc in zip(self.ee_indices, self._ee_local):
             rows += p.calculateJacobian(body, li, loc, ql, z, z, physicsClientId=cid)[0]
         rows += tuple(p.calculateMassMatrix(body, ql, physicsClientId=cid))
-        n = len(ql)      # (fromiter on the flattened rows: ~2x faster than np.array on nested lists)
+        n, E3 = len(ql), 3 * len(self.ee_indices)   # (fromiter on the flattened rows: ~2x faster than np.array)
         JM = np.fromiter(itertools.chain.from_iterable(rows), np.float64, len(rows) * n).reshape(len(rows), n)
         if not self._same_order:
             o = self._q_of_dof
-            JM = JM[:, o][np.r_[np.arange(3 * len(self.ee_indices)), 3 * len(self.ee_indices) + o]]
-        E3 = 3 * len(self.ee_indices)
+            JM = JM[:, o][np.r_[np.arange(E3), E3 + o]]
         return JM[:E3], JM[E3:]
 
     def inverse_dynamics_list(self, q, qd, qdd) -> list:
@@ -241,8 +235,7 @@ class RobotSim(ImpedanceControl):
 
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
         """tau = M(q) qdd + c(q, qd) + g(q) from PyBullet (lists, not numpy: robots.md pitfall)."""
-        return self._from_pb(self.p.calculateInverseDynamics(self.body, self._to_pb(q), self._to_pb(qd),
-                                                             self._to_pb(qdd), physicsClientId=self.cid))
+        return np.array(self.inverse_dynamics_list(q, qd, qdd))
 
     def gravity_torque(self, q) -> np.ndarray:
         """Gravity compensation torque ``g(q)`` (n,): inverse dynamics at rest."""

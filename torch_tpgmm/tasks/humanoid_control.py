@@ -325,7 +325,7 @@ class BlockStiffness:
         self._log_ratio = rep(np.log(k_max / k_min)) * pw[:, None]                      # (P, H d)
         self._k_min = rep(k_min)[None, :] ** pw[:, None]                                 # (P, H d)
         self._V = np.zeros((self.n_hands * d, self.n_hands * d))
-        self._w = np.empty(self.n_hands * d)
+        self._s = np.empty(self.n_hands * d)                                       # log w, then s
         self._kp = np.empty((len(pw), self.n_hands * d))
         self._blocks = [(slice(h * d, (h + 1) * d), h) for h in range(self.n_hands)]
 
@@ -335,7 +335,7 @@ class BlockStiffness:
         this object (or ``out_V``, whose off-diagonal blocks must be zero and are not written,
         and ``out_k``), overwritten by the next call (copy them to keep them). Raises
         :class:`SimulationError` if a covariance is not positive definite."""
-        V, s, syev, log = (self._V if out_V is None else out_V), self._w, _LAPACK.dsyev, np.log
+        V, s, syev, log = (self._V if out_V is None else out_V), self._s, _LAPACK.dsyev, np.log
         for sl, h in self._blocks:
             wh, Vh, info = syev(cov[h])
             if info != 0 or not wh[0] > 0:
