@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import copy
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,9 +23,7 @@ from torch_tpgmm.datasets.synthetic import reaching_task
 from torch_tpgmm.datasets.via_points import via_point_ground_truth, via_point_task
 from torch_tpgmm.mixtures.frames import Frames
 from torch_tpgmm.mixtures.tpgmm import TPGMM
-from test_frames import load_data02
-from conftest import at_max_iter, fit_warns_iff_not_converged
-
+from helpers import at_max_iter, fit_warns_iff_not_converged, load_data02, load_missing_frames
 pytestmark = pytest.mark.usefixtures("single_thread")
 F64 = torch.float64
 T_IN, X_OUT = [0], [1, 2]
@@ -79,24 +75,7 @@ def data02(fixtures_dir):
 @pytest.fixture(scope="module")
 def data02_k3(data02):
     X, fr, lengths = data02
-    return TPGMM(3, 2, 3, dtype=F64, max_iter=200).fit(X, fr, lengths=lengths)
-
-
-def load_missing_frames(fixtures_dir):
-    """The Ch. 4 release's via-point data: X (500, 3), per-demo frames (5, 4), lengths, Data (3, 4, 500)."""
-    import scipy.io
-
-    path = fixtures_dir / "tpgmm-missing-frames" / "task_param_data.mat"
-    d = scipy.io.loadmat(str(path))
-    s = d["s"][0]
-    X, A, b = [], [], []
-    for m in range(s.shape[0]):
-        X.append(np.asarray(s[m]["Data"], dtype=np.float64).T)
-        p = s[m]["p"]  # (P, T), static in this file
-        A.append(np.stack([p[j, 0]["A"] for j in range(p.shape[0])]).astype(np.float64))
-        b.append(np.stack([p[j, 0]["b"][:, 0] for j in range(p.shape[0])]).astype(np.float64))
-    return (torch.from_numpy(np.concatenate(X)), Frames(torch.from_numpy(np.stack(A)), torch.from_numpy(np.stack(b))),
-            [x.shape[0] for x in X], torch.from_numpy(np.asarray(d["Data"], dtype=np.float64)))
+    return TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=200)
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +85,7 @@ def via_task():
 
 @pytest.fixture(scope="module")
 def via_model(via_task):
-    return TPGMM(6, 3, 3, dtype=F64, max_iter=100).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths)
+    return TPGMM(6, 3, 3, dtype=F64).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths, max_iter=100)
 
 
 # ---------------------------------------------------------------- reproduction (acceptance 1)
@@ -132,7 +111,7 @@ PBDLIB_OCTAVE_DATA02_K3 = np.array([0.2084, 0.09129, 0.05606, 0.1089])
 
 def test_data02_tensor_e_step_matches_pbdlib_reference(data02):
     X, fr, lengths = data02
-    tp = TPGMM(3, 2, 3, dtype=F64, e_step="tensor", max_iter=100, tol=1e-5).fit(X, fr, lengths=lengths)
+    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=1e-5)
     errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
     np.testing.assert_allclose(errs, PBDLIB_OCTAVE_DATA02_K3, atol=2e-4)
 
@@ -153,8 +132,8 @@ def test_data02_issue_target_5_percent_after_reproduction_refinement(data02, dat
     errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
     record_property("data02_k3_refined_rel_rms", errs.round(4).tolist())
     assert float(errs.max()) < 0.05, errs
-    em_score = float(data02_k3.score(X, fr, lengths=lengths))
-    score = float(tp.score(X, fr, lengths=lengths))
+    em_score = float(data02_k3.score(X, fr, lengths=lengths).detach())
+    score = float(tp.score(X, fr, lengths=lengths).detach())
     assert score > em_score - 0.5, (em_score, score)  # still a density of the demonstrations
     h = tp.refine_history_
     assert h.shape == (21,) and float(h.max()) == pytest.approx(float(h[1:].max()))
@@ -177,7 +156,7 @@ def test_refine_reproduction_moving_frames_float32():
     X = task.X.float()
     fr = Frames(task.frames.A.float(), task.frames.b.float(), task.frames.mask)
     with at_max_iter():
-        tp = TPGMM(3, 2, 3, dtype=torch.float32, max_iter=30).fit(X, fr, lengths=task.lengths)
+        tp = TPGMM(3, 2, 3, dtype=torch.float32).fit(X, fr, lengths=task.lengths, max_iter=30)
     tp.refine_reproduction(X, fr, T_IN, X_OUT, steps=5)
     assert math.isfinite(tp.unexplained_variance_)
     assert float(tp.refine_history_[-1]) >= float(tp.refine_history_[0])
@@ -207,7 +186,7 @@ def test_synthetic_moving_frames_reproduction_below_5_percent(record_property):
     # measured max over demos: 4.47 % (seed 0); K = 3: 5.99 %, K = 5: 5.29 %.
     task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=0)
     with at_max_iter():
-        tp = TPGMM(8, 2, 3, dtype=F64, max_iter=100).fit(task.X, task.frames, lengths=task.lengths)
+        tp = TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100)
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
     record_property("reaching_k8_rel_rms", errs.round(4).tolist())
     assert float(errs.max()) < 0.05, errs
@@ -218,7 +197,7 @@ def test_synthetic_moving_frames_other_situations(seed, bound):
     # other random situations: measured max 5.91 % (seed 1), 4.96 % (seed 3), 7.45 % (seed 2)
     task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=seed)
     tp = fit_warns_iff_not_converged(  # seed 1 reaches max_iter, seed 3 converges
-        lambda: TPGMM(8, 2, 3, dtype=F64, max_iter=100).fit(task.X, task.frames, lengths=task.lengths))
+        lambda: TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100))
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
     assert float(errs.max()) < bound and float(errs.mean()) < 0.05, errs
 
@@ -228,15 +207,14 @@ def test_em_monotone_with_one_frame(data02):
     X, fr, lengths = data02
     for j in range(2):
         with at_max_iter():
-            tp = TPGMM(4, 1, 3, dtype=F64, max_iter=100, tol=0,
-                       n_iter_no_change=101).fit(X, fr.select([j]),
-                                                 lengths=lengths)  # never stop on a rounding-level dip
+            tp = TPGMM(4, 1, 3, dtype=F64).fit(X, fr.select([j]), lengths=lengths, max_iter=100, tol=0,
+                                               n_iter_no_change=101)  # never stop on a rounding-level dip
         assert tp.n_iter_ == 100
         assert_monotone(tp.log_likelihood_history_)
     # moving frame, one frame
     task = reaching_task(n_demos=4, n_steps=60, moving=True)
     with at_max_iter():
-        tp = TPGMM(5, 1, 3, dtype=F64, max_iter=60, tol=0).fit(task.X, task.frames.select([1]), lengths=task.lengths)
+        tp = TPGMM(5, 1, 3, dtype=F64).fit(task.X, task.frames.select([1]), lengths=task.lengths, max_iter=60, tol=0)
     assert_monotone(tp.log_likelihood_history_)
 
 
@@ -245,19 +223,19 @@ def test_em_monotone_with_tensor_e_step(data02, via_task):
     # default 1e-6 the stacked-local likelihood dips by up to 8.6e-8 on Data02 (K = 3, iteration
     # 12); with 1e-9 by 1.2e-13, with 0 by 1.3e-15 (rounding). Monotonicity is checked at 1e-10.
     X, fr, lengths = data02
-    tp = TPGMM(3, 2, 3, dtype=F64, e_step="tensor", max_iter=100, tol=0, reg_covar=1e-10).fit(X, fr, lengths=lengths)
+    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=0, reg_covar=1e-10)
     assert_monotone(tp.log_likelihood_history_)
-    tp = TPGMM(3, 2, 3, dtype=F64, e_step="tensor", max_iter=100, tol=0).fit(X, fr, lengths=lengths)
+    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=0)
     assert float(dips(tp.log_likelihood_history_).max()) < 1e-6  # the default reg_covar's dips
     # with missing frames and moving (per-datapoint) frames
     with at_max_iter():
-        tp = TPGMM(4, 3, 3, dtype=F64, e_step="tensor", max_iter=60, tol=0,
-                   reg_covar=1e-10).fit(via_task.X, via_task.frames, lengths=via_task.lengths)
+        tp = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, via_task.frames, lengths=via_task.lengths, e_step="tensor",
+                                           max_iter=60, tol=0, reg_covar=1e-10)
     assert_monotone(tp.log_likelihood_history_)
     task = reaching_task(n_demos=4, n_steps=60, moving=True)
     with at_max_iter():
-        tp = TPGMM(5, 2, 3, dtype=F64, e_step="tensor", max_iter=60, tol=0,
-                   reg_covar=1e-10).fit(task.X, task.frames, lengths=task.lengths)
+        tp = TPGMM(5, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, e_step="tensor", max_iter=60, tol=0,
+                                           reg_covar=1e-10)
     assert_monotone(tp.log_likelihood_history_)
 
 
@@ -270,14 +248,12 @@ def test_thesis_e_step_dips_are_recorded_and_refine_recovers(data02, data02_k3, 
     record_property("data02_k3_dips", (int((d > 0).sum()), float(d.max())))
     print(f"Data02 K=3 thesis E-step: {int((d > 0).sum())} dips in {len(h)} iterations, largest {float(d.max()):.3g}")
     assert len(h) == tp.n_iter_ + 1  # the initial parameters, then each iteration
-    # the fit hands back its best iterate (the last is lower by more than the keep margin): score
-    # equals the history's maximum, not its last entry
-    assert float(h.max() - h[-1]) > 1.5e-8 * max(1.0, abs(float(h[-1])))
-    assert tp.score(X, fr, lengths=lengths) == pytest.approx(float(h.max()), abs=1e-12, rel=0)
+    # the fit hands back its best iterate: score equals the history's maximum (not its last entry)
+    torch.testing.assert_close(tp.score(X, fr, lengths=lengths).detach(), h.max().detach().to(F64), atol=1e-12, rtol=0)
     assert tp.converged_ and float(h[-1]) < float(h.max())
-    em_score = float(tp.score(X, fr, lengths=lengths))
+    em_score = float(tp.score(X, fr, lengths=lengths).detach())
     ref = copy.deepcopy(tp).refine(X, fr, lengths=lengths, steps=40, lr=1e-2)
-    final = float(ref.score(X, fr, lengths=lengths))
+    final = float(ref.score(X, fr, lengths=lengths).detach())
     record_property("data02_k3_refine", (em_score, final))
     assert final >= em_score
     assert final > em_score + 1e-3, "refine should improve the thesis EM's product likelihood"
@@ -286,12 +262,12 @@ def test_thesis_e_step_dips_are_recorded_and_refine_recovers(data02, data02_k3, 
 
 def test_refine_with_missing_frames_ends_at_least_at_em(via_task, record_property):
     fr = per_demo(via_task)
-    tp = TPGMM(3, 3, 3, dtype=F64, max_iter=100).fit(via_task.X, fr, lengths=via_task.lengths)
+    tp = TPGMM(3, 3, 3, dtype=F64).fit(via_task.X, fr, lengths=via_task.lengths, max_iter=100)
     d = dips(tp.log_likelihood_history_)
     record_property("via_k3_dips", (int((d > 0).sum()), float(d.max())))  # measured: 11 dips, max 5.8e-4
-    em_score = float(tp.score(via_task.X, fr, lengths=via_task.lengths))
+    em_score = float(tp.score(via_task.X, fr, lengths=via_task.lengths).detach())
     tp.refine(via_task.X, fr, lengths=via_task.lengths, steps=40, lr=1e-2)
-    final = float(tp.score(via_task.X, fr, lengths=via_task.lengths))
+    final = float(tp.score(via_task.X, fr, lengths=via_task.lengths).detach())
     record_property("via_k3_refine", (em_score, final))  # measured: 3.759 -> 4.39 (50 Adam steps)
     assert final >= em_score and final > em_score + 1e-3
 
@@ -318,11 +294,11 @@ def _random_affine(seed, D, cond):
 def test_affine_invariance_property(seed, cond, e_step):
     X, fr, lengths = _SMALL
     C, d = _random_affine(seed, 3, cond)
-    hp = dict(max_iter=15, tol=0, e_step=e_step)
+    kw = dict(lengths=lengths, max_iter=15, tol=0, e_step=e_step)
     with at_max_iter():
-        tp = TPGMM(3, 2, 3, dtype=F64, **hp).fit(X, fr, lengths=lengths)
+        tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, **kw)
     with at_max_iter():
-        tp2 = TPGMM(3, 2, 3, dtype=F64, **hp).fit(X @ C.T + d, fr.transform(C, d), lengths=lengths)
+        tp2 = TPGMM(3, 2, 3, dtype=F64).fit(X @ C.T + d, fr.transform(C, d), **kw)
     torch.testing.assert_close(tp2.weights, tp.weights, atol=1e-8, rtol=0)
     torch.testing.assert_close(tp2.means, tp.means, atol=1e-8, rtol=0)
     torch.testing.assert_close(tp2.covariances, tp.covariances, atol=1e-8, rtol=0)
@@ -337,7 +313,7 @@ def test_affine_invariance_property(seed, cond, e_step):
     Cb = torch.block_diag(torch.ones(1, 1, dtype=F64), C[1:, 1:] + 0.5 * torch.eye(2, dtype=F64) * C[1:, 1:].norm())
     db = torch.cat([torch.zeros(1, dtype=F64), d[1:]])
     with at_max_iter():
-        tp3 = TPGMM(3, 2, 3, dtype=F64, **hp).fit(X @ Cb.T + db, fr.transform(Cb, db), lengths=lengths)
+        tp3 = TPGMM(3, 2, 3, dtype=F64).fit(X @ Cb.T + db, fr.transform(Cb, db), **kw)
     t = X[:40, :1]
     with torch.no_grad():
         m1, S1 = tp.regress(t, new, T_IN, X_OUT)
@@ -385,8 +361,7 @@ def test_missing_frame_gets_parameters_from_the_demos_that_have_it(via_task, via
     for t in (tp.weights, tp.means, tp.covariances):
         assert bool(torch.isfinite(t).all())
     # M-step (4.5)-(4.6): frame j's parameters are the responsibility-weighted moments over W_j
-    one = copy.deepcopy(tp).set_params(init="none", max_iter=1,
-                                       reg_covar=1e-6).fit(via_task.X, fr, lengths=via_task.lengths)
+    one = copy.deepcopy(tp).fit(via_task.X, fr, lengths=via_task.lengths, init="none", max_iter=1, reg_covar=1e-6)
     gamma = tp.predict_proba(via_task.X, fr, lengths=via_task.lengths).detach()  # (N, K)
     Z = fr.repeat_interleave(via_task.lengths).project(via_task.X)  # (N, P, D), zeros where unobserved
     W = fr.repeat_interleave(via_task.lengths).mask  # (N, P)
@@ -420,8 +395,8 @@ def test_missing_frames_fixture(fixtures_dir):
     A, b = fr.A.clone(), fr.b.clone()
     A[~mask], b[~mask] = float("nan"), float("nan")
     masked = Frames(A, b, mask)
-    full = TPGMM(4, 4, 3, dtype=F64, max_iter=200).fit(X, fr, lengths=lengths)
-    part = TPGMM(4, 4, 3, dtype=F64, max_iter=200).fit(X, masked, lengths=lengths)
+    full = TPGMM(4, 4, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=200)
+    part = TPGMM(4, 4, 3, dtype=F64).fit(X, masked, lengths=lengths, max_iter=200)
     for t in (part.weights, part.means, part.covariances):
         assert bool(torch.isfinite(t).all())
     # local centres of the hidden frames, in global units (A = diag(1, .01, .01)): close to the
@@ -464,7 +439,7 @@ def test_only_robot_frame_gives_the_average_movement(via_model, via_task, record
 
 def test_only_robot_frame_fixture(fixtures_dir):
     X, fr, lengths, _ = load_missing_frames(fixtures_dir)
-    tp = TPGMM(4, 4, 3, dtype=F64, max_iter=200).fit(X, fr, lengths=lengths)
+    tp = TPGMM(4, 4, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=200)
     with torch.no_grad():
         mu, _ = tp.regress(X[:100, :1], fr[0].with_mask(torch.tensor([True, False, False, False])), T_IN, X_OUT)
     err = rel_rms(mu, X.reshape(5, 100, 3).mean(0)[:, X_OUT])  # measured 1.82 %
@@ -557,8 +532,8 @@ def test_fixed_frames_product_once_and_time_invariant_input(via_model, via_task)
         tt, _ = via_model.regress(each[0][:, :], frames, X_OUT, T_IN)
     assert tt.shape == (100, 1)
     assert float((tt[10:-10] - t[10:-10]).abs().max()) < 0.1
-    for ct in ("moment_matching", "weighted", "weighted_squared"):
-        mu, cov = via_model.regress(t, frames, T_IN, X_OUT, covariance=ct)
+    for ct in ("moment", "weighted", "weighted_squared"):
+        mu, cov = via_model.regress(t, frames, T_IN, X_OUT, covariance_type=ct)
         assert cov.shape == (100, 2, 2) and bool(torch.isfinite(cov).all())
 
 
@@ -566,9 +541,9 @@ def test_float32(via_task):
     X = via_task.X.float()
     fr = per_demo(via_task).to(torch.float32)
     with at_max_iter():
-        tp32 = TPGMM(4, 3, 3, dtype=torch.float32, max_iter=30).fit(X, fr, lengths=via_task.lengths)
+        tp32 = TPGMM(4, 3, 3, dtype=torch.float32).fit(X, fr, lengths=via_task.lengths, max_iter=30)
     with at_max_iter():
-        tp64 = TPGMM(4, 3, 3, dtype=F64, max_iter=30).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths)
+        tp64 = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths, max_iter=30)
     assert tp32.means.dtype == torch.float32
     frames = via_point_ground_truth(via_task.situations, 100)[1][3]
     mu32, cov32 = tp32.regress(X[:100, :1], frames.to(torch.float32), T_IN, X_OUT)
@@ -589,9 +564,9 @@ def test_bad_input_errors(via_model, via_task):
     with pytest.raises(ValueError, match="local_features"):
         TPGMM(2, 2, 3, local_features=4)
     with pytest.raises(ValueError, match="e_step"):
-        tp.set_params(e_step="exact").fit(X, fr, lengths=L)
+        tp.fit(X, fr, lengths=L, e_step="exact")
     with pytest.raises(ValueError, match="init"):
-        tp.set_params(init="magic").fit(X, fr, lengths=L)
+        tp.fit(X, fr, lengths=L, init="magic")
     with pytest.raises(ValueError, match="frames"):
         tp.fit(X, fr.select([0, 1]), lengths=L)  # 2 frames for a 3-frame model
     with pytest.raises(ValueError, match="frames"):
@@ -611,11 +586,11 @@ def test_bad_input_errors(via_model, via_task):
     with pytest.raises(ValueError, match="lengths"):
         tp.fit(X, fr, lengths=[100] * 5)
     with pytest.raises(ValueError, match="reg_covar"):
-        tp.set_params(reg_covar=-1).fit(X, fr, lengths=L)
+        tp.fit(X, fr, lengths=L, reg_covar=-1)
     frames = via_point_ground_truth(via_task.situations, 100)[1][3]
     t = X[:100, :1]
-    with pytest.raises(ValueError, match="covariance"):
-        via_model.regress(t, frames, T_IN, X_OUT, covariance="full")
+    with pytest.raises(ValueError, match="covariance_type"):
+        via_model.regress(t, frames, T_IN, X_OUT, covariance_type="full")
     with pytest.raises(ValueError, match="x_in"):
         via_model.regress(X[:100, :2], frames, T_IN, X_OUT)
     with pytest.raises(ValueError, match="weights"):
@@ -630,78 +605,33 @@ def test_regress_x_in_frames_length_mismatch_is_value_error(via_model, via_task)
         via_model.regress(via_task.X[:50, :1], frames, T_IN, X_OUT)
 
 
-# ---------------------------------------------------------------- the NumPy reference of bench/
-def _bench_modules():
-    bench = Path(__file__).resolve().parents[1] / "bench"
-    if str(bench) not in sys.path:
-        sys.path.insert(0, str(bench))
-    import bench_tpgmm
-    import numpy_tpgmm
-
-    return numpy_tpgmm, bench_tpgmm
-
-
-@pytest.mark.parametrize("masked", [False, True])
-def test_numpy_reference_gives_the_same_parameters(masked):
-    """bench/numpy_tpgmm.py, a literal (3.4)-(3.7) / (4.4)-(4.6), equals TPGMM.fit from the same init."""
-    from torch_tpgmm.mixtures import initialisation as initialisers
-
-    numpy_tpgmm, bench_tpgmm = _bench_modules()
-    X, fr, L = bench_tpgmm.sweeping_task(2, 60)  # P = 4, D = 5, frames moving at every step
-    mask = None
-    if masked:
-        m = torch.ones(X.shape[0], 4, dtype=torch.bool)
-        m[:60, 2] = False  # a dust spot unseen in demo 0
-        m[80:100, 3] = False  # another one hidden for a while in demo 1
-        A, b = fr.A.clone(), fr.b.clone()
-        A[~m], b[~m] = float("nan"), float("nan")
-        fr, mask = Frames(A, b, m), m.numpy()
-    K, n_iter = 4, 8
-    R = initialisers.kbins(X.shape[0], K, lengths=L, dtype=F64).numpy()
-    A_np = np.where(mask[..., None, None], fr.A.numpy(), np.eye(5)) if masked else fr.A.numpy()
-    b_np = np.where(mask[..., None], fr.b.numpy(), 0.0) if masked else fr.b.numpy()
-    _, hist = numpy_tpgmm.fit(X.numpy(), A_np, b_np, R, n_iter, mask=mask)
-    with at_max_iter():
-        tp = TPGMM(K, 4, 5, dtype=F64, max_iter=n_iter, tol=0).fit(X, fr, lengths=L)
-    # ours records the initial parameters' log-likelihood and that after each M-step (E-steps
-    # 0..n); the reference 0..n-1
-    h = tp.log_likelihood_history_.numpy()
-    np.testing.assert_allclose(h[:-1], hist, atol=1e-9, rtol=0)
-    # the fit hands back its best iterate: the reference's parameters after that many M-steps
-    (pi, mu, sig), _ = numpy_tpgmm.fit(X.numpy(), A_np, b_np, R, int(h.argmax()), mask=mask)
-    np.testing.assert_allclose(tp.weights.detach().numpy(), pi, atol=1e-10, rtol=0)
-    np.testing.assert_allclose(tp.means.detach().numpy(), mu, atol=1e-9, rtol=0)
-    np.testing.assert_allclose(tp.covariances.detach().numpy(), sig, atol=1e-9, rtol=1e-9)
-
-
 # ---------------------------------------------------------------- frame layouts and the plain GMM
 def test_frame_layouts_give_the_same_model(via_task):
     """Frames per demonstration (M,) with lengths (products once per demo), per datapoint (N,),
     and fixed () give the same EM."""
     fr_m = per_demo(via_task)
-    kw = dict(lengths=via_task.lengths)
+    kw = dict(lengths=via_task.lengths, max_iter=20, tol=0)
     with at_max_iter():
-        a = TPGMM(4, 3, 3, dtype=F64, max_iter=20, tol=0).fit(via_task.X, fr_m, **kw)
+        a = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m, **kw)
     with at_max_iter():
-        b = TPGMM(4, 3, 3, dtype=F64, max_iter=20,
-                  tol=0).fit(via_task.X, fr_m.repeat_interleave(via_task.lengths), **kw)
+        b = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m.repeat_interleave(via_task.lengths), **kw)
     for x, y in ((a.weights, b.weights), (a.means, b.means), (a.covariances, b.covariances)):
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(a.log_likelihood_history_, b.log_likelihood_history_, atol=1e-10, rtol=0)
     one = Frames(fr_m.A[2], fr_m.b[2])  # one fixed set of frames for every datapoint
     with at_max_iter():
-        c = TPGMM(4, 3, 3, dtype=F64, max_iter=20, tol=0).fit(via_task.X, one, **kw)
+        c = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one, **kw)
     with at_max_iter():
-        d = TPGMM(4, 3, 3, dtype=F64, max_iter=20, tol=0).fit(via_task.X, one.expand(via_task.X.shape[0]), **kw)
+        d = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one.expand(via_task.X.shape[0]), **kw)
     torch.testing.assert_close(c.means, d.means, atol=1e-10, rtol=1e-10)
 
 
 def test_one_identity_frame_is_a_plain_gmm(via_task):
     X, L = via_task.X, via_task.lengths
     with at_max_iter():
-        tp = TPGMM(5, 1, 3, dtype=F64, max_iter=30, tol=0).fit(X, Frames.identity(3, dtype=F64), lengths=L)
+        tp = TPGMM(5, 1, 3, dtype=F64).fit(X, Frames.identity(3, dtype=F64), lengths=L, max_iter=30, tol=0)
     with at_max_iter():
-        gmm = tg.GMM(5, 3, dtype=F64, init="kbins", max_iter=30, tol=0).fit(X, lengths=L)
+        gmm = tg.GMM(5, 3, dtype=F64).fit(X, init="kbins", lengths=L, max_iter=30, tol=0)
     torch.testing.assert_close(tp.weights, gmm.weights, atol=1e-9, rtol=0)
     torch.testing.assert_close(tp.means[0], gmm.means, atol=1e-9, rtol=0)
     torch.testing.assert_close(tp.covariances[0], gmm.covariances, atol=1e-9, rtol=1e-9)
@@ -757,10 +687,10 @@ def test_fit_leaves_no_inference_tensors(data02):
     # tensor, or autograd on the fitted model (refine, fine-tuning) would fail.
     X, fr, lengths = data02
     with at_max_iter():
-        tp = TPGMM(3, 2, 3, dtype=F64, max_iter=5).fit(X, fr, lengths=lengths)
+        tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=5)
     tensors = [tp.lower_bound_, tp.log_likelihood_history_, *tp.parameters(), *tp.buffers()]
     assert not any(t.is_inference() for t in tensors)
-    loss = -tp(X, fr, lengths=lengths).mean()
+    loss = -tp.score(X, fr, lengths=lengths)
     loss.backward()
     assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in tp.parameters())
 

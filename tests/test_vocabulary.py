@@ -2,10 +2,7 @@
 ``rollout``, ``forcing_weights``, ``n_features`` in Frames; no second spelling of any of them."""
 from __future__ import annotations
 
-import importlib
 import inspect
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,8 +10,7 @@ import torch
 import torch_tpgmm as tg
 from torch_tpgmm.baselines import DMPGPR, GPRTrajectoryDatabase, MultiStreamGMR, ParametricDMP
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_baselines_multistream import _demos  # noqa: E402
+from helpers import two_frame_demos
 
 pytestmark = [pytest.mark.usefixtures("single_thread"),
               pytest.mark.filterwarnings("ignore::torch_tpgmm.exceptions.ConvergenceWarning")]
@@ -27,7 +23,7 @@ def test_lengths_is_keyword_only(cls):
 
 
 def test_positional_lengths_is_a_type_error():
-    X, frames, lengths, t = _demos(M=3, T=30)
+    X, frames, lengths, t = two_frame_demos(M=3, T=30)
     with pytest.raises(TypeError, match="positional"):
         MultiStreamGMR(3, 2, 3).fit(X, frames, lengths)
     with pytest.raises(TypeError, match="positional"):
@@ -45,9 +41,8 @@ def test_frames_n_features():
 
 # ---------------------------------------------------------------------- lengths, keyword-only everywhere
 #: public functions whose subject is the lengths themselves (the first argument); OWNED_ELSEWHERE
-#: would list public functions of modules still being aligned (none left)
-LENGTHS_AS_SUBJECT = {"torch_tpgmm.core.validation.check_lengths", "torch_tpgmm.mixtures.initialisation.demo_index",
-                      "torch_tpgmm.mixtures.frames.Frames.repeat_interleave"}
+#: would list public functions of modules still being aligned (none left: the two
+#: ``from_demonstrations`` classmethods take ``lengths`` by keyword)
 OWNED_ELSEWHERE: set = set()
 
 
@@ -66,7 +61,7 @@ def _public_callables():
                 yield f"{mod.__name__}.{name}", obj
             elif inspect.isclass(obj):
                 for an, a in vars(obj).items():
-                    if isinstance(a, (classmethod, staticmethod)):  # from_demonstrations, from_parameters, ...
+                    if isinstance(a, (classmethod, staticmethod)):  # e.g. SpringDamperSystem.from_demonstrations
                         a = a.__func__
                     if not an.startswith("_") and inspect.isfunction(a):
                         yield f"{mod.__name__}.{name}.{an}", a
@@ -79,9 +74,9 @@ def test_every_public_lengths_argument_is_keyword_only():
         if p is None:
             continue
         seen.append(qualname)
-        if p.kind is not inspect.Parameter.KEYWORD_ONLY and qualname not in LENGTHS_AS_SUBJECT | OWNED_ELSEWHERE:
+        if p.kind is not inspect.Parameter.KEYWORD_ONLY and qualname not in LENGTHS_AS_SUBJECT:
             positional.append(qualname)
-    assert not positional, positional
+    assert not set(positional) - OWNED_ELSEWHERE, sorted(set(positional) - OWNED_ELSEWHERE)
     for must in ("torch_tpgmm.dynamics.spring_damper.SpringDamperSystem.from_demonstrations",
                  "torch_tpgmm.dynamics.bimanual.BimanualSystem.from_demonstrations"):  # classmethods are covered
         assert must in seen, must
@@ -105,19 +100,19 @@ def test_em_fits_refuse_positional_lengths():
     X, lengths = _xy(M=4)
     fr = _frames_for(X)
     calls = [lambda: tg.GMM(3, 3).fit(X, "kbins", 20, 1e-6, 1e-6, lengths),
-             lambda: HMM(3, 3, max_iter=10).fit(X, lengths),
-             lambda: PGMM(3, 1, 3, max_iter=10).fit(X, fr, lengths),
+             lambda: HMM(3, 3).fit(X, lengths, max_iter=10),
+             lambda: PGMM(3, 1, 3).fit(X, fr, lengths, max_iter=10),
              lambda: tg.TPGMM(3, 1, 3).fit(X, fr, "kbins", 10, 1e-6, 1e-6, lengths),
-             lambda: ParametricHMM(3, 1, 3, max_iter=10).fit(X, fr, lengths),
-             lambda: StyleHMM(3, 1, 3, max_iter=10).fit(X, fr, lengths),
+             lambda: ParametricHMM(3, 1, 3).fit(X, fr, lengths, max_iter=10),
+             lambda: StyleHMM(3, 1, 3).fit(X, fr, lengths, max_iter=10),
              lambda: tg.mixtures.initialisation.kbins(X.shape[0], 3, lengths)]
     for call in calls:
         with pytest.raises(TypeError, match="positional"):
             call()
-    model = HMM(3, 3, max_iter=10).fit(X, lengths=lengths)
+    model = HMM(3, 3).fit(X, lengths=lengths, max_iter=10)
     with pytest.raises(TypeError, match="positional"):
         model.score(X, lengths)
-    tp = tg.TPGMM(3, 1, 3, max_iter=200).fit(X, fr, lengths=lengths)
+    tp = tg.TPGMM(3, 1, 3).fit(X, fr, lengths=lengths, max_iter=200)
     with pytest.raises(TypeError, match="positional"):
         tp.score(X, fr, lengths)
 
@@ -132,7 +127,7 @@ def _frames_for(X):
 # ---------------------------------------------------------------------- rollout, forcing_weights
 @pytest.mark.parametrize("cls", [ParametricDMP, DMPGPR])
 def test_dmp_baselines_rollout(cls):
-    X, frames, lengths, t = _demos(M=3, T=30)
+    X, frames, lengths, t = two_frame_demos(M=3, T=30)
     dt = float(t[1] - t[0])
     m = cls(2, 3).fit(X, frames, lengths=lengths, dt=dt)
     y = m.rollout(frames[0], 30, dt)
@@ -144,7 +139,7 @@ def test_dmp_forcing_weights():
     from torch.func import functional_call
 
     y = torch.cumsum(torch.randn(60, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64), 0) * 0.05
-    d = tg.DMP(2, 5, dtype=torch.float64).fit(y, dt=0.01)
+    d = tg.DMP(2, 5, dtype=torch.float64).fit(y, 0.01)
     assert [n for n, _ in d.named_parameters()] == ["forcing_weights"]
     assert not hasattr(d, "weights")
     # functional_call swaps the forcing weights, and restores them

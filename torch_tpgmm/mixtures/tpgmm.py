@@ -62,7 +62,7 @@ from ..core.linalg import (augmented_product_cholesky, augmented_product_precisi
                            thesis_log_prob_soa)
 from ..core.validation import (check_choice, check_data, check_float, check_lengths, check_parameters,
                                check_positive_int, check_tensor)
-from . import initialisation as initialisers, tpgmr
+from . import frame_inference, initialisation as initialisers, missing_frames, tpgmr
 from .base import BaseMixture, scores
 from .em import MAX_ITER, N_ITER_NO_CHANGE, run_refinement
 from .frames import Frames
@@ -204,6 +204,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     _structural_params = ("n_components", "n_frames", "n_features", "local_features")
     _em_desc = "TP-GMM EM"
+    _fitted_attrs = BaseMixture._fitted_attrs + ("reference_A", "reference_b", "reference_b_std", "reference_count")
 
     def __init__(
         self,
@@ -245,6 +246,9 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         self.logits = nn.Parameter(torch.zeros(K, **kw))
         self.means = nn.Parameter(torch.zeros(P, K, Dj, **kw))
         self.raw_scale_tril = nn.Parameter(torch.zeros(P, K, Dj, Dj, **kw))
+        # the demonstrations' mean frames (set by fit; in the state_dict's extra state), for the "mean" /
+        # "broad" missing-frame strategies (mixtures.missing_frames)
+        self.reference_A = self.reference_b = self.reference_b_std = self.reference_count = None
         self._tpgmr_cache = FrameFreeCache()  # TP-GMR's frame-independent parts (mixtures.tpgmr)
 
     @classmethod
@@ -286,6 +290,27 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             raise ValueError(f"{name}: dtype {frames.dtype} does not match "
                              f"{'the model' if dtype == self.dtype else 'X'}'s {dtype}")
         return frames
+
+    def _remember_frames(self, frames: Frames) -> None:
+        """Keep the demonstrations' mean frames (:func:`~torch_tpgmm.mixtures.missing_frames.mean_frames`):
+        ``reference_A (P, D, Dj)``, ``reference_b``, ``reference_b_std (P, D)``, ``reference_count (P,)``
+        (plain tensors, saved in the ``state_dict``'s extra state: not parameters, not buffers)."""
+        with torch.no_grad():
+            ref = missing_frames.mean_frames(frames)
+        self.reference_A, self.reference_b, self.reference_b_std, self.reference_count = (
+            t.detach().clone() for t in ref)
+
+    def mixing_log_weights(self, mask: Tensor) -> Tensor:
+        """``log pi_i`` of datapoints / steps that observe the frames ``mask (..., P)``: (..., K).
+        The thesis's model uses the same priors whatever is observed; a pattern-gated model
+        (:class:`~torch_tpgmm.mixtures.observation_patterns.PatternTPGMM`) does not."""
+        return self.log_weights.expand(*mask.shape[:-1], self.n_components)
+
+    def infer_frames(self, X: Tensor, frames: Frames, *, which: Sequence[int], lengths: Sequence[int] | None = None,
+                     **options):
+        """Frames ``which`` estimated from the observed rows ``X`` by maximising the exact product
+        likelihood: :func:`torch_tpgmm.mixtures.frame_inference.infer_frames` (options and returns there)."""
+        return frame_inference.infer_frames(self, X, frames, which=which, lengths=lengths, **options)
 
     # ------------------------------------------------------------------ the product (3.1)-(3.3)
     def _augmented_cholesky(self, A_inv, b_local, mask, W=None, features=None, means=None, scale_tril=None) -> Tensor:
@@ -498,44 +523,20 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         frames = self._check_frames(frames, dtype=X.dtype)
         if lengths is not None:
             lengths = check_lengths(lengths, X.shape[0])
-        with torch.no_grad():
-            obs = _observations(X, frames, lengths)
-        seen = obs.mask.sum(0)  # (P,)
-        if bool((seen == 0).any()):
-            bad = [j for j in range(self.n_frames) if int(seen[j]) == 0]
-            raise ValueError(f"frames: frame(s) {bad} are never observed in the demonstrations")
-        return self._fit_em((obs, lengths), X)
+        obs = self._em_observations(X, frames, lengths)
+        return self._fit_em((obs, lengths, frames), X)
 
     def _em_prepare(self, data):
-        obs, lengths = data
-        X = obs.X
-        N = X.shape[0]
-        seen = obs.mask.sum(0)
-        mf = obs.mask.to(X.dtype)
-        obs.mask_f = mf
-        obs.weight_mask = None if bool(obs.mask.all()) else mf.transpose(0, 1).unsqueeze(1)  # (P, 1, N)
-        obs.shift = ((obs.Z * mf[..., None]).sum(0) / seen[:, None].to(X.dtype)).unsqueeze(0)  # (1, P, Dj)
-        obs.centred = ((obs.Z - obs.shift) * mf[..., None]).transpose(0, 1).contiguous()  # (P, N, Dj)
-        if X.dtype == torch.float64:
-            obs.moments = (obs.centred.unsqueeze(-1) * obs.centred.unsqueeze(-2)).flatten(-2)
-            Dj = self.local_features
-            ci, di = torch.triu_indices(Dj, Dj, device=X.device)
-            packed = obs.centred[..., ci] * obs.centred[..., di]  # (P, N, Dj (Dj+1)/2)
-            stats = torch.cat([obs.centred, packed], -1)  # (P, N, Dj + Dj (Dj+1)/2)
-            obs.stats = stats.contiguous() if obs.weight_mask is not None else stats.transpose(0, 1).reshape(N, -1)
-            full = torch.zeros(Dj, Dj, dtype=torch.long)
-            full[ci, di] = torch.arange(len(ci))
-            full[di, ci] = torch.arange(len(ci))
-            obs.sym_index = full.flatten().to(X.device)
-        return obs, lengths, obs.shift.transpose(0, 1)  # the loop works with local means centred by (P, 1, Dj)
+        obs, lengths, frames = data  # obs: _em_observations (centred local data and moments)
+        return obs, lengths, obs.shift.transpose(0, 1), frames  # the loop works with local means centred by (P, 1, Dj)
 
     def _em_initial(self, state, generator):
-        obs, lengths, _ = state
+        obs, lengths = state[0], state[1]
         R = self._initial_responsibilities(obs, lengths, generator)
         return self._m_step(obs, R.t(), self.reg_covar)
 
     def _em_current(self, state):
-        obs, _, shift = state
+        obs, shift = state[0], state[2]
         kw = dict(dtype=obs.X.dtype, device=obs.X.device)
         return self.log_weights.detach().to(**kw), self.means.detach().to(**kw) - shift, self.scale_tril.detach().to(**kw)
 
@@ -558,6 +559,36 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     def _em_store(self, state, params) -> None:
         lw, mu, L = params
         self.set_parameters(lw, mu + state[2], L)
+        self._remember_frames(state[3])
+
+    def _em_observations(self, X: Tensor, frames: Frames, lengths) -> _Observations:
+        """The data of an EM fit prepared once (checked ``X``, ``frames``, ``lengths``): projections,
+        centred local data and their moments. Pure (the model is not touched). Raises
+        ``ValueError`` when a frame is never observed ((4.5)-(4.6) would have nothing to sum)."""
+        N = X.shape[0]
+        with torch.no_grad():
+            obs = _observations(X, frames, lengths)
+            seen = obs.mask.sum(0)  # (P,)
+            if bool((seen == 0).any()):
+                bad = [j for j in range(self.n_frames) if int(seen[j]) == 0]
+                raise ValueError(f"frames: frame(s) {bad} are never observed in the demonstrations")
+            mf = obs.mask.to(X.dtype)
+            obs.mask_f = mf
+            obs.weight_mask = None if bool(obs.mask.all()) else mf.transpose(0, 1).unsqueeze(1)  # (P, 1, N)
+            obs.shift = ((obs.Z * mf[..., None]).sum(0) / seen[:, None].to(X.dtype)).unsqueeze(0)  # (1, P, Dj)
+            obs.centred = ((obs.Z - obs.shift) * mf[..., None]).transpose(0, 1).contiguous()  # (P, N, Dj)
+            if X.dtype == torch.float64:
+                obs.moments = (obs.centred.unsqueeze(-1) * obs.centred.unsqueeze(-2)).flatten(-2)
+                Dj = self.local_features
+                ci, di = torch.triu_indices(Dj, Dj, device=X.device)
+                packed = obs.centred[..., ci] * obs.centred[..., di]  # (P, N, Dj (Dj+1)/2)
+                stats = torch.cat([obs.centred, packed], -1)  # (P, N, Dj + Dj (Dj+1)/2)
+                obs.stats = stats.contiguous() if obs.weight_mask is not None else stats.transpose(0, 1).reshape(N, -1)
+                full = torch.zeros(Dj, Dj, dtype=torch.long)
+                full[ci, di] = torch.arange(len(ci))
+                full[di, ci] = torch.arange(len(ci))
+                obs.sym_index = full.flatten().to(X.device)
+        return obs
 
     def _initial_responsibilities(self, obs: _Observations, lengths, generator) -> Tensor:
         data = obs.X
@@ -614,6 +645,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         *,
         covariance: str = "moment_matching",
         return_weights: bool = False,
+        missing: str = "observed",
     ):
         """TP-GMR (3.8)-(3.9): ``p(x_O | x_I)`` under the product model of each step.
 
@@ -622,9 +654,15 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         (and GMR weights (T, K) with ``return_weights``). ``covariance``, the output covariance
         estimator: ``"moment_matching"`` (exact moment matching, default), ``"weighted"``
         (4.8), ``"weighted_squared"`` (2.31). Differentiable w.r.t. x_in, A, b and the local
-        parameters. A query outside the input range of the training data warns
+        parameters. ``missing``: how unobserved frames enter, ``"observed"`` (the thesis's rule:
+        the product over the observed frames only, (4.1)-(4.3)), ``"mean"``, ``"broad"`` or
+        ``"infer"`` (:func:`~torch_tpgmm.mixtures.missing_frames.impute_frames` completes the frames first).
+        A query outside the input range of the training data warns
         (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`, once per call).
         """
+        if missing != "observed":
+            frames = missing_frames.impute_frames(self, frames, missing, x_in=x_in, input_dims=input_dims,
+                                                  output_dims=output_dims)
         if G.records_autograd(self.logits, self.means, self.raw_scale_tril, x_in,
                               getattr(frames, "A", None), getattr(frames, "b", None)):
             return self._regress(x_in, frames, input_dims, output_dims, covariance, return_weights)
@@ -636,6 +674,12 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     def _regress(self, x_in, frames, input_dims, output_dims, covariance, return_weights):
         """The checks of :meth:`regress`, then :func:`torch_tpgmm.mixtures.tpgmr.regress`."""
+        x_in, frames, i, o = self._regress_arguments(x_in, frames, input_dims, output_dims, covariance)
+        return tpgmr.regress(self, x_in, frames, o, i, covariance, return_weights, self._tpgmr_cache)
+
+    def _regress_arguments(self, x_in, frames, input_dims, output_dims, covariance):
+        """The checked arguments of :meth:`regress`: ``(x_in, frames, input index, output index)``;
+        warns when x_in extrapolates."""
         check_covariance(covariance)
         self._check_fitted("regress")
         x_in = self._check_query(x_in, frames)
@@ -654,7 +698,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
                 ok = False
         if not ok:
             raise ValueError(f"x_in: leading shape {tuple(x_in.shape[:-1])} does not match frames' {tuple(T)}")
-        return tpgmr.regress(self, x_in, frames, o, i, covariance, return_weights, self._tpgmr_cache)
+        return x_in, frames, i, o
 
     def frame_importance(
         self,
