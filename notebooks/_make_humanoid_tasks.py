@@ -104,7 +104,7 @@ rng2 = np.random.default_rng(1)
 sweepers = [H.sweeping_teacher(rng2, sdur) for _ in range(4 if FAST else 5)]
 sdemos, sfloor = H.record_sweeping_demos(sim2, sweepers, sdur, [H.random_box_path(rng2, ns + 1) for _ in sweepers],
                                          broom, floor)
-stask = H.BimanualTask(H.learn_bimanual(sdemos, 6, fit_options=dict(reg_covar=1e-6)), sdur, sdemos)
+stask = H.BimanualTask(H.learn_bimanual(sdemos, 6, model_options=dict(reg_covar=1e-6)), sdur, sdemos)
 sbox = H.s_path(ns)
 sweep = H.reproduce_bimanual(sim2, stask, sbox, broom=broom, floor=floor)
 height, pen, force = sweep.broom_floor.T

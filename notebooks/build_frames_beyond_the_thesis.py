@@ -62,11 +62,11 @@ frames as in (4.1)-(4.3). EM: the responsibilities include `pi_{i|s_n}`; the M-s
 centred on the pooled weights). The thesis's model, fitted on the same demonstrations, is the
 baseline."""),
     ("code", """demos = observation_pattern_task(8, ("both", "only_a", "none"), 100, seed=0)
-gated = tg.PatternTPGMM(15, 3, 3, pattern_prior=1.0, dtype=F64).fit(
-    demos.X, demos.frames, lengths=demos.lengths, components_per_pattern={(0, 1, 2): 8, (0, 1): 6, (0,): 1})
+gated = tg.PatternTPGMM(15, 3, 3, pattern_prior=1.0, components_per_pattern={(0, 1, 2): 8, (0, 1): 6, (0,): 1},
+                        dtype=F64).fit(demos.X, demos.frames, lengths=demos.lengths)
 with warnings.catch_warnings():  # the baseline is stopped at 100 EM iterations (it only serves as a comparison)
     warnings.simplefilter("ignore", tg.ConvergenceWarning)
-    thesis = tg.TPGMM(15, 3, 3, dtype=F64).fit(demos.X, demos.frames, lengths=demos.lengths, max_iter=100)
+    thesis = tg.TPGMM(15, 3, 3, max_iter=100, dtype=F64).fit(demos.X, demos.frames, lengths=demos.lengths)
 print("demonstrated patterns (robot, A, B):", gated.patterns.int().tolist())
 
 sit = sample_observation_pattern_situations(10, torch.Generator().manual_seed(9))

@@ -25,27 +25,28 @@ def make_tpgmm(n_components: int, n_frames: int, n_features: int, **options) -> 
     return tg.TPGMM(n_components, n_frames, n_features, dtype=F64, **options)
 
 
-def fit_tpgmm(X, frames, lengths, n_components: int, **fit_options) -> tg.TPGMM:
-    """A TP-GMM fitted by the thesis's EM (``fit_options``: EM settings)."""
+def fit_tpgmm(X, frames, lengths, n_components: int, **hyperparameters) -> tg.TPGMM:
+    """A TP-GMM fitted by the thesis's EM (``hyperparameters``: the constructor's EM settings)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        return make_tpgmm(n_components, frames.n_frames, X.shape[1]).fit(X, frames, lengths=lengths, **fit_options)
+        return make_tpgmm(n_components, frames.n_frames, X.shape[1], **hyperparameters).fit(X, frames, lengths=lengths)
 
 
 def fit_pattern_tpgmm(X, frames, lengths, n_components: int, pattern_prior: float = 1.0, unseen: str = "superset",
-                      **fit_options) -> tg.PatternTPGMM:
-    """A pattern-gated TP-GMM (:mod:`torch_tpgmm.mixtures.observation_patterns`) fitted by its EM."""
+                      **hyperparameters) -> tg.PatternTPGMM:
+    """A pattern-gated TP-GMM (:mod:`torch_tpgmm.mixtures.observation_patterns`) fitted by its EM
+    (``hyperparameters``: the constructor's, e.g. ``components_per_pattern``, ``init``)."""
     model = tg.PatternTPGMM(n_components, frames.n_frames, X.shape[1], pattern_prior=pattern_prior, unseen=unseen,
-                            dtype=F64)
+                            dtype=F64, **hyperparameters)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        return model.fit(X, frames, lengths=lengths, **fit_options)
+        return model.fit(X, frames, lengths=lengths)
 
 
-def tpgmm_fitter(n_components: int, **fit_options):
+def tpgmm_fitter(n_components: int, **hyperparameters):
     """``fit_model(X, frames, lengths) -> fitted TPGMM`` for :func:`~torch_tpgmm.mixtures.select_frames`."""
     def fit(X, frames, lengths):
-        return fit_tpgmm(X, frames, lengths, n_components, **fit_options)
+        return fit_tpgmm(X, frames, lengths, n_components, **hyperparameters)
     return fit
 
 

@@ -197,9 +197,9 @@ def fit_riemannian_gmm(X, K, manifold, *, lengths=None, **hyper):
     return model.fit(X, lengths=lengths, **kw)
 
 
-def regress(model, *args, covariance_type="moment", **kw):
-    """``model.regress(...)`` with the GMR covariance estimator named by ``covariance_type``."""
-    return model.regress(*args, covariance_type=covariance_type, **kw)
+def regress(model, *args, covariance="moment_matching", **kw):
+    """``model.regress(...)`` with the GMR output-covariance estimator ``covariance``."""
+    return model.regress(*args, covariance=covariance, **kw)
 
 
 def history(model) -> np.ndarray:
@@ -459,7 +459,7 @@ def parametric_hmm_data(dtype=torch.float64, M=6, T=60, seed=1):
     phis = torch.rand(M, 2, generator=g, dtype=F64) * 2 - 1
     cov = 0.01 * torch.eye(2, dtype=F64).expand(4, 2, 2)
     X = torch.cat([HMM.from_parameters(torch.eye(4, dtype=F64)[0], P, mu_bar + W @ phis[m], cov)
-                   .sample(1, T, generator=g)[0][0] for m in range(M)])
+                   .sample(1, T, random_state=g)[0][0] for m in range(M)])
     A = torch.eye(2, dtype=F64).expand(M * T, 1, 2, 2)
     b = phis.repeat_interleave(T, 0)[:, None, :]
     return X.to(dtype), frames_or_namespace(A.to(dtype), b.to(dtype)), [T] * M
@@ -548,4 +548,4 @@ def rms(a, b) -> float:
 
 def own_dmp(y, n_basis=25):
     """The WLS DMP of one trajectory rolled out: the best any DMP-based baseline can do."""
-    return tg.DMP(y.shape[-1], n_basis).fit(y, DMP_DT).rollout(y.shape[0], DMP_DT)[0].detach()
+    return tg.DMP(y.shape[-1], n_basis).fit(y, dt=DMP_DT).rollout(y.shape[0], DMP_DT)[0].detach()

@@ -34,7 +34,7 @@ def _linear_task(dtype=torch.float64, M=12, T=60, K=3, seed=0, noise=0.02):
 @pytest.mark.parametrize("features", ["pca", "raw"])
 def test_recovers_exact_linear_dependence(features):
     X, frames, lengths, Z, A, b = _linear_task()
-    model = PGMM(3, 1, 2, features=features, ridge=0.0).fit(X, frames, lengths=lengths, tol=1e-12)
+    model = PGMM(3, 1, 2, features=features, ridge=0.0, tol=1e-12).fit(X, frames, lengths=lengths)
     h = model.log_likelihood_history_
     assert (h[1:] - h[:-1]).min() > -1e-9  # exact EM is monotone
     # centres at new task parameters follow (3.10) (the constant entries of A are not
@@ -101,9 +101,9 @@ def test_constant_task_parameters_reduce_to_a_gmm():
 
     X, frames, lengths, *_ = _linear_task(M=3, T=30, noise=1.5)  # overlapping: EM needs ~30 iterations
     A, b = frames.A[0], frames.b[0]
-    model = PGMM(3, 1, 2).fit(X, frames_or_namespace(A, b), lengths=lengths, tol=1e-10, max_iter=500)
+    model = PGMM(3, 1, 2, tol=1e-10, max_iter=500).fit(X, frames_or_namespace(A, b), lengths=lengths)
     assert model.coefficients.shape[-1] == 1  # only the offset: an ordinary GMM
-    gmm = tg.GMM(3, 2, dtype=torch.float64).fit(X, lengths=lengths, tol=1e-10, max_iter=500)
+    gmm = tg.GMM(3, 2, dtype=torch.float64, tol=1e-10, max_iter=500).fit(X, lengths=lengths)
     assert model.n_iter_ == gmm.n_iter_ > 10
     # measured: centres 4e-15, covariances 3e-14, weights 2e-16, log-likelihood 1e-15
     assert (model.centres(frames_or_namespace(A, b)) - gmm.means).abs().max() < 1e-12
@@ -125,7 +125,7 @@ def test_float32_matches_float64_with_few_redundant_task_parameters():
         # this PGMM's likelihood peaks near iteration 15 and then falls; float32 and float64 find
         # their best iterate one iteration apart there, so compare the (rising) first 14 iterations
         with pytest.warns(tg.ConvergenceWarning):
-            model = PGMM(3, 2, 3).fit(X, frames, lengths=lengths, max_iter=14)
+            model = PGMM(3, 2, 3, max_iter=14).fit(X, frames, lengths=lengths)
         assert int(model.log_likelihood_history_.argmax()) == 14
         A, b = frames.A[0].clone(), frames.b[0].clone()
         b[1, 1:] += 0.3
@@ -135,8 +135,8 @@ def test_float32_matches_float64_with_few_redundant_task_parameters():
 
 def test_em_from_random_responsibilities_is_monotone_and_reaches_the_kbins_optimum():
     X, frames, lengths, *_ = _linear_task(noise=0.2)
-    ref = PGMM(3, 1, 2, ridge=0.0).fit(X, frames, lengths=lengths, tol=1e-10)
-    model = PGMM(3, 1, 2, ridge=0.0).fit(X, frames, lengths=lengths, init="random", seed=0, tol=1e-10, max_iter=300)
+    ref = PGMM(3, 1, 2, ridge=0.0, tol=1e-10).fit(X, frames, lengths=lengths)
+    model = PGMM(3, 1, 2, ridge=0.0, init="random", random_state=0, tol=1e-10, max_iter=300).fit(X, frames, lengths=lengths)
     h = model.log_likelihood_history_.double()
     assert model.n_iter_ > 5
     assert (h[1:] - h[:-1]).min() > -1e-9

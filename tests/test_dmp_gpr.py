@@ -16,7 +16,7 @@ def test_reproduces_training_demonstrations():
     qs = [0.0, 0.4, 0.7, 1.0]
     X, frames, lengths, parts = reaching_family_dataset(qs)
     model = DMPGPR(2, 2, noise_std=1e-4, optimize_noise=False, gp_steps=30).fit(X, frames, lengths=lengths, dt=DMP_DT)
-    assert model.time_dim is None and model.database.shape == (4, model.n_theta)
+    assert model.time_dim_ is None and model.database.shape == (4, model.n_theta)
     for (y, A, b), dmp in zip(parts, model.dmps):
         rep = model.rollout(tg.Frames(A, b), y.shape[0], DMP_DT)
         own, _, _ = dmp.rollout(y.shape[0], DMP_DT)  # the demonstration's own WLS DMP
@@ -40,7 +40,7 @@ def test_interpolates_between_two_demonstrations():
 def test_time_column_detected_and_regenerated():
     X, frames, lengths, parts = reaching_family_dataset([0.0, 0.5, 1.0], time_column=True)
     model = DMPGPR(2, 3, gp_steps=20).fit(X, frames, lengths=lengths, dt=DMP_DT)
-    assert model.time_dim == 0 and model.n_dims == 2
+    assert model.time_dim_ == 0 and model.n_dims == 2
     y, A, b = parts[1]
     rep = model.rollout(tg.Frames(A, b), 100, DMP_DT)
     assert rep.shape == (100, 3)
@@ -49,7 +49,7 @@ def test_time_column_detected_and_regenerated():
     batch = model.rollout(tg.Frames(torch.stack([p[1] for p in parts]), torch.stack([p[2] for p in parts])), 100, DMP_DT)
     assert batch.shape == (3, 100, 3) and torch.allclose(batch[1], rep)
     none = DMPGPR(2, 3, gp_steps=0, time_dim=None).fit(X, frames, lengths=lengths, dt=DMP_DT)
-    assert none.time_dim is None and none.rollout(tg.Frames(A, b), 100, DMP_DT).shape == (100, 3)
+    assert none.time_dim_ is None and none.rollout(tg.Frames(A, b), 100, DMP_DT).shape == (100, 3)
 
 
 def test_float32_and_override_start():

@@ -210,16 +210,16 @@ def test_bimanual_fit_uses_the_other_hands_rotation():
     Rl = Rotation.from_rotvec(0.3 * g.standard_normal((M * T, 3))).as_matrix()
     T_ = torch.as_tensor
     fit = dict(init="kbins")
-    sysm = BimanualSystem.from_demonstrations(T_(t), T_(xl), T_(xr), None, [T] * M, 0.01, 2, rotation_left=T_(Rl),
-                                              rotation_right=T_(Rr), fit_options=fit)
+    sysm = BimanualSystem.from_demonstrations(T_(t), T_(xl), T_(xr), None, lengths=[T] * M, dt=0.01, n_components=2, rotation_left=T_(Rl),
+                                              rotation_right=T_(Rr), model_options=fit)
     ref = SpringDamperSystem.from_demonstrations(T_(t), T_(xl), Frames.from_poses(T_(xr)[:, None], T_(Rr)[:, None]),
-                                                 [T] * M, 0.01, 2, fit_options=fit)
+                                                 lengths=[T] * M, dt=0.01, n_components=2, model_options=fit)
     torch.testing.assert_close(sysm.left.model.means, ref.model.means, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(sysm.left.model.covariances, ref.model.covariances, rtol=1e-10, atol=1e-14)
-    plain = BimanualSystem.from_demonstrations(T_(t), T_(xl), T_(xr), None, [T] * M, 0.01, 2, fit_options=fit)
+    plain = BimanualSystem.from_demonstrations(T_(t), T_(xl), T_(xr), None, lengths=[T] * M, dt=0.01, n_components=2, model_options=fit)
     assert (plain.left.model.means - sysm.left.model.means).abs().max() > 1e-3     # the rotation mattered
     with pytest.raises(ValueError, match="rotation_left"):
-        BimanualSystem.from_demonstrations(T_(t), T_(xl), T_(xr), None, [T] * M, 0.01, 2, rotation_left=T_(Rl[:5]))
+        BimanualSystem.from_demonstrations(T_(t), T_(xl), T_(xr), None, lengths=[T] * M, dt=0.01, n_components=2, rotation_left=T_(Rl[:5]))
 
 
 def test_block_stiffness_equals_dynamics():

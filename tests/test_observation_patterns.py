@@ -67,7 +67,7 @@ def test_gate_is_the_smoothed_pattern_share_of_the_responsibilities(demos):
                               e_step="tensor", tol=1e-9)
     assert gated.converged_
     with torch.no_grad():
-        gamma = gated.predict_proba(demos.X, demos.frames, e_step="tensor")  # (N, K)
+        gamma = gated.predict_proba(demos.X, demos.frames)  # (N, K): the tensor E-step, the model's own
     pats, inverse = torch.unique(demos.frames.mask, dim=0, return_inverse=True)
     torch.testing.assert_close(pats, gated.patterns)
     onehot = torch.nn.functional.one_hot(inverse, pats.shape[0]).to(F64)
@@ -96,7 +96,7 @@ def test_log_prob_is_the_gated_mixture(demos, gated):
 
 
 def test_infinite_prior_is_the_thesis_model(demos):
-    kw = dict(init="random", seed=3, max_iter=40, tol=0.0)
+    kw = dict(init="random", random_state=3, max_iter=40, tol=0.0)
     tp = fit_tpgmm(demos.X, demos.frames, demos.lengths, 6, **kw)
     pt = fit_pattern_tpgmm(demos.X, demos.frames, demos.lengths, 6, pattern_prior=1e15, **kw)
     torch.testing.assert_close(pt.means, tp.means, atol=1e-8, rtol=0)

@@ -62,7 +62,7 @@ def test_interpolates_between_two_demonstrations_and_unequal_lengths():
 def test_time_column_and_float32():
     X, frames, lengths, parts = reaching_family_dataset([0.0, 0.5, 1.0], time_column=True, dtype=torch.float32)
     model = ParametricDMP(2, 3, gp_steps=10).fit(X, frames, lengths=lengths, dt=DMP_DT)
-    assert model.time_dim == 0
+    assert model.time_dim_ == 0
     y, A, b = parts[1]
     rep = model.rollout(tg.Frames(A, b), 100, DMP_DT)
     assert rep.dtype == torch.float32 and rep.shape == (100, 3)

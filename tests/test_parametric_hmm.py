@@ -217,4 +217,4 @@ def test_history_is_the_driver_convention():
     h = m.log_likelihood_history_
     assert torch.is_tensor(h) and h.shape == (m.n_iter_ + 1,)
     assert m.best_log_likelihood_.item() == h.max().item()
-    assert m.score(X, fr, lengths=lengths).item() == pytest.approx(h.max().item(), rel=1e-12)
+    assert m.score(X, fr, lengths=lengths) == pytest.approx(h.max().item(), rel=1e-12)

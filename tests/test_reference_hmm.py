@@ -87,7 +87,7 @@ def test_parametric_hmm_equals_the_reference(topology, transitions, record_prope
         _split(X, lengths), list(np.split(Om, np.cumsum(lengths)[:-1])), ref_em.kbins(lengths, K), n, REG,
         ridge=0.0, topology=topology, independent=transitions == "independent")
     with at_max_iter():
-        m = fit_phmm(X, frames, K, lengths=lengths, topology=topology, transitions=transitions, ridge=0.0,
+        m = fit_phmm(X, frames, K, lengths=lengths, topology=topology, transition_model=transitions, ridge=0.0,
                      init="kbins", reg_covar=REG, **fixed_iterations(n))
     _check_history(history(m), h_ref, record_property)
     _check(m.init_probs, Pi, record_property, "init_probs")

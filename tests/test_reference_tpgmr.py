@@ -60,16 +60,16 @@ def query():
     return t, fr
 
 
-@pytest.mark.parametrize("covariance_type", ["moment", "weighted", "weighted_squared"])
+@pytest.mark.parametrize("covariance", ["moment_matching", "weighted", "weighted_squared"])
 @pytest.mark.parametrize("steps", list(QUERIES))
-def test_tpgmr_equals_the_reference(model, query, steps, covariance_type, record_property):
+def test_tpgmr_equals_the_reference(model, query, steps, covariance, record_property):
     t, fr = query
     sl = QUERIES[steps]
     pi, Zmu, Zsigma = _params(model)
     A, b, mask = _frames_np(fr[sl])
-    mean_ref, cov_ref, h_ref = ref.tpgmr(pi, Zmu, Zsigma, t[sl].numpy(), A, b, mask, I, O, covariance_type)
+    mean_ref, cov_ref, h_ref = ref.tpgmr(pi, Zmu, Zsigma, t[sl].numpy(), A, b, mask, I, O, covariance)
     with torch.no_grad():
-        mean, cov, h = regress(model, t[sl], fr[sl], I, O, covariance_type=covariance_type, return_weights=True)
+        mean, cov, h = regress(model, t[sl], fr[sl], I, O, covariance=covariance, return_weights=True)
     _check(h, h_ref, record_property, "weights")
     _check(mean, mean_ref, record_property, "mean")
     _check(cov, cov_ref, record_property, "covariance")

@@ -75,7 +75,7 @@ def data02(fixtures_dir):
 @pytest.fixture(scope="module")
 def data02_k3(data02):
     X, fr, lengths = data02
-    return TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=200)
+    return TPGMM(3, 2, 3, dtype=F64, max_iter=200).fit(X, fr, lengths=lengths)
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def via_task():
 
 @pytest.fixture(scope="module")
 def via_model(via_task):
-    return TPGMM(6, 3, 3, dtype=F64).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths, max_iter=100)
+    return TPGMM(6, 3, 3, dtype=F64, max_iter=100).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths)
 
 
 # ---------------------------------------------------------------- reproduction (acceptance 1)
@@ -111,7 +111,7 @@ PBDLIB_OCTAVE_DATA02_K3 = np.array([0.2084, 0.09129, 0.05606, 0.1089])
 
 def test_data02_tensor_e_step_matches_pbdlib_reference(data02):
     X, fr, lengths = data02
-    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=1e-5)
+    tp = TPGMM(3, 2, 3, dtype=F64, e_step="tensor", max_iter=100, tol=1e-5).fit(X, fr, lengths=lengths)
     errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
     np.testing.assert_allclose(errs, PBDLIB_OCTAVE_DATA02_K3, atol=2e-4)
 
@@ -132,8 +132,8 @@ def test_data02_issue_target_5_percent_after_reproduction_refinement(data02, dat
     errs = reproduction_errors(tp, X, lambda m: fr[m], lengths)
     record_property("data02_k3_refined_rel_rms", errs.round(4).tolist())
     assert float(errs.max()) < 0.05, errs
-    em_score = float(data02_k3.score(X, fr, lengths=lengths).detach())
-    score = float(tp.score(X, fr, lengths=lengths).detach())
+    em_score = data02_k3.score(X, fr, lengths=lengths)
+    score = tp.score(X, fr, lengths=lengths)
     assert score > em_score - 0.5, (em_score, score)  # still a density of the demonstrations
     h = tp.refine_history_
     assert h.shape == (21,) and float(h.max()) == pytest.approx(float(h[1:].max()))
@@ -156,7 +156,7 @@ def test_refine_reproduction_moving_frames_float32():
     X = task.X.float()
     fr = Frames(task.frames.A.float(), task.frames.b.float(), task.frames.mask)
     with at_max_iter():
-        tp = TPGMM(3, 2, 3, dtype=torch.float32).fit(X, fr, lengths=task.lengths, max_iter=30)
+        tp = TPGMM(3, 2, 3, dtype=torch.float32, max_iter=30).fit(X, fr, lengths=task.lengths)
     tp.refine_reproduction(X, fr, T_IN, X_OUT, steps=5)
     assert math.isfinite(tp.unexplained_variance_)
     assert float(tp.refine_history_[-1]) >= float(tp.refine_history_[0])
@@ -186,7 +186,7 @@ def test_synthetic_moving_frames_reproduction_below_5_percent(record_property):
     # measured max over demos: 4.47 % (seed 0); K = 3: 5.99 %, K = 5: 5.29 %.
     task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=0)
     with at_max_iter():
-        tp = TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100)
+        tp = TPGMM(8, 2, 3, dtype=F64, max_iter=100).fit(task.X, task.frames, lengths=task.lengths)
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
     record_property("reaching_k8_rel_rms", errs.round(4).tolist())
     assert float(errs.max()) < 0.05, errs
@@ -197,7 +197,7 @@ def test_synthetic_moving_frames_other_situations(seed, bound):
     # other random situations: measured max 5.91 % (seed 1), 4.96 % (seed 3), 7.45 % (seed 2)
     task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=seed)
     tp = fit_warns_iff_not_converged(  # seed 1 reaches max_iter, seed 3 converges
-        lambda: TPGMM(8, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, max_iter=100))
+        lambda: TPGMM(8, 2, 3, dtype=F64, max_iter=100).fit(task.X, task.frames, lengths=task.lengths))
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
     assert float(errs.max()) < bound and float(errs.mean()) < 0.05, errs
 
@@ -207,14 +207,13 @@ def test_em_monotone_with_one_frame(data02):
     X, fr, lengths = data02
     for j in range(2):
         with at_max_iter():
-            tp = TPGMM(4, 1, 3, dtype=F64).fit(X, fr.select([j]), lengths=lengths, max_iter=100, tol=0,
-                                               n_iter_no_change=101)  # never stop on a rounding-level dip
+            tp = TPGMM(4, 1, 3, dtype=F64, max_iter=100, tol=0, n_iter_no_change=101).fit(X, fr.select([j]), lengths=lengths)  # never stop on a rounding-level dip
         assert tp.n_iter_ == 100
         assert_monotone(tp.log_likelihood_history_)
     # moving frame, one frame
     task = reaching_task(n_demos=4, n_steps=60, moving=True)
     with at_max_iter():
-        tp = TPGMM(5, 1, 3, dtype=F64).fit(task.X, task.frames.select([1]), lengths=task.lengths, max_iter=60, tol=0)
+        tp = TPGMM(5, 1, 3, dtype=F64, max_iter=60, tol=0).fit(task.X, task.frames.select([1]), lengths=task.lengths)
     assert_monotone(tp.log_likelihood_history_)
 
 
@@ -223,19 +222,17 @@ def test_em_monotone_with_tensor_e_step(data02, via_task):
     # default 1e-6 the stacked-local likelihood dips by up to 8.6e-8 on Data02 (K = 3, iteration
     # 12); with 1e-9 by 1.2e-13, with 0 by 1.3e-15 (rounding). Monotonicity is checked at 1e-10.
     X, fr, lengths = data02
-    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=0, reg_covar=1e-10)
+    tp = TPGMM(3, 2, 3, dtype=F64, e_step="tensor", max_iter=100, tol=0, reg_covar=1e-10).fit(X, fr, lengths=lengths)
     assert_monotone(tp.log_likelihood_history_)
-    tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, e_step="tensor", max_iter=100, tol=0)
+    tp = TPGMM(3, 2, 3, dtype=F64, e_step="tensor", max_iter=100, tol=0).fit(X, fr, lengths=lengths)
     assert float(dips(tp.log_likelihood_history_).max()) < 1e-6  # the default reg_covar's dips
     # with missing frames and moving (per-datapoint) frames
     with at_max_iter():
-        tp = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, via_task.frames, lengths=via_task.lengths, e_step="tensor",
-                                           max_iter=60, tol=0, reg_covar=1e-10)
+        tp = TPGMM(4, 3, 3, dtype=F64, e_step="tensor", max_iter=60, tol=0, reg_covar=1e-10).fit(via_task.X, via_task.frames, lengths=via_task.lengths)
     assert_monotone(tp.log_likelihood_history_)
     task = reaching_task(n_demos=4, n_steps=60, moving=True)
     with at_max_iter():
-        tp = TPGMM(5, 2, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths, e_step="tensor", max_iter=60, tol=0,
-                                           reg_covar=1e-10)
+        tp = TPGMM(5, 2, 3, dtype=F64, e_step="tensor", max_iter=60, tol=0, reg_covar=1e-10).fit(task.X, task.frames, lengths=task.lengths)
     assert_monotone(tp.log_likelihood_history_)
 
 
@@ -248,12 +245,14 @@ def test_thesis_e_step_dips_are_recorded_and_refine_recovers(data02, data02_k3, 
     record_property("data02_k3_dips", (int((d > 0).sum()), float(d.max())))
     print(f"Data02 K=3 thesis E-step: {int((d > 0).sum())} dips in {len(h)} iterations, largest {float(d.max()):.3g}")
     assert len(h) == tp.n_iter_ + 1  # the initial parameters, then each iteration
-    # the fit hands back its best iterate: score equals the history's maximum (not its last entry)
-    torch.testing.assert_close(tp.score(X, fr, lengths=lengths).detach(), h.max().detach().to(F64), atol=1e-12, rtol=0)
+    # the fit hands back its best iterate (the last is lower by more than the keep margin): score
+    # equals the history's maximum, not its last entry
+    assert float(h.max() - h[-1]) > 1.5e-8 * max(1.0, abs(float(h[-1])))
+    assert tp.score(X, fr, lengths=lengths) == pytest.approx(float(h.max()), abs=1e-12, rel=0)
     assert tp.converged_ and float(h[-1]) < float(h.max())
-    em_score = float(tp.score(X, fr, lengths=lengths).detach())
+    em_score = tp.score(X, fr, lengths=lengths)
     ref = copy.deepcopy(tp).refine(X, fr, lengths=lengths, steps=40, lr=1e-2)
-    final = float(ref.score(X, fr, lengths=lengths).detach())
+    final = ref.score(X, fr, lengths=lengths)
     record_property("data02_k3_refine", (em_score, final))
     assert final >= em_score
     assert final > em_score + 1e-3, "refine should improve the thesis EM's product likelihood"
@@ -262,12 +261,12 @@ def test_thesis_e_step_dips_are_recorded_and_refine_recovers(data02, data02_k3, 
 
 def test_refine_with_missing_frames_ends_at_least_at_em(via_task, record_property):
     fr = per_demo(via_task)
-    tp = TPGMM(3, 3, 3, dtype=F64).fit(via_task.X, fr, lengths=via_task.lengths, max_iter=100)
+    tp = TPGMM(3, 3, 3, dtype=F64, max_iter=100).fit(via_task.X, fr, lengths=via_task.lengths)
     d = dips(tp.log_likelihood_history_)
     record_property("via_k3_dips", (int((d > 0).sum()), float(d.max())))  # measured: 11 dips, max 5.8e-4
-    em_score = float(tp.score(via_task.X, fr, lengths=via_task.lengths).detach())
+    em_score = tp.score(via_task.X, fr, lengths=via_task.lengths)
     tp.refine(via_task.X, fr, lengths=via_task.lengths, steps=40, lr=1e-2)
-    final = float(tp.score(via_task.X, fr, lengths=via_task.lengths).detach())
+    final = tp.score(via_task.X, fr, lengths=via_task.lengths)
     record_property("via_k3_refine", (em_score, final))  # measured: 3.759 -> 4.39 (50 Adam steps)
     assert final >= em_score and final > em_score + 1e-3
 
@@ -294,11 +293,11 @@ def _random_affine(seed, D, cond):
 def test_affine_invariance_property(seed, cond, e_step):
     X, fr, lengths = _SMALL
     C, d = _random_affine(seed, 3, cond)
-    kw = dict(lengths=lengths, max_iter=15, tol=0, e_step=e_step)
+    hp = dict(max_iter=15, tol=0, e_step=e_step)
     with at_max_iter():
-        tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, **kw)
+        tp = TPGMM(3, 2, 3, dtype=F64, **hp).fit(X, fr, lengths=lengths)
     with at_max_iter():
-        tp2 = TPGMM(3, 2, 3, dtype=F64).fit(X @ C.T + d, fr.transform(C, d), **kw)
+        tp2 = TPGMM(3, 2, 3, dtype=F64, **hp).fit(X @ C.T + d, fr.transform(C, d), lengths=lengths)
     torch.testing.assert_close(tp2.weights, tp.weights, atol=1e-8, rtol=0)
     torch.testing.assert_close(tp2.means, tp.means, atol=1e-8, rtol=0)
     torch.testing.assert_close(tp2.covariances, tp.covariances, atol=1e-8, rtol=0)
@@ -313,7 +312,7 @@ def test_affine_invariance_property(seed, cond, e_step):
     Cb = torch.block_diag(torch.ones(1, 1, dtype=F64), C[1:, 1:] + 0.5 * torch.eye(2, dtype=F64) * C[1:, 1:].norm())
     db = torch.cat([torch.zeros(1, dtype=F64), d[1:]])
     with at_max_iter():
-        tp3 = TPGMM(3, 2, 3, dtype=F64).fit(X @ Cb.T + db, fr.transform(Cb, db), **kw)
+        tp3 = TPGMM(3, 2, 3, dtype=F64, **hp).fit(X @ Cb.T + db, fr.transform(Cb, db), lengths=lengths)
     t = X[:40, :1]
     with torch.no_grad():
         m1, S1 = tp.regress(t, new, T_IN, X_OUT)
@@ -361,7 +360,7 @@ def test_missing_frame_gets_parameters_from_the_demos_that_have_it(via_task, via
     for t in (tp.weights, tp.means, tp.covariances):
         assert bool(torch.isfinite(t).all())
     # M-step (4.5)-(4.6): frame j's parameters are the responsibility-weighted moments over W_j
-    one = copy.deepcopy(tp).fit(via_task.X, fr, lengths=via_task.lengths, init="none", max_iter=1, reg_covar=1e-6)
+    one = copy.deepcopy(tp).set_params(init="none", max_iter=1, reg_covar=1e-6).fit(via_task.X, fr, lengths=via_task.lengths)
     gamma = tp.predict_proba(via_task.X, fr, lengths=via_task.lengths).detach()  # (N, K)
     Z = fr.repeat_interleave(via_task.lengths).project(via_task.X)  # (N, P, D), zeros where unobserved
     W = fr.repeat_interleave(via_task.lengths).mask  # (N, P)
@@ -395,8 +394,8 @@ def test_missing_frames_fixture(fixtures_dir):
     A, b = fr.A.clone(), fr.b.clone()
     A[~mask], b[~mask] = float("nan"), float("nan")
     masked = Frames(A, b, mask)
-    full = TPGMM(4, 4, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=200)
-    part = TPGMM(4, 4, 3, dtype=F64).fit(X, masked, lengths=lengths, max_iter=200)
+    full = TPGMM(4, 4, 3, dtype=F64, max_iter=200).fit(X, fr, lengths=lengths)
+    part = TPGMM(4, 4, 3, dtype=F64, max_iter=200).fit(X, masked, lengths=lengths)
     for t in (part.weights, part.means, part.covariances):
         assert bool(torch.isfinite(t).all())
     # local centres of the hidden frames, in global units (A = diag(1, .01, .01)): close to the
@@ -439,7 +438,7 @@ def test_only_robot_frame_gives_the_average_movement(via_model, via_task, record
 
 def test_only_robot_frame_fixture(fixtures_dir):
     X, fr, lengths, _ = load_missing_frames(fixtures_dir)
-    tp = TPGMM(4, 4, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=200)
+    tp = TPGMM(4, 4, 3, dtype=F64, max_iter=200).fit(X, fr, lengths=lengths)
     with torch.no_grad():
         mu, _ = tp.regress(X[:100, :1], fr[0].with_mask(torch.tensor([True, False, False, False])), T_IN, X_OUT)
     err = rel_rms(mu, X.reshape(5, 100, 3).mean(0)[:, X_OUT])  # measured 1.82 %
@@ -532,8 +531,8 @@ def test_fixed_frames_product_once_and_time_invariant_input(via_model, via_task)
         tt, _ = via_model.regress(each[0][:, :], frames, X_OUT, T_IN)
     assert tt.shape == (100, 1)
     assert float((tt[10:-10] - t[10:-10]).abs().max()) < 0.1
-    for ct in ("moment", "weighted", "weighted_squared"):
-        mu, cov = via_model.regress(t, frames, T_IN, X_OUT, covariance_type=ct)
+    for ct in ("moment_matching", "weighted", "weighted_squared"):
+        mu, cov = via_model.regress(t, frames, T_IN, X_OUT, covariance=ct)
         assert cov.shape == (100, 2, 2) and bool(torch.isfinite(cov).all())
 
 
@@ -541,9 +540,9 @@ def test_float32(via_task):
     X = via_task.X.float()
     fr = per_demo(via_task).to(torch.float32)
     with at_max_iter():
-        tp32 = TPGMM(4, 3, 3, dtype=torch.float32).fit(X, fr, lengths=via_task.lengths, max_iter=30)
+        tp32 = TPGMM(4, 3, 3, dtype=torch.float32, max_iter=30).fit(X, fr, lengths=via_task.lengths)
     with at_max_iter():
-        tp64 = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths, max_iter=30)
+        tp64 = TPGMM(4, 3, 3, dtype=F64, max_iter=30).fit(via_task.X, per_demo(via_task), lengths=via_task.lengths)
     assert tp32.means.dtype == torch.float32
     frames = via_point_ground_truth(via_task.situations, 100)[1][3]
     mu32, cov32 = tp32.regress(X[:100, :1], frames.to(torch.float32), T_IN, X_OUT)
@@ -564,9 +563,9 @@ def test_bad_input_errors(via_model, via_task):
     with pytest.raises(ValueError, match="local_features"):
         TPGMM(2, 2, 3, local_features=4)
     with pytest.raises(ValueError, match="e_step"):
-        tp.fit(X, fr, lengths=L, e_step="exact")
+        tp.set_params(e_step="exact").fit(X, fr, lengths=L)
     with pytest.raises(ValueError, match="init"):
-        tp.fit(X, fr, lengths=L, init="magic")
+        tp.set_params(init="magic").fit(X, fr, lengths=L)
     with pytest.raises(ValueError, match="frames"):
         tp.fit(X, fr.select([0, 1]), lengths=L)  # 2 frames for a 3-frame model
     with pytest.raises(ValueError, match="frames"):
@@ -586,11 +585,11 @@ def test_bad_input_errors(via_model, via_task):
     with pytest.raises(ValueError, match="lengths"):
         tp.fit(X, fr, lengths=[100] * 5)
     with pytest.raises(ValueError, match="reg_covar"):
-        tp.fit(X, fr, lengths=L, reg_covar=-1)
+        tp.set_params(reg_covar=-1).fit(X, fr, lengths=L)
     frames = via_point_ground_truth(via_task.situations, 100)[1][3]
     t = X[:100, :1]
-    with pytest.raises(ValueError, match="covariance_type"):
-        via_model.regress(t, frames, T_IN, X_OUT, covariance_type="full")
+    with pytest.raises(ValueError, match="covariance"):
+        via_model.regress(t, frames, T_IN, X_OUT, covariance="full")
     with pytest.raises(ValueError, match="x_in"):
         via_model.regress(X[:100, :2], frames, T_IN, X_OUT)
     with pytest.raises(ValueError, match="weights"):
@@ -610,28 +609,28 @@ def test_frame_layouts_give_the_same_model(via_task):
     """Frames per demonstration (M,) with lengths (products once per demo), per datapoint (N,),
     and fixed () give the same EM."""
     fr_m = per_demo(via_task)
-    kw = dict(lengths=via_task.lengths, max_iter=20, tol=0)
+    kw = dict(lengths=via_task.lengths)
     with at_max_iter():
-        a = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m, **kw)
+        a = TPGMM(4, 3, 3, dtype=F64, max_iter=20, tol=0).fit(via_task.X, fr_m, **kw)
     with at_max_iter():
-        b = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, fr_m.repeat_interleave(via_task.lengths), **kw)
+        b = TPGMM(4, 3, 3, dtype=F64, max_iter=20, tol=0).fit(via_task.X, fr_m.repeat_interleave(via_task.lengths), **kw)
     for x, y in ((a.weights, b.weights), (a.means, b.means), (a.covariances, b.covariances)):
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(a.log_likelihood_history_, b.log_likelihood_history_, atol=1e-10, rtol=0)
     one = Frames(fr_m.A[2], fr_m.b[2])  # one fixed set of frames for every datapoint
     with at_max_iter():
-        c = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one, **kw)
+        c = TPGMM(4, 3, 3, dtype=F64, max_iter=20, tol=0).fit(via_task.X, one, **kw)
     with at_max_iter():
-        d = TPGMM(4, 3, 3, dtype=F64).fit(via_task.X, one.expand(via_task.X.shape[0]), **kw)
+        d = TPGMM(4, 3, 3, dtype=F64, max_iter=20, tol=0).fit(via_task.X, one.expand(via_task.X.shape[0]), **kw)
     torch.testing.assert_close(c.means, d.means, atol=1e-10, rtol=1e-10)
 
 
 def test_one_identity_frame_is_a_plain_gmm(via_task):
     X, L = via_task.X, via_task.lengths
     with at_max_iter():
-        tp = TPGMM(5, 1, 3, dtype=F64).fit(X, Frames.identity(3, dtype=F64), lengths=L, max_iter=30, tol=0)
+        tp = TPGMM(5, 1, 3, dtype=F64, max_iter=30, tol=0).fit(X, Frames.identity(3, dtype=F64), lengths=L)
     with at_max_iter():
-        gmm = tg.GMM(5, 3, dtype=F64).fit(X, init="kbins", lengths=L, max_iter=30, tol=0)
+        gmm = tg.GMM(5, 3, dtype=F64, init="kbins", max_iter=30, tol=0).fit(X, lengths=L)
     torch.testing.assert_close(tp.weights, gmm.weights, atol=1e-9, rtol=0)
     torch.testing.assert_close(tp.means[0], gmm.means, atol=1e-9, rtol=0)
     torch.testing.assert_close(tp.covariances[0], gmm.covariances, atol=1e-9, rtol=1e-9)
@@ -687,10 +686,10 @@ def test_fit_leaves_no_inference_tensors(data02):
     # tensor, or autograd on the fitted model (refine, fine-tuning) would fail.
     X, fr, lengths = data02
     with at_max_iter():
-        tp = TPGMM(3, 2, 3, dtype=F64).fit(X, fr, lengths=lengths, max_iter=5)
+        tp = TPGMM(3, 2, 3, dtype=F64, max_iter=5).fit(X, fr, lengths=lengths)
     tensors = [tp.lower_bound_, tp.log_likelihood_history_, *tp.parameters(), *tp.buffers()]
     assert not any(t.is_inference() for t in tensors)
-    loss = -tp.score(X, fr, lengths=lengths)
+    loss = -tp(X, fr, lengths=lengths).mean()  # forward = log_prob (score is a detached float)
     loss.backward()
     assert all(p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in tp.parameters())
 

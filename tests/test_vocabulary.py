@@ -2,6 +2,7 @@
 ``rollout``, ``forcing_weights``, ``n_features`` in Frames; no second spelling of any of them."""
 from __future__ import annotations
 
+import importlib
 import inspect
 
 import pytest
@@ -43,6 +44,8 @@ def test_frames_n_features():
 #: public functions whose subject is the lengths themselves (the first argument); OWNED_ELSEWHERE
 #: would list public functions of modules still being aligned (none left: the two
 #: ``from_demonstrations`` classmethods take ``lengths`` by keyword)
+LENGTHS_AS_SUBJECT = {"torch_tpgmm.core.validation.check_lengths", "torch_tpgmm.mixtures.initialisation.demo_index",
+                      "torch_tpgmm.mixtures.frames.Frames.repeat_interleave"}
 OWNED_ELSEWHERE: set = set()
 
 
@@ -100,19 +103,19 @@ def test_em_fits_refuse_positional_lengths():
     X, lengths = _xy(M=4)
     fr = _frames_for(X)
     calls = [lambda: tg.GMM(3, 3).fit(X, "kbins", 20, 1e-6, 1e-6, lengths),
-             lambda: HMM(3, 3).fit(X, lengths, max_iter=10),
-             lambda: PGMM(3, 1, 3).fit(X, fr, lengths, max_iter=10),
+             lambda: HMM(3, 3, max_iter=10).fit(X, lengths),
+             lambda: PGMM(3, 1, 3, max_iter=10).fit(X, fr, lengths),
              lambda: tg.TPGMM(3, 1, 3).fit(X, fr, "kbins", 10, 1e-6, 1e-6, lengths),
-             lambda: ParametricHMM(3, 1, 3).fit(X, fr, lengths, max_iter=10),
-             lambda: StyleHMM(3, 1, 3).fit(X, fr, lengths, max_iter=10),
+             lambda: ParametricHMM(3, 1, 3, max_iter=10).fit(X, fr, lengths),
+             lambda: StyleHMM(3, 1, 3, max_iter=10).fit(X, fr, lengths),
              lambda: tg.mixtures.initialisation.kbins(X.shape[0], 3, lengths)]
     for call in calls:
         with pytest.raises(TypeError, match="positional"):
             call()
-    model = HMM(3, 3).fit(X, lengths=lengths, max_iter=10)
+    model = HMM(3, 3, max_iter=10).fit(X, lengths=lengths)
     with pytest.raises(TypeError, match="positional"):
         model.score(X, lengths)
-    tp = tg.TPGMM(3, 1, 3).fit(X, fr, lengths=lengths, max_iter=200)
+    tp = tg.TPGMM(3, 1, 3, max_iter=200).fit(X, fr, lengths=lengths)
     with pytest.raises(TypeError, match="positional"):
         tp.score(X, fr, lengths)
 
@@ -139,7 +142,7 @@ def test_dmp_forcing_weights():
     from torch.func import functional_call
 
     y = torch.cumsum(torch.randn(60, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64), 0) * 0.05
-    d = tg.DMP(2, 5, dtype=torch.float64).fit(y, 0.01)
+    d = tg.DMP(2, 5, dtype=torch.float64).fit(y, dt=0.01)
     assert [n for n, _ in d.named_parameters()] == ["forcing_weights"]
     assert not hasattr(d, "weights")
     # functional_call swaps the forcing weights, and restores them

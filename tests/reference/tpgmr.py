@@ -5,7 +5,7 @@ written as (2.29)-(2.31): weights ``h_i ∝ pi_i N(x^I | mu_i^I, Sigma_i^I)``, p
 Gaussian conditional ``mu_i^O + Sigma_i^OI (Sigma_i^I)^{-1} (x^I - mu_i^I)`` and
 ``Sigma_i^O - Sigma_i^OI (Sigma_i^I)^{-1} Sigma_i^IO``, combined as
 
-- ``"moment"``: the mixture's exact mean and covariance (law of total covariance),
+- ``"moment_matching"``: the mixture's exact mean and covariance (law of total covariance),
   ``sum_i h_i (Sigma_i^{O|I} + m_i m_i^T) - m m^T``;
 - ``"weighted"``: ``sum_i h_i Sigma_i^{O|I}`` (the form of (4.8));
 - ``"weighted_squared"``: ``sum_i h_i^2 Sigma_i^{O|I}`` (2.31).
@@ -21,7 +21,7 @@ import numpy as np
 from .em import log_gauss, log_sum_exp, product
 
 
-def gmr(pi, mu, sigma, x_in, i_dims, o_dims, covariance_type="moment"):
+def gmr(pi, mu, sigma, x_in, i_dims, o_dims, covariance="moment_matching"):
     """GMR of one query: pi (K,), mu (K, D), sigma (K, D, D), x_in (Di,) ->
     mean (Do,), covariance (Do, Do), weights h (K,)."""
     K = len(pi)
@@ -35,24 +35,24 @@ def gmr(pi, mu, sigma, x_in, i_dims, o_dims, covariance_type="moment"):
         covs.append(SO - SOI @ np.linalg.solve(SI, SOI.T))
     means, covs = np.array(means), np.array(covs)
     mean = (h[:, None] * means).sum(0)
-    if covariance_type == "moment":
+    if covariance == "moment_matching":
         cov = sum(h[k] * (covs[k] + np.outer(means[k], means[k])) for k in range(K)) - np.outer(mean, mean)
-    elif covariance_type == "weighted":
+    elif covariance == "weighted":
         cov = sum(h[k] * covs[k] for k in range(K))
-    elif covariance_type == "weighted_squared":
+    elif covariance == "weighted_squared":
         cov = sum(h[k] ** 2 * covs[k] for k in range(K))  # (2.31)
     else:
-        raise ValueError(covariance_type)
+        raise ValueError(covariance)
     return mean, cov, h
 
 
-def tpgmr(pi, Zmu, Zsigma, x_in, A, b, mask, i_dims, o_dims, covariance_type="moment"):
+def tpgmr(pi, Zmu, Zsigma, x_in, A, b, mask, i_dims, o_dims, covariance="moment_matching"):
     """TP-GMR (3.8)-(3.9) / Table 4.1 for T query steps: x_in (T, Di), frames per step
     A (T, P, D, D), b (T, P, D), mask (T, P) bool -> mean (T, Do), cov (T, Do, Do), h (T, K)."""
     out = []
     for t in range(x_in.shape[0]):
         mu, sigma = product(A[t], b[t], mask[t], Zmu, Zsigma)  # (3.2)-(3.3) / (4.2)-(4.3)
-        out.append(gmr(pi, mu, sigma, x_in[t], i_dims, o_dims, covariance_type))
+        out.append(gmr(pi, mu, sigma, x_in[t], i_dims, o_dims, covariance))
     mean, cov, h = zip(*out)
     return np.array(mean), np.array(cov), np.array(h)
 

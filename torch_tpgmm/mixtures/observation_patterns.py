@@ -57,12 +57,14 @@ from typing import Mapping, Sequence
 import torch
 from torch import Tensor
 
+from torch import nn
+
 from ..core import gaussian as G
-from ..core.validation import check_data, check_float, check_lengths
+from ..core.validation import check_choice, check_data, check_float, check_lengths
 from . import initialisation as initialisers, tpgmr
-from .em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from .em import MAX_ITER, N_ITER_NO_CHANGE
 from .frames import Frames
-from .tpgmm import E_STEPS, TPGMM
+from .tpgmm import TPGMM
 
 __all__ = ["PatternTPGMM", "UNSEEN_RULES", "pattern_kbins"]
 
@@ -114,9 +116,15 @@ class PatternTPGMM(TPGMM):
     """TP-GMM whose mixing weights depend on the observation pattern (module docstring, (P1)-(P3)).
 
     Args:
-        n_components, n_frames, n_features, local_features, dtype, device: as :class:`TPGMM`.
+        n_components, n_frames, n_features, local_features, e_step, init, max_iter, tol, reg_covar,
+        n_init, n_iter_no_change, keep, random_state, progress, dtype, device: as :class:`TPGMM`
+        (``init``: ``"kbins"``, ``"kmeans"`` or ``"random"``; no warm start).
         pattern_prior: ``alpha >= 0`` of (P3), in pseudo-datapoints (default 1).
         unseen: rule for patterns never demonstrated, ``"superset"`` or ``"pooled"``.
+        components_per_pattern: for ``init="kbins"``, the components each demonstrated pattern
+            starts with, keyed by the tuple of its observed frame indices (e.g.
+            ``{(0, 1, 2): 4, (0, 1): 3, (0,): 1}``), summing to K; default (None) proportional to the
+            patterns' datapoints, at least one each (checked against the data by ``fit``).
 
     After ``fit``: buffers ``patterns (S, P)`` bool (the demonstrated patterns),
     ``pattern_log_weights (S, K)`` (``log pi_{i|s}``) and ``pattern_counts (S,)`` (``N_s``), in the
@@ -125,18 +133,38 @@ class PatternTPGMM(TPGMM):
     ``product``, ``infer_frames`` use the gate; ``refine`` keeps it fixed.
     """
 
-    _config_keys = TPGMM._config_keys + ("pattern_prior", "unseen")
     _free_shape_keys = ("patterns", "pattern_log_weights", "pattern_counts")
+    _warm_start = False
+    _em_desc = "pattern TP-GMM EM"
 
     def __init__(self, n_components: int, n_frames: int, n_features: int, local_features: int | None = None,
-                 pattern_prior: float = 1.0, unseen: str = "superset", dtype: torch.dtype | None = None, device=None):
-        super().__init__(n_components, n_frames, n_features, local_features, dtype=dtype, device=device)
-        self.pattern_prior = check_float(pattern_prior, "pattern_prior", minimum=0.0)
-        if unseen not in UNSEEN_RULES:
-            raise ValueError(f"unseen: expected one of {UNSEEN_RULES}, got {unseen!r}")
-        self.unseen = unseen
-        kw = dict(dtype=self.dtype, device=self.means.device)
-        self.register_buffer("patterns", torch.zeros(0, self.n_frames, dtype=torch.bool, device=self.means.device))
+                 pattern_prior: float = 1.0, unseen: str = "superset",
+                 components_per_pattern: Mapping[tuple, int] | None = None, e_step: str = "thesis",
+                 init: str = "kbins", max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6,
+                 n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, keep: str = "best", random_state=None,
+                 progress: bool = False, dtype: torch.dtype | None = None, device=None):
+        nn.Module.__init__(self)  # the parent TPGMM.__init__ would configure with its own arguments
+        self._configure(locals())
+
+    @classmethod
+    def _check_params(cls, params: dict) -> dict:
+        params = super()._check_params(params)
+        params["pattern_prior"] = check_float(params["pattern_prior"], "pattern_prior", minimum=0.0)
+        params["unseen"] = check_choice(params["unseen"], "unseen", UNSEEN_RULES)
+        given = params["components_per_pattern"]
+        if given is not None:
+            try:
+                given = {tuple(int(j) for j in k): int(v) for k, v in dict(given).items()}
+            except (TypeError, ValueError):
+                raise ValueError("components_per_pattern: expected a mapping (observed frame indices) -> "
+                                 f"components, got {params['components_per_pattern']!r}") from None
+            params["components_per_pattern"] = given
+        return params
+
+    def _build(self, dtype, device) -> None:
+        super()._build(dtype, device)
+        kw = dict(dtype=dtype, device=device)
+        self.register_buffer("patterns", torch.zeros(0, self.n_frames, dtype=torch.bool, device=device))
         self.register_buffer("pattern_log_weights", torch.zeros(0, self.n_components, **kw))
         self.register_buffer("pattern_counts", torch.zeros(0, **kw))
 
@@ -197,125 +225,92 @@ class PatternTPGMM(TPGMM):
         _, mean, cov = super().product_parameters(frames)
         return self.mixing_log_weights(frames.mask).exp(), mean, cov
 
-    def _regress(self, x_in, frames, input_dims, output_dims, covariance_type, return_weights):
+    def _regress(self, x_in, frames, input_dims, output_dims, covariance, return_weights):
         """TP-GMR (3.8)-(3.9) with the gated weights: the steps are grouped by pattern, each group
         regressed with its weights (:func:`torch_tpgmm.mixtures.tpgmr.regress`)."""
-        x_in, frames, i, o = self._regress_arguments(x_in, frames, input_dims, output_dims, covariance_type)
+        x_in, frames, i, o = self._regress_arguments(x_in, frames, input_dims, output_dims, covariance)
         T = frames.batch_shape
         if len(T) == 0 or x_in.dim() != 2 or T[0] != x_in.shape[0]:
             if len(T) > 0 and not bool((frames.mask == frames.mask.reshape(-1, frames.n_frames)[0]).all()):
                 raise ValueError("frames: with several observation patterns, give frames (T,) and x_in (T, Di)")
             lw = self.mixing_log_weights(frames.mask.reshape(-1, frames.n_frames)[0])
-            return tpgmr.regress(_GatedView(self, lw), x_in, frames, o, i, covariance_type, return_weights, None)
+            return tpgmr.regress(_GatedView(self, lw), x_in, frames, o, i, covariance, return_weights, None)
         pats, inverse = torch.unique(frames.mask, dim=0, return_inverse=True)
         lws = self.mixing_log_weights(pats)  # (U, K)
         outs, order = [], []
         for u in range(pats.shape[0]):
             idx = torch.nonzero(inverse == u).flatten()
-            outs.append(tpgmr.regress(_GatedView(self, lws[u]), x_in[idx], frames[idx], o, i, covariance_type,
+            outs.append(tpgmr.regress(_GatedView(self, lws[u]), x_in[idx], frames[idx], o, i, covariance,
                                       return_weights, None))
             order.append(idx)
         back = torch.argsort(torch.cat(order))
         return tuple(torch.cat([out[k] for out in outs])[back] for k in range(len(outs[0])))
 
     # ------------------------------------------------------------------ EM
-    def fit(
-        self,
-        X: Tensor,
-        frames: Frames,
-        *,
-        init: str = "kbins",
-        max_iter: int = MAX_ITER,
-        tol: float = 1e-6,
-        reg_covar: float = 1e-6,
-        lengths: Sequence[int] | None = None,
-        e_step: str = "thesis",
-        seed: int | None = None,
-        progress: bool = False,
-        n_init: int = 1,
-        n_iter_no_change: int = N_ITER_NO_CHANGE,
-        components_per_pattern: Mapping[tuple, int] | None = None,
-    ) -> "PatternTPGMM":
-        """EM of (P1)-(P3) (module docstring); arguments and records as :meth:`TPGMM.fit`.
-
-        ``components_per_pattern``: for ``init="kbins"``, the components each demonstrated
-        pattern starts with, keyed by the tuple of its observed frame indices (e.g.
-        ``{(0, 1, 2): 4, (0, 1): 3, (0,): 1}``), summing to K; default proportional to the
-        patterns' datapoints, at least one each. ``"kmeans"`` / ``"random"``: as TP-GMM (shared).
-        """
-        if e_step not in E_STEPS:
-            raise ValueError(f"e_step: expected one of {E_STEPS}, got {e_step!r}")
+    def fit(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> "PatternTPGMM":
+        """EM of (P1)-(P3) (module docstring) under the template of :class:`TPGMM` (records as
+        :meth:`TPGMM.fit`). ``"kbins"`` starts each demonstrated pattern with its
+        ``components_per_pattern``; ``"kmeans"`` / ``"random"``: as TP-GMM (shared)."""
         X = check_data(X, self.n_features, name="X", min_points=self.n_components)
         frames = self._check_frames(frames, dtype=X.dtype)
-        max_iter, tol, reg_covar, n_iter_no_change, n_init = check_em_options(
-            max_iter, tol, reg_covar, n_iter_no_change, n_init)
-        K = self.n_components
         if lengths is not None:
             lengths = check_lengths(lengths, X.shape[0])
-        if init not in ("kbins", "kmeans", "random"):
-            raise ValueError(f"init: expected 'kbins', 'kmeans' or 'random', got {init!r}")
-        generator = torch.Generator().manual_seed(seed) if seed is not None else None
         obs = self._em_observations(X, frames, lengths)
         pats, pattern = torch.unique(obs.mask, dim=0, return_inverse=True)  # (S, P), (N,)
-        S = pats.shape[0]
-        allocation = self._allocation(pats, pattern, components_per_pattern) if init == "kbins" else None
-        self._remember_frames(frames)
-        with torch.no_grad():
-            self.reg_covar_ = float(reg_covar)
-            shift = obs.shift.transpose(0, 1)  # (P, 1, Dj)
-            onehot = torch.nn.functional.one_hot(pattern, S).to(X.dtype)  # (N, S)
-            n_s = onehot.sum(0)  # (S,)
-            zeros = X.new_zeros(K)
+        allocation = self._allocation(pats, pattern, self.components_per_pattern) if self.init == "kbins" else None
+        return self._fit_em((obs, lengths, frames, pats, pattern, allocation), X)
 
-        def initial():
-            if init == "kbins":
-                R = pattern_kbins(pattern, allocation, lengths=lengths).to(X.dtype)
-            else:
-                R = self._initial_responsibilities(obs, init, lengths, generator)
-            log_w, mu, L = self._m_step(obs, R.t(), reg_covar)
-            return self._gate(R.t() @ onehot, log_w, n_s), mu, L
+    def _em_prepare(self, data):
+        obs, lengths, frames, pats, pattern, allocation = data
+        X = obs.X
+        onehot = torch.nn.functional.one_hot(pattern, pats.shape[0]).to(X.dtype)  # (N, S)
+        return dict(obs=obs, lengths=lengths, frames=frames, pats=pats, pattern=pattern, allocation=allocation,
+                    shift=obs.shift.transpose(0, 1), onehot=onehot, n_s=onehot.sum(0),
+                    zeros=X.new_zeros(self.n_components))
 
-        def e_step_(params):  # (P2)
-            gate, mu, L = params
-            lp = self._component_log_prob_t(obs, e_step, (zeros, mu, L), check=False, centred=True)  # (K, N)
-            lp = lp + gate.t()[:, pattern]
-            top = lp.amax(0, keepdim=True)
-            e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()
-            tot = e.sum(0, keepdim=True)
-            return (tot.log() + top).mean(), (e, tot)
+    def _em_initial(self, st, generator):
+        if self.init == "kbins":
+            R = pattern_kbins(st["pattern"], st["allocation"], lengths=st["lengths"]).to(st["obs"].X.dtype)
+        else:
+            R = self._initial_responsibilities(st["obs"], st["lengths"], generator)
+        log_w, mu, L = self._m_step(st["obs"], R.t(), self.reg_covar)
+        return self._gate(R.t() @ st["onehot"], log_w, st["n_s"]), mu, L
 
-        def m_step(state):  # (4.5)-(4.6) and (P3)
-            e, tot = state
-            resp = e.div_(tot)
-            log_w, mu, L = self._m_step(obs, resp, reg_covar)
-            return self._gate(resp @ onehot, log_w, n_s), mu, L
+    def _em_e_step(self, st, params):  # (P2)
+        gate, mu, L = params
+        lp = self._component_log_prob_t(st["obs"], self.e_step, (st["zeros"], mu, L), check=False, centred=True)
+        lp = lp + gate.t()[:, st["pattern"]]  # (K, N)
+        top = lp.amax(0, keepdim=True)
+        e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()
+        tot = e.sum(0, keepdim=True)
+        return (tot.log() + top).mean(), (e, tot)
 
-        def diagnose(params):
-            if e_step == "thesis" and obs.Bz is not None:
-                self._component_log_prob_t(obs, e_step, (zeros, params[1], params[2]), centred=True)
+    def _em_m_step(self, st, stats):  # (4.5)-(4.6) and (P3)
+        e, tot = stats
+        resp = e.div_(tot)
+        log_w, mu, L = self._m_step(st["obs"], resp, self.reg_covar)
+        return self._gate(resp @ st["onehot"], log_w, st["n_s"]), mu, L
 
-        result = fit_em(initial, e_step_, m_step, n_init=n_init, progress=progress, desc="pattern TP-GMM EM",
-                        max_iter=max_iter, tol=tol, n_iter_no_change=n_iter_no_change, diagnose=diagnose)
-        gate, mu, L = result.params
-        pooled = G.logsumexp(gate + n_s.log().unsqueeze(-1), 0) - math.log(X.shape[0])  # log sum_s N_s pi_{i|s} / N
-        self.set_parameters(pooled, mu + shift, L)
-        with torch.no_grad():
-            self._resize("patterns", pats)
-            self._resize("pattern_log_weights", gate)
-            self._resize("pattern_counts", n_s)
-            self.patterns.copy_(pats)
-            self.pattern_log_weights.copy_(gate)
-            self.pattern_counts.copy_(n_s)
-        record_fit(self, result, max_iter, tol, n_iter_no_change)
-        self.e_step_ = e_step
-        return self
+    def _em_diagnose(self, st, params) -> None:
+        if self.e_step == "thesis" and st["obs"].Bz is not None:
+            self._component_log_prob_t(st["obs"], self.e_step, (st["zeros"], params[1], params[2]), centred=True)
+
+    def _em_store(self, st, params) -> None:
+        gate, mu, L = params
+        n_s, N = st["n_s"], st["obs"].X.shape[0]
+        pooled = G.logsumexp(gate + n_s.log().unsqueeze(-1), 0) - math.log(N)  # log sum_s N_s pi_{i|s} / N
+        self.set_parameters(pooled, mu + st["shift"], L)
+        for name, value in (("patterns", st["pats"]), ("pattern_log_weights", gate), ("pattern_counts", n_s)):
+            self._resize(name, value)
+            getattr(self, name).copy_(value)
+        self._remember_frames(st["frames"])
 
     def _allocation(self, pats: Tensor, pattern: Tensor, given) -> list[int]:
-        """Components per demonstrated pattern (``fit``'s ``components_per_pattern``)."""
+        """Components per demonstrated pattern (the constructor's ``components_per_pattern``, checked
+        against the demonstrated patterns)."""
         S, K = pats.shape[0], self.n_components
         keys = [tuple(int(j) for j in torch.nonzero(p).flatten()) for p in pats]
         if given is not None:
-            given = {tuple(int(j) for j in k): int(v) for k, v in dict(given).items()}
             unknown = [k for k in given if k not in keys]
             if unknown or sorted(given) != sorted(keys) or sum(given.values()) != K or min(given.values()) < 1:
                 raise ValueError(f"components_per_pattern: expected >= 1 component for each demonstrated pattern "
