@@ -42,15 +42,52 @@ WIDTH = 0.12
 
 def sample_observation_pattern_situations(n: int, generator: torch.Generator | None = None, spread: float = 1.0,
                                           dtype=torch.float64) -> dict:
-    """Random object poses: dict of ``a_pos (n, 2)``, ``a_angle (n,)``, ``b_pos``, ``b_angle``, drawn as
-    the via-point task's via (A) and goal (B) poses (:func:`.via_points.sample_via_point_situations`)."""
+    """Random object poses, drawn as the via-point task's via (A) and goal (B) poses.
+
+    Parameters
+    ----------
+    n : int
+        Number of situations.
+    generator : torch.Generator or None, default None
+        Random generator (torch's default when None).
+    spread : float, default 1.0
+        Scale of the ranges; ``spread > 1`` extrapolates.
+    dtype : torch.dtype, default torch.float64
+
+    Returns
+    -------
+    dict
+        ``a_pos (n, 2)``, ``a_angle (n,)``, ``b_pos (n, 2)``, ``b_angle (n,)``.
+    """
     s = sample_via_point_situations(n, generator, spread, dtype)
     return {"a_pos": s["via_pos"], "a_angle": s["via_angle"], "b_pos": s["goal_pos"], "b_angle": s["goal_angle"]}
 
 
 def observation_pattern_ground_truth(situations: dict, behaviour: str, n_steps: int = 100, dtype=torch.float64):
-    """Noise-free movements (M, T, 3) of ``behaviour`` and their frames (M, T, P=3) (absent: mask
-    False, NaN pose)."""
+    """Noise-free movements of one behaviour and their frames.
+
+    Parameters
+    ----------
+    situations : dict
+        From :func:`sample_observation_pattern_situations` (first dimension ``M``).
+    behaviour : {"both", "only_a", "only_b", "none"}
+        Which objects are present (module docstring).
+    n_steps : int, default 100
+        Samples ``T``.
+    dtype : torch.dtype, default torch.float64
+
+    Returns
+    -------
+    X : Tensor (M, T, 3)
+        Rows ``[t, x1, x2]``.
+    frames : Frames
+        Batch ``(M, T)``, P = 3 (robot, A, B); an absent object's frame has mask False and a NaN pose.
+
+    Raises
+    ------
+    ValueError
+        If ``behaviour`` is unknown.
+    """
     if behaviour not in BEHAVIOURS:
         raise ValueError(f"behaviour: expected one of {tuple(BEHAVIOURS)}, got {behaviour!r}")
     M = situations["a_pos"].shape[0]
@@ -84,10 +121,32 @@ def observation_pattern_task(
     seed: int = 0,
     dtype=torch.float64,
 ) -> TaskDemos:
-    """Demonstrations of every behaviour in ``behaviours``, ``n_per_behaviour`` each (in that order).
+    """Demonstrations of every behaviour in ``behaviours``, ``n_per_behaviour`` each, in that order.
 
-    Returns :class:`TaskDemos` (X (M T, 3), frames (M T, 3) with mask, lengths, situations with
-    ``behaviour`` (list of M names) and ``mask (M, 3)``).
+    Parameters
+    ----------
+    n_per_behaviour : int, default 4
+        Demonstrations per behaviour.
+    behaviours : tuple of str, default ("both", "only_a", "none")
+        Behaviours demonstrated (keys of ``BEHAVIOURS``).
+    n_steps : int, default 100
+        Samples per demonstration (>= 2).
+    noise : float, default 0.005
+        Standard deviation of white noise on the positions.
+    seed : int, default 0
+        Random seed.
+    dtype : torch.dtype, default torch.float64
+
+    Returns
+    -------
+    TaskDemos
+        ``X (M T, 3)``, frames per datapoint (batch ``(M T,)``, P = 3) with their mask, lengths, and
+        situations with ``behaviour`` (the ``M`` names) and ``mask (M, 3)``.
+
+    Raises
+    ------
+    ValueError
+        If ``n_per_behaviour < 1``, ``n_steps < 2`` or a behaviour is unknown.
     """
     if n_per_behaviour < 1 or n_steps < 2:
         raise ValueError(f"n_per_behaviour, n_steps: must be >= 1 and >= 2, got {n_per_behaviour}, {n_steps}")

@@ -91,24 +91,54 @@ class ManifoldMixture(BaseMixture):
 class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     """Gaussian mixture on a manifold (module docstring).
 
-    Args:
-        n_components: K.
-        manifold: a :class:`~torch_tpgmm.manifolds.Manifold` (``Euclidean(d)``, ``Sphere3()``,
-            ``Product(...)``) or its ``spec``.
-        covariance_type: ``"full"`` or ``"diag"`` (tangent-space covariances).
-        init: ``"kbins"`` (equal time slices of each demonstration, given by ``lengths`` in
-            ``fit``), ``"kmeans"`` (k-means++ and Lloyd, :func:`torch_tpgmm.mixtures.initialisation.kmeans`,
-            on :meth:`Manifold.embed`: the coordinates of ``R^d``, ``vec(q q^T) / sqrt(2)`` of a
-            quaternion), ``"random"``, ``"none"`` (warm start).
-        max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress: EM
-            hyperparameters, as :class:`torch_tpgmm.GMM` (``tol`` on the mean log-likelihood per datapoint).
-        mean_max_iter, mean_tol: the Karcher iterations inside the M-step and GMR
-            (default 100 and ``64 eps``).
-        batch_shape: leading dims of independent models (built by ``from_parameters``, e.g.
-            the per-step products of a task-parameterized model); ``fit`` needs ``()``.
-        dtype, device: of the parameters; ``fit`` moves the module to the data's.
+    Parameters of the module: ``logits (*b, K)``, ``means (*b, K, n)`` (points),
+    ``raw_scale_tril (*b, K, d, d)`` (tangent-space Cholesky factors).
 
-    Parameters: ``logits (*b, K)``, ``means (*b, K, n)`` (points), ``raw_scale_tril (*b, K, d, d)``.
+    Parameters
+    ----------
+    n_components : int
+        K.
+    manifold : Manifold or list
+        ``Euclidean(d)``, ``Sphere3()``, ``Product(...)``, or its ``spec``.
+    covariance_type : {"full", "diag"}, default "full"
+        Tangent-space covariances.
+    init : {"kbins", "kmeans", "random", "none"}, default "kbins"
+        Equal time slices of each demonstration (``lengths`` in ``fit``); k-means++ and Lloyd
+        (:func:`torch_tpgmm.mixtures.initialisation.kmeans`) on :meth:`Manifold.embed` (the
+        coordinates of ``R^d``, ``vec(q q^T) / sqrt(2)`` of a quaternion); random; ``"none"``:
+        warm start from the current parameters.
+    max_iter : int, default 500
+        EM iterations at most (the rules of :mod:`torch_tpgmm.mixtures.em`).
+    tol : float, default 1e-6
+        EM tolerance on the mean log-likelihood per datapoint.
+    reg_covar : float, default 1e-6
+        Added to every covariance after each M-step.
+    n_init : int, default 1
+        EM restarts; the best run is kept.
+    n_iter_no_change : int, default 20
+        Stop when the best log-likelihood has not improved by ``tol`` for this many iterations.
+    keep : {"best", "last"}, default "best"
+        Which EM iterate the fit returns (the rule of :mod:`torch_tpgmm.mixtures.em`).
+    random_state : None, int or torch.Generator, default None
+        The initialiser's randomness.
+    progress : bool, default False
+        Show a progress bar.
+    mean_max_iter : int, default 100
+        Karcher iterations inside the M-step and GMR.
+    mean_tol : float or None, default None
+        Their stopping threshold (default ``64 eps``).
+    batch_shape : sequence of int, default ()
+        Leading dimensions of independent models (built by ``from_parameters``, e.g. the
+        per-step products of a task-parameterized model); ``fit`` needs ``()``.
+    dtype : torch.dtype or None, default None
+        Of the parameters (torch's default when None).
+    device : torch.device or None, default None
+        Of the parameters; ``fit`` moves the module to the data's.
+
+    Raises
+    ------
+    ValueError
+        Naming the argument, on an invalid hyperparameter.
     """
 
     _structural_params = ("n_components", "manifold", "batch_shape")
@@ -136,8 +166,30 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     @classmethod
     def from_parameters(cls, manifold, weights: Tensor, means: Tensor, covariances: Tensor, **hyperparameters
                         ) -> "RiemannianGMM":
-        """From ``weights (*b, K)``, ``means (*b, K, n)`` (points of ``manifold``) and tangent
-        ``covariances (*b, K, d, d)``; ``ValueError`` naming the argument on bad input."""
+        """A model from its parameters.
+
+        Parameters
+        ----------
+        manifold : Manifold or list
+            The manifold, or its spec.
+        weights : Tensor (*b, K)
+            Mixture weights.
+        means : Tensor (*b, K, n)
+            Component means (points of ``manifold``).
+        covariances : Tensor (*b, K, d, d)
+            Tangent-space covariances.
+        **hyperparameters
+            Constructor arguments.
+
+        Returns
+        -------
+        RiemannianGMM
+
+        Raises
+        ------
+        ValueError
+            Naming the argument, on bad shapes or values.
+        """
         manifold = from_spec(manifold)
         weights, means, covariances = check_parameters(weights, means, covariances)
         if means.dim() < 2:
@@ -162,25 +214,76 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         return X
 
     def component_log_prob(self, X: Tensor) -> Tensor:
-        """``log pi_k + log N_M(x_n | mu_k, Sigma_k)``: X (*b, N, n) -> (*b, N, K)."""
+        """``log pi_k + log N_M(x_n | mu_k, Sigma_k)``.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, n)
+            Points of the manifold.
+
+        Returns
+        -------
+        Tensor (*b, N, K)
+        """
         self._check_fitted("log_prob")
         X = self._check(X)
         return self.log_weights.unsqueeze(-2) + MG.component_log_prob(self._manifold, X, self.means, self.scale_tril)
 
     def log_prob(self, X: Tensor) -> Tensor:
-        """Log-density of each row: X (*b, N, n) -> (*b, N)."""
+        """Log-density of each row.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, n)
+            Points of the manifold.
+
+        Returns
+        -------
+        Tensor (*b, N)
+        """
         return G.logsumexp(self.component_log_prob(X), -1)
 
     def forward(self, X: Tensor) -> Tensor:
-        """:meth:`log_prob`."""
+        """:meth:`log_prob`: the log-density of each row.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, n)
+            Points of the manifold.
+
+        Returns
+        -------
+        Tensor (*b, N)
+        """
         return self.log_prob(X)
 
     def score(self, X: Tensor):
-        """Mean log-likelihood per datapoint: a float (one model), a detached (*b,) tensor (a batch)."""
+        """Mean log-likelihood per datapoint.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, n)
+            Points.
+
+        Returns
+        -------
+        float or Tensor (*b,)
+            A Python float for one model, a detached tensor for a batch of models.
+        """
         return scores(self.log_prob(X).mean(-1))
 
     def predict_proba(self, X: Tensor) -> Tensor:
-        """Responsibilities ``gamma_nk``: X (*b, N, n) -> (*b, N, K)."""
+        """Responsibilities ``gamma_nk``.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, n)
+            Points of the manifold.
+
+        Returns
+        -------
+        Tensor (*b, N, K)
+        """
         return G.softmax(self.component_log_prob(X), -1)
 
     @property
@@ -192,7 +295,18 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         return K - 1 + K * d + K * cov
 
     def bic(self, X: Tensor):
-        """``-2 N score + n_parameters log N`` (lower is better): a float (one model)."""
+        """Bayesian information criterion ``-2 N score + n_parameters log N`` (lower is better).
+
+        Parameters
+        ----------
+        X : Tensor (N, n)
+            Points.
+
+        Returns
+        -------
+        float
+            (a detached tensor (*b,) for a batch of models)
+        """
         N = self._check(X).shape[-2]
         return -2 * N * self.score(X) + self.n_parameters * math.log(N)
 
@@ -223,11 +337,26 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, generator=generator)
 
     def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> "RiemannianGMM":
-        """Fit by EM (module docstring). X (N, n) points of the manifold; ``lengths``: the
-        demonstrations' lengths for ``init="kbins"`` (one demonstration if None). Returns self.
+        """Fit by EM (module docstring).
 
-        Sets ``n_iter_``, ``converged_``, ``log_likelihood_history_`` ((n_iter_ + 1,)),
+        Sets ``n_iter_``, ``converged_``, ``log_likelihood_history_`` (``(n_iter_ + 1,)``),
         ``best_log_likelihood_``, ``lower_bound_`` (the rules of :mod:`torch_tpgmm.mixtures.em`).
+
+        Parameters
+        ----------
+        X : Tensor (N, n)
+            Points of the manifold.
+        lengths : sequence of int or None, default None
+            Demonstration lengths for ``init="kbins"`` (one demonstration when None).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming the argument: points off the manifold, a batched model, fewer points than K, ...
         """
         if self.batch_shape:
             raise ValueError("batch_shape: fit needs a model with batch_shape == (); build one model per data set")
@@ -267,8 +396,24 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     # ------------------------------------------------------------------ sampling, GMR
     @torch.no_grad()
     def sample(self, n: int, *, random_state=None) -> Tensor:
-        """``n`` draws (one model): component by the priors, then ``Exp_mu(L eps)``: (n, n_ambient).
-        ``random_state``: None, an int or a ``torch.Generator``."""
+        """``n`` draws of one model: a component by the priors, then ``Exp_mu(L eps)``.
+
+        Parameters
+        ----------
+        n : int
+            Number of draws.
+        random_state : None, int or torch.Generator, default None
+            The randomness of the draws.
+
+        Returns
+        -------
+        Tensor (n, n_ambient)
+
+        Raises
+        ------
+        ValueError
+            For a batched model, or ``n`` not a positive int.
+        """
         self._check_fitted("sample")
         generator = as_generator(check_random_state(random_state))
         if self.batch_shape:
@@ -285,13 +430,30 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
                 return_weights: bool = False):
         """GMR on the manifold (:func:`torch_tpgmm.manifolds.gaussian.gmr`): ``p(x_O | x_I)``.
 
-        x_in (T, n_I) points of the input coordinates (``input_dims``: ambient indices; a
-        quaternion's four together) -> mean (T, n_O) points of the output coordinates,
-        covariance (T, d_O, d_O) in the tangent space at them (and the weights (T, K) with
-        ``return_weights``). With ``batch_shape`` the models broadcast with x_in's leading
-        dims. ``covariance``, the output covariance estimator: ``"moment_matching"`` (default),
-        ``"weighted"``, ``"weighted_squared"``. (No extrapolation warning: ranges of ambient
-        coordinates say little on a curved manifold.)
+        With ``batch_shape`` the models broadcast with ``x_in``'s leading dimensions. No
+        extrapolation warning: ranges of ambient coordinates say little on a curved manifold.
+
+        Parameters
+        ----------
+        x_in : Tensor (T, n_I)
+            Points of the input coordinates.
+        input_dims : sequence of int
+            Ambient indices of the inputs (a quaternion's four together).
+        output_dims : sequence of int
+            Ambient indices of the outputs.
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator (see :func:`~torch_tpgmm.manifolds.gaussian.gmr`).
+        return_weights : bool, default False
+            Also return the GMR weights.
+
+        Returns
+        -------
+        mean : Tensor (T, n_O)
+            Points of the output coordinates.
+        covariance : Tensor (T, d_O, d_O)
+            In the tangent space at them.
+        weights : Tensor (T, K)
+            Only with ``return_weights``.
         """
         self._check_fitted("regress")
         check_covariance(covariance)
@@ -311,5 +473,11 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         return tuple(t.clone() for t in out)
 
     def extra_repr(self) -> str:
+        """The structure, for ``repr``.
+
+        Returns
+        -------
+        str
+        """
         b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
         return f"n_components={self.n_components}, manifold={self._manifold!r}{b}"
