@@ -87,10 +87,21 @@ class Estimator(PersistentModel):
 
     # ------------------------------------------------------------------ the estimator API
     def get_params(self, deep: bool = True) -> dict:
-        """The constructor's arguments as a dict: the hyperparameters as stored, ``dtype`` and
-        ``device`` of the current parameters. ``type(m)(**m.get_params())`` builds an unfitted
-        model with the same hyperparameters. ``deep`` is accepted for scikit-learn's signature
-        (no hyperparameter is itself an estimator)."""
+        """The constructor's arguments as a dict.
+
+        ``type(m)(**m.get_params())`` builds an unfitted model with the same hyperparameters
+        (scikit-learn's ``clone``).
+
+        Parameters
+        ----------
+        deep : bool, default True
+            Accepted for scikit-learn's signature (no hyperparameter is itself an estimator).
+
+        Returns
+        -------
+        dict
+            The hyperparameters as stored; ``dtype`` and ``device`` of the current parameters.
+        """
         out = {k: getattr(self, self._param_attributes.get(k, k)) for k in self._param_names() if k not in _PLACEMENT}
         names = self._param_names()
         if "dtype" in names:
@@ -106,6 +117,20 @@ class Estimator(PersistentModel):
         leaves the model bit-identical). A change of a structural argument (``_structural_params``)
         rebuilds the parameters and un-fits the model; ``dtype`` / ``device`` move it; any other
         change keeps the fitted parameters and takes effect at the next ``fit``.
+
+        Parameters
+        ----------
+        **params
+            Constructor arguments by name.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming the argument: an unknown name or an invalid value.
         """
         if not params:
             return self

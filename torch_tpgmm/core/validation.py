@@ -573,21 +573,75 @@ def check_parameters(weights, means, covariances) -> tuple[Tensor, Tensor, Tenso
 
 
 def check_batch_shape(value, name: str = "batch_shape") -> torch.Size:
-    """Leading dims of independent models: a sequence of ints >= 1 (a ``torch.Size``)."""
+    """Leading dims of independent models: a sequence of ints >= 1.
+
+    Parameters
+    ----------
+    value : sequence of int
+        The dims.
+    name : str, default "batch_shape"
+        The argument's name, for the message.
+
+    Returns
+    -------
+    torch.Size
+
+    Raises
+    ------
+    ArgumentTypeError
+        (a ``ValueError``) for anything but a sequence of ints >= 1.
+    """
     if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
         raise ArgumentTypeError(f"{name}: expected a sequence of ints, got {value!r}")
     return torch.Size(check_int(v, name) for v in value)
 
 
 def check_choice(value, name: str, choices: Sequence[str]) -> str:
-    """``value`` must be one of ``choices`` (strings): ``ValueError`` naming the argument and the choices."""
+    """``value`` must be one of ``choices``.
+
+    Parameters
+    ----------
+    value : str
+        The value given.
+    name : str
+        The argument's name, for the message.
+    choices : sequence of str
+        The valid values.
+
+    Returns
+    -------
+    str
+        ``value``.
+
+    Raises
+    ------
+    ValueError
+        Naming the argument and the choices.
+    """
     if not isinstance(value, str) or value not in choices:
         raise ValueError(f"{name}: expected one of {tuple(choices)}, got {value!r}")
     return value
 
 
 def check_bool(value, name: str) -> bool:
-    """``value`` as a bool (``bool`` or numpy bool; not 0/1 ints, which are usually a mistake)."""
+    """``value`` as a bool (``bool`` or numpy bool; not 0/1 ints, which are usually a mistake).
+
+    Parameters
+    ----------
+    value : bool
+        The value given.
+    name : str
+        The argument's name, for the message.
+
+    Returns
+    -------
+    bool
+
+    Raises
+    ------
+    ArgumentTypeError
+        (a ``ValueError``) for anything but a bool.
+    """
     try:
         import numpy as np
 
@@ -608,7 +662,22 @@ def check_random_state(value, name: str = "random_state"):
       (e.g. every ``fit``) draws the same numbers;
     - a ``torch.Generator``: used as it is, its state advances with every draw.
 
-    Returns the value (an int as a Python int); anything else is a ``ValueError`` naming the argument.
+    Parameters
+    ----------
+    value : None, int or torch.Generator
+        The value given.
+    name : str, default "random_state"
+        The argument's name, for the message.
+
+    Returns
+    -------
+    None, int or torch.Generator
+        The value (an int as a Python int).
+
+    Raises
+    ------
+    ArgumentTypeError
+        (a ``ValueError``) naming the argument, for anything else.
     """
     if value is None or isinstance(value, torch.Generator):
         return value
@@ -619,16 +688,31 @@ def check_random_state(value, name: str = "random_state"):
 
 
 def as_generator(random_state) -> torch.Generator | None:
-    """The ``torch.Generator`` of a checked ``random_state`` (:func:`check_random_state`): None
-    for the global generator, a freshly seeded one for an int, the generator itself."""
+    """The ``torch.Generator`` of a checked ``random_state`` (:func:`check_random_state`).
+
+    Parameters
+    ----------
+    random_state : None, int or torch.Generator
+        A checked value.
+
+    Returns
+    -------
+    torch.Generator or None
+        None for the global generator, a freshly seeded one for an int, the generator itself.
+    """
     if random_state is None or isinstance(random_state, torch.Generator):
         return random_state
     return torch.Generator().manual_seed(int(random_state))
 
 
 def outside_stacklevel() -> int:
-    """``stacklevel`` (counted from the caller of this function) of the first frame outside the
-    package: a warning then points at the user's call, whatever wraps it inside the library."""
+    """The ``stacklevel`` of the first frame outside the package (counted from the caller of this
+    function): a warning then points at the user's call, whatever wraps it inside the library.
+
+    Returns
+    -------
+    int
+    """
     import os
     import sys
 

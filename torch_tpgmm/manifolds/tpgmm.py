@@ -528,8 +528,8 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
             Ambient indices of the inputs.
         output_dims : sequence of int
             Ambient indices of the outputs.
-        covariance_type : {"moment", "weighted", "weighted_squared"}, default "moment"
-            The output covariance.
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator.
         return_weights : bool, default False
             Also return the GMR weights.
 
