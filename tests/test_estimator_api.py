@@ -67,6 +67,7 @@ def _fitted_models():
         ("GMM", tg.GMM(3, 3, max_iter=30).fit(X, lengths=L), (X,), dict(lengths=L)),
         ("WrappedGMM", tg.WrappedGMM(3, 2, [2 * math.pi, 0.0], max_iter=30).fit(Xw), (Xw,), {}),
         ("TPGMM", tg.TPGMM(3, 2, 3, max_iter=30).fit(X, fr, lengths=L), (X, fr), dict(lengths=L)),
+        ("PatternTPGMM", tg.PatternTPGMM(3, 2, 3, max_iter=30).fit(X, fr, lengths=L), (X, fr), dict(lengths=L)),
         ("HMM", HMM(3, 3, max_iter=20).fit(X, lengths=L), (X,), dict(lengths=L)),
         ("PGMM", PGMM(3, 2, 3, max_iter=20).fit(X, fr, lengths=L), (X, fr), dict(lengths=L)),
         ("ParametricHMM", ParametricHMM(3, 2, 3, max_iter=20).fit(X, fr, lengths=L), (X, fr), dict(lengths=L)),
@@ -160,7 +161,8 @@ def test_failed_em_leaves_the_model_as_it_was():
 
 
 @pytest.mark.parametrize("cls,args", [
-    (tg.GMM, (2, 2)), (tg.WrappedGMM, (2, 2, [1.0, 0.0])), (tg.TPGMM, (2, 1, 2)), (HMM, (2, 2)),
+    (tg.GMM, (2, 2)), (tg.WrappedGMM, (2, 2, [1.0, 0.0])), (tg.TPGMM, (2, 1, 2)), (tg.PatternTPGMM, (2, 1, 2)),
+    (HMM, (2, 2)),
     (PGMM, (2, 1, 2)), (ParametricHMM, (2, 1, 2)), (StyleHMM, (2, 1, 2)), (MultiStreamGMR, (2, 1, 2)),
     (GPRTrajectoryDatabase, (2, 1, 2)), (ParametricDMP, (1, 2)), (DMPGPR, (1, 2)), (tg.DMP, (2, 3)),
     (tg.RiemannianGMM, (2, tg.manifolds.Euclidean(2))), (tg.RiemannianTPGMM, (2, 1, tg.manifolds.Euclidean(2))),
@@ -248,7 +250,7 @@ def _extrapolation_cases(fitted):
     for name, m, _, _ in fitted:
         if name in ("GMM", "HMM"):
             cases.append((name, lambda m=m: m.regress(t_in, [0], [1, 2]), lambda m=m: m.regress(t_out, [0], [1, 2])))
-        elif name in ("TPGMM", "PGMM", "ParametricHMM", "StyleHMM", "MultiStreamGMR"):
+        elif name in ("TPGMM", "PatternTPGMM", "PGMM", "ParametricHMM", "StyleHMM", "MultiStreamGMR"):
             cases.append((name, lambda m=m: m.regress(t_in, fr[:40], [0], [1, 2]),
                           lambda m=m: m.regress(t_out, fr[:40], [0], [1, 2])))
         elif name == "GPRTrajectoryDatabase":
@@ -259,8 +261,8 @@ def _extrapolation_cases(fitted):
 
 def test_regress_outside_the_demonstrated_range_warns_once_per_call(fitted):
     cases = _extrapolation_cases(fitted)
-    assert {c[0] for c in cases} == {"GMM", "HMM", "TPGMM", "PGMM", "ParametricHMM", "StyleHMM", "MultiStreamGMR",
-                                     "GPRTrajectoryDatabase"}
+    assert {c[0] for c in cases} == {"GMM", "HMM", "TPGMM", "PatternTPGMM", "PGMM", "ParametricHMM", "StyleHMM",
+                                     "MultiStreamGMR", "GPRTrajectoryDatabase"}
     for name, inside, outside in cases:
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")

@@ -184,7 +184,7 @@ def test_every_estimator_takes_hyperparameters_in_the_constructor_and_data_in_fi
     estimators = _estimators()
     for must in ("GMM", "WrappedGMM", "TPGMM", "HMM", "PGMM", "ParametricHMM", "StyleHMM", "MultiStreamGMR",
                  "GPRTrajectoryDatabase", "ParametricDMP", "DMPGPR", "DMP", "RiemannianGMM", "RiemannianTPGMM",
-                 "PhaseTPGMM"):
+                 "PhaseTPGMM", "PatternTPGMM"):
         assert must in estimators, must
     for name, cls in estimators.items():
         fit = inspect.signature(cls.fit).parameters
@@ -205,7 +205,8 @@ def test_every_estimator_takes_hyperparameters_in_the_constructor_and_data_in_fi
     lambda: tg.TPGMM(3, 2, 3, e_step="tensor", keep="last"), lambda: tg.DMP(2, 5, forcing="gmr2", max_iter=30),
     lambda: MultiStreamGMR([2, 3], 2, 3, temporal=False), lambda: GPRTrajectoryDatabase(2, 2, 3, gp_steps=3),
     lambda: DMPGPR(2, 3, n_basis=6), lambda: ParametricDMP(2, 3, energy=0.8),
-    lambda: tg.RiemannianGMM(2, tg.manifolds.Sphere3(), mean_max_iter=7)])
+    lambda: tg.RiemannianGMM(2, tg.manifolds.Sphere3(), mean_max_iter=7),
+    lambda: tg.PatternTPGMM(4, 2, 3, pattern_prior=2.0, components_per_pattern={(0, 1): 3, (0,): 1}, keep="last")])
 def test_get_params_round_trip(make):
     m = make()
     p = m.get_params()
