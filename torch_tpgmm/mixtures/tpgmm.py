@@ -687,7 +687,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         i, o = G.split_dims(input_dims, output_dims, self.n_features)
         if x_in.shape[-1] != len(i):
             raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
-        check_extrapolation(x_in, getattr(self, "data_range_", None), i, "TPGMM.regress")
+        check_extrapolation(x_in, getattr(self, "data_range_", None), i, f"{type(self).__name__}.regress")
         T = frames.batch_shape
         if not T or tuple(T) == tuple(x_in.shape[:-1]):
             ok = True
