@@ -314,6 +314,22 @@ def load_mat_demos(fixtures_dir: Path, relpath: str, field: str = "Data0"):
     return torch.from_numpy(np.concatenate(demos)), [d.shape[0] for d in demos]
 
 
+def load_data2(fixtures_dir: Path):
+    """``tpgmm-v1.1/Data2.mat``, the v1.1 release's moving-frames data: X (800, 3) (time, virtual
+    attractor), frames per time step A (800, 2, 3, 3), b (800, 2, 3), lengths [200] * 4."""
+    import scipy.io
+
+    s = scipy.io.loadmat(str(fixtures_dir / "tpgmm-v1.1" / "Data2.mat"))["s"][0]
+    X, A, b = [], [], []
+    for m in range(len(s)):
+        X.append(np.asarray(s[m]["Data"], dtype=np.float64).T)
+        p = s[m]["p"]  # (P, T)
+        A.append(np.stack([[p[j, t]["A"] for j in range(p.shape[0])] for t in range(p.shape[1])]))
+        b.append(np.stack([[p[j, t]["b"][:, 0] for j in range(p.shape[0])] for t in range(p.shape[1])]))
+    return (torch.from_numpy(np.concatenate(X)), torch.from_numpy(np.concatenate(A).astype(np.float64)),
+            torch.from_numpy(np.concatenate(b).astype(np.float64)), [x.shape[0] for x in X])
+
+
 def load_data02(fixtures_dir: Path):
     """PbDlib Data02: X (800, 3) rows (t, x1, x2), per-demo frames A (4, 2, 3, 3), b (4, 2, 3),
     lengths [200]*4, and the file's projected ``Data`` (3, 2, 800)."""

@@ -1,5 +1,5 @@
 """Which iterate EM returns (``keep``), against independent NumPy transcriptions of the thesis's
-releases' EM (tests/release_reference.py) on the releases' own data.
+releases' EM (tests/reference/releases.py) on the releases' own data.
 
 - The releases return their last iterate. From the release's start (its time-based k-bins), the
   thesis E-step's EM on the v1.1 release's moving-frames data (``Data2.mat``) and on the Ch. 4
@@ -25,8 +25,8 @@ import pytest
 import torch
 
 import torch_tpgmm as tg
-import release_reference as R
-from conftest import DATA_DIR
+from helpers import DATA_DIR, load_data02, load_data2, load_missing_frames
+from reference import releases as R
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 REG = 1e-8  # PbDlib's diagRegularizationFactor of its EM (EM_tensorGMM) and pbdlib-python's default reg
@@ -47,9 +47,10 @@ def _fit_from(start, X, frames, n_iter, keep, e_step="thesis", lengths=None):
 
 
 def _cases():
-    X, A, b, L = R.load_data2(DATA_DIR)
+    X, A, b, L = (t.numpy() if torch.is_tensor(t) else t for t in load_data2(DATA_DIR))
     yield "Data2 (v1.1 release, moving frames)", X, A, b, None, L
-    X, A, b, L = R.load_missing_frames(DATA_DIR)
+    X, frames, L, _ = load_missing_frames(DATA_DIR)  # frames per demonstration: one set per datapoint here
+    X, A, b = X.numpy(), np.repeat(frames.A.numpy(), L, 0), np.repeat(frames.b.numpy(), L, 0)
     mask = np.ones((len(X), 4), dtype=bool)
     T = L[0]
     mask[0:T, 2] = mask[T:2 * T, 2] = mask[3 * T:4 * T, 3] = False  # a via frame hidden in 2 demos, another in 1
@@ -88,7 +89,7 @@ def test_thesis_e_step_last_iterate_equals_the_release(case):
 
 def test_tensor_e_step_drift_is_not_traded_for_another_model():
     """Data02, K = 3, PbDlib's tensor E-step, 30 iterations from pbdlib-python's k-bins start."""
-    X, A, b, L = R.load_data02(DATA_DIR)
+    X, A, b, L, _ = (t.numpy() if torch.is_tensor(t) else t for t in load_data02(DATA_DIR))
     Ap, bp = np.repeat(A, L, 0), np.repeat(b, L, 0)
     Z = R.local_data(X, Ap, bp)
     start = R.kbins_start(Z, L, 3, REG)

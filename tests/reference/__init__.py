@@ -13,4 +13,6 @@ them compares two independent readings of the same equations.
   frame importance.
 - :mod:`reference.manifolds`: quaternion algebra, parallel transport on S^3, linear
   quadratic tracking as one KKT system.
+- :mod:`reference.releases`: the EM of the thesis's code releases (their time-based start,
+  pbdlib-python's k-bins start, both E-steps, their stopping rule).
 """

@@ -1,4 +1,5 @@
-"""NumPy transcription of the EM of the thesis's code releases, the reference of tests/test_keep_rule.py.
+"""NumPy transcription of the EM of the thesis's code releases, the reference of tests/test_keep_rule.py
+(the releases' data: the loaders of tests/helpers.py).
 
 Written from the thesis's equations and the releases' documented procedure, not from the
 library's code (no torch here):
@@ -123,52 +124,3 @@ def em(X, A, b, start, n_iter, reg, e_step="thesis", mask=None, stop=None):
             break
         params = m_step(Z, np.exp(lp - ll[:, None]), reg, mask)
     return params, history
-
-
-# ---------------------------------------------------------------------- the releases' data (tests/data)
-def load_data2(data_dir):
-    """``tpgmm-v1.1/Data2.mat``, the v1.1 release's moving-frames data: X (800, 3) (time, virtual
-    attractor), frames per time step A (800, 2, 3, 3), b (800, 2, 3), lengths [200] * 4."""
-    import scipy.io
-
-    s = scipy.io.loadmat(str(data_dir / "tpgmm-v1.1" / "Data2.mat"))["s"][0]
-    X, A, b = [], [], []
-    for m in range(len(s)):
-        X.append(np.asarray(s[m]["Data"], dtype=np.float64).T)
-        p = s[m]["p"]  # (P, T)
-        A.append(np.stack([[p[j, t]["A"] for j in range(p.shape[0])] for t in range(p.shape[1])]))
-        b.append(np.stack([[p[j, t]["b"][:, 0] for j in range(p.shape[0])] for t in range(p.shape[1])]))
-    return np.concatenate(X), np.concatenate(A).astype(np.float64), np.concatenate(b).astype(np.float64), \
-        [x.shape[0] for x in X]
-
-
-def load_missing_frames(data_dir):
-    """``tpgmm-missing-frames/task_param_data.mat``, the Ch. 4 release's via-point data: X (500, 3),
-    frames per datapoint A (500, 4, 3, 3), b (500, 4, 3) (static within each demonstration), lengths."""
-    import scipy.io
-
-    s = scipy.io.loadmat(str(data_dir / "tpgmm-missing-frames" / "task_param_data.mat"))["s"][0]
-    X, A, b = [], [], []
-    for m in range(s.shape[0]):
-        x = np.asarray(s[m]["Data"], dtype=np.float64).T
-        p = s[m]["p"]
-        X.append(x)
-        A.append(np.repeat(np.stack([p[j, 0]["A"] for j in range(p.shape[0])])[None], len(x), 0))
-        b.append(np.repeat(np.stack([p[j, 0]["b"][:, 0] for j in range(p.shape[0])])[None], len(x), 0))
-    return np.concatenate(X), np.concatenate(A).astype(np.float64), np.concatenate(b).astype(np.float64), \
-        [x.shape[0] for x in X]
-
-
-def load_data02(data_dir):
-    """PbDlib's ``Data02.mat``: X (800, 3) rows (t, x1, x2), frames per demonstration A (4, 2, 3, 3),
-    b (4, 2, 3), lengths [200] * 4."""
-    import scipy.io
-
-    s = scipy.io.loadmat(str(data_dir / "pbdlib-matlab" / "Data02.mat"))["s"][0]
-    X, A, b = [], [], []
-    for m in range(s.shape[0]):
-        X.append(np.asarray(s[m]["Data0"], dtype=np.float64).T)
-        p = s[m]["p"]
-        A.append(np.stack([p[0, j]["A"] for j in range(p.shape[1])]))
-        b.append(np.stack([p[0, j]["b"][:, 0] for j in range(p.shape[1])]))
-    return np.concatenate(X), np.stack(A).astype(np.float64), np.stack(b).astype(np.float64), [x.shape[0] for x in X]
