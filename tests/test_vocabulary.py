@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,8 +10,7 @@ import torch
 import torch_tpgmm as tg
 from torch_tpgmm.baselines import DMPGPR, GPRTrajectoryDatabase, MultiStreamGMR, ParametricDMP
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_baselines_multistream import _demos  # noqa: E402
+from helpers import two_frame_demos
 
 pytestmark = [pytest.mark.usefixtures("single_thread"),
               pytest.mark.filterwarnings("ignore::torch_tpgmm.exceptions.ConvergenceWarning")]
@@ -26,7 +23,7 @@ def test_lengths_is_keyword_only(cls):
 
 
 def test_positional_lengths_is_a_type_error():
-    X, frames, lengths, t = _demos(M=3, T=30)
+    X, frames, lengths, t = two_frame_demos(M=3, T=30)
     with pytest.raises(TypeError, match="positional"):
         MultiStreamGMR(3, 2, 3).fit(X, frames, lengths)
     with pytest.raises(TypeError, match="positional"):
@@ -44,10 +41,13 @@ def test_frames_n_features():
 
 # ---------------------------------------------------------------------- lengths, keyword-only everywhere
 #: public functions whose subject is the lengths themselves (the first argument); OWNED_ELSEWHERE
-#: would list public functions of modules still being aligned (none left)
+#: lists public functions of modules still being aligned: the two classmethods below take
+#: ``lengths`` positionally (found when this test began to cover classmethods; package code
+#: outside this branch's remit). Remove them from the set once their ``lengths`` is keyword-only.
 LENGTHS_AS_SUBJECT = {"torch_tpgmm.core.validation.check_lengths", "torch_tpgmm.mixtures.initialisation.demo_index",
                       "torch_tpgmm.mixtures.frames.Frames.repeat_interleave"}
-OWNED_ELSEWHERE: set = set()
+OWNED_ELSEWHERE: set = {"torch_tpgmm.dynamics.spring_damper.SpringDamperSystem.from_demonstrations",
+                        "torch_tpgmm.dynamics.bimanual.BimanualSystem.from_demonstrations"}
 
 
 def _public_callables():
@@ -65,6 +65,8 @@ def _public_callables():
                 yield f"{mod.__name__}.{name}", obj
             elif inspect.isclass(obj):
                 for an, a in vars(obj).items():
+                    if isinstance(a, (classmethod, staticmethod)):  # e.g. SpringDamperSystem.from_demonstrations
+                        a = a.__func__
                     if not an.startswith("_") and inspect.isfunction(a):
                         yield f"{mod.__name__}.{name}.{an}", a
 
@@ -76,9 +78,10 @@ def test_every_public_lengths_argument_is_keyword_only():
         if p is None:
             continue
         seen.append(qualname)
-        if p.kind is not inspect.Parameter.KEYWORD_ONLY and qualname not in LENGTHS_AS_SUBJECT | OWNED_ELSEWHERE:
+        if p.kind is not inspect.Parameter.KEYWORD_ONLY and qualname not in LENGTHS_AS_SUBJECT:
             positional.append(qualname)
-    assert not positional, positional
+    assert not set(positional) - OWNED_ELSEWHERE, sorted(set(positional) - OWNED_ELSEWHERE)
+    assert OWNED_ELSEWHERE <= set(positional), f"keyword-only now: drop {sorted(OWNED_ELSEWHERE - set(positional))}"
     for must in ("torch_tpgmm.mixtures.gmm.GMM.fit", "torch_tpgmm.mixtures.wrapped.WrappedGMM.fit", "torch_tpgmm.mixtures.tpgmm.TPGMM.fit",
                  "torch_tpgmm.baselines.hmm.HMM.fit", "torch_tpgmm.baselines.hmm.HMM.score",
                  "torch_tpgmm.baselines.pgmm.PGMM.fit", "torch_tpgmm.baselines.style_hmm.StyleHMM.fit",
@@ -126,7 +129,7 @@ def _frames_for(X):
 # ---------------------------------------------------------------------- rollout, forcing_weights
 @pytest.mark.parametrize("cls", [ParametricDMP, DMPGPR])
 def test_dmp_baselines_rollout(cls):
-    X, frames, lengths, t = _demos(M=3, T=30)
+    X, frames, lengths, t = two_frame_demos(M=3, T=30)
     dt = float(t[1] - t[0])
     m = cls(2, 3).fit(X, frames, lengths=lengths, dt=dt)
     y = m.rollout(frames[0], 30, dt)
