@@ -19,9 +19,10 @@ PyBullet by virtual spring-damper systems (3.15) whose attractor and stiffness c
 TP-GMR (3.8)-(3.9); each hand's candidate frames are the torso, a box moving along an
 S-shaped path, and the **other hand** (3.16)-(3.19), `A = blockdiag(1, R_other)`,
 `b = (0, x_other)`: learned with the demonstrated rotations; in reproduction the frame is at the
-other hand's current position with the rotation it had in the demonstrations at that step (its
-executed rotation makes the common motion of both hands unstable on this 4-DOF arm, see
-`docs/humanoid.md`). The legs are drawn, the base is fixed (no balance). Task-space impedance
+other hand's current position with the rotation it had in the demonstrations at that step (with
+its executed rotation, (3.17)/(3.19) read literally, the reproduction is stable when each arm's
+redundant joint holds the demonstrated hand orientation, `posture="orientation"`, and diverges with
+the null space on the joint posture: `docs/humanoid.md`). The legs are drawn, the base is fixed (no balance). Task-space impedance
 of each arm through its Jacobian plus gravity compensation realises the motion
 (`torch_tpgmm.tasks.humanoid_control`). The demonstrations are scripted teachers that drag
 the gravity-compensated arms; they are recorded through the forward kinematics of the
