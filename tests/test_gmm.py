@@ -350,7 +350,8 @@ def test_batched_log_prob_gmr_and_sample_shapes():
     assert gmm.log_prob(data).shape == (2, 2, 60)
     assert gmm.sample(7).shape == (2, 2, 7, 3)
     x = torch.linspace(-1, 1, 9, dtype=torch.float64)[:, None]
-    mean, cov = gmm.regress(x, [0], [1, 2])
+    with pytest.warns(tg.ExtrapolationWarning):  # x in [-1, 1] leaves some member's data range
+        mean, cov = gmm.regress(x, [0], [1, 2])
     assert mean.shape == (2, 2, 9, 2) and cov.shape == (2, 2, 9, 2, 2)
 
 

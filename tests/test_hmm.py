@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from torch_tpgmm.baselines import HMM
+from torch_tpgmm.exceptions import ExtrapolationWarning
 
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -159,7 +160,8 @@ def test_no_nan_with_far_away_inputs():
     true = _true_left_right()
     X, _ = true.sample(5, 40, random_state=torch.Generator().manual_seed(5))
     model = HMM(4, 2).fit(X)
-    m, c = model.regress(torch.full((10, 1), 1e3, dtype=torch.float64), [0], [1])
+    with pytest.warns(ExtrapolationWarning, match="HMM.regress"):
+        m, c = model.regress(torch.full((10, 1), 1e3, dtype=torch.float64), [0], [1])
     assert torch.isfinite(m).all() and torch.isfinite(c).all()
 
 

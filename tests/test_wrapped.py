@@ -81,7 +81,8 @@ def test_no_periodic_dimension_is_plain_gmm():
     torch.testing.assert_close(w.means, p.means, atol=1e-9, rtol=1e-9)
     torch.testing.assert_close(w.covariances, p.covariances, atol=1e-9, rtol=1e-9)
     q = torch.linspace(-1, 7, 50, dtype=DT64)[:, None]
-    torch.testing.assert_close(w.regress(q, [0], [1])[0], p.regress(q, [0], [1])[0], atol=1e-9, rtol=1e-9)
+    with pytest.warns(tg.ExtrapolationWarning):  # q reaches beyond the data on both sides (both models say so)
+        torch.testing.assert_close(w.regress(q, [0], [1])[0], p.regress(q, [0], [1])[0], atol=1e-9, rtol=1e-9)
 
 
 def test_wrapped_density_normalised_on_the_circle():

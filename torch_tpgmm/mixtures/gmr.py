@@ -60,9 +60,11 @@ def check_extrapolation(x_in: Tensor, data_range: Tensor | None, input_dims, who
     ``+-inf`` entries: never outside, e.g. a periodic dimension), ``input_dims`` the Di feature
     indices of x_in. A query entry ``x`` of dimension ``d`` is outside when
     ``x < min_d - m w_d`` or ``x > max_d + m w_d`` with ``w_d = max_d - min_d`` and ``m =``
-    :data:`EXTRAPOLATION_MARGIN`; ``who`` names the method in the message.
+    :data:`EXTRAPOLATION_MARGIN`; ``who`` names the method in the message. A query with NaN or Inf
+    is not judged here: the caller's validation refuses it, and a warning before that error would
+    only add noise.
     """
-    if data_range is None:
+    if data_range is None or not bool(torch.isfinite(x_in.detach()).all()):
         return
     idx = list(input_dims)
     lo, hi = data_range[..., 0, idx], data_range[..., 1, idx]  # (*b, Di)
