@@ -20,7 +20,6 @@ float32 against float64, :func:`float32_tolerance`) are justified where they are
 from __future__ import annotations
 
 import contextlib
-import inspect
 import math
 import warnings
 from pathlib import Path
@@ -110,22 +109,9 @@ def _np(t):
 
 
 # ====================================================================== fit wrappers
-def _route(cls, hyper: dict) -> tuple[dict, dict]:
-    """Split hyperparameters into the constructor's and ``fit``'s keywords."""
-    ctor_params = inspect.signature(cls.__init__).parameters
-    fit_params = inspect.signature(cls.fit).parameters
-    ctor, fit = {}, {}
-    for k, v in hyper.items():
-        if k == "random_state" and k not in ctor_params and k not in fit_params:
-            k = "seed"
-        (ctor if k in ctor_params else fit)[k] = v
-    return ctor, fit
-
-
 def make(cls, *sizes, dtype=None, **hyper):
-    """``cls(*sizes, **constructor_hyper)`` and the remaining keywords for ``fit``."""
-    ctor, fit = _route(cls, hyper)
-    return cls(*sizes, dtype=dtype, **ctor), fit
+    """``cls(*sizes, dtype=dtype, **hyper)``: every hyperparameter is a constructor argument."""
+    return cls(*sizes, dtype=dtype, **hyper)
 
 
 def fixed_iterations(n: int) -> dict:
@@ -135,66 +121,56 @@ def fixed_iterations(n: int) -> dict:
     return dict(max_iter=n, tol=0.0, n_iter_no_change=n + 1)
 
 
-def _fit(model, fit_kw, *data, lengths=None):
-    return model.fit(*data, lengths=lengths, **fit_kw)
-
-
 def fit_gmm(X, K, *, lengths=None, **hyper):
     """A ``tg.GMM`` with K components fitted to X (*b, N, D) (``batch_shape`` from ``hyper``)."""
-    model, kw = make(tg.GMM, K, X.shape[-1], dtype=X.dtype, **hyper)
-    return _fit(model, kw, X, lengths=lengths)
+    return make(tg.GMM, K, X.shape[-1], dtype=X.dtype, **hyper).fit(X, lengths=lengths)
 
 
 def fit_wrapped(X, K, periods, *, n_offsets=1, lengths=None, **hyper):
     """A ``tg.WrappedGMM`` fitted to X (*b, N, D)."""
-    model, kw = make(tg.WrappedGMM, K, X.shape[-1], periods, dtype=X.dtype, n_offsets=n_offsets, **hyper)
-    return _fit(model, kw, X, lengths=lengths)
+    model = make(tg.WrappedGMM, K, X.shape[-1], periods, dtype=X.dtype, n_offsets=n_offsets, **hyper)
+    return model.fit(X, lengths=lengths)
 
 
 def fit_tpgmm(X, frames, K, *, lengths=None, **hyper):
     """A ``tg.TPGMM`` with K components fitted to X (N, D) and frames (e_step, init, ... in ``hyper``)."""
-    model, kw = make(tg.TPGMM, K, frames.n_frames, X.shape[-1], dtype=X.dtype, **hyper)
-    return _fit(model, kw, X, frames, lengths=lengths)
+    return make(tg.TPGMM, K, frames.n_frames, X.shape[-1], dtype=X.dtype, **hyper).fit(X, frames, lengths=lengths)
 
 
 def fit_hmm(X, K, *, lengths=None, **hyper):
     """A ``baselines.HMM`` with K states (topology, max_jump, ... in ``hyper``) fitted by Baum-Welch."""
     from torch_tpgmm.baselines import HMM
 
-    model, kw = make(HMM, K, X.shape[-1], dtype=X.dtype, **hyper)
-    return _fit(model, kw, X, lengths=lengths)
+    return make(HMM, K, X.shape[-1], dtype=X.dtype, **hyper).fit(X, lengths=lengths)
 
 
 def fit_pgmm(X, frames, K, *, lengths=None, **hyper):
     """A ``baselines.PGMM`` (features, ridge, ... in ``hyper``)."""
     from torch_tpgmm.baselines import PGMM
 
-    model, kw = make(PGMM, K, frames.A.shape[-3], X.shape[-1], dtype=X.dtype, **hyper)
-    return _fit(model, kw, X, frames, lengths=lengths)
+    return make(PGMM, K, frames.A.shape[-3], X.shape[-1], dtype=X.dtype, **hyper).fit(X, frames, lengths=lengths)
 
 
 def fit_phmm(X, frames, K, *, lengths=None, **hyper):
     """A ``baselines.ParametricHMM`` (topology, transitions, ridge, ... in ``hyper``)."""
     from torch_tpgmm.baselines import ParametricHMM
 
-    model, kw = make(ParametricHMM, K, frames.A.shape[-3], X.shape[-1], dtype=X.dtype, **hyper)
-    return _fit(model, kw, X, frames, lengths=lengths)
+    model = make(ParametricHMM, K, frames.A.shape[-3], X.shape[-1], dtype=X.dtype, **hyper)
+    return model.fit(X, frames, lengths=lengths)
 
 
 def fit_style(X, frames, K, *, lengths=None, **hyper):
     """A ``baselines.StyleHMM`` (priors, anneal, style_iter, ... in ``hyper``)."""
     from torch_tpgmm.baselines import StyleHMM
 
-    model, kw = make(StyleHMM, K, frames.A.shape[-3], X.shape[-1], dtype=X.dtype, **hyper)
-    return _fit(model, kw, X, frames, lengths=lengths)
+    return make(StyleHMM, K, frames.A.shape[-3], X.shape[-1], dtype=X.dtype, **hyper).fit(X, frames, lengths=lengths)
 
 
 def fit_riemannian_gmm(X, K, manifold, *, lengths=None, **hyper):
     """A ``manifolds.RiemannianGMM`` on ``manifold`` fitted to points X (N, n)."""
     from torch_tpgmm.manifolds import RiemannianGMM
 
-    model, kw = make(RiemannianGMM, K, manifold, dtype=X.dtype, **hyper)
-    return model.fit(X, lengths=lengths, **kw)
+    return make(RiemannianGMM, K, manifold, dtype=X.dtype, **hyper).fit(X, lengths=lengths)
 
 
 def regress(model, *args, covariance="moment_matching", **kw):
