@@ -295,3 +295,26 @@ def test_extrapolation_rule_margin_and_periodic_inputs(fitted):
         tg.GMM.from_parameters(g.weights.detach(), g.means.detach(), g.covariances.detach()).regress(
             torch.tensor([[1e3]]), [0], [1, 2])
     assert tg.ExtrapolationWarning is ExtrapolationWarning and issubclass(ExtrapolationWarning, UserWarning)
+
+
+def test_a_refused_regress_does_not_warn_first(fitted):
+    """A query outside the range with a bad argument beside it (an unknown covariance estimator,
+    overlapping input and output dims) is refused with the ValueError alone: every argument is
+    checked before the extrapolation warning."""
+    X, fr, L = _task()
+    t_out = X[:40, :1] + 5.0
+    calls = []
+    for name, m, _, _ in fitted:
+        if name in ("GMM", "HMM"):
+            calls.append((name, lambda m=m, **kw: m.regress(t_out, [0], kw.pop("o", [1, 2]), **kw)))
+        elif name in ("TPGMM", "PatternTPGMM", "PGMM", "ParametricHMM", "StyleHMM", "MultiStreamGMR"):
+            calls.append((name, lambda m=m, **kw: m.regress(t_out, fr[:40], [0], kw.pop("o", [1, 2]), **kw)))
+        elif name == "GPRTrajectoryDatabase":
+            calls.append((name, lambda m=m, **kw: m.regress(t_out, fr[0], [0], kw.pop("o", [1, 2]), **kw)))
+    assert len(calls) == 9
+    for name, call in calls:
+        for kw, match in ((dict(covariance="bogus"), "covariance"), (dict(o=[0, 1]), "overlap")):
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", ExtrapolationWarning)
+                with pytest.raises(ValueError, match=match):
+                    call(**kw)

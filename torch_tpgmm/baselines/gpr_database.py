@@ -38,7 +38,7 @@ from ._query_gp import QueryGPMixin, check_query_gp_params, query_points
 from .gpr import GaussianProcess
 from ..core.validation import as_tensor, check_data, check_int, check_lengths
 from ..mixtures.gmm import GMM
-from ..mixtures.gmr import check_extrapolation, regress as gmr_regress
+from ..mixtures.gmr import check_covariance, check_extrapolation, regress as gmr_regress
 
 #: the EM hyperparameters of the per-demonstration GMMs (always initialised by k-bins)
 GMM_PARAMS = ("max_iter", "tol", "reg_covar", "n_iter_no_change", "keep", "progress")
@@ -272,10 +272,12 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
         -> mean (T, Do), covariance (T, Do, Do); ``covariance``: the output covariance estimator.
         A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
         """
+        check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
         if x_in.is_floating_point() and x_in.dim() >= 1:
             check_extrapolation(x_in, getattr(self, "data_range_", None),
-                                G.as_index(input_dims, self.n_features, "input_dims"), "GPRTrajectoryDatabase.regress")
+                                G.split_dims(input_dims, output_dims, self.n_features)[0],
+                                "GPRTrajectoryDatabase.regress")
         w, mu, cov = self.predict_gmm(frames)
         return gmr_regress(w, mu, cov, x_in.to(self.dtype), input_dims, output_dims,
                            covariance=covariance, return_weights=return_weights)

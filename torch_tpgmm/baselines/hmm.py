@@ -406,7 +406,7 @@ class HMM(BaseMixture, nn.Module):
         """
         check_covariance(covariance)
         self._check_fitted("regress")
-        i = G.as_index(input_dims, self.n_features, "input_dims")
+        i, _ = G.split_dims(input_dims, output_dims, self.n_features)  # both checked before any warning
         x_in = check_x_in(x_in, len(i)).to(self.dtype)
         check_extrapolation(x_in, getattr(self, "data_range_", None), i, "HMM.regress")
         h = self.forward_weights(x_in, input_dims)

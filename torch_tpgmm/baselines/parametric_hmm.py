@@ -375,10 +375,11 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         estimator. A query outside the training range warns
         (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
         """
+        check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
         if torch.is_tensor(x_in) and x_in.is_floating_point() and x_in.dim() >= 1:
             check_extrapolation(x_in, getattr(self, "data_range_", None),
-                                G.as_index(input_dims, self.n_features, "input_dims"), "ParametricHMM.regress")
+                                G.split_dims(input_dims, output_dims, self.n_features)[0], "ParametricHMM.regress")
         mu = self.centres(frames)  # (K, D) or (T, K, D)
         if mu.dim() == 3 and x_in.dim() == 2 and mu.shape[0] != x_in.shape[0]:
             raise ValueError(f"frames: batch shape {mu.shape[0]} != the {x_in.shape[0]} steps of x_in")

@@ -37,7 +37,7 @@ from ..core.validation import check_choice, check_data, check_float, check_int, 
 from ..mixtures import initialisation as initialisers
 from ..mixtures.base import BaseMixture, scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
-from ..mixtures.gmr import check_extrapolation, regress as gmr_regress
+from ..mixtures.gmr import check_covariance, check_extrapolation, regress as gmr_regress
 
 __all__ = ["PGMM", "check_frames", "task_parameter_vector"]
 
@@ -302,10 +302,11 @@ class PGMM(BaseMixture, nn.Module):
         ``covariance``: the output covariance estimator (:func:`torch_tpgmm.mixtures.gmr.regress`).
         A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
         """
+        check_covariance(covariance)  # every argument checked before the extrapolation warning
         mu = self.centres(frames)  # (..., K, D)
         x_in = check_x_in(x_in, len(G.as_index(input_dims, self.n_features, "input_dims")), min_dim=1)
         check_extrapolation(x_in, getattr(self, "data_range_", None),
-                            G.as_index(input_dims, self.n_features, "input_dims"), "PGMM.regress")
+                            G.split_dims(input_dims, output_dims, self.n_features)[0], "PGMM.regress")
         return gmr_regress(self.weights, mu, self.covariances, x_in.to(self.dtype), input_dims, output_dims,
                            covariance=covariance, return_weights=return_weights)
 

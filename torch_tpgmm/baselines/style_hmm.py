@@ -68,7 +68,7 @@ from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_st
 from ..mixtures.base import BaseMixture
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
 from ..core.validation import as_tensor, check_choice, check_data, check_float, check_int as _check_int
-from ..mixtures.gmr import check_extrapolation
+from ..mixtures.gmr import check_covariance, check_extrapolation
 from .pgmm import _Features, check_frames, task_parameter_vector
 
 __all__ = ["StyleHMM", "prior_m_step"]
@@ -492,10 +492,11 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         ``covariance``: the output covariance estimator. A query outside the training range warns
         (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
         """
+        check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
         if x_in.is_floating_point() and x_in.dim() >= 1:
             check_extrapolation(x_in, getattr(self, "data_range_", None),
-                                G.as_index(input_dims, self.n_features, "input_dims"), "StyleHMM.regress")
+                                G.split_dims(input_dims, output_dims, self.n_features)[0], "StyleHMM.regress")
         v = self.style_of(frames) if style is None else style
         return self.hmm(v).regress(x_in.to(self.dtype), input_dims, output_dims, covariance=covariance,
                                    return_weights=return_weights)

@@ -573,7 +573,7 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         x_in = check_x_in(x_in, len(G.as_index(input_dims, self.n_features, "input_dims")), dtype=self.dtype,
                           device=self.means.device)
         check_extrapolation(x_in, getattr(self, "data_range_", None),
-                            G.as_index(input_dims, self.n_features, "input_dims"), "GMM.regress")
+                            G.split_dims(input_dims, output_dims, self.n_features)[0], "GMM.regress")
         if not G.records_autograd(self.logits, self.means, self.raw_scale_tril, x_in):
             with torch.inference_mode():  # nothing to differentiate: less dispatch, normal tensors out
                 out = self._regress(x_in, input_dims, output_dims, covariance, return_weights)

@@ -268,8 +268,7 @@ class WrappedGMM(GMM):
         self._check_fitted("regress")
         check_covariance(covariance)
         D = self.n_features
-        i = G.as_index(input_dims, D, "input_dims")
-        o = G.as_index(output_dims, D, "output_dims")
+        i, o = G.split_dims(input_dims, output_dims, D)
         x_in = check_x_in(x_in, len(i), dtype=self.dtype)
         check_extrapolation(x_in, getattr(self, "data_range_", None), i, "WrappedGMM.regress")
         p_in = self._periods(self.means)[i]
