@@ -4,6 +4,7 @@
   (``python -m torch_tpgmm demo``); :mod:`.sweeping_check`: its success test on the attractor only;
 - :mod:`.pizza`: rolling out a pizza dough, with the Fig. 3.6 comparison (3.2);
 - :mod:`.humanoid`: the COMAN's bimanual skills (3.3);
+- :mod:`.lqt_comparison`: the thesis's stiffness map against LQT feedback gains on the pizza task;
 - :mod:`.reaching_demo`: the 2-D reaching demo with moving, occluded frames;
 - :mod:`.comparison`: TP-GMM against the baselines on PbDlib's Data02 (Fig. 3.6; ``--data``);
 - :mod:`.dmp_basis`: the DMP basis-function study (5.4).

@@ -33,6 +33,7 @@ from typing import List, Sequence
 import numpy as np
 import torch
 
+from ..control.tracking import lqt_gains
 from ..dynamics.stiffness import damping_from_stiffness, stiffness_from_covariance
 from ..mixtures.frames import Frames
 from ..mixtures.tpgmm import TPGMM
@@ -40,8 +41,9 @@ from .scene import Scene
 from .teacher import start_posture
 from .render import snapshot
 
-__all__ = ["Reproduction", "attractor", "reproduce", "OnlineTPGMR", "REASONS"]
+__all__ = ["Reproduction", "attractor", "reproduce", "lqt_impedance", "OnlineTPGMR", "REASONS", "GAINS"]
 
+GAINS = ("stiffness", "lqt")      # how reproduce turns the TP-GMR precision into feedback gains
 REASONS = ("start_unreachable", "joint_speed", "simulation", "joint_limit", "tracking_error")
 LIMIT_TOL = 1e-3                 # rad: a joint within this of its limit sits at the limit
 
@@ -87,7 +89,10 @@ class Reproduction:
     x (T, Do) executed tool point (``[x1, x2, x3(, yaw)]``, FK of q), attractor (T, Do) the
     TP-GMR mean, covariance (T, Do, Do), stiffness (T, 3, 3) 1/s^2; error (T,) m position
     tracking error; followed / reason / message: whether the robot could follow, and if not why
-    (one of ``REASONS``) with the numbers; timings (s)."""
+    (one of ``REASONS``) with the numbers; timings (s); gains: ``"stiffness"`` or ``"lqt"`` (how the
+    feedback gains were made, :func:`reproduce`); control_effort: the mean squared task-space
+    acceleration the control law commanded along the executed states, ``mean_t |u_t|^2``
+    (m^2/s^4), the effort term of the LQT cost, measured the same way for both gains."""
     t: np.ndarray
     q: np.ndarray
     x: np.ndarray
@@ -101,6 +106,8 @@ class Reproduction:
     image_times: List[float] = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     reason: str = ""
+    gains: str = "stiffness"
+    control_effort: float = float("nan")
 
     @property
     def tracking_rms(self) -> float:
@@ -302,10 +309,78 @@ def _stepper(scene: Scene, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, Q:
     return advance
 
 
+def lqt_impedance(position: np.ndarray, covariance: np.ndarray, dt: float, r: float | None = None,
+                  kP_range=(200.0, 1600.0), r_scale: float = 1.0) -> tuple:
+    """Feedback gains from a TP-GMR by linear quadratic tracking (minimal intervention).
+
+    The tool point is a double integrator ``x = [p, v]``, ``x_{t+1} = A x_t + B u_t`` (the
+    acceleration ``u`` is what the task-space impedance realises); the cost
+    ``sum_t (x_t - mu_t)^T Q_t (x_t - mu_t) + r sum_t |u_t|^2`` tracks the attractor
+    ``mu_t = [p_t, pd_t]`` (TP-GMR mean (3.8) and its finite-difference velocity) with
+    ``Q_t = blockdiag(Sigma_t^{-1}, 0)``, the precision of the TP-GMR covariance (3.9): tight
+    where the demonstrations agree, loose where they vary (Calinon's minimal-intervention
+    controller; :func:`torch_tpgmm.control.lqt_gains`, the backward Riccati recursion). The
+    optimal law ``u_t = k_t - K_t x_t``, ``K_t = [K^P_t, K^V_t]``, is the impedance
+    ``u_t = a_t + K^P_t (p_t - x) + K^V_t (pd_t - xd)`` with the feed-forward acceleration
+    ``a_t = k_t - K^P_t p_t - K^V_t pd_t``.
+
+    Parameters
+    ----------
+    position : numpy.ndarray (T, 3)
+        Attractor positions, one per control step.
+    covariance : numpy.ndarray (T, 3, 3)
+        Their TP-GMR covariances.
+    dt : float
+        Control period (s).
+    r : float or None, default None
+        Control cost (s^4). Default: the value that makes a constant precision equal to the
+        median eigenvalue of ``Sigma_t^{-1}`` give the stiffness ``sqrt(kP_min kP_max)``: for the
+        continuous double integrator the stationary gain is ``K^P = sqrt(q / r)``, so
+        ``r = median(lambda) / (kP_min kP_max)``.
+    kP_range : tuple of float, default (200.0, 1600.0)
+        Only used for the default ``r`` (1/s^2).
+    r_scale : float, default 1.0
+        Factor on the default ``r`` (smaller: stiffer, closer tracking, more effort).
+
+    Returns
+    -------
+    K : numpy.ndarray (T, 3, 3)
+        ``K^P_t`` (1/s^2).
+    D : numpy.ndarray (T, 3, 3)
+        ``K^V_t`` (1/s).
+    acceleration : numpy.ndarray (T, 3)
+        ``a_t`` (m/s^2).
+    r : float
+        The control cost used.
+
+    Raises
+    ------
+    ValueError
+        If a covariance is not positive definite, or ``r`` is not positive.
+    """
+    p = torch.as_tensor(np.asarray(position, dtype=np.float64))
+    c = torch.as_tensor(np.asarray(covariance, dtype=np.float64))
+    L, info = torch.linalg.cholesky_ex(c)
+    if bool((info != 0).any()):
+        raise ValueError("covariance: the TP-GMR covariances must be positive definite")
+    lam = torch.cholesky_inverse(L)                                  # Sigma_t^{-1} (T, 3, 3)
+    if r is None:
+        r = r_scale * float(torch.linalg.eigvalsh(lam).median()) / (float(kP_range[0]) * float(kP_range[1]))
+    v = torch.as_tensor(np.gradient(p.numpy(), dt, axis=0))
+    T = p.shape[0]
+    Q = torch.zeros(T, 6, 6, dtype=torch.float64)
+    Q[:, :3, :3] = lam
+    g = lqt_gains(torch.cat([p, v], -1), Q, dt=dt, r=r)
+    Kp, Kv = g.K[..., :3].numpy(), g.K[..., 3:].numpy()
+    a = g.k.numpy() - np.einsum("tij,tj->ti", Kp, p.numpy()) - np.einsum("tij,tj->ti", Kv, v.numpy())
+    return Kp, Kv, a, float(r)
+
+
 def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=None,
               kP_range=(200.0, 1600.0), precision_range=None, k_rot: float = 1600.0, k_null: float = 25.0,
               feedforward: bool = True, follow_tol: float = 0.05, qd_max: float = 20.0,
-              camera=None, snapshot_times: Sequence[float] = (), yaw: float | None = None) -> Reproduction:
+              camera=None, snapshot_times: Sequence[float] = (), yaw: float | None = None,
+              gains: str = "stiffness", lqt_r: float | None = None, lqt_r_scale: float = 1.0) -> Reproduction:
     """Execute the TP-GMR reproduction for ``frames`` on ``scene``'s robot (module docstring).
 
     model: TP-GMM on ``[t, x1, x2, x3]`` or ``[t, x1, x2, x3, yaw]`` (tool point, yaw in rad).
@@ -313,9 +388,19 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     (kP_min, kP_max) 1/s^2; precision_range: (lambda_lo, lambda_hi) of the position precision
     (default: its extremes along this reproduction). camera / snapshot_times: rendered frames
     (:func:`render.snapshot`) at those times, in ``images``. yaw: the fixed tool yaw (rad) for a
-    ``[t, x]`` model (default: the yaw of ``q0``, else pi/2).
+    ``[t, x]`` model (default: the yaw of ``q0``, else pi/2). gains: ``"stiffness"`` (the
+    precision's eigenvalues mapped into ``kP_range``, :func:`dynamics.stiffness_from_covariance`,
+    critically damped) or ``"lqt"`` (linear quadratic tracking of the attractor weighted by its
+    precision, :func:`lqt_impedance`, with control cost ``lqt_r``, default its rule times
+    ``lqt_r_scale``; its feed-forward term is part of
+    the law, so ``feedforward`` must stay True).
     """
     sim = scene.sim
+    if gains not in GAINS:
+        raise ValueError(f"gains: expected one of {GAINS}, got {gains!r}")
+    if gains == "lqt" and not feedforward:
+        raise ValueError("feedforward: the LQT law has its own feed-forward term; feedforward=False is for "
+                         "gains='stiffness'")
     if model.n_features not in (4, 5):
         raise ValueError(f"model: expected n_features 4 ([t, x]) or 5 ([t, x, yaw]), got {model.n_features}")
     t0 = time.perf_counter()
@@ -332,11 +417,17 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     if precision_range is None:
         lam = 1.0 / np.linalg.eigvalsh(cov[:, :3, :3])
         precision_range = (float(lam.min()), float(lam.max()))
-    K = stiffness_from_covariance(c3, kP_range[0], kP_range[1], precision_range).numpy()
-    Dm = damping_from_stiffness(K)
     flange, R = scene.flange_target(pos, yaw)
     vel = np.gradient(flange, sim.dt, axis=0)
-    acc = np.gradient(vel, sim.dt, axis=0)
+    if gains == "lqt":
+        # the law u = a + K^P (p - x) + K^V (pd - xd) in the tool point's coordinates, realised on
+        # the flange: with the orientation held, flange and tool point differ by a rotated
+        # constant offset, so p - x and the flange's error differ by that offset's change only
+        K, Dm, acc, lqt_r = lqt_impedance(pos, cov[:, :3, :3], sim.dt, lqt_r, kP_range, lqt_r_scale)
+    else:
+        K = stiffness_from_covariance(c3, kP_range[0], kP_range[1], precision_range).numpy()
+        Dm = damping_from_stiffness(K)
+        acc = np.gradient(vel, sim.dt, axis=0)
     if not feedforward:
         vel = acc = None
     followed, reason, message = True, "", ""
@@ -379,13 +470,33 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     yw += 2 * np.pi * np.round((yaw[0] - yw[0]) / (2 * np.pi))
     x = np.c_[xt, yw] if mean.shape[1] == 4 else xt
     err = np.linalg.norm(xt - pos[:m], axis=-1)
+    effort = _control_effort(xt, pos[:m], sim.dt, K[:m], Dm[:m], None if acc is None else acc[:m],
+                             gains == "lqt" or feedforward)
     if err.max() > follow_tol:
         limit = _limit_contact(Q[:m], sim.lower, sim.upper, sim.dt)
         message = _join(message, f"tracking error {err.max():.3g} m above follow_tol {follow_tol} m at "
                                  f"t = {int(err.argmax()) * sim.dt:.3f} s" + (f" ({limit})" if limit else ""))
         followed, reason = False, reason or ("joint_limit" if limit else "tracking_error")
+    timings = {"prepare_s": t_prep, "loop_s": t_loop, "steps": m}
+    if gains == "lqt":
+        timings["lqt_r"] = lqt_r
     return Reproduction(t[:m], Q[:m], x, mean[:m], cov[:m], K[:m], err, followed, message, images, image_times,
-                        {"prepare_s": t_prep, "loop_s": t_loop, "steps": m}, reason)
+                        timings, reason, gains, effort)
+
+
+def _control_effort(x: np.ndarray, p: np.ndarray, dt: float, K: np.ndarray, D: np.ndarray,
+                    acc: np.ndarray | None, feedforward: bool) -> float:
+    """``mean_t |u_t|^2`` of the law ``u_t = a_t + K_t (p_t - x_t) + D_t (pd_t - xd_t)`` along the
+    executed tool points ``x`` (T, 3) (velocities by finite differences); ``a_t`` the feed-forward
+    acceleration ``acc`` (T, 3) when used (the flange's for the stiffness map, the LQT's own term
+    otherwise), the reference velocity ``pd_t`` from ``p`` (T, 3)."""
+    if len(x) < 2:
+        return float("nan")
+    xd, pd = np.gradient(x, dt, axis=0), np.gradient(p, dt, axis=0)
+    u = np.einsum("tij,tj->ti", K, p - x) + np.einsum("tij,tj->ti", D, (pd if feedforward else 0.0) - xd)
+    if feedforward and acc is not None:
+        u = u + acc
+    return float(np.mean(np.sum(u * u, -1)))
 
 
 def _join(a: str, b: str) -> str:

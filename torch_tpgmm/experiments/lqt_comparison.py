@@ -1,0 +1,233 @@
+"""The thesis's stiffness map against minimal-intervention LQT gains on the robot (issue 25, item 3).
+
+    python -m torch_tpgmm.experiments.lqt_comparison --out DIR [--task pizza] [--quick] [--seed 0]
+
+One TP-GMM (the thesis's settings of the task) is learned from the task's kinesthetic
+demonstrations; every situation (the demonstrated ones, then new ones: interpolation and
+extrapolation) is executed twice on the simulated WAM at 1 kHz with the same TP-GMR attractor
+(3.8)-(3.9), once per way of turning its precision into feedback gains
+(:func:`torch_tpgmm.tasks.execute.reproduce`, ``gains=``):
+
+- ``"stiffness"``: the thesis's heuristic, the precision's eigenvalues mapped log-linearly into
+  ``[kP_min, kP_max]`` (3.14)-(3.15), critical damping, the attractor's velocity and
+  acceleration as feed-forward terms;
+- ``"lqt"``: linear quadratic tracking of the attractor weighted by its precision
+  (:func:`torch_tpgmm.tasks.execute.lqt_impedance`: ``Q_t = blockdiag(Sigma_t^{-1}, 0)``, control
+  cost ``r`` chosen so that the median precision gets the stiffness ``sqrt(kP_min kP_max)``),
+  its time-varying gains ``K^P_t``, ``K^V_t`` and feed-forward term from the Riccati recursion.
+
+Per situation and gains (``metrics.json -> runs``): whether the robot followed, the task's
+success measure (pizza: the elongation score of the executed pin path,
+:func:`torch_tpgmm.tasks.pizza.elongation_score`, m, higher is better), the tracking error
+(executed tool point vs attractor, RMS, m), the control effort (mean squared commanded task
+acceleration, m^2/s^4) and the mean stiffness (trace / 3, 1/s^2). ``metrics.json -> summary``:
+means per gains and region. ``comparison.png``: the three measures per situation.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..mixtures.frames import Frames
+from ..mixtures.tpgmm import TPGMM
+from ..tasks import pizza as pz
+
+__all__ = ["run", "run_pizza", "main", "TASKS"]
+
+TASKS = ("pizza",)
+START_BRANCHES = 4   # start postures tried until one is followed (as the pizza experiment)
+
+
+def _variants(r_scales: Sequence[float]) -> list:
+    """``[(label, gains, r_scale)]``: the stiffness map, then LQT at each factor on its default ``r``."""
+    return [("stiffness", "stiffness", 1.0)] + [(f"lqt r x{s:g}", "lqt", float(s)) for s in r_scales]
+
+
+def _summary(runs: list) -> dict:
+    """Means per variant over each region (``same``, ``interp``, ``extrap``, ``new`` = both)."""
+    out = {}
+    for g in dict.fromkeys(r["gains"] for r in runs):
+        rows = [r for r in runs if r["gains"] == g]
+        out[g] = {}
+        for region, kinds in (("same", ("same",)), ("interp", ("interp",)), ("extrap", ("extrap",)),
+                              ("new", ("interp", "extrap"))):
+            sel = [r for r in rows if r["kind"] in kinds]
+            followed = [r for r in sel if r["followed"]]
+
+            def mean(key, rs=followed):
+                vals = [r[key] for r in rs if r[key] is not None]
+                return float(np.mean(vals)) if vals else None
+            out[g][region] = {"n": len(sel), "followed": len(followed),
+                              "success_mean": float(np.mean([r["success"] for r in sel])) if sel else None,
+                              "tracking_rms_m": mean("tracking_rms_m"), "control_effort": mean("control_effort"),
+                              "stiffness_mean": mean("stiffness_mean")}
+    return out
+
+
+def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None = None, verbose: bool = True,
+              r_scales: Sequence[float] = (1.0, 0.1, 0.01)) -> dict:
+    """The pizza-dough task (thesis 3.2): 4 demonstrations, TP-GMM with K = 6, P = 2, D = 3 + t.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        Output folder (created).
+    quick : bool, default False
+        Short movements (3 s) and one new situation per region.
+    seed : int, default 0
+        Seed of the situations and the teacher.
+    n_new : int or None, default None
+        New situations per region (default 1 quick, 5 otherwise).
+    verbose : bool, default True
+        Print progress.
+    r_scales : sequence of float, default (1.0, 0.1, 0.01)
+        Factors on LQT's default control cost, one LQT variant each.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``out / "metrics.json"``.
+    """
+    log = print if verbose else (lambda *a, **k: None)
+    n_new = (1 if quick else 5) if n_new is None else int(n_new)
+    duration = 3.0 if quick else pz.DURATION
+    scene = pz.PizzaScene(seed=seed)
+    demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], seed=seed)
+    situations = [("same", d) for d in demo_doughs]
+    situations += [("interp", d) for d in pz.sample_situations("interp", n_new, seed + 1, demo_doughs)]
+    situations += [("extrap", d) for d in pz.sample_situations("extrap", n_new, seed + 2, demo_doughs)]
+    rng = np.random.default_rng(seed + 100)
+    t0 = time.perf_counter()
+    demos = [scene.record_demonstration(d, rng, duration=duration) for d in demo_doughs]
+    X, frames, lengths = pz.task_data(demos)
+    model = TPGMM(pz.SETTINGS["n_components"], pz.SETTINGS["n_frames"], pz.SETTINGS["n_features"]).fit(
+        X, frames, lengths=lengths)
+    log(f"pizza: {len(demos)} demonstrations recorded and the TP-GMM fitted in {time.perf_counter() - t0:.1f} s")
+    sub = int(round(pz.SAMPLE_DT / scene.sim.dt))
+    runs, paths = [], []
+    for s, (kind, d) in enumerate(situations):
+        scene.set_dough(d)
+        A, b = scene.dough_frames()
+        for g, gains, scale in _variants(r_scales):
+            t1 = time.perf_counter()
+            rep = scene.execute(model, Frames(A, b), duration=duration, branches=START_BRANCHES, gains=gains,
+                                lqt_r_scale=scale)
+            path = rep.x[::sub, :3]
+            row = {"situation": s, "kind": kind, "gains": g, "followed": bool(rep.followed),
+                   "success": float(pz.elongation_score(path, d)) if rep.followed else 0.0,
+                   "tracking_rms_m": rep.tracking_rms if rep.followed else None,
+                   "control_effort": rep.control_effort if rep.followed else None,
+                   "stiffness_mean": float(np.trace(rep.stiffness, axis1=1, axis2=2).mean() / 3),
+                   "lqt_r": rep.timings.get("lqt_r"), "message": rep.message, "wall_s": time.perf_counter() - t1}
+            runs.append(row)
+            paths.append(path)
+            log(f"  {kind:6s} {s:2d} {g:12s}: followed {row['followed']}, elongation {row['success']:.3f} m, "
+                f"tracking {row['tracking_rms_m']}, effort {row['control_effort']}")
+    metrics = {"task": "pizza", "success_measure": "elongation score of the executed pin path (m, higher is better)",
+               "seed": seed, "quick": quick, "n_new_per_region": n_new, "duration_s": duration,
+               "gains": [v[0] for v in _variants(r_scales)], "runs": runs, "summary": _summary(runs)}
+    np.savez_compressed(out / "paths.npz", **{f"path_{i}": p for i, p in enumerate(paths)})
+    return metrics
+
+
+def _figure(metrics: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = metrics["runs"]
+    n = max(r["situation"] for r in runs) + 1
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    keys = (("success", "elongation score (m)"), ("tracking_rms_m", "tracking error RMS (m)"),
+            ("control_effort", "control effort mean |u|^2 (m^2/s^4)"))
+    for ax, (key, label) in zip(axes, keys):
+        variants = metrics["gains"]
+        for j, (g, marker) in enumerate(zip(variants, "osD^v<>")):
+            xs = [r["situation"] + (j - (len(variants) - 1) / 2) * 0.18 for r in runs if r["gains"] == g]
+            ys = [np.nan if r[key] is None else r[key] for r in runs if r["gains"] == g]
+            ax.plot(xs, ys, marker, label="stiffness map (3.14)" if g == "stiffness" else f"LQT, {g[4:]}")
+        kinds = {r["situation"]: r["kind"] for r in runs}
+        ax.set_xticks(range(n))
+        ax.set_xticklabels([f"{kinds[i][:1]}{i}" for i in range(n)], fontsize=7)
+        ax.set_xlabel("situation (s: demonstrated, i: interpolation, e: extrapolation)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[2].set_yscale("log")
+    fig.suptitle(f"{metrics['task']}: the thesis's stiffness map vs LQT feedback gains, executed in PyBullet "
+                 f"(seed {metrics['seed']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int | None = None,
+        verbose: bool = True, r_scales: Sequence[float] = (1.0, 0.1, 0.01)) -> dict:
+    """Run the comparison on ``task`` and write ``metrics.json``, ``comparison.png``, ``paths.npz``.
+
+    Parameters
+    ----------
+    out : str or pathlib.Path
+        Output folder.
+    task : str, default "pizza"
+        One of :data:`TASKS`.
+    quick : bool, default False
+        Short movements, one new situation per region.
+    seed : int, default 0
+    n_new : int or None, default None
+        New situations per region.
+    verbose : bool, default True
+    r_scales : sequence of float, default (1.0, 0.1, 0.01)
+        Factors on LQT's default control cost.
+
+    Returns
+    -------
+    dict
+        The metrics.
+
+    Raises
+    ------
+    ValueError
+        On an unknown task.
+    """
+    if task not in TASKS:
+        raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    metrics = run_pizza(out, quick, seed, n_new, verbose, r_scales)
+    metrics["wall_s"] = time.perf_counter() - t0
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    _figure(metrics, out / "comparison.png")
+    return metrics
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line (module docstring)."""
+    ap = argparse.ArgumentParser(prog="python -m torch_tpgmm.experiments.lqt_comparison",
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--task", default="pizza", choices=TASKS)
+    ap.add_argument("--quick", action="store_true", help="short movements, 1 + 1 new situations")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-new", type=int, default=None, help="new situations per region")
+    ap.add_argument("--lqt-r-scale", type=float, nargs="+", default=[1.0, 0.1, 0.01],
+                    help="factors on LQT's default control cost, one LQT variant each")
+    a = ap.parse_args(argv)
+    m = run(a.out, a.task, a.quick, a.seed, a.n_new, r_scales=a.lqt_r_scale)
+    for g, regions in m["summary"].items():
+        s = regions["new"]
+        print(f"{g}: new situations followed {s['followed']}/{s['n']}, success {s['success_mean']}, "
+              f"tracking {s['tracking_rms_m']}, effort {s['control_effort']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
