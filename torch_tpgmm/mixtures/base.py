@@ -80,29 +80,33 @@ class BaseMixture(Estimator):
         return torch.Size(getattr(self, "batch_shape", ()))
 
     # ------------------------------------------------------------------ the template
-    def _fit_em(self, data, X: Tensor, input_range: Tensor | None = None):
+    def _fit_em(self, data, X: Tensor, input_range: Tensor | None = None, steps=None):
         """Run the fit (module docstring) on checked ``data`` (whatever the model's steps take);
         ``X (*b, N, D)`` is the data in global coordinates: its dtype and device become the
-        model's, its per-feature range ``data_range_`` (or ``input_range`` when given)."""
+        model's, its per-feature range ``data_range_`` (or ``input_range`` when given).
+        ``steps``: an object with the ``_em_*`` steps to use instead of the model's own (the
+        sufficient-statistics steps of :mod:`torch_tpgmm.mixtures.chunked`: distributed and
+        streaming fits); ``X`` is then any chunk (its dtype and device) and ``input_range`` given."""
+        steps = self if steps is None else steps
         if self.init == WARM_START:
             self._check_fitted("fit (init='none' starts EM from the current parameters)")
         with torch.no_grad():
-            state = self._em_prepare(data)
+            state = steps._em_prepare(data)
         generator = as_generator(self.random_state)
 
         def initial():
-            return self._em_current(state) if self.init == WARM_START else self._em_initial(state, generator)
+            return steps._em_current(state) if self.init == WARM_START else steps._em_initial(state, generator)
 
-        result = fit_em(initial, partial(self._em_e_step, state), partial(self._em_m_step, state),
+        result = fit_em(initial, partial(steps._em_e_step, state), partial(steps._em_m_step, state),
                         n_init=self.n_init, batch_shape=self._em_batch_shape, progress=self.progress,
                         desc=self._em_desc, max_iter=self.max_iter, tol=self.tol,
                         n_iter_no_change=self.n_iter_no_change, keep=self.keep,
-                        diagnose=partial(self._em_diagnose, state))
+                        diagnose=partial(steps._em_diagnose, state))
         # the fit succeeded: now the model follows the data's dtype and device and takes the result
         if X.dtype != self.dtype or X.device != self.device:
             self.to(dtype=X.dtype, device=X.device)
         with torch.no_grad():
-            self._em_store(state, result.params)
+            steps._em_store(state, result.params)
         record_fit(self, result, self.max_iter, self.tol, self.n_iter_no_change)
         self.reg_covar_ = self.reg_covar
         self.data_range_ = data_range(X) if input_range is None else input_range

@@ -423,7 +423,7 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return G.softmax(self.component_log_prob(X), -1)
 
     # ------------------------------------------------------------------ EM
-    def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> "GMM":
+    def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None, distributed: bool = False) -> "GMM":
         """Fit by EM (the template of :class:`~torch_tpgmm.mixtures.base.BaseMixture` with the
         hyperparameters given to the constructor). X (*b, N, D); ``lengths``: the demonstrations'
         lengths for ``init="kbins"`` (one demonstration if None). Returns ``self``.
@@ -434,7 +434,15 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         ``best_log_likelihood_`` and ``lower_bound_`` (the returned parameters' value),
         ``reg_covar_`` and ``data_range_`` ((*b, 2, D), the input range of :meth:`regress`).
         Raises ``ValueError`` naming the argument on bad data (the model is then unchanged).
+
+        ``distributed=True``: inside an initialised ``torch.distributed`` process group, X is this
+        rank's shard (whole demonstrations; rank order is data order) and EM all-reduces the
+        sufficient statistics (:mod:`torch_tpgmm.mixtures.distributed`): every rank gets the fit
+        on all the shards.
         """
+        if distributed is not False:
+            from .streaming import fit_chunks
+            return fit_chunks(self, [(X, lengths)], distributed=distributed, cache=True)
         X = check_data(X, self.n_features, self.batch_shape, name="X", min_points=self.n_components)
         lengths = check_lengths(lengths, X.shape[-2])
         return self._fit_em((X, lengths), X)

@@ -504,7 +504,8 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             _, mu, L = em_m_step(obs.centred, frame_weights(), reg_covar, "full", obs.moments, component_major=True)
         return log_w, mu, L
 
-    def fit(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> "TPGMM":
+    def fit(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None,
+            distributed: bool = False) -> "TPGMM":
         """Fit by one EM over all frames (the template of
         :class:`~torch_tpgmm.mixtures.base.BaseMixture`). X (N, D); frames with leading dims (),
         (N,) or (M,) (frames per demonstration, M = len(lengths), used as constant within each
@@ -518,7 +519,15 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         returned iterate's value), ``reg_covar_``, ``data_range_`` ((2, D): the input range of
         :meth:`regress`). Raises ``ValueError`` naming the argument on bad data (the model is then
         unchanged), e.g. a frame never observed in the demonstrations.
+
+        ``distributed=True``: inside an initialised ``torch.distributed`` process group, X and
+        frames are this rank's shard (whole demonstrations; rank order is data order) and EM
+        all-reduces the per-frame statistics (:mod:`torch_tpgmm.mixtures.statistics`).
         """
+        if distributed is not False:
+            from .streaming import fit_chunks
+            chunk = (X, frames) if lengths is None else (X, frames, lengths)
+            return fit_chunks(self, [chunk], distributed=distributed, cache=True)
         X = check_data(X, self.n_features, name="X", min_points=self.n_components)
         frames = self._check_frames(frames, dtype=X.dtype)
         if lengths is not None:

@@ -186,15 +186,19 @@ class WrappedGMM(GMM):
         raise NotImplementedError("a wrapped GMM has no torch.distributions equivalent; use log_prob")
 
     # ------------------------------------------------------------------ EM
-    def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> "WrappedGMM":
+    def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None, distributed: bool = False) -> "WrappedGMM":
         """EM for (5.12), vectorised over the lattice. X (*b, N, D); returns ``self``.
 
         The template and recorded attributes of :meth:`torch_tpgmm.GMM.fit` (``n_iter_``,
         ``converged_``, ``log_likelihood_history_``, ``best_log_likelihood_``, ``lower_bound_``,
         ``data_range_``: unbounded in the periodic dimensions). The initial responsibilities
         (k-bins in data order, k-means or random) are turned into parameters by an ordinary
-        M-step on the wrapped data.
+        M-step on the wrapped data. ``distributed=True``: X is this rank's shard, the statistics
+        are all-reduced (as :meth:`torch_tpgmm.GMM.fit`).
         """
+        if distributed is not False:
+            from .streaming import fit_chunks
+            return fit_chunks(self, [(X, lengths)], distributed=distributed, cache=True)
         X = check_data(X, self.n_features, self.batch_shape, min_points=self.n_components)
         X = self.wrap(X)
         lengths = check_lengths(lengths, X.shape[-2])
