@@ -22,10 +22,14 @@ def _compare(ranks, single, what):
         assert got["n_iter"] == single["n_iter"], f"{what}: rank {r} ran {got['n_iter']} iterations, single {single['n_iter']}"
         assert got["converged"] == single["converged"]
         for k, want in single.items():
-            if torch.is_tensor(want) and want.is_floating_point():
-                fin = torch.isfinite(want)
-                assert torch.equal(fin, torch.isfinite(got[k])), f"{what}: {k}"
-                assert_rel_close(got[k][fin], want[fin], RTOL_EM_F64, f"{what}: rank {r} {k}")
+            if not (torch.is_tensor(want) and want.is_floating_point()):
+                continue
+            have = got[k]
+            if k.startswith("log_"):  # the HMM's log-probabilities as probabilities (log 1 = 0 has no relative scale)
+                want, have = want.exp(), have.exp()
+            fin = torch.isfinite(want)
+            assert torch.equal(fin, torch.isfinite(have)), f"{what}: {k}"
+            assert_rel_close(have[fin], want[fin], RTOL_EM_F64, f"{what}: rank {r} {k}")
     for k, v in ranks[0].items():  # every rank took the same numbers
         if torch.is_tensor(v):
             assert torch.equal(v, ranks[1][k]), f"{what}: ranks differ in {k}"

@@ -280,15 +280,19 @@ class HMM(BaseMixture, nn.Module):
         return X
 
     # ------------------------------------------------------------------ Baum-Welch
-    def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> "HMM":
+    def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None, distributed: bool = False) -> "HMM":
         """Baum-Welch (2.4)-(2.10) under the EM template (:class:`~torch_tpgmm.mixtures.base.BaseMixture`).
         X (N, D) with ``lengths``, or X (M, T, D). Returns ``self``.
 
         Stopping, ``keep``, ``n_init`` and the recorded attributes (``log_likelihood_history_``:
         mean log-likelihood per datapoint of the initial parameters and after each iteration,
         ``n_iter_``, ``converged_``, ``best_log_likelihood_``, ``data_range_``) follow the rules
-        of :mod:`torch_tpgmm.mixtures.em`.
+        of :mod:`torch_tpgmm.mixtures.em`. ``distributed=True``: X holds this rank's sequences (rank
+        order is data order) and the statistics are all-reduced (:mod:`torch_tpgmm.baselines.hmm_statistics`).
         """
+        if distributed is not False:
+            from ..mixtures.streaming import fit_chunks
+            return fit_chunks(self, [(X, lengths)], distributed=distributed, cache=True)
         Xp, mask, lens = _pad_sequences(X, lengths, self.n_features)
         K = self.n_states
         if int(mask.sum()) < K:
@@ -344,6 +348,11 @@ class HMM(BaseMixture, nn.Module):
     def _em_store(self, state, params) -> None:
         for buf, v in zip((self.log_init, self.log_transitions, self.means, self.scale_tril), params):
             buf.copy_(v)
+
+    def _em_statistics_steps(self, source, reducer, cache):
+        """Baum-Welch from summed statistics (distributed and streaming fits)."""
+        from .hmm_statistics import HMMStatistics
+        return HMMStatistics(self, source, reducer, cache)
 
     # ------------------------------------------------------------------ sampling
     def sample(self, n_sequences: int, length: int, *, random_state: int | torch.Generator | None = None):

@@ -43,6 +43,14 @@ class LocalReducer:
         """Elementwise minimum over the ranks."""
         return t
 
+    def logsumexp(self, t: Tensor) -> Tensor:
+        """Elementwise ``log sum_r exp(t_r)`` over the ranks, computed as ``m + log sum_r exp(t_r - m)``
+        with ``m`` the elementwise maximum (log-safe; ``-inf`` where every rank has ``-inf``)."""
+        m = self.max(t)
+        safe = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+        (s,) = self.sum((t - safe).exp())
+        return s.log() + safe
+
     def counts(self, n: int) -> list[int]:
         """Every rank's number of rows, in rank order: ``[n]`` here."""
         return [n]

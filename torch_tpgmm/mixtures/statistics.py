@@ -110,6 +110,8 @@ class _Steps:
         self._prepared: list | None = None
         self._kept: dict = {}
         self._generator = None
+        self.n_components = getattr(model, "n_components", None) or model.n_states
+        self.covariance_type = getattr(model, "covariance_type", "full")
 
     # ---------------------------------------------------------------- raw chunks
     def _raw(self):
@@ -140,7 +142,7 @@ class _Steps:
         self.rank_counts = self.reducer.counts(n_local)
         self.N = sum(self.rank_counts)
         self.offset = sum(self.rank_counts[: self.reducer.rank])
-        K = self.model.n_components
+        K = self.n_components
         if self.N < K:
             raise ValueError(f"X: {self.N} datapoints, need at least {K}")
         if self.model.init == "kbins":
@@ -189,7 +191,7 @@ class _Steps:
     def _initial_resp(self, generator) -> Callable[[int, object], Tensor]:
         """``resp(index, chunk) -> R (K, n)`` of the initialiser (the same rows the in-memory
         initialiser gives these datapoints); callable again for a second pass."""
-        K, init = self.model.n_components, self.model.init
+        K, init = self.n_components, self.model.init
         if init == "kbins":
             def resp(i, c):
                 if self.with_lengths:
@@ -288,7 +290,7 @@ class GMMStatistics(_Steps):
         self.range = torch.stack([self.reducer.min(lo), self.reducer.max(hi)])
         self.dtype, self.device = dtype, device
         m = self.model
-        self.one_pass = dtype == torch.float64 and m.covariance_type == "full"
+        self.one_pass = dtype == torch.float64 and self.covariance_type == "full"
         self.quadratic = self.one_pass and m.n_features <= 8
         self.x_sq_max = None
         if self.quadratic:  # max_n |x_n - shift|^2 of all the data: the quadratic E-step's rounding bound
@@ -311,7 +313,7 @@ class GMMStatistics(_Steps):
         K, D = self.model.n_components, self.model.n_features
         z = lambda *s: torch.zeros(*s, dtype=self.dtype, device=self.device)  # noqa: E731
         if fn.__name__ == "residual":
-            return (z(K, D, D) if self.model.covariance_type == "full" else z(K, D),)
+            return (z(K, D, D) if self.covariance_type == "full" else z(K, D),)
         return (z(()), z(K), z(K, D)) + ((z(K, D * D),) if self.one_pass else ())
 
     # one chunk's E-step: responsibilities (K, n) and summed log-likelihood
@@ -330,7 +332,7 @@ class GMMStatistics(_Steps):
 
     def _m_step(self, resp_fn, stats):
         n_ll, nk, S1, *S2 = stats
-        cov_type = self.model.covariance_type
+        cov_type = self.covariance_type
 
         def residual(mu):
             def residual(i, c):  # noqa: the name tells _zeros which statistics these are
@@ -446,7 +448,7 @@ class WrappedGMMStatistics(GMMStatistics):
         # the residual pass runs over the replicas: swap each chunk for its lattice replicas
         resp = lambda i, c: kept[i] if i in kept else self._lattice_resp(c, params)[0]  # noqa: E731
         n_ll, nk, S1 = out
-        cov_type = self.model.covariance_type
+        cov_type = self.covariance_type
 
         def residual(mu):
             def residual(i, c):
