@@ -3,10 +3,10 @@ sufficient statistics are all-reduced, and every rank ends with the model fitted
 
     torchrun --nproc-per-node 2 examples/distributed_fit.py            # gloo on CPU
     torchrun --nproc-per-node 2 examples/distributed_fit.py --check    # also compare with one process
-    torchrun --nproc-per-node 2 examples/distributed_fit.py --n 1000000 --time   # the docs/scale.md timing
-    python examples/distributed_fit.py --n 1000000 --time              # the same fit in one process
+    torchrun --nproc-per-node 2 examples/distributed_fit.py --points 1000000 --time   # the docs/scale.md timing
+    python examples/distributed_fit.py --points 1000000 --time              # the same fit in one process
 
-A GMM (K = 10, D = 3) on ``--n`` datapoints in demonstrations of 1000 steps, and a TP-GMM with two
+A GMM (K = 10, D = 3) on ``--points`` datapoints in demonstrations of 1000 steps, and a TP-GMM with two
 frames per demonstration; rank r takes a contiguous block of whole demonstrations. With ``--check``
 rank 0 refits all the data in one process and prints the largest relative difference.
 """
@@ -44,7 +44,7 @@ def demonstrations(n: int, T: int = 1000, seed: int = 0):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=20000, help="datapoints in all (default 20000)")
+    ap.add_argument("--points", type=int, default=20000, help="datapoints in all (default 20000)")
     ap.add_argument("--check", action="store_true", help="compare with the single-process fit on rank 0")
     ap.add_argument("--time", action="store_true", help="time the GMM fit only (fixed 20 iterations)")
     args = ap.parse_args()
@@ -53,7 +53,7 @@ def main() -> None:
         dist.init_process_group("gloo")
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    X, lengths, A, b = demonstrations(args.n)
+    X, lengths, A, b = demonstrations(args.points)
     M = len(lengths)
     lo, hi = M * rank // world, M * (rank + 1) // world  # my demonstrations
     rows = slice(sum(lengths[:lo]), sum(lengths[:hi]))
@@ -70,7 +70,7 @@ def main() -> None:
             gmm.fit(Xr, lengths=lr, distributed=distributed)
         dt = time.perf_counter() - t0
         if rank == 0:
-            print(f"GMM K=10 D=3 N={args.n} processes={world}: {dt:.2f} s for {gmm.n_iter_} EM iterations "
+            print(f"GMM K=10 D=3 N={args.points} processes={world}: {dt:.2f} s for {gmm.n_iter_} EM iterations "
                   f"({dt / (gmm.n_iter_ + 1) * 1e3:.0f} ms per iteration)")
     else:
         gmm = tg.GMM(10, 3).fit(Xr, lengths=lr, distributed=distributed)

@@ -12,6 +12,7 @@ import torch
 import torch_tpgmm as tg
 from torch_tpgmm.baselines import HMM
 from torch_tpgmm.datasets.shards import NpyShards, write_shards
+from torch_tpgmm.exceptions import ConvergenceWarning
 from torch_tpgmm.mixtures.streaming import fit_chunks, fit_online
 from helpers import RTOL_EM_F64, assert_rel_close, blobs, make_demos_txy, moving_frames_txy, two_frame_demos
 
@@ -143,3 +144,16 @@ def test_stepwise_online_em_approaches_the_batch_fit():
     assert not torch.allclose(online.means, batch.means, rtol=1e-8, atol=1e-8)
     order = torch.sort(online.means[:, 0]).indices, torch.sort(batch.means[:, 0]).indices
     assert torch.allclose(online.means[order[0]], batch.means[order[1]], atol=0.05)
+
+
+def test_chunks_longer_than_the_em_block():
+    """A chunk of more than EM_CHUNK rows is processed in row blocks (as the in-memory streamed iteration)."""
+    from torch_tpgmm.mixtures.gmm import EM_CHUNK
+
+    X = blobs(n=EM_CHUNK * 2 + 5000, D=2, K=3, seed=3)
+    hyper = dict(max_iter=8, tol=0.0, keep="last")
+    with pytest.warns(ConvergenceWarning):
+        want = tg.GMM(3, 2, **hyper).fit(X)
+    with pytest.warns(ConvergenceWarning):
+        got = fit_chunks(tg.GMM(3, 2, **hyper), [X[:EM_CHUNK * 2 + 1000], X[EM_CHUNK * 2 + 1000:]], cache=True)
+    _same_fit(got, want)

@@ -45,7 +45,7 @@ from ..core.validation import check_data, check_lengths
 from . import initialisation as initialisers
 from .base import data_range
 from .distributed import LocalReducer
-from .gmm import _two_pass_covariances, em_e_step, em_e_step_quadratic, quadratic_features
+from .gmm import EM_CHUNK, _two_pass_covariances, em_e_step, em_e_step_quadratic, quadratic_features
 
 __all__ = ["moments_m_step", "GMMStatistics", "WrappedGMMStatistics", "TPGMMStatistics", "statistics_steps"]
 
@@ -253,6 +253,17 @@ class _Steps:
         return None
 
 
+def _row_blocks(c):
+    """A prepared GMM chunk cut into blocks of :data:`~torch_tpgmm.mixtures.gmm.EM_CHUNK` rows (views)."""
+    if c.n <= EM_CHUNK:
+        yield c
+        return
+    for s in range(0, c.n, EM_CHUNK):
+        sl = slice(s, min(s + EM_CHUNK, c.n))
+        yield SimpleNamespace(Xc=c.Xc[sl], n=sl.stop - sl.start, moments=None if c.moments is None else c.moments[sl],
+                              features=None if c.features is None else c.features[:, sl])
+
+
 def _blocks(n: int, size: int = 1 << 16):
     """Sizes of consecutive blocks covering ``n`` rows (random draws skipped block by block)."""
     while n > 0:
@@ -308,6 +319,9 @@ class GMMStatistics(_Steps):
 
     def _kmeans_data(self, c):
         return c.X
+
+    def _blocks_of(self, c):
+        return _row_blocks(c)
 
     def _zeros(self, fn):
         K, D = self.model.n_components, self.model.n_features
@@ -366,12 +380,20 @@ class GMMStatistics(_Steps):
 
     def _em_e_step(self, state, params):
         self._kept = {}
+        # the residual pass is rare where the one-pass covariance is offered: recompute, keep nothing
+        keep = self.cache and not self.one_pass
 
         def stats(i, c):
-            R, ll = self._e_step_chunk(c, params)
-            if self.cache:
-                self._kept[i] = R
-            return (ll,) + self._moments(R, c)
+            total, kept = None, []
+            for blk in self._blocks_of(c):  # blocks of EM_CHUNK rows: the temporaries stay in cache
+                R, ll = self._e_step_chunk(blk, params)
+                part = (ll,) + self._moments(R, blk)
+                total = part if total is None else tuple(a + b for a, b in zip(total, part))
+                if keep:
+                    kept.append(R)
+            if keep:
+                self._kept[i] = torch.cat(kept, -1)
+            return total
         out = self._pass(stats)
         return out[0] / self.N, (params, out)
 
@@ -380,7 +402,9 @@ class GMMStatistics(_Steps):
         kept = self._kept
 
         def resp(i, c):
-            return kept[i] if i in kept else self._e_step_chunk(c, params)[0]
+            if i in kept:
+                return kept[i]
+            return torch.cat([self._e_step_chunk(blk, params)[0] for blk in self._blocks_of(c)], -1)
         return self._m_step(resp, out)
 
     def _em_store(self, state, params) -> None:
@@ -600,6 +624,7 @@ class TPGMMStatistics(_Steps):
 
     _summarise_once = GMMStatistics._summarise_once
     _em_e_step = GMMStatistics._em_e_step
+    _blocks_of = staticmethod(lambda c: (c,))
     _em_m_step = GMMStatistics._em_m_step
 
     def _em_initial(self, state, generator):
