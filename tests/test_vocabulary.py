@@ -169,8 +169,9 @@ def _estimators():
     return seen
 
 
-#: data-like arguments a fit may take besides the data (everything else is a hyperparameter)
-FIT_DATA_KEYWORDS = {"lengths", "dt", "yd", "ydd", "n_periods", "styles"}
+#: data-like arguments a fit may take besides the data (everything else is a hyperparameter);
+#: ``distributed`` (issue 24) says what X is: this rank's shard of the data of a process group
+FIT_DATA_KEYWORDS = {"lengths", "dt", "yd", "ydd", "n_periods", "styles", "distributed"}
 FIT_DATA_POSITIONAL = {"X", "frames", "y", "demos", "A", "b", "mask"}
 
 
