@@ -58,7 +58,8 @@ def test_tpgmm_chunks_both_e_steps_and_missing_frames():
         chunks = [(X[:100], _frames(frames, slice(0, 100)), [50, 50]), (X[100:], _frames(frames, slice(100, 200)), [50, 50])]
         got = fit_chunks(tg.TPGMM(3, 2, 3, e_step=e_step), chunks)
         _same_fit(got, want)
-        assert torch.allclose(got.reference_b, want.reference_b, rtol=1e-12, atol=1e-12)
+        for name in ("reference_A", "reference_b", "reference_b_std", "reference_count"):  # merged chunk by chunk
+            assert torch.allclose(getattr(got, name), getattr(want, name), rtol=1e-12, atol=1e-12), name
     Xm, _ = make_demos_txy(n_demos=1, n_steps=240)
     fm = moving_frames_txy(240, 2, mask=True)  # the hidden third of frame 2 spans the chunk boundary
     want = tg.TPGMM(3, 2, 3).fit(Xm, fm)

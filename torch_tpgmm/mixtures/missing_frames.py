@@ -54,13 +54,22 @@ class ReferenceFrames(NamedTuple):
     count: Tensor
 
 
-def mean_frames(frames: Frames) -> ReferenceFrames:
-    """Mean of each frame over the observed entries of ``frames`` (module docstring: the polar /
-    chordal mean of the ``A``, the arithmetic mean of the ``b``).
+class FrameMoments(NamedTuple):
+    """What :func:`mean_frames` sums over the observed entries, in a form that merges (chunks of the
+    demonstrations, ranks of a distributed fit: :func:`merge_frame_moments`): count (P,), b_mean
+    (P, D), b_m2 (P, D) ``= sum m (b - b_mean)^2``, Q_sum (P, D, Dj) ``= sum m Q``, S_sum (P, Dj, Dj)
+    ``= sum m S`` (the polar factors ``A = Q S``), det_sum (P,) ``= sum m det Q`` (zeros unless D = Dj)."""
 
-    frames with any leading dims -> :class:`ReferenceFrames` with A (P, D, Dj), b (P, D),
-    b_std (P, D), count (P,); a frame never observed gets ``A = eye``, ``b = 0`` and count 0.
-    """
+    count: Tensor
+    b_mean: Tensor
+    b_m2: Tensor
+    Q_sum: Tensor
+    S_sum: Tensor
+    det_sum: Tensor
+
+
+def frame_moments(frames: Frames) -> FrameMoments:
+    """The sums of :func:`mean_frames` over the observed entries of ``frames`` (any leading dims)."""
     P, D, Dj = frames.A.shape[-3:]
     A = frames.safe_A().reshape(-1, P, D, Dj)
     b = frames.safe_b().reshape(-1, P, D)
@@ -68,20 +77,52 @@ def mean_frames(frames: Frames) -> ReferenceFrames:
     count = m.sum(0)  # (P,)
     w = m / count.clamp_min(1)  # (E, P)
     b_mean = (w[..., None] * b).sum(0)
-    b_std = ((w[..., None] * (b - b_mean) ** 2).sum(0)).sqrt()
+    b_m2 = (m[..., None] * (b - b_mean) ** 2).sum(0)
     U, s, Vh = torch.linalg.svd(A, full_matrices=False)  # A = U diag(s) Vh
     Q = U @ Vh  # orthogonal polar factor (D, Dj)
     S = Vh.transpose(-1, -2) @ (s.unsqueeze(-1) * Vh)  # stretch (Dj, Dj): A = Q S
-    U2, _, Vh2 = torch.linalg.svd((w[..., None, None] * Q).sum(0), full_matrices=False)
+    det_sum = (m * torch.linalg.det(Q)).sum(0) if D == Dj else torch.zeros_like(count)
+    return FrameMoments(count, b_mean, b_m2, (m[..., None, None] * Q).sum(0), (m[..., None, None] * S).sum(0), det_sum)
+
+
+def merge_frame_moments(a: FrameMoments, b: FrameMoments) -> FrameMoments:
+    """The moments of two sets of frames together (the spread of ``b`` by the pairwise update of
+    Chan, Golub & LeVeque 1979: no cancellation)."""
+    n = a.count + b.count
+    nz = n.clamp_min(1)[:, None]
+    delta = b.b_mean - a.b_mean
+    mean = a.b_mean + delta * (b.count[:, None] / nz)
+    m2 = a.b_m2 + b.b_m2 + delta ** 2 * (a.count * b.count)[:, None] / nz
+    return FrameMoments(n, mean, m2, a.Q_sum + b.Q_sum, a.S_sum + b.S_sum, a.det_sum + b.det_sum)
+
+
+def mean_frames_from_moments(mo: FrameMoments) -> ReferenceFrames:
+    """:func:`mean_frames` from the (merged) sums :class:`FrameMoments`."""
+    P, D, Dj = mo.Q_sum.shape
+    c = mo.count.clamp_min(1)
+    b_std = (mo.b_m2 / c[:, None]).sqrt()
+    U2, _, Vh2 = torch.linalg.svd(mo.Q_sum / c[:, None, None], full_matrices=False)
     if D == Dj:  # a mean of rotations is a rotation (and of reflections a reflection)
-        target = torch.sign((w * torch.linalg.det(Q)).sum(0))  # (P,)
+        target = torch.sign(mo.det_sum)  # (P,)
         flip = torch.linalg.det(U2 @ Vh2) * target < 0
         U2 = torch.where(flip[:, None, None], torch.cat([U2[..., :-1], -U2[..., -1:]], -1), U2)
-    A_mean = (U2 @ Vh2) @ (w[..., None, None] * S).sum(0)
-    seen = count > 0
-    eye = torch.eye(D, Dj, dtype=A.dtype, device=A.device)
+    A_mean = (U2 @ Vh2) @ (mo.S_sum / c[:, None, None])
+    seen = mo.count > 0
+    eye = torch.eye(D, Dj, dtype=A_mean.dtype, device=A_mean.device)
     A_mean = torch.where(seen[:, None, None], A_mean, eye)
-    return ReferenceFrames(A_mean, b_mean, b_std, count)
+    return ReferenceFrames(A_mean, mo.b_mean, b_std, mo.count)
+
+
+def mean_frames(frames: Frames) -> ReferenceFrames:
+    """Mean of each frame over the observed entries of ``frames`` (module docstring: the polar /
+    chordal mean of the ``A``, the arithmetic mean of the ``b``).
+
+    frames with any leading dims -> :class:`ReferenceFrames` with A (P, D, Dj), b (P, D),
+    b_std (P, D), count (P,); a frame never observed gets ``A = eye``, ``b = 0`` and count 0.
+    Computed as :func:`mean_frames_from_moments` of :func:`frame_moments`, which streaming and
+    distributed fits merge chunk by chunk.
+    """
+    return mean_frames_from_moments(frame_moments(frames))
 
 
 def reference_frames(model) -> ReferenceFrames:

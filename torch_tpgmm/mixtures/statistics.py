@@ -526,14 +526,11 @@ class TPGMMStatistics(_Steps):
     def _summary(self, ch):
         obs = self._observe(ch)
         mf = obs.mask.to(ch.dtype)
-        P = self.model.n_frames
-        fr = ch.frames
-        flat = (fr.A.reshape(-1, *fr.A.shape[-3:]), fr.b.reshape(-1, *fr.b.shape[-2:]), fr.mask.reshape(-1, P))
-        return (mf.sum(0), (obs.Z * mf[..., None]).sum(0), ch.X.amin(0), ch.X.amax(0), flat, ch.dtype, ch.device)
+        from .missing_frames import frame_moments
+        return (mf.sum(0), (obs.Z * mf[..., None]).sum(0), ch.X.amin(0), ch.X.amax(0), frame_moments(ch.frames),
+                ch.dtype, ch.device)
 
     def _finish_summary(self, parts):
-        from .frames import Frames
-        from . import missing_frames
         m = self.model
         P, Dj, D = m.n_frames, m.local_features, m.n_features
         dtype, device = (parts[0][5], parts[0][6]) if parts else (torch.float64, "cpu")
@@ -550,17 +547,20 @@ class TPGMMStatistics(_Steps):
         self.range = torch.stack([self.reducer.min(lo), self.reducer.max(hi)])
         self.dtype, self.device = dtype, device
         self.one_pass = dtype == torch.float64
-        # the demonstrations' mean frames (TPGMM._remember_frames) from every chunk's frames
-        A = [p[4][0] for p in parts]
-        b = [p[4][1] for p in parts]
-        mk = [p[4][2] for p in parts]
-        A, b, mk = (torch.cat(t) if t else None for t in (A, b, mk))
-        if self.reducer.world_size > 1:  # rank 0 gets every rank's frames (None elsewhere)
-            A, b, mk = (self.reducer.gather_rows(t) for t in (A, b, mk))
-        self.frames_all = (A, b, mk)
-        self._mean_frames = None
-        if self.reducer.world_size == 1:
-            self._mean_frames = missing_frames.mean_frames(Frames(A, b, mk, validate=False))
+        # the demonstrations' mean frames (TPGMM._remember_frames), merged over the chunks and the
+        # ranks (in rank order: the same on every rank)
+        from .missing_frames import FrameMoments, mean_frames_from_moments, merge_frame_moments
+        local = None
+        for p in parts:
+            local = p[4] if local is None else merge_frame_moments(local, p[4])
+        if self.reducer.world_size > 1:
+            every = self.reducer.objects(None if local is None else tuple(t.cpu() for t in local))
+            local = None
+            for mo in every:
+                if mo is not None:
+                    mo = FrameMoments(*(t.to(device) for t in mo))
+                    local = mo if local is None else merge_frame_moments(local, mo)
+        self._mean_frames = mean_frames_from_moments(local)
 
     def _prepare_chunk(self, ch):
         obs = self._observe(ch)
@@ -646,21 +646,6 @@ class TPGMMStatistics(_Steps):
         m = self.model
         m.set_parameters(lw, mu + self.shift.transpose(0, 1), L)
         ref = self._mean_frames
-        if ref is None:  # distributed: rank 0 computes the mean frames of the gathered frames, then broadcasts
-            from .frames import Frames
-            from . import missing_frames
-            P, D, Dj = m.n_frames, m.n_features, m.local_features
-            kw = dict(dtype=self.dtype, device=self.device)
-            if self.reducer.rank == 0:
-                A, b, mk = self.frames_all
-                ref = missing_frames.mean_frames(Frames(A, b, mk, validate=False))
-                flat = torch.cat([t.reshape(-1).to(**kw) for t in ref])
-            else:
-                flat = torch.zeros(P * D * Dj + 2 * P * D + P, **kw)
-            flat = self.reducer.broadcast(flat)
-            sizes = [P * D * Dj, P * D, P * D, P]
-            shapes = [(P, D, Dj), (P, D), (P, D), (P,)]
-            ref = tuple(t.view(s) for t, s in zip(torch.split(flat, sizes), shapes))
         m.reference_A, m.reference_b, m.reference_b_std, m.reference_count = (t.detach().clone() for t in ref)
 
     def _em_diagnose(self, state, params) -> None:
