@@ -47,6 +47,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=20000, help="datapoints in all (default 20000)")
     ap.add_argument("--check", action="store_true", help="compare with the single-process fit on rank 0")
     ap.add_argument("--time", action="store_true", help="time the GMM fit only (fixed 20 iterations)")
+    ap.add_argument("--json", action="store_true", help="with --time: one JSON line (bench/bench_distributed.py)")
     args = ap.parse_args()
     distributed = "WORLD_SIZE" in os.environ
     if distributed:
@@ -69,7 +70,10 @@ def main() -> None:
             warnings.simplefilter("ignore")  # max_iter reached on purpose: a fixed number of iterations
             gmm.fit(Xr, lengths=lr, distributed=distributed)
         dt = time.perf_counter() - t0
-        if rank == 0:
+        if rank == 0 and args.json:
+            import json
+            print(json.dumps(dict(points=args.points, processes=world, seconds=dt, n_iter=gmm.n_iter_)))
+        elif rank == 0:
             print(f"GMM K=10 D=3 N={args.points} processes={world}: {dt:.2f} s for {gmm.n_iter_} EM iterations "
                   f"({dt / (gmm.n_iter_ + 1) * 1e3:.0f} ms per iteration)")
     else:
