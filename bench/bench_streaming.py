@@ -3,6 +3,7 @@
     python bench/bench_streaming.py                          # N = 1e7, D = 3, K = 10, shards of 1e6 rows
     python bench/bench_streaming.py --points 1000000 --iterations 3     # smaller
     python bench/bench_streaming.py --tiny                   # smoke run (N = 2e4)
+    python bench/bench_streaming.py --in-memory              # the comparison: all shards loaded, GMM.fit
 
 Writes the data block by block (never all in memory) as float64 shards into a temporary
 directory, then, in a fresh subprocess, fits ``GMM(10, 3, max_iter=--iterations, tol=0)`` by
@@ -45,10 +46,16 @@ class Timed:
 
 src = Timed(torch.utils.data.DataLoader(shards, batch_size=None))
 D = shards[0].shape[1]
+in_memory = len(sys.argv) > 4 and sys.argv[4] == "1"
+if in_memory:  # the comparison: all shards in one tensor, the ordinary fit
+    X = torch.cat([shards[i] for i in range(len(shards))])
 t0 = time.perf_counter()
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # max_iter reached on purpose
-    gmm = fit_chunks(tg.GMM(K, D, max_iter=iters, tol=0.0), src)
+    if in_memory:
+        gmm = tg.GMM(K, D, max_iter=iters, tol=0.0).fit(X)
+    else:
+        gmm = fit_chunks(tg.GMM(K, D, max_iter=iters, tol=0.0), src)
 total = time.perf_counter() - t0
 print(json.dumps(dict(passes=src.passes, total=total, n_iter=gmm.n_iter_,
                       peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -83,19 +90,25 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--tiny", action="store_true")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--in-memory", action="store_true", help="the comparison: load every shard, then GMM.fit")
     a = ap.parse_args()
     if a.tiny:
         a.points, a.rows_per_shard, a.iterations = 20000, 5000, 2
     with tempfile.TemporaryDirectory() as tmp:
         size = write_data(Path(tmp), a.points, a.features, a.components, a.rows_per_shard)
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-        out = subprocess.run([sys.executable, "-c", CHILD, tmp, str(a.components), str(a.iterations)],
+        out = subprocess.run([sys.executable, "-c", CHILD, tmp, str(a.components), str(a.iterations),
+                              "1" if a.in_memory else "0"],
                              capture_output=True, text=True, env=env, check=True)
     r = json.loads(out.stdout.strip().splitlines()[-1])
     r.update(points=a.points, features=a.features, components=a.components, rows_per_shard=a.rows_per_shard,
              disk_mb=size / 2**20, load=os.getloadavg()[0])
     if a.json:
         print(json.dumps(r))
+        return
+    if a.in_memory:
+        print(f"in memory: N={a.points} D={a.features} K={a.components}: peak RSS {r['peak_rss_mb']:.0f} MB; "
+              f"fit {r['total']:.1f} s for {r['n_iter']} iterations; load average {r['load']:.1f}")
         return
     em = r["passes"][-(r["n_iter"] + 1):]  # the E-step passes of the EM iterations (and the last evaluation)
     print(f"N={a.points} D={a.features} K={a.components}, {a.points // a.rows_per_shard} shards of "
