@@ -111,7 +111,9 @@ def bad_call_worker(rank, world):
     out = []
     for call in (lambda: tg.GMM(3, 2, init="kmeans").fit(X, distributed="yes"),
                  lambda: tg.GMM(3, 2, batch_shape=(2,)).fit(X.expand(2, 50, 2), distributed=True),
-                 lambda: tg.GMM(3, 2).fit(X, lengths=[10, 30], distributed=True)):
+                 lambda: tg.GMM(3, 2).fit(X, lengths=[10, 30], distributed=True),
+                 # bad data on rank 1 only: rank 0 must not wait for it in a collective
+                 lambda: tg.GMM(3, 2).fit(X if rank == 0 else X.clone().fill_(float("nan")), distributed=True)):
         try:
             call()
             out.append(None)

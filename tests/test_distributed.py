@@ -88,10 +88,11 @@ def test_hmm():
 def test_bad_input_raises_value_error_on_every_rank():
     out = run_ranks(bad_call_worker)
     assert out[0] == out[1]
-    distributed, batch, lengths = out[0]
+    distributed, batch, lengths, one_rank = out[0]
     assert distributed is not None and "distributed" in distributed
     assert batch is not None and "batch_shape" in batch
     assert lengths is not None and "lengths" in lengths
+    assert one_rank is not None and one_rank.startswith("X") and "rank 1" in one_rank
 
 
 def test_without_a_process_group_raises():

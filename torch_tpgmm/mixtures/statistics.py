@@ -126,10 +126,21 @@ class _Steps:
     def _summarise(self) -> None:
         """The constants pass: N, lengths per chunk, the centring shift, the data range."""
         counts, lengths, parts = [], [], []
-        for ch in self._raw():
-            counts.append(ch.n)
-            lengths.append(ch.lengths)
-            parts.append(self._summary(ch))
+        error = None
+        try:
+            for ch in self._raw():
+                counts.append(ch.n)
+                lengths.append(ch.lengths)
+                parts.append(self._summary(ch))
+        except ValueError as exc:
+            error = exc
+        if self.reducer.world_size > 1:  # a bad shard on one rank: every rank raises (none waits in a collective)
+            errors = self.reducer.objects(None if error is None else str(error))
+            bad = [(r, e) for r, e in enumerate(errors) if e is not None]
+            if bad:
+                raise ValueError(f"{bad[0][1]} (in the data of rank {bad[0][0]})") from error
+        elif error is not None:
+            raise error
         if not counts and self.reducer.world_size == 1:
             raise ValueError("chunks: no data")
         has = {lg is not None for lg in lengths}
