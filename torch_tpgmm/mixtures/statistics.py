@@ -52,16 +52,45 @@ __all__ = ["moments_m_step", "GMMStatistics", "WrappedGMMStatistics", "TPGMMStat
 
 def moments_m_step(nk: Tensor, S1: Tensor, S2: Tensor | None, reg_covar: float, covariance_type: str,
                    residual: Callable[[Tensor], Tensor]) -> tuple[Tensor, Tensor]:
-    """M-step (3.5)-(3.6) from summed statistics (S.1)-(S.2): means and Cholesky factors.
+    """M-step (3.5)-(3.6) / (4.5)-(4.6) from summed statistics (S.1)-(S.2): means and Cholesky factors.
 
-    nk (..., K) sums of responsibilities, S1 (..., K, D) first moments, S2 (..., K, D*D) second
-    moments of centred data or None; ``residual(mu)`` -> the residual sums
-    ``sum_n gamma_ni (z_n - mu_i)(z_n - mu_i)^T`` (..., K, D, D) (``"full"``) or
-    ``sum_n gamma_ni (z_n - mu_i)^2`` (..., K, D) (``"diag"``), summed over every chunk and rank.
-    Returns means (..., K, D) and scale_tril (..., K, D, D). ``N_i`` gets ``10 eps`` (an empty
-    component stays finite); the one-pass covariance is kept only while ``eps |E[z z^T]| / var``
-    is below 1e-10 (the rule of :func:`~torch_tpgmm.mixtures.gmm.em_m_step`), else ``residual``
-    is called; raises ``ValueError`` if a covariance is not positive definite.
+    ``mu_i = S1_i / N_i``, ``Sigma_i = S2_i / N_i - mu_i mu_i^T + reg_covar I`` (one pass), or
+    ``Sigma_i = residual(mu)_i / N_i + reg_covar I`` (two passes) where the one-pass form is not
+    accurate enough; ``N_i`` gets ``10 eps`` (an empty component stays finite), as in
+    :func:`~torch_tpgmm.mixtures.gmm.em_m_step`.
+
+    Parameters
+    ----------
+    nk : Tensor (..., K)
+        Sums of the responsibilities (over ``W_j`` for a TP-GMM frame: leading dim P).
+    S1 : Tensor (..., K, D)
+        First moments of the centred data.
+    S2 : Tensor (..., K, D*D) or None
+        Second moments of the centred data (flattened ``z z^T``); None: always two passes.
+    reg_covar : float
+        Added to the diagonal of every covariance.
+    covariance_type : {"full", "diag"}
+    residual : callable
+        ``residual(mu (..., K, D))`` -> the residual sums ``sum_n gamma_ni (z_n - mu_i)(z_n - mu_i)^T``
+        (..., K, D, D) for ``"full"``, ``sum_n gamma_ni (z_n - mu_i)^2`` (..., K, D) for ``"diag"``,
+        summed over every chunk and rank (a second pass over the data).
+
+    Returns
+    -------
+    means : Tensor (..., K, D)
+    scale_tril : Tensor (..., K, D, D)
+        Lower Cholesky factors of the covariances (diagonal for ``"diag"``).
+
+    Raises
+    ------
+    ValueError
+        ``covariances (increase reg_covar)``: a covariance is not positive definite.
+
+    Notes
+    -----
+    The one-pass covariance is kept only while its cancellation bound ``eps |E[z z^T]| / var`` is
+    below 1e-10 and its Cholesky factorisation succeeds (the rule of ``em_m_step``, so the two agree
+    on which form they use); float32 never meets the bound, hence two passes there, as in memory.
     """
     D = S1.shape[-1]
     eps = torch.finfo(S1.dtype).eps
@@ -664,9 +693,29 @@ class TPGMMStatistics(_Steps):
 
 
 def statistics_steps(model, source: Iterable, reducer: LocalReducer | None = None, cache: bool = False) -> _Steps:
-    """The statistics steps of ``model`` (a GMM, WrappedGMM or TPGMM; another model may offer
-    ``model._em_statistics_steps(source, reducer, cache)``). ``ValueError`` naming ``model``
-    for a model without them, or a batch of models (``batch_shape``)."""
+    """The sufficient-statistics EM steps of ``model``, for :meth:`BaseMixture._fit_em(..., steps=)
+    <torch_tpgmm.mixtures.base.BaseMixture._fit_em>`.
+
+    Parameters
+    ----------
+    model : GMM, WrappedGMM or TPGMM (another model may offer ``model._em_statistics_steps(source,
+        reducer, cache)``, as ``baselines.HMM`` does)
+    source : re-iterable of chunks (module docstring)
+    reducer : LocalReducer or ProcessGroupReducer, optional
+        The reductions over processes (default: one process).
+    cache : bool
+        Keep the prepared chunks in memory between passes.
+
+    Returns
+    -------
+    GMMStatistics, WrappedGMMStatistics, TPGMMStatistics or the model's own
+
+    Raises
+    ------
+    ValueError
+        ``model``: a model without these steps (e.g. a subclass with its own E-step), or a batch
+        of models (``batch_shape`` not empty).
+    """
     from .tpgmm import TPGMM
     from .wrapped import WrappedGMM
     from .gmm import GMM
