@@ -99,6 +99,11 @@ def fit_worker(rank, world, cases):
         if case["model"] == "tpgmm":
             frames = frames_of(case, demos if case.get("per_demo") else rows)
             model.fit(X, frames, lengths=mine, distributed=True)
+        elif case.get("stream"):  # this rank streams its demonstrations one chunk each
+            from torch_tpgmm.mixtures.streaming import fit_chunks
+
+            starts = [sum(mine[:i]) for i in range(len(mine))]
+            fit_chunks(model, [(X[s:s + n], [n]) for s, n in zip(starts, mine)], distributed=True)
         else:
             model.fit(X, lengths=mine, distributed=True)
         out.append(records(model))

@@ -57,6 +57,8 @@ def test_gmm_equals_single_process_fit():
         # one demonstration spanning both ranks: k-bins slices all the data, rank 0's rows first
         dict(model="gmm", X=Xb, lengths=[100, 100, 100, 100], hyper=dict(K=3, init="kbins")),
         dict(model="gmm", X=X.float().double(), lengths=lengths, hyper=dict(K=3, init="kbins", keep="last")),
+        # every rank streams its own chunks (fit_chunks(..., distributed=True))
+        dict(model="gmm", X=X, lengths=lengths, stream=True, hyper=dict(K=4, init="random", random_state=4)),
     ])
 
 
