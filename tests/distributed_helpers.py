@@ -110,6 +110,11 @@ def fit_worker(rank, world, cases):
     return out
 
 
+def cases_and_bad_calls_worker(rank, world, cases):
+    """:func:`fit_worker` on ``cases`` and :func:`bad_call_worker`, in one spawn (one start-up of torch)."""
+    return fit_worker(rank, world, cases), bad_call_worker(rank, world)
+
+
 def bad_call_worker(rank, world):
     """Errors a distributed fit raises on every rank (ValueError messages)."""
     X = torch.randn(50, 2, dtype=torch.float64)
