@@ -158,3 +158,14 @@ def test_chunks_longer_than_the_em_block():
     with pytest.warns(ConvergenceWarning):
         got = fit_chunks(tg.GMM(3, 2, **hyper), [X[:EM_CHUNK * 2 + 1000], X[EM_CHUNK * 2 + 1000:]], cache=True)
     _same_fit(got, want)
+
+
+def test_float32_follows_the_data():
+    """float32 chunks give a float32 model; its mean log-likelihood matches the in-memory float32
+    fit's to float32 rounding of a mean of O(1) logs (the parameters themselves differ more: EM
+    amplifies rounding over the iterations)."""
+    X = blobs(n=900, D=2, K=3).float()
+    want = tg.GMM(3, 2).fit(X)
+    got = fit_chunks(tg.GMM(3, 2), [X[:450], X[450:]])
+    assert got.means.dtype == torch.float32 and got.data_range_.dtype == torch.float32
+    assert abs(got.score(X) - want.score(X)) < 1e-4
