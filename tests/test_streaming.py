@@ -85,6 +85,7 @@ def test_npy_shards_through_a_dataloader(tmp_path):
     loader = torch.utils.data.DataLoader(shards, batch_size=None)
     want = tg.GMM(5, 3, init="random", random_state=0).fit(X)
     _same_fit(fit_chunks(tg.GMM(5, 3, init="random", random_state=0), loader), want)
+    _same_fit(fit_chunks(tg.GMM(5, 3, init="random", random_state=0), shards), want)  # the data set itself
 
 
 def test_every_pass_reads_every_chunk_once():

@@ -50,6 +50,10 @@ class NpyShards(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.paths)
 
+    def __iter__(self):
+        """The shards in order, one tensor at a time (a new iterator each time: re-iterable)."""
+        return (self[i] for i in range(len(self)))
+
     def __getitem__(self, i: int) -> torch.Tensor:
         """Shard ``i`` as a tensor (n_i, D)."""
         t = torch.from_numpy(np.array(np.load(self.paths[i], mmap_mode="r")))
