@@ -50,6 +50,7 @@ nav:
       - DMPs by GMR (Ch. 5): dmp.md
       - Reaching demo: reaching.md
       - Performance: performance.md
+      - Data-parallel and streaming EM: scale.md
   - API reference:
       - core: api/core.md
       - mixtures: api/mixtures.md
