@@ -125,7 +125,9 @@ def double_integrator(d: int, dt: float, dtype=None, device=None) -> tuple[Tenso
 def _check(mu, Q, x0, dt, r):
     """Validated ``(mu, Q, x0, dt, r, d, batch)``; ``ValueError`` naming the argument."""
     mu = check_tensor(mu, "mu")
-    Q = check_tensor(Q, "Q", dtype=mu.dtype, device=mu.device)
+    Q = check_tensor(Q, "Q")
+    if Q.dtype != mu.dtype or Q.device != mu.device:
+        raise ValueError(f"Q: dtype {Q.dtype} on {Q.device} differs from mu's {mu.dtype} on {mu.device}; convert one of them")
     dt = check_positive_float(dt, "dt")
     r = check_positive_float(r, "r")
     if mu.dim() < 2 or mu.shape[-1] % 2 or mu.shape[-2] < 1:
@@ -312,6 +314,8 @@ def lqt(mu: Tensor, Q: Tensor, x0: Tensor, *, dt: float, r: float, method: str =
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if x0 is None:
+        raise ValueError("x0: the initial state (..., 2d) is required")
     mu, Q, x0, dt, r, d, batch = _check(mu, Q, x0, dt, r)
     if method == "batch":
         return _lqt_batch(mu, Q, x0, dt, r, d, batch)

@@ -9,15 +9,13 @@ leading (batch) dimensions, broadcast as usual.
 """
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import math
 from typing import Sequence
 
 import torch
 from torch import Tensor
 
-from .validation import check_finite
+from .validation import ArgumentTypeError, check_arguments, check_finite, trusted, validating  # noqa: F401 (trusted: G.trusted)
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -43,42 +41,39 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------- argument checks
-# The public functions below check their arguments (finite, and positive diagonals of
-# Cholesky factors), as ``torch.distributions`` does with ``validate_args``, except with
-# autograd off (``torch.no_grad()`` / ``torch.inference_mode()``): the library's EM loops and
-# no-grad GMR run there on parameters valid by construction, and a check costs a device
-# sync per call (~5 us, a few per cent of a small EM iteration); and inside :func:`trusted`
-# (gradient refinement, whose optimiser may try a non-finite point and is built to reject
-# it). A user's call with autograd on (the default) is always checked.
-_TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar("torch_tpgmm_gaussian_trusted", default=False)
-
-
-def _validating() -> bool:
-    return torch.is_grad_enabled() and not _TRUSTED.get()
-
-
-@contextlib.contextmanager
-def trusted():
-    """Skip the argument checks of this module inside the block (library internals only)."""
-    token = _TRUSTED.set(True)
-    try:
-        yield
-    finally:
-        _TRUSTED.reset(token)
-
-
+# When the checks run: core.validation.validating (autograd on, not inside trusted()).
 def _check(name: str, x: Tensor) -> None:
-    if _validating():
+    if validating():
         check_finite(x, name)
 
 
 def _check_factor(scale_tril: Tensor, name: str = "scale_tril") -> None:
     """A lower Cholesky factor: finite, with a positive diagonal."""
-    if _validating():
+    if validating():
         check_finite(scale_tril, name)
         if scale_tril.numel() and not bool((scale_tril.diagonal(dim1=-2, dim2=-1) > 0).all()):
             raise ValueError(f"{name}: a Cholesky factor needs a positive diagonal (a singular or invalid covariance)")
 
+
+
+def _args(optional: tuple = (), **spec) -> tuple:
+    """:func:`~torch_tpgmm.core.validation.check_arguments` when :func:`~torch_tpgmm.core.validation.validating`, else the
+    values unchanged."""
+    if not validating():
+        return tuple(v for v, _ in spec.values())
+    return check_arguments(optional, **spec)
+
+def _mask(mask, means):
+    """A product's ``mask`` (..., P) of bool (checked when validating), or None."""
+    if mask is None or not validating():
+        return mask
+    if not torch.is_tensor(mask):
+        raise ArgumentTypeError(f"mask: expected a bool tensor (..., P) or None, got {type(mask).__name__}")
+    if mask.dtype != torch.bool:
+        raise ArgumentTypeError(f"mask: expected a bool tensor (..., P), got {mask.dtype}")
+    if mask.dim() < 1 or mask.shape[-1] != means.shape[-2]:
+        raise ValueError(f"mask: expected shape (..., P) with P = {means.shape[-2]} (from means), got {tuple(mask.shape)}")
+    return mask
 
 def symmetrize(matrix: Tensor) -> Tensor:
     """Symmetric part ``(M + M^T) / 2`` over the last two dimensions.
@@ -123,6 +118,14 @@ def logsumexp(x: Tensor, dim: int, keepdim: bool = False) -> Tensor:
     Tensor
         ``x``'s shape without ``dim`` (or with size 1 there when ``keepdim``).
     """
+    if validating():
+        if not torch.is_tensor(x) or not (x.is_floating_point()):
+            raise ArgumentTypeError(f"x: expected a floating-point tensor, got {type(x).__name__}"
+                                    + (f" of {x.dtype}" if torch.is_tensor(x) else ""))
+        if x.numel() and bool((torch.isnan(x) | (x == math.inf)).any()):
+            raise ValueError("x: contains NaN or +Inf (log-values may be -Inf, log 0)")
+    if x.numel() == 0:
+        return torch.logsumexp(x, dim, keepdim)
     m = x.amax(dim, keepdim=True)
     m = torch.where(torch.isfinite(m), m, torch.zeros_like(m)).detach()
     out = (x - m).clamp_min(_EXP_FLOOR).exp().sum(dim, keepdim=True).log() + m
@@ -173,7 +176,7 @@ def cholesky(covariance: Tensor, name: str = "covariance") -> Tensor:
     ValueError
         If a matrix is not positive definite (rather than returning NaN), or holds NaN/Inf.
     """
-    _check(name, covariance)
+    (covariance,) = _args(**{name: (covariance, "DD")})
     L, info = torch.linalg.cholesky_ex(symmetrize(covariance))
     if bool((info != 0).any()):
         raise ValueError(
@@ -204,8 +207,7 @@ def mahalanobis(diff: Tensor, scale_tril: Tensor) -> Tensor:
     ValueError
         If an argument holds NaN/Inf or the factor has a non-positive diagonal.
     """
-    _check("diff", diff)
-    _check_factor(scale_tril)
+    diff, scale_tril = _args(diff=(diff, "D"), scale_tril=(scale_tril, "DD!"))
     sol = torch.linalg.solve_triangular(scale_tril, diff.unsqueeze(-1), upper=False)
     return sol.squeeze(-1).pow(2).sum(-1)
 
@@ -228,7 +230,7 @@ def half_log_det(scale_tril: Tensor) -> Tensor:
     ValueError
         If the factor holds NaN/Inf or a non-positive diagonal entry.
     """
-    _check_factor(scale_tril)
+    (scale_tril,) = _args(scale_tril=(scale_tril, "DD!"))
     return scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
 
@@ -256,8 +258,7 @@ def log_prob(x: Tensor, mean: Tensor, scale_tril: Tensor) -> Tensor:
     ValueError
         If an argument holds NaN/Inf or the factor has a non-positive diagonal.
     """
-    _check("x", x)
-    _check("mean", mean)
+    x, mean, scale_tril = _args(x=(x, "D"), mean=(mean, "D"), scale_tril=(scale_tril, "DD!"))
     D = x.shape[-1]
     return -0.5 * (D * LOG_2PI + mahalanobis(x - mean, scale_tril)) - half_log_det(scale_tril)
 
@@ -293,11 +294,11 @@ def component_mahalanobis(X: Tensor, means: Tensor, scale_tril: Tensor, centre: 
     ValueError
         If an argument holds NaN/Inf or a factor has a non-positive diagonal.
     """
-    _check("X", X)
-    _check("means", means)
-    _check_factor(scale_tril)
+    X, means, scale_tril = _args(X=(X, "ND"), means=(means, "KD"), scale_tril=(scale_tril, "KDD!"))
     D = X.shape[-1]
     K = means.shape[-2]
+    batch = torch.broadcast_shapes(means.shape[:-2], scale_tril.shape[:-3])
+    means, scale_tril = means.expand(*batch, K, D), scale_tril.expand(*batch, K, D, D)
     if centre:
         c = means.mean(-2, keepdim=True).detach()  # (..., 1, D)
         Xc, mc = X - c, means - c
@@ -340,6 +341,7 @@ def component_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor, centre: boo
     ValueError
         If an argument holds NaN/Inf or a factor has a non-positive diagonal.
     """
+    X, means, scale_tril = _args(X=(X, "ND"), means=(means, "KD"), scale_tril=(scale_tril, "KDD!"))
     D = X.shape[-1]
     maha = component_mahalanobis(X, means, scale_tril, centre)
     const = (-0.5 * D * LOG_2PI) - half_log_det(scale_tril).unsqueeze(-2)  # (..., 1, K)
@@ -376,6 +378,8 @@ def product_precision(
         If a product has no observed factor, an input holds NaN/Inf, or ``Lambda`` is not
         positive definite (frames must be jointly full rank).
     """
+    means, precisions = _args(means=(means, "PD?"), precisions=(precisions, "PDD?"))
+    mask = _mask(mask, means)
     if mask is not None:
         m = mask.to(precisions.dtype)
         precisions = torch.where(mask[..., None, None], precisions, torch.zeros_like(precisions))
@@ -423,6 +427,8 @@ def product(
         If a covariance is not positive definite, a product has no observed factor, or the
         observed precisions do not sum to a full-rank matrix.
     """
+    means, covariances = _args(means=(means, "PD?"), covariances=(covariances, "PDD?"))
+    mask = _mask(mask, means)
     if mask is not None:
         eye = torch.eye(covariances.shape[-1], dtype=covariances.dtype, device=covariances.device)
         covariances = torch.where(mask[..., None, None], covariances, eye)
@@ -460,8 +466,8 @@ def linear_transform(
     ValueError
         If an argument holds NaN/Inf.
     """
-    for name, t in (("mean", mean), ("covariance", covariance), ("A", A)) + ((("b", b),) if b is not None else ()):
-        _check(name, t)
+    mean, covariance, A, b = _args(mean=(mean, "J"), covariance=(covariance, "JJ"), A=(A, "DJ"), b=(b, "D"),
+                                   optional=("b",))
     out_mean = (A @ mean.unsqueeze(-1)).squeeze(-1)
     if b is not None:
         out_mean = out_mean + b
@@ -488,17 +494,26 @@ def as_index(dims: Sequence[int] | int | slice | Tensor, D: int, name: str) -> l
 
     Raises
     ------
+    TypeError (ArgumentTypeError)
+        If ``dims`` is not a selection of integers (``None``, a string, floats, bools).
     ValueError
         If the selection is empty, out of range or repeats a dimension.
     """
     if isinstance(dims, slice):
         out = list(range(D))[dims]
-    elif isinstance(dims, int):
-        out = [dims]
     elif isinstance(dims, Tensor):
+        if dims.is_floating_point() or dims.is_complex() or dims.dtype == torch.bool:
+            raise ArgumentTypeError(f"{name}: expected integer dimensions, got a {dims.dtype} tensor")
         out = [int(v) for v in dims.reshape(-1).tolist()]
     else:
-        out = [int(v) for v in dims]
+        items = [dims] if isinstance(dims, int) or hasattr(dims, "__index__") else dims
+        if isinstance(items, (str, bytes)) or not hasattr(items, "__iter__"):
+            raise ArgumentTypeError(f"{name}: expected a sequence of int, an int, a slice or a tensor, "
+                                    f"got {type(dims).__name__}")
+        items = list(items)
+        if any(isinstance(v, bool) or not hasattr(v, "__index__") for v in items):
+            raise ArgumentTypeError(f"{name}: expected integer dimensions, got {items!r}")
+        out = [v.__index__() for v in items]
     if len(out) == 0:
         raise ValueError(f"{name}: empty selection of dimensions")
     out = [v + D if v < 0 else v for v in out]
@@ -576,11 +591,10 @@ def condition(
         If the selections overlap or are out of range, ``x_in`` has the wrong last dimension,
         an input holds NaN/Inf, or ``Sigma_II`` is not positive definite.
     """
+    mean, covariance, x_in = _args(mean=(mean, "D"), covariance=(covariance, "DD"), x_in=(x_in, "I"))
     i, o = split_dims(input_dims, output_dims, mean.shape[-1])
     if x_in.shape[-1] != len(i):
         raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
-    _check("mean", mean)
-    _check("x_in", x_in)
     S_ii = covariance[..., i, :][..., :, i]
     S_oi = covariance[..., o, :][..., :, i]
     S_oo = covariance[..., o, :][..., :, o]
@@ -609,6 +623,7 @@ def cholesky_from_unconstrained(raw: Tensor) -> Tensor:
     Tensor (..., D, D)
         Lower-triangular factor with positive diagonal.
     """
+    (raw,) = _args(raw=(raw, "DD"))
     return raw.tril(-1) + torch.diag_embed(raw.diagonal(dim1=-2, dim2=-1).exp())
 
 
@@ -625,4 +640,5 @@ def unconstrained_from_cholesky(scale_tril: Tensor) -> Tensor:
     Tensor (..., D, D)
         The unconstrained tensor (strictly lower part, log of the diagonal).
     """
+    (scale_tril,) = _args(scale_tril=(scale_tril, "DD!"))
     return scale_tril.tril(-1) + torch.diag_embed(scale_tril.diagonal(dim1=-2, dim2=-1).log())

@@ -19,6 +19,8 @@ Policy, the same everywhere:
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 from typing import Iterable, Sequence
 
@@ -26,7 +28,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_float",
-           "check_positive_float", "check_tensor", "check_data", "check_lengths", "check_sequences", "check_x_in",
+           "check_positive_float", "check_tensor", "check_arguments", "validating", "trusted", "check_data", "check_lengths", "check_sequences", "check_x_in",
            "check_sample_weight", "check_model_dtype", "check_parameters", "check_batch_shape", "check_choice", "check_bool",
            "check_random_state", "as_generator", "outside_stacklevel", "progress_bar"]
 
@@ -270,6 +272,120 @@ def check_finite(x: Tensor, name: str) -> Tensor:
         raise ValueError(f"{name}: values up to {big:.3g} would overflow in squared distances "
                          f"(max {max_abs(x.dtype):.3g} in {x.dtype}); rescale the data")
     return x
+
+
+def check_arguments(optional: tuple = (), **spec) -> tuple:
+    """Check the tensor arguments of a public function and return them.
+
+    ``spec`` maps each argument's name to ``(value, dims)``: ``dims`` names its trailing
+    dimensions, one letter each (``"KDD"``: a ``(..., K, D, D)`` tensor); a letter binds a size
+    across the arguments, a trailing ``"!"`` marks a Cholesky factor (positive diagonal), a trailing
+    ``"?"`` skips the finiteness check (the caller checks after masking); a value of
+    ``None`` is skipped for the names in ``optional`` and refused for the others. Checked in order: a tensor (a NumPy
+    array is converted), floating point, one dtype for all, the trailing sizes, the leading
+    (batch) dimensions broadcastable, finite. Every error names the argument.
+
+    Parameters
+    ----------
+    optional : tuple of str, default ()
+        Names whose value may be ``None``.
+    **spec : tuple (value, str)
+        Each argument's value and trailing dimensions, as above.
+
+    Returns
+    -------
+    tuple
+        The values as tensors, in the order of ``spec``.
+
+    Raises
+    ------
+    TypeError (ArgumentTypeError)
+        If a value is not a tensor or array, or not floating point.
+    ValueError
+        If dtypes differ, a size does not match, batch shapes do not broadcast, or a value holds
+        NaN/Inf (or a factor a non-positive diagonal).
+    """
+    out, sizes, batches, first = [], {}, [], None
+    for name, (value, dims) in spec.items():
+        if value is None and name in optional:
+            out.append(None)
+            continue
+        factor, finite = dims.endswith("!"), not dims.endswith("?")
+        dims = dims.rstrip("!?")
+        if not torch.is_tensor(value):
+            try:
+                import numpy as np
+                value = torch.from_numpy(value) if isinstance(value, np.ndarray) else value
+            except (ImportError, TypeError) as err:
+                raise ArgumentTypeError(f"{name}: expected a tensor (or numpy array), got {type(value).__name__}") from err
+            if not torch.is_tensor(value):
+                raise ArgumentTypeError(f"{name}: expected a tensor (or numpy array), got {type(value).__name__}")
+        if value.dtype not in FLOAT_DTYPES:
+            raise ArgumentTypeError(f"{name}: expected a floating-point tensor ({', '.join(map(str, FLOAT_DTYPES))}), "
+                                    f"got {value.dtype}")
+        if first is None:
+            first = (name, value.dtype)
+        elif value.dtype != first[1]:
+            raise ValueError(f"{name}: dtype {value.dtype} differs from {first[0]}'s {first[1]}; convert one of them")
+        if value.dim() < len(dims):
+            raise ValueError(f"{name}: expected shape (..., {', '.join(dims)}), got {tuple(value.shape)}")
+        trailing = value.shape[value.dim() - len(dims):]
+        for letter, size in zip(dims, trailing):
+            if letter in sizes and sizes[letter][0] != size:
+                raise ValueError(f"{name}: expected shape (..., {', '.join(dims)}) with {letter} = {sizes[letter][0]} "
+                                 f"(from {sizes[letter][1]}), got {tuple(value.shape)}")
+            sizes.setdefault(letter, (size, name))
+        batches.append((name, value.shape[:value.dim() - len(dims)]))
+        if finite:
+            check_finite(value, name)
+        if factor and value.numel() and not bool((value.diagonal(dim1=-2, dim2=-1) > 0).all()):
+            raise ValueError(f"{name}: a Cholesky factor needs a positive diagonal (a singular or invalid covariance)")
+        out.append(value)
+    try:
+        torch.broadcast_shapes(*(b for _, b in batches))
+    except RuntimeError as err:
+        names = " and ".join(f"{n} {tuple(b)}" for n, b in batches)
+        raise ValueError(f"{names.split(' ')[0]}: leading (batch) dimensions do not broadcast: {names}") from err
+    return tuple(out)
+
+
+
+# ---------------------------------------------------------------------- when to check
+# The public functions of core.gaussian and the manifolds check their arguments (finite, and
+# positive diagonals of Cholesky factors), as ``torch.distributions`` does with
+# ``validate_args``, except with autograd off (``torch.no_grad()`` / ``torch.inference_mode()``):
+# the library's EM loops and no-grad GMR run there on parameters valid by construction, and a
+# check costs a device sync per call (~5 us, a few per cent of a small EM iteration); and inside
+# :func:`trusted` (gradient refinement, whose optimiser may try a non-finite point and is built
+# to reject it). A user's call with autograd on (the default) is always checked.
+_TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar("torch_tpgmm_gaussian_trusted", default=False)
+
+
+def validating() -> bool:
+    """Whether the public functions check their arguments here: autograd on and not inside
+    :func:`trusted`.
+
+    Returns
+    -------
+    bool
+    """
+    return torch.is_grad_enabled() and not _TRUSTED.get()
+
+
+@contextlib.contextmanager
+def trusted():
+    """Skip the argument checks of :mod:`torch_tpgmm.core.gaussian` and the manifolds inside the
+    block (library internals only).
+
+    Returns
+    -------
+    contextlib.AbstractContextManager
+    """
+    token = _TRUSTED.set(True)
+    try:
+        yield
+    finally:
+        _TRUSTED.reset(token)
 
 
 def check_tensor(x, name: str, dtype: torch.dtype | None = None, device: torch.device | str | None = None,

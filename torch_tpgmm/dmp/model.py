@@ -160,7 +160,7 @@ class DMP(Estimator, nn.Module):
         params["wls_solver"] = check_choice(params["wls_solver"], "wls_solver", ("local", "global"))
         params["periodic"] = check_bool(params["periodic"], "periodic")
         for name in ("alpha_z", "beta_z", "alpha_x", "width_factor"):
-            if params[name] is not None:
+            if params[name] is not None or name in ("alpha_z", "width_factor"):  # these two have no default rule
                 params[name] = check_float(params[name], name, minimum=0.0, strict_minimum=True)
         if params["phase_factor"] is not None:
             params["phase_factor"] = check_bool(params["phase_factor"], "phase_factor")

@@ -602,8 +602,9 @@ class SpringDamperSystem(PersistentModel, nn.Module):
             raise ValueError(f"stiffness: expected (..., {n_steps}, {d}, {d}), got {tuple(K.shape)}")
         x = y_hat[..., 0, :] if x0 is None else check_tensor(x0, "x0", self.dtype)
         xd = torch.zeros_like(x) if xd0 is None else check_tensor(xd0, "xd0", self.dtype)
-        if x.shape[-1] != d or xd.shape[-1] != d:
-            raise ValueError(f"x0, xd0: expected (..., {d})")
+        for name, v in (("x0", x), ("xd0", xd)):
+            if v.dim() < 1 or v.shape[-1] != d:
+                raise ValueError(f"{name}: expected (..., {d}), got {tuple(v.shape)}")
         u = None
         if perturbation is not None:
             u = check_tensor(perturbation, "perturbation", self.dtype)

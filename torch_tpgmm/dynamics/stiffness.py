@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..core.validation import check_positive_float, check_tensor
+from ..core.validation import ArgumentTypeError, check_positive_float, check_tensor
 
 __all__ = ["MAPPINGS", "precision_eigen", "precision_range_of", "stiffness_from_covariance", "stiffness_from_eigen",
            "damping_from_stiffness", "BlockStiffness"]
@@ -167,8 +167,24 @@ def damping_from_stiffness(K, zeta: float = 1.0) -> np.ndarray:
     -------
     numpy.ndarray (..., d, d)
         ``D``, float64.
+
+    Raises
+    ------
+    ValueError
+        If ``K`` is not an array of finite square matrices, or ``zeta`` is not a positive
+        finite float (``ArgumentTypeError``, a ``TypeError`` too, for a value of the wrong kind).
     """
-    K = np.asarray(K, dtype=np.float64)
+    if np.iscomplexobj(K) or (torch.is_tensor(K) and K.is_complex()):
+        raise ArgumentTypeError("K: expected real matrices, got complex values")
+    try:
+        K = np.asarray(K.detach().cpu() if torch.is_tensor(K) else K, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ArgumentTypeError(f"K: expected a (..., d, d) array of numbers, got {type(K).__name__}") from err
+    if K.ndim < 2 or K.shape[-1] != K.shape[-2] or K.shape[-1] == 0:
+        raise ValueError(f"K: expected square matrices (..., d, d), got shape {K.shape}")
+    if not np.isfinite(K).all():
+        raise ValueError("K: contains NaN or Inf")
+    zeta = check_positive_float(zeta, "zeta")
     w, V = np.linalg.eigh(0.5 * (K + np.swapaxes(K, -1, -2)))
     return 2.0 * zeta * (V * np.sqrt(np.clip(w, 0, None))[..., None, :]) @ np.swapaxes(V, -1, -2)
 

@@ -32,8 +32,14 @@ from torch import Tensor
 
 from ..core import gaussian as G
 from ..exceptions import ConvergenceWarning
-from ..core.validation import check_positive_int, check_tensor
+from ..core.validation import check_arguments, check_positive_int, check_tensor, validating
 from . import quaternion as Q
+
+
+def _require(x: Tensor, name: str, size: int) -> None:
+    """``x`` (..., size): the manifold's coordinate size on the last dimension."""
+    if x.shape[-1] != size:
+        raise ValueError(f"{name}: expected shape (..., {size}), got {tuple(x.shape)}")
 
 __all__ = ["Manifold", "Euclidean", "Sphere3", "Product", "from_spec", "MEAN_MAX_ITER", "default_tol", "check_weights"]
 
@@ -50,6 +56,9 @@ def default_tol(dtype: torch.dtype) -> float:
 def check_weights(weights, shape, like: Tensor, name: str = "weights") -> Tensor:
     """Non-negative finite weights broadcastable to ``shape`` (..., N), cast to ``like``."""
     w = check_tensor(weights, name).to(dtype=like.dtype, device=like.device)
+    if w.dim() < 1:
+        raise ValueError(f"{name}: expected one weight per point, shape (..., N) broadcasting with {tuple(shape)}, "
+                         f"got a scalar")
     try:
         torch.broadcast_shapes(w.shape, tuple(shape))
     except RuntimeError:
@@ -356,9 +365,15 @@ class Euclidean(Manifold):
         self.ambient_dim = self.dim = check_positive_int(d, "d")
 
     def exp(self, u: Tensor, base: Tensor) -> Tensor:
+        if validating():
+            u, base = check_arguments(u=(u, "D"), base=(base, "D"))
+            _require(u, "u", self.dim)
         return base + u
 
     def log(self, x: Tensor, base: Tensor) -> Tensor:
+        if validating():
+            x, base = check_arguments(x=(x, "D"), base=(base, "D"))
+            _require(x, "x", self.dim)
         return x - base
 
     def transport(self, v: Tensor, base: Tensor, target: Tensor) -> Tensor:
@@ -443,9 +458,15 @@ class Sphere3(Manifold):
     dim = 3
 
     def exp(self, u: Tensor, base: Tensor) -> Tensor:
+        if validating():
+            u, base = check_arguments(u=(u, "T"), base=(base, "Q"))
+            _require(u, "u", 3), _require(base, "base", 4)
         return Q.multiply(base, Q.exp_identity(u))
 
     def log(self, x: Tensor, base: Tensor) -> Tensor:
+        if validating():
+            x, base = check_arguments(x=(x, "Q"), base=(base, "Q"))
+            _require(x, "x", 4)
         return Q.log_identity(Q.multiply(Q.conjugate(base), x))
 
     def transport_matrix(self, base: Tensor, target: Tensor) -> Tensor:

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from ..core.linalg import chunk_slices
-from ..core.validation import check_tensor
+from ..core.validation import as_tensor, check_int, check_tensor
 
 __all__ = ["Frames", "rotation_2d", "block_diag_frames"]
 
@@ -91,7 +91,9 @@ class Frames:
         if mask is None:
             mask = torch.ones(*batch, P, dtype=torch.bool, device=A.device)
         else:
-            mask = torch.as_tensor(mask, device=A.device)
+            mask = as_tensor(mask, "mask").to(device=A.device)
+            if mask.is_floating_point() or mask.is_complex():
+                raise ValueError(f"mask: expected a bool (or 0/1 integer) tensor, got {mask.dtype}")
             if mask.dtype != torch.bool:
                 if not bool(((mask == 0) | (mask == 1)).all()):
                     raise ValueError("mask: expected booleans (or 0/1)")
@@ -310,26 +312,33 @@ class Frames:
         position (..., P, d); rotation (..., P, d, d), or (..., P) angles when d = 2, or
         None (identity); trailing (..., P, r) offsets of pass-through dimensions.
         """
-        position = torch.as_tensor(position)
-        if not position.is_floating_point():
-            position = position.to(torch.get_default_dtype())
+        # NaN may stand where a frame is unobserved (``mask``): finiteness is then Frames' check
+        position = check_tensor(position, "position", finite=mask is None)
+        if position.dim() < 1 or position.shape[-1] == 0:
+            raise ValueError(f"position: expected shape (..., P, d) with d > 0, got {tuple(position.shape)}")
+        n_leading = check_int(n_leading, "n_leading", minimum=0)
         d = position.shape[-1]
         kw = dict(dtype=position.dtype, device=position.device)
         if rotation is None:
             R = torch.eye(d, **kw).expand(*position.shape[:-1], d, d)
         else:
-            R = torch.as_tensor(rotation, **kw)
+            R = check_tensor(rotation, "rotation", finite=mask is None).to(**kw)
             if R.shape == position.shape[:-1] and d == 2:
                 R = rotation_2d(R)
             if R.shape[-2:] != (d, d):
-                raise ValueError(f"rotation: expected (..., P, {d}, {d}) or angles (..., P), got {tuple(R.shape)}")
-        batch = torch.broadcast_shapes(position.shape[:-1], R.shape[:-2])
+                raise ValueError(f"rotation: expected (..., P, {d}, {d}) or angles (..., P) to match position "
+                                 f"{tuple(position.shape)}, got {tuple(R.shape)}")
+        try:
+            batch = torch.broadcast_shapes(position.shape[:-1], R.shape[:-2])
+        except RuntimeError as err:
+            raise ValueError(f"rotation: leading dimensions {tuple(R.shape[:-2])} do not broadcast with position's "
+                             f"{tuple(position.shape[:-1])}") from err
         blocks = [torch.eye(n_leading, **kw).expand(*batch, n_leading, n_leading)] if n_leading else []
         offsets = [torch.zeros(*batch, n_leading, **kw)] if n_leading else []
         blocks.append(R.expand(*batch, d, d))
         offsets.append(position.expand(*batch, d))
         if trailing is not None:
-            trailing = torch.as_tensor(trailing, **kw)
+            trailing = check_tensor(trailing, "trailing").to(**kw)
             if trailing.dim() == len(batch):
                 trailing = trailing.unsqueeze(-1)
             r = trailing.shape[-1]
@@ -340,5 +349,7 @@ class Frames:
     @classmethod
     def identity(cls, dim: int, n_frames: int = 1, batch_shape: Sequence[int] = (), dtype=None, device=None) -> "Frames":
         """P identity frames at the origin (e.g. the fixed robot frame)."""
+        dim, n_frames = check_int(dim, "dim"), check_int(n_frames, "n_frames")
+        batch_shape = tuple(check_int(n, "batch_shape", minimum=0) for n in batch_shape)
         A = torch.eye(dim, dtype=dtype or torch.get_default_dtype(), device=device).expand(*batch_shape, n_frames, dim, dim)
         return cls(A, A.new_zeros(*batch_shape, n_frames, dim))

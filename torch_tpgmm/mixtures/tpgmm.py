@@ -287,8 +287,14 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             )
         dtype = self.dtype if dtype is None else dtype
         if frames.dtype != dtype:
-            raise ValueError(f"{name}: dtype {frames.dtype} does not match "
-                             f"{'the model' if dtype == self.dtype else 'X'}'s {dtype}")
+            raise ValueError(f"{name}: dtype {frames.dtype} does not match {'the model' if dtype == self.dtype else 'X'}'s "
+                             f"{dtype} (X, the frames and the model share one dtype: convert X or the frames)")
+        obs = frames.mask
+        if not (bool(torch.isfinite(frames.A).all()) and bool(torch.isfinite(frames.b).all())):
+            A_ok = torch.isfinite(frames.A).flatten(-2).all(-1)
+            b_ok = torch.isfinite(frames.b).all(-1)
+            if bool((obs & ~(A_ok & b_ok)).any()):
+                raise ValueError(f"{name}: A or b holds NaN/Inf where a frame is observed (mask True)")
         return frames
 
     def _remember_frames(self, frames: Frames) -> None:
@@ -660,6 +666,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         A query outside the input range of the training data warns
         (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`, once per call).
         """
+        check_choice(missing, "missing", missing_frames.STRATEGIES)
         if missing != "observed":
             frames = missing_frames.impute_frames(self, frames, missing, x_in=x_in, input_dims=input_dims,
                                                   output_dims=output_dims)

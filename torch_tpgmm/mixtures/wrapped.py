@@ -120,6 +120,8 @@ class WrappedGMM(GMM):
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
         D = params["n_features"]
+        if torch.is_tensor(params["periods"]) and params["periods"].is_complex():
+            raise ArgumentTypeError(f"periods: expected {D} real numbers, got a complex tensor")
         try:
             periods = torch.as_tensor(params["periods"], dtype=torch.float64).reshape(-1)  # validated in float64
         except (TypeError, ValueError, RuntimeError):
@@ -129,8 +131,10 @@ class WrappedGMM(GMM):
         if not bool(torch.isfinite(periods).all()) or bool((periods < 0).any()):
             raise ValueError("periods: must be finite and >= 0 (0 = not periodic)")
         u = params["n_offsets"]
-        if isinstance(u, int) or (torch.is_tensor(u) and u.dim() == 0):
+        if not isinstance(u, (str, bytes)) and (not hasattr(u, "__iter__") or (torch.is_tensor(u) and u.dim() == 0)):
             u = [u] * D
+        elif isinstance(u, (str, bytes)):
+            raise ValueError(f"n_offsets: expected an int or {D} ints, got {u!r}")
         u = [check_positive_int(v, "n_offsets", allow_zero=True) for v in u]
         if len(u) != D:
             raise ValueError(f"n_offsets: expected {D} values, got {len(u)}")
