@@ -129,6 +129,10 @@ class Fixtures:
     sds: Any
     hmm: Any
     quats: torch.Tensor
+    rgmm: Any
+    Xr: torch.Tensor
+    gp: Any
+    wam: Any
 
 
 def make_fixtures() -> Fixtures:
@@ -146,7 +150,11 @@ def make_fixtures() -> Fixtures:
     hmm = tg.baselines.HMM(3, 3, max_iter=20).fit(X, lengths=[30, 30])
     q = torch.randn(20, 4, generator=torch.Generator().manual_seed(1), dtype=DT) * 0.1 + torch.tensor([1.0, 0, 0, 0], dtype=DT)
     quats = q / q.norm(dim=-1, keepdim=True)
-    return Fixtures(X, gmm, Xtp, frames, lengths, tpgmm, wrapped, Xw, dmp, y_dmp, sds, hmm, quats)
+    Xr = torch.cat([torch.linspace(0, 1, 20, dtype=DT)[:, None], quats], -1)
+    rgmm = tg.RiemannianGMM(2, manifolds.Product(manifolds.Euclidean(1), manifolds.Sphere3()), max_iter=10).fit(Xr)
+    gp = tg.baselines.GaussianProcess(1).fit(X[:20, :1], X[:20, 1:], steps=5)
+    wam = tg.robot.load_robot("wam")
+    return Fixtures(X, gmm, Xtp, frames, lengths, tpgmm, wrapped, Xw, dmp, y_dmp, sds, hmm, quats, rgmm, Xr, gp, wam)
 
 
 # ----------------------------------------------------------------------------------- catalogue
@@ -306,6 +314,37 @@ def _catalogue() -> list:
               dict(x_in=T, input_dims="dims", output_dims="dims")),
         Entry("HMM.score", _method("hmm", "score"), lambda fx: dict(X=fx.X, lengths=[30, 30]),
               dict(X=T, lengths="dims")),
+        # --- more of the mixtures layer
+        Entry("GMM.forward", _method("gmm", "forward"), lambda fx: dict(X=fx.X), dict(X=T)),
+        Entry("Frames.project", lambda fx, **kw: Frames(fx.frames.A[:5], fx.frames.b[:5]).project(**kw),
+              lambda fx: dict(x=fx.Xtp[:5]), dict(x=T)),
+        Entry("Frames.select", lambda fx, **kw: fx.frames.select(**kw), lambda fx: dict(frame_indices=[1]),
+              dict(frame_indices="dims")),
+        Entry("Frames.transform", lambda fx, **kw: fx.frames.transform(**kw),
+              lambda fx: dict(C=2 * eye3, d=torch.ones(3, dtype=DT)), dict(C=T, d=T)),
+        Entry("PatternTPGMM.fit", lambda fx, **kw: tg.PatternTPGMM(3, 2, 3, max_iter=10).fit(**kw),
+              lambda fx: dict(X=fx.Xtp, frames=fx.frames, lengths=fx.lengths), dict(X=T, frames="frames", lengths="dims")),
+        Entry("impute_frames", lambda fx, **kw: tg.mixtures.impute_frames(fx.tpgmm, **kw),
+              lambda fx: dict(frames=Frames(fx.frames.A[:5], fx.frames.b[:5]), strategy="mean"),
+              dict(frames="frames", strategy="str")),
+        Entry("RiemannianGMM.regress", lambda fx, **kw: fx.rgmm.regress(**kw),
+              lambda fx: dict(x_in=fx.Xr[:5, :1], input_dims=[0], output_dims=[1, 2, 3, 4]),
+              dict(x_in=T, input_dims="dims", output_dims="dims", covariance="str")),
+        # --- baselines
+        Entry("MultiStreamGMR.fit", lambda fx, **kw: tg.baselines.MultiStreamGMR(3, 2, 3, max_iter=10).fit(**kw),
+              lambda fx: dict(X=fx.Xtp, frames=fx.frames, lengths=fx.lengths), dict(X=T, frames="frames", lengths="dims")),
+        Entry("PGMM.fit", lambda fx, **kw: tg.baselines.PGMM(3, 2, 3, max_iter=10).fit(**kw),
+              lambda fx: dict(X=fx.Xtp, frames=fx.frames, lengths=fx.lengths), dict(X=T, frames="frames", lengths="dims")),
+        Entry("GaussianProcess.fit", lambda fx, **kw: tg.baselines.GaussianProcess(1).fit(**kw, steps=5),
+              lambda fx: dict(Q=fx.X[:20, :1], Y=fx.X[:20, 1:]), dict(Q=T, Y=T)),
+        Entry("GaussianProcess.predict", lambda fx, **kw: fx.gp.predict(**kw), lambda fx: dict(Q_star=fx.X[:5, :1]),
+              dict(Q_star=T)),
+        # --- robot (pytorch-kinematics)
+        Entry("Robot.forward_kinematics", lambda fx, **kw: fx.wam.forward_kinematics(**kw),
+              lambda fx: dict(q=torch.zeros(4, 7, dtype=DT)), dict(q=T, limits="str")),
+        Entry("Robot.jacobian", lambda fx, **kw: fx.wam.jacobian(**kw),
+              lambda fx: dict(q=torch.zeros(4, 7, dtype=DT)), dict(q=T)),
+        Entry("load_robot", lambda fx, **kw: tg.robot.load_robot(**kw), lambda fx: dict(name="wam"), dict(name="str")),
     ]
     return E
 

@@ -158,7 +158,8 @@ class GaussianProcess(PersistentModel, nn.Module):
         if squeeze:
             Y = Y.unsqueeze(-1)
         if Y.dim() != 2 or Y.shape[0] != Q.shape[0]:
-            raise ValueError(f"Y: expected shape ({Q.shape[0]},) or ({Q.shape[0]}, O), got {tuple(Y.shape)}")
+            raise ValueError(f"Y: expected shape ({Q.shape[0]},) or ({Q.shape[0]}, O), one row per row of Q "
+                             f"{tuple(Q.shape)}, got {tuple(Y.shape)}")
         if Q.shape[0] < 1:
             raise ValueError("Q: needs at least one training point")
         p = self.raw_signal_std

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from ..core.linalg import chunk_slices
+from ..core.gaussian import as_index
 from ..core.validation import as_tensor, check_int, check_tensor
 
 __all__ = ["Frames", "rotation_2d", "block_diag_frames"]
@@ -212,8 +213,8 @@ class Frames:
 
         Zeros where a frame is not observed.
         """
-        x = torch.as_tensor(x, dtype=self.dtype, device=self.device)
-        if x.shape[-1] != self.n_features:
+        x = check_tensor(x, "x").to(dtype=self.dtype, device=self.device)
+        if x.dim() < 1 or x.shape[-1] != self.n_features:
             raise ValueError(f"x: last dimension {x.shape[-1]} != frames' D={self.n_features}")
         diff = x.unsqueeze(-2) - self.safe_b()
         z = (self.inverse() @ diff.unsqueeze(-1)).squeeze(-1)
@@ -225,11 +226,18 @@ class Frames:
 
     def transform(self, C: Tensor, d: Tensor | None = None) -> "Frames":
         """Frames after the global affine map ``x' = C x + d``: ``A' = C A``, ``b' = C b + d``."""
-        C = torch.as_tensor(C, dtype=self.dtype, device=self.device)
+        D = self.n_features
+        C = check_tensor(C, "C").to(dtype=self.dtype, device=self.device)
+        if C.dim() < 2 or C.shape[-2:] != (D, D):
+            raise ValueError(f"C: expected shape (..., {D}, {D}), got {tuple(C.shape)}")
+        if d is not None:
+            d = check_tensor(d, "d").to(dtype=self.dtype, device=self.device)
+            if d.dim() < 1 or d.shape[-1] != D:
+                raise ValueError(f"d: expected shape (..., {D}), got {tuple(d.shape)}")
         A = C @ self.safe_A()
         b = (C @ self.safe_b().unsqueeze(-1)).squeeze(-1)
         if d is not None:
-            b = b + torch.as_tensor(d, dtype=self.dtype, device=self.device)
+            b = b + d
         return Frames(A, b, self.mask)
 
     # ------------------------------------------------------------------ manipulation
@@ -241,7 +249,8 @@ class Frames:
 
     def select(self, frame_indices: Sequence[int]) -> "Frames":
         """Keep only the frames ``frame_indices`` (along P)."""
-        idx = torch.as_tensor(list(frame_indices), dtype=torch.long, device=self.device)
+        idx = torch.as_tensor(as_index(frame_indices, self.n_frames, "frame_indices"), dtype=torch.long,
+                              device=self.device)
         return Frames(self.A.index_select(-3, idx), self.b.index_select(-2, idx), self.mask.index_select(-1, idx))
 
     def with_mask(self, mask: Tensor) -> "Frames":

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import torch
 
-from ..core.validation import check_int
+from ..core.validation import ArgumentTypeError, check_int
 
 __all__ = ["IKResult", "inverse_kinematics", "orientation_error"]
 
@@ -41,7 +41,13 @@ def orientation_error(R, R_des):
 
 def _check_q(q, n: int, name: str = "q") -> torch.Tensor:
     if not isinstance(q, torch.Tensor):
-        q = torch.as_tensor(q, dtype=torch.get_default_dtype())
+        try:
+            q = torch.as_tensor(q, dtype=torch.get_default_dtype())
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ArgumentTypeError(f"{name}: expected joint angles (..., {n}) as a tensor or array of numbers, "
+                                    f"got {type(q).__name__}") from err
+    if q.is_complex():
+        raise ArgumentTypeError(f"{name}: expected real joint angles, got {q.dtype}")
     if not q.is_floating_point():
         q = q.to(torch.get_default_dtype())
     if q.ndim == 0 or q.shape[-1] != n:

@@ -697,6 +697,8 @@ def load_robot(name: str = "wam", end_links: Sequence[str] | None = None,
     ValueError
         If the name is unknown, or ``end_links`` is missing for a URDF path.
     """
+    if not isinstance(name, (str, Path)):
+        raise ValueError(f"name: expected one of {sorted(ROBOTS)} or a URDF path, got {type(name).__name__}")
     if name in ROBOTS:
         path = robot_path(name)
         links = tuple(end_links) if end_links is not None else ROBOTS[name][1]
