@@ -265,9 +265,9 @@ def check_finite(x: Tensor, name: str) -> Tensor:
     """No NaN/Inf, and no value so large that its square overflows (see the module doc)."""
     if x.numel() == 0:
         return x
-    if not bool(torch.isfinite(x).all()):
+    big = float(x.detach().abs().max())       # one reduction: max propagates NaN, |Inf| is Inf
+    if not math.isfinite(big):
         raise ValueError(f"{name}: contains NaN or Inf")
-    big = float(x.detach().abs().max())
     if big > max_abs(x.dtype):
         raise ValueError(f"{name}: values up to {big:.3g} would overflow in squared distances "
                          f"(max {max_abs(x.dtype):.3g} in {x.dtype}); rescale the data")

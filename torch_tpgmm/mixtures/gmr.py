@@ -301,8 +301,6 @@ def regress(
 
 
 def _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance, return_weights):
-    if not bool(torch.isfinite(x_in).all()):
-        raise ValueError("x_in: contains NaN or Inf")
     cm = conditional_mixture(weights, means, covariances, input_dims, output_dims)
     if x_in.shape[-1] != cm.mean_in.shape[-1]:
         raise ValueError(
