@@ -50,11 +50,26 @@ LIMIT_TOL = 1e-3                 # rad: a joint within this of its limit sits at
 
 class OnlineTPGMR:
     """TP-GMR (3.8)-(3.9) for one scalar input (time) per call, for a controller that queries it
-    every control step: the product of the observed frames (3.1)-(3.3)/(4.1)-(4.3) is computed once
+    every control step.
+
+    The product of the observed frames (3.1)-(3.3)/(4.1)-(4.3) is computed once
     (:meth:`TPGMM.product_parameters`, fixed frames), then each call is the 1-D-input GMR in
     numpy: ``h_i ∝ w_i N(t; mu_i^t, S_i^tt)``, ``mu = sum_i h_i (mu_i^O + S_i^Ot (t - mu_i^t) / S_i^tt)``,
     covariance by exact moment matching. ~20 us per call instead of ~1 ms for a ``regress`` call.
-    ``__call__(t) -> (mean (D-1,), covariance (D-1, D-1))`` (input dim 0, outputs 1..D-1)."""
+    Input dimension 0 is the input (time), dimensions ``1..D-1`` the outputs.
+
+    Parameters
+    ----------
+    model : TPGMM
+        A fitted TP-GMM with ``D`` features, feature 0 the time input.
+    frames : Frames
+        One fixed set of the model's frames (no leading batch dimensions).
+
+    Raises
+    ------
+    ValueError
+        If ``frames`` carries leading batch dimensions (the product is not one ``(K, D)`` mixture).
+    """
 
     def __init__(self, model: TPGMM, frames: Frames):
         with torch.no_grad():
@@ -72,6 +87,20 @@ class OnlineTPGMR:
         self._neg_half_inv_s = -0.5 / self.s_tt
 
     def __call__(self, t: float):
+        """GMR (3.9) of the outputs at one input value.
+
+        Parameters
+        ----------
+        t : float
+            The input (time, s).
+
+        Returns
+        -------
+        mean : numpy.ndarray (D-1,)
+            Conditional mean of the outputs, float64.
+        covariance : numpy.ndarray (D-1, D-1)
+            Conditional covariance of the outputs (moment-matched mixture), float64.
+        """
         d = t - self.mu_t
         lh = self.logc + self._neg_half_inv_s * d * d
         h = np.exp(lh - lh.max())
@@ -85,14 +114,44 @@ class OnlineTPGMR:
 
 @dataclass
 class Reproduction:
-    """One executed reproduction, one row per 1 kHz control step: t (T,) s, q (T, n),
-    x (T, Do) executed tool point (``[x1, x2, x3(, yaw)]``, FK of q), attractor (T, Do) the
-    TP-GMR mean, covariance (T, Do, Do), stiffness (T, 3, 3) 1/s^2; error (T,) m position
-    tracking error; followed / reason / message: whether the robot could follow, and if not why
-    (one of ``REASONS``) with the numbers; timings (s); gains: ``"stiffness"`` or ``"lqt"`` (how the
-    feedback gains were made, :func:`reproduce`); control_effort: the mean squared task-space
-    acceleration the control law commanded along the executed states, ``mean_t |u_t|^2``
-    (m^2/s^4), the effort term of the LQT cost, measured the same way for both gains."""
+    """One executed reproduction, one row per 1 kHz control step.
+
+    Attributes
+    ----------
+    t : numpy.ndarray (T,)
+        Time of each control step (s).
+    q : numpy.ndarray (T, n)
+        Joint angles (rad).
+    x : numpy.ndarray (T, Do)
+        Executed tool point ``[x1, x2, x3(, yaw)]`` (m, rad), FK of ``q``.
+    attractor : numpy.ndarray (T, Do)
+        The TP-GMR mean (3.9).
+    covariance : numpy.ndarray (T, Do, Do)
+        The TP-GMR covariance (3.9).
+    stiffness : numpy.ndarray (T, 3, 3)
+        Position stiffness ``K^P_t`` (1/s^2).
+    error : numpy.ndarray (T,)
+        Position tracking error (m).
+    followed : bool
+        Whether the robot could follow the attractor.
+    message : str
+        If not followed, why, with the numbers (``""`` otherwise).
+    images : list of numpy.ndarray (h, w, 3)
+        Snapshots taken during the reproduction (uint8 RGB), empty if none.
+    image_times : list of float
+        Time of each snapshot (s).
+    timings : dict
+        Wall-clock time of the preparation (``"prepare_s"``) and of the control loop (``"loop_s"``),
+        s; the number of executed steps (``"steps"``); with LQT gains also ``"lqt_r"``.
+    reason : str
+        One of ``REASONS`` if not followed, ``""`` otherwise.
+    gains : str
+        ``"stiffness"`` or ``"lqt"``: how the feedback gains were made (:func:`reproduce`).
+    control_effort : float
+        The mean squared task-space acceleration the control law commanded along the executed
+        states, ``mean_t |u_t|^2`` (m^2/s^4), the effort term of the LQT cost, measured the same way
+        for both gains (NaN until set).
+    """
     t: np.ndarray
     q: np.ndarray
     x: np.ndarray
@@ -116,12 +175,44 @@ class Reproduction:
 
     @property
     def max_error(self) -> float:
+        """Largest position tracking error (m) over the executed steps."""
         return float(self.error.max())
 
 
 def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
-    """TP-GMR (3.8)-(3.9) of the outputs on the time grid ``k dt <= duration``: returns
-    t (T,), mean (T, D-1), covariance (T, D-1, D-1) as float64 numpy (input dim 0 = time)."""
+    """TP-GMR (3.8)-(3.9) of the outputs on the time grid ``t_k = k dt``, ``k = 0..round(duration / dt)``.
+
+    Input dimension 0 of the model is time, dimensions ``1..D-1`` the outputs; one batched
+    :meth:`TPGMM.regress` call over the whole grid.
+
+    Parameters
+    ----------
+    model : TPGMM
+        A fitted TP-GMM with ``D`` features, feature 0 the time input.
+    frames : Frames
+        One fixed set of the model's ``P`` frames (no leading batch dimensions).
+    duration : float
+        Length of the time grid (s).
+    dt : float, default 1e-3
+        Grid step (s).
+
+    Returns
+    -------
+    t : numpy.ndarray (T,)
+        The time grid (s), ``T = round(duration / dt) + 1``.
+    mean : numpy.ndarray (T, D-1)
+        Attractor: the conditional mean of the outputs, float64.
+    covariance : numpy.ndarray (T, D-1, D-1)
+        Its conditional covariance, float64.
+
+    Raises
+    ------
+    TypeError
+        If ``frames`` is not a :class:`Frames`.
+    ValueError
+        If ``frames`` has a different number of frames than the model or leading batch dimensions,
+        or if the regression gives non-finite values (named ``model``).
+    """
     if not isinstance(frames, Frames):
         raise TypeError(f"frames: expected a Frames, got {type(frames).__name__}")
     if frames.n_frames != model.n_frames:

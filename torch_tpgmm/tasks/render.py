@@ -17,8 +17,25 @@ __all__ = ["Camera", "snapshot", "save_strip", "save_gif", "cropped_snapshot"]
 
 @dataclass
 class Camera:
-    """A look-at camera: ``target`` (3,) m, ``distance`` m, ``yaw`` / ``pitch`` deg (PyBullet's
-    ``computeViewMatrixFromYawPitchRoll``), image ``width`` x ``height`` px, vertical ``fov`` deg."""
+    """A look-at camera (PyBullet's ``computeViewMatrixFromYawPitchRoll``).
+
+    Attributes
+    ----------
+    target : sequence of float (3,), default (0.55, 0.0, 0.05)
+        The point looked at (m, world frame).
+    distance : float, default 1.3
+        Distance of the camera from ``target`` (m).
+    yaw : float, default 90.0
+        Camera yaw (deg).
+    pitch : float, default -45.0
+        Camera pitch (deg).
+    width : int, default 320
+        Image width (px).
+    height : int, default 240
+        Image height (px).
+    fov : float, default 50.0
+        Vertical field of view (deg).
+    """
     target: Sequence[float] = (0.55, 0.0, 0.05)
     distance: float = 1.3
     yaw: float = 90.0
@@ -29,7 +46,21 @@ class Camera:
 
 
 def snapshot(scene, camera: Camera | None = None) -> np.ndarray:
-    """RGB image (height, width, 3) uint8 of ``scene`` (anything with ``p`` and ``cid``)."""
+    """RGB image of ``scene`` rendered by PyBullet's TinyRenderer.
+
+    Parameters
+    ----------
+    scene : object
+        Anything with a PyBullet module ``p`` and a physics client id ``cid`` (a :class:`Scene`,
+        a :class:`RobotSim`).
+    camera : Camera, optional
+        The view; ``Camera()`` if None.
+
+    Returns
+    -------
+    numpy.ndarray (height, width, 3)
+        The image, uint8 RGB (``camera.height`` x ``camera.width`` px).
+    """
     cam = camera or Camera()
     p, cid = scene.p, scene.cid
     view = p.computeViewMatrixFromYawPitchRoll(list(cam.target), cam.distance, cam.yaw, cam.pitch, 0.0, 2,
@@ -41,7 +72,29 @@ def snapshot(scene, camera: Camera | None = None) -> np.ndarray:
 
 
 def save_strip(images: Sequence[np.ndarray], path, times: Sequence[float] | None = None, title: str = "") -> Path:
-    """A row of images as one PNG; each panel titled with its time (s)."""
+    """A row of images as one PNG (matplotlib, 90 dpi); each panel titled with its time (s).
+
+    Parameters
+    ----------
+    images : sequence of numpy.ndarray (h, w, 3)
+        The ``n`` panels, uint8 RGB.
+    path : str or path-like
+        The PNG file written.
+    times : sequence of float (n,), optional
+        Time of each image (s), the panels' titles; without it the panels are titled ``frame i``.
+    title : str, default ""
+        Figure title (none if empty).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        If ``images`` is empty.
+    """
     import matplotlib
     import matplotlib.pyplot as plt
     if not len(images):
@@ -63,7 +116,29 @@ def save_strip(images: Sequence[np.ndarray], path, times: Sequence[float] | None
 
 
 def save_gif(images: Sequence[np.ndarray], path, fps: float = 5.0) -> Path:
-    """An animated GIF of ``images`` at ``fps`` frames per second."""
+    """An animated GIF of ``images`` at ``fps`` frames per second, looping.
+
+    Written with Pillow, or matplotlib's animation writer if Pillow is missing.
+
+    Parameters
+    ----------
+    images : sequence of numpy.ndarray (h, w, 3)
+        The frames, uint8 RGB.
+    path : str or path-like
+        The GIF file written.
+    fps : float, default 5.0
+        Frames per second (each frame shown ``int(1000 / fps)`` ms).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        If ``images`` is empty.
+    """
     path = Path(path)
     if not len(images):
         raise ValueError("images: empty")
@@ -85,9 +160,28 @@ def save_gif(images: Sequence[np.ndarray], path, fps: float = 5.0) -> Path:
 
 def cropped_snapshot(scene, camera: Camera | None = None, bodies: Sequence[int] = (), margin: float = 0.05
                      ) -> np.ndarray:
-    """RGB image (h, w, 3) uint8 of ``scene`` cropped to the pixels showing ``bodies`` (PyBullet
-    body ids, e.g. the robot and what it holds), read from the renderer's segmentation mask,
-    widened by ``margin`` of the image size on each side (whole image if none is visible)."""
+    """RGB image of ``scene`` cropped to the pixels showing ``bodies``.
+
+    The pixels are read from the renderer's segmentation mask; the crop is their bounding box
+    widened by ``margin`` of the image size on each side (the whole image if none is visible).
+
+    Parameters
+    ----------
+    scene : object
+        Anything with a PyBullet module ``p`` and a physics client id ``cid``.
+    camera : Camera, optional
+        The view; ``Camera()`` if None.
+    bodies : sequence of int, default ()
+        PyBullet body ids, e.g. the robot and what it holds (none: the whole image).
+    margin : float, default 0.05
+        Widening of the crop on each side, as a fraction of the image height (rows) and width
+        (columns).
+
+    Returns
+    -------
+    numpy.ndarray (h, w, 3)
+        The cropped image, uint8 RGB, ``h <= camera.height``, ``w <= camera.width``.
+    """
     cam = camera or Camera()
     p, cid = scene.p, scene.cid
     view = p.computeViewMatrixFromYawPitchRoll(list(cam.target), cam.distance, cam.yaw, cam.pitch, 0.0, 2,
