@@ -22,9 +22,31 @@ __all__ = ["minimum_jerk", "vary_timing", "smooth_noise", "Recording", "record_k
 
 
 def minimum_jerk(waypoints, durations, dt: float) -> np.ndarray:
-    """Rest-to-rest minimum-jerk segments through ``waypoints (M, d)`` lasting ``durations (M-1,)`` s,
-    sampled every ``dt`` s -> (T, d), T = round(sum(durations) / dt) + 1.
-    Each segment: x = x_a + (x_b - x_a) (10 s^3 - 15 s^4 + 6 s^5), s = elapsed / duration (Flash & Hogan)."""
+    """Rest-to-rest minimum-jerk segments through waypoints, sampled on a fixed time grid.
+
+    Each segment: ``x = x_a + (x_b - x_a) (10 s^3 - 15 s^4 + 6 s^5)``, ``s = elapsed / duration``
+    (Flash & Hogan).
+
+    Parameters
+    ----------
+    waypoints : array_like (M, d)
+        The ``M >= 2`` waypoints, finite.
+    durations : array_like (M-1,)
+        Duration of each segment (s), positive.
+    dt : float
+        Sampling step (s).
+
+    Returns
+    -------
+    numpy.ndarray (T, d)
+        The path at ``t_k = k dt``, float64, ``T = round(sum(durations) / dt) + 1``.
+
+    Raises
+    ------
+    ValueError
+        If ``waypoints`` is not 2-D with at least two rows, ``durations`` does not have ``M - 1``
+        entries (both named ``durations``), a waypoint is not finite or a duration not positive.
+    """
     W = np.asarray(waypoints, dtype=np.float64)
     d = np.asarray(durations, dtype=np.float64)
     if W.ndim != 2 or len(W) < 2 or d.shape != (len(W) - 1,):
@@ -40,15 +62,55 @@ def minimum_jerk(waypoints, durations, dt: float) -> np.ndarray:
 
 def vary_timing(durations, rng: np.random.Generator, spread: float = 0.1, keep_total: bool = True) -> np.ndarray:
     """Per-demonstration timing: each segment scaled by ``1 + spread N(0, 1)`` (clipped to
-    [0.6, 1.4]); with ``keep_total`` renormalised to the same total duration."""
+    [0.6, 1.4]); with ``keep_total`` renormalised to the same total duration.
+
+    Parameters
+    ----------
+    durations : array_like (M-1,)
+        Segment durations (s).
+    rng : numpy.random.Generator
+        Source of the normal draws (one per segment).
+    spread : float, default 0.1
+        Standard deviation of the relative scaling.
+    keep_total : bool, default True
+        Rescale the varied durations to the sum of ``durations``.
+
+    Returns
+    -------
+    numpy.ndarray (M-1,)
+        The varied durations (s), float64.
+    """
     d = np.asarray(durations, dtype=np.float64)
     v = d * np.clip(1.0 + spread * rng.standard_normal(d.shape), 0.6, 1.4)
     return v * d.sum() / v.sum() if keep_total else v
 
 
 def smooth_noise(n: int, dim: int, rng: np.random.Generator, std: float, dt: float, cutoff_hz: float = 2.0) -> np.ndarray:
-    """Smooth tremor (n, dim): white noise through a 2nd-order low-pass (zero-phase, FFT),
-    scaled to standard deviation ``std`` per dimension."""
+    """Smooth tremor: white noise through a 2nd-order low-pass (zero-phase, FFT), scaled to
+    standard deviation ``std`` per dimension.
+
+    The filter's gain is ``1 / (1 + (f / cutoff_hz)^4)`` at frequency ``f`` (Hz).
+
+    Parameters
+    ----------
+    n : int
+        Number of samples.
+    dim : int
+        Number of dimensions.
+    rng : numpy.random.Generator
+        Source of the white noise.
+    std : float
+        Standard deviation of the result per dimension (its units).
+    dt : float
+        Sampling step (s).
+    cutoff_hz : float, default 2.0
+        Cut-off frequency of the low-pass (Hz).
+
+    Returns
+    -------
+    numpy.ndarray (n, dim)
+        The tremor, float64; zeros if ``std == 0`` or ``n < 2``.
+    """
     if std == 0 or n < 2:
         return np.zeros((n, dim))
     w = rng.standard_normal((n, dim))
@@ -60,9 +122,21 @@ def smooth_noise(n: int, dim: int, rng: np.random.Generator, std: float, dt: flo
 
 @dataclass
 class Recording:
-    """A recorded demonstration: t (T,) s, q (T, n) joint angles, pose (T, 4, 4) tool-link poses
-    (FK of q), x (T, 4) tool point ``[x1, x2, x3, yaw]`` (yaw unwrapped along time), target (T, 4)
-    the teacher's hand path at the same instants."""
+    """A recorded demonstration (:func:`record_kinesthetic`).
+
+    Attributes
+    ----------
+    t : numpy.ndarray (T,)
+        Sample times (s).
+    q : numpy.ndarray (T, n)
+        Joint angles (rad).
+    pose : numpy.ndarray (T, 4, 4)
+        Tool-link poses, FK of ``q`` (m).
+    x : numpy.ndarray (T, 4)
+        Tool point ``[x1, x2, x3, yaw]`` (m, rad; yaw unwrapped along time), from ``pose``.
+    target : numpy.ndarray (T, 4)
+        The teacher's hand path ``[x1, x2, x3, yaw]`` at the same instants.
+    """
     t: np.ndarray
     q: np.ndarray
     pose: np.ndarray
@@ -71,8 +145,30 @@ class Recording:
 
 
 def start_posture(scene: Scene, x, yaw: float, q_guess=None) -> np.ndarray:
-    """Joint angles (n,) putting the tool point at ``x (3,)`` with yaw ``yaw``, tool perpendicular
-    to the worktop (IK of the tool-link pose; ValueError if unreachable)."""
+    """Joint angles putting the tool point at ``x`` with yaw ``yaw``, the tool perpendicular to
+    the worktop (IK of the tool-link pose, :meth:`Scene.flange_target`).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene whose robot and tool are used.
+    x : array_like (3,)
+        Tool-point position (m, world frame).
+    yaw : float
+        Tool yaw about world z (rad).
+    q_guess : array_like (n,), optional
+        IK start; ``[0, 0.9, 0, 1.6, 0, 0.6, 0]`` (rad, the WAM's 7 joints) if None.
+
+    Returns
+    -------
+    numpy.ndarray (n,)
+        Joint angles (rad), float64.
+
+    Raises
+    ------
+    ValueError
+        If IK finds no solution (named ``x``: the pose is outside the reachable workspace).
+    """
     robot = scene.sim.robot
     p, R = scene.flange_target(np.asarray(x, dtype=np.float64), yaw)
     T = np.eye(4)
@@ -87,16 +183,49 @@ def start_posture(scene: Scene, x, yaw: float, q_guess=None) -> np.ndarray:
 def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_stiffness: float = 3000.0,
                        wrist_stiffness: float = 40.0, wrist_inertia: float = 0.003, posture_stiffness: float = 2.0,
                        joint_damping: float = 0.5) -> Recording:
-    """Kinesthetic demonstration of the tool-point path ``path (T, 4)`` (or (T, 3): yaw held at
-    its initial value) sampled every ``scene.sim.dt`` s, starting at rest at ``q0``.
+    """Kinesthetic demonstration of a tool-point path, starting at rest at ``q0``.
 
     Per physics step: ``tau = g(q) - d qd + k_q (q0 - q)`` (gravity compensation, joint damping
     ``joint_damping`` N m s/rad, posture ``posture_stiffness`` N m/rad); the hand applies
     ``f = k_h (p* - p) - 2 sqrt(k_h) v`` (N) at the tool link and the torque
     ``k_w 0.5 sum_i r_i x r*_i - 2 sqrt(k_w I_w) omega`` (N m, critically damped for the wrist
     inertia ``wrist_inertia`` kg m^2) towards the tool orientation
-    ``R* = tool_rotation(yaw*)``. Every ``sample_dt`` s the joint angles are recorded; poses and
-    tool points are FK of those joint angles.
+    ``R* = tool_rotation(yaw*)``; the wrench enters the joints as ``J^T [f; m]``. Every
+    ``sample_dt`` s the joint angles are recorded; poses and tool points are FK of those joint
+    angles.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (its ``sim`` is reset to ``q0`` and stepped).
+    path : array_like (T, 4) or (T, 3)
+        The teacher's hand path ``[x1, x2, x3(, yaw)]`` (m, rad), one row per physics step
+        (``scene.sim.dt`` s apart); with 3 columns the yaw is held at the tool's yaw at ``q0``.
+    q0 : array_like (n,)
+        Start posture (rad), within the joint limits.
+    sample_dt : float, default 0.01
+        Recording step (s), rounded to a whole number of physics steps (at least one).
+    hand_stiffness : float, default 3000.0
+        ``k_h``, the hand's translational spring (N/m).
+    wrist_stiffness : float, default 40.0
+        ``k_w``, the hand's torsional spring (N m/rad).
+    wrist_inertia : float, default 0.003
+        ``I_w``, the inertia the torsional damping is critical for (kg m^2).
+    posture_stiffness : float, default 2.0
+        ``k_q``, the joint spring towards ``q0`` (N m/rad).
+    joint_damping : float, default 0.5
+        ``d``, the joint damping (N m s/rad).
+
+    Returns
+    -------
+    Recording
+        ``T'`` samples, ``T' = ceil(T / every)``, ``every = max(1, round(sample_dt / scene.sim.dt))``.
+
+    Raises
+    ------
+    ValueError
+        If ``path`` is not (T, 3) or (T, 4) with ``T >= 2``, or not finite; if ``q0`` does not
+        have shape (n,), is not finite or lies outside the joint limits.
     """
     sim = scene.sim
     path = np.asarray(path, dtype=np.float64)
