@@ -90,6 +90,41 @@ def default_methods(n_components: int = 3, tpgmm_options: dict | None = None, in
     input in column 0, ``refine_options`` passed on). With ``include_hmm_models`` also the
     two HMM-family models of Ch. 2: the parametric HMM (2.36) and the style machine
     (2.11)-(2.13) (left-right, ``n_components`` states, time input).
+
+    Parameters
+    ----------
+    n_components : int, default 3
+        Number of components (states) of every method.
+    tpgmm_options : dict, optional
+        Keyword arguments passed to :meth:`TPGMM.fit` of the TP-GMM methods.
+    include_dmp : bool, default False
+        Add ``"parametric DMP"`` and ``"DMP-GPR"`` (those whose module is present).
+    dt : float, optional
+        Sampling period of the demonstrations (s); required with ``include_dmp``.
+    dmp_options : dict, optional
+        Constructor keyword arguments of the DMP-based baselines.
+    include_hmm : bool, default False
+        Add ``"multi-streams HMM"``.
+    include_refined : bool, default False
+        Add ``"TP-GMM + reproduction refinement"``.
+    refine_options : dict, optional
+        Keyword arguments of :meth:`TPGMM.refine_reproduction`, over the defaults
+        ``input_dims=[0]``, ``output_dims=[1..D-1]``, ``steps=20``.
+    include_hmm_models : bool, default False
+        Add ``"parametric HMM"`` and ``"style machine"``.
+    include_gpr_marginal_likelihood : bool, default False
+        Add ``"GPR + GMM database (marginal likelihood)"``.
+
+    Returns
+    -------
+    dict of str to callable
+        Method name -> factory ``f(n_frames, n_features) -> model``; the four
+        :data:`THESIS_METHODS` first.
+
+    Raises
+    ------
+    ValueError
+        If ``include_dmp`` is set without ``dt``.
     """
     import importlib.util
 
@@ -193,9 +228,26 @@ def _make_frames(A: Tensor, b: Tensor):
 def interpolation_mask(A_new: Tensor, b_new: Tensor, A_demo: Tensor, b_demo: Tensor, margin: float = 0.1) -> Tensor:
     """True where a new frame set lies inside the demonstrated task-parameter box.
 
-    A_new (S, P, D, D), b_new (S, P, D); A_demo (M, P, D, D), b_demo (M, P, D) -> (S,) bool.
     Per frame, ``q_j = [vec(A_j), b_j]`` must lie in ``[min - m, max + m]`` coordinate-wise
-    with ``m = margin * (max - min) + 1e-9``.
+    (min and max over the demonstrations) with ``m = margin * (max - min) + 1e-9``.
+
+    Parameters
+    ----------
+    A_new : Tensor (S, P, D, D)
+        Frame matrices of the ``S`` new situations.
+    b_new : Tensor (S, P, D)
+        Frame origins of the new situations.
+    A_demo : Tensor (M, P, D, D)
+        Frame matrices of the ``M`` demonstrations.
+    b_demo : Tensor (M, P, D)
+        Frame origins of the demonstrations.
+    margin : float, default 0.1
+        Enlargement of the box on each side, as a fraction of its range per coordinate.
+
+    Returns
+    -------
+    Tensor (S,) bool
+        True where every frame of the situation lies in the box (interpolation).
     """
     q_new = torch.cat([A_new.flatten(-2), b_new], -1)  # (S, P, q_j)
     q_demo = torch.cat([A_demo.flatten(-2), b_demo], -1)
@@ -208,10 +260,18 @@ def interpolation_mask(A_new: Tensor, b_new: Tensor, A_demo: Tensor, b_demo: Ten
 class TaskReference:
     """The demonstrations' mean local path in each frame and where each frame dominates.
 
-    local_mean (P, T, D): mean over demonstrations of ``A_j^{-1} (x_t - b_j)``;
-    spread (P, T): across-demonstration spread of the local path mapped to global units
-    (mean over demonstrations of ``trace(A_j C_j(t) A_j^T)``, ``C_j`` the local covariance);
-    dominant (T,) long: the frame that matters at each step, or -1 if none clearly does.
+    Attributes
+    ----------
+    local_mean : Tensor (P, T, D)
+        Mean over demonstrations of ``A_j^{-1} (x_t - b_j)``.
+    spread : Tensor (P, T)
+        Across-demonstration spread of the local path mapped to global units, on the output
+        dimensions: mean over demonstrations of ``|(A_j (z_j(t) - zbar_j(t)))^O|^2``, i.e.
+        ``trace(A_j C_j(t) A_j^T)`` restricted to the outputs, ``C_j`` the local covariance.
+    dominant : Tensor (T,) long
+        The frame that matters at each step, or -1 if none clearly does.
+    output_dims : sequence of int
+        The ``Do`` output dimensions the reference is scored on.
     """
 
     local_mean: Tensor
@@ -222,8 +282,33 @@ class TaskReference:
     @classmethod
     def from_demos(cls, demos: Sequence[Tensor], A: Tensor, b: Tensor, output_dims: Sequence[int],
                    dominance: float = 0.05) -> "TaskReference":
-        """From time-aligned demonstrations (each (T, D)) and their frames A (M, P, D, D), b (M, P, D).
-        A frame dominates step t when its spread is below ``dominance`` times the next smallest."""
+        """The reference of time-aligned demonstrations and their frames (constant along each).
+
+        A frame dominates step t when its spread is below ``dominance`` times the next smallest
+        (with one frame, that frame dominates every step).
+
+        Parameters
+        ----------
+        demos : sequence of Tensor (T, D)
+            The ``M`` demonstrations, all of the same length ``T``.
+        A : Tensor (M, P, D, D)
+            Frame matrices of each demonstration.
+        b : Tensor (M, P, D)
+            Frame origins of each demonstration.
+        output_dims : sequence of int
+            The ``Do`` output dimensions.
+        dominance : float, default 0.05
+            Ratio of the smallest to the next smallest spread below which a frame dominates.
+
+        Returns
+        -------
+        TaskReference
+
+        Raises
+        ------
+        ValueError
+            If the demonstrations do not all have the same length.
+        """
         T = demos[0].shape[0]
         if any(d.shape[0] != T for d in demos):
             raise ValueError("demos: the task reference needs time-aligned demonstrations of equal length")
@@ -246,7 +331,21 @@ class TaskReference:
         return cls(local_mean=zbar.transpose(0, 1), spread=spread, dominant=dom, output_dims=o)
 
     def expected(self, A: Tensor, b: Tensor) -> Tensor:
-        """Expected output path under new frames A (P, D, D), b (P, D): (T, Do), NaN where no frame dominates."""
+        """Expected output path under new frames: the dominant frame's mean local path, mapped with it.
+
+        Parameters
+        ----------
+        A : Tensor (P, D, D)
+            New frame matrices.
+        b : Tensor (P, D)
+            New frame origins.
+
+        Returns
+        -------
+        Tensor (T, Do)
+            ``(A_j zbar_j(t) + b_j)^O`` with ``j`` the dominant frame at ``t``; NaN where no frame
+            dominates.
+        """
         g = (A.unsqueeze(1) @ self.local_mean.unsqueeze(-1)).squeeze(-1) + b.unsqueeze(1)  # (P, T, D)
         g = g[..., list(self.output_dims)]
         T = g.shape[1]
@@ -260,6 +359,27 @@ class TaskReference:
         mode ``"time"``: ``|mu_t - r_t|`` at the same step (position *and* timing count);
         ``"path"``: ``min_s |mu_s - r_t|``, the distance from each expected point to the
         reproduced path (timing ignored: "does it go where the task requires").
+
+        Parameters
+        ----------
+        mean : Tensor (T', Do)
+            The reproduced output path (``T' = T`` for ``mode="time"``).
+        A : Tensor (P, D, D)
+            Frame matrices of the situation.
+        b : Tensor (P, D)
+            Frame origins of the situation.
+        mode : {"time", "path"}, default "time"
+            Distance at the same step, or to the nearest reproduced point.
+
+        Returns
+        -------
+        float
+            The RMS distance (output units); NaN if no step is dominated.
+
+        Raises
+        ------
+        ValueError
+            If ``mode`` is neither ``"time"`` nor ``"path"``.
         """
         if mode not in ("time", "path"):
             raise ValueError(f"mode: expected 'time' or 'path', got {mode!r}")
@@ -274,7 +394,23 @@ class TaskReference:
 # ---------------------------------------------------------------------- harness
 @dataclass
 class ComparisonResult:
-    """``rows``: one dict per method with the measures described in the module docstring."""
+    """The measures of :func:`compare`, one row per method.
+
+    Attributes
+    ----------
+    rows : list of dict
+        One dict per method: ``"method"``; the measures of the module docstring ``"rms"``,
+        ``"rms_train"``, ``"loglik"``, ``"loglik_train"``, ``"step_us"``, ``"latency_ms"``,
+        ``"score_interp"`` / ``"score_extrap"`` with their ``"_std"`` (when new situations were
+        given) and ``"scores"`` (per new situation); ``"errors"`` (the messages of what raised) and
+        ``"seconds"`` (wall-clock time of the method). A measure that could not be taken is NaN.
+    n_interp : int, default 0
+        Number of new situations inside the demonstrated task-parameter box.
+    n_extrap : int, default 0
+        Number of new situations outside it.
+    demo_score : float, default NaN
+        The demonstrations' own task score in their situations (calibration).
+    """
 
     rows: list = field(default_factory=list)
     n_interp: int = 0
@@ -282,6 +418,18 @@ class ComparisonResult:
     demo_score: float = float("nan")  # the demonstrations' own task score in their situations (calibration)
 
     def table(self, fmt: str = "markdown") -> str:
+        """The rows as a Markdown table (task scores as ``mean ± std``, NaN as ``n/a``).
+
+        Parameters
+        ----------
+        fmt : str, default "markdown"
+            The table format; only Markdown is written (the value is not read).
+
+        Returns
+        -------
+        str
+            The table, followed by the demonstrations' own score when it is known.
+        """
         cols = [("method", "method", "{}"), ("rms", "RMS LOO", "{:.4f}"), ("rms_train", "RMS train", "{:.4f}"),
                 ("loglik", "loglik LOO", "{:.2f}"), ("loglik_train", "loglik train", "{:.2f}"),
                 ("step_us", "us/step (batched)", "{:.1f}"), ("latency_ms", "ms/step (1-step call)", "{:.3f}"),
@@ -352,7 +500,50 @@ def compare(
     :func:`default_methods` with ``n_components``). Input = ``input_dims`` (time), output
     = the others. A method that raises gets NaN in the affected measures and its error in
     ``row["errors"]``. ``score_mode``: "time" or "path" (see :meth:`TaskReference.score`).
-    Returns a :class:`ComparisonResult`.
+
+    Parameters
+    ----------
+    demos : sequence of Tensor (T, D)
+        The ``M >= 2`` demonstrations, time-aligned and of equal length.
+    A : Tensor (M, P, D, D)
+        Frame matrices of each demonstration (constant along it).
+    b : Tensor (M, P, D)
+        Frame origins of each demonstration.
+    new_A : Tensor (S, P, D, D), optional
+        Frame matrices of new situations (task score 4 is taken only with them).
+    new_b : Tensor (S, P, D), optional
+        Frame origins of the new situations (required with ``new_A``).
+    methods : mapping of str to callable, optional
+        Name -> factory ``f(n_frames, n_features) -> model``; ``default_methods(n_components)`` if None.
+    input_dims : sequence of int, default (0,)
+        The input dimensions (time).
+    output_dims : sequence of int, optional
+        The ``Do`` output dimensions; all the others if None.
+    n_components : int, default 3
+        Number of components of the default methods (not read when ``methods`` is given).
+    n_timing : int, default 5
+        Number of timed runs (after one warm-up) whose median gives ``step_us`` and ``latency_ms``.
+    margin : float, default 0.1
+        Enlargement of the interpolation box (:func:`interpolation_mask`).
+    dominance : float, default 0.05
+        When a frame dominates a step (:meth:`TaskReference.from_demos`).
+    leave_one_out : bool, default True
+        Take the leave-one-out measures ``rms`` and ``loglik`` (NaN otherwise).
+    score_mode : {"time", "path"}, default "time"
+        How the task score is measured.
+    verbose : bool, default False
+        Print one line per method (time, first errors).
+
+    Returns
+    -------
+    ComparisonResult
+
+    Raises
+    ------
+    ValueError
+        If there are fewer than two demonstrations, ``score_mode`` is not ``"time"`` or
+        ``"path"``, ``A`` or ``b`` does not have one frame set per demonstration (named ``A``), or
+        the demonstrations differ in length (named ``demos``).
     """
     demos = [torch.as_tensor(d) for d in demos]
     M = len(demos)
@@ -476,7 +667,45 @@ def run_data02(folder: Path, n_components: int = 3, n_timing: int = 5,
 
     ``folder``: holds ``pbdlib-matlab/Data02.mat`` and ``taskParams*.mat`` (or the files
     themselves), e.g. a clone's ``tests/data``; :func:`~torch_tpgmm.datasets.pbdlib.load_pbdlib`
-    raises ``FileNotFoundError`` naming it when they are not there."""
+    raises ``FileNotFoundError`` naming it when they are not there.
+
+    Parameters
+    ----------
+    folder : path-like
+        Folder holding the data files.
+    n_components : int, default 3
+        Number of components of every method.
+    n_timing : int, default 5
+        Number of timed runs per timing measure (:func:`compare`).
+    methods : mapping of str to callable, optional
+        Name -> factory; if None, :func:`default_methods` with the ``include_*`` options and
+        ``dt`` read from the data's time column (the ``include_*`` options are not read otherwise).
+    new_files : sequence of str, default ("taskParams2", "taskParams3")
+        The frame-set files of the new situations (those not found are skipped).
+    include_dmp : bool, default False
+        See :func:`default_methods`.
+    include_hmm : bool, default False
+        See :func:`default_methods`.
+    score_mode : {"time", "path"}, default "time"
+        See :func:`compare`.
+    verbose : bool, default False
+        Print one line per method.
+    include_refined : bool, default False
+        See :func:`default_methods`.
+    include_hmm_models : bool, default False
+        See :func:`default_methods`.
+    include_gpr_marginal_likelihood : bool, default False
+        See :func:`default_methods`.
+
+    Returns
+    -------
+    ComparisonResult
+
+    Raises
+    ------
+    FileNotFoundError
+        If the data files are not in ``folder``.
+    """
     data = load_pbdlib("Data02", folder)
     if methods is None:
         t = data["demos"][0][:, 0]
