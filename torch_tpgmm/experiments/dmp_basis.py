@@ -50,7 +50,35 @@ __all__ = [
 
 def lasa_arrays(shapes: Sequence[str] | None = None, demos: Sequence[int] | None = None, step: int = 1,
                 dtype=torch.float64):
-    """LASA as arrays: Y (S, M, T, 2), YD (S, M, T, 2) recorded velocities, dt (S, M), names."""
+    """LASA as arrays (:func:`~torch_tpgmm.datasets.dmp.load_lasa` per shape).
+
+    Parameters
+    ----------
+    shapes : sequence of str, optional
+        The ``S`` LASA shape names; all 30 (:func:`~torch_tpgmm.datasets.dmp.lasa_shapes`) if None.
+    demos : sequence of int, optional
+        Indices of the ``M`` demonstrations of each shape; all 7 if None.
+    step : int, default 1
+        Keep every ``step``-th of the 1000 recorded samples (``dt`` scaled by it).
+    dtype : torch.dtype, default torch.float64
+
+    Returns
+    -------
+    Y : Tensor (S, M, T, 2)
+        Positions.
+    YD : Tensor (S, M, T, 2)
+        Recorded velocities.
+    dt : Tensor (S, M)
+        Sampling steps (s).
+    names : list of str
+        The ``S`` shape names.
+
+    Raises
+    ------
+    ValueError
+        From :func:`~torch_tpgmm.datasets.dmp.load_lasa`: an unknown shape, a bad ``step`` or
+        ``demos`` index.
+    """
 
     names = list(shapes) if shapes is not None else lasa_shapes()
     Y, YD, DTS = [], [], []
@@ -65,11 +93,38 @@ def lasa_arrays(shapes: Sequence[str] | None = None, demos: Sequence[int] | None
 def rms_errors(Y: torch.Tensor, dt: torch.Tensor, n_basis: Sequence[int], forcings: Sequence[str] = FORCINGS,
                periodic: bool = False, n_periods: float = 1.0, yd0: torch.Tensor | None = None,
                progress: bool = False, **dmp_kwargs) -> torch.Tensor:
-    """Per-demonstration RMS error of the reproduction.
+    """Per-demonstration RMS error of the reproduction, ``sqrt(mean_t,d (y_demo - y_repro)^2)``.
 
-    Y (B, T, D) demonstrations (one DMP each), dt (B,), yd0 (B, D) start velocities for
-    the rollout (default: finite differences of the data) -> rms (len(forcings),
-    len(n_basis), B). ``dmp_kwargs`` go to :class:`DMP` (e.g. ``alpha_z``).
+    For each learner and N, one batched :class:`DMP` (one member per demonstration) is fitted
+    and rolled out open loop for ``T`` steps.
+
+    Parameters
+    ----------
+    Y : Tensor (B, T, D)
+        Demonstrations, one DMP each.
+    dt : Tensor (B,)
+        Their sampling steps (s).
+    n_basis : sequence of int
+        Numbers of basis functions N.
+    forcings : sequence of str, default ("wls", "gmr1", "gmr2")
+        The learners: WLS (5.6), GMR with diagonal (5.9) or full (5.10) covariances.
+    periodic : bool, default False
+        Periodic DMPs (5.4).
+    n_periods : float, default 1.0
+        Periods covered by each demonstration (periodic).
+    yd0 : Tensor (B, D), optional
+        Start velocities of the rollout; if None the DMP's own (from :meth:`DMP.fit`:
+        finite differences of the data).
+    progress : bool, default False
+        Print the mean RMS and time of each (learner, N).
+    **dmp_kwargs
+        ``max_iter``, ``tol``, ``reg_covar`` go to :meth:`DMP.fit`, the others to :class:`DMP`
+        (e.g. ``alpha_z``).
+
+    Returns
+    -------
+    Tensor (len(forcings), len(n_basis), B)
+        The RMS errors (units of ``Y``).
     """
     B, T, D = Y.shape
     out = torch.empty(len(forcings), len(n_basis), B, dtype=Y.dtype)
@@ -97,7 +152,36 @@ def lasa_experiment(shapes: Sequence[str] | None = None, n_basis: Sequence[int] 
     ``step`` subsamples the 1000 recorded samples (default 2: 500 per demo, dt doubled);
     EM stops after ``max_iter`` iterations or when the mean log-likelihood per datapoint
     (standardised data) changes by less than ``tol`` (the RMS errors change by < 1% between
-    ``tol=1e-5`` and ``1e-8``)."""
+    ``tol=1e-5`` and ``1e-8``).
+
+    Parameters
+    ----------
+    shapes : sequence of str, optional
+        The ``S`` LASA shapes; all 30 if None.
+    n_basis : sequence of int, default 2..20
+        Numbers of basis functions ``N`` (``Nb`` of them).
+    demos : sequence of int, optional
+        Indices of the ``M`` demonstrations per shape; all 7 if None.
+    step : int, default 2
+        Subsampling of the recorded samples.
+    forcings : sequence of str, default ("wls", "gmr1", "gmr2")
+        The ``F`` learners (:func:`rms_errors`).
+    progress : bool, default False
+        Print progress per (learner, N).
+    max_iter : int, default 100
+        EM iterations at most.
+    tol : float, default 1e-5
+        EM tolerance.
+    **dmp_kwargs
+        Passed to :func:`rms_errors`.
+
+    Returns
+    -------
+    dict
+        ``"rms"`` Tensor (S, F, Nb), ``"rms_demo"`` Tensor (S, M, F, Nb), ``"shapes"`` list of str,
+        ``"n_basis"``, ``"forcings"`` lists, ``"n_parameters"`` Tensor (F, Nb) (5.4.1),
+        ``"n_dims"`` int (2), ``"seconds"`` float (wall-clock).
+    """
     dmp_kwargs.update(max_iter=max_iter, tol=tol)
     t0 = time.perf_counter()
     Y, YD, dt, names = lasa_arrays(shapes, demos, step)
@@ -120,7 +204,33 @@ def lasa_experiment(shapes: Sequence[str] | None = None, n_basis: Sequence[int] 
 def periodic_experiment(names: Sequence[str] = ("walking", "clapping"), n_basis: Sequence[int] = tuple(range(2, 21)),
                         forcings: Sequence[str] = FORCINGS, progress: bool = False, max_iter: int = 100,
                         tol: float = 1e-5, **dmp_kwargs) -> dict:
-    """Periodic table on the project's walking / clapping data: ``rms`` (S, F, Nb)."""
+    """Periodic table on the project's walking / clapping data
+    (:func:`~torch_tpgmm.datasets.dmp.periodic_dataset`, one demonstration per set).
+
+    Parameters
+    ----------
+    names : sequence of str, default ("walking", "clapping")
+        The ``S`` data sets.
+    n_basis : sequence of int, default 2..20
+        Numbers of basis functions ``N`` (``Nb`` of them).
+    forcings : sequence of str, default ("wls", "gmr1", "gmr2")
+        The ``F`` learners (:func:`rms_errors`).
+    progress : bool, default False
+        Print progress per (learner, N).
+    max_iter : int, default 100
+        EM iterations at most.
+    tol : float, default 1e-5
+        EM tolerance.
+    **dmp_kwargs
+        Passed to :func:`rms_errors`.
+
+    Returns
+    -------
+    dict
+        ``"rms"`` Tensor (S, F, Nb), ``"shapes"``, ``"n_basis"``, ``"forcings"`` lists,
+        ``"n_parameters"`` list of ``S`` Tensors (F, Nb) (the sets differ in dimension),
+        ``"n_dims"`` list of int, ``"seconds"`` float (wall-clock).
+    """
     dmp_kwargs.update(max_iter=max_iter, tol=tol)
 
     t0 = time.perf_counter()
@@ -165,11 +275,24 @@ def fixture_experiment(fixtures_dir, n_basis: Sequence[int] = tuple(range(2, 21)
 def equal_parameter_comparison(rms: torch.Tensor, n_params: torch.Tensor) -> dict:
     """Which learner wins at equal stored parameters (5.4.1, Fig. 5.9).
 
-    rms (S, F, Nb), n_params (F, Nb). For every budget ``P`` in the range all learners can
-    meet, each learner uses its largest N with ``n_params <= P``. Returns ``budgets``,
-    ``winner`` (S, n_budgets) index into the learners, ``wins_per_budget`` (F,) counts over
-    (shape, budget) pairs and ``shape_majority`` (F,) counts of shapes each learner wins
-    at the majority of budgets.
+    For every budget ``P`` in the range all learners can meet, each learner uses its largest N
+    with ``n_params <= P``.
+
+    Parameters
+    ----------
+    rms : Tensor (S, F, Nb)
+        RMS errors per shape, learner and N.
+    n_params : Tensor (F, Nb)
+        Stored parameters per learner and N, increasing along N.
+
+    Returns
+    -------
+    dict
+        ``"budgets"`` Tensor (n_budgets,) long, ``max_f n_params[f, 0]`` to
+        ``min_f n_params[f, -1]``; ``"winner"`` Tensor (S, n_budgets), index into the learners;
+        ``"wins_per_budget"`` Tensor (F,), counts over (shape, budget) pairs;
+        ``"shape_majority"`` Tensor (F,), counts of shapes each learner wins at the most
+        budgets; ``"rms_at_budget"`` Tensor (S, F, n_budgets), each learner's RMS at each budget.
     """
     lo = int(n_params[:, 0].max())
     hi = int(n_params[:, -1].min())
@@ -188,7 +311,27 @@ def equal_parameter_comparison(rms: torch.Tensor, n_params: torch.Tensor) -> dic
 
 
 def summarise(result: dict, small_n: int = 6) -> dict:
-    """Counts for the closing note: over shapes, how often GMR2 < GMR1 < WLS for N <= small_n."""
+    """Counts for the closing note: over shapes, how often GMR2 < GMR1 < WLS for N <= small_n.
+
+    Parameters
+    ----------
+    result : dict
+        A result of :func:`lasa_experiment` or :func:`periodic_experiment`.
+    small_n : int, default 6
+        The largest N counted.
+
+    Returns
+    -------
+    dict
+        ``"n_shapes"``, ``"small_n"``; when the result has all three learners and some
+        ``N <= small_n``, also ``"order_all_small_n"`` (shapes where the order holds for every such
+        N), ``"order_mean_small_n"`` (shapes where it holds for the mean over them),
+        ``"order_pairs"`` / ``"n_pairs"`` (over (shape, N) pairs), ``"gmr2_best_pairs"``,
+        ``"gmr1_below_wls_pairs"``, and the equal-parameter counts of
+        :func:`equal_parameter_comparison`: ``"equal_params_budgets"`` (first and last budget,
+        one pair per parameter table), ``"equal_params_wins"`` and
+        ``"equal_params_shape_majority"`` (learner name -> count).
+    """
     rms, nb, fs = result["rms"], result["n_basis"], result["forcings"]
     i = {f: fs.index(f) for f in fs}
     sel = [k for k, N in enumerate(nb) if N <= small_n]
@@ -221,7 +364,19 @@ def summarise(result: dict, small_n: int = 6) -> dict:
 
 
 def format_table(result: dict, digits: int = 3) -> str:
-    """A compact text table: one row per shape and learner, RMS for each N."""
+    """A compact text table: one row per shape and learner, RMS for each N, then the mean over shapes.
+
+    Parameters
+    ----------
+    result : dict
+        A result with ``"rms"`` (S, F, Nb), ``"n_basis"``, ``"forcings"`` and ``"shapes"``.
+    digits : int, default 3
+        Significant digits of each entry.
+
+    Returns
+    -------
+    str
+    """
     rms, nb, fs, names = result["rms"], result["n_basis"], result["forcings"], result["shapes"]
     head = f"{'shape':18s} {'':5s}" + "".join(f"{N:>8d}" for N in nb)
     lines = [head]
@@ -235,7 +390,23 @@ def format_table(result: dict, digits: int = 3) -> str:
 
 
 def plot(result: dict, out_dir: str | Path, tag: str = "lasa") -> list[Path]:
-    """Figs. 5.7 and 5.9 analogues (mean RMS over shapes vs N and vs stored parameters)."""
+    """Figs. 5.7 and 5.9 analogues (mean RMS over shapes vs N and vs stored parameters), as PNGs.
+
+    Parameters
+    ----------
+    result : dict
+        A result of :func:`lasa_experiment` or :func:`periodic_experiment` (for a list of
+        parameter tables, the first one is the x axis of the second figure).
+    out_dir : str or path-like
+        Folder the figures are written to (created if missing).
+    tag : str, default "lasa"
+        File-name prefix: ``<tag>_rms_vs_basis.png``, ``<tag>_rms_vs_parameters.png``.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The two files written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -277,6 +448,19 @@ def _to_json(result: dict) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
+    """The command line: LASA, periodic and (with ``--data``) fixture tables, printed and saved.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command-line arguments (``sys.argv[1:]`` if None); ``--help`` lists them.
+
+    Returns
+    -------
+    dict
+        ``"lasa"``, ``"summary"`` (of the LASA table), ``"periodic"`` and ``"fixture"`` results
+        (None when not run).
+    """
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=None, help="folder for table.txt, results.json and figures")
     p.add_argument("--shapes", nargs="*", default=None, help="LASA shapes (default: all 30)")
