@@ -70,7 +70,38 @@ def snapshot(sim: RobotSim, path, title: str, width: int = 480, height: int = 48
              distance: float = 1.5, yaw: float = 60.0, pitch: float = -15.0, exclude=()) -> np.ndarray:
     """Render the current PyBullet scene headless (TinyRenderer), cropped to the robot and the
     bodies it works with (every body but those in ``exclude``, e.g. the floor), titled, into
-    ``path`` (PNG); returns the cropped RGB image."""
+    ``path`` (PNG); returns the cropped RGB image.
+
+    A body named ``"box"`` in ``sim.objects`` is recoloured wood brown first.
+
+    Parameters
+    ----------
+    sim : RobotSim
+        The simulation rendered.
+    path : str or path-like
+        The PNG file written (100 dpi).
+    title : str
+        Figure title (wrapped to the figure's width).
+    width : int, default 480
+        Rendered image width (px), before cropping.
+    height : int, default 480
+        Rendered image height (px), before cropping.
+    target : sequence of float (3,), default (0.2, 0.0, -0.25)
+        The point the camera looks at (m, world frame).
+    distance : float, default 1.5
+        Camera distance from ``target`` (m).
+    yaw : float, default 60.0
+        Camera yaw (deg).
+    pitch : float, default -15.0
+        Camera pitch (deg).
+    exclude : sequence of int, default ()
+        PyBullet body ids left out of the crop.
+
+    Returns
+    -------
+    numpy.ndarray (h, w, 3)
+        The cropped image, uint8 RGB (:func:`~torch_tpgmm.tasks.render.cropped_snapshot`).
+    """
     import matplotlib.pyplot as plt
     p, cid = sim.p, sim.cid
     if "box" in sim.objects:                                     # the wooden box of the thesis's scenes
@@ -499,7 +530,26 @@ def _plot_sweeping(out, run, imp):
 
 # ----------------------------------------------------------------------------------------
 def run(out="results/humanoid", quick: bool = False, seed: int = 0) -> dict:
-    """Run the three skills; write figures, snapshots and ``metrics.json`` into ``out``."""
+    """Run the three skills; write figures, snapshots and ``metrics.json`` into ``out``.
+
+    Sets torch to one thread (``torch.set_num_threads(1)``) for the run.
+
+    Parameters
+    ----------
+    out : str or path-like, default "results/humanoid"
+        Output folder (created if missing).
+    quick : bool, default False
+        Fewer, shorter demonstrations and reproductions (4 demonstrations of 3 s for clapping and
+        sweeping, 6 s of tracking, instead of 5 of 4 s and 10 s).
+    seed : int, default 0
+        Seed of the simulations and of the demonstrations' random variations.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json`` (the contract of the module docstring), with
+        ``"config"``: the settings, ``quick``, ``seed``, ``control_rate_hz`` and ``fixed_base``.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
@@ -523,6 +573,18 @@ def run(out="results/humanoid", quick: bool = False, seed: int = 0) -> dict:
 
 
 def main(argv=None) -> int:
+    """The command line: :func:`run` with ``--out``, ``--quick``, ``--seed``; prints the metrics as JSON.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command-line arguments (``sys.argv[1:]`` if None).
+
+    Returns
+    -------
+    int
+        The exit status, 0.
+    """
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="results/humanoid")
     ap.add_argument("--quick", action="store_true", help="fewer, shorter demonstrations and reproductions")
