@@ -210,7 +210,18 @@ def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line (module docstring)."""
+    """Command line (module docstring): :func:`run`, then one summary line per gains on the new situations.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command-line arguments (``sys.argv[1:]`` if None); ``--help`` lists them.
+
+    Returns
+    -------
+    int
+        The exit status, 0.
+    """
     ap = argparse.ArgumentParser(prog="python -m torch_tpgmm.experiments.lqt_comparison",
                                  description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="output folder")
