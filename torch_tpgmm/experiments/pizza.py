@@ -92,10 +92,20 @@ START_BRANCHES = 4   # start postures tried (PizzaScene.start_postures: the same
 # ------------------------------------------------------------------------------ method registry
 @dataclass
 class MethodSpec:
-    """A comparison method: ``factory(n_frames, n_features, dt) -> model`` with
-    ``fit(X, frames, lengths=)`` and ``regress(x_in, frames, input_dims, output_dims) -> (mean, cov or None)``.
-    ``whole_trajectory``: the method rolls out a whole trajectory (no per-step call).
-    ``fit_options``: extra keyword arguments of its ``fit`` (e.g. an EM budget)."""
+    """A comparison method of the registry (:data:`METHODS`).
+
+    Attributes
+    ----------
+    factory : callable
+        ``factory(n_frames, n_features, dt) -> model`` with ``fit(X, frames, lengths=)`` and
+        ``regress(x_in, frames, input_dims, output_dims) -> (mean, cov or None)``.
+    whole_trajectory : bool, default False
+        The method rolls out a whole trajectory (no per-step call).
+    note : str, default ""
+        A note shown with the method's results.
+    fit_options : dict, default {}
+        Extra keyword arguments of its ``fit`` (e.g. an EM budget).
+    """
     factory: Callable
     whole_trajectory: bool = False
     note: str = ""
@@ -107,7 +117,21 @@ METHODS: Dict[str, MethodSpec] = {}
 
 def register_method(name: str, factory: Callable, whole_trajectory: bool = False, note: str = "",
                     fit_options: dict | None = None) -> None:
-    """Add (or replace) a method of the comparison (``fit_options`` go to its ``fit``)."""
+    """Add (or replace) a method of the comparison in :data:`METHODS`.
+
+    Parameters
+    ----------
+    name : str
+        The method's name (its row in the results).
+    factory : callable
+        ``factory(n_frames, n_features, dt) -> model`` (:class:`MethodSpec`).
+    whole_trajectory : bool, default False
+        The method rolls out a whole trajectory (no per-step call).
+    note : str, default ""
+        A note shown with the method's results.
+    fit_options : dict, optional
+        Extra keyword arguments of its ``fit`` (copied).
+    """
     METHODS[name] = MethodSpec(factory, whole_trajectory, note, dict(fit_options or {}))
 
 
@@ -140,7 +164,18 @@ _register_defaults()
 
 
 def default_method_names(quick: bool = False) -> List[str]:
-    """The methods run by default: every registered one (``quick``: the four of Fig. 3.6)."""
+    """The methods run by default: every registered one (``quick``: the four of Fig. 3.6).
+
+    Parameters
+    ----------
+    quick : bool, default False
+        Only the four methods of Fig. 3.6 (``REQUIRED``).
+
+    Returns
+    -------
+    list of str
+        Method names, in registration order (or Fig. 3.6's).
+    """
     return list(REQUIRED) if quick else list(METHODS)
 
 
@@ -248,7 +283,44 @@ def _diagnose(mean: np.ndarray | None, rep, sim) -> dict:
 # ------------------------------------------------------------------------------ experiment
 def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None = None,
         n_new: int | None = None, n_timing: int = 5, snapshots: bool = True, verbose: bool = True) -> dict:
-    """Run the experiment, write every output into ``out``; return the metrics dict."""
+    """Run the experiment, write every output into ``out``; return the metrics dict.
+
+    Writes ``metrics.json``, ``table.md``, ``reproductions.npz``, the figures
+    ``fig_3_4_same_situations.png``, ``fig_3_5_new_situations.png``, ``fig_3_6_comparison.png``,
+    ``fig_3_6_rms_same.png``, ``fig_3_6_loglik_same.png`` and, with ``snapshots``,
+    ``snapshots_tpgmm.png`` (the first method's reproduction of the first extrapolation
+    situation). Sets torch to one thread (``torch.set_num_threads(1)``).
+
+    Parameters
+    ----------
+    out : str or path-like
+        Output folder (created if missing).
+    quick : bool, default False
+        Short movements (3 s), one new situation per region, the four Fig. 3.6 methods.
+    seed : int, default 0
+        Seed of the situations, the scene and the teacher's variations.
+    methods : sequence of str, optional
+        Names of registered methods (:data:`METHODS`); :func:`default_method_names` if None.
+    n_new : int, optional
+        New situations per region (interpolation, extrapolation); 1 (``quick``) or 10 if None.
+    n_timing : int, default 5
+        Timed runs (after one warm-up) whose median gives ``ms_per_step`` and ``ms_per_step_online``.
+    snapshots : bool, default True
+        Render the snapshot strip.
+    verbose : bool, default True
+        Print progress.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json`` (the measures of the module docstring under
+        ``"methods"``, the ``"claims"``, ``"settings"``, ``"situations"``, ``"timings_s"``, ...).
+
+    Raises
+    ------
+    ValueError
+        If ``methods`` is empty or names a method that is not registered.
+    """
     names = default_method_names(quick) if methods is None else list(methods)
     unknown = [m for m in names if m not in METHODS]
     if unknown or not names:
@@ -544,6 +616,18 @@ def table(metrics: dict) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The command line: :func:`run` with ``--out``, ``--quick``, ``--seed``, ``--methods``; prints the table.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command-line arguments (``sys.argv[1:]`` if None); ``--help`` lists them.
+
+    Returns
+    -------
+    int
+        The exit status, 0.
+    """
     ap = argparse.ArgumentParser(prog="python -m torch_tpgmm.experiments.pizza", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="output folder")
