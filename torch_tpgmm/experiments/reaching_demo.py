@@ -3,7 +3,7 @@
 Steps (all on built-in data, headless):
 
 1. demonstrations of the reaching skill with frames that move during each demonstration
-   (``data.synthetic.reaching_task``);
+   (:func:`torch_tpgmm.datasets.synthetic.reaching_task`);
 2. one TP-GMM fitted by EM (3.4)-(3.7), then refined by gradient on the exact
    likelihood;
 3. TP-GMR reproductions (3.8)-(3.9) in the demonstrated situations, in new situations
@@ -65,7 +65,33 @@ def _median_ms(fn, repeats: int = 7) -> float:
 
 
 def run(out: str | Path = "results", n_demos: int = 8, n_components: int = 8, seed: int = 0, quick: bool = False) -> dict:
-    """Run the demo; write figures and ``metrics.json`` into ``out``; return the metrics."""
+    """Run the demo; write figures and ``metrics.json`` into ``out``; return the metrics.
+
+    Also saves the EM model's ``state_dict`` as ``tpgmm_reaching.pt``. Seeds torch's global
+    generator with ``seed`` (``torch.manual_seed``). The new situations are 20 interpolation
+    and 20 extrapolation ones; the target frame is occluded for the first 60 % of the movement
+    (:func:`OCCLUDED_UNTIL`) in the occlusion case.
+
+    Parameters
+    ----------
+    out : str or path-like, default "results"
+        Output folder (created if missing).
+    n_demos : int, default 8
+        Number of demonstrations.
+    n_components : int, default 8
+        Components of the TP-GMM and of the plain GMM.
+    seed : int, default 0
+        Seed of the demonstrations (``seed``) and of the new situations (``seed + 1``).
+    quick : bool, default False
+        100 time steps per movement instead of 200, 30 refinement steps instead of 100.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json``: the settings, EM's iterations, convergence, fit
+        time and log-likelihoods (EM and refined), ``"reproduction"`` (per case: RMS, goal and
+        step errors, m), ``"frame_importance"`` and ``"timing_ms"``.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
