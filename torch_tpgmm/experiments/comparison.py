@@ -674,7 +674,7 @@ def run_data02(folder: Path, n_components: int = 3, n_timing: int = 5,
     folder : path-like
         Folder holding the data files.
     n_components : int, default 3
-        Number of components of every method.
+        Number of components of the default methods (not read when ``methods`` is given).
     n_timing : int, default 5
         Number of timed runs per timing measure (:func:`compare`).
     methods : mapping of str to callable, optional

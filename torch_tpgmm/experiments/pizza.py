@@ -102,7 +102,7 @@ class MethodSpec:
     whole_trajectory : bool, default False
         The method rolls out a whole trajectory (no per-step call).
     note : str, default ""
-        A note shown with the method's results.
+        A note stored with the method's results (``metrics.json -> methods -> name -> note``; none if empty).
     fit_options : dict, default {}
         Extra keyword arguments of its ``fit`` (e.g. an EM budget).
     """
@@ -128,7 +128,7 @@ def register_method(name: str, factory: Callable, whole_trajectory: bool = False
     whole_trajectory : bool, default False
         The method rolls out a whole trajectory (no per-step call).
     note : str, default ""
-        A note shown with the method's results.
+        A note stored with the method's results (``metrics.json -> methods -> name -> note``; none if empty).
     fit_options : dict, optional
         Extra keyword arguments of its ``fit`` (copied).
     """
