@@ -77,11 +77,13 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
     Parameters
     ----------
     out : pathlib.Path
-        Output folder (created).
+        Output folder, which must exist (:func:`run` creates it); ``paths.npz`` (the executed pin
+        paths at 100 Hz, one per situation and gains) is written into it.
     quick : bool, default False
         Short movements (3 s) and one new situation per region.
     seed : int, default 0
-        Seed of the situations and the teacher.
+        Seed of the situations (``seed``, ``seed + 1``, ``seed + 2``), the scene and the teacher
+        (``seed + 100``).
     n_new : int or None, default None
         New situations per region (default 1 quick, 5 otherwise).
     verbose : bool, default True
@@ -92,7 +94,9 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
     Returns
     -------
     dict
-        The metrics written to ``out / "metrics.json"``.
+        The metrics: the settings, ``"gains"`` (the variants' labels), ``"runs"`` (one row per
+        situation and gains) and ``"summary"`` (means per gains and region); :func:`run` adds
+        ``"wall_s"`` and writes them to ``out / "metrics.json"``.
     """
     log = print if verbose else (lambda *a, **k: None)
     n_new = (1 if quick else 5) if n_new is None else int(n_new)
@@ -174,7 +178,7 @@ def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int
     Parameters
     ----------
     out : str or pathlib.Path
-        Output folder.
+        Output folder (created if missing).
     task : str, default "pizza"
         One of :data:`TASKS`.
     quick : bool, default False

@@ -509,9 +509,20 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
 
 
 def thesis_claims(results: dict) -> list:
-    """Fig. 3.6's claims (thesis 3.2.2, p. 35) on the four thesis methods' rows of ``results``:
-    a list of ``{measure, claim, held, numbers, reason}`` (``reason``: what was measured where the
-    claim does not hold; None where it holds). Empty when a thesis method is missing."""
+    """Fig. 3.6's claims (thesis 3.2.2, p. 35) on the four thesis methods' rows of ``results``.
+
+    Parameters
+    ----------
+    results : dict
+        Method name -> row of measures (``metrics.json -> methods``).
+
+    Returns
+    -------
+    list of dict
+        One ``{measure, claim, held, numbers, reason}`` per claim (``numbers``: the four methods'
+        values; ``reason``: what was measured where the claim does not hold, None where it
+        holds). Empty when a thesis method is missing.
+    """
     if not all(n in results for n in REQUIRED):
         return []
     R = {n: results[n] for n in REQUIRED}
@@ -591,7 +602,20 @@ def thesis_claims(results: dict) -> list:
 
 
 def table(metrics: dict) -> str:
-    """The Fig. 3.6 table in markdown (mean ± std over the new situations for the elongation)."""
+    """The Fig. 3.6 table in markdown (mean ± std over the new situations for the elongation).
+
+    Thesis methods first; then the demonstrations' own elongation score and the tracking RMS,
+    and the table of the claims when there are any.
+
+    Parameters
+    ----------
+    metrics : dict
+        The metrics of :func:`run`.
+
+    Returns
+    -------
+    str
+    """
     def f(v, fmt):
         return "n/a" if v is None else fmt.format(v)
 
