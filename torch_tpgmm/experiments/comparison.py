@@ -727,7 +727,28 @@ def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components:
     Synthetic time-driven demonstrations (D = 3: time and a 2-D position) with P random
     frames ``A = blockdiag(1, s R)``, ``b = (0, p)``; both models fitted with ``n_components``
     and timed on one batched reproduction of T steps (median of ``n_timing`` runs).
-    Returns rows ``{"P", "tpgmm_us", "multistream_us", "ratio"}`` (ratio = TP-GMM / multi-streams).
+
+    Parameters
+    ----------
+    n_frames : sequence of int, default (2, 3, 4, 5, 6)
+        The numbers of frames ``P`` timed.
+    n_components : int, default 3
+        Components of both models.
+    T : int, default 200
+        Time steps per demonstration and per reproduction.
+    M : int, default 4
+        Number of demonstrations.
+    n_timing : int, default 7
+        Timed runs (after one warm-up) per measure.
+    seed : int, default 0
+        Seed of the synthetic frames and noise.
+    dtype : torch.dtype, default torch.float64
+
+    Returns
+    -------
+    list of dict
+        One row per ``P``: ``{"P", "tpgmm_us", "multistream_us", "ratio"}`` (microseconds per
+        step; ratio = TP-GMM / multi-streams).
     """
 
     g = torch.Generator().manual_seed(seed)
@@ -760,6 +781,13 @@ def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components:
 
 
 def main(argv: Sequence[str] | None = None) -> None:  # pragma: no cover - CLI
+    """The command line: :func:`run_data02` on ``--data``, printing the table and each method's first error.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command-line arguments (``sys.argv[1:]`` if None); ``--help`` lists them.
+    """
     import argparse
 
     ap = argparse.ArgumentParser(description="Fig. 3.6 comparison on PbDlib Data02.mat")

@@ -256,7 +256,37 @@ def periodic_experiment(names: Sequence[str] = ("walking", "clapping"), n_basis:
 def fixture_experiment(fixtures_dir, n_basis: Sequence[int] = tuple(range(2, 21)), forcings: Sequence[str] = FORCINGS,
                        max_iter: int = 100, tol: float = 1e-5, **dmp_kwargs) -> dict:
     """The Chapter-5 code release's demonstration (``dmp-gmr-v1.0/Data.mat``, 2-D, 200
-    samples, recorded velocities and accelerations): ``rms`` (1, F, Nb)."""
+    samples, recorded velocities and accelerations): ``rms`` (1, F, Nb).
+
+    One DMP per learner and N, fitted with the recorded velocities and accelerations and rolled
+    out on the demonstration's grid.
+
+    Parameters
+    ----------
+    fixtures_dir : str or path-like
+        Folder holding ``dmp-gmr-v1.0/Data.mat`` (a clone's ``tests/data``).
+    n_basis : sequence of int, default 2..20
+        Numbers of basis functions ``N`` (``Nb`` of them).
+    forcings : sequence of str, default ("wls", "gmr1", "gmr2")
+        The ``F`` learners.
+    max_iter : int, default 100
+        EM iterations at most.
+    tol : float, default 1e-5
+        EM tolerance.
+    **dmp_kwargs
+        Passed to :class:`DMP`.
+
+    Returns
+    -------
+    dict
+        ``"rms"`` Tensor (1, F, Nb), ``"shapes"`` (``["dmp-gmr-v1.0"]``), ``"n_basis"``,
+        ``"forcings"``, ``"n_parameters"`` Tensor (F, Nb), ``"n_dims"`` int.
+
+    Raises
+    ------
+    ValueError
+        If the file is not in ``fixtures_dir``.
+    """
 
     d = load_dmp_gmr_fixture(fixtures_dir)
     y = d["pos"]
