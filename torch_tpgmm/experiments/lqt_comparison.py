@@ -102,37 +102,40 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
     n_new = (1 if quick else 5) if n_new is None else int(n_new)
     duration = 3.0 if quick else pz.DURATION
     scene = pz.PizzaScene(seed=seed)
-    demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], seed=seed)
-    situations = [("same", d) for d in demo_doughs]
-    situations += [("interp", d) for d in pz.sample_situations("interp", n_new, seed + 1, demo_doughs)]
-    situations += [("extrap", d) for d in pz.sample_situations("extrap", n_new, seed + 2, demo_doughs)]
-    rng = np.random.default_rng(seed + 100)
-    t0 = time.perf_counter()
-    demos = [scene.record_demonstration(d, rng, duration=duration) for d in demo_doughs]
-    X, frames, lengths = pz.task_data(demos)
-    model = TPGMM(pz.SETTINGS["n_components"], pz.SETTINGS["n_frames"], pz.SETTINGS["n_features"]).fit(
-        X, frames, lengths=lengths)
-    log(f"pizza: {len(demos)} demonstrations recorded and the TP-GMM fitted in {time.perf_counter() - t0:.1f} s")
-    sub = int(round(pz.SAMPLE_DT / scene.sim.dt))
-    runs, paths = [], []
-    for s, (kind, d) in enumerate(situations):
-        scene.set_dough(d)
-        A, b = scene.dough_frames()
-        for g, gains, scale in _variants(r_scales):
-            t1 = time.perf_counter()
-            rep = scene.execute(model, Frames(A, b), duration=duration, branches=START_BRANCHES, gains=gains,
-                                lqt_r_scale=scale)
-            path = rep.x[::sub, :3]
-            row = {"situation": s, "kind": kind, "gains": g, "followed": bool(rep.followed),
-                   "success": float(pz.elongation_score(path, d)) if rep.followed else 0.0,
-                   "tracking_rms_m": rep.tracking_rms if rep.followed else None,
-                   "control_effort": rep.control_effort if rep.followed else None,
-                   "stiffness_mean": float(np.trace(rep.stiffness, axis1=1, axis2=2).mean() / 3),
-                   "lqt_r": rep.timings.get("lqt_r"), "message": rep.message, "wall_s": time.perf_counter() - t1}
-            runs.append(row)
-            paths.append(path)
-            log(f"  {kind:6s} {s:2d} {g:12s}: followed {row['followed']}, elongation {row['success']:.3f} m, "
-                f"tracking {row['tracking_rms_m']}, effort {row['control_effort']}")
+    try:
+        demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], seed=seed)
+        situations = [("same", d) for d in demo_doughs]
+        situations += [("interp", d) for d in pz.sample_situations("interp", n_new, seed + 1, demo_doughs)]
+        situations += [("extrap", d) for d in pz.sample_situations("extrap", n_new, seed + 2, demo_doughs)]
+        rng = np.random.default_rng(seed + 100)
+        t0 = time.perf_counter()
+        demos = [scene.record_demonstration(d, rng, duration=duration) for d in demo_doughs]
+        X, frames, lengths = pz.task_data(demos)
+        model = TPGMM(pz.SETTINGS["n_components"], pz.SETTINGS["n_frames"], pz.SETTINGS["n_features"]).fit(
+            X, frames, lengths=lengths)
+        log(f"pizza: {len(demos)} demonstrations recorded and the TP-GMM fitted in {time.perf_counter() - t0:.1f} s")
+        sub = int(round(pz.SAMPLE_DT / scene.sim.dt))
+        runs, paths = [], []
+        for s, (kind, d) in enumerate(situations):
+            scene.set_dough(d)
+            A, b = scene.dough_frames()
+            for g, gains, scale in _variants(r_scales):
+                t1 = time.perf_counter()
+                rep = scene.execute(model, Frames(A, b), duration=duration, branches=START_BRANCHES, gains=gains,
+                                    lqt_r_scale=scale)
+                path = rep.x[::sub, :3]
+                row = {"situation": s, "kind": kind, "gains": g, "followed": bool(rep.followed),
+                       "success": float(pz.elongation_score(path, d)) if rep.followed else 0.0,
+                       "tracking_rms_m": rep.tracking_rms if rep.followed else None,
+                       "control_effort": rep.control_effort if rep.followed else None,
+                       "stiffness_mean": float(np.trace(rep.stiffness, axis1=1, axis2=2).mean() / 3),
+                       "lqt_r": rep.timings.get("lqt_r"), "message": rep.message, "wall_s": time.perf_counter() - t1}
+                runs.append(row)
+                paths.append(path)
+                log(f"  {kind:6s} {s:2d} {g:12s}: followed {row['followed']}, elongation {row['success']:.3f} m, "
+                    f"tracking {row['tracking_rms_m']}, effort {row['control_effort']}")
+    finally:
+        scene.close()                 # the PyBullet client
     metrics = {"task": "pizza", "success_measure": "elongation score of the executed pin path (m, higher is better)",
                "seed": seed, "quick": quick, "n_new_per_region": n_new, "duration_s": duration,
                "gains": [v[0] for v in _variants(r_scales)], "runs": runs, "summary": _summary(runs)}

@@ -630,7 +630,8 @@ def table(metrics: dict) -> str:
                     f"{f(r['elongation_interp_mean'], '{:.3f}')} ± {f(r['elongation_interp_std'], '{:.3f}')} | "
                     f"{f(r['elongation_extrap_mean'], '{:.3f}')} ± {f(r['elongation_extrap_std'], '{:.3f}')} |")
     rows.append(f"\nDemonstrations' own elongation score: {metrics['demo_elongation_mean']:.3f} m; "
-                f"tracking RMS over all reproductions: {metrics['tracking_rms_m']:.2e} m.")
+                "tracking RMS over all reproductions: " + ("none followed" if metrics["tracking_rms_m"] is None
+                                                           else f"{metrics['tracking_rms_m']:.2e} m") + ".")
     if metrics.get("claims"):
         rows.append("\n| measure | the thesis's claim (Fig. 3.6, p. 35) | holds here | measured reason where it does not |")
         rows.append("|---|---|---|---|")
