@@ -566,6 +566,8 @@ def compare(
     if all(d.shape[0] == lengths[0] for d in demos):
         result.demo_score = statistics.fmean(ref.score(demos[m][:, o], A[m], b[m], mode=score_mode) for m in range(M))
     interp = None
+    if (new_A is None) != (new_b is None):
+        raise ValueError("new_A, new_b: give both the new situations' frame matrices and origins, or neither")
     if new_A is not None:
         new_A, new_b = new_A.to(dtype), new_b.to(dtype)
         interp = interpolation_mask(new_A, new_b, A, b, margin=margin)

@@ -49,7 +49,9 @@ def minimum_jerk(waypoints, durations, dt: float) -> np.ndarray:
     """
     W = np.asarray(waypoints, dtype=np.float64)
     d = np.asarray(durations, dtype=np.float64)
-    if W.ndim != 2 or len(W) < 2 or d.shape != (len(W) - 1,):
+    if W.ndim != 2 or len(W) < 2:
+        raise ValueError(f"waypoints: expected (n, d) with n >= 2 waypoints, got shape {W.shape}")
+    if d.shape != (len(W) - 1,):
         raise ValueError(f"durations: expected {len(W) - 1} segment durations for {len(W)} waypoints, got shape {d.shape}")
     if not (np.all(np.isfinite(W)) and np.all(d > 0)):
         raise ValueError("waypoints/durations: need finite waypoints and positive durations")
