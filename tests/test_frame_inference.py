@@ -15,7 +15,7 @@ from torch_tpgmm.mixtures.frame_inference import (frame_log_likelihood, impute_m
                                                   infer_frames)
 from torch_tpgmm.mixtures.frames import Frames, block_diag_frames
 
-from frames_helpers import F64, fit_tpgmm, heading_task, via_point_model
+from helpers import F64, fit_tpgmm_quiet, heading_task, via_point_model
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 WORKSPACE = 1.0  # the via-point task spans about 1 x 0.8 (start at 0, goal near x = 1)
@@ -119,7 +119,7 @@ def test_two_frames_at_once_and_start_grid(fitted, watched):
 def test_angle_coordinate_of_b_moves_with_the_rotation():
     """Frames of the sweeping task's form (4.2.1): ``b = (0, p, theta)``, ``A = blockdiag(1, R(theta), 1)``."""
     X, frames, lengths, sit = heading_task(8, seed=0)
-    tp = fit_tpgmm(X, frames, lengths, 6)
+    tp = fit_tpgmm_quiet(X, frames, 6, lengths=lengths)
     Xn, fn, ln, sn = heading_task(4, seed=7)
     hidden = fn.with_mask(torch.tensor([True, False, True]))
     _, res = tp.infer_frames(Xn, hidden, which=[1], lengths=ln, b_dims=[1, 2], rotation="planar", rotation_dims=[1, 2],
@@ -146,7 +146,7 @@ def test_three_d_rotation_recovers_a_yaw():
         return torch.cat([X, z], -1), Frames(A, b)
 
     X3, f3 = lift(task.X, task.frames)
-    tp = fit_tpgmm(X3, f3, task.lengths, 6)
+    tp = fit_tpgmm_quiet(X3, f3, 6, lengths=task.lengths)
     sit = sample_via_point_situations(3, torch.Generator().manual_seed(4))
     Xn, fn = via_point_ground_truth(sit, 100)
     Xn3, fn3 = lift(Xn.reshape(-1, 3), Frames(fn.A.reshape(-1, 3, 3, 3), fn.b.reshape(-1, 3, 3)))
@@ -168,7 +168,7 @@ def test_missing_demonstration_frames_imputed_before_fitting():
     est = full.b[[0, 100], 1, 1:]
     assert float((est - task.situations["via_pos"][:2]).norm(dim=-1).max()) < 0.01
     torch.testing.assert_close(full.b[200:, 1], task.frames.b[200:, 1])  # observed entries untouched
-    refit = fit_tpgmm(task.X, full, task.lengths, 6)  # every row now counts for the via frame (4.5)-(4.6)
+    refit = fit_tpgmm_quiet(task.X, full, 6, lengths=task.lengths)  # every row now counts for the via frame (4.5)-(4.6)
     assert refit.is_fitted
 
 

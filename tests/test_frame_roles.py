@@ -12,7 +12,7 @@ import torch_tpgmm as tg
 from torch_tpgmm.mixtures.frame_roles import repeat_role, role_components, role_instance_frames
 from torch_tpgmm.mixtures.frames import Frames
 
-from frames_helpers import F64, via_point_model
+from helpers import F64, via_point_model
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 PASS = 0.02  # passing through a via point: 2 % of the ~1 m workspace

@@ -12,7 +12,7 @@ from torch_tpgmm.datasets.via_points import via_point_task
 from torch_tpgmm.mixtures.frame_selection import frame_relevance, select_frames
 from torch_tpgmm.mixtures.frames import Frames
 
-from frames_helpers import distractor_frames, fit_tpgmm, tpgmm_fitter
+from helpers import distractor_frames, fit_tpgmm_quiet, tpgmm_fitter
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -44,7 +44,7 @@ def test_heldout_criterion_drops_it_too(with_distractor):
 
 def test_relevance_is_the_mean_importance(with_distractor):
     task, frames = with_distractor
-    tp = fit_tpgmm(task.X, task.frames, task.lengths, 6)
+    tp = fit_tpgmm_quiet(task.X, task.frames, 6, lengths=task.lengths)
     rel = frame_relevance(tp, task.X, task.frames)
     with torch.no_grad():
         F = tp.frame_importance(task.X[:, :1], task.frames, [0], [1, 2])

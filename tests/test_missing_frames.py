@@ -17,7 +17,7 @@ from torch_tpgmm.datasets.via_points import sample_via_point_situations, via_poi
 from torch_tpgmm.mixtures.frames import Frames, block_diag_frames, rotation_2d
 from torch_tpgmm.mixtures.missing_frames import broad_scale, impute_frames, mean_frames
 
-from frames_helpers import F64, via_point_model
+from helpers import F64, via_point_model
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 

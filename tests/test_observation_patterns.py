@@ -15,7 +15,7 @@ from torch_tpgmm.datasets.observation_patterns import (observation_pattern_groun
                                                        sample_observation_pattern_situations)
 from torch_tpgmm.mixtures.observation_patterns import PatternTPGMM
 
-from frames_helpers import F64, fit_pattern_tpgmm, fit_tpgmm
+from helpers import F64, fit_pattern_tpgmm, fit_tpgmm_quiet
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 STAY_PUT = 0.03  # "stay put": within this distance of the start for the whole reproduction (the sweeping task's 3 cm)
@@ -54,7 +54,7 @@ def test_one_model_reproduces_the_three_behaviours(gated):
 
 
 def test_the_thesis_model_does_not_stay_put(demos):
-    tp = fit_tpgmm(demos.X, demos.frames, demos.lengths, 12, max_iter=100)
+    tp = fit_tpgmm_quiet(demos.X, demos.frames, 12, lengths=demos.lengths, max_iter=100)
     mu, _ = _reproduce(tp, "none")
     assert float(mu.norm(dim=-1).amax(1).min()) > 10 * STAY_PUT  # the average movement (Fig. 4.9)
 
@@ -97,7 +97,7 @@ def test_log_prob_is_the_gated_mixture(demos, gated):
 
 def test_infinite_prior_is_the_thesis_model(demos):
     kw = dict(init="random", random_state=3, max_iter=40, tol=0.0)
-    tp = fit_tpgmm(demos.X, demos.frames, demos.lengths, 6, **kw)
+    tp = fit_tpgmm_quiet(demos.X, demos.frames, 6, lengths=demos.lengths, **kw)
     pt = fit_pattern_tpgmm(demos.X, demos.frames, demos.lengths, 6, pattern_prior=1e15, **kw)
     torch.testing.assert_close(pt.means, tp.means, atol=1e-8, rtol=0)
     torch.testing.assert_close(pt.pattern_log_weights.exp(), tp.weights.detach().expand(3, 6), atol=1e-8, rtol=0)
