@@ -274,7 +274,10 @@ def run(quick: bool, repeats: int, out: Path) -> dict:
     rows.append({"name": f"TP-GMM EM iteration (P = 4 moving frames, N = {t['N']}, K = 6)", "ours": _ms(t["ours_s"]),
                  "peer_name": "NumPy transcription (3.4)-(3.7)", "peer": _ms(t["peer_s"]),
                  "ratio": t["ours_s"] / t["peer_s"]})
-    dist = _script_rows("bench_distributed.py", ["--tiny"] if quick else [], 300 if quick else 1800)
+    # in --quick the two scripts are skipped: their own --tiny smoke runs cover them, and each spawns
+    # processes (the table then says so)
+    dist = {"error": "skipped in --quick (run bench/bench_distributed.py)"} if quick else \
+        _script_rows("bench_distributed.py", [], 1800)
     if dist is not None:
         if "error" in dist:
             rows.append({"name": "data-parallel EM (2 gloo processes vs 1)", "ours": dist["error"]})
@@ -282,7 +285,8 @@ def run(quick: bool, repeats: int, out: Path) -> dict:
             rows.append({"name": f"data-parallel GMM EM, 2 gloo processes (N = {dist['points']}, 20 iterations)",
                          "ours": f"{np.median(dist['two_processes']):.3f} s", "peer_name": "1 process",
                          "peer": f"{np.median(dist['one_process']):.3f} s", "ratio": dist["ratio"], "raw": dist})
-    stream = _script_rows("bench_streaming.py", ["--tiny"] if quick else [], 300 if quick else 3600)
+    stream = {"error": "skipped in --quick (run bench/bench_streaming.py)"} if quick else \
+        _script_rows("bench_streaming.py", [], 3600)
     if stream is not None:
         if "error" in stream:
             rows.append({"name": "streaming EM", "ours": stream["error"]})

@@ -14,7 +14,7 @@ from torch_tpgmm.baselines import HMM
 from torch_tpgmm.datasets.shards import NpyShards, write_shards
 from torch_tpgmm.exceptions import ConvergenceWarning
 from torch_tpgmm.mixtures.streaming import fit_chunks, fit_online
-from helpers import RTOL_EM_F64, assert_rel_close, blobs, make_demos_txy, moving_frames_txy, two_frame_demos
+from helpers import RTOL_EM_F64, assert_rel_close, blobs, make_demos_txy, moving_frames_txy, two_frame_demos, quiet_max_iter
 
 PARAMS = {"GMM": ("weights", "means", "covariances"), "TPGMM": ("weights", "means", "covariances"),
           "WrappedGMM": ("weights", "means", "covariances"), "HMM": ("init_probs", "transitions", "means", "covariances")}
@@ -38,8 +38,9 @@ def _frames(f, s):
 def test_gmm_chunks_equal_in_memory_fit(hyper):
     X, lengths = make_demos_txy(n_demos=6, n_steps=100)
     chunks = [(X[:100], [100]), (X[100:350], [100, 150]), (X[350:], [150, 100])]  # k-bins per declared demo
-    want = tg.GMM(4, 3, **hyper).fit(X, lengths=[100, 100, 150, 150, 100])
-    _same_fit(fit_chunks(tg.GMM(4, 3, **hyper), chunks), want)
+    with quiet_max_iter():   # the fixed-iteration case stops at max_iter on purpose
+        want = tg.GMM(4, 3, **hyper).fit(X, lengths=[100, 100, 150, 150, 100])
+        _same_fit(fit_chunks(tg.GMM(4, 3, **hyper), chunks), want)
 
 
 def test_gmm_one_demonstration_over_all_chunks_and_kmeans_with_cache():
