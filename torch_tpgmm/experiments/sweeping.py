@@ -1,22 +1,35 @@
 """Dust sweeping with missing frames (4.2) end to end on the simulated WAM; the main job.
 
-``python -m torch_tpgmm.experiments.sweeping --out DIR [--quick]`` (and ``python -m torch_tpgmm
-demo --out DIR``):
+``python -m torch_tpgmm.experiments.sweeping --out DIR [--quick] [--seed S] [--workers N]`` (and
+``python -m torch_tpgmm demo --out DIR``):
 
-1. 6 kinesthetic demonstrations (2 with one dust area absent) recorded through FK at 100 Hz;
-2. TP-GMM with P = 4 frames (robot, pan, dust 1, dust 2), D = 4 + time, K = 6 (EM, k-bins);
+1. 6 kinesthetic demonstrations (2 with one dust area absent) by the scripted teacher, each checked
+   by the dust-in-pan test (:func:`~torch_tpgmm.tasks.sweeping.collected_fractions`): one that
+   brings less than ``DEMO_MIN_FRACTION`` of any present area's grains into the pan is not kept and
+   redone (``demonstrations_redone``); recorded through FK at 100 Hz;
+2. TP-GMM with P = 4 frames (robot, pan, dust 1, dust 2), D = 4 + time, K = 6 (EM with the thesis's
+   E-step, k-bins initialisation);
 3. reproductions executed in PyBullet at 1 kHz (TP-GMR attractor + precision-derived stiffness,
-   task-space impedance): the demonstrated situations with all frames (Fig. 4.4) and with one
-   dust frame missing (4.5), 20 new situations (10 interpolation, 10 extrapolation) with all
-   frames (4.6) and with one dust frame missing (4.7), only the robot frame (4.9);
-4. success per reproduction, loose dust bodies pushed into the pan, frame importance (4.7)-(4.9),
-   the precision measure of Fig. 4.8; figures, rendered snapshots (PNG strip + GIF),
-   ``metrics.json``, ``reproductions.npz``, ``model_state_dict.pt``.
+   task-space impedance) with the grains in the scene: the demonstrated situations with all frames
+   (Fig. 4.4) and with one dust area absent (4.5), 20 new situations (10 interpolation, 10
+   extrapolation) with all frames (4.6), with one dust area absent (4.7), with both dust areas and
+   the pan in the scene but only the robot frame given (the mean movement, 4.9:
+   ``new_robot_frame_only``), and 10 new situations without any dust (both areas absent, Fig. 4.8 c/d:
+   ``new_both_missing``);
+4. success per reproduction by the physical test (every present area has at least
+   ``SUCCESS_FRACTION`` of its grains in the pan at the end, read from PyBullet), the geometric visit
+   test as a diagnostic (``visit_rate``), frame importance (4.7)-(4.9), the precision measure of Fig.
+   4.8; figures, rendered snapshots and a video, ``metrics.json``, ``reproductions.npz``,
+   ``model_state_dict.pt``.
+
+Every demonstration attempt and every reproduction builds its own PyBullet world from its own seeds,
+so the cases run in ``--workers`` processes give the same numbers as a serial run.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,26 +39,48 @@ import torch
 
 from ..frames import Frames
 from ..tasks.execute import reproduce
-from ..tasks.render import Camera, save_gif, save_strip
-from ..tasks.sweeping import FRAME_NAMES, PAN_SIZE, Situation, SweepingTask, success
+from ..tasks.render import Camera, save_strip, save_video
+from ..tasks.sweeping import (DEMO_MIN_FRACTION, FRAME_NAMES, PAN_INNER, PAN_RIM, SUCCESS_FRACTION, TABLE_Z, Situation,
+                              SweepingTask, collected_fractions, physical_success, visit_test)
 from ..tpgmm import TPGMM
 
 __all__ = ["run", "main", "KINDS", "record_demonstrations", "fit_model", "reproduction_cases", "case_frames",
-           "case_success"]
+           "run_case", "default_workers", "KP_RANGE", "K_ROT"]
 
-KINDS = ("same_all_frames", "same_one_missing", "new_all_frames", "new_one_missing", "robot_frame_only")
-DUST_KIND = "new_all_frames"     # the reproductions with loose dust bodies (dust_in_pan_fraction)
+KINDS = ("same_all_frames", "same_one_missing", "new_all_frames", "new_one_missing", "new_robot_frame_only",
+         "new_both_missing")
 REC_EVERY = 10                   # 1 kHz control steps per 100 Hz sample in reproductions.npz
-N_NEW, N_NEW_QUICK = 20, 2         # new situations per run (half interpolation, half extrapolation)
+N_NEW, N_NEW_QUICK = 20, 2       # new situations per run (half interpolation, half extrapolation)
+N_BOTH, N_BOTH_QUICK = 10, 1     # new situations without dust (both areas absent)
+MAX_DEMO_ATTEMPTS = 6            # teacher attempts per demonstration situation
+# stiffness range of the impedance (1/s^2, :func:`stiffness_from_covariance`): the controller shapes the
+# robot's apparent inertia, which is ~0.3 kg at the flange in its softest direction, so with the library's
+# (200, 1600) the 0.4-0.5 N of broom-table friction dragged the head 13-14 mm behind its attractor
+# (measured); (1000, 8000) keeps it within ~3 mm RMS. K_ROT for the head's orientation, likewise.
+KP_RANGE = (1000.0, 8000.0)
+K_ROT = 6400.0
+VIDEO_FPS = 10
 COLORS = {"robot": "k", "pan": "tab:blue", "dust1": "tab:red", "dust2": "tab:green"}
+CAMERA = Camera(target=(0.52, -0.08, 0.0), distance=0.95, yaw=90.0, pitch=-58.0, width=512, height=384, fov=50.0)
 
 
-def _stack_frames(frames_list, lengths) -> Frames:
-    """Per-demonstration frames (M of them, each (P, D, D)) -> Frames with leading dim M."""
-    A = torch.stack([f.A for f in frames_list])
-    b = torch.stack([f.b for f in frames_list])
-    m = torch.stack([f.mask for f in frames_list])
-    return Frames(A, b, m)
+def default_workers() -> int:
+    """Worker processes by default: one per CPU core, at most 2 (this project's machine has 2)."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+# ---------------------------------------------------------------------------------------- the cases
+def _sit_arrays(sit: Situation):
+    return np.asarray(sit.pan, dtype=np.float64), np.asarray(sit.dust, dtype=np.float64)
+
+
+def _frames_arrays(frames: Frames):
+    return frames.A.numpy(), frames.b.numpy(), frames.mask.numpy()
+
+
+def _frames_of(arrays) -> Frames:
+    A, b, m = arrays
+    return Frames(torch.as_tensor(A), torch.as_tensor(b), torch.as_tensor(m))
 
 
 def _robot_only(frames: Frames) -> Frames:
@@ -54,37 +89,134 @@ def _robot_only(frames: Frames) -> Frames:
     return Frames(A, b, torch.tensor([True, False, False, False]))
 
 
-def record_demonstrations(task: SweepingTask, layout: str = "uniform"):
-    """Step 1: the teacher's ``task.n_demos`` situations (2 with one dust area absent) and their
-    kinesthetic recordings. Returns (demos: list of Situation, recs: list of Recording with t (T_m,)
-    and x (T_m, 4) at 100 Hz, dframes: list of Frames (4, 5, 5) / (4, 5) from the built scene)."""
-    demos = task.sample_demonstrations(task.n_demos, n_missing=2, layout=layout)
-    recs, dframes = [], []
-    for sit in demos:
-        recs.append(task.demonstrate(sit))
-        dframes.append(task.frames(sit.observed))
-    return demos, recs, dframes
+def record_demo(job: dict) -> dict:
+    """One demonstration situation (worker side): up to ``MAX_DEMO_ATTEMPTS`` teacher attempts, each in
+    a fresh scene (teacher generator ``[seed, 100 + index, attempt]``, grains ``[seed, 200 + index]``),
+    until one brings at least ``DEMO_MIN_FRACTION`` of every present area's grains into the pan.
+    job: seed, index, pan (3,), dust (2, 5), n_grains. Returns a dict: t (T,), x (T, 4), q (T, 7),
+    frames (A, b, mask) arrays read from PyBullet, collected (2,), attempts, rejected (list of (2,))."""
+    sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
+    rejected = []
+    for attempt in range(MAX_DEMO_ATTEMPTS):
+        task = SweepingTask(seed=job["seed"], n_grains=job["n_grains"])
+        try:
+            rec, frac = task.demonstrate(sit, np.random.default_rng([job["seed"], 100 + job["index"], attempt]),
+                                         grain_seed=[job["seed"], 200 + job["index"]])
+            frames = task.frames(sit.observed)
+        finally:
+            task.scene.close()
+        if np.all(frac[np.isfinite(frac)] >= DEMO_MIN_FRACTION):
+            return dict(t=rec.t, x=rec.x, q=rec.q, frames=_frames_arrays(frames), collected=frac, attempts=attempt + 1,
+                        rejected=rejected)
+        rejected.append(frac)
+    raise RuntimeError(f"demonstration {job['index']}: the teacher collected less than {DEMO_MIN_FRACTION} of the dust "
+                       f"in {MAX_DEMO_ATTEMPTS} attempts ({[np.round(r, 2).tolist() for r in rejected]})")
 
 
-def fit_model(task: SweepingTask, recs, dframes):
-    """Step 2: TP-GMM (P = 4 frames, D = 5 = [t, x1, x2, x3, yaw], K = ``task.n_components``) fitted
-    by EM (4.1)-(4.4) on the stacked recordings X (sum_m T_m, 5). Returns (model, frames_demo:
-    Frames with leading dim M, lengths: list of T_m)."""
-    X = torch.as_tensor(np.concatenate([np.c_[r.t, r.x] for r in recs]))
-    lengths = [len(r.t) for r in recs]
-    frames_demo = _stack_frames(dframes, lengths)
+def _model_from(params) -> TPGMM:
+    w, mu, cov = (torch.as_tensor(a) for a in params)
+    return TPGMM.from_parameters(w, mu, cov)
+
+
+def case_frames(task: SweepingTask, kind: str, sit: Situation, grains: bool = True, grain_seed=None) -> Frames:
+    """Build the scene of one case (:meth:`SweepingTask.build`) and return the frames the reproduction is
+    given, read from the PyBullet poses: (4, 5, 5) / (4, 5); only the robot frame for
+    ``new_robot_frame_only`` (the dust areas and the pan are in the scene, not given to the model)."""
+    task.build(sit, grains=grains, grain_seed=grain_seed)
+    frames = task.frames(sit.observed)
+    return _robot_only(frames) if kind == "new_robot_frame_only" else frames
+
+
+def run_case(job: dict) -> dict:
+    """One reproduction (worker side) in a fresh scene: build the case's situation with its grains
+    (generator ``[seed, 1000 + index]``), execute the TP-GMR reproduction (:func:`reproduce`, ``KP_RANGE``,
+    ``K_ROT``), read the grains back. job: seed, index, kind, pan, dust, n_grains, params (the model's
+    weights, means, covariances), duration, render (bool). Returns a dict with x (T, 4) 1 kHz, attractor,
+    error (T,), followed, reason, message, timings, frames arrays, grains_start / grains_end (G, 3),
+    grain_area (G,), collected (2,), images / image_times when rendered."""
+    sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
+    task = SweepingTask(seed=job["seed"], n_grains=job["n_grains"])
+    try:
+        frames = case_frames(task, job["kind"], sit, grains=True, grain_seed=[job["seed"], 1000 + job["index"]])
+        g0, area = task.grains()
+        model = _model_from(job["params"])
+        snaps = np.arange(0.0, job["duration"] + 1e-9, 1.0 / VIDEO_FPS) if job["render"] else ()
+        rep = reproduce(task.scene, model, frames, job["duration"], kP_range=KP_RANGE, k_rot=K_ROT,
+                        camera=CAMERA if job["render"] else None, snapshot_times=snaps)
+        if job["render"]:      # the last picture: after the reproduction's last step
+            from ..tasks.render import snapshot
+            rep.images.append(snapshot(task.scene, CAMERA))
+            rep.image_times.append(float(rep.t[-1]) + task.scene.sim.dt)
+        g1, _ = task.grains()
+    finally:
+        task.scene.close()
+    frac = collected_fractions(g1, area, sit.pan, sit.observed, table_z=TABLE_Z)     # NaN for an area without grains
+    return dict(index=job["index"], x=rep.x, attractor=rep.attractor, covariance=rep.covariance[::REC_EVERY],
+                error=rep.error, followed=rep.followed, reason=rep.reason, message=rep.message, timings=rep.timings,
+                frames=_frames_arrays(frames), grains_start=g0, grains_end=g1, grain_area=area, collected=frac,
+                images=rep.images, image_times=rep.image_times, q=rep.q[::REC_EVERY])
+
+
+def _pool_map(fn, jobs, workers: int):
+    """``[fn(j) for j in jobs]``, in ``workers`` spawned processes when ``workers > 1`` (order kept)."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(j) for j in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)            # the children start with one intra-op thread
+    try:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            return list(pool.map(fn, jobs, chunksize=1))
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)
+
+
+def record_demonstrations(task: SweepingTask, workers: int = 1):
+    """Step 1: the teacher's ``task.n_demos`` situations (2 with one dust area absent, drawn from
+    ``task.rng``) and their checked kinesthetic recordings (:func:`record_demo`). Returns (demos: list
+    of Situation, recs: list of dicts with t (T_m,) and x (T_m, 4) at 100 Hz, frames, collected,
+    attempts, rejected)."""
+    demos = task.sample_demonstrations(task.n_demos, n_missing=2)
+    jobs = [dict(seed=task.seed, index=i, pan=s.pan, dust=s.dust, n_grains=task.n_grains) for i, s in enumerate(demos)]
+    return demos, _pool_map(record_demo, jobs, workers)
+
+
+def _stack_frames(frames_list, lengths=None) -> Frames:
+    """Per-demonstration frames (M of them, each (P, D, D)) -> Frames with leading dim M."""
+    A = torch.stack([f.A for f in frames_list])
+    b = torch.stack([f.b for f in frames_list])
+    m = torch.stack([f.mask for f in frames_list])
+    return Frames(A, b, m)
+
+
+def fit_model(task: SweepingTask, recs):
+    """Step 2: TP-GMM (P = 4 frames, D = 5 = [t, x1, x2, x3, yaw], K = ``task.n_components``) fitted by
+    EM (4.1)-(4.4), the thesis's E-step, k-bins initialisation, on the stacked recordings
+    X (sum_m T_m, 5). Returns (model, frames_demo: Frames with leading dim M, lengths: list of T_m)."""
+    X = torch.as_tensor(np.concatenate([np.c_[r["t"], r["x"]] for r in recs]))
+    lengths = [len(r["t"]) for r in recs]
+    frames_demo = _stack_frames([_frames_of(r["frames"]) for r in recs])
     model = TPGMM(task.n_components, task.n_frames, task.n_features, dtype=torch.float64)
-    # reg_covar 1e-6 (the library default; was 1e-5 = a 3.2 mm sd added to every local variance, which
-    # diluted the dust frames' mm-precise sweep height and position and let the other frames pull the
-    # sweep 0.5-1 cm off the area; attractor check, README: seed 1 14 -> 18/20 new, all frames)
     model.fit(X, frames_demo, init="kbins", max_iter=200, tol=1e-6, reg_covar=1e-6, lengths=lengths, e_step="thesis")
     return model, frames_demo, lengths
 
 
-def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = False) -> list:
-    """Step 3's cases, in the experiment's order: list of (kind, situation, region) with kind in
-    ``KINDS``; the ``n_new`` new situations (half interpolation, half extrapolation) are drawn from
-    ``task.rng`` here, after the demonstrations."""
+def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = False, n_both: int | None = None) -> list:
+    """Step 3's cases, in the experiment's order: list of (kind, situation, region) with kind in ``KINDS``;
+    the ``n_new`` new situations (half interpolation, half extrapolation) and the ``n_both`` situations
+    without dust are drawn from ``task.rng`` here, after the demonstrations."""
+    n_both = (N_BOTH_QUICK if quick else N_BOTH) if n_both is None else n_both
     cases = []
     same_idx = list(range(len(demos))) if not quick else [0, len(demos) - 1]
     for i in same_idx:
@@ -99,159 +231,176 @@ def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = Fals
         cases.append(("new_all_frames", sit, reg))
     for n, (sit, reg) in enumerate(zip(new, regions)):
         cases.append(("new_one_missing", sit.without(n % 2), reg))
-    cases.append(("robot_frame_only", demos[0], "demonstrated"))
+    for sit, reg in zip(new, regions):
+        cases.append(("new_robot_frame_only", sit, reg))
+    nb = (task.sample_new(demos, n_both - n_both // 2, "interpolation")
+          + task.sample_new(demos, n_both // 2, "extrapolation"))
+    for sit, reg in zip(nb, ["interpolation"] * (n_both - n_both // 2) + ["extrapolation"] * (n_both // 2)):
+        cases.append(("new_both_missing", sit.without(0).without(1), reg))
     return cases
 
 
-def case_frames(task: SweepingTask, kind: str, sit: Situation, dust_bodies: bool = False) -> Frames:
-    """Build the scene of one case and return the frames the reproduction is given: (4, 5, 5) /
-    (4, 5) read from the PyBullet poses, only the robot frame for ``robot_frame_only``."""
-    task.build(sit, dust_bodies=dust_bodies)
-    frames = task.frames(sit.observed)
-    return _robot_only(frames) if kind == "robot_frame_only" else frames
-
-
-def case_success(task: SweepingTask, kind: str, sit: Situation, x) -> dict | None:
-    """The experiment's success test of a path x (T, 4) ``[x1, x2, x3, yaw]`` in case (kind, sit):
-    :func:`torch_tpgmm.tasks.sweeping.success`; None for ``robot_frame_only`` (no dust frame given)."""
-    if kind == "robot_frame_only":
-        return None
-    return success(x, sit, task.radius, task.yaw_tol, task.scene.table_z)
-
-
+# ---------------------------------------------------------------------------------------- the run
 def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = None, render: bool = True,
-        progress: bool = False, layout: str = "uniform", plan: str = "lift") -> dict:
+        progress: bool = False, workers: int | None = None) -> dict:
     """Run the experiment (module docstring); write everything into ``out``; return the metrics.
-    layout: how the teacher places the objects in the demonstrations (:meth:`SweepingTask.sample_demonstrations`);
-    plan: the teacher's movement plan (:meth:`SweepingTask.waypoints`)."""
+    workers: processes for the demonstrations and the reproductions (default :func:`default_workers`;
+    the numbers do not depend on it)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    workers = default_workers() if workers is None else max(1, int(workers))
     timings = {}
-    cpu0 = time.process_time()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     say = print if progress else (lambda *a, **k: None)
-    task = SweepingTask(seed=seed, n_dust_bodies=3 if quick else 15, plan=plan)
+    task = SweepingTask(seed=seed)
     n_new = (N_NEW_QUICK if quick else N_NEW) if n_new is None else n_new
 
-    # 1. demonstrations --------------------------------------------------------------------
+    # 1. demonstrations ----------------------------------------------------------------------------
     t0 = time.perf_counter()
-    demos, recs, dframes = record_demonstrations(task, layout)
+    demos, recs = record_demonstrations(task, workers)
     timings["recording_s"] = time.perf_counter() - t0
-    timings["recording_cpu_s"] = time.process_time() - cpu0
-    say(f"recorded {len(recs)} demonstrations in {timings['recording_s']:.1f} s")
+    redone = int(sum(r["attempts"] - 1 for r in recs))
+    say(f"recorded {len(recs)} demonstrations in {timings['recording_s']:.1f} s ({redone} redone)", flush=True)
 
-    # 2. model -------------------------------------------------------------------------------
+    # 2. model -------------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    model, frames_demo, lengths = fit_model(task, recs, dframes)
+    model, frames_demo, lengths = fit_model(task, recs)
     timings["fitting_s"] = time.perf_counter() - t0
-    timings["fitting_cpu_s"] = time.process_time() - cpu0 - timings["recording_cpu_s"]
-    say(f"fitted in {timings['fitting_s']:.2f} s ({model.n_iter_} EM iterations)")
+    say(f"fitted in {timings['fitting_s']:.2f} s ({model.n_iter_} EM iterations)", flush=True)
 
-    # 3. reproductions ------------------------------------------------------------------------
+    # 3. reproductions -----------------------------------------------------------------------------
     cases = reproduction_cases(task, demos, n_new, quick)
-
-    cam = Camera(target=(0.45, 0.05, 0.15), distance=1.35, yaw=45.0, pitch=-35.0)
-    snap_case = next(i for i, c in enumerate(cases) if c[0] == "new_all_frames")
-    snap_times = np.linspace(0.0, task.duration, 6 if quick else 8)
-    t_grid = torch.as_tensor(recs[0].t)[:, None]
-    npz, results = {}, []
+    task.scene.close()
+    params = tuple(a.detach().numpy() for a in (model.weights, model.means, model.covariances))
+    video_case = next((i for i, c in enumerate(cases) if c[0] == "new_all_frames" and c[2] == "extrapolation"),
+                      next(i for i, c in enumerate(cases) if c[0] == "new_all_frames"))
+    jobs = [dict(seed=seed, index=i, kind=k, pan=s.pan, dust=s.dust, n_grains=task.n_grains, params=params,
+                 duration=task.duration, render=bool(render and i == video_case)) for i, (k, s, _) in enumerate(cases)]
     t0 = time.perf_counter()
-    t_render = 0.0
-    for r, (kind, sit, region) in enumerate(cases):
-        # loose dust only where dust_in_pan_fraction is measured (new situations, all frames): each
-        # body costs PyBullet ~4 us per 1 kHz step
-        frames = case_frames(task, kind, sit, dust_bodies=kind == DUST_KIND)
-        want = render and r == snap_case
-        rep = reproduce(task.scene, model, frames, task.duration, camera=cam if want else None,
-                        snapshot_times=snap_times if want else ())
-        if want:
-            t1 = time.perf_counter()
-            save_strip(rep.images, out / "snapshots.png", rep.image_times,
-                       title="TP-GMM reproduction in a new situation (PyBullet TinyRenderer)")
-            save_gif(rep.images, out / "sweeping.gif", fps=4)
-            t_render += time.perf_counter() - t1
-        ok = case_success(task, kind, sit, rep.x)
-        n_in, n_dust = task.dust_in_pan()
-        imp = model.frame_importance(t_grid, frames, [0], [1, 2, 3, 4]).detach().numpy()
-        prec = model.precision(t_grid, frames, [0], [1, 2, 3, 4]).detach().numpy()
-        results.append(dict(kind=kind, sit=sit, rep=rep, ok=ok, dust=(n_in, n_dust), imp=imp, prec=prec,
-                            frames=frames, region=region))
-        npz[f"exec_{r}"] = rep.x[::REC_EVERY]          # 100 Hz, the recording rate
+    outs = _pool_map(run_case, jobs, workers)
+    timings["reproduction_s"] = time.perf_counter() - t0
+    t_grid = torch.as_tensor(recs[0]["t"])[:, None]
+    npz, results = {}, []
+    for (kind, sit, region), o in zip(cases, outs):
+        frames = _frames_of(o["frames"])
+        present = np.array([np.any(o["grain_area"] == j) for j in range(2)])
+        ok = physical_success(o["collected"])
+        with torch.no_grad():
+            imp = model.frame_importance(t_grid, frames, [0], [1, 2, 3, 4]).numpy()
+            prec = model.precision(t_grid, frames, [0], [1, 2, 3, 4]).numpy()
+        visit = visit_test(o["x"], sit) if sit.observed[2:].any() else None
+        results.append(dict(kind=kind, sit=sit, region=region, out=o, ok=ok, imp=imp, prec=prec, frames=frames,
+                            present=present, visit=visit))
+        r = o["index"]
+        npz[f"exec_{r}"] = o["x"][::REC_EVERY]
+        npz[f"attractor_{r}"] = o["attractor"][::REC_EVERY]
         npz[f"kind_{r}"] = np.array(kind)
+        npz[f"region_{r}"] = np.array(region)
         npz[f"method_{r}"] = np.array("TP-GMM")
         npz[f"pan_{r}"] = sit.pan
         npz[f"dust_{r}"] = sit.dust
         npz[f"observed_{r}"] = frames.mask.numpy()
-        npz[f"attractor_{r}"] = rep.attractor[::REC_EVERY]
-        say(f"{r:2d} {kind:17s} success={None if ok is None else ok['success']} tracking={1e3 * rep.tracking_rms:.2f} mm "
-            f"dust {n_in}/{n_dust} loop {rep.timings['loop_s']:.1f} s")
-    timings["reproduction_s"] = time.perf_counter() - t0 - t_render
-    timings["reproduction_and_rendering_cpu_s"] = time.process_time() - cpu0 - timings["recording_cpu_s"] - timings["fitting_cpu_s"]
-    timings["rendering_s"] = t_render
-    timings["n_control_steps"] = int(sum(x["rep"].timings["steps"] for x in results))
-    timings["control_loop_s"] = float(sum(x["rep"].timings["loop_s"] for x in results))
-    timings["real_time_factor"] = timings["n_control_steps"] * 1e-3 / timings["control_loop_s"]
+        npz[f"grains_start_{r}"] = o["grains_start"]
+        npz[f"grains_end_{r}"] = o["grains_end"]
+        npz[f"grain_area_{r}"] = o["grain_area"]
+        say(f"{r:2d} {kind:20s} {region:13s} collected {np.round(o['collected'], 2)} success={ok} "
+            f"tracking {1e3 * float(np.sqrt(np.mean(o['error'] ** 2))):.1f} mm"
+            + ("" if o["followed"] else f" ({o['reason']})"), flush=True)
     np.savez(out / "reproductions.npz", **npz)
     torch.save(model.state_dict(), out / "model_state_dict.pt")
+    timings["n_control_steps"] = int(sum(x["out"]["timings"]["steps"] for x in results))
+    timings["control_loop_s"] = float(sum(x["out"]["timings"]["loop_s"] for x in results))
+    timings["real_time_factor"] = timings["n_control_steps"] * 1e-3 / timings["control_loop_s"]
+    timings["workers"] = workers
 
-    # 4. metrics ------------------------------------------------------------------------------
-    metrics = _metrics(task, model, recs, results, timings)
+    # 4. metrics and figures -----------------------------------------------------------------------
+    metrics = _metrics(task, model, recs, results, redone)
     t1 = time.perf_counter()
-    _figures(out, task, model, recs, demos, frames_demo, results, lengths)
+    vid = results[video_case]["out"]
+    if render and vid["images"]:
+        save_video(vid["images"], out / "sweeping.webp", fps=VIDEO_FPS)
+        picks = np.linspace(0, len(vid["images"]) - 1, 6).round().astype(int)
+        save_strip([vid["images"][i] for i in picks], out / "snapshots.png", [vid["image_times"][i] for i in picks],
+                   title=f"Reproduction {video_case} (new situation, {cases[video_case][2]}, all frames): the grains "
+                         f"swept into the pan (PyBullet TinyRenderer)", columns=3, native=True)
+    _figures(out, task, model, recs, demos, frames_demo, results, video_case)
     timings["figures_s"] = time.perf_counter() - t1
-    timings["total_cpu_s"] = time.process_time() - cpu0
+    timings["total_wall_s"] = time.perf_counter() - wall0
+    timings["main_process_cpu_s"] = time.process_time() - cpu0
     metrics["timings_s"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
 
-def _metrics(task, model, recs, results, timings) -> dict:
-    succ, n = {}, {}
-    for kind in KINDS[:4]:
+def _mean(v):
+    v = [float(a) for a in v if a is not None and np.isfinite(a)]
+    return float(np.mean(v)) if v else None
+
+
+def _metrics(task, model, recs, results, redone) -> dict:
+    succ, n, coll, visit = {}, {}, {}, {}
+    for kind in KINDS:
         rs = [x for x in results if x["kind"] == kind]
         n[kind] = len(rs)
-        succ[kind] = float(np.mean([x["ok"]["success"] for x in rs])) if rs else float("nan")
-    err = np.concatenate([x["rep"].error for x in results])
-    # importance order: same situations, all four frames observed
+        succ[kind] = float(np.mean([x["ok"] for x in rs])) if rs else None
+        # mean over the reproductions of the fraction of the scene's grains (all of the present areas) in the pan
+        coll[kind] = _mean([float(np.mean(_in_pan(x))) if len(x["out"]["grain_area"]) else None for x in rs])
+        vs = [x["visit"]["visited"] for x in rs if x["visit"] is not None]
+        visit[kind] = float(np.mean(vs)) if vs else None
+    err = np.concatenate([x["out"]["error"] for x in results])
     full = [x for x in results if x["kind"] == "same_all_frames" and x["sit"].observed.all()]
     mean_imp = np.mean([x["imp"] for x in full], 0) if full else np.mean([x["imp"] for x in results[:1]], 0)
     peaks = np.argmax(mean_imp, 0)
     order = [FRAME_NAMES[j] for j in np.argsort(peaks, kind="stable")]
     miss = [x["imp"][:, ~x["frames"].mask.numpy()] for x in results if not x["frames"].mask.all()]
     miss_max = float(max(m.max() for m in miss)) if miss else 0.0
-    mean_demo = np.mean([r.x[:, :3] for r in recs], 0)
-    ro = next(x for x in results if x["kind"] == "robot_frame_only")
-    ex = ro["rep"].x[::10, :3][: len(mean_demo)]
-    rms_ro = float(np.sqrt(np.mean(np.sum((ex - mean_demo[: len(ex)]) ** 2, -1))))
+    T = min(len(r["x"]) for r in recs)
+    mean_demo = np.mean([r["x"][:T, :3] for r in recs], 0)
+    ro = [x for x in results if x["kind"] == "new_robot_frame_only"]
+    rms_ro = None
+    if ro:
+        ex = ro[0]["out"]["x"][::REC_EVERY, :3][:T]
+        rms_ro = float(np.sqrt(np.mean(np.sum((ex - mean_demo[: len(ex)]) ** 2, -1))))
     extent = float((mean_demo.max(0) - mean_demo.min(0)).max())
-    dust_in, dust_all = (sum(x["dust"][i] for x in results if x["kind"] == DUST_KIND) for i in (0, 1))
-    not_followed = [dict(index=i, kind=x["kind"], region=x["region"], reason=x["rep"].reason, message=x["rep"].message,
-                         max_error_m=x["rep"].max_error, executed_s=float(x["rep"].t[-1]))
-                    for i, x in enumerate(results) if not x["rep"].followed]
+    not_followed = [dict(index=i, kind=x["kind"], region=x["region"], reason=x["out"]["reason"],
+                         message=x["out"]["message"], max_error_m=float(x["out"]["error"].max()))
+                    for i, x in enumerate(results) if not x["out"]["followed"]]
     by_region = {}
-    for kind in ("new_all_frames", "new_one_missing"):
+    for kind in ("new_all_frames", "new_one_missing", "new_robot_frame_only"):
         for reg in ("interpolation", "extrapolation"):
-            rs = [x["ok"]["success"] for x in results if x["kind"] == kind and x["region"] == reg]
+            rs = [x["ok"] for x in results if x["kind"] == kind and x["region"] == reg]
             if rs:
                 by_region[f"{kind}_{reg}"] = float(np.mean(rs))
+    both = [x for x in results if x["kind"] == "new_both_missing"]
     return {
         "success_rate": succ,
+        "dust_collected_mean": coll,
         "n_reproductions": n,
         "success_rate_by_region": by_region,
+        "success_test": (f"physical: every dust area present in the scene has >= {SUCCESS_FRACTION} of its grains "
+                         f"inside the pan's inner footprint and not above its rim at the end (PyBullet state; "
+                         f"tasks.sweeping.dust_in_pan); vacuous for new_both_missing (no dust in the scene)"),
+        "success_fraction": SUCCESS_FRACTION,
+        "demonstrations_dust_collected": [float(np.nanmin(r["collected"])) for r in recs],
+        "demonstrations_redone": redone,
+        "demonstration_min_fraction": DEMO_MIN_FRACTION,
+        "visit_rate": visit,
+        "pan_inner_size_m": [float(PAN_INNER[0]), float(PAN_INNER[1])],
+        "pan_rim_height_m": float(PAN_RIM),
+        "table_height_m": float(task.scene.table_z),
+        "grains_per_area": int(task.n_grains),
+        "both_missing_behaviour": _both_missing_summary(both),
         "tracking_rms_m": float(np.sqrt(np.mean(err ** 2))),
         "tracking_max_m": float(err.max()),
         "n_not_followed": len(not_followed),
         "not_followed": not_followed,
         "importance_peak_order": order,
-        "importance_peak_time_s": {FRAME_NAMES[j]: float(recs[0].t[peaks[j]]) for j in range(4)},
+        "importance_peak_time_s": {FRAME_NAMES[j]: float(recs[0]["t"][peaks[j]]) for j in range(4)},
         "missing_frame_importance_max": miss_max,
         "robot_frame_only_rms_to_mean_demo_m": rms_ro,
         "mean_demo_extent_m": extent,
-        "robot_frame_only_rms_over_extent": rms_ro / extent,
-        "dust_in_pan_fraction": float(dust_in / dust_all) if dust_all else 0.0,
-        "dust_bodies_total": int(dust_all),
-        "radius_m": float(task.radius),
-        "yaw_tolerance_rad": float(task.yaw_tol),
-        "contact_height_m": 0.02,
+        "robot_frame_only_rms_over_extent": None if rms_ro is None else rms_ro / extent,
+        "stiffness_range_per_s2": list(KP_RANGE),
         "n_demonstrations": len(recs),
         "n_components": model.n_components,
         "em_iterations": int(model.n_iter_),
@@ -259,63 +408,148 @@ def _metrics(task, model, recs, results, timings) -> dict:
     }
 
 
+def _in_pan(x) -> np.ndarray:
+    from ..tasks.sweeping import dust_in_pan
+    g = x["out"]["grains_end"]
+    return dust_in_pan(g, x["sit"].pan, table_z=TABLE_Z) if len(g) else np.zeros(0, bool)
+
+
+def _both_missing_summary(both) -> dict | None:
+    """What the robot does with both dust areas absent (robot and pan frames only): where its broom
+    was on the table (below 1 cm) and whether it ended over the pan."""
+    if not both:
+        return None
+    on_table, ends_in_pan, path_len = [], [], []
+    for x in both:
+        ex = x["out"]["x"]
+        low = ex[:, 2] - TABLE_Z < 0.01
+        on_table.append(float(low.mean() * len(ex) * 1e-3))
+        loc = (ex[-1, :2] - x["sit"].pan[:2]) @ np.array([[np.cos(x["sit"].pan[2]), -np.sin(x["sit"].pan[2])],
+                                                           [np.sin(x["sit"].pan[2]), np.cos(x["sit"].pan[2])]])
+        ends_in_pan.append(bool(abs(loc[0]) <= PAN_INNER[0] / 2 and abs(loc[1]) <= PAN_INNER[1] / 2))
+        path_len.append(float(np.sum(np.linalg.norm(np.diff(ex[low, :2], axis=0), axis=1))) if low.sum() > 1 else 0.0)
+    return {"n": len(both), "time_on_table_s_mean": float(np.mean(on_table)),
+            "table_path_length_m_mean": float(np.mean(path_len)),
+            "ends_over_pan_fraction": float(np.mean(ends_in_pan)),
+            "note": "no dust in the scene; the model has the robot and pan frames only: it performs the mean "
+                    "sweep (start, down onto the table, along the line into the pan) wherever the missing "
+                    "frames' roles are taken by the robot and pan frames"}
+
+
 # ---------------------------------------------------------------------------------------- figures
-def _draw_objects(ax, sit: Situation, observed=None):
-    from matplotlib.patches import Ellipse, Rectangle
-    import matplotlib.transforms as mt
+def _draw_objects(ax, sit: Situation, observed=None, legend: bool = False):
+    """The pan (its inner footprint; the open edge dashed) and the present dust areas (ellipses) in a
+    top view; ``observed`` (4,) frame flags: an area in the scene but not given to the model is
+    drawn dotted."""
+    from matplotlib.patches import Ellipse, Polygon
     observed = sit.observed if observed is None else observed
     x, y, yaw = sit.pan
-    rect = Rectangle((-PAN_SIZE[0] / 2, -PAN_SIZE[1] / 2), *PAN_SIZE, fill=False, ec=COLORS["pan"], lw=1.5)
-    rect.set_transform(mt.Affine2D().rotate(yaw).translate(x, y) + ax.transData)
-    ax.add_patch(rect)
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    hx, hy = 0.5 * PAN_INNER[0], 0.5 * PAN_INNER[1]
+    walls = np.array([[-hx, -hy], [-hx, hy], [hx, hy], [hx, -hy]]) @ R.T + [x, y]
+    ax.add_patch(Polygon(walls, closed=False, fill=False, ec=COLORS["pan"], lw=1.8,
+                         ls="-" if observed[1] else ":", label="pan (walls)" if legend else None))
+    ax.plot(walls[[0, 3], 0], walls[[0, 3], 1], color=COLORS["pan"], lw=1.0, ls="--",
+            label="pan's open edge" if legend else None)
     for j in range(2):
         if np.isfinite(sit.dust[j, 0]):
             d = sit.dust[j]
             ax.add_patch(Ellipse(d[:2], d[3], d[4], angle=np.degrees(d[2]), fc=COLORS[f"dust{j + 1}"],
-                                 alpha=0.35 if observed[2 + j] else 0.08, ec=COLORS[f"dust{j + 1}"],
-                                 ls="-" if observed[2 + j] else ":"))
+                                 alpha=0.3 if observed[2 + j] else 0.1, ec=COLORS[f"dust{j + 1}"],
+                                 ls="-" if observed[2 + j] else ":",
+                                 label=(f"dust {j + 1}" + ("" if observed[2 + j] else " (frame not given)")) if legend else None))
 
 
-def _draw_path(ax, x, color="k", every=400, seg=0.05):
-    ax.plot(x[:, 0], x[:, 1], color=color, lw=1)
+def _draw_path(ax, x, color="k", every=400, seg=0.05, label=None):
+    """A broom path x (T, 4) in a top view: the tool point's path, grey segments for the head's yaw every
+    ``every`` samples, a square at the start; on the table (below 1 cm) solid, in the air thin."""
+    low = x[:, 2] - TABLE_Z < 0.01
+    ax.plot(x[:, 0], x[:, 1], color=color, lw=0.6, alpha=0.6)
+    xl = np.where(low[:, None], x[:, :2], np.nan)
+    ax.plot(xl[:, 0], xl[:, 1], color=color, lw=1.6, label=label)
     for p in x[::every]:
         d = 0.5 * seg * np.array([np.cos(p[3]), np.sin(p[3])])
-        ax.plot([p[0] - d[0], p[0] + d[0]], [p[1] - d[1], p[1] + d[1]], color="0.3", lw=1.5)
+        ax.plot([p[0] - d[0], p[0] + d[0]], [p[1] - d[1], p[1] + d[1]], color="0.35", lw=1.2)
     ax.plot(*x[0, :2], "ks", ms=4)
 
 
-def _reproduction_figure(path, results, title, max_cols=6):
-    import matplotlib.pyplot as plt
-    rs = results[:max_cols]
-    if not rs:
+def _top_axes(ax, title=None):
+    ax.set_xlabel("x1 (m)")
+    ax.set_ylabel("x2 (m)")
+    ax.set_aspect("equal")
+    ax.set_xlim(0.25, 0.85)
+    ax.set_ylim(-0.62, 0.42)
+    if title:
+        ax.set_title(title, fontsize=8)
+
+
+def _legend_handles():
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    return [Patch(fc=COLORS["dust1"], alpha=0.3, label="dust area 1"), Patch(fc=COLORS["dust2"], alpha=0.3, label="dust area 2"),
+            Line2D([], [], color=COLORS["pan"], lw=1.8, label="pan walls (3 sides)"),
+            Line2D([], [], color=COLORS["pan"], lw=1.0, ls="--", label="pan's open edge"),
+            Line2D([], [], color="k", marker="s", ls="", ms=4, label="start"),
+            Line2D([], [], color="k", lw=1.6, label="broom on the table"), Line2D([], [], color="k", lw=0.6, alpha=0.6, label="broom in the air"),
+            Line2D([], [], color="0.35", lw=1.2, label="broom head (yaw)"),
+            Line2D([], [], color="0.5", marker="o", ls="", ms=3, mfc="none", label="grain at the start"),
+            Line2D([], [], color="k", marker="o", ls="", ms=3, label="grain at the end")]
+
+
+def _grains(ax, x, start=True):
+    o = x["out"]
+    if not len(o["grains_end"]):
         return
-    fig, axes = plt.subplots(2, len(rs), figsize=(2.8 * len(rs), 5.6), squeeze=False,
-                             gridspec_kw={"height_ratios": [2, 1]})
-    for c, x in enumerate(rs):
-        ax = axes[0, c]
-        _draw_objects(ax, x["sit"], x["frames"].mask.numpy())
-        _draw_path(ax, x["rep"].x)
-        ok = x["ok"]
-        ax.set_title(f"{x['region']}\n{'success' if ok and ok['success'] else 'fail'}", fontsize=8)
-        ax.set_xlabel("x1 (m)")
-        ax.set_ylabel("x2 (m)")
-        ax.set_aspect("equal")
-        ax.set_xlim(0.3, 0.85)
-        ax.set_ylim(-0.45, 0.5)
-        t = np.arange(len(x["imp"])) * 0.01
-        for j, name in enumerate(FRAME_NAMES):
-            axes[1, c].plot(t, x["imp"][:, j], color=COLORS[name], label=name)
-        axes[1, c].set_xlabel("t (s)")
-        axes[1, c].set_ylabel("importance F (4.7)")
-        axes[1, c].set_ylim(-0.02, 1.02)
-    axes[1, 0].legend(fontsize=7)
+    if start:
+        ax.plot(o["grains_start"][:, 0], o["grains_start"][:, 1], "o", ms=1.8, mfc="none", mec="0.55", mew=0.5)
+    ax.plot(o["grains_end"][:, 0], o["grains_end"][:, 1], "o", ms=1.8, color="k")
+
+
+def _verdict(x) -> str:
+    f = x["out"]["collected"]
+    parts = [f"d{j + 1} {100 * f[j]:.0f}%" for j in range(2) if np.isfinite(f[j])]
+    return ("success" if x["ok"] else "FAIL") + (" (" + ", ".join(parts) + " in the pan)" if parts else " (no dust)")
+
+
+def _reproduction_grid(path, results, title, cols=5, importance=False):
+    """Top views of ``results`` (one panel each: objects, the executed path, the grains at the start and
+    the end), titled with the region and the physical verdict; with ``importance`` a row of frame
+    importances (4.7) under each panel."""
+    import matplotlib.pyplot as plt
+    if not results:
+        return
+    n = len(results)
+    cols = min(cols, n)
+    rows = -(-n // cols)
+    h = [3.1] * rows + ([1.3] * rows if importance else [])
+    fig = plt.figure(figsize=(2.9 * cols + 1.9, sum(h) + 0.8))
+    gs = fig.add_gridspec(len(h), cols, height_ratios=h)
+    for i, x in enumerate(results):
+        r, c = divmod(i, cols)
+        ax = fig.add_subplot(gs[2 * r if importance else r, c])
+        _draw_objects(ax, x["sit"], x["frames"].mask.numpy() if x["kind"] != "new_robot_frame_only" else
+                      np.array([True, False, False, False]))
+        _grains(ax, x)
+        _draw_path(ax, x["out"]["x"])
+        _top_axes(ax, f"#{x['out']['index']} {x['region']}\n{_verdict(x)}")
+        if importance:
+            ai = fig.add_subplot(gs[2 * r + 1, c])
+            t = np.arange(len(x["imp"])) * 0.01
+            for j, name in enumerate(FRAME_NAMES):
+                ai.plot(t, x["imp"][:, j], color=COLORS[name], label=name)
+            ai.set_xlabel("t (s)")
+            ai.set_ylabel("importance (4.7)", fontsize=7)
+            ai.set_ylim(-0.02, 1.02)
+            if i == 0:
+                ai.legend(fontsize=6, ncol=2)
+    fig.legend(handles=_legend_handles(), loc="center right", fontsize=7, frameon=False)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (2.9 * cols + 1.9), 0.97))
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
-def _figures(out, task, model, recs, demos, frames_demo, results, lengths):
+def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
     import matplotlib
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
@@ -329,7 +563,7 @@ def _figures(out, task, model, recs, demos, frames_demo, results, lengths):
             if not bool(frames_demo.mask[m, j]):
                 continue
             A, b = frames_demo.A[m, j].numpy(), frames_demo.b[m, j].numpy()
-            z = np.linalg.solve(A, (np.c_[r.t, r.x] - b).T).T
+            z = np.linalg.solve(A, (np.c_[r["t"], r["x"]] - b).T).T
             ax.plot(z[:, 1], z[:, 2], color=COLORS[name], lw=0.8, alpha=0.7)
             ax.plot(z[0, 1], z[0, 2], "ks", ms=3)
         mu = model.means[j].detach().numpy()
@@ -343,72 +577,105 @@ def _figures(out, task, model, recs, demos, frames_demo, results, lengths):
         ax.set_ylabel("local x2 (m)")
         ax.set_aspect("equal", "datalim")
     axes[0].plot([], [], "k-", label="demonstrations")
+    axes[0].plot([], [], "ks", ms=3, label="start")
     axes[0].plot([], [], "o", mfc="none", mec="0.2", label="Gaussians (2 sd)")
     axes[0].legend(fontsize=7)
-    fig.suptitle("Fig. 4.3: demonstrations and TP-GMM (K = 6) in each frame", fontsize=10)
+    fig.suptitle("Fig. 4.3: demonstrations and TP-GMM (K = 6) seen from each frame", fontsize=10)
     fig.tight_layout()
     fig.savefig(out / "model_in_frames.png", dpi=80)
     plt.close(fig)
 
     # demonstrations (top view)
-    fig, axes = plt.subplots(1, len(demos), figsize=(2.8 * len(demos), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(demos), figsize=(2.9 * len(demos) + 1.9, 3.9), squeeze=False)
     for ax, sit, r in zip(axes[0], demos, recs):
         _draw_objects(ax, sit)
-        _draw_path(ax, r.x, every=40)
-        ax.set_xlabel("x1 (m)")
-        ax.set_ylabel("x2 (m)")
-        ax.set_aspect("equal")
-        ax.set_xlim(0.3, 0.85)
-        ax.set_ylim(-0.45, 0.5)
-        ax.set_title("both dust areas" if sit.observed.all() else "one dust area absent", fontsize=8)
-    fig.suptitle("Kinesthetic demonstrations (recorded through FK; grey segments: broom yaw)", fontsize=10)
-    fig.tight_layout()
+        _draw_path(ax, r["x"], every=40)
+        got = ", ".join(f"d{j + 1} {100 * r['collected'][j]:.0f}%" for j in range(2) if np.isfinite(r["collected"][j]))
+        _top_axes(ax, ("both dust areas" if sit.observed.all() else "one dust area absent")
+                  + f"\n{got} in the pan, attempt {r['attempts']}")
+    fig.legend(handles=_legend_handles()[:8], loc="center right", fontsize=7, frameon=False)
+    fig.suptitle("Kinesthetic demonstrations (recorded through FK), each checked by the dust-in-pan test", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (2.9 * len(demos) + 1.9), 0.95))
     fig.savefig(out / "demonstrations.png", dpi=80)
     plt.close(fig)
 
     by = {k: [x for x in results if x["kind"] == k] for k in KINDS}
-    _reproduction_figure(out / "reproductions_same_all_frames.png", by["same_all_frames"],
-                         "Fig. 4.4: demonstrated situations, all frames")
-    _reproduction_figure(out / "reproductions_same_one_missing.png", by["same_one_missing"],
-                         "Fig. 4.5: demonstrated situations, one dust frame missing (dotted)")
-    _reproduction_figure(out / "reproductions_new_all_frames.png", by["new_all_frames"],
-                         "Fig. 4.6: new situations, all frames")
-    _reproduction_figure(out / "reproductions_new_one_missing.png", by["new_one_missing"],
-                         "Fig. 4.7: new situations, one dust frame missing (dotted)")
+    _reproduction_grid(out / "reproductions_same_all_frames.png", by["same_all_frames"],
+                       "Fig. 4.4: demonstrated situations, all frames: executed paths, grains before (hollow) and after (filled)",
+                       cols=6, importance=True)
+    _reproduction_grid(out / "reproductions_same_one_missing.png", by["same_one_missing"],
+                       "Fig. 4.5: demonstrated situations, one dust area absent (its frame unobserved)", cols=4,
+                       importance=True)
+    _reproduction_grid(out / "reproductions_new_all_frames.png", by["new_all_frames"],
+                       "Fig. 4.6: new situations (first row(s) interpolation, then extrapolation), all frames", cols=5)
+    _reproduction_grid(out / "reproductions_new_one_missing.png", by["new_one_missing"],
+                       "Fig. 4.7: the same new situations, one dust area absent (its frame unobserved)", cols=5)
+    _reproduction_grid(out / "reproductions_new_robot_frame_only.png", by["new_robot_frame_only"],
+                       "The same new situations, dust and pan in the scene but only the robot frame given (the mean movement)",
+                       cols=5)
+    _reproduction_grid(out / "reproductions_new_both_missing.png", by["new_both_missing"],
+                       "New situations without dust (both areas absent): robot and pan frames only", cols=5)
 
-    # Fig. 4.9: only the robot frame
-    ro = by["robot_frame_only"][0]
-    mean_demo = np.mean([r.x for r in recs], 0)
-    fig, ax = plt.subplots(figsize=(4.2, 4.2))
-    for r in recs:
-        ax.plot(r.x[:, 0], r.x[:, 1], color="0.75", lw=0.8)
-    ax.plot(mean_demo[:, 0], mean_demo[:, 1], "k--", lw=1.5, label="mean of the demonstrations")
-    ax.plot(ro["rep"].x[:, 0], ro["rep"].x[:, 1], color="tab:purple", lw=1.5, label="executed, robot frame only")
-    ax.plot([], [], color="0.75", label="demonstrations")
-    ax.set_xlabel("x1 (m)")
-    ax.set_ylabel("x2 (m)")
-    ax.set_aspect("equal")
-    ax.legend(fontsize=7)
-    ax.set_title("Fig. 4.9: only the robot frame observed", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out / "robot_frame_only.png", dpi=80)
-    plt.close(fig)
+    # Fig. 4.9: only the robot frame (the first new situation)
+    ro = by["new_robot_frame_only"]
+    if ro:
+        T = min(len(r["x"]) for r in recs)
+        mean_demo = np.mean([r["x"][:T] for r in recs], 0)
+        fig, ax = plt.subplots(figsize=(5.6, 4.8))
+        for r in recs:
+            ax.plot(r["x"][:, 0], r["x"][:, 1], color="0.75", lw=0.8)
+        ax.plot(mean_demo[:, 0], mean_demo[:, 1], "k--", lw=1.5, label="mean of the demonstrations")
+        for x in ro:
+            ax.plot(x["out"]["x"][:, 0], x["out"]["x"][:, 1], color="tab:purple", lw=0.8, alpha=0.7)
+        ax.plot([], [], color="tab:purple", label=f"executed, robot frame only ({len(ro)} new situations)")
+        ax.plot([], [], color="0.75", label="demonstrations")
+        _top_axes(ax, f"Fig. 4.9: only the robot frame observed: {sum(x['ok'] for x in ro)} of {len(ro)} collect the dust")
+        ax.legend(fontsize=7, loc="lower right")
+        fig.tight_layout()
+        fig.savefig(out / "robot_frame_only.png", dpi=80)
+        plt.close(fig)
 
     # Fig. 4.8: precision measure 1/det(Sigma_hat), averaged per case
-    fig, axes = plt.subplots(1, 4, figsize=(14, 3.2), sharey=True)
+    kinds = [k for k in ("same_all_frames", "new_all_frames", "same_one_missing", "new_one_missing", "new_both_missing") if by[k]]
+    fig, axes = plt.subplots(1, len(kinds), figsize=(3.4 * len(kinds), 3.2), sharey=True, squeeze=False)
     t = np.arange(len(results[0]["prec"])) * 0.01
-    for ax, kind, lab in zip(axes, KINDS[:4], "abcd"):
+    for ax, kind in zip(axes[0], kinds):
         rs = by[kind]
-        if rs:
-            ax.semilogy(t, np.mean([x["prec"] for x in rs], 0), color="k")
-        ax.set_title(f"({lab}) {kind.replace('_', ' ')} (mean of {len(rs)})", fontsize=9)
+        ax.semilogy(t, np.mean([x["prec"] for x in rs], 0), color="k", label="mean over reproductions")
+        ax.set_title(f"{kind.replace('_', ' ')} (mean of {len(rs)})", fontsize=9)
         ax.set_xlabel("t (s)")
-    axes[0].set_ylabel("precision 1/|Sigma_hat| (m^-6 rad^-2)")
-    axes[0].plot([], [], "k", label="mean over reproductions")
-    axes[0].legend(fontsize=7)
+    axes[0, 0].set_ylabel("precision 1/|Sigma_hat| (m^-6 rad^-2)")
+    axes[0, 0].legend(fontsize=7)
     fig.suptitle("Fig. 4.8: precision of the TP-GMR estimate along the movement", fontsize=10)
     fig.tight_layout()
     fig.savefig(out / "precision.png", dpi=80)
+    plt.close(fig)
+
+    # grains before and after: the video's reproduction and the first one-missing new situation
+    picks = [results[video_case]] + [x for x in by["new_one_missing"][:1]] + [x for x in ro[:1]]
+    fig, axes = plt.subplots(1, len(picks), figsize=(5.2 * len(picks) + 1.9, 4.6), squeeze=False)
+    for ax, x in zip(axes[0], picks):
+        _draw_objects(ax, x["sit"], x["frames"].mask.numpy() if x["kind"] != "new_robot_frame_only"
+                      else np.array([True, False, False, False]))
+        o = x["out"]
+        for j, c in enumerate(("tab:red", "tab:green")):
+            m = o["grain_area"] == j
+            ax.plot(o["grains_start"][m, 0], o["grains_start"][m, 1], "o", ms=3, mfc="none", mec=c, mew=0.8)
+            ax.plot(o["grains_end"][m, 0], o["grains_end"][m, 1], "o", ms=3, color=c)
+        _draw_path(ax, o["x"], every=10 ** 9)
+        _top_axes(ax, f"#{o['index']} {x['kind'].replace('_', ' ')}, {x['region']}\n{_verdict(x)}")
+        ax.set_xlim(*(np.array([-0.2, 0.2]) + x["sit"].pan[0]))
+        ys = np.r_[x["sit"].pan[1], o["grains_start"][:, 1]] if len(o["grains_start"]) else np.r_[x["sit"].pan[1]]
+        ax.set_ylim(ys.min() - 0.16, ys.max() + 0.16)
+    from matplotlib.lines import Line2D
+    fig.legend(handles=[Line2D([], [], marker="o", ls="", mfc="none", mec="k", label="grain at the start"),
+                        Line2D([], [], marker="o", ls="", color="k", label="grain at the end"),
+                        Line2D([], [], color="tab:red", lw=4, label="grains of dust area 1"),
+                        Line2D([], [], color="tab:green", lw=4, label="grains of dust area 2")] + _legend_handles()[2:6],
+               loc="center right", fontsize=7, frameon=False)
+    fig.suptitle("Grain positions before and after the reproduction (read from PyBullet)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (5.2 * len(picks) + 1.9), 0.95))
+    fig.savefig(out / "grains_before_after.png", dpi=80)
     plt.close(fig)
 
 
@@ -418,19 +685,17 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results/sweeping", help="output folder")
     parser.add_argument("--quick", action="store_true", help="fewer reproductions (for the tests)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--no-render", action="store_true", help="skip the rendered snapshots")
-    parser.add_argument("--layout", choices=("uniform", "spread"), default="uniform",
-                        help="demonstration layout: uniform draws (default) or a Latin hypercube across the region (measured: no better, see README)")
-    parser.add_argument("--plan", choices=("lift", "floor"), default="lift",
-                        help="teacher plan: lift the broom between the areas, or keep it on the table (see README)")
+    parser.add_argument("--no-render", action="store_true", help="skip the rendered snapshots and the video")
+    parser.add_argument("--workers", type=int, default=None,
+                        help=f"worker processes (default {default_workers()} on this machine; results do not depend on it)")
     args = parser.parse_args(argv)
     metrics = run(args.out, quick=args.quick, seed=args.seed, render=not args.no_render, progress=True,
-                  layout=args.layout, plan=args.plan)
-    print(json.dumps({k: metrics[k] for k in ("success_rate", "n_reproductions", "tracking_rms_m",
-                                              "importance_peak_order", "missing_frame_importance_max",
-                                              "robot_frame_only_rms_to_mean_demo_m", "dust_in_pan_fraction",
-                                              "radius_m", "yaw_tolerance_rad", "timings_s")}, indent=2))
-    print(f"figures, snapshots, metrics.json, reproductions.npz and model_state_dict.pt written to {args.out}/")
+                  workers=args.workers)
+    print(json.dumps({k: metrics[k] for k in ("success_rate", "dust_collected_mean", "n_reproductions", "visit_rate",
+                                              "demonstrations_dust_collected", "demonstrations_redone", "tracking_rms_m",
+                                              "n_not_followed", "importance_peak_order", "missing_frame_importance_max",
+                                              "timings_s")}, indent=2))
+    print(f"figures, snapshots, video, metrics.json, reproductions.npz and model_state_dict.pt written to {args.out}/")
     return 0
 
 

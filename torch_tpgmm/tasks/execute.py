@@ -221,7 +221,7 @@ def _lean_stepper(scene: Scene, torque, Q: np.ndarray, qd_max: float):
     p, body, cid, li, idx = sim.p, sim.body, sim.cid, sim.ee_indices[0], list(sim.joint_indices)
     getjs, getls, reset_base = p.getJointStates, p.getLinkState, p.resetBasePositionAndOrientation
     motors, step, TORQUE = p.setJointMotorControlArray, p.stepSimulation, p.TORQUE_CONTROL
-    tool = None if scene.tool is None else scene.tool.body
+    tool = None if scene.tool is None or scene.tool.held else scene.tool.body   # a kinematic tool is moved
     array, absolute, isfinite, dt = np.array, np.abs, math.isfinite, sim.dt
 
     def advance(k):
@@ -345,7 +345,7 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
         if message:
             followed, reason = False, "start_unreachable"
     q0 = np.asarray(q0, dtype=np.float64)
-    sim.reset(q0)
+    scene.reset(q0)
     n = len(t)
     Q = np.empty((n, sim.n))
     advance = _stepper(scene, flange, vel, acc, K, Dm, R, k_rot, q0, k_null, Q, qd_max)

@@ -1,8 +1,9 @@
 """Rendered snapshots of a scene, headless: PyBullet's TinyRenderer (``p.getCameraImage``).
 
-:func:`snapshot` renders one RGB image; :func:`save_strip` writes a row of images as a PNG with
-matplotlib (titled with their times); :func:`save_gif` writes an animated GIF with Pillow (a
-matplotlib dependency), or matplotlib's animation writer if Pillow is missing.
+:func:`snapshot` renders one RGB image; :func:`save_strip` writes a row (or grid) of images as a PNG
+with matplotlib (titled with their times); :func:`save_gif` writes an animated GIF with Pillow (a
+matplotlib dependency), or matplotlib's animation writer if Pillow is missing; :func:`save_video`
+an animated WebP (Pillow) or, for a ``.mp4`` path, an MP4 through imageio's ffmpeg plugin if installed.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Camera", "snapshot", "save_strip", "save_gif"]
+__all__ = ["Camera", "snapshot", "save_strip", "save_gif", "save_video"]
 
 
 @dataclass
@@ -40,15 +41,25 @@ def snapshot(scene, camera: Camera | None = None) -> np.ndarray:
     return np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3].copy()
 
 
-def save_strip(images: Sequence[np.ndarray], path, times: Sequence[float] | None = None, title: str = "") -> Path:
-    """A row of images as one PNG; each panel titled with its time (s)."""
+def save_strip(images: Sequence[np.ndarray], path, times: Sequence[float] | None = None, title: str = "",
+               columns: int | None = None, native: bool = False) -> Path:
+    """Images as one PNG in ``columns`` columns (default: one row); each panel titled with its time (s).
+    ``native``: every panel at the images' own pixel size (no downscaling)."""
     import matplotlib
     import matplotlib.pyplot as plt
     if not len(images):
         raise ValueError("images: empty")
     n = len(images)
-    fig, axes = plt.subplots(1, n, figsize=(2.6 * n, 2.4), squeeze=False)
-    for i, (ax, im) in enumerate(zip(axes[0], images)):
+    cols = n if columns is None else max(1, min(int(columns), n))
+    rows = -(-n // cols)
+    h, w = np.asarray(images[0]).shape[:2]
+    dpi = 90
+    size = (w / dpi * 1.04, h / dpi * 1.12) if native else (2.6, 2.4)
+    fig, axes = plt.subplots(rows, cols, figsize=(size[0] * cols, size[1] * rows + (0.3 if title else 0.0)),
+                             squeeze=False)
+    for ax in axes.ravel()[n:]:
+        ax.set_axis_off()
+    for i, (ax, im) in enumerate(zip(axes.ravel(), images)):
         ax.imshow(im)
         ax.set_title(f"t = {times[i]:.1f} s" if times is not None else f"frame {i}", fontsize=9)
         ax.set_axis_off()
@@ -80,4 +91,27 @@ def save_gif(images: Sequence[np.ndarray], path, fps: float = 5.0) -> Path:
         return path
     frames = [Image.fromarray(np.asarray(im, dtype=np.uint8)) for im in images]
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    return path
+
+
+def save_video(images: Sequence[np.ndarray], path, fps: float = 10.0) -> Path:
+    """A video of ``images`` (equal-sized RGB uint8) at ``fps`` frames per second: an animated WebP
+    (Pillow, lossless off, quality 80) for any suffix but ``.mp4``; ``.mp4`` through imageio's ffmpeg
+    plugin (ImportError naming it if that is not installed)."""
+    path = Path(path)
+    if not len(images):
+        raise ValueError("images: empty")
+    if not fps > 0:
+        raise ValueError(f"fps: expected > 0, got {fps}")
+    if path.suffix.lower() == ".mp4":
+        try:
+            import imageio.v2 as imageio
+        except ImportError as e:  # pragma: no cover
+            raise ImportError("save_video: an .mp4 needs imageio[ffmpeg]; use a .webp path otherwise") from e
+        imageio.mimwrite(path, [np.asarray(im, dtype=np.uint8) for im in images], fps=fps)
+        return path
+    from PIL import Image
+    frames = [Image.fromarray(np.asarray(im, dtype=np.uint8)) for im in images]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0,
+                   quality=80, method=4)
     return path

@@ -13,9 +13,22 @@ Conventions shared by every task in :mod:`torch_tpgmm.tasks`:
   local x axis (its smallest dimension).
 
 Objects are PyBullet bodies; their poses are read back from PyBullet (:meth:`Scene.object_pose`)
-so that frames are built from what the simulation holds. The tool is a kinematic (mass-less)
-body moved onto the tool link before every physics step (:meth:`Scene.sync_tool`): it pushes
-loose bodies through contact without loading the robot's dynamics.
+so that frames are built from what the simulation holds. The tool is either
+
+* **kinematic** (``add_tool(..., held=False)``, the pizza task's rolling pin): a mass-less body moved
+  onto the tool link before every physics step (:meth:`Scene.sync_tool`); it pushes loose bodies
+  through contact without loading the robot's dynamics; or
+* **held** (``held=True``, the dust-sweeping broom): a dynamic body (the broom head with its
+  collision box, mass ``head_mass``) held to the tool link by a fixed constraint, so that every
+  contact force on it (table, grains, the pan) acts on the robot through the constraint; its
+  contacts are soft (``contact_stiffness`` N/m and ``contact_damping`` N s/m per contact point: the
+  bristles' compliance). It is placed onto the tool link when the robot is reset
+  (:meth:`Scene.reset`) and never teleported afterwards.
+
+A recessed pan (:meth:`Scene.add_recessed_pan`) is a tray sunk into the table: the table becomes
+a slab with a hole of the pan's outer footprint, the pan's floor lies ``depth`` m below the table
+top, its front lip is flush with the table top (open: grains pushed over it fall in) and its
+three other walls rise ``rim`` m above the table.
 """
 from __future__ import annotations
 
@@ -86,11 +99,20 @@ class Tool:
     width: float
     body: int
     mount: np.ndarray = field(default_factory=lambda: np.eye(3))
+    held: bool = False                   # a dynamic body held by a fixed constraint (module docstring)
+    constraint: int = -1                 # PyBullet id of that constraint
+    com: np.ndarray = field(default_factory=lambda: np.zeros(3))   # the body's COM in the tool-link frame
+    head: Tuple[float, float] = (0.03, 0.024)   # head depth (along tool x) and height (m)
 
     @property
     def offset(self) -> np.ndarray:
         """Tool point in the tool-link frame (3,)."""
         return np.array([0.0, 0.0, self.length])
+
+
+def _quat_z(yaw: float) -> list:
+    """Quaternion (x, y, z, w) of a rotation by ``yaw`` rad about z."""
+    return [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
 
 
 def _ellipse_mesh(major: float, minor: float, height: float, n: int = 32):
@@ -116,7 +138,7 @@ class Scene:
     """
 
     def __init__(self, sim: RobotSim | None = None, dt: float = 1e-3, seed: int = 0, table_z: float = 0.0,
-                 reach: Tuple[float, float] = (0.35, 0.85)):
+                 reach: Tuple[float, float] = (0.35, 0.85), solver_iterations: int | None = None):
         self.sim = RobotSim("wam", dt=dt, seed=seed) if sim is None else sim
         self.p, self.cid = self.sim.p, self.sim.cid
         self.table_z = float(table_z)
@@ -126,15 +148,49 @@ class Scene:
         self._asleep: Dict[int, tuple | None] = {}   # managed loose body -> its position while asleep, None awake
         self.tool: Tool | None = None
         self._tool_link = self.sim.ee_indices[0]
-        p, cid = self.p, self.cid
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.8, 0.8, 0.02], physicsClientId=cid)
-        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.8, 0.8, 0.02], rgbaColor=[0.75, 0.6, 0.45, 1],
-                                  physicsClientId=cid)
-        self.table = p.createMultiBody(0.0, col, vis, [0.45, 0.0, self.table_z - 0.02], physicsClientId=cid)
-        p.changeDynamics(self.table, -1, lateralFriction=0.5, physicsClientId=cid)
-        self._no_robot_contact(self.table)
+        if solver_iterations is not None:
+            # PyBullet's default is 50 iterations of the contact solver; the robot's joints are solved
+            # exactly (Featherstone) whatever this is, it only sets how many passes the contacts and
+            # constraints (a held tool, loose grains) get
+            if int(solver_iterations) < 1:
+                raise ValueError(f"solver_iterations: expected >= 1, got {solver_iterations}")
+            self.p.setPhysicsEngineParameter(numSolverIterations=int(solver_iterations), physicsClientId=self.cid)
+        self.table = self._make_table()
 
     # ------------------------------------------------------------------------------ helpers
+    def _make_table(self, hole=None) -> int:
+        """The table top (z <= table_z, 4 cm thick, friction 0.5): a 1.6 m square slab centred 0.45 m in
+        front of the base, or with ``hole = (x, y, yaw, hx, hy_front, hy_back)`` a slab with a
+        rectangular hole ``|u| <= hx``, ``-hy_front <= v <= hy_back`` in the frame (x, y, yaw): one slab
+        for ``v < -hy_front`` (the whole width: a tool sliding towards the hole along +v crosses no
+        joint between boxes, whose edges would catch a tool pressed into the surface by its soft
+        contact), two strips beside the hole and one slab behind it, 1.6 m from its centre."""
+        p, cid, t = self.p, self.cid, 0.02
+        if hole is None:
+            parts, pose = [([0.8, 0.8, t], [0.0, 0.0, 0.0])], ([0.45, 0.0, self.table_z - t], 0.0)
+        else:
+            x, y, yaw, hx, hf, hb = map(float, hole)
+            S = 1.6
+            parts = [([S, (S - hf) / 2, t], [0.0, -(S + hf) / 2, 0.0]),      # in front of the hole
+                     ([S, (S - hb) / 2, t], [0.0, (S + hb) / 2, 0.0]),       # behind it
+                     ([(S - hx) / 2, (hf + hb) / 2, t], [(S + hx) / 2, (hb - hf) / 2, 0.0]),    # beside it
+                     ([(S - hx) / 2, (hf + hb) / 2, t], [-(S + hx) / 2, (hb - hf) / 2, 0.0])]
+            pose = ([x, y, self.table_z - t], yaw)
+        he, pos = [a for a, _ in parts], [b for _, b in parts]
+        col = p.createCollisionShapeArray([p.GEOM_BOX] * len(parts), halfExtents=he, collisionFramePositions=pos,
+                                          physicsClientId=cid)
+        vis = p.createVisualShapeArray([p.GEOM_BOX] * len(parts), halfExtents=he, visualFramePositions=pos,
+                                       rgbaColors=[[0.75, 0.6, 0.45, 1]] * len(parts), physicsClientId=cid)
+        body = p.createMultiBody(0.0, col, vis, pose[0], _quat_z(pose[1]), physicsClientId=cid)
+        p.changeDynamics(body, -1, lateralFriction=0.5, physicsClientId=cid)
+        self._no_robot_contact(body)
+        return body
+
+    def _set_table(self, hole=None) -> None:
+        """Replace the table top (:meth:`_make_table`)."""
+        self.p.removeBody(self.table, physicsClientId=self.cid)
+        self.table = self._make_table(hole)
+
     def _no_robot_contact(self, body: int) -> None:
         for li in range(-1, self.p.getNumJoints(self.sim.body, physicsClientId=self.cid)):
             self.p.setCollisionFilterPair(self.sim.body, body, li, -1, 0, physicsClientId=self.cid)
@@ -144,8 +200,7 @@ class Scene:
             raise ValueError(f"name: object {name!r} exists")
 
     def _pose(self, body: int, x: float, y: float, z: float, yaw: float) -> None:
-        q = [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
-        self.p.resetBasePositionAndOrientation(body, [float(x), float(y), float(z)], q, physicsClientId=self.cid)
+        self.p.resetBasePositionAndOrientation(body, [float(x), float(y), float(z)], _quat_z(yaw), physicsClientId=self.cid)
 
     def check_reachable(self, name: str, x: float, y: float, radius: float = 0.0) -> None:
         """ValueError naming ``name`` if its footprint leaves the reachable annulus ``reach``."""
@@ -195,10 +250,61 @@ class Scene:
         obj = self.objects[name] = SceneObject(name, "pan", (sx, sy, wall), body)
         return obj
 
+    def add_recessed_pan(self, name: str, x: float, y: float, yaw: float, inner=(0.25, 0.28), depth: float = 0.025,
+                         rim: float = 0.015, wall: float = 0.004, color=(0.3, 0.3, 0.35, 1.0)) -> SceneObject:
+        """A dust pan sunk into the table (module docstring): inner footprint ``inner`` = (x, y) full
+        lengths (m) in its frame (x, y, yaw) at the table top, floor ``depth`` m below the table top,
+        the walls at local -x, +x, +y rising ``rim`` m above it, walls and floor ``wall`` m thick. The
+        table gets a hole of the pan's outer footprint; towards local -y the pan is open: its front edge
+        is the table's edge at ``v = -inner_y / 2`` (flush, no lip of its own: a separate lip box would
+        leave a joint that catches a broom head pressed into the table top). Frame origin: the centre of
+        the inner footprint at table height. Only one recessed pan at a time (ValueError otherwise).
+        ``SceneObject.size`` = (inner x, inner y, rim)."""
+        self._check_name(name)
+        if any(o.kind == "recessed_pan" for o in self.objects.values()):
+            raise ValueError(f"{name}: the table already has a recessed pan")
+        ix, iy = 0.5 * float(inner[0]), 0.5 * float(inner[1])
+        depth, rim, w = float(depth), float(rim), float(wall)
+        if not (ix > 0 and iy > 0 and depth > 0 and rim >= 0 and w > 0):
+            raise ValueError(f"{name}: expected positive inner size, depth, wall and rim >= 0, got {inner}, {depth}, {w}, {rim}")
+        self._check_footprint(name, x, y, yaw, ix + w, iy + w)
+        p, cid = self.p, self.cid
+        h = depth + rim
+        parts = [([ix + w, iy + w / 2, w / 2], [0.0, w / 2, -depth - w / 2]),         # floor
+                 ([w / 2, iy + w / 2, h / 2], [-ix - w / 2, w / 2, (rim - depth) / 2]),  # side walls
+                 ([w / 2, iy + w / 2, h / 2], [ix + w / 2, w / 2, (rim - depth) / 2]),
+                 ([ix, w / 2, h / 2], [0.0, iy + w / 2, (rim - depth) / 2])]             # back wall
+        he, pos = [a for a, _ in parts], [b for _, b in parts]
+        col = p.createCollisionShapeArray([p.GEOM_BOX] * len(parts), halfExtents=he, collisionFramePositions=pos,
+                                          physicsClientId=cid)
+        vis = p.createVisualShapeArray([p.GEOM_BOX] * len(parts), halfExtents=he, visualFramePositions=pos,
+                                       rgbaColors=[list(color)] * len(parts), physicsClientId=cid)
+        body = p.createMultiBody(0.0, col, vis, [x, y, self.table_z], _quat_z(yaw), physicsClientId=cid)
+        p.changeDynamics(body, -1, lateralFriction=0.5, physicsClientId=cid)
+        self._no_robot_contact(body)
+        self._set_table((x, y, yaw, ix + w, iy, iy + w))
+        obj = self.objects[name] = SceneObject(name, "recessed_pan", (2 * ix, 2 * iy, rim), body)
+        return obj
+
+    def _check_footprint(self, name: str, x: float, y: float, yaw: float, hx: float, hy: float) -> None:
+        """ValueError naming ``name`` if a corner of the rectangle |u| <= hx, |v| <= hy in the frame
+        (x, y, yaw) lies beyond ``reach[1]`` or its nearest point nearer than ``reach[0]`` to the base axis."""
+        R = rot_z(yaw)[:2, :2]
+        corners = np.array([[sx * hx, sy * hy] for sx in (-1, 1) for sy in (-1, 1)]) @ R.T + [x, y]
+        far = float(np.hypot(*corners.T).max())
+        loc = R.T @ -np.array([x, y], dtype=np.float64)              # the base axis in the rectangle's frame
+        near = float(np.hypot(max(abs(loc[0]) - hx, 0.0), max(abs(loc[1]) - hy, 0.0)))
+        if not np.isfinite(far) or far > self.reach[1] or near < self.reach[0]:
+            raise ValueError(f"{name}: footprint at ({x:.3f}, {y:.3f}) m, yaw {yaw:.2f} rad reaches {near:.3f}..{far:.3f} m "
+                             f"from the robot's base axis, outside the reachable workspace "
+                             f"{self.reach[0]:.2f}..{self.reach[1]:.2f} m")
+
     def remove(self, name: str) -> None:
-        """Remove an object (and the loose bodies put on it)."""
+        """Remove an object (and the loose bodies put on it); a recessed pan's hole in the table closes."""
         if name not in self.objects:
             raise ValueError(f"name: no object {name!r}; objects: {sorted(self.objects)}")
+        if self.objects[name].kind == "recessed_pan":
+            self._set_table(None)
         self.p.removeBody(self.objects.pop(name).body, physicsClientId=self.cid)
         for b in self.loose.pop(name, []):
             self.p.removeBody(b, physicsClientId=self.cid)
@@ -230,45 +336,58 @@ class Scene:
     # ------------------------------------------------------------------------------ loose bodies
     def add_loose_bodies(self, name: str, n: int, rng: np.random.Generator, size: float = 0.01,
                          mass: float = 0.002, color=(0.2, 0.2, 0.2, 1.0), shape: str = "sphere",
-                         collide_each_other: bool = False, sleep: bool = True) -> List[int]:
-        """``n`` small bodies ("sphere" of diameter ``size`` m, or "box" of edge ``size``; ``mass`` kg)
-        dropped inside the ellipse ``name``. Spheres: rolling and spinning friction keep them where
-        they lie. They collide with the table, the objects and the tool; with each other only if
-        ``collide_each_other`` (default off: every grain is pushed by the tool itself, and the
-        particle pairs were ~60 % of the dust's cost per physics step). ``sleep``: they start asleep
-        and out of the collision detection, and :meth:`update_loose` wakes those the tool comes near
-        and puts those at rest away from it back to sleep; with grains not colliding with each other
-        the tool is the only thing that can move a resting grain on the static table, so this changes
-        nothing but the solver's resting jitter (30 grains cost ~100 us per step awake, ~5 us asleep)."""
-        if shape not in ("sphere", "box"):
-            raise ValueError(f"shape: expected 'sphere' or 'box', got {shape!r}")
+                         collide_each_other: bool = False, sleep: bool = True, thickness: float = 0.003,
+                         friction: float = 0.4, maximal: bool = False) -> List[int]:
+        """``n`` small bodies dropped inside the ellipse ``name`` (uniform over the ellipse scaled by
+        0.85, apart from each other): "sphere" of diameter ``size`` m, "box" of edge ``size``, or "flat"
+        (a dust grain: a ``size`` x ``size`` x ``thickness`` m plate lying flat, random yaw); ``mass`` kg,
+        lateral friction ``friction`` (PyBullet multiplies the two bodies' coefficients). Spheres:
+        rolling and spinning friction keep them where they lie. They collide with the table, the
+        objects and the tool; with each other only if ``collide_each_other`` (default off: every grain
+        is pushed by the tool itself, and the particle pairs were ~60 % of the dust's cost per physics
+        step). ``sleep``: they start asleep and out of the collision detection, and :meth:`update_loose`
+        wakes those the tool comes near and puts those at rest away from it back to sleep; with grains
+        not colliding with each other the tool is the only thing that can move a resting grain on the
+        static table, so this changes nothing but the solver's resting jitter (30 grains cost ~100 us
+        per step awake, ~5 us asleep). ``maximal``: the bodies are PyBullet rigid bodies (maximal
+        coordinates) instead of one-link multibodies (same physics, cheaper to step)."""
+        if shape not in ("sphere", "box", "flat"):
+            raise ValueError(f"shape: expected 'sphere', 'box' or 'flat', got {shape!r}")
+        if int(n) < 1:
+            raise ValueError(f"n: expected >= 1 bodies, got {n}")
         obj = self.objects[name]
         R, c = self.object_pose(name)
         a, b = 0.5 * obj.size[0], 0.5 * obj.size[1]
-        # rejection sampling: bodies start apart (1.2 size between centres), else the solver pushes
-        # overlapping bodies apart at the first step and they fly off the table
+        # rejection sampling: bodies start apart (more than their bounding circles: 1.2 size for
+        # spheres and cubes as before, 1.03 x the diagonal for flat grains of any yaw), else the solver
+        # pushes overlapping bodies apart at the first step and they fly off the table
+        gap = 1.03 * np.sqrt(2.0) * size if shape == "flat" else 1.2 * size
         r, th = 0.85 * np.sqrt(rng.uniform(0, 1, 50 * n)), rng.uniform(0, 2 * np.pi, 50 * n)
         cand = np.stack([a * r * np.cos(th), b * r * np.sin(th)], -1)
         keep: List[np.ndarray] = []
         for pt in cand:
             if len(keep) == n:
                 break
-            if not keep or np.min(np.hypot(*(np.array(keep) - pt).T)) > 1.2 * size:
+            if not keep or np.min(np.hypot(*(np.array(keep) - pt).T)) > gap:
                 keep.append(pt)
         if len(keep) < n:
             raise ValueError(f"n: {n} bodies of size {size} m do not fit apart on {name!r}")
-        local = np.c_[np.array(keep), np.full(n, size / 2 + 1e-4)]
+        half_h = thickness / 2 if shape == "flat" else size / 2
+        local = np.c_[np.array(keep), np.full(n, half_h + 1e-4)]
         world = local @ R.T + np.array([c[0], c[1], self.table_z])
+        yaws = rng.uniform(0.0, np.pi, n) if shape == "flat" else np.zeros(n)
         p, cid = self.p, self.cid
         if shape == "sphere":
             col = p.createCollisionShape(p.GEOM_SPHERE, radius=size / 2, physicsClientId=cid)
             vis = p.createVisualShape(p.GEOM_SPHERE, radius=size / 2, rgbaColor=list(color), physicsClientId=cid)
         else:
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[size / 2] * 3, physicsClientId=cid)
-            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[size / 2] * 3, rgbaColor=list(color), physicsClientId=cid)
-        ids = [p.createMultiBody(mass, col, vis, w.tolist(), physicsClientId=cid) for w in world]
+            he = [size / 2, size / 2, half_h]
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he, physicsClientId=cid)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=he, rgbaColor=list(color), physicsClientId=cid)
+        ids = [p.createMultiBody(mass, col, vis, w.tolist(), _quat_z(g), useMaximalCoordinates=bool(maximal),
+                                 physicsClientId=cid) for w, g in zip(world, yaws)]
         for i in ids:
-            p.changeDynamics(i, -1, lateralFriction=0.4, rollingFriction=0.002 if shape == "sphere" else 0.0,
+            p.changeDynamics(i, -1, lateralFriction=friction, rollingFriction=0.002 if shape == "sphere" else 0.0,
                              spinningFriction=0.002 if shape == "sphere" else 0.0, physicsClientId=cid)
             if not collide_each_other:   # own filter group, masked out of its own mask
                 p.setCollisionFilterGroupMask(i, -1, _LOOSE_GROUP, _ALL_BUT_LOOSE, physicsClientId=cid)
@@ -278,7 +397,7 @@ class Scene:
         self.loose.setdefault(name, []).extend(ids)
         return ids
 
-    def update_loose(self, wake_radius: float = 0.12, wake_height: float = 0.015, rest_speed: float = 2e-3,
+    def update_loose(self, wake_radius: float | None = None, wake_height: float = 0.015, rest_speed: float = 2e-3,
                      rest_spin: float = 0.5) -> None:
         """Sleep management of the loose bodies put down with ``sleep`` (call every ~10 physics steps).
         A sleeping body is out of the simulation (asleep, and no collision at all: filter mask 0, so the
@@ -288,9 +407,12 @@ class Scene:
         ``rest_speed`` m/s, spin below ``rest_spin`` rad/s) is put back to sleep. The zone covers what the
         broom head can touch (its half diagonal 0.081 m + the grain's radius horizontally; its lowest
         point is the tool point, a grain's top 5 mm above its centre) plus 3 cm horizontally and 1 cm
-        vertically, i.e. 10 steps of tool motion at up to 3 m/s (1 m/s downwards)."""
+        vertically, i.e. 10 steps of tool motion at up to 3 m/s (1 m/s downwards). Default
+        ``wake_radius``: 0.12 m, or for a longer tool half its diagonal (width x head depth) + 3.5 cm."""
         if not self._asleep:
             return
+        if wake_radius is None:
+            wake_radius = 0.12 if self.tool is None else max(0.12, 0.5 * float(np.hypot(self.tool.width, self.tool.head[0])) + 0.035)
         import math
         p, cid = self.p, self.cid
         if self.tool is None:
@@ -340,30 +462,59 @@ class Scene:
 
     # ------------------------------------------------------------------------------ tool
     def add_tool(self, kind: str = "broom", length: float = 0.15, width: float = 0.16, tool_mass: float = 0.3,
-                 tilt: float = 0.7) -> Tool:
-        """The tool on the tool link: "broom" (handle + head box, collision on the head) or
-        "rolling_pin" (handle + cylinder along the tool y axis, collision on the pin); ``tool_mass`` kg
-        is added to the tool link (inertia ``tool_mass length^2 / 3`` about each axis). The handle is tilted by ``tilt``
-        rad from the flange axis (as a broom is held): with the tool perpendicular to the worktop
-        the WAM's wrist then stays away from its singularity (joints 5 and 7 aligned)."""
+                 tilt: float = 0.7, held: bool = False, head=(0.03, 0.024), head_mass: float = 0.05,
+                 tilt_axis: str = "y",
+                 contact_stiffness: float | None = None, contact_damping: float | None = None,
+                 friction: float = 0.5, max_force: float = 500.0) -> Tool:
+        """The tool on the tool link: "broom" (handle + head box ``head`` = (depth along the tool x
+        axis, height) m, ``width`` m long along the tool y axis, collision on the head; its bottom face
+        at the tool point) or "rolling_pin" (handle + cylinder along the tool y axis, collision on the
+        pin); ``tool_mass`` kg is added to the tool link (inertia ``tool_mass length^2 / 3`` about each
+        axis). The flange is tilted by ``tilt`` rad about the tool's ``tilt_axis`` ("y": the head's
+        axis, "x": the sweep direction) from the handle (as a broom is held): with the tool
+        perpendicular to the worktop the WAM's wrist then stays away from its singularity (joints 5
+        and 7 aligned); which axis keeps it away depends on the yaws the task uses.
+
+        ``held=False``: a kinematic body moved onto the tool link every step (:meth:`sync_tool`).
+        ``held=True`` (broom only): a dynamic body of ``head_mass`` kg (COM at the head's centre)
+        held to the tool link by a fixed constraint of at most ``max_force`` N (module docstring),
+        lateral friction ``friction``, soft contacts ``contact_stiffness`` N/m / ``contact_damping``
+        N s/m per contact point if given (the bristles' compliance)."""
         if kind not in ("broom", "rolling_pin"):
             raise ValueError(f"kind: expected 'broom' or 'rolling_pin', got {kind!r}")
         if self.tool is not None:
             raise ValueError("tool: the robot already holds a tool")
+        if held and kind != "broom":
+            raise ValueError("held: only the broom is a held (dynamic) tool")
+        if held and not (head_mass > 0 and max_force > 0):
+            raise ValueError(f"head_mass, max_force: expected > 0, got {head_mass}, {max_force}")
+        if tilt_axis not in ("x", "y"):
+            raise ValueError(f"tilt_axis: expected 'x' or 'y', got {tilt_axis!r}")
+        if (contact_stiffness is None) != (contact_damping is None):
+            raise ValueError("contact_stiffness, contact_damping: give both or neither")
         p, cid = self.p, self.cid
-        mount = np.array([[np.cos(tilt), 0, np.sin(tilt)], [0, 1, 0], [-np.sin(tilt), 0, np.cos(tilt)]])
-        qm = [0.0, float(np.sin(tilt / 2)), 0.0, float(np.cos(tilt / 2))]
+        c, s = float(np.cos(tilt)), float(np.sin(tilt))
+        if tilt_axis == "y":
+            mount = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+            qm = [0.0, float(np.sin(tilt / 2)), 0.0, float(np.cos(tilt / 2))]
+        else:
+            mount = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+            qm = [float(np.sin(tilt / 2)), 0.0, 0.0, float(np.cos(tilt / 2))]
         def at(v):  # a point of the tool frame in the tool-link frame
             return (mount @ np.asarray(v, dtype=np.float64)).tolist()
         handle = ([0.01, 0.01, length / 2], at([0, 0, length / 2]))
+        com = np.zeros(3)
+        hd, hh = float(head[0]), float(head[1])
         if kind == "broom":
-            head = ([0.015, width / 2, 0.012], at([0, 0, length - 0.012]))
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=head[0], collisionFramePosition=head[1],
+            head_c = at([0, 0, length - hh / 2])
+            he = [hd / 2, width / 2, hh / 2]
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he, collisionFramePosition=head_c,
                                          collisionFrameOrientation=qm, physicsClientId=cid)
-            vis = p.createVisualShapeArray([p.GEOM_BOX, p.GEOM_BOX], halfExtents=[handle[0], head[0]],
-                                           visualFramePositions=[handle[1], head[1]],
+            vis = p.createVisualShapeArray([p.GEOM_BOX, p.GEOM_BOX], halfExtents=[handle[0], he],
+                                           visualFramePositions=[handle[1], head_c],
                                            visualFrameOrientations=[qm, qm],
                                            rgbaColors=[[0.6, 0.4, 0.2, 1], [0.9, 0.8, 0.2, 1]], physicsClientId=cid)
+            com = np.array(head_c)
         else:
             r = 0.02
             orn = p.multiplyTransforms([0, 0, 0], qm, [0, 0, 0], [float(np.sin(np.pi / 4)), 0.0, 0.0,
@@ -374,23 +525,70 @@ class Scene:
                                            radii=[0, r], lengths=[0, width], visualFramePositions=[handle[1], at([0, 0, length - r])],
                                            visualFrameOrientations=[qm, orn],
                                            rgbaColors=[[0.6, 0.4, 0.2, 1], [0.85, 0.7, 0.5, 1]], physicsClientId=cid)
-        body = p.createMultiBody(0.0, col, vis, [0, 0, 0], physicsClientId=cid)
+        st = p.getLinkState(self.sim.body, self._tool_link, computeForwardKinematics=True, physicsClientId=cid)
+        if held:
+            # PyBullet reports and constrains a body by its COM frame: the head's COM is at the head's
+            # centre, so the body frame (= the tool-link frame) sits at -com in it
+            body = p.createMultiBody(float(head_mass), col, vis, st[4], st[5], baseInertialFramePosition=com.tolist(),
+                                     physicsClientId=cid)
+            dyn = dict(lateralFriction=friction, linearDamping=0.0, angularDamping=0.0,
+                       activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING)
+            if contact_stiffness is not None:
+                if not (contact_stiffness > 0 and contact_damping >= 0):
+                    raise ValueError(f"contact_stiffness, contact_damping: expected > 0 and >= 0, got "
+                                     f"{contact_stiffness}, {contact_damping}")
+                dyn.update(contactStiffness=float(contact_stiffness), contactDamping=float(contact_damping))
+            p.changeDynamics(body, -1, physicsClientId=cid, **dyn)
+            # the constraint's parent frame is given in the tool link's COM frame (PyBullet's convention):
+            # the link frame sits at -R_i^T c_i in it (c_i, R_i: the link's inertial offset and rotation)
+            info = p.getDynamicsInfo(self.sim.body, self._tool_link, physicsClientId=cid)
+            Ri = np.array(p.getMatrixFromQuaternion(info[4])).reshape(3, 3)
+            cons = p.createConstraint(self.sim.body, self._tool_link, body, -1, p.JOINT_FIXED, [0, 0, 0],
+                                      (-Ri.T @ np.asarray(info[3])).tolist(), (-com).tolist(),
+                                      parentFrameOrientation=p.invertTransform([0, 0, 0], info[4])[1],
+                                      physicsClientId=cid)
+            p.changeConstraint(cons, maxForce=float(max_force), physicsClientId=cid)
+        else:
+            body = p.createMultiBody(0.0, col, vis, [0, 0, 0], physicsClientId=cid)
+            cons = -1
         self._no_robot_contact(body)
         # the tool's inertia joins the tool link (the robot's dynamics in PyBullet, hence gravity
         # compensation and the impedance model, include it; without it the wrist's 8e-5 kg m^2
         # makes the 1 kHz hand guidance numerically unstable)
         p.changeDynamics(self.sim.body, self._tool_link, mass=tool_mass,
                          localInertiaDiagonal=[tool_mass * length ** 2 / 3] * 3, physicsClientId=cid)
-        self.tool = Tool(kind, float(length), float(width), body, mount)
-        self.sync_tool()
+        self.tool = Tool(kind, float(length), float(width), body, mount, bool(held), cons, com, (hd, hh))
+        self.place_tool()
         return self.tool
 
     def sync_tool(self) -> None:
-        """Move the tool body onto the tool link (call before every physics step)."""
-        if self.tool is None:
+        """Move a kinematic tool body onto the tool link (call before every physics step); a held tool
+        moves with the physics (nothing to do)."""
+        if self.tool is None or self.tool.held:
             return
         st = self.p.getLinkState(self.sim.body, self._tool_link, computeForwardKinematics=True, physicsClientId=self.cid)
         self.p.resetBasePositionAndOrientation(self.tool.body, st[4], st[5], physicsClientId=self.cid)
+
+    def place_tool(self) -> None:
+        """Put the tool body onto the tool link at rest (after the robot was teleported): a held
+        tool's COM frame at the link pose + its COM offset, zero velocity; a kinematic one synced."""
+        if self.tool is None:
+            return
+        if not self.tool.held:
+            self.sync_tool()
+            return
+        p, cid = self.p, self.cid
+        st = p.getLinkState(self.sim.body, self._tool_link, computeForwardKinematics=True, physicsClientId=cid)
+        R = np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
+        p.resetBasePositionAndOrientation(self.tool.body, (np.asarray(st[4]) + R @ self.tool.com).tolist(), st[5],
+                                          physicsClientId=cid)
+        p.resetBaseVelocity(self.tool.body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
+
+    def reset(self, q, qd=None) -> None:
+        """Teleport the robot to joint angles ``q (n,)`` (:meth:`RobotSim.reset`, at rest unless ``qd``)
+        and put the tool onto its link (:meth:`place_tool`)."""
+        self.sim.reset(q, qd)
+        self.place_tool()
 
     def tool_point(self, pose) -> Tuple[np.ndarray, np.ndarray]:
         """Tool-link poses (..., 4, 4) -> tool-point positions (..., 3) and yaws (...,)."""
@@ -407,7 +605,7 @@ class Scene:
         return np.asarray(x, dtype=np.float64) - R @ off, R @ mount.T
 
     def step(self, tau) -> None:
-        """Sync the tool, then one physics step of the robot with torques ``tau``."""
+        """Sync a kinematic tool, then one physics step of the robot with torques ``tau``."""
         self.sync_tool()
         self.sim.step(tau)
 

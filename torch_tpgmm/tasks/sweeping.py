@@ -1,21 +1,34 @@
-"""Dust sweeping with missing frames (4.2, Figs. 4.1-4.9) on the simulated WAM.
+"""Dust sweeping with missing frames (4.2, Figs. 4.1-4.9) on the simulated WAM: dust that is swept.
 
-Two flat elongated dust areas and a pan lie on the table; the broom goes from its initial pose
-over dust 1, then dust 2, then into the pan, its yaw along the major axis of each dust area and
-along the pan's smallest dimension (the pan's yaw, :mod:`.scene` conventions). A dust area may be
-absent: its frame is then unobserved (mask False, NaN pose).
+"The aim is to sweep a set of dust spots with a broom on a table and bring the dust inside a dust
+pan" (4.2). The scene (:meth:`SweepingTask.build`): two flat elongated dust areas, each holding
+``n_grains`` loose flat grains (``GRAIN_SIZE`` x ``GRAIN_SIZE`` x ``GRAIN_THICKNESS`` m,
+``GRAIN_MASS`` kg) placed inside its ellipse, and a dust pan sunk into the table
+(:meth:`Scene.add_recessed_pan`: inner footprint ``PAN_INNER``, floor ``PAN_DEPTH`` below the table
+top, the front lip flush with the table, walls ``PAN_RIM`` above it on the other three sides). The
+broom (:meth:`Scene.add_tool` with ``held=True``) is a dynamic head ``HEAD_WIDTH`` m long, held to the
+WAM's tool link by a fixed constraint, so the table and the grains push back on the robot; its
+contacts are soft (``CONTACT_STIFFNESS`` N/m, ``CONTACT_DAMPING`` N s/m per contact point: the
+bristles give ~3.5 mm under the ~4 N the teacher presses with).
+
+Layout: the pan and the two areas lie roughly on one line along the sweep direction (a broom
+carries the pile; measured, ``robots.md``: a flat head keeps a pile on a straight path and loses
+8-17 % of it through a 30 degree turn), dust 1 farthest from the pan. The situations vary the
+layout's rotation about the robot's base axis, its distance from it, each object's position along
+and across the line and its yaw (:meth:`SweepingTask.layout`).
 
 Task variables (D = 4 + time): ``[t, x1, x2, x3, alpha]``, the broom-head position (m) and yaw
-(rad). Frames (4.2.1), in the order ``FRAME_NAMES`` = robot, pan, dust 1, dust 2:
-``A_1 = I, b_1 = 0``; ``A_j = blockdiag(1, R_j, 1)``, ``b_j = [0, p_j, alpha_j]`` with ``R_j``,
-``p_j`` the object's rotation and position read back from PyBullet and ``alpha_j`` its yaw.
+(rad; the head lies along world angle alpha and is pushed along ``sweep_direction(alpha)``).
+Frames (4.2.1), in the order ``FRAME_NAMES`` = robot, pan, dust 1, dust 2: ``A_1 = I, b_1 = 0``;
+``A_j = blockdiag(1, R_j, 1)``, ``b_j = [0, p_j, alpha_j]`` with ``R_j``, ``p_j`` the object's rotation
+and position read back from PyBullet and ``alpha_j`` its yaw. A dust area may be absent: it is not
+in the scene and its frame is unobserved (mask False, NaN pose).
 
-Situation: ``pan (3,) = [x, y, yaw]``, ``dust (2, 5) = [x, y, yaw, major, minor]`` (NaN row for an
-absent area). Success (:func:`success`): the broom passes over every present dust area in order
-(tool point within ``radius`` m of the centre in the table plane, at most ``CONTACT_HEIGHT`` m above
-the table, yaw error below ``yaw_tol`` modulo pi) and ends inside the pan's footprint with the
-pan's yaw (within ``yaw_tol``). ``radius = min minor / 2`` and ``yaw_tol = asin(min minor / head
-width)`` (the head's ends then stay within the area's minor half-axis) from the object sizes.
+Success is physical (:func:`dust_in_pan`, :func:`collected_fractions`, :func:`physical_success`):
+every present dust area has at least ``SUCCESS_FRACTION`` of its grains inside the pan's inner
+footprint and below its rim at the end, read from PyBullet. The geometric test of the earlier
+version (the broom passed over each area's centre, low, with its yaw, and ended over the pan) is
+kept as a diagnostic, :func:`visit_test` (``visit_rate`` in the experiment's metrics).
 """
 from __future__ import annotations
 
@@ -26,39 +39,73 @@ import numpy as np
 import torch
 
 from ..frames import Frames
+from ..sim import RobotSim
 from .scene import Scene, rot_z, yaw_of
 from .teacher import Recording, minimum_jerk, record_kinesthetic, smooth_noise, start_posture, vary_timing
 
-__all__ = ["FRAME_NAMES", "Situation", "SweepingTask", "frames_from_scene", "success", "situation_error"]
+__all__ = ["FRAME_NAMES", "Situation", "SweepingTask", "frames_from_scene", "dust_in_pan", "collected_fractions",
+           "physical_success", "visit_test", "situation_error", "sweep_direction", "PAN_INNER", "PAN_RIM",
+           "PAN_DEPTH", "TABLE_Z", "SUCCESS_FRACTION", "DEMO_MIN_FRACTION"]
 
 FRAME_NAMES = ("robot", "pan", "dust1", "dust2")
-PAN_SIZE = (0.18, 0.24)          # local x (short, broom yaw) and y (m)
-HEAD_WIDTH = 0.16                # broom head length along the tool y axis (m)
+TABLE_Z = 0.0                     # table top (m), the robot's base plane
+# the pan (Scene.add_recessed_pan): inner footprint along its x axis (across: the broom lies along it, "the
+# smallest elongation", 4.2) and its y axis (depth; open towards local -y), floor depth, rim above the table
+PAN_INNER = (0.25, 0.28)
+PAN_DEPTH, PAN_RIM, PAN_WALL = 0.025, 0.015, 0.004
+# the broom head (Scene.add_tool, held=True): length along the tool y axis, depth along the sweep, height (m)
+HEAD_WIDTH, HEAD_DEPTH, HEAD_HEIGHT, HEAD_MASS = 0.18, 0.03, 0.024, 0.05
+CONTACT_STIFFNESS = 300.0         # N/m per contact point (a box on the table has 4): bristle compliance
+CONTACT_DAMPING = 2.0 * float(np.sqrt(CONTACT_STIFFNESS * HEAD_MASS))   # N s/m, critical for the head's mass
+HEAD_FRICTION = 0.5
+# the WAM's flange tilted about the sweep direction (tool x) from the vertical handle: with the head along
+# the line's normal (yaws near 0) a tilt about the head's axis left joint 6 near 0 (joints 5 and 7 aligned) and
+# the impedance swung joints 5 and 7 through their limits (measured); tilted about x by -0.35 rad, IK over the
+# layout keeps q6 in 0.42..1.32 rad (margins >= 0.28 rad to every joint's limits)
+TILT = -0.35
+# PyBullet's contact solver passes per step (default 50, see Scene): measured on one reproduction with 40
+# grains (loaded machine, medians of 3): 50 -> 10 -> 5 passes 780 -> 430 -> 350 us per step, the grains
+# collected and the tracking (3.2 mm RMS) the same
+SOLVER_ITERATIONS = 5
+# dust grains (Scene.add_loose_bodies, shape "flat")
+N_GRAINS = 20
+GRAIN_SIZE, GRAIN_THICKNESS, GRAIN_MASS, GRAIN_FRICTION = 0.007, 0.003, 3e-4, 0.4
 MAJOR_RANGE, MINOR_RANGE = (0.12, 0.16), (0.05, 0.07)
-CONTACT_HEIGHT = 0.02            # "over the dust": tool point at most this high above the table (m)
-# the broom's initial pose: 0.50 m in front of the base, where the WAM holds the broom upright with its elbow
-# (q4) and wrist (q6) >= 0.5 rad from their limits (at 0.42 m: 0.23 / 0.29 rad, and the attractor's start,
-# extrapolated back from the first Gaussian, came within 0.01 rad of them)
-START = np.array([0.50, 0.0, 0.12, np.pi / 2])
-NOMINAL = {"pan": np.array([0.52, 0.30, np.pi / 2]),
-           "dust1": np.array([0.55, -0.24, np.pi / 2]), "dust2": np.array([0.64, 0.02, np.pi / 2])}
-DEMO_SPREAD = np.array([0.08, 0.08, 0.4])        # +- (x, y, yaw) of the demonstration region
-PAN_SPREAD = np.array([0.04, 0.04, 0.1])
-H_UP, H_LOW, H_PAN = 0.04, 0.002, 0.015
-SWEEP_MARGIN = 0.015              # the sweep starts / ends this far (m) beyond the area's minor half-axis
-# Reachability rule of the sampler (every region): every object's bounding circle inside the scene's
-# annulus (0.35..0.85 m from the base axis) and every dust area's centre at least DUST_REACH_MIN m
-# from it. The sweep crosses the area towards the robot and ends <= ~5 cm nearer the base than the
-# centre; with the broom upright at the table the impedance controller drove the WAM's wrist (q6)
-# onto its -1.6 rad limit and lost the attractor by 5-16 cm for dust 1 centred 0.47, 0.51 and 0.54 m
-# from the base (measured, seed 0), while IK and the teacher keep >= 0.4 rad there (the null-space
-# resolution of the reproduction differs from the teacher's); dust 2 centred 0.52-0.53 m away got an
-# attractor hovering 2.2 cm above the table (the robot frame's pull through the x-z coupling).
-DUST_REACH_MIN = 0.58
-PLANS = ("lift", "floor")         # teacher plans (:meth:`SweepingTask.waypoints`)
-# "lift" plan: the sweep segments (indices into ``SweepingTask.durations``) and the k-bins slice
-# (0-based, of K = 6 equal time slices) each is centred in
-SWEEP_SLICES = {3: 1, 7: 3}
+SUCCESS_FRACTION = 0.8            # a reproduction succeeds when every present area has >= this in the pan
+DEMO_MIN_FRACTION = 0.95          # a demonstration is kept when every present area has >= this in the pan
+# the teacher: start pose (robot frame), heights, sweep margins (m)
+START = np.array([0.45, -0.32, 0.10, 0.0])
+H_UP = 0.04                       # approach / lift height of the head above the table
+PRESS = 0.005                     # the teacher's hand holds the head this far below the table top (~4 N)
+SWEEP_MARGIN = 0.02               # a sweep starts / ends this far beyond the area's minor half-axis
+PAST_LIP = 0.05                   # the head's centre this far past the pan's lip: the pile is over it
+STOP_BEFORE_BACK = 0.07           # the head's centre stops this far before the pan's back wall
+# the layout (SweepingTask.layout): the unrotated line x = LINE_X, sweep along +y; positions along it
+LINE_X = 0.55
+ALONG = {"dust1": -0.40, "dust2": -0.15, "pan": 0.12}
+# demonstration region (+-): layout rotation about the base axis (rad), line offset (m), per object:
+# along the line, across it (m), yaw (rad)
+DEMO_RANGE = dict(phi=0.25, rho=0.06, along=0.03, across=0.015, yaw=0.12)
+EXTRAP_RANGE = dict(phi=0.42, rho=0.09, along=0.04, across=0.02, yaw=0.15)
+DUST_REACH_MIN = 0.45             # dust centres at least this far (m) from the base axis
+# nominal segment durations (s) of SweepingTask.waypoints: hold, approach, down, sweep 1, transit,
+# sweep 2, transit to past the lip, into the pan, lift, hold. The six phases fill the six equal time
+# slices of the k-bins initialisation (K = 6, 0.9 s each): approach, dust 1, transit, dust 2, to the
+# pan, in the pan
+# the teacher's hand turns the broom with this torsional stiffness (N m/rad; record_kinesthetic's default 40 is
+# a light touch): measured on seeds 0-1 (12 demonstrations), a head held with 40 N m/rad rocked up to ~6 degrees
+# on the table and let grains under it (9-11 of 12 demonstrations kept, for 3000-300 N/m contact
+# stiffness), with 150 N m/rad 12 of 12 collected every grain
+TEACHER_WRIST_STIFFNESS = 150.0
+DURATIONS = np.array([0.2, 0.7, 0.3, 0.6, 0.9, 0.9, 0.9, 0.6, 0.2, 0.1])
+
+
+def sweep_direction(yaw) -> np.ndarray:
+    """Direction (..., 2) the broom is pushed in when its head lies along world angle ``yaw`` (...,):
+    the tool's x axis, ``(-sin yaw, cos yaw)`` (:mod:`.scene` conventions; for a dust area the
+    direction across its minor axis, for the pan its local +y, into it)."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    return np.stack([-np.sin(yaw), np.cos(yaw)], -1)
 
 
 @dataclass
@@ -79,31 +126,130 @@ class Situation:
         return Situation(self.pan.copy(), d)
 
 
+# ---------------------------------------------------------------------------------------- success
+def dust_in_pan(grains_end, pan_pose, inner_size=PAN_INNER, rim_height: float = PAN_RIM,
+                table_z: float = TABLE_Z) -> np.ndarray:
+    """Which grains lie in the pan: ``grains_end (G, 3)`` world positions (m), ``pan_pose (3,)`` =
+    [x, y, yaw] of the pan frame (centre of its inner footprint, yaw of its x axis), ``inner_size`` =
+    (along the pan's x, along its y) full lengths (m), ``rim_height`` m above ``table_z``. A grain is in
+    the pan when its centre's table-plane coordinates in the pan frame lie inside the inner footprint
+    (``|u| <= inner_x / 2``, ``|v| <= inner_y / 2``) and its height is at most ``table_z + rim_height``
+    (not above the rim, e.g. carried on the broom). Returns (G,) bool. ValueError for bad shapes or
+    non-finite input."""
+    g = np.asarray(grains_end, dtype=np.float64)
+    pose = np.asarray(pan_pose, dtype=np.float64)
+    if g.ndim != 2 or g.shape[1] != 3:
+        raise ValueError(f"grains_end: expected shape (G, 3), got {g.shape}")
+    if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"pan_pose: expected 3 finite numbers [x, y, yaw], got {pose}")
+    if not np.all(np.isfinite(g)):
+        raise ValueError("grains_end: contains NaN or Inf")
+    ix, iy = (0.5 * float(v) for v in inner_size)
+    if not (ix > 0 and iy > 0 and np.isfinite(rim_height)):
+        raise ValueError(f"inner_size, rim_height: expected positive sizes and a finite rim, got {inner_size}, {rim_height}")
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    d = g[:, :2] - pose[:2]
+    u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    return (np.abs(u) <= ix) & (np.abs(v) <= iy) & (g[:, 2] <= table_z + rim_height)
+
+
+def collected_fractions(grains_end, grain_area, pan_pose, observed=None, **pan) -> np.ndarray:
+    """Per dust area (2,): the fraction of its grains (``grain_area (G,)`` int, 0 or 1: the area a
+    grain started in) that :func:`dust_in_pan` finds in the pan; NaN for an area without grains or
+    marked absent in ``observed`` ((4,) frame flags or (2,) area flags). ``pan``: the pan geometry
+    keywords of :func:`dust_in_pan`."""
+    inside = dust_in_pan(grains_end, pan_pose, **pan)
+    area = np.asarray(grain_area)
+    if area.shape != inside.shape:
+        raise ValueError(f"grain_area: expected shape {inside.shape}, got {area.shape}")
+    present = np.ones(2, bool)
+    if observed is not None:
+        obs = np.asarray(observed, dtype=bool)
+        present = obs[-2:] if obs.shape in ((4,), (2,)) else present
+    out = np.full(2, np.nan)
+    for j in range(2):
+        if present[j] and np.any(area == j):
+            out[j] = float(inside[area == j].mean())
+    return out
+
+
+def physical_success(fractions, threshold: float = SUCCESS_FRACTION) -> bool:
+    """A reproduction succeeds when every present area (finite entry of ``fractions (2,)``) has at least
+    ``threshold`` of its grains in the pan. With no area present the condition holds vacuously (True:
+    there was nothing to collect; the experiment reports that case for what the robot did, not as a
+    success of sweeping)."""
+    f = np.asarray(fractions, dtype=np.float64)
+    if f.shape != (2,):
+        raise ValueError(f"fractions: expected shape (2,), got {f.shape}")
+    present = np.isfinite(f)
+    return bool(np.all(f[present] >= threshold))
+
+
+# ---------------------------------------------------------------------------------------- geometry
+def _ellipse_polygon(row, n: int = 24) -> np.ndarray:
+    """Vertices (n, 2) of a dust ellipse ``row`` = [x, y, yaw, major, minor]."""
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    loc = np.stack([0.5 * row[3] * np.cos(th), 0.5 * row[4] * np.sin(th)], -1)
+    return loc @ rot_z(row[2])[:2, :2].T + row[:2]
+
+
+def _pan_polygon(pan) -> np.ndarray:
+    """Vertices (4, 2) of the pan's outer footprint (walls included), counter-clockwise."""
+    hx, hy = 0.5 * PAN_INNER[0] + PAN_WALL, 0.5 * PAN_INNER[1] + PAN_WALL
+    loc = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    return loc @ rot_z(pan[2])[:2, :2].T + pan[:2]
+
+
+def _polygon_gap(A: np.ndarray, B: np.ndarray) -> float:
+    """Distance (m) between two convex polygons (n, 2), (m, 2); <= 0 if they overlap (separating axes)."""
+    for P in (A, B):
+        e = np.roll(P, -1, 0) - P
+        nrm = np.stack([-e[:, 1], e[:, 0]], -1)
+        pa, pb = A @ nrm.T, B @ nrm.T
+        if np.any((pa.max(0) < pb.min(0)) | (pb.max(0) < pa.min(0))):
+            break
+    else:
+        return -1.0
+
+    def point_segments(P, Q):   # min distance of points P to the edges of Q
+        a, b = Q, np.roll(Q, -1, 0)
+        ab = b - a
+        t = np.clip(np.einsum("pqd,qd->pq", P[:, None] - a, ab) / np.einsum("qd,qd->q", ab, ab), 0, 1)
+        d = P[:, None] - (a + t[..., None] * ab)
+        return np.sqrt((d ** 2).sum(-1)).min()
+    return float(min(point_segments(A, B), point_segments(B, A)))
+
+
 def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01,
                     dust_reach_min: float = DUST_REACH_MIN) -> str | None:
-    """The first problem of a situation (None if fine): wrong shapes, objects outside the reachable
-    annulus ``reach`` (m from the base axis; bounding circles), a dust area whose centre is nearer
-    than ``dust_reach_min`` m to the base axis (the broom could not be swept across it, see
-    ``DUST_REACH_MIN``), overlapping objects (bounding circles + ``margin``)."""
+    """The first problem of a situation (None if fine): wrong shapes, an object's footprint outside the
+    reachable annulus ``reach`` (m from the base axis: a dust area's bounding circle, the pan's outer
+    footprint corners and its nearest point), a dust centre nearer than ``dust_reach_min`` m to the base
+    axis, objects closer than ``margin`` m to each other (ellipses as 24-gons, the pan's footprint)."""
     pan, dust = np.asarray(sit.pan, dtype=np.float64), np.asarray(sit.dust, dtype=np.float64)
     if pan.shape != (3,) or not np.all(np.isfinite(pan)):
         return f"situation.pan: expected 3 finite numbers [x, y, yaw], got {pan}"
     if dust.shape != (2, 5):
         return f"situation.dust: expected shape (2, 5), got {dust.shape}"
-    circles = [("pan", pan[:2], 0.5 * float(np.hypot(*PAN_SIZE)))]
+    polys = [("pan", _pan_polygon(pan))]
+    P = polys[0][1]
+    far = float(np.hypot(*P.T).max())
+    near = float(min(np.hypot(*P.T).min(), 1e9))
+    inside = _polygon_gap(P, np.array([[0.0, 0.0], [1e-9, 0.0], [0.0, 1e-9]])) <= 0
+    if far > reach[1] or near < reach[0] or inside:
+        return f"situation.pan: at ({pan[0]:.3f}, {pan[1]:.3f}) m is outside the reachable workspace"
     for j in range(2):
         if np.all(np.isnan(dust[j])):
             continue
         if not np.all(np.isfinite(dust[j])) or not (dust[j, 3] >= dust[j, 4] > 0):
             return f"situation.dust[{j}]: expected finite [x, y, yaw, major >= minor > 0] or all NaN, got {dust[j]}"
-        circles.append((f"dust{j + 1}", dust[j, :2], 0.5 * dust[j, 3]))
-    for name, c, r in circles:
-        d = float(np.hypot(*c))
-        if d - r < reach[0] or d + r > reach[1] or (name != "pan" and d < dust_reach_min):
-            return f"situation.{name}: at ({c[0]:.3f}, {c[1]:.3f}) m is outside the reachable workspace"
-    for i, (na, ca, ra) in enumerate(circles):
-        for nb, cb, rb in circles[i + 1:]:
-            if np.hypot(*(ca - cb)) < ra + rb + margin:
+        d, r = float(np.hypot(*dust[j, :2])), 0.5 * dust[j, 3]
+        if d - r < reach[0] or d + r > reach[1] or d < dust_reach_min:
+            return f"situation.dust{j + 1}: at ({dust[j, 0]:.3f}, {dust[j, 1]:.3f}) m is outside the reachable workspace"
+        polys.append((f"dust{j + 1}", _ellipse_polygon(dust[j])))
+    for i, (na, A) in enumerate(polys):
+        for nb, B in polys[i + 1:]:
+            if _polygon_gap(A, B) < margin:
                 return f"situation: objects {na!r} and {nb!r} overlap"
     return None
 
@@ -128,14 +274,19 @@ def frames_from_scene(scene: Scene, observed: Sequence[bool], dtype=torch.float6
 
 
 def _wrap_pi(a):
-    """Distance of angles to 0 modulo pi (a broom head is symmetric): (...,) -> [0, pi/2]."""
+    """Distance of angles to 0 modulo pi (a flat broom head is symmetric): (...,) -> [0, pi/2]."""
     return np.abs((np.asarray(a) + np.pi / 2) % np.pi - np.pi / 2)
 
 
-def success(x, sit: Situation, radius: float, yaw_tol: float, table_z: float = 0.0) -> dict:
-    """Success of an executed path ``x (T, 4)`` = [x1, x2, x3, yaw] in situation ``sit`` (module
-    docstring): {"success", "visits" (times of the first pass over each present dust area, NaN if
-    none), "in_pan", "order_ok"}."""
+def visit_test(x, sit: Situation, radius: float = 0.5 * MINOR_RANGE[0],
+               yaw_tol: float = float(np.arcsin(MINOR_RANGE[0] / HEAD_WIDTH)), table_z: float = TABLE_Z,
+               contact_height: float = 0.02) -> dict:
+    """The geometric visit test (a diagnostic, not the success test) of a path ``x (T, 4)`` = [x1, x2,
+    x3, yaw] in ``sit``: the tool point passes within ``radius`` m of every present dust area's centre
+    in the table plane, at most ``contact_height`` m above the table, with the area's yaw (within
+    ``yaw_tol`` modulo pi), in order, and ends inside the pan's inner footprint with the pan's yaw.
+    Returns {"visited", "visits" (index of the first pass over each present area, NaN if none, None
+    if absent), "in_pan", "order_ok"}."""
     x = np.asarray(x, dtype=np.float64)
     visits = []
     for j in range(2):
@@ -143,238 +294,217 @@ def success(x, sit: Situation, radius: float, yaw_tol: float, table_z: float = 0
             visits.append(None)
             continue
         c, yaw = sit.dust[j, :2], sit.dust[j, 2]
-        over = ((np.hypot(*(x[:, :2] - c).T) < radius) & (x[:, 2] - table_z < CONTACT_HEIGHT)
+        over = ((np.hypot(*(x[:, :2] - c).T) < radius) & (x[:, 2] - table_z < contact_height)
                 & (_wrap_pi(x[:, 3] - yaw) < yaw_tol))
         visits.append(float(np.argmax(over)) if over.any() else np.nan)
     loc = rot_z(sit.pan[2])[:2, :2].T @ (x[-1, :2] - sit.pan[:2])
-    in_pan = bool(abs(loc[0]) <= PAN_SIZE[0] / 2 and abs(loc[1]) <= PAN_SIZE[1] / 2
+    in_pan = bool(abs(loc[0]) <= PAN_INNER[0] / 2 and abs(loc[1]) <= PAN_INNER[1] / 2
                   and _wrap_pi(x[-1, 3] - sit.pan[2]) < yaw_tol)
     times = [v for v in visits if v is not None]
     order_ok = all(np.isfinite(times)) and all(a < b for a, b in zip(times, times[1:]))
-    return {"success": bool(order_ok and in_pan), "visits": visits, "in_pan": in_pan, "order_ok": bool(order_ok)}
+    return {"visited": bool(order_ok and in_pan), "visits": visits, "in_pan": in_pan, "order_ok": bool(order_ok)}
 
 
+# ---------------------------------------------------------------------------------------- the task
 class SweepingTask:
-    """The dust-sweeping task on a :class:`Scene` (module docstring): sampler, scene building,
-    the scripted teacher, frames. ``seed`` drives every random choice."""
+    """The dust-sweeping task on a :class:`Scene` (module docstring): sampler, scene building with
+    the grains, the scripted teacher, frames. ``seed`` drives the situation sampler (``self.rng``);
+    the grains' placement and the teacher's variations take their own generators
+    (:meth:`build`, :meth:`demonstrate`), so that any reproduction or demonstration can be run alone,
+    in any order or process, with the same result."""
 
     n_frames, n_features, n_components, n_demos = 4, 5, 6, 6
     frame_names = FRAME_NAMES
 
-    def __init__(self, scene: Scene | None = None, seed: int = 0, n_dust_bodies: int = 6, plan: str = "lift"):
-        self.scene = Scene(seed=seed) if scene is None else scene
+    def __init__(self, scene: Scene | None = None, seed: int = 0, n_grains: int = N_GRAINS):
+        if scene is None:
+            # the robot's links need no collision shapes: only the held broom touches anything
+            scene = Scene(sim=RobotSim("wam", seed=seed, collision=False), table_z=TABLE_Z,
+                          solver_iterations=SOLVER_ITERATIONS)
+        self.scene = scene
         if self.scene.tool is None:
-            self.scene.add_tool("broom", length=0.15, width=HEAD_WIDTH)
+            self.scene.add_tool("broom", length=0.15, width=HEAD_WIDTH, tilt=TILT, tilt_axis="x", held=True,
+                                head=(HEAD_DEPTH, HEAD_HEIGHT),
+                                head_mass=HEAD_MASS, contact_stiffness=CONTACT_STIFFNESS,
+                                contact_damping=CONTACT_DAMPING, friction=HEAD_FRICTION)
         self.rng = np.random.default_rng(seed)
-        self.n_dust_bodies = int(n_dust_bodies)
-        self.dust_rng = np.random.default_rng([seed, 1])   # loose-body placement, apart from the sampler
-        if plan not in PLANS:
-            raise ValueError(f"plan: expected one of {PLANS}, got {plan!r}")
-        self.plan = plan
-        # segment durations (s) of the waypoints of :meth:`waypoints`. "lift": hold, then per dust area
-        # approach / down / sweep / up, then above the pan / into it / hold. The sweep is slow (1.2 s
-        # across ~8-10 cm, as a broom is pushed over dust) and takes most of its Gaussian's time span
-        # (K = 6 for ~6 phases): the GMR's linear trend in time then keeps the attractor on the
-        # table over the area, and the sweep's position given the time is precise in the dust frame
-        # (estimated: the per-segment timing variation moves it by ~1 cm, ~2.5 cm with a 0.5 s sweep),
-        # so the other frames pull less in new situations (README: measured 35/90 -> 79/90 success
-        # in extrapolated situations, 3 seeds, attractor only).
-        # The six phases (hold + approach, dust 1, transit, dust 2, to the pan, into it + hold) fill
-        # the six equal time slices of the k-bins initialisation (4.1, "equal time intervals"),
-        # T/6 = 1.3 s each, every sweep centred in its slice (:data:`SWEEP_SLICES`). With the phases off the
-        # slices (first hold 0.3 s, pan phase 1.5 s: T = 7.1 s, sweep centres 0.3 and 0.6 s after
-        # their slice centres) the dust-1 sweep began in slice 2 and ended in slice 3 with the lift
-        # and the transit, and on 2 of 5 seeds the thesis E-step's EM settled with one component
-        # over approach + the sweep's start (time centre 1.5 s) and one over its end + lift +
-        # transit (mean log-likelihood 7.013 vs 7.333 from slices on the phases, seed 4; 7.287 vs
-        # 7.591, seed 1): no component's dust-1 frame then pinned the sweep (conditional sd 0.9 cm
-        # vs 0.3-0.5 cm) and the attractor passed 3.8-8.8 cm beside dust 1 (seed 4). Attractor
-        # check, new situations with all frames, seeds 0-4: 20/18/20/13/14 -> 20/20/20/18/18;
-        # seeds 5-9: 85/100 -> 94/100. The motions keep their durations.
-        self.durations = (np.array([0.15] + [0.9, 0.3, 1.2, 0.3] + [0.8, 0.3, 1.2, 0.3] + [1.0, 0.6, 0.75])
-                          if plan == "lift" else np.array([0.3, 0.9, 0.4, 0.6, 0.8, 0.6, 1.0, 0.4]))
+        self.seed = int(seed)
+        self.n_grains = int(n_grains)
+        self.durations = DURATIONS.copy()
         self.duration = float(self.durations.sum())
-        self.radius = 0.5 * MINOR_RANGE[0]
-        self.yaw_tol = float(np.arcsin(MINOR_RANGE[0] / HEAD_WIDTH))
+        self.grain_ids: List[List[int]] = [[], []]
 
     # ------------------------------------------------------------------------------ situations
-    def _dust_row(self, pose, rng) -> np.ndarray:
-        return np.r_[pose, rng.uniform(*MAJOR_RANGE), rng.uniform(*MINOR_RANGE)]
+    @staticmethod
+    def layout(phi: float, rho: float, along, across, yaw, sizes) -> Situation:
+        """A situation from layout parameters: the line ``x = LINE_X + rho`` (sweep along +y) with the
+        objects at ``ALONG + along`` (3,) on it (dust 1, dust 2, pan), ``across`` (3,) m off it, yaws
+        ``yaw`` (3,) rad, all rotated by ``phi`` rad about the base axis; ``sizes`` (2, 2) = (major,
+        minor) of the two areas."""
+        along, across, yaw = (np.asarray(v, dtype=np.float64) for v in (along, across, yaw))
+        R = rot_z(phi)[:2, :2]
+        pts = [R @ np.array([LINE_X + rho + across[i], ALONG[k] + along[i]]) for i, k in enumerate(("dust1", "dust2", "pan"))]
+        dust = np.stack([np.r_[pts[j], phi + yaw[j], sizes[j][0], sizes[j][1]] for j in range(2)])
+        return Situation(np.r_[pts[2], phi + yaw[2]], dust)
 
-    def sample_demonstrations(self, n: int = 6, n_missing: int = 2, layout: str = "uniform") -> List[Situation]:
-        """``n`` situations in the demonstration region (``NOMINAL`` +- ``DEMO_SPREAD`` for the dust
-        areas, +- ``PAN_SPREAD`` for the pan); in ``n_missing`` of them one dust area (alternately
-        dust 1, dust 2) is absent. ``layout`` "spread": the teacher moves each object across the
-        region from one demonstration to the next (a Latin hypercube: every coordinate of every
-        object takes one value in each of ``n`` equal slices of its range, in random order), as the
-        thesis's teacher placed the objects across the table; "uniform": independent uniform draws
-        (demonstrations may then bunch up and leave part of the region undemonstrated)."""
-        if layout not in ("spread", "uniform"):
-            raise ValueError(f"layout: expected 'spread' or 'uniform', got {layout!r}")
+    def _draw(self, rng, rng_range, phi=None, rho=None) -> Situation:
+        g = lambda s, n=3: rng.uniform(-s, s, n)
+        phi = rng.uniform(-rng_range["phi"], rng_range["phi"]) if phi is None else phi
+        rho = rng.uniform(-rng_range["rho"], rng_range["rho"]) if rho is None else rho
+        sizes = [(rng.uniform(*MAJOR_RANGE), rng.uniform(*MINOR_RANGE)) for _ in range(2)]
+        return self.layout(phi, rho, g(rng_range["along"]), g(rng_range["across"]), g(rng_range["yaw"]), sizes)
+
+    def sample_demonstrations(self, n: int = 6, n_missing: int = 2) -> List[Situation]:
+        """``n`` situations of the demonstration region (``DEMO_RANGE``), the layout's rotation and
+        offset spread across it (a Latin hypercube: each takes one value in each of ``n`` equal slices
+        of its range, in random order), the rest uniform; in ``n_missing`` of them (the last ones) one
+        dust area is absent (alternately dust 1, dust 2)."""
         rng = self.rng
-        spread = {"pan": PAN_SPREAD, "dust1": DEMO_SPREAD, "dust2": DEMO_SPREAD}
-        out: List[Situation] = []
-        for _ in range(10000):
-            if len(out) == n:
+        for _ in range(1000):
+            u = (np.stack([rng.permutation(n) for _ in range(2)], -1) + rng.uniform(0, 1, (n, 2))) * 2 / n - 1
+            sits = [self._draw(rng, DEMO_RANGE, u[i, 0] * DEMO_RANGE["phi"], u[i, 1] * DEMO_RANGE["rho"]) for i in range(n)]
+            if all(situation_error(s, self.scene.reach) is None for s in sits):
                 break
-            if layout == "uniform":   # one situation per draw (pan, then each dust area's pose and size)
-                pan = NOMINAL["pan"] + rng.uniform(-1, 1, 3) * PAN_SPREAD
-                sits = [Situation(pan, np.stack([self._dust_row(NOMINAL[k] + rng.uniform(-1, 1, 3) * DEMO_SPREAD, rng)
-                                                 for k in ("dust1", "dust2")]))]
-            else:   # the whole set at once: redrawn if any situation of it is infeasible
-                u = {k: 2 * (np.stack([rng.permutation(n) for _ in range(3)], -1) + rng.uniform(0, 1, (n, 3))) / n - 1
-                     for k in spread}
-                sits = [Situation(NOMINAL["pan"] + u["pan"][i] * spread["pan"],
-                                  np.stack([self._dust_row(NOMINAL[k] + u[k][i] * spread[k], rng) for k in ("dust1", "dust2")]))
-                        for i in range(n)]
-            if all(situation_error(sit, self.scene.reach) is None for sit in sits):
-                out.extend(sits)
-        if len(out) < n:  # pragma: no cover
+        else:  # pragma: no cover
             raise ValueError(f"n: could not place {n} feasible demonstration situations")
         for i in range(n_missing):
-            k = n - 1 - i
-            out[k] = out[k].without(i % 2)
-        return out
+            sits[n - 1 - i] = sits[n - 1 - i].without(i % 2)
+        return sits
 
     def sample_new(self, demos: Sequence[Situation], n: int, region: str) -> List[Situation]:
-        """``n`` new situations: ``region`` "interpolation" (each object pose a convex combination
-        of its demonstrated poses: inside their convex hull) or "extrapolation" (every dust area
-        outside the convex hull of its demonstrated positions, still reachable)."""
+        """``n`` new situations: ``region`` "interpolation" (layouts drawn in the demonstration region,
+        kept when the pan and every dust area lie inside the convex hull of the positions that object
+        was demonstrated at) or "extrapolation" (layouts drawn in ``EXTRAP_RANGE``, kept when every dust
+        area lies outside the convex hull of its demonstrated positions); reachable, not overlapping."""
         from scipy.spatial import Delaunay
         if region not in ("interpolation", "extrapolation"):
             raise ValueError(f"region: expected 'interpolation' or 'extrapolation', got {region!r}")
         rng = self.rng
-        pans = np.array([d.pan for d in demos])
-        dusts = [np.array([d.dust[j, :3] for d in demos if d.observed[2 + j]]) for j in range(2)]
-        hulls = [Delaunay(p[:, :2]) for p in dusts]
-        out = []
-        for _ in range(10000):
+        hulls = [Delaunay(np.array([d.pan[:2] for d in demos]))]
+        hulls += [Delaunay(np.array([d.dust[j, :2] for d in demos if d.observed[2 + j]])) for j in range(2)]
+        out: List[Situation] = []
+        for _ in range(100000):
             if len(out) == n:
                 break
-            if region == "interpolation":
-                pan = rng.dirichlet(np.ones(len(pans))) @ pans
-                rows = [self._dust_row(rng.dirichlet(np.ones(len(p))) @ p, rng) for p in dusts]
-            else:
-                pan = NOMINAL["pan"] + rng.uniform(-1, 1, 3) * PAN_SPREAD * 1.5
-                rows = [self._dust_row(NOMINAL[k] + rng.uniform(-1, 1, 3) * DEMO_SPREAD * np.array([1.6, 1.6, 1.3]), rng)
-                        for k in ("dust1", "dust2")]
-                if any(h.find_simplex(r[None, :2])[0] >= 0 for h, r in zip(hulls, rows)):
-                    continue
-            sit = Situation(pan, np.stack(rows))
-            if situation_error(sit, self.scene.reach) is None:
+            sit = self._draw(rng, DEMO_RANGE if region == "interpolation" else EXTRAP_RANGE)
+            pts = [sit.pan[:2], sit.dust[0, :2], sit.dust[1, :2]]
+            ins = [h.find_simplex(p[None])[0] >= 0 for h, p in zip(hulls, pts)]
+            ok = all(ins) if region == "interpolation" else not (ins[1] or ins[2])
+            if ok and situation_error(sit, self.scene.reach) is None:
                 out.append(sit)
         if len(out) < n:  # pragma: no cover
             raise ValueError(f"region: could not sample {n} {region} situations")
         return out
 
     # ------------------------------------------------------------------------------ scene
-    def build(self, sit: Situation, dust_bodies: bool = True) -> None:
-        """Put the situation's objects (and the loose dust bodies) on the table; ValueError naming
-        the problem for overlapping or unreachable objects."""
+    def build(self, sit: Situation, grains: bool = True, grain_seed=None) -> None:
+        """Put the situation's objects on the table: the recessed pan, each present dust area (a decal,
+        no collision) and, with ``grains``, its ``n_grains`` loose flat grains (placed with
+        ``numpy.random.default_rng(grain_seed)``, default ``[seed, 1]``), asleep until the broom comes
+        near (:meth:`Scene.update_loose`). ValueError naming the problem for overlapping or
+        unreachable objects."""
         err = situation_error(sit, self.scene.reach)
         if err is not None:
             raise ValueError(err)
         sc = self.scene
         sc.clear()
-        sc.add_pan("pan", *sit.pan, size=PAN_SIZE)
+        sc.add_recessed_pan("pan", *sit.pan, inner=PAN_INNER, depth=PAN_DEPTH, rim=PAN_RIM, wall=PAN_WALL,
+                            color=(0.72, 0.76, 0.82, 1.0))
+        rng = np.random.default_rng([self.seed, 1] if grain_seed is None else grain_seed)
+        self.grain_ids = [[], []]
         for j in range(2):
             if sit.observed[2 + j]:
-                sc.add_ellipse(f"dust{j + 1}", *sit.dust[j], color=(0.45, 0.35, 0.25, 1.0))
-                if dust_bodies and self.n_dust_bodies:
-                    sc.add_loose_bodies(f"dust{j + 1}", self.n_dust_bodies, self.dust_rng)
-        sc.check_overlap()
+                sc.add_ellipse(f"dust{j + 1}", *sit.dust[j], color=(0.55, 0.45, 0.33, 1.0))
+                if grains and self.n_grains:
+                    self.grain_ids[j] = sc.add_loose_bodies(
+                        f"dust{j + 1}", self.n_grains, rng, size=GRAIN_SIZE, thickness=GRAIN_THICKNESS, mass=GRAIN_MASS,
+                        friction=GRAIN_FRICTION, shape="flat", color=(0.12, 0.12, 0.12, 1.0), maximal=True)
+
+    def grains(self) -> Tuple[np.ndarray, np.ndarray]:
+        """World positions (G, 3) of the grains of the built scene as PyBullet holds them, and the area
+        (G,) int each was put on (0: dust 1, 1: dust 2)."""
+        p, cid = self.scene.p, self.scene.cid
+        ids = self.grain_ids[0] + self.grain_ids[1]
+        pos = np.array([p.getBasePositionAndOrientation(i, physicsClientId=cid)[0] for i in ids]).reshape(-1, 3)
+        return pos, np.repeat([0, 1], [len(self.grain_ids[0]), len(self.grain_ids[1])]).astype(np.int64)
+
+    def collected(self, sit: Situation) -> np.ndarray:
+        """:func:`collected_fractions` (2,) of the built scene's grains now (NaN for absent areas)."""
+        pos, area = self.grains()
+        return collected_fractions(pos, area, sit.pan, sit.observed, table_z=self.scene.table_z)
 
     def frames(self, observed: Sequence[bool]) -> Frames:
         """Frames (4.2.1) of the current scene (:func:`frames_from_scene`)."""
         return frames_from_scene(self.scene, observed)
 
-    def dust_in_pan(self) -> Tuple[int, int]:
-        """(loose bodies inside the pan's footprint, loose bodies in total)."""
-        pos = self.scene.loose_positions()
-        allpos = np.concatenate(list(pos.values())) if pos else np.zeros((0, 3))
-        if not len(allpos):
-            return 0, 0
-        return int(self.scene.inside("pan", allpos).sum()), len(allpos)
-
     # ------------------------------------------------------------------------------ teacher
     def waypoints(self, sit: Situation, rng: np.random.Generator, vary: bool = True) -> np.ndarray:
-        """The teacher's tool-point waypoints (M, 4) for ``sit`` (``vary``: amplitude variation:
-        sweep length, offsets, heights, yaw), by ``self.plan``:
-
-        - "lift" (M = 12): start, hold, for each dust area above / down / sweep across its minor
-          axis / up (a hover point if absent), above the pan, into the pan, hold;
-        - "floor" (M = 9, real sweeping: the broom stays on the table between the areas): start,
-          hold, above dust 1's sweep start, down, sweep dust 1 across its minor axis, slide on the
-          table to dust 2's sweep start, sweep dust 2, slide into the pan (with its yaw), hold.
-          An absent area's two waypoints lie on the table on the straight line from the previous
-          waypoint to the next one (at 1/3 and 2/3)."""
+        """The teacher's tool-point waypoints (11, 4) ``[x1, x2, x3, yaw]`` for ``sit``, one per end of
+        the segments of ``DURATIONS``: start, hold; above dust 1's sweep start; down onto the table
+        (``PRESS`` below its top); across dust 1's minor axis (head along its major axis, from
+        ``SWEEP_MARGIN`` before to after the ellipse); on the table to dust 2's sweep start (carrying
+        dust 1's pile); across dust 2; on, across the pan's lip, until the head is ``PAST_LIP`` past it
+        (head across the pan's width, its yaw); on into the pan until ``STOP_BEFORE_BACK`` before its
+        back wall; up by ``H_UP``; hold. An absent area's sweep is done where the area would be
+        relative to its neighbours: dust 1 0.25 m before dust 2 along dust 2's sweep direction, dust 2
+        half way between dust 1 and the pan's lip (the path stays the same line). ``vary``: the
+        teacher's amplitude variation (start, heights, sweep offsets, margins, yaws)."""
         g = (lambda s: rng.normal(0.0, s)) if vary else (lambda s: 0.0)
         start = START + np.r_[g(0.008), g(0.008), g(0.004), g(0.02)]
-        pan_in = np.r_[sit.pan[:2] + np.r_[g(0.005), g(0.005)], H_PAN + abs(g(0.002)), sit.pan[2] + g(0.02)]
-        if self.plan == "floor":
-            return self._floor_waypoints(sit, g, start, pan_in)
-        pan_up = pan_in + np.r_[0, 0, H_UP + 0.02 - H_PAN, 0]
-        W = [start, start.copy()]
+        pan = np.asarray(sit.pan, dtype=np.float64)
+        n_p = sweep_direction(pan[2])
+        lip = pan[:2] - n_p * (0.5 * PAN_INNER[1])
+        rows = [None, None]
         for j in range(2):
             if sit.observed[2 + j]:
-                c, yaw, minor = sit.dust[j, :2], sit.dust[j, 2] + g(0.03), sit.dust[j, 4]
-                half = (0.5 * minor + SWEEP_MARGIN) * (1.0 + g(0.1))
-                R = rot_z(sit.dust[j, 2])[:2, :2]
-                lat = g(0.005)
-                a = np.r_[c + R @ [lat, -half], H_UP + g(0.004), yaw]
-                bb = np.r_[c + R @ [lat, -half], H_LOW + abs(g(0.0015)), yaw]
-                cc = np.r_[c + R @ [lat, half], H_LOW + abs(g(0.0015)), yaw]
-                d = np.r_[c + R @ [lat, half], H_UP + g(0.004), yaw]
-                W += [a, bb, cc, d]
-            else:   # absent: the hand hovers half way to the next target for the same time
-                nxt = pan_up if j == 1 or not sit.observed[3] else np.r_[sit.dust[1, :2], H_UP, sit.dust[1, 2]]
-                h = 0.5 * (W[-1] + nxt)
-                h[2] = H_UP
-                W += [h] * 4
-        W += [pan_up, pan_in, pan_in.copy()]
-        return np.array(W)
-
-    def _sweep_ends(self, sit: Situation, j: int, g) -> Tuple[np.ndarray, np.ndarray]:
-        """Begin and end (4,) of the sweep across dust area ``j``'s minor axis, on the table, yaw
-        along its major axis (the "lift" plan's down / sweep waypoints)."""
-        c, yaw, minor = sit.dust[j, :2], sit.dust[j, 2] + g(0.03), sit.dust[j, 4]
-        half = (0.5 * minor + SWEEP_MARGIN) * (1.0 + g(0.1))
-        R = rot_z(sit.dust[j, 2])[:2, :2]
-        lat = g(0.005)
-        return (np.r_[c + R @ [lat, -half], H_LOW + abs(g(0.0015)), yaw],
-                np.r_[c + R @ [lat, half], H_LOW + abs(g(0.0015)), yaw])
-
-    def _floor_waypoints(self, sit: Situation, g, start, pan_in) -> np.ndarray:
-        """The "floor" plan of :meth:`waypoints` (M = 9)."""
-        ends = [self._sweep_ends(sit, j, g) if sit.observed[2 + j] else None for j in range(2)]
-        W = [start, start.copy(), None, None, None, None, None, pan_in, pan_in.copy()]
+                rows[j] = np.asarray(sit.dust[j], dtype=np.float64)
+        if rows[0] is None and rows[1] is None:
+            raise ValueError("sit: the teacher demonstrates with at least one dust area present")
+        if rows[0] is None:
+            r = rows[1].copy()
+            r[:2] = r[:2] - 0.25 * sweep_direction(r[2])
+            r[4] = np.mean(MINOR_RANGE)
+            rows[0] = r
+        if rows[1] is None:
+            r = rows[0].copy()
+            r[:2] = 0.5 * (rows[0][:2] + lip)
+            r[2] = 0.5 * (rows[0][2] + pan[2])
+            r[4] = np.mean(MINOR_RANGE)
+            rows[1] = r
+        z = -PRESS
+        W = [start, start.copy()]
         for j in range(2):
-            if ends[j] is not None:
-                W[3 + 2 * j], W[4 + 2 * j] = ends[j]
-        if ends[0] is not None:
-            W[2] = ends[0][0] + np.r_[0, 0, H_UP - ends[0][0][2], 0]
-        for j in range(2):   # absent areas: on the line from the previous to the next waypoint
-            if ends[j] is None:
-                a = W[2 + 2 * j] if j == 1 else start
-                bnext = ends[1][0] if j == 0 and ends[1] is not None else pan_in
-                i0 = 3 + 2 * j
-                for m, f in enumerate((1 / 3, 2 / 3)):
-                    W[i0 + m] = a + f * (bnext - a)
-                    W[i0 + m][2] = H_LOW
-        if W[2] is None:     # dust 1 absent: approach above its first stand-in waypoint
-            W[2] = W[3] + np.r_[0, 0, H_UP - W[3][2], 0]
+            c, yaw, minor = rows[j][:2], rows[j][2] + g(0.03), rows[j][4]
+            n_j = sweep_direction(rows[j][2])
+            half = 0.5 * minor + SWEEP_MARGIN * (1.0 + g(0.15))
+            lat = g(0.005) * sweep_direction(rows[j][2] + np.pi / 2)      # along the head
+            s, e = c + lat - half * n_j, c + lat + half * n_j
+            if j == 0:
+                W.append(np.r_[s, H_UP + g(0.004), yaw])
+            W += [np.r_[s, z + g(0.001), yaw], np.r_[e, z + g(0.001), yaw]]
+        yaw_p = pan[2] + g(0.02)
+        lat = g(0.005) * sweep_direction(pan[2] + np.pi / 2)
+        W.append(np.r_[lip + lat + (PAST_LIP + g(0.005)) * n_p, z + g(0.001), yaw_p])
+        inside = pan[:2] + lat + (0.5 * PAN_INNER[1] - STOP_BEFORE_BACK + g(0.005)) * n_p
+        W.append(np.r_[inside, z + g(0.001), yaw_p])
+        W.append(np.r_[inside, H_UP + g(0.004), yaw_p])
+        W.append(W[-1].copy())
         return np.array(W)
 
-    def demonstrate(self, sit: Situation, rng: np.random.Generator | None = None) -> Recording:
-        """One kinesthetic demonstration in ``sit`` (builds the scene, varies timing and amplitude,
-        adds a smooth tremor, records through FK at 100 Hz)."""
-        rng = self.rng if rng is None else rng
-        self.build(sit, dust_bodies=False)
+    def demonstrate(self, sit: Situation, rng: np.random.Generator, grains: bool = True, grain_seed=None):
+        """One kinesthetic demonstration in ``sit``: builds the scene (with the grains), varies timing
+        (:func:`vary_timing`, 10 %) and amplitude (:meth:`waypoints`), adds a smooth tremor
+        (1.5 mm, 0.01 rad), guides the gravity-compensated robot along the minimum-jerk hand path
+        (:func:`record_kinesthetic`, recorded through FK at 100 Hz) while the scene's grains are
+        managed (:meth:`Scene.update_loose` every 10 ms). Returns (Recording, collected (2,)
+        fractions of :func:`collected_fractions`, NaN for an absent area)."""
+        self.build(sit, grains=grains, grain_seed=grain_seed)
         W = self.waypoints(sit, rng)
         dur = vary_timing(self.durations, rng, 0.1)
         dt = self.scene.sim.dt
         path = minimum_jerk(W, dur, dt)
         path += np.c_[smooth_noise(len(path), 3, rng, 0.0015, dt), smooth_noise(len(path), 1, rng, 0.01, dt)]
-        path[:, 2] = np.maximum(path[:, 2], H_LOW)       # the hand does not push the broom into the table
+        path[:, 2] = np.maximum(path[:, 2], -2 * PRESS)      # the hand never presses more than twice as hard
         q0 = start_posture(self.scene, path[0, :3], float(path[0, 3]))
-        return record_kinesthetic(self.scene, path, q0)
+        rec = record_kinesthetic(self.scene, path, q0, wrist_stiffness=TEACHER_WRIST_STIFFNESS, manage_loose=True)
+        return rec, self.collected(sit)

@@ -86,7 +86,7 @@ def start_posture(scene: Scene, x, yaw: float, q_guess=None) -> np.ndarray:
 
 def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_stiffness: float = 3000.0,
                        wrist_stiffness: float = 40.0, wrist_inertia: float = 0.003, posture_stiffness: float = 2.0,
-                       joint_damping: float = 0.5) -> Recording:
+                       joint_damping: float = 0.5, manage_loose: bool = False) -> Recording:
     """Kinesthetic demonstration of the tool-point path ``path (T, 4)`` (or (T, 3): yaw held at
     its initial value) sampled every ``scene.sim.dt`` s, starting at rest at ``q0``.
 
@@ -96,7 +96,8 @@ def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_sti
     ``k_w 0.5 sum_i r_i x r*_i - 2 sqrt(k_w I_w) omega`` (N m, critically damped for the wrist
     inertia ``wrist_inertia`` kg m^2) towards the tool orientation
     ``R* = tool_rotation(yaw*)``. Every ``sample_dt`` s the joint angles are recorded; poses and
-    tool points are FK of those joint angles.
+    tool points are FK of those joint angles. ``manage_loose``: the scene's sleeping loose bodies
+    are managed every 10 physics steps (:meth:`Scene.update_loose`), as in a reproduction.
     """
     sim = scene.sim
     path = np.asarray(path, dtype=np.float64)
@@ -105,7 +106,7 @@ def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_sti
     if not np.all(np.isfinite(path)):
         raise ValueError("path: contains NaN or Inf")
     q0 = sim._check_q(q0, "q0")
-    sim.reset(q0)
+    scene.reset(q0)
     if path.shape[1] == 3:
         yaw0 = float(scene.tool_point(sim.robot.forward_kinematics(torch.as_tensor(q0)).numpy())[1])
         path = np.c_[path, np.full(len(path), yaw0)]
@@ -114,7 +115,10 @@ def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_sti
     hd = 2.0 * np.sqrt(hand_stiffness)
     wd = 2.0 * np.sqrt(wrist_stiffness * wrist_inertia)
     qs, ks = [], []
+    manage = manage_loose and bool(scene._asleep)
     for k in range(len(path)):
+        if manage and k % 10 == 0:
+            scene.update_loose()
         q, qd = sim.state()
         if k % every == 0:
             qs.append(q)
