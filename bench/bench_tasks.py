@@ -8,9 +8,11 @@ pizza dough (P = 2, D = 3 + t, K = 6, 4 situations). Then :func:`torch_tpgmm.tas
 is run exactly as the experiments run it, in a new situation, in process CPU time, median of
 ``R`` runs (default 3):
 
-- sweeping without loose dust (``experiments.sweeping``: every kind but ``new_all_frames``);
-- sweeping with the loose dust bodies (15 per area, ``new_all_frames``, where ``dust_in_pan_fraction``
-  is measured), asleep except near the broom (:meth:`Scene.update_loose`);
+- sweeping without grains (the scene of ``new_both_missing``: the broom head still pressed on the table
+  by the impedance, its soft contact and friction);
+- sweeping with the 2 x 20 flat grains of every other kind of the experiment, asleep except near the
+  broom (:meth:`Scene.update_loose`): the broom pushes them dust 1 -> dust 2 -> pan, so most of the
+  movement carries 20-40 grains in contact with the table and the head;
 - pizza (``experiments.pizza``: ``PizzaScene.execute``, the dough with collision geometry).
 
 In every configuration the TP-GMR of all control steps is one batched call before the loop
@@ -42,20 +44,22 @@ import torch  # noqa: E402
 import torch_tpgmm as tg  # noqa: E402
 from torch_tpgmm.tasks import execute as ex  # noqa: E402
 from torch_tpgmm.tasks import pizza as pz  # noqa: E402
-from torch_tpgmm.tasks.sweeping import SweepingTask  # noqa: E402
+from torch_tpgmm.experiments.sweeping import K_ROT, KP_RANGE  # noqa: E402
+from torch_tpgmm.tasks.sweeping import SweepingTask, teacher_waypoints  # noqa: E402
 from torch_tpgmm.tasks.teacher import minimum_jerk  # noqa: E402
 
 clock = time.process_time
 
 
 def _sweeping(tiny: bool):
-    task = SweepingTask(seed=0, n_dust_bodies=15)
+    task = SweepingTask(seed=0)
     demos = task.sample_demonstrations(6, 2)
     Xs, frs, lengths = [], [], []
     rng = np.random.default_rng(0)
     for sit in demos:
-        task.build(sit, dust_bodies=False)
-        path = minimum_jerk(task.waypoints(sit, rng), task.durations, 0.01)
+        task.build(sit, grains=False)
+        path = minimum_jerk(teacher_waypoints(sit, rng), task.durations, 0.01)
+        path[:, 2] = np.maximum(path[:, 2], -0.0035)   # the broom's tip as recorded on the table (soft contact)
         Xs.append(np.c_[np.arange(len(path)) * 0.01, path])
         frs.append(task.frames(sit.observed))
         lengths.append(len(path))
@@ -65,14 +69,13 @@ def _sweeping(tiny: bool):
     sit = task.sample_new(demos, 1, "interpolation")[0]
     duration = 1.0 if tiny else task.duration
 
-    def make(dust: bool):
+    def make(grains: bool):
         def run():
-            task.dust_rng = np.random.default_rng(7)    # the same dust layout every run
-            task.build(sit, dust_bodies=dust)
+            task.build(sit, grains=grains, grain_seed=7)    # the same grains every run
             fr = task.frames(sit.observed)
-            return lambda: ex.reproduce(task.scene, model, fr, duration)
+            return lambda: ex.reproduce(task.scene, model, fr, duration, kP_range=KP_RANGE, k_rot=K_ROT)
         return run
-    return task.scene, model, lambda: task.frames(sit.observed), make(False), make(True)
+    return task, model, lambda: task.frames(sit.observed), make(False), make(True), lambda: task.collected(sit)
 
 
 def _pizza(tiny: bool):
@@ -112,7 +115,7 @@ def _instrumented_stepper(online, parts):
     def stepper(scene, torque, Q, qd_max):
         sim = scene.sim
         p, body, cid, li, idx = sim.p, sim.body, sim.cid, sim.ee_indices[0], list(sim.joint_indices)
-        tool = None if scene.tool is None else scene.tool.body
+        tool = None if scene.tool is None or scene.tool.held else scene.tool.body   # a kinematic tool is moved
 
         def advance(k):
             a = clock()
@@ -140,17 +143,19 @@ def _instrumented_stepper(online, parts):
     return stepper
 
 
-def _split(name, scene, model, frames_of, run, whole_rtf):
+def _split(name, scene, model, frames_of, run, whole_rtf, collected=None):
     """One instrumented reproduction: per-step parts (us) and shares; prints a block."""
     prepare = run()
     online = ex.OnlineTPGMR(model, frames_of())
     parts = np.zeros(4)      # gmr (online), impedance, pybullet, loose-body management
+    awake = []
     orig_stepper, orig_update = ex._lean_stepper, type(scene).update_loose
 
     def update(self, *a, **k):
         c = clock()
         orig_update(self, *a, **k)
         parts[3] += clock() - c
+        awake.append(sum(v is None for v in self._asleep.values()))
     ex._lean_stepper = _instrumented_stepper(online, parts)
     type(scene).update_loose = update
     try:
@@ -166,7 +171,11 @@ def _split(name, scene, model, frames_of, run, whole_rtf):
     imp, pyb = per[1], per[2] + per[3]
     tot_online, tot_batched = per[0] + imp + pyb, gmr_b + imp + pyb
     nb = sum(len(v) for v in scene.loose.values())
-    print(f"-- {name}: {n} steps (1 kHz, {n * 1e-3:.1f} s simulated), loose bodies {nb}, followed {rep.followed}")
+    extra = ""
+    if collected is not None and nb:
+        extra = (f", awake (in contact or moving) {np.mean(awake):.1f} on average, {np.max(awake)} at most; "
+                 f"fraction in the pan at the end per area {np.round(collected(), 2).tolist()}")
+    print(f"-- {name}: {n} steps (1 kHz, {n * 1e-3:.1f} s simulated), loose bodies {nb}{extra}, followed {rep.followed}")
     print(f"   real-time factor of the whole reproduce() as the experiment runs it (batched TP-GMR): {whole_rtf:5.2f}x")
     print(f"   TP-GMR  per-step OnlineTPGMR {per[0]:7.1f} us/step | batched (reproduce) {gmr_b:6.1f} us/step")
     print(f"   impedance (joint states + torque)          {imp:7.1f} us/step")
@@ -194,12 +203,17 @@ def main() -> int:
     repeats = int(sys.argv[sys.argv.index("--repeats") + 1]) if "--repeats" in sys.argv[:-1] else (1 if tiny else 3)
     torch.set_num_threads(1)
     print(f"bench_tasks: {load_average()} (shared machine; process CPU times, medians of {repeats} runs)")
-    sc, model, frames_of, run_clean, run_dust = _sweeping(tiny)
-    for name, run in (("sweeping, no loose dust", run_clean), ("sweeping, loose dust (new_all_frames)", run_dust)):
+    task, model, frames_of, run_clean, run_dust, collected = _sweeping(tiny)
+    meds = {}
+    for name, run in (("sweeping, no grains (new_both_missing)", run_clean), ("sweeping, 2 x 20 grains (every other kind)", run_dust)):
         med, all_ = _whole(run, repeats)
-        _split(name, sc, model, frames_of, run, med)
+        meds[name] = med
+        _split(name, task.scene, model, frames_of, run, med, collected)
         print(f"   whole-reproduction runs: {', '.join(f'{x:.2f}x' for x in all_)}")
-    sc.close()
+    a, b = meds.values()
+    print(f"   the grains' contacts cost {1e6 * 1e-3 * (1 / b - 1 / a):.0f} us per 1 kHz step on average over the movement "
+          f"({1e3 / a:.0f} -> {1e3 / b:.0f} us per step)")
+    task.scene.close()
     psc, pmodel, pframes, prun = _pizza(tiny)
     med, all_ = _whole(prun, repeats)
     _split("pizza (PizzaScene.execute)", psc, pmodel, pframes, prun, med)

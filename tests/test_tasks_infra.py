@@ -209,3 +209,87 @@ def test_loose_bodies_sleep_until_the_tool_comes_near(scene):
     assert np.linalg.norm(d) < 0.007
     scene.clear()
     assert not scene._asleep
+
+
+def test_held_broom_is_a_dynamic_body_on_the_tool_link():
+    """A held tool (add_tool(held=True)) is a dynamic body constrained to the tool link: placed on it at
+    reset, it follows the link as the arm moves, and the table pushes back on the robot through it
+    (the broom pressed on the table stops above it, whereas a hand target below the table is reached
+    in the air)."""
+    from torch_tpgmm.sim import RobotSim
+    sc = Scene(sim=RobotSim("wam", collision=False), solver_iterations=5)
+    try:
+        tool = sc.add_tool("broom", width=0.18, tilt=-0.35, tilt_axis="x", held=True, head=(0.03, 0.024),
+                           head_mass=0.05, contact_stiffness=300.0, contact_damping=7.7)
+        assert tool.held and tool.constraint >= 0
+        p, cid = sc.p, sc.cid
+        q0 = start_posture(sc, np.array([0.55, -0.1, 0.05]), 0.0)
+        sc.reset(q0)
+
+        def head_bottom():      # the head's COM sits half its height above the tool point
+            pos, orn = p.getBasePositionAndOrientation(tool.body, physicsClientId=cid)
+            R = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            return np.asarray(pos) - R @ (tool.mount @ np.array([0.0, 0.0, -0.012]))
+        T = sc.sim.robot.forward_kinematics(torch.as_tensor(q0)).numpy()
+        np.testing.assert_allclose(head_bottom(), sc.tool_point(T)[0], atol=1e-6)
+        W = np.array([[0.55, -0.1, 0.05, 0.0], [0.55, -0.1, -0.006, 0.0], [0.55, 0.05, -0.006, 0.0]])
+        rec = record_kinesthetic(sc, minimum_jerk(W, [0.5, 0.6], sc.sim.dt), q0, wrist_stiffness=150.0)
+        fk = rec.x[-1, :3]
+        assert np.linalg.norm(head_bottom() - fk) < 2e-3                  # the head is where FK puts the tool point
+        assert -0.0045 < fk[2] < 0.0                                       # on the (soft) table, not at -6 mm
+        cps = p.getContactPoints(tool.body, sc.table, physicsClientId=cid)
+        assert cps and 1.0 < sum(c[9] for c in cps) < 10.0                # a light downward force (N)
+        with pytest.raises(ValueError, match="held"):
+            Scene(sim=RobotSim("wam", collision=False)).add_tool("rolling_pin", held=True)
+    finally:
+        sc.close()
+
+
+def test_recessed_pan_is_a_hole_in_the_table_with_three_walls():
+    """A recessed pan: a grain dropped over its inner footprint falls to the floor (depth below the
+    table top), one dropped on the table beside it rests at table level; the hole closes when the pan
+    is removed; a footprint beyond reach is refused."""
+    sc = Scene(seed=0)
+    try:
+        p, cid = sc.p, sc.cid
+        pan = sc.add_recessed_pan("pan", 0.55, 0.1, 0.3, inner=(0.25, 0.28), depth=0.025, rim=0.015)
+        assert pan.kind == "recessed_pan" and pan.size == (0.25, 0.28, 0.015)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.0035, 0.0035, 0.0015], physicsClientId=cid)
+        R = np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+        inside = np.r_[np.array([0.55, 0.1]) + R @ [0.05, 0.08], 0.01]
+        beside = np.r_[np.array([0.55, 0.1]) + R @ [0.2, 0.0], 0.01]
+        before_lip = np.r_[np.array([0.55, 0.1]) + R @ [0.0, -0.15], 0.01]
+        ids = [p.createMultiBody(3e-4, col, -1, list(map(float, x)), physicsClientId=cid) for x in (inside, beside, before_lip)]
+        for _ in range(400):
+            p.stepSimulation(physicsClientId=cid)
+        z = [p.getBasePositionAndOrientation(i, physicsClientId=cid)[0][2] for i in ids]
+        np.testing.assert_allclose(z, [-0.025 + 0.0015, 0.0015, 0.0015], atol=3e-4)
+        assert sc.inside("pan", np.array([inside, beside, before_lip])).tolist() == [True, False, False]
+        sc.remove("pan")
+        p.resetBasePositionAndOrientation(ids[0], list(map(float, inside)), [0, 0, 0, 1], physicsClientId=cid)
+        for _ in range(300):
+            p.stepSimulation(physicsClientId=cid)
+        assert abs(p.getBasePositionAndOrientation(ids[0], physicsClientId=cid)[0][2] - 0.0015) < 3e-4   # hole closed
+        with pytest.raises(ValueError, match="reachable"):
+            sc.add_recessed_pan("far", 0.8, 0.0, 0.0)
+    finally:
+        sc.close()
+
+
+def test_flat_grains_lie_flat_inside_their_area():
+    sc = Scene(seed=0)
+    try:
+        sc.add_ellipse("dust", 0.55, 0.0, 0.4, 0.14, 0.06)
+        rng = np.random.default_rng(3)
+        ids = sc.add_loose_bodies("dust", 20, rng, size=0.007, thickness=0.003, mass=3e-4, shape="flat", maximal=True)
+        pos = sc.loose_positions()["dust"]
+        assert pos.shape == (20, 3) and np.allclose(pos[:, 2], 0.0016, atol=1e-6)
+        assert sc.inside("dust", pos).all()
+        d = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=-1) + np.eye(20)
+        assert d.min() > 0.007 * np.sqrt(2)                  # apart: no two grains overlap whatever their yaws
+        aabb = np.array(sc.p.getAABB(ids[0], physicsClientId=sc.cid))
+        assert aabb[1, 2] - aabb[0, 2] < 0.006               # flat
+        with pytest.raises(ValueError, match="shape"):
+            sc.add_loose_bodies("dust", 2, rng, shape="cone")
+    finally:
+        sc.close()

@@ -95,6 +95,7 @@ def record_demo(job: dict) -> dict:
     until one brings at least ``DEMO_MIN_FRACTION`` of every present area's grains into the pan.
     job: seed, index, pan (3,), dust (2, 5), n_grains. Returns a dict: t (T,), x (T, 4), q (T, 7),
     frames (A, b, mask) arrays read from PyBullet, collected (2,), attempts, rejected (list of (2,))."""
+    cpu0 = time.process_time()
     sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
     rejected = []
     for attempt in range(MAX_DEMO_ATTEMPTS):
@@ -107,7 +108,7 @@ def record_demo(job: dict) -> dict:
             task.scene.close()
         if np.all(frac[np.isfinite(frac)] >= DEMO_MIN_FRACTION):
             return dict(t=rec.t, x=rec.x, q=rec.q, frames=_frames_arrays(frames), collected=frac, attempts=attempt + 1,
-                        rejected=rejected)
+                        rejected=rejected, cpu_s=time.process_time() - cpu0)
         rejected.append(frac)
     raise RuntimeError(f"demonstration {job['index']}: the teacher collected less than {DEMO_MIN_FRACTION} of the dust "
                        f"in {MAX_DEMO_ATTEMPTS} attempts ({[np.round(r, 2).tolist() for r in rejected]})")
@@ -134,6 +135,7 @@ def run_case(job: dict) -> dict:
     weights, means, covariances), duration, render (bool). Returns a dict with x (T, 4) 1 kHz, attractor,
     error (T,), followed, reason, message, timings, frames arrays, grains_start / grains_end (G, 3),
     grain_area (G,), collected (2,), images / image_times when rendered."""
+    cpu0 = time.process_time()
     sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
     task = SweepingTask(seed=job["seed"], n_grains=job["n_grains"])
     try:
@@ -154,7 +156,7 @@ def run_case(job: dict) -> dict:
     return dict(index=job["index"], x=rep.x, attractor=rep.attractor, covariance=rep.covariance[::REC_EVERY],
                 error=rep.error, followed=rep.followed, reason=rep.reason, message=rep.message, timings=rep.timings,
                 frames=_frames_arrays(frames), grains_start=g0, grains_end=g1, grain_area=area, collected=frac,
-                images=rep.images, image_times=rep.image_times, q=rep.q[::REC_EVERY])
+                images=rep.images, image_times=rep.image_times, q=rep.q[::REC_EVERY], cpu_s=time.process_time() - cpu0)
 
 
 def _pool_map(fn, jobs, workers: int):
@@ -208,7 +210,7 @@ def fit_model(task: SweepingTask, recs):
     lengths = [len(r["t"]) for r in recs]
     frames_demo = _stack_frames([_frames_of(r["frames"]) for r in recs])
     model = TPGMM(task.n_components, task.n_frames, task.n_features, dtype=torch.float64)
-    model.fit(X, frames_demo, init="kbins", max_iter=200, tol=1e-6, reg_covar=1e-6, lengths=lengths, e_step="thesis")
+    model.fit(X, frames_demo, init="kbins", max_iter=500, tol=1e-6, reg_covar=1e-6, lengths=lengths, e_step="thesis")
     return model, frames_demo, lengths
 
 
@@ -311,6 +313,9 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     timings["n_control_steps"] = int(sum(x["out"]["timings"]["steps"] for x in results))
     timings["control_loop_s"] = float(sum(x["out"]["timings"]["loop_s"] for x in results))
     timings["real_time_factor"] = timings["n_control_steps"] * 1e-3 / timings["control_loop_s"]
+    timings["reproduction_cpu_s"] = float(sum(x["out"]["cpu_s"] for x in results))    # summed over the workers
+    timings["recording_cpu_s"] = float(sum(r["cpu_s"] for r in recs))
+    timings["real_time_factor_cpu"] = timings["n_control_steps"] * 1e-3 / timings["reproduction_cpu_s"]
     timings["workers"] = workers
 
     # 4. metrics and figures -----------------------------------------------------------------------
@@ -467,18 +472,33 @@ def _draw_path(ax, x, color="k", every=400, seg=0.05, label=None):
     ax.plot(x[:, 0], x[:, 1], color=color, lw=0.6, alpha=0.6)
     xl = np.where(low[:, None], x[:, :2], np.nan)
     ax.plot(xl[:, 0], xl[:, 1], color=color, lw=1.6, label=label)
-    for p in x[::every]:
-        d = 0.5 * seg * np.array([np.cos(p[3]), np.sin(p[3])])
-        ax.plot([p[0] - d[0], p[0] + d[0]], [p[1] - d[1], p[1] + d[1]], color="0.35", lw=1.2)
+    p = x[::every]
+    d = 0.5 * seg * np.stack([np.cos(p[:, 3]), np.sin(p[:, 3])], -1)
+    segs = np.stack([p[:, :2] - d, p[:, :2] + d, np.full_like(d, np.nan)], 1).reshape(-1, 2)   # one line, NaN-separated
+    ax.plot(segs[:, 0], segs[:, 1], color="0.35", lw=1.2)
     ax.plot(*x[0, :2], "ks", ms=4)
 
 
-def _top_axes(ax, title=None):
+def _limits(sits, paths=(), margin: float = 0.03):
+    """Common top-view limits (x0, x1, y0, y1) covering the situations' objects (pan walls, ellipses)
+    and the paths' table-plane points, plus ``margin`` m."""
+    from ..tasks.sweeping import _ellipse_polygon, _pan_polygon
+    pts = [np.zeros((0, 2))]
+    for sit in sits:
+        pts.append(_pan_polygon(sit.pan))
+        pts += [_ellipse_polygon(d) for d in sit.dust if np.isfinite(d[0])]
+    pts += [np.asarray(x)[:, :2] for x in paths]
+    P = np.concatenate(pts)
+    return P[:, 0].min() - margin, P[:, 0].max() + margin, P[:, 1].min() - margin, P[:, 1].max() + margin
+
+
+def _top_axes(ax, title=None, limits=None):
     ax.set_xlabel("x1 (m)")
     ax.set_ylabel("x2 (m)")
     ax.set_aspect("equal")
-    ax.set_xlim(0.25, 0.85)
-    ax.set_ylim(-0.62, 0.42)
+    if limits is not None:
+        ax.set_xlim(limits[0], limits[1])
+        ax.set_ylim(limits[2], limits[3])
     if title:
         ax.set_title(title, fontsize=8)
 
@@ -492,7 +512,7 @@ def _legend_handles():
             Line2D([], [], color="k", marker="s", ls="", ms=4, label="start"),
             Line2D([], [], color="k", lw=1.6, label="broom on the table"), Line2D([], [], color="k", lw=0.6, alpha=0.6, label="broom in the air"),
             Line2D([], [], color="0.35", lw=1.2, label="broom head (yaw)"),
-            Line2D([], [], color="0.5", marker="o", ls="", ms=3, mfc="none", label="grain at the start"),
+            Line2D([], [], color="0.25", marker="o", ls="", ms=3, mfc="none", label="grain at the start"),
             Line2D([], [], color="k", marker="o", ls="", ms=3, label="grain at the end")]
 
 
@@ -501,7 +521,7 @@ def _grains(ax, x, start=True):
     if not len(o["grains_end"]):
         return
     if start:
-        ax.plot(o["grains_start"][:, 0], o["grains_start"][:, 1], "o", ms=1.8, mfc="none", mec="0.55", mew=0.5)
+        ax.plot(o["grains_start"][:, 0], o["grains_start"][:, 1], "o", ms=2.2, mfc="none", mec="0.25", mew=0.5)
     ax.plot(o["grains_end"][:, 0], o["grains_end"][:, 1], "o", ms=1.8, color="k")
 
 
@@ -521,30 +541,40 @@ def _reproduction_grid(path, results, title, cols=5, importance=False):
     n = len(results)
     cols = min(cols, n)
     rows = -(-n // cols)
-    h = [3.1] * rows + ([1.3] * rows if importance else [])
-    fig = plt.figure(figsize=(2.9 * cols + 1.9, sum(h) + 0.8))
-    gs = fig.add_gridspec(len(h), cols, height_ratios=h)
+    lim = _limits([x["sit"] for x in results], [x["out"]["x"][::10] for x in results])
+    w, wl = 2.2, 1.9                                      # panel width, legend width (in)
+    hp = w * (lim[3] - lim[2]) / (lim[1] - lim[0])        # equal aspect
+    h = [hp] * rows if not importance else [v for _ in range(rows) for v in (hp, 1.1)]
+    top, gap, left, bottom = 0.75, 0.75, 0.7, 0.45        # margins (in): title, between rows (panel titles), axes labels
+    W, H = left + w * cols + 0.25 * (cols - 1) + wl, top + sum(h) + gap * (len(h) - 1) + bottom
+    fig = plt.figure(figsize=(W, H))
+    # fixed layout (no tight_layout: it draws every panel once more)
+    gs = fig.add_gridspec(len(h), cols, height_ratios=h, left=left / W, right=(W - wl) / W, bottom=bottom / H,
+                          top=1 - top / H, wspace=0.25 / w, hspace=gap / np.mean(h))
     for i, x in enumerate(results):
         r, c = divmod(i, cols)
         ax = fig.add_subplot(gs[2 * r if importance else r, c])
         _draw_objects(ax, x["sit"], x["frames"].mask.numpy() if x["kind"] != "new_robot_frame_only" else
                       np.array([True, False, False, False]))
         _grains(ax, x)
-        _draw_path(ax, x["out"]["x"])
-        _top_axes(ax, f"#{x['out']['index']} {x['region']}\n{_verdict(x)}")
+        _draw_path(ax, x["out"]["x"][::REC_EVERY], every=40)     # 100 Hz is plenty for a drawing
+        _top_axes(ax, f"#{x['out']['index']} {x['region']}\n{_verdict(x)}", lim)
+        ax.tick_params(labelsize=7)
+        if c:
+            ax.set_ylabel("")
         if importance:
             ai = fig.add_subplot(gs[2 * r + 1, c])
             t = np.arange(len(x["imp"])) * 0.01
             for j, name in enumerate(FRAME_NAMES):
                 ai.plot(t, x["imp"][:, j], color=COLORS[name], label=name)
-            ai.set_xlabel("t (s)")
-            ai.set_ylabel("importance (4.7)", fontsize=7)
+            ai.set_xlabel("t (s)", fontsize=8)
+            ai.set_ylabel("importance (4.7)" if not c else "", fontsize=7)
             ai.set_ylim(-0.02, 1.02)
+            ai.tick_params(labelsize=7)
             if i == 0:
                 ai.legend(fontsize=6, ncol=2)
     fig.legend(handles=_legend_handles(), loc="center right", fontsize=7, frameon=False)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (2.9 * cols + 1.9), 0.97))
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
@@ -586,16 +616,18 @@ def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
     plt.close(fig)
 
     # demonstrations (top view)
-    fig, axes = plt.subplots(1, len(demos), figsize=(2.9 * len(demos) + 1.9, 3.9), squeeze=False)
+    lim = _limits(demos, [r["x"] for r in recs])
+    hp = 0.8 * 2.6 * (lim[3] - lim[2]) / (lim[1] - lim[0]) + 0.6
+    fig, axes = plt.subplots(1, len(demos), figsize=(2.6 * len(demos) + 1.9, hp + 0.5), squeeze=False)
     for ax, sit, r in zip(axes[0], demos, recs):
         _draw_objects(ax, sit)
         _draw_path(ax, r["x"], every=40)
         got = ", ".join(f"d{j + 1} {100 * r['collected'][j]:.0f}%" for j in range(2) if np.isfinite(r["collected"][j]))
         _top_axes(ax, ("both dust areas" if sit.observed.all() else "one dust area absent")
-                  + f"\n{got} in the pan, attempt {r['attempts']}")
+                  + f"\n{got} in the pan, attempt {r['attempts']}", lim)
     fig.legend(handles=_legend_handles()[:8], loc="center right", fontsize=7, frameon=False)
     fig.suptitle("Kinesthetic demonstrations (recorded through FK), each checked by the dust-in-pan test", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (2.9 * len(demos) + 1.9), 0.95))
+    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (2.6 * len(demos) + 1.9), 1 - 0.45 / (hp + 0.5)))
     fig.savefig(out / "demonstrations.png", dpi=80)
     plt.close(fig)
 
@@ -626,10 +658,11 @@ def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
             ax.plot(r["x"][:, 0], r["x"][:, 1], color="0.75", lw=0.8)
         ax.plot(mean_demo[:, 0], mean_demo[:, 1], "k--", lw=1.5, label="mean of the demonstrations")
         for x in ro:
-            ax.plot(x["out"]["x"][:, 0], x["out"]["x"][:, 1], color="tab:purple", lw=0.8, alpha=0.7)
+            ax.plot(x["out"]["x"][::REC_EVERY, 0], x["out"]["x"][::REC_EVERY, 1], color="tab:purple", lw=0.8, alpha=0.7)
         ax.plot([], [], color="tab:purple", label=f"executed, robot frame only ({len(ro)} new situations)")
         ax.plot([], [], color="0.75", label="demonstrations")
-        _top_axes(ax, f"Fig. 4.9: only the robot frame observed: {sum(x['ok'] for x in ro)} of {len(ro)} collect the dust")
+        _top_axes(ax, f"Fig. 4.9: only the robot frame observed: {sum(x['ok'] for x in ro)} of {len(ro)} collect the dust",
+                  _limits([], [r["x"] for r in recs] + [x["out"]["x"][::10] for x in ro]))
         ax.legend(fontsize=7, loc="lower right")
         fig.tight_layout()
         fig.savefig(out / "robot_frame_only.png", dpi=80)
@@ -653,7 +686,7 @@ def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
 
     # grains before and after: the video's reproduction and the first one-missing new situation
     picks = [results[video_case]] + [x for x in by["new_one_missing"][:1]] + [x for x in ro[:1]]
-    fig, axes = plt.subplots(1, len(picks), figsize=(5.2 * len(picks) + 1.9, 4.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(picks), figsize=(3.6 * len(picks) + 1.9, 5.6), squeeze=False)
     for ax, x in zip(axes[0], picks):
         _draw_objects(ax, x["sit"], x["frames"].mask.numpy() if x["kind"] != "new_robot_frame_only"
                       else np.array([True, False, False, False]))
@@ -662,11 +695,9 @@ def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
             m = o["grain_area"] == j
             ax.plot(o["grains_start"][m, 0], o["grains_start"][m, 1], "o", ms=3, mfc="none", mec=c, mew=0.8)
             ax.plot(o["grains_end"][m, 0], o["grains_end"][m, 1], "o", ms=3, color=c)
-        _draw_path(ax, o["x"], every=10 ** 9)
-        _top_axes(ax, f"#{o['index']} {x['kind'].replace('_', ' ')}, {x['region']}\n{_verdict(x)}")
-        ax.set_xlim(*(np.array([-0.2, 0.2]) + x["sit"].pan[0]))
-        ys = np.r_[x["sit"].pan[1], o["grains_start"][:, 1]] if len(o["grains_start"]) else np.r_[x["sit"].pan[1]]
-        ax.set_ylim(ys.min() - 0.16, ys.max() + 0.16)
+        _draw_path(ax, o["x"][::REC_EVERY], every=10 ** 9)
+        _top_axes(ax, f"#{o['index']} {x['kind'].replace('_', ' ')}, {x['region']}\n{_verdict(x)}",
+                  _limits([x["sit"]], [o["grains_start"], o["grains_end"]], margin=0.02))
     from matplotlib.lines import Line2D
     fig.legend(handles=[Line2D([], [], marker="o", ls="", mfc="none", mec="k", label="grain at the start"),
                         Line2D([], [], marker="o", ls="", color="k", label="grain at the end"),
@@ -674,8 +705,8 @@ def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
                         Line2D([], [], color="tab:green", lw=4, label="grains of dust area 2")] + _legend_handles()[2:6],
                loc="center right", fontsize=7, frameon=False)
     fig.suptitle("Grain positions before and after the reproduction (read from PyBullet)", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (5.2 * len(picks) + 1.9), 0.95))
-    fig.savefig(out / "grains_before_after.png", dpi=80)
+    fig.tight_layout(rect=(0, 0, 1 - 1.8 / (3.6 * len(picks) + 1.9), 0.95))
+    fig.savefig(out / "grains_before_after.png", dpi=90)
     plt.close(fig)
 
 

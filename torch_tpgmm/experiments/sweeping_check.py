@@ -1,27 +1,24 @@
-"""Attractor check of the dust-sweeping experiment (4.2): the success test on the TP-GMR attractor.
+"""Attractor check of the dust-sweeping experiment (4.2): the geometric visit test on the TP-GMR attractor.
 
-``python -m torch_tpgmm.experiments.sweeping_check --seeds 0-4 [--quick] [--json PATH]``
+``python -m torch_tpgmm.experiments.sweeping_check --seeds 0-4 [--quick] [--workers N] [--json PATH]``
 
-For each seed it records the demonstrations, fits the TP-GMM and draws the reproduction cases
-exactly as ``python -m torch_tpgmm.experiments.sweeping --seed S`` does (the same functions of
-:mod:`torch_tpgmm.experiments.sweeping`, the same random stream, so the same situations and the
-same model), then applies the experiment's success test to the TP-GMR attractor (3.8)-(3.9) itself:
-the mean of the regression given the time, on the 1 kHz grid the controller follows. Printed per
-seed: the demonstrated situations (all frames, one dust frame missing), the new situations with all
-frames (interpolation / extrapolation) and with one dust frame missing; then, over all seeds given,
-the success of the new all-frames situations by how far (rad) a dust area's yaw lies outside the
-yaws that area was demonstrated with (the largest excess over the observed dust areas; yaws as
-sampled, no wrapping).
+For each seed it records the demonstrations (with their dust-in-pan check), fits the TP-GMM and draws
+the reproduction cases exactly as ``python -m torch_tpgmm.experiments.sweeping --seed S`` does (the
+same functions of :mod:`torch_tpgmm.experiments.sweeping`, the same random streams, so the same
+situations and the same model), then applies the geometric visit test
+(:func:`~torch_tpgmm.tasks.sweeping.visit_test`, the experiment's ``visit_rate`` diagnostic) to the
+TP-GMR attractor (3.8)-(3.9) itself: the mean of the regression given the time, on the 1 kHz grid
+the controller follows. Printed per seed: the demonstrated situations (all frames, one dust area
+absent), the new situations with all frames (interpolation / extrapolation) and with one dust area
+absent; then, over all seeds given, the visits of the new all-frames situations by how far (rad) a
+dust area's yaw lies outside the yaws that area was demonstrated with.
 
-What it measures: whether the motion the model asks for passes the success test (each observed dust
-area touched within ``radius`` of its centre, low enough and with the broom's yaw within the
-tolerance, in order, ending in the pan). Its limits: nothing is executed, so it says nothing about
-tracking, joint limits, joint-speed stops or the loose dust bodies; a case the robot cannot follow,
-or follows with an error of more than the margin of the test, can succeed here and fail in the full
-experiment (on seeds 0-2, tracked to 1.3-2 mm RMS, it gave the full runs' counts; README). The
-loose dust bodies are not built. It costs ~12 s CPU per seed with 20 new situations (recording the
-demonstrations ~11 s, EM ~0.4 s, the 50 attractors and success tests ~1 s) instead of ~2 min for
-the full run; ``--quick`` (the experiment's quick cases) saves only the attractors.
+What it measures: whether the motion the model asks for passes over each present area's centre, on
+the table, with the area's yaw, in order, and ends over the pan. It is not the experiment's success
+test (the grains in the pan, which needs the physics): nothing is executed, so it says nothing about
+tracking, joint limits, the grains or the pan. It costs the demonstrations (~6 x 5.4 s simulated,
+run in ``--workers`` processes) and ~1 s for the attractors per seed instead of the full run's
+~80 reproductions.
 """
 from __future__ import annotations
 
@@ -33,14 +30,14 @@ import time
 import numpy as np
 
 from ..tasks.execute import attractor
-from ..tasks.sweeping import SweepingTask
-from .sweeping import (KINDS, N_NEW, N_NEW_QUICK, case_frames, case_success, fit_model, record_demonstrations,
+from ..tasks.sweeping import SweepingTask, visit_test
+from .sweeping import (KINDS, N_NEW, N_NEW_QUICK, case_frames, default_workers, fit_model, record_demonstrations,
                        reproduction_cases)
 
 __all__ = ["check_seed", "yaw_excess", "yaw_table", "parse_seeds", "seed_line", "summary", "to_json", "main",
            "YAW_BINS"]
 
-CHECKED = KINDS[:4]                       # robot_frame_only has no success test
+CHECKED = KINDS[:4]                       # the kinds whose frames say where the dust is
 # yaw-excess bins (lo, hi) in rad: the first holds excess 0 (within the demonstrated yaws), the others lo <= excess < hi
 YAW_BINS = ((0.0, 0.0), (0.0, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, np.inf))
 
@@ -58,42 +55,44 @@ def yaw_excess(sit, demos) -> float:
     return float(out)
 
 
-def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, layout: str = "uniform",
-               plan: str = "lift", dt: float = 1e-3, close: bool = True) -> dict:
-    """Attractor check of one seed (module docstring). Returns a dict: ``counts`` {kind: [successes,
-    cases]}, ``by_region`` {kind_region: [successes, cases]}, ``cases`` (list of dicts: kind, region,
-    success, yaw_excess_rad (new all-frames cases), situation, frames, attractor (T, 4)), ``em_iterations``,
-    ``log_likelihood``, ``cpu_s``, ``wall_s``; with ``close=False`` also ``task`` and ``model`` (the
-    scene left open, e.g. to execute a case)."""
+def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt: float = 1e-3, close: bool = True,
+               workers: int = 1) -> dict:
+    """Attractor check of one seed (module docstring); ``workers`` processes record the demonstrations.
+    Returns a dict: ``counts`` {kind: [visits, cases]}, ``by_region`` {kind_region: [visits, cases]},
+    ``cases`` (list of dicts: kind, region, visited (the visit test on the attractor), yaw_excess_rad
+    (new all-frames cases), situation, frames, attractor (T, 4)), ``demonstrations_redone``,
+    ``em_iterations``, ``log_likelihood``, ``cpu_s``, ``wall_s``; with ``close=False`` also ``task``
+    and ``model`` (the scene left open, e.g. to execute a case)."""
     if dt <= 0:
         raise ValueError(f"dt: expected > 0, got {dt}")
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    task = SweepingTask(seed=seed, n_dust_bodies=0, plan=plan)   # loose dust bodies are never built here
+    task = SweepingTask(seed=seed)
     n_new = (N_NEW_QUICK if quick else N_NEW) if n_new is None else int(n_new)
     try:
-        demos, recs, dframes = record_demonstrations(task, layout)
-        model, _, _ = fit_model(task, recs, dframes)
+        demos, recs = record_demonstrations(task, workers)
+        model, _, _ = fit_model(task, recs)
         rows = []
         for kind, sit, region in reproduction_cases(task, demos, n_new, quick):
             if kind not in CHECKED:
                 continue
-            frames = case_frames(task, kind, sit)
+            frames = case_frames(task, kind, sit, grains=False)
             _, mean, _ = attractor(model, frames, task.duration, dt)
-            ok = case_success(task, kind, sit, mean)
-            rows.append(dict(kind=kind, region=region, success=bool(ok["success"]), situation=sit, frames=frames,
+            ok = visit_test(mean, sit, table_z=task.scene.table_z)
+            rows.append(dict(kind=kind, region=region, visited=bool(ok["visited"]), situation=sit, frames=frames,
                              attractor=mean,
                              yaw_excess_rad=yaw_excess(sit, demos) if kind == "new_all_frames" else None))
     finally:
         if close:
             task.scene.close()
-    counts = {k: [sum(r["success"] for r in rows if r["kind"] == k), sum(r["kind"] == k for r in rows)]
+    counts = {k: [sum(r["visited"] for r in rows if r["kind"] == k), sum(r["kind"] == k for r in rows)]
               for k in CHECKED}
     by_region = {}
     for kind in ("new_all_frames", "new_one_missing"):
         for reg in ("interpolation", "extrapolation"):
-            rs = [r["success"] for r in rows if r["kind"] == kind and r["region"] == reg]
+            rs = [r["visited"] for r in rows if r["kind"] == kind and r["region"] == reg]
             by_region[f"{kind}_{reg}"] = [sum(rs), len(rs)]
     out = dict(seed=seed, counts=counts, by_region=by_region, cases=rows, em_iterations=int(model.n_iter_),
+               demonstrations_redone=int(sum(r["attempts"] - 1 for r in recs)),
                log_likelihood=float(model.best_log_likelihood_), cpu_s=time.process_time() - cpu0,
                wall_s=time.perf_counter() - wall0)
     if not close:
@@ -102,14 +101,15 @@ def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, lay
 
 
 def yaw_table(results) -> list:
-    """Success of the new all-frames situations of ``results`` (list of :func:`check_seed` dicts) per
-    ``YAW_BINS`` bin of :func:`yaw_excess`: list of (lo, hi, {region: [successes, cases]})."""
+    """Visits (the attractor's visit test) of the new all-frames situations of ``results`` (list of
+    :func:`check_seed` dicts) per ``YAW_BINS`` bin of :func:`yaw_excess`: list of (lo, hi, {region:
+    [visits, cases]})."""
     rows = [r for res in results for r in res["cases"] if r["kind"] == "new_all_frames"]
     table = []
     for lo, hi in YAW_BINS:
         cell = {}
         for reg in ("extrapolation", "interpolation"):
-            ex = [(r["success"], r["yaw_excess_rad"]) for r in rows if r["region"] == reg]
+            ex = [(r["visited"], r["yaw_excess_rad"]) for r in rows if r["region"] == reg]
             sel = [ok for ok, e in ex if (e == 0.0 if hi == 0.0 else 0.0 < e and lo <= e < hi)]
             cell[reg] = [sum(sel), len(sel)]
         table.append((lo, hi, cell))
@@ -151,7 +151,8 @@ def seed_line(r: dict) -> str:
             f"{_frac(c['same_one_missing'])}; new all frames {_frac(c['new_all_frames'])} (interpolation "
             f"{_frac(g['new_all_frames_interpolation'])}, extrapolation {_frac(g['new_all_frames_extrapolation'])}); "
             f"new one frame missing {_frac(c['new_one_missing'])} ({_frac(g['new_one_missing_interpolation'])}, "
-            f"{_frac(g['new_one_missing_extrapolation'])}); EM {r['em_iterations']} it, log-lik "
+            f"{_frac(g['new_one_missing_extrapolation'])}) visit the areas and end over the pan; demonstrations "
+            f"redone {r['demonstrations_redone']}; EM {r['em_iterations']} it, log-lik "
             f"{r['log_likelihood']:.4f}; {r['cpu_s']:.1f} s CPU")
 
 
@@ -169,7 +170,7 @@ def summary(results) -> str:
 
 def to_json(results) -> dict:
     """The counts, the yaw-excess table and the per-case verdicts of ``results``, JSON-serialisable."""
-    keep = ("kind", "region", "success", "yaw_excess_rad")
+    keep = ("kind", "region", "visited", "yaw_excess_rad")
     return dict(totals={k: [sum(r["counts"][k][i] for r in results) for i in (0, 1)] for k in CHECKED},
                 yaw_table=[dict(lo=lo, hi=None if np.isinf(hi) else hi, **cell) for lo, hi, cell in yaw_table(results)],
                 per_seed=[dict(seed=r["seed"], counts=r["counts"], by_region=r["by_region"],
@@ -184,8 +185,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true",
                         help="the experiment's --quick cases (2 demonstrated, 1 with a frame missing, 2 new)")
     parser.add_argument("--n-new", type=int, default=None, help="new situations per seed (default 20, 2 with --quick)")
-    parser.add_argument("--layout", choices=("uniform", "spread"), default="uniform", help="as in the experiment")
-    parser.add_argument("--plan", choices=("lift", "floor"), default="lift", help="as in the experiment")
+    parser.add_argument("--workers", type=int, default=None,
+                        help=f"processes recording the demonstrations (default {default_workers()}; results do not depend on it)")
     parser.add_argument("--json", default=None, help="also write the counts and per-case verdicts to this file")
     args = parser.parse_args(argv)
     try:
@@ -195,13 +196,14 @@ def main(argv=None) -> int:
     cpu0, wall0 = time.process_time(), time.perf_counter()
     results = []
     for s in seeds:
-        results.append(check_seed(s, quick=args.quick, n_new=args.n_new, layout=args.layout, plan=args.plan))
+        results.append(check_seed(s, quick=args.quick, n_new=args.n_new,
+                                  workers=default_workers() if args.workers is None else max(1, args.workers)))
         print(seed_line(results[-1]), flush=True)
     print(summary(results))
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    print(f"{len(seeds)} seed(s) in {wall:.1f} s wall, {cpu:.1f} s CPU (attractor only, nothing executed)")
+    print(f"{len(seeds)} seed(s) in {wall:.1f} s wall, {cpu:.1f} s CPU of this process (attractor only, nothing executed)")
     if args.json:
-        doc = dict(seeds=seeds, quick=args.quick, layout=args.layout, plan=args.plan, **to_json(results))
+        doc = dict(seeds=seeds, quick=args.quick, **to_json(results))
         with open(args.json, "w") as f:
             json.dump(doc, f, indent=2)
     return 0

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..sim import RobotSim
 
-__all__ = ["Scene", "SceneObject", "Tool", "tool_rotation", "tool_yaw", "rot_z", "yaw_of"]
+__all__ = ["Scene", "SceneObject", "Tool", "tool_rotation", "tool_yaw", "rot_z", "yaw_of", "rect_reach"]
 
 _DOWN = np.diag([-1.0, 1.0, -1.0])
 _LOOSE_GROUP = 0x40                      # collision filter group of the loose bodies
@@ -108,6 +108,17 @@ class Tool:
     def offset(self) -> np.ndarray:
         """Tool point in the tool-link frame (3,)."""
         return np.array([0.0, 0.0, self.length])
+
+
+def rect_reach(x: float, y: float, yaw: float, hx: float, hy: float) -> Tuple[float, float]:
+    """(nearest, farthest) distance (m) from the base axis (the world z axis) of the rectangle
+    ``|u| <= hx, |v| <= hy`` in the table-plane frame (x, y, yaw); nearest 0 if it contains the axis."""
+    R = rot_z(yaw)[:2, :2]
+    corners = np.array([[sx * hx, sy * hy] for sx in (-1, 1) for sy in (-1, 1)]) @ R.T + [x, y]
+    far = float(np.hypot(*corners.T).max())
+    loc = R.T @ -np.array([x, y], dtype=np.float64)              # the base axis in the rectangle's frame
+    near = float(np.hypot(max(abs(loc[0]) - hx, 0.0), max(abs(loc[1]) - hy, 0.0)))
+    return near, far
 
 
 def _quat_z(yaw: float) -> list:
@@ -289,11 +300,7 @@ class Scene:
     def _check_footprint(self, name: str, x: float, y: float, yaw: float, hx: float, hy: float) -> None:
         """ValueError naming ``name`` if a corner of the rectangle |u| <= hx, |v| <= hy in the frame
         (x, y, yaw) lies beyond ``reach[1]`` or its nearest point nearer than ``reach[0]`` to the base axis."""
-        R = rot_z(yaw)[:2, :2]
-        corners = np.array([[sx * hx, sy * hy] for sx in (-1, 1) for sy in (-1, 1)]) @ R.T + [x, y]
-        far = float(np.hypot(*corners.T).max())
-        loc = R.T @ -np.array([x, y], dtype=np.float64)              # the base axis in the rectangle's frame
-        near = float(np.hypot(max(abs(loc[0]) - hx, 0.0), max(abs(loc[1]) - hy, 0.0)))
+        near, far = rect_reach(x, y, yaw, hx, hy)
         if not np.isfinite(far) or far > self.reach[1] or near < self.reach[0]:
             raise ValueError(f"{name}: footprint at ({x:.3f}, {y:.3f}) m, yaw {yaw:.2f} rad reaches {near:.3f}..{far:.3f} m "
                              f"from the robot's base axis, outside the reachable workspace "

@@ -40,10 +40,11 @@ import torch
 
 from ..frames import Frames
 from ..sim import RobotSim
-from .scene import Scene, rot_z, yaw_of
+from .scene import Scene, rect_reach, rot_z, yaw_of
 from .teacher import Recording, minimum_jerk, record_kinesthetic, smooth_noise, start_posture, vary_timing
 
 __all__ = ["FRAME_NAMES", "Situation", "SweepingTask", "frames_from_scene", "dust_in_pan", "collected_fractions",
+           "teacher_waypoints",
            "physical_success", "visit_test", "situation_error", "sweep_direction", "PAN_INNER", "PAN_RIM",
            "PAN_DEPTH", "TABLE_Z", "SUCCESS_FRACTION", "DEMO_MIN_FRACTION"]
 
@@ -51,7 +52,7 @@ FRAME_NAMES = ("robot", "pan", "dust1", "dust2")
 TABLE_Z = 0.0                     # table top (m), the robot's base plane
 # the pan (Scene.add_recessed_pan): inner footprint along its x axis (across: the broom lies along it, "the
 # smallest elongation", 4.2) and its y axis (depth; open towards local -y), floor depth, rim above the table
-PAN_INNER = (0.25, 0.28)
+PAN_INNER = (0.24, 0.28)
 PAN_DEPTH, PAN_RIM, PAN_WALL = 0.025, 0.015, 0.004
 # the broom head (Scene.add_tool, held=True): length along the tool y axis, depth along the sweep, height (m)
 HEAD_WIDTH, HEAD_DEPTH, HEAD_HEIGHT, HEAD_MASS = 0.18, 0.03, 0.024, 0.05
@@ -70,11 +71,11 @@ SOLVER_ITERATIONS = 5
 # dust grains (Scene.add_loose_bodies, shape "flat")
 N_GRAINS = 20
 GRAIN_SIZE, GRAIN_THICKNESS, GRAIN_MASS, GRAIN_FRICTION = 0.007, 0.003, 3e-4, 0.4
-MAJOR_RANGE, MINOR_RANGE = (0.12, 0.16), (0.05, 0.07)
+MAJOR_RANGE, MINOR_RANGE = (0.14, 0.17), (0.055, 0.075)
 SUCCESS_FRACTION = 0.8            # a reproduction succeeds when every present area has >= this in the pan
 DEMO_MIN_FRACTION = 0.95          # a demonstration is kept when every present area has >= this in the pan
 # the teacher: start pose (robot frame), heights, sweep margins (m)
-START = np.array([0.45, -0.32, 0.10, 0.0])
+START = np.array([0.45, -0.22, 0.10, 0.0])
 H_UP = 0.04                       # approach / lift height of the head above the table
 PRESS = 0.005                     # the teacher's hand holds the head this far below the table top (~4 N)
 SWEEP_MARGIN = 0.02               # a sweep starts / ends this far beyond the area's minor half-axis
@@ -82,22 +83,29 @@ PAST_LIP = 0.05                   # the head's centre this far past the pan's li
 STOP_BEFORE_BACK = 0.07           # the head's centre stops this far before the pan's back wall
 # the layout (SweepingTask.layout): the unrotated line x = LINE_X, sweep along +y; positions along it
 LINE_X = 0.55
-ALONG = {"dust1": -0.40, "dust2": -0.15, "pan": 0.12}
-# demonstration region (+-): layout rotation about the base axis (rad), line offset (m), per object:
-# along the line, across it (m), yaw (rad)
-DEMO_RANGE = dict(phi=0.25, rho=0.06, along=0.03, across=0.015, yaw=0.12)
-EXTRAP_RANGE = dict(phi=0.42, rho=0.09, along=0.04, across=0.02, yaw=0.15)
+ALONG = {"dust1": -0.30, "dust2": -0.05, "pan": 0.22}
+# demonstration region (+-): the layout's rotation about the base axis ``phi`` and about dust 2's nominal
+# position ``psi`` (rad: dust 1 and the pan move across the line in opposite directions), the line's
+# offset ``rho`` (m), per object: along the line, across it (m), yaw (rad)
+DEMO_RANGE = dict(phi=0.25, psi=0.38, rho=0.08, along=0.04, across=0.015, yaw=0.16)
+EXTRAP_RANGE = dict(phi=0.36, psi=0.46, rho=0.11, along=0.05, across=0.02, yaw=0.2)
 DUST_REACH_MIN = 0.45             # dust centres at least this far (m) from the base axis
-# nominal segment durations (s) of SweepingTask.waypoints: hold, approach, down, sweep 1, transit,
-# sweep 2, transit to past the lip, into the pan, lift, hold. The six phases fill the six equal time
-# slices of the k-bins initialisation (K = 6, 0.9 s each): approach, dust 1, transit, dust 2, to the
-# pan, in the pan
+# the sweep's points on the table within this annulus (m): IK with the broom upright on the table failed
+# at 0.81 m (5 of 60 layout points) and a reproduction whose dust-1 sweep started 0.81 m out straightened the
+# elbow and stopped on a joint-speed limit (measured)
+PATH_REACH = (0.40, 0.77)
+# nominal segment durations (s) of teacher_waypoints: hold, approach, down, sweep 1, transit, sweep 2,
+# transit to past the lip, into the pan, lift, hold (5.3 s). The start is held 0.6 s, most of the first of
+# the six equal time slices of the k-bins initialisation (K = 6, 0.88 s each), so that one Gaussian holds
+# the start, precise in the robot frame, as in the thesis's Fig. 4.3: with a 0.2 s hold and the approach in
+# the same slice the attractor's start moved 3-7 cm (median; up to 50 cm in an extrapolated situation) away
+# from the demonstrated start, with 0.6 s 0.7-1.3 cm (median over the 54 cases of seeds 0-2, attractor check)
 # the teacher's hand turns the broom with this torsional stiffness (N m/rad; record_kinesthetic's default 40 is
 # a light touch): measured on seeds 0-1 (12 demonstrations), a head held with 40 N m/rad rocked up to ~6 degrees
 # on the table and let grains under it (9-11 of 12 demonstrations kept, for 3000-300 N/m contact
 # stiffness), with 150 N m/rad 12 of 12 collected every grain
 TEACHER_WRIST_STIFFNESS = 150.0
-DURATIONS = np.array([0.2, 0.7, 0.3, 0.6, 0.9, 0.9, 0.9, 0.6, 0.2, 0.1])
+DURATIONS = np.array([0.6, 0.6, 0.25, 0.55, 0.8, 0.8, 0.8, 0.55, 0.25, 0.1])
 
 
 def sweep_direction(yaw) -> np.ndarray:
@@ -221,22 +229,22 @@ def _polygon_gap(A: np.ndarray, B: np.ndarray) -> float:
 
 
 def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01,
-                    dust_reach_min: float = DUST_REACH_MIN) -> str | None:
+                    dust_reach_min: float = DUST_REACH_MIN, path_reach=None) -> str | None:
     """The first problem of a situation (None if fine): wrong shapes, an object's footprint outside the
     reachable annulus ``reach`` (m from the base axis: a dust area's bounding circle, the pan's outer
     footprint corners and its nearest point), a dust centre nearer than ``dust_reach_min`` m to the base
-    axis, objects closer than ``margin`` m to each other (ellipses as 24-gons, the pan's footprint)."""
+    axis, objects closer than ``margin`` m to each other (ellipses as 24-gons, the pan's footprint), a
+    point of the teacher's nominal sweep (:func:`teacher_waypoints`: on the table from dust 1's sweep
+    start to the stop in the pan) outside ``path_reach`` (r_min, r_max) m from the base axis, if given
+    (the samplers give ``PATH_REACH``; a case derived by removing an area is not re-checked)."""
     pan, dust = np.asarray(sit.pan, dtype=np.float64), np.asarray(sit.dust, dtype=np.float64)
     if pan.shape != (3,) or not np.all(np.isfinite(pan)):
         return f"situation.pan: expected 3 finite numbers [x, y, yaw], got {pan}"
     if dust.shape != (2, 5):
         return f"situation.dust: expected shape (2, 5), got {dust.shape}"
     polys = [("pan", _pan_polygon(pan))]
-    P = polys[0][1]
-    far = float(np.hypot(*P.T).max())
-    near = float(min(np.hypot(*P.T).min(), 1e9))
-    inside = _polygon_gap(P, np.array([[0.0, 0.0], [1e-9, 0.0], [0.0, 1e-9]])) <= 0
-    if far > reach[1] or near < reach[0] or inside:
+    near, far = rect_reach(*pan, 0.5 * PAN_INNER[0] + PAN_WALL, 0.5 * PAN_INNER[1] + PAN_WALL)   # as the scene checks it
+    if far > reach[1] or near < reach[0]:
         return f"situation.pan: at ({pan[0]:.3f}, {pan[1]:.3f}) m is outside the reachable workspace"
     for j in range(2):
         if np.all(np.isnan(dust[j])):
@@ -251,6 +259,12 @@ def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01,
         for nb, B in polys[i + 1:]:
             if _polygon_gap(A, B) < margin:
                 return f"situation: objects {na!r} and {nb!r} overlap"
+    if path_reach is not None and np.isfinite(dust[:, 0]).any():   # where the broom goes on the table
+        W = teacher_waypoints(Situation(pan, dust))
+        r = np.hypot(W[2:-2, 0], W[2:-2, 1])
+        if r.min() < path_reach[0] or r.max() > path_reach[1]:
+            return (f"situation: the sweep reaches {r.min():.3f}..{r.max():.3f} m from the base axis, outside "
+                    f"{path_reach[0]:.2f}..{path_reach[1]:.2f} m where the WAM holds the broom upright on the table")
     return None
 
 
@@ -305,6 +319,60 @@ def visit_test(x, sit: Situation, radius: float = 0.5 * MINOR_RANGE[0],
     return {"visited": bool(order_ok and in_pan), "visits": visits, "in_pan": in_pan, "order_ok": bool(order_ok)}
 
 
+def teacher_waypoints(sit: Situation, rng: np.random.Generator | None = None) -> np.ndarray:
+    """The teacher's tool-point waypoints (11, 4) ``[x1, x2, x3, yaw]`` for ``sit``, one per end of
+    the segments of ``DURATIONS``: start, hold; above dust 1's sweep start; down onto the table
+    (``PRESS`` below its top); across dust 1's minor axis (head along its major axis, from
+    ``SWEEP_MARGIN`` before to after the ellipse); on the table to dust 2's sweep start (carrying
+    dust 1's pile); across dust 2; on, across the pan's lip, until the head is ``PAST_LIP`` past it
+    (head across the pan's width, its yaw); on into the pan until ``STOP_BEFORE_BACK`` before its
+    back wall; up by ``H_UP``; hold. An absent area's sweep is done where the area would be
+    relative to its neighbours: dust 1 0.25 m before dust 2 along dust 2's sweep direction, dust 2
+    half way between dust 1 and the pan's lip (the path stays the same line). ``rng``: the teacher's
+    amplitude variation (start, heights, sweep offsets, margins, yaws); None: the nominal plan."""
+    g = (lambda s: rng.normal(0.0, s)) if rng is not None else (lambda s: 0.0)
+    start = START + np.r_[g(0.008), g(0.008), g(0.004), g(0.02)]
+    pan = np.asarray(sit.pan, dtype=np.float64)
+    n_p = sweep_direction(pan[2])
+    lip = pan[:2] - n_p * (0.5 * PAN_INNER[1])
+    rows = [None, None]
+    for j in range(2):
+        if sit.observed[2 + j]:
+            rows[j] = np.asarray(sit.dust[j], dtype=np.float64)
+    if rows[0] is None and rows[1] is None:
+        raise ValueError("sit: the teacher demonstrates with at least one dust area present")
+    if rows[0] is None:
+        r = rows[1].copy()
+        r[:2] = r[:2] - 0.25 * sweep_direction(r[2])
+        r[4] = np.mean(MINOR_RANGE)
+        rows[0] = r
+    if rows[1] is None:
+        r = rows[0].copy()
+        r[:2] = 0.5 * (rows[0][:2] + lip)
+        r[2] = 0.5 * (rows[0][2] + pan[2])
+        r[4] = np.mean(MINOR_RANGE)
+        rows[1] = r
+    z = -PRESS
+    W = [start, start.copy()]
+    for j in range(2):
+        c, yaw, minor = rows[j][:2], rows[j][2] + g(0.03), rows[j][4]
+        n_j = sweep_direction(rows[j][2])
+        half = 0.5 * minor + SWEEP_MARGIN * (1.0 + g(0.15))
+        lat = g(0.005) * sweep_direction(rows[j][2] + np.pi / 2)      # along the head
+        s, e = c + lat - half * n_j, c + lat + half * n_j
+        if j == 0:
+            W.append(np.r_[s, H_UP + g(0.004), yaw])
+        W += [np.r_[s, z + g(0.001), yaw], np.r_[e, z + g(0.001), yaw]]
+    yaw_p = pan[2] + g(0.02)
+    lat = g(0.005) * sweep_direction(pan[2] + np.pi / 2)
+    W.append(np.r_[lip + lat + (PAST_LIP + g(0.005)) * n_p, z + g(0.001), yaw_p])
+    inside = pan[:2] + lat + (0.5 * PAN_INNER[1] - STOP_BEFORE_BACK + g(0.005)) * n_p
+    W.append(np.r_[inside, z + g(0.001), yaw_p])
+    W.append(np.r_[inside, H_UP + g(0.004), yaw_p])
+    W.append(W[-1].copy())
+    return np.array(W)
+
+
 # ---------------------------------------------------------------------------------------- the task
 class SweepingTask:
     """The dust-sweeping task on a :class:`Scene` (module docstring): sampler, scene building with
@@ -336,39 +404,44 @@ class SweepingTask:
 
     # ------------------------------------------------------------------------------ situations
     @staticmethod
-    def layout(phi: float, rho: float, along, across, yaw, sizes) -> Situation:
+    def layout(phi: float, psi: float, rho: float, along, across, yaw, sizes) -> Situation:
         """A situation from layout parameters: the line ``x = LINE_X + rho`` (sweep along +y) with the
         objects at ``ALONG + along`` (3,) on it (dust 1, dust 2, pan), ``across`` (3,) m off it, yaws
-        ``yaw`` (3,) rad, all rotated by ``phi`` rad about the base axis; ``sizes`` (2, 2) = (major,
+        ``yaw`` (3,) rad; the whole turned by ``psi`` rad about dust 2's nominal position
+        ``(LINE_X, ALONG["dust2"])``, then by ``phi`` rad about the base axis; ``sizes`` (2, 2) = (major,
         minor) of the two areas."""
         along, across, yaw = (np.asarray(v, dtype=np.float64) for v in (along, across, yaw))
-        R = rot_z(phi)[:2, :2]
-        pts = [R @ np.array([LINE_X + rho + across[i], ALONG[k] + along[i]]) for i, k in enumerate(("dust1", "dust2", "pan"))]
-        dust = np.stack([np.r_[pts[j], phi + yaw[j], sizes[j][0], sizes[j][1]] for j in range(2)])
-        return Situation(np.r_[pts[2], phi + yaw[2]], dust)
+        R, Rl = rot_z(phi)[:2, :2], rot_z(psi)[:2, :2]
+        pivot = np.array([LINE_X, ALONG["dust2"]])
+        pts = [R @ (pivot + Rl @ (np.array([LINE_X + rho + across[i], ALONG[k] + along[i]]) - pivot))
+               for i, k in enumerate(("dust1", "dust2", "pan"))]
+        dust = np.stack([np.r_[pts[j], phi + psi + yaw[j], sizes[j][0], sizes[j][1]] for j in range(2)])
+        return Situation(np.r_[pts[2], phi + psi + yaw[2]], dust)
 
-    def _draw(self, rng, rng_range, phi=None, rho=None) -> Situation:
+    def _draw(self, rng, rng_range, phi=None, psi=None, rho=None) -> Situation:
         g = lambda s, n=3: rng.uniform(-s, s, n)
         phi = rng.uniform(-rng_range["phi"], rng_range["phi"]) if phi is None else phi
+        psi = rng.uniform(-rng_range["psi"], rng_range["psi"]) if psi is None else psi
         rho = rng.uniform(-rng_range["rho"], rng_range["rho"]) if rho is None else rho
         sizes = [(rng.uniform(*MAJOR_RANGE), rng.uniform(*MINOR_RANGE)) for _ in range(2)]
-        return self.layout(phi, rho, g(rng_range["along"]), g(rng_range["across"]), g(rng_range["yaw"]), sizes)
+        return self.layout(phi, psi, rho, g(rng_range["along"]), g(rng_range["across"]), g(rng_range["yaw"]), sizes)
 
     def sample_demonstrations(self, n: int = 6, n_missing: int = 2) -> List[Situation]:
-        """``n`` situations of the demonstration region (``DEMO_RANGE``), the layout's rotation and
-        offset spread across it (a Latin hypercube: each takes one value in each of ``n`` equal slices
-        of its range, in random order), the rest uniform; in ``n_missing`` of them (the last ones) one
-        dust area is absent (alternately dust 1, dust 2)."""
+        """``n`` situations of the demonstration region (``DEMO_RANGE``), the layout's two rotations and
+        its offset spread across it (a Latin hypercube: each takes one value in each of ``n`` equal slices of its
+        range, in random order), the rest uniform; in ``n_missing`` of them (the last ones) one dust
+        area is absent (alternately dust 1, dust 2)."""
         rng = self.rng
         for _ in range(1000):
-            u = (np.stack([rng.permutation(n) for _ in range(2)], -1) + rng.uniform(0, 1, (n, 2))) * 2 / n - 1
-            sits = [self._draw(rng, DEMO_RANGE, u[i, 0] * DEMO_RANGE["phi"], u[i, 1] * DEMO_RANGE["rho"]) for i in range(n)]
-            if all(situation_error(s, self.scene.reach) is None for s in sits):
+            u = (np.stack([rng.permutation(n) for _ in range(3)], -1) + rng.uniform(0, 1, (n, 3))) * 2 / n - 1
+            sits = [self._draw(rng, DEMO_RANGE, u[i, 0] * DEMO_RANGE["phi"], u[i, 1] * DEMO_RANGE["psi"],
+                               u[i, 2] * DEMO_RANGE["rho"]) for i in range(n)]
+            for i in range(n_missing):
+                sits[n - 1 - i] = sits[n - 1 - i].without(i % 2)
+            if all(situation_error(s, self.scene.reach, path_reach=PATH_REACH) is None for s in sits):
                 break
         else:  # pragma: no cover
             raise ValueError(f"n: could not place {n} feasible demonstration situations")
-        for i in range(n_missing):
-            sits[n - 1 - i] = sits[n - 1 - i].without(i % 2)
         return sits
 
     def sample_new(self, demos: Sequence[Situation], n: int, region: str) -> List[Situation]:
@@ -390,7 +463,7 @@ class SweepingTask:
             pts = [sit.pan[:2], sit.dust[0, :2], sit.dust[1, :2]]
             ins = [h.find_simplex(p[None])[0] >= 0 for h, p in zip(hulls, pts)]
             ok = all(ins) if region == "interpolation" else not (ins[1] or ins[2])
-            if ok and situation_error(sit, self.scene.reach) is None:
+            if ok and situation_error(sit, self.scene.reach, path_reach=PATH_REACH) is None:
                 out.append(sit)
         if len(out) < n:  # pragma: no cover
             raise ValueError(f"region: could not sample {n} {region} situations")
@@ -439,57 +512,8 @@ class SweepingTask:
 
     # ------------------------------------------------------------------------------ teacher
     def waypoints(self, sit: Situation, rng: np.random.Generator, vary: bool = True) -> np.ndarray:
-        """The teacher's tool-point waypoints (11, 4) ``[x1, x2, x3, yaw]`` for ``sit``, one per end of
-        the segments of ``DURATIONS``: start, hold; above dust 1's sweep start; down onto the table
-        (``PRESS`` below its top); across dust 1's minor axis (head along its major axis, from
-        ``SWEEP_MARGIN`` before to after the ellipse); on the table to dust 2's sweep start (carrying
-        dust 1's pile); across dust 2; on, across the pan's lip, until the head is ``PAST_LIP`` past it
-        (head across the pan's width, its yaw); on into the pan until ``STOP_BEFORE_BACK`` before its
-        back wall; up by ``H_UP``; hold. An absent area's sweep is done where the area would be
-        relative to its neighbours: dust 1 0.25 m before dust 2 along dust 2's sweep direction, dust 2
-        half way between dust 1 and the pan's lip (the path stays the same line). ``vary``: the
-        teacher's amplitude variation (start, heights, sweep offsets, margins, yaws)."""
-        g = (lambda s: rng.normal(0.0, s)) if vary else (lambda s: 0.0)
-        start = START + np.r_[g(0.008), g(0.008), g(0.004), g(0.02)]
-        pan = np.asarray(sit.pan, dtype=np.float64)
-        n_p = sweep_direction(pan[2])
-        lip = pan[:2] - n_p * (0.5 * PAN_INNER[1])
-        rows = [None, None]
-        for j in range(2):
-            if sit.observed[2 + j]:
-                rows[j] = np.asarray(sit.dust[j], dtype=np.float64)
-        if rows[0] is None and rows[1] is None:
-            raise ValueError("sit: the teacher demonstrates with at least one dust area present")
-        if rows[0] is None:
-            r = rows[1].copy()
-            r[:2] = r[:2] - 0.25 * sweep_direction(r[2])
-            r[4] = np.mean(MINOR_RANGE)
-            rows[0] = r
-        if rows[1] is None:
-            r = rows[0].copy()
-            r[:2] = 0.5 * (rows[0][:2] + lip)
-            r[2] = 0.5 * (rows[0][2] + pan[2])
-            r[4] = np.mean(MINOR_RANGE)
-            rows[1] = r
-        z = -PRESS
-        W = [start, start.copy()]
-        for j in range(2):
-            c, yaw, minor = rows[j][:2], rows[j][2] + g(0.03), rows[j][4]
-            n_j = sweep_direction(rows[j][2])
-            half = 0.5 * minor + SWEEP_MARGIN * (1.0 + g(0.15))
-            lat = g(0.005) * sweep_direction(rows[j][2] + np.pi / 2)      # along the head
-            s, e = c + lat - half * n_j, c + lat + half * n_j
-            if j == 0:
-                W.append(np.r_[s, H_UP + g(0.004), yaw])
-            W += [np.r_[s, z + g(0.001), yaw], np.r_[e, z + g(0.001), yaw]]
-        yaw_p = pan[2] + g(0.02)
-        lat = g(0.005) * sweep_direction(pan[2] + np.pi / 2)
-        W.append(np.r_[lip + lat + (PAST_LIP + g(0.005)) * n_p, z + g(0.001), yaw_p])
-        inside = pan[:2] + lat + (0.5 * PAN_INNER[1] - STOP_BEFORE_BACK + g(0.005)) * n_p
-        W.append(np.r_[inside, z + g(0.001), yaw_p])
-        W.append(np.r_[inside, H_UP + g(0.004), yaw_p])
-        W.append(W[-1].copy())
-        return np.array(W)
+        """The teacher's waypoints (11, 4) for ``sit`` (:func:`teacher_waypoints`)."""
+        return teacher_waypoints(sit, rng if vary else None)
 
     def demonstrate(self, sit: Situation, rng: np.random.Generator, grains: bool = True, grain_seed=None):
         """One kinesthetic demonstration in ``sit``: builds the scene (with the grains), varies timing
