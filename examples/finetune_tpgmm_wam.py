@@ -2,13 +2,15 @@
 
 Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on the simulated WAM):
 
-1. the task's 6 kinesthetic demonstrations (2 with one dust area absent), recorded in PyBullet
-   through FK at 100 Hz; frames (4.2.1) robot, pan, dust 1, dust 2 read back from PyBullet;
-   TP-GMM with P = 4, D = 4 + time (``[t, x1, x2, x3, yaw]``), K = 6 fitted by EM exactly as
-   ``torch_tpgmm.experiments.sweeping`` fits it;
-2. new constraint: a ball of radius ``--radius`` lies on the table between dust area 2 and the
-   pan (centre half way along the free stretch of the line from the dust centre to the pan
-   centre), where the demonstrated broom passes. The broom head is the segment of length
+1. the task's 6 kinesthetic demonstrations (2 with one dust area absent), each checked by the
+   dust-in-pan test and recorded in PyBullet through FK at 100 Hz; frames (4.2.1) robot, pan,
+   dust 1, dust 2 read back from PyBullet; TP-GMM with P = 4, D = 4 + time (``[t, x1, x2, x3,
+   yaw]``), K = 6 fitted by EM: the main job's own steps (``experiments.sweeping.record_demonstrations``,
+   ``fit_model``);
+2. new constraint: a ball of radius ``--radius`` lies on the table half way between the broom's
+   start and dust area 1's sweep start, where the demonstrated broom comes down through the air
+   (the sweep itself, which carries the dust on the table from dust 1 to the pan, is not in its
+   way). The broom head is the segment of length
    ``HEAD_WIDTH`` through the tool point along the yaw direction; its clearance is the smallest
    signed distance of ``N_HEAD`` points of it to the ball. The task loss over a set of training
    situations (new situations, not the test ones) is
@@ -32,8 +34,8 @@ Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on
    :func:`torch_tpgmm.tasks.execute.reproduce` (TP-GMR attractor at 1 kHz, stiffness
    from the precision, task-space impedance, broom perpendicular to the worktop with the model's
    yaw); measured on the executed path: the broom head's minimum clearance to the ball and the
-   task's success test (:func:`torch_tpgmm.tasks.sweeping.success`: both dust areas passed over
-   in order, the pan reached with its yaw).
+   task's physical success test (:func:`torch_tpgmm.tasks.sweeping.physical_success`: the grains
+   in the pan at the end, read from PyBullet).
 
 The ball is geometry of the loss and of the measurement, not a PyBullet body (a collision body
 would make the "before" run push against it instead of showing the intrusion).
@@ -63,27 +65,17 @@ MARGIN, W_KEEP, W_LL, LR = 0.03, 1.0, 1e-3, 5e-3
 W_TABLE, NEAR = 10.0, 0.06   # worktop term: weight, and where it acts (reference within NEAR m of the ball)
 
 
-def obstacle_of(sit, radius, pan_size, table_z=0.0, gap=0.005):
-    """Ball centre (3,) on the table between dust area 2 and the pan: half way along the part of
-    the segment dust-2 centre -> pan centre that lies outside the dust's bounding circle
-    (radius major/2) and outside the pan's rectangle; None if the ball would come closer than
-    ``gap`` to either."""
-    c2, cp, yaw_p = sit.dust[1, :2], sit.pan[:2], sit.pan[2]
-    if not np.all(np.isfinite(c2)):
+def obstacle_of(sit, radius, table_z=0.0, gap=0.005):
+    """Ball centre (3,) on the table half way between the broom's start and dust area 1's sweep start
+    (:func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`, the nominal plan: waypoints 0 and 2, in
+    the table plane); None if dust 1 is absent or the ball would come closer than ``gap`` to dust 1's
+    bounding circle."""
+    from torch_tpgmm.tasks.sweeping import teacher_waypoints
+    if not np.all(np.isfinite(sit.dust[0])):
         return None
-    L = float(np.hypot(*(cp - c2)))
-    u = (cp - c2) / L
-    c, s = np.cos(yaw_p), np.sin(yaw_p)
-    ul = np.array([[c, s], [-s, c]]) @ -u                        # direction pan -> dust, pan frame
-    half = 0.5 * np.asarray(pan_size)
-    s_pan = min(half[i] / abs(ul[i]) if abs(ul[i]) > 1e-12 else np.inf for i in range(2))
-    a, b = 0.5 * sit.dust[1, 3], L - s_pan                      # free stretch [a, b] along u
-    m = 0.5 * (a + b)
-    if m - a < radius + gap:
-        return None
-    centre = c2 + m * u
-    loc = np.array([[c, s], [-s, c]]) @ (centre - cp)            # pan-frame offset: outside the rim + gap
-    if np.all(np.abs(loc) < half + radius + gap):
+    W = teacher_waypoints(sit)
+    centre = 0.5 * (W[0, :2] + W[2, :2])
+    if np.hypot(*(centre - sit.dust[0, :2])) < 0.5 * sit.dust[0, 3] + radius + gap:
         return None
     return np.r_[centre, table_z + radius]
 
@@ -100,11 +92,10 @@ def head_clearance(x, centre, radius, head_width):
 
 def sample_situations(task, demos, n, radius, region):
     """``n`` new situations of ``region`` where the ball fits (:func:`obstacle_of`)."""
-    from torch_tpgmm.tasks.sweeping import PAN_SIZE
     out = []
     for _ in range(50):
         for sit in task.sample_new(demos, n, region):
-            c = obstacle_of(sit, radius, PAN_SIZE, task.scene.table_z)
+            c = obstacle_of(sit, radius, task.scene.table_z)
             if c is not None and len(out) < n:
                 out.append((sit, c, region))
         if len(out) == n:
@@ -118,30 +109,22 @@ def run(out="finetune_tpgmm_wam_out", quick=False, seed=0, radius=0.04, steps=No
 
 
 def _run(out, quick, seed, radius, steps, plot):
-    from torch_tpgmm.experiments.sweeping import _stack_frames
+    from torch_tpgmm.experiments.sweeping import K_ROT, KP_RANGE, _stack_frames, fit_model, record_demonstrations
     from torch_tpgmm.robot_skills import finetune_parameters
     from torch_tpgmm.tasks.execute import reproduce
-    from torch_tpgmm.tasks.sweeping import HEAD_WIDTH, SweepingTask, success
-    from torch_tpgmm.tpgmm import TPGMM
+    from torch_tpgmm.tasks.sweeping import HEAD_WIDTH, SweepingTask, physical_success
 
     t_start = time.perf_counter()
     torch.manual_seed(seed)
     out = C.output_folder(out)
-    task = SweepingTask(seed=seed, n_dust_bodies=0)
+    task = SweepingTask(seed=seed)
 
-    # 1. demonstrations and the task's TP-GMM (as experiments.sweeping)
+    # 1. demonstrations (each checked by the dust-in-pan test) and the task's TP-GMM, as experiments.sweeping
     t0 = time.perf_counter()
-    demos = task.sample_demonstrations(task.n_demos, n_missing=2)
-    recs, dframes = [], []
-    for sit in demos:                     # frames read back from PyBullet while the situation is built
-        recs.append(task.demonstrate(sit))
-        dframes.append(task.frames(sit.observed))
+    demos, recs = record_demonstrations(task, workers=1)
     t_demos = time.perf_counter() - t0
-    X = torch.as_tensor(np.concatenate([np.c_[r.t, r.x] for r in recs]))
-    lengths = [len(r.t) for r in recs]
-    model = TPGMM(task.n_components, task.n_frames, task.n_features, dtype=DT)
-    fr_demo = _stack_frames(dframes, lengths)
-    model.fit(X, fr_demo, init="kbins", max_iter=200, tol=1e-6, reg_covar=1e-5, lengths=lengths, e_step="thesis")
+    model, fr_demo, lengths = fit_model(task, recs)
+    X = torch.as_tensor(np.concatenate([np.c_[r["t"], r["x"]] for r in recs]))
     before = copy.deepcopy(model)
     ll0 = float(model.score(X, fr_demo, lengths=lengths).detach())
     starts = np.r_[0, np.cumsum(lengths)[:-1]]
@@ -160,13 +143,13 @@ def _run(out, quick, seed, radius, steps, plot):
     def frames_of(cases):
         fs = []
         for sit, _, _ in cases:
-            task.build(sit, dust_bodies=False)
+            task.build(sit, grains=False)
             fs.append(task.frames(sit.observed))
         return fs
 
     f_train, f_test = frames_of(train), frames_of(test)
     F_train = _stack_frames(f_train, None)
-    t_grid = torch.as_tensor(recs[0].t[::SUB], dtype=DT)[:, None]                  # (T, 1)
+    t_grid = torch.as_tensor(recs[0]["t"][::SUB], dtype=DT)[:, None]               # (T, 1)
     T = len(t_grid)
     c_train = torch.as_tensor(np.stack([c for _, c, _ in train]), dtype=DT)         # (S, 3)
     fr_b = type(F_train)(F_train.A[:, None], F_train.b[:, None], F_train.mask[:, None])  # (S, 1, P, ...)
@@ -212,9 +195,9 @@ def _run(out, quick, seed, radius, steps, plot):
     for (sit, c, region), fr in zip(test, f_test):
         if sum(r == region for _, _, r in tested) == want[region]:
             continue
-        task.build(sit, dust_bodies=False)
         for key, m in (("before", before), ("after", model)):
-            rep = reproduce(task.scene, m, fr, task.duration)
+            task.build(sit, grain_seed=[seed, 77])                 # the same grains before and after
+            rep = reproduce(task.scene, m, fr, task.duration, kP_range=KP_RANGE, k_rot=K_ROT)
             if key == "before" and not rep.followed:
                 # the robot cannot execute the original skill here (e.g. a wrist joint limit near the
                 # inner reach limit): not a test of the fine-tuning; counted in the metrics
@@ -223,11 +206,10 @@ def _run(out, quick, seed, radius, steps, plot):
             if key == "before":
                 tested.append((sit, c, region))
             cl = head_clearance(torch.as_tensor(rep.x), torch.as_tensor(c), radius, HEAD_WIDTH).numpy()
-            ok = success(rep.x, sit, task.radius, task.yaw_tol, task.scene.table_z)
-            res[key].append({"clearance": float(cl.min()), "clearance_t": cl[::10], "success": ok["success"],
-                             "success_detail": {"dust_visit_times_s": [None if v is None or not np.isfinite(v) else v * 1e-3
-                                                                       for v in ok["visits"]],
-                                                "in_pan": ok["in_pan"], "order_ok": ok["order_ok"]},
+            frac = task.collected(sit)
+            res[key].append({"clearance": float(cl.min()), "clearance_t": cl[::10], "success": physical_success(frac),
+                             "success_detail": {"fraction_in_pan_per_area": [None if not np.isfinite(v) else float(v)
+                                                                             for v in frac]},
                              "followed": rep.followed, "message": rep.message, "tracking_rms_m": rep.tracking_rms,
                              "attractor_zmin": float(rep.attractor[:, 2].min() - task.scene.table_z), "x": rep.x[::10],
                              "region": region})
@@ -267,7 +249,7 @@ def _run(out, quick, seed, radius, steps, plot):
         "success_detail_after": [r["success_detail"] for r in res["after"]],
         "all_followed": all(r["followed"] for k in res for r in res[k]),
         "pybullet_tracking_rms_after_m": max(r["tracking_rms_m"] for r in res["after"]),
-        "success_radius_m": float(task.radius), "success_yaw_tolerance_rad": float(task.yaw_tol),
+        "success_test": "physical: every present dust area has >= 80 % of its grains in the pan (tasks.sweeping)",
         "seconds": time.perf_counter() - t_start, "seconds_demos": t_demos, "seconds_finetune": t_finetune,
         "seconds_pybullet_execution": t_exec,
     }
@@ -291,6 +273,7 @@ def _figure(out, metrics, res, test, radius, hist, task):
     ax[0].set_ylabel("x2 (m)")
     ax[0].set_aspect("equal")
     ax[0].set_title("new situation 0, top view (PyBullet)")
+    ax[0].plot(*sit.pan[:2], "s", color="tab:blue", ms=3, label="pan centre")
     ax[0].legend(fontsize=7)
     t = np.arange(len(res["after"][0]["x"])) * 0.01
     for key, col in (("before", "tab:blue"), ("after", "tab:red")):

@@ -5,9 +5,10 @@ import torch
 
 import torch_tpgmm as tg
 from torch_tpgmm.tasks import reproduce
-from torch_tpgmm.tasks.sweeping import (DURATIONS, FRAME_NAMES, PAN_INNER, PAN_RIM, PRESS, TABLE_Z, Situation,
-                                        SweepingTask, collected_fractions, dust_in_pan, frames_from_scene,
-                                        physical_success, situation_error, sweep_direction, visit_test)
+from torch_tpgmm.tasks.sweeping import (DURATIONS, FRAME_NAMES, LAND_MARGIN, PAN_INNER, PAN_RIM, PRESS, SWEEP_MARGIN,
+                                        TABLE_Z, Situation, SweepingTask, collected_fractions, dust_in_pan,
+                                        frames_from_scene, physical_success, situation_error, sweep_direction,
+                                        visit_test)
 from torch_tpgmm.tasks.teacher import minimum_jerk, record_kinesthetic, start_posture
 
 
@@ -125,12 +126,13 @@ def test_teacher_waypoints_sweep_along_the_line(task):
     np.testing.assert_allclose(W[3:9, 2], -PRESS, atol=1e-12)             # on the table from dust 1 into the pan
     for j, (a, b) in enumerate([(3, 4), (5, 6)]):
         x, y, yaw, major, minor = sit.dust[j]
-        np.testing.assert_allclose(0.5 * (W[a, :2] + W[b, :2]), [x, y], atol=1e-12)   # centred on the area
-        step = W[b, :2] - W[a, :2]
-        np.testing.assert_allclose(step / np.linalg.norm(step), sweep_direction(yaw), atol=1e-12)   # across its minor axis
+        n = sweep_direction(yaw)
+        back = 0.5 * minor + (LAND_MARGIN if j == 0 else SWEEP_MARGIN)     # dust 1: the broom lands well behind it
+        np.testing.assert_allclose(W[a, :2], [x, y] - back * n, atol=1e-12)
+        np.testing.assert_allclose(W[b, :2], [x, y] + (0.5 * minor + SWEEP_MARGIN) * n, atol=1e-12)   # across the minor axis
         np.testing.assert_allclose(W[[a, b], 3], yaw, atol=1e-12)          # head along the major axis
     loc = (W[8, :2] - sit.pan[:2]) @ np.array([[np.cos(sit.pan[2]), -np.sin(sit.pan[2])], [np.sin(sit.pan[2]), np.cos(sit.pan[2])]])
-    assert abs(loc[0]) < 1e-12 and 0 < loc[1] < 0.5 * PAN_INNER[1] - 0.05      # inside the pan, before its back wall
+    assert abs(loc[0]) < 1e-12 and -0.5 * PAN_INNER[1] + 0.05 < loc[1] < 0.5 * PAN_INNER[1] - 0.05   # inside the pan
     assert W[8, 3] == sit.pan[2] and W[-1, 2] > 0.03                         # across the pan's width, lifted at the end
     W1 = task.waypoints(sit.without(1), np.random.default_rng(0), vary=False)  # dust 2 absent: the same line
     assert np.all(W1[3:9, 2] == -PRESS)

@@ -344,9 +344,9 @@ class Scene:
     def add_loose_bodies(self, name: str, n: int, rng: np.random.Generator, size: float = 0.01,
                          mass: float = 0.002, color=(0.2, 0.2, 0.2, 1.0), shape: str = "sphere",
                          collide_each_other: bool = False, sleep: bool = True, thickness: float = 0.003,
-                         friction: float = 0.4, maximal: bool = False) -> List[int]:
-        """``n`` small bodies dropped inside the ellipse ``name`` (uniform over the ellipse scaled by
-        0.85, apart from each other): "sphere" of diameter ``size`` m, "box" of edge ``size``, or "flat"
+                         friction: float = 0.4, maximal: bool = False, fill: float = 0.85) -> List[int]:
+        """``n`` small bodies dropped inside the ellipse ``name`` (their centres uniform over the ellipse
+        scaled by ``fill``, apart from each other): "sphere" of diameter ``size`` m, "box" of edge ``size``, or "flat"
         (a dust grain: a ``size`` x ``size`` x ``thickness`` m plate lying flat, random yaw); ``mass`` kg,
         lateral friction ``friction`` (PyBullet multiplies the two bodies' coefficients). Spheres:
         rolling and spinning friction keep them where they lie. They collide with the table, the
@@ -362,6 +362,8 @@ class Scene:
             raise ValueError(f"shape: expected 'sphere', 'box' or 'flat', got {shape!r}")
         if int(n) < 1:
             raise ValueError(f"n: expected >= 1 bodies, got {n}")
+        if not 0 < fill <= 1:
+            raise ValueError(f"fill: expected 0 < fill <= 1, got {fill}")
         obj = self.objects[name]
         R, c = self.object_pose(name)
         a, b = 0.5 * obj.size[0], 0.5 * obj.size[1]
@@ -369,7 +371,7 @@ class Scene:
         # spheres and cubes as before, 1.03 x the diagonal for flat grains of any yaw), else the solver
         # pushes overlapping bodies apart at the first step and they fly off the table
         gap = 1.03 * np.sqrt(2.0) * size if shape == "flat" else 1.2 * size
-        r, th = 0.85 * np.sqrt(rng.uniform(0, 1, 50 * n)), rng.uniform(0, 2 * np.pi, 50 * n)
+        r, th = fill * np.sqrt(rng.uniform(0, 1, 50 * n)), rng.uniform(0, 2 * np.pi, 50 * n)
         cand = np.stack([a * r * np.cos(th), b * r * np.sin(th)], -1)
         keep: List[np.ndarray] = []
         for pt in cand:

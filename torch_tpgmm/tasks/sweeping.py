@@ -52,7 +52,7 @@ FRAME_NAMES = ("robot", "pan", "dust1", "dust2")
 TABLE_Z = 0.0                     # table top (m), the robot's base plane
 # the pan (Scene.add_recessed_pan): inner footprint along its x axis (across: the broom lies along it, "the
 # smallest elongation", 4.2) and its y axis (depth; open towards local -y), floor depth, rim above the table
-PAN_INNER = (0.24, 0.28)
+PAN_INNER = (0.25, 0.28)
 PAN_DEPTH, PAN_RIM, PAN_WALL = 0.025, 0.015, 0.004
 # the broom head (Scene.add_tool, held=True): length along the tool y axis, depth along the sweep, height (m)
 HEAD_WIDTH, HEAD_DEPTH, HEAD_HEIGHT, HEAD_MASS = 0.18, 0.03, 0.024, 0.05
@@ -71,6 +71,7 @@ SOLVER_ITERATIONS = 5
 # dust grains (Scene.add_loose_bodies, shape "flat")
 N_GRAINS = 20
 GRAIN_SIZE, GRAIN_THICKNESS, GRAIN_MASS, GRAIN_FRICTION = 0.007, 0.003, 3e-4, 0.4
+GRAIN_FILL = 0.92                 # grain centres uniform over the area's ellipse scaled by this
 MAJOR_RANGE, MINOR_RANGE = (0.14, 0.17), (0.055, 0.075)
 SUCCESS_FRACTION = 0.8            # a reproduction succeeds when every present area has >= this in the pan
 DEMO_MIN_FRACTION = 0.95          # a demonstration is kept when every present area has >= this in the pan
@@ -79,16 +80,23 @@ START = np.array([0.45, -0.22, 0.10, 0.0])
 H_UP = 0.04                       # approach / lift height of the head above the table
 PRESS = 0.005                     # the teacher's hand holds the head this far below the table top (~4 N)
 SWEEP_MARGIN = 0.02               # a sweep starts / ends this far beyond the area's minor half-axis
-PAST_LIP = 0.05                   # the head's centre this far past the pan's lip: the pile is over it
-STOP_BEFORE_BACK = 0.07           # the head's centre stops this far before the pan's back wall
+# ... except dust 1's: the broom lands this far behind it (in extrapolated situations the attractor came
+# down 2-4 cm late, on the area, and left the grains behind it, with 2 cm: measured, seed 0)
+LAND_MARGIN = 0.05
+PAST_LIP = 0.03                   # the head's centre this far past the pan's lip: the pile is over it
+STOP_PAST_LIP = 0.08              # ... and stops this far past it, then lifts (as one sweeps into a pan: just in)
 # the layout (SweepingTask.layout): the unrotated line x = LINE_X, sweep along +y; positions along it
-LINE_X = 0.55
+LINE_X = 0.57
 ALONG = {"dust1": -0.30, "dust2": -0.05, "pan": 0.22}
 # demonstration region (+-): the layout's rotation about the base axis ``phi`` and about dust 2's nominal
 # position ``psi`` (rad: dust 1 and the pan move across the line in opposite directions), the line's
 # offset ``rho`` (m), per object: along the line, across it (m), yaw (rad)
-DEMO_RANGE = dict(phi=0.25, psi=0.38, rho=0.08, along=0.04, across=0.015, yaw=0.16)
-EXTRAP_RANGE = dict(phi=0.36, psi=0.46, rho=0.11, along=0.05, across=0.02, yaw=0.2)
+DEMO_RANGE = dict(phi=0.25, psi=0.38, rho=0.10, along=0.04, across=0.025, yaw=0.16)
+EXTRAP_RANGE = dict(phi=0.36, psi=0.46, rho=0.13, along=0.05, across=0.03, yaw=0.2)
+# an extrapolated situation extrapolates positions; every object's yaw stays within YAW_EXTRA rad of the yaws
+# it was demonstrated with ("moderate yaws"): with yaws 0.5 rad beyond them the hold -> approach switch of the
+# TP-GMR attractor jumped at 5 m/s and the arm stopped on its joint-speed limit (measured, seed 0)
+YAW_EXTRA = 0.15
 DUST_REACH_MIN = 0.45             # dust centres at least this far (m) from the base axis
 # the sweep's points on the table within this annulus (m): IK with the broom upright on the table failed
 # at 0.81 m (5 of 60 layout points) and a reproduction whose dust-1 sweep started 0.81 m out straightened the
@@ -322,11 +330,10 @@ def visit_test(x, sit: Situation, radius: float = 0.5 * MINOR_RANGE[0],
 def teacher_waypoints(sit: Situation, rng: np.random.Generator | None = None) -> np.ndarray:
     """The teacher's tool-point waypoints (11, 4) ``[x1, x2, x3, yaw]`` for ``sit``, one per end of
     the segments of ``DURATIONS``: start, hold; above dust 1's sweep start; down onto the table
-    (``PRESS`` below its top); across dust 1's minor axis (head along its major axis, from
-    ``SWEEP_MARGIN`` before to after the ellipse); on the table to dust 2's sweep start (carrying
+    (``PRESS`` below its top) ``LAND_MARGIN`` behind dust 1; across its minor axis (head along its
+    major axis) to ``SWEEP_MARGIN`` after the ellipse; on the table to dust 2's sweep start (carrying
     dust 1's pile); across dust 2; on, across the pan's lip, until the head is ``PAST_LIP`` past it
-    (head across the pan's width, its yaw); on into the pan until ``STOP_BEFORE_BACK`` before its
-    back wall; up by ``H_UP``; hold. An absent area's sweep is done where the area would be
+    (head across the pan's width, its yaw); on to ``STOP_PAST_LIP`` past it; up by ``H_UP``; hold. An absent area's sweep is done where the area would be
     relative to its neighbours: dust 1 0.25 m before dust 2 along dust 2's sweep direction, dust 2
     half way between dust 1 and the pan's lip (the path stays the same line). ``rng``: the teacher's
     amplitude variation (start, heights, sweep offsets, margins, yaws); None: the nominal plan."""
@@ -357,16 +364,17 @@ def teacher_waypoints(sit: Situation, rng: np.random.Generator | None = None) ->
     for j in range(2):
         c, yaw, minor = rows[j][:2], rows[j][2] + g(0.03), rows[j][4]
         n_j = sweep_direction(rows[j][2])
-        half = 0.5 * minor + SWEEP_MARGIN * (1.0 + g(0.15))
+        back = 0.5 * minor + (LAND_MARGIN if j == 0 else SWEEP_MARGIN) * (1.0 + g(0.15))
+        front = 0.5 * minor + SWEEP_MARGIN * (1.0 + g(0.15))
         lat = g(0.005) * sweep_direction(rows[j][2] + np.pi / 2)      # along the head
-        s, e = c + lat - half * n_j, c + lat + half * n_j
+        s, e = c + lat - back * n_j, c + lat + front * n_j
         if j == 0:
             W.append(np.r_[s, H_UP + g(0.004), yaw])
         W += [np.r_[s, z + g(0.001), yaw], np.r_[e, z + g(0.001), yaw]]
     yaw_p = pan[2] + g(0.02)
     lat = g(0.005) * sweep_direction(pan[2] + np.pi / 2)
     W.append(np.r_[lip + lat + (PAST_LIP + g(0.005)) * n_p, z + g(0.001), yaw_p])
-    inside = pan[:2] + lat + (0.5 * PAN_INNER[1] - STOP_BEFORE_BACK + g(0.005)) * n_p
+    inside = lip + lat + (STOP_PAST_LIP + g(0.005)) * n_p
     W.append(np.r_[inside, z + g(0.001), yaw_p])
     W.append(np.r_[inside, H_UP + g(0.004), yaw_p])
     W.append(W[-1].copy())
@@ -428,33 +436,44 @@ class SweepingTask:
 
     def sample_demonstrations(self, n: int = 6, n_missing: int = 2) -> List[Situation]:
         """``n`` situations of the demonstration region (``DEMO_RANGE``), the layout's two rotations and
-        its offset spread across it (a Latin hypercube: each takes one value in each of ``n`` equal slices of its
-        range, in random order), the rest uniform; in ``n_missing`` of them (the last ones) one dust
-        area is absent (alternately dust 1, dust 2)."""
+        its offset spread across it (a Latin hypercube: each takes one value in each of ``n`` equal slices
+        of its range, in random order; a situation that is not feasible is redrawn in its own slices,
+        the whole set if one of them finds none), the rest uniform; in ``n_missing`` of them (the last
+        ones) one dust area is absent (alternately dust 1, dust 2)."""
         rng = self.rng
-        for _ in range(1000):
-            u = (np.stack([rng.permutation(n) for _ in range(3)], -1) + rng.uniform(0, 1, (n, 3))) * 2 / n - 1
-            sits = [self._draw(rng, DEMO_RANGE, u[i, 0] * DEMO_RANGE["phi"], u[i, 1] * DEMO_RANGE["psi"],
-                               u[i, 2] * DEMO_RANGE["rho"]) for i in range(n)]
-            for i in range(n_missing):
-                sits[n - 1 - i] = sits[n - 1 - i].without(i % 2)
-            if all(situation_error(s, self.scene.reach, path_reach=PATH_REACH) is None for s in sits):
-                break
-        else:  # pragma: no cover
-            raise ValueError(f"n: could not place {n} feasible demonstration situations")
-        return sits
+        keys = ("phi", "psi", "rho")
+        for _ in range(100):
+            cells = np.stack([rng.permutation(n) for _ in keys], -1)
+            sits = []
+            for i in range(n):
+                for _ in range(200):
+                    u = (cells[i] + rng.uniform(0, 1, len(keys))) * 2 / n - 1
+                    sit = self._draw(rng, DEMO_RANGE, *(u[k] * DEMO_RANGE[key] for k, key in enumerate(keys)))
+                    if i >= n - n_missing:
+                        sit = sit.without((n - 1 - i) % 2)
+                    if situation_error(sit, self.scene.reach, path_reach=PATH_REACH) is None:
+                        sits.append(sit)
+                        break
+                else:
+                    break
+            if len(sits) == n:
+                return sits
+        raise ValueError(f"n: could not place {n} feasible demonstration situations")  # pragma: no cover
 
     def sample_new(self, demos: Sequence[Situation], n: int, region: str) -> List[Situation]:
         """``n`` new situations: ``region`` "interpolation" (layouts drawn in the demonstration region,
         kept when the pan and every dust area lie inside the convex hull of the positions that object
         was demonstrated at) or "extrapolation" (layouts drawn in ``EXTRAP_RANGE``, kept when every dust
-        area lies outside the convex hull of its demonstrated positions); reachable, not overlapping."""
+        area lies outside the convex hull of its demonstrated positions and every object's yaw within
+        ``YAW_EXTRA`` rad of the yaws it was demonstrated with); reachable, not overlapping."""
         from scipy.spatial import Delaunay
         if region not in ("interpolation", "extrapolation"):
             raise ValueError(f"region: expected 'interpolation' or 'extrapolation', got {region!r}")
         rng = self.rng
         hulls = [Delaunay(np.array([d.pan[:2] for d in demos]))]
         hulls += [Delaunay(np.array([d.dust[j, :2] for d in demos if d.observed[2 + j]])) for j in range(2)]
+        yaws = [np.array([d.pan[2] for d in demos])] + [np.array([d.dust[j, 2] for d in demos if d.observed[2 + j]])
+                                                        for j in range(2)]
         out: List[Situation] = []
         for _ in range(100000):
             if len(out) == n:
@@ -462,7 +481,9 @@ class SweepingTask:
             sit = self._draw(rng, DEMO_RANGE if region == "interpolation" else EXTRAP_RANGE)
             pts = [sit.pan[:2], sit.dust[0, :2], sit.dust[1, :2]]
             ins = [h.find_simplex(p[None])[0] >= 0 for h, p in zip(hulls, pts)]
-            ok = all(ins) if region == "interpolation" else not (ins[1] or ins[2])
+            ys = [sit.pan[2], sit.dust[0, 2], sit.dust[1, 2]]
+            ok = all(ins) if region == "interpolation" else not (ins[1] or ins[2]) and all(
+                y.min() - YAW_EXTRA <= v <= y.max() + YAW_EXTRA for y, v in zip(yaws, ys))
             if ok and situation_error(sit, self.scene.reach, path_reach=PATH_REACH) is None:
                 out.append(sit)
         if len(out) < n:  # pragma: no cover
@@ -491,7 +512,8 @@ class SweepingTask:
                 if grains and self.n_grains:
                     self.grain_ids[j] = sc.add_loose_bodies(
                         f"dust{j + 1}", self.n_grains, rng, size=GRAIN_SIZE, thickness=GRAIN_THICKNESS, mass=GRAIN_MASS,
-                        friction=GRAIN_FRICTION, shape="flat", color=(0.12, 0.12, 0.12, 1.0), maximal=True)
+                        friction=GRAIN_FRICTION, shape="flat", color=(0.12, 0.12, 0.12, 1.0), maximal=True,
+                        fill=GRAIN_FILL)
 
     def grains(self) -> Tuple[np.ndarray, np.ndarray]:
         """World positions (G, 3) of the grains of the built scene as PyBullet holds them, and the area
