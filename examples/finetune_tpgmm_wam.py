@@ -110,7 +110,7 @@ def run(out="finetune_tpgmm_wam_out", quick=False, seed=0, radius=0.04, steps=No
 
 def _run(out, quick, seed, radius, steps, plot):
     from torch_tpgmm.experiments.sweeping import K_ROT, KP_RANGE, _stack_frames, fit_model, record_demonstrations
-    from torch_tpgmm.robot_skills import finetune_parameters
+    from torch_tpgmm.robot.skills import finetune_parameters
     from torch_tpgmm.tasks.execute import reproduce
     from torch_tpgmm.tasks.sweeping import HEAD_WIDTH, SweepingTask, physical_success
 

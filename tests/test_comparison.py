@@ -1,16 +1,13 @@
 """The Fig. 3.6 comparison harness (torch_tpgmm.experiments.comparison)."""
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
+from torch_tpgmm.datasets import load_pbdlib
 from torch_tpgmm.experiments import comparison as C
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from conftest import find_fixtures_dir  # noqa: E402
-from test_baselines_multistream import _demos  # noqa: E402
+from helpers import find_fixtures_dir, two_frame_demos
 
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -25,7 +22,7 @@ def _methods(K=3):
 
 
 def test_harness_on_synthetic_demos_without_fixtures():
-    X, frames, lengths, t = _demos(M=4, T=40)
+    X, frames, lengths, t = two_frame_demos(M=4, T=40)
     demos = list(X.split(lengths))
     start = torch.tensor([0, 40, 80, 120])
     A, b = frames.A[start], frames.b[start]
@@ -45,7 +42,7 @@ def test_harness_on_synthetic_demos_without_fixtures():
 
 def test_task_reference_and_interpolation_split():
     folder = _fixtures()
-    data = C.load_pbdlib("Data02", folder)
+    data = load_pbdlib("Data02", folder)
     assert len(data["demos"]) == 4 and data["A"].shape == (4, 2, 3, 3)
     ref = C.TaskReference.from_demos(data["demos"], data["A"], data["b"], [1, 2])
     # frame 1 (the start) dominates at the beginning, frame 2 (the target) at the end
@@ -70,7 +67,7 @@ def test_task_reference_and_interpolation_split():
 
 def test_harness_on_data02_fast():
     folder = _fixtures()
-    methods = _methods(3)
+    methods = C.default_methods(3, include_gpr_marginal_likelihood=True)
     res = C.run_data02(folder, n_components=3, n_timing=1, methods=methods)
     print("\n" + res.table())
     rows = {r["method"]: r for r in res.rows}
@@ -85,11 +82,14 @@ def test_harness_on_data02_fast():
     assert rows["multi-streams GMR"]["score_extrap"] < rows["standard PGMM"]["score_extrap"]
     if "TP-GMM" in rows:
         assert rows["TP-GMM"]["score_extrap"] < rows["standard PGMM"]["score_extrap"]
-        assert rows["TP-GMM"]["score_extrap"] < rows["GPR + GMM database"]["score_extrap"]
+        # against the GPR database with marginal-likelihood hyper-parameters (the check as it was);
+        # with the thesis's extrapolation-chosen (leave-one-out) hyper-parameters the database
+        # extrapolates Data02 about as well as TP-GMM (measured: 0.261 vs 0.266, docs/pizza.md)
+        assert rows["TP-GMM"]["score_extrap"] < rows["GPR + GMM database (marginal likelihood)"]["score_extrap"]
 
 
 def test_bad_input():
-    X, frames, lengths, t = _demos(M=2, T=20)
+    X, frames, lengths, t = two_frame_demos(M=2, T=20)
     demos = list(X.split(lengths))
     with pytest.raises(ValueError, match="demos"):
         C.compare(demos[:1], frames.A[:1], frames.b[:1])
@@ -120,7 +120,7 @@ class _FakeDMP:
 
 
 def test_rollout_adapter_for_dmp_baselines():
-    X, frames, lengths, t = _demos(M=3, T=25)
+    X, frames, lengths, t = two_frame_demos(M=3, T=25)
     demos = list(X.split(lengths))
     start = torch.tensor([0, 25, 50])
     methods = {"fake DMP": lambda P, D: C._RolloutAdapter(_FakeDMP, P, D, 0.04, {})}
@@ -132,7 +132,7 @@ def test_rollout_adapter_for_dmp_baselines():
 
 def test_harness_with_the_dmp_baselines_when_present():
     folder = _fixtures()
-    data = C.load_pbdlib("Data02", folder)
+    data = load_pbdlib("Data02", folder)
     t = data["demos"][0][:, 0]
     methods = {k: v for k, v in C.default_methods(3, include_dmp=True, dt=float(t[1] - t[0])).items() if "DMP" in k}
     A, b = data["new"]["taskParams2"]
@@ -141,3 +141,17 @@ def test_harness_with_the_dmp_baselines_when_present():
     for r in res.rows:
         assert not r["errors"], (r["method"], r["errors"][:2])
         assert r["rms_train"] < 0.1 and math.isnan(r["loglik_train"]) and math.isfinite(r["score_interp"])
+
+
+def test_default_methods_are_the_thesis_four():
+    """The names of Fig. 3.6's four methods; the GPR database chooses its GP for extrapolation
+    (leave-one-out), the marginal-likelihood variant only on request."""
+    from torch_tpgmm.baselines import GPRTrajectoryDatabase
+
+    m = C.default_methods(3)
+    assert tuple(m) == C.THESIS_METHODS
+    gpr = m["GPR + GMM database"](2, 3)
+    assert isinstance(gpr, GPRTrajectoryDatabase) and gpr.hyperparameters == "leave_one_out"
+    extra = C.default_methods(3, include_gpr_marginal_likelihood=True)
+    assert extra["GPR + GMM database (marginal likelihood)"](2, 3).hyperparameters == "marginal_likelihood"
+    assert tuple(extra)[:4] == C.THESIS_METHODS

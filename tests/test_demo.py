@@ -77,7 +77,10 @@ def test_demo_cli_is_dust_sweeping(tmp_path):
         assert (out / name).stat().st_size > 5_000, name
     from PIL import Image
     with Image.open(out / "sweeping.webp") as im:
-        assert im.n_frames >= 10 and im.info.get("duration", 1000) <= 100 and im.size[0] >= 480
+        assert im.n_frames >= 10 and im.size[0] >= 480
+        im.seek(1)                                   # Pillow reads a WebP frame's duration when it loads it
+        im.load()
+        assert im.info["duration"] <= 100            # >= 10 frames/s
 
 
 def test_demo_cli_reaching_task_writes_figures_and_metrics(tmp_path):

@@ -34,11 +34,13 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .. import gaussian as G
+from ..core import gaussian as G
 from .hmm import HMM, TOPOLOGIES, _backward, _forward, _pad_sequences
-from .._em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
-from .._validation import as_tensor, check_data, check_int as _check_int, check_x_in, keyword_only
+from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE, check_em_options, fit_em, record_fit
+from ..core.validation import as_tensor, check_data, check_int as _check_int, check_x_in, check_lengths
 from .pgmm import PGMM, _Features, check_frames, task_parameter_vector
+from ..mixtures.gmr import COVARIANCE_TYPES, combine, conditional_mixture
+from ..mixtures import initialisation as initialisers
 
 __all__ = ["ParametricHMM", "e_step", "transition_m_step", "forward_gmr", "floored"]
 
@@ -82,11 +84,10 @@ def forward_gmr(log_init: Tensor, log_trans: Tensor, means: Tensor, covariances:
     covariance (T, Do, Do) [, h (T, K)]. The weights ``h_t`` are the normalised forward
     variable of the input marginals (2.32)-(2.33), computed by the library's forward
     recursion (:func:`~torch_tpgmm.baselines.hmm._forward`); per state the Gaussian
-    conditional (2.30) and :func:`torch_tpgmm.gmr.combine`. Forbidden transitions are
+    conditional (2.30) and :func:`torch_tpgmm.mixtures.gmr.combine`. Forbidden transitions are
     floored at a very negative finite value (same weights, finite gradients), as
     :meth:`HMM.forward_weights` does.
     """
-    from ..gmr import COVARIANCE_TYPES, combine, conditional_mixture
 
     if covariance_type not in COVARIANCE_TYPES:
         raise ValueError(f"covariance_type: expected one of {COVARIANCE_TYPES}, got {covariance_type!r}")
@@ -233,8 +234,6 @@ class ParametricHMM(_ResizingStateDict, PGMM):
             log_init = torch.logsumexp(log_g0, 0) - math.log(log_g0.shape[0])
         return log_w, Z, L, log_init, log_trans
 
-    @keyword_only(2, ("lengths", "init", "max_iter", "tol", "reg_covar", "seed", "n_init", "n_iter_no_change",
-                      "progress"))
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, init: str = "kbins",
             max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6, seed: int | None = None,
             n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, progress: bool = False) -> "ParametricHMM":
@@ -243,13 +242,12 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         init: ``"kbins"`` (state i <- time slice i of each demonstration), ``"kmeans"``,
         ``"random"``: initial responsibilities for one PGMM M-step; transitions then start
         at stay probability ``1 - K / T_mean`` (in [0.5, 0.99]) within the topology, as
-        :meth:`HMM.fit`. The loop is the EM driver's (:mod:`torch_tpgmm._em`): stopping,
+        :meth:`HMM.fit`. The loop is the EM driver's (:mod:`torch_tpgmm.mixtures.em`): stopping,
         best iterate, ``n_init`` and the recorded attributes (``log_likelihood_history_``:
         (n_iter_ + 1,) tensor, the mean log-likelihood per datapoint of the initial
         parameters and after each iteration; ``n_iter_``, ``converged_``,
         ``best_log_likelihood_``). Returns ``self``.
         """
-        from .. import init as initialisers
 
         if torch.is_tensor(X) and X.is_floating_point() and (X.dtype != self.dtype or X.device != self.scale_tril.device):
             self.to(dtype=X.dtype, device=X.device)
@@ -261,7 +259,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
             raise ValueError(f"init: expected one of {initialisers.INITS}, got {init!r}")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
         Q = task_parameter_vector(A, b).to(X.dtype).expand(N, -1)
-        lens = initialisers.check_lengths(lengths, N)
+        lens = check_lengths(lengths, N)
         fk = dict(dtype=X.dtype, device=X.device)
         with torch.no_grad():
             self._feat = _Features(Q.shape[-1], **fk).fit(Q, self.features)
@@ -297,7 +295,6 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         return self._mark_fitted()
 
     # ------------------------------------------------------------------ likelihood
-    @keyword_only(2, ("lengths",))
     def log_likelihood(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """``log P(X_m | lambda, phi)`` of every sequence (2.3)-(2.4) under (2.36): -> (M,).
 
@@ -311,7 +308,6 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         la = _forward(floored(self.log_init), floored(self.log_transitions), self._emission(Xp, Omp), mask)
         return torch.logsumexp(la[:, -1], -1)
 
-    @keyword_only(2, ("lengths",))
     def score(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Mean log-likelihood per datapoint (0-dim tensor)."""
         return self.log_likelihood(X, frames, lengths=lengths).sum() / X.shape[0]
@@ -321,7 +317,6 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         raise NotImplementedError("ParametricHMM.log_prob: the likelihood is per sequence; use log_likelihood")
 
     # ------------------------------------------------------------------ the reverse problem
-    @keyword_only(1, ("lengths", "max_iter", "tol"))
     def estimate_task_parameters(self, X: Tensor, *, lengths: Sequence[int] | None = None, max_iter: int = 100,
                                  tol: float = 1e-10):
         """Maximum-likelihood task parameters of observed movements (EM over ``phi``).

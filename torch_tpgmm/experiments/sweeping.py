@@ -37,12 +37,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..frames import Frames
+from ..mixtures.frames import Frames
 from ..tasks.execute import reproduce
 from ..tasks.render import Camera, save_strip, save_video
 from ..tasks.sweeping import (DEMO_MIN_FRACTION, FRAME_NAMES, PAN_INNER, PAN_RIM, SUCCESS_FRACTION, TABLE_Z, Situation,
                               SweepingTask, collected_fractions, physical_success, visit_test)
-from ..tpgmm import TPGMM
+from ..mixtures.tpgmm import TPGMM
 
 __all__ = ["run", "main", "KINDS", "record_demonstrations", "fit_model", "reproduction_cases", "case_frames",
            "run_case", "default_workers", "KP_RANGE", "K_ROT"]

@@ -45,7 +45,7 @@ from typing import List, Sequence, Tuple
 import numpy as np
 import torch
 
-from ..frames import Frames
+from ..mixtures.frames import Frames
 from .execute import Reproduction, reproduce
 from .render import Camera, snapshot
 from .scene import Scene
@@ -332,7 +332,6 @@ class PizzaDemo:
 
 def task_data(demos: Sequence[PizzaDemo], dtype=torch.float64):
     """Stack demonstrations for the models: X (N, 4), Frames (N, 2) per datapoint, lengths."""
-    from ..frames import Frames
 
     X = torch.cat([d.data for d in demos]).to(dtype)
     A = torch.cat([d.A.to(dtype).expand(len(d.t), 2, 4, 4) for d in demos])
@@ -484,7 +483,7 @@ class PizzaScene:
         attractor and its precision-derived stiffness (3.14)-(3.15) at every 1 kHz control step,
         task-space impedance, the pin horizontal with its yaw along the dough's major axis.
 
-        model: a :class:`~torch_tpgmm.tpgmm.TPGMM` on ``[t, x1, x2, x3]`` (TP-GMR (3.8)-(3.9) per
+        model: a :class:`~torch_tpgmm.mixtures.tpgmm.TPGMM` on ``[t, x1, x2, x3]`` (TP-GMR (3.8)-(3.9) per
         step), or a regressed trajectory ``(mean (T, 3), cov (T, 3, 3) | None)`` sampled every
         ``SAMPLE_DT`` s (any method's output; linearly interpolated to the control rate; without a
         covariance the stiffness is constant). frames: ``Frames`` of the current situation (default

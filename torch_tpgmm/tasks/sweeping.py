@@ -38,8 +38,8 @@ from typing import List, Sequence, Tuple
 import numpy as np
 import torch
 
-from ..frames import Frames
-from ..sim import RobotSim
+from ..mixtures.frames import Frames
+from ..sim.harness import RobotSim
 from .scene import Scene, rect_reach, rot_z, yaw_of
 from .teacher import Recording, minimum_jerk, record_kinesthetic, smooth_noise, start_posture, vary_timing
 
