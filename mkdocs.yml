@@ -44,6 +44,7 @@ nav:
       - Frames beyond the thesis: frames_beyond_the_thesis.md
       - Developing: DEVELOPING.md
   - Reports:
+      - Dust sweeping, the main job (4.2): sweeping.md
       - Pizza dough (Fig. 3.6): pizza.md
       - The humanoid's skills: humanoid.md
       - Data02 comparison: data02.md

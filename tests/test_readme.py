@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 BLOCKS = re.findall(r"```python\n(.*?)```", README, re.S)
 #: docs pages linked from the README that land with another branch (the main job's report)
-PAGES_WRITTEN_ELSEWHERE = {"docs/sweeping.md"}
+PAGES_WRITTEN_ELSEWHERE: set[str] = set()
 
 
 def _expected_prints(block: str) -> list[str]:

@@ -6,7 +6,8 @@
 1. 6 kinesthetic demonstrations (2 with one dust area absent) by the scripted teacher, each checked
    by the dust-in-pan test (:func:`~torch_tpgmm.tasks.sweeping.collected_fractions`): one that
    brings less than ``DEMO_MIN_FRACTION`` of any present area's grains into the pan is not kept and
-   redone (``demonstrations_redone``); recorded through FK at 100 Hz;
+   redone (``demonstrations_redone``), a situation where every attempt fails is replaced
+   (``demonstration_situations_replaced``); recorded through FK at 100 Hz;
 2. TP-GMM with P = 4 frames (robot, pan, dust 1, dust 2), D = 4 + time, K = 6 (EM with the thesis's
    E-step, k-bins initialisation);
 3. reproductions executed in PyBullet at 1 kHz (TP-GMR attractor + precision-derived stiffness,
@@ -28,6 +29,7 @@ so the cases run in ``--workers`` processes give the same numbers as a serial ru
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import sys
@@ -52,7 +54,12 @@ KINDS = ("same_all_frames", "same_one_missing", "new_all_frames", "new_one_missi
 REC_EVERY = 10                   # 1 kHz control steps per 100 Hz sample in reproductions.npz
 N_NEW, N_NEW_QUICK = 20, 2       # new situations per run (half interpolation, half extrapolation)
 N_BOTH, N_BOTH_QUICK = 10, 1     # new situations without dust (both areas absent)
-MAX_DEMO_ATTEMPTS = 6            # teacher attempts per demonstration situation
+MAX_DEMO_ATTEMPTS = 4            # teacher attempts per demonstration situation
+# ... after which the situation is replaced by another one of the demonstration region (at most this many
+# times per demonstration): in some layouts of the region the scripted teacher's sweep from dust 1 sheds
+# 10-30 % of the pile in every attempt (dust 1's major axis turned ~15-18 degrees from the heading to dust 2
+# and the line turning the other way at dust 2, measured on seeds 0 and 1)
+MAX_DEMO_REPLACEMENTS = 4
 # stiffness range of the impedance (1/s^2, :func:`stiffness_from_covariance`): the controller shapes the
 # robot's apparent inertia, which is ~0.3 kg at the flange in its softest direction, so with the library's
 # (200, 1600) the 0.4-0.5 N of broom-table friction dragged the head 13-14 mm behind its attractor
@@ -94,7 +101,9 @@ def record_demo(job: dict) -> dict:
     a fresh scene (teacher generator ``[seed, 100 + index, attempt]``, grains ``[seed, 200 + index]``),
     until one brings at least ``DEMO_MIN_FRACTION`` of every present area's grains into the pan.
     job: seed, index, pan (3,), dust (2, 5), n_grains. Returns a dict: t (T,), x (T, 4), q (T, 7),
-    frames (A, b, mask) arrays read from PyBullet, collected (2,), attempts, rejected (list of (2,))."""
+    frames (A, b, mask) arrays read from PyBullet, collected (2,), attempts, rejected (list of (2,));
+    t, x, q and frames are None when no attempt passed (the situation is then replaced, see
+    :func:`record_demonstrations`)."""
     cpu0 = time.process_time()
     sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
     rejected = []
@@ -110,8 +119,8 @@ def record_demo(job: dict) -> dict:
             return dict(t=rec.t, x=rec.x, q=rec.q, frames=_frames_arrays(frames), collected=frac, attempts=attempt + 1,
                         rejected=rejected, cpu_s=time.process_time() - cpu0)
         rejected.append(frac)
-    raise RuntimeError(f"demonstration {job['index']}: the teacher collected less than {DEMO_MIN_FRACTION} of the dust "
-                       f"in {MAX_DEMO_ATTEMPTS} attempts ({[np.round(r, 2).tolist() for r in rejected]})")
+    return dict(t=None, x=None, q=None, frames=None, collected=rejected[-1], attempts=MAX_DEMO_ATTEMPTS,
+                rejected=rejected, cpu_s=time.process_time() - cpu0)
 
 
 def _model_from(params) -> TPGMM:
@@ -188,10 +197,34 @@ def record_demonstrations(task: SweepingTask, workers: int = 1):
     """Step 1: the teacher's ``task.n_demos`` situations (2 with one dust area absent, drawn from
     ``task.rng``) and their checked kinesthetic recordings (:func:`record_demo`). Returns (demos: list
     of Situation, recs: list of dicts with t (T_m,) and x (T_m, 4) at 100 Hz, frames, collected,
-    attempts, rejected)."""
+    attempts, rejected, situations_replaced). A situation in which ``MAX_DEMO_ATTEMPTS`` teacher attempts
+    all fail the dust-in-pan test is replaced by another one of the demonstration region with the same
+    observed frames (:meth:`SweepingTask.redraw_demonstration`), at most ``MAX_DEMO_REPLACEMENTS`` times;
+    RuntimeError if that is not enough."""
     demos = task.sample_demonstrations(task.n_demos, n_missing=2)
     jobs = [dict(seed=task.seed, index=i, pan=s.pan, dust=s.dust, n_grains=task.n_grains) for i, s in enumerate(demos)]
-    return demos, _pool_map(record_demo, jobs, workers)
+    recs = _pool_map(record_demo, jobs, workers)
+    for r in recs:
+        r["situations_replaced"] = 0
+    for round_ in range(1, MAX_DEMO_REPLACEMENTS + 1):
+        failed = [i for i, r in enumerate(recs) if r["x"] is None]
+        if not failed:
+            break
+        for i in failed:                              # drawn in order from task.rng: the same with any workers
+            demos[i] = task.redraw_demonstration(demos, i)
+        # new teacher and grain generators for a replacement (index offset by the round)
+        jobs = [dict(seed=task.seed, index=i + 1000 * round_, pan=demos[i].pan, dust=demos[i].dust,
+                     n_grains=task.n_grains) for i in failed]
+        for i, r in zip(failed, _pool_map(record_demo, jobs, workers)):
+            r["attempts"] += recs[i]["attempts"]
+            r["rejected"] = recs[i]["rejected"] + r["rejected"]
+            r["situations_replaced"] = recs[i]["situations_replaced"] + 1
+            recs[i] = r
+    bad = [i for i, r in enumerate(recs) if r["x"] is None]
+    if bad:
+        raise RuntimeError(f"demonstrations {bad}: the teacher collected less than {DEMO_MIN_FRACTION} of the dust in "
+                           f"{MAX_DEMO_ATTEMPTS} attempts in each of {MAX_DEMO_REPLACEMENTS + 1} situations")
+    return demos, recs
 
 
 def _stack_frames(frames_list, lengths=None) -> Frames:
@@ -262,7 +295,9 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     demos, recs = record_demonstrations(task, workers)
     timings["recording_s"] = time.perf_counter() - t0
     redone = int(sum(r["attempts"] - 1 for r in recs))
-    say(f"recorded {len(recs)} demonstrations in {timings['recording_s']:.1f} s ({redone} redone)", flush=True)
+    replaced = int(sum(r["situations_replaced"] for r in recs))
+    say(f"recorded {len(recs)} demonstrations in {timings['recording_s']:.1f} s ({redone} redone, {replaced} "
+        f"situations replaced)", flush=True)
 
     # 2. model -------------------------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -324,6 +359,8 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     vid = results[video_case]["out"]
     if render and vid["images"]:
         save_video(vid["images"], out / "sweeping.webp", fps=VIDEO_FPS)
+        if importlib.util.find_spec("imageio_ffmpeg") is not None:       # the optional extra [video]
+            save_video(vid["images"], out / "sweeping.mp4", fps=VIDEO_FPS)
         picks = np.linspace(0, len(vid["images"]) - 1, 6).round().astype(int)
         save_strip([vid["images"][i] for i in picks], out / "snapshots.png", [vid["image_times"][i] for i in picks],
                    title=f"Reproduction {video_case} (new situation, {cases[video_case][2]}, all frames): the grains "
@@ -388,6 +425,7 @@ def _metrics(task, model, recs, results, redone) -> dict:
         "success_fraction": SUCCESS_FRACTION,
         "demonstrations_dust_collected": [float(np.nanmin(r["collected"])) for r in recs],
         "demonstrations_redone": redone,
+        "demonstration_situations_replaced": int(sum(r["situations_replaced"] for r in recs)),
         "demonstration_min_fraction": DEMO_MIN_FRACTION,
         "visit_rate": visit,
         "pan_inner_size_m": [float(PAN_INNER[0]), float(PAN_INNER[1])],
@@ -574,7 +612,7 @@ def _reproduction_grid(path, results, title, cols=5, importance=False):
             if i == 0:
                 ai.legend(fontsize=6, ncol=2)
     fig.legend(handles=_legend_handles(), loc="center right", fontsize=7, frameon=False)
-    fig.suptitle(title, fontsize=10)
+    fig.suptitle(title, fontsize=10, y=1 - 0.1 / H, va="top")     # above the panels' two-line titles
     fig.savefig(path, dpi=80)
     plt.close(fig)
 

@@ -81,8 +81,10 @@ H_UP = 0.04                       # approach / lift height of the head above the
 PRESS = 0.005                     # the teacher's hand holds the head this far below the table top (~4 N)
 SWEEP_MARGIN = 0.02               # a sweep starts / ends this far beyond the area's minor half-axis
 # ... except dust 1's: the broom lands this far behind it (in extrapolated situations the attractor came
-# down 2-4 cm late, on the area, and left the grains behind it, with 2 cm: measured, seed 0)
-LAND_MARGIN = 0.05
+# down 2-4 cm late, on the area, and left the grains behind it, with 2 cm: measured, seed 0; with 5 cm in the
+# wider layouts below 3-5 of 10 extrapolations still left 20-100 % of dust 1 behind, with 7 cm 0-1 of 10,
+# seeds 0-1)
+LAND_MARGIN = 0.07
 PAST_LIP = 0.03                   # the head's centre this far past the pan's lip: the pile is over it
 STOP_PAST_LIP = 0.08              # ... and stops this far past it, then lifts (as one sweeps into a pan: just in)
 # the layout (SweepingTask.layout): the unrotated line x = LINE_X, sweep along +y; positions along it
@@ -90,9 +92,13 @@ LINE_X = 0.57
 ALONG = {"dust1": -0.30, "dust2": -0.05, "pan": 0.22}
 # demonstration region (+-): the layout's rotation about the base axis ``phi`` and about dust 2's nominal
 # position ``psi`` (rad: dust 1 and the pan move across the line in opposite directions), the line's
-# offset ``rho`` (m), per object: along the line, across it (m), yaw (rad)
-DEMO_RANGE = dict(phi=0.25, psi=0.38, rho=0.10, along=0.04, across=0.025, yaw=0.16)
-EXTRAP_RANGE = dict(phi=0.36, psi=0.46, rho=0.13, along=0.05, across=0.03, yaw=0.2)
+# offset ``rho`` (m), per object: along the line, across it (m; one half-range for all three objects or one
+# each: dust 1, dust 2, pan), yaw (rad). Wide enough that the frames matter: with rho 0.10, across 0.025 and
+# the pan +-0.04 along the line the robot-frame-only sweep (the mean movement) collected the dust in 8 of 20
+# new situations (7 of 10 interpolations, seed 0): a long sweep along the line tolerates objects moved along
+# it, so the pan moves +-8 cm along the line and the line +-15 cm across; 3 of 20 then (seed 0)
+DEMO_RANGE = dict(phi=0.25, psi=0.38, rho=0.15, along=(0.04, 0.04, 0.08), across=0.035, yaw=0.16)
+EXTRAP_RANGE = dict(phi=0.32, psi=0.44, rho=0.17, along=(0.045, 0.045, 0.10), across=0.04, yaw=0.2)
 # an extrapolated situation extrapolates positions; every object's yaw stays within YAW_EXTRA rad of the yaws
 # it was demonstrated with ("moderate yaws"): with yaws 0.5 rad beyond them the hold -> approach switch of the
 # TP-GMR attractor jumped at 5 m/s and the arm stopped on its joint-speed limit (measured, seed 0)
@@ -427,7 +433,7 @@ class SweepingTask:
         return Situation(np.r_[pts[2], phi + psi + yaw[2]], dust)
 
     def _draw(self, rng, rng_range, phi=None, psi=None, rho=None) -> Situation:
-        g = lambda s, n=3: rng.uniform(-s, s, n)
+        g = lambda s, n=3: rng.uniform(-np.asarray(s, dtype=np.float64), s, n)   # s: one half-range or one per object
         phi = rng.uniform(-rng_range["phi"], rng_range["phi"]) if phi is None else phi
         psi = rng.uniform(-rng_range["psi"], rng_range["psi"]) if psi is None else psi
         rho = rng.uniform(-rng_range["rho"], rng_range["rho"]) if rho is None else rho
@@ -459,6 +465,21 @@ class SweepingTask:
             if len(sits) == n:
                 return sits
         raise ValueError(f"n: could not place {n} feasible demonstration situations")  # pragma: no cover
+
+    def redraw_demonstration(self, demos: Sequence[Situation], i: int) -> Situation:
+        """A replacement for ``demos[i]`` (a situation the teacher could not sweep): a feasible layout
+        drawn uniformly in the demonstration region (``DEMO_RANGE``) from ``self.rng``, with the dust
+        areas that are absent in ``demos[i]`` absent."""
+        if not 0 <= i < len(demos):
+            raise ValueError(f"i: expected 0 <= i < {len(demos)}, got {i}")
+        for _ in range(1000):
+            sit = self._draw(self.rng, DEMO_RANGE)
+            for j in range(2):
+                if not demos[i].observed[2 + j]:
+                    sit = sit.without(j)
+            if situation_error(sit, self.scene.reach, path_reach=PATH_REACH) is None:
+                return sit
+        raise ValueError("demos: no feasible replacement situation found")  # pragma: no cover
 
     def sample_new(self, demos: Sequence[Situation], n: int, region: str) -> List[Situation]:
         """``n`` new situations: ``region`` "interpolation" (layouts drawn in the demonstration region,
