@@ -5,7 +5,8 @@ import torch
 
 import torch_tpgmm as tg
 from torch_tpgmm.tasks import reproduce
-from torch_tpgmm.tasks.sweeping import (DURATIONS, FRAME_NAMES, LAND_MARGIN, PAN_INNER, PAN_RIM, PRESS, SWEEP_MARGIN,
+from torch_tpgmm.tasks.sweeping import (DURATIONS, FRAME_NAMES, LAND_MARGIN, PAN_INNER, PAN_RIM, PATH_REACH, PRESS,
+                                        SWEEP_MARGIN,
                                         TABLE_Z, Situation, SweepingTask, collected_fractions, dust_in_pan,
                                         frames_from_scene, physical_success, situation_error, sweep_direction,
                                         visit_test)
@@ -117,6 +118,13 @@ def test_sampler_regions_and_reachability(task):
         if s.observed.all():
             assert (s.dust[1, :2] - s.dust[0, :2]) @ sweep_direction(s.dust[0, 2]) > 0.15
             assert (s.pan[:2] - s.dust[1, :2]) @ sweep_direction(s.dust[1, 2]) > 0.15
+    # a demonstration the teacher cannot sweep is replaced by a feasible one with the same absent areas
+    for i in (0, 5):
+        r = task.redraw_demonstration(demos, i)
+        np.testing.assert_array_equal(r.observed, demos[i].observed)
+        assert situation_error(r, task.scene.reach, path_reach=PATH_REACH) is None
+    with pytest.raises(ValueError, match="i:"):
+        task.redraw_demonstration(demos, 6)
 
 
 def test_teacher_waypoints_sweep_along_the_line(task):
@@ -137,7 +145,8 @@ def test_teacher_waypoints_sweep_along_the_line(task):
     W1 = task.waypoints(sit.without(1), np.random.default_rng(0), vary=False)  # dust 2 absent: the same line
     assert np.all(W1[3:9, 2] == -PRESS)
     d = W1[8, :2] - W1[4, :2]
-    assert abs(np.cross(d / np.linalg.norm(d), (W1[5, :2] - W1[4, :2]) / np.linalg.norm(W1[5, :2] - W1[4, :2]))) < 0.1
+    e = W1[5, :2] - W1[4, :2]
+    assert abs(d[0] * e[1] - d[1] * e[0]) / (np.linalg.norm(d) * np.linalg.norm(e)) < 0.1    # sin of the angle
 
 
 def test_scripted_sweep_collects_a_pile_and_leaves_other_grains_alone(task):
@@ -226,3 +235,31 @@ def test_a_case_in_a_worker_process_equals_the_serial_run():
     np.testing.assert_array_equal(serial["x"], worker["x"])
     np.testing.assert_array_equal(serial["grains_end"], worker["grains_end"])
     assert not np.array_equal(serial["grains_start"], serial["grains_end"])   # the broom moved some grains
+
+
+def test_a_situation_the_teacher_cannot_sweep_is_replaced(monkeypatch):
+    """record_demonstrations keeps 6 demonstrations: a situation whose every teacher attempt fails the
+    dust-in-pan test is replaced by another of the same observed frames, and the replacement is counted."""
+    import torch_tpgmm.experiments.sweeping as ex
+    calls = []
+
+    def fake_record(job):                       # the teacher fails in demonstration 2's first situation only
+        calls.append(job["index"])
+        ok = job["index"] != 2
+        return dict(t=np.zeros(1) if ok else None, x=np.zeros((1, 4)) if ok else None, q=None, frames=None,
+                    collected=np.array([1.0 if ok else 0.5, 1.0]), attempts=1 if ok else ex.MAX_DEMO_ATTEMPTS,
+                    rejected=[] if ok else [np.array([0.5, 1.0])] * ex.MAX_DEMO_ATTEMPTS, cpu_s=0.0)
+
+    monkeypatch.setattr(ex, "record_demo", fake_record)
+    task = SweepingTask(seed=4, n_grains=0)
+    try:
+        first = task.sample_demonstrations(6, 2)
+        task.rng = np.random.default_rng(4)      # the same draws again inside record_demonstrations
+        demos, recs = ex.record_demonstrations(task, workers=1)
+    finally:
+        task.scene.close()
+    assert calls == [0, 1, 2, 3, 4, 5, 1002]
+    assert [r["situations_replaced"] for r in recs] == [0, 0, 1, 0, 0, 0]
+    assert recs[2]["attempts"] == ex.MAX_DEMO_ATTEMPTS + 1 and len(recs[2]["rejected"]) == ex.MAX_DEMO_ATTEMPTS
+    assert not np.allclose(demos[2].pan, first[2].pan) and np.allclose(demos[1].pan, first[1].pan)
+    np.testing.assert_array_equal(demos[2].observed, first[2].observed)
