@@ -7,10 +7,12 @@ Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on
    dust 1, dust 2 read back from PyBullet; TP-GMM with P = 4, D = 4 + time (``[t, x1, x2, x3,
    yaw]``), K = 6 fitted by EM: the main job's own steps (``experiments.sweeping.record_demonstrations``,
    ``fit_model``);
-2. new constraint: a ball of radius ``--radius`` lies on the table half way between the broom's
-   start and dust area 1's sweep start, where the demonstrated broom comes down through the air
-   (the sweep itself, which carries the dust on the table from dust 1 to the pan, is not in its
-   way). The broom head is the segment of length
+2. new constraint: a ball of radius ``--radius`` hangs half way between the broom's start and
+   dust area 1's sweep start, at the height of the nominal approach there, where the demonstrated
+   broom comes down through the air (the sweep itself, which carries the dust on the table from
+   dust 1 to the pan, passes under it: the ball's bottom is above the table, and in the task's
+   layouts the approach often passes over dust 1, so a ball resting on the table there would sit on
+   the dust). The broom head is the segment of length
    ``HEAD_WIDTH`` through the tool point along the yaw direction; its clearance is the smallest
    signed distance of ``N_HEAD`` points of it to the ball. The task loss over a set of training
    situations (new situations, not the test ones) is
@@ -21,8 +23,8 @@ Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on
    skill close to them) and a worktop term
    ``W_TABLE * mean_s sum_t near_st relu(z_st - x3_st)^2``, ``z_st = min(table_z, x3 before
    fine-tuning)``, ``near_st``: the reproduction before fine-tuning within ``NEAR`` m of the
-   ball (beside a ball lying on the table, lowering the broom below the ball's centre also
-   raises its clearance, i.e. pressing it into the table). Adam on the TP-GMM's local means
+   ball (beside or under the ball, lowering the broom below the ball's centre also raises its
+   clearance, i.e. pressing it into the table). Adam on the TP-GMM's local means
    (P, K, D): gradients through the product of Gaussians (3.1)-(3.3)/(4.1)-(4.3) and GMR;
 3. validation in *new* situations (interpolation and extrapolation, none used in fine-tuning,
    all frames observed). A sampled candidate is a test situation only if the robot can execute
@@ -66,18 +68,18 @@ W_TABLE, NEAR = 10.0, 0.06   # worktop term: weight, and where it acts (referenc
 
 
 def obstacle_of(sit, radius, table_z=0.0, gap=0.005):
-    """Ball centre (3,) on the table half way between the broom's start and dust area 1's sweep start
-    (:func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`, the nominal plan: waypoints 0 and 2, in
-    the table plane); None if dust 1 is absent or the ball would come closer than ``gap`` to dust 1's
-    bounding circle."""
+    """Ball centre (3,) half way between the broom's start and dust area 1's sweep start
+    (:func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`, the nominal plan: waypoints 0 and 2),
+    at their mean height; None if dust 1 is absent or the ball's bottom would come closer than
+    ``gap`` to the table top ``table_z``."""
     from torch_tpgmm.tasks.sweeping import teacher_waypoints
     if not np.all(np.isfinite(sit.dust[0])):
         return None
     W = teacher_waypoints(sit)
-    centre = 0.5 * (W[0, :2] + W[2, :2])
-    if np.hypot(*(centre - sit.dust[0, :2])) < 0.5 * sit.dust[0, 3] + radius + gap:
+    centre = 0.5 * (W[0, :3] + W[2, :3])
+    if centre[2] - radius < table_z + gap:
         return None
-    return np.r_[centre, table_z + radius]
+    return centre
 
 
 def head_clearance(x, centre, radius, head_width):
@@ -171,8 +173,8 @@ def _run(out, quick, seed, radius, steps, plot):
         x = reproduce_model(model)
         lt = task_loss(x)
         keep = (((x - x_ref) * torch.tensor([1.0, 1.0, 1.0, 0.1], dtype=DT)) ** 2).sum(-1).mean()
-        # worktop: the clearance to a ball lying on the table also grows by lowering a broom that
-        # is beside it below the ball's centre, i.e. by pressing it into the table; near the ball
+        # worktop: the clearance to the ball also grows by lowering a broom that is beside or
+        # under it below the ball's centre, i.e. by pressing it into the table; near the ball
         # this term keeps the attractor's tool point above the worktop (or no lower than it was)
         return lt + W_KEEP * keep + W_TABLE * worktop(x) - W_LL * model.score(X_ll, fr_demo, lengths=len_ll), lt
 

@@ -158,14 +158,14 @@ def test_finetune_scripts(tmp_path, name, key, bound, ll_drop):
 
 
 def test_finetune_tpgmm_sweeping_obstacle(tmp_path):
-    """The dust-sweeping TP-GMM (P = 4, K = 6) fine-tuned around a ball between dust 2 and the pan;
+    """The dust-sweeping TP-GMM (P = 4, K = 6) fine-tuned around a ball on the broom's approach to dust 1;
     validated by the task's impedance execution in PyBullet in new situations."""
     m = _load_example("finetune_tpgmm_wam").run(out=tmp_path, quick=True)
     print({k: v for k, v in m.items() if not isinstance(v, (str, list, dict))})
     assert m["loss_reduction"] >= 0.9
     assert m["pybullet_min_clearance_before_m"] < 0                         # the ball is in the way
     assert min(m["pybullet_clearance_after_per_situation_m"]) > 0           # every new situation
-    # the task's success test (dust areas passed over in order, pan reached): fine-tuning keeps
+    # the task's success test (the dust in the pan, read from PyBullet): fine-tuning keeps
     # every success of the skill before it
     assert all(a for a, b in zip(m["success_after"], m["success_before"]) if b) and any(m["success_after"])
     assert m["demo_log_likelihood_drop"] < 1.0
