@@ -7,12 +7,12 @@ Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on
    dust 1, dust 2 read back from PyBullet; TP-GMM with P = 4, D = 4 + time (``[t, x1, x2, x3,
    yaw]``), K = 6 fitted by EM: the main job's own steps (``experiments.sweeping.record_demonstrations``,
    ``fit_model``);
-2. new constraint: a ball of radius ``--radius`` hangs half way between the broom's start and
-   dust area 1's sweep start, at the height of the nominal approach there, where the demonstrated
-   broom comes down through the air (the sweep itself, which carries the dust on the table from
-   dust 1 to the pan, passes under it: the ball's bottom is above the table, and in the task's
-   layouts the approach often passes over dust 1, so a ball resting on the table there would sit on
-   the dust). The broom head is the segment of length
+2. new constraint: a ball of radius ``--radius`` hangs over the middle of the broom's approach (half
+   way between its start and dust area 1's sweep start), its bottom ``INTRUSION`` m below the
+   nominal approach there, where the demonstrated broom comes down through the air: the broom has
+   to come down under it (the sweep itself, which carries the dust on the table from dust 1 to the
+   pan, passes under it; in the task's layouts the approach often passes over dust 1, so a ball
+   resting on the table there would sit on the dust). The broom head is the segment of length
    ``HEAD_WIDTH`` through the tool point along the yaw direction; its clearance is the smallest
    signed distance of ``N_HEAD`` points of it to the ball. The task loss over a set of training
    situations (new situations, not the test ones) is
@@ -64,19 +64,21 @@ N_HEAD = 9                 # points along the broom head for its clearance
 SUB = 4                    # fine-tuning time grid: every SUB-th 100 Hz sample (25 Hz, ~1 cm of broom travel)
 LL_SUB = 4                 # the likelihood term of the objective on every LL_SUB-th demonstration sample
 MARGIN, W_KEEP, W_LL, LR = 0.03, 1.0, 1e-3, 5e-3
+INTRUSION = 0.01           # the hanging ball's bottom this far below the nominal approach (m)
 W_TABLE, NEAR = 10.0, 0.06   # worktop term: weight, and where it acts (reference within NEAR m of the ball)
 
 
 def obstacle_of(sit, radius, table_z=0.0, gap=0.005):
-    """Ball centre (3,) half way between the broom's start and dust area 1's sweep start
-    (:func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`, the nominal plan: waypoints 0 and 2),
-    at their mean height; None if dust 1 is absent or the ball's bottom would come closer than
-    ``gap`` to the table top ``table_z``."""
+    """Ball centre (3,) over the point half way between the broom's start and dust area 1's sweep
+    start (:func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`, the nominal plan: waypoints 0 and
+    2), its bottom ``INTRUSION`` m below their mean height; None if dust 1 is absent or the ball's
+    bottom would come closer than ``gap`` to the table top ``table_z``."""
     from torch_tpgmm.tasks.sweeping import teacher_waypoints
     if not np.all(np.isfinite(sit.dust[0])):
         return None
     W = teacher_waypoints(sit)
     centre = 0.5 * (W[0, :3] + W[2, :3])
+    centre[2] += radius - INTRUSION
     if centre[2] - radius < table_z + gap:
         return None
     return centre
