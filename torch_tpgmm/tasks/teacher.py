@@ -184,7 +184,7 @@ def start_posture(scene: Scene, x, yaw: float, q_guess=None) -> np.ndarray:
 
 def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_stiffness: float = 3000.0,
                        wrist_stiffness: float = 40.0, wrist_inertia: float = 0.003, posture_stiffness: float = 2.0,
-                       joint_damping: float = 0.5) -> Recording:
+                       joint_damping: float = 0.5, manage_loose: bool = False) -> Recording:
     """Kinesthetic demonstration of a tool-point path, starting at rest at ``q0``.
 
     Per physics step: ``tau = g(q) - d qd + k_q (q0 - q)`` (gravity compensation, joint damping
@@ -217,6 +217,9 @@ def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_sti
         ``k_q``, the joint spring towards ``q0`` (N m/rad).
     joint_damping : float, default 0.5
         ``d``, the joint damping (N m s/rad).
+    manage_loose : bool, default False
+        Manage the scene's sleeping loose bodies every 10 physics steps
+        (:meth:`Scene.update_loose`), as in a reproduction.
 
     Returns
     -------
@@ -236,7 +239,7 @@ def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_sti
     if not np.all(np.isfinite(path)):
         raise ValueError("path: contains NaN or Inf")
     q0 = sim._check_q(q0, "q0")
-    sim.reset(q0)
+    scene.reset(q0)
     if path.shape[1] == 3:
         yaw0 = float(scene.tool_point(sim.robot.forward_kinematics(torch.as_tensor(q0)).numpy())[1])
         path = np.c_[path, np.full(len(path), yaw0)]
@@ -245,7 +248,10 @@ def record_kinesthetic(scene: Scene, path, q0, sample_dt: float = 0.01, hand_sti
     hd = 2.0 * np.sqrt(hand_stiffness)
     wd = 2.0 * np.sqrt(wrist_stiffness * wrist_inertia)
     qs, ks = [], []
+    manage = manage_loose and bool(scene._asleep)
     for k in range(len(path)):
+        if manage and k % 10 == 0:
+            scene.update_loose()
         q, qd = sim.state()
         if k % every == 0:
             qs.append(q)
