@@ -98,7 +98,7 @@ def default_methods(n_components: int = 3, tpgmm_options: dict | None = None, in
     n_components : int, default 3
         Number of components (states) of every method.
     tpgmm_options : dict, optional
-        Keyword arguments passed to :meth:`TPGMM.fit` of the TP-GMM methods.
+        Constructor hyperparameters of the TP-GMM methods (e.g. ``e_step``, ``max_iter``).
     include_dmp : bool, default False
         Add ``"parametric DMP"`` and ``"DMP-GPR"`` (those whose module is present).
     dt : float, optional

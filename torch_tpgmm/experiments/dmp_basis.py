@@ -118,7 +118,8 @@ def rms_errors(Y: torch.Tensor, dt: torch.Tensor, n_basis: Sequence[int], forcin
     progress : bool, default False
         Print the mean RMS and time of each (learner, N).
     **dmp_kwargs
-        Hyperparameters of :class:`DMP` (e.g. ``alpha_z``, ``max_iter``).
+        Go to :class:`DMP` (e.g. ``alpha_z``, and the GMR learners' EM hyperparameters
+        ``max_iter``, ``tol``, ``reg_covar``).
 
     Returns
     -------

@@ -19,7 +19,7 @@ upper torso (robot frame), a box (object frame) and the other hand, ``A = blockd
   the box when it is on the right or in the middle band, the left hand when it is on the left
   or in the middle band; an unused hand goes back to its rest pose. "Pointing": the hand stops
   at a fixed offset in front of the box, or at its side when both hands point
-  (:func:`pointing_targets`). EM as :meth:`TPGMM.fit` does by default.
+  (:func:`pointing_targets`). EM as :class:`TPGMM` does by default.
 * **sweeping** (Fig. 3.14): time-driven, P = 3, K = 6; both hands hold a broom (one PyBullet
   body pinned to both hands by point-to-point constraints) whose head is on the floor under the
   standing robot (:data:`FLOOR_Z`, friction, soft contact), in the demonstrations and in the
@@ -73,7 +73,7 @@ SWEEP_GRIPS = ((0.27, -0.07, -0.05), (0.20, -0.02, 0.09))
 POINT_OFFSET = np.array([[-0.26, 0.0, -0.05], [-0.20, -0.10, 0.08], [-0.20, 0.10, 0.08]])
 #: the tracking demonstration's box zones (robot frame y, m): the robot's right, the middle band, its left
 TRACK_ZONES = np.array([[-0.30, -0.11], [-0.09, 0.09], [0.11, 0.30]])
-#: the tracking models' covariance floor (``reg_covar`` of ``TPGMM.fit``, m^2, added to every local
+#: the tracking models' covariance floor (the TP-GMM's ``reg_covar``, m^2, added to every local
 #: covariance): (3.2 cm)^2. One demonstration gives covariances of 1-3 mm (the teacher's wiggle);
 #: the product of two such frames (box and other hand, or torso and box) pins each component's
 #: input marginal to 2 mm around a box position set by the *other hand's* position (3.2)-(3.3),
