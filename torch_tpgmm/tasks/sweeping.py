@@ -96,9 +96,11 @@ ALONG = {"dust1": -0.30, "dust2": -0.05, "pan": 0.22}
 # each: dust 1, dust 2, pan), yaw (rad). Wide enough that the frames matter: with rho 0.10, across 0.025 and
 # the pan +-0.04 along the line the robot-frame-only sweep (the mean movement) collected the dust in 8 of 20
 # new situations (7 of 10 interpolations, seed 0): a long sweep along the line tolerates objects moved along
-# it, so the pan moves +-8 cm along the line and the line +-15 cm across; 3 of 20 then (seed 0)
-DEMO_RANGE = dict(phi=0.25, psi=0.38, rho=0.15, along=(0.04, 0.04, 0.08), across=0.035, yaw=0.16)
-EXTRAP_RANGE = dict(phi=0.32, psi=0.44, rho=0.17, along=(0.045, 0.045, 0.10), across=0.04, yaw=0.2)
+# it, so the pan moves +-8 cm along the line and the line +-15 cm across; 3 of 20 then (seed 0), but 7 of 20
+# on seeds 1 and 4 with psi +-0.38 (interpolated dust 1 a median 4-5 cm from its mean demonstrated position):
+# psi, which moves dust 1 and the pan across the line, is +-0.50 (median 7-8 cm on seeds 1 and 4)
+DEMO_RANGE = dict(phi=0.25, psi=0.50, rho=0.15, along=(0.04, 0.04, 0.08), across=0.035, yaw=0.16)
+EXTRAP_RANGE = dict(phi=0.32, psi=0.56, rho=0.17, along=(0.045, 0.045, 0.10), across=0.04, yaw=0.2)
 # an extrapolated situation extrapolates positions; every object's yaw stays within YAW_EXTRA rad of the yaws
 # it was demonstrated with ("moderate yaws"): with yaws 0.5 rad beyond them the hold -> approach switch of the
 # TP-GMR attractor jumped at 5 m/s and the arm stopped on its joint-speed limit (measured, seed 0)
