@@ -1,6 +1,6 @@
 """The thesis's stiffness map against minimal-intervention LQT gains on the robot (issue 25, item 3).
 
-    python -m torch_tpgmm.experiments.lqt_comparison --out DIR [--task pizza] [--quick] [--seed 0]
+    python -m torch_tpgmm.experiments.lqt_comparison --out DIR [--task pizza|sweeping] [--quick] [--seed 0]
 
 One TP-GMM (the thesis's settings of the task) is learned from the task's kinesthetic
 demonstrations; every situation (the demonstrated ones, then new ones: interpolation and
@@ -16,9 +16,11 @@ extrapolation) is executed twice on the simulated WAM at 1 kHz with the same TP-
   cost ``r`` chosen so that the median precision gets the stiffness ``sqrt(kP_min kP_max)``),
   its time-varying gains ``K^P_t``, ``K^V_t`` and feed-forward term from the Riccati recursion.
 
-Per situation and gains (``metrics.json -> runs``): whether the robot followed, the task's
-success measure (pizza: the elongation score of the executed pin path,
-:func:`torch_tpgmm.tasks.pizza.elongation_score`, m, higher is better), the tracking error
+``--task sweeping``: the main job's demonstrations and TP-GMM, new situations with all frames, the
+dust-in-pan test (:func:`run_sweeping`). Per situation and gains (``metrics.json -> runs``): whether
+the robot followed, the task's success measure (pizza: the elongation score of the executed pin path,
+:func:`torch_tpgmm.tasks.pizza.elongation_score`, m, higher is better; sweeping: the dust-in-pan test
+and ``dust_collected``, the smallest area's fraction of grains in the pan), the tracking error
 (executed tool point vs attractor, RMS, m), the control effort (mean squared commanded task
 acceleration, m^2/s^4) and the mean stiffness (trace / 3, 1/s^2). ``metrics.json -> summary``:
 means per gains and region. ``comparison.png``: the three measures per situation.
@@ -37,10 +39,12 @@ import torch
 from ..mixtures.frames import Frames
 from ..mixtures.tpgmm import TPGMM
 from ..tasks import pizza as pz
+from ..tasks.sweeping import SweepingTask, physical_success
+from . import sweeping as sw
 
 __all__ = ["run", "run_pizza", "main", "TASKS"]
 
-TASKS = ("pizza",)
+TASKS = ("pizza", "sweeping")
 START_BRANCHES = 4   # start postures tried until one is followed (as the pizza experiment)
 
 
@@ -143,6 +147,71 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
     return metrics
 
 
+def run_sweeping(out: Path, quick: bool = False, seed: int = 0, n_new: int | None = None, verbose: bool = True,
+                 r_scales: Sequence[float] = (1.0, 0.1, 0.01), workers: int = 1) -> dict:
+    """The dust-sweeping task (thesis 4.2, the main job's): its demonstrations and TP-GMM
+    (:func:`torch_tpgmm.experiments.sweeping.record_demonstrations`, ``fit_model``), then new
+    situations with all frames (half interpolation, half extrapolation) executed with each gains
+    variant; success by the dust-in-pan test (every present area >= 80 % of its grains in the pan).
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        Output folder (``paths.npz``).
+    quick : bool, default False
+        Two new situations.
+    seed : int, default 0
+        The sweeping task's seed (its demonstrations and situations as the main job's).
+    n_new : int or None, default None
+        New situations (default 2 quick, 10 otherwise).
+    verbose : bool, default True
+        Print progress.
+    r_scales : sequence of float, default (1.0, 0.1, 0.01)
+        Factors on LQT's default control cost, one variant each.
+    workers : int, default 1
+        Processes for the reproductions (the numbers do not depend on it).
+
+    Returns
+    -------
+    dict
+        The metrics (``run`` writes them).
+    """
+    log = print if verbose else (lambda *a, **k: None)
+    n_new = (2 if quick else 10) if n_new is None else int(n_new)
+    task = SweepingTask(seed=seed)
+    t0 = time.perf_counter()
+    demos, recs = sw.record_demonstrations(task, workers)
+    model, _, _ = sw.fit_model(task, recs)
+    new = task.sample_new(demos, n_new // 2, "interpolation") + task.sample_new(demos, n_new - n_new // 2,
+                                                                                "extrapolation")
+    kinds = ["interp"] * (n_new // 2) + ["extrap"] * (n_new - n_new // 2)
+    task.scene.close()
+    log(f"sweeping: {len(recs)} demonstrations recorded and the TP-GMM fitted in {time.perf_counter() - t0:.1f} s")
+    params = tuple(a.detach().numpy() for a in (model.weights, model.means, model.covariances))
+    variants = _variants(r_scales)
+    jobs = [dict(seed=seed, index=i, kind="new_all_frames", pan=sit.pan, dust=sit.dust, n_grains=task.n_grains,
+                 params=params, duration=task.duration, render=False, gains=gains, lqt_r_scale=scale)
+            for i, sit in enumerate(new) for _, gains, scale in variants]
+    outs = sw._pool_map(sw.run_case, jobs, workers)
+    runs, paths = [], []
+    for j, o in enumerate(outs):
+        i, (g, _, _) = divmod(j, len(variants))[0], variants[j % len(variants)]
+        row = {"situation": i, "kind": kinds[i], "gains": g, "followed": bool(o["followed"]),
+               "success": float(physical_success(o["collected"])),
+               "dust_collected": float(np.nanmin(o["collected"])),
+               "tracking_rms_m": float(np.sqrt(np.mean(o["error"] ** 2))) if o["followed"] else None,
+               "control_effort": o["control_effort"] if o["followed"] else None,
+               "stiffness_mean": o["stiffness_mean"], "lqt_r": o["timings"].get("lqt_r"), "message": o["message"]}
+        runs.append(row)
+        paths.append(o["x"][::10])
+        log(f"  {row['kind']:6s} {i:2d} {g:12s}: followed {row['followed']}, in the pan {row['dust_collected']:.2f}, "
+            f"tracking {row['tracking_rms_m']}, effort {row['control_effort']}")
+    np.savez_compressed(out / "paths.npz", **{f"path_{i}": p for i, p in enumerate(paths)})
+    return {"task": "sweeping", "success_measure": "dust-in-pan test (1 = every present area >= 80 % in the pan)",
+            "seed": seed, "quick": quick, "n_new": n_new, "duration_s": task.duration,
+            "gains": [v[0] for v in variants], "runs": runs, "summary": _summary(runs)}
+
+
 def _figure(metrics: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -151,7 +220,9 @@ def _figure(metrics: dict, path: Path) -> None:
     runs = metrics["runs"]
     n = max(r["situation"] for r in runs) + 1
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
-    keys = (("success", "elongation score (m)"), ("tracking_rms_m", "tracking error RMS (m)"),
+    first = ("success", "elongation score (m)") if metrics["task"] == "pizza" else \
+        ("dust_collected", "fraction of the grains in the pan (smallest area)")
+    keys = (first, ("tracking_rms_m", "tracking error RMS (m)"),
             ("control_effort", "control effort mean |u|^2 (m^2/s^4)"))
     for ax, (key, label) in zip(axes, keys):
         variants = metrics["gains"]
@@ -175,7 +246,7 @@ def _figure(metrics: dict, path: Path) -> None:
 
 
 def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int | None = None,
-        verbose: bool = True, r_scales: Sequence[float] = (1.0, 0.1, 0.01)) -> dict:
+        verbose: bool = True, r_scales: Sequence[float] = (1.0, 0.1, 0.01), workers: int = 1) -> dict:
     """Run the comparison on ``task`` and write ``metrics.json``, ``comparison.png``, ``paths.npz``.
 
     Parameters
@@ -192,6 +263,8 @@ def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int
     verbose : bool, default True
     r_scales : sequence of float, default (1.0, 0.1, 0.01)
         Factors on LQT's default control cost.
+    workers : int, default 1
+        Processes for the sweeping reproductions.
 
     Returns
     -------
@@ -209,7 +282,8 @@ def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    metrics = run_pizza(out, quick, seed, n_new, verbose, r_scales)
+    metrics = (run_pizza(out, quick, seed, n_new, verbose, r_scales) if task == "pizza"
+               else run_sweeping(out, quick, seed, n_new, verbose, r_scales, workers))
     metrics["wall_s"] = time.perf_counter() - t0
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     _figure(metrics, out / "comparison.png")
@@ -238,8 +312,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--n-new", type=int, default=None, help="new situations per region")
     ap.add_argument("--lqt-r-scale", type=float, nargs="+", default=[1.0, 0.1, 0.01],
                     help="factors on LQT's default control cost, one LQT variant each")
+    ap.add_argument("--workers", type=int, default=1, help="processes for the sweeping reproductions")
     a = ap.parse_args(argv)
-    m = run(a.out, a.task, a.quick, a.seed, a.n_new, r_scales=a.lqt_r_scale)
+    m = run(a.out, a.task, a.quick, a.seed, a.n_new, r_scales=a.lqt_r_scale, workers=a.workers)
     for g, regions in m["summary"].items():
         s = regions["new"]
         print(f"{g}: new situations followed {s['followed']}/{s['n']}, success {s['success_mean']}, "

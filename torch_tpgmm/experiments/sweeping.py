@@ -141,7 +141,8 @@ def run_case(job: dict) -> dict:
     """One reproduction (worker side) in a fresh scene: build the case's situation with its grains
     (generator ``[seed, 1000 + index]``), execute the TP-GMR reproduction (:func:`reproduce`, ``KP_RANGE``,
     ``K_ROT``), read the grains back. job: seed, index, kind, pan, dust, n_grains, params (the model's
-    weights, means, covariances), duration, render (bool). Returns a dict with x (T, 4) 1 kHz, attractor,
+    weights, means, covariances), duration, render (bool), optionally gains / lqt_r_scale
+    (:func:`reproduce`'s, default the stiffness map). Returns a dict with x (T, 4) 1 kHz, attractor,
     error (T,), followed, reason, message, timings, frames arrays, grains_start / grains_end (G, 3),
     grain_area (G,), collected (2,), images / image_times when rendered."""
     cpu0 = time.process_time()
@@ -153,7 +154,8 @@ def run_case(job: dict) -> dict:
         model = _model_from(job["params"])
         snaps = np.arange(0.0, job["duration"] + 1e-9, 1.0 / VIDEO_FPS) if job["render"] else ()
         rep = reproduce(task.scene, model, frames, job["duration"], kP_range=KP_RANGE, k_rot=K_ROT,
-                        camera=CAMERA if job["render"] else None, snapshot_times=snaps)
+                        camera=CAMERA if job["render"] else None, snapshot_times=snaps,
+                        gains=job.get("gains", "stiffness"), lqt_r_scale=job.get("lqt_r_scale", 1.0))
         if job["render"]:      # the last picture: after the reproduction's last step
             from ..tasks.render import snapshot
             rep.images.append(snapshot(task.scene, CAMERA))
@@ -165,7 +167,8 @@ def run_case(job: dict) -> dict:
     return dict(index=job["index"], x=rep.x, attractor=rep.attractor, covariance=rep.covariance[::REC_EVERY],
                 error=rep.error, followed=rep.followed, reason=rep.reason, message=rep.message, timings=rep.timings,
                 frames=_frames_arrays(frames), grains_start=g0, grains_end=g1, grain_area=area, collected=frac,
-                images=rep.images, image_times=rep.image_times, q=rep.q[::REC_EVERY], cpu_s=time.process_time() - cpu0)
+                images=rep.images, image_times=rep.image_times, q=rep.q[::REC_EVERY], cpu_s=time.process_time() - cpu0,
+                control_effort=rep.control_effort, stiffness_mean=float(np.trace(rep.stiffness, axis1=1, axis2=2).mean() / 3))
 
 
 def _pool_map(fn, jobs, workers: int):
