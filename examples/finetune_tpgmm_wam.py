@@ -65,6 +65,7 @@ SUB = 4                    # fine-tuning time grid: every SUB-th 100 Hz sample (
 LL_SUB = 4                 # the likelihood term of the objective on every LL_SUB-th demonstration sample
 MARGIN, W_KEEP, W_LL, LR = 0.03, 1.0, 1e-3, 5e-3
 INTRUSION = 0.01           # the hanging ball's bottom this far below the nominal approach (m)
+BALL_AT = 0.5              # ... at this fraction of the way from the broom's start to dust 1's sweep start
 W_TABLE, NEAR = 10.0, 0.06   # worktop term: weight, and where it acts (reference within NEAR m of the ball)
 
 
@@ -77,7 +78,7 @@ def obstacle_of(sit, radius, table_z=0.0, gap=0.005):
     if not np.all(np.isfinite(sit.dust[0])):
         return None
     W = teacher_waypoints(sit)
-    centre = 0.5 * (W[0, :3] + W[2, :3])
+    centre = (1.0 - BALL_AT) * W[0, :3] + BALL_AT * W[2, :3]
     centre[2] += radius - INTRUSION
     if centre[2] - radius < table_z + gap:
         return None
