@@ -7,9 +7,9 @@ Pipeline (the thesis's dust-sweeping task, :mod:`torch_tpgmm.tasks.sweeping`, on
    dust 1, dust 2 read back from PyBullet; TP-GMM with P = 4, D = 4 + time (``[t, x1, x2, x3,
    yaw]``), K = 6 fitted by EM: the main job's own steps (``experiments.sweeping.record_demonstrations``,
    ``fit_model``);
-2. new constraint: a ball of radius ``--radius`` hangs over the middle of the broom's approach (half
-   way between its start and dust area 1's sweep start), its bottom ``INTRUSION`` m below the
-   nominal approach there, where the demonstrated broom comes down through the air: the broom has
+2. new constraint: a ball of radius ``--radius`` hangs over the broom's descent onto dust 1 (a
+   fraction ``BALL_AT`` of the way from its start to dust area 1's sweep start), its bottom ``INTRUSION``
+   m below the nominal approach there, where the demonstrated broom comes down through the air: the broom has
    to come down under it (the sweep itself, which carries the dust on the table from dust 1 to the
    pan, passes under it; in the task's layouts the approach often passes over dust 1, so a ball
    resting on the table there would sit on the dust). The broom head is the segment of length
@@ -63,16 +63,21 @@ DT = torch.float64
 N_HEAD = 9                 # points along the broom head for its clearance
 SUB = 4                    # fine-tuning time grid: every SUB-th 100 Hz sample (25 Hz, ~1 cm of broom travel)
 LL_SUB = 4                 # the likelihood term of the objective on every LL_SUB-th demonstration sample
-MARGIN, W_KEEP, W_LL, LR = 0.03, 1.0, 1e-3, 5e-3
+# measured (quick run, seed 0, layouts with psi +-0.50): with the ball half way along the approach the
+# likelihood drop was 3.8 nats/point at W_LL 1e-3 and 1.3 at 5e-3 (task-loss reduction 0.95 -> 0.76);
+# nearer the descent onto dust 1 (BALL_AT 0.8), where the dust-1 frame holds the movement, W_LL 2.2e-3 and
+# 1000 Adam steps at 1e-2 (100 steps at 5e-3 had not converged): reduction 0.91, drop 0.95
+MARGIN, W_KEEP, W_LL, LR = 0.03, 1.0, 2.2e-3, 1e-2
+STEPS = 1000
 INTRUSION = 0.01           # the hanging ball's bottom this far below the nominal approach (m)
-BALL_AT = 0.5              # ... at this fraction of the way from the broom's start to dust 1's sweep start
+BALL_AT = 0.8              # ... at this fraction of the way from the broom's start to dust 1's sweep start
 W_TABLE, NEAR = 10.0, 0.06   # worktop term: weight, and where it acts (reference within NEAR m of the ball)
 
 
 def obstacle_of(sit, radius, table_z=0.0, gap=0.005):
-    """Ball centre (3,) over the point half way between the broom's start and dust area 1's sweep
-    start (:func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`, the nominal plan: waypoints 0 and
-    2), its bottom ``INTRUSION`` m below their mean height; None if dust 1 is absent or the ball's
+    """Ball centre (3,) over the point ``BALL_AT`` of the way from the broom's start to dust area 1's
+    sweep start (:func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`, the nominal plan: waypoints 0 and
+    2), its bottom ``INTRUSION`` m below the nominal plan's height there; None if dust 1 is absent or the ball's
     bottom would come closer than ``gap`` to the table top ``table_z``."""
     from torch_tpgmm.tasks.sweeping import teacher_waypoints
     if not np.all(np.isfinite(sit.dust[0])):
@@ -185,7 +190,7 @@ def _run(out, quick, seed, radius, steps, plot):
         return (near * torch.relu(z_floor - x[..., 2]) ** 2).sum(-1).mean()
 
     t1 = time.perf_counter()
-    hist = finetune_parameters([model.means], objective, steps=steps or (100 if quick else 300), lr=LR)
+    hist = finetune_parameters([model.means], objective, steps=steps or STEPS, lr=LR)
     t_finetune = time.perf_counter() - t1
     ll1 = float(model.score(X, fr_demo, lengths=lengths).detach())
     with torch.no_grad():
