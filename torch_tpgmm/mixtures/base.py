@@ -39,15 +39,37 @@ __all__ = ["BaseMixture", "data_range", "scores"]
 
 
 def scores(values: Tensor):
-    """The return convention of ``score`` / ``bic`` / ``aic``: a Python float for one model
-    (a 0-dim value), a detached tensor (*b,) for a batch of models. Never part of a graph: to
-    differentiate the likelihood use ``log_prob`` (or the module's forward)."""
+    """The return convention of ``score`` / ``bic`` / ``aic``.
+
+    Never part of a graph: to differentiate the likelihood use ``log_prob`` (or the module's forward).
+
+    Parameters
+    ----------
+    values : Tensor () or (*b,)
+        Per-model values.
+
+    Returns
+    -------
+    float or Tensor (*b,)
+        A Python float for a 0-dim value, else the detached tensor.
+    """
     values = values.detach()
     return float(values) if values.dim() == 0 else values
 
 
 def data_range(X: Tensor) -> Tensor:
-    """Per feature, the min and max of data ``X (*b, N, D)``: ``(*b, 2, D)`` (detached)."""
+    """Per feature, the min and max of the data (the input range of ``regress``).
+
+    Parameters
+    ----------
+    X : Tensor (*b, N, D)
+        Data.
+
+    Returns
+    -------
+    Tensor (*b, 2, D)
+        Detached; row 0 the minima, row 1 the maxima.
+    """
     X = X.detach()
     return torch.stack([X.amin(-2), X.amax(-2)], -2)
 

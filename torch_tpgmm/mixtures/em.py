@@ -70,7 +70,21 @@ Params = tuple  # a tuple of tensors, each (*b, ...)
 
 
 class EMResult(NamedTuple):
-    """One EM run: the returned parameters (the ``keep`` rule's iterate) and its records (tensors over ``*b``)."""
+    """One EM run: the returned parameters (the ``keep`` rule's iterate) and its records.
+
+    Attributes
+    ----------
+    params : tuple of Tensor
+        The returned parameters, each with leading ``*b``.
+    best_log_likelihood : Tensor (*b,)
+        The returned parameters' mean log-likelihood per datapoint.
+    history : Tensor (n_iter + 1, *b)
+        Mean log-likelihood of the initial parameters and after each iteration.
+    n_iter : Tensor (*b,) long
+        EM iterations run.
+    converged : Tensor (*b,) bool
+        Whether a stopping rule fired before ``max_iter``.
+    """
 
     params: Params
     best_log_likelihood: Tensor  # (*b,): the returned parameters' mean log-likelihood
@@ -100,10 +114,28 @@ EM_PARAMS = ("init", "max_iter", "tol", "reg_covar", "n_init", "n_iter_no_change
 
 
 def check_em_params(params: dict, warm_start: bool = True) -> dict:
-    """The EM hyperparameters among ``params`` (any subset of :data:`EM_PARAMS`), validated: a new
-    dict of the same keys; ``ValueError`` naming the first bad one. The one place they are checked
-    (every mixture's constructor and ``set_params``, and the estimators that fit mixtures inside).
-    ``warm_start``: whether ``init="none"`` (start from the current parameters) is allowed."""
+    """Validate the EM hyperparameters: the one place they are checked.
+
+    Used by every mixture's constructor and ``set_params``, and by the estimators that fit
+    mixtures inside.
+
+    Parameters
+    ----------
+    params : dict
+        Any subset of :data:`EM_PARAMS` (other keys are passed through unchecked).
+    warm_start : bool, default True
+        Whether ``init="none"`` (start from the current parameters) is allowed.
+
+    Returns
+    -------
+    dict
+        A new dict of the same keys, the values checked (ints as Python ints).
+
+    Raises
+    ------
+    ValueError
+        Naming the first bad hyperparameter.
+    """
     out = dict(params)
     checks = {
         "init": lambda v: initialisers.check_init(v, warm_start=warm_start),
@@ -124,8 +156,18 @@ def check_em_params(params: dict, warm_start: bool = True) -> dict:
 
 def keep_margin(ll: Tensor) -> Tensor:
     """How much higher an earlier iterate's mean log-likelihood must be than the last one's for
-    ``keep="best"`` to return it: ``sqrt(eps) max(1, |ll|)`` (the module docstring says why), of
-    ll's shape and dtype."""
+    ``keep="best"`` to return it: ``sqrt(eps) max(1, |ll|)`` (the module docstring says why).
+
+    Parameters
+    ----------
+    ll : Tensor (*b,)
+        The last iterate's mean log-likelihood.
+
+    Returns
+    -------
+    Tensor (*b,)
+        Of ll's dtype.
+    """
     eps = torch.finfo(ll.dtype).eps
     return math.sqrt(eps) * ll.abs().clamp_min(1.0)
 
@@ -149,10 +191,43 @@ def run_em(
     desc: str = "EM",
     diagnose: Callable[[Params], None] | None = None,
 ) -> EMResult:
-    """One EM run from ``params`` (see the module docstring for the rules; ``keep`` in :data:`KEEP`).
+    """One EM run from ``params`` (the rules are in the module docstring).
 
-    ``diagnose(params)`` is called before the driver raises on a non-finite
-    log-likelihood, so a model can raise a more precise ``ValueError`` first.
+    Parameters
+    ----------
+    params : tuple of Tensor
+        The initial parameters, each with leading ``batch_shape``.
+    e_step : callable
+        ``e_step(params) -> (ll (*b,), state)``: mean log-likelihood per datapoint and what the
+        M-step needs.
+    m_step : callable
+        ``m_step(state) -> params``.
+    max_iter : int
+        EM iterations at most (>= 0).
+    tol : float
+        Stationarity tolerance on the mean log-likelihood.
+    n_iter_no_change : int, default :data:`N_ITER_NO_CHANGE`
+        Patience of the no-improvement rule.
+    keep : {"best", "last"}, default "best"
+        Which iterate to return (:data:`KEEP`).
+    batch_shape : sequence of int, default ()
+        Leading dims of independent models; each member stops on its own.
+    progress : bool, default False
+        A tqdm progress bar.
+    desc : str, default "EM"
+        The progress bar's label.
+    diagnose : callable, optional
+        ``diagnose(params)``, called before the driver raises on a non-finite log-likelihood, so a
+        model can raise a more precise ``ValueError`` first.
+
+    Returns
+    -------
+    EMResult
+
+    Raises
+    ------
+    ValueError
+        Naming ``X`` when the log-likelihood becomes non-finite.
     """
     b = torch.Size(batch_shape)
     if not b:
@@ -247,7 +322,29 @@ def fit_em(
 ) -> EMResult:
     """``n_init`` runs of :func:`run_em`, each from a new ``init()``; keeps the run whose returned
     iterate has the highest log-likelihood (per member of a batch; ties keep the earlier run), as
-    scikit-learn's ``n_init``."""
+    scikit-learn's ``n_init``.
+
+    Parameters
+    ----------
+    init : callable
+        ``init() -> params``, called once per run (under ``torch.no_grad``).
+    e_step, m_step : callable
+        As in :func:`run_em`.
+    n_init : int, default 1
+        Number of runs.
+    batch_shape : sequence of int, default ()
+        Leading dims of independent models.
+    progress : bool, default False
+        A tqdm progress bar.
+    desc : str, default "EM"
+        The progress bar's label (``"EM r/n"`` with restarts).
+    **options
+        ``max_iter``, ``tol``, ``n_iter_no_change``, ``keep``, ``diagnose`` of :func:`run_em`.
+
+    Returns
+    -------
+    EMResult
+    """
     best = None
     for r in range(n_init):
         with torch.no_grad():
@@ -277,9 +374,23 @@ def _better_run(a: EMResult, b: EMResult) -> EMResult:
 def record_fit(model: nn.Module, result: EMResult, max_iter: int, tol: float, n_iter_no_change: int) -> None:
     """Set the fitted attributes shared by every mixture and warn if EM did not converge.
 
-    ``n_iter_`` (int, or a (*b,) long tensor when batched), ``converged_`` (bool or (*b,)),
+    Sets ``n_iter_`` (int, or a (*b,) long tensor when batched), ``converged_`` (bool or (*b,)),
     ``log_likelihood_history_`` ((n_iter_ + 1, *b)), ``best_log_likelihood_`` and
     ``lower_bound_`` (both the returned parameters' mean log-likelihood, (*b,)).
+
+    Parameters
+    ----------
+    model : nn.Module
+        The fitted model (attributes are set on it).
+    result : EMResult
+        The driver's result.
+    max_iter, tol, n_iter_no_change
+        The fit's hyperparameters, for the warning's message.
+
+    Warns
+    -----
+    ConvergenceWarning
+        When ``max_iter > 0`` and some member did not converge.
     """
     batched = result.converged.dim() > 0
     model.log_likelihood_history_ = result.history
@@ -307,7 +418,29 @@ def _snapshot(module: nn.Module) -> dict:
 def run_refinement(module: nn.Module, objective, steps: int, lr: float, optimizer: str, progress: bool):
     """Maximise ``objective()`` over ``module``'s parameters; keep the best parameters seen.
 
-    Shared by GMM and TP-GMM. Records ``module.refine_history_`` (objective per step).
+    Shared by GMM and TP-GMM. Records ``module.refine_history_`` (objective before and after
+    each step, ``(steps + 1,)``). A trial point where the objective is undefined or not finite
+    counts as ``+inf`` loss, never NaN.
+
+    Parameters
+    ----------
+    module : nn.Module
+        Its parameters with ``requires_grad`` are optimised; the best state is loaded at the end.
+    objective : callable
+        ``objective() -> Tensor ()``, to maximise.
+    steps : int
+        Optimiser steps.
+    lr : float
+        Learning rate (positive).
+    optimizer : {"adam", "lbfgs"}
+        Adam, or L-BFGS with a strong-Wolfe line search (restarted when a step makes no progress).
+    progress : bool
+        A tqdm progress bar.
+
+    Raises
+    ------
+    ValueError
+        Naming ``lr`` (not positive) or ``optimizer`` (unknown).
     """
     lr = check_positive_float(lr, "lr")
     params = [p for p in module.parameters() if p.requires_grad]

@@ -24,14 +24,34 @@ __all__ = ["Frames", "rotation_2d", "block_diag_frames"]
 
 
 def rotation_2d(angle: Tensor) -> Tensor:
-    """Rotation matrices ``[[cos, -sin], [sin, cos]]``: angle (...) -> (..., 2, 2)."""
+    """Planar rotation matrices ``[[cos, -sin], [sin, cos]]`` (the ``R`` of (3.2.1)).
+
+    Parameters
+    ----------
+    angle : Tensor (...) or float
+        Angles in radians.
+
+    Returns
+    -------
+    Tensor (..., 2, 2)
+    """
     angle = torch.as_tensor(angle)
     c, s = angle.cos(), angle.sin()
     return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
 
 
 def block_diag_frames(blocks: Sequence[Tensor]) -> Tensor:
-    """Batched block-diagonal matrix of square blocks ``(..., d_k, d_k)`` -> (..., sum d, sum d)."""
+    """Batched block-diagonal matrix of square blocks.
+
+    Parameters
+    ----------
+    blocks : sequence of Tensor (..., d_k, d_k)
+        Leading dims broadcast together.
+
+    Returns
+    -------
+    Tensor (..., sum d_k, sum d_k)
+    """
     batch = torch.broadcast_shapes(*(blk.shape[:-2] for blk in blocks))
     blocks = [blk.expand(*batch, *blk.shape[-2:]) for blk in blocks]
     D = sum(blk.shape[-1] for blk in blocks)
@@ -62,17 +82,30 @@ def _solve(A: Tensor, B: Tensor) -> Tensor:
 
 
 class Frames:
-    """A set of P candidate frames, possibly moving and partially observed.
+    """A set of P candidate frames, possibly moving and partially observed (3.1, 4.1).
 
-    Args:
-        A: (..., P, D, Dj) local -> global linear part.
-        b: (..., P, D) origins.
-        mask: (..., P) bool, True where the frame is observed (default: all observed).
+    The leading dims ``...`` (``batch_shape``) index datapoints or time steps; ``()`` means one
+    set of frames for everything. Values of ``A`` and ``b`` where the mask is False are never
+    read (they may be NaN).
 
-    The leading dims ``...`` (``batch_shape``) index datapoints or time steps; ``()`` means
-    one set of frames for everything. Raises ``ValueError`` on wrong shapes, non-finite
-    or rank-deficient ``A`` or non-finite ``b`` where observed, or an entry (datapoint)
-    with no observed frame.
+    Parameters
+    ----------
+    A : Tensor (..., P, D, Dj)
+        Local -> global linear parts, ``x = A z + b``.
+    b : Tensor (..., P, D)
+        Origins; converted to A's dtype and device.
+    mask : Tensor (..., P) of bool (or 0/1 integers), optional
+        True where the frame is observed (default: all observed).
+    validate : bool, default True
+        Check finiteness and rank of the observed frames (``False`` skips it, for frames already
+        checked).
+
+    Raises
+    ------
+    ValueError
+        Naming ``A``, ``b`` or ``mask``: wrong shapes, batch shapes that do not broadcast,
+        non-finite or rank-deficient ``A`` or non-finite ``b`` where observed, or an entry
+        (datapoint) with no observed frame.
     """
 
     def __init__(self, A: Tensor, b: Tensor, mask: Tensor | None = None, validate: bool = True):
@@ -136,6 +169,7 @@ class Frames:
     # ------------------------------------------------------------------ shape info
     @property
     def n_frames(self) -> int:
+        """P, the number of frames."""
         return self.A.shape[-3]
 
     @property
@@ -150,14 +184,17 @@ class Frames:
 
     @property
     def batch_shape(self) -> torch.Size:
+        """The leading (datapoint / time) dims ``...``."""
         return self.A.shape[:-3]
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of ``A`` and ``b``."""
         return self.A.dtype
 
     @property
     def device(self) -> torch.device:
+        """The device of ``A``, ``b`` and ``mask``."""
         return self.A.device
 
     def __len__(self) -> int:
@@ -173,19 +210,39 @@ class Frames:
 
     # ------------------------------------------------------------------ algebra
     def safe_A(self) -> Tensor:
-        """A with unobserved entries replaced by ``eye(D, Dj)`` (never NaN): (..., P, D, Dj)."""
+        """A with unobserved entries replaced by ``eye(D, Dj)`` (never NaN).
+
+        Returns
+        -------
+        Tensor (..., P, D, Dj)
+        """
         eye = torch.eye(self.n_features, self.local_features, dtype=self.dtype, device=self.device)
         return torch.where(self.mask[..., None, None], self.A, eye)
 
     def safe_b(self) -> Tensor:
-        """b with unobserved entries replaced by zeros: (..., P, D)."""
+        """b with unobserved entries replaced by zeros.
+
+        Returns
+        -------
+        Tensor (..., P, D)
+        """
         return torch.where(self.mask[..., None], self.b, torch.zeros((), dtype=self.dtype, device=self.device))
 
     def inverse(self) -> Tensor:
         """The projection matrices ``A^{-1}`` (or the pseudo-inverse ``A^+`` when ``Dj != D``).
 
-        (..., P, Dj, D); identity-like where unobserved. Computed by an LU solve
-        (square) or a least-squares solve (rectangular), never by transposition.
+        Computed by an LU solve (square) or a least-squares pseudo-inverse (rectangular), never by
+        transposition.
+
+        Returns
+        -------
+        Tensor (..., P, Dj, D)
+            Identity-like where unobserved.
+
+        Raises
+        ------
+        ValueError
+            Naming ``A`` when an observed square frame is singular (possible with ``validate=False``).
         """
         A = self.safe_A()
         if self.n_features == self.local_features:
@@ -196,9 +253,20 @@ class Frames:
     def inverse_affine(self) -> tuple[Tensor, Tensor]:
         """``A^{-1}`` and ``A^{-1} b`` of the inverse map ``z = A^{-1} x - A^{-1} b``, from one solve.
 
-        Square frames: one LU solve of ``A [M, c] = [I, b]`` (the homogeneous transform's
-        inverse); rectangular: the pseudo-inverse. (..., P, Dj, D) and (..., P, Dj);
-        identity / zero where unobserved.
+        Square frames: one LU solve of ``A [M, c] = [I, b]`` (the homogeneous transform's inverse);
+        rectangular: the pseudo-inverse.
+
+        Returns
+        -------
+        A_inv : Tensor (..., P, Dj, D)
+            Identity where unobserved.
+        c : Tensor (..., P, Dj)
+            Zero where unobserved.
+
+        Raises
+        ------
+        ValueError
+            Naming ``A`` when an observed square frame is singular.
         """
         A, b = self.safe_A(), self.safe_b()
         if self.n_features == self.local_features:
@@ -209,9 +277,22 @@ class Frames:
         return A_inv, (A_inv @ b.unsqueeze(-1)).squeeze(-1)
 
     def project(self, x: Tensor) -> Tensor:
-        """Data seen from every frame, ``z_j = A_j^{-1} (x - b_j)``: x (..., D) -> (..., P, Dj).
+        """Data seen from every frame, ``z_j = A_j^{-1} (x - b_j)`` (the projection of (3.4)).
 
-        Zeros where a frame is not observed.
+        Parameters
+        ----------
+        x : Tensor (..., D)
+            Global points; converted to the frames' dtype and device.
+
+        Returns
+        -------
+        Tensor (..., P, Dj)
+            Zeros where a frame is not observed.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x`` on a last dimension other than D or NaN/Inf.
         """
         x = check_tensor(x, "x").to(dtype=self.dtype, device=self.device)
         if x.dim() < 1 or x.shape[-1] != self.n_features:
@@ -221,11 +302,39 @@ class Frames:
         return torch.where(self.mask[..., None], z, torch.zeros((), dtype=self.dtype, device=self.device))
 
     def to_global(self, z: Tensor) -> Tensor:
-        """Local points back to global coordinates, ``x_j = A_j z_j + b_j``: (..., P, Dj) -> (..., P, D)."""
+        """Local points back to global coordinates, ``x_j = A_j z_j + b_j``.
+
+        Parameters
+        ----------
+        z : Tensor (..., P, Dj)
+            Local points.
+
+        Returns
+        -------
+        Tensor (..., P, D)
+        """
         return (self.safe_A() @ z.unsqueeze(-1)).squeeze(-1) + self.safe_b()
 
     def transform(self, C: Tensor, d: Tensor | None = None) -> "Frames":
-        """Frames after the global affine map ``x' = C x + d``: ``A' = C A``, ``b' = C b + d``."""
+        """Frames after the global affine map ``x' = C x + d``: ``A' = C A``, ``b' = C b + d``.
+
+        Parameters
+        ----------
+        C : Tensor (..., D, D)
+            Linear part.
+        d : Tensor (..., D), optional
+            Offset (none if None).
+
+        Returns
+        -------
+        Frames
+            Same mask.
+
+        Raises
+        ------
+        ValueError
+            Naming ``C`` or ``d`` on a bad shape or NaN/Inf.
+        """
         D = self.n_features
         C = check_tensor(C, "C").to(dtype=self.dtype, device=self.device)
         if C.dim() < 2 or C.shape[-2:] != (D, D):
@@ -248,18 +357,54 @@ class Frames:
         return Frames(self.A[index], self.b[index], self.mask[index], validate=False)
 
     def select(self, frame_indices: Sequence[int]) -> "Frames":
-        """Keep only the frames ``frame_indices`` (along P)."""
+        """Keep only some frames (along P).
+
+        Parameters
+        ----------
+        frame_indices : sequence of int
+            Indices in ``range(P)`` (negative counted from the end).
+
+        Returns
+        -------
+        Frames
+            With ``len(frame_indices)`` frames.
+
+        Raises
+        ------
+        ValueError
+            Naming ``frame_indices`` when an index is out of range.
+        """
         idx = torch.as_tensor(as_index(frame_indices, self.n_frames, "frame_indices"), dtype=torch.long,
                               device=self.device)
         return Frames(self.A.index_select(-3, idx), self.b.index_select(-2, idx), self.mask.index_select(-1, idx))
 
     def with_mask(self, mask: Tensor) -> "Frames":
-        """Same frames, another observability mask (broadcast against (..., P))."""
+        """Same frames with a further observability mask (``self.mask & mask``).
+
+        Parameters
+        ----------
+        mask : Tensor (..., P) of bool
+            Broadcast against the frames' ``(..., P)``.
+
+        Returns
+        -------
+        Frames
+        """
         mask = torch.as_tensor(mask, dtype=torch.bool, device=self.device)
         return Frames(self.A, self.b, self.mask & mask)
 
     def expand(self, *batch_shape: int) -> "Frames":
-        """Broadcast to leading dims ``batch_shape`` (e.g. one row per datapoint)."""
+        """Broadcast to leading dims ``batch_shape`` (e.g. one row per datapoint), without copying.
+
+        Parameters
+        ----------
+        *batch_shape : int
+            The new leading dims.
+
+        Returns
+        -------
+        Frames
+        """
         P, D, Dj = self.A.shape[-3:]
         return Frames(
             self.A.expand(*batch_shape, P, D, Dj), self.b.expand(*batch_shape, P, D),
@@ -267,7 +412,18 @@ class Frames:
         )
 
     def repeat_interleave(self, lengths: Sequence[int]) -> "Frames":
-        """Per-demonstration frames (M, P, ...) -> per-datapoint frames (sum(lengths), P, ...)."""
+        """Per-demonstration frames (M, P, ...) -> per-datapoint frames (sum(lengths), P, ...).
+
+        Parameters
+        ----------
+        lengths : sequence of int
+            M demonstration lengths.
+
+        Returns
+        -------
+        Frames
+            Batch shape ``(sum(lengths),)``.
+        """
         rep = torch.as_tensor(list(lengths), device=self.device)
         return Frames(
             self.A.repeat_interleave(rep, 0), self.b.repeat_interleave(rep, 0),
@@ -276,7 +432,19 @@ class Frames:
 
     @staticmethod
     def cat(frames: Sequence["Frames"], dim: int = 0) -> "Frames":
-        """Concatenate along a leading dimension (``dim >= 0``) or along P (``dim="frames"``)."""
+        """Concatenate along a leading dimension or along P.
+
+        Parameters
+        ----------
+        frames : sequence of Frames
+            Same P, D, Dj (along a leading dim) or the same batch shape (along P).
+        dim : int or "frames", default 0
+            A leading dimension ``>= 0``, or ``"frames"`` to concatenate along P.
+
+        Returns
+        -------
+        Frames
+        """
         if dim == "frames":
             return Frames(
                 torch.cat([f.A for f in frames], -3), torch.cat([f.b for f in frames], -2),
@@ -288,13 +456,33 @@ class Frames:
         )
 
     def to(self, dtype: torch.dtype | None = None, device=None) -> "Frames":
+        """The frames with another dtype and/or device.
+
+        Parameters
+        ----------
+        dtype : torch.dtype, optional
+        device : torch.device or str, optional
+
+        Returns
+        -------
+        Frames
+        """
         return Frames(
             self.A.to(dtype=dtype, device=device), self.b.to(dtype=dtype, device=device),
             self.mask.to(device=device), validate=False,
         )
 
     def requires_grad_(self, flag: bool = True) -> "Frames":
-        """Make ``A`` and ``b`` leaf tensors that require grad (for gradients w.r.t. frames)."""
+        """Make ``A`` and ``b`` leaf tensors that require grad (for gradients w.r.t. frames).
+
+        Parameters
+        ----------
+        flag : bool, default True
+
+        Returns
+        -------
+        self
+        """
         self.A = self.A.detach().clone().requires_grad_(flag)
         self.b = self.b.detach().clone().requires_grad_(flag)
         return self
@@ -311,15 +499,34 @@ class Frames:
     ) -> "Frames":
         """Frames of the thesis's form from object poses.
 
-        ``A = blockdiag(I_{n_leading}, R, I_r)``, ``b = (0, p, trailing)``:
-        with ``n_leading = 1`` and no ``trailing`` this is (3.2.1)'s
-        ``A = blockdiag(1, R), b = (0, p)`` (time passes through); with ``trailing``
-        the orientation angle ``alpha`` it is (4.2.1)'s ``A = blockdiag(1, R, 1)``,
-        ``b = (0, p, alpha)``. The other hand as a frame (3.16)-(3.19) is the same form
-        with the other hand's position and rotation.
+        ``A = blockdiag(I_{n_leading}, R, I_r)``, ``b = (0, p, trailing)``: with ``n_leading = 1`` and
+        no ``trailing`` this is (3.2.1)'s ``A = blockdiag(1, R), b = (0, p)`` (time passes through);
+        with ``trailing`` the orientation angle ``alpha`` it is (4.2.1)'s ``A = blockdiag(1, R, 1)``,
+        ``b = (0, p, alpha)``. The other hand as a frame (3.16)-(3.19) is the same form with the
+        other hand's position and rotation.
 
-        position (..., P, d); rotation (..., P, d, d), or (..., P) angles when d = 2, or
-        None (identity); trailing (..., P, r) offsets of pass-through dimensions.
+        Parameters
+        ----------
+        position : Tensor (..., P, d)
+            Object positions (NaN allowed where ``mask`` is False).
+        rotation : Tensor (..., P, d, d) or (..., P), optional
+            Rotation matrices, or angles when d = 2; identity if None.
+        n_leading : int, default 1
+            Pass-through dimensions before the position (time).
+        trailing : Tensor (..., P, r) or (..., P), optional
+            Offsets of pass-through dimensions after the position.
+        mask : Tensor (..., P) of bool, optional
+            Observed frames.
+
+        Returns
+        -------
+        Frames
+            ``A (..., P, n_leading + d + r, n_leading + d + r)``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``position``, ``rotation``, ``n_leading`` or ``trailing`` on bad shapes or values.
         """
         # NaN may stand where a frame is unobserved (``mask``): finiteness is then Frames' check
         position = check_tensor(position, "position", finite=mask is None)
@@ -357,7 +564,30 @@ class Frames:
 
     @classmethod
     def identity(cls, dim: int, n_frames: int = 1, batch_shape: Sequence[int] = (), dtype=None, device=None) -> "Frames":
-        """P identity frames at the origin (e.g. the fixed robot frame)."""
+        """P identity frames at the origin (e.g. the fixed robot frame).
+
+        Parameters
+        ----------
+        dim : int
+            D = Dj.
+        n_frames : int, default 1
+            P.
+        batch_shape : sequence of int, default ()
+            Leading dims.
+        dtype : torch.dtype, optional
+            Default: torch's default dtype.
+        device : torch.device or str, optional
+
+        Returns
+        -------
+        Frames
+            ``A (*batch_shape, P, dim, dim)``, ``b`` zeros.
+
+        Raises
+        ------
+        ValueError
+            Naming ``dim``, ``n_frames`` or ``batch_shape`` when not valid integers.
+        """
         dim, n_frames = check_int(dim, "dim"), check_int(n_frames, "n_frames")
         batch_shape = tuple(check_int(n, "batch_shape", minimum=0) for n in batch_shape)
         A = torch.eye(dim, dtype=dtype or torch.get_default_dtype(), device=device).expand(*batch_shape, n_frames, dim, dim)

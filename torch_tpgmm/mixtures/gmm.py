@@ -259,11 +259,27 @@ class CholeskyMixtureParameters:
 
     @property
     def dtype(self) -> torch.dtype:
+        """The parameters' dtype (that of ``means``)."""
         return self.means.dtype
 
     @torch.no_grad()
     def set_parameters(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor):
-        """Write parameters in place (``log_weights`` need not be normalised); returns self."""
+        """Write parameters in place and mark the model fitted.
+
+        Parameters
+        ----------
+        log_weights : Tensor (..., K)
+            Log-priors; need not be normalised (they are stored as logits).
+        means : Tensor (..., K, D)
+            Component means.
+        scale_tril : Tensor (..., K, D, D)
+            Lower Cholesky factors of the covariances, positive diagonal (stored unconstrained,
+            :func:`~torch_tpgmm.core.gaussian.unconstrained_from_cholesky`).
+
+        Returns
+        -------
+        self
+        """
         self.logits.copy_(log_weights)
         self.means.copy_(means)
         self.raw_scale_tril.copy_(G.unconstrained_from_cholesky(scale_tril))
@@ -272,32 +288,7 @@ class CholeskyMixtureParameters:
 
 
 class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
-    """Gaussian mixture model ``p(x) = sum_i pi_i N(x | mu_i, Sigma_i)``, fitted by EM.
-
-    Args:
-        n_components: K.
-        n_features: D.
-        covariance_type: the structure EM fits, ``"full"`` (default) or ``"diag"`` (the
-            parameters are stored as full Cholesky factors either way).
-        init: ``"kbins"`` (equal time slices of each demonstration given by ``lengths`` in
-            ``fit``; one demonstration if None), ``"kmeans"`` (k-means++ and Lloyd),
-            ``"random"``, or ``"none"`` (warm start from the current, fitted parameters).
-        max_iter, tol, n_iter_no_change: EM stops when the mean log-likelihood per datapoint
-            changes by less than ``tol``, or has not improved on its best by ``tol`` for
-            ``n_iter_no_change`` consecutive iterations, else at ``max_iter`` with a
-            :class:`~torch_tpgmm.exceptions.ConvergenceWarning`.
-        reg_covar: added to the diagonal of every covariance after each M-step.
-        n_init: restarts from successive draws of the initialiser; the best run is kept.
-        keep: ``"best"`` (default) or ``"last"``: which iterate ``fit`` returns (the rule of
-            :mod:`torch_tpgmm.mixtures.em`).
-        random_state: None, an int or a ``torch.Generator``: the initialiser's randomness
-            (:func:`~torch_tpgmm.core.validation.check_random_state`).
-        progress: a tqdm progress bar during EM.
-        batch_shape: leading dims of independent models (e.g. ``(64,)``): data for ``fit``
-            then has shape ``(*batch_shape, N, D)``; each member stops on its own (its
-            parameters are frozen once converged), so a batched fit equals separate fits.
-        dtype, device: of the parameters (default: torch defaults). ``fit`` moves the module to
-            the data's dtype and device.
+    """Gaussian mixture model ``p(x) = sum_i pi_i N(x | mu_i, Sigma_i)``, fitted by EM (2.8)-(2.10).
 
     Every argument is validated here (``ValueError`` naming it); ``get_params`` / ``set_params``
     as in scikit-learn (:mod:`torch_tpgmm.core.estimator`: changing ``n_components``,
@@ -306,6 +297,49 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     :class:`~torch_tpgmm.exceptions.NotFittedError` until ``fit``, ``from_parameters``,
     ``load_state_dict`` (of a fitted model) or ``load``. ``save(path)`` / ``GMM.load(path)``
     keep the hyperparameters with the weights (:mod:`torch_tpgmm.core.persistence`).
+
+    Parameters
+    ----------
+    n_components : int
+        K, the number of components (positive).
+    n_features : int
+        D, the data's dimension (positive).
+    covariance_type : {"full", "diag"}, default "full"
+        The structure EM fits (the parameters are stored as full Cholesky factors either way).
+    init : {"kbins", "kmeans", "random", "none"}, default "kbins"
+        ``"kbins"``: equal time slices of each demonstration given by ``lengths`` in ``fit`` (one
+        demonstration if None); ``"kmeans"``: k-means++ and Lloyd; ``"random"``: random
+        responsibilities; ``"none"``: warm start from the current, fitted parameters.
+    max_iter : int, default :data:`~torch_tpgmm.mixtures.em.MAX_ITER`
+        EM iterations at most; at the limit a :class:`~torch_tpgmm.exceptions.ConvergenceWarning`.
+    tol : float, default 1e-6
+        EM stops when the mean log-likelihood per datapoint changes by less than ``tol``.
+    reg_covar : float, default 1e-6
+        Added to the diagonal of every covariance after each M-step.
+    n_init : int, default 1
+        Restarts from successive draws of the initialiser; the best run is kept.
+    n_iter_no_change : int, default :data:`~torch_tpgmm.mixtures.em.N_ITER_NO_CHANGE`
+        EM also stops when the log-likelihood has not improved on its best by ``tol`` for this
+        many consecutive iterations.
+    keep : {"best", "last"}, default "best"
+        Which iterate ``fit`` returns (the rule of :mod:`torch_tpgmm.mixtures.em`).
+    random_state : None, int or torch.Generator, default None
+        The initialiser's randomness (:func:`~torch_tpgmm.core.validation.check_random_state`).
+    progress : bool, default False
+        A tqdm progress bar during EM.
+    batch_shape : sequence of int, default ()
+        Leading dims of independent models (e.g. ``(64,)``): data for ``fit`` then has shape
+        ``(*batch_shape, N, D)``; each member stops on its own (its parameters are frozen once
+        converged), so a batched fit equals separate fits.
+    dtype : torch.dtype, optional
+        Of the parameters (default: torch's default); ``fit`` moves the module to the data's dtype.
+    device : torch.device or str, optional
+        Of the parameters; ``fit`` moves the module to the data's device.
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is out of range or of the wrong type.
     """
 
     _structural_params = ("n_components", "n_features", "batch_shape")
@@ -349,11 +383,29 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     @classmethod
     def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor, **hyperparameters) -> "GMM":
-        """A fitted GMM from ``weights (*b, K)``, ``means (*b, K, D)``, ``covariances (*b, K, D, D)``.
+        """A fitted GMM from its parameters.
 
-        ``hyperparameters``: other constructor arguments (``init``, ``reg_covar``, ...) for later
-        fits. Raises ``ValueError`` naming the argument on bad shapes, NaN/Inf, non-positive
-        weights or covariances that are not positive definite.
+        Parameters
+        ----------
+        weights : Tensor (*b, K)
+            Priors, positive.
+        means : Tensor (*b, K, D)
+            Component means.
+        covariances : Tensor (*b, K, D, D)
+            Symmetric positive definite covariances.
+        **hyperparameters
+            Other constructor arguments (``init``, ``reg_covar``, ...) for later fits.
+
+        Returns
+        -------
+        GMM
+            With ``batch_shape = b`` and the dtype and device of ``means``.
+
+        Raises
+        ------
+        ValueError
+            Naming the argument on bad shapes, NaN/Inf, non-positive weights or covariances that are
+            not positive definite.
         """
         weights, means, covariances = check_parameters(weights, means, covariances)
         if means.dim() < 2:
@@ -378,22 +430,74 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return check_data(X, self.n_features, self.batch_shape, name=name, dtype=self.dtype, device=self.means.device)
 
     def component_log_prob(self, X: Tensor) -> Tensor:
-        """``log pi_i + log N(x_n | mu_i, Sigma_i)``: X (*b, N, D) -> (*b, N, K)."""
+        """Joint log-density of each datapoint and component, ``log pi_i + log N(x_n | mu_i, Sigma_i)``.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data.
+
+        Returns
+        -------
+        Tensor (*b, N, K)
+
+        Raises
+        ------
+        NotFittedError
+            Before the model is fitted.
+        """
         self._check_fitted("log_prob")
         return self.log_weights.unsqueeze(-2) + G.component_log_prob(X, self.means, self.scale_tril)
 
     def log_prob(self, X: Tensor) -> Tensor:
-        """Log-density of each row: X (*b, N, D) -> (*b, N). Differentiable."""
+        """Log-density of each row, ``log sum_i pi_i N(x_n | mu_i, Sigma_i)``. Differentiable.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data, of the model's dtype and device.
+
+        Returns
+        -------
+        Tensor (*b, N)
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` on a bad shape, dtype, device or NaN/Inf.
+        """
         X = self._check(X)
         return G.logsumexp(self.component_log_prob(X), -1)
 
     def forward(self, X: Tensor) -> Tensor:
-        """The module's forward: :meth:`log_prob`, X (*b, N, D) -> (*b, N)."""
+        """The module's forward: :meth:`log_prob`.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data.
+
+        Returns
+        -------
+        Tensor (*b, N)
+            The log-density of each row.
+        """
         return self.log_prob(X)
 
     def score(self, X: Tensor):
-        """Mean log-likelihood per datapoint of X (*b, N, D): a float for one model, a detached
-        (*b,) tensor for a batch of models (:func:`~torch_tpgmm.mixtures.base.scores`)."""
+        """Mean log-likelihood per datapoint.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data.
+
+        Returns
+        -------
+        float or Tensor (*b,)
+            A float for one model, a detached tensor for a batch of models
+            (:func:`~torch_tpgmm.mixtures.base.scores`).
+        """
         return scores(self.log_prob(X).mean(-1))
 
     @property
@@ -405,40 +509,85 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return K * cov + K * D + K - 1
 
     def bic(self, X: Tensor):
-        """Bayesian information criterion ``-2 N score(X) + n_parameters log N`` (lower is
-        better; scikit-learn's ``GaussianMixture.bic``): X (*b, N, D) -> a float (one model) or a
-        detached (*b,) tensor."""
+        """Bayesian information criterion ``-2 N score(X) + n_parameters log N`` (lower is better;
+        scikit-learn's ``GaussianMixture.bic``).
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data.
+
+        Returns
+        -------
+        float or Tensor (*b,)
+            A float for one model, a detached tensor for a batch.
+        """
         score = self.score(X)  # validates X
         return -2 * X.shape[-2] * score + self.n_parameters * math.log(X.shape[-2])
 
     def aic(self, X: Tensor):
         """Akaike information criterion ``-2 N score(X) + 2 n_parameters`` (scikit-learn's
-        ``GaussianMixture.aic``): X (*b, N, D) -> a float (one model) or a detached (*b,) tensor."""
+        ``GaussianMixture.aic``).
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data.
+
+        Returns
+        -------
+        float or Tensor (*b,)
+            A float for one model, a detached tensor for a batch.
+        """
         score = self.score(X)
         return -2 * X.shape[-2] * score + 2 * self.n_parameters
 
     def predict_proba(self, X: Tensor) -> Tensor:
-        """Responsibilities ``gamma_ni``: X (*b, N, D) -> (*b, N, K)."""
+        """Responsibilities ``gamma_ni`` (the E-step, (2.8) without transitions).
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data.
+
+        Returns
+        -------
+        Tensor (*b, N, K)
+            Each row sums to one.
+        """
         X = self._check(X)
         return G.softmax(self.component_log_prob(X), -1)
 
     # ------------------------------------------------------------------ EM
     def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None, distributed: bool = False) -> "GMM":
-        """Fit by EM (the template of :class:`~torch_tpgmm.mixtures.base.BaseMixture` with the
-        hyperparameters given to the constructor). X (*b, N, D); ``lengths``: the demonstrations'
-        lengths for ``init="kbins"`` (one demonstration if None). Returns ``self``.
+        """Fit by EM (2.8)-(2.10) with the constructor's hyperparameters (the template of
+        :class:`~torch_tpgmm.mixtures.base.BaseMixture`).
 
         Sets ``n_iter_`` (int, or (*b,) tensor when batched), ``converged_``,
-        ``log_likelihood_history_`` ((n_iter + 1, *b) tensor: mean log-likelihood per
-        datapoint of the initial parameters and after each iteration),
-        ``best_log_likelihood_`` and ``lower_bound_`` (the returned parameters' value),
-        ``reg_covar_`` and ``data_range_`` ((*b, 2, D), the input range of :meth:`regress`).
-        Raises ``ValueError`` naming the argument on bad data (the model is then unchanged).
+        ``log_likelihood_history_`` ((n_iter + 1, *b) tensor: mean log-likelihood per datapoint of
+        the initial parameters and after each iteration), ``best_log_likelihood_`` and
+        ``lower_bound_`` (the returned parameters' value), ``reg_covar_`` and ``data_range_``
+        ((*b, 2, D), the input range of :meth:`regress`).
 
-        ``distributed=True``: inside an initialised ``torch.distributed`` process group, X is this
-        rank's shard (whole demonstrations; rank order is data order) and EM all-reduces the
-        sufficient statistics (:mod:`torch_tpgmm.mixtures.distributed`): every rank gets the fit
-        on all the shards.
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data, ``N >= n_components``; ``b`` is the model's ``batch_shape``.
+        lengths : sequence of int, optional
+            The demonstrations' lengths (summing to N), for ``init="kbins"``; one demonstration if None.
+        distributed : bool, default False
+            Inside an initialised ``torch.distributed`` process group, X is this rank's shard (whole
+            demonstrations; rank order is data order) and EM all-reduces the sufficient statistics
+            (:mod:`torch_tpgmm.mixtures.distributed`): every rank gets the fit on all the shards.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` or ``lengths`` on bad data (the model is then unchanged).
         """
         if distributed is not False:
             from .streaming import fit_chunks
@@ -506,13 +655,35 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         optimizer: str = "adam",
         sample_weight: Tensor | None = None,
     ) -> "GMM":
-        """Gradient ascent on the (optionally weighted) mean log-likelihood; returns ``self``.
+        """Gradient ascent on the (optionally weighted) mean log-likelihood.
 
-        X (*b, N, D); sample_weight (*b, N) or None. Optimises ``logits``, ``means`` and
-        the unconstrained Cholesky tensor with Adam or L-BFGS (``optimizer``), so every
-        covariance stays positive definite. The best parameters seen are kept, so the
-        log-likelihood never ends below where it started. Sets ``refine_history_`` (objective
-        per step); a progress bar with ``progress=True``.
+        Optimises ``logits``, ``means`` and the unconstrained Cholesky tensor, so every covariance
+        stays positive definite. The best parameters seen are kept, so the log-likelihood never ends
+        below where it started. Sets ``refine_history_`` (objective per step).
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data (constants of the objective).
+        steps : int, default 100
+            Optimiser steps (>= 0).
+        lr : float, default 1e-2
+            Learning rate.
+        optimizer : {"adam", "lbfgs"}, default "adam"
+            The optimiser (:func:`~torch_tpgmm.mixtures.em.run_refinement`).
+        sample_weight : Tensor (*b, N), optional
+            Non-negative weights of the datapoints (normalised per model).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        NotFittedError
+            Before the model is fitted.
+        ValueError
+            Naming ``X``, ``steps``, ``lr``, ``optimizer`` or ``sample_weight`` when invalid.
         """
         self._check_fitted("refine")
         X = self._check(X).detach()  # the data are constants of the objective
@@ -534,7 +705,24 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     # ------------------------------------------------------------------ sampling / export
     @torch.no_grad()
     def sample(self, n: int, *, random_state: int | torch.Generator | None = None) -> Tensor:
-        """Draw ``n`` samples: (*b, n, D). ``random_state``: None, an int or a ``torch.Generator``."""
+        """Draw samples from the mixture.
+
+        Parameters
+        ----------
+        n : int
+            Samples per model (positive).
+        random_state : None, int or torch.Generator, default None
+            The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`).
+
+        Returns
+        -------
+        Tensor (*b, n, D)
+
+        Raises
+        ------
+        ValueError
+            Naming ``n`` or ``random_state`` when invalid.
+        """
         self._check_fitted("sample")
         n = check_positive_int(n, "n")
         generator = as_generator(check_random_state(random_state))
@@ -550,7 +738,13 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return mu + (Lsel @ eps).squeeze(-1)
 
     def as_distribution(self) -> torch.distributions.MixtureSameFamily:
-        """An equivalent ``torch.distributions.MixtureSameFamily`` (differentiable)."""
+        """An equivalent ``torch.distributions.MixtureSameFamily`` (differentiable).
+
+        Returns
+        -------
+        torch.distributions.MixtureSameFamily
+            Batch shape ``b``, event shape ``(D,)``.
+        """
         self._check_fitted("as_distribution")
         D = torch.distributions
         return D.MixtureSameFamily(
@@ -568,13 +762,36 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         covariance: str = "moment_matching",
         return_weights: bool = False,
     ):
-        """GMR (2.29)-(2.31): ``p(x_O | x_I)``.
+        """GMR (2.29)-(2.31): the conditional ``p(x_O | x_I)`` at each query.
 
-        x_in (T, Di) or (*b, T, Di) -> mean (*b, T, Do), covariance (*b, T, Do, Do)
-        (and the weights h (*b, T, K) with ``return_weights``). ``covariance``: the output
-        covariance estimator, ``"moment_matching"`` (exact, default), ``"weighted"`` (4.8) or
-        ``"weighted_squared"`` (2.31) (:mod:`torch_tpgmm.mixtures.gmr`). A query outside the
-        training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`, once per call).
+        A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`,
+        once per call).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di) or (*b, T, Di)
+            Query inputs.
+        input_dims : sequence of int
+            The Di input features.
+        output_dims : sequence of int
+            The Do output features (disjoint from ``input_dims``).
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator: exact moment matching, ``sum_i h_i Sigma_i`` (4.8) or
+            ``sum_i h_i^2 Sigma_i`` (2.31) (:mod:`torch_tpgmm.mixtures.gmr`).
+        return_weights : bool, default False
+            Also return the activation weights ``h``.
+
+        Returns
+        -------
+        mean : Tensor (*b, T, Do)
+        covariance : Tensor (*b, T, Do, Do)
+        h : Tensor (*b, T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``input_dims``, ``output_dims`` or ``covariance`` when invalid.
         """
         self._check_fitted("regress")
         check_covariance(covariance)
@@ -598,5 +815,10 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return cm(x_in, covariance=covariance, return_weights=return_weights)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+            ``n_components``, ``n_features`` and a non-empty ``batch_shape``.
+        """
         b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
         return f"n_components={self.n_components}, n_features={self.n_features}{b}"

@@ -48,21 +48,49 @@ __all__ = ["regress", "combine", "ConditionalMixture", "conditional_mixture", "G
 
 
 def check_covariance(covariance) -> str:
-    """The ``covariance`` argument of a ``regress``: one of :data:`GMR_COVARIANCES` (``ValueError`` naming it)."""
+    """Validate the ``covariance`` argument of a ``regress`` (the GMR output-covariance estimator).
+
+    Parameters
+    ----------
+    covariance : str
+        One of :data:`GMR_COVARIANCES`.
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    ValueError
+        Naming ``covariance`` for anything else.
+    """
     return check_choice(covariance, "covariance", GMR_COVARIANCES)
 
 
 def check_extrapolation(x_in: Tensor, data_range: Tensor | None, input_dims, who: str) -> None:
-    """Warn (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`, once) if a query leaves the input range.
+    """Warn once if a query leaves the input range seen in fit.
 
-    x_in (*Q, Di) the query, data_range (*b, 2, D) per feature the training min and max
-    (``data_range_`` of a fitted model; ``None``: nothing to check, e.g. ``from_parameters``;
-    ``+-inf`` entries: never outside, e.g. a periodic dimension), ``input_dims`` the Di feature
-    indices of x_in. A query entry ``x`` of dimension ``d`` is outside when
-    ``x < min_d - m w_d`` or ``x > max_d + m w_d`` with ``w_d = max_d - min_d`` and ``m =``
-    :data:`EXTRAPOLATION_MARGIN`; ``who`` names the method in the message. A query with NaN or Inf
-    is not judged here: the caller's validation refuses it, and a warning before that error would
-    only add noise.
+    A query entry ``x`` of dimension ``d`` is outside when ``x < min_d - m w_d`` or
+    ``x > max_d + m w_d`` with ``w_d = max_d - min_d`` and ``m =`` :data:`EXTRAPOLATION_MARGIN`. A
+    query with NaN or Inf is not judged here: the caller's validation refuses it.
+
+    Parameters
+    ----------
+    x_in : Tensor (*Q, Di)
+        The query.
+    data_range : Tensor (*b, 2, D) or None
+        Per feature the training min and max (``data_range_`` of a fitted model); ``None``: nothing
+        to check (e.g. ``from_parameters``); ``+-inf`` entries are never outside (e.g. a periodic
+        dimension).
+    input_dims : sequence of int
+        The Di feature indices of ``x_in``.
+    who : str
+        The method named in the message.
+
+    Warns
+    -----
+    ExtrapolationWarning
+        Naming the input dimensions that leave the range.
     """
     if data_range is None or not bool(torch.isfinite(x_in.detach()).all()):
         return
@@ -85,12 +113,25 @@ def check_extrapolation(x_in: Tensor, data_range: Tensor | None, input_dims, who
 
 @dataclass
 class ConditionalMixture:
-    """The parts of GMR that do not depend on the query (precomputed once per model).
+    """The parts of GMR (2.30) that do not depend on the query (precomputed once per model).
 
-    Shapes, with ``*B`` the mixture's batch dims:
-    log_weights (*B, K); mean_in (*B, K, Di); scale_tril_in (*B, K, Di, Di);
-    mean_out (*B, K, Do); gain (*B, K, Do, Di) = Sigma^OI (Sigma^I)^{-1};
-    covariance (*B, K, Do, Do) = Sigma^O - Sigma^OI (Sigma^I)^{-1} Sigma^IO.
+    Built by :func:`conditional_mixture`; ``*B`` are the mixture's batch dims, ``*Q`` the query's,
+    ``*S`` the two broadcast.
+
+    Attributes
+    ----------
+    log_weights : Tensor (*B, K)
+        ``log pi_i``.
+    mean_in : Tensor (*B, K, Di)
+        ``mu_i^I``.
+    scale_tril_in : Tensor (*B, K, Di, Di)
+        Cholesky factor of ``Sigma_i^I``.
+    mean_out : Tensor (*B, K, Do)
+        ``mu_i^O``.
+    gain : Tensor (*B, K, Do, Di)
+        ``Sigma_i^OI (Sigma_i^I)^{-1}``.
+    covariance : Tensor (*B, K, Do, Do)
+        ``Sigma_i^O - Sigma_i^OI (Sigma_i^I)^{-1} Sigma_i^IO``.
     """
 
     log_weights: Tensor
@@ -101,20 +142,64 @@ class ConditionalMixture:
     covariance: Tensor
 
     def responsibilities(self, x_in: Tensor) -> Tensor:
-        """``log h_i(x_I)`` (before normalisation), x_in (*Q, Di) -> (*S, K)."""
+        """Unnormalised log GMR weights ``log pi_i + log N(x_I | mu_i^I, Sigma_i^I)`` (2.30).
+
+        Parameters
+        ----------
+        x_in : Tensor (*Q, Di)
+
+        Returns
+        -------
+        Tensor (*S, K)
+            ``softmax`` over the last dim gives ``h_i(x_I)``.
+        """
         lp = G.log_prob(x_in.unsqueeze(-2), self.mean_in, self.scale_tril_in)
         return self.log_weights + lp
 
     def mean(self, x_in: Tensor) -> Tensor:
-        """Conditional mean only (2.30), ``sum_i h_i(x_I) mu_i^{O|I}(x_I)``: x_in (*Q, Di) ->
-        (*S, Do). For long batched rollouts through a robot, where the (*S, K, Do, Do)
-        moment-matching sum of :meth:`__call__` would dominate the cost."""
+        """Conditional mean only (2.30), ``sum_i h_i(x_I) mu_i^{O|I}(x_I)``.
+
+        For long batched rollouts through a robot, where the (*S, K, Do, Do) moment-matching sum of
+        :meth:`__call__` would dominate the cost.
+
+        Parameters
+        ----------
+        x_in : Tensor (*Q, Di)
+
+        Returns
+        -------
+        Tensor (*S, Do)
+        """
         h = G.softmax(self.responsibilities(x_in), dim=-1)  # (*S, K)
         return (h.unsqueeze(-1) * self.component_means(x_in)).sum(-2)
 
     def __call__(
         self, x_in: Tensor, covariance: str = "moment_matching", return_weights: bool = False
     ):
+        """GMR at the queries: mean, covariance (and weights) (2.29)-(2.31).
+
+        One mixture without batch dims and ``x_in (Q, Di)`` take a GEMM path (same numbers).
+
+        Parameters
+        ----------
+        x_in : Tensor (*Q, Di)
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator (module docstring).
+        return_weights : bool, default False
+            Also return ``h``.
+
+        Returns
+        -------
+        mean : Tensor (*S, Do)
+        covariance : Tensor (*S, Do, Do)
+        h : Tensor (*S, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``covariance`` when unknown.
+        """
         if (self.log_weights.dim() == 1 and self.mean_in.dim() == 2 and self.covariance.dim() == 3
                 and self.scale_tril_in.dim() == 3 and x_in.dim() == 2):
             return self._call_gemm(x_in, covariance, return_weights)
@@ -127,15 +212,33 @@ class ConditionalMixture:
     def component_means(self, x_in: Tensor) -> Tensor:
         """Per-component conditional means (2.30) ``mu_i^O + Sigma_i^OI (Sigma_i^I)^{-1} (x_I - mu_i^I)``.
 
-        x_in (*Q, Di) -> (*S, K, Do).
+        Parameters
+        ----------
+        x_in : Tensor (*Q, Di)
+
+        Returns
+        -------
+        Tensor (*S, K, Do)
         """
         diff = (x_in.unsqueeze(-2) - self.mean_in).unsqueeze(-1)  # (*S, K, Di, 1)
         return self.mean_out + (self.gain @ diff).squeeze(-1)
 
     def summarise(self, h: Tensor, x_in: Tensor, covariance: str = "moment_matching") -> tuple[Tensor, Tensor]:
-        """One Gaussian from the conditionals weighted by ``h (*S, K)`` (any weights, e.g. an
-        HMM's forward variable (2.32)-(2.33)): :func:`combine` of :meth:`component_means`
-        and the conditional covariances. -> mean (*S, Do), covariance (*S, Do, Do).
+        """One Gaussian from the conditionals weighted by ``h`` (any weights, e.g. an HMM's forward
+        variable (2.32)-(2.33)): :func:`combine` of :meth:`component_means` and the conditional
+        covariances.
+
+        Parameters
+        ----------
+        h : Tensor (*S, K)
+            Weights summing to one.
+        x_in : Tensor (*Q, Di)
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+
+        Returns
+        -------
+        mean : Tensor (*S, Do)
+        covariance : Tensor (*S, Do, Do)
         """
         return combine(h, self.component_means(x_in), self.covariance, covariance)
 
@@ -194,8 +297,27 @@ def combine(h: Tensor, means: Tensor, covariances: Tensor,
             covariance: str = "moment_matching") -> tuple[Tensor, Tensor]:
     """Summarise a conditional mixture by one Gaussian (2.30)-(2.31).
 
-    h (*S, K) weights, means (*S, K, Do), covariances (*S, K, Do, Do) (broadcastable)
-    -> mean (*S, Do), covariance (*S, Do, Do); ``covariance`` as in the module docstring.
+    Parameters
+    ----------
+    h : Tensor (*S, K)
+        Weights.
+    means : Tensor (*S, K, Do)
+        Per-component means (broadcastable).
+    covariances : Tensor (*S, K, Do, Do)
+        Per-component covariances (broadcastable).
+    covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+        Law of total covariance, ``sum h_i Sigma_i`` (4.8) or ``sum h_i^2 Sigma_i`` (2.31).
+
+    Returns
+    -------
+    mean : Tensor (*S, Do)
+    covariance : Tensor (*S, Do, Do)
+        Symmetrised.
+
+    Raises
+    ------
+    ValueError
+        Naming ``covariance`` when unknown.
     """
     mean = (h.unsqueeze(-1) * means).sum(-2)
     if covariance == "moment_matching":
@@ -218,10 +340,28 @@ def conditional_mixture(
     output_dims: Sequence[int],
     log_weights: Tensor | None = None,
 ) -> ConditionalMixture:
-    """Precompute the query-independent parts of GMR.
+    """Precompute the query-independent parts of GMR (2.30), App. B.
 
-    weights (*B, K), means (*B, K, D), covariances (*B, K, D, D). ``log_weights`` may be
-    given instead of ``weights`` (pass ``weights=None``) for exactness in log space.
+    Parameters
+    ----------
+    weights : Tensor (*B, K) or None
+        Priors; None when ``log_weights`` is given.
+    means : Tensor (*B, K, D)
+    covariances : Tensor (*B, K, D, D)
+    input_dims, output_dims : sequence of int
+        Disjoint feature indices (Di and Do of them).
+    log_weights : Tensor (*B, K), optional
+        Instead of ``weights``, for exactness in log space.
+
+    Returns
+    -------
+    ConditionalMixture
+
+    Raises
+    ------
+    ValueError
+        Naming ``covariances`` (bad shape, input block not positive definite), ``weights`` (neither
+        given) or the dims (:func:`~torch_tpgmm.core.gaussian.split_dims`).
     """
     D = means.shape[-1]
     i, o = G.split_dims(input_dims, output_dims, D)
@@ -280,11 +420,36 @@ def regress(
     covariance: str = "moment_matching",
     return_weights: bool = False,
 ):
-    """GMR (2.29)-(2.31), (3.9): ``p(x_O | x_I)`` as ``(mean (*S, Do), covariance (*S, Do, Do))``.
+    """GMR (2.29)-(2.31), (3.9): ``p(x_O | x_I)`` summarised by one Gaussian per query.
 
-    weights (*B, K), means (*B, K, D), covariances (*B, K, D, D), x_in (*Q, Di); ``*S`` is
-    ``*B`` broadcast with ``*Q``. With ``return_weights`` also the GMR weights ``h (*S, K)``.
     Differentiable w.r.t. ``x_in`` and every parameter.
+
+    Parameters
+    ----------
+    weights : Tensor (*B, K)
+        Priors, >= 0 with at least one positive per mixture.
+    means : Tensor (*B, K, D)
+    covariances : Tensor (*B, K, D, D)
+    x_in : Tensor (*Q, Di)
+        Queries; ``*S`` is ``*B`` broadcast with ``*Q``.
+    input_dims, output_dims : sequence of int
+        Disjoint feature indices.
+    covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+        The output covariance estimator (module docstring).
+    return_weights : bool, default False
+        Also return the GMR weights ``h``.
+
+    Returns
+    -------
+    mean : Tensor (*S, Do)
+    covariance : Tensor (*S, Do, Do)
+    h : Tensor (*S, K)
+        Only with ``return_weights``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``weights``, ``means``, ``covariances``, ``x_in``, the dims or ``covariance``.
     """
     check_covariance(covariance)
     x_in = check_tensor(x_in, "x_in")

@@ -29,8 +29,24 @@ WARM_START = "none"
 
 
 def check_init(init, warm_start: bool = True) -> str:
-    """The one check of an ``init`` argument: one of :data:`INITS`, or :data:`WARM_START`
-    (``"none"``) where the model supports a warm start. ``ValueError`` naming ``init``."""
+    """The one check of an ``init`` argument.
+
+    Parameters
+    ----------
+    init : str
+        One of :data:`INITS`, or :data:`WARM_START` (``"none"``) where allowed.
+    warm_start : bool, default True
+        Whether the model supports a warm start.
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    ValueError
+        Naming ``init`` for anything else.
+    """
     allowed = INITS + ((WARM_START,) if warm_start else ())
     if not isinstance(init, str) or init not in allowed:
         raise ValueError(f"init: expected one of {allowed}, got {init!r}")
@@ -45,10 +61,30 @@ def demo_index(lengths: Sequence[int], device=None) -> Tensor:
 
 
 def kbins(N: int, n_components: int, *, lengths: Sequence[int] | None = None, dtype=None, device=None) -> Tensor:
-    """Equal time slices of each demonstration: R (N, K), one-hot.
+    """Equal time slices of each demonstration ("equal time intervals", 4.1): one-hot responsibilities.
 
-    Datapoint ``t`` of a demonstration of length ``T_m`` goes to slice
-    ``floor(K t / T_m)``. Needs at least one point per slice in some demonstration.
+    Datapoint ``t`` of a demonstration of length ``T_m`` goes to slice ``floor(K t / T_m)``.
+
+    Parameters
+    ----------
+    N : int
+        Number of datapoints.
+    n_components : int
+        K.
+    lengths : sequence of int, optional
+        Demonstration lengths summing to N (one demonstration if None).
+    dtype : torch.dtype, optional
+        Default: torch's default dtype.
+    device : torch.device or str, optional
+
+    Returns
+    -------
+    Tensor (N, K)
+
+    Raises
+    ------
+    ValueError
+        Naming ``lengths`` when they do not sum to N or the longest is shorter than K.
     """
     lengths = check_lengths(lengths, N)
     if max(lengths) < n_components:
@@ -66,16 +102,29 @@ def kbins(N: int, n_components: int, *, lengths: Sequence[int] | None = None, dt
 
 def kmeans_plusplus(X: Tensor, n_components: int, generator: torch.Generator | None = None,
                     n_local_trials: int | None = None) -> Tensor:
-    """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007): centres (..., K, D) from X (..., N, D).
+    """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007), batched over leading dims.
 
-    Batched over leading dims; the loop is over the K seeds only. Each step draws
-    ``n_local_trials`` candidates (default ``2 + int(log K)``, scikit-learn's choice) with
-    probability proportional to the squared distance to the nearest seed so far (inverse
-    CDF: one ``cumsum`` and one ``searchsorted``) and keeps the one that lowers the total
-    squared distance most. The candidates' squared distances
-    ``|x|^2 - 2 x^T c + |c|^2`` are one GEMM per chunk of datapoints on the augmented
-    datapoints ``[x; 1; |x|^2]`` (see :func:`_augmented`), clamped into ``[0, d2]`` by one
-    ``clamp`` (the minimum with the current distances ``d2``).
+    The loop is over the K seeds only. Each step draws ``n_local_trials`` candidates with
+    probability proportional to the squared distance to the nearest seed so far (inverse CDF: one
+    ``cumsum`` and one ``searchsorted``) and keeps the one that lowers the total squared distance
+    most. The candidates' squared distances ``|x|^2 - 2 x^T c + |c|^2`` are one GEMM per chunk of
+    datapoints on the augmented datapoints ``[x; 1; |x|^2]``, clamped into ``[0, d2]``.
+
+    Parameters
+    ----------
+    X : Tensor (..., N, D)
+        Data.
+    n_components : int
+        K.
+    generator : torch.Generator, optional
+        The randomness (None: torch's global generator).
+    n_local_trials : int, optional
+        Candidates per seed (default ``2 + int(log K)``, scikit-learn's choice).
+
+    Returns
+    -------
+    Tensor (..., K, D)
+        The seeds, rows of X.
     """
     N, D = X.shape[-2:]
     Xf = X.reshape(-1, N, D)
@@ -190,20 +239,38 @@ def kmeans(
     generator: torch.Generator | None = None,
     tol: float = 1e-4,
 ) -> Tensor:
-    """k-means++ then Lloyd iterations; returns one-hot responsibilities (..., N, K).
+    """k-means++ (:func:`kmeans_plusplus`) then Lloyd iterations: one-hot responsibilities.
 
-    X (..., N, D). Stops when no assignment changes, when the centres moved by at most
-    ``tol`` times the mean variance of the data's dimensions (the sum of their squared
-    shifts, scikit-learn's ``KMeans(tol=...)`` rule; per member of a batch, all must
-    meet it), or after ``n_iter`` updates. Empty clusters keep their previous centre. Each
-    iteration is one GEMM per chunk of datapoints (:func:`_nearest`) and one ``bincount``
-    per dimension for the new centres (no (N, K) one-hot matrix, no ``cdist``).
+    Stops when no assignment changes, when the centres moved by at most ``tol`` times the mean
+    variance of the data's dimensions (the sum of their squared shifts, scikit-learn's
+    ``KMeans(tol=...)`` rule; per member of a batch, all must meet it), or after ``n_iter``
+    updates. Empty clusters keep their previous centre. Each iteration is one GEMM per chunk of
+    datapoints and one ``bincount`` per dimension for the new centres (no (N, K) one-hot matrix,
+    no ``cdist``). The output doubles as workspace when large enough (fresh pages cost as much as
+    the arithmetic at N = 2e6).
 
-    Memory: the output R (..., N, K) is allocated first and, when it is large enough
-    (``K >= D + 2 + L``, e.g. K = 10 for D = 3), doubles as the workspace of the augmented
-    datapoints (:func:`_augmented`) and of the candidates' distances, before it is zeroed
-    and filled with the one-hot assignments: fresh pages cost as much as the arithmetic
-    here (at N = 2e6, about 0.6 ms per MB), so the workspace is faulted in once.
+    Parameters
+    ----------
+    X : Tensor (..., N, D)
+        Data.
+    n_components : int
+        K.
+    n_iter : int, default 50
+        Lloyd updates at most.
+    generator : torch.Generator, optional
+        The seeding's randomness (None: torch's global generator).
+    tol : float, default 1e-4
+        Relative tolerance on the centres' shift (>= 0).
+
+    Returns
+    -------
+    Tensor (..., N, K)
+        One-hot.
+
+    Raises
+    ------
+    ValueError
+        Naming ``tol`` when negative.
     """
     N, D = X.shape[-2:]
     if not (tol >= 0):
@@ -253,10 +320,31 @@ def kmeans(
 
 def responsibilities(init: str, X: Tensor, n_components: int, *, lengths: Sequence[int] | None = None,
                      generator: torch.Generator | None = None) -> Tensor:
-    """Initial responsibilities of every EM fit: X (..., N, D) -> R (N, K) for ``"kbins"``
-    (:func:`kbins` over the rows, demonstrations given by ``lengths``; the caller expands
-    it over a batch), (..., N, K) for ``"kmeans"`` (:func:`kmeans` on X) and ``"random"``
-    (:func:`random_responsibilities`)."""
+    """Initial responsibilities of every EM fit (the initialisers of the module docstring).
+
+    Parameters
+    ----------
+    init : {"kbins", "kmeans", "random"}
+        A checked ``init`` (:func:`check_init`).
+    X : Tensor (..., N, D)
+        Data.
+    n_components : int
+        K.
+    lengths : sequence of int, optional
+        Demonstration lengths for ``"kbins"``.
+    generator : torch.Generator, optional
+        The randomness of ``"kmeans"`` and ``"random"``.
+
+    Returns
+    -------
+    Tensor (N, K) or (..., N, K)
+        (N, K) for ``"kbins"`` (the caller expands it over a batch), (..., N, K) otherwise.
+
+    Raises
+    ------
+    ValueError
+        Naming ``init`` when unknown, ``lengths`` as :func:`kbins`.
+    """
     N = X.shape[-2]
     if init == "kbins":
         return kbins(N, n_components, lengths=lengths, dtype=X.dtype, device=X.device)
@@ -270,6 +358,24 @@ def responsibilities(init: str, X: Tensor, n_components: int, *, lengths: Sequen
 def random_responsibilities(
     shape: Sequence[int], n_components: int, dtype=None, device=None, generator: torch.Generator | None = None
 ) -> Tensor:
-    """Random responsibilities (*shape, K), each row uniform then normalised."""
+    """Random soft responsibilities (scikit-learn's ``init_params="random"``): uniform draws, each
+    row normalised.
+
+    Parameters
+    ----------
+    shape : sequence of int
+        Leading shape ``(..., N)``.
+    n_components : int
+        K.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+    generator : torch.Generator, optional
+        The randomness (drawn on the CPU, then moved).
+
+    Returns
+    -------
+    Tensor (*shape, K)
+        Rows sum to one.
+    """
     R = torch.rand(*shape, n_components, generator=generator, dtype=dtype or torch.get_default_dtype())
     return (R / R.sum(-1, keepdim=True)).to(device)

@@ -179,27 +179,40 @@ def _constants(X, frames):
 class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     """Task-parameterized Gaussian mixture model (3.1)-(3.9), (4.1)-(4.9).
 
-    Args:
-        n_components: K.
-        n_frames: P, number of candidate frames.
-        n_features: D, global dimension of the data.
-        local_features: Dj (default D); frames may be ``D x Dj`` with ``Dj <= D``.
-        e_step: ``"thesis"`` (3.4)/(4.4), the default, or ``"tensor"`` (PbDlib's tensor GMM),
-            the module docstring.
-        init: ``"kbins"`` (equal time intervals of each demonstration, 4.1), ``"kmeans"``
-            (k-means on the stacked local projections, so it is invariant to the global
-            coordinate system as EM is), ``"random"``, ``"none"`` (warm start).
-        max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress:
-            as :class:`torch_tpgmm.GMM` (``reg_covar`` is added to every local covariance after
-            each M-step; ``n_iter_no_change`` matters for the thesis E-step, whose likelihood can
-            fall for a while and rise again).
-        dtype, device: of the parameters; ``fit`` moves the module to the data's.
-
     Validated here; ``get_params`` / ``set_params`` (changing ``n_components``, ``n_frames``,
     ``n_features`` or ``local_features`` un-fits the model). Not fitted until ``fit``,
     ``from_parameters``, ``load_state_dict`` (of a fitted model) or ``load``: methods that need
     parameters raise :class:`~torch_tpgmm.exceptions.NotFittedError` before. ``save(path)`` /
     ``TPGMM.load(path)`` keep the hyperparameters with the weights.
+
+    Parameters
+    ----------
+    n_components : int
+        K.
+    n_frames : int
+        P, number of candidate frames.
+    n_features : int
+        D, global dimension of the data.
+    local_features : int, optional
+        Dj (default D); frames may be ``D x Dj`` with ``Dj <= D``.
+    e_step : {"thesis", "tensor"}, default "thesis"
+        The thesis's E-step (3.4)/(4.4) or PbDlib's tensor GMM (module docstring).
+    init : {"kbins", "kmeans", "random", "none"}, default "kbins"
+        Equal time intervals of each demonstration (4.1); k-means on the stacked local
+        projections (invariant to the global coordinate system, as EM is); random; warm start.
+    max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        As :class:`torch_tpgmm.GMM` (``reg_covar`` is added to every local covariance after each
+        M-step; ``n_iter_no_change`` matters for the thesis E-step, whose likelihood can fall for a
+        while and rise again).
+    dtype : torch.dtype, optional
+        Of the parameters; ``fit`` moves the module to the data's.
+    device : torch.device or str, optional
+        Of the parameters; ``fit`` moves the module to the data's.
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid (e.g. ``local_features > n_features``).
     """
 
     _structural_params = ("n_components", "n_frames", "n_features", "local_features")
@@ -253,10 +266,28 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     @classmethod
     def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor, **hyperparameters) -> "TPGMM":
-        """A fitted TP-GMM from ``weights (K,)``, local ``means (P, K, Dj)`` and ``covariances (P, K, Dj, Dj)``.
+        """A fitted TP-GMM from its local parameters; the global dimension D is taken equal to Dj.
 
-        The global dimension D is taken equal to Dj. ``hyperparameters``: other constructor
-        arguments (``e_step``, ``reg_covar``, ...). Raises ``ValueError`` naming the argument.
+        Parameters
+        ----------
+        weights : Tensor (K,)
+            Priors, positive.
+        means : Tensor (P, K, Dj)
+            Local centres ``Z^mu``.
+        covariances : Tensor (P, K, Dj, Dj)
+            Local covariances ``Z^Sigma``, positive definite.
+        **hyperparameters
+            Other constructor arguments (``e_step``, ``reg_covar``, ...).
+
+        Returns
+        -------
+        TPGMM
+
+        Raises
+        ------
+        ValueError
+            Naming the argument on bad shapes, NaN/Inf, non-positive weights or covariances that are
+            not positive definite.
         """
         weights, means, covariances = check_parameters(weights, means, covariances)
         if means.dim() != 3:
@@ -307,15 +338,41 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             t.detach().clone() for t in ref)
 
     def mixing_log_weights(self, mask: Tensor) -> Tensor:
-        """``log pi_i`` of datapoints / steps that observe the frames ``mask (..., P)``: (..., K).
+        """``log pi_i`` of datapoints / steps that observe the frames ``mask``.
+
         The thesis's model uses the same priors whatever is observed; a pattern-gated model
-        (:class:`~torch_tpgmm.mixtures.observation_patterns.PatternTPGMM`) does not."""
+        (:class:`~torch_tpgmm.mixtures.observation_patterns.PatternTPGMM`) does not.
+
+        Parameters
+        ----------
+        mask : Tensor (..., P) of bool
+
+        Returns
+        -------
+        Tensor (..., K)
+        """
         return self.log_weights.expand(*mask.shape[:-1], self.n_components)
 
     def infer_frames(self, X: Tensor, frames: Frames, *, which: Sequence[int], lengths: Sequence[int] | None = None,
                      **options):
         """Frames ``which`` estimated from the observed rows ``X`` by maximising the exact product
-        likelihood: :func:`torch_tpgmm.mixtures.frame_inference.infer_frames` (options and returns there)."""
+        likelihood: :func:`torch_tpgmm.mixtures.frame_inference.infer_frames`.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+        which : sequence of int
+            The frames to estimate.
+        lengths : sequence of int, optional
+        **options
+            Passed to :func:`~torch_tpgmm.mixtures.frame_inference.infer_frames`.
+
+        Returns
+        -------
+        FrameInference
+            As :func:`~torch_tpgmm.mixtures.frame_inference.infer_frames`.
+        """
         return frame_inference.infer_frames(self, X, frames, which=which, lengths=lengths, **options)
 
     # ------------------------------------------------------------------ the product (3.1)-(3.3)
@@ -333,10 +390,26 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return cholesky_unit_corner(lam)
 
     def product_parameters(self, frames: Frames) -> tuple[Tensor, Tensor, Tensor]:
-        """Differentiable product (3.1)-(3.3) / (4.1)-(4.3) for each entry of ``frames``.
+        """Differentiable product of the transformed local Gaussians (3.1)-(3.3) / (4.1)-(4.3).
 
-        frames with leading dims ``(*T)`` -> weights (K,), means (*T, K, D),
-        covariances (*T, K, D, D). Only observed frames enter each product.
+        Only observed frames enter each product.
+
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims ``(*T)``.
+
+        Returns
+        -------
+        weights : Tensor (K,)
+        means : Tensor (*T, K, D)
+        covariances : Tensor (*T, K, D, D)
+
+        Raises
+        ------
+        ValueError
+            Naming ``frames`` when they do not match the model (P, D, Dj, dtype) or hold NaN/Inf
+            where observed.
         """
         self._check_fitted("product")
         frames = self._check_frames(frames)
@@ -357,9 +430,19 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return self.weights, mean, cov
 
     def product(self, frames: Frames) -> GMM:
-        """The per-time-step GMM of (3.1)-(3.3) / (4.1)-(4.3) as a ``GMM`` with ``batch_shape`` = frames' leading dims.
+        """The per-time-step GMM of (3.1)-(3.3) / (4.1)-(4.3).
 
-        (The returned module holds copies; use :meth:`product_parameters` for gradients.)
+        The returned module holds copies; use :meth:`product_parameters` for gradients.
+
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims ``(*T)``.
+
+        Returns
+        -------
+        GMM
+            With ``batch_shape`` = the frames' leading dims.
         """
         w, mu, cov = self.product_parameters(frames)
         T = mu.shape[:-2]
@@ -427,16 +510,63 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return _observations(X, frames, lengths)
 
     def log_prob(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
-        """Exact log-density of each datapoint under its product model: X (N, D) -> (N,). Differentiable."""
+        """Exact log-density of each datapoint under its product model (3.1)-(3.3). Differentiable.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Data in global coordinates, of the model's dtype and device.
+        frames : Frames
+            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
+        lengths : sequence of int, optional
+            Demonstration lengths (summing to N) when frames are given per demonstration.
+
+        Returns
+        -------
+        Tensor (N,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames`` or ``lengths``.
+        """
         obs = self._prepare(X, frames, lengths)
         return G.logsumexp(self._component_log_prob(obs, "thesis"), -1)
 
     def forward(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
-        """The module's forward: :meth:`log_prob`, X (N, D) -> (N,)."""
+        """The module's forward: :meth:`log_prob`.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Data in global coordinates, of the model's dtype and device.
+        frames : Frames
+            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
+        lengths : sequence of int, optional
+            Demonstration lengths (summing to N) when frames are given per demonstration.
+
+        Returns
+        -------
+        Tensor (N,)
+        """
         return self.log_prob(X, frames, lengths=lengths)
 
     def score(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> float:
-        """Exact mean log-likelihood of the product model (a float)."""
+        """Exact mean log-likelihood per datapoint of the product model.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Data in global coordinates, of the model's dtype and device.
+        frames : Frames
+            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
+        lengths : sequence of int, optional
+            Demonstration lengths (summing to N) when frames are given per demonstration.
+
+        Returns
+        -------
+        float
+        """
         return scores(self.log_prob(X, frames, lengths=lengths).mean())
 
     @property
@@ -448,17 +578,59 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     def bic(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> float:
         """Bayesian information criterion of the product model, ``-2 N score + n_parameters log N``
-        (scikit-learn's definition; lower is better): a float."""
+        (scikit-learn's definition; lower is better).
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Data in global coordinates, of the model's dtype and device.
+        frames : Frames
+            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
+        lengths : sequence of int, optional
+            Demonstration lengths (summing to N) when frames are given per demonstration.
+
+        Returns
+        -------
+        float
+        """
         score = self.score(X, frames, lengths=lengths)  # validates X
         return -2 * X.shape[0] * score + self.n_parameters * math.log(X.shape[0])
 
     def aic(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> float:
-        """Akaike information criterion ``-2 N score + 2 n_parameters`` (scikit-learn's definition): a float."""
+        """Akaike information criterion ``-2 N score + 2 n_parameters`` (scikit-learn's definition).
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Data in global coordinates, of the model's dtype and device.
+        frames : Frames
+            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
+        lengths : sequence of int, optional
+            Demonstration lengths (summing to N) when frames are given per demonstration.
+
+        Returns
+        -------
+        float
+        """
         score = self.score(X, frames, lengths=lengths)
         return -2 * X.shape[0] * score + 2 * self.n_parameters
 
     def predict_proba(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
-        """Responsibilities ``gamma_{n,i}`` of the model's E-step (3.4)/(4.4) (or the tensor one): (N, K)."""
+        """Responsibilities ``gamma_{n,i}`` of the model's E-step (3.4)/(4.4) (or the tensor one).
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Data in global coordinates, of the model's dtype and device.
+        frames : Frames
+            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
+        lengths : sequence of int, optional
+            Demonstration lengths (summing to N) when frames are given per demonstration.
+
+        Returns
+        -------
+        Tensor (N, K)
+        """
         obs = self._prepare(X, frames, lengths)
         return G.softmax(self._component_log_prob(obs, self.e_step), -1)
 
@@ -512,23 +684,39 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     def fit(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None,
             distributed: bool = False) -> "TPGMM":
-        """Fit by one EM over all frames (the template of
-        :class:`~torch_tpgmm.mixtures.base.BaseMixture`). X (N, D); frames with leading dims (),
-        (N,) or (M,) (frames per demonstration, M = len(lengths), used as constant within each
-        demonstration: their products are then computed once per demo). Returns ``self``.
+        """Fit by one EM over all frames (3.4)-(3.6) / (4.4)-(4.6), the template of
+        :class:`~torch_tpgmm.mixtures.base.BaseMixture`.
 
-        Sets ``n_iter_``, ``converged_``, ``log_likelihood_history_`` ((n_iter_ + 1,): the
-        E-step's objective for the initial parameters and after each iteration: the exact
-        product log-likelihood for ``e_step="thesis"``, so ``score`` of the fitted model equals
-        the returned iterate's entry; the stacked-local likelihood, which the tensor EM increases
-        monotonically, for ``"tensor"``), ``best_log_likelihood_`` and ``lower_bound_`` (the
-        returned iterate's value), ``reg_covar_``, ``data_range_`` ((2, D): the input range of
-        :meth:`regress`). Raises ``ValueError`` naming the argument on bad data (the model is then
-        unchanged), e.g. a frame never observed in the demonstrations.
+        Frames per demonstration are constant within each demonstration: their products are then
+        computed once per demo. Sets ``n_iter_``, ``converged_``, ``log_likelihood_history_``
+        ((n_iter_ + 1,): the E-step's objective for the initial parameters and after each iteration:
+        the exact product log-likelihood for ``e_step="thesis"``, so ``score`` of the fitted model
+        equals the returned iterate's entry; the stacked-local likelihood, which the tensor EM
+        increases monotonically, for ``"tensor"``), ``best_log_likelihood_`` and ``lower_bound_``,
+        ``reg_covar_``, ``data_range_`` ((2, D): the input range of :meth:`regress`).
 
-        ``distributed=True``: inside an initialised ``torch.distributed`` process group, X and
-        frames are this rank's shard (whole demonstrations; rank order is data order) and EM
-        all-reduces the per-frame statistics (:mod:`torch_tpgmm.mixtures.statistics`).
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Data in global coordinates, ``N >= n_components``.
+        frames : Frames
+            Leading dims (), (N,) or (M,) (M = len(lengths)), of X's dtype.
+        lengths : sequence of int, optional
+            Demonstration lengths (summing to N): for ``init="kbins"`` and frames per demonstration.
+        distributed : bool, default False
+            Inside an initialised ``torch.distributed`` process group, X and frames are this rank's
+            shard (whole demonstrations; rank order is data order) and EM all-reduces the per-frame
+            statistics (:mod:`torch_tpgmm.mixtures.statistics`).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames`` or ``lengths`` on bad data (the model is then unchanged), e.g. a
+            frame never observed in the demonstrations.
         """
         if distributed is not False:
             from .streaming import fit_chunks
@@ -625,12 +813,32 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         optimizer: str = "adam",
         lengths: Sequence[int] | None = None,
     ) -> "TPGMM":
-        """Gradient ascent on the exact mean log-likelihood of the product model; returns ``self``.
+        """Gradient ascent on the exact mean log-likelihood of the product model.
 
-        X (N, D), frames as for :meth:`fit`; ``optimizer`` ``"adam"`` or ``"lbfgs"`` with step
-        size ``lr``. Keeps the best parameters seen, so it never ends below where it started
-        (e.g. EM's result with the thesis's E-step). Sets ``refine_history_``; a progress bar
-        with ``progress=True``.
+        Keeps the best parameters seen, so it never ends below where it started (e.g. EM's result
+        with the thesis's E-step). Sets ``refine_history_``.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            As for :meth:`fit`.
+        steps : int, default 100
+            Optimiser steps (>= 0).
+        lr : float, default 1e-2
+            Step size (positive).
+        optimizer : {"adam", "lbfgs"}, default "adam"
+        lengths : sequence of int, optional
+            With frames per demonstration.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames``, ``steps``, ``lr`` or ``optimizer``.
         """
         steps = check_positive_int(steps, "steps", allow_zero=True)
         X, frames = _constants(X, frames)
@@ -664,16 +872,36 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     ):
         """TP-GMR (3.8)-(3.9): ``p(x_O | x_I)`` under the product model of each step.
 
-        x_in (T, Di); frames with leading dims (T,) (moving frames) or () (fixed frames:
-        the product is computed once). Returns mean (T, Do), covariance (T, Do, Do)
-        (and GMR weights (T, K) with ``return_weights``). ``covariance``, the output covariance
-        estimator: ``"moment_matching"`` (exact moment matching, default), ``"weighted"``
-        (4.8), ``"weighted_squared"`` (2.31). Differentiable w.r.t. x_in, A, b and the local
-        parameters. ``missing``: how unobserved frames enter, ``"observed"`` (the thesis's rule:
-        the product over the observed frames only, (4.1)-(4.3)), ``"mean"``, ``"broad"`` or
-        ``"infer"`` (:func:`~torch_tpgmm.mixtures.missing_frames.impute_frames` completes the frames first).
-        A query outside the input range of the training data warns
-        (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`, once per call).
+        Differentiable w.r.t. x_in, A, b and the local parameters. A query outside the input range of
+        the training data warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`, once per call).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di)
+            Query inputs.
+        frames : Frames
+            Leading dims (T,) (moving frames) or () (fixed frames: the product is computed once).
+        input_dims, output_dims : sequence of int
+            Disjoint feature indices (Di and Do of them).
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator: exact moment matching, (4.8) or (2.31).
+        return_weights : bool, default False
+            Also return the GMR weights.
+        missing : {"observed", "mean", "broad", "infer"}, default "observed"
+            How unobserved frames enter: the product over the observed frames only (4.1)-(4.3), or
+            completed first by :func:`~torch_tpgmm.mixtures.missing_frames.impute_frames`.
+
+        Returns
+        -------
+        mean : Tensor (T, Do)
+        covariance : Tensor (T, Do, Do)
+        h : Tensor (T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``frames``, the dims, ``covariance`` or ``missing``.
         """
         check_choice(missing, "missing", missing_frames.STRATEGIES)
         if missing != "observed":
@@ -724,16 +952,32 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         output_dims: Sequence[int],
         per_dimension: bool = False,
     ) -> Tensor:
-        """Relative importance of each frame per step (4.7)-(4.9): (T, P), rows sum to 1.
+        """Relative importance of each frame per step (4.7)-(4.9).
 
         ``F_{n,j} = |Sigma_{n,j}^{-1}| / sum_k |Sigma_{n,k}^{-1}|`` with
         ``Sigma_{n,j} = sum_i h_i(x_I) (Sigma^O - Sigma^OI (Sigma^I)^{-1} Sigma^IO)`` of
-        ``Sigma_{n,i,j} = A_{n,j} Z^Sigma_{i,j} A_{n,j}^T`` (4.8)-(4.9), ``h_i`` the GMR
-        weights of the product model. Computed in log space; unobserved frames get 0.
+        ``Sigma_{n,i,j} = A_{n,j} Z^Sigma_{i,j} A_{n,j}^T`` (4.8)-(4.9), ``h_i`` the GMR weights of the
+        product model. Computed in log space; unobserved frames get 0.
 
-        ``per_dimension=True``: the importance per output direction (thesis Fig. 3.14), (4.7)
-        on the one-dimensional marginals, ``F_{n,j,d} = (Sigma_{n,j})_{dd}^{-1} / sum_k
-        (Sigma_{n,k})_{dd}^{-1}`` -> (T, P, Do), summing to 1 over the frames in each direction.
+        Parameters
+        ----------
+        x_in : Tensor (T, Di)
+        frames : Frames
+            Leading dims (T,) or ().
+        input_dims, output_dims : sequence of int
+        per_dimension : bool, default False
+            The importance per output direction (thesis Fig. 3.14): (4.7) on the one-dimensional
+            marginals, ``F_{n,j,d} = (Sigma_{n,j})_{dd}^{-1} / sum_k (Sigma_{n,k})_{dd}^{-1}``.
+
+        Returns
+        -------
+        Tensor (T, P) or (T, P, Do)
+            Summing to 1 over the frames.
+
+        Raises
+        ------
+        ValueError
+            When the frames are not square (``local_features != n_features``), or naming ``x_in``.
         """
         if self.local_features != self.n_features:
             raise ValueError("frame_importance: needs square frames (local_features == n_features)")
@@ -750,7 +994,19 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         input_dims: Sequence[int],
         output_dims: Sequence[int],
     ) -> Tensor:
-        """The precision measure of Fig. 4.8: ``1 / det(Sigma_hat_n)`` of the TP-GMR output, (T,)."""
+        """The precision measure of Fig. 4.8: ``1 / det(Sigma_hat_n)`` of the TP-GMR output.
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di)
+        frames : Frames
+        input_dims, output_dims : sequence of int
+            As :meth:`regress`.
+
+        Returns
+        -------
+        Tensor (T,)
+        """
         _, cov = self.regress(x_in, frames, input_dims, output_dims)
         return torch.exp(-2 * G.half_log_det(G.cholesky(cov, "GMR covariance")))
 
@@ -769,19 +1025,36 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     ) -> "TPGMM":
         """Refine for reproduction: gradient ascent on ``score - weight * U``.
 
-        ``U = sum_n |x_{n,O} - mu_O(x_{n,I}, frames_n)|^2 / sum_n |x_{n,O} - mean(x_O)|^2``
-        is the fraction of the outputs' variance that TP-GMR (3.8)-(3.9) of the
-        demonstrations, each from its own frames, leaves unexplained; ``score`` is the
-        exact mean log-likelihood of the product model (as in :meth:`refine`). EM (and
-        :meth:`refine`) maximise the likelihood only, which does not make TP-GMR pass
-        close to every demonstration when the demonstrations disagree seen from every
-        frame (e.g. PbDlib's Data02); ``weight`` trades the density for the reproduction
-        (``weight = 0`` is :meth:`refine`). Keeps the best parameters seen, so the
-        objective never ends below its start. Sets ``refine_history_`` (objective per step)
-        and ``unexplained_variance_`` (``U`` at the end).
+        ``U = sum_n |x_{n,O} - mu_O(x_{n,I}, frames_n)|^2 / sum_n |x_{n,O} - mean(x_O)|^2`` is the
+        fraction of the outputs' variance that TP-GMR (3.8)-(3.9) of the demonstrations, each from its
+        own frames, leaves unexplained; ``score`` is the exact mean log-likelihood of the product model
+        (as in :meth:`refine`). EM maximises the likelihood only, which does not make TP-GMR pass close
+        to every demonstration when the demonstrations disagree seen from every frame (e.g. PbDlib's
+        Data02). Keeps the best parameters seen. Sets ``refine_history_`` and
+        ``unexplained_variance_`` (``U`` at the end).
 
-        X (N, D); frames per datapoint (N,), per demonstration (M,) with ``lengths``, or
-        fixed (); ``input_dims``/``output_dims`` as for :meth:`regress`.
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Per datapoint (N,), per demonstration (M,) with ``lengths``, or fixed ().
+        input_dims, output_dims : sequence of int
+            As for :meth:`regress`.
+        weight : float, default 100.0
+            Trades the density for the reproduction (>= 0; 0 is :meth:`refine`).
+        steps : int, default 30
+        lr : float, default 1.0
+        optimizer : {"adam", "lbfgs"}, default "lbfgs"
+        lengths : sequence of int, optional
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` (constant outputs), ``steps``, ``weight``, ``frames`` or the dims.
         """
         steps = check_positive_int(steps, "steps", allow_zero=True)
         weight = check_float(weight, "weight", minimum=0.0)
@@ -812,5 +1085,9 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return self
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}"
 

@@ -52,8 +52,21 @@ __all__ = ["WrappedGMM", "lattice", "wrap"]
 
 
 def lattice(periods: Tensor, n_offsets: Sequence[int]) -> Tensor:
-    """Offsets ``v_m`` of (5.12): periods (D,), n_offsets u (D,) -> (M, D), ``M = prod (1 + 2 u_j)``
-    (``u_j`` is ignored, i.e. 0, where ``periods[j] == 0``). The zero offset comes first."""
+    """Offsets ``v_m`` of (5.12), the zero offset first.
+
+    Parameters
+    ----------
+    periods : Tensor (D,)
+        Period ``r_j`` of each dimension, 0 for a non-periodic one.
+    n_offsets : sequence of int (D,)
+        ``u_j``: the lattice spans ``u_j`` periods on each side (ignored, i.e. 0, where
+        ``periods[j] == 0``).
+
+    Returns
+    -------
+    Tensor (M, D)
+        ``M = prod_j (1 + 2 u_j)``, in the dtype and device of ``periods``.
+    """
     axes = []
     for r, u in zip(periods.tolist(), n_offsets):
         u = int(u) if r > 0 else 0
@@ -63,7 +76,18 @@ def lattice(periods: Tensor, n_offsets: Sequence[int]) -> Tensor:
 
 
 def wrap(X: Tensor, periods: Tensor) -> Tensor:
-    """Wrap the periodic coordinates (``periods > 0``) of ``X (..., D)`` into ``[0, r_j)``."""
+    """Wrap the periodic coordinates into ``[0, r_j)`` (the others unchanged).
+
+    Parameters
+    ----------
+    X : Tensor (..., D)
+    periods : Tensor (D,)
+        ``r_j > 0`` for a periodic dimension, 0 otherwise.
+
+    Returns
+    -------
+    Tensor (..., D)
+    """
     periodic = periods > 0
     if not bool(periodic.any()):
         return X
@@ -74,20 +98,29 @@ def wrap(X: Tensor, periods: Tensor) -> Tensor:
 class WrappedGMM(GMM):
     """Wrapped GMM (5.12) with EM and wrapped GMR (5.13).
 
-    Args:
-        n_components: K.
-        n_features: D.
-        periods: (D,) period ``r_j`` of each dimension, 0 for a non-periodic one.
-        n_offsets: ``u_j`` (int for every periodic dimension, or a (D,) sequence): the
-            lattice spans ``u_j`` periods on each side. 1 is enough when every standard
-            deviation is well below the period (the thesis's remark).
-        covariance_type, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep,
-        random_state, progress, batch_shape, dtype, device: as :class:`torch_tpgmm.GMM`.
+    Parameters are stored as in :class:`~torch_tpgmm.GMM` (``logits``, ``means``, unconstrained
+    Cholesky factors), so ``refine`` (gradient ascent on the wrapped likelihood) and
+    ``state_dict`` work unchanged; ``periods`` and ``n_offsets`` travel with the weights.
 
-    Parameters are stored as in :class:`~torch_tpgmm.GMM` (``logits``, ``means``,
-    unconstrained Cholesky factors), so ``refine`` (gradient ascent on the wrapped
-    likelihood) and ``state_dict`` work unchanged; ``periods`` and ``n_offsets`` travel
-    with the weights.
+    Parameters
+    ----------
+    n_components : int
+        K.
+    n_features : int
+        D.
+    periods : sequence of float or Tensor (D,)
+        Period ``r_j`` of each dimension, 0 for a non-periodic one (finite, >= 0).
+    n_offsets : int or sequence of int (D,), default 1
+        ``u_j``: the lattice spans ``u_j`` periods on each side. 1 is enough when every standard
+        deviation is well below the period (the thesis's remark).
+    covariance_type, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress, batch_shape, dtype, device
+        As :class:`~torch_tpgmm.GMM`.
+
+    Raises
+    ------
+    ValueError
+        Naming ``periods`` or ``n_offsets`` (wrong length, negative or non-finite values), or the
+        GMM hyperparameter that is invalid.
     """
 
     _structural_params = GMM._structural_params + ("periods", "n_offsets")
@@ -158,12 +191,31 @@ class WrappedGMM(GMM):
         return math.prod(1 + 2 * u for u in self.n_offsets)
 
     def wrap(self, X: Tensor) -> Tensor:
-        """Periodic coordinates of ``X (..., D)`` wrapped into ``[0, r_j)``."""
+        """Periodic coordinates wrapped into ``[0, r_j)`` (:func:`wrap` with the model's periods).
+
+        Parameters
+        ----------
+        X : Tensor (..., D)
+
+        Returns
+        -------
+        Tensor (..., D)
+        """
         return wrap(X, self._periods(X))
 
     # ------------------------------------------------------------------ densities
     def lattice_log_prob(self, X: Tensor) -> Tensor:
-        """``log pi_i + log N(xi_n - v_m | mu_i, Sigma_i)``: X (*b, N, D) -> (*b, N, M, K)."""
+        """``log pi_i + log N(xi_n - v_m | mu_i, Sigma_i)`` (the terms of (5.12)).
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Wrapped data.
+
+        Returns
+        -------
+        Tensor (*b, N, M, K)
+        """
         self._check_fitted("log_prob")
         return self._lattice_log_prob(X, self.log_weights, self.means, self.scale_tril)
 
@@ -174,16 +226,46 @@ class WrappedGMM(GMM):
         return log_weights.unsqueeze(-2).unsqueeze(-2) + lp.reshape(*X.shape[:-2], N, M, -1)
 
     def component_log_prob(self, X: Tensor) -> Tensor:
-        """``log pi_i + log sum_m N(xi_n - v_m | mu_i, Sigma_i)`` (5.12): X (*b, N, D) -> (*b, N, K)."""
+        """``log pi_i + log sum_m N(xi_n - v_m | mu_i, Sigma_i)`` (5.12), X wrapped first.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+
+        Returns
+        -------
+        Tensor (*b, N, K)
+        """
         return torch.logsumexp(self.lattice_log_prob(self.wrap(X)), -2)
 
     def predict_proba(self, X: Tensor) -> Tensor:
-        """Responsibilities of the components (lattice summed out): (*b, N, K)."""
+        """Responsibilities of the components (lattice summed out).
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+
+        Returns
+        -------
+        Tensor (*b, N, K)
+        """
         X = self._check(X)
         return torch.softmax(self.component_log_prob(X), -1)
 
     def sample(self, n: int, *, random_state: int | torch.Generator | None = None) -> Tensor:
-        """Samples of (5.12), periodic coordinates wrapped to ``[0, r)``: (*b, n, D)."""
+        """Samples of (5.12), periodic coordinates wrapped to ``[0, r)``.
+
+        Parameters
+        ----------
+        n : int
+            Samples per model.
+        random_state : None, int or torch.Generator, default None
+            As :meth:`torch_tpgmm.GMM.sample`.
+
+        Returns
+        -------
+        Tensor (*b, n, D)
+        """
         return self.wrap(super().sample(n, random_state=random_state))
 
     def as_distribution(self):
@@ -191,14 +273,29 @@ class WrappedGMM(GMM):
 
     # ------------------------------------------------------------------ EM
     def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None, distributed: bool = False) -> "WrappedGMM":
-        """EM for (5.12), vectorised over the lattice. X (*b, N, D); returns ``self``.
+        """EM for (5.12), vectorised over the lattice (5.3.2).
 
-        The template and recorded attributes of :meth:`torch_tpgmm.GMM.fit` (``n_iter_``,
-        ``converged_``, ``log_likelihood_history_``, ``best_log_likelihood_``, ``lower_bound_``,
-        ``data_range_``: unbounded in the periodic dimensions). The initial responsibilities
-        (k-bins in data order, k-means or random) are turned into parameters by an ordinary
-        M-step on the wrapped data. ``distributed=True``: X is this rank's shard, the statistics
-        are all-reduced (as :meth:`torch_tpgmm.GMM.fit`).
+        The template and recorded attributes of :meth:`torch_tpgmm.GMM.fit` (``data_range_`` is
+        unbounded in the periodic dimensions). The initial responsibilities (k-bins in data order,
+        k-means or random) are turned into parameters by an ordinary M-step on the wrapped data.
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, D)
+            Data (wrapped on input).
+        lengths : sequence of int, optional
+            Demonstration lengths for ``init="kbins"``.
+        distributed : bool, default False
+            X is this rank's shard, the statistics are all-reduced (as :meth:`torch_tpgmm.GMM.fit`).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` or ``lengths`` on bad data.
         """
         if distributed is not False:
             from .streaming import fit_chunks
@@ -264,14 +361,34 @@ class WrappedGMM(GMM):
         covariance: str = "moment_matching",
         return_weights: bool = False,
     ):
-        """Wrapped GMR (5.13): x_in (T, Di) or (*b, T, Di) -> mean (*b, T, Do), covariance (*b, T, Do, Do).
+        """Wrapped GMR (5.13).
 
-        The lattice runs over the periodic *input* dimensions; periodic inputs are wrapped
-        to ``[0, r)`` first, so the result is continuous and periodic in them. With
-        ``return_weights`` also ``h (*b, T, K)`` (the lattice summed out). ``covariance``: the
-        output covariance estimator (:meth:`torch_tpgmm.GMM.regress`). Differentiable w.r.t.
+        The lattice runs over the periodic *input* dimensions; periodic inputs are wrapped to
+        ``[0, r)`` first, so the result is continuous and periodic in them. Differentiable w.r.t.
         ``x_in`` and every parameter; a non-periodic input outside the training range warns
         (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di) or (*b, T, Di)
+        input_dims, output_dims : sequence of int
+            Disjoint feature indices.
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator (:meth:`torch_tpgmm.GMM.regress`).
+        return_weights : bool, default False
+            Also return ``h`` (the lattice summed out).
+
+        Returns
+        -------
+        mean : Tensor (*b, T, Do)
+        covariance : Tensor (*b, T, Do, Do)
+        h : Tensor (*b, T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, the dims or ``covariance``.
         """
         self._check_fitted("regress")
         check_covariance(covariance)
@@ -305,4 +422,8 @@ class WrappedGMM(GMM):
         return mean, cov
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return super().extra_repr() + f", periods={list(self.periods)}, n_offsets={list(self.n_offsets)}"
