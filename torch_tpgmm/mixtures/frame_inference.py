@@ -79,11 +79,23 @@ MAX_ROTATION_STEP = 0.5
 class FrameInference:
     """The result of :func:`infer_frames` (G groups of rows, J inferred frames).
 
-    A (G, J, D, Dj), b (G, J, D): the estimated poses; rotation (G, J, r): the rotation
-    parameter applied to the start (r = 1 planar, 3 for "3d", 0 without rotation); angle (G, J):
-    planar only, ``atan2(A[d2, d1], A[d1, d1])`` on ``rotation_dims = (d1, d2)``;
-    log_likelihood (G,): exact mean log-likelihood per row at the estimate; history
-    (n_iter + 1, G); n_iter; converged (G,) bool.
+    Attributes
+    ----------
+    A : Tensor (G, J, D, Dj)
+        The estimated linear parts.
+    b : Tensor (G, J, D)
+        The estimated origins.
+    rotation : Tensor (G, J, r)
+        The rotation parameter applied to the start (r = 1 planar, 3 for "3d", 0 without rotation).
+    angle : Tensor (G, J) or None
+        Planar only: ``atan2(A[d2, d1], A[d1, d1])`` on ``rotation_dims = (d1, d2)``.
+    log_likelihood : Tensor (G,)
+        Exact mean log-likelihood per row at the estimate.
+    history : Tensor (n_iter + 1, G)
+        The same, at the start and after each iteration.
+    n_iter : int
+        Iterations run.
+    converged : Tensor (G,) bool
     """
 
     A: Tensor
@@ -98,12 +110,30 @@ class FrameInference:
 
 def frame_log_likelihood(model, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
     """Exact log-density of each row under its product model, differentiable w.r.t. ``frames.A``,
-    ``frames.b`` and the model's parameters: (N,).
+    ``frames.b`` and the model's parameters.
 
     ``log p(x_n) = log sum_i pi_i(V_n) N(x_n | mu_{n,i}, Sigma_{n,i})`` with the product (4.1)-(4.3)
-    of the frames observed at row ``n`` (``model.product_parameters``) and the mixing weights of
-    its observation pattern (``model.mixing_log_weights``; the priors ``pi`` for a plain TP-GMM,
-    where this equals ``model.log_prob``). X (N, D); frames (), (N,) or (M,) with ``lengths``.
+    of the frames observed at row ``n`` (``model.product_parameters``) and the mixing weights of its
+    observation pattern (``model.mixing_log_weights``; the priors ``pi`` for a plain TP-GMM, where
+    this equals ``model.log_prob``).
+
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted (or a subclass).
+    X : Tensor (N, D)
+    frames : Frames
+        Leading dims (), (N,) or (M,) with ``lengths``.
+    lengths : sequence of int, optional
+
+    Returns
+    -------
+    Tensor (N,)
+
+    Raises
+    ------
+    ValueError
+        Naming ``X``, ``frames`` or ``lengths``.
     """
     X = check_data(X, model.n_features, name="X", dtype=model.dtype, device=model.means.device)
     frames = model._check_frames(frames)
@@ -429,32 +459,56 @@ def infer_frames(
     tol: float = 1e-9,
     return_result: bool = False,
 ):
-    """Estimate the pose of frames ``which`` from the observed rows ``X`` (module docstring).
+    """Estimate the pose of frames ``which`` from the observed rows ``X`` (module docstring: ECM on
+    the exact product likelihood (3.1)-(3.4) / (4.1)-(4.4); the thesis's Ch. 6 open problem).
 
-    Args:
-        model: a fitted :class:`~torch_tpgmm.TPGMM` (or a subclass).
-        X: (N, D) observed rows, e.g. ``[t, x]`` of a demonstration or a watched execution.
-        frames: fixed ``()``, per row ``(N,)`` or per demonstration ``(M,)`` (with ``lengths``);
-            the entries of ``which`` may be unobserved (mask False, any value) or a guess.
-        which: J frame indices to estimate (one static pose per group of rows).
-        lengths: demonstration lengths: one pose per demonstration (default: one for all rows).
-        b_dims: coordinates of ``b`` estimated (closed form; default all D); the others keep
-            their start values.
-        rotation: ``None`` (``A`` kept), ``"planar"`` (an angle) or ``"3d"`` (axis-angle).
-        rotation_dims: the 2 (planar) or 3 global coordinates the rotation acts on.
-        b_angle_dim: planar only: the coordinate of ``b`` that equals the angle (moves with it).
-        init: Frames (broadcasting with ``frames``) holding the start pose of the ``which``
-            frames (default: observed entries of ``frames``, else the model's mean frames).
-        start_grid: ``(n_b, n_angle)``: before the iterations, the start of each frame is the
-            best (exact likelihood) of ``n_b`` origins on +-2 standard deviations of the
-            demonstrations' origins along each varying coordinate of ``b_dims`` and (planar)
-            ``n_angle`` angles over the circle around it; ``(1, 1)`` starts at the start pose.
-        max_iter, tol: stopping rule (module docstring).
-        return_result: also return a :class:`FrameInference`.
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted (or a subclass).
+    X : Tensor (N, D)
+        Observed rows, e.g. ``[t, x]`` of a demonstration or a watched execution.
+    frames : Frames
+        Fixed ``()``, per row ``(N,)`` or per demonstration ``(M,)`` (with ``lengths``); the
+        entries of ``which`` may be unobserved (mask False, any value) or a guess.
+    which : sequence of int
+        J distinct frame indices to estimate (one static pose per group of rows).
+    lengths : sequence of int, optional
+        Demonstration lengths: one pose per demonstration (default: one for all rows).
+    b_dims : sequence of int, optional
+        Coordinates of ``b`` estimated (closed form; default all D); the others keep their start.
+    rotation : {None, "planar", "3d"}, default None
+        ``A`` kept, an angle, or an axis-angle vector.
+    rotation_dims : sequence of int, optional
+        The 2 (planar) or 3 global coordinates the rotation acts on.
+    b_angle_dim : int, optional
+        Planar only: the coordinate of ``b`` that equals the angle (moves with it).
+    init : Frames, optional
+        Broadcasting with ``frames``, holding the start pose of the ``which`` frames (default:
+        observed entries of ``frames``, else the model's mean frames).
+    start_grid : (int, int), default (5, 8)
+        ``(n_b, n_angle)``: the start of each frame is the best (exact likelihood) of ``n_b``
+        origins on +-2 standard deviations of the demonstrations' origins along each varying
+        coordinate of ``b_dims`` and (planar) ``n_angle`` angles over the circle; ``(1, 1)`` starts
+        at the start pose.
+    max_iter : int, default 100
+    tol : float, default 1e-9
+        Stopping rule on the exact mean log-likelihood per row (module docstring).
+    return_result : bool, default False
+        Also return a :class:`FrameInference`.
 
-    Returns ``frames`` (same leading shape) with frames ``which`` set to their estimates and
-    observed everywhere; with ``return_result`` the pair ``(frames, FrameInference)``.
-    Raises ``ValueError`` on bad arguments (naming them).
+    Returns
+    -------
+    Frames
+        Same leading shape, frames ``which`` set to their estimates and observed everywhere.
+    FrameInference
+        Only with ``return_result`` (then the pair).
+
+    Raises
+    ------
+    ValueError
+        Naming the bad argument (``which``, ``rotation``, ``rotation_dims``, ``b_dims``, ``X``,
+        ``frames``, ...).
     """
     model._check_fitted("infer_frames")
     X = check_data(X, model.n_features, name="X", dtype=model.dtype, device=model.means.device)
@@ -578,16 +632,33 @@ def impute_missing_demonstration_frames(
 ) -> Frames:
     """Frames unobserved in demonstrations, estimated from each demonstration's movement.
 
-    For every demonstration ``m`` and every frame unobserved in some of its rows, one static pose
-    is inferred from the rows of ``m`` (:func:`infer_frames`, ``options`` passed on, e.g.
-    ``b_dims``, ``rotation``) under ``model``, fitted on the incomplete demonstrations by the
-    thesis's rule (4.4)-(4.6); the estimate fills the unobserved rows. Demonstrations missing the
-    same set of frames are inferred together (batched). A fit on the returned frames then uses
-    every row for every frame; fitting, imputing and fitting again is the alternation of
-    parameters and missing task parameters (an EM over the poses, one round per call).
+    For every demonstration ``m`` and every frame unobserved in some of its rows, one static pose is
+    inferred from the rows of ``m`` (:func:`infer_frames`) under ``model``, fitted on the incomplete
+    demonstrations by the thesis's rule (4.4)-(4.6); the estimate fills the unobserved rows.
+    Demonstrations missing the same set of frames are inferred together (batched). Fitting,
+    imputing and fitting again is the alternation of parameters and missing task parameters (an EM
+    over the poses, one round per call).
 
-    X (N, D); frames per row (N,) or per demonstration (M,); lengths (M,). Returns Frames of the
-    same shape with every frame observed everywhere.
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted.
+    X : Tensor (N, D)
+    frames : Frames
+        Per row (N,) or per demonstration (M,).
+    lengths : sequence of int (M,)
+    **options
+        Passed to :func:`infer_frames` (e.g. ``b_dims``, ``rotation``).
+
+    Returns
+    -------
+    Frames
+        Same shape, every frame observed everywhere.
+
+    Raises
+    ------
+    ValueError
+        Naming ``X``, ``lengths`` or ``frames``.
     """
     X = check_data(X, model.n_features, name="X", dtype=model.dtype, device=model.means.device)
     lengths = check_lengths(lengths, X.shape[0])

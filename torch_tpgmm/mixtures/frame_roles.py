@@ -57,11 +57,22 @@ __all__ = ["RepeatedRole", "role_components", "repeat_role", "role_instance_fram
 class RepeatedRole:
     """The result of :func:`repeat_role`.
 
-    model: a :class:`~torch_tpgmm.TPGMM` with ``P + n - 1`` frames and ``K'`` components;
-    frame_order: for each of its frames, ``(original frame, instance)``; source (K',) long:
-    the original component of each component; copy (K',) long: the instance each component
-    uses for the role (``-1`` never: every component uses one); segment ``(t_a, t_b)``; shift
-    ``Delta``; duration: the end time of the repeated movement.
+    Attributes
+    ----------
+    model : TPGMM
+        ``P + n - 1`` frames and ``K'`` components.
+    frame_order : list of (int, int)
+        For each of its frames, ``(original frame, instance)``.
+    source : Tensor (K',) long
+        The original component of each component.
+    copy : Tensor (K',) long
+        The instance each component uses for the role.
+    segment : (float, float)
+        ``(t_a, t_b)``, the role's time segment.
+    shift : float
+        ``Delta = t_b - t_a``.
+    duration : float
+        The end time of the repeated movement.
     """
 
     model: object
@@ -74,10 +85,27 @@ class RepeatedRole:
 
 
 def role_components(model, role_frame: int, time_dim: int = 0) -> Tensor:
-    """Indices of the components whose most important frame is ``role_frame``: (R,) long, by time.
+    """Indices of the components whose most important frame is ``role_frame``, sorted by time.
 
-    Importance (4.7)-(4.9) per component on the demonstrations' mean frames (module docstring);
-    needs the model's mean frames (a fitted model) and square frames.
+    Importance (4.7)-(4.9) per component on the demonstrations' mean frames (module docstring).
+
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted by ``fit`` (its mean frames are needed), square frames.
+    role_frame : int
+        The frame index.
+    time_dim : int, default 0
+        The time coordinate.
+
+    Returns
+    -------
+    Tensor (R,) long
+
+    Raises
+    ------
+    ValueError
+        Naming ``model`` when it has no mean frames.
     """
     if model.reference_count is None or not float(model.reference_count.min()) > 0:
         raise ValueError("model: role_components needs the demonstrations' mean frames (a model fitted by fit)")
@@ -103,12 +131,32 @@ def repeat_role(
     components: Sequence[int] | None = None,
     broad: float = 1e4,
 ) -> RepeatedRole:
-    """A model that runs the role of ``role_frame`` once per instance, in order (module docstring).
+    """A model that runs the role of ``role_frame`` once per instance, in order (module docstring;
+    beyond the thesis, Ch. 6).
 
-    model: a fitted square :class:`~torch_tpgmm.TPGMM` (time as ``time_dim``); role_frame: the
-    frame whose role repeats; n_instances >= 1; components: the role's components (default
-    :func:`role_components`); broad: the scale ``s`` of the other instances' local Gaussians.
-    Raises ``ValueError`` when the role has no components or they are not consecutive in time.
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted, square frames, time as ``time_dim``.
+    role_frame : int
+        The frame whose role repeats.
+    n_instances : int, default 2
+        >= 1.
+    time_dim : int, default 0
+    components : sequence of int, optional
+        The role's components (default :func:`role_components`).
+    broad : float, default 1e4
+        The scale ``s`` (> 1) of the other instances' local Gaussians.
+
+    Returns
+    -------
+    RepeatedRole
+
+    Raises
+    ------
+    ValueError
+        Naming ``model`` (not square), ``role_frame``, ``n_instances``, ``broad``, or
+        ``components`` when the role has none or they are not consecutive in time.
     """
     from .tpgmm import TPGMM
 
@@ -170,11 +218,29 @@ def repeat_role(
 
 
 def role_instance_frames(frames: Frames, role_frame: int, instances: Sequence[Frames], time_dim: int = 0) -> Frames:
-    """Frames for a :func:`repeat_role` model: ``frames`` (P frames, the role frame holding
-    instance 0) followed by the extra instances (each Frames with one frame, P = 1), along P.
+    """Frames for a :func:`repeat_role` model: ``frames`` followed by the extra instances, along P.
 
     Checks that time passes through the extra instances (``A[t] = e_t``, ``A[:, t] = e_t``,
-    ``b_t = 0``); raises ``ValueError`` otherwise.
+    ``b_t = 0``).
+
+    Parameters
+    ----------
+    frames : Frames
+        P frames, the role frame holding instance 0.
+    role_frame : int
+    instances : sequence of Frames
+        The extra instances, each with one frame (P = 1).
+    time_dim : int, default 0
+
+    Returns
+    -------
+    Frames
+        ``P + len(instances)`` frames, in the order of ``RepeatedRole.frame_order``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``role_frame`` or ``instances[k]``.
     """
     if not 0 <= int(role_frame) < frames.n_frames:
         raise ValueError(f"role_frame: expected a frame index in range({frames.n_frames}), got {role_frame}")

@@ -45,10 +45,18 @@ CRITERIA = ("bic", "heldout")
 class FrameSelection:
     """The result of :func:`select_frames`.
 
-    kept: the frame indices kept (sorted); relevance (P,): :func:`frame_relevance` of the model
-    with every frame; criterion: the criterion of every frame subset evaluated, keyed by the
-    sorted tuple of kept frames (lower is better); path: the removals in order, ``(frame,
-    criterion after removing it)``; name: ``"bic"`` or ``"heldout"``.
+    Attributes
+    ----------
+    kept : list of int
+        The frame indices kept (sorted).
+    relevance : Tensor (P,)
+        :func:`frame_relevance` of the model with every frame.
+    criterion : dict
+        The criterion of every frame subset evaluated, keyed by the sorted tuple of kept frames
+        (lower is better).
+    path : list of (int, float)
+        The removals in order, ``(frame, criterion after removing it)``.
+    name : {"bic", "heldout"}
     """
 
     kept: list
@@ -60,10 +68,30 @@ class FrameSelection:
 
 def frame_relevance(model, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None,
                     input_dims: Sequence[int] = (0,), output_dims: Sequence[int] | None = None) -> Tensor:
-    """Per-frame relevance over a whole task, ``R_j = mean_{n in W_j} F_{n,j}`` (module docstring): (P,).
+    """Per-frame relevance over a whole task, ``R_j = mean_{n in W_j} F_{n,j}`` with the importance
+    (4.7)-(4.9) (module docstring). A frame never observed gets 0.
 
-    X (N, D) demonstration rows (inputs ``X[:, input_dims]``, e.g. time); frames per row (N,),
-    per demonstration (M,) with ``lengths``, or fixed (). A frame never observed gets 0.
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted, square frames.
+    X : Tensor (N, D)
+        Demonstration rows (inputs ``X[:, input_dims]``, e.g. time).
+    frames : Frames
+        Per row (N,), per demonstration (M,) with ``lengths``, or fixed ().
+    lengths : sequence of int, optional
+    input_dims : sequence of int, default (0,)
+    output_dims : sequence of int, optional
+        Default: every other dimension.
+
+    Returns
+    -------
+    Tensor (P,)
+
+    Raises
+    ------
+    ValueError
+        Naming ``frames`` (leading shape matches neither N nor lengths) or the dims.
     """
     D = model.n_features
     i, o = G.split_dims(input_dims, [d for d in range(D) if d not in G.as_index(input_dims, D, "input_dims")]
@@ -124,20 +152,40 @@ def select_frames(
     input_dims: Sequence[int] = (0,),
     output_dims: Sequence[int] | None = None,
 ) -> FrameSelection:
-    """Propose which candidate frames to keep (module docstring: backward elimination).
+    """Propose which candidate frames to keep (module docstring: backward elimination on BIC or
+    held-out likelihood; beyond the thesis, Ch. 4.3).
 
-    Args:
-        X: (N, D) demonstration rows; frames: per row (N,) or per demonstration (M,) with
-            ``lengths`` (P frames); candidates: the frames that may be dropped (default all; the
-            others are always kept).
-        lengths: demonstration lengths (needed for ``"heldout"``).
-        n_components: K of the default models (``TPGMM(K, P, D).fit(X, frames, lengths=...)``);
-            or ``fit_model(X, frames, lengths) -> fitted model`` for any other estimator / settings.
-        criterion: ``"bic"`` or ``"heldout"``.
-        input_dims, output_dims: for the relevance (default time in, the rest out).
+    Cost: one fit per subset evaluated (``"heldout"``: one per demonstration per subset), at most
+    ``|C| (|C| + 1) / 2 + 1`` subsets.
 
-    Returns :class:`FrameSelection`. Raises ``ValueError`` on bad arguments. Cost: one fit per
-    subset evaluated (``"heldout"``: one per demonstration per subset), at most ``|C| (|C| + 1) / 2 + 1`` subsets.
+    Parameters
+    ----------
+    X : Tensor (N, D)
+        Demonstration rows.
+    frames : Frames
+        Per row (N,) or per demonstration (M,) with ``lengths`` (P frames).
+    candidates : sequence of int, optional
+        The frames that may be dropped (default all; the others are always kept).
+    lengths : sequence of int, optional
+        Demonstration lengths (needed for ``"heldout"`` and frames per demonstration).
+    n_components : int, optional
+        K of the default models (``TPGMM(K, P, D).fit(X, frames, lengths=...)``).
+    fit_model : callable, optional
+        ``fit_model(X, frames, lengths) -> fitted model`` for any other estimator or settings.
+    criterion : {"bic", "heldout"}, default "bic"
+    input_dims : sequence of int, default (0,)
+    output_dims : sequence of int, optional
+        For the relevance (default time in, the rest out).
+
+    Returns
+    -------
+    FrameSelection
+
+    Raises
+    ------
+    ValueError
+        Naming ``criterion``, ``frames``, ``candidates``, ``n_components`` (neither it nor
+        ``fit_model``) or ``lengths``.
     """
     if criterion not in CRITERIA:
         raise ValueError(f"criterion: expected one of {CRITERIA}, got {criterion!r}")

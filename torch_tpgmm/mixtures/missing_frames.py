@@ -45,8 +45,19 @@ STRATEGIES = ("observed", "mean", "broad", "infer")
 
 
 class ReferenceFrames(NamedTuple):
-    """The demonstrations' mean frames: A (P, D, Dj), b (P, D), b_std (P, D) (the spread of the
-    origins over the demonstrations), count (P,) (observed entries averaged; 0: never seen)."""
+    """The demonstrations' mean frames (module docstring: polar / chordal mean of ``A``).
+
+    Attributes
+    ----------
+    A : Tensor (P, D, Dj)
+        Mean linear parts (``eye`` for a frame never seen).
+    b : Tensor (P, D)
+        Mean origins.
+    b_std : Tensor (P, D)
+        The spread of the origins over the demonstrations.
+    count : Tensor (P,)
+        Observed entries averaged; 0: never seen.
+    """
 
     A: Tensor
     b: Tensor
@@ -117,17 +128,40 @@ def mean_frames(frames: Frames) -> ReferenceFrames:
     """Mean of each frame over the observed entries of ``frames`` (module docstring: the polar /
     chordal mean of the ``A``, the arithmetic mean of the ``b``).
 
-    frames with any leading dims -> :class:`ReferenceFrames` with A (P, D, Dj), b (P, D),
-    b_std (P, D), count (P,); a frame never observed gets ``A = eye``, ``b = 0`` and count 0.
     Computed as :func:`mean_frames_from_moments` of :func:`frame_moments`, which streaming and
     distributed fits merge chunk by chunk.
+
+    Parameters
+    ----------
+    frames : Frames
+        Any leading dims.
+
+    Returns
+    -------
+    ReferenceFrames
+        A (P, D, Dj), b (P, D), b_std (P, D), count (P,); a frame never observed gets
+        ``A = eye``, ``b = 0`` and count 0.
     """
     return mean_frames_from_moments(frame_moments(frames))
 
 
 def reference_frames(model) -> ReferenceFrames:
-    """The mean frames a fitted model kept (``TPGMM.fit``); ``ValueError`` if it has none (e.g. a
-    model built by ``from_parameters``: pass ``reference=`` to :func:`impute_frames`)."""
+    """The mean frames a fitted model kept (``TPGMM.fit``), in the model's dtype and device.
+
+    Parameters
+    ----------
+    model : TPGMM
+
+    Returns
+    -------
+    ReferenceFrames
+
+    Raises
+    ------
+    ValueError
+        Naming ``reference`` when the model has none (e.g. built by ``from_parameters``: pass
+        ``reference=`` to :func:`impute_frames`).
+    """
     if getattr(model, "reference_count", None) is None or not bool((model.reference_count > 0).any()):
         raise ValueError("reference: the model holds no demonstration frames (fit it, or pass reference=...)")
     kw = dict(dtype=model.dtype, device=model.means.device)
@@ -172,6 +206,29 @@ def broad_scale(model, frames: Frames, which: Sequence[int], reference: Referenc
 
     frames with leading dims (*T); which: J frame indices (missing somewhere in ``frames``);
     returns s (J,) (1 for a frame missing nowhere).
+
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted.
+    frames : Frames
+        Leading dims (*T).
+    which : sequence of int
+        J frame indices (missing somewhere in ``frames``).
+    reference : ReferenceFrames, optional
+        Default: the model's (:func:`reference_frames`).
+    tol : float, default 1e-3
+        The bound on the change of every product (> 0).
+
+    Returns
+    -------
+    Tensor (J,)
+        The scales ``s`` (1 for a frame missing nowhere).
+
+    Raises
+    ------
+    ValueError
+        Naming ``tol`` (not positive) or ``reference`` (the model has none).
     """
     ref = reference_frames(model) if reference is None else reference
     if not tol > 0:
@@ -215,25 +272,48 @@ def impute_frames(
     output_dims: Sequence[int] | None = None,
     **infer_options,
 ) -> Frames:
-    """Complete the unobserved entries of ``frames`` by ``strategy`` (module docstring).
+    """Complete the unobserved entries of ``frames`` by ``strategy`` (module docstring; beyond the
+    thesis, Ch. 6).
 
-    Args:
-        model: a fitted :class:`~torch_tpgmm.TPGMM` (it holds the demonstrations' mean frames).
-        frames: with leading dims (*T) (fixed ``()``, moving ``(T,)``, per datapoint ``(N,)``).
-        strategy: ``"observed"`` (returns ``frames`` unchanged), ``"mean"``, ``"broad"``, ``"infer"``.
-        which: frames to complete (default: every frame unobserved somewhere in ``frames``).
-        reference: mean frames to use instead of the model's (:class:`ReferenceFrames`).
-        scale: ``"broad"``: the scale ``s`` (default :func:`broad_scale` with ``tol``).
-        X, lengths: ``"infer"``: observed rows (N, D) and their demonstration lengths; without
-            ``X``, the rows ``[x_in, TP-GMR mean]`` of the model's reproduction at ``x_in`` with
-            the observed frames (then ``input_dims`` and ``output_dims`` must cover every dimension).
-        infer_options: passed to :func:`~torch_tpgmm.mixtures.frame_inference.infer_frames`
-            (e.g. ``b_dims``, ``rotation``); default ``b_dims``: the coordinates of ``b`` that vary
-            over the demonstrations (``reference.b_std > 0``).
+    Parameters
+    ----------
+    model : TPGMM
+        Fitted (it holds the demonstrations' mean frames).
+    frames : Frames
+        Leading dims (*T) (fixed ``()``, moving ``(T,)``, per datapoint ``(N,)``).
+    strategy : {"observed", "mean", "broad", "infer"}, default "mean"
+        ``"observed"`` returns ``frames`` unchanged.
+    which : sequence of int, optional
+        Frames to complete (default: every frame unobserved somewhere in ``frames``).
+    reference : ReferenceFrames, optional
+        Mean frames to use instead of the model's.
+    scale : float or Tensor (J,), optional
+        ``"broad"``: the scale ``s`` (default :func:`broad_scale` with ``tol``), > 0.
+    tol : float, default 1e-3
+        ``"broad"``: passed to :func:`broad_scale`.
+    X : Tensor (N, D), optional
+        ``"infer"``: observed rows; without it, the rows ``[x_in, TP-GMR mean]`` of the model's
+        reproduction at ``x_in`` with the observed frames.
+    lengths : sequence of int, optional
+        ``"infer"``: demonstration lengths of ``X``.
+    x_in : Tensor (T, Di), optional
+    input_dims, output_dims : sequence of int, optional
+        ``"infer"`` without ``X``: must cover every dimension.
+    **infer_options
+        Passed to :func:`~torch_tpgmm.mixtures.frame_inference.infer_frames` (e.g. ``b_dims``,
+        ``rotation``); default ``b_dims``: the coordinates of ``b`` that vary over the
+        demonstrations (``reference.b_std > 0``).
 
-    Returns Frames with the same leading dims, the ``which`` frames observed everywhere; the
-    other entries unchanged. Raises ``ValueError`` on an unknown strategy, a model without mean
-    frames (``"mean"``, ``"broad"``) or missing ``X`` / dimensions (``"infer"``).
+    Returns
+    -------
+    Frames
+        Same leading dims, the ``which`` frames observed everywhere; the other entries unchanged.
+
+    Raises
+    ------
+    ValueError
+        Naming ``strategy`` (unknown), ``frames``, ``which``, ``reference`` (no mean frames, or a
+        frame never observed), ``scale`` or ``X`` / the dims (``"infer"``).
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: expected one of {STRATEGIES}, got {strategy!r}")

@@ -84,12 +84,29 @@ class _GatedView:
 
 
 def pattern_kbins(pattern: Tensor, allocation: Sequence[int], *, lengths: Sequence[int] | None = None) -> Tensor:
-    """k-bins within each observation pattern: R (N, K) one-hot.
+    """k-bins within each observation pattern: one-hot responsibilities.
 
-    pattern (N,) long in ``range(S)``; lengths: demonstrations (default one); allocation (S,):
-    components per pattern, summing to K. The rows of pattern ``s`` are cut into runs (rows of
-    one demonstration with the same pattern, in order); pattern ``s`` gets the columns
-    ``sum(allocation[:s]) ...`` and :func:`~torch_tpgmm.mixtures.initialisation.kbins` over its runs.
+    The rows of pattern ``s`` are cut into runs (rows of one demonstration with the same pattern,
+    in order); pattern ``s`` gets the columns ``sum(allocation[:s]) ...`` and
+    :func:`~torch_tpgmm.mixtures.initialisation.kbins` over its runs.
+
+    Parameters
+    ----------
+    pattern : Tensor (N,) long
+        The pattern index of each row, in ``range(S)``.
+    allocation : sequence of int (S,)
+        Components per pattern, summing to K.
+    lengths : sequence of int, optional
+        Demonstration lengths (default one demonstration).
+
+    Returns
+    -------
+    Tensor (N, K)
+
+    Raises
+    ------
+    ValueError
+        Naming ``lengths`` when they do not sum to N or a run is shorter than its components.
     """
     N = pattern.shape[0]
     lengths = check_lengths(lengths, N)
@@ -113,24 +130,36 @@ def pattern_kbins(pattern: Tensor, allocation: Sequence[int], *, lengths: Sequen
 
 
 class PatternTPGMM(TPGMM):
-    """TP-GMM whose mixing weights depend on the observation pattern (module docstring, (P1)-(P3)).
-
-    Args:
-        n_components, n_frames, n_features, local_features, e_step, init, max_iter, tol, reg_covar,
-        n_init, n_iter_no_change, keep, random_state, progress, dtype, device: as :class:`TPGMM`
-        (``init``: ``"kbins"``, ``"kmeans"`` or ``"random"``; no warm start).
-        pattern_prior: ``alpha >= 0`` of (P3), in pseudo-datapoints (default 1).
-        unseen: rule for patterns never demonstrated, ``"superset"`` or ``"pooled"``.
-        components_per_pattern: for ``init="kbins"``, the components each demonstrated pattern
-            starts with, keyed by the tuple of its observed frame indices (e.g.
-            ``{(0, 1, 2): 4, (0, 1): 3, (0,): 1}``), summing to K; default (None) proportional to the
-            patterns' datapoints, at least one each (checked against the data by ``fit``).
+    """TP-GMM whose mixing weights depend on the observation pattern (module docstring, (P1)-(P3);
+    beyond the thesis, Ch. 6).
 
     After ``fit``: buffers ``patterns (S, P)`` bool (the demonstrated patterns),
     ``pattern_log_weights (S, K)`` (``log pi_{i|s}``) and ``pattern_counts (S,)`` (``N_s``), in the
     ``state_dict``; ``logits`` hold the pooled weights ``pi_bar``. ``log_prob``, ``score``,
     ``regress`` (TP-GMR with the gated weights of each step's pattern), ``frame_importance``,
     ``product``, ``infer_frames`` use the gate; ``refine`` keeps it fixed.
+
+    Parameters
+    ----------
+    n_components, n_frames, n_features, local_features
+        As :class:`TPGMM`.
+    pattern_prior : float, default 1.0
+        ``alpha >= 0`` of (P3), in pseudo-datapoints.
+    unseen : {"superset", "pooled"}, default "superset"
+        Rule for patterns never demonstrated.
+    components_per_pattern : mapping of tuple to int, optional
+        For ``init="kbins"``, the components each demonstrated pattern starts with, keyed by the
+        tuple of its observed frame indices (e.g. ``{(0, 1, 2): 4, (0, 1): 3, (0,): 1}``), summing
+        to K; default proportional to the patterns' datapoints, at least one each (checked against
+        the data by ``fit``).
+    e_step, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress, dtype, device
+        As :class:`TPGMM` (``init``: ``"kbins"``, ``"kmeans"`` or ``"random"``; no warm start).
+
+    Raises
+    ------
+    ValueError
+        Naming ``pattern_prior``, ``unseen``, ``components_per_pattern`` or a TP-GMM
+        hyperparameter.
     """
 
     _free_shape_keys = ("patterns", "pattern_log_weights", "pattern_counts")
@@ -176,8 +205,17 @@ class PatternTPGMM(TPGMM):
         return (num.clamp_min(torch.finfo(num.dtype).tiny).log() - (n_s + a).log().unsqueeze(-1))
 
     def mixing_log_weights(self, mask: Tensor) -> Tensor:
-        """``log pi_{i|s}`` of the pattern of each row of ``mask (..., P)``: (..., K) (seen patterns:
-        the gate; unseen: the ``unseen`` rule of the module docstring)."""
+        """``log pi_{i|s}`` of the pattern of each row of ``mask`` (seen patterns: the gate (P3);
+        unseen: the ``unseen`` rule of the module docstring).
+
+        Parameters
+        ----------
+        mask : Tensor (..., P) of bool
+
+        Returns
+        -------
+        Tensor (..., K)
+        """
         self._check_fitted("mixing_log_weights")
         P, K = self.n_frames, self.n_components
         flat = torch.as_tensor(mask, dtype=torch.bool, device=self.means.device).reshape(-1, P)
@@ -201,7 +239,12 @@ class PatternTPGMM(TPGMM):
         return out.reshape(*mask.shape[:-1], K)
 
     def pattern_given_component(self) -> Tensor:
-        """``rho_{i,s} = p(s | i) = pi_{i|s} N_s / sum_t pi_{i|t} N_t`` over the demonstrated patterns: (K, S)."""
+        """``rho_{i,s} = p(s | i) = pi_{i|s} N_s / sum_t pi_{i|t} N_t`` over the demonstrated patterns.
+
+        Returns
+        -------
+        Tensor (K, S)
+        """
         self._check_fitted("pattern_given_component")
         joint = self.pattern_log_weights + self.pattern_counts.log().unsqueeze(-1)  # (S, K): log N_s pi_{i|s}
         return torch.softmax(joint, 0).t()
@@ -221,7 +264,19 @@ class PatternTPGMM(TPGMM):
         return lp + self.mixing_log_weights(obs.mask)
 
     def product_parameters(self, frames: Frames) -> tuple[Tensor, Tensor, Tensor]:
-        """As :meth:`TPGMM.product_parameters`, with the gated weights of each entry: (*T, K)."""
+        """As :meth:`TPGMM.product_parameters` (3.1)-(3.3), with the gated weights of each entry.
+
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims (*T).
+
+        Returns
+        -------
+        weights : Tensor (*T, K)
+        means : Tensor (*T, K, D)
+        covariances : Tensor (*T, K, D, D)
+        """
         _, mean, cov = super().product_parameters(frames)
         return self.mixing_log_weights(frames.mask).exp(), mean, cov
 
@@ -250,7 +305,25 @@ class PatternTPGMM(TPGMM):
     def fit(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> "PatternTPGMM":
         """EM of (P1)-(P3) (module docstring) under the template of :class:`TPGMM` (records as
         :meth:`TPGMM.fit`). ``"kbins"`` starts each demonstrated pattern with its
-        ``components_per_pattern``; ``"kmeans"`` / ``"random"``: as TP-GMM (shared)."""
+        ``components_per_pattern``; ``"kmeans"`` / ``"random"``: as TP-GMM (shared).
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Leading dims (), (N,) or (M,) with ``lengths``.
+        lengths : sequence of int, optional
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames``, ``lengths``, ``components_per_pattern`` (not matching the
+            demonstrated patterns) or ``n_components`` (fewer than the patterns, with k-bins).
+        """
         X = check_data(X, self.n_features, name="X", min_points=self.n_components)
         frames = self._check_frames(frames, dtype=X.dtype)
         if lengths is not None:
