@@ -22,9 +22,23 @@ __all__ = ["discrete_phase", "periodic_phase", "time_grid", "TWO_PI"]
 
 
 def discrete_phase(t: Tensor, tau: Tensor | float, alpha_x: float, x0: Tensor | float = 1.0) -> Tensor:
-    """Closed-form solution of (5.2): ``x(t) = x0 exp(-alpha_x t / tau)``.
+    """Closed-form solution of the discrete canonical system (5.2): ``x(t) = x0 exp(-alpha_x t / tau)``.
 
-    t (..., T), tau (...) or float, x0 (...) or float -> x (..., T).
+    Parameters
+    ----------
+    t : Tensor (..., T)
+        Times.
+    tau : Tensor (...) or float
+        Temporal scaling.
+    alpha_x : float
+        Decay rate.
+    x0 : Tensor (...) or float, default 1.0
+        Initial phase.
+
+    Returns
+    -------
+    Tensor (..., T)
+        The phase, in t's dtype and device.
     """
     tau = torch.as_tensor(tau, dtype=t.dtype, device=t.device)
     x0 = torch.as_tensor(x0, dtype=t.dtype, device=t.device)
@@ -32,9 +46,22 @@ def discrete_phase(t: Tensor, tau: Tensor | float, alpha_x: float, x0: Tensor | 
 
 
 def periodic_phase(t: Tensor, tau: Tensor | float, phi0: Tensor | float = 0.0, wrap: bool = True) -> Tensor:
-    """Closed-form solution of (5.5): ``phi(t) = phi0 + t / tau`` (wrapped to [0, 2 pi)).
+    """Closed-form solution of the periodic canonical system (5.5): ``phi(t) = phi0 + t / tau``.
 
-    t (..., T), tau (...) or float -> phi (..., T). ``wrap=False`` keeps the unwrapped angle.
+    Parameters
+    ----------
+    t : Tensor (..., T)
+        Times.
+    tau : Tensor (...) or float
+        ``period / (2 pi)``.
+    phi0 : Tensor (...) or float, default 0.0
+        Initial phase.
+    wrap : bool, default True
+        Wrap to ``[0, 2 pi)``; False keeps the unwrapped angle.
+
+    Returns
+    -------
+    Tensor (..., T)
     """
     tau = torch.as_tensor(tau, dtype=t.dtype, device=t.device)
     phi0 = torch.as_tensor(phi0, dtype=t.dtype, device=t.device)
@@ -43,7 +70,20 @@ def periodic_phase(t: Tensor, tau: Tensor | float, phi0: Tensor | float = 0.0, w
 
 
 def time_grid(n_steps: int, dt: Tensor, dtype=None, device=None) -> Tensor:
-    """``t_k = k dt`` for ``k = 0..n_steps-1``: dt (...) -> t (..., n_steps)."""
+    """The time grid ``t_k = k dt`` for ``k = 0..n_steps-1``.
+
+    Parameters
+    ----------
+    n_steps : int
+    dt : Tensor (...) or float
+        Time step(s).
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Returns
+    -------
+    Tensor (..., n_steps)
+    """
     dt = torch.as_tensor(dt, dtype=dtype, device=device)
     k = torch.arange(n_steps, dtype=dt.dtype, device=dt.device)
     return dt.unsqueeze(-1) * k

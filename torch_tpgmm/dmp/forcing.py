@@ -44,13 +44,25 @@ __all__ = [
 
 # ----------------------------------------------------------------------------- data
 def finite_differences(y: Tensor, dt: Tensor, periodic: bool = False) -> tuple[Tensor, Tensor]:
-    """Velocity and acceleration of sampled positions.
+    """Velocity and acceleration of sampled positions (for the target force (5.7)).
 
-    y (..., T, D), dt (...) -> yd, ydd (..., T, D). Second-order central differences in
-    the interior and second-order one-sided ones at the two ends (``torch.gradient`` with
-    ``edge_order=2``), applied twice; with ``periodic=True`` the samples are taken to
-    cover whole periods and the differences wrap around (``y[T] = y[0]``).
-    Needs ``T >= 3``.
+    Second-order central differences in the interior and second-order one-sided ones at the two
+    ends (``torch.gradient`` with ``edge_order=2``), applied twice; with ``periodic=True`` the
+    samples are taken to cover whole periods and the central differences wrap around
+    (``y[T] = y[0]``).
+
+    Parameters
+    ----------
+    y : Tensor (..., T, D)
+        Positions, ``T >= 3``.
+    dt : Tensor (...) or float
+        Sampling period.
+    periodic : bool, default False
+
+    Returns
+    -------
+    yd : Tensor (..., T, D)
+    ydd : Tensor (..., T, D)
     """
     dt = torch.as_tensor(dt, dtype=y.dtype, device=y.device)[..., None, None]
     if periodic:
@@ -65,7 +77,18 @@ def finite_differences(y: Tensor, dt: Tensor, periodic: bool = False) -> tuple[T
 def target_force(y: Tensor, yd: Tensor, ydd: Tensor, goal: Tensor, tau: Tensor, alpha_z: float, beta_z: float) -> Tensor:
     """Target forcing term (5.7): ``f = tau^2 y'' - alpha_z (beta_z (g - y) - tau y')``.
 
-    y, yd, ydd (..., T, D), goal (..., D), tau (...) -> f (..., T, D).
+    Parameters
+    ----------
+    y, yd, ydd : Tensor (..., T, D)
+        Positions, velocities, accelerations.
+    goal : Tensor (..., D)
+    tau : Tensor (...)
+    alpha_z, beta_z : float
+        The transformation system's gains (5.1).
+
+    Returns
+    -------
+    Tensor (..., T, D)
     """
     tau = tau[..., None, None]
     return tau**2 * ydd - alpha_z * (beta_z * (goal.unsqueeze(-2) - y) - tau * yd)

@@ -125,12 +125,31 @@ def _prepare(force, y0, goal, tau, dt, yd0):
 
 def integrate(force: Tensor, y0: Tensor, goal: Tensor, tau, dt, alpha_z: float, beta_z: float,
               yd0: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """Roll out (5.1) for a forcing term sampled on ``t_k = k dt``.
+    """Roll out the transformation system (5.1)/(5.4) for a forcing term sampled on ``t_k = k dt``.
 
-    force (..., T, D), y0 (..., D), goal (..., D), tau (...), dt (...) or float,
-    yd0 (..., D) (default 0) -> y, yd, ydd (..., T, D), all leading dims broadcast
-    (returned as transposed views of time-last buffers; call ``.contiguous()`` if needed).
-    Scheme: exact FOH discretisation + FFT convolution (module docstring).
+    Scheme: exact first-order-hold discretisation + FFT convolution (module docstring); all
+    leading dims broadcast; differentiable.
+
+    Parameters
+    ----------
+    force : Tensor (..., T, D)
+        Forcing term sampled on ``t_k = k dt``.
+    y0 : Tensor (..., D)
+        Start.
+    goal : Tensor (..., D)
+    tau : Tensor (...) or float
+        Temporal scaling.
+    dt : Tensor (...) or float
+        Time step.
+    alpha_z, beta_z : float
+        Gains of (5.1).
+    yd0 : Tensor (..., D), optional
+        Start velocity (default 0).
+
+    Returns
+    -------
+    y, yd, ydd : Tensor (..., T, D)
+        Transposed views of time-last buffers (call ``.contiguous()`` if needed).
     """
     tau = torch.as_tensor(tau, dtype=force.dtype, device=force.device)
     dt = torch.as_tensor(dt, dtype=force.dtype, device=force.device)
@@ -173,9 +192,30 @@ def _outputs(s, force, goal, tau, alpha_z, beta_z):
 
 def integrate_recurrence(force: Tensor, y0: Tensor, goal: Tensor, tau, dt, alpha_z: float, beta_z: float,
                          yd0: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """The same exact FOH recurrence as :func:`integrate`, stepped in a Python loop.
+    """The same exact FOH recurrence as :func:`integrate`, stepped in a Python loop over time.
 
-    Reference implementation for tests (slow for long rollouts; same shapes)."""
+    Reference implementation for tests (slow for long rollouts).
+
+    Parameters
+    ----------
+    force : Tensor (..., T, D)
+        Forcing term sampled on ``t_k = k dt``.
+    y0 : Tensor (..., D)
+        Start.
+    goal : Tensor (..., D)
+    tau : Tensor (...) or float
+        Temporal scaling.
+    dt : Tensor (...) or float
+        Time step.
+    alpha_z, beta_z : float
+        Gains of (5.1).
+    yd0 : Tensor (..., D), optional
+        Start velocity (default 0).
+
+    Returns
+    -------
+    y, yd, ydd : Tensor (..., T, D)
+    """
     tau, dt, s0 = _prepare(force, y0, goal, tau, dt, yd0)
     h = dt / tau
     Phi, G0, G1 = discretise(h, alpha_z, beta_z)

@@ -33,9 +33,29 @@ FORCINGS = ("wls", "gmr1", "gmr2")
 
 
 def n_parameters(forcing: str, n_basis: int, n_dims: int) -> int:
-    """Stored parameters as counted in 5.4.1: WLS ``N(2+D)`` (centres, widths, weights),
-    GMR1 ``N(3+D)-1`` (priors, centres in x and f, variances in x), GMR2 ``N(3+2D)-1``
-    (also the x-f covariances). Output variances are not counted (footnote 3)."""
+    """Stored parameters of a DMP as counted in 5.4.1.
+
+    WLS ``N(2+D)`` (centres, widths, weights), GMR1 ``N(3+D)-1`` (priors, centres in x and f,
+    variances in x), GMR2 ``N(3+2D)-1`` (also the x-f covariances). Output variances are not counted
+    (footnote 3).
+
+    Parameters
+    ----------
+    forcing : {"wls", "gmr1", "gmr2"}
+    n_basis : int
+        N.
+    n_dims : int
+        D.
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    ValueError
+        Naming ``forcing`` when unknown.
+    """
     N, D = n_basis, n_dims
     if forcing == "wls":
         return N * (2 + D)
@@ -79,41 +99,56 @@ def _positive(x, name: str, dtype, device) -> Tensor:
 
 
 class DMP(Estimator, nn.Module):
-    """Dynamic movement primitive with a learned forcing term.
+    """Dynamic movement primitive with a learned forcing term (5.1)-(5.13).
 
-    Args:
-        n_dims: D, dimension of ``y``.
-        n_basis: N, basis functions (WLS) or Gaussian components (GMR1/GMR2).
-        forcing: ``"wls"`` (5.6), ``"gmr1"`` (diagonal GMM, (5.8)-(5.9)) or ``"gmr2"``
-            (full GMM, local linear models (5.10)-(5.11)).
-        periodic: periodic DMP (5.4)-(5.5) with phase ``tau phi' = 1`` (one period lasts
-            ``2 pi tau``), von Mises basis for WLS and the wrapped GMM/GMR for GMR.
-        alpha_z, beta_z: gains of the transformation system (5.1); ``beta_z`` defaults to
-            ``alpha_z / 4`` (critically damped).
-        alpha_x: decay of the canonical system (5.2); default ``alpha_z / 3`` (Ijspeert
-            et al.'s reference code). Unused when periodic.
-        phase_factor: multiply the forcing by ``x`` as in (5.3). Default: True for WLS,
-            False for GMR (the thesis's (5.9)); never when periodic; see :mod:`torch_tpgmm.dmp.forcing`.
-            (The defaults of ``beta_z``, ``alpha_x`` and ``phase_factor`` are stored as values:
-            ``get_params`` returns them.)
-        width_factor: WLS widths ``sigma_i = width_factor |c_{i+1} - c_i|`` (discrete) and the
-            matching overlap of the von Mises basis (periodic).
-        wls_solver: ``"local"`` (per-basis WLS (5.6), default) or ``"global"`` (one least
-            squares over all bases, as movement_primitives does).
-        n_offsets: lattice half-width ``u`` of the wrapped GMM in the phase (periodic GMR).
-        init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress:
-            the EM hyperparameters of the GMR forcing learners (GMR1/GMR2), as
-            :class:`torch_tpgmm.GMM` (``init="kbins"``: k-bins in time, in phase when periodic;
-            ``reg_covar`` relative to the data's per-dimension variance: the GMM is fitted on
-            standardised data and mapped back exactly; ``tol`` defaults to 1e-8). Unused by WLS.
-        batch_shape: leading dims of independent DMPs.
+    After :meth:`fit`, the buffers ``y0``, ``yd0``, ``goal`` (``*b, D``) and ``tau``, ``dt`` (``*b``)
+    hold the demonstration's start, start velocity, goal (anchor of the oscillation when periodic),
+    time constant and sampling step (means over several demonstrations); :meth:`rollout` uses them
+    unless told otherwise. The WLS forcing weights ``w_i`` of (5.3)/(5.6) are the parameter
+    ``forcing_weights`` (``*b, N, D``) (a mixture's ``weights`` are its priors).
 
-    After :meth:`fit`, the buffers ``y0``, ``yd0``, ``goal`` (``*b, D``) and ``tau``, ``dt``
-    (``*b``) hold the demonstration's start, start velocity, goal (anchor of the
-    oscillation when periodic), time constant and sampling step (means over several
-    demonstrations); :meth:`rollout` uses them unless told otherwise. The WLS forcing
-    weights ``w_i`` of (5.3)/(5.6) are the parameter ``forcing_weights`` (``*b, N, D``)
-    (a mixture's ``weights`` are its priors).
+    Parameters
+    ----------
+    n_dims : int
+        D, dimension of ``y``.
+    n_basis : int
+        N, basis functions (WLS) or Gaussian components (GMR1/GMR2).
+    forcing : {"wls", "gmr1", "gmr2"}, default "wls"
+        WLS (5.6), diagonal GMM (5.8)-(5.9) or full GMM with local linear models (5.10)-(5.11).
+    periodic : bool, default False
+        Periodic DMP (5.4)-(5.5) with phase ``tau phi' = 1`` (one period lasts ``2 pi tau``), von
+        Mises basis for WLS and the wrapped GMM/GMR (5.12)-(5.13) for GMR.
+    alpha_z : float, default 25.0
+        Gain of the transformation system (5.1), > 0.
+    beta_z : float, optional
+        Default ``alpha_z / 4`` (critically damped).
+    alpha_x : float, optional
+        Decay of the canonical system (5.2); default ``alpha_z / 3`` (Ijspeert et al.'s reference
+        code). Unused when periodic.
+    phase_factor : bool, optional
+        Multiply the forcing by ``x`` as in (5.3). Default: True for WLS, False for GMR (the
+        thesis's (5.9)); never when periodic (:mod:`torch_tpgmm.dmp.forcing`). The defaults of
+        ``beta_z``, ``alpha_x`` and ``phase_factor`` are stored as values (``get_params`` returns them).
+    width_factor : float, default 0.55
+        WLS widths ``sigma_i = width_factor |c_{i+1} - c_i|`` (discrete) and the matching overlap
+        of the von Mises basis (periodic).
+    wls_solver : {"local", "global"}, default "local"
+        Per-basis WLS (5.6), or one least squares over all bases (as movement_primitives).
+    n_offsets : int, default 1
+        Lattice half-width ``u`` of the wrapped GMM in the phase (periodic GMR).
+    init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        The EM hyperparameters of the GMR forcing learners, as :class:`torch_tpgmm.GMM`
+        (``init="kbins"``: k-bins in time, in phase when periodic; ``reg_covar`` relative to the
+        data's per-dimension variance; ``tol`` defaults to 1e-8). Unused by WLS.
+    batch_shape : sequence of int, default ()
+        Leading dims of independent DMPs.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     # what the learned forcing term means: shapes, the basis, the gains of (5.1)-(5.2)
@@ -216,6 +251,7 @@ class DMP(Estimator, nn.Module):
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the buffers and parameters."""
         return self.tau.dtype
 
     # ------------------------------------------------------------------ data
@@ -283,9 +319,29 @@ class DMP(Estimator, nn.Module):
     def targets(self, y, dt, yd=None, ydd=None, n_periods: float = 1.0):
         """Phase and target force (5.7) of demonstrations.
 
-        Same inputs as :meth:`fit`. Returns a dict with ``s`` (*b, P) phases (``x`` or
-        ``phi``), ``f`` (*b, P, D) target forces, ``lengths`` (list), and the per-demo
-        ``y0``, ``yd0``, ``goal``, ``tau``, ``dt`` stacked along a leading demo dim.
+        Parameters
+        ----------
+        y : Tensor or array (T, D), (M, T, D), list of (T_m, D), or (*b, T, D)
+            Demonstrations: one, several of one DMP, or (with ``batch_shape``) one per member.
+        dt : float, sequence or Tensor
+            Sampling step: a number, one per demonstration, or (*b,); positive.
+        yd, ydd : Tensor or list, optional
+            Velocities / accelerations like ``y`` (default second-order finite differences of ``y``).
+        n_periods : float, default 1.0
+            Periodic: periods covered by each demo, sampled uniformly so that sample ``T`` would be
+            phase ``2 pi n_periods`` (> 0).
+
+        Returns
+        -------
+        dict
+            ``s`` (*b, P) phases (``x`` or ``phi``), ``f`` (*b, P, D) target forces, ``lengths``
+            (list), and the per-demo ``y0``, ``yd0``, ``goal``, ``tau``, ``dt`` stacked along a leading
+            demo dim.
+
+        Raises
+        ------
+        ValueError
+            Naming ``y``, ``dt``, ``yd``, ``ydd`` or ``n_periods`` (shapes, too short, not positive).
         """
         demos, dts, yds, ydds = self._parse_demos(y, dt, yd, ydd)
         if not (float(n_periods) > 0):
@@ -321,21 +377,35 @@ class DMP(Estimator, nn.Module):
 
     # ------------------------------------------------------------------ learning
     def fit(self, y, *, dt, yd=None, ydd=None, n_periods: float = 1.0) -> "DMP":
-        """Learn the forcing term from demonstrations; returns ``self``.
+        """Learn the forcing term from demonstrations.
 
-        y: (T, D), a list of demos (T_m, D) or (M, T, D) (several demos of one DMP); with
-        ``batch_shape`` one demo per member, (*b, T, D). dt: sampling step (number, one
-        per demo, or (*b,)). yd, ydd: optional velocities/accelerations (else second-order
-        finite differences of ``y``). n_periods (periodic): periods covered by each demo,
-        sampled uniformly so that sample ``T`` would be phase ``2 pi n_periods``.
+        Steps: target force (5.7) with ``g`` = last sample (discrete) or the mean (periodic anchor),
+        ``tau`` = duration (discrete) or period / 2 pi (periodic); then WLS (5.6) or EM on
+        ``(phase, force)`` with the constructor's EM hyperparameters (GMR1 diagonal, GMR2 full; the GMM
+        is fitted on standardised data and mapped back exactly). The module changes only once the
+        forcing term is learned (a refused or failed fit leaves it as it was); it then follows y's
+        dtype and device.
 
-        Steps: target force (5.7) with ``g`` = last sample (discrete) or the mean (periodic
-        anchor), ``tau`` = duration (discrete) or period / 2 pi (periodic); then WLS (5.6)
-        or EM on ``(phase, force)`` with the constructor's EM hyperparameters (GMR1 diagonal,
-        GMR2 full; ``init`` k-bins in time by default, in phase when periodic; ``reg_covar``
-        relative to the data's per-dimension variance: the GMM is fitted on standardised data
-        and mapped back exactly). The module changes only once the forcing term is learned
-        (a refused or failed fit leaves it as it was); it then follows y's dtype and device.
+        Parameters
+        ----------
+        y : Tensor or array (T, D), (M, T, D), list of (T_m, D), or (*b, T, D)
+            Demonstrations: one, several of one DMP, or (with ``batch_shape``) one per member.
+        dt : float, sequence or Tensor
+            Sampling step: a number, one per demonstration, or (*b,); positive.
+        yd, ydd : Tensor or list, optional
+            Velocities / accelerations like ``y`` (default second-order finite differences of ``y``).
+        n_periods : float, default 1.0
+            Periodic: periods covered by each demo, sampled uniformly so that sample ``T`` would be
+            phase ``2 pi n_periods`` (> 0).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``y``, ``dt``, ``yd``, ``ydd`` or ``n_periods``.
         """
         tg = self.targets(y, dt, yd, ydd, n_periods)
         s, f = tg["s"], tg["f"]
@@ -393,11 +463,19 @@ class DMP(Estimator, nn.Module):
 
     # ------------------------------------------------------------------ forcing term
     def forcing(self, s: Tensor, amplitude: Tensor | float | None = None) -> Tensor:
-        """Forcing term at phase values: s (..., T) (``x`` of (5.2) or ``phi`` of (5.5))
-        -> f (..., T, D); leading dims broadcast with ``batch_shape``.
+        """Forcing term at phase values: WLS (5.3)/(5.4), GMR1 (5.9), GMR2 (5.11) (discrete: GMR,
+        periodic: wrapped GMR (5.13)).
 
-        WLS: (5.3) / (5.4); GMR1: (5.9); GMR2: (5.11) (discrete: GMR, periodic: wrapped
-        GMR (5.13)). ``amplitude`` (periodic ``r`` of (5.4), (...) or number) multiplies it.
+        Parameters
+        ----------
+        s : Tensor (..., T)
+            ``x`` of (5.2) or ``phi`` of (5.5); leading dims broadcast with ``batch_shape``.
+        amplitude : Tensor (...) or float, optional
+            The periodic ``r`` of (5.4), multiplies the forcing.
+
+        Returns
+        -------
+        Tensor (..., T, D)
         """
         self._check_fitted("forcing")
         s = _as_tensor(s, "s", self.dtype, self.tau.device) if not torch.is_tensor(s) else s
@@ -439,24 +517,46 @@ class DMP(Estimator, nn.Module):
         substeps: int = 1,
         scale_forcing: bool = False,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """Open-loop rollout of (5.1)/(5.4): ``y, yd, ydd`` each (..., n_steps, D).
+        """Open-loop rollout of (5.1)/(5.4).
 
-        dt: step (number or (...); default the demonstration's). y0, yd0, goal (..., D),
-        tau (...), amplitude (...) (periodic ``r``), phase0 (periodic start phase):
-        defaults from :meth:`fit`. All leading dims broadcast with each other and with
-        ``batch_shape``, so one call rolls out many DMPs and/or many start/goal/tau
-        settings. Differentiable w.r.t. forcing parameters, y0, yd0, goal, tau, amplitude.
-
-        The phase is closed-form on the grid; the transformation system is integrated
-        exactly for a forcing that is piecewise linear between samples (first-order hold;
+        All leading dims broadcast with each other and with ``batch_shape``, so one call rolls out
+        many DMPs and/or many start/goal/tau settings. Differentiable w.r.t. forcing parameters, y0,
+        yd0, goal, tau, amplitude. The phase is closed-form on the grid; the transformation system is
+        integrated exactly for a forcing that is piecewise linear between samples (first-order hold;
         :mod:`torch_tpgmm.dmp.integrate`), the forcing evaluated every ``dt / substeps``.
 
-        Generalisation: a common shift of ``y0`` and ``goal`` shifts the movement (the
-        forcing of (5.1) is in absolute units); ``tau`` rescales time (``x(t/tau)``);
-        ``scale_forcing=True`` (discrete only) also multiplies the forcing per dimension by
-        ``(g - y0) / (g_demo - y0_demo)`` (Ijspeert et al. 2013's spatial scaling; 1 where the
-        demonstration did not move), so that ``y0 + c (y - y0)`` is reproduced when the
-        displacement is scaled by ``c``.
+        Generalisation: a common shift of ``y0`` and ``goal`` shifts the movement (the forcing of (5.1)
+        is in absolute units); ``tau`` rescales time (``x(t/tau)``).
+
+        Parameters
+        ----------
+        n_steps : int
+            Positive.
+        dt : Tensor (...) or float, optional
+            Step (default the demonstration's).
+        y0, goal, yd0 : Tensor (..., D), optional
+            Defaults from :meth:`fit`.
+        tau : Tensor (...) or float, optional
+            Default from :meth:`fit`; positive.
+        amplitude : Tensor (...) or float, optional
+            Periodic ``r`` of (5.4).
+        phase0 : Tensor (...) or float, default 0.0
+            Periodic start phase.
+        substeps : int, default 1
+            Forcing samples per step.
+        scale_forcing : bool, default False
+            Discrete only: multiply the forcing per dimension by ``(g - y0) / (g_demo - y0_demo)``
+            (Ijspeert et al. 2013's spatial scaling; 1 where the demonstration did not move).
+
+        Returns
+        -------
+        y, yd, ydd : Tensor (..., n_steps, D)
+
+        Raises
+        ------
+        ValueError
+            Naming ``n_steps``, ``substeps``, ``dt``, ``tau``, ``y0``, ``goal``, ``yd0``,
+            ``amplitude`` or ``scale_forcing`` (periodic).
         """
         n_steps = check_positive_int(n_steps, "n_steps")
         substeps = check_positive_int(substeps, "substeps")
@@ -502,10 +602,26 @@ class DMP(Estimator, nn.Module):
         return first if bool((buf == first).all()) else buf
 
     def forward(self, n_steps: int, dt=None, **kwargs):
-        """Same as :meth:`rollout` (lets ``torch.func.functional_call`` roll out with other parameters)."""
+        """Same as :meth:`rollout` (lets ``torch.func.functional_call`` roll out with other parameters).
+
+        Parameters
+        ----------
+        n_steps : int
+        dt : Tensor (...) or float, optional
+        **kwargs
+            The other arguments of :meth:`rollout`.
+
+        Returns
+        -------
+        y, yd, ydd : Tensor (..., n_steps, D)
+        """
         return self.rollout(n_steps, dt, **kwargs)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
         return (f"n_dims={self.n_dims}, n_basis={self.n_basis}, forcing={self.forcing_type!r}, "
                 f"periodic={self.periodic}, alpha_z={self.alpha_z}, beta_z={self.beta_z}, "

@@ -34,8 +34,25 @@ __all__ = ["PhaseTPGMM", "phase_frames"]
 
 
 def phase_frames(A: Tensor, b: Tensor, mask: Tensor | None = None):
-    """Frames on ``[s, y]`` from frames on ``y``: A (..., P, D, D), b (..., P, D) ->
-    ``Frames(blockdiag(1, A), (0, b), mask)`` with ``1 + D`` dimensions."""
+    """Frames on ``[s, y]`` from frames on ``y``: ``Frames(blockdiag(1, A), (0, b), mask)``
+    (the phase passes through every frame, as time does in 3.2.1).
+
+    Parameters
+    ----------
+    A : Tensor (..., P, D, D)
+    b : Tensor (..., P, D)
+    mask : Tensor (..., P) of bool, optional
+
+    Returns
+    -------
+    Frames
+        ``A (..., P, 1 + D, 1 + D)``, ``b (..., P, 1 + D)``.
+
+    Raises
+    ------
+    ValueError
+        As :class:`~torch_tpgmm.Frames` (naming ``A``, ``b`` or ``mask``).
+    """
 
     A = torch.as_tensor(A)
     b = torch.as_tensor(b, dtype=A.dtype, device=A.device)
@@ -47,16 +64,28 @@ def phase_frames(A: Tensor, b: Tensor, mask: Tensor | None = None):
 
 
 class PhaseTPGMM(Estimator, nn.Module):
-    """TP-GMM of ``P(s, y)`` with the DMP phase ``s`` (5.2) as input, TP-GMR for ``P(y | s)``.
+    """TP-GMM of ``P(s, y)`` with the DMP phase ``s`` (5.2) as input, TP-GMR (3.8)-(3.9) for
+    ``P(y | s)`` (thesis 3.4).
 
-    Args:
-        n_components: K.
-        n_frames: P.
-        n_dims: D (dimension of ``y``).
-        alpha_x: decay of the canonical system (5.2) (default ``25 / 3``, as :class:`DMP`).
-        e_step, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state,
-        progress: the hyperparameters of the TP-GMM (:class:`torch_tpgmm.TPGMM`).
-        dtype, device: of the parameters.
+    Parameters
+    ----------
+    n_components : int
+        K.
+    n_frames : int
+        P.
+    n_dims : int
+        D (dimension of ``y``).
+    alpha_x : float, default 25 / 3
+        Decay of the canonical system (5.2), as :class:`DMP`; > 0.
+    e_step, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        The hyperparameters of the TP-GMM (:class:`torch_tpgmm.TPGMM`).
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     _structural_params = ("n_components", "n_frames", "n_dims")
@@ -90,13 +119,24 @@ class PhaseTPGMM(Estimator, nn.Module):
         self.register_buffer("tau", torch.ones((), dtype=dtype, device=device))
 
     def set_params(self, **params) -> "PhaseTPGMM":
-        """As :meth:`~torch_tpgmm.core.estimator.Estimator.set_params`; the TP-GMM's hyperparameters follow."""
+        """As :meth:`~torch_tpgmm.core.estimator.Estimator.set_params`; the TP-GMM's hyperparameters follow.
+
+        Parameters
+        ----------
+        **params
+            Constructor arguments.
+
+        Returns
+        -------
+        self
+        """
         super().set_params(**params)
         self.tp.set_params(**self._tpgmm_params())
         return self
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the parameters."""
         return self.tau.dtype
 
     @property
@@ -108,7 +148,27 @@ class PhaseTPGMM(Estimator, nn.Module):
         pass
 
     def phase_data(self, demos: Sequence[Tensor], dt) -> tuple[Tensor, list[int], Tensor]:
-        """``[s, y]`` rows of all demonstrations (N, 1 + D), their lengths and durations (M,)."""
+        """``[s, y]`` rows of all demonstrations, each indexed by its own phase (5.2) over its duration.
+
+        Parameters
+        ----------
+        demos : sequence of Tensor (T_m, D), or Tensor (M, T, D) or (T, D)
+            At least 2 samples each, finite.
+        dt : float or sequence of float
+            Sampling step: one value or one per demonstration, > 0.
+
+        Returns
+        -------
+        X : Tensor (N, 1 + D)
+        lengths : list of int
+        taus : Tensor (M,)
+            The durations.
+
+        Raises
+        ------
+        ValueError
+            Naming ``demos`` or ``dt``.
+        """
         if isinstance(demos, Tensor):
             demos = list(demos) if demos.dim() == 3 else [demos]
         if len(demos) == 0:
@@ -135,8 +195,27 @@ class PhaseTPGMM(Estimator, nn.Module):
         return torch.cat(rows), lengths, torch.stack(taus)
 
     def fit(self, demos: Sequence[Tensor], A: Tensor, b: Tensor, mask: Tensor | None = None, *, dt) -> "PhaseTPGMM":
-        """Fit on demonstrations ``demos`` (list of (T_m, D)) sampled every ``dt`` with
-        per-demonstration frames on ``y``: A (M, P, D, D), b (M, P, D), mask (M, P). Returns ``self``."""
+        """Fit the TP-GMM on the phase-indexed demonstrations with per-demonstration frames on ``y``.
+
+        Parameters
+        ----------
+        demos : sequence of Tensor (T_m, D)
+        A : Tensor (M, P, D, D)
+        b : Tensor (M, P, D)
+        mask : Tensor (M, P) of bool, optional
+        dt : float or sequence of float
+            Sampling step(s).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``demos``, ``dt``, ``A`` (not one set of frames per demonstration) or as
+            :meth:`TPGMM.fit`.
+        """
         X, lengths, taus = self.phase_data(demos, dt)
         frames = phase_frames(A, b, mask)
         if frames.batch_shape != (len(lengths),):
@@ -148,15 +227,50 @@ class PhaseTPGMM(Estimator, nn.Module):
         return self
 
     def phase(self, n_steps: int, dt, tau=None) -> Tensor:
-        """Phase on the reproduction grid (T,), (5.2) in closed form."""
+        """Phase on the reproduction grid, (5.2) in closed form.
+
+        Parameters
+        ----------
+        n_steps : int
+        dt : float or Tensor ()
+        tau : float or Tensor (), optional
+            Default the mean demonstration duration.
+
+        Returns
+        -------
+        Tensor (n_steps,)
+        """
         tau = self.tau if tau is None else torch.as_tensor(tau, dtype=self.tau.dtype)
         return discrete_phase(time_grid(n_steps, torch.as_tensor(dt, dtype=self.tau.dtype)), tau, self.alpha_x)
 
     def reproduce(self, A: Tensor, b: Tensor, n_steps: int, dt, tau=None, mask: Tensor | None = None, *,
                   covariance: str = "moment_matching") -> tuple[Tensor, Tensor]:
-        """TP-GMR ``P(y | s)`` for new frames A (P, D, D), b (P, D) (or moving: (T, P, ...)):
-        mean (T, D), covariance (T, D, D). ``tau`` (default the mean demonstration duration)
-        sets the reproduction's duration through the phase."""
+        """TP-GMR ``P(y | s)`` (3.8)-(3.9) for new frames.
+
+        Parameters
+        ----------
+        A : Tensor (P, D, D) or (T, P, D, D)
+            Fixed or moving frames on ``y``.
+        b : Tensor (P, D) or (T, P, D)
+        n_steps : int
+            T, positive.
+        dt : float
+            Time step.
+        tau : float, optional
+            Sets the reproduction's duration through the phase (default the mean demonstration duration).
+        mask : Tensor (P,) or (T, P) of bool, optional
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+
+        Returns
+        -------
+        mean : Tensor (T, D)
+        covariance : Tensor (T, D, D)
+
+        Raises
+        ------
+        ValueError
+            Naming ``n_steps`` or as :meth:`TPGMM.regress`.
+        """
         n_steps = check_positive_int(n_steps, "n_steps")
         s = self.phase(n_steps, dt, tau)
         frames = phase_frames(A, b, mask)
