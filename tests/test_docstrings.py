@@ -31,7 +31,7 @@ import pytest
 import torch_tpgmm as tg
 
 #: subpackages whose docstrings are still to be written to the rule (reported, not enforced)
-PENDING = ("baselines", "tasks", "experiments")
+PENDING = ("tasks", "experiments")
 
 SUBPACKAGES = tuple(tg._SUBPACKAGES)
 _HEADERS = ("Parameters", "Other Parameters", "Attributes", "Returns", "Yields", "Raises", "Warns",

@@ -160,6 +160,7 @@ class GPDMPBase(QueryGPMixin, Estimator, nn.Module):
 
     @property
     def dtype(self):
+        """The dtype of the buffers (that of ``t0``)."""
         return self.t0.dtype
 
     def _dmp_columns(self, X: Tensor) -> Tensor:

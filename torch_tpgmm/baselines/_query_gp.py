@@ -106,6 +106,20 @@ class QueryGPMixin:
         super()._before_load(state_dict)
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """``nn.Module.load_state_dict``, then the constant-query flag restored from the feature map.
+
+        Parameters
+        ----------
+        state_dict : dict
+        strict : bool, default True
+        assign : bool, default False
+            As ``torch.nn.Module.load_state_dict``.
+
+        Returns
+        -------
+        NamedTuple
+            The missing and unexpected keys, as ``torch.nn.Module.load_state_dict``.
+        """
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         if self._feat is not None:
             self._constant_query = self._feat.W.shape[-1] == 0

@@ -42,23 +42,45 @@ __all__ = ["DMPGPR"]
 
 
 class DMPGPR(GPDMPBase):
-    """``DMPGPR(n_frames, n_features, n_basis=25, ...)``: Table 2.1.
-
-    Args:
-        n_frames: P, frames per situation. n_features: D, columns of ``X``.
-        n_basis: N, RBF basis functions of each WLS DMP.
-        alpha_z, beta_z, alpha_x: DMP gains (5.1)-(5.2) (defaults of ``tg.DMP``).
-        features: "pca" (default) or "raw" (see module docstring).
-        ard: one GP length-scale per input feature (2.27); default False (few demonstrations).
-        noise_std: initial GP noise std (in standardised output units when
-            ``normalize_y``; None: 1e-2 of the signal std). optimize_noise: fit it by
-            marginal likelihood too (default True).
-        gp_steps: LBFGS iterations of the marginal-likelihood fit.
-        time_dim: "auto" (default), None or the index of a time column of ``X`` (not
-            modelled, regenerated; see the module docstring).
+    """DMP-GPR with a trajectory database (Ude et al. 2010; thesis 2.2.3, Table 2.1, (2.23)-(2.27)).
 
     After :meth:`fit`: ``database (M, n_theta)``, ``queries (M, q)``, ``gp``, ``dmps`` (the
     per-demonstration DMPs).
+
+    Parameters
+    ----------
+    n_frames : int
+        P, frames per situation.
+    n_features : int
+        D, columns of ``X``.
+    n_basis : int, default 25
+        N, RBF basis functions of each WLS DMP.
+    alpha_z : float, default 25.0
+    beta_z, alpha_x : float, optional
+        DMP gains (5.1)-(5.2) (defaults of ``tg.DMP``).
+    features : {"pca", "raw"}, default "pca"
+        The query point ``q``: PCA-whitened or as it is (module docstring).
+    ard : bool, default False
+        One GP length-scale per input feature (2.27) (few demonstrations: False).
+    noise_std : float, optional
+        Initial GP noise std (in standardised output units when ``normalize_y``; None: 1e-2 of
+        the signal std).
+    optimize_noise : bool, default True
+        Fit the noise by marginal likelihood too.
+    normalize_y : bool, default True
+        Scale each GP output by its std across demonstrations.
+    gp_steps : int, default 100
+        LBFGS iterations of the marginal-likelihood fit.
+    time_dim : "auto", None or int, default "auto"
+        A time column of ``X`` (not modelled, regenerated as ``t0 + k dt``): "auto" finds the
+        first column that grows by exactly ``dt``; None: every column is modelled.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     def __init__(self, n_frames: int, n_features: int, n_basis: int = 25, alpha_z: float = 25.0,
@@ -85,11 +107,33 @@ class DMPGPR(GPDMPBase):
         return 1 + D + N * D + 2 * D
 
     def pack(self, tau: Tensor, goal: Tensor, weights: Tensor, y0: Tensor, yd0: Tensor) -> Tensor:
-        """(...), (..., D), (..., N, D), (..., D), (..., D) -> Theta (..., n_theta)."""
+        """``Theta = [tau, g, vec(w), y0, yd0]`` of the DMP parameters.
+
+        Parameters
+        ----------
+        tau : Tensor (...)
+        goal : Tensor (..., D)
+        weights : Tensor (..., N, D)
+        y0, yd0 : Tensor (..., D)
+
+        Returns
+        -------
+        Tensor (..., n_theta)
+        """
         return torch.cat([tau.unsqueeze(-1), goal, weights.flatten(-2), y0, yd0], -1)
 
     def unpack(self, theta: Tensor) -> dict:
-        """Theta (..., n_theta) -> dict(tau (...), goal, weights (..., N, D), y0, yd0)."""
+        """The DMP parameters of ``Theta`` (inverse of :meth:`pack`).
+
+        Parameters
+        ----------
+        theta : Tensor (..., n_theta)
+
+        Returns
+        -------
+        dict
+            ``tau (...)``, ``goal (..., D)``, ``weights (..., N, D)``, ``y0``, ``yd0 (..., D)``.
+        """
         D, N = self.n_dims, self.n_basis
         i = 1 + D + N * D
         return dict(tau=theta[..., 0], goal=theta[..., 1:1 + D], weights=theta[..., 1 + D:i].unflatten(-1, (N, D)),
@@ -97,8 +141,29 @@ class DMPGPR(GPDMPBase):
 
     # ------------------------------------------------------------------ fit
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, dt: float = None) -> "DMPGPR":
-        """Table 2.1, steps 1-2. X (N, D) stacked demonstrations with ``lengths`` (M,),
-        frames with batch (N,) or (M,), dt the sampling step. Needs M >= 2."""
+        """Table 2.1, steps 1-2: one WLS DMP (5.1)-(5.6) per demonstration, then the GP (2.23)-(2.27)
+        from query points to DMP parameters.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Stacked demonstrations.
+        frames : Frames
+            Leading dims (N,) or (M,); the query point of a demonstration is taken at its first datapoint.
+        lengths : sequence of int (M,)
+            Demonstration lengths, M >= 2, each >= 3.
+        dt : float
+            Sampling step (required, > 0).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``dt``, ``X``, ``lengths`` (fewer than two demonstrations) or ``frames``.
+        """
         demos, lens, dt, Q = self._start_fit(X, frames, lengths, dt, "DMP-GPR")
         dmps, thetas = [], []
         for d in demos:  # one WLS DMP per demonstration (a loop over demonstrations)
@@ -116,26 +181,66 @@ class DMPGPR(GPDMPBase):
 
     # ------------------------------------------------------------------ reproduction
     def predict_parameters(self, frames, return_cov: bool = False):
-        """(2.25) [and the diagonal of (2.26)]: frames with batch () or (S,) ->
-        dict of DMP parameters (leading dims () or (S,)) [, with ``return_cov`` the
-        predictive variance (...) in standardised output units: the diagonal of the
-        covariance, the GP's outputs being independent]."""
+        """The DMP parameters at the frames' query point(s): the GP posterior mean (2.25) [and the
+        diagonal of (2.26)].
+
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims () or (S,).
+        return_cov : bool, default False
+            Also the predictive variance in standardised output units (the diagonal: the GP's
+            outputs are independent).
+
+        Returns
+        -------
+        dict
+            As :meth:`unpack`, leading dims () or (S,).
+        Tensor
+            Only with ``return_cov``: the variance.
+        """
         theta, var = self._gp_predict(self._query_features(frames), full_cov=False)
         params = self.unpack(theta)
         return (params, var) if return_cov else params
 
     def rollout(self, frames, n_steps: int, dt: float = None, y0: Tensor | None = None,
                   return_derivatives: bool = False):
-        """Table 2.1, step 3: the DMP of the regressed parameters rolled out for ``n_steps``.
+        """Table 2.1, step 3: the DMP of the regressed parameters rolled out (5.1).
 
-        frames with batch () -> (n_steps, D); batch (S,) -> (S, n_steps, D) (one query per
-        frame set; for moving frames pass the set at the start). ``y0`` (..., D_dmp)
-        overrides the regressed start (e.g. the robot's current position).
-        ``return_derivatives``: also velocities and accelerations.
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims () (one query) or (S,) (one per frame set; for moving frames pass the set at
+            the start).
+        n_steps : int
+            Positive.
+        dt : float, optional
+            Step (default the demonstrations').
+        y0 : Tensor (..., D_dmp), optional
+            Overrides the regressed start (e.g. the robot's current position).
+        return_derivatives : bool, default False
+            Also velocities and accelerations.
+
+        Returns
+        -------
+        Tensor (n_steps, D) or (S, n_steps, D)
+            Positions (the time column put back); with ``return_derivatives`` the tuple
+            ``(y, yd, ydd)``.
+
+        Raises
+        ------
+        NotFittedError
+            Before ``fit``.
+        ValueError
+            Naming ``n_steps``, ``dt`` or ``y0``.
         """
         n_steps, dt = self._reproduce_args(n_steps, dt)
         return self._rollout(self.predict_parameters(frames), y0, n_steps, dt, return_derivatives)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return (f"n_frames={self.n_frames}, n_features={self.n_features}, n_basis={self.n_basis}, "
                 f"features={self.features!r}, time_dim={self.time_dim!r}")

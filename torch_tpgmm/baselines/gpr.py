@@ -51,24 +51,34 @@ def _check_finite(x: Tensor, name: str) -> None:
 class GaussianProcess(PersistentModel, nn.Module):
     """GP regression ``y = g(q) + eps``, ``g ~ GP(m, k_SE)``, ``eps ~ N(0, sigma_n^2)`` (2.23)-(2.27).
 
-    Args:
-        n_inputs: query dimension ``q``.
-        ard: one length-scale per input dimension as in (2.27) (default) or a single
-            shared one (``ard=False``, fewer hyper-parameters when there are few
-            training points).
-        lengthscale, signal_std, noise_std: initial hyper-parameters; ``None`` means
-            "from the data at ``fit``" (length-scale: std of each input dimension, or 1
-            for a constant one; signal std: std of the centred outputs; noise: 1e-2 of
-            the signal std).
-        normalize_y: ``False`` (default, as in the thesis): outputs are centred only
-            ("after centring", 3.2). ``True``: each output column is also divided by its
-            std, so outputs on very different scales share the kernel fairly.
-        min_noise_std: lower bound added to the noise std (keeps ``K + sigma^2 I`` well
-            conditioned); the noise is ``min_noise_std + exp(raw)``.
+    After ``fit``: ``train_inputs (M, q)``, ``train_targets (M, O)`` (as given), ``y_mean (O,)``,
+    ``output_std (O,)`` (ones unless ``normalize_y``), ``log_marginal_likelihood_history_``.
 
-    After ``fit``: ``train_inputs (M, q)``, ``train_targets (M, O)`` (as given),
-    ``y_mean (O,)``, ``output_std (O,)`` (ones unless ``normalize_y``),
-    ``log_marginal_likelihood_history_``.
+    Parameters
+    ----------
+    n_inputs : int
+        Query dimension ``q`` (positive).
+    ard : bool, default True
+        One length-scale per input dimension as in (2.27), or a single shared one (fewer
+        hyper-parameters when there are few training points).
+    lengthscale, signal_std, noise_std : float, optional
+        Initial hyper-parameters (positive, finite); ``None``: from the data at ``fit``
+        (length-scale: std of each input dimension, or 1 for a constant one; signal std: std of
+        the centred outputs; noise: 1e-2 of the signal std).
+    normalize_y : bool, default False
+        False (as in the thesis): outputs are centred only ("after centring", 3.2). True: each
+        output column is also divided by its std, so outputs on very different scales share the
+        kernel fairly.
+    min_noise_std : float, default 1e-6
+        Lower bound added to the noise std (keeps ``K + sigma^2 I`` well conditioned); the noise
+        is ``min_noise_std + exp(raw)``.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming ``n_inputs``, ``lengthscale``, ``signal_std``, ``noise_std`` or ``min_noise_std``.
     """
 
     @property
@@ -130,14 +140,26 @@ class GaussianProcess(PersistentModel, nn.Module):
 
     @property
     def signal_std(self) -> Tensor:
+        """Signal std ``sigma_f`` (), positive."""
         return self.raw_signal_std.exp()
 
     @property
     def noise_std(self) -> Tensor:
+        """Noise std ``sigma_n = min_noise_std + exp(raw)`` ()."""
         return self.min_noise_std + self.raw_noise_std.exp()
 
     def kernel(self, Q1: Tensor, Q2: Tensor) -> Tensor:
-        """``K(Q1, Q2)`` (2.27): Q1 (..., N1, q), Q2 (..., N2, q) -> (..., N1, N2)."""
+        """The SE kernel ``K(Q1, Q2)`` (2.27) with the process's hyper-parameters.
+
+        Parameters
+        ----------
+        Q1 : Tensor (..., N1, q)
+        Q2 : Tensor (..., N2, q)
+
+        Returns
+        -------
+        Tensor (..., N1, N2)
+        """
         return se_kernel(Q1, Q2, self.lengthscale, self.signal_std)
 
     # ------------------------------------------------------------------ checks
@@ -189,9 +211,24 @@ class GaussianProcess(PersistentModel, nn.Module):
         """Log marginal likelihood of the (centred) outputs, summed over output columns.
 
         ``log p(Y|Q) = sum_o [-1/2 y_o^T (K + sigma_n^2 I)^{-1} y_o - 1/2 log|K + sigma_n^2 I| - M/2 log 2 pi]``
-        (Rasmussen and Williams (2.30); the prior of (2.24)/(3.11)), minus ``M sum_o log s_o``
-        when outputs are scaled (``normalize_y``). Q (M, q), Y (M, O) -> scalar; defaults to
-        the training data. Differentiable in the hyper-parameters and in ``Q``, ``Y``.
+        (Rasmussen and Williams (2.30); the prior of (2.24)/(3.11)), minus ``M sum_o log s_o`` when
+        outputs are scaled (``normalize_y``). Differentiable in the hyper-parameters and in ``Q``, ``Y``.
+
+        Parameters
+        ----------
+        Q : Tensor (M, q), optional
+            Default: the training inputs.
+        Y : Tensor (M,) or (M, O), optional
+            Default: the training targets.
+
+        Returns
+        -------
+        Tensor ()
+
+        Raises
+        ------
+        ValueError
+            Naming ``Q`` (no training data, bad shape, Gram matrix not positive definite) or ``Y``.
         """
         if Q is None or Y is None:
             if self.train_inputs is None:
@@ -242,12 +279,36 @@ class GaussianProcess(PersistentModel, nn.Module):
     ) -> "GaussianProcess":
         """Store the training set and (optionally) maximise the marginal likelihood.
 
-        Q (M, q) query points, Y (M,) or (M, O) outputs. ``optimize=False`` keeps the
-        hyper-parameters (given at construction or set by hand). ``optimizer``: "lbfgs"
-        (strong-Wolfe line search, ``steps`` iterations) or "adam" (``steps`` steps of
-        size ``lr``). ``optimize_noise=False`` keeps ``sigma_n`` fixed (e.g. a small
-        noise to interpolate the training points). Pre-computes
-        ``[K(Q, Q) + sigma^2 I]^{-1} Y`` for (3.12). Returns ``self``.
+        Pre-computes ``[K(Q, Q) + sigma^2 I]^{-1} Y`` for (3.12). The best hyper-parameters seen are
+        kept. The module follows Q's dtype and device.
+
+        Parameters
+        ----------
+        Q : Tensor (M, q)
+            Query points.
+        Y : Tensor (M,) or (M, O)
+            Outputs.
+        optimize : bool, default True
+            False keeps the hyper-parameters (given at construction or set by hand).
+        steps : int, default 100
+            LBFGS iterations or Adam steps (>= 0).
+        lr : float, default 0.1
+            Adam's step size.
+        optimizer : {"lbfgs", "adam"}, default "lbfgs"
+            LBFGS with a strong-Wolfe line search, or Adam.
+        init_hyperparameters : bool, default True
+            Initialise the hyper-parameters from the data (or the constructor's values).
+        optimize_noise : bool, default True
+            False keeps ``sigma_n`` fixed (e.g. a small noise to interpolate the training points).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``optimizer``, ``steps``, ``Q`` or ``Y``.
         """
         if optimizer not in ("lbfgs", "adam"):
             raise ValueError(f"optimizer: expected 'lbfgs' or 'adam', got {optimizer!r}")
@@ -329,10 +390,29 @@ class GaussianProcess(PersistentModel, nn.Module):
         return self
 
     def set_hyperparameters(self, lengthscale=None, signal_std=None, noise_std=None) -> "GaussianProcess":
-        """Set hyper-parameters by hand on a fitted process (None: keep) and recompute the
-        factor of ``K(Q, Q) + sigma^2 I`` for (3.12): ``lengthscale`` a positive float (every
-        input) or (q,) values, ``signal_std``, ``noise_std`` positive floats (the noise at least
-        ``min_noise_std``). Returns ``self``."""
+        """Set hyper-parameters by hand on a fitted process (None: keep) and recompute the factor of
+        ``K(Q, Q) + sigma^2 I`` for (3.12).
+
+        Parameters
+        ----------
+        lengthscale : float or sequence of float (q,), optional
+            Positive.
+        signal_std : float, optional
+            Positive.
+        noise_std : float, optional
+            Above ``min_noise_std``.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        NotFittedError
+            Before ``fit``.
+        ValueError
+            Naming the hyper-parameter that is not positive finite (or of the wrong length).
+        """
         if self.train_inputs is None:
             raise NotFittedError("lengthscale: the process is not fitted; call fit(Q, Y) first")
         with torch.no_grad():
@@ -366,14 +446,33 @@ class GaussianProcess(PersistentModel, nn.Module):
                 include_noise: bool = False):
         """Posterior of the outputs at new query points (3.12)-(3.13) / (2.25)-(2.26).
 
-        Q_star (..., M*, q) (or (q,) for a single point) ->
-        mean (..., M*, O) ``= y_mean + s * K(Q*, Q)[K(Q, Q) + sigma^2 I]^{-1} Y_c`` and
-        cov (..., M*, M*) ``= K(Q*, Q*) - K(Q*, Q)[K(Q, Q) + sigma^2 I]^{-1} K(Q, Q*)``
-        (+ ``sigma_n^2 I`` if ``include_noise``), or its diagonal (..., M*) if not
-        ``full_cov``. ``cov`` is shared by all outputs (one kernel); with ``normalize_y``
-        output ``o`` has covariance ``output_std[o]**2 * cov``. Differentiable in
-        ``Q_star`` and the hyper-parameters (the training factor is recomputed when
-        gradients are needed).
+        mean ``= y_mean + s * K(Q*, Q)[K(Q, Q) + sigma^2 I]^{-1} Y_c``, cov
+        ``= K(Q*, Q*) - K(Q*, Q)[K(Q, Q) + sigma^2 I]^{-1} K(Q, Q*)``. ``cov`` is shared by all outputs
+        (one kernel); with ``normalize_y`` output ``o`` has covariance ``output_std[o]**2 * cov``.
+        Differentiable in ``Q_star`` and the hyper-parameters.
+
+        Parameters
+        ----------
+        Q_star : Tensor (..., M*, q) or (q,)
+            Test points (one point for (q,)).
+        return_cov : bool, default True
+        full_cov : bool, default True
+            The full covariance, or its diagonal.
+        include_noise : bool, default False
+            Add ``sigma_n^2`` (the predictive covariance of noisy outputs).
+
+        Returns
+        -------
+        mean : Tensor (..., M*, O)
+        cov : Tensor (..., M*, M*) or (..., M*)
+            Only with ``return_cov`` (the diagonal without ``full_cov``).
+
+        Raises
+        ------
+        NotFittedError
+            Before ``fit``.
+        ValueError
+            Naming ``Q_star`` (bad shape, NaN/Inf).
         """
         if self.train_inputs is None:
             raise NotFittedError("Q_star: the process is not fitted; call fit(Q, Y) first")
@@ -413,8 +512,21 @@ class GaussianProcess(PersistentModel, nn.Module):
         return mean, cov
 
     def forward(self, Q_star: Tensor) -> Tensor:
-        """Posterior mean (..., M*, O) at ``Q_star``."""
+        """Posterior mean at ``Q_star`` (:meth:`predict` without the covariance).
+
+        Parameters
+        ----------
+        Q_star : Tensor (..., M*, q)
+
+        Returns
+        -------
+        Tensor (..., M*, O)
+        """
         return self.predict(Q_star, return_cov=False)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return f"n_inputs={self.n_inputs}, ard={self.ard}, normalize_y={self.normalize_y}"

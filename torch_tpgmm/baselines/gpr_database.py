@@ -47,23 +47,50 @@ __all__ = ["GPRTrajectoryDatabase"]
 
 
 class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
-    """``GPRTrajectoryDatabase(n_components, n_frames, n_features, features="pca", ard=False, ...)``.
+    """GPR with a trajectory-models database (thesis 3.2, Table 3.4, (3.11)-(3.13)).
 
-    Options: ``features`` ("pca": GP inputs are the whitened principal components of the
-    training query points; "raw": the concatenated frames as they are), ``ard`` (one
-    length-scale per input), ``noise_std`` (initial GP noise; ``None`` = from the data),
-    ``optimize_noise``, ``normalize_y`` (standardise each GMM parameter before the GP,
-    default True: priors, positions and log-variances live on different scales),
-    ``gp_steps`` (LBFGS iterations for the marginal likelihood), ``hyperparameters``
-    ("marginal_likelihood" or "leave_one_out", module docstring) with ``loo_input_dims``
-    (the GMR inputs of the criterion, default time ``(0,)``), ``loo_lengthscales`` (default 13
-    values from 0.1 to 100 times the GP inputs' mean spread, log-spaced) and ``loo_noise_ratios``
-    (the noise std over the signal std); ``max_iter``, ``tol``, ``reg_covar``,
-    ``n_iter_no_change``, ``keep``, ``progress``: the EM hyperparameters of the per-demonstration
-    GMMs (always initialised by k-bins), as :class:`torch_tpgmm.GMM`.
+    After ``fit``: ``database`` (M, n_theta) GMM parameters of the demonstrations, ``queries``
+    (M, q), ``gp`` (the fitted ``GaussianProcess``), ``gmms`` (the per-demo GMMs).
 
-    After ``fit``: ``database`` (M, n_theta) GMM parameters of the demonstrations,
-    ``queries`` (M, q), ``gp`` (the fitted ``GaussianProcess``), ``gmms`` (the per-demo GMM).
+    Parameters
+    ----------
+    n_components : int
+        K of every per-demonstration GMM.
+    n_frames : int
+        P.
+    n_features : int
+        D.
+    features : {"pca", "raw"}, default "pca"
+        GP inputs: the whitened principal components of the training query points, or the
+        concatenated frames as they are.
+    ard : bool, default False
+        One length-scale per input.
+    noise_std : float, optional
+        Initial GP noise (None: from the data).
+    optimize_noise : bool, default True
+    normalize_y : bool, default True
+        Standardise each GMM parameter before the GP (priors, positions and log-variances live on
+        different scales).
+    gp_steps : int, default 100
+        LBFGS iterations for the marginal likelihood.
+    hyperparameters : {"marginal_likelihood", "leave_one_out"}, default "marginal_likelihood"
+        Module docstring.
+    loo_input_dims : sequence of int, default (0,)
+        The GMR inputs of the leave-one-out criterion.
+    loo_lengthscales : sequence of float, optional
+        Default 17 log-spaced values from 0.1 to 1000 times the GP inputs' mean spread.
+    loo_noise_ratios : sequence of float, default (1e-3, 1e-2, 0.1, 0.3, 1.0)
+        The noise std over the signal std.
+    max_iter, tol, reg_covar, n_iter_no_change, keep, progress
+        The EM hyperparameters of the per-demonstration GMMs (always initialised by k-bins), as
+        :class:`torch_tpgmm.GMM`.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     _structural_params = ("n_components", "n_frames", "n_features")
@@ -133,6 +160,7 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
 
     @property
     def dtype(self):
+        """The dtype of the database."""
         return self.database.dtype
 
     # ------------------------------------------------------------------ theta <-> GMM
@@ -141,14 +169,37 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
         return torch.tril_indices(D, D, device=device)
 
     def pack(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
-        """GMM -> theta: (..., K), (..., K, D), (..., K, D, D) -> (..., n_theta)."""
+        """A GMM as the parameter vector ``theta`` (centred log-priors, means, log-Cholesky entries).
+
+        Parameters
+        ----------
+        log_weights : Tensor (..., K)
+        means : Tensor (..., K, D)
+        scale_tril : Tensor (..., K, D, D)
+
+        Returns
+        -------
+        Tensor (..., n_theta)
+        """
         lw = log_weights - log_weights.mean(-1, keepdim=True)
         raw = G.unconstrained_from_cholesky(scale_tril)
         r, c = self._tril_index(raw.device)
         return torch.cat([lw, means.flatten(-2), raw[..., r, c].flatten(-2)], -1)
 
     def unpack(self, theta: Tensor):
-        """theta (..., n_theta) -> weights (..., K), means (..., K, D), covariances (..., K, D, D) (SPD)."""
+        """The GMM of a parameter vector (inverse of :meth:`pack`; any value gives a valid GMM).
+
+        Parameters
+        ----------
+        theta : Tensor (..., n_theta)
+
+        Returns
+        -------
+        weights : Tensor (..., K)
+        means : Tensor (..., K, D)
+        covariances : Tensor (..., K, D, D)
+            Symmetric positive definite.
+        """
         K, D = self.n_components, self.n_features
         lw = theta[..., :K]
         mu = theta[..., K:K + K * D].unflatten(-1, (K, D))
@@ -161,9 +212,28 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
 
     # ------------------------------------------------------------------ fit
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> "GPRTrajectoryDatabase":
-        """Table 3.4, model fitting. X (N, D) with demo ``lengths``; frames with batch (N,)
-        (the frames at each demonstration's first datapoint are its query point) or (M,)
-        (one frame set per demonstration). Needs at least two demonstrations."""
+        """Table 3.4, model fitting: one k-bins GMM per demonstration, then the GP (3.11) from query
+        points to GMM parameters.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Leading dims (N,) (the frames at each demonstration's first datapoint are its query
+            point) or (M,) (one frame set per demonstration).
+        lengths : sequence of int (M,)
+            Demonstration lengths: M >= 2 (>= 3 for leave-one-out), each >= K.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``lengths``, ``frames`` or ``features`` (a leave-one-out criterion that
+            cannot choose).
+        """
         X = check_data(X, self.n_features)
         N, K, D = X.shape[0], self.n_components, self.n_features
         lens = check_lengths(lengths, N)
@@ -251,9 +321,27 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
 
     # ------------------------------------------------------------------ prediction
     def predict_parameters(self, frames, return_cov: bool = False):
-        """(3.12) [and (3.13)]: frames with batch (...) -> theta (..., n_theta) [, cov (...)]
-        (the GP's posterior variance at each query, in units of the standardised outputs;
-        ``gp.output_std ** 2`` scales it per parameter)."""
+        """The GMM parameters for new task parameters (3.12) [and their variance (3.13)].
+
+        Parameters
+        ----------
+        frames : Frames
+            Any leading dims (...), one query per frame set.
+        return_cov : bool, default False
+            Also the GP's posterior variance at each query, in units of the standardised outputs
+            (``gp.output_std ** 2`` scales it per parameter).
+
+        Returns
+        -------
+        theta : Tensor (..., n_theta)
+        var : Tensor (...)
+            Only with ``return_cov``.
+
+        Raises
+        ------
+        NotFittedError
+            Before ``fit``.
+        """
         self._check_gp_fitted()
         F = self._gp_features(query_points(frames, self.n_frames, self.n_features, None, self.dtype, any_batch=True))
         with torch.no_grad():
@@ -261,16 +349,48 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
         return (theta, var) if return_cov else theta
 
     def predict_gmm(self, frames):
-        """The GMM for new task parameters: weights (..., K), means (..., K, D), covariances (..., K, D, D)."""
+        """The GMM for new task parameters (3.12), unpacked.
+
+        Parameters
+        ----------
+        frames : Frames
+            Any leading dims (...).
+
+        Returns
+        -------
+        weights : Tensor (..., K)
+        means : Tensor (..., K, D)
+        covariances : Tensor (..., K, D, D)
+        """
         return self.unpack(self.predict_parameters(frames))
 
     def regress(self, x_in: Tensor, frames, input_dims, output_dims, *, covariance: str = "moment_matching",
                 return_weights: bool = False):
         """Table 3.4, reproduction: GMR (3.9) on the GMM predicted by (3.12).
 
-        x_in (T, Di), frames with batch () (one query point) or (T,) (a GMM per step)
-        -> mean (T, Do), covariance (T, Do, Do); ``covariance``: the output covariance estimator.
         A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di)
+        frames : Frames
+            Leading dims () (one query point) or (T,) (a GMM per step).
+        input_dims, output_dims : sequence of int
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator.
+        return_weights : bool, default False
+
+        Returns
+        -------
+        mean : Tensor (T, Do)
+        covariance : Tensor (T, Do, Do)
+        h : Tensor (T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``covariance`` or the dims.
         """
         check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
@@ -283,5 +403,9 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
                            covariance=covariance, return_weights=return_weights)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return (f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}, "
                 f"features={self.features!r}, ard={self.ard}")

@@ -91,27 +91,40 @@ def _backward(log_trans: Tensor, log_b: Tensor, mask: Tensor) -> Tensor:
 
 
 class HMM(BaseMixture, nn.Module):
-    """Gaussian HMM ``lambda = {Pi, A_T, mu_k, Sigma_k}`` (2.1), trained by Baum-Welch.
+    """Gaussian HMM ``lambda = {Pi, A_T, mu_k, Sigma_k}`` (2.1), trained by Baum-Welch (2.4)-(2.10).
 
-    Args:
-        n_states: K. n_features: D.
-        topology: ``"left-right"`` (default) or ``"ergodic"``.
-        max_jump: for left-right, the largest forward jump ``j - i`` allowed (1 = Fig. 2.3).
-        init: ``"kbins"`` (equal time slices of each sequence: state i <- slice i; natural
-            for left-right), ``"kmeans"`` (k-means++ and Lloyd on all points), ``"random"``
-            or ``"none"`` (warm start). Transitions start at stay probability ``1 - K / T_mean``
-            (bounded to [0.5, 0.99]) within the topology.
-        max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress: the EM
-            hyperparameters of :class:`torch_tpgmm.GMM` (``reg_covar * I`` is added to every
-            covariance after each M-step (2.10)).
-        dtype, device: of the parameters; ``fit`` moves the module to the data's.
+    Attributes (tensors): ``init_probs (K,)``, ``transitions (K, K)`` (row = from state, rows sum
+    to one), ``means (K, D)``, ``covariances (K, D, D)``, ``scale_tril (K, D, D)``; their logs
+    ``log_init``, ``log_transitions`` are the stored buffers. After ``fit``:
+    ``log_likelihood_history_`` ((n_iter_ + 1,) tensor, mean log-likelihood per datapoint of the
+    initial parameters and after each iteration), ``n_iter_``, ``converged_``,
+    ``best_log_likelihood_``.
 
-    Attributes (tensors): ``init_probs (K,)``, ``transitions (K, K)`` (row = from state,
-    rows sum to one), ``means (K, D)``, ``covariances (K, D, D)``, ``scale_tril (K, D, D)``;
-    their logs ``log_init``, ``log_transitions`` are the stored buffers.
-    After ``fit``: ``log_likelihood_history_`` ((n_iter_ + 1,) tensor, mean log-likelihood
-    per datapoint of the initial parameters and after each iteration), ``n_iter_``,
-    ``converged_``, ``best_log_likelihood_``.
+    Parameters
+    ----------
+    n_states : int
+        K.
+    n_features : int
+        D.
+    topology : {"left-right", "ergodic"}, default "left-right"
+        Fig. 2.3 (starts in state 0), or all transitions allowed.
+    max_jump : int, default 1
+        Left-right: the largest forward jump ``j - i`` allowed (1 = Fig. 2.3).
+    init : {"kbins", "kmeans", "random", "none"}, default "kbins"
+        Equal time slices of each sequence (state i <- slice i), k-means++ and Lloyd on all
+        points, random, or warm start. Transitions start at stay probability ``1 - K / T_mean``
+        (bounded to [0.5, 0.99]) within the topology.
+    max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        The EM hyperparameters of :class:`torch_tpgmm.GMM` (``reg_covar * I`` is added to every
+        covariance after each M-step (2.10)).
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+        Of the parameters; ``fit`` moves the module to the data's.
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     _structural_params = ("n_states", "n_features", "topology", "max_jump")
@@ -213,13 +226,36 @@ class HMM(BaseMixture, nn.Module):
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the parameters."""
         return self.means.dtype
 
     @classmethod
     def from_parameters(cls, init_probs: Tensor, transitions: Tensor, means: Tensor, covariances: Tensor,
                         topology: str = "ergodic", **hyperparameters) -> "HMM":
-        """A fitted HMM from ``init_probs (K,)``, ``transitions (K, K)``, ``means (K, D)``,
-        ``covariances (K, D, D)``; ``hyperparameters``: other constructor arguments."""
+        """A fitted HMM from its parameters (2.1).
+
+        Parameters
+        ----------
+        init_probs : Tensor (K,)
+            Non-negative, summing to one.
+        transitions : Tensor (K, K)
+            Non-negative, rows summing to one.
+        means : Tensor (K, D)
+        covariances : Tensor (K, D, D)
+            Positive definite.
+        topology : {"left-right", "ergodic"}, default "ergodic"
+        **hyperparameters
+            Other constructor arguments.
+
+        Returns
+        -------
+        HMM
+
+        Raises
+        ------
+        ValueError
+            Naming the argument with a bad shape or values.
+        """
         if means.dim() != 2:
             raise ValueError(f"means: expected (K, D), got {tuple(means.shape)}")
         K, D = means.shape
@@ -257,18 +293,63 @@ class HMM(BaseMixture, nn.Module):
         return log_b, la, lb, ll
 
     def log_likelihood(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> Tensor:
-        """``log P(X_m | lambda)`` of every sequence (2.2)-(2.4): -> (M,)."""
+        """``log P(X_m | lambda)`` of every sequence by the forward recursion (2.2)-(2.4).
+
+        Parameters
+        ----------
+        X : Tensor (N, D) or (M, T, D)
+            Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
+            model's dtype.
+        lengths : sequence of int, optional
+            Sequence lengths summing to N (one sequence if None).
+
+        Returns
+        -------
+        Tensor (M,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` or ``lengths``.
+        """
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         log_b = self._emission(Xp)
         return torch.logsumexp(_forward(self.log_init, self.log_transitions, log_b, mask)[:, -1], -1)
 
     def score(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> float:
-        """Mean log-likelihood per datapoint (a float)."""
+        """Mean log-likelihood per datapoint.
+
+        Parameters
+        ----------
+        X : Tensor (N, D) or (M, T, D)
+            Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
+            model's dtype.
+        lengths : sequence of int, optional
+            Sequence lengths summing to N (one sequence if None).
+
+        Returns
+        -------
+        float
+        """
         Xp, mask, lens = _pad_sequences(self._cast(X), lengths, self.n_features)
         return scores(self.log_likelihood(X, lengths=lengths).sum() / sum(lens))
 
     def predict_proba(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> Tensor:
-        """State posteriors ``gamma_{t,i}`` (2.7) of every datapoint: (N, K) (or (M, T, K) for batched X)."""
+        """State posteriors ``gamma_{t,i}`` (2.7) of every datapoint (forward-backward (2.4)-(2.5)).
+
+        Parameters
+        ----------
+        X : Tensor (N, D) or (M, T, D)
+            Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
+            model's dtype.
+        lengths : sequence of int, optional
+            Sequence lengths summing to N (one sequence if None).
+
+        Returns
+        -------
+        Tensor (N, K) or (M, T, K)
+            (M, T, K) for a batched X.
+        """
         Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
         _, la, lb, ll = self._posteriors(Xp, mask)
         gamma = (la + lb - ll[:, None, None]).exp()
@@ -282,13 +363,30 @@ class HMM(BaseMixture, nn.Module):
     # ------------------------------------------------------------------ Baum-Welch
     def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None, distributed: bool = False) -> "HMM":
         """Baum-Welch (2.4)-(2.10) under the EM template (:class:`~torch_tpgmm.mixtures.base.BaseMixture`).
-        X (N, D) with ``lengths``, or X (M, T, D). Returns ``self``.
 
-        Stopping, ``keep``, ``n_init`` and the recorded attributes (``log_likelihood_history_``:
-        mean log-likelihood per datapoint of the initial parameters and after each iteration,
-        ``n_iter_``, ``converged_``, ``best_log_likelihood_``, ``data_range_``) follow the rules
-        of :mod:`torch_tpgmm.mixtures.em`. ``distributed=True``: X holds this rank's sequences (rank
-        order is data order) and the statistics are all-reduced (:mod:`torch_tpgmm.baselines.hmm_statistics`).
+        Stopping, ``keep``, ``n_init`` and the recorded attributes (``log_likelihood_history_``,
+        ``n_iter_``, ``converged_``, ``best_log_likelihood_``, ``data_range_``) follow the rules of
+        :mod:`torch_tpgmm.mixtures.em`.
+
+        Parameters
+        ----------
+        X : Tensor (N, D) or (M, T, D)
+            Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
+            model's dtype.
+        lengths : sequence of int, optional
+            Sequence lengths summing to N (one sequence if None).
+        distributed : bool, default False
+            X holds this rank's sequences (rank order is data order) and the statistics are
+            all-reduced (:mod:`torch_tpgmm.baselines.hmm_statistics`).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` (fewer datapoints than states, bad shape) or ``lengths``.
         """
         if distributed is not False:
             from ..mixtures.streaming import fit_chunks
@@ -356,8 +454,25 @@ class HMM(BaseMixture, nn.Module):
 
     # ------------------------------------------------------------------ sampling
     def sample(self, n_sequences: int, length: int, *, random_state: int | torch.Generator | None = None):
-        """Draw sequences: -> X (n_sequences, length, D), states (n_sequences, length) long.
-        ``random_state``: None, an int or a ``torch.Generator``."""
+        """Draw sequences from the chain and its Gaussian outputs.
+
+        Parameters
+        ----------
+        n_sequences : int
+        length : int
+        random_state : None, int or torch.Generator, default None
+            The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`).
+
+        Returns
+        -------
+        X : Tensor (n_sequences, length, D)
+        states : Tensor (n_sequences, length) long
+
+        Raises
+        ------
+        ValueError
+            Naming ``n_sequences``, ``length`` or ``random_state``.
+        """
         self._check_fitted("sample")
         check_int(n_sequences, "n_sequences")
         check_int(length, "length")
@@ -376,11 +491,21 @@ class HMM(BaseMixture, nn.Module):
 
     # ------------------------------------------------------------------ reproduction
     def forward_weights(self, x_in: Tensor, input_dims: Sequence[int]) -> Tensor:
-        """Normalised forward variable of the input marginals, (2.32)-(2.33).
+        """Normalised forward variable of the input marginals (2.32)-(2.33).
 
-        ``h_1 ∝ Pi_i N(x_1 | mu_i^I, Sigma_i^I)``,
-        ``h_t ∝ (sum_j h_{t-1,j} a_{ji}) N(x_t | mu_i^I, Sigma_i^I)``.
-        x_in (..., T, Di) -> h (..., T, K). Loops over T (tight, batched over ``...``).
+        ``h_1 ∝ Pi_i N(x_1 | mu_i^I, Sigma_i^I)``, ``h_t ∝ (sum_j h_{t-1,j} a_{ji}) N(x_t | mu_i^I, Sigma_i^I)``.
+        Loops over T (tight, batched over ``...``).
+
+        Parameters
+        ----------
+        x_in : Tensor (..., T, Di)
+            A sequence of inputs, in order.
+        input_dims : sequence of int
+
+        Returns
+        -------
+        Tensor (..., T, K)
+            Rows sum to one.
         """
         self._check_fitted("regress")
         D = self.n_features
@@ -406,12 +531,30 @@ class HMM(BaseMixture, nn.Module):
     ):
         """GMR weighted by the forward variable (2.29)-(2.33).
 
-        x_in (..., T, Di) (a sequence of inputs, in order) -> mean (..., T, Do),
-        covariance (..., T, Do, Do) [, h (..., T, K)]. Per state the Gaussian conditional
-        (2.30); ``mean = sum_i h_i mu_i^{O|I}``; the output covariance estimator ``covariance``:
-        ``"moment_matching"`` (law of total covariance, the library default), ``"weighted"``
-        (``sum h_i Sigma_i^{O|I}``) or ``"weighted_squared"`` (``sum h_i^2 Sigma_i^{O|I}``, (2.31)).
-        A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+        Per state the Gaussian conditional (2.30); ``mean = sum_i h_i mu_i^{O|I}``. A query outside
+        the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+
+        Parameters
+        ----------
+        x_in : Tensor (..., T, Di)
+            A sequence of inputs, in order.
+        input_dims, output_dims : sequence of int
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            Law of total covariance (the library default), ``sum h_i Sigma_i^{O|I}`` or
+            ``sum h_i^2 Sigma_i^{O|I}`` (2.31).
+        return_weights : bool, default False
+
+        Returns
+        -------
+        mean : Tensor (..., T, Do)
+        covariance : Tensor (..., T, Do, Do)
+        h : Tensor (..., T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, the dims or ``covariance``.
         """
         check_covariance(covariance)
         self._check_fitted("regress")
@@ -426,4 +569,8 @@ class HMM(BaseMixture, nn.Module):
         return mean, cov
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return f"n_states={self.n_states}, n_features={self.n_features}, topology={self.topology!r}"

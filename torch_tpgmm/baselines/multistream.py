@@ -35,24 +35,39 @@ __all__ = ["MultiStreamGMR"]
 
 
 class MultiStreamGMR(Estimator, nn.Module):
-    """``MultiStreamGMR(n_components, n_frames, n_features)``: one GMM per frame (Table 3.2).
-
-    Args:
-        n_components: an int (the same ``K`` in every frame) or a sequence of ``K_j``.
-        n_frames: P. n_features: D.
-        temporal: ``True`` gives the multi-streams *HMM* approach of Calinon et al. (2010a)
-            (2.28)-(2.35): an HMM per frame (``topology`` "left-right" or "ergodic", Baum-Welch on
-            the projected demonstrations) and GMR weighted by each frame's forward variable
-            (2.32)-(2.33); ``x_in`` is then a sequence, in order.
-        covariance_type: of the per-frame GMMs (``"full"`` or ``"diag"``; not for ``temporal``).
-        init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress:
-            the EM hyperparameters of the per-frame GMMs (or HMMs), as :class:`torch_tpgmm.GMM`
-            (``init="kbins"`` uses the demonstration ``lengths`` given to ``fit``).
-        dtype, device: of the parameters; ``fit`` moves the module to the data's.
+    """Multi-streams GMR: one GMM per frame, GMR in each frame, product of the results (thesis
+    2.2.4, Table 3.2, (2.34)-(2.35); Calinon et al. 2007).
 
     After ``fit``: ``weights (P, K_max)``, ``means (P, K_max, Dj)``, ``covariances
-    (P, K_max, Dj, Dj)`` (local parameters; padding components have weight 0),
-    ``gmms`` (the fitted per-frame ``tg.GMM`` modules), ``data_range_``.
+    (P, K_max, Dj, Dj)`` (local parameters; padding components have weight 0), ``gmms`` (the
+    fitted per-frame ``tg.GMM`` modules), ``data_range_``.
+
+    Parameters
+    ----------
+    n_components : int or sequence of int
+        The same ``K`` in every frame, or ``K_j`` per frame (P values).
+    n_frames : int
+        P.
+    n_features : int
+        D.
+    temporal : bool, default False
+        The multi-streams *HMM* approach of Calinon et al. (2010a) (2.28)-(2.35): an HMM per
+        frame (Baum-Welch on the projected demonstrations) and GMR weighted by each frame's
+        forward variable (2.32)-(2.33); ``x_in`` is then a sequence, in order.
+    topology : {"left-right", "ergodic"}, default "left-right"
+        Of the HMMs (``temporal``).
+    covariance_type : {"full", "diag"}, default "full"
+        Of the per-frame GMMs (full only with ``temporal``).
+    init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        The EM hyperparameters of the per-frame GMMs (or HMMs), as :class:`torch_tpgmm.GMM`
+        (``init="kbins"`` uses the demonstration ``lengths`` given to ``fit``; no warm start).
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     _structural_params = ("n_components", "n_frames", "n_features", "temporal", "topology")
@@ -112,15 +127,32 @@ class MultiStreamGMR(Estimator, nn.Module):
 
     @property
     def dtype(self):
+        """The dtype of the parameters."""
         return self.means.dtype
 
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> "MultiStreamGMR":
-        """Table 3.2, model fitting. X (N, D); frames with batch (N,) or (). Returns ``self``.
+        """Table 3.2, model fitting: EM of one GMM (or HMM) per frame on the demonstrations projected
+        into it, ``A_{n,j}^{-1} (xi_n - b_{n,j})``.
 
-        The per-frame GMMs are ``tg.GMM`` fitted by EM with the constructor's EM hyperparameters
-        (``init="kbins"`` uses the demonstration ``lengths``). When every frame has the same ``K``
-        the P mixtures are fitted as one batched ``tg.GMM``. With ``temporal=True`` the per-frame
-        HMMs get the same hyperparameters. The model changes only once every fit succeeded.
+        When every frame has the same ``K`` the P mixtures are fitted as one batched ``tg.GMM``. The
+        model changes only once every fit succeeded.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Square, leading dims (N,) or ().
+        lengths : sequence of int, optional
+            Demonstration lengths (for ``init="kbins"`` and the HMMs).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames`` (not square, shape) or ``lengths``.
         """
         X = check_data(X, self.n_features, min_points=max(self.components_per_frame))
         N = X.shape[0]
@@ -174,7 +206,18 @@ class MultiStreamGMR(Estimator, nn.Module):
         return self
 
     def score_frames(self, X: Tensor, frames) -> Tensor:
-        """Mean log-likelihood of the projected data under each frame's GMM: (P,)."""
+        """Mean log-likelihood of the projected data under each frame's GMM.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Leading dims (N,) or ().
+
+        Returns
+        -------
+        Tensor (P,)
+        """
         self._check_fitted("score_frames")
         X = check_data(X, self.n_features)
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
@@ -185,13 +228,36 @@ class MultiStreamGMR(Estimator, nn.Module):
 
     def regress(self, x_in: Tensor, frames, input_dims, output_dims, *, covariance: str = "moment_matching",
                 return_frames: bool = False):
-        """Table 3.2, reproduction. x_in (T, Di) (or (Di,)), frames with batch (T,) or ().
+        """Table 3.2, reproduction: GMR (2.29)-(2.31) in each frame, the results mapped back to global
+        coordinates and multiplied (2.34)-(2.35).
 
-        Returns mean (T, Do), covariance (T, Do, Do) of the product (2.34)-(2.35) of the
-        per-frame GMR results mapped back to global coordinates; with ``return_frames``
-        also those per-frame Gaussians, means (T, P, Do) and covariances (T, P, Do, Do).
-        ``covariance``: the output covariance estimator of the per-frame GMRs. A query outside
-        the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+        A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di) or (Di,)
+        frames : Frames
+            Leading dims (T,) or (); ``A`` must not mix input and output dims.
+        input_dims, output_dims : sequence of int
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator of the per-frame GMRs.
+        return_frames : bool, default False
+            Also return the per-frame Gaussians in global coordinates.
+
+        Returns
+        -------
+        mean : Tensor (T, Do)
+        covariance : Tensor (T, Do, Do)
+        frame_means : Tensor (T, P, Do)
+            Only with ``return_frames``.
+        frame_covariances : Tensor (T, P, Do, Do)
+            Only with ``return_frames``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``frames`` (mixing dims, singular on the inputs, steps not matching),
+            the dims or ``covariance``.
         """
         params = [getattr(self, n, None) for n in ("weights", "means", "covariances")]
         if G.records_autograd(x_in, getattr(frames, "A", None), getattr(frames, "b", None), *params):
@@ -248,5 +314,9 @@ class MultiStreamGMR(Estimator, nn.Module):
         return mean, cov
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return (f"components_per_frame={self.components_per_frame}, n_frames={self.n_frames}, "
                 f"n_features={self.n_features}, temporal={self.temporal}")

@@ -61,21 +61,52 @@ def style_dimension(singular_values: Tensor, energy: float = 0.9) -> int:
 
 
 class ParametricDMP(GPDMPBase):
-    """``ParametricDMP(n_frames, n_features, n_basis=25, energy=0.9, n_styles=None, ...)``.
-
-    Args:
-        n_frames: P. n_features: D, columns of ``X``.
-        n_basis: N, RBF basis functions of the DMP.
-        energy: singular-value criterion for ``J`` (2.21) (0.9 in the thesis; 1.0 keeps
-            every non-zero style direction).
-        n_styles: fix ``J`` instead (clipped to M).
-        nominal: index of the nominal demonstration for the alignment, or "median" (the
-            demonstration of median length).
-        alpha_z, beta_z, alpha_x: DMP gains. features, ard, noise_std, optimize_noise,
-            normalize_y, gp_steps: the GP (as in :class:`~.dmp_gpr.DMPGPR`). time_dim: as there.
+    """Parametric DMP (Matsubara et al. 2011; thesis 2.2.2, (2.20)-(2.22)): a style basis by SVD
+    and a GP from task parameters to style.
 
     After :meth:`fit`: ``n_styles_`` (J), ``singular_values_ (M,)``, ``styles (M, J)`` (S),
     ``basis_targets (J, C, D)`` (F_basis), ``basis_weights (J, N, D)`` (W), ``gp``.
+
+    Parameters
+    ----------
+    n_frames : int
+        P.
+    n_features : int
+        D, columns of ``X``.
+    n_basis : int, default 25
+        N, RBF basis functions of the DMP.
+    energy : float, default 0.9
+        Singular-value criterion for ``J`` (2.21), in (0, 1] (1.0 keeps every non-zero style direction).
+    n_styles : int, optional
+        Fix ``J`` instead (clipped to M).
+    nominal : "median" or int, default "median"
+        Index of the nominal demonstration for the alignment, or the one of median length.
+    alpha_z : float, default 25.0
+    beta_z, alpha_x : float, optional
+        DMP gains.
+    features : {"pca", "raw"}, default "pca"
+        The query point ``q``: PCA-whitened or as it is (module docstring).
+    ard : bool, default False
+        One GP length-scale per input feature (2.27) (few demonstrations: False).
+    noise_std : float, optional
+        Initial GP noise std (in standardised output units when ``normalize_y``; None: 1e-2 of
+        the signal std).
+    optimize_noise : bool, default True
+        Fit the noise by marginal likelihood too.
+    normalize_y : bool, default True
+        Scale each GP output by its std across demonstrations.
+    gp_steps : int, default 100
+        LBFGS iterations of the marginal-likelihood fit.
+    time_dim : "auto", None or int, default "auto"
+        A time column of ``X`` (not modelled, regenerated as ``t0 + k dt``): "auto" finds the
+        first column that grows by exactly ``dt``; None: every column is modelled.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     _fitted_attrs = GPDMPBase._fitted_attrs + ("n_styles_", "nominal_")
@@ -110,8 +141,29 @@ class ParametricDMP(GPDMPBase):
 
     # ------------------------------------------------------------------ fit
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None, dt: float = None) -> "ParametricDMP":
-        """Steps 1-4 of 2.2.2 and the GP from task parameters to style. X (N, D) with
-        ``lengths`` (M,), frames with batch (N,) or (M,), dt the sampling step. M >= 2."""
+        """Steps 1-4 of 2.2.2 (alignment, target forces (5.7), style basis (2.21), basis functions
+        (2.22)) and the GP from task parameters to style.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            Stacked demonstrations.
+        frames : Frames
+            Leading dims (N,) or (M,); the query point of a demonstration is taken at its first datapoint.
+        lengths : sequence of int (M,)
+            Demonstration lengths, M >= 2, each >= 3.
+        dt : float
+            Sampling step (required, > 0).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``dt``, ``X``, ``lengths``, ``frames`` or ``nominal`` (out of range).
+        """
         demos, lens, dt, Q = self._start_fit(X, frames, lengths, dt, "the parametric DMP")
         M, D, dmp = len(demos), self.n_dims, self.dmp
         # 1. alignment to the nominal demonstration's C samples
@@ -147,8 +199,19 @@ class ParametricDMP(GPDMPBase):
 
     # ------------------------------------------------------------------ reproduction
     def predict_parameters(self, frames) -> dict:
-        """GP posterior mean at the frames' query point(s): dict(style (..., J), goal, y0,
-        yd0 (..., D), tau (...), weights (..., N, D) = sum_j s_j w_j); leading dims () or (S,)."""
+        """GP posterior mean at the frames' query point(s).
+
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims () or (S,).
+
+        Returns
+        -------
+        dict
+            ``style (..., J)``, ``goal``, ``y0``, ``yd0 (..., D)``, ``tau (...)``, ``weights (..., N, D)
+            = sum_j s_j w_j``; leading dims () or (S,).
+        """
         out = self._gp_predict(self._query_features(frames), return_cov=False)
         J, D = self.n_styles_, self.n_dims
         s = out[..., :J]
@@ -156,7 +219,25 @@ class ParametricDMP(GPDMPBase):
                     tau=out[..., -1], weights=torch.einsum("...j,jnd->...nd", s, self.basis_weights))
 
     def forcing(self, phase: Tensor, style: Tensor) -> Tensor:
-        """``f(x, s) = s^T b(x; W)`` (2.20): phase (..., T), style (..., J) -> (..., T, D)."""
+        """The multifactor forcing ``f(x, s) = s^T b(x; W)`` (2.20).
+
+        Parameters
+        ----------
+        phase : Tensor (..., T)
+            Phase values ``x``.
+        style : Tensor (..., J)
+
+        Returns
+        -------
+        Tensor (..., T, D)
+
+        Raises
+        ------
+        NotFittedError
+            Before ``fit``.
+        ValueError
+            Naming ``phase`` or ``style`` (not finite floating point, wrong J).
+        """
         if self.gp is None:
             raise NotFittedError("style: the model is not fitted; call fit first")
         for name, v in (("phase", phase), ("style", style)):
@@ -170,11 +251,33 @@ class ParametricDMP(GPDMPBase):
 
     def rollout(self, frames, n_steps: int, dt: float = None, y0: Tensor | None = None,
                   style: Tensor | None = None, return_derivatives: bool = False):
-        """The DMP with the forcing ``f(x, s*)`` rolled out for ``n_steps``.
+        """The DMP with the forcing ``f(x, s*)`` rolled out (5.1).
 
-        frames with batch () -> (n_steps, D); (S,) -> (S, n_steps, D). ``y0`` (..., D_dmp)
-        overrides the regressed start; ``style`` (..., J) overrides ``s*`` (e.g. a
-        demonstration's ``styles[m]``).
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims () (one query) or (S,) (one per frame set; for moving frames pass the set at
+            the start).
+        n_steps : int
+            Positive.
+        dt : float, optional
+            Step (default the demonstrations').
+        y0 : Tensor (..., D_dmp), optional
+            Overrides the regressed start.
+        style : Tensor (..., J), optional
+            Overrides ``s*`` (e.g. a demonstration's ``styles[m]``).
+        return_derivatives : bool, default False
+            Also velocities and accelerations.
+
+        Returns
+        -------
+        Tensor (n_steps, D) or (S, n_steps, D)
+            With ``return_derivatives`` the tuple ``(y, yd, ydd)``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``n_steps``, ``dt``, ``y0`` or ``style``.
         """
         n_steps, dt = self._reproduce_args(n_steps, dt)
         p = self.predict_parameters(frames)
@@ -186,5 +289,9 @@ class ParametricDMP(GPDMPBase):
         return self._rollout(p, y0, n_steps, dt, return_derivatives)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return (f"n_frames={self.n_frames}, n_features={self.n_features}, n_basis={self.n_basis}, "
                 f"energy={self.energy}, n_styles={self.n_styles}, time_dim={self.time_dim!r}")

@@ -143,22 +143,42 @@ def _sequences(X: Tensor, lengths, n_features: int, Om: Tensor):
 
 
 class ParametricHMM(_ResizingStateDict, PGMM):
-    """Parametric HMM (2.36): ``mu_i = mu_bar_i + W_i phi``, constant ``Sigma_i``, transitions.
-
-    ``ParametricHMM(n_components, n_frames, n_features, topology="left-right", max_jump=1,
-    transition_model="hmm", features="pca", ridge=1e-8, **EM hyperparameters)``.
-    ``fit(X (N, D), frames (batch (N,) or ()), *, lengths=None)``;
-    ``regress(x_in (T, Di), frames (batch (T,) or ()), input_dims, output_dims)``.
-
-    ``transition_model="independent"`` ties every transition row and the initial distribution
-    to the state priors: the transition-free special case, identical to
-    :class:`~torch_tpgmm.baselines.PGMM` (2.2.5). ``topology`` is then ignored.
+    """Parametric HMM (Wilson and Bobick 1999; thesis 2.2.5): ``mu_i = mu_bar_i + W_i phi`` (2.36),
+    constant ``Sigma_i``, transitions.
 
     Attributes after fit: ``coefficients (K, D, r + 1)`` (``[W_i, mu_bar_i]`` on the task-parameter
-    features), ``covariances (K, D, D)``, ``init_probs (K,)``, ``transitions (K, K)``,
-    ``weights (K,)`` (state occupancies), ``log_likelihood_history_`` (mean log-likelihood
-    per datapoint of the initial parameters and after each iteration, a tensor; never decreases
-    with ``ridge=0``), ``n_iter_``, ``converged_``, ``best_log_likelihood_``.
+    features), ``covariances (K, D, D)``, ``init_probs (K,)``, ``transitions (K, K)``, ``weights (K,)``
+    (state occupancies), ``log_likelihood_history_`` (never decreases with ``ridge=0``),
+    ``n_iter_``, ``converged_``, ``best_log_likelihood_``.
+
+    Parameters
+    ----------
+    n_components : int
+        K, the number of states.
+    n_frames : int
+        P.
+    n_features : int
+        D.
+    topology : {"left-right", "ergodic"}, default "left-right"
+        As :class:`~torch_tpgmm.baselines.HMM` (ignored with ``transition_model="independent"``).
+    max_jump : int, default 1
+        Left-right: the largest forward jump.
+    transition_model : {"hmm", "independent"}, default "hmm"
+        ``"independent"`` ties every transition row and the initial distribution to the state
+        priors: the transition-free special case, identical to :class:`~torch_tpgmm.baselines.PGMM`.
+    features : {"pca", "raw"}, default "pca"
+        As :class:`~torch_tpgmm.baselines.PGMM`.
+    ridge : float, default 1e-8
+        As :class:`~torch_tpgmm.baselines.PGMM`.
+    init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        As :class:`torch_tpgmm.GMM` (``init`` in ``"kbins"``, ``"kmeans"``, ``"random"``).
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     _structural_params = PGMM._structural_params + ("topology", "max_jump", "transition_model")
@@ -242,16 +262,29 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         return log_w, Z, L, log_init, log_trans
 
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> "ParametricHMM":
-        """Extended Baum-Welch. X (N, D) with ``lengths``; frames with batch (N,) (or ()).
+        """Extended Baum-Welch (2.4)-(2.8) on the parametric emissions (2.36).
 
-        ``init`` (constructor): ``"kbins"`` (state i <- time slice i of each demonstration),
-        ``"kmeans"``, ``"random"``: initial responsibilities for one PGMM M-step; transitions then
-        start at stay probability ``1 - K / T_mean`` (in [0.5, 0.99]) within the topology, as
-        :meth:`HMM.fit`. The loop is the EM template's (:class:`~torch_tpgmm.mixtures.base.BaseMixture`):
-        stopping, ``keep``, ``n_init`` and the recorded attributes (``log_likelihood_history_``:
-        (n_iter_ + 1,) tensor, the mean log-likelihood per datapoint of the initial parameters and
-        after each iteration; ``n_iter_``, ``converged_``, ``best_log_likelihood_``,
-        ``data_range_``). Returns ``self``.
+        ``init``: initial responsibilities for one PGMM M-step; transitions then start at stay
+        probability ``1 - K / T_mean`` (in [0.5, 0.99]) within the topology, as :meth:`HMM.fit`. The
+        loop is the EM template's (:class:`~torch_tpgmm.mixtures.base.BaseMixture`): stopping,
+        ``keep``, ``n_init`` and the recorded attributes.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Every frame observed; leading dims (N,) or ().
+        lengths : sequence of int, optional
+            Sequence lengths summing to N (one sequence if None).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames`` or ``lengths``.
         """
         X = check_data(X, self.n_features, min_points=self.n_components)
         N = X.shape[0]
@@ -295,10 +328,26 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     # ------------------------------------------------------------------ likelihood
     def log_likelihood(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> Tensor:
-        """``log P(X_m | lambda, phi)`` of every sequence (2.3)-(2.4) under (2.36): -> (M,).
+        """``log P(X_m | lambda, phi)`` of every sequence (2.3)-(2.4) under (2.36).
 
-        X (N, D) with ``lengths``; frames with batch (N,) or (). Differentiable w.r.t. X,
-        the frames and the parameters.
+        Differentiable w.r.t. X, the frames and the parameters.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Every frame observed; leading dims (N,) or ().
+        lengths : sequence of int, optional
+            Sequence lengths summing to N (one sequence if None).
+
+        Returns
+        -------
+        Tensor (M,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` (dtype, shape), ``frames`` (not fitted, shape) or ``lengths``.
         """
         X = check_data(X, self.n_features)
         if X.dtype != self.dtype:
@@ -308,27 +357,70 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         return torch.logsumexp(la[:, -1], -1)
 
     def score(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> float:
-        """Mean log-likelihood per datapoint (a float)."""
+        """Mean log-likelihood per datapoint.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Every frame observed; leading dims (N,) or ().
+        lengths : sequence of int, optional
+            Sequence lengths summing to N (one sequence if None).
+
+        Returns
+        -------
+        float
+        """
         return scores(self.log_likelihood(X, frames, lengths=lengths).sum() / X.shape[0])
 
     def log_prob(self, X: Tensor, frames) -> Tensor:
-        """Not defined datapoint by datapoint for an HMM: use :meth:`log_likelihood`."""
+        """Not defined datapoint by datapoint for an HMM: use :meth:`log_likelihood`.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+
+        Raises
+        ------
+        NotImplementedError
+            Always.
+        """
         raise NotImplementedError("ParametricHMM.log_prob: the likelihood is per sequence; use log_likelihood")
 
     # ------------------------------------------------------------------ the reverse problem
     def estimate_task_parameters(self, X: Tensor, *, lengths: Sequence[int] | None = None, max_iter: int = 100,
                                  tol: float = 1e-10):
-        """Maximum-likelihood task parameters of observed movements (EM over ``phi``).
+        """Maximum-likelihood task parameters of observed movements (EM over ``phi`` of (2.36); thesis 3.4).
 
-        X (N, D) with ``lengths`` (M sequences, each with its own constant ``phi``) ->
-        ``phi (M, r)`` (task-parameter features, the ``phi`` of (2.36)) and ``Q (M, q)`` (the raw
-        task-parameter vector ``[vec(A_j), b_j]_j`` nearest to it in the fitted feature space).
-        E-step: forward-backward under the current ``phi``; M-step: with
-        ``Z~_i = [W_i, c_i]`` and ``n_i = sum_t gamma_ti``, the normal equations
+        E-step: forward-backward under the current ``phi``; M-step: with ``Z~_i = [W_i, c_i]`` and
+        ``n_i = sum_t gamma_ti``, the normal equations
         ``(sum_i n_i W_i^T Sigma_i^-1 W_i) phi = sum_i W_i^T Sigma_i^-1 (sum_t gamma_ti x_t - n_i c_i)``.
-        EM only climbs to a local maximum (a ``phi`` that slides one state's mean onto a
-        neighbour's data is one), so each sequence starts at the most likely of ``phi = 0``
+        EM only climbs to a local maximum, so each sequence starts at the most likely of ``phi = 0``
         and the training demonstrations' task parameters.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+            M observed sequences, each with its own constant ``phi``.
+        lengths : sequence of int, optional
+        max_iter : int, default 100
+            >= 1.
+        tol : float, default 1e-10
+            Relative change of the total log-likelihood that stops EM.
+
+        Returns
+        -------
+        phi : Tensor (M, r)
+            Task-parameter features.
+        Q : Tensor (M, q)
+            The raw task-parameter vector ``[vec(A_j), b_j]_j`` nearest to ``phi`` in the fitted
+            feature space.
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` (not fitted, bad data), ``lengths`` or ``max_iter``.
         """
         if self._feat is None:
             raise ValueError("X: the model is not fitted; call fit first")
@@ -368,12 +460,32 @@ class ParametricHMM(_ResizingStateDict, PGMM):
     # ------------------------------------------------------------------ reproduction
     def regress(self, x_in: Tensor, frames, input_dims, output_dims, *, covariance: str = "moment_matching",
                 return_weights: bool = False):
-        """HMM-GMR (2.29)-(2.33) with the means (2.36) of the task parameters of every step.
+        """HMM-GMR (2.29)-(2.33) with the means (2.36) of the task parameters of every step
+        (:func:`forward_gmr`).
 
-        x_in (T, Di) (the inputs in order, e.g. time), frames with batch (T,) or () ->
-        mean (T, Do), covariance (T, Do, Do) [, h (T, K)]; ``covariance``: the output covariance
-        estimator. A query outside the training range warns
-        (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+        A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di)
+            The inputs in order, e.g. time.
+        frames : Frames
+            Leading dims (T,) or ().
+        input_dims, output_dims : sequence of int
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+        return_weights : bool, default False
+
+        Returns
+        -------
+        mean : Tensor (T, Do)
+        covariance : Tensor (T, Do, Do)
+        h : Tensor (T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``frames`` (steps not matching), the dims or ``covariance``.
         """
         check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
@@ -387,5 +499,9 @@ class ParametricHMM(_ResizingStateDict, PGMM):
                            covariance=covariance, return_weights=return_weights)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return (f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}, "
                 f"topology={self.topology!r}, transition_model={self.transition_model!r}, features={self.features!r}")

@@ -128,22 +128,37 @@ class _Features(nn.Module):
 
 
 class PGMM(BaseMixture, nn.Module):
-    """Standard PGMM, Table 3.3: ``mu_{n,i} = Z~_i [Q_n; 1]`` (3.10), constant ``Sigma_i``.
+    """Standard parametric GMM (Wilson and Bobick 1999; thesis 2.2.5, Table 3.3):
+    ``mu_{n,i} = Z~_i [Q_n; 1]`` (3.10), constant ``Sigma_i``.
 
-    Args:
-        n_components: K. n_frames: P. n_features: D.
-        features: ``"pca"`` (default: the task-parameter vectors reduced to their whitened
-            principal components on the training data, module docstring) or ``"raw"``.
-        ridge: ``lambda`` of the M-step's least squares (0: exact EM).
-        init: ``"kbins"`` (time slices of each demonstration), ``"kmeans"``, ``"random"``.
-        max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress: as
-            :class:`torch_tpgmm.GMM`.
-        dtype, device: of the parameters; ``fit`` moves the module to the data's.
+    Attributes after fit: ``weights (K,)``, ``coefficients (K, D, r + 1)`` (Z~ on the features),
+    ``covariances (K, D, D)``, ``log_likelihood_history_``.
 
-    ``fit(X (N, D), frames (batch (N,) or ()), *, lengths=None)``;
-    ``regress(x_in (T, Di), frames (batch (T,) or ()), input_dims, output_dims)``.
-    Attributes after fit: ``weights (K,)``, ``coefficients (K, D, r + 1)`` (Z~ on the
-    features), ``covariances (K, D, D)``, ``log_likelihood_history_``.
+    Parameters
+    ----------
+    n_components : int
+        K.
+    n_frames : int
+        P.
+    n_features : int
+        D.
+    features : {"pca", "raw"}, default "pca"
+        The task-parameter vectors reduced to their whitened principal components on the
+        training data (module docstring), or as they are.
+    ridge : float, default 1e-8
+        ``lambda`` of the M-step's least squares (0: exact EM), >= 0.
+    init : {"kbins", "kmeans", "random"}, default "kbins"
+        Time slices of each demonstration, k-means, random (no warm start).
+    max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        As :class:`torch_tpgmm.GMM`.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+        Of the parameters; ``fit`` moves the module to the data's.
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     _structural_params = ("n_components", "n_frames", "n_features")
@@ -189,6 +204,7 @@ class PGMM(BaseMixture, nn.Module):
 
     @property
     def dtype(self):
+        """The dtype of the parameters."""
         return self.scale_tril.dtype
 
     def _before_load(self, state_dict) -> None:
@@ -203,7 +219,12 @@ class PGMM(BaseMixture, nn.Module):
         return torch.cat([f, f.new_ones(*f.shape[:-1], 1)], -1)  # (works with r = 0 features too)
 
     def raw_coefficients(self) -> Tensor:
-        """``Z~_i`` of (3.10) on the raw vector ``[Q; 1]``: (K, D, q + 1)."""
+        """``Z~_i`` of (3.10) on the raw vector ``[Q; 1]`` (the feature map folded in).
+
+        Returns
+        -------
+        Tensor (K, D, q + 1)
+        """
         Z = self.coefficients
         Zf, z0 = Z[..., :-1], Z[..., -1:]
         Zq = Zf @ self._feat.W.transpose(0, 1)  # (K, D, q)
@@ -211,7 +232,22 @@ class PGMM(BaseMixture, nn.Module):
         return torch.cat([Zq, bias], -1)
 
     def centres(self, frames) -> Tensor:
-        """(3.10) for every step: frames with batch (...) -> means (..., K, D)."""
+        """The centres (3.10) ``mu_{n,i} = Z~_i [Q_n; 1]`` for every entry of the frames.
+
+        Parameters
+        ----------
+        frames : Frames
+            Every frame observed; any leading dims (...).
+
+        Returns
+        -------
+        Tensor (..., K, D)
+
+        Raises
+        ------
+        ValueError
+            Naming ``frames``.
+        """
         self._check_fitted("regress")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
         om = self._omega(task_parameter_vector(A, b).to(self.dtype))  # (..., r+1)
@@ -250,13 +286,29 @@ class PGMM(BaseMixture, nn.Module):
         return log_w, Z, L
 
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> "PGMM":
-        """EM of Wilson and Bobick (Table 3.3). X (N, D); frames with batch (N,) (or () if constant).
+        """EM of Wilson and Bobick (Table 3.3, (3.10)) under the EM template of
+        :class:`~torch_tpgmm.mixtures.base.BaseMixture`.
 
-        Returns ``self``. The EM template of :class:`~torch_tpgmm.mixtures.base.BaseMixture`:
-        stopping, ``keep``, ``n_init`` and the recorded attributes (``log_likelihood_history_``:
-        mean log-likelihood per datapoint of the initial parameters and after each iteration,
-        ``n_iter_``, ``converged_``, ``best_log_likelihood_``, ``data_range_``) follow the rules
-        of :mod:`torch_tpgmm.mixtures.em`.
+        Stopping, ``keep``, ``n_init`` and the recorded attributes (``log_likelihood_history_``,
+        ``n_iter_``, ``converged_``, ``best_log_likelihood_``, ``data_range_``) follow the rules of
+        :mod:`torch_tpgmm.mixtures.em`.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Every frame observed; leading dims (N,) or ().
+        lengths : sequence of int, optional
+            Demonstration lengths for ``init="kbins"``.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames`` or ``lengths``.
         """
         X = check_data(X, self.n_features, min_points=self.n_components)
         N = X.shape[0]
@@ -285,22 +337,64 @@ class PGMM(BaseMixture, nn.Module):
         self.log_weights, self.coefficients, self.scale_tril = params
 
     def log_prob(self, X: Tensor, frames) -> Tensor:
-        """Log-density of each row under the mixture at its own task parameters: (N,)."""
+        """Log-density of each row under the mixture at its own task parameters (3.10).
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Every frame observed; leading dims (N,) or ().
+
+        Returns
+        -------
+        Tensor (N,)
+        """
         X = check_data(X, self.n_features)
         mu = self.centres(frames).expand(X.shape[0], self.n_components, self.n_features)
         return torch.logsumexp(self.log_weights + G.log_prob(X.unsqueeze(-2), mu, self.scale_tril), -1)
 
     def score(self, X: Tensor, frames) -> float:
-        """Mean log-likelihood per datapoint, ``mean_n log p(x_n | Q_n)`` under (3.10): a float."""
+        """Mean log-likelihood per datapoint, ``mean_n log p(x_n | Q_n)`` under (3.10).
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Every frame observed; leading dims (N,) or ().
+
+        Returns
+        -------
+        float
+        """
         return scores(self.log_prob(X, frames).mean())
 
     def regress(self, x_in: Tensor, frames, input_dims, output_dims, *, covariance: str = "moment_matching",
                 return_weights: bool = False):
-        """Table 3.3 reproduction: (3.10) then GMR (3.9).
+        """Table 3.3 reproduction: the centres (3.10), then GMR (3.9).
 
-        x_in (T, Di) (or (Di,)), frames with batch (T,) or () -> mean (T, Do), cov (T, Do, Do);
-        ``covariance``: the output covariance estimator (:func:`torch_tpgmm.mixtures.gmr.regress`).
         A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di) or (Di,)
+        frames : Frames
+            Leading dims (T,) or ().
+        input_dims, output_dims : sequence of int
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+            The output covariance estimator (:func:`torch_tpgmm.mixtures.gmr.regress`).
+        return_weights : bool, default False
+
+        Returns
+        -------
+        mean : Tensor (T, Do)
+        covariance : Tensor (T, Do, Do)
+        h : Tensor (T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``frames``, the dims or ``covariance``.
         """
         check_covariance(covariance)  # every argument checked before the extrapolation warning
         mu = self.centres(frames)  # (..., K, D)
@@ -311,4 +405,8 @@ class PGMM(BaseMixture, nn.Module):
                            covariance=covariance, return_weights=return_weights)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}, features={self.features!r}"

@@ -103,25 +103,54 @@ def prior_m_step(X: Tensor, R: Tensor, entropy: float, cross_entropy: float, reg
 
 
 class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
-    """Style machine (2.11): output densities ``N(mu_i + U_i v, Sigma_i + W_i v)``.
-
-    ``StyleHMM(n_components, n_frames, n_features, n_style_dims=None, topology="left-right",
-    max_jump=1, entropy_prior=1.0, cross_entropy_prior=10.0, anneal=0.8, style_variance=0.99,
-    min_eig_ratio=0.05, features="pca", ridge=1e-8, style_iter=30, **EM hyperparameters)``: the
-    EM hyperparameters (``init``, ``max_iter``, ``tol``, ``reg_covar``, ``n_init``,
-    ``n_iter_no_change``, ``keep``, ``random_state``, ``progress``, as :class:`torch_tpgmm.GMM`)
-    are those of the generic Baum-Welch of stage 1; ``style_iter`` the iterations of the
-    style-specific re-estimation (stage 2).
-    ``fit(X (N, D), frames (batch (N,) or ()), *, lengths=None, styles=None)``;
-    ``regress(x_in (T, Di), frames, input_dims, output_dims, style=None)``.
+    """Style machine (Brand and Hertzmann 2000; thesis 2.2.1): output densities
+    ``N(mu_i + U_i v, Sigma_i + W_i v)`` (2.11), trained with the priors of (2.12)-(2.13).
 
     Attributes after fit: ``means (K, D)``, ``covariances (K, D, D)`` (the style-free centre
-    ``{mu_i, Sigma_i}``), ``U (K, D, d)``, ``W (K, D, D, d)``, ``styles_ (S, d)`` (the learned
-    style of every training style), ``init_probs (K,)``, ``transitions (K, K)``,
-    ``generic_means (K, D)``, ``generic_covariances (K, D, D)`` (stage 1), ``style_map (d, r + 1)``
-    (task-parameter features -> style), ``log_likelihood_history_`` (stage 1, (n_iter_ + 1,)
-    tensor: mean log-likelihood per datapoint of the initial parameters and after each
-    iteration), ``n_iter_``, ``converged_``, ``best_log_likelihood_``.
+    ``{mu_i, Sigma_i}``), ``U (K, D, d)``, ``W (K, D, D, d)``, ``styles_ (S, d)`` (the learned style
+    of every training style), ``init_probs (K,)``, ``transitions (K, K)``, ``generic_means (K, D)``,
+    ``generic_covariances (K, D, D)`` (stage 1), ``style_map (d, r + 1)`` (task-parameter features ->
+    style), ``log_likelihood_history_`` (stage 1), ``n_iter_``, ``converged_``,
+    ``best_log_likelihood_``.
+
+    Parameters
+    ----------
+    n_components : int
+        K, the number of states.
+    n_frames : int
+        P.
+    n_features : int
+        D.
+    n_style_dims : int, optional
+        d; default: the smallest number of directions that explain ``style_variance``.
+    topology : {"left-right", "ergodic"}, default "left-right"
+    max_jump : int, default 1
+    entropy_prior : float, default 1.0
+        ``Z >= 0`` of (2.13).
+    cross_entropy_prior : float, default 10.0
+        ``Z' >= 0`` of (2.12)-(2.13), towards the generic model.
+    anneal : float, default 0.8
+        In [0, 1]: at iteration ``k`` the priors are ``Z anneal^k`` and ``Z' anneal^k``.
+    style_variance : float, default 0.99
+        In (0, 1]: the variance the style directions explain (when ``n_style_dims`` is None).
+    min_eig_ratio : float, default 0.05
+        In (0, 1]: every covariance's eigenvalues are floored at ``min_eig_ratio *
+        lambda_min(Sigma_i)`` (module docstring).
+    features : {"pca", "raw"}, default "pca"
+        Task-parameter features of the adaptation, as :class:`~torch_tpgmm.baselines.PGMM`.
+    ridge : float, default 1e-8
+        Ridge of the adaptation's least squares.
+    style_iter : int, default 30
+        Iterations of the style-specific re-estimation (stage 2).
+    init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
+        The EM hyperparameters of the generic Baum-Welch of stage 1, as :class:`torch_tpgmm.GMM`.
+    dtype : torch.dtype, optional
+    device : torch.device or str, optional
+
+    Raises
+    ------
+    ValueError
+        Naming the hyperparameter that is invalid.
     """
 
     # saving / loading (PersistentModel): the constructor's arguments, the fitted plain
@@ -198,6 +227,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     # ------------------------------------------------------------------ parameters
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the parameters."""
         return self.means.dtype
 
     @property
@@ -207,6 +237,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     @property
     def init_probs(self) -> Tensor:
+        """Initial state probabilities ``Pi`` (K,)."""
         return self.log_init.exp()
 
     @property
@@ -221,6 +252,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     @property
     def generic_covariances(self) -> Tensor:
+        """The generic model's covariances (K, D, D) (stage 1)."""
         return self.generic_scale_tril @ self.generic_scale_tril.transpose(-1, -2)
 
     def _check_style(self, v, batch: int | None = None) -> Tensor:
@@ -236,10 +268,19 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         return v.to(self.dtype)
 
     def style_parameters(self, v: Tensor):
-        """(2.11) at style ``v (..., d)`` -> means (..., K, D), covariances (..., K, D, D).
+        """The output densities (2.11) at style ``v``.
 
-        The covariances are clipped to stay positive definite (module docstring): every
-        eigenvalue at least ``min_eig_ratio * lambda_min(Sigma_i)``.
+        The covariances are clipped to stay positive definite (module docstring): every eigenvalue at
+        least ``min_eig_ratio * lambda_min(Sigma_i)``.
+
+        Parameters
+        ----------
+        v : Tensor (..., d)
+
+        Returns
+        -------
+        means : Tensor (..., K, D)
+        covariances : Tensor (..., K, D, D)
         """
         mu = self.means + torch.einsum("kde,...e->...kd", self.U, v)
         base = self.covariances
@@ -263,10 +304,26 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     def log_likelihood(self, X: Tensor, *, lengths: Sequence[int] | None = None,
                        style: Tensor | None = None) -> Tensor:
-        """``log P(X_m | lambda(v_m))`` (2.3)-(2.4) of every sequence under (2.11): -> (M,).
+        """``log P(X_m | lambda(v_m))`` (2.3)-(2.4) of every sequence under (2.11).
 
-        X (N, D) with ``lengths`` (or (M, T, D)); ``style`` (d,) for all sequences or (M, d),
-        default ``v = 0`` (the style-free model). Differentiable w.r.t. X, ``style`` and the parameters.
+        Differentiable w.r.t. X, ``style`` and the parameters.
+
+        Parameters
+        ----------
+        X : Tensor (N, D) or (M, T, D)
+            Of the model's dtype.
+        lengths : sequence of int, optional
+        style : Tensor (d,) or (M, d), optional
+            Default ``v = 0`` (the style-free model).
+
+        Returns
+        -------
+        Tensor (M,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` (not floating point, dtype) or ``style`` (shape, NaN/Inf).
         """
         if not torch.is_tensor(X) or not X.is_floating_point():
             raise ValueError("X: expected a floating-point tensor")
@@ -286,13 +343,29 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     def estimate_style(self, X: Tensor, *, lengths: Sequence[int] | None = None, steps: int = 100,
                        n_starts: int = 8) -> Tensor:
-        """Maximum-likelihood style of every sequence: argmax_v log P(X_m | lambda(v)) -> (M, d).
+        """Maximum-likelihood style of every sequence, ``argmax_v log P(X_m | lambda(v))``.
 
-        The likelihood in ``v`` is not concave (a style that shifts one state's mean onto a
-        neighbour's data is a local optimum), so L-BFGS (strong-Wolfe line search) runs from
-        ``n_starts`` starting points per sequence, all in one batched problem (the
-        likelihoods are separable): ``v = 0`` and the training styles most likely for that
-        sequence. The best end point of each sequence is returned.
+        The likelihood in ``v`` is not concave, so L-BFGS (strong-Wolfe line search) runs from
+        ``n_starts`` starting points per sequence, all in one batched problem: ``v = 0`` and the
+        training styles most likely for that sequence. The best end point of each sequence is returned.
+
+        Parameters
+        ----------
+        X : Tensor (N, D) or (M, T, D)
+        lengths : sequence of int, optional
+        steps : int, default 100
+            L-BFGS iterations.
+        n_starts : int, default 8
+            Starting points per sequence.
+
+        Returns
+        -------
+        Tensor (M, d)
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` (dtype), ``lengths``, ``steps`` or ``n_starts``.
         """
         _check_int(steps, "steps")
         _check_int(n_starts, "n_starts")
@@ -387,14 +460,32 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None,
             styles: Sequence[int] | None = None) -> "StyleHMM":
-        """Train the style machine (stages 1-3 of the module docstring) and the task-parameter map.
+        """Train the style machine (stages 1-3 of the module docstring, (2.11)-(2.13)) and the
+        task-parameter map.
 
-        X (N, D) with ``lengths`` (M sequences); frames with batch (N,) or (); ``styles``:
-        one integer label per sequence (sequences with the same label share a style;
-        default: every sequence is its own style). Stage 1, the generic Baum-Welch, runs the
-        EM template (:class:`~torch_tpgmm.mixtures.base.BaseMixture`: stopping, ``keep``,
-        ``log_likelihood_history_`` with the initial parameters' value first); stages 2-3 and the
-        adaptation follow from its result. Returns ``self``.
+        Stage 1, the generic Baum-Welch, runs the EM template
+        (:class:`~torch_tpgmm.mixtures.base.BaseMixture`: stopping, ``keep``,
+        ``log_likelihood_history_``); stages 2-3 and the adaptation follow from its result.
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Every frame observed; leading dims (N,) or ().
+        lengths : sequence of int, optional
+            M sequence lengths.
+        styles : sequence of int, optional
+            One integer label per sequence (sequences with the same label share a style; default:
+            every sequence is its own style).
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames``, ``lengths`` or ``styles``.
         """
         X = check_data(X, self.n_features, min_points=self.n_components)
         N = X.shape[0]
@@ -468,7 +559,22 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     # ------------------------------------------------------------------ reproduction
     def style_of(self, frames) -> Tensor:
-        """The style of a situation by the task-parameter adaptation: frames (batch (T,) or ()) -> v (d,)."""
+        """The style of a situation by the task-parameter adaptation (module docstring).
+
+        Parameters
+        ----------
+        frames : Frames
+            Leading dims (T,) or () (features averaged over the steps).
+
+        Returns
+        -------
+        Tensor (d,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``frames`` (not fitted, shape).
+        """
         if self._feat is None:
             raise ValueError("frames: the model is not fitted; call fit first")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
@@ -477,7 +583,21 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         return self.style_map @ torch.cat([f, f.new_ones(1)])
 
     def hmm(self, style: Tensor) -> HMM:
-        """The library's HMM with the output densities (2.11) of style ``v (d,)`` (covariances clipped)."""
+        """The library's HMM with the output densities (2.11) of one style (covariances clipped).
+
+        Parameters
+        ----------
+        style : Tensor (d,)
+
+        Returns
+        -------
+        HMM
+
+        Raises
+        ------
+        ValueError
+            Naming ``style``.
+        """
         v = self._check_style(style)
         mu, S = self.style_parameters(v)
         P0, P = self.init_probs, self.transitions
@@ -486,11 +606,33 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     def regress(self, x_in: Tensor, frames, input_dims, output_dims, *, style: Tensor | None = None,
                 covariance: str = "moment_matching", return_weights: bool = False):
-        """Synthesis by HMM-GMR (2.29)-(2.33) at the style of the frames (or the given ``style (d,)``).
+        """Synthesis by HMM-GMR (2.29)-(2.33) at the style of the frames (or the given style).
 
-        x_in (T, Di) (inputs in order, e.g. time) -> mean (T, Do), covariance (T, Do, Do) [, h (T, K)];
-        ``covariance``: the output covariance estimator. A query outside the training range warns
-        (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+        A query outside the training range warns (:class:`~torch_tpgmm.exceptions.ExtrapolationWarning`).
+
+        Parameters
+        ----------
+        x_in : Tensor (T, Di)
+            Inputs in order, e.g. time.
+        frames : Frames
+            Leading dims (T,) or ().
+        input_dims, output_dims : sequence of int
+        style : Tensor (d,), optional
+            Overrides the style of the frames.
+        covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
+        return_weights : bool, default False
+
+        Returns
+        -------
+        mean : Tensor (T, Do)
+        covariance : Tensor (T, Do, Do)
+        h : Tensor (T, K)
+            Only with ``return_weights``.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``frames``, ``style``, the dims or ``covariance``.
         """
         check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
@@ -502,5 +644,9 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
                                    return_weights=return_weights)
 
     def extra_repr(self) -> str:
+        """Returns
+        -------
+        str
+        """
         return (f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}, "
                 f"n_style_dims={self.n_style_dims}, topology={self.topology!r}")
