@@ -113,7 +113,7 @@ def bench_dmp_gpr(M: int, T: int, repeats: int) -> None:
 
 
 def bench_rollouts(Rs, T: int, repeats: int) -> None:
-    demo = clapping_task(n_demos=5, n_steps=T, seed=0)
+    demo = clapping_task(n_demos=5, n_steps=T, random_state=0)
     M = demo.n_demos
     t = demo.t.expand(M, T).reshape(-1, 1)
     fx = demo.fixed_frames()

@@ -62,7 +62,7 @@ def main(argv=None):
     seeds = iter(range(10**6))  # a new seed per run: the iteration count depends on the seeding
 
     def ours():
-        return initialisers.kmeans(X, K, generator=torch.Generator().manual_seed(next(seeds)))
+        return initialisers.kmeans(X, K, random_state=torch.Generator().manual_seed(next(seeds)))
 
     t_ours = median_time(ours, repeats, warmup=0 if not args.tiny else 1, timer=timer)
     try:

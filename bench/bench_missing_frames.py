@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     n_sit, repeats = (2, 1) if args.tiny else (args.situations, args.repeats)
     hidden = dict(list(HIDDEN.items())[:1]) if args.tiny else HIDDEN
     torch.set_num_threads(args.threads)
-    task = via_point_task(8, 100, missing={1: [0, 1]}, seed=0)
+    task = via_point_task(8, 100, missing={1: [0, 1]}, random_state=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         tp = TPGMM(6, 3, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths)

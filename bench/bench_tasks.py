@@ -79,8 +79,8 @@ def _sweeping(tiny: bool):
 
 
 def _pizza(tiny: bool):
-    scene = pz.PizzaScene(seed=0)
-    doughs = pz.sample_situations("demo", 4, seed=0)
+    scene = pz.PizzaScene(random_state=0)
+    doughs = pz.sample_situations("demo", 4, random_state=0)
     rng = np.random.default_rng(0)
     duration = 3.0 if tiny else pz.DURATION
     Xs, As, bs = [], [], []

@@ -70,11 +70,11 @@ def run(out="finetune_coman_out", quick=False, seed=0, distance=0.20, steps=None
         rng = np.random.default_rng(seed)
         out = C.output_folder(out)
         robot = K.load_robot("coman")
-        sim = RobotSim(robot, dt=1e-3, seed=seed)
+        sim = RobotSim(robot, dt=1e-3, random_state=seed)
         duration, sample_dt = 2.0, 0.02
         demos = make_demos(sim, 3 if quick else 5, duration, sample_dt, rng)
         t = torch.as_tensor(demos[0].t - demos[0].t[0])
-        skill = fit_joint_skill(robot, [torch.as_tensor(d.q) for d in demos], t, n_components=8, seed=seed)
+        skill = fit_joint_skill(robot, [torch.as_tensor(d.q) for d in demos], t, n_components=8, random_state=seed)
         with torch.no_grad():
             q0_traj, poses0 = skill()
             S0 = skill.joint_trajectory(return_covariance=True)[1]

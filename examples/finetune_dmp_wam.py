@@ -53,7 +53,7 @@ def _run(out, quick, seed, lift, steps, plot):
     rng = np.random.default_rng(seed)
     out = C.output_folder(out)
     robot = K.load_robot("wam")
-    sim = RobotSim(robot, dt=1e-3, seed=seed)
+    sim = RobotSim(robot, dt=1e-3, random_state=seed)
     T_home = torch.eye(4, dtype=DT)
     T_home[:3, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=DT))
     T_home[:3, 3] = torch.tensor([0.6, 0.0, 0.25], dtype=DT)

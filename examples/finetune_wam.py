@@ -72,7 +72,7 @@ def _run(out, quick, seed, lift, steps, plot):
     rng = np.random.default_rng(seed)
     out = C.output_folder(out)
     robot = K.load_robot("wam")
-    sim = RobotSim(robot, dt=1e-3, seed=seed)
+    sim = RobotSim(robot, dt=1e-3, random_state=seed)
     # home: tool 0.6 m in front, 0.25 m above the J1-base level, pointing down
     T_home = torch.eye(4, dtype=torch.float64)
     T_home[:3, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))
@@ -85,7 +85,7 @@ def _run(out, quick, seed, lift, steps, plot):
     t_demos = time.perf_counter() - t0
     T = len(demos[0].t)
     t = torch.as_tensor(demos[0].t - demos[0].t[0])
-    skill = fit_joint_skill(robot, [torch.as_tensor(d.q) for d in demos], t, n_components=6, seed=seed)
+    skill = fit_joint_skill(robot, [torch.as_tensor(d.q) for d in demos], t, n_components=6, random_state=seed)
 
     # new constraint: via-point lifted above the learned path at mid-stroke
     k_v = T // 2

@@ -36,7 +36,7 @@ from torch_tpgmm.plotting import plot_frame_importance
 
 torch.set_num_threads(1)
 OUT = None  # a folder to save the figures to, e.g. pathlib.Path("figures")
-demo = clapping_task(n_demos=5, n_steps=200, seed=0)
+demo = clapping_task(n_demos=5, n_steps=200, random_state=0)
 M, T, dt = demo.n_demos, demo.n_steps, demo.dt
 print(M, "demonstrations of", T, "steps; frames:", FRAME_NAMES)"""),
     code("""fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
@@ -72,7 +72,7 @@ fig.tight_layout()"""),
 The box follows a path never demonstrated. At t = 0.5 s the right hand is pushed sideways
 (an extra acceleration of 6 m/s² for 0.1 s). The left hand adapts to keep the demonstrated
 hand-to-hand relation; the box has no influence."""),
-    code("""new = clapping_task(n_demos=1, seed=11).fixed_frames()[0]  # (T, 2) frames: a new box path
+    code("""new = clapping_task(n_demos=1, random_state=11).fixed_frames()[0]  # (T, 2) frames: a new box path
 u = push(T, dt, start=0.5, duration=0.1, acceleration=[6.0, 0.0], dtype=torch.float64)
 t0 = time.perf_counter()
 with torch.no_grad():

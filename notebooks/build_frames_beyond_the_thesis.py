@@ -61,7 +61,7 @@ frames as in (4.1)-(4.3). EM: the responsibilities include `pi_{i|s_n}`; the M-s
 `pi_{i|s} = (n_{i,s} + alpha pi_bar_i) / (N_s + alpha)` (Dirichlet prior of `alpha` pseudo-datapoints
 centred on the pooled weights). The thesis's model, fitted on the same demonstrations, is the
 baseline."""),
-    ("code", """demos = observation_pattern_task(8, ("both", "only_a", "none"), 100, seed=0)
+    ("code", """demos = observation_pattern_task(8, ("both", "only_a", "none"), 100, random_state=0)
 gated = tg.PatternTPGMM(15, 3, 3, pattern_prior=1.0, components_per_pattern={(0, 1, 2): 8, (0, 1): 6, (0,): 1},
                         dtype=F64).fit(demos.X, demos.frames, lengths=demos.lengths)
 with warnings.catch_warnings():  # the baseline is stopped at 100 EM iterations (it only serves as a comparison)
@@ -125,7 +125,7 @@ situation the via frame is hidden during the whole reproduction. Strategies of
 frame, polar mean of the rotations, kept by `fit` in the state_dict), `"broad"` (the mean frame
 scaled by `s`, with `s` derived so that it changes every product by less than `tol`), and
 `"infer"` with a watched movement (the frame recognised from an observed execution)."""),
-    ("code", """task = via_point_task(8, 100, missing={1: [0, 1]}, seed=0)
+    ("code", """task = via_point_task(8, 100, missing={1: [0, 1]}, random_state=0)
 tp = tg.TPGMM(6, 3, 3, dtype=F64).fit(task.X, task.frames, lengths=task.lengths)
 new = sample_via_point_situations(10, torch.Generator().manual_seed(2024))
 X_new, fr_new = via_point_ground_truth(new, 100)
@@ -250,7 +250,7 @@ for v in ([0.35, 0.30], [0.75, 0.40]):
 g = torch.Generator().manual_seed(101)
 dpos = torch.rand(8, 2, generator=g, dtype=F64) * torch.tensor([1.2, 0.8], dtype=F64) - torch.tensor([0.1, 0.4], dtype=F64)
 distractor = tg.Frames.from_poses(dpos[:, None], ((torch.rand(8, generator=g, dtype=F64) * 2 - 1) * 3.1)[:, None])
-full = via_point_task(8, 100, missing={}, seed=0)
+full = via_point_task(8, 100, missing={}, random_state=0)
 candidates = tg.Frames.cat([full.frames, distractor.repeat_interleave([100] * 8)], dim="frames")
 sel = select_frames(full.X, candidates, lengths=full.lengths, n_components=6)
 print("kept frames:", sel.kept, "(0 robot, 1 via, 2 goal, 3 distractor)")

@@ -57,9 +57,9 @@ scene.set_dough(dough)
 A, b = scene.dough_frames()
 print("A_2 =\\n", A[1].numpy().round(4), "\\nb_2 =", b[1].numpy().round(4))
 scene.close()
-demo = pz.sample_situations("demo", 4, seed=0)
+demo = pz.sample_situations("demo", 4, random_state=0)
 for region in ("interp", "extrap"):
-    s = pz.sample_situations(region, 3, seed=1, demo_doughs=demo)
+    s = pz.sample_situations(region, 3, random_state=1, demo_doughs=demo)
     print(region, "inside the hull of the demonstrated positions:", pz.in_hull(s[:, :2], demo[:, :2]))
 try:
     pz.check_dough([0.2, 0.0, 0.0, 0.2, 0.12])

@@ -578,7 +578,7 @@ def via_point_model(n_demos: int = 8, n_components: int = 6, seed: int = 0, hidd
 
     hidden: demonstrations in which the via frame is not seen.
     """
-    task = via_point_task(n_demos, 100, missing={1: list(hidden)} if hidden else {}, seed=seed)
+    task = via_point_task(n_demos, 100, missing={1: list(hidden)} if hidden else {}, random_state=seed)
     return task, fit_tpgmm_quiet(task.X, task.frames, n_components, lengths=task.lengths)
 
 

@@ -276,7 +276,7 @@ def test_batch_of_dmps_equals_separate_dmps(forcing):
 def test_batch_of_periodic_dmps_equals_separate(forcing):
     from torch_tpgmm.datasets.dmp import periodic_dataset
 
-    Y = torch.stack([periodic_dataset("clapping", n_periods=2, points_per_period=60, seed=s)["y"] for s in range(3)])
+    Y = torch.stack([periodic_dataset("clapping", n_periods=2, points_per_period=60, random_state=s)["y"] for s in range(3)])
     dt = periodic_dataset("clapping", n_periods=2, points_per_period=60)["dt"]
     batch = tg.DMP(6, 4, forcing=forcing, periodic=True, batch_shape=(3,)).fit(Y, dt=dt, n_periods=2)
     Yr = batch.rollout(120)[0]

@@ -25,7 +25,7 @@ def _one_thread():
 
 @pytest.fixture(scope="module")
 def demo():
-    return clapping_task(n_demos=5, n_steps=200, dt=DT, seed=0)
+    return clapping_task(n_demos=5, n_steps=200, dt=DT, random_state=0)
 
 
 def _flat(fr, M, T):
@@ -213,7 +213,7 @@ def test_box_irrelevant_other_hand_relevant(demo, bimanual):
 
 def test_hands_stay_coupled_and_adapt_to_a_push(demo, bimanual):
     T = demo.n_steps
-    new = clapping_task(n_demos=1, seed=11).fixed_frames()[0]  # a box path never demonstrated
+    new = clapping_task(n_demos=1, random_state=11).fixed_frames()[0]  # a box path never demonstrated
     left, right = bimanual.rollout(T, DT, frames=new)
     sep = (right.x - left.x).norm(dim=-1)
     sep_demo = (demo.x_right - demo.x_left).norm(dim=-1)  # (M, T)
@@ -257,7 +257,7 @@ def test_bimanual_batched_rollouts(demo, bimanual):
 
 def test_float32(demo):
     M, T = 3, 100
-    d = clapping_task(n_demos=M, n_steps=T, dtype=torch.float32, seed=3)
+    d = clapping_task(n_demos=M, n_steps=T, dtype=torch.float32, random_state=3)
     t = d.t.expand(M, T).reshape(-1, 1)
     fr = d.fixed_frames()
     sys = SpringDamperSystem.from_demonstrations(t, d.x_left.reshape(-1, 2), _flat(fr, M, T), lengths=d.lengths,

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 @pytest.fixture(scope="module")
 def with_distractor():
-    task = via_point_task(6, 100, missing={}, seed=1)
+    task = via_point_task(6, 100, missing={}, random_state=1)
     frames = Frames.cat([task.frames, distractor_frames(6, 100, seed=101)], dim="frames")
     return task, frames
 

@@ -21,7 +21,7 @@ def _inertia(X, R):
 def test_kmeans_matches_sklearn_inertia():
     sklearn = pytest.importorskip("sklearn.cluster")
     X = _blobs(5000, 3)
-    R = initialisers.kmeans(X, 4, generator=torch.Generator().manual_seed(0))
+    R = initialisers.kmeans(X, 4, random_state=torch.Generator().manual_seed(0))
     assert R.shape == (5000, 4) and bool(((R == 0) | (R == 1)).all()) and bool((R.sum(-1) == 1).all())
     ref = sklearn.KMeans(4, init="k-means++", n_init=5, random_state=0).fit(X.numpy()).inertia_
     assert _inertia(X, R) <= 1.001 * ref  # well-separated blobs: the optimum, as sklearn's best of 5
@@ -41,7 +41,7 @@ def test_kmeans_batched_members_reach_sklearn_inertia():
     sklearn = pytest.importorskip("sklearn.cluster")
     # well-separated blobs (k-means++ may pair two close blobs of _blobs(seed=1) otherwise)
     X = torch.stack([_blobs(800, 3, seed=s, scale=12.0) for s in range(3)])
-    R = initialisers.kmeans(X, 4, generator=torch.Generator().manual_seed(0))
+    R = initialisers.kmeans(X, 4, random_state=torch.Generator().manual_seed(0))
     assert R.shape == (3, 800, 4)
     for b in range(3):
         ref = sklearn.KMeans(4, init="k-means++", n_init=5, random_state=0).fit(X[b].numpy()).inertia_
@@ -50,7 +50,7 @@ def test_kmeans_batched_members_reach_sklearn_inertia():
 
 def test_kmeans_identical_points_and_bad_tol():
     X = torch.ones(50, 2, dtype=torch.float64)
-    R = initialisers.kmeans(X, 3, generator=torch.Generator().manual_seed(0))
+    R = initialisers.kmeans(X, 3, random_state=torch.Generator().manual_seed(0))
     assert R.shape == (50, 3) and bool((R.sum(-1) == 1).all())
     with pytest.raises(ValueError, match="tol"):
         initialisers.kmeans(_blobs(100, 2), 3, tol=-1.0)
@@ -63,11 +63,11 @@ def test_kmeans_same_result_with_any_workspace_and_memory_bound(K):
     gives the same seeds and the same assignments."""
     import torch_tpgmm as tg
     X = torch.stack([_blobs(3000, 3, seed=s) for s in range(2)])
-    R = initialisers.kmeans(X, K, generator=torch.Generator().manual_seed(5))
+    R = initialisers.kmeans(X, K, random_state=torch.Generator().manual_seed(5))
     C = initialisers.kmeans_plusplus(X, K, torch.Generator().manual_seed(5))
     old = tg.set_max_memory(1 << 12)
     try:
-        R_small = initialisers.kmeans(X, K, generator=torch.Generator().manual_seed(5))
+        R_small = initialisers.kmeans(X, K, random_state=torch.Generator().manual_seed(5))
         C_small = initialisers.kmeans_plusplus(X, K, torch.Generator().manual_seed(5))
     finally:
         tg.set_max_memory(old)
@@ -80,6 +80,6 @@ def test_kmeans_same_result_with_any_workspace_and_memory_bound(K):
 
 def test_kmeans_float32_stays_float32():
     X = _blobs(2000, 3).float()
-    R = initialisers.kmeans(X, 10, generator=torch.Generator().manual_seed(0))
+    R = initialisers.kmeans(X, 10, random_state=torch.Generator().manual_seed(0))
     assert R.dtype == torch.float32 and bool((R.sum(-1) == 1).all())
     assert initialisers.kmeans_plusplus(X, 4, torch.Generator().manual_seed(0)).dtype == torch.float32

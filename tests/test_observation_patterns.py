@@ -25,7 +25,7 @@ ALLOCATION = {(0, 1, 2): 6, (0, 1): 5, (0,): 1}
 
 @pytest.fixture(scope="module")
 def demos():
-    return observation_pattern_task(5, ("both", "only_a", "none"), 100, seed=0)
+    return observation_pattern_task(5, ("both", "only_a", "none"), 100, random_state=0)
 
 
 @pytest.fixture(scope="module")

@@ -297,7 +297,7 @@ def test_dynamical_systems_round_trip_bit_exact(tmp_path):
     from torch_tpgmm.dynamics import SpringDamperSystem
 
     dt = 0.01
-    demo = clapping_task(n_demos=3, n_steps=80, dt=dt, seed=0)
+    demo = clapping_task(n_demos=3, n_steps=80, dt=dt, random_state=0)
     M, T = demo.n_demos, demo.n_steps
     t = demo.t.expand(M, T).reshape(-1, 1)
     fr = demo.fixed_frames()

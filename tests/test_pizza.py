@@ -192,10 +192,10 @@ def test_execute_rejects_invalid_attractor(scene):
 
 # ------------------------------------------------------------------------------ sampler, teacher, score
 def test_situation_regions():
-    demo = pz.sample_situations("demo", 4, seed=0)
-    assert np.array_equal(demo, pz.sample_situations("demo", 4, seed=0))
-    interp = pz.sample_situations("interp", 10, seed=1, demo_doughs=demo)
-    extrap = pz.sample_situations("extrap", 10, seed=2, demo_doughs=demo)
+    demo = pz.sample_situations("demo", 4, random_state=0)
+    assert np.array_equal(demo, pz.sample_situations("demo", 4, random_state=0))
+    interp = pz.sample_situations("interp", 10, random_state=1, demo_doughs=demo)
+    extrap = pz.sample_situations("extrap", 10, random_state=2, demo_doughs=demo)
     assert pz.in_hull(interp[:, :2], demo[:, :2]).all()
     assert not pz.in_hull(extrap[:, :2], demo[:, :2]).any()
     assert (pz._hull_distance(extrap[:, :2], demo[:, :2]) >= pz.EXTRAP_MARGIN).all()

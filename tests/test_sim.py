@@ -105,7 +105,7 @@ def test_thesis_attractor_form_and_damping(wam_sim):
 
 
 def test_demonstration_records_pose_joints_and_object_frames():
-    with RobotSim("wam", seed=3) as sim:
+    with RobotSim("wam", random_state=3) as sim:
         sim.add_object("dough", position=(0.6, 0.0, 0.0))
         x0 = sim.robot.positions(torch.as_tensor(Q_WAM)).numpy()
         demo = sim.record_demonstration(
@@ -125,7 +125,7 @@ def test_demonstration_records_pose_joints_and_object_frames():
 
 def test_seeded_determinism():
     def run(seed):
-        with RobotSim("wam", seed=seed, torque_noise=0.5) as sim:
+        with RobotSim("wam", random_state=seed, torque_noise=0.5) as sim:
             return sim.hold(Q_WAM, 0.3).q
     a, b, c = run(1), run(1), run(2)
     assert np.array_equal(a, b)
@@ -210,7 +210,7 @@ def test_tpgmm_pipeline_reaches_moved_object():
     T_home = torch.eye(4, dtype=torch.float64)
     T_home[:3, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))
     T_home[:3, 3] = torch.tensor([0.5, 0.0, 0.35], dtype=torch.float64)
-    with RobotSim("wam", seed=0) as sim:
+    with RobotSim("wam", random_state=0) as sim:
         q_home = sim.robot.inverse_kinematics(T_home, q0=torch.tensor([0, 0.8, 0, 1.6, 0, 0.6, 0.0],
                                                                       dtype=torch.float64)).q.numpy()
         x0 = sim.robot.positions(torch.as_tensor(q_home)).numpy()

@@ -152,7 +152,7 @@ def test_refine_reproduction_weight_zero_is_likelihood_refinement(data02, data02
 
 
 def test_refine_reproduction_moving_frames_float32():
-    task = reaching_task(n_demos=3, n_steps=40, moving=True, seed=0)
+    task = reaching_task(n_demos=3, n_steps=40, moving=True, random_state=0)
     X = task.X.float()
     fr = Frames(task.frames.A.float(), task.frames.b.float(), task.frames.mask)
     with at_max_iter():
@@ -184,7 +184,7 @@ def test_refine_reproduction_rejects_bad_arguments(data02, data02_k3):
 def test_synthetic_moving_frames_reproduction_below_5_percent(record_property):
     # frames move during every demonstration (per-datapoint frames); K = 8, thesis E-step.
     # measured max over demos: 4.47 % (seed 0); K = 3: 5.99 %, K = 5: 5.29 %.
-    task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=0)
+    task = reaching_task(n_demos=5, n_steps=100, moving=True, random_state=0)
     with at_max_iter():
         tp = TPGMM(8, 2, 3, dtype=F64, max_iter=100).fit(task.X, task.frames, lengths=task.lengths)
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
@@ -195,7 +195,7 @@ def test_synthetic_moving_frames_reproduction_below_5_percent(record_property):
 @pytest.mark.parametrize("seed,bound", [(1, 0.065), (3, 0.055)])
 def test_synthetic_moving_frames_other_situations(seed, bound):
     # other random situations: measured max 5.91 % (seed 1), 4.96 % (seed 3), 7.45 % (seed 2)
-    task = reaching_task(n_demos=5, n_steps=100, moving=True, seed=seed)
+    task = reaching_task(n_demos=5, n_steps=100, moving=True, random_state=seed)
     tp = fit_warns_iff_not_converged(  # seed 1 reaches max_iter, seed 3 converges
         lambda: TPGMM(8, 2, 3, dtype=F64, max_iter=100).fit(task.X, task.frames, lengths=task.lengths))
     errs = reproduction_errors(tp, task.X, lambda m: task.demo(m)[1], task.lengths)
@@ -273,7 +273,7 @@ def test_refine_with_missing_frames_ends_at_least_at_em(via_task, record_propert
 
 # ---------------------------------------------------------------- invariance (acceptance 3)
 def _small_task():
-    task = reaching_task(n_demos=3, n_steps=40, moving=True, seed=4)
+    task = reaching_task(n_demos=3, n_steps=40, moving=True, random_state=4)
     return task.X, task.frames, task.lengths
 
 
@@ -302,7 +302,7 @@ def test_affine_invariance_property(seed, cond, e_step):
     torch.testing.assert_close(tp2.means, tp.means, atol=1e-8, rtol=0)
     torch.testing.assert_close(tp2.covariances, tp.covariances, atol=1e-8, rtol=0)
     # the product model (3.1)-(3.3) of new frames is transformed by the same map
-    new = reaching_task(n_demos=1, n_steps=40, moving=True, seed=seed % 97 + 11).frames
+    new = reaching_task(n_demos=1, n_steps=40, moving=True, random_state=seed % 97 + 11).frames
     with torch.no_grad():
         _, mu, cov = tp.product_parameters(new)
         _, mu2, cov2 = tp2.product_parameters(new.transform(C, d))

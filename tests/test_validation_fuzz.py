@@ -240,7 +240,7 @@ def test_inverse_kinematics_max_iter_zero():
 def test_robot_sim_step_wrong_torque_size():
     from torch_tpgmm.sim import RobotSim
 
-    with RobotSim("wam", seed=0) as sim:
+    with RobotSim("wam", random_state=0) as sim:
         raises(lambda: sim.step(np.zeros(3)), r"tau: expected shape \(7,\)")
         raises(lambda: sim.step(np.zeros((7, 1))), "tau")
         sim.step(np.zeros(7))

@@ -405,7 +405,7 @@ class HMM(BaseMixture, nn.Module):
 
     def _em_initial(self, state, generator):
         Xp, mask, lens, Xflat, _, _ = state
-        R = initialisers.responsibilities(self.init, Xflat, self.n_states, lengths=lens, generator=generator)
+        R = initialisers.responsibilities(self.init, Xflat, self.n_states, lengths=lens, random_state=generator)
         _, mu, L = em_m_step(Xflat, R, self.reg_covar)
         return (*self._initial_chain(Xflat.shape[0], len(lens), dict(dtype=Xp.dtype, device=Xp.device)), mu, L)
 

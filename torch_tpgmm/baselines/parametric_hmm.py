@@ -303,7 +303,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
     def _em_initial(self, state, generator):
         X, Om, lens, _, _, _, _, _, shape = state
         N = X.shape[0]
-        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lens, generator=generator)
+        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lens, random_state=generator)
         log_w, Z, L = self._m_step(X, Om, R, self.reg_covar)
         log_init, log_trans = self._tied(log_w) if self.transition_model == "independent" else \
             shape._initial_chain(N, len(lens), dict(dtype=X.dtype, device=X.device))

@@ -322,7 +322,7 @@ class PGMM(BaseMixture, nn.Module):
 
     def _em_initial(self, state, generator):
         X, Om, lengths, _ = state
-        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lengths, generator=generator)
+        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lengths, random_state=generator)
         return self._m_step(X, Om, R, self.reg_covar)
 
     def _em_e_step(self, state, params):

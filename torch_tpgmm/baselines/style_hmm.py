@@ -510,7 +510,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     # M-step uses Z anneal^k, so the parameters carry k, the number of M-steps so far)
     def _em_initial(self, state, generator):
         X, Xp, mask, lens, _, _, shape = state
-        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lens, generator=generator)
+        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lens, random_state=generator)
         means, covs = prior_m_step(X, R, self.entropy_prior, 0.0, self.reg_covar)
         log_init, log_trans = shape._initial_chain(X.shape[0], len(lens), dict(dtype=X.dtype, device=X.device))
         return log_init, log_trans, means, covs, torch.zeros((), dtype=torch.long, device=X.device)

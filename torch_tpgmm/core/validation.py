@@ -30,7 +30,8 @@ from torch import Tensor
 __all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_float",
            "check_positive_float", "check_tensor", "check_arguments", "validating", "trusted", "check_data", "check_lengths", "check_sequences", "check_x_in",
            "check_sample_weight", "check_model_dtype", "check_parameters", "check_batch_shape", "check_choice", "check_bool",
-           "check_random_state", "as_generator", "outside_stacklevel", "progress_bar"]
+           "check_random_state", "as_generator", "torch_generator", "numpy_rng", "renamed_keyword", "UNSET",
+           "outside_stacklevel", "progress_bar"]
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
 
@@ -819,6 +820,119 @@ def as_generator(random_state) -> torch.Generator | None:
     if random_state is None or isinstance(random_state, torch.Generator):
         return random_state
     return torch.Generator().manual_seed(int(random_state))
+
+
+def torch_generator(random_state, name: str = "random_state") -> torch.Generator | None:
+    """The ``torch.Generator`` of an unchecked ``random_state``: :func:`check_random_state` then
+    :func:`as_generator`, the one door of every helper that draws with torch.
+
+    Parameters
+    ----------
+    random_state : None, int or torch.Generator
+        The value given (:func:`check_random_state`).
+    name : str, default "random_state"
+        The argument's name, for the message.
+
+    Returns
+    -------
+    torch.Generator or None
+        None for torch's global generator, a freshly seeded one for an int, the generator itself.
+
+    Raises
+    ------
+    ArgumentTypeError
+        (a ``ValueError``) naming the argument, for anything else.
+    """
+    return as_generator(check_random_state(random_state, name))
+
+
+def numpy_rng(random_state, name: str = "random_state"):
+    """A ``numpy.random.Generator`` with the meaning of :func:`check_random_state`, for the helpers
+    that draw with NumPy (teachers, simulator noise):
+
+    - ``None``: seeded from torch's global generator (so ``torch.manual_seed`` fixes it too);
+    - an int ``>= 0``: ``numpy.random.default_rng(int)``, the same numbers at every use;
+    - a ``torch.Generator``: seeded by one draw from it (it advances);
+    - a ``numpy.random.Generator``: used as it is (it advances), so one stream can be threaded
+      through several helpers.
+
+    Parameters
+    ----------
+    random_state : None, int, torch.Generator or numpy.random.Generator
+        The value given.
+    name : str, default "random_state"
+        The argument's name, for the message.
+
+    Returns
+    -------
+    numpy.random.Generator
+
+    Raises
+    ------
+    ArgumentTypeError
+        (a ``ValueError``) naming the argument, for anything else.
+    """
+    import numpy as np
+
+    if isinstance(random_state, np.random.Generator):
+        return random_state
+    try:
+        value = check_random_state(random_state, name)
+    except ArgumentTypeError:
+        raise ArgumentTypeError(f"{name}: expected None, an int >= 0, a torch.Generator or a numpy.random.Generator, "
+                                f"got {random_state!r}") from None
+    if isinstance(value, int):
+        return np.random.default_rng(value)
+    seed = torch.randint(0, 2**63 - 1, (), generator=value, dtype=torch.int64)
+    return np.random.default_rng(int(seed))
+
+
+def renamed_keyword(old_name: str, old_value, new_name: str, new_value, default, who: str):
+    """The value of a keyword renamed to ``new_name`` (the randomness convention): ``new_value``,
+    or ``old_value`` when only the old keyword was given, with a ``DeprecationWarning`` when the
+    call comes from outside the package (the package's own remaining callers are migrated
+    separately). ``UNSET`` marks a keyword that was not given.
+
+    Parameters
+    ----------
+    old_name, new_name : str
+        The keywords' names.
+    old_value, new_value
+        What was passed (``UNSET`` when not given).
+    default
+        The value when neither was given.
+    who : str
+        The callable, for the message.
+
+    Returns
+    -------
+    object
+        The value to use.
+
+    Raises
+    ------
+    ArgumentTypeError
+        (a ``ValueError``) naming both keywords when both were given.
+    """
+    import warnings
+
+    if old_value is UNSET:
+        return default if new_value is UNSET else new_value
+    if new_value is not UNSET:
+        raise ArgumentTypeError(f"{new_name}: give {new_name} or {old_name} (deprecated), not both")
+    import os
+    import sys
+
+    pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep  # torch_tpgmm/
+    caller = sys._getframe(2)  # 0: here, 1: the renamed callable, 2: its caller
+    if not os.path.abspath(caller.f_code.co_filename).startswith(pkg):
+        warnings.warn(f"{who}: {old_name}= is deprecated, use {new_name}= (the same meaning)", DeprecationWarning,
+                      stacklevel=3)
+    return old_value
+
+
+#: marks a keyword that was not given (:func:`renamed_keyword`)
+UNSET = object()
 
 
 def outside_stacklevel() -> int:

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from ..mixtures.frames import Frames, rotation_2d
+from ..core.validation import torch_generator
 
 __all__ = ["BimanualDemos", "clapping_task", "FRAME_NAMES"]
 
@@ -157,7 +158,7 @@ def clapping_task(
     centre_std: float = 0.04,
     box_range: float = 0.6,
     noise: float = 0.002,
-    seed: int = 0,
+    random_state: int | torch.Generator | None = 0,
     dtype=torch.float64,
 ) -> BimanualDemos:
     """Generate the clapping-like demonstrations (module docstring).
@@ -187,8 +188,9 @@ def clapping_task(
     noise : float, default 0.002
         Standard deviation of a smooth per-demonstration perturbation of each hand (a few
         low-frequency sines, zero at both ends: every demonstration starts and ends at rest).
-    seed : int, default 0
-        Seed of the one generator that fixes everything.
+    random_state : None, int or torch.Generator, default 0
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     dtype : torch.dtype, default torch.float64
 
     Returns
@@ -202,7 +204,7 @@ def clapping_task(
     """
     if n_demos < 1 or n_steps < 3 or n_claps < 1:
         raise ValueError("n_demos: need n_demos >= 1, n_steps >= 3, n_claps >= 1")
-    g = torch.Generator().manual_seed(seed)
+    g = torch_generator(random_state)
     kw = dict(dtype=dtype)
     T, M = n_steps, n_demos
     t = dt * torch.arange(T, **kw)

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.validation import numpy_rng
+
 __all__ = ["lasa_shapes", "lasa_dir", "load_lasa", "periodic_dataset", "load_dmp_gmr_fixture", "PERIODIC_SETS"]
 
 
@@ -120,7 +122,8 @@ PERIODIC_SETS = {
 
 
 def periodic_dataset(name: str = "walking", n_periods: int | None = None, points_per_period: int | None = None,
-                     variability: float = 0.05, noise: float = 0.002, seed: int = 0, dtype=torch.float64) -> dict:
+                     variability: float = 0.05, noise: float = 0.002,
+                     random_state: int | torch.Generator | None = 0, dtype=torch.float64) -> dict:
     """A synthetic multi-dimensional periodic movement (walking gait or clapping), as Table 5.1.
 
     ``walking`` (12-D): x, y, z of the right and left ankle and toe; the left foot lags half a
@@ -140,8 +143,9 @@ def periodic_dataset(name: str = "walking", n_periods: int | None = None, points
         Relative size of each period's own amplitude and timing jitter (smoothly interpolated).
     noise : float, default 0.002
         Standard deviation of white noise added to every sample.
-    seed : int, default 0
-        Random seed.
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The randomness (:func:`~torch_tpgmm.core.validation.numpy_rng`: an int draws the
+        same numbers at every call, a generator advances, None seeds from torch's global generator).
     dtype : torch.dtype, default torch.float64
 
     Returns
@@ -162,7 +166,7 @@ def periodic_dataset(name: str = "walking", n_periods: int | None = None, points
     npp = n0 if points_per_period is None else int(points_per_period)
     if n_periods < 1 or npp < 8:
         raise ValueError("n_periods: must be >= 1 and points_per_period >= 8")
-    rng = np.random.default_rng(seed)
+    rng = numpy_rng(random_state)
     T = n_periods * npp
     dt = period / npp
     u = np.arange(T) / npp  # time in periods

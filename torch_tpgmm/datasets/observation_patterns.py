@@ -23,6 +23,7 @@ import torch
 from ..mixtures.frames import Frames, rotation_2d
 from .synthetic import TaskDemos
 from .via_points import sample_via_point_situations
+from ..core.validation import torch_generator
 
 __all__ = ["BEHAVIOURS", "observation_pattern_task", "observation_pattern_ground_truth",
            "sample_observation_pattern_situations"]
@@ -40,7 +41,7 @@ OBSERVED = {"both": (True, True, True), "only_a": (True, True, False), "only_b":
 WIDTH = 0.12
 
 
-def sample_observation_pattern_situations(n: int, generator: torch.Generator | None = None, spread: float = 1.0,
+def sample_observation_pattern_situations(n: int, random_state: int | torch.Generator | None = None, spread: float = 1.0,
                                           dtype=torch.float64) -> dict:
     """Random object poses, drawn as the via-point task's via (A) and goal (B) poses.
 
@@ -48,8 +49,9 @@ def sample_observation_pattern_situations(n: int, generator: torch.Generator | N
     ----------
     n : int
         Number of situations.
-    generator : torch.Generator or None, default None
-        Random generator (torch's default when None).
+    random_state : None, int or torch.Generator, default None
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     spread : float, default 1.0
         Scale of the ranges; ``spread > 1`` extrapolates.
     dtype : torch.dtype, default torch.float64
@@ -59,7 +61,7 @@ def sample_observation_pattern_situations(n: int, generator: torch.Generator | N
     dict
         ``a_pos (n, 2)``, ``a_angle (n,)``, ``b_pos (n, 2)``, ``b_angle (n,)``.
     """
-    s = sample_via_point_situations(n, generator, spread, dtype)
+    s = sample_via_point_situations(n, random_state, spread, dtype)
     return {"a_pos": s["via_pos"], "a_angle": s["via_angle"], "b_pos": s["goal_pos"], "b_angle": s["goal_angle"]}
 
 
@@ -118,7 +120,7 @@ def observation_pattern_task(
     behaviours: tuple = ("both", "only_a", "none"),
     n_steps: int = 100,
     noise: float = 0.005,
-    seed: int = 0,
+    random_state: int | torch.Generator | None = 0,
     dtype=torch.float64,
 ) -> TaskDemos:
     """Demonstrations of every behaviour in ``behaviours``, ``n_per_behaviour`` each, in that order.
@@ -133,8 +135,9 @@ def observation_pattern_task(
         Samples per demonstration (>= 2).
     noise : float, default 0.005
         Standard deviation of white noise on the positions.
-    seed : int, default 0
-        Random seed.
+    random_state : None, int or torch.Generator, default 0
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     dtype : torch.dtype, default torch.float64
 
     Returns
@@ -150,7 +153,7 @@ def observation_pattern_task(
     """
     if n_per_behaviour < 1 or n_steps < 2:
         raise ValueError(f"n_per_behaviour, n_steps: must be >= 1 and >= 2, got {n_per_behaviour}, {n_steps}")
-    g = torch.Generator().manual_seed(seed)
+    g = torch_generator(random_state)
     Xs, frs, names = [], [], []
     sits = {k: [] for k in ("a_pos", "a_angle", "b_pos", "b_angle")}
     for name in behaviours:

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from ..mixtures.frames import Frames, rotation_2d
+from ..core.validation import torch_generator
 
 __all__ = ["TaskDemos", "reaching_task", "reaching_ground_truth", "sample_reaching_situations"]
 
@@ -129,15 +130,16 @@ def reaching_ground_truth(situations: dict, n_steps: int = 200, moving: bool = T
     return X, frames
 
 
-def sample_reaching_situations(n: int, generator: torch.Generator | None = None, spread: float = 1.0, dtype=torch.float64) -> dict:
+def sample_reaching_situations(n: int, random_state: int | torch.Generator | None = None, spread: float = 1.0, dtype=torch.float64) -> dict:
     """Random start and target poses of the reaching task.
 
     Parameters
     ----------
     n : int
         Number of situations.
-    generator : torch.Generator or None, default None
-        Random generator (torch's default when None).
+    random_state : None, int or torch.Generator, default None
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     spread : float, default 1.0
         Scale of the ranges; ``spread > 1`` samples beyond the demonstrated range (extrapolation).
     dtype : torch.dtype, default torch.float64
@@ -149,7 +151,7 @@ def sample_reaching_situations(n: int, generator: torch.Generator | None = None,
         ``target_vel (n, 2)``, ``target_turn (n,)`` (how the target moves and turns during the
         movement).
     """
-    g = generator
+    g = torch_generator(random_state)
     r = lambda *shape: torch.rand(*shape, generator=g, dtype=dtype) * 2 - 1  # noqa: E731
     return {
         "start_pos": 0.1 * spread * r(n, 2),
@@ -166,7 +168,7 @@ def reaching_task(
     n_steps: int = 200,
     moving: bool = True,
     noise: float = 0.005,
-    seed: int = 0,
+    random_state: int | torch.Generator | None = 0,
     dtype=torch.float64,
 ) -> TaskDemos:
     """Demonstrations of the reaching skill in ``n_demos`` random situations.
@@ -181,8 +183,9 @@ def reaching_task(
         Frames move during each demonstration.
     noise : float, default 0.005
         Size of the smooth demonstration-specific deviations (plus a fifth of it as white noise).
-    seed : int, default 0
-        Random seed.
+    random_state : None, int or torch.Generator, default 0
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     dtype : torch.dtype, default torch.float64
 
     Returns
@@ -200,7 +203,7 @@ def reaching_task(
         raise ValueError(f"n_demos: must be >= 1, got {n_demos}")
     if n_steps < 2:
         raise ValueError(f"n_steps: must be >= 2, got {n_steps}")
-    g = torch.Generator().manual_seed(seed)
+    g = torch_generator(random_state)
     sit = sample_reaching_situations(n_demos, g, dtype=dtype)
     X, frames = reaching_ground_truth(sit, n_steps, moving, dtype)
     X = X.clone()

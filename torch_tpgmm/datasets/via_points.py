@@ -16,6 +16,7 @@ import torch
 
 from ..mixtures.frames import Frames, rotation_2d
 from .synthetic import TaskDemos
+from ..core.validation import torch_generator
 
 __all__ = ["via_point_task", "via_point_ground_truth", "sample_via_point_situations"]
 
@@ -23,7 +24,7 @@ __all__ = ["via_point_task", "via_point_ground_truth", "sample_via_point_situati
 ANCHOR_TIMES = (0.0, 0.5, 1.0)
 
 
-def sample_via_point_situations(n: int, generator: torch.Generator | None = None, spread: float = 1.0,
+def sample_via_point_situations(n: int, random_state: int | torch.Generator | None = None, spread: float = 1.0,
                                 dtype=torch.float64) -> dict:
     """Random via and goal poses of the via-point task.
 
@@ -31,8 +32,9 @@ def sample_via_point_situations(n: int, generator: torch.Generator | None = None
     ----------
     n : int
         Number of situations.
-    generator : torch.Generator or None, default None
-        Random generator (torch's default when None).
+    random_state : None, int or torch.Generator, default None
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     spread : float, default 1.0
         Scale of the ranges; ``spread > 1`` extrapolates.
     dtype : torch.dtype, default torch.float64
@@ -42,7 +44,7 @@ def sample_via_point_situations(n: int, generator: torch.Generator | None = None
     dict
         ``via_pos (n, 2)``, ``via_angle (n,)``, ``goal_pos (n, 2)``, ``goal_angle (n,)``.
     """
-    g = generator
+    g = torch_generator(random_state)
     r = lambda *shape: torch.rand(*shape, generator=g, dtype=dtype) * 2 - 1  # noqa: E731
     return {
         "via_pos": torch.tensor([0.5, 0.4], dtype=dtype) + 0.15 * spread * r(n, 2),
@@ -94,7 +96,7 @@ def via_point_task(
     n_steps: int = 100,
     missing: dict | None = None,
     noise: float = 0.005,
-    seed: int = 0,
+    random_state: int | torch.Generator | None = 0,
     dtype=torch.float64,
 ) -> TaskDemos:
     """Demonstrations of the via-point skill with some frames unobserved.
@@ -111,8 +113,9 @@ def via_point_task(
         (the robot) cannot be hidden.
     noise : float, default 0.005
         Standard deviation of white noise on the positions.
-    seed : int, default 0
-        Random seed.
+    random_state : None, int or torch.Generator, default 0
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     dtype : torch.dtype, default torch.float64
 
     Returns
@@ -131,7 +134,7 @@ def via_point_task(
     if n_steps < 2:
         raise ValueError(f"n_steps: must be >= 2, got {n_steps}")
     missing = {1: [0, 1]} if missing is None else missing
-    g = torch.Generator().manual_seed(seed)
+    g = torch_generator(random_state)
     sit = sample_via_point_situations(n_demos, g, dtype=dtype)
     X, frames = via_point_ground_truth(sit, n_steps, dtype)
     X = X.clone()

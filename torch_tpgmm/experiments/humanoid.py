@@ -190,7 +190,7 @@ def _clap_executed(sim, task, box, demos, dur, n_claps, contact_per_clap, t_push
 
 
 def _clapping(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", seed=seed, collision=False)    # nothing touches the robot
+    sim = RobotSim("coman", random_state=seed, collision=False)    # nothing touches the robot
     rng = np.random.default_rng(seed)
     dur = cfg["clap_duration"]
     n = int(round(dur / sim.dt))
@@ -303,10 +303,10 @@ def _thesis_tracking_pattern(imp: dict) -> list:
 
 
 def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", seed=seed, collision=False)    # nothing touches the robot
+    sim = RobotSim("coman", random_state=seed, collision=False)    # nothing touches the robot
     rng = np.random.default_rng(seed + 1)
     demo_box = H.tracking_demo_box(rng, n_visits=cfg["track_visits"])
-    systems, demo = H.learn_tracking(sim, demo_box, seed=seed)
+    systems, demo = H.learn_tracking(sim, demo_box, random_state=seed)
     n = int(round(cfg["track_duration"] / sim.dt))
     path = H.s_path(n, y_start=-0.28, y_end=0.28, x0=0.46, amplitude=0.04)
     run = H.reproduce_tracking(sim, systems, path)
@@ -337,7 +337,7 @@ def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
     imp, imp_cond, imp_series, t_imp = _tracking_importance(systems, path, run)
     pattern = _thesis_tracking_pattern(imp)
     # the same skill with the other hand's executed rotation in its frame (3.17)/(3.19), learned and reproduced so
-    systems_r, _ = H.learn_tracking(sim, demo_box, seed=seed, rotation=True)
+    systems_r, _ = H.learn_tracking(sim, demo_box, random_state=seed, rotation=True)
     run_r = H.reproduce_tracking(sim, systems_r, path, rotation="executed")
     m = dict(
         hand_selection_accuracy=accuracy,
@@ -374,7 +374,7 @@ def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
 
 
 def _sweeping(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", seed=seed, collision=False)    # the robot touches nothing; the broom touches the floor
+    sim = RobotSim("coman", random_state=seed, collision=False)    # the robot touches nothing; the broom touches the floor
     rng = np.random.default_rng(seed + 1)
     dur = cfg["sweep_duration"]
     n = int(round(dur / sim.dt))

@@ -105,9 +105,9 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
     log = print if verbose else (lambda *a, **k: None)
     n_new = (1 if quick else 5) if n_new is None else int(n_new)
     duration = 3.0 if quick else pz.DURATION
-    scene = pz.PizzaScene(seed=seed)
+    scene = pz.PizzaScene(random_state=seed)
     try:
-        demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], seed=seed)
+        demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], random_state=seed)
         situations = [("same", d) for d in demo_doughs]
         situations += [("interp", d) for d in pz.sample_situations("interp", n_new, seed + 1, demo_doughs)]
         situations += [("extrap", d) for d in pz.sample_situations("extrap", n_new, seed + 2, demo_doughs)]

@@ -335,8 +335,8 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
 
     # ---- situations and demonstrations
     t0 = time.perf_counter()
-    scene = pz.PizzaScene(seed=seed)
-    demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], seed=seed)
+    scene = pz.PizzaScene(random_state=seed)
+    demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], random_state=seed)
     situations = [("same", d) for d in demo_doughs]
     situations += [("interp", d) for d in pz.sample_situations("interp", n_new, seed + 1, demo_doughs)]
     situations += [("extrap", d) for d in pz.sample_situations("extrap", n_new, seed + 2, demo_doughs)]

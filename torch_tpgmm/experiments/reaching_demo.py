@@ -97,7 +97,7 @@ def run(out: str | Path = "results", n_demos: int = 8, n_components: int = 8, se
     torch.manual_seed(seed)
     dtype = torch.float64
     n_steps = 100 if quick else 200
-    demos = reaching_task(n_demos=n_demos, n_steps=n_steps, moving=True, seed=seed, dtype=dtype)
+    demos = reaching_task(n_demos=n_demos, n_steps=n_steps, moving=True, random_state=seed, dtype=dtype)
 
     # 2. learning ------------------------------------------------------------
     t0 = time.perf_counter()

@@ -50,6 +50,7 @@ from ..core import gaussian as G
 from ..exceptions import ConvergenceWarning
 from ..mixtures.gmr import check_covariance, combine, conditional_mixture
 from .spaces import MEAN_MAX_ITER, Manifold, default_tol
+from ..core.validation import torch_generator
 
 __all__ = ["log_prob", "component_log_prob", "sample", "product", "gmr"]
 
@@ -112,7 +113,7 @@ def component_log_prob(manifold: Manifold, X: Tensor, means: Tensor, scale_tril:
 
 
 def sample(manifold: Manifold, mean: Tensor, covariance: Tensor, n: int,
-           generator: torch.Generator | None = None) -> Tensor:
+           random_state: int | torch.Generator | None = None) -> Tensor:
     """``n`` draws ``Exp_mean(L eps)``, ``eps ~ N(0, I)`` (Zeestraten et al. 2017; riepybdlib ``Gaussian.sample``).
 
     Parameters
@@ -125,7 +126,9 @@ def sample(manifold: Manifold, mean: Tensor, covariance: Tensor, n: int,
         Tangent-space covariance.
     n : int
         Number of draws.
-    generator : torch.Generator or None, default None
+    random_state : None, int or torch.Generator, default None
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
 
     Returns
     -------
@@ -137,7 +140,8 @@ def sample(manifold: Manifold, mean: Tensor, covariance: Tensor, n: int,
         If the covariance is not positive definite.
     """
     L = G.cholesky(covariance, "covariance")
-    eps = torch.randn(*L.shape[:-2], n, L.shape[-1], 1, generator=generator, dtype=torch.float64)
+    eps = torch.randn(*L.shape[:-2], n, L.shape[-1], 1, generator=torch_generator(random_state),
+                      dtype=torch.float64)
     u = (L.unsqueeze(-3) @ eps.to(dtype=L.dtype, device=L.device)).squeeze(-1)
     return manifold.exp(u, mean.unsqueeze(-2))
 

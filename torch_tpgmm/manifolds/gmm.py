@@ -334,7 +334,7 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         # k-means on the manifold's embedding (the coordinates for R^d: the same as GMM's init;
         # vec(q q^T) / sqrt(2) for quaternions: sign-invariant, distances follow the geodesic ones)
         data = self._manifold.embed(X) if self.init == "kmeans" else X
-        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, generator=generator)
+        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, random_state=generator)
 
     def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> "RiemannianGMM":
         """Fit by EM (module docstring).

@@ -763,7 +763,7 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
             mean = (E * m).sum(0) / m.sum(0).clamp_min(1)
             E = torch.where(m, E, mean).reshape(E.shape[0], -1)  # unobserved entries: the frame's mean
             data = E / E.std(0).clamp_min(torch.finfo(E.dtype).eps)
-        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, generator=generator)
+        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, random_state=generator)
 
     def extra_repr(self) -> str:
         """The structure, for ``repr``.

@@ -612,7 +612,7 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return _EMData(X, lengths, shift, Xc, moments, features, x_sq_max, streamed)
 
     def _em_initial(self, d: _EMData, generator):
-        R = initialisers.responsibilities(self.init, d.X, self.n_components, lengths=d.lengths, generator=generator)
+        R = initialisers.responsibilities(self.init, d.X, self.n_components, lengths=d.lengths, random_state=generator)
         if self.init == "kbins":
             R = R.expand(*self.batch_shape, *R.shape)
         return em_m_step(d.Xc, R, self.reg_covar, self.covariance_type, d.moments)

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from ..core.linalg import chunk_slices, get_max_memory
-from ..core.validation import check_lengths
+from ..core.validation import check_lengths, torch_generator
 
 __all__ = ["INITS", "WARM_START", "check_init", "kbins", "kmeans", "kmeans_plusplus", "random_responsibilities",
            "responsibilities"]
@@ -100,7 +100,7 @@ def kbins(N: int, n_components: int, *, lengths: Sequence[int] | None = None, dt
     return torch.nn.functional.one_hot(k, n_components).to(dtype or torch.get_default_dtype())
 
 
-def kmeans_plusplus(X: Tensor, n_components: int, generator: torch.Generator | None = None,
+def kmeans_plusplus(X: Tensor, n_components: int, random_state: int | torch.Generator | None = None,
                     n_local_trials: int | None = None) -> Tensor:
     """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007), batched over leading dims.
 
@@ -116,8 +116,9 @@ def kmeans_plusplus(X: Tensor, n_components: int, generator: torch.Generator | N
         Data.
     n_components : int
         K.
-    generator : torch.Generator, optional
-        The randomness (None: torch's global generator).
+    random_state : None, int or torch.Generator, default None
+        The randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     n_local_trials : int, optional
         Candidates per seed (default ``2 + int(log K)``, scikit-learn's choice).
 
@@ -132,7 +133,7 @@ def kmeans_plusplus(X: Tensor, n_components: int, generator: torch.Generator | N
     L = n_local_trials or 2 + int(math.log(n_components))
     B = Xf.shape[0]
     keep = _new(Xf, B, L, N) if B * L * N * Xf.element_size() <= get_max_memory() and n_components > 1 else None
-    return _seed(Xf, W, n_components, generator, L, keep).reshape(*X.shape[:-2], n_components, D)
+    return _seed(Xf, W, n_components, torch_generator(random_state), L, keep).reshape(*X.shape[:-2], n_components, D)
 
 
 def _new(X: Tensor, *shape: int) -> Tensor:
@@ -236,7 +237,7 @@ def kmeans(
     X: Tensor,
     n_components: int,
     n_iter: int = 50,
-    generator: torch.Generator | None = None,
+    random_state: int | torch.Generator | None = None,
     tol: float = 1e-4,
 ) -> Tensor:
     """k-means++ (:func:`kmeans_plusplus`) then Lloyd iterations: one-hot responsibilities.
@@ -257,8 +258,9 @@ def kmeans(
         K.
     n_iter : int, default 50
         Lloyd updates at most.
-    generator : torch.Generator, optional
-        The seeding's randomness (None: torch's global generator).
+    random_state : None, int or torch.Generator, default None
+        The seeding's randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
     tol : float, default 1e-4
         Relative tolerance on the centres' shift (>= 0).
 
@@ -289,7 +291,7 @@ def kmeans(
     else:
         W = _augmented(Xf, None)
         keep = _new(Xf, B, L, N) if K > 1 and nkeep * Xf.element_size() <= get_max_memory() else None
-    C = _seed(Xf, W, K, generator, L, keep)
+    C = _seed(Xf, W, K, torch_generator(random_state), L, keep)
     del keep
     offset = (torch.arange(B, device=X.device) * K).unsqueeze(-1)  # (B, 1)
     # tol times the mean (unbiased) variance of the dimensions, by chunks (no (B, D, N) temporary)
@@ -319,7 +321,7 @@ def kmeans(
 
 
 def responsibilities(init: str, X: Tensor, n_components: int, *, lengths: Sequence[int] | None = None,
-                     generator: torch.Generator | None = None) -> Tensor:
+                     random_state: int | torch.Generator | None = None) -> Tensor:
     """Initial responsibilities of every EM fit (the initialisers of the module docstring).
 
     Parameters
@@ -332,8 +334,9 @@ def responsibilities(init: str, X: Tensor, n_components: int, *, lengths: Sequen
         K.
     lengths : sequence of int, optional
         Demonstration lengths for ``"kbins"``.
-    generator : torch.Generator, optional
-        The randomness of ``"kmeans"`` and ``"random"``.
+    random_state : None, int or torch.Generator, default None
+        The randomness of ``"kmeans"`` and ``"random"`` (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
 
     Returns
     -------
@@ -349,14 +352,14 @@ def responsibilities(init: str, X: Tensor, n_components: int, *, lengths: Sequen
     if init == "kbins":
         return kbins(N, n_components, lengths=lengths, dtype=X.dtype, device=X.device)
     if init == "kmeans":
-        return kmeans(X, n_components, generator=generator)
+        return kmeans(X, n_components, random_state=random_state)
     if init == "random":
-        return random_responsibilities(X.shape[:-1], n_components, X.dtype, X.device, generator)
+        return random_responsibilities(X.shape[:-1], n_components, X.dtype, X.device, random_state)
     raise ValueError(f"init: expected one of {INITS}, got {init!r}")  # callers pass a checked init
 
 
 def random_responsibilities(
-    shape: Sequence[int], n_components: int, dtype=None, device=None, generator: torch.Generator | None = None
+    shape: Sequence[int], n_components: int, dtype=None, device=None, random_state: int | torch.Generator | None = None
 ) -> Tensor:
     """Random soft responsibilities (scikit-learn's ``init_params="random"``): uniform draws, each
     row normalised.
@@ -369,13 +372,14 @@ def random_responsibilities(
         K.
     dtype : torch.dtype, optional
     device : torch.device or str, optional
-    generator : torch.Generator, optional
-        The randomness (drawn on the CPU, then moved).
+    random_state : None, int or torch.Generator, default None
+        The randomness (drawn on the CPU, then moved) (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
 
     Returns
     -------
     Tensor (*shape, K)
         Rows sum to one.
     """
-    R = torch.rand(*shape, n_components, generator=generator, dtype=dtype or torch.get_default_dtype())
+    R = torch.rand(*shape, n_components, generator=torch_generator(random_state), dtype=dtype or torch.get_default_dtype())
     return (R / R.sum(-1, keepdim=True)).to(device)

@@ -275,7 +275,7 @@ class _Steps:
             full = self.reducer.gather_rows(mine)
             R = None
             if self.reducer.rank == 0:
-                R = initialisers.kmeans(self._kmeans_standardise(full), K, generator=generator)
+                R = initialisers.kmeans(self._kmeans_standardise(full), K, random_state=generator)
             dtype, device = mine.dtype, mine.device
             R = self.reducer.scatter_rows(R, self.rank_counts, torch.empty(0, K, dtype=dtype, device=device))
             parts = list(torch.split(R, self.chunk_counts))

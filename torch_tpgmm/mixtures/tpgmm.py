@@ -801,7 +801,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             mean = (obs.Z * m).sum(0) / m.sum(0).clamp_min(1)
             Zs = torch.where(m, obs.Z, mean).reshape(obs.X.shape[0], -1)
             data = Zs / Zs.std(0).clamp_min(torch.finfo(Zs.dtype).eps)
-        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, generator=generator)
+        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, random_state=generator)
 
     def refine(
         self,

@@ -324,7 +324,7 @@ class WrappedGMM(GMM):
 
     def _em_initial(self, state, generator):
         X, lengths, _ = state
-        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lengths, generator=generator)
+        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lengths, random_state=generator)
         if self.init == "kbins":
             R = R.expand(*self.batch_shape, *R.shape)
         return self._stored(X, *em_m_step(X, R, self.reg_covar, self.covariance_type))

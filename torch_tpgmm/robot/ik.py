@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import torch
 
-from ..core.validation import ArgumentTypeError, check_int
+from ..core.validation import ArgumentTypeError, check_int, torch_generator
 
 __all__ = ["IKResult", "inverse_kinematics", "orientation_error"]
 
@@ -82,8 +82,8 @@ class IKResult(NamedTuple):
 
 def inverse_kinematics(robot, target: torch.Tensor, q0: torch.Tensor | None = None, damping: float = 0.05,
                    max_iter: int = 200, tol: float | None = None, rot_tol: float | None = None,
-                   orientation_weight: float = 1.0, max_step: float = 0.3, n_restarts: int = 10, seed: int = 0,
-                   on_failure: str = "raise") -> IKResult:
+                   orientation_weight: float = 1.0, max_step: float = 0.3, n_restarts: int = 10,
+                   random_state: int | torch.Generator | None = 0, on_failure: str = "raise") -> IKResult:
     """Batched damped-least-squares IK of ``robot`` (a :class:`~torch_tpgmm.robot.kinematics.Robot`),
     joint limits enforced by clamping every iteration.
 
@@ -92,7 +92,8 @@ def inverse_kinematics(robot, target: torch.Tensor, q0: torch.Tensor | None = No
     with e = [p* - p; w (R*, R)] (w: half the vee of R* R^T - R R*^T), step norm capped at max_step.
     q0 (..., n) start (default: mid-range of the limits, 0 where continuous); targets not reached
     after ``max_iter`` iterations are restarted (up to ``n_restarts`` times) from configurations
-    drawn uniformly within the limits with a generator seeded by ``seed`` (deterministic).
+    drawn uniformly within the limits with ``random_state`` (None, an int: the same restarts at every
+    call, or a ``torch.Generator``; :func:`~torch_tpgmm.core.validation.check_random_state`).
     tol / rot_tol: convergence thresholds on every end link's position (m) / orientation (rad)
     error; default 1e-6 / 1e-5 in float64, 1e-4 / 1e-3 in float32 (dtype of ``target``).
     on_failure: "raise" -> ValueError if a target is out of reach (beyond :meth:`max_reach`) or
@@ -141,7 +142,7 @@ def inverse_kinematics(robot, target: torch.Tensor, q0: torch.Tensor | None = No
         q = mid.expand(batch + (robot.n_joints,)).clone()
     else:
         q = robot.clamp(_check_q(q0, robot.n_joints, "q0").to(dtype)).expand(batch + (robot.n_joints,)).clone()
-    gen = torch.Generator(device="cpu").manual_seed(seed)
+    gen = torch_generator(random_state)
     span_lo = torch.where(finite, lo, torch.full_like(lo, -math.pi))
     span_hi = torch.where(finite, hi, torch.full_like(hi, math.pi))
     n_iter = 0

@@ -571,7 +571,7 @@ class Robot:
     def inverse_kinematics(self, target: torch.Tensor, q0: torch.Tensor | None = None, damping: float = 0.05,
                            max_iter: int = 200, tol: float | None = None, rot_tol: float | None = None,
                            orientation_weight: float = 1.0, max_step: float = 0.3, n_restarts: int = 10,
-                           seed: int = 0, on_failure: str = "raise") -> IKResult:
+                           random_state: int | torch.Generator | None = 0, on_failure: str = "raise") -> IKResult:
         """Batched damped-least-squares IK of the end links, joint limits enforced by clamping.
 
         ``dq = J^T (J J^T + damping^2 I)^{-1} e`` with ``e = [p* - p; w (R*, R)]``, the step norm
@@ -597,8 +597,9 @@ class Robot:
             Largest joint step per iteration (rad).
         n_restarts : int, default 10
             Restarts from random configurations within the limits for targets not reached.
-        seed : int, default 0
-            Seed of the restarts' generator (deterministic).
+        random_state : None, int or torch.Generator, default 0
+            The restarts' randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+            same numbers at every call, a generator advances, None is torch's global generator).
         on_failure : {"raise", "return"}, default "raise"
             "raise": ValueError for a target out of reach or not reached; "return": the best
             limit-respecting ``q`` with ``converged`` False.
@@ -615,7 +616,7 @@ class Robot:
         """
         return inverse_kinematics(self, target, q0, damping=damping, max_iter=max_iter, tol=tol, rot_tol=rot_tol,
                                   orientation_weight=orientation_weight, max_step=max_step, n_restarts=n_restarts,
-                                  seed=seed, on_failure=on_failure)
+                                  random_state=random_state, on_failure=on_failure)
 
     def path_joint_names(self, link: str | None = None) -> Tuple[str, ...]:
         """The joints on the path from the base to ``link`` (fixed ones included), base first.

@@ -181,7 +181,8 @@ class JointSkill(nn.Module):
 
 
 def fit_joint_skill(robot: Robot, demos: Sequence[Tensor], t: Tensor, n_components: int = 6,
-                    reg_covar: float = 1e-5, seed: int = 0) -> JointSkill:
+                    reg_covar: float = 1e-5,
+                    random_state: int | torch.Generator | None = 0) -> JointSkill:
     """Fit a GMM on ``[t, q]`` of joint-space demonstrations (k-bins, EM) and wrap it as a skill.
 
     Parameters
@@ -196,8 +197,9 @@ def fit_joint_skill(robot: Robot, demos: Sequence[Tensor], t: Tensor, n_componen
         K.
     reg_covar : float, default 1e-5
         Regularisation added to every covariance after each M-step.
-    seed : int, default 0
-        Random seed of the fit.
+    random_state : None, int or torch.Generator, default 0
+        The fit's randomness (:func:`~torch_tpgmm.core.validation.check_random_state`: an int draws the
+        same numbers at every call, a generator advances, None is torch's global generator).
 
     Returns
     -------
@@ -217,7 +219,7 @@ def fit_joint_skill(robot: Robot, demos: Sequence[Tensor], t: Tensor, n_componen
         rows.append(torch.cat([t[: len(d), None], d], 1))
         lengths.append(len(d))
     X = torch.cat(rows)
-    gmm = GMM(n_components, robot.n_joints + 1, init="kbins", reg_covar=reg_covar, random_state=seed,
+    gmm = GMM(n_components, robot.n_joints + 1, init="kbins", reg_covar=reg_covar, random_state=random_state,
               dtype=torch.float64).fit(X, lengths=lengths)
     return JointSkill(gmm, robot, t)
 

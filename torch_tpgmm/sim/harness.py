@@ -4,7 +4,8 @@ The simulation loads the same URDF as :mod:`torch_tpgmm.robot.kinematics` (``rob
 with ``URDF_USE_INERTIA_FROM_FILE``, maps joints **by name** (PyBullet interleaves fixed joints
 in its indices), disables the default velocity motors and all default damping, and runs in
 ``DIRECT`` mode unless ``gui=True``. Everything is deterministic: the only randomness (optional
-torque noise, scripted-teacher variations) comes from ``numpy.random.default_rng(seed)``.
+torque noise, scripted-teacher variations) comes from the simulator's ``rng``
+(:func:`~torch_tpgmm.core.validation.numpy_rng` of ``random_state``).
 
 Controllers (torques ``tau (n,)``; ``g + c = ID(q, qd, 0)`` from PyBullet's inverse dynamics):
 
@@ -32,6 +33,7 @@ from .impedance import impedance_gains, impedance_torque, task_error, task_vecto
 from ..robot.kinematics import Robot, load_robot
 from ..robot.ik import orientation_error
 from .records import Demonstration, Execution, Push, resample
+from ..core.validation import numpy_rng, renamed_keyword, UNSET
 
 __all__ = ["RobotSim"]
 
@@ -72,8 +74,10 @@ class RobotSim:
         Simulation step (s).
     gui : bool, default False
         Open PyBullet's GUI instead of a DIRECT client.
-    seed : int, default 0
-        Seed of the optional torque noise and of the scripted teacher.
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The randomness of the optional torque noise and of the scripted teacher (``self.rng``,
+        :func:`~torch_tpgmm.core.validation.numpy_rng`: an int draws the same numbers in every
+        simulator built with it).
     gravity : (float, float, float), default (0.0, 0.0, -9.81)
         Gravity (m/s^2).
     torque_noise : float, default 0.0
@@ -82,6 +86,9 @@ class RobotSim:
         Give the robot's links their URDF collision shapes. ``False`` loads the URDF without
         them: nothing can touch the robot (constraints, e.g. a held tool, still act), the dynamics
         are unchanged and a step skips the robot's collision detection.
+    seed : int, optional
+        Deprecated name of ``random_state`` (a ``DeprecationWarning`` when given from outside the
+        package; ``tasks.scene`` and ``tasks.sweeping`` still pass it).
 
     Raises
     ------
@@ -89,15 +96,16 @@ class RobotSim:
         If ``dt`` is not positive or the robot is unknown.
     """
 
-    def __init__(self, robot: str | Robot = "wam", dt: float = 1e-3, gui: bool = False, seed: int = 0,
-                 gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0, collision: bool = True):
+    def __init__(self, robot: str | Robot = "wam", dt: float = 1e-3, gui: bool = False,
+                 random_state=UNSET, gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0,
+                 collision: bool = True, *, seed=UNSET):
         p = _pb()
         self.p = p
         self.robot = load_robot(robot) if isinstance(robot, str) else robot
         if not (dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt}")
         self.dt = float(dt)
-        self.rng = np.random.default_rng(seed)
+        self.rng = numpy_rng(renamed_keyword("seed", seed, "random_state", random_state, 0, "RobotSim"))
         self.torque_noise = float(torque_noise)
         self.cid = p.connect(p.GUI if gui else p.DIRECT)
         p.resetSimulation(physicsClientId=self.cid)

@@ -46,6 +46,7 @@ from ..mixtures.frames import Frames
 from ..mixtures.tpgmm import TPGMM
 from ..sim.harness import RobotSim
 from .humanoid_control import BimanualController, Broom, BroomSpec, HumanoidRun, StepTPGMR, arm_dofs
+from ..core.validation import numpy_rng
 
 __all__ = ["FRAME_NAMES", "Q_READY", "Q_REST", "BOX_WORKSPACE", "s_path", "check_box_path", "random_box_path",
            "clapping_teacher", "record_bimanual_demos", "learn_bimanual", "bimanual_frames", "reproduce_bimanual",
@@ -115,7 +116,7 @@ def check_box_path(box_path, name: str = "box_path") -> np.ndarray:
     return b
 
 
-def random_box_path(rng: np.random.Generator, n_steps: int, wobble: float = 0.05, wobble_hz: float = 2.0,
+def random_box_path(random_state, n_steps: int, wobble: float = 0.05, wobble_hz: float = 2.0,
                     dt: float = 1e-3) -> tuple:
     """The box of a demonstration: its own S-shaped path between random points in front of the
     robot, turning about z (independent of the hands), shaken all along by ``wobble`` m sines
@@ -129,7 +130,12 @@ def random_box_path(rng: np.random.Generator, n_steps: int, wobble: float = 0.05
     tighter than the torso frame's horizontal 1-2 cm): the product then anchors the hands
     along it to a box that is elsewhere in the reproduction, and they drift (the sweeping
     broom lifted, a clapping reproduction diverged; docs/humanoid.md). Shaken a few times per
-    component window, the box shows within every demonstration that it does not matter."""
+    component window, the box shows within every demonstration that it does not matter.
+
+    ``random_state``: None, an int, a ``torch.Generator`` or a ``numpy.random.Generator``
+    (:func:`~torch_tpgmm.core.validation.numpy_rng`; a NumPy generator is used as it is, so one
+    stream can be threaded through several teachers)."""
+    rng = numpy_rng(random_state)
     lo, hi = np.array([0.35, -0.4, -0.1]), np.array([0.65, 0.4, 0.2])
     a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
     u = np.linspace(0, 1, n_steps)
@@ -164,7 +170,7 @@ def _wiggle(rng: np.random.Generator, amplitude: float, duration: float, n: int 
 # ----------------------------------------------------------------------------------------
 # scripted teachers and recording
 # ----------------------------------------------------------------------------------------
-def clapping_teacher(rng: np.random.Generator, duration: float = 3.0, n_claps: int = 1, d_open: float = 0.30,
+def clapping_teacher(random_state, duration: float = 3.0, n_claps: int = 1, d_open: float = 0.30,
                      d_closed: float = 0.07, rise: float = 0.05, centre=(0.24, 0.0, 0.0),
                      centre_std=(0.01, 0.015, 0.01), wiggle: float = 0.003, profile: float = 1.0) -> tuple:
     """A clapping demonstrator: t -> hand targets (2, 3) (right, left). The hands close to
@@ -180,7 +186,12 @@ def clapping_teacher(rng: np.random.Generator, duration: float = 3.0, n_claps: i
     ``t``, as each component's conditional mean is. A slow, rounded approach
     (``sin^4``, the first version) put the clap where two linear pieces met and extrapolated
     below the rounded valley: the reproduced hands came 1.7-2.0 cm closer than demonstrated
-    (quick mode, seeds 0-2; 0.1-0.5 cm with the V)."""
+    (quick mode, seeds 0-2; 0.1-0.5 cm with the V).
+
+    ``random_state``: None, an int, a ``torch.Generator`` or a ``numpy.random.Generator``
+    (:func:`~torch_tpgmm.core.validation.numpy_rng`; a NumPy generator is used as it is, so one
+    stream can be threaded through several teachers)."""
+    rng = numpy_rng(random_state)
     c = np.asarray(centre) + rng.standard_normal(3) * np.asarray(centre_std)
     amp = 1.0 + 0.02 * rng.standard_normal()
     wig = _wiggle(rng, wiggle, duration)
@@ -201,7 +212,7 @@ def sweeping_broom(**options) -> BroomSpec:
     return BroomSpec.for_grips(*SWEEP_GRIPS, FLOOR_Z, **options)
 
 
-def sweeping_teacher(rng: np.random.Generator, duration: float = 4.0, n_strokes: int = 3, stroke: float = 0.04,
+def sweeping_teacher(random_state, duration: float = 4.0, n_strokes: int = 3, stroke: float = 0.04,
                      place_std: float = 0.03, grips=SWEEP_GRIPS, press: float = 0.008,
                      vertical_noise: float = 0.003, relative_noise: float = 0.0007) -> Callable:
     """A sweeping demonstrator holding the broom (:func:`sweeping_broom`): t -> hand targets
@@ -211,7 +222,12 @@ def sweeping_teacher(rng: np.random.Generator, duration: float = 4.0, n_strokes:
     ``0.2`` s; at t = 0 the head just touches the floor), up to ``vertical_noise`` per hand
     (independent, smaller than ``press``: the head stays on the floor and the floor, not the
     teacher, sets the hands' height); the relative hand position (the broom) up to
-    ``relative_noise``."""
+    ``relative_noise``.
+
+    ``random_state``: None, an int, a ``torch.Generator`` or a ``numpy.random.Generator``
+    (:func:`~torch_tpgmm.core.validation.numpy_rng`; a NumPy generator is used as it is, so one
+    stream can be threaded through several teachers)."""
+    rng = numpy_rng(random_state)
     place = np.array([0.8, 1.0, 0.0]) * place_std * rng.standard_normal(3)
     grips = np.array(grips)
     wz = _wiggle(rng, vertical_noise, duration)
@@ -548,7 +564,7 @@ def rest_hands(robot) -> np.ndarray:
     return robot.forward_kinematics(torch.as_tensor(Q_REST))[..., :3, 3].numpy()
 
 
-def tracking_demo_box(rng: np.random.Generator, n_visits: int = 6, move: float = 0.5, sweep: float = 1.6,
+def tracking_demo_box(random_state, n_visits: int = 6, move: float = 0.5, sweep: float = 1.6,
                       dt: float = 1e-3, x_amplitude: float = 0.06, z_amplitude: float = 0.03) -> np.ndarray:
     """The box of the tracking demonstration: it visits the robot's right, the middle band and
     its left (:data:`TRACK_ZONES`) in random order, moving there in ``move`` s and then slowly
@@ -561,7 +577,12 @@ def tracking_demo_box(rng: np.random.Generator, n_visits: int = 6, move: float =
     random order, random phases and +-10 % amplitudes): every zone's data have the same
     ``x`` / ``z`` spread and no ``x``-``y`` tilt, and no part of the demonstration is a straight
     line (a move at constant ``x``, ``z`` is a degenerate set that EM fits a component of its
-    own to)."""
+    own to).
+
+    ``random_state``: None, an int, a ``torch.Generator`` or a ``numpy.random.Generator``
+    (:func:`~torch_tpgmm.core.validation.numpy_rng`; a NumPy generator is used as it is, so one
+    stream can be threaded through several teachers)."""
+    rng = numpy_rng(random_state)
     if n_visits < 3:
         raise ValueError(f"n_visits: expected >= 3 (every zone once), got {n_visits}")
     # each zone reaches within 1 cm of the rule's band edges |y| = 0.1: the demonstration shows
@@ -624,7 +645,7 @@ def tracking_frames(box, box_rotation=None, other_position=None, other_rotation=
 
 
 def learn_tracking(sim: RobotSim, box: np.ndarray, n_components: int = 3, kP: float = 400.0,
-                   seed: int = 0, kP_min: float | None = None, model_options: dict | None = None,
+                   random_state=0, kP_min: float | None = None, model_options: dict | None = None,
                    wiggle: float = 0.002, rotation: bool = False) -> tuple:
     """One continuous demonstration of the tracking skill (box path (T, 3) every ``sim.dt``),
     then a time-invariant SpringDamperSystem per hand on ``[o, y]`` (o = box position, D = 6)
@@ -646,8 +667,9 @@ def learn_tracking(sim: RobotSim, box: np.ndarray, n_components: int = 3, kP: fl
     (large: the two components' attractors are 20 cm apart), the stiffness drops to its
     floor, and below the gain ``kP`` the attractors were computed with (3.15) the
     overdamped spring (``kV = 2 sqrt(kP)``) lags them by ``~kV / K`` (0.2 s at ``kP / 2``): the
-    executed switch came 2-4 cm of box travel after the attractor's."""
-    rng = np.random.default_rng(seed)
+    executed switch came 2-4 cm of box travel after the attractor's. ``random_state``: the teacher's
+    wiggles (:func:`~torch_tpgmm.core.validation.numpy_rng`)."""
+    rng = numpy_rng(random_state)
     targets = tracking_teacher(sim.robot, box, sim.dt)
     wig = _wiggle(rng, wiggle, len(box) * sim.dt)
     if "box" not in sim.objects:

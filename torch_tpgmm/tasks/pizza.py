@@ -50,6 +50,7 @@ from .execute import Reproduction, reproduce
 from .render import Camera, snapshot
 from .scene import Scene
 from .teacher import minimum_jerk, record_kinesthetic, smooth_noise, start_posture, vary_timing
+from ..core.validation import numpy_rng
 
 __all__ = ["SETTINGS", "TABLE_Z", "DOUGH_THICKNESS", "TOOL_LENGTH", "PIN_LENGTH", "START", "DURATION",
            "SAMPLE_DT", "check_dough", "sample_situations", "in_hull", "frames_from_poses", "yaw_rotation",
@@ -152,20 +153,37 @@ def _hull_distance(points, hull_points) -> np.ndarray:
     return np.where(in_hull(points, H), 0.0, d)
 
 
-def sample_situations(region: str, n: int, seed: int = 0, demo_doughs=None, max_tries: int = 20000) -> np.ndarray:
-    """Seeded situations (n, 5) ``[x, y, angle, major, minor]``, each passing :func:`check_dough`.
+def sample_situations(region: str, n: int, random_state=0, demo_doughs=None, max_tries: int = 20000) -> np.ndarray:
+    """Random situations (n, 5) ``[x, y, angle, major, minor]``, each passing :func:`check_dough`.
 
     region "demo": positions uniform in ``DEMO_BOX``, angles in ``DEMO_ANGLE``, axes in
     ``DEMO_AXES`` (the first four are spread over the box's quadrants, so that their hull
     covers it); "interp": position inside the convex hull of ``demo_doughs``' positions,
     angle and axes inside their ranges; "extrap": position in ``EXTRAP_BOX`` at least
     ``EXTRAP_MARGIN`` outside the hull, angle anywhere in (-pi/2, pi/2], axes in ``DEMO_AXES``.
+
+    Parameters
+    ----------
+    region : {"demo", "interp", "extrap"}
+    n : int
+        Number of situations (>= 0).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The draws (:func:`~torch_tpgmm.core.validation.numpy_rng`: an int draws the same numbers at
+        every call, a generator advances).
+    demo_doughs : array (M, 5), optional
+        The demonstrations' situations (``"interp"``, ``"extrap"``).
+    max_tries : int, default 20000
+        Draws per situation before giving up.
+
+    Returns
+    -------
+    ndarray (n, 5)
     """
     if region not in ("demo", "interp", "extrap"):
         raise ValueError(f"region: expected 'demo', 'interp' or 'extrap', got {region!r}")
     if not (isinstance(n, (int, np.integer)) and n >= 0):
         raise ValueError(f"n: expected a non-negative integer, got {n!r}")
-    rng = np.random.default_rng(seed)
+    rng = numpy_rng(random_state)
     (mj0, mj1), (mn0, mn1) = DEMO_AXES
     out = []
     if region == "demo":
@@ -243,7 +261,7 @@ def frames_from_poses(positions, rotations, dtype=torch.float64):
 NOMINAL_SEGMENTS = np.array([2.2, 0.6, 0.6, 1.0, 1.0, 1.0, 0.6, 1.0])  # s, scaled to the duration
 
 
-def teacher_waypoints(dough, rng: np.random.Generator | None = None, variability: float = 1.0,
+def teacher_waypoints(dough, random_state=0, variability: float = 1.0,
                       duration: float = DURATION) -> Tuple[np.ndarray, np.ndarray]:
     """The teacher's plan for one dough: waypoints (W, 4) ``[x1, x2, x3, yaw]`` of the tool point
     (the pin's lowest line, :mod:`.scene` conventions) and segment durations (W - 1,) s.
@@ -254,9 +272,26 @@ def teacher_waypoints(dough, rng: np.random.Generator | None = None, variability
     pin's yaw along the dough's major axis throughout. Segment durations vary by
     :func:`~.teacher.vary_timing` (10 %) and sum to ``duration - 0.3`` s (0.3 s of rest at the
     end). ``variability=0``: the nominal plan.
+
+    Parameters
+    ----------
+    dough : array (5,)
+        ``[x, y, angle, major, minor]`` (:func:`check_dough`).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The variations (:func:`~torch_tpgmm.core.validation.numpy_rng`: an int draws the same numbers at
+        every call, a generator advances).
+    variability : float, default 1.0
+        Scale of the variations (0: the nominal plan).
+    duration : float, default DURATION
+        Total duration (s).
+
+    Returns
+    -------
+    waypoints : ndarray (W, 4)
+    durations : ndarray (W - 1,)
     """
     x, y, a, major, minor = check_dough(dough)
-    rng = np.random.default_rng(0) if rng is None else rng
+    rng = numpy_rng(random_state)
     v = float(variability)
     c = np.array([x, y, SURFACE_Z])
     u_minor = yaw_rotation(a)[:, 1]  # the minor axis direction (the local y axis)
@@ -350,9 +385,9 @@ class PizzaScene:
     PyBullet and builds the frames (3.2); :meth:`record_demonstration` and :meth:`execute` run the robot.
     """
 
-    def __init__(self, seed: int = 0, dt: float = 1e-3):
+    def __init__(self, random_state=0, dt: float = 1e-3):
         # the Scene's own reach check (bounding circles) is looser than check_dough's
-        self.scene = Scene(dt=dt, seed=seed, table_z=TABLE_Z, reach=(0.2, REACH_RADIUS[1] + 0.1))
+        self.scene = Scene(dt=dt, seed=numpy_rng(random_state), table_z=TABLE_Z, reach=(0.2, REACH_RADIUS[1] + 0.1))
         # handle along the flange axis (tilt 0): with the pin horizontal the forearm then leans
         # over the dough and joint 6 stays away from 0 (joints 5 and 7 aligned) in this workspace
         self.scene.add_tool("rolling_pin", length=TOOL_LENGTH, width=PIN_LENGTH, tilt=0.0)
@@ -458,13 +493,15 @@ class PizzaScene:
         """Distance (rad) of joint ``j`` (0-based) of ``q (7,)`` to its nearer limit."""
         return float(min(q[j] - self.sim.lower[j], self.sim.upper[j] - q[j]))
 
-    def record_demonstration(self, dough, rng: np.random.Generator | None = None, variability: float = 1.0,
+    def record_demonstration(self, dough, random_state=0, variability: float = 1.0,
                              noise: float = 0.002, duration: float = DURATION) -> PizzaDemo:
         """One kinesthetic demonstration for ``dough``: the teacher's hand guides the
         gravity-compensated WAM along the minimum-jerk plan (:func:`teacher_waypoints`, +
         :func:`~.teacher.smooth_noise` of std ``noise`` m per axis), :func:`~.teacher.record_kinesthetic`
-        records the joint states at 100 Hz and the tool point by FK of them."""
-        rng = np.random.default_rng(0) if rng is None else rng
+        records the joint states at 100 Hz and the tool point by FK of them. ``random_state``: the
+        teacher's variations and noise (:func:`~torch_tpgmm.core.validation.numpy_rng`; one stream
+        for both)."""
+        rng = numpy_rng(random_state)
         self.set_dough(dough)
         W, dur = teacher_waypoints(self.dough, rng, variability, duration)
         dt = self.sim.dt
