@@ -37,7 +37,7 @@ from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
 from ..mixtures.gmm import em_m_step
 from ..mixtures.gmr import check_covariance, check_extrapolation, conditional_mixture
 
-__all__ = ["HMM"]
+__all__ = ["HMM", "e_step", "transition_m_step", "floored"]
 
 TOPOLOGIES = ("left-right", "ergodic")
 
@@ -88,6 +88,79 @@ def _backward(log_trans: Tensor, log_b: Tensor, mask: Tensor) -> Tensor:
         b = torch.logsumexp(log_trans + (log_b[:, t + 1] + out[-1]).unsqueeze(-2), dim=-1)
         out.append(torch.where(mask[:, t + 1, None], b, zero))
     return torch.stack(out[::-1], 1)
+
+
+def e_step(log_init: Tensor, log_trans: Tensor, log_b: Tensor, mask: Tensor):
+    """Forward-backward E-step (2.4)-(2.7) with any emission log-densities (the one of every HMM
+    in the library: :class:`HMM`, the parametric HMM, the style machine, the distributed statistics).
+
+    Parameters
+    ----------
+    log_init : Tensor (K,)
+        ``log Pi``.
+    log_trans : Tensor (K, K)
+        ``log A`` [from, to].
+    log_b : Tensor (M, T, K)
+        Emission log-densities.
+    mask : Tensor (M, T) of bool
+        False on padding.
+
+    Returns
+    -------
+    gamma : Tensor (M, T, K)
+        State posteriors (2.7), zero on padding.
+    log_C : Tensor (K, K)
+        Log expected transition counts (2.6) (``-inf`` when every sequence has one step).
+    log_gamma0 : Tensor (M, K)
+        Log posterior of the first state.
+    ll : Tensor (M,)
+        Log-likelihood (2.3) of every sequence.
+    """
+    la = _forward(log_init, log_trans, log_b, mask)
+    lb = _backward(log_trans, log_b, mask)
+    ll = torch.logsumexp(la[:, -1], -1)  # (M,)
+    log_gamma = la + lb - ll[:, None, None]
+    gamma = log_gamma.exp() * mask.unsqueeze(-1)
+    log_xi = la[:, :-1, :, None] + log_trans + (log_b[:, 1:] + lb[:, 1:]).unsqueeze(-2) - ll[:, None, None, None]
+    log_xi = torch.where(mask[:, 1:, None, None], log_xi, log_xi.new_tensor(-math.inf))
+    log_C = torch.logsumexp(log_xi.flatten(0, 1), 0)  # (K, K); -inf when every sequence has one step
+    return gamma, log_C, log_gamma[:, 0], ll
+
+
+def transition_m_step(log_C: Tensor, old_log_trans: Tensor, allowed: Tensor) -> Tensor:
+    """The transitions' M-step (2.8): rows of the expected counts normalised; a state never left keeps
+    its old row; forbidden transitions stay ``-inf`` (the topology).
+
+    Parameters
+    ----------
+    log_C : Tensor (K, K)
+        Log expected transition counts.
+    old_log_trans : Tensor (K, K)
+    allowed : Tensor (K, K) of bool
+
+    Returns
+    -------
+    Tensor (K, K)
+    """
+    row = torch.logsumexp(log_C, -1, keepdim=True)
+    new = torch.where(torch.isfinite(row), log_C - row, old_log_trans)
+    return torch.where(allowed, new, new.new_tensor(-math.inf))
+
+
+def floored(log_p: Tensor) -> Tensor:
+    """Forbidden transitions / initial states (``-inf``) as a very negative finite value: the same
+    likelihood (exp underflows to 0) and a finite gradient where a whole column is ``-inf``
+    (``logsumexp``'s backward is NaN there), as :meth:`HMM.forward_weights` does.
+
+    Parameters
+    ----------
+    log_p : Tensor (...)
+
+    Returns
+    -------
+    Tensor (...)
+    """
+    return log_p.clamp_min(torch.finfo(log_p.dtype).min / 8)
 
 
 class HMM(BaseMixture, nn.Module):
@@ -413,31 +486,16 @@ class HMM(BaseMixture, nn.Module):
         kw = dict(dtype=state[0].dtype, device=state[0].device)
         return tuple(t.to(**kw).clone() for t in (self.log_init, self.log_transitions, self.means, self.scale_tril))
 
-    def _em_e_step(self, state, params):
+    def _em_e_step(self, state, params):  # (2.4)-(2.7)
         Xp, mask = state[0], state[1]
         log_pi, log_T, mu, L = params
-        log_b = G.component_log_prob(Xp, mu, L)
-        la = _forward(log_pi, log_T, log_b, mask)
-        lb = _backward(log_T, log_b, mask)
-        ll = torch.logsumexp(la[:, -1], -1)  # (M,) (2.3)
-        return ll.sum() / state[3].shape[0], (log_T, log_b, la, lb, ll)
+        gamma, log_C, _, ll = e_step(log_pi, log_T, G.component_log_prob(Xp, mu, L), mask)
+        return ll.sum() / state[3].shape[0], (log_T, gamma, log_C)
 
     def _em_m_step(self, state, stats):
         Xp, mask, lens, Xflat, allowed, neg_inf = state
-        log_T, log_b, la, lb, ll = stats
-        # E-step: gamma (2.7) and expected transition counts (2.6)
-        log_gamma = la + lb - ll[:, None, None]  # (M, T, K)
-        gamma = log_gamma.exp() * mask.unsqueeze(-1)
-        log_xi = (
-            la[:, :-1, :, None] + log_T
-            + (log_b[:, 1:] + lb[:, 1:]).unsqueeze(-2) - ll[:, None, None, None]
-        )  # (M, T-1, K, K)
-        log_xi = torch.where(mask[:, 1:, None, None], log_xi, neg_inf)
-        log_C = torch.logsumexp(log_xi.flatten(0, 1), 0)  # (K, K) (2.6)
-        # M-step (2.8): rows normalised; a state never left keeps its old row
-        row = torch.logsumexp(log_C, -1, keepdim=True)
-        new_T = torch.where(torch.isfinite(row), log_C - row, log_T)
-        new_T = torch.where(allowed, new_T, neg_inf)
+        log_T, gamma, log_C = stats
+        new_T = transition_m_step(log_C, log_T, allowed)  # (2.8)
         log_pi = (gamma[:, 0].sum(0) / len(lens)).log()
         # (2.9)-(2.10) via the shared weighted M-step
         _, mu, L = em_m_step(Xflat, gamma[mask], self.reg_covar)

@@ -21,6 +21,7 @@ import torch
 from ..core import gaussian as G
 from ..mixtures.gmm import _two_pass_covariances
 from ..mixtures.statistics import GMMStatistics, _as_tensor, moments_m_step
+from .hmm import _pad_sequences, e_step, transition_m_step
 
 __all__ = ["HMMStatistics"]
 
@@ -30,7 +31,6 @@ class HMMStatistics(GMMStatistics):
     A chunk is ``(X (n, D), lengths)`` (or ``X`` alone: one sequence)."""
 
     def _check_chunk(self, raw):
-        from .hmm import _pad_sequences
         X, lengths = (raw if isinstance(raw, (tuple, list)) else (raw, None))
         Xp, mask, lens = _pad_sequences(_as_tensor(X, "X"), lengths, self.model.n_features)
         Xflat = Xp[mask]
@@ -66,16 +66,8 @@ class HMMStatistics(GMMStatistics):
 
     def _posteriors(self, c, params):
         """One chunk's E-step (2.4)-(2.7): gamma (n, K) of its datapoints, log C (K, K), sum_m gamma_{m,1}, sum log P."""
-        from .hmm import _backward, _forward
         log_pi, log_T, mu, L = params
-        log_b = G.component_log_prob(c.Xp, mu, L)
-        la = _forward(log_pi, log_T, log_b, c.mask)
-        lb = _backward(log_T, log_b, c.mask)
-        ll = torch.logsumexp(la[:, -1], -1)  # (M,) (2.3)
-        gamma = (la + lb - ll[:, None, None]).exp() * c.mask.unsqueeze(-1)
-        log_xi = la[:, :-1, :, None] + log_T + (log_b[:, 1:] + lb[:, 1:]).unsqueeze(-2) - ll[:, None, None, None]
-        log_xi = torch.where(c.mask[:, 1:, None, None], log_xi, torch.tensor(-math.inf, dtype=c.dtype, device=c.device))
-        log_C = torch.logsumexp(log_xi.flatten(0, 1), 0) if log_xi.shape[1] else torch.full_like(log_T, -math.inf)
+        gamma, log_C, _, ll = e_step(log_pi, log_T, G.component_log_prob(c.Xp, mu, L), c.mask)  # (2.4)-(2.7)
         return gamma[c.mask], log_C, gamma[:, 0].sum(0), ll.sum()
 
     def _em_e_step(self, state, params):
@@ -98,11 +90,7 @@ class HMMStatistics(GMMStatistics):
         params, (log_C, g0, nk, S1) = stats
         log_T = params[1]
         kept = self._kept
-        # (2.8): rows normalised; a state never left keeps its old row; the topology's zeros stay
-        row = torch.logsumexp(log_C, -1, keepdim=True)
-        new_T = torch.where(torch.isfinite(row), log_C - row, log_T)
-        allowed = self.model._allowed(self.device)
-        new_T = torch.where(allowed, new_T, torch.tensor(-math.inf, dtype=self.dtype, device=self.device))
+        new_T = transition_m_step(log_C, log_T, self.model._allowed(self.device))  # (2.8)
         log_pi = (g0 / self.M).log()
 
         def residual(mu):

@@ -165,19 +165,7 @@ class MultiStreamGMR(Estimator, nn.Module):
         fk = dict(dtype=X.dtype, device=X.device)
         P, K, D = self.n_frames, max(self.components_per_frame), self.n_features
         gmms = []
-        if self.temporal:
-            lw = torch.full((P, K), -float("inf"), **fk)
-            mu = torch.zeros(P, K, D, **fk)
-            cov = torch.eye(D, **fk).expand(P, K, D, D).clone()
-            for j, Kj in enumerate(self.components_per_frame):  # a loop over frames, not datapoints
-                hmm = HMM(Kj, D, topology=self.topology, **opts, **fk).fit(Z[j], lengths=lengths)
-                gmms.append(hmm)
-                with torch.no_grad():
-                    g = hmm.predict_proba(Z[j], lengths=lengths).mean(0)  # state occupancy as priors
-                    lw[j, :Kj] = g.clamp_min(1e-300).log()
-                    mu[j, :Kj] = hmm.means
-                    cov[j, :Kj] = hmm.covariances
-        elif len(set(self.components_per_frame)) == 1:
+        if not self.temporal and len(set(self.components_per_frame)) == 1:
             gmm = GMM(K, D, covariance_type=self.covariance_type, batch_shape=(P,), **opts, **fk).fit(
                 Z, lengths=lengths)
             gmms.append(gmm)
@@ -185,18 +173,23 @@ class MultiStreamGMR(Estimator, nn.Module):
                 lw = gmm.log_weights.detach().clone()
                 mu = gmm.means.detach().clone()
                 cov = gmm.covariances.detach().clone()
-        else:
+        else:  # one model per frame, padded to K components (a loop over frames, not datapoints)
             lw = torch.full((P, K), -float("inf"), **fk)
             mu = torch.zeros(P, K, D, **fk)
             cov = torch.eye(D, **fk).expand(P, K, D, D).clone()
-            for j, Kj in enumerate(self.components_per_frame):  # a loop over frames, not datapoints
-                gmm = GMM(Kj, D, covariance_type=self.covariance_type, **opts, **fk).fit(Z[j], lengths=lengths)
-                gmms.append(gmm)
+            for j, Kj in enumerate(self.components_per_frame):
+                if self.temporal:
+                    model = HMM(Kj, D, topology=self.topology, **opts, **fk).fit(Z[j], lengths=lengths)
+                else:
+                    model = GMM(Kj, D, covariance_type=self.covariance_type, **opts, **fk).fit(Z[j], lengths=lengths)
+                gmms.append(model)
                 with torch.no_grad():
-                    lw[j, :Kj] = gmm.log_weights
-                    mu[j, :Kj] = gmm.means
-                    cov[j, :Kj] = gmm.covariances
-        # every fit succeeded: the model takes the data's dtype and device and the result
+                    if self.temporal:  # state occupancy as priors
+                        lw[j, :Kj] = model.predict_proba(Z[j], lengths=lengths).mean(0).clamp_min(1e-300).log()
+                    else:
+                        lw[j, :Kj] = model.log_weights
+                    mu[j, :Kj] = model.means
+                    cov[j, :Kj] = model.covariances
         if X.dtype != self.dtype or X.device != self.means.device:
             self.to(**fk)
         self.gmms = nn.ModuleList(gmms)

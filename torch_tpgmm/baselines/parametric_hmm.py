@@ -22,9 +22,10 @@ The reverse problem (estimating ``phi`` from an observed movement, which the the
 PGMM/PHMM solve more directly than TP-GMM, 3.4) is maximum likelihood by EM:
 :meth:`ParametricHMM.estimate_task_parameters`; its M-step is a linear solve.
 
-Module functions shared with :mod:`~torch_tpgmm.baselines.style_hmm`: :func:`e_step`
-(posteriors and expected transition counts), :func:`transition_m_step` (2.8) and
-:func:`forward_gmr` (HMM-GMR (2.29)-(2.33) with emission means that may vary per step).
+Shared with :mod:`~torch_tpgmm.baselines.style_hmm`: :func:`forward_gmr` (HMM-GMR (2.29)-(2.33) with
+emission means that may vary per step); the E-step and the transitions' M-step are
+:mod:`~torch_tpgmm.baselines.hmm`'s :func:`~torch_tpgmm.baselines.hmm.e_step` and
+:func:`~torch_tpgmm.baselines.hmm.transition_m_step`.
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ import torch
 from torch import Tensor
 
 from ..core import gaussian as G
-from .hmm import HMM, TOPOLOGIES, _backward, _forward, _pad_sequences
+from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences, e_step, floored, transition_m_step
 from torch import nn
 
 from ..mixtures.base import scores
@@ -45,39 +46,12 @@ from .pgmm import PGMM, _Features, check_frames, task_parameter_vector
 from ..mixtures.gmr import check_covariance, check_extrapolation, combine, conditional_mixture
 from ..mixtures import initialisation as initialisers
 
-__all__ = ["ParametricHMM", "e_step", "transition_m_step", "forward_gmr", "floored"]
+__all__ = ["ParametricHMM", "forward_gmr"]
 
 TRANSITION_MODELS = ("hmm", "independent")
 
 
 # ---------------------------------------------------------------------- shared HMM steps
-def e_step(log_init: Tensor, log_trans: Tensor, log_b: Tensor, mask: Tensor):
-    """Forward-backward E-step (2.4)-(2.7) with any emission log-densities.
-
-    log_init (K,), log_trans (K, K), log_b (M, T, K), mask (M, T) ->
-    ``gamma (M, T, K)`` (2.7, zero on padding), ``log_C (K, K)`` (log expected transition
-    counts, (2.6)), ``log_gamma0 (M, K)`` (log posterior of the first state), ``ll (M,)``
-    (log-likelihood (2.3) of every sequence).
-    """
-    la = _forward(log_init, log_trans, log_b, mask)
-    lb = _backward(log_trans, log_b, mask)
-    ll = torch.logsumexp(la[:, -1], -1)  # (M,)
-    log_gamma = la + lb - ll[:, None, None]
-    gamma = log_gamma.exp() * mask.unsqueeze(-1)
-    log_xi = la[:, :-1, :, None] + log_trans + (log_b[:, 1:] + lb[:, 1:]).unsqueeze(-2) - ll[:, None, None, None]
-    log_xi = torch.where(mask[:, 1:, None, None], log_xi, log_xi.new_tensor(-math.inf))
-    log_C = torch.logsumexp(log_xi.flatten(0, 1), 0)  # (K, K)
-    return gamma, log_C, log_gamma[:, 0], ll
-
-
-def transition_m_step(log_C: Tensor, old_log_trans: Tensor, allowed: Tensor) -> Tensor:
-    """(2.8): rows of the expected counts normalised; a state never left keeps its old row;
-    forbidden transitions stay ``-inf`` (the topology). log_C, old_log_trans (K, K) -> (K, K)."""
-    row = torch.logsumexp(log_C, -1, keepdim=True)
-    new = torch.where(torch.isfinite(row), log_C - row, old_log_trans)
-    return torch.where(allowed, new, new.new_tensor(-math.inf))
-
-
 def forward_gmr(log_init: Tensor, log_trans: Tensor, means: Tensor, covariances: Tensor, x_in: Tensor,
                 input_dims, output_dims, covariance: str = "moment_matching", return_weights: bool = False):
     """HMM-GMR (2.29)-(2.33) whose emission means may change at every step.
@@ -107,13 +81,6 @@ def forward_gmr(log_init: Tensor, log_trans: Tensor, means: Tensor, covariances:
     mu_k = cm.mean_out + (cm.gain @ diff).squeeze(-1)  # (T, K, Do)
     mean, cov = combine(h, mu_k, cm.covariance, covariance)
     return (mean, cov, h) if return_weights else (mean, cov)
-
-
-def floored(log_p: Tensor) -> Tensor:
-    """Forbidden transitions / initial states (``-inf``) as a very negative finite value: the
-    same likelihood (exp underflows to 0) and a finite gradient where a whole column is
-    ``-inf`` (``logsumexp``'s backward is NaN there), as :meth:`HMM.forward_weights` does."""
-    return log_p.clamp_min(torch.finfo(log_p.dtype).min / 8)
 
 
 class _ResizingStateDict:

@@ -920,12 +920,10 @@ def renamed_keyword(old_name: str, old_value, new_name: str, new_value, default,
         return default if new_value is UNSET else new_value
     if new_value is not UNSET:
         raise ArgumentTypeError(f"{new_name}: give {new_name} or {old_name} (deprecated), not both")
-    import os
     import sys
 
-    pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep  # torch_tpgmm/
     caller = sys._getframe(2)  # 0: here, 1: the renamed callable, 2: its caller
-    if not os.path.abspath(caller.f_code.co_filename).startswith(pkg):
+    if not _in_package(caller):
         warnings.warn(f"{who}: {old_name}= is deprecated, use {new_name}= (the same meaning)", DeprecationWarning,
                       stacklevel=3)
     return old_value
@@ -933,6 +931,14 @@ def renamed_keyword(old_name: str, old_value, new_name: str, new_value, default,
 
 #: marks a keyword that was not given (:func:`renamed_keyword`)
 UNSET = object()
+
+
+def _in_package(frame) -> bool:
+    """Whether a stack frame runs code of this package (a file below ``torch_tpgmm/``)."""
+    import os
+
+    pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep  # torch_tpgmm/
+    return os.path.abspath(frame.f_code.co_filename).startswith(pkg)
 
 
 def outside_stacklevel() -> int:
@@ -943,12 +949,10 @@ def outside_stacklevel() -> int:
     -------
     int
     """
-    import os
     import sys
 
-    pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep  # torch_tpgmm/
     frame, level = sys._getframe(1), 1
-    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(pkg):
+    while frame is not None and _in_package(frame):
         frame, level = frame.f_back, level + 1
     return level
 
