@@ -9,8 +9,8 @@ class: the constructor's, in the class or the ``__init__`` docstring; dataclass-
 name their fields under ``Attributes``) and, when its body returns or yields a value, a
 ``Returns`` (or ``Yields``) section. The style and why: ``docs/DEVELOPING.md``.
 
-``PENDING`` is the one list of subpackages not yet written to this rule: they are counted, not
-enforced. The second pass removes names from it. The count per subpackage::
+``PENDING`` is the one list of subpackages not yet written to this rule (counted, not enforced);
+it is empty: every subpackage is enforced. The count per subpackage::
 
     python tests/test_docstrings.py            # done / total per subpackage, then what is left
 """
@@ -31,7 +31,7 @@ import pytest
 import torch_tpgmm as tg
 
 #: subpackages whose docstrings are still to be written to the rule (reported, not enforced)
-PENDING = ("tasks", "experiments")
+PENDING: tuple[str, ...] = ()
 
 SUBPACKAGES = tuple(tg._SUBPACKAGES)
 _HEADERS = ("Parameters", "Other Parameters", "Attributes", "Returns", "Yields", "Raises", "Warns",

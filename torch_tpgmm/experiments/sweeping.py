@@ -72,7 +72,12 @@ CAMERA = Camera(target=(0.52, -0.08, 0.0), distance=0.95, yaw=90.0, pitch=-58.0,
 
 
 def default_workers() -> int:
-    """Worker processes by default: one per CPU core, at most 2 (this project's machine has 2)."""
+    """Worker processes by default: one per CPU core, at most 2 (this project's machine has 2).
+
+    Returns
+    -------
+    int
+    """
     return max(1, min(2, os.cpu_count() or 1))
 
 
@@ -131,7 +136,23 @@ def _model_from(params) -> TPGMM:
 def case_frames(task: SweepingTask, kind: str, sit: Situation, grains: bool = True, grain_seed=None) -> Frames:
     """Build the scene of one case (:meth:`SweepingTask.build`) and return the frames the reproduction is
     given, read from the PyBullet poses: (4, 5, 5) / (4, 5); only the robot frame for
-    ``new_robot_frame_only`` (the dust areas and the pan are in the scene, not given to the model)."""
+    ``new_robot_frame_only`` (the dust areas and the pan are in the scene, not given to the model).
+
+    Parameters
+    ----------
+    task : SweepingTask
+    kind : str
+        One of ``KINDS``.
+    sit : Situation
+    grains : bool, default True
+        Put the dust grains down.
+    grain_seed : optional
+        Seed of the grains' positions (``numpy.random.default_rng`` seed).
+
+    Returns
+    -------
+    Frames
+    """
     task.build(sit, grains=grains, grain_seed=grain_seed)
     frames = task.frames(sit.observed)
     return _robot_only(frames) if kind == "new_robot_frame_only" else frames
@@ -144,7 +165,17 @@ def run_case(job: dict) -> dict:
     weights, means, covariances), duration, render (bool), optionally gains / lqt_r_scale
     (:func:`reproduce`'s, default the stiffness map). Returns a dict with x (T, 4) 1 kHz, attractor,
     error (T,), followed, reason, message, timings, frames arrays, grains_start / grains_end (G, 3),
-    grain_area (G,), collected (2,), images / image_times when rendered."""
+    grain_area (G,), collected (2,), images / image_times when rendered.
+
+    Parameters
+    ----------
+    job : dict
+        As above.
+
+    Returns
+    -------
+    dict
+    """
     cpu0 = time.process_time()
     sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
     task = SweepingTask(seed=job["seed"], n_grains=job["n_grains"])
@@ -203,7 +234,24 @@ def record_demonstrations(task: SweepingTask, workers: int = 1):
     attempts, rejected, situations_replaced). A situation in which ``MAX_DEMO_ATTEMPTS`` teacher attempts
     all fail the dust-in-pan test is replaced by another one of the demonstration region with the same
     observed frames (:meth:`SweepingTask.redraw_demonstration`), at most ``MAX_DEMO_REPLACEMENTS`` times;
-    RuntimeError if that is not enough."""
+    RuntimeError if that is not enough.
+
+    Parameters
+    ----------
+    task : SweepingTask
+    workers : int, default 1
+        Worker processes.
+
+    Returns
+    -------
+    demos : list of Situation
+    recs : list of dict
+
+    Raises
+    ------
+    RuntimeError
+        When the replacements do not suffice.
+    """
     demos = task.sample_demonstrations(task.n_demos, n_missing=2)
     jobs = [dict(seed=task.seed, index=i, pan=s.pan, dust=s.dust, n_grains=task.n_grains) for i, s in enumerate(demos)]
     recs = _pool_map(record_demo, jobs, workers)
@@ -241,7 +289,21 @@ def _stack_frames(frames_list, lengths=None) -> Frames:
 def fit_model(task: SweepingTask, recs):
     """Step 2: TP-GMM (P = 4 frames, D = 5 = [t, x1, x2, x3, yaw], K = ``task.n_components``) fitted by
     EM (4.1)-(4.4), the thesis's E-step, k-bins initialisation, on the stacked recordings
-    X (sum_m T_m, 5). Returns (model, frames_demo: Frames with leading dim M, lengths: list of T_m)."""
+    X (sum_m T_m, 5). Returns (model, frames_demo: Frames with leading dim M, lengths: list of T_m).
+
+    Parameters
+    ----------
+    task : SweepingTask
+    recs : list of dict
+        From :func:`record_demonstrations`.
+
+    Returns
+    -------
+    model : TPGMM
+    frames_demo : Frames
+        Leading dim M.
+    lengths : list of int
+    """
     X = torch.as_tensor(np.concatenate([np.c_[r["t"], r["x"]] for r in recs]))
     lengths = [len(r["t"]) for r in recs]
     frames_demo = _stack_frames([_frames_of(r["frames"]) for r in recs])
@@ -254,7 +316,24 @@ def fit_model(task: SweepingTask, recs):
 def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = False, n_both: int | None = None) -> list:
     """Step 3's cases, in the experiment's order: list of (kind, situation, region) with kind in ``KINDS``;
     the ``n_new`` new situations (half interpolation, half extrapolation) and the ``n_both`` situations
-    without dust are drawn from ``task.rng`` here, after the demonstrations."""
+    without dust are drawn from ``task.rng`` here, after the demonstrations.
+
+    Parameters
+    ----------
+    task : SweepingTask
+    demos : list of Situation
+        The demonstrations' situations.
+    n_new : int
+        New situations.
+    quick : bool, default False
+        Fewer cases (for the tests).
+    n_both : int, optional
+        Situations without dust (default ``N_BOTH``, ``N_BOTH_QUICK`` when quick).
+
+    Returns
+    -------
+    list of (str, Situation, str)
+    """
     n_both = (N_BOTH_QUICK if quick else N_BOTH) if n_both is None else n_both
     cases = []
     same_idx = list(range(len(demos))) if not quick else [0, len(demos) - 1]
@@ -284,7 +363,29 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
         progress: bool = False, workers: int | None = None) -> dict:
     """Run the experiment (module docstring); write everything into ``out``; return the metrics.
     workers: processes for the demonstrations and the reproductions (default :func:`default_workers`;
-    the numbers do not depend on it)."""
+    the numbers do not depend on it).
+
+    Parameters
+    ----------
+    out : str or Path, default "results"
+        Output folder.
+    quick : bool, default False
+        Fewer reproductions (for the tests).
+    seed : int, default 0
+        The experiment's seed (``SweepingTask(seed=...)``).
+    n_new : int, optional
+        New situations (default ``N_NEW``, ``N_NEW_QUICK`` when quick).
+    render : bool, default True
+        Rendered snapshots and the video.
+    progress : bool, default False
+        Print progress.
+    workers : int, optional
+
+    Returns
+    -------
+    dict
+        The metrics (also written to ``metrics.json``).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = default_workers() if workers is None else max(1, int(workers))
@@ -753,6 +854,19 @@ def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
 
 
 def main(argv=None) -> int:
+    """The command line: ``python -m torch_tpgmm.experiments.sweeping [--out DIR] [--quick] [--seed N]
+    [--no-render] [--workers N]``; runs :func:`run` and prints the main metrics.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Default ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        The exit status (0).
+    """
     parser = argparse.ArgumentParser(prog="python -m torch_tpgmm.experiments.sweeping", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/sweeping", help="output folder")

@@ -44,7 +44,18 @@ YAW_BINS = ((0.0, 0.0), (0.0, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, np.inf))
 
 def yaw_excess(sit, demos) -> float:
     """How far (rad) the yaw of an observed dust area of ``sit`` lies outside the yaws that area has
-    in the demonstrations where it is present: max_j max(yaw_j - max_m yaw_mj, min_m yaw_mj - yaw_j, 0)."""
+    in the demonstrations where it is present: max_j max(yaw_j - max_m yaw_mj, min_m yaw_mj - yaw_j, 0).
+
+    Parameters
+    ----------
+    sit : Situation
+    demos : list of Situation
+        The demonstrations' situations.
+
+    Returns
+    -------
+    float
+    """
     out = 0.0
     for j in range(2):
         if not sit.observed[2 + j]:
@@ -62,7 +73,31 @@ def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt:
     ``cases`` (list of dicts: kind, region, visited (the visit test on the attractor), yaw_excess_rad
     (new all-frames cases), situation, frames, attractor (T, 4)), ``demonstrations_redone``,
     ``em_iterations``, ``log_likelihood``, ``cpu_s``, ``wall_s``; with ``close=False`` also ``task``
-    and ``model`` (the scene left open, e.g. to execute a case)."""
+    and ``model`` (the scene left open, e.g. to execute a case).
+
+    Parameters
+    ----------
+    seed : int, default 0
+        The experiment's seed.
+    quick : bool, default False
+        The experiment's quick cases.
+    n_new : int, optional
+        New situations (default the experiment's).
+    dt : float, default 1e-3
+        Time step of the attractor (s), > 0.
+    close : bool, default True
+        Close the scene at the end.
+    workers : int, default 1
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    ValueError
+        Naming ``dt`` when not positive.
+    """
     if dt <= 0:
         raise ValueError(f"dt: expected > 0, got {dt}")
     cpu0, wall0 = time.process_time(), time.perf_counter()
@@ -103,7 +138,17 @@ def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt:
 def yaw_table(results) -> list:
     """Visits (the attractor's visit test) of the new all-frames situations of ``results`` (list of
     :func:`check_seed` dicts) per ``YAW_BINS`` bin of :func:`yaw_excess`: list of (lo, hi, {region:
-    [visits, cases]})."""
+    [visits, cases]}).
+
+    Parameters
+    ----------
+    results : list of dict
+        :func:`check_seed` results.
+
+    Returns
+    -------
+    list of (float, float, dict)
+    """
     rows = [r for res in results for r in res["cases"] if r["kind"] == "new_all_frames"]
     table = []
     for lo, hi in YAW_BINS:
@@ -117,7 +162,21 @@ def yaw_table(results) -> list:
 
 
 def parse_seeds(spec: str) -> list:
-    """'0-4' -> [0, 1, 2, 3, 4]; '0,3,5-6' -> [0, 3, 5, 6]."""
+    """'0-4' -> [0, 1, 2, 3, 4]; '0,3,5-6' -> [0, 3, 5, 6].
+
+    Parameters
+    ----------
+    spec : str
+
+    Returns
+    -------
+    list of int
+
+    Raises
+    ------
+    ValueError
+        Naming ``seeds`` for a malformed spec.
+    """
     seeds = []
     try:
         for part in spec.split(","):
@@ -145,7 +204,16 @@ def _bin_name(lo, hi) -> str:
 
 
 def seed_line(r: dict) -> str:
-    """One line of the report for a :func:`check_seed` result."""
+    """One line of the report for a :func:`check_seed` result.
+
+    Parameters
+    ----------
+    r : dict
+
+    Returns
+    -------
+    str
+    """
     c, g = r["counts"], r["by_region"]
     return (f"seed {r['seed']}: demonstrated all frames {_frac(c['same_all_frames'])}, one missing "
             f"{_frac(c['same_one_missing'])}; new all frames {_frac(c['new_all_frames'])} (interpolation "
@@ -157,7 +225,17 @@ def seed_line(r: dict) -> str:
 
 
 def summary(results) -> str:
-    """The totals over the seeds of ``results`` and the yaw-excess table (:func:`yaw_table`)."""
+    """The totals over the seeds of ``results`` and the yaw-excess table (:func:`yaw_table`).
+
+    Parameters
+    ----------
+    results : list of dict
+        :func:`check_seed` results.
+
+    Returns
+    -------
+    str
+    """
     total = {k: [sum(r["counts"][k][i] for r in results) for i in (0, 1)] for k in CHECKED}
     lines = [f"seeds {','.join(str(r['seed']) for r in results)}: "
              + ", ".join(f"{k} {_frac(v)}" for k, v in total.items()),
@@ -169,7 +247,17 @@ def summary(results) -> str:
 
 
 def to_json(results) -> dict:
-    """The counts, the yaw-excess table and the per-case verdicts of ``results``, JSON-serialisable."""
+    """The counts, the yaw-excess table and the per-case verdicts of ``results``, JSON-serialisable.
+
+    Parameters
+    ----------
+    results : list of dict
+        :func:`check_seed` results.
+
+    Returns
+    -------
+    dict
+    """
     keep = ("kind", "region", "visited", "yaw_excess_rad")
     return dict(totals={k: [sum(r["counts"][k][i] for r in results) for i in (0, 1)] for k in CHECKED},
                 yaw_table=[dict(lo=lo, hi=None if np.isinf(hi) else hi, **cell) for lo, hi, cell in yaw_table(results)],
@@ -179,6 +267,19 @@ def to_json(results) -> dict:
 
 
 def main(argv=None) -> int:
+    """The command line: ``python -m torch_tpgmm.experiments.sweeping_check [--seeds 0-4] [--quick]
+    [--n-new N] [--workers N] [--json FILE]``; runs :func:`check_seed` per seed and prints the report.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Default ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        The exit status (0).
+    """
     parser = argparse.ArgumentParser(prog="python -m torch_tpgmm.experiments.sweeping_check", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0", help="seeds, e.g. 0-4 or 0,3,5-9 (default 0)")

@@ -472,19 +472,59 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
               feedforward: bool = True, follow_tol: float = 0.05, qd_max: float = 20.0,
               camera=None, snapshot_times: Sequence[float] = (), yaw: float | None = None,
               gains: str = "stiffness", lqt_r: float | None = None, lqt_r_scale: float = 1.0) -> Reproduction:
-    """Execute the TP-GMR reproduction for ``frames`` on ``scene``'s robot (module docstring).
+    """Execute the TP-GMR reproduction (3.8)-(3.9) for ``frames`` on ``scene``'s robot, under
+    task-space impedance control whose stiffness follows the reproduction's precision (3.15)
+    (module docstring).
 
-    model: TP-GMM on ``[t, x1, x2, x3]`` or ``[t, x1, x2, x3, yaw]`` (tool point, yaw in rad).
-    duration: s. q0: start posture (default: IK of the first attractor point). kP_range:
-    (kP_min, kP_max) 1/s^2; precision_range: (lambda_lo, lambda_hi) of the position precision
-    (default: its extremes along this reproduction). camera / snapshot_times: rendered frames
-    (:func:`render.snapshot`) at those times, in ``images``. yaw: the fixed tool yaw (rad) for a
-    ``[t, x]`` model (default: the yaw of ``q0``, else pi/2). gains: ``"stiffness"`` (the
-    precision's eigenvalues mapped into ``kP_range``, :func:`dynamics.stiffness_from_covariance`,
-    critically damped) or ``"lqt"`` (linear quadratic tracking of the attractor weighted by its
-    precision, :func:`lqt_impedance`, with control cost ``lqt_r``, default its rule times
-    ``lqt_r_scale``; its feed-forward term is part of
-    the law, so ``feedforward`` must stay True).
+    Parameters
+    ----------
+    scene : Scene
+        The task's scene (its simulator, tool and objects).
+    model : TPGMM
+        TP-GMM on ``[t, x1, x2, x3]`` or ``[t, x1, x2, x3, yaw]`` (tool point, yaw in rad).
+    frames : Frames
+        The situation's frames (fixed, or per step).
+    duration : float
+        s.
+    q0 : array-like (n,), optional
+        Start posture (default: IK of the first attractor point).
+    kP_range : (float, float), default (200.0, 1600.0)
+        (kP_min, kP_max) 1/s^2.
+    precision_range : (float, float), optional
+        (lambda_lo, lambda_hi) of the position precision (default: its extremes along this
+        reproduction).
+    k_rot : float, default 1600.0
+        Orientation stiffness.
+    k_null : float, default 25.0
+        Null-space posture gain.
+    feedforward : bool, default True
+        Add the attractor's velocity and acceleration (must stay True with ``gains="lqt"``).
+    follow_tol : float, default 0.05
+        Tracking error (m) beyond which the execution did not follow the attractor.
+    qd_max : float, default 20.0
+        Joint-speed limit (rad/s) that stops the execution.
+    camera : optional
+        Rendered frames (:func:`render.snapshot`) at ``snapshot_times``, in ``images``.
+    snapshot_times : sequence of float, default ()
+        s.
+    yaw : float, optional
+        The fixed tool yaw (rad) for a ``[t, x]`` model (default: the yaw of ``q0``, else pi/2).
+    gains : {"stiffness", "lqt"}, default "stiffness"
+        The precision's eigenvalues mapped into ``kP_range``
+        (:func:`dynamics.stiffness_from_covariance`, critically damped), or linear quadratic
+        tracking of the attractor weighted by its precision (:func:`lqt_impedance`).
+    lqt_r : float, optional
+        LQT control cost (default its rule times ``lqt_r_scale``).
+    lqt_r_scale : float, default 1.0
+
+    Returns
+    -------
+    Reproduction
+
+    Raises
+    ------
+    ValueError
+        Naming ``gains``, ``feedforward`` (False with LQT) or ``model`` (not 4 or 5 features).
     """
     sim = scene.sim
     if gains not in GAINS:

@@ -47,7 +47,17 @@ _ALL_BUT_LOOSE = 0x7FFFFFFF ^ _LOOSE_GROUP
 
 
 def rot_z(yaw) -> np.ndarray:
-    """Rotation about world z: yaw (...,) rad -> (..., 3, 3)."""
+    """Rotation about world z.
+
+    Parameters
+    ----------
+    yaw : array-like (...)
+        Angles (rad).
+
+    Returns
+    -------
+    ndarray (..., 3, 3)
+    """
     yaw = np.asarray(yaw, dtype=np.float64)
     c, s = np.cos(yaw), np.sin(yaw)
     R = np.zeros(yaw.shape + (3, 3))
@@ -56,27 +66,64 @@ def rot_z(yaw) -> np.ndarray:
 
 
 def yaw_of(R) -> np.ndarray:
-    """Yaw (...,) of rotations about z (..., 3, 3): atan2(R_10, R_00)."""
+    """Yaw of rotations about z: ``atan2(R_10, R_00)``.
+
+    Parameters
+    ----------
+    R : array-like (..., 3, 3)
+
+    Returns
+    -------
+    ndarray (...)
+    """
     R = np.asarray(R, dtype=np.float64)
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
 def tool_rotation(yaw) -> np.ndarray:
-    """Tool orientation perpendicular to the worktop with yaw ``psi`` (...,) -> (..., 3, 3):
-    ``Rz(psi - pi/2) diag(-1, 1, -1)`` (z down, tool y axis at world angle psi)."""
+    """Tool orientation perpendicular to the worktop with yaw ``psi``: ``Rz(psi - pi/2) diag(-1, 1, -1)``
+    (z down, tool y axis at world angle psi).
+
+    Parameters
+    ----------
+    yaw : array-like (...)
+        ``psi`` (rad).
+
+    Returns
+    -------
+    ndarray (..., 3, 3)
+    """
     return rot_z(np.asarray(yaw, dtype=np.float64) - np.pi / 2) @ _DOWN
 
 
 def tool_yaw(R) -> np.ndarray:
-    """Yaw (...,) of tool orientations (..., 3, 3): world angle of the tool's y axis."""
+    """Yaw of tool orientations: the world angle of the tool's y axis (inverse of :func:`tool_rotation`).
+
+    Parameters
+    ----------
+    R : array-like (..., 3, 3)
+
+    Returns
+    -------
+    ndarray (...)
+    """
     R = np.asarray(R, dtype=np.float64)
     return np.arctan2(R[..., 1, 1], R[..., 0, 1])
 
 
 @dataclass
 class SceneObject:
-    """A body of the scene: ``kind`` "ellipse" | "pan" | "box"; ``size`` (major, minor, height)
-    for ellipses, (x, y, height) for pans/boxes (full lengths, m); ``body`` PyBullet id."""
+    """A body of the scene.
+
+    Attributes
+    ----------
+    name : str
+    kind : {"ellipse", "pan", "recessed_pan", "box"}
+    size : (float, float, float)
+        (major, minor, height) for ellipses, (x, y, height) for pans/boxes (full lengths, m).
+    body : int
+        PyBullet id.
+    """
     name: str
     kind: str
     size: Tuple[float, float, float]
@@ -91,9 +138,28 @@ class SceneObject:
 
 @dataclass
 class Tool:
-    """The tool on the WAM's tool link: ``length`` m from the flange to the tool point along the
-    tool z axis, ``width`` m the head / pin length along the tool y axis; ``body`` PyBullet id;
-    ``mount`` (3, 3) the tool frame in the tool-link frame (a handle tilted by ``Ry(tilt)``)."""
+    """The tool on the WAM's tool link.
+
+    Attributes
+    ----------
+    kind : {"broom", "rolling_pin"}
+    length : float
+        m from the flange to the tool point along the tool z axis.
+    width : float
+        m, the head / pin length along the tool y axis.
+    body : int
+        PyBullet id.
+    mount : ndarray (3, 3)
+        The tool frame in the tool-link frame (a handle tilted by ``Ry(tilt)``).
+    held : bool
+        A dynamic body held by a fixed constraint (module docstring).
+    constraint : int
+        PyBullet id of that constraint (-1 if none).
+    com : ndarray (3,)
+        The body's COM in the tool-link frame.
+    head : (float, float)
+        Head depth (along tool x) and height (m).
+    """
     kind: str
     length: float
     width: float
@@ -143,9 +209,26 @@ def _ellipse_mesh(major: float, minor: float, height: float, n: int = 32):
 class Scene:
     """A WAM on a table with task objects and a tool (module docstring).
 
-    sim: an existing :class:`~torch_tpgmm.sim.RobotSim` (default: a new WAM, ``dt`` s, ``seed``).
-    table_z: height of the table top (m). reach: (r_min, r_max) radii (m) from the base axis
-    within which objects must lie (:meth:`check_reachable`).
+    Parameters
+    ----------
+    sim : RobotSim, optional
+        An existing :class:`~torch_tpgmm.sim.RobotSim` (default: a new WAM with ``dt`` and ``seed``).
+    dt : float, default 1e-3
+        Simulation step (s) of a new simulator.
+    seed : int, default 0
+        Randomness of a new simulator (passed on as its ``seed``).
+    table_z : float, default 0.0
+        Height of the table top (m).
+    reach : (float, float), default (0.35, 0.85)
+        (r_min, r_max) radii (m) from the base axis within which objects must lie
+        (:meth:`check_reachable`).
+    solver_iterations : int, optional
+        PyBullet's ``numSolverIterations`` (>= 1); default PyBullet's.
+
+    Raises
+    ------
+    ValueError
+        Naming ``solver_iterations`` when below 1.
     """
 
     def __init__(self, sim: RobotSim | None = None, dt: float = 1e-3, seed: int = 0, table_z: float = 0.0,
@@ -214,7 +297,22 @@ class Scene:
         self.p.resetBasePositionAndOrientation(body, [float(x), float(y), float(z)], _quat_z(yaw), physicsClientId=self.cid)
 
     def check_reachable(self, name: str, x: float, y: float, radius: float = 0.0) -> None:
-        """ValueError naming ``name`` if its footprint leaves the reachable annulus ``reach``."""
+        """ValueError naming ``name`` if its footprint leaves the reachable annulus ``reach``.
+
+        Parameters
+        ----------
+        name : str
+            The object, for the message.
+        x, y : float
+            Its centre in the table plane (m).
+        radius : float, default 0.0
+            Radius of its footprint (m).
+
+        Raises
+        ------
+        ValueError
+            Naming ``name`` when the footprint leaves the annulus.
+        """
         r = float(np.hypot(x, y))
         if not np.isfinite(r) or r - radius < self.reach[0] or r + radius > self.reach[1]:
             raise ValueError(f"{name}: at ({x:.3f}, {y:.3f}) m (radius {radius:.3f} m) is outside the reachable "
@@ -224,7 +322,32 @@ class Scene:
     def add_ellipse(self, name: str, x: float, y: float, yaw: float, major: float, minor: float,
                     height: float = 0.001, color=(0.45, 0.4, 0.35, 1.0), collision: bool = False) -> SceneObject:
         """A flat elliptic cylinder lying on the table (dust area: ``collision=False``, a decal;
-        dough: ``collision=True``). yaw = angle of the major axis; full axis lengths (m)."""
+        dough: ``collision=True``). yaw = angle of the major axis; full axis lengths (m).
+
+        Parameters
+        ----------
+        name : str
+            A new object name.
+        x, y, yaw : float
+            Centre (m) and major-axis angle (rad).
+        major, minor : float
+            Full axis lengths (m), ``major >= minor > 0``.
+        height : float, default 0.001
+            Thickness (m), > 0.
+        color : (float, float, float, float), default (0.45, 0.4, 0.35, 1.0)
+            RGBA.
+        collision : bool, default False
+            Give it a collision mesh.
+
+        Returns
+        -------
+        SceneObject
+
+        Raises
+        ------
+        ValueError
+            Naming ``name`` (exists, bad sizes, unreachable).
+        """
         self._check_name(name)
         if not (major >= minor > 0 and height > 0):
             raise ValueError(f"{name}: expected major >= minor > 0 and height > 0, got {major}, {minor}, {height}")
@@ -242,7 +365,28 @@ class Scene:
     def add_pan(self, name: str, x: float, y: float, yaw: float, size=(0.14, 0.22), wall: float = 0.012,
                 color=(0.3, 0.3, 0.35, 1.0)) -> SceneObject:
         """A dust pan: a plate with walls on three sides (open towards local -y), footprint
-        ``size`` = (x, y) full lengths (m), walls ``wall`` m high. Frame origin: plate centre."""
+        ``size`` = (x, y) full lengths (m), walls ``wall`` m high. Frame origin: plate centre.
+
+        Parameters
+        ----------
+        name : str
+        x, y, yaw : float
+            Plate centre (m) and yaw of its local x axis (rad).
+        size : (float, float), default (0.14, 0.22)
+            Footprint (x, y) full lengths (m).
+        wall : float, default 0.012
+            Wall height (m).
+        color : (float, float, float, float), default (0.3, 0.3, 0.35, 1.0)
+
+        Returns
+        -------
+        SceneObject
+
+        Raises
+        ------
+        ValueError
+            Naming ``name`` (exists, unreachable).
+        """
         self._check_name(name)
         sx, sy = map(float, size)
         self.check_reachable(name, x, y, 0.5 * float(np.hypot(sx, sy)))
@@ -270,7 +414,32 @@ class Scene:
         is the table's edge at ``v = -inner_y / 2`` (flush, no lip of its own: a separate lip box would
         leave a joint that catches a broom head pressed into the table top). Frame origin: the centre of
         the inner footprint at table height. Only one recessed pan at a time (ValueError otherwise).
-        ``SceneObject.size`` = (inner x, inner y, rim)."""
+        ``SceneObject.size`` = (inner x, inner y, rim).
+
+        Parameters
+        ----------
+        name : str
+        x, y, yaw : float
+            Centre of the inner footprint at table height (m) and its yaw (rad).
+        inner : (float, float), default (0.25, 0.28)
+            Inner footprint (x, y) full lengths (m).
+        depth : float, default 0.025
+            Floor depth below the table top (m).
+        rim : float, default 0.015
+            Wall height above the table (m), >= 0.
+        wall : float, default 0.004
+            Wall and floor thickness (m).
+        color : (float, float, float, float), default (0.3, 0.3, 0.35, 1.0)
+
+        Returns
+        -------
+        SceneObject
+
+        Raises
+        ------
+        ValueError
+            Naming ``name`` (exists, a second recessed pan, bad sizes, unreachable footprint).
+        """
         self._check_name(name)
         if any(o.kind == "recessed_pan" for o in self.objects.values()):
             raise ValueError(f"{name}: the table already has a recessed pan")
@@ -307,7 +476,17 @@ class Scene:
                              f"{self.reach[0]:.2f}..{self.reach[1]:.2f} m")
 
     def remove(self, name: str) -> None:
-        """Remove an object (and the loose bodies put on it); a recessed pan's hole in the table closes."""
+        """Remove an object (and the loose bodies put on it); a recessed pan's hole in the table closes.
+
+        Parameters
+        ----------
+        name : str
+
+        Raises
+        ------
+        ValueError
+            Naming ``name`` when there is no such object.
+        """
         if name not in self.objects:
             raise ValueError(f"name: no object {name!r}; objects: {sorted(self.objects)}")
         if self.objects[name].kind == "recessed_pan":
@@ -323,14 +502,40 @@ class Scene:
             self.remove(name)
 
     def object_pose(self, name: str) -> Tuple[np.ndarray, np.ndarray]:
-        """(R (3, 3), p (3,)) of an object as PyBullet holds it: x_world = R x_local + p."""
+        """(R (3, 3), p (3,)) of an object as PyBullet holds it: x_world = R x_local + p.
+
+        Parameters
+        ----------
+        name : str
+
+        Returns
+        -------
+        R : ndarray (3, 3)
+        p : ndarray (3,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``name`` when there is no such object.
+        """
         if name not in self.objects:
             raise ValueError(f"name: no object {name!r}; objects: {sorted(self.objects)}")
         pos, orn = self.p.getBasePositionAndOrientation(self.objects[name].body, physicsClientId=self.cid)
         return np.array(self.p.getMatrixFromQuaternion(orn)).reshape(3, 3), np.array(pos)
 
     def check_overlap(self, margin: float = 0.01) -> None:
-        """ValueError naming two objects whose bounding circles (plus ``margin`` m) overlap."""
+        """ValueError naming two objects whose bounding circles (plus ``margin`` m) overlap.
+
+        Parameters
+        ----------
+        margin : float, default 0.01
+            Extra clearance (m).
+
+        Raises
+        ------
+        ValueError
+            Naming the two objects.
+        """
         names = list(self.objects)
         for i, a in enumerate(names):
             pa = self.object_pose(a)[1]
@@ -357,7 +562,39 @@ class Scene:
         not colliding with each other the tool is the only thing that can move a resting grain on the
         static table, so this changes nothing but the solver's resting jitter (30 grains cost ~100 us
         per step awake, ~5 us asleep). ``maximal``: the bodies are PyBullet rigid bodies (maximal
-        coordinates) instead of one-link multibodies (same physics, cheaper to step)."""
+        coordinates) instead of one-link multibodies (same physics, cheaper to step).
+
+        Parameters
+        ----------
+        name : str
+            An ellipse of the scene.
+        n : int
+            Number of bodies (>= 1).
+        rng : numpy.random.Generator
+            Draws their positions (and yaws).
+        size : float, default 0.01
+        mass : float, default 0.002
+        color : (float, float, float, float), default (0.2, 0.2, 0.2, 1.0)
+        shape : {"sphere", "box", "flat"}, default "sphere"
+        collide_each_other : bool, default False
+        sleep : bool, default True
+        thickness : float, default 0.003
+            Of a "flat" grain (m).
+        friction : float, default 0.4
+        maximal : bool, default False
+        fill : float, default 0.85
+            In (0, 1]: the scale of the ellipse the centres are drawn in.
+
+        Returns
+        -------
+        list of int
+            The PyBullet ids.
+
+        Raises
+        ------
+        ValueError
+            Naming ``shape``, ``n`` (also when they do not fit apart) or ``fill``.
+        """
         if shape not in ("sphere", "box", "flat"):
             raise ValueError(f"shape: expected 'sphere', 'box' or 'flat', got {shape!r}")
         if int(n) < 1:
@@ -417,7 +654,19 @@ class Scene:
         broom head can touch (its half diagonal 0.081 m + the grain's radius horizontally; its lowest
         point is the tool point, a grain's top 5 mm above its centre) plus 3 cm horizontally and 1 cm
         vertically, i.e. 10 steps of tool motion at up to 3 m/s (1 m/s downwards). Default
-        ``wake_radius``: 0.12 m, or for a longer tool half its diagonal (width x head depth) + 3.5 cm."""
+        ``wake_radius``: 0.12 m, or for a longer tool half its diagonal (width x head depth) + 3.5 cm.
+
+        Parameters
+        ----------
+        wake_radius : float, optional
+            Horizontal wake distance (m); default above.
+        wake_height : float, default 0.015
+            Vertical wake distance (m).
+        rest_speed : float, default 2e-3
+            m/s below which an awake body is at rest.
+        rest_spin : float, default 0.5
+            rad/s below which an awake body is at rest.
+        """
         if not self._asleep:
             return
         if wake_radius is None:
@@ -455,12 +704,28 @@ class Scene:
         self._asleep[body] = tuple(pos)
 
     def loose_positions(self) -> Dict[str, np.ndarray]:
-        """World positions (n, 3) of the loose bodies, per object they were put on."""
+        """World positions (n, 3) of the loose bodies, per object they were put on.
+
+        Returns
+        -------
+        dict of str to ndarray (n, 3)
+        """
         return {k: np.array([self.p.getBasePositionAndOrientation(i, physicsClientId=self.cid)[0] for i in v]).reshape(-1, 3)
                 for k, v in self.loose.items()}
 
     def inside(self, name: str, points) -> np.ndarray:
-        """Which table-plane points (n, >=2) lie inside the footprint of object ``name`` (n,) bool."""
+        """Which table-plane points (n, >=2) lie inside the footprint of object ``name`` (n,) bool.
+
+        Parameters
+        ----------
+        name : str
+        points : array-like (n, >=2)
+            Table-plane points (x, y first).
+
+        Returns
+        -------
+        ndarray (n,) of bool
+        """
         obj = self.objects[name]
         R, c = self.object_pose(name)
         loc = (np.asarray(points, dtype=np.float64)[:, :2] - c[:2]) @ R[:2, :2]
@@ -488,7 +753,40 @@ class Scene:
         ``held=True`` (broom only): a dynamic body of ``head_mass`` kg (COM at the head's centre)
         held to the tool link by a fixed constraint of at most ``max_force`` N (module docstring),
         lateral friction ``friction``, soft contacts ``contact_stiffness`` N/m / ``contact_damping``
-        N s/m per contact point if given (the bristles' compliance)."""
+        N s/m per contact point if given (the bristles' compliance).
+
+        Parameters
+        ----------
+        kind : {"broom", "rolling_pin"}, default "broom"
+        length : float, default 0.15
+            Flange to tool point (m).
+        width : float, default 0.16
+            Head / pin length (m).
+        tool_mass : float, default 0.3
+            Added to the tool link (kg).
+        tilt : float, default 0.7
+            Handle tilt (rad).
+        held : bool, default False
+        head : (float, float), default (0.03, 0.024)
+            Broom head depth and height (m).
+        head_mass : float, default 0.05
+        tilt_axis : {"x", "y"}, default "y"
+        contact_stiffness, contact_damping : float, optional
+            Both or neither.
+        friction : float, default 0.5
+        max_force : float, default 500.0
+            Of the holding constraint (N).
+
+        Returns
+        -------
+        Tool
+
+        Raises
+        ------
+        ValueError
+            Naming ``kind``, ``tool`` (one is held already), ``held``, ``head_mass``/``max_force``,
+            ``tilt_axis`` or ``contact_stiffness``/``contact_damping``.
+        """
         if kind not in ("broom", "rolling_pin"):
             raise ValueError(f"kind: expected 'broom' or 'rolling_pin', got {kind!r}")
         if self.tool is not None:
@@ -595,12 +893,31 @@ class Scene:
 
     def reset(self, q, qd=None) -> None:
         """Teleport the robot to joint angles ``q (n,)`` (:meth:`RobotSim.reset`, at rest unless ``qd``)
-        and put the tool onto its link (:meth:`place_tool`)."""
+        and put the tool onto its link (:meth:`place_tool`).
+
+        Parameters
+        ----------
+        q : array-like (n,)
+            Joint angles.
+        qd : array-like (n,), optional
+            Joint velocities (default at rest).
+        """
         self.sim.reset(q, qd)
         self.place_tool()
 
     def tool_point(self, pose) -> Tuple[np.ndarray, np.ndarray]:
-        """Tool-link poses (..., 4, 4) -> tool-point positions (..., 3) and yaws (...,)."""
+        """Tool-link poses (..., 4, 4) -> tool-point positions (..., 3) and yaws (...,).
+
+        Parameters
+        ----------
+        pose : array-like (..., 4, 4)
+            Tool-link poses.
+
+        Returns
+        -------
+        positions : ndarray (..., 3)
+        yaws : ndarray (...)
+        """
         pose = np.asarray(pose, dtype=np.float64)
         off, mount = (np.zeros(3), np.eye(3)) if self.tool is None else (self.tool.offset, self.tool.mount)
         Rt = pose[..., :3, :3] @ mount
@@ -608,15 +925,37 @@ class Scene:
 
     def flange_target(self, x, yaw) -> Tuple[np.ndarray, np.ndarray]:
         """Tool-point targets x (..., 3), yaw (...,) (tool perpendicular to the worktop) -> tool-link
-        positions (..., 3), rotations (..., 3, 3)."""
+        positions (..., 3), rotations (..., 3, 3).
+
+        Parameters
+        ----------
+        x : array-like (..., 3)
+            Tool-point positions.
+        yaw : array-like (...)
+            Tool yaws (rad).
+
+        Returns
+        -------
+        positions : ndarray (..., 3)
+            Tool-link positions.
+        rotations : ndarray (..., 3, 3)
+            Tool-link rotations.
+        """
         R = tool_rotation(yaw)
         off, mount = (np.zeros(3), np.eye(3)) if self.tool is None else (self.tool.offset, self.tool.mount)
         return np.asarray(x, dtype=np.float64) - R @ off, R @ mount.T
 
     def step(self, tau) -> None:
-        """Sync a kinematic tool, then one physics step of the robot with torques ``tau``."""
+        """Sync a kinematic tool, then one physics step of the robot with torques ``tau``.
+
+        Parameters
+        ----------
+        tau : array-like (n,)
+            Joint torques (N m).
+        """
         self.sync_tool()
         self.sim.step(tau)
 
     def close(self) -> None:
+        """Close the simulator's PyBullet client."""
         self.sim.close()
