@@ -173,11 +173,17 @@ def sample_situations(region: str, n: int, random_state=0, demo_doughs=None, max
     demo_doughs : array (M, 5), optional
         The demonstrations' situations (``"interp"``, ``"extrap"``).
     max_tries : int, default 20000
-        Draws per situation before giving up.
+        Candidate draws in all (interp / extrap) before giving up.
 
     Returns
     -------
     ndarray (n, 5)
+
+    Raises
+    ------
+    ValueError
+        Naming ``region``, ``n``, ``demo_doughs`` (missing, fewer than 3) or ``random_state``; naming
+        ``region`` when ``max_tries`` draws gave fewer than ``n`` valid situations.
     """
     if region not in ("demo", "interp", "extrap"):
         raise ValueError(f"region: expected 'demo', 'interp' or 'extrap', got {region!r}")
