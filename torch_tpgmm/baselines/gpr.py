@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from ..core.persistence import PersistentModel
+from ..core.validation import as_tensor, check_finite
 from ..exceptions import NotFittedError
 
 __all__ = ["GaussianProcess", "se_kernel"]
@@ -39,13 +40,6 @@ def se_kernel(Q1: Tensor, Q2: Tensor, lengthscale: Tensor, signal_std: Tensor) -
     """
     diff = (Q1.unsqueeze(-2) - Q2.unsqueeze(-3)) / lengthscale
     return signal_std ** 2 * torch.exp(-0.5 * (diff * diff).sum(-1))
-
-
-def _check_finite(x: Tensor, name: str) -> None:
-    if not torch.is_tensor(x):
-        raise ValueError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name}: contains NaN or Inf")
 
 
 class GaussianProcess(PersistentModel, nn.Module):
@@ -164,7 +158,7 @@ class GaussianProcess(PersistentModel, nn.Module):
 
     # ------------------------------------------------------------------ checks
     def _check_Q(self, Q: Tensor, name: str) -> Tensor:
-        _check_finite(Q, name)
+        Q = check_finite(as_tensor(Q, name), name)
         if Q.dim() == 1 and self.n_inputs == 1:
             Q = Q.unsqueeze(-1)
         if Q.dim() < 2 or Q.shape[-1] != self.n_inputs:
@@ -175,7 +169,7 @@ class GaussianProcess(PersistentModel, nn.Module):
         Q = self._check_Q(Q, "Q")
         if Q.dim() != 2:
             raise ValueError(f"Q: expected shape (M, {self.n_inputs}), got {tuple(Q.shape)}")
-        _check_finite(Y, "Y")
+        Y = check_finite(as_tensor(Y, "Y"), "Y")
         squeeze = Y.dim() == 1
         if squeeze:
             Y = Y.unsqueeze(-1)
