@@ -174,17 +174,16 @@ def integrate(force: Tensor, y0: Tensor, goal: Tensor, tau, dt, alpha_z: float, 
     cv = torch.fft.irfft(ff * Kf[..., 1:, :], n=nfft)[..., :T]
     e = p00 * e0 + p01 * v0 + ce  # (..., D, T)
     v = p10 * e0 + p11 * v0 + cv
-    tau_ = tau[..., None, None]
-    y = e + goal.unsqueeze(-1)
-    yd = v / tau_
-    ydd = (alpha_z * (-beta_z * e - v) + fT) / tau_**2
+    y, yd, ydd = _outputs(e, v, fT, goal.unsqueeze(-1), tau, alpha_z, beta_z)
     return y.transpose(-1, -2), yd.transpose(-1, -2), ydd.transpose(-1, -2)
 
 
-def _outputs(s, force, goal, tau, alpha_z, beta_z):
-    e, v = s[..., 0], s[..., 1]
+def _outputs(e, v, force, goal, tau, alpha_z, beta_z):
+    """Position, velocity and acceleration from the state ``e = y - g``, ``v = tau y'`` and the forcing:
+    ``y = e + g``, ``y' = v / tau``, ``y'' = (alpha_z (-beta_z e - v) + f) / tau^2`` (5.1). ``e``, ``v``,
+    ``force`` share one layout, (..., T, D) or (..., D, T); ``goal`` broadcasts against it; tau (...)."""
     tau_ = tau[..., None, None]
-    y = e + goal.unsqueeze(-2)
+    y = e + goal
     yd = v / tau_
     ydd = (alpha_z * (-beta_z * e - v) + force) / tau_**2
     return y, yd, ydd
@@ -225,4 +224,4 @@ def integrate_recurrence(force: Tensor, y0: Tensor, goal: Tensor, tau, dt, alpha
         w = force[..., k, :, None] * G0[..., None, :] + force[..., k + 1, :, None] * G1[..., None, :]
         states.append(torch.einsum("...ab,...db->...da", Phi, states[-1]) + w)
     s = torch.stack(states, -3)
-    return _outputs(s, force, goal, tau, alpha_z, beta_z)
+    return _outputs(s[..., 0], s[..., 1], force, goal.unsqueeze(-2), tau, alpha_z, beta_z)
