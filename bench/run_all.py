@@ -15,7 +15,9 @@ Rows: GMM EM per iteration against scikit-learn ``GaussianMixture`` (the same st
 1000 queries without autograd against the ``gmr`` package's ``predict``; TP-GMM EM per iteration
 against ``bench/numpy_tpgmm.py``; and, when their scripts are present, the data-parallel EM
 (``bench/bench_distributed.py --json``: 2 gloo processes against 1) and the streaming EM
-(``bench/bench_streaming.py --json``: peak memory and time per pass), run as subprocesses.
+(``bench/bench_streaming.py --json``: peak memory and time per pass), run as subprocesses, and a
+batch of TP-GMMs fitted and reproduced in one call against a loop over the skills
+(``bench/bench_batch.py --json``, ours against ours).
 
 Every time is the median of ``--repeats`` runs after a warm-up, one BLAS / OpenMP thread. On a
 shared machine the ratios are the numbers to read; the absolute times move with the load (the
@@ -296,6 +298,19 @@ def run(quick: bool, repeats: int, out: Path) -> dict:
                                  f"{stream['features']}, K = {stream['components']})",
                          "ours": f"{np.median(em):.2f} s per pass, peak RSS {stream['peak_rss_mb']:.0f} MB",
                          "raw": stream})
+    many = _script_rows("bench_batch.py", ["--tiny"] if quick else [], 1800)
+    if many is not None:
+        if "error" in many:
+            rows.append({"name": "many skills at once (TPGMM batch_shape=(B,))", "ours": many["error"]})
+        else:
+            m_ = many["median_s"]
+            what = (f"{many['skills']} skills ({many['demos']} demos x {many['steps']} steps, P = 2, K = 4)")
+            rows.append({"name": f"TP-GMM fit of {what}, {many['iterations']} iterations, one batched call",
+                         "ours": f"{m_['fit_batch']:.3f} s", "peer_name": f"loop of {many['skills']} fits (ours)",
+                         "peer": f"{m_['fit_loop']:.3f} s", "ratio": m_["fit_batch"] / m_["fit_loop"], "raw": many})
+            rows.append({"name": f"TP-GMR + spring-damper rollout of {many['steps']} steps for {what}, one call",
+                         "ours": _ms(m_["roll_batch"]), "peer_name": f"loop of {many['skills']} rollouts (ours)",
+                         "peer": _ms(m_["roll_loop"]), "ratio": m_["roll_batch"] / m_["roll_loop"]})
     scal = scaling(quick, repeats)
     for key, s in scal.items():
         rows.append({"name": f"scaling in {key}: {s['what']}", "ours": f"slope {s['slope_ours']:.2f}",

@@ -617,3 +617,17 @@ def heading_task(n_demos: int, n_steps: int = 100, seed: int = 0, noise: float =
     N = n_demos * n_steps
     frames = Frames(fr.A.reshape(N, 3, 4, 4), fr.b.reshape(N, 3, 4))
     return X.reshape(N, 4), frames, [n_steps] * n_demos, sit
+
+
+# ====================================================================== batches of skills
+def skill_batch(B: int, *, M: int = 4, T: int = 50, per_point: bool = False, dtype=torch.float64, seed: int = 0):
+    """B independent skills of :func:`two_frame_demos` (seeds ``seed .. seed + B - 1``): X (B, M T, 3),
+    frames per demonstration (B, M, 2) (``per_point``: per datapoint (B, M T, 2)), lengths."""
+    Xs, A, b, m = [], [], [], []
+    for s in range(seed, seed + B):
+        X, fr, L, _ = two_frame_demos(dtype=dtype, M=M, T=T, seed=s)
+        if not per_point:
+            idx = torch.tensor([sum(L[:k]) for k in range(len(L))])
+            fr = tg.Frames(fr.A[idx], fr.b[idx], fr.mask[idx])
+        Xs.append(X), A.append(fr.A), b.append(fr.b), m.append(fr.mask)
+    return torch.stack(Xs), tg.Frames(torch.stack(A), torch.stack(b), torch.stack(m)), L

@@ -282,14 +282,17 @@ def product_features(A_inv: Tensor, b_local: Tensor, mask: Tensor) -> Tensor:
 def product_weights(means: Tensor, scale_tril: Tensor) -> Tensor:
     """Component-only factor of the augmented product precision (see :func:`product_features`).
 
-    means (P, K, Dj), scale_tril (P, K, Dj, Dj) -> W (P (Dj^2 + Dj + 1), K).
+    means (*b, P, K, Dj), scale_tril (*b, P, K, Dj, Dj) -> W (*b, P (Dj^2 + Dj + 1), K) (``*b``:
+    independent models, e.g. a batch of skills).
     """
-    P, K, Dj = means.shape
-    Q = torch.cholesky_inverse(scale_tril)  # (P, K, Dj, Dj): Z^Sigma^{-1}
-    g = (Q @ means.unsqueeze(-1)).squeeze(-1)  # (P, K, Dj)
-    s = (means * g).sum(-1)  # (P, K)
+    *b, P, K, Dj = means.shape
+    Q = torch.cholesky_inverse(scale_tril)  # (*b, P, K, Dj, Dj): Z^Sigma^{-1}
+    g = (Q @ means.unsqueeze(-1)).squeeze(-1)  # (*b, P, K, Dj)
+    s = (means * g).sum(-1)  # (*b, P, K)
+    n = len(b)
     return torch.cat(
-        [Q.permute(0, 2, 3, 1).reshape(P * Dj * Dj, K), g.permute(0, 2, 1).reshape(P * Dj, K), s], 0
+        [Q.permute(*range(n), n, n + 2, n + 3, n + 1).reshape(*b, P * Dj * Dj, K),
+         g.permute(*range(n), n, n + 2, n + 1).reshape(*b, P * Dj, K), s], -2
     )
 
 

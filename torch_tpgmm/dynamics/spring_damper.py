@@ -475,7 +475,9 @@ class SpringDamperSystem(PersistentModel, nn.Module):
         inputs : Tensor (..., T, Di)
             Driving inputs.
         frames : Frames
-            Batch ``(..., T)`` or ``()``.
+            Batch ``(..., T)`` or ``()``. A TP-GMM with ``batch_shape=(B,)`` (a batch of skills)
+            takes inputs (T, Di) or (B, T, Di) and frames (), (T,), (B,) or (B, T), and returns
+            ``(B, T, d)`` / ``(B, T, d, d)``: one batched TP-GMR for every skill and step.
 
         Returns
         -------
@@ -493,7 +495,8 @@ class SpringDamperSystem(PersistentModel, nn.Module):
         if not isinstance(frames, Frames):
             raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
         fb = frames.batch_shape
-        if fb:  # x_in must carry every leading dim of the frames
+        if fb and not self.model.batch_shape:  # x_in must carry every leading dim of the frames
+            # (a batch of skills broadcasts its queries itself: mixtures.tpgmm_batch.regress)
             try:
                 B = torch.broadcast_shapes(fb, inputs.shape[:-1])
             except RuntimeError:

@@ -134,6 +134,7 @@ class PatternTPGMM(TPGMM):
     """
 
     _free_shape_keys = ("patterns", "pattern_log_weights", "pattern_counts")
+    _structural_params = ("n_components", "n_frames", "n_features", "local_features")  # one model: no batch_shape
     _warm_start = False
     _em_desc = "pattern TP-GMM EM"
 

@@ -60,9 +60,9 @@ from ..core import gaussian as G
 from ..core.linalg import (augmented_product_cholesky, augmented_product_precision, cholesky_unit_corner, chunked,
                            logdet_and_residual, product_features, product_weights, shifted_product_features,
                            thesis_log_prob_soa)
-from ..core.validation import (check_choice, check_data, check_float, check_lengths, check_parameters,
+from ..core.validation import (check_batch_shape, check_choice, check_data, check_float, check_lengths, check_parameters,
                                check_positive_int, check_tensor)
-from . import frame_inference, initialisation as initialisers, missing_frames, tpgmr
+from . import frame_inference, initialisation as initialisers, missing_frames, tpgmr, tpgmm_batch
 from .base import BaseMixture, scores
 from .em import MAX_ITER, N_ITER_NO_CHANGE, run_refinement
 from .frames import Frames
@@ -193,6 +193,11 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             as :class:`torch_tpgmm.GMM` (``reg_covar`` is added to every local covariance after
             each M-step; ``n_iter_no_change`` matters for the thesis E-step, whose likelihood can
             fall for a while and rise again).
+        batch_shape: ``()`` (one model, default) or ``(B,)``: B independent TP-GMMs (skills) of the
+            same K, P, D fitted in one call (:mod:`torch_tpgmm.mixtures.tpgmm_batch`): ``fit`` then
+            takes X (B, N, D) and frames with leading dims (B,), (B, M) or (B, N); the parameters
+            get a leading dim B; each skill stops on its own, so skill b equals the fit of its data
+            alone; ``regress``, ``product_parameters``, ``log_prob`` / ``score`` run over the skills.
         dtype, device: of the parameters; ``fit`` moves the module to the data's.
 
     Validated here; ``get_params`` / ``set_params`` (changing ``n_components``, ``n_frames``,
@@ -202,7 +207,8 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     ``TPGMM.load(path)`` keep the hyperparameters with the weights.
     """
 
-    _structural_params = ("n_components", "n_frames", "n_features", "local_features")
+    _structural_params = ("n_components", "n_frames", "n_features", "local_features", "batch_shape")
+    batch_shape = torch.Size()  # subclasses without the argument hold one model
     _em_desc = "TP-GMM EM"
     _fitted_attrs = BaseMixture._fitted_attrs + ("reference_A", "reference_b", "reference_b_std", "reference_count")
 
@@ -222,6 +228,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         keep: str = "best",
         random_state: int | torch.Generator | None = None,
         progress: bool = False,
+        batch_shape: Sequence[int] = (),
         dtype: torch.dtype | None = None,
         device=None,
     ):
@@ -238,14 +245,19 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         if params["local_features"] > params["n_features"]:
             raise ValueError("local_features: must be <= n_features (frames are D x Dj with Dj <= D)")
         params["e_step"] = check_choice(params["e_step"], "e_step", E_STEPS)
+        if "batch_shape" not in params:  # a subclass without a batch of skills (PatternTPGMM)
+            return params
+        params["batch_shape"] = check_batch_shape(params["batch_shape"])
+        if len(params["batch_shape"]) > 1:
+            raise ValueError(f"batch_shape: a TP-GMM takes () or (B,), got {tuple(params['batch_shape'])}")
         return params
 
     def _build(self, dtype, device) -> None:
-        K, P, Dj = self.n_components, self.n_frames, self.local_features
+        K, P, Dj, b = self.n_components, self.n_frames, self.local_features, self.batch_shape
         kw = dict(dtype=dtype, device=device)
-        self.logits = nn.Parameter(torch.zeros(K, **kw))
-        self.means = nn.Parameter(torch.zeros(P, K, Dj, **kw))
-        self.raw_scale_tril = nn.Parameter(torch.zeros(P, K, Dj, Dj, **kw))
+        self.logits = nn.Parameter(torch.zeros(*b, K, **kw))
+        self.means = nn.Parameter(torch.zeros(*b, P, K, Dj, **kw))
+        self.raw_scale_tril = nn.Parameter(torch.zeros(*b, P, K, Dj, Dj, **kw))
         # the demonstrations' mean frames (set by fit; in the state_dict's extra state), for the "mean" /
         # "broad" missing-frame strategies (mixtures.missing_frames)
         self.reference_A = self.reference_b = self.reference_b_std = self.reference_count = None
@@ -316,6 +328,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
                      **options):
         """Frames ``which`` estimated from the observed rows ``X`` by maximising the exact product
         likelihood: :func:`torch_tpgmm.mixtures.frame_inference.infer_frames` (options and returns there)."""
+        self._single("infer_frames")
         return frame_inference.infer_frames(self, X, frames, which=which, lengths=lengths, **options)
 
     # ------------------------------------------------------------------ the product (3.1)-(3.3)
@@ -340,6 +353,8 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         """
         self._check_fitted("product")
         frames = self._check_frames(frames)
+        if self.batch_shape:
+            return tpgmm_batch.product_parameters(self, frames)
         T = frames.batch_shape
         fr = frames.expand(1) if not T else frames
         flat = Frames(fr.A.reshape(-1, *fr.A.shape[-3:]), fr.b.reshape(-1, *fr.b.shape[-2:]),
@@ -428,6 +443,13 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     def log_prob(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Exact log-density of each datapoint under its product model: X (N, D) -> (N,). Differentiable."""
+        if self.batch_shape:
+            self._check_fitted("log_prob")
+            X = check_data(X, self.n_features, self.batch_shape, name="X", dtype=self.dtype, device=self.means.device)
+            lengths = None if lengths is None else check_lengths(lengths, X.shape[-2])
+            bo = tpgmm_batch.prepare(self, X, self._check_frames(frames), lengths=lengths)
+            lp = tpgmm_batch.component_log_prob(self, bo, "thesis", (self.log_weights, self.means, self.scale_tril))
+            return G.logsumexp(lp, -2)
         obs = self._prepare(X, frames, lengths)
         return G.logsumexp(self._component_log_prob(obs, "thesis"), -1)
 
@@ -436,8 +458,8 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return self.log_prob(X, frames, lengths=lengths)
 
     def score(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> float:
-        """Exact mean log-likelihood of the product model (a float)."""
-        return scores(self.log_prob(X, frames, lengths=lengths).mean())
+        """Exact mean log-likelihood of the product model: a float, or a detached (B,) tensor for a batch of skills."""
+        return scores(self.log_prob(X, frames, lengths=lengths).mean(-1))
 
     @property
     def n_parameters(self) -> int:
@@ -450,15 +472,16 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         """Bayesian information criterion of the product model, ``-2 N score + n_parameters log N``
         (scikit-learn's definition; lower is better): a float."""
         score = self.score(X, frames, lengths=lengths)  # validates X
-        return -2 * X.shape[0] * score + self.n_parameters * math.log(X.shape[0])
+        return -2 * X.shape[-2] * score + self.n_parameters * math.log(X.shape[-2])
 
     def aic(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> float:
         """Akaike information criterion ``-2 N score + 2 n_parameters`` (scikit-learn's definition): a float."""
         score = self.score(X, frames, lengths=lengths)
-        return -2 * X.shape[0] * score + 2 * self.n_parameters
+        return -2 * X.shape[-2] * score + 2 * self.n_parameters
 
     def predict_proba(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """Responsibilities ``gamma_{n,i}`` of the model's E-step (3.4)/(4.4) (or the tensor one): (N, K)."""
+        self._single("predict_proba")
         obs = self._prepare(X, frames, lengths)
         return G.softmax(self._component_log_prob(obs, self.e_step), -1)
 
@@ -530,6 +553,8 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         frames are this rank's shard (whole demonstrations; rank order is data order) and EM
         all-reduces the per-frame statistics (:mod:`torch_tpgmm.mixtures.statistics`).
         """
+        if self.batch_shape:
+            return self._fit_batch(X, frames, lengths, distributed)
         if distributed is not False:
             from .streaming import fit_chunks
             chunk = (X, frames) if lengths is None else (X, frames, lengths)
@@ -540,6 +565,23 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             lengths = check_lengths(lengths, X.shape[0])
         obs = self._em_observations(X, frames, lengths)
         return self._fit_em((obs, lengths, frames), X)
+
+    def _fit_batch(self, X, frames, lengths, distributed) -> "TPGMM":
+        """``fit`` of a batch of skills (:mod:`torch_tpgmm.mixtures.tpgmm_batch`): X (B, N, D)."""
+        if distributed is not False:
+            raise ValueError("distributed: distributed and streaming fits take one model (batch_shape=())")
+        X = check_data(X, self.n_features, self.batch_shape, name="X", min_points=self.n_components)
+        frames = self._check_frames(frames, dtype=X.dtype)
+        if lengths is not None:
+            lengths = check_lengths(lengths, X.shape[-2])
+        obs = tpgmm_batch.prepare(self, X, frames, lengths=lengths)
+        return self._fit_em((obs, lengths, frames), X, steps=tpgmm_batch.BatchedSteps(self))
+
+    def _single(self, what: str) -> None:
+        """Refuse ``what`` on a batch of skills (the methods that take one model)."""
+        if self.batch_shape:
+            raise ValueError(f"batch_shape: {what} takes one TP-GMM (batch_shape=()), this model has "
+                             f"batch_shape={tuple(self.batch_shape)}")
 
     def _em_prepare(self, data):
         obs, lengths, frames = data  # obs: _em_observations (centred local data and moments)
@@ -632,6 +674,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         (e.g. EM's result with the thesis's E-step). Sets ``refine_history_``; a progress bar
         with ``progress=True``.
         """
+        self._single("refine")
         steps = check_positive_int(steps, "steps", allow_zero=True)
         X, frames = _constants(X, frames)
         with torch.no_grad():
@@ -677,6 +720,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         """
         check_choice(missing, "missing", missing_frames.STRATEGIES)
         if missing != "observed":
+            self._single(f"regress(missing={missing!r})")
             frames = missing_frames.impute_frames(self, frames, missing, x_in=x_in, input_dims=input_dims,
                                                   output_dims=output_dims)
         if G.records_autograd(self.logits, self.means, self.raw_scale_tril, x_in,
@@ -691,6 +735,8 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     def _regress(self, x_in, frames, input_dims, output_dims, covariance, return_weights):
         """The checks of :meth:`regress`, then :func:`torch_tpgmm.mixtures.tpgmr.regress`."""
         x_in, frames, i, o = self._regress_arguments(x_in, frames, input_dims, output_dims, covariance)
+        if self.batch_shape:  # a batch of skills: mixtures.tpgmm_batch (checks its query shapes)
+            return tpgmm_batch.regress(self, x_in, frames, o, i, covariance, return_weights)
         return tpgmr.regress(self, x_in, frames, o, i, covariance, return_weights, self._tpgmr_cache)
 
     def _regress_arguments(self, x_in, frames, input_dims, output_dims, covariance):
@@ -703,7 +749,12 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         i, o = G.split_dims(input_dims, output_dims, self.n_features)
         if x_in.shape[-1] != len(i):
             raise ValueError(f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={len(i)}")
-        check_extrapolation(x_in, getattr(self, "data_range_", None), i, f"{type(self).__name__}.regress")
+        rng = getattr(self, "data_range_", None)
+        if rng is not None and self.batch_shape:  # (B, 2, D): the skills' joint input range
+            rng = torch.stack([rng[:, 0].amin(0), rng[:, 1].amax(0)])
+        check_extrapolation(x_in, rng, i, f"{type(self).__name__}.regress")
+        if self.batch_shape:
+            return x_in, frames, i, o
         T = frames.batch_shape
         if not T or tuple(T) == tuple(x_in.shape[:-1]):
             ok = True
@@ -735,6 +786,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         on the one-dimensional marginals, ``F_{n,j,d} = (Sigma_{n,j})_{dd}^{-1} / sum_k
         (Sigma_{n,k})_{dd}^{-1}`` -> (T, P, Do), summing to 1 over the frames in each direction.
         """
+        self._single("frame_importance")
         if self.local_features != self.n_features:
             raise ValueError("frame_importance: needs square frames (local_features == n_features)")
         self._check_fitted("frame_importance")
@@ -783,6 +835,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         X (N, D); frames per datapoint (N,), per demonstration (M,) with ``lengths``, or
         fixed (); ``input_dims``/``output_dims`` as for :meth:`regress`.
         """
+        self._single("refine_reproduction")
         steps = check_positive_int(steps, "steps", allow_zero=True)
         weight = check_float(weight, "weight", minimum=0.0)
         X, frames = _constants(X, frames)
@@ -812,5 +865,6 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         return self
 
     def extra_repr(self) -> str:
-        return f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}"
+        b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
+        return f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}{b}"
 
