@@ -631,3 +631,26 @@ def skill_batch(B: int, *, M: int = 4, T: int = 50, per_point: bool = False, dty
             fr = tg.Frames(fr.A[idx], fr.b[idx], fr.mask[idx])
         Xs.append(X), A.append(fr.A), b.append(fr.b), m.append(fr.mask)
     return torch.stack(Xs), tg.Frames(torch.stack(A), torch.stack(b), torch.stack(m)), L
+
+
+# ====================================================================== devices
+#: the devices every model is tested on (``tests/test_devices.py``): the CPU always; the CPU with
+#: ``meta`` as the default device (a tensor created without ``device=`` then lands on ``meta`` and
+#: the first operation mixing it with the data fails: the bug that would put a CPU tensor next to
+#: CUDA data); CUDA when present, skipped otherwise
+DEVICES = [
+    "cpu",
+    pytest.param("cpu-meta-default", id="cpu-meta-default"),
+    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")),
+]
+
+
+@contextlib.contextmanager
+def on_device(name: str):
+    """Yield the ``torch.device`` of a :data:`DEVICES` entry, with ``meta`` as the default
+    device for ``"cpu-meta-default"``."""
+    if name == "cpu-meta-default":
+        with torch.device("meta"):
+            yield torch.device("cpu")
+    else:
+        yield torch.device(name)

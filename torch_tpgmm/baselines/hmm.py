@@ -362,15 +362,17 @@ class HMM(BaseMixture, nn.Module):
         check_int(n_sequences, "n_sequences")
         check_int(length, "length")
         generator = as_generator(check_random_state(random_state))
-        P0, P = self.init_probs, self.transitions
+        # drawn on the CPU (the generator's device), as GMM.sample: the same random_state gives the
+        # same samples on every device
+        P0, P = self.init_probs.detach().cpu(), self.transitions.detach().cpu()
         s = torch.multinomial(P0.expand(n_sequences, -1), 1, generator=generator).squeeze(-1)
         states = [s]
         for _ in range(length - 1):
             s = torch.multinomial(P[s], 1, generator=generator).squeeze(-1)
             states.append(s)
-        S = torch.stack(states, 1)
-        z = torch.randn(n_sequences, length, self.n_features, 1, dtype=self.dtype,
-                        device=self.means.device, generator=generator)
+        S = torch.stack(states, 1).to(self.means.device)
+        z = torch.randn(n_sequences, length, self.n_features, 1, dtype=self.dtype, device="cpu",
+                        generator=generator).to(self.means.device)
         X = self.means[S] + (self.scale_tril[S] @ z).squeeze(-1)
         return X, S
 

@@ -516,7 +516,7 @@ def packed_weights(means: Tensor, scale_tril: Tensor) -> tuple[Tensor, Tensor]:
     idx = _PACKED_WEIGHT_INDEX.get(key)
     if idx is None:
         n = Dj + 1
-        ci, di = torch.triu_indices(Dj, Dj).tolist()
+        ci, di = torch.triu_indices(Dj, Dj, device="cpu").tolist()
         flat = [c * n + d for c, d in zip(ci, di)] + [c * n + Dj for c in range(Dj)]
         with torch.inference_mode(False):  # a normal tensor even when first built in EM's loop
             idx = _PACKED_WEIGHT_INDEX[key] = torch.tensor(flat, device=means.device)

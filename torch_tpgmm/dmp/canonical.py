@@ -44,6 +44,8 @@ def periodic_phase(t: Tensor, tau: Tensor | float, phi0: Tensor | float = 0.0, w
 
 def time_grid(n_steps: int, dt: Tensor, dtype=None, device=None) -> Tensor:
     """``t_k = k dt`` for ``k = 0..n_steps-1``: dt (...) -> t (..., n_steps)."""
+    if device is None and torch.is_tensor(dt):
+        device = dt.device  # dt's own device, whatever the default device
     dt = torch.as_tensor(dt, dtype=dtype, device=device)
     k = torch.arange(n_steps, dtype=dt.dtype, device=dt.device)
     return dt.unsqueeze(-1) * k

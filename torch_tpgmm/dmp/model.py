@@ -52,7 +52,8 @@ def _as_tensor(x, name: str, dtype=None, device=None) -> Tensor:
     else:
         try:
             # Python numbers straight to the target dtype (1e-300 is 0 in float32)
-            t = torch.as_tensor(x, dtype=dtype) if isinstance(x, (int, float, list, tuple)) else torch.as_tensor(x)
+            t = (torch.as_tensor(x, dtype=dtype, device=device) if isinstance(x, (int, float, list, tuple))
+                 else torch.as_tensor(x, device=device))
         except Exception as exc:  # noqa: BLE001
             raise ValueError(f"{name}: expected a tensor or array, got {type(x).__name__}") from exc
     if torch.is_tensor(x) or isinstance(x, np.ndarray) or t.is_floating_point() or t.is_complex():

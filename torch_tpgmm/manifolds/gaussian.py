@@ -137,7 +137,7 @@ def sample(manifold: Manifold, mean: Tensor, covariance: Tensor, n: int,
         If the covariance is not positive definite.
     """
     L = G.cholesky(covariance, "covariance")
-    eps = torch.randn(*L.shape[:-2], n, L.shape[-1], 1, generator=generator, dtype=torch.float64)
+    eps = torch.randn(*L.shape[:-2], n, L.shape[-1], 1, generator=generator, dtype=torch.float64, device="cpu")
     u = (L.unsqueeze(-3) @ eps.to(dtype=L.dtype, device=L.device)).squeeze(-1)
     return manifold.exp(u, mean.unsqueeze(-2))
 

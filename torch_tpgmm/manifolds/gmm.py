@@ -421,7 +421,7 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         n = check_positive_int(n, "n")
         comp = torch.multinomial(self.weights.cpu().double(), n, replacement=True, generator=generator).to(
             self.means.device)
-        eps = torch.randn(n, self._manifold.dim, 1, generator=generator, dtype=torch.float64).to(
+        eps = torch.randn(n, self._manifold.dim, 1, generator=generator, dtype=torch.float64, device="cpu").to(
             dtype=self.dtype, device=self.means.device)
         u = (self.scale_tril[comp] @ eps).squeeze(-1)
         return self._manifold.exp(u, self.means[comp])

@@ -218,7 +218,8 @@ def _run_em_single(params, e_step, m_step, max_iter, tol, n_iter_no_change, keep
             chosen, chosen_ll = best, best_ll
         else:
             chosen, chosen_ll = params, ll
-        out = EMResult(chosen, chosen_ll, torch.stack(history), torch.tensor(n_iter), torch.tensor(converged))
+        out = EMResult(chosen, chosen_ll, torch.stack(history), torch.tensor(n_iter, device=ll.device),
+                        torch.tensor(converged, device=ll.device))
     return _normal(out)
 
 

@@ -119,8 +119,8 @@ class Frames:
         n_bad = 0
         for s in chunk_slices(A.shape[0], 4 * P * D * Dj * A.element_size()):
             ms = m[s]
-            A_obs = torch.where(ms[..., None, None], A[s], torch.zeros((), dtype=A.dtype))
-            b_obs = torch.where(ms[..., None], b[s], torch.zeros((), dtype=b.dtype))
+            A_obs = torch.where(ms[..., None, None], A[s], torch.zeros((), dtype=A.dtype, device=A.device))
+            b_obs = torch.where(ms[..., None], b[s], torch.zeros((), dtype=b.dtype, device=b.device))
             if not bool(torch.isfinite(A_obs).all()):
                 raise ValueError("A: contains NaN or Inf where the frame is observed")
             if not bool(torch.isfinite(b_obs).all()):

@@ -544,7 +544,7 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         mu = torch.gather(self.means, -2, comp.unsqueeze(-1).expand(*comp.shape, self.n_features))
         L = self.scale_tril
         Lsel = torch.gather(L, -3, comp[..., None, None].expand(*comp.shape, self.n_features, self.n_features))
-        eps = torch.randn(*comp.shape, self.n_features, 1, generator=generator, dtype=torch.float64).to(
+        eps = torch.randn(*comp.shape, self.n_features, 1, generator=generator, dtype=torch.float64, device="cpu").to(
             dtype=self.dtype, device=self.means.device
         )
         return mu + (Lsel @ eps).squeeze(-1)

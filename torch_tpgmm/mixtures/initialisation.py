@@ -271,5 +271,6 @@ def random_responsibilities(
     shape: Sequence[int], n_components: int, dtype=None, device=None, generator: torch.Generator | None = None
 ) -> Tensor:
     """Random responsibilities (*shape, K), each row uniform then normalised."""
-    R = torch.rand(*shape, n_components, generator=generator, dtype=dtype or torch.get_default_dtype())
+    # drawn on the CPU (the generator's device), so a random_state gives the same start on every device
+    R = torch.rand(*shape, n_components, generator=generator, dtype=dtype or torch.get_default_dtype(), device="cpu")
     return (R / R.sum(-1, keepdim=True)).to(device)

@@ -224,7 +224,7 @@ class _Steps:
         if self.reducer.world_size == 1 or self.model.random_state is not None:
             return generator
         if self._generator is None:
-            seed = torch.randint(2**62, (1,), generator=generator, dtype=torch.long)
+            seed = torch.randint(2**62, (1,), generator=generator, dtype=torch.long, device="cpu")
             self._generator = torch.Generator().manual_seed(int(self.reducer.broadcast(seed)))
         return self._generator
 

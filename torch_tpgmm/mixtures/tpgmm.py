@@ -641,10 +641,10 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
                 packed = obs.centred[..., ci] * obs.centred[..., di]  # (P, N, Dj (Dj+1)/2)
                 stats = torch.cat([obs.centred, packed], -1)  # (P, N, Dj + Dj (Dj+1)/2)
                 obs.stats = stats.contiguous() if obs.weight_mask is not None else stats.transpose(0, 1).reshape(N, -1)
-                full = torch.zeros(Dj, Dj, dtype=torch.long)
-                full[ci, di] = torch.arange(len(ci))
-                full[di, ci] = torch.arange(len(ci))
-                obs.sym_index = full.flatten().to(X.device)
+                full = torch.zeros(Dj, Dj, dtype=torch.long, device=X.device)
+                full[ci, di] = torch.arange(len(ci), device=X.device)
+                full[di, ci] = torch.arange(len(ci), device=X.device)
+                obs.sym_index = full.flatten()
         return obs
 
     def _initial_responsibilities(self, obs: _Observations, lengths, generator) -> Tensor:

@@ -123,7 +123,7 @@ class WrappedGMM(GMM):
         if torch.is_tensor(params["periods"]) and params["periods"].is_complex():
             raise ArgumentTypeError(f"periods: expected {D} real numbers, got a complex tensor")
         try:
-            periods = torch.as_tensor(params["periods"], dtype=torch.float64).reshape(-1)  # validated in float64
+            periods = torch.as_tensor(params["periods"], dtype=torch.float64, device="cpu").reshape(-1)  # validated in float64
         except (TypeError, ValueError, RuntimeError):
             raise ArgumentTypeError(f"periods: expected {D} numbers, got {params['periods']!r}") from None
         if periods.shape != (D,):
