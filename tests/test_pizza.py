@@ -266,3 +266,17 @@ def test_start_postures_hold_the_same_pin_pose(scene):
         assert abs(math.remainder(float(yw) - yaw, math.pi)) < 2e-2 and abs(math.remainder(y - yaw, math.pi)) < 1e-9
         assert np.all(q >= scene.sim.lower) and np.all(q <= scene.sim.upper)
     assert len({tuple(np.round(q, 3)) for q, _ in cands}) == len(cands)
+
+
+def _without_timings(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in ("fit_s", "ms_per_step", "ms_per_step_online")}
+
+
+def test_two_workers_equal_the_serial_run(quick_run, tmp_path):
+    """``workers=2`` (one job per method, each in its own scene) gives the serial run's metrics for those
+    methods, apart from the timings."""
+    _, serial = quick_run
+    names = ["TP-GMM", "standard PGMM"]
+    par = ex.run(tmp_path, quick=True, methods=names, workers=2, snapshots=False, verbose=False)
+    for n in names:
+        assert _without_timings(par["methods"][n]) == _without_timings(serial["methods"][n]), n

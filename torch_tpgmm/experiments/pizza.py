@@ -1,6 +1,6 @@
 """The pizza-dough experiment on the simulated WAM and the Fig. 3.6 comparison (thesis 3.2).
 
-    python -m torch_tpgmm.experiments.pizza --out DIR [--quick] [--seed 0]
+    python -m torch_tpgmm.experiments.pizza --out DIR [--quick] [--seed 0] [--workers N] [--backend process|ray]
 
 1. Four kinesthetic demonstrations in four dough situations (:mod:`torch_tpgmm.tasks.pizza`),
    recorded at 100 Hz from the WAM's joint states through FK.
@@ -82,6 +82,7 @@ from .comparison import default_methods
 from ..core import gaussian as G
 from ..mixtures.tpgmm import TPGMM
 from . import _pizza_plots as pp
+from .parallel import BACKENDS, check_backend, pool_map
 
 __all__ = ["METHODS", "MethodSpec", "register_method", "default_method_names", "run", "main"]
 
@@ -281,84 +282,33 @@ def _diagnose(mean: np.ndarray | None, rep, sim) -> dict:
 
 
 # ------------------------------------------------------------------------------ experiment
-def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None = None,
-        n_new: int | None = None, n_timing: int = 5, snapshots: bool = True, verbose: bool = True) -> dict:
-    """Run the experiment, write every output into ``out``; return the metrics dict.
-
-    Writes ``metrics.json``, ``table.md``, ``reproductions.npz``, the figures
-    ``fig_3_4_same_situations.png``, ``fig_3_5_new_situations.png``, ``fig_3_6_comparison.png``,
-    ``fig_3_6_rms_same.png``, ``fig_3_6_loglik_same.png`` and, with ``snapshots``,
-    ``snapshots_tpgmm.png`` (the first method's reproduction of the first extrapolation
-    situation). Sets torch to one thread (``torch.set_num_threads(1)``).
+def evaluate_method(job: dict) -> dict:
+    """One method of the comparison (a :func:`~torch_tpgmm.experiments.parallel.pool_map` job): fit it on
+    the demonstrations, time its regression, reproduce every situation in a scene of its own
+    (``PizzaScene(seed=job["seed"])``), so its numbers do not depend on where or after what it runs.
 
     Parameters
     ----------
-    out : str or path-like
-        Output folder (created if missing).
-    quick : bool, default False
-        Short movements (3 s), one new situation per region, the four Fig. 3.6 methods.
-    seed : int, default 0
-        Seed of the situations, the scene and the teacher's variations.
-    methods : sequence of str, optional
-        Names of registered methods (:data:`METHODS`); :func:`default_method_names` if None.
-    n_new : int, optional
-        New situations per region (interpolation, extrapolation); 1 (``quick``) or 10 if None.
-    n_timing : int, default 5
-        Timed runs (after one warm-up) whose median gives ``ms_per_step`` and ``ms_per_step_online``.
-    snapshots : bool, default True
-        Render the snapshot strip.
-    verbose : bool, default True
-        Print progress.
+    job : dict
+        ``name`` (a registered method), ``seed``, ``duration``, the demonstrations' ``X``, ``frames``
+        (A, b, mask) and ``lengths``, ``situations`` [(kind, dough)], ``sit_frames`` [(A, b)],
+        ``t_grid`` (T, 1), ``n_timing``, ``demo_x`` (the demonstrated paths).
 
     Returns
     -------
     dict
-        The metrics written to ``metrics.json`` (the measures of the module docstring under
-        ``"methods"``, the ``"claims"``, ``"settings"``, ``"situations"``, ``"timings_s"``, ...).
-
-    Raises
-    ------
-    ValueError
-        If ``methods`` is empty or names a method that is not registered.
+        ``row`` (the method's measures), ``records`` (its reproductions), ``track_sq`` / ``track_n``
+        (summed squared tracking errors and their count), ``exec_s`` (execution wall time).
     """
-    names = default_method_names(quick) if methods is None else list(methods)
-    unknown = [m for m in names if m not in METHODS]
-    if unknown or not names:
-        raise ValueError(f"methods: unknown {unknown or names}; registered: {list(METHODS)}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
-    n_new = (1 if quick else 10) if n_new is None else int(n_new)
-    duration = 3.0 if quick else pz.DURATION
-    timings = {}
-    log = print if verbose else (lambda *a, **k: None)
-
-    # ---- situations and demonstrations
-    t0 = time.perf_counter()
-    scene = pz.PizzaScene(seed=seed)
-    demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], seed=seed)
-    situations = [("same", d) for d in demo_doughs]
-    situations += [("interp", d) for d in pz.sample_situations("interp", n_new, seed + 1, demo_doughs)]
-    situations += [("extrap", d) for d in pz.sample_situations("extrap", n_new, seed + 2, demo_doughs)]
-    rng = np.random.default_rng(seed + 100)
-    demos = [scene.record_demonstration(d, rng, duration=duration) for d in demo_doughs]
-    X, frames, lengths = pz.task_data(demos)
-    fk = scene.sim.robot.forward_kinematics(torch.as_tensor(np.concatenate([d.q for d in demos])), limits="clamp")
-    fk_err = float(np.abs(scene.scene.tool_point(fk.numpy().reshape(-1, 4, 4))[0] - X[:, 1:].numpy()).max())
-    timings["recording_s"] = time.perf_counter() - t0
-    log(f"recorded {len(demos)} demonstrations in {timings['recording_s']:.1f} s (FK check {fk_err:.1e} m)")
-    sit_frames = []
-    for kind, d in situations:
-        scene.set_dough(d)
-        sit_frames.append(scene.dough_frames())
-    t_grid = demos[0].data[:, :1].clone()
+    name, duration, n_timing = job["name"], job["duration"], job["n_timing"]
+    X, lengths, situations, sit_frames, t_grid = (job[k] for k in ("X", "lengths", "situations", "sit_frames",
+                                                                  "t_grid"))
+    frames = Frames(*job["frames"])
     T = t_grid.shape[0]
-
-    # ---- methods
-    results, records = {}, []
-    all_track_sq, all_track_n = 0.0, 0
-    t_fit_total, t_exec_total = 0.0, 0.0
-    for name in names:
+    scene = pz.PizzaScene(seed=job["seed"])
+    records, all_track_sq, all_track_n, t_exec_total = [], 0.0, 0, 0.0
+    try:
         spec = METHODS[name]
         row = {"errors": []}
         t1 = time.perf_counter()
@@ -369,7 +319,6 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
             row["errors"].append(f"fit: {type(exc).__name__}: {exc}")
             model = None
         row["fit_s"] = time.perf_counter() - t1
-        t_fit_total += row["fit_s"]
         scores = {"same": [], "interp": [], "extrap": []}
         rms, rms_att, ll, track, ll_points = [], [], [], [], []
         failed, retried = [], []
@@ -419,7 +368,7 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
                 track.append(rep.tracking_rms)
                 scores[kind].append(pz.elongation_score(path, d))
                 if kind == "same":
-                    demo_x = demos[s].x
+                    demo_x = job["demo_x"][s]
                     rms.append(float(np.sqrt(((path - demo_x) ** 2).sum(-1).mean())))
                     rms_att.append(float(np.sqrt(((mean - demo_x) ** 2).sum(-1).mean())))
                     ll.append(_gauss_loglik(demo_x, mean, cov))
@@ -447,7 +396,109 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
         row.setdefault("ms_per_step_online", None)
         if spec.note:
             row["note"] = spec.note
+    finally:
+        scene.close()
+    return dict(row=row, records=records, track_sq=all_track_sq, track_n=all_track_n, exec_s=t_exec_total)
+
+
+def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None = None,
+        n_new: int | None = None, n_timing: int = 5, snapshots: bool = True, verbose: bool = True,
+        workers: int = 1, backend: str = "process") -> dict:
+    """Run the experiment, write every output into ``out``; return the metrics dict.
+
+    Writes ``metrics.json``, ``table.md``, ``reproductions.npz``, the figures
+    ``fig_3_4_same_situations.png``, ``fig_3_5_new_situations.png``, ``fig_3_6_comparison.png``,
+    ``fig_3_6_rms_same.png``, ``fig_3_6_loglik_same.png`` and, with ``snapshots``,
+    ``snapshots_tpgmm.png`` (the first method's reproduction of the first extrapolation
+    situation). Sets torch to one thread (``torch.set_num_threads(1)``).
+
+    Parameters
+    ----------
+    out : str or path-like
+        Output folder (created if missing).
+    quick : bool, default False
+        Short movements (3 s), one new situation per region, the four Fig. 3.6 methods.
+    seed : int, default 0
+        Seed of the situations, the scene and the teacher's variations.
+    methods : sequence of str, optional
+        Names of registered methods (:data:`METHODS`); :func:`default_method_names` if None.
+    n_new : int, optional
+        New situations per region (interpolation, extrapolation); 1 (``quick``) or 10 if None.
+    n_timing : int, default 5
+        Timed runs (after one warm-up) whose median gives ``ms_per_step`` and ``ms_per_step_online``.
+    snapshots : bool, default True
+        Render the snapshot strip.
+    verbose : bool, default True
+        Print progress.
+    workers : int, default 1
+        Parallel workers for the methods (:func:`evaluate_method`, one job per method: its fit and
+        its reproductions, each in a scene of its own); the metrics do not depend on it (apart from
+        the timings). Methods registered at run time (:func:`register_method`) need ``workers=1``:
+        spawned workers know the default registry only.
+    backend : {"process", "ray"}, default "process"
+        Where the workers run (:func:`~torch_tpgmm.experiments.parallel.pool_map`).
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json`` (the measures of the module docstring under
+        ``"methods"``, the ``"claims"``, ``"settings"``, ``"situations"``, ``"timings_s"``, ...).
+
+    Raises
+    ------
+    ValueError
+        If ``methods`` is empty or names a method that is not registered.
+    """
+    names = default_method_names(quick) if methods is None else list(methods)
+    unknown = [m for m in names if m not in METHODS]
+    if unknown or not names:
+        raise ValueError(f"methods: unknown {unknown or names}; registered: {list(METHODS)}")
+    check_backend(backend)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    n_new = (1 if quick else 10) if n_new is None else int(n_new)
+    duration = 3.0 if quick else pz.DURATION
+    timings = {}
+    log = print if verbose else (lambda *a, **k: None)
+
+    # ---- situations and demonstrations
+    t0 = time.perf_counter()
+    scene = pz.PizzaScene(seed=seed)
+    demo_doughs = pz.sample_situations("demo", pz.SETTINGS["n_demos"], seed=seed)
+    situations = [("same", d) for d in demo_doughs]
+    situations += [("interp", d) for d in pz.sample_situations("interp", n_new, seed + 1, demo_doughs)]
+    situations += [("extrap", d) for d in pz.sample_situations("extrap", n_new, seed + 2, demo_doughs)]
+    rng = np.random.default_rng(seed + 100)
+    demos = [scene.record_demonstration(d, rng, duration=duration) for d in demo_doughs]
+    X, frames, lengths = pz.task_data(demos)
+    fk = scene.sim.robot.forward_kinematics(torch.as_tensor(np.concatenate([d.q for d in demos])), limits="clamp")
+    fk_err = float(np.abs(scene.scene.tool_point(fk.numpy().reshape(-1, 4, 4))[0] - X[:, 1:].numpy()).max())
+    timings["recording_s"] = time.perf_counter() - t0
+    log(f"recorded {len(demos)} demonstrations in {timings['recording_s']:.1f} s (FK check {fk_err:.1e} m)")
+    sit_frames = []
+    for kind, d in situations:
+        scene.set_dough(d)
+        sit_frames.append(scene.dough_frames())
+    t_grid = demos[0].data[:, :1].clone()
+    T = t_grid.shape[0]
+
+    # ---- methods: one job each (its fit and every situation, in its own scene), serially or in workers
+    jobs = [dict(name=name, seed=seed, duration=duration, X=X, frames=(frames.A, frames.b, frames.mask),
+                 lengths=lengths, situations=situations, sit_frames=sit_frames, t_grid=t_grid, n_timing=n_timing,
+                 demo_x=[d.x for d in demos]) for name in names]
+    outs = pool_map(evaluate_method, jobs, workers, backend)
+    results, records = {}, []
+    all_track_sq, all_track_n = 0.0, 0
+    t_fit_total, t_exec_total = 0.0, 0.0
+    for name, o in zip(names, outs):
+        row = o["row"]
         results[name] = row
+        records += o["records"]
+        all_track_sq += o["track_sq"]
+        all_track_n += o["track_n"]
+        t_fit_total += row["fit_s"]
+        t_exec_total += o["exec_s"]
         log(f"{name}: fit {row['fit_s']:.2f} s, rms {row['rms_same_m']}, loglik {row['loglik_same']}, "
             f"elong interp {row['elongation_interp_mean']}, extrap {row['elongation_extrap_mean']}, "
             f"errors {row['errors'][:2]}")
@@ -641,7 +692,8 @@ def table(metrics: dict) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The command line: :func:`run` with ``--out``, ``--quick``, ``--seed``, ``--methods``; prints the table.
+    """The command line: :func:`run` with ``--out``, ``--quick``, ``--seed``, ``--methods``, ``--workers``,
+    ``--backend``; prints the table.
 
     Parameters
     ----------
@@ -659,8 +711,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="short movements, 1 + 1 new situations, the four Fig. 3.6 methods")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--methods", nargs="*", default=None, help=f"subset of {list(METHODS)}")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="parallel workers, one method each (results do not depend on it, timings do)")
+    ap.add_argument("--backend", choices=BACKENDS, default="process",
+                    help="where the workers run: local processes, or Ray tasks (pip install 'torch_tpgmm[ray]')")
     args = ap.parse_args(argv)
-    metrics = run(args.out, quick=args.quick, seed=args.seed, methods=args.methods)
+    metrics = run(args.out, quick=args.quick, seed=args.seed, methods=args.methods, workers=max(1, args.workers),
+                  backend=args.backend)
     print(table(metrics))
     print(f"timings (s): {json.dumps({k: round(v, 1) for k, v in metrics['timings_s'].items()})}")
     print(f"outputs written to {args.out}/")

@@ -45,9 +45,10 @@ from ..tasks.render import Camera, save_strip, save_video
 from ..tasks.sweeping import (DEMO_MIN_FRACTION, FRAME_NAMES, PAN_INNER, PAN_RIM, SUCCESS_FRACTION, TABLE_Z, Situation,
                               SweepingTask, collected_fractions, physical_success, visit_test)
 from ..mixtures.tpgmm import TPGMM
+from .parallel import BACKENDS, check_backend, default_workers, pool_map as _pool_map  # _pool_map: the helpers' name
 
 __all__ = ["run", "main", "KINDS", "record_demonstrations", "fit_model", "reproduction_cases", "case_frames",
-           "run_case", "default_workers", "KP_RANGE", "K_ROT"]
+           "run_case", "KP_RANGE", "K_ROT"]
 
 KINDS = ("same_all_frames", "same_one_missing", "new_all_frames", "new_one_missing", "new_robot_frame_only",
          "new_both_missing")
@@ -69,11 +70,6 @@ K_ROT = 6400.0
 VIDEO_FPS = 10
 COLORS = {"robot": "k", "pan": "tab:blue", "dust1": "tab:red", "dust2": "tab:green"}
 CAMERA = Camera(target=(0.52, -0.08, 0.0), distance=0.95, yaw=90.0, pitch=-58.0, width=512, height=384, fov=50.0)
-
-
-def default_workers() -> int:
-    """Worker processes by default: one per CPU core, at most 2 (this project's machine has 2)."""
-    return max(1, min(2, os.cpu_count() or 1))
 
 
 # ---------------------------------------------------------------------------------------- the cases
@@ -171,32 +167,7 @@ def run_case(job: dict) -> dict:
                 control_effort=rep.control_effort, stiffness_mean=float(np.trace(rep.stiffness, axis1=1, axis2=2).mean() / 3))
 
 
-def _pool_map(fn, jobs, workers: int):
-    """``[fn(j) for j in jobs]``, in ``workers`` spawned processes when ``workers > 1`` (order kept)."""
-    if workers <= 1 or len(jobs) <= 1:
-        return [fn(j) for j in jobs]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)            # the children start with one intra-op thread
-    try:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init) as pool:
-            return list(pool.map(fn, jobs, chunksize=1))
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
-def _worker_init() -> None:
-    torch.set_num_threads(1)
-
-
-def record_demonstrations(task: SweepingTask, workers: int = 1):
+def record_demonstrations(task: SweepingTask, workers: int = 1, backend: str = "process"):
     """Step 1: the teacher's ``task.n_demos`` situations (2 with one dust area absent, drawn from
     ``task.rng``) and their checked kinesthetic recordings (:func:`record_demo`). Returns (demos: list
     of Situation, recs: list of dicts with t (T_m,) and x (T_m, 4) at 100 Hz, frames, collected,
@@ -206,7 +177,7 @@ def record_demonstrations(task: SweepingTask, workers: int = 1):
     RuntimeError if that is not enough."""
     demos = task.sample_demonstrations(task.n_demos, n_missing=2)
     jobs = [dict(seed=task.seed, index=i, pan=s.pan, dust=s.dust, n_grains=task.n_grains) for i, s in enumerate(demos)]
-    recs = _pool_map(record_demo, jobs, workers)
+    recs = _pool_map(record_demo, jobs, workers, backend)
     for r in recs:
         r["situations_replaced"] = 0
     for round_ in range(1, MAX_DEMO_REPLACEMENTS + 1):
@@ -218,7 +189,7 @@ def record_demonstrations(task: SweepingTask, workers: int = 1):
         # new teacher and grain generators for a replacement (index offset by the round)
         jobs = [dict(seed=task.seed, index=i + 1000 * round_, pan=demos[i].pan, dust=demos[i].dust,
                      n_grains=task.n_grains) for i in failed]
-        for i, r in zip(failed, _pool_map(record_demo, jobs, workers)):
+        for i, r in zip(failed, _pool_map(record_demo, jobs, workers, backend)):
             r["attempts"] += recs[i]["attempts"]
             r["rejected"] = recs[i]["rejected"] + r["rejected"]
             r["situations_replaced"] = recs[i]["situations_replaced"] + 1
@@ -281,10 +252,12 @@ def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = Fals
 
 # ---------------------------------------------------------------------------------------- the run
 def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = None, render: bool = True,
-        progress: bool = False, workers: int | None = None) -> dict:
+        progress: bool = False, workers: int | None = None, backend: str = "process") -> dict:
     """Run the experiment (module docstring); write everything into ``out``; return the metrics.
     workers: processes for the demonstrations and the reproductions (default :func:`default_workers`;
-    the numbers do not depend on it)."""
+    the numbers do not depend on it); backend: ``"process"`` or ``"ray"``
+    (:func:`~torch_tpgmm.experiments.parallel.pool_map`)."""
+    check_backend(backend)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = default_workers() if workers is None else max(1, int(workers))
@@ -296,7 +269,7 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
 
     # 1. demonstrations ----------------------------------------------------------------------------
     t0 = time.perf_counter()
-    demos, recs = record_demonstrations(task, workers)
+    demos, recs = record_demonstrations(task, workers, backend)
     timings["recording_s"] = time.perf_counter() - t0
     redone = int(sum(r["attempts"] - 1 for r in recs))
     replaced = int(sum(r["situations_replaced"] for r in recs))
@@ -318,7 +291,7 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     jobs = [dict(seed=seed, index=i, kind=k, pan=s.pan, dust=s.dust, n_grains=task.n_grains, params=params,
                  duration=task.duration, render=bool(render and i == video_case)) for i, (k, s, _) in enumerate(cases)]
     t0 = time.perf_counter()
-    outs = _pool_map(run_case, jobs, workers)
+    outs = _pool_map(run_case, jobs, workers, backend)
     timings["reproduction_s"] = time.perf_counter() - t0
     t_grid = torch.as_tensor(recs[0]["t"])[:, None]
     npz, results = {}, []
@@ -761,9 +734,11 @@ def main(argv=None) -> int:
     parser.add_argument("--no-render", action="store_true", help="skip the rendered snapshots and the video")
     parser.add_argument("--workers", type=int, default=None,
                         help=f"worker processes (default {default_workers()} on this machine; results do not depend on it)")
+    parser.add_argument("--backend", choices=BACKENDS, default="process",
+                        help="where the workers run: local processes, or Ray tasks (pip install 'torch_tpgmm[ray]')")
     args = parser.parse_args(argv)
     metrics = run(args.out, quick=args.quick, seed=args.seed, render=not args.no_render, progress=True,
-                  workers=args.workers)
+                  workers=args.workers, backend=args.backend)
     print(json.dumps({k: metrics[k] for k in ("success_rate", "dust_collected_mean", "n_reproductions", "visit_rate",
                                               "demonstrations_dust_collected", "demonstrations_redone", "tracking_rms_m",
                                               "n_not_followed", "importance_peak_order", "missing_frame_importance_max",

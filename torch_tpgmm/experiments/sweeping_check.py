@@ -31,7 +31,8 @@ import numpy as np
 
 from ..tasks.execute import attractor
 from ..tasks.sweeping import SweepingTask, visit_test
-from .sweeping import (KINDS, N_NEW, N_NEW_QUICK, case_frames, default_workers, fit_model, record_demonstrations,
+from .parallel import BACKENDS, default_workers
+from .sweeping import (KINDS, N_NEW, N_NEW_QUICK, case_frames, fit_model, record_demonstrations,
                        reproduction_cases)
 
 __all__ = ["check_seed", "yaw_excess", "yaw_table", "parse_seeds", "seed_line", "summary", "to_json", "main",
@@ -56,8 +57,9 @@ def yaw_excess(sit, demos) -> float:
 
 
 def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt: float = 1e-3, close: bool = True,
-               workers: int = 1) -> dict:
-    """Attractor check of one seed (module docstring); ``workers`` processes record the demonstrations.
+               workers: int = 1, backend: str = "process") -> dict:
+    """Attractor check of one seed (module docstring); ``workers`` processes (or Ray tasks, ``backend="ray"``)
+    record the demonstrations.
     Returns a dict: ``counts`` {kind: [visits, cases]}, ``by_region`` {kind_region: [visits, cases]},
     ``cases`` (list of dicts: kind, region, visited (the visit test on the attractor), yaw_excess_rad
     (new all-frames cases), situation, frames, attractor (T, 4)), ``demonstrations_redone``,
@@ -69,7 +71,7 @@ def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt:
     task = SweepingTask(seed=seed)
     n_new = (N_NEW_QUICK if quick else N_NEW) if n_new is None else int(n_new)
     try:
-        demos, recs = record_demonstrations(task, workers)
+        demos, recs = record_demonstrations(task, workers, backend)
         model, _, _ = fit_model(task, recs)
         rows = []
         for kind, sit, region in reproduction_cases(task, demos, n_new, quick):
@@ -187,6 +189,8 @@ def main(argv=None) -> int:
     parser.add_argument("--n-new", type=int, default=None, help="new situations per seed (default 20, 2 with --quick)")
     parser.add_argument("--workers", type=int, default=None,
                         help=f"processes recording the demonstrations (default {default_workers()}; results do not depend on it)")
+    parser.add_argument("--backend", choices=BACKENDS, default="process",
+                        help="where the workers run: local processes, or Ray tasks (pip install 'torch_tpgmm[ray]')")
     parser.add_argument("--json", default=None, help="also write the counts and per-case verdicts to this file")
     args = parser.parse_args(argv)
     try:
@@ -197,7 +201,8 @@ def main(argv=None) -> int:
     results = []
     for s in seeds:
         results.append(check_seed(s, quick=args.quick, n_new=args.n_new,
-                                  workers=default_workers() if args.workers is None else max(1, args.workers)))
+                                  workers=default_workers() if args.workers is None else max(1, args.workers),
+                                  backend=args.backend))
         print(seed_line(results[-1]), flush=True)
     print(summary(results))
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
