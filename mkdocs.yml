@@ -51,7 +51,7 @@ nav:
       - DMPs by GMR (Ch. 5): dmp.md
       - Reaching demo: reaching.md
       - Performance: performance.md
-      - Data-parallel and streaming EM: scale.md
+      - "Scale: distributed, streaming, batches of skills, devices, workers": scale.md
   - API reference:
       - core: api/core.md
       - mixtures: api/mixtures.md
