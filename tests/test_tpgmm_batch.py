@@ -172,6 +172,18 @@ def test_batched_rollout_equals_separate_rollouts(fitted):
         torch.testing.assert_close(roll.stiffness[b], r1.stiffness, atol=1e-8, rtol=1e-10)
 
 
+def test_save_load_and_from_parameters_keep_the_batch(fitted, tmp_path):
+    batch, singles, X, fr, L = fitted
+    batch.save(tmp_path / "skills.pt")
+    loaded = tg.TPGMM.load(tmp_path / "skills.pt")
+    again = tg.TPGMM.from_parameters(batch.weights.detach(), batch.means.detach(), batch.covariances.detach())
+    assert loaded.batch_shape == again.batch_shape == (B,)
+    t = torch.linspace(0, 1, 5, dtype=F64)[:, None]
+    ref = singles[2].regress(t, fr[2, 0], [0], [1, 2])[0]
+    for m in (loaded, again):
+        torch.testing.assert_close(m.regress(t, fr[:, 0], [0], [1, 2])[0][2], ref, atol=1e-10, rtol=1e-10)
+
+
 def test_batch_refuses_what_takes_one_model(fitted):
     batch, _, X, fr, L = fitted
     with pytest.raises(ValueError, match="batch_shape"):

@@ -265,24 +265,28 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     @classmethod
     def from_parameters(cls, weights: Tensor, means: Tensor, covariances: Tensor, **hyperparameters) -> "TPGMM":
-        """A fitted TP-GMM from ``weights (K,)``, local ``means (P, K, Dj)`` and ``covariances (P, K, Dj, Dj)``.
+        """A fitted TP-GMM from ``weights (K,)``, local ``means (P, K, Dj)`` and ``covariances (P, K, Dj, Dj)``;
+        with a leading skill dim B on all three (``(B, K)``, ``(B, P, K, Dj)``, ...), a batch of skills
+        (``batch_shape=(B,)``).
 
         The global dimension D is taken equal to Dj. ``hyperparameters``: other constructor
         arguments (``e_step``, ``reg_covar``, ...). Raises ``ValueError`` naming the argument.
         """
         weights, means, covariances = check_parameters(weights, means, covariances)
-        if means.dim() != 3:
-            raise ValueError(f"means: expected (P, K, Dj), got {tuple(means.shape)}")
-        P, K, Dj = means.shape
-        if weights.shape != (K,):
-            raise ValueError(f"weights: expected ({K},), got {tuple(weights.shape)}")
-        if covariances.shape != (P, K, Dj, Dj):
-            raise ValueError(f"covariances: expected {(P, K, Dj, Dj)}, got {tuple(covariances.shape)}")
+        if means.dim() not in (3, 4):
+            raise ValueError(f"means: expected (P, K, Dj) or (B, P, K, Dj), got {tuple(means.shape)}")
+        *b, P, K, Dj = means.shape
+        if weights.shape != (*b, K):
+            raise ValueError(f"weights: expected {(*b, K)}, got {tuple(weights.shape)}")
+        if covariances.shape != (*b, P, K, Dj, Dj):
+            raise ValueError(f"covariances: expected {(*b, P, K, Dj, Dj)}, got {tuple(covariances.shape)}")
         for name, t in (("weights", weights), ("means", means), ("covariances", covariances)):
             if not bool(torch.isfinite(t).all()):
                 raise ValueError(f"{name}: contains NaN or Inf")
         if bool((weights <= 0).any()):
             raise ValueError("weights: must be positive")
+        if b:
+            hyperparameters = {**hyperparameters, "batch_shape": tuple(b)}
         model = cls(K, P, Dj, dtype=means.dtype, device=means.device, **hyperparameters)
         return model.set_parameters(weights.log(), means, G.cholesky(covariances, "covariances"))
 
