@@ -15,6 +15,7 @@ Used by :mod:`~torch_tpgmm.experiments.sweeping` (recording and reproduction cas
 """
 from __future__ import annotations
 
+import copy
 import os
 from typing import Callable, Sequence
 
@@ -128,5 +129,6 @@ def _ray_map(fn, jobs: list, workers: int) -> list:
             pending[task.remote(fn, job)] = i
         done, _ = ray.wait(list(pending), num_returns=1)
         for ref in done:
-            results[pending.pop(ref)] = ray.get(ref)
+            # Ray hands NumPy arrays back read-only (zero-copy); a deep copy makes them the serial run's
+            results[pending.pop(ref)] = copy.deepcopy(ray.get(ref))
     return results
