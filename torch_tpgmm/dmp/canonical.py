@@ -84,6 +84,8 @@ def time_grid(n_steps: int, dt: Tensor, dtype=None, device=None) -> Tensor:
     -------
     Tensor (..., n_steps)
     """
+    if device is None and torch.is_tensor(dt):
+        device = dt.device  # dt's own device, whatever the default device
     dt = torch.as_tensor(dt, dtype=dtype, device=device)
     k = torch.arange(n_steps, dtype=dt.dtype, device=dt.device)
     return dt.unsqueeze(-1) * k

@@ -381,5 +381,7 @@ def random_responsibilities(
     Tensor (*shape, K)
         Rows sum to one.
     """
-    R = torch.rand(*shape, n_components, generator=torch_generator(random_state), dtype=dtype or torch.get_default_dtype())
+    # drawn on the CPU (the generator's device), so a random_state gives the same start on every device
+    R = torch.rand(*shape, n_components, generator=torch_generator(random_state), dtype=dtype or torch.get_default_dtype(),
+                   device="cpu")
     return (R / R.sum(-1, keepdim=True)).to(device)
