@@ -28,12 +28,27 @@ BACKENDS = ("process", "ray")
 
 
 def default_workers() -> int:
-    """Worker processes by default: one per CPU core, at most 2 (this project's machine has 2)."""
+    """Worker processes by default: one per CPU core, at most 2 (this project's machine has 2).
+
+    Returns
+    -------
+    int
+    """
     return max(1, min(2, os.cpu_count() or 1))
 
 
 def check_backend(backend: str) -> str:
     """``backend`` if it is one of :data:`BACKENDS`; for ``"ray"``, also that Ray can be imported.
+
+    Parameters
+    ----------
+    backend : str
+        ``"process"`` or ``"ray"``.
+
+    Returns
+    -------
+    str
+        ``backend``.
 
     Raises
     ------

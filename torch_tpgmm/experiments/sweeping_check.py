@@ -90,6 +90,8 @@ def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt:
     close : bool, default True
         Close the scene at the end.
     workers : int, default 1
+    backend : {"process", "ray"}, default "process"
+        Where the workers run (:func:`~torch_tpgmm.experiments.parallel.pool_map`).
 
     Returns
     -------
