@@ -60,3 +60,12 @@ def test_bad_arguments(with_distractor):
         select_frames(task.X, frames, lengths=task.lengths)
     with pytest.raises(ValueError, match="candidates"):
         select_frames(task.X, frames, candidates=[9], lengths=task.lengths, n_components=6)
+
+
+def test_the_last_frame_is_never_removed(with_distractor):
+    """Backward elimination stops at one frame: the empty frame set has no model (criterion inf), so
+    removing the last frame is never proposed (it raised before, once the others were gone)."""
+    task, _ = with_distractor
+    one = task.frames.select([0])
+    sel = select_frames(task.X, one, lengths=task.lengths, fit_model=tpgmm_fitter(3, max_iter=20))
+    assert sel.kept == [0] and sel.criterion[()] == float("inf") and sel.path == []

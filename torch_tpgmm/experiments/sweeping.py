@@ -142,20 +142,24 @@ def run_case(job: dict) -> dict:
     (generator ``[seed, 1000 + index]``), execute the TP-GMR reproduction (:func:`reproduce`, ``KP_RANGE``,
     ``K_ROT``), read the grains back. job: seed, index, kind, pan, dust, n_grains, params (the model's
     weights, means, covariances), duration, render (bool), optionally gains / lqt_r_scale
-    (:func:`reproduce`'s, default the stiffness map). Returns a dict with x (T, 4) 1 kHz, attractor,
+    (:func:`reproduce`'s, default the stiffness map), missing (:func:`reproduce`'s), model (a fitted model
+    object used instead of params), build (a module-level ``f(task, kind, sit, grains, grain_seed) ->
+    Frames`` used instead of :func:`case_frames`). Returns a dict with x (T, 4) 1 kHz, attractor,
     error (T,), followed, reason, message, timings, frames arrays, grains_start / grains_end (G, 3),
     grain_area (G,), collected (2,), images / image_times when rendered."""
     cpu0 = time.process_time()
     sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
     task = SweepingTask(seed=job["seed"], n_grains=job["n_grains"])
     try:
-        frames = case_frames(task, job["kind"], sit, grains=True, grain_seed=[job["seed"], 1000 + job["index"]])
+        build = job.get("build", case_frames)
+        frames = build(task, job["kind"], sit, grains=True, grain_seed=[job["seed"], 1000 + job["index"]])
         g0, area = task.grains()
-        model = _model_from(job["params"])
+        model = job["model"] if "model" in job else _model_from(job["params"])
         snaps = np.arange(0.0, job["duration"] + 1e-9, 1.0 / VIDEO_FPS) if job["render"] else ()
         rep = reproduce(task.scene, model, frames, job["duration"], kP_range=KP_RANGE, k_rot=K_ROT,
                         camera=CAMERA if job["render"] else None, snapshot_times=snaps,
-                        gains=job.get("gains", "stiffness"), lqt_r_scale=job.get("lqt_r_scale", 1.0))
+                        gains=job.get("gains", "stiffness"), lqt_r_scale=job.get("lqt_r_scale", 1.0),
+                        missing=job.get("missing"))
         if job["render"]:      # the last picture: after the reproduction's last step
             from ..tasks.render import snapshot
             rep.images.append(snapshot(task.scene, CAMERA))

@@ -167,6 +167,9 @@ def select_frames(
     def value(kept: tuple) -> float:
         if kept in cache:
             return cache[kept]
+        if not kept:  # no frame left: nothing to fit
+            cache[kept] = math.inf
+            return math.inf
         sub = frames.select(list(kept))
         if not bool(sub.mask.any(-1).all()):
             cache[kept] = math.inf  # some rows would have no observed frame

@@ -179,7 +179,7 @@ class Reproduction:
         return float(self.error.max())
 
 
-def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
+def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3, missing: str | None = None):
     """TP-GMR (3.8)-(3.9) of the outputs on the time grid ``t_k = k dt``, ``k = 0..round(duration / dt)``.
 
     Input dimension 0 of the model is time, dimensions ``1..D-1`` the outputs; one batched
@@ -195,6 +195,9 @@ def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
         Length of the time grid (s).
     dt : float, default 1e-3
         Grid step (s).
+    missing : str, optional
+        How unobserved frames enter the regression (:meth:`TPGMM.regress`'s ``missing``: ``"observed"``,
+        ``"mean"``, ``"broad"``, ``"infer"``); None: its default (the thesis's rule).
 
     Returns
     -------
@@ -224,7 +227,8 @@ def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
     D = model.n_features
     with torch.no_grad():
         tt = torch.as_tensor(t, dtype=model.means.dtype)[:, None]
-        mean, cov = model.regress(tt, frames, [0], list(range(1, D)))
+        kw = {} if missing is None else {"missing": missing}
+        mean, cov = model.regress(tt, frames, [0], list(range(1, D)), **kw)
     mean, cov = mean.double().numpy(), cov.double().numpy()
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
         raise ValueError("model: TP-GMR gave non-finite attractors for these frames")
@@ -471,7 +475,8 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
               kP_range=(200.0, 1600.0), precision_range=None, k_rot: float = 1600.0, k_null: float = 25.0,
               feedforward: bool = True, follow_tol: float = 0.05, qd_max: float = 20.0,
               camera=None, snapshot_times: Sequence[float] = (), yaw: float | None = None,
-              gains: str = "stiffness", lqt_r: float | None = None, lqt_r_scale: float = 1.0) -> Reproduction:
+              gains: str = "stiffness", lqt_r: float | None = None, lqt_r_scale: float = 1.0,
+              missing: str | None = None) -> Reproduction:
     """Execute the TP-GMR reproduction for ``frames`` on ``scene``'s robot (module docstring).
 
     model: TP-GMM on ``[t, x1, x2, x3]`` or ``[t, x1, x2, x3, yaw]`` (tool point, yaw in rad).
@@ -484,7 +489,8 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     critically damped) or ``"lqt"`` (linear quadratic tracking of the attractor weighted by its
     precision, :func:`lqt_impedance`, with control cost ``lqt_r``, default its rule times
     ``lqt_r_scale``; its feed-forward term is part of
-    the law, so ``feedforward`` must stay True).
+    the law, so ``feedforward`` must stay True). missing: how unobserved frames enter the TP-GMR
+    (:func:`attractor`; None: the model's default, the thesis's product over the observed frames).
     """
     sim = scene.sim
     if gains not in GAINS:
@@ -495,7 +501,7 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     if model.n_features not in (4, 5):
         raise ValueError(f"model: expected n_features 4 ([t, x]) or 5 ([t, x, yaw]), got {model.n_features}")
     t0 = time.perf_counter()
-    t, mean, cov = attractor(model, frames, duration, sim.dt)
+    t, mean, cov = attractor(model, frames, duration, sim.dt, missing)
     pos = mean[:, :3]
     if mean.shape[1] == 4:
         yaw = mean[:, 3]

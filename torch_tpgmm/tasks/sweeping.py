@@ -344,7 +344,9 @@ def teacher_waypoints(sit: Situation, rng: np.random.Generator | None = None) ->
     (head across the pan's width, its yaw); on to ``STOP_PAST_LIP`` past it; up by ``H_UP``; hold. An absent area's sweep is done where the area would be
     relative to its neighbours: dust 1 0.25 m before dust 2 along dust 2's sweep direction, dust 2
     half way between dust 1 and the pan's lip (the path stays the same line). ``rng``: the teacher's
-    amplitude variation (start, heights, sweep offsets, margins, yaws); None: the nominal plan."""
+    amplitude variation (start, heights, sweep offsets, margins, yaws); None: the nominal plan. With
+    both areas absent the teacher stays put: every waypoint is the (varied) start (beyond the thesis,
+    its Ch. 6: "it would be desirable for the system not to do anything and stay put")."""
     g = (lambda s: rng.normal(0.0, s)) if rng is not None else (lambda s: 0.0)
     start = START + np.r_[g(0.008), g(0.008), g(0.004), g(0.02)]
     pan = np.asarray(sit.pan, dtype=np.float64)
@@ -354,8 +356,8 @@ def teacher_waypoints(sit: Situation, rng: np.random.Generator | None = None) ->
     for j in range(2):
         if sit.observed[2 + j]:
             rows[j] = np.asarray(sit.dust[j], dtype=np.float64)
-    if rows[0] is None and rows[1] is None:
-        raise ValueError("sit: the teacher demonstrates with at least one dust area present")
+    if rows[0] is None and rows[1] is None:    # nothing to sweep: the teacher holds the broom at its start
+        return np.repeat(start[None], len(DURATIONS) + 1, axis=0)
     if rows[0] is None:
         r = rows[1].copy()
         r[:2] = r[:2] - 0.25 * sweep_direction(r[2])
@@ -542,9 +544,9 @@ class SweepingTask:
         """World positions (G, 3) of the grains of the built scene as PyBullet holds them, and the area
         (G,) int each was put on (0: dust 1, 1: dust 2)."""
         p, cid = self.scene.p, self.scene.cid
-        ids = self.grain_ids[0] + self.grain_ids[1]
+        ids = [i for g in self.grain_ids for i in g]        # areas in order (a third one appended by a caller)
         pos = np.array([p.getBasePositionAndOrientation(i, physicsClientId=cid)[0] for i in ids]).reshape(-1, 3)
-        return pos, np.repeat([0, 1], [len(self.grain_ids[0]), len(self.grain_ids[1])]).astype(np.int64)
+        return pos, np.repeat(np.arange(len(self.grain_ids)), [len(g) for g in self.grain_ids]).astype(np.int64)
 
     def collected(self, sit: Situation) -> np.ndarray:
         """:func:`collected_fractions` (2,) of the built scene's grains now (NaN for absent areas)."""
