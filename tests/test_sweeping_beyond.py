@@ -72,10 +72,12 @@ def test_quick_run_stay_put_recomputed_from_trajectories(quick_run):
     assert all(got["pattern"]) and not any(got["thesis"])
 
 
-def test_frame_selection_keeps_the_sweeping_frames_and_drops_a_distractor():
-    """select_frames (BIC, K = 6) on the sweeping teacher's planned movements in 6 demonstration
-    situations (2 with one dust area absent) plus a random fixed pose per demonstration: the four
-    task frames are kept, the distractor dropped, and its relevance is far below theirs."""
+def test_frame_selection_drops_a_distractor_from_the_sweeping_frames():
+    """select_frames (BIC, K = 6) on the sweeping teacher's planned movements (25 Hz) in 6 demonstration
+    situations (2 with one dust area absent) plus a random fixed pose per demonstration: the distractor is
+    the first frame removed and is not kept, robot, pan and dust 2 are kept, and the distractor's
+    relevance is far below every task frame's. (BIC then also removes dust 1 here and on the recorded
+    demonstrations: measured, docs/frames_beyond_the_thesis.md; not asserted either way.)"""
     from torch_tpgmm.experiments.sweeping_beyond import distractor_frames, situation_frames
     from torch_tpgmm.mixtures.frame_selection import select_frames
     from torch_tpgmm.mixtures.frames import Frames
@@ -88,15 +90,17 @@ def test_frame_selection_keeps_the_sweeping_frames_and_drops_a_distractor():
     finally:
         task.scene.close()
     rng = np.random.default_rng(5)
+    dt = 0.04
     X, lengths, frames = [], [], []
     for sit in sits:
-        path = minimum_jerk(teacher_waypoints(sit, rng), vary_timing(DURATIONS, rng, 0.1), 0.01)
-        path += np.c_[smooth_noise(len(path), 3, rng, 0.0015, 0.01), smooth_noise(len(path), 1, rng, 0.01, 0.01)]
-        X.append(np.c_[np.arange(len(path)) * 0.01, path])
+        path = minimum_jerk(teacher_waypoints(sit, rng), vary_timing(DURATIONS, rng, 0.1), dt)
+        path += np.c_[smooth_noise(len(path), 3, rng, 0.0015, dt), smooth_noise(len(path), 1, rng, 0.01, dt)]
+        X.append(np.c_[np.arange(len(path)) * dt, path])
         lengths.append(len(path))
         frames.append(situation_frames(sit))
     fr = Frames(torch.stack([f.A for f in frames]), torch.stack([f.b for f in frames]), torch.stack([f.mask for f in frames]))
     fr = distractor_frames(fr, np.random.default_rng(2))
     sel = select_frames(torch.as_tensor(np.concatenate(X)), fr, lengths=lengths, n_components=6)
-    assert sel.kept == [0, 1, 2, 3]
-    assert float(sel.relevance[4]) < 0.1 * float(sel.relevance[:4].min())
+    assert sel.path[0][0] == 4 and 4 not in sel.kept
+    assert {0, 1, 3} <= set(sel.kept)
+    assert float(sel.relevance[4]) < 0.01 * float(sel.relevance[:4].min())

@@ -74,7 +74,7 @@ from .sweeping import (REC_EVERY, _frames_of, _pool_map, _stack_frames, case_fra
 __all__ = ["run", "main", "STRATEGIES", "record_stay_put", "fit_pattern_model", "stay_put_displacement",
            "third_area_situations", "third_area_frames", "situation_frames", "distractor_frames", "infer_dust_frames"]
 
-N_STAY_DEMOS, N_STAY_DEMOS_QUICK = 3, 2      # stay-put demonstrations (both dust areas absent)
+N_STAY_DEMOS, N_STAY_DEMOS_QUICK = 3, 1      # stay-put demonstrations (both dust areas absent)
 N_STRATEGY, N_STRATEGY_QUICK = 10, 1         # new one-missing situations per missing-frame strategy
 N_THIRD, N_THIRD_QUICK = 5, 1                # layouts with three dust areas
 N_DEMOS_QUICK, N_GRAINS_QUICK = 4, 6         # --quick: 4 demonstrations (2 one-missing) without grains; 6 grains per area
@@ -268,15 +268,16 @@ def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, rende
     wall0 = time.perf_counter()
     timings = {}
     task = SweepingTask(seed=seed)
-    if quick:    # the test's run: 4 demonstrations recorded without grains (none redone), 1 new situation
+    if quick:    # the test's run: 4 demonstrations recorded without grains (none redone), in this process; 1 new situation
         task.n_demos, task.n_grains = N_DEMOS_QUICK, 0
     n_new = 1 if quick else main_job.N_NEW
 
     # demonstrations: the main job's, then the stay-put ones ---------------------------------------
     t0 = time.perf_counter()
-    demos, recs = record_demonstrations(task, workers)
+    rec_workers = 1 if quick else workers                          # --quick: no process pool for 5 recordings
+    demos, recs = record_demonstrations(task, rec_workers)
     cases = reproduction_cases(task, demos, n_new, quick)         # the main job's cases (same draws)
-    stay_sits, stay_recs = record_stay_put(task, N_STAY_DEMOS_QUICK if quick else N_STAY_DEMOS, workers)
+    stay_sits, stay_recs = record_stay_put(task, N_STAY_DEMOS_QUICK if quick else N_STAY_DEMOS, rec_workers)
     task.n_grains = N_GRAINS_QUICK if quick else N_GRAINS
     timings["recording_s"] = time.perf_counter() - t0
     say(f"recorded {len(recs)} + {len(stay_recs)} stay-put demonstrations in {timings['recording_s']:.1f} s", flush=True)
@@ -373,7 +374,7 @@ def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, rende
 
     # frame selection ------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    selection = _frame_selection(recs, frames_demo, lengths, task.n_components, seed)
+    selection = _frame_selection(recs, frames_demo, lengths, task.n_components, seed, [4] if quick else None)
     timings["frame_selection_s"] = time.perf_counter() - t0
     say(f"frame selection: kept {selection['kept']} of {selection['frames']}", flush=True)
 
@@ -433,12 +434,12 @@ def _strategy_timings(model, rs, duration) -> dict:
     return {s: (float(np.median(v)) if v else None) for s, v in times.items()}
 
 
-def _frame_selection(recs, frames_demo, lengths, K, seed) -> dict:
+def _frame_selection(recs, frames_demo, lengths, K, seed, candidates=None) -> dict:
     X = torch.as_tensor(np.concatenate([np.c_[r["t"], r["x"]] for r in recs]))
     frames = distractor_frames(frames_demo, np.random.default_rng([seed, 11]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sel = select_frames(X, frames, lengths=lengths, n_components=K)
+        sel = select_frames(X, frames, candidates, lengths=lengths, n_components=K)
     names = list(FRAME_NAMES) + ["distractor"]
     return {"kept": sel.kept, "kept_names": [names[j] for j in sel.kept],
             "dropped": [j for j in range(len(names)) if j not in sel.kept], "frames": names,
@@ -446,6 +447,7 @@ def _frame_selection(recs, frames_demo, lengths, K, seed) -> dict:
             "criterion_by_subset": {",".join(map(str, k)): float(v) for k, v in sel.criterion.items()},
             "path": [[int(j), float(v)] for j, v in sel.path],
             "task_frames_kept_and_distractor_dropped": sel.kept == [0, 1, 2, 3],
+            "candidates": "all" if candidates is None else candidates,
             "setup": (f"select_frames(X, frames + distractor, lengths, n_components={K}, criterion='bic') on the "
                       f"{len(recs)} recorded thesis demonstrations; distractor: a random fixed planar pose per "
                       "demonstration (x in [0.4, 0.7] m, y in [-0.35, 0.35] m, yaw uniform)")}
@@ -461,8 +463,9 @@ def _metrics(task, thesis, pattern, recs, stay_recs, results, inference, strateg
     kinds = ("new_all_frames", "new_one_missing", "new_both_missing")
     succ = {k: _rate(by("pattern_" + k)) for k in kinds}
     n = {k: len(by("pattern_" + k)) for k in kinds}
-    coll = {k: main_job._mean([float(np.nanmin(x["out"]["collected"])) for x in by("pattern_" + k)
-                               if np.isfinite(x["out"]["collected"]).any()]) for k in kinds[:2]}
+    # as the main job's: per reproduction the fraction of all the scene's grains in the pan, averaged
+    coll = {k: main_job._mean([float(np.mean(dust_in_pan(x["out"]["grains_end"], x["sit"].pan, table_z=TABLE_Z)))
+                               for x in by("pattern_" + k) if len(x["out"]["grains_end"])]) for k in kinds[:2]}
     th = by("thesis_new_both_missing")
     strategies = {s: {"new_one_missing": _rate(by(f"strategy_{s}"))} for s in STRATEGIES}
     third = by("third_area")
