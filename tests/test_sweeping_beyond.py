@@ -72,25 +72,20 @@ def test_quick_run_stay_put_recomputed_from_trajectories(quick_run):
     assert all(got["pattern"]) and not any(got["thesis"])
 
 
-def test_frame_selection_drops_a_distractor_from_the_sweeping_frames():
-    """select_frames (BIC, K = 6) on the sweeping teacher's planned movements (25 Hz) in 6 demonstration
-    situations (2 with one dust area absent) plus a random fixed pose per demonstration: the distractor is
-    the first frame removed and is not kept, robot, pan and dust 2 are kept, and the distractor's
-    relevance is far below every task frame's. (BIC then also removes dust 1 here and on the recorded
-    demonstrations: measured, docs/frames_beyond_the_thesis.md; not asserted either way.)"""
-    from torch_tpgmm.experiments.sweeping_beyond import distractor_frames, situation_frames
-    from torch_tpgmm.mixtures.frame_selection import select_frames
+def _planned_demonstrations(seed=3, dt=0.04):
+    """The sweeping teacher's planned movements (no simulator) in 6 demonstration situations (2 with one
+    dust area absent), with its timing variation and tremor: X (N, 5), lengths, frames (6,) per demonstration."""
+    from torch_tpgmm.experiments.sweeping_beyond import situation_frames
     from torch_tpgmm.mixtures.frames import Frames
     from torch_tpgmm.tasks.sweeping import DURATIONS, SweepingTask, teacher_waypoints
     from torch_tpgmm.tasks.teacher import minimum_jerk, smooth_noise, vary_timing
 
-    task = SweepingTask(seed=3, n_grains=0)
+    task = SweepingTask(seed=seed, n_grains=0)
     try:
         sits = task.sample_demonstrations(6, 2)
     finally:
         task.scene.close()
     rng = np.random.default_rng(5)
-    dt = 0.04
     X, lengths, frames = [], [], []
     for sit in sits:
         path = minimum_jerk(teacher_waypoints(sit, rng), vary_timing(DURATIONS, rng, 0.1), dt)
@@ -99,8 +94,52 @@ def test_frame_selection_drops_a_distractor_from_the_sweeping_frames():
         lengths.append(len(path))
         frames.append(situation_frames(sit))
     fr = Frames(torch.stack([f.A for f in frames]), torch.stack([f.b for f in frames]), torch.stack([f.mask for f in frames]))
+    return torch.as_tensor(np.concatenate(X)), lengths, fr, sits
+
+
+def test_the_teacher_stays_put_without_dust():
+    """With both dust areas absent every waypoint of the teacher's plan is its (varied) start."""
+    from torch_tpgmm.tasks.sweeping import START, Situation, teacher_waypoints
+    sit = Situation(np.array([0.57, 0.22, 0.0]), np.full((2, 5), np.nan))
+    W = teacher_waypoints(sit, np.random.default_rng(0))
+    assert W.shape == (11, 4) and np.all(W == W[0])
+    assert np.abs(W[0, :3] - START[:3]).max() < 0.05
+    np.testing.assert_array_equal(teacher_waypoints(sit), np.repeat(START[None], 11, 0))
+
+
+def test_reproduce_passes_the_missing_frame_strategy_to_tp_gmr():
+    """execute.attractor (what reproduce executes) with missing=name equals TPGMM.regress(..., missing=name);
+    missing=None is the thesis's rule; the mean frame changes the attractor of a one-missing situation."""
+    from torch_tpgmm.mixtures.tpgmm import TPGMM
+    from torch_tpgmm.tasks.execute import attractor
+
+    X, lengths, fr, _ = _planned_demonstrations()
+    model = TPGMM(6, 4, 5, dtype=torch.float64, max_iter=100).fit(X, fr, lengths=lengths)
+    one = next(m for m in range(6) if not bool(fr.mask[m].all()))
+    frames = fr[one]
+    t = torch.arange(0, 5.3001, 0.01, dtype=torch.float64)[:, None]
+    _, base, _ = attractor(model, frames, 5.3, 0.01)
+    for name in ("observed", "mean"):
+        _, mean, cov = attractor(model, frames, 5.3, 0.01, missing=name)
+        want, want_cov = model.regress(t, frames, [0], [1, 2, 3, 4], missing=name)
+        np.testing.assert_allclose(mean, want.detach().numpy(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(cov, want_cov.detach().numpy(), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(attractor(model, frames, 5.3, 0.01, missing="observed")[1], base)
+    assert np.abs(attractor(model, frames, 5.3, 0.01, missing="mean")[1] - base).max() > 1e-3
+
+
+def test_frame_selection_drops_a_distractor_from_the_sweeping_frames():
+    """select_frames (BIC, K = 6) on the sweeping teacher's planned movements (25 Hz) in 6 demonstration
+    situations (2 with one dust area absent) plus a random fixed pose per demonstration: the distractor is
+    the first frame removed and is not kept, robot, pan and dust 2 are kept, and the distractor's
+    relevance is far below every task frame's. (BIC then also removes dust 1 here and on the recorded
+    demonstrations: measured, docs/frames_beyond_the_thesis.md; not asserted either way.)"""
+    from torch_tpgmm.experiments.sweeping_beyond import distractor_frames
+    from torch_tpgmm.mixtures.frame_selection import select_frames
+
+    X, lengths, fr, _ = _planned_demonstrations()
     fr = distractor_frames(fr, np.random.default_rng(2))
-    sel = select_frames(torch.as_tensor(np.concatenate(X)), fr, lengths=lengths, n_components=6)
+    sel = select_frames(X, fr, lengths=lengths, n_components=6)
     assert sel.path[0][0] == 4 and 4 not in sel.kept
     assert {0, 1, 3} <= set(sel.kept)
     assert float(sel.relevance[4]) < 0.01 * float(sel.relevance[:4].min())
