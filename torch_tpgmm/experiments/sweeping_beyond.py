@@ -101,14 +101,35 @@ THIRD_RANGE = dict(phi=0.2, psi=0.2, rho=0.03, along=0.015, across=0.015, yaw=0.
 # ---------------------------------------------------------------------------------------- pieces
 def stay_put_displacement(x) -> float:
     """Largest distance (m) of the executed tool point ``x (T, >= 3)`` (every control sample) from its
-    first sample: the stay-put test is ``stay_put_displacement(x) <= STAY_PUT_RADIUS``."""
+    first sample: the stay-put test is ``stay_put_displacement(x) <= STAY_PUT_RADIUS``.
+
+    Parameters
+    ----------
+    x : array (T, >= 3)
+        Executed tool point (the first three columns are used), m.
+
+    Returns
+    -------
+    float
+        m.
+    """
     x = np.asarray(x, dtype=np.float64)
     return float(np.linalg.norm(x[:, :3] - x[0, :3], axis=1).max())
 
 
 def situation_frames(sit: Situation, dtype=torch.float64) -> Frames:
     """The frames (4.2.1) of ``sit`` from its nominal poses, without a simulator (the objects lie on the
-    table, ``z = TABLE_Z``): A (4, 5, 5), b (4, 5), mask (4,); unobserved entries NaN."""
+    table, ``z = TABLE_Z``): A (4, 5, 5), b (4, 5), mask (4,); unobserved entries NaN.
+
+    Parameters
+    ----------
+    sit : Situation
+    dtype : torch.dtype, default torch.float64
+
+    Returns
+    -------
+    Frames
+    """
     A, b = np.full((4, 5, 5), np.nan), np.full((4, 5), np.nan)
     A[0], b[0] = np.eye(5), 0.0
     poses = [sit.pan] + [sit.dust[j, :3] for j in range(2)]
@@ -124,7 +145,20 @@ def situation_frames(sit: Situation, dtype=torch.float64) -> Frames:
 def distractor_frames(frames: Frames, rng: np.random.Generator) -> Frames:
     """``frames`` (M demonstrations, P frames) with one more frame: a random fixed planar pose per
     demonstration (origin uniform over x in [0.4, 0.7] m, y in [-0.35, 0.35] m on the table, yaw uniform
-    over the circle), observed everywhere; (M, P + 1, 5, 5)."""
+    over the circle), observed everywhere; (M, P + 1, 5, 5).
+
+    Parameters
+    ----------
+    frames : Frames
+        Leading dim (M,), P frames of dimension 5.
+    rng : numpy.random.Generator
+        Draws the distractor poses.
+
+    Returns
+    -------
+    Frames
+        Leading dim (M,), P + 1 frames (the distractor last).
+    """
     M = frames.batch_shape[0]
     A, b = torch.zeros(M, 1, 5, 5, dtype=frames.dtype), torch.zeros(M, 1, 5, dtype=frames.dtype)
     for m in range(M):
@@ -150,7 +184,22 @@ def stay_put_situations(task: SweepingTask, n: int):
 def record_stay_put(task: SweepingTask, n: int, workers: int = 1):
     """``n`` stay-put demonstrations (:func:`record_demo` with both areas absent: the teacher holds the broom
     at its start, :func:`~torch_tpgmm.tasks.sweeping.teacher_waypoints`), teacher generators
-    ``[seed, 600 + k, attempt]``. Returns (situations, recordings)."""
+    ``[seed, 600 + k, attempt]``.
+
+    Parameters
+    ----------
+    task : SweepingTask
+    n : int
+        Number of stay-put demonstrations.
+    workers : int, default 1
+        Worker processes.
+
+    Returns
+    -------
+    situations : list of Situation
+    recordings : list of dict
+        As :func:`record_demo`.
+    """
     sits = stay_put_situations(task, n)
     jobs = [dict(seed=task.seed, index=500 + k, pan=s.pan, dust=s.dust, n_grains=task.n_grains) for k, s in enumerate(sits)]
     recs = _pool_map(record_demo, jobs, workers)
@@ -162,7 +211,28 @@ def record_stay_put(task: SweepingTask, n: int, workers: int = 1):
 def fit_pattern_model(task: SweepingTask, thesis, recs, frames_demo, lengths, stay_recs):
     """Item 1's model (module docstring): the one-missing demonstrations' absent dust frames imputed by
     inference under ``thesis`` (the main job's TP-GMM), then ``PatternTPGMM`` on the sweeping and the
-    stay-put demonstrations. Returns (model, imputed frames (M,) of the sweeping demonstrations)."""
+    stay-put demonstrations.
+
+    Parameters
+    ----------
+    task : SweepingTask
+    thesis : TPGMM
+        The main job's model (used to impute the absent dust frames, :func:`infer_frames`).
+    recs : list of dict
+        The sweeping demonstrations' recordings (``t`` (T_m,), ``x`` (T_m, 4), ``frames``).
+    frames_demo : Frames
+        Their frames, leading dim (M,).
+    lengths : list of int
+        T_m.
+    stay_recs : list of dict
+        The stay-put recordings (same keys).
+
+    Returns
+    -------
+    model : PatternTPGMM
+    imputed : Frames
+        The sweeping demonstrations' frames with the absent dust frames imputed, leading dim (M,).
+    """
     X6 = torch.as_tensor(np.concatenate([np.c_[r["t"], r["x"]] for r in recs]))
     imputed = impute_missing_demonstration_frames(thesis, X6, frames_demo, lengths=lengths, **INFER_OPTIONS)
     allr = list(recs) + list(stay_recs)
@@ -181,8 +251,27 @@ def fit_pattern_model(task: SweepingTask, thesis, recs, frames_demo, lengths, st
 def infer_dust_frames(model, x, frames: Frames, dt: float):
     """Both dust frames estimated from an executed movement: rows ``[t, x]`` of ``x (T, 4)`` sampled every
     ``dt`` s, the robot and pan frames of ``frames`` given, the dust frames hidden
-    (``model.infer_frames(..., which=[2, 3], **INFER_OPTIONS)``). Returns (positions (2, 2), yaws (2,),
-    seconds)."""
+    (``model.infer_frames(..., which=[2, 3], **INFER_OPTIONS)``).
+
+    Parameters
+    ----------
+    model : TPGMM
+    x : array (T, 4)
+        Executed ``[x1, x2, x3, yaw]``.
+    frames : Frames
+        The situation's frames (the dust frames' values are not used).
+    dt : float
+        Sampling period of ``x`` (s).
+
+    Returns
+    -------
+    positions : ndarray (2, 2)
+        Estimated dust origins (x, y), m.
+    yaws : ndarray (2,)
+        Estimated dust yaws, rad.
+    seconds : float
+        Time the inference took.
+    """
     X = torch.as_tensor(np.c_[np.arange(len(x)) * dt, x])
     mask = frames.mask.clone()
     mask[2:] = False
@@ -200,7 +289,19 @@ def third_area_situations(task: SweepingTask, n: int, seed: int):
     """``n`` layouts with three dust areas on one line (``THIRD_ALONG``: dust 1, dust 2, dust 3, pan;
     ``THIRD_RANGE``), drawn from ``numpy.random.default_rng([seed, 7])``: Situations with dust (3, 5),
     every pair of objects checked as the main job checks two (:func:`situation_error`), and every object
-    reachable."""
+    reachable.
+
+    Parameters
+    ----------
+    task : SweepingTask
+    n : int
+        Number of layouts.
+    seed : int
+
+    Returns
+    -------
+    list of Situation
+    """
     rng = np.random.default_rng([seed, 7])
     out = []
     while len(out) < n:
@@ -227,7 +328,24 @@ def third_area_frames(task: SweepingTask, kind: str, sit: Situation, grains: boo
     """Scene builder for :func:`run_case` (the ``build`` hook): the main job's scene of dust 1, dust 2 and the
     pan (:func:`case_frames`), plus a third area ``sit.dust[2]`` (its decal and ``task.n_grains`` grains,
     appended to ``task.grain_ids`` as area 2). Returns the frames of the role-repeated model
-    (:func:`role_instance_frames`: robot, pan, dust 1, dust 2, dust 3): (5, 5, 5) / (5, 5)."""
+    (:func:`role_instance_frames`: robot, pan, dust 1, dust 2, dust 3): (5, 5, 5) / (5, 5).
+
+    Parameters
+    ----------
+    task : SweepingTask
+    kind : str
+        The case's kind (as :func:`case_frames`).
+    sit : Situation
+        With three dust areas, dust (3, 5).
+    grains : bool, default True
+        Put the grains in the scene.
+    grain_seed : optional
+        Seed of the grains' placement.
+
+    Returns
+    -------
+    Frames
+    """
     two = Situation(sit.pan, sit.dust[:2])
     frames = case_frames(task, "new_all_frames", two, grains=grains, grain_seed=grain_seed)
     sc = task.scene
@@ -260,7 +378,28 @@ def _params(model):
 # ---------------------------------------------------------------------------------------- the run
 def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, render: bool = True,
         progress: bool = False, workers: int | None = None) -> dict:
-    """Run the experiment (module docstring); write everything into ``out``; return the metrics."""
+    """Run the experiment (module docstring); write everything into ``out``; return the metrics.
+
+    Parameters
+    ----------
+    out : str or Path, default "results/sweeping_beyond"
+        Output folder.
+    quick : bool, default False
+        Fewer demonstrations and reproductions (for the tests).
+    seed : int, default 0
+        The experiment's seed (the main job's with the same seed draws the same situations).
+    render : bool, default True
+        Write the figures.
+    progress : bool, default False
+        Print progress.
+    workers : int, optional
+        Worker processes (default :func:`default_workers`; the numbers do not depend on it).
+
+    Returns
+    -------
+    dict
+        The metrics (also written to ``metrics.json``).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = default_workers() if workers is None else max(1, int(workers))
@@ -605,6 +744,19 @@ def _figures(out, results):
 
 
 def main(argv=None) -> int:
+    """The command line (module docstring): :func:`run` with ``--out``, ``--seed``, ``--quick``, ``--workers``,
+    ``--no-render``.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status (0).
+    """
     parser = argparse.ArgumentParser(prog="python -m torch_tpgmm.experiments.sweeping_beyond", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/sweeping_beyond", help="output folder")
