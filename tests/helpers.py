@@ -617,3 +617,28 @@ def heading_task(n_demos: int, n_steps: int = 100, seed: int = 0, noise: float =
     N = n_demos * n_steps
     frames = Frames(fr.A.reshape(N, 3, 4, 4), fr.b.reshape(N, 3, 4))
     return X.reshape(N, 4), frames, [n_steps] * n_demos, sit
+
+
+def planned_sweeping_demonstrations(seed=3, dt=0.04):
+    """The sweeping teacher's planned movements (no simulator) in 6 demonstration situations (2 with one
+    dust area absent), with its timing variation and tremor: X (N, 5), lengths, frames (6,) per demonstration,
+    situations. Uses the simulator only to draw the situations (no movement is executed)."""
+    from torch_tpgmm.experiments.sweeping_beyond import situation_frames
+    from torch_tpgmm.tasks.sweeping import DURATIONS, SweepingTask, teacher_waypoints
+    from torch_tpgmm.tasks.teacher import minimum_jerk, smooth_noise, vary_timing
+
+    task = SweepingTask(seed=seed, n_grains=0)
+    try:
+        sits = task.sample_demonstrations(6, 2)
+    finally:
+        task.scene.close()
+    rng = np.random.default_rng(5)
+    X, lengths, frames = [], [], []
+    for sit in sits:
+        path = minimum_jerk(teacher_waypoints(sit, rng), vary_timing(DURATIONS, rng, 0.1), dt)
+        path += np.c_[smooth_noise(len(path), 3, rng, 0.0015, dt), smooth_noise(len(path), 1, rng, 0.01, dt)]
+        X.append(np.c_[np.arange(len(path)) * dt, path])
+        lengths.append(len(path))
+        frames.append(situation_frames(sit))
+    fr = Frames(torch.stack([f.A for f in frames]), torch.stack([f.b for f in frames]), torch.stack([f.mask for f in frames]))
+    return torch.as_tensor(np.concatenate(X)), lengths, fr, sits

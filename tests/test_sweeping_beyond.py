@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import planned_sweeping_demonstrations
+
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("new_all_frames", "new_one_missing", "new_both_missing")
 STRATEGIES = ("observed", "mean", "broad", "infer")
@@ -48,6 +50,8 @@ def test_quick_run_output_contract(quick_run):
     assert all(len(f) == 3 for f in ta["collected_fraction_per_area"])
     sel = m["frame_selection"]
     assert sel["frames"] == ["robot", "pan", "dust1", "dust2", "distractor"] and len(sel["relevance"]) == 5
+    assert sel["criterion"] == "relevance" and sel["bic"]["criterion"] == "bic"
+    assert sel["bic"]["frames"] == sel["frames"] and sel["relevance_threshold"] == pytest.approx(0.1 / 5)
     settings = m["settings"]
     assert settings["n_stay_put_demonstrations"] >= 1
     assert settings["pattern_model"]["n_components"] == 6 + 1
@@ -72,31 +76,6 @@ def test_quick_run_stay_put_recomputed_from_trajectories(quick_run):
     assert all(got["pattern"]) and not any(got["thesis"])
 
 
-def _planned_demonstrations(seed=3, dt=0.04):
-    """The sweeping teacher's planned movements (no simulator) in 6 demonstration situations (2 with one
-    dust area absent), with its timing variation and tremor: X (N, 5), lengths, frames (6,) per demonstration."""
-    from torch_tpgmm.experiments.sweeping_beyond import situation_frames
-    from torch_tpgmm.mixtures.frames import Frames
-    from torch_tpgmm.tasks.sweeping import DURATIONS, SweepingTask, teacher_waypoints
-    from torch_tpgmm.tasks.teacher import minimum_jerk, smooth_noise, vary_timing
-
-    task = SweepingTask(seed=seed, n_grains=0)
-    try:
-        sits = task.sample_demonstrations(6, 2)
-    finally:
-        task.scene.close()
-    rng = np.random.default_rng(5)
-    X, lengths, frames = [], [], []
-    for sit in sits:
-        path = minimum_jerk(teacher_waypoints(sit, rng), vary_timing(DURATIONS, rng, 0.1), dt)
-        path += np.c_[smooth_noise(len(path), 3, rng, 0.0015, dt), smooth_noise(len(path), 1, rng, 0.01, dt)]
-        X.append(np.c_[np.arange(len(path)) * dt, path])
-        lengths.append(len(path))
-        frames.append(situation_frames(sit))
-    fr = Frames(torch.stack([f.A for f in frames]), torch.stack([f.b for f in frames]), torch.stack([f.mask for f in frames]))
-    return torch.as_tensor(np.concatenate(X)), lengths, fr, sits
-
-
 def test_the_teacher_stays_put_without_dust():
     """With both dust areas absent every waypoint of the teacher's plan is its (varied) start."""
     from torch_tpgmm.tasks.sweeping import START, Situation, teacher_waypoints
@@ -113,7 +92,7 @@ def test_reproduce_passes_the_missing_frame_strategy_to_tp_gmr():
     from torch_tpgmm.mixtures.tpgmm import TPGMM
     from torch_tpgmm.tasks.execute import attractor
 
-    X, lengths, fr, _ = _planned_demonstrations()
+    X, lengths, fr, _ = planned_sweeping_demonstrations()
     model = TPGMM(6, 4, 5, dtype=torch.float64, max_iter=100).fit(X, fr, lengths=lengths)
     one = next(m for m in range(6) if not bool(fr.mask[m].all()))
     frames = fr[one]
@@ -137,7 +116,7 @@ def test_frame_selection_drops_a_distractor_from_the_sweeping_frames():
     from torch_tpgmm.experiments.sweeping_beyond import distractor_frames
     from torch_tpgmm.mixtures.frame_selection import select_frames
 
-    X, lengths, fr, _ = _planned_demonstrations()
+    X, lengths, fr, _ = planned_sweeping_demonstrations()
     fr = distractor_frames(fr, np.random.default_rng(2))
     sel = select_frames(X, fr, lengths=lengths, n_components=6)
     assert sel.path[0][0] == 4 and 4 not in sel.kept

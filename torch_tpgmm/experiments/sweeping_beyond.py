@@ -36,9 +36,10 @@ situations. On top of them:
 4. **A third dust area** (:func:`~torch_tpgmm.mixtures.frame_roles.repeat_role`): the thesis's model,
    learned with two areas, with dust 2's role run twice (dust 2, then dust 3), on ``N_THIRD`` layouts
    with three areas of grains on the line (``third_area_situations``), dust-in-pan test per area.
-5. **Frame selection** (:func:`~torch_tpgmm.mixtures.frame_selection.select_frames`, BIC, K = 6): the
+5. **Frame selection** (:func:`~torch_tpgmm.mixtures.frame_selection.select_frames`, K = 6): the
    thesis's 6 recorded demonstrations with a distractor frame (a random fixed planar pose per
-   demonstration) added to the four task frames.
+   demonstration) added to the four task frames; the relevance rule (``criterion="relevance"``: a frame
+   is removed only if irrelevant by (4.7)-(4.9) and BIC does not get worse) and, beside it, BIC alone.
 
 Writes ``metrics.json``, ``reproductions.npz`` (per reproduction ``i``: ``exec_i`` (T, 4) 100 Hz,
 ``exec_1khz_i`` for the stay-put cases, ``label_i``, ``kind_i``, ``model_i``, ``strategy_i``, ``pan_i``,
@@ -434,23 +435,38 @@ def _strategy_timings(model, rs, duration) -> dict:
     return {s: (float(np.median(v)) if v else None) for s, v in times.items()}
 
 
-def _frame_selection(recs, frames_demo, lengths, K, seed, candidates=None) -> dict:
+def _frame_selection(recs, frames_demo, lengths, K, seed, candidates=None, min_relevance=0.1) -> dict:
+    """select_frames on the demonstrations + a distractor, by the relevance rule (``criterion="relevance"``:
+    removed only if below ``min_relevance`` of the uniform share and BIC does not get worse) and, beside it
+    in ``["bic"]``, by BIC alone."""
     X = torch.as_tensor(np.concatenate([np.c_[r["t"], r["x"]] for r in recs]))
     frames = distractor_frames(frames_demo, np.random.default_rng([seed, 11]))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        sel = select_frames(X, frames, candidates, lengths=lengths, n_components=K)
     names = list(FRAME_NAMES) + ["distractor"]
-    return {"kept": sel.kept, "kept_names": [names[j] for j in sel.kept],
-            "dropped": [j for j in range(len(names)) if j not in sel.kept], "frames": names,
-            "relevance": [float(v) for v in sel.relevance], "criterion": sel.name,
-            "criterion_by_subset": {",".join(map(str, k)): float(v) for k, v in sel.criterion.items()},
-            "path": [[int(j), float(v)] for j, v in sel.path],
-            "task_frames_kept_and_distractor_dropped": sel.kept == [0, 1, 2, 3],
-            "candidates": "all" if candidates is None else candidates,
-            "setup": (f"select_frames(X, frames + distractor, lengths, n_components={K}, criterion='bic') on the "
-                      f"{len(recs)} recorded thesis demonstrations; distractor: a random fixed planar pose per "
-                      "demonstration (x in [0.4, 0.7] m, y in [-0.35, 0.35] m, yaw uniform)")}
+
+    def run(criterion):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            kw = {"min_relevance": min_relevance} if criterion == "relevance" else {}
+            sel = select_frames(X, frames, candidates, lengths=lengths, n_components=K, criterion=criterion, **kw)
+        return {"kept": sel.kept, "kept_names": [names[j] for j in sel.kept],
+                "dropped": [j for j in range(len(names)) if j not in sel.kept], "frames": names,
+                "relevance": [float(v) for v in sel.relevance], "criterion": sel.name,
+                "criterion_by_subset": {",".join(map(str, k)): float(v) for k, v in sel.criterion.items()},
+                "path": [[int(j), float(v)] for j, v in sel.path],
+                "task_frames_kept_and_distractor_dropped": sel.kept == [0, 1, 2, 3],
+                "candidates": "all" if candidates is None else candidates,
+                "relevance_by_subset": {",".join(map(str, k)): [float(v) for v in r]
+                                        for k, r in sel.relevance_by_subset.items()}}
+
+    out = run("relevance")
+    out["relevance_threshold"] = min_relevance / len(names)
+    out["setup"] = (f"select_frames(X, frames + distractor, lengths, n_components={K}, criterion='relevance', "
+                    f"min_relevance={min_relevance}) on the {len(recs)} recorded thesis demonstrations (a frame is "
+                    f"removed only if its relevance (4.7)-(4.9) is below {min_relevance} / |S| and BIC does not get "
+                    "worse); ['bic']: the same with criterion='bic'; distractor: a random fixed planar pose per "
+                    "demonstration (x in [0.4, 0.7] m, y in [-0.35, 0.35] m, yaw uniform)")
+    out["bic"] = run("bic")
+    return out
 
 
 def _rate(rs):
@@ -620,6 +636,7 @@ def main(argv=None) -> int:
     short = {k: m[k] for k in keys}
     short["frame_inference"] = {k: m["frame_inference"][k] for k in ("position_error_m_median", "yaw_error_rad_median", "n")}
     short["frame_selection"] = {k: m["frame_selection"][k] for k in ("kept_names", "relevance")}
+    short["frame_selection"]["bic_kept_names"] = m["frame_selection"]["bic"]["kept_names"]
     print(json.dumps(short, indent=2))
     print(f"metrics.json, reproductions.npz and figures written to {args.out}/")
     return 0

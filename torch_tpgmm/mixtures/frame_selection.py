@@ -22,6 +22,25 @@ whose removal lowers the criterion most is removed; it stops when no removal low
 candidate is left). A frame that carries no information on the movement (a distractor, posed
 at random) only adds parameters and is dropped; a frame the movement depends on loses
 likelihood when removed and is kept.
+
+Why BIC alone is not a test of relevance (measured on the sweeping task, docs/frames_beyond_the_thesis.md):
+the product likelihood (3.1)-(3.4) multiplies every frame's Gaussian into one, as if the frames were
+independent experts, while the TP-GMM EM fits each frame's Gaussians on its own (the M-step is not
+the product's maximum likelihood). Two frames that carry the same information (dust 1 and dust 2,
+whose areas lie on one line with the pan) are counted twice, the product is too narrow, and removing
+one of them *raises* even the training likelihood. BIC then removes a frame the task needs.
+
+The third rule, ``criterion="relevance"``, uses both measures: a frame may be removed only if it is
+**irrelevant** by (4.7)-(4.9) **and** BIC does not get worse. With ``S`` the kept frames
+(``|S|`` of them), ``R^S`` the relevance of the model fitted on ``S`` and ``rho = min_relevance``:
+
+    I(S)  = { j in C ∩ S : R^S_j < rho / |S| }            (irrelevant candidates: below rho of the uniform share)
+    j*    = argmin_{j in I(S)} BIC(S - {j})
+    S    <- S - {j*}   if I(S) is non-empty and BIC(S - {j*}) <= BIC(S); else stop.
+
+The relevance is recomputed from the model of the current ``S`` at every round. A frame above the
+threshold is never removed, whatever BIC says (BIC only decides among the irrelevant ones); a frame
+below it is kept when removing it makes BIC worse.
 """
 from __future__ import annotations
 
@@ -38,7 +57,7 @@ from .frames import Frames
 
 __all__ = ["FrameSelection", "frame_relevance", "select_frames", "CRITERIA"]
 
-CRITERIA = ("bic", "heldout")
+CRITERIA = ("bic", "heldout", "relevance")
 
 
 @dataclass
@@ -48,7 +67,9 @@ class FrameSelection:
     kept: the frame indices kept (sorted); relevance (P,): :func:`frame_relevance` of the model
     with every frame; criterion: the criterion of every frame subset evaluated, keyed by the
     sorted tuple of kept frames (lower is better); path: the removals in order, ``(frame,
-    criterion after removing it)``; name: ``"bic"`` or ``"heldout"``.
+    criterion after removing it)``; name: ``"bic"``, ``"heldout"`` or ``"relevance"`` (then
+    ``criterion`` holds BIC values); relevance_by_subset: for ``"relevance"``, the relevance (|S|,)
+    of the model fitted on each kept set ``S`` of the path (keyed like ``criterion``), else empty.
     """
 
     kept: list
@@ -56,6 +77,7 @@ class FrameSelection:
     criterion: dict = field(default_factory=dict)
     path: list = field(default_factory=list)
     name: str = "bic"
+    relevance_by_subset: dict = field(default_factory=dict)
 
 
 def frame_relevance(model, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None,
@@ -123,6 +145,7 @@ def select_frames(
     criterion: str = "bic",
     input_dims: Sequence[int] = (0,),
     output_dims: Sequence[int] | None = None,
+    min_relevance: float = 0.1,
 ) -> FrameSelection:
     """Propose which candidate frames to keep (module docstring: backward elimination).
 
@@ -133,14 +156,20 @@ def select_frames(
         lengths: demonstration lengths (needed for ``"heldout"``).
         n_components: K of the default models (``TPGMM(K, P, D).fit(X, frames, lengths=...)``);
             or ``fit_model(X, frames, lengths) -> fitted model`` for any other estimator / settings.
-        criterion: ``"bic"`` or ``"heldout"``.
+        criterion: ``"bic"``, ``"heldout"`` or ``"relevance"`` (module docstring: a frame is removed
+            only if its relevance is below ``min_relevance / |S|`` and BIC does not get worse).
         input_dims, output_dims: for the relevance (default time in, the rest out).
+        min_relevance: ``rho`` in (0, 1], the fraction of the uniform share ``1/|S|`` below which a
+            frame counts as irrelevant (``"relevance"`` only; default 0.1).
 
-    Returns :class:`FrameSelection`. Raises ``ValueError`` on bad arguments. Cost: one fit per
-    subset evaluated (``"heldout"``: one per demonstration per subset), at most ``|C| (|C| + 1) / 2 + 1`` subsets.
+    Returns :class:`FrameSelection`. Raises ``ValueError`` on bad arguments (naming the argument). Cost:
+    one fit per subset evaluated (``"heldout"``: one per demonstration per subset), at most
+    ``|C| (|C| + 1) / 2 + 1`` subsets (``"relevance"``: only subsets without an irrelevant frame).
     """
     if criterion not in CRITERIA:
         raise ValueError(f"criterion: expected one of {CRITERIA}, got {criterion!r}")
+    if not (isinstance(min_relevance, (int, float)) and 0 < float(min_relevance) <= 1):
+        raise ValueError(f"min_relevance: expected a number in (0, 1], got {min_relevance!r}")
     if not isinstance(frames, Frames):
         raise ValueError(f"frames: expected a torch_tpgmm.Frames, got {type(frames).__name__}")
     P, N = frames.n_frames, X.shape[0]
@@ -163,6 +192,7 @@ def select_frames(
         lengths = check_lengths(lengths, N)
 
     cache: dict[tuple, float] = {}
+    models: dict[tuple, object] = {}  # "relevance": the fitted model of each subset evaluated
 
     def value(kept: tuple) -> float:
         if kept in cache:
@@ -174,9 +204,11 @@ def select_frames(
         if not bool(sub.mask.any(-1).all()):
             cache[kept] = math.inf  # some rows would have no observed frame
             return math.inf
-        if criterion == "bic":
+        if criterion in ("bic", "relevance"):
             model = fit_model(X, sub, lengths)
             v = _bic(model, X, sub, lengths, N)
+            if criterion == "relevance":
+                models[kept] = model
         else:
             take = _split(sub, lengths, N)
             M = len(lengths)
@@ -195,10 +227,13 @@ def select_frames(
 
     full = tuple(range(P))
     model_full = fit_model(X, frames, lengths)
-    if criterion == "bic":
+    if criterion in ("bic", "relevance"):
         cache[full] = _bic(model_full, X, frames, lengths, N)
     relevance = frame_relevance(model_full, X, frames, lengths=lengths, input_dims=input_dims,
                                 output_dims=output_dims)
+    if criterion == "relevance":
+        return _select_relevant(frames, candidates, float(min_relevance), value, models, model_full, relevance,
+                                cache, X, lengths, input_dims, output_dims)
     kept, current, path = list(full), value(full), []
     left = list(candidates)
     while left:
@@ -211,3 +246,28 @@ def select_frames(
         current = trials[j_best]
         path.append((j_best, current))
     return FrameSelection(sorted(kept), relevance, dict(cache), path, criterion)
+
+
+def _select_relevant(frames, candidates, rho, value, models, model_full, relevance, cache, X, lengths,
+                     input_dims, output_dims) -> FrameSelection:
+    """Backward elimination among the irrelevant frames only (module docstring, ``"relevance"``)."""
+    kept = list(range(frames.n_frames))
+    models[tuple(kept)] = model_full
+    by_subset = {tuple(kept): relevance}
+    current, path, R = value(tuple(kept)), [], relevance
+    while True:
+        share = rho / len(kept)
+        irrelevant = [j for j in candidates if j in kept and float(R[kept.index(j)]) < share]
+        if not irrelevant:
+            break
+        trials = {j: value(tuple(k for k in kept if k != j)) for j in irrelevant}
+        j_best = min(trials, key=trials.get)
+        if not trials[j_best] <= current:
+            break
+        kept.remove(j_best)
+        current = trials[j_best]
+        path.append((j_best, current))
+        R = frame_relevance(models[tuple(kept)], X, frames.select(kept), lengths=lengths, input_dims=input_dims,
+                            output_dims=output_dims)
+        by_subset[tuple(kept)] = R
+    return FrameSelection(sorted(kept), relevance, dict(cache), path, "relevance", by_subset)
