@@ -47,7 +47,9 @@ from ..tasks.sweeping import (DEMO_MIN_FRACTION, FRAME_NAMES, PAN_INNER, PAN_RIM
 from ..mixtures.tpgmm import TPGMM
 
 __all__ = ["run", "main", "KINDS", "record_demonstrations", "fit_model", "reproduction_cases", "case_frames",
-           "run_case", "default_workers", "KP_RANGE", "K_ROT"]
+           "run_case", "default_workers", "KP_RANGE", "K_ROT", "ORIENTATIONS", "pose_manifold", "demonstration_poses",
+           "manifold_frames", "fit_model_quaternion"]
+ORIENTATIONS = ("yaw", "quaternion")   # the broom head's orientation in the model: its yaw, or on S^3
 
 KINDS = ("same_all_frames", "same_one_missing", "new_all_frames", "new_one_missing", "new_robot_frame_only",
          "new_both_missing")
@@ -151,9 +153,13 @@ def run_case(job: dict) -> dict:
     try:
         frames = case_frames(task, job["kind"], sit, grains=True, grain_seed=[job["seed"], 1000 + job["index"]])
         g0, area = task.grains()
-        model = _model_from(job["params"])
+        quaternion = job.get("orientation", "yaw") == "quaternion"
+        if quaternion:                    # the head's full orientation on S^3 (run(orientation="quaternion"))
+            model, model_frames = _quaternion_model_from(job["params"]), manifold_frames(frames)
+        else:
+            model, model_frames = _model_from(job["params"]), frames
         snaps = np.arange(0.0, job["duration"] + 1e-9, 1.0 / VIDEO_FPS) if job["render"] else ()
-        rep = reproduce(task.scene, model, frames, job["duration"], kP_range=KP_RANGE, k_rot=K_ROT,
+        rep = reproduce(task.scene, model, model_frames, job["duration"], kP_range=KP_RANGE, k_rot=K_ROT,
                         camera=CAMERA if job["render"] else None, snapshot_times=snaps,
                         gains=job.get("gains", "stiffness"), lqt_r_scale=job.get("lqt_r_scale", 1.0))
         if job["render"]:      # the last picture: after the reproduction's last step
@@ -164,7 +170,11 @@ def run_case(job: dict) -> dict:
     finally:
         task.scene.close()
     frac = collected_fractions(g1, area, sit.pan, sit.observed, table_z=TABLE_Z)     # NaN for an area without grains
-    return dict(index=job["index"], x=rep.x, attractor=rep.attractor, covariance=rep.covariance[::REC_EVERY],
+    extra = {}
+    if rep.orientation is not None:        # quaternion model: executed / target head orientation, their angle
+        extra = dict(orientation=rep.orientation[::REC_EVERY], orientation_target=rep.orientation_target[::REC_EVERY],
+                     orientation_error=rep.orientation_error)
+    return dict(**extra, index=job["index"], x=rep.x, attractor=rep.attractor, covariance=rep.covariance[::REC_EVERY],
                 error=rep.error, followed=rep.followed, reason=rep.reason, message=rep.message, timings=rep.timings,
                 frames=_frames_arrays(frames), grains_start=g0, grains_end=g1, grain_area=area, collected=frac,
                 images=rep.images, image_times=rep.image_times, q=rep.q[::REC_EVERY], cpu_s=time.process_time() - cpu0,
@@ -251,6 +261,75 @@ def fit_model(task: SweepingTask, recs):
     return model, frames_demo, lengths
 
 
+# ------------------------------------------------------------------- the head's orientation on S^3
+def pose_manifold():
+    """The data's manifold with the head's full orientation: ``Product(Euclidean(1), Euclidean(3), Sphere3())``
+    (time, tool point, head orientation), points ``[t, x1, x2, x3, qw, qx, qy, qz]``."""
+    from ..manifolds import Euclidean, Product, Sphere3
+    return Product(Euclidean(1), Euclidean(3), Sphere3())
+
+
+def demonstration_poses(task: SweepingTask, rec: dict) -> np.ndarray:
+    """One recorded demonstration as points of :func:`pose_manifold`: FK of its joint angles ``rec["q"]``
+    (T, 7) on ``task``'s robot, the tool point and the head's full orientation
+    (:func:`~torch_tpgmm.tasks.tool_orientation.head_quaternion`, relative to the upright head at yaw 0; its
+    sign left to the manifold). Returns X (T, 8) ``[t, x1, x2, x3, qw, qx, qy, qz]``."""
+    from ..tasks.tool_orientation import head_quaternion
+    q = np.asarray(rec["q"], dtype=np.float64)
+    pose = task.scene.sim.robot.forward_kinematics(torch.as_tensor(q), limits="clamp").numpy().reshape(len(q), 4, 4)
+    xt, _ = task.scene.tool_point(pose)
+    return np.c_[np.asarray(rec["t"], dtype=np.float64), xt, head_quaternion(task.scene, pose)]
+
+
+def manifold_frames(frames: Frames):
+    """The frames (4.2.1) read from PyBullet (:func:`~torch_tpgmm.tasks.sweeping.frames_from_scene`:
+    ``A = blockdiag(1, R_j, 1)``, ``b = [0, p_j, alpha_j]``, leading dims ``...``) acting on
+    :func:`pose_manifold`: ``blockdiag(1, R_j)`` and ``p_j`` on time and position, and on the head's
+    orientation the left quaternion product with the frame's yaw rotation
+    ``(cos alpha_j/2, 0, 0, sin alpha_j/2)`` (:class:`~torch_tpgmm.manifolds.ManifoldFrames`).
+    Returns ManifoldFrames with b (..., 4, 8), A (..., 4, 4, 4), the same mask."""
+    from ..manifolds import ManifoldFrames
+    from ..tasks.tool_orientation import yaw_quaternion
+    b = frames.b.detach().numpy()
+    bq = np.concatenate([b[..., :4], yaw_quaternion(b[..., 4])], -1)
+    return ManifoldFrames(pose_manifold(), torch.as_tensor(bq, dtype=frames.b.dtype), frames.A[..., :4, :4].clone(),
+                          frames.mask.clone())
+
+
+def fit_model_quaternion(task: SweepingTask, recs):
+    """Step 2 with the head's full orientation: a Riemannian TP-GMM on :func:`pose_manifold` (P = 4
+    frames acting by :func:`manifold_frames`, K = ``task.n_components``) fitted by EM in tangent spaces
+    (Zeestraten et al. 2017): the thesis's E-step (3.4) (responsibilities from the product of the
+    frames' Gaussians on the manifold, in global coordinates), k-bins initialisation (equal time
+    bins of every demonstration), the M-step (3.5)-(3.6) per frame as Karcher means and tangent
+    covariances of the local projections (:class:`~torch_tpgmm.manifolds.RiemannianTPGMM`); the same
+    ``max_iter``, ``tol``, ``reg_covar`` as :func:`fit_model`. Returns (model, frames_demo: the Euclidean
+    Frames with leading dim M (for the figures), manifold frames with leading dim M, lengths, X (N, 8))."""
+    from ..manifolds import RiemannianTPGMM
+    X = torch.as_tensor(np.concatenate([demonstration_poses(task, r) for r in recs]))
+    lengths = [len(r["t"]) for r in recs]
+    frames_demo = _stack_frames([_frames_of(r["frames"]) for r in recs])
+    mframes = manifold_frames(frames_demo)
+    model = RiemannianTPGMM(task.n_components, task.n_frames, pose_manifold(), e_step="thesis", init="kbins",
+                            max_iter=500, tol=1e-6, reg_covar=1e-6, dtype=torch.float64)
+    model.fit(X, mframes, lengths=lengths)
+    return model, frames_demo, mframes, lengths, X
+
+
+def _quaternion_model_from(params):
+    from ..manifolds import RiemannianTPGMM
+    w, mu, cov = (torch.as_tensor(a) for a in params)
+    return RiemannianTPGMM.from_parameters(pose_manifold(), w, mu, cov)
+
+
+def _position_part(model) -> TPGMM:
+    """The time-and-position marginal of a Riemannian TP-GMM on :func:`pose_manifold` as a Euclidean
+    TP-GMM on ``[t, x1, x2, x3]`` (the Euclidean factors' coordinates and tangent block): for the frame
+    importance (4.7) of the positions, a diagnostic."""
+    return TPGMM.from_parameters(model.weights.detach(), model.means.detach()[..., :4],
+                                 model.covariances.detach()[..., :4, :4])
+
+
 def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = False, n_both: int | None = None) -> list:
     """Step 3's cases, in the experiment's order: list of (kind, situation, region) with kind in ``KINDS``;
     the ``n_new`` new situations (half interpolation, half extrapolation) and the ``n_both`` situations
@@ -281,10 +360,16 @@ def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = Fals
 
 # ---------------------------------------------------------------------------------------- the run
 def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = None, render: bool = True,
-        progress: bool = False, workers: int | None = None) -> dict:
+        progress: bool = False, workers: int | None = None, orientation: str = "yaw") -> dict:
     """Run the experiment (module docstring); write everything into ``out``; return the metrics.
     workers: processes for the demonstrations and the reproductions (default :func:`default_workers`;
-    the numbers do not depend on it)."""
+    the numbers do not depend on it). orientation: ``"yaw"`` (the thesis's model, D = 4 + time) or
+    ``"quaternion"`` (the head's full orientation on S^3: :func:`fit_model_quaternion`, the
+    reproductions with a full-orientation target; ``metrics.json`` then also has ``orientation`` and
+    the orientation tracking error, ``reproductions.npz`` ``exec_quat_i`` / ``target_quat_i`` (T, 4))."""
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation: expected one of {ORIENTATIONS}, got {orientation!r}")
+    quaternion = orientation == "quaternion"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = default_workers() if workers is None else max(1, int(workers))
@@ -305,7 +390,10 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
 
     # 2. model -------------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    model, frames_demo, lengths = fit_model(task, recs)
+    if quaternion:
+        model, frames_demo, mframes_demo, lengths, _ = fit_model_quaternion(task, recs)
+    else:
+        model, frames_demo, lengths = fit_model(task, recs)
     timings["fitting_s"] = time.perf_counter() - t0
     say(f"fitted in {timings['fitting_s']:.2f} s ({model.n_iter_} EM iterations)", flush=True)
 
@@ -317,6 +405,10 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
                       next(i for i, c in enumerate(cases) if c[0] == "new_all_frames"))
     jobs = [dict(seed=seed, index=i, kind=k, pan=s.pan, dust=s.dust, n_grains=task.n_grains, params=params,
                  duration=task.duration, render=bool(render and i == video_case)) for i, (k, s, _) in enumerate(cases)]
+    if quaternion:
+        for j in jobs:
+            j["orientation"] = orientation
+        position_model = _position_part(model)
     t0 = time.perf_counter()
     outs = _pool_map(run_case, jobs, workers)
     timings["reproduction_s"] = time.perf_counter() - t0
@@ -326,9 +418,12 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
         frames = _frames_of(o["frames"])
         present = np.array([np.any(o["grain_area"] == j) for j in range(2)])
         ok = physical_success(o["collected"])
-        with torch.no_grad():
-            imp = model.frame_importance(t_grid, frames, [0], [1, 2, 3, 4]).numpy()
-            prec = model.precision(t_grid, frames, [0], [1, 2, 3, 4]).numpy()
+        if quaternion:       # importance of the positions' frames; precision 1/det of the 6-d tangent covariance
+            imp, prec = _quaternion_diagnostics(model, position_model, t_grid, frames)
+        else:
+            with torch.no_grad():
+                imp = model.frame_importance(t_grid, frames, [0], [1, 2, 3, 4]).numpy()
+                prec = model.precision(t_grid, frames, [0], [1, 2, 3, 4]).numpy()
         visit = visit_test(o["x"], sit) if sit.observed[2:].any() else None
         results.append(dict(kind=kind, sit=sit, region=region, out=o, ok=ok, imp=imp, prec=prec, frames=frames,
                             present=present, visit=visit))
@@ -344,6 +439,9 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
         npz[f"grains_start_{r}"] = o["grains_start"]
         npz[f"grains_end_{r}"] = o["grains_end"]
         npz[f"grain_area_{r}"] = o["grain_area"]
+        if quaternion:
+            npz[f"exec_quat_{r}"] = o["orientation"]
+            npz[f"target_quat_{r}"] = o["orientation_target"]
         say(f"{r:2d} {kind:20s} {region:13s} collected {np.round(o['collected'], 2)} success={ok} "
             f"tracking {1e3 * float(np.sqrt(np.mean(o['error'] ** 2))):.1f} mm"
             + ("" if o["followed"] else f" ({o['reason']})"), flush=True)
@@ -359,6 +457,8 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
 
     # 4. metrics and figures -----------------------------------------------------------------------
     metrics = _metrics(task, model, recs, results, redone)
+    if quaternion:
+        metrics.update(_orientation_metrics(results))
     t1 = time.perf_counter()
     vid = results[video_case]["out"]
     if render and vid["images"]:
@@ -376,6 +476,36 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     metrics["timings_s"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def _quaternion_diagnostics(model, position_model: TPGMM, t_grid, frames: Frames):
+    """Frame importance (4.7) of the position marginal (:func:`_position_part`) (T, P) and the
+    precision ``1/det(Sigma_hat)`` (T,) of the TP-GMR on the manifold (the 6-d tangent covariance:
+    position and orientation) on ``t_grid`` (T, 1) for one case's Euclidean ``frames``."""
+    with torch.no_grad():
+        fp = Frames(frames.A[:, :4, :4], frames.b[:, :4], frames.mask)
+        imp = position_model.frame_importance(t_grid, fp, [0], [1, 2, 3]).numpy()
+        _, cov = model.regress(t_grid, manifold_frames(frames), [0], list(range(1, 8)))
+    return imp, 1.0 / np.linalg.det(cov.numpy())
+
+
+def _orientation_metrics(results) -> dict:
+    """``metrics.json``'s entries of the quaternion variant: the orientation, and the rotation angle
+    between the executed and the target head orientation (rad; RMS and max over all executed 1 kHz
+    steps, and per kind)."""
+    err = np.concatenate([x["out"]["orientation_error"] for x in results])
+    per = {}
+    for kind in KINDS:
+        e = [x["out"]["orientation_error"] for x in results if x["kind"] == kind]
+        if e:
+            e = np.concatenate(e)
+            per[kind] = {"rms": float(np.sqrt(np.mean(e ** 2))), "max": float(e.max())}
+    return {"orientation": "quaternion",
+            "model": "Riemannian TP-GMM on Product(Euclidean(1), Euclidean(3), Sphere3()) (time, tool point, head "
+                     "orientation), P = 4, K = 6, thesis E-step (3.4) on the manifold, k-bins initialisation",
+            "orientation_tracking_rms_rad": float(np.sqrt(np.mean(err ** 2))),
+            "orientation_tracking_max_rad": float(err.max()),
+            "orientation_tracking_by_kind_rad": per}
 
 
 def _mean(v):
@@ -759,15 +889,19 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer reproductions (for the tests)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-render", action="store_true", help="skip the rendered snapshots and the video")
+    parser.add_argument("--orientation", choices=ORIENTATIONS, default="yaw",
+                        help="the broom head's orientation in the model: its yaw (the thesis's) or the full "
+                             "orientation as a unit quaternion on S^3 (default yaw)")
     parser.add_argument("--workers", type=int, default=None,
                         help=f"worker processes (default {default_workers()} on this machine; results do not depend on it)")
     args = parser.parse_args(argv)
     metrics = run(args.out, quick=args.quick, seed=args.seed, render=not args.no_render, progress=True,
-                  workers=args.workers)
-    print(json.dumps({k: metrics[k] for k in ("success_rate", "dust_collected_mean", "n_reproductions", "visit_rate",
-                                              "demonstrations_dust_collected", "demonstrations_redone", "tracking_rms_m",
-                                              "n_not_followed", "importance_peak_order", "missing_frame_importance_max",
-                                              "timings_s")}, indent=2))
+                  workers=args.workers, orientation=args.orientation)
+    keys = ("success_rate", "dust_collected_mean", "n_reproductions", "visit_rate", "demonstrations_dust_collected",
+            "demonstrations_redone", "tracking_rms_m", "n_not_followed", "importance_peak_order",
+            "missing_frame_importance_max", "timings_s")
+    keys += ("orientation", "orientation_tracking_rms_rad", "orientation_tracking_max_rad") if "orientation" in metrics else ()
+    print(json.dumps({k: metrics[k] for k in keys}, indent=2))
     print(f"figures, snapshots, video, metrics.json, reproductions.npz and model_state_dict.pt written to {args.out}/")
     return 0
 

@@ -41,7 +41,7 @@ from .scene import Scene
 from .teacher import start_posture
 from .render import snapshot
 
-__all__ = ["Reproduction", "attractor", "reproduce", "lqt_impedance", "OnlineTPGMR", "REASONS", "GAINS"]
+__all__ = ["Reproduction", "attractor", "pose_attractor", "reproduce", "lqt_impedance", "OnlineTPGMR", "REASONS", "GAINS"]
 
 GAINS = ("stiffness", "lqt")      # how reproduce turns the TP-GMR precision into feedback gains
 REASONS = ("start_unreachable", "joint_speed", "simulation", "joint_limit", "tracking_error")
@@ -151,6 +151,15 @@ class Reproduction:
         The mean squared task-space acceleration the control law commanded along the executed
         states, ``mean_t |u_t|^2`` (m^2/s^4), the effort term of the LQT cost, measured the same way
         for both gains (NaN until set).
+    orientation : numpy.ndarray (T, 4) or None
+        With a quaternion model (:func:`pose_attractor`): the executed head orientation
+        (:func:`~.tool_orientation.head_quaternion` of FK), ``(w, x, y, z)``; None otherwise. ``x`` then
+        holds ``[x1, x2, x3, yaw]`` with the executed head's yaw, ``attractor`` the target position and
+        its orientation's yaw, ``covariance`` the (T, 6, 6) tangent covariance.
+    orientation_target : numpy.ndarray (T, 4) or None
+        The TP-GMR orientation target (unit quaternions), with a quaternion model.
+    orientation_error : numpy.ndarray (T,) or None
+        Rotation angle between executed and target orientation (rad), with a quaternion model.
     """
     t: np.ndarray
     q: np.ndarray
@@ -167,6 +176,9 @@ class Reproduction:
     reason: str = ""
     gains: str = "stiffness"
     control_effort: float = float("nan")
+    orientation: np.ndarray | None = None
+    orientation_target: np.ndarray | None = None
+    orientation_error: np.ndarray | None = None
 
     @property
     def tracking_rms(self) -> float:
@@ -231,7 +243,68 @@ def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
     return t, mean, cov
 
 
-def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
+def pose_attractor(model, frames, duration: float, dt: float = 1e-3):
+    """TP-GMR on the manifold (Zeestraten et al. 2017; thesis (3.8)-(3.9) in ``R^D``) of a
+    :class:`~torch_tpgmm.manifolds.RiemannianTPGMM` on ``Product(Euclidean(1), Euclidean(3), Sphere3())``
+    (time, tool point, head orientation) on the time grid ``t_k = k dt``: per step the product of the
+    frames' Gaussians on the manifold, then GMR on the manifold (one batched ``regress`` call).
+
+    Parameters
+    ----------
+    model : RiemannianTPGMM
+        Fitted, on ``[t, x1, x2, x3, qw, qx, qy, qz]``.
+    frames : ManifoldFrames
+        One fixed set of the model's ``P`` frames (no leading batch dimensions).
+    duration : float
+        Length of the time grid (s).
+    dt : float, default 1e-3
+        Grid step (s).
+
+    Returns
+    -------
+    t : numpy.ndarray (T,)
+        The time grid (s).
+    position : numpy.ndarray (T, 3)
+        Tool-point attractor (m).
+    orientation : numpy.ndarray (T, 4)
+        Head-orientation attractor, unit quaternions ``(w, x, y, z)``.
+    covariance : numpy.ndarray (T, 6, 6)
+        In the tangent space at ``[position, orientation]``: position (m^2), then the orientation's
+        body coordinates (half rotation angles, rad^2).
+
+    Raises
+    ------
+    ValueError
+        Naming the argument: another manifold, frames with leading dimensions or another number of
+        frames, non-finite regression output (``model``).
+    """
+    from ..manifolds import Euclidean, ManifoldFrames, Product, Sphere3
+    if model.manifold != Product(Euclidean(1), Euclidean(3), Sphere3()):
+        raise ValueError(f"model: expected a model on Product(Euclidean(1), Euclidean(3), Sphere3()), got {model.manifold!r}")
+    if not isinstance(frames, ManifoldFrames):
+        raise TypeError(f"frames: expected a ManifoldFrames, got {type(frames).__name__}")
+    if frames.n_frames != model.n_frames:
+        raise ValueError(f"frames: expected {model.n_frames} frames for this model, got {frames.n_frames}")
+    if frames.batch_shape:
+        raise ValueError(f"frames: expected one fixed set of frames (no leading dims), got {tuple(frames.batch_shape)}")
+    n = int(round(duration / dt)) + 1
+    t = np.arange(n) * dt
+    with torch.no_grad():
+        tt = torch.as_tensor(t, dtype=model.means.dtype)[:, None]
+        mean, cov = model.regress(tt, frames, [0], list(range(1, 8)))
+    mean, cov = mean.double().numpy(), cov.double().numpy()
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise ValueError("model: TP-GMR on the manifold gave non-finite attractors for these frames")
+    return t, mean[:, :3], mean[:, 3:], cov
+
+
+def _is_pose_model(model) -> bool:
+    """Whether ``model`` is a Riemannian TP-GMM (time, position, orientation on ``S^3``) for :func:`reproduce`."""
+    from ..manifolds import RiemannianTPGMM
+    return isinstance(model, RiemannianTPGMM)
+
+
+def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null, orientation_error: str = "matrix"):
     """The impedance step of :meth:`RobotSim._impedance_core` (one end link, position and orientation,
     operational-space inertia shaping with a null-space posture spring) with few small numpy calls:
     the PyBullet C++ calls (``calculateJacobian``, ``calculateMassMatrix``, ``calculateInverseDynamics``)
@@ -244,6 +317,9 @@ def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
         tau = J^T F + ID(q, qd, y),   (J M^-1 J^T + 1e-8 I) F = K6 e + D6 (v6 - J qd) + a6 - J y
 
     Same numbers as the core to rounding (1e-15 relative, ``tests/test_tasks_infra.py``).
+    ``orientation_error="log"`` (the full-orientation target of a quaternion model): the rotational
+    error is instead the rotation vector of ``R* R^T`` from the quaternion log map,
+    :func:`~.tool_orientation.rotation_log_error` (equal to the matrix form to second order).
     flange (T, 3), V6 / A6 (T, 6) or None, K6 / D6 (T, 6, 6), R (T, 3, 3). Returns
     ``torque(k, q, qd, ql, qdl, st) -> tau (n,)`` with ql / qdl the joint angles / speeds as lists
     (q / qd, the same as arrays, are not used: the signature is the controllers') and ``st`` the tool
@@ -267,17 +343,27 @@ def _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null):
     dposv, jac = lapack.dposv, p.calculateJacobian
     mass, invdyn, quat = p.calculateMassMatrix, p.calculateInverseDynamics, p.getMatrixFromQuaternion
     array, solve_general = np.array, np.linalg.solve
+    if orientation_error not in ("matrix", "log"):
+        raise ValueError(f"orientation_error: expected 'matrix' or 'log', got {orientation_error!r}")
+    log_error = orientation_error == "log"
+    if log_error:                                                       # desired flange quaternions (w, x, y, z)
+        from ..manifolds.quaternion import from_rotation_matrix
+        from .tool_orientation import rotation_log_error
+        Qd = from_rotation_matrix(torch.as_tensor(np.asarray(R, dtype=np.float64))).numpy().tolist()
 
     def torque(k, q, qd, ql, qdl, st):
         jl, ja = jac(body, li, loc, ql, z, z, physicsClientId=cid)
         J = array(jl + ja)                                              # (6, n) [v; omega]
-        r0, r1, r2, r3, r4, r5, r6, r7, r8 = quat(st[5])                # R, rows
-        (d0, d1, d2), (d3, d4, d5), (d6, d7, d8) = Rd[k]                # R*, rows; S = R* R^T
         x, xe = st[4], xs[k]
-        e = array([xe[0] - x[0], xe[1] - x[1], xe[2] - x[2],
-                   0.5 * ((d6 * r3 + d7 * r4 + d8 * r5) - (d3 * r6 + d4 * r7 + d5 * r8)),
-                   0.5 * ((d0 * r6 + d1 * r7 + d2 * r8) - (d6 * r0 + d7 * r1 + d8 * r2)),
-                   0.5 * ((d3 * r0 + d4 * r1 + d5 * r2) - (d0 * r3 + d1 * r4 + d2 * r5))])
+        if log_error:
+            e = array([xe[0] - x[0], xe[1] - x[1], xe[2] - x[2], *rotation_log_error(Qd[k], st[5])])
+        else:
+            r0, r1, r2, r3, r4, r5, r6, r7, r8 = quat(st[5])            # R, rows
+            (d0, d1, d2), (d3, d4, d5), (d6, d7, d8) = Rd[k]            # R*, rows; S = R* R^T
+            e = array([xe[0] - x[0], xe[1] - x[1], xe[2] - x[2],
+                       0.5 * ((d6 * r3 + d7 * r4 + d8 * r5) - (d3 * r6 + d4 * r7 + d5 * r8)),
+                       0.5 * ((d0 * r6 + d1 * r7 + d2 * r8) - (d6 * r0 + d7 * r1 + d8 * r2)),
+                       0.5 * ((d3 * r0 + d4 * r1 + d5 * r2) - (d0 * r3 + d1 * r4 + d2 * r5))])
         yl = [a - kn * b - dn * c for a, b, c in zip(kq, ql, qdl)]     # M^-1 tau0: the posture spring
         Jqy = J @ array([qdl, yl]).T                                     # (6, 2): J qd, J y
         rhs = K6[k] @ e - D6[k] @ Jqy[:, 0] + ff[k] - Jqy[:, 1]          # a - J M^-1 tau0
@@ -373,18 +459,21 @@ def _controller(sim, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, lean: bo
     return public
 
 
-def _stepper(scene: Scene, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, Q: np.ndarray, qd_max: float):
+def _stepper(scene: Scene, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null, Q: np.ndarray, qd_max: float,
+             orientation_error: str = "matrix"):
     """``advance(k) -> ""`` or the reason to stop: one 1 kHz step of :func:`reproduce` (read the joint
     state into ``Q[k]``, check the joint speeds, impedance torque, tool sync, physics step). The lean
     path (:func:`_lean_stepper`) for one end link without torque noise or pushes, else the sim's
-    public calls (``sim.state``, :func:`_controller`, ``scene.step``)."""
+    public calls (``sim.state``, :func:`_controller`, ``scene.step``; their orientation error is the
+    matrix form, ``orientation_error`` is the lean kernel's)."""
     sim = scene.sim
     if (getattr(sim, "_impedance_core", None) is not None and len(sim.ee_indices) == 1
             and getattr(sim, "_same_order", False) and not sim.pushes and sim.torque_noise == 0):
         K6, D6 = sim.impedance_gains(K[:, None], Dm[:, None], k_rot, 1.0, True)
         V6 = None if vel is None else sim._task_vector(vel[:, None], True)
         A6 = None if acc is None else sim._task_vector(acc[:, None], True)
-        return _lean_stepper(scene, _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null), Q, qd_max)
+        return _lean_stepper(scene, _lean_kernel(sim, flange, V6, A6, K6, D6, R, q_rest, k_null, orientation_error),
+                             Q, qd_max)
     ctrl = _controller(sim, flange, vel, acc, K, Dm, R, k_rot, q_rest, k_null)
 
     def advance(k):
@@ -485,6 +574,14 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     precision, :func:`lqt_impedance`, with control cost ``lqt_r``, default its rule times
     ``lqt_r_scale``; its feed-forward term is part of
     the law, so ``feedforward`` must stay True).
+
+    With a :class:`~torch_tpgmm.manifolds.RiemannianTPGMM` on ``[t, x1, x2, x3, q]`` (``q`` the head's
+    full orientation on ``S^3``, :mod:`.tool_orientation`) and :class:`~torch_tpgmm.manifolds.ManifoldFrames`:
+    the attractor is the TP-GMR on the manifold (:func:`pose_attractor`), the impedance holds the
+    head at the target orientation (flange targets :func:`~.tool_orientation.flange_target_quaternion`,
+    rotational spring ``k_rot`` on the quaternion log-map error, ``orientation_error="log"`` of the
+    lean kernel), the start posture is IK of the first full pose, and the result carries the
+    executed and target orientations and their angle (``Reproduction.orientation*``).
     """
     sim = scene.sim
     if gains not in GAINS:
@@ -492,11 +589,18 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     if gains == "lqt" and not feedforward:
         raise ValueError("feedforward: the LQT law has its own feed-forward term; feedforward=False is for "
                          "gains='stiffness'")
-    if model.n_features not in (4, 5):
+    pose_model = _is_pose_model(model)
+    if not pose_model and model.n_features not in (4, 5):
         raise ValueError(f"model: expected n_features 4 ([t, x]) or 5 ([t, x, yaw]), got {model.n_features}")
     t0 = time.perf_counter()
-    t, mean, cov = attractor(model, frames, duration, sim.dt)
-    pos = mean[:, :3]
+    if pose_model:
+        from .tool_orientation import flange_target_quaternion, quaternion_yaw
+        t, pos, quat_target, cov = pose_attractor(model, frames, duration, sim.dt)
+        yaw = np.unwrap(quaternion_yaw(quat_target))
+        mean = np.c_[pos, yaw]
+    else:
+        t, mean, cov = attractor(model, frames, duration, sim.dt)
+        pos = mean[:, :3]
     if mean.shape[1] == 4:
         yaw = mean[:, 3]
     else:
@@ -508,7 +612,7 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     if precision_range is None:
         lam = 1.0 / np.linalg.eigvalsh(cov[:, :3, :3])
         precision_range = (float(lam.min()), float(lam.max()))
-    flange, R = scene.flange_target(pos, yaw)
+    flange, R = flange_target_quaternion(scene, pos, quat_target) if pose_model else scene.flange_target(pos, yaw)
     vel = np.gradient(flange, sim.dt, axis=0)
     if gains == "lqt":
         # the law u = a + K^P (p - x) + K^V (pd - xd) in the tool point's coordinates, realised on
@@ -523,14 +627,16 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
         vel = acc = None
     followed, reason, message = True, "", ""
     if q0 is None:
-        q0, message = _start_posture_or_closest(scene, pos[0], float(yaw[0]))
+        q0, message = (_start_pose_or_closest(scene, flange[0], R[0]) if pose_model else
+                       _start_posture_or_closest(scene, pos[0], float(yaw[0])))
         if message:
             followed, reason = False, "start_unreachable"
     q0 = np.asarray(q0, dtype=np.float64)
     scene.reset(q0)
     n = len(t)
     Q = np.empty((n, sim.n))
-    advance = _stepper(scene, flange, vel, acc, K, Dm, R, k_rot, q0, k_null, Q, qd_max)
+    advance = _stepper(scene, flange, vel, acc, K, Dm, R, k_rot, q0, k_null, Q, qd_max,
+                       "log" if pose_model else "matrix")
     t_prep = time.perf_counter() - t0
     snaps = sorted(int(round(s / sim.dt)) for s in snapshot_times)
     images, image_times = [], []
@@ -571,8 +677,14 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     timings = {"prepare_s": t_prep, "loop_s": t_loop, "steps": m}
     if gains == "lqt":
         timings["lqt_r"] = lqt_r
-    return Reproduction(t[:m], Q[:m], x, mean[:m], cov[:m], K[:m], err, followed, message, images, image_times,
-                        timings, reason, gains, effort)
+    rep = Reproduction(t[:m], Q[:m], x, mean[:m], cov[:m], K[:m], err, followed, message, images, image_times,
+                       timings, reason, gains, effort)
+    if pose_model:
+        from .tool_orientation import head_quaternion, orientation_error_angle
+        rep.orientation = head_quaternion(scene, pose)
+        rep.orientation_target = quat_target[:m]
+        rep.orientation_error = orientation_error_angle(quat_target[:m], rep.orientation)
+    return rep
 
 
 def _control_effort(x: np.ndarray, p: np.ndarray, dt: float, K: np.ndarray, D: np.ndarray,
@@ -606,6 +718,22 @@ def _start_posture_or_closest(scene: Scene, x, yaw: float):
         T[:3, :3], T[:3, 3] = R, p
         res = scene.sim.robot.inverse_kinematics(torch.as_tensor(T), q0=torch.tensor([0.0, 0.9, 0.0, 1.6, 0.0, 0.6, 0.0],
                                                  dtype=torch.float64), on_failure="return")
+        return res.q.numpy(), (f"start pose unreachable ({e}); started from the closest IK posture "
+                               f"({float(res.position_error.max()):.3g} m, {float(res.orientation_error.max()):.3g} rad off)")
+
+
+def _start_pose_or_closest(scene: Scene, flange, R):
+    """(q0 (n,), "") by IK of the tool-link pose ``flange (3,)``, ``R (3, 3)`` (a full-orientation
+    start, the start guess of :func:`~.teacher.start_posture`); if it has no solution: (the closest
+    posture the IK finds, a message with its residuals)."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, flange
+    q_guess = torch.tensor([0.0, 0.9, 0.0, 1.6, 0.0, 0.6, 0.0], dtype=torch.float64)
+    robot = scene.sim.robot
+    try:
+        return robot.inverse_kinematics(torch.as_tensor(T), q0=q_guess).q.numpy(), ""
+    except ValueError as e:
+        res = robot.inverse_kinematics(torch.as_tensor(T), q0=q_guess, on_failure="return")
         return res.q.numpy(), (f"start pose unreachable ({e}); started from the closest IK posture "
                                f"({float(res.position_error.max()):.3g} m, {float(res.orientation_error.max()):.3g} rad off)")
 
