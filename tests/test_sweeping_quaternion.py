@@ -181,15 +181,18 @@ def test_log_map_orientation_error_is_the_rotation_vector():
     assert rotation_log_error([1.0, 0, 0, 0], [0, 0, 0, 1.0]) == (0.0, 0.0, 0.0)
 
 
+@pytest.mark.slow
 def test_quick_run_output_contract(tmp_path, monkeypatch):
-    """A quick quaternion run (3 demonstrations, the figures of the yaw path skipped) writes the main job's
+    """A quick quaternion run, cut to fit the tests' time (4 demonstrations instead of 6, one new situation,
+    no dust-free case, the yaw path's figures skipped: tests/test_demo.py draws them), writes the main job's
     metrics keys plus the orientation's; success recomputed from the grains equals the reported one; the
     executed and target quaternions are unit, the orientation error recomputed from them is within the
     reported max, and the executed yaw column is the yaw of the executed quaternion."""
-    monkeypatch.setattr(SweepingTask, "n_demos", 3)
+    monkeypatch.setattr(SweepingTask, "n_demos", 4)
+    monkeypatch.setattr(exp, "N_BOTH_QUICK", 0)
     monkeypatch.setattr(exp, "_figures", lambda *a, **k: None)
     out = tmp_path / "q"
-    metrics = exp.run(out, quick=True, orientation="quaternion", render=False, workers=2)
+    metrics = exp.run(out, quick=True, n_new=1, orientation="quaternion", render=False, workers=2)
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["orientation"] == "quaternion" and metrics["orientation"] == "quaternion"
     for key in ("success_rate", "dust_collected_mean", "n_reproductions", "visit_rate"):
@@ -217,5 +220,8 @@ def test_quick_run_output_contract(tmp_path, monkeypatch):
         v = -s * (g1[:, 0] - pan[0]) + c * (g1[:, 1] - pan[1])
         inside = (np.abs(u) <= inner[0] / 2) & (np.abs(v) <= inner[1] / 2) & (g1[:, 2] <= rim)
         ok[str(npz[f"kind_{r}"])].append(all(inside[area == j].mean() >= 0.8 for j in (0, 1) if np.any(area == j)))
+    assert saved["n_reproductions"] == {k: len(ok[k]) for k in exp.KINDS}
+    assert saved["n_reproductions"]["new_all_frames"] == saved["n_reproductions"]["new_robot_frame_only"] == 1
     for k in exp.KINDS:
-        assert saved["success_rate"][k] == pytest.approx(np.mean(ok[k]), abs=1e-12), k
+        if ok[k]:
+            assert saved["success_rate"][k] == pytest.approx(np.mean(ok[k]), abs=1e-12), k

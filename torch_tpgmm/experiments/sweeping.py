@@ -1,7 +1,7 @@
 """Dust sweeping with missing frames (4.2) end to end on the simulated WAM; the main job.
 
-``python -m torch_tpgmm.experiments.sweeping --out DIR [--quick] [--seed S] [--workers N]`` (and
-``python -m torch_tpgmm demo --out DIR``):
+``python -m torch_tpgmm.experiments.sweeping --out DIR [--quick] [--seed S] [--workers N]
+[--orientation yaw|quaternion]`` (and ``python -m torch_tpgmm demo --out DIR``):
 
 1. 6 kinesthetic demonstrations (2 with one dust area absent) by the scripted teacher, each checked
    by the dust-in-pan test (:func:`~torch_tpgmm.tasks.sweeping.collected_fractions`): one that
@@ -17,6 +17,10 @@
    the pan in the scene but only the robot frame given (the mean movement, 4.9:
    ``new_robot_frame_only``), and 10 new situations without any dust (both areas absent, Fig. 4.8 c/d:
    ``new_both_missing``);
+   with ``--orientation quaternion`` the model has the broom head's full orientation as a unit
+   quaternion instead of the yaw (a Riemannian TP-GMM on time, position and S^3:
+   :func:`fit_model_quaternion`), executed with a full-orientation target
+   (``docs/manifolds_and_control.md``);
 4. success per reproduction by the physical test (every present area has at least
    ``SUCCESS_FRACTION`` of its grains in the pan at the end, read from PyBullet), the geometric visit
    test as a diagnostic (``visit_rate``), frame importance (4.7)-(4.9), the precision measure of Fig.
@@ -490,10 +494,15 @@ def _quaternion_diagnostics(model, position_model: TPGMM, t_grid, frames: Frames
 
 
 def _orientation_metrics(results) -> dict:
-    """``metrics.json``'s entries of the quaternion variant: the orientation, and the rotation angle
+    """``metrics.json``'s entries of the quaternion variant: the orientation, the rotation angle
     between the executed and the target head orientation (rad; RMS and max over all executed 1 kHz
-    steps, and per kind)."""
+    steps, and per kind), and the target's tilt from upright (the angle of its z axis from the world's,
+    100 Hz samples; 0 for a yaw-only target)."""
     err = np.concatenate([x["out"]["orientation_error"] for x in results])
+    # tilt of the target head orientation from upright (its z axis from the world's): what the yaw cannot say
+    qt = torch.as_tensor(np.concatenate([x["out"]["orientation_target"] for x in results]))
+    from ..manifolds.quaternion import to_rotation_matrix
+    tilt = np.arccos(np.clip(to_rotation_matrix(qt)[:, 2, 2].numpy(), -1.0, 1.0))
     per = {}
     for kind in KINDS:
         e = [x["out"]["orientation_error"] for x in results if x["kind"] == kind]
@@ -505,7 +514,8 @@ def _orientation_metrics(results) -> dict:
                      "orientation), P = 4, K = 6, thesis E-step (3.4) on the manifold, k-bins initialisation",
             "orientation_tracking_rms_rad": float(np.sqrt(np.mean(err ** 2))),
             "orientation_tracking_max_rad": float(err.max()),
-            "orientation_tracking_by_kind_rad": per}
+            "orientation_tracking_by_kind_rad": per,
+            "orientation_target_tilt_rad": {"rms": float(np.sqrt(np.mean(tilt ** 2))), "max": float(tilt.max())}}
 
 
 def _mean(v):
@@ -849,7 +859,8 @@ def _figures(out, task, model, recs, demos, frames_demo, results, video_case):
         ax.semilogy(t, np.mean([x["prec"] for x in rs], 0), color="k", label="mean over reproductions")
         ax.set_title(f"{kind.replace('_', ' ')} (mean of {len(rs)})", fontsize=9)
         ax.set_xlabel("t (s)")
-    axes[0, 0].set_ylabel("precision 1/|Sigma_hat| (m^-6 rad^-2)")
+    axes[0, 0].set_ylabel("precision 1/|Sigma_hat| (m^-6 rad^-2)" if isinstance(model, TPGMM) else
+                          "precision 1/|Sigma_hat| (m^-6 rad^-3, tangent space)")
     axes[0, 0].legend(fontsize=7)
     fig.suptitle("Fig. 4.8: precision of the TP-GMR estimate along the movement", fontsize=10)
     fig.tight_layout()
