@@ -227,19 +227,24 @@ def attractor(model: TPGMM, frames: Frames, duration: float, dt: float = 1e-3):
     """
     if not isinstance(frames, Frames):
         raise TypeError(f"frames: expected a Frames, got {type(frames).__name__}")
+    return _grid_regression(model, frames, duration, dt, list(range(1, model.n_features)), "TP-GMR")
+
+
+def _grid_regression(model, frames, duration: float, dt: float, output_dims, name: str):
+    """``model.regress`` of ``output_dims`` on the time grid ``k dt`` (one fixed set of ``frames``, checked)
+    -> t (T,), mean (T, .), covariance (T, ., .) float64; ValueError naming ``frames`` or ``model``."""
     if frames.n_frames != model.n_frames:
         raise ValueError(f"frames: expected {model.n_frames} frames for this model, got {frames.n_frames}")
     if frames.batch_shape:
         raise ValueError(f"frames: expected one fixed set of frames (no leading dims), got {tuple(frames.batch_shape)}")
     n = int(round(duration / dt)) + 1
     t = np.arange(n) * dt
-    D = model.n_features
     with torch.no_grad():
         tt = torch.as_tensor(t, dtype=model.means.dtype)[:, None]
-        mean, cov = model.regress(tt, frames, [0], list(range(1, D)))
+        mean, cov = model.regress(tt, frames, [0], output_dims)
     mean, cov = mean.double().numpy(), cov.double().numpy()
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
-        raise ValueError("model: TP-GMR gave non-finite attractors for these frames")
+        raise ValueError(f"model: {name} gave non-finite attractors for these frames")
     return t, mean, cov
 
 
@@ -274,27 +279,19 @@ def pose_attractor(model, frames, duration: float, dt: float = 1e-3):
 
     Raises
     ------
+    TypeError
+        If ``frames`` is not a :class:`~torch_tpgmm.manifolds.ManifoldFrames`.
     ValueError
         Naming the argument: another manifold, frames with leading dimensions or another number of
         frames, non-finite regression output (``model``).
     """
     from ..manifolds import Euclidean, ManifoldFrames, Product, Sphere3
     if model.manifold != Product(Euclidean(1), Euclidean(3), Sphere3()):
-        raise ValueError(f"model: expected a model on Product(Euclidean(1), Euclidean(3), Sphere3()), got {model.manifold!r}")
+        raise ValueError(f"model: expected a model on Product(Euclidean(1), Euclidean(3), Sphere3()), got "
+                         f"{model.manifold!r}")
     if not isinstance(frames, ManifoldFrames):
         raise TypeError(f"frames: expected a ManifoldFrames, got {type(frames).__name__}")
-    if frames.n_frames != model.n_frames:
-        raise ValueError(f"frames: expected {model.n_frames} frames for this model, got {frames.n_frames}")
-    if frames.batch_shape:
-        raise ValueError(f"frames: expected one fixed set of frames (no leading dims), got {tuple(frames.batch_shape)}")
-    n = int(round(duration / dt)) + 1
-    t = np.arange(n) * dt
-    with torch.no_grad():
-        tt = torch.as_tensor(t, dtype=model.means.dtype)[:, None]
-        mean, cov = model.regress(tt, frames, [0], list(range(1, 8)))
-    mean, cov = mean.double().numpy(), cov.double().numpy()
-    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
-        raise ValueError("model: TP-GMR on the manifold gave non-finite attractors for these frames")
+    t, mean, cov = _grid_regression(model, frames, duration, dt, list(range(1, 8)), "TP-GMR on the manifold")
     return t, mean[:, :3], mean[:, 3:], cov
 
 
