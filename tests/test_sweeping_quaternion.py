@@ -181,6 +181,38 @@ def test_log_map_orientation_error_is_the_rotation_vector():
     assert rotation_log_error([1.0, 0, 0, 0], [0, 0, 0, 1.0]) == (0.0, 0.0, 0.0)
 
 
+def test_log_error_kernel_is_the_sims_impedance_at_the_matching_matrix_error(task):
+    """The lean impedance kernel with ``orientation_error="log"`` gives the sim's own impedance torque
+    (RobotSim._impedance_core, matrix error ``sin(theta) n``) for the target rotated so that its matrix
+    error ``sin(theta') n`` equals the log error ``theta n`` (``theta' = arcsin theta``, SciPy)."""
+    from torch_tpgmm.tasks.execute import _lean_kernel
+    sim = task.scene.sim
+    p = sim.p
+    rng = np.random.default_rng(5)
+    T = 3
+    q0 = 0.5 * (sim.lower + sim.upper) + 0.1
+    K = np.stack([np.diag(rng.uniform(1000, 8000, 3)) for _ in range(T)])
+    K6, D6 = sim.impedance_gains(K[:, None], 2 * np.sqrt(K)[:, None], 6400.0, 1.0, True)
+    for k in range(T):
+        q = np.clip(q0 + 0.2 * rng.normal(size=sim.n), sim.lower, sim.upper)
+        sim.reset(q, rng.normal(size=sim.n))
+        q, qd = sim.state()
+        st = p.getLinkState(sim.body, sim.ee_indices[0], computeForwardKinematics=True, physicsClientId=sim.cid)
+        R_cur = Rotation.from_quat(st[5])
+        e = rng.normal(size=3)
+        e *= rng.uniform(0.05, 0.6) / np.linalg.norm(e)                     # the rotation vector R_des R^T
+        R_des = (Rotation.from_rotvec(e) * R_cur).as_matrix()
+        R_match = (Rotation.from_rotvec(np.arcsin(np.linalg.norm(e)) * e / np.linalg.norm(e)) * R_cur).as_matrix()
+        flange = np.array(st[4]) + 0.01 * rng.normal(size=3)
+        fl, Rd, Rm = np.tile(flange, (T, 1)), np.tile(R_des, (T, 1, 1)), np.tile(R_match, (T, 1, 1))
+        torque = _lean_kernel(sim, fl, None, None, K6, D6, Rd, q0, 25.0, orientation_error="log")
+        tau = torque(k, None, None, q.tolist(), qd.tolist(), st)
+        ref = sim._impedance_core(q, qd, flange[None], None, None, K6[k], D6[k], Rm[k][None], q0, 25.0)
+        np.testing.assert_allclose(tau, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="orientation_error"):
+        _lean_kernel(sim, fl, None, None, K6, D6, Rd, q0, 25.0, orientation_error="euler")
+
+
 @pytest.mark.slow
 def test_quick_run_output_contract(tmp_path, monkeypatch):
     """A quick quaternion run, cut to fit the tests' time (4 demonstrations instead of 6, one new situation,
