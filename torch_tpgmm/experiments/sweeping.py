@@ -302,7 +302,12 @@ def fit_model(task: SweepingTask, recs):
 # ------------------------------------------------------------------- the head's orientation on S^3
 def pose_manifold():
     """The data's manifold with the head's full orientation: ``Product(Euclidean(1), Euclidean(3), Sphere3())``
-    (time, tool point, head orientation), points ``[t, x1, x2, x3, qw, qx, qy, qz]``."""
+    (time, tool point, head orientation), points ``[t, x1, x2, x3, qw, qx, qy, qz]``.
+
+    Returns
+    -------
+    Product
+    """
     from ..manifolds import Euclidean, Product, Sphere3
     return Product(Euclidean(1), Euclidean(3), Sphere3())
 
@@ -311,7 +316,19 @@ def demonstration_poses(task: SweepingTask, rec: dict) -> np.ndarray:
     """One recorded demonstration as points of :func:`pose_manifold`: FK of its joint angles ``rec["q"]``
     (T, 7) on ``task``'s robot, the tool point and the head's full orientation
     (:func:`~torch_tpgmm.tasks.tool_orientation.head_quaternion`, relative to the upright head at yaw 0; its
-    sign left to the manifold). Returns X (T, 8) ``[t, x1, x2, x3, qw, qx, qy, qz]``."""
+    sign left to the manifold).
+
+    Parameters
+    ----------
+    task : SweepingTask
+    rec : dict
+        A recording (:func:`record_demo`): ``t`` (T,), ``q`` (T, 7).
+
+    Returns
+    -------
+    ndarray (T, 8)
+        ``[t, x1, x2, x3, qw, qx, qy, qz]``.
+    """
     from ..tasks.tool_orientation import head_quaternion
     q = np.asarray(rec["q"], dtype=np.float64)
     pose = task.scene.sim.robot.forward_kinematics(torch.as_tensor(q), limits="clamp").numpy().reshape(len(q), 4, 4)
@@ -325,7 +342,17 @@ def manifold_frames(frames: Frames):
     :func:`pose_manifold`: ``blockdiag(1, R_j)`` and ``p_j`` on time and position, and on the head's
     orientation the left quaternion product with the frame's yaw rotation
     ``(cos alpha_j/2, 0, 0, sin alpha_j/2)`` (:class:`~torch_tpgmm.manifolds.ManifoldFrames`).
-    Returns ManifoldFrames with b (..., 4, 8), A (..., 4, 4, 4), the same mask."""
+
+    Parameters
+    ----------
+    frames : Frames
+        A (..., 4, 5, 5), b (..., 4, 5).
+
+    Returns
+    -------
+    ManifoldFrames
+        b (..., 4, 8), A (..., 4, 4, 4), the same mask.
+    """
     from ..manifolds import ManifoldFrames
     from ..tasks.tool_orientation import yaw_quaternion
     b = frames.b.detach().numpy()
@@ -341,8 +368,24 @@ def fit_model_quaternion(task: SweepingTask, recs):
     frames' Gaussians on the manifold, in global coordinates), k-bins initialisation (equal time
     bins of every demonstration), the M-step (3.5)-(3.6) per frame as Karcher means and tangent
     covariances of the local projections (:class:`~torch_tpgmm.manifolds.RiemannianTPGMM`); the same
-    ``max_iter``, ``tol``, ``reg_covar`` as :func:`fit_model`. Returns (model, frames_demo: the Euclidean
-    Frames with leading dim M (for the figures), manifold frames with leading dim M, lengths, X (N, 8))."""
+    ``max_iter``, ``tol``, ``reg_covar`` as :func:`fit_model`.
+
+    Parameters
+    ----------
+    task : SweepingTask
+    recs : list of dict
+        The kept recordings (:func:`record_demonstrations`).
+
+    Returns
+    -------
+    model : RiemannianTPGMM
+    frames_demo : Frames
+        The Euclidean frames, leading dim M (for the figures).
+    manifold_frames : ManifoldFrames
+        Leading dim M.
+    lengths : list of int
+    X : Tensor (N, 8)
+    """
     from ..manifolds import RiemannianTPGMM
     X = torch.as_tensor(np.concatenate([demonstration_poses(task, r) for r in recs]))
     lengths = [len(r["t"]) for r in recs]
