@@ -209,7 +209,7 @@ def record_stay_put(task: SweepingTask, n: int, workers: int = 1):
     return sits, recs
 
 
-def fit_pattern_model(task: SweepingTask, thesis, recs, frames_demo, lengths, stay_recs):
+def fit_pattern_model(task: SweepingTask, thesis, recs, frames_demo, stay_recs, *, lengths):
     """Item 1's model (module docstring): the one-missing demonstrations' absent dust frames imputed by
     inference under ``thesis`` (the main job's TP-GMM), then ``PatternTPGMM`` on the sweeping and the
     stay-put demonstrations.
@@ -223,10 +223,10 @@ def fit_pattern_model(task: SweepingTask, thesis, recs, frames_demo, lengths, st
         The sweeping demonstrations' recordings (``t`` (T_m,), ``x`` (T_m, 4), ``frames``).
     frames_demo : Frames
         Their frames, leading dim (M,).
-    lengths : list of int
-        T_m.
     stay_recs : list of dict
         The stay-put recordings (same keys).
+    lengths : list of int
+        T_m (keyword-only).
 
     Returns
     -------
@@ -425,7 +425,7 @@ def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, rende
     # models ---------------------------------------------------------------------------------------
     t0 = time.perf_counter()
     thesis, frames_demo, lengths = fit_model(task, recs)
-    pattern, imputed = fit_pattern_model(task, thesis, recs, frames_demo, lengths, stay_recs)
+    pattern, imputed = fit_pattern_model(task, thesis, recs, frames_demo, stay_recs, lengths=lengths)
     timings["fitting_s"] = time.perf_counter() - t0
     say(f"fitted the thesis's TP-GMM ({thesis.n_iter_} EM iterations) and the pattern model ({pattern.n_iter_}) "
         f"in {timings['fitting_s']:.1f} s", flush=True)
