@@ -41,7 +41,7 @@ def skills(B: int, M: int, T: int):
     """B reaching skills: X (B, M T, 3), frames per demonstration (B, M, P = 2), lengths."""
     Xs, A, b = [], [], []
     for s in range(B):
-        d = reaching_task(n_demos=M, n_steps=T, moving=False, seed=s)
+        d = reaching_task(n_demos=M, n_steps=T, moving=False, random_state=s)
         idx = torch.arange(M) * T
         Xs.append(d.X), A.append(d.frames.A[idx]), b.append(d.frames.b[idx])
     return torch.stack(Xs), tg.Frames(torch.stack(A), torch.stack(b)), [T] * M

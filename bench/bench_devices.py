@@ -55,7 +55,7 @@ def workloads(tiny: bool):
     g = torch.Generator().manual_seed(0)
     X = torch.randn(N, 3, generator=g, dtype=F64) + 3 * (torch.arange(N) % 10)[:, None].to(F64)
     d = reaching_task(n_demos=4, n_steps=T // 2 if tiny else 200, moving=True)
-    skills = [reaching_task(n_demos=2, n_steps=T, moving=False, seed=s) for s in range(B)]
+    skills = [reaching_task(n_demos=2, n_steps=T, moving=False, random_state=s) for s in range(B)]
     Xs = torch.stack([s.X for s in skills])
     idx = torch.arange(2) * T
     frs = tg.Frames(torch.stack([s.frames.A[idx] for s in skills]), torch.stack([s.frames.b[idx] for s in skills]))
