@@ -157,7 +157,9 @@ def test_lean_step_equals_the_sims_public_step(scene):
     X = torch.as_tensor(np.c_[t, minimum_jerk(W, [0.3], 0.01)])
     fr = tg.Frames(torch.eye(5, dtype=torch.float64)[None], torch.zeros(1, 5, dtype=torch.float64))
     model = tg.TPGMM(2, 1, 5, dtype=torch.float64, init="kbins", max_iter=200, reg_covar=1e-5).fit(X, fr)
+    import gc
     lean = reproduce(scene, model, fr, 0.3)
+    assert gc.isenabled()                       # the loop pauses the cyclic collector and turns it back on
     scene.sim.pushes.append(Push(scene.sim.robot.end_links[0], [0.0, 0.0, 0.0], 1e9, 2e9))
     try:
         public = reproduce(scene, model, fr, 0.3)
