@@ -41,6 +41,7 @@ def _quiet():
     return w
 
 
+@pytest.mark.filterwarnings("ignore::torch_tpgmm.exceptions.ConvergenceWarning")   # 20 iterations on purpose
 def test_gmm_fit_score_regress_sample(name):
     X0 = blobs(300, D=3, K=3)
     ref = tg.GMM(3, 3, max_iter=20, dtype=F64).fit(X0)
