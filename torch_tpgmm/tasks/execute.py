@@ -26,6 +26,7 @@ its limit), ``"tracking_error"`` (above ``follow_tol`` otherwise).
 """
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
 from typing import List, Sequence
@@ -321,12 +322,13 @@ def _lean_stepper(scene: Scene, torque, Q: np.ndarray, qd_max: float):
     motors, step, TORQUE = p.setJointMotorControlArray, p.stepSimulation, p.TORQUE_CONTROL
     tool = None if scene.tool is None or scene.tool.held else scene.tool.body   # a kinematic tool is moved
     array, absolute, isfinite, dt = np.array, np.abs, math.isfinite, sim.dt
+    vmin, vmax, vsum = min, max, sum
 
     def advance(k):
         js = getjs(body, idx, physicsClientId=cid)
         ql, qdl = [s[0] for s in js], [s[1] for s in js]
         Q[k] = ql
-        if not all(-qd_max <= v <= qd_max for v in qdl):      # NaN fails too
+        if not (-qd_max <= vmin(qdl) and vmax(qdl) <= qd_max and isfinite(vsum(qdl))):   # NaN fails (the sum)
             return f"joint speed {absolute(array(qdl)).max():.3g} rad/s above qd_max at t = {k * dt:.3f} s"
         st = getls(body, li, computeForwardKinematics=True, physicsClientId=cid)
         forces = torque(k, None, None, ql, qdl, st).tolist()
@@ -537,22 +539,31 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     manage_loose = bool(getattr(scene, "_asleep", None))   # sleeping loose bodies (Scene.update_loose)
     t1 = time.perf_counter()
     k = 0
-    for k in range(n):
-        if snaps and k == snaps[0]:
-            snaps.pop(0)
-            scene.sync_tool()
-            images.append(snapshot(scene, camera))
-            image_times.append(k * sim.dt)
-        if manage_loose and k % 10 == 0:
-            scene.update_loose()
-        step_message = advance(k)
-        if step_message:
-            followed = False
-            reason = reason or ("joint_speed" if step_message.startswith("joint speed") else "simulation")
-            message = _join(message, step_message)
-            break
-    else:
-        k = n
+    # the loop allocates only short-lived objects: Python's cyclic garbage collector, which would
+    # otherwise traverse every tracked object of the process (~3e5 with torch loaded) every few
+    # thousand steps, is paused for it (reference counting still frees everything)
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for k in range(n):
+            if snaps and k == snaps[0]:
+                snaps.pop(0)
+                scene.sync_tool()
+                images.append(snapshot(scene, camera))
+                image_times.append(k * sim.dt)
+            if manage_loose and k % 10 == 0:
+                scene.update_loose()
+            step_message = advance(k)
+            if step_message:
+                followed = False
+                reason = reason or ("joint_speed" if step_message.startswith("joint speed") else "simulation")
+                message = _join(message, step_message)
+                break
+        else:
+            k = n
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     t_loop = time.perf_counter() - t1
     m = max(k, 1)
     pose = sim.robot.forward_kinematics(torch.as_tensor(Q[:m]), limits="clamp").numpy().reshape(m, 4, 4)

@@ -407,40 +407,55 @@ class Scene:
         return ids
 
     def update_loose(self, wake_radius: float | None = None, wake_height: float = 0.015, rest_speed: float = 2e-3,
-                     rest_spin: float = 0.5) -> None:
+                     rest_spin: float = 0.5, wake_margin: float = 0.04) -> None:
         """Sleep management of the loose bodies put down with ``sleep`` (call every ~10 physics steps).
         A sleeping body is out of the simulation (asleep, and no collision at all: filter mask 0, so the
-        broadphase skips it; ~1 us per step instead of ~3.5 us awake). It is woken (collisions back,
-        sleep disabled) when the tool point is within ``wake_radius`` m of it horizontally and less than
-        ``wake_height`` m above it; an awake body outside that zone and at rest (speed below
-        ``rest_speed`` m/s, spin below ``rest_spin`` rad/s) is put back to sleep. The zone covers what the
-        broom head can touch (its half diagonal 0.081 m + the grain's radius horizontally; its lowest
-        point is the tool point, a grain's top 5 mm above its centre) plus 3 cm horizontally and 1 cm
-        vertically, i.e. 10 steps of tool motion at up to 3 m/s (1 m/s downwards). Default
-        ``wake_radius``: 0.12 m, or for a longer tool half its diagonal (width x head depth) + 3.5 cm."""
+        broadphase skips it; ~0.1 us per step instead of ~7 us for a flat grain awake on the table). It
+        is woken (collisions back, sleep disabled) when it lies in the **wake zone** and less than
+        ``wake_height`` m below the tool point; an awake body outside that zone and at rest (speed below
+        ``rest_speed`` m/s, spin below ``rest_spin`` rad/s) is put back to sleep. The wake zone, in the
+        table plane: with a tool, the rectangle of its head (``width`` along the tool's y axis, head
+        depth along its x axis, centred on the tool point) grown by ``wake_margin`` m on every side
+        (default 0.04: a grain's half diagonal 5 mm + 3.5 cm, i.e. 10 steps of tool motion at up to
+        3.5 m/s; vertically: a grain's top is 5 mm above its centre, the head's lowest point is the tool
+        point, + 1 cm = 10 steps at 1 m/s downwards); with ``wake_radius`` given, the disc of that
+        radius about the tool point instead. The head can only touch what lies in its footprint, so a
+        body outside the zone cannot be reached within the 10 steps, and with the bodies not colliding
+        with each other the tool is the only thing that moves a resting one."""
         if not self._asleep:
             return
-        if wake_radius is None:
-            wake_radius = 0.12 if self.tool is None else max(0.12, 0.5 * float(np.hypot(self.tool.width, self.tool.head[0])) + 0.035)
         import math
         p, cid = self.p, self.cid
         if self.tool is None:
             tx = ty = tz = math.inf
+            ux, uy, hu, hv = 1.0, 0.0, 0.0, 0.0
         else:
             st = p.getLinkState(self.sim.body, self._tool_link, computeForwardKinematics=True, physicsClientId=cid)
-            tx, ty, tz = np.array(st[4]) + np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3) @ (
-                self.tool.mount @ self.tool.offset)
-        r2 = wake_radius * wake_radius
+            Rt = np.array(p.getMatrixFromQuaternion(st[5])).reshape(3, 3) @ self.tool.mount   # the tool frame
+            tx, ty, tz = np.array(st[4]) + Rt @ self.tool.offset
+            ux, uy = float(Rt[0, 1]), float(Rt[1, 1])      # the head's axis (tool y) in the table plane
+            norm = math.hypot(ux, uy)
+            ux, uy = (ux / norm, uy / norm) if norm > 1e-9 else (1.0, 0.0)
+            hu, hv = 0.5 * self.tool.width + wake_margin, 0.5 * self.tool.head[0] + wake_margin
+        if wake_radius is not None:
+            r2 = float(wake_radius) ** 2
+
+            def near(pos):
+                return tz - pos[2] < wake_height and (tx - pos[0]) ** 2 + (ty - pos[1]) ** 2 < r2
+        else:
+            def near(pos):
+                dx, dy = pos[0] - tx, pos[1] - ty
+                return tz - pos[2] < wake_height and abs(dx * ux + dy * uy) < hu and abs(dy * ux - dx * uy) < hv
         for i, pos in self._asleep.items():
             if pos is not None:     # asleep at pos
-                if tz - pos[2] < wake_height and (tx - pos[0]) ** 2 + (ty - pos[1]) ** 2 < r2:
+                if near(pos):
                     p.setCollisionFilterGroupMask(i, -1, _LOOSE_GROUP, _ALL_BUT_LOOSE, physicsClientId=cid)
                     p.changeDynamics(i, -1, activationState=p.ACTIVATION_STATE_WAKE_UP
                                      | p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=cid)
                     self._asleep[i] = None
                 continue
             pos = p.getBasePositionAndOrientation(i, physicsClientId=cid)[0]
-            if tz - pos[2] < wake_height and (tx - pos[0]) ** 2 + (ty - pos[1]) ** 2 < r2:
+            if near(pos):
                 continue            # the tool may touch it: stays awake
             v, w = p.getBaseVelocity(i, physicsClientId=cid)
             if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] < rest_speed ** 2 and w[0] * w[0] + w[1] * w[1] + w[2] * w[2] < rest_spin ** 2:

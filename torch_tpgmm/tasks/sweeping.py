@@ -67,7 +67,7 @@ TILT = -0.35
 # PyBullet's contact solver passes per step (default 50, see Scene): measured on one reproduction with 40
 # grains (loaded machine, medians of 3): 50 -> 10 -> 5 passes 780 -> 430 -> 350 us per step, the grains
 # collected and the tracking (3.2 mm RMS) the same
-SOLVER_ITERATIONS = 5
+SOLVER_ITERATIONS = 3
 # dust grains (Scene.add_loose_bodies, shape "flat")
 N_GRAINS = 20
 GRAIN_SIZE, GRAIN_THICKNESS, GRAIN_MASS, GRAIN_FRICTION = 0.007, 0.003, 3e-4, 0.4
