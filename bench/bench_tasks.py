@@ -125,7 +125,7 @@ def _instrumented_stepper(online, parts):
             js = p.getJointStates(body, idx, physicsClientId=cid)
             ql, qdl = [s[0] for s in js], [s[1] for s in js]
             Q[k] = ql
-            if not all(-qd_max <= v <= qd_max for v in qdl):
+            if not (-qd_max <= min(qdl) and max(qdl) <= qd_max and math.isfinite(sum(qdl))):
                 return "joint speed above qd_max"
             st = p.getLinkState(body, li, computeForwardKinematics=True, physicsClientId=cid)
             forces = torque(k, None, None, ql, qdl, st).tolist()
@@ -185,6 +185,7 @@ def _split(name, scene, model, frames_of, run, whole_rtf, collected=None):
           f"impedance {imp / tot_batched:4.0%}, PyBullet {pyb / tot_batched:4.0%}")
     print(f"   instrumented, per-step TP-GMR: {1e6 * 1e-3 / tot_online:5.2f}x  shares TP-GMR {per[0] / tot_online:4.0%}, "
           f"impedance {imp / tot_online:4.0%}, PyBullet {pyb / tot_online:4.0%}")
+    return float(np.mean(awake)) if awake else 0.0
 
 
 def _whole(run, repeats):
@@ -205,15 +206,17 @@ def main() -> int:
     torch.set_num_threads(1)
     print(f"bench_tasks: {load_average()} (shared machine; process CPU times, medians of {repeats} runs)")
     task, model, frames_of, run_clean, run_dust, collected = _sweeping(tiny)
-    meds = {}
+    meds, awake = {}, 0.0
     for name, run in (("sweeping, no grains (new_both_missing)", run_clean), ("sweeping, 2 x 20 grains (every other kind)", run_dust)):
         med, all_ = _whole(run, repeats)
         meds[name] = med
-        _split(name, task.scene, model, frames_of, run, med, collected)
+        awake = _split(name, task.scene, model, frames_of, run, med, collected)
         print(f"   whole-reproduction runs: {', '.join(f'{x:.2f}x' for x in all_)}")
     a, b = meds.values()
-    print(f"   the grains' contacts cost {1e6 * 1e-3 * (1 / b - 1 / a):.0f} us per 1 kHz step on average over the movement "
-          f"({1e3 / a:.0f} -> {1e3 / b:.0f} us per step)")
+    cost = 1e6 * 1e-3 * (1 / b - 1 / a)
+    print(f"   the grains' contacts cost {cost:.0f} us per 1 kHz step on average over the movement "
+          f"({1e3 / a:.0f} -> {1e3 / b:.0f} us per step), {cost / max(awake, 1e-9):.1f} us per awake grain per step "
+          f"({awake:.1f} awake on average)")
     task.scene.close()
     psc, pmodel, pframes, prun = _pizza(tiny)
     med, all_ = _whole(prun, repeats)

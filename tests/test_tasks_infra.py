@@ -157,7 +157,9 @@ def test_lean_step_equals_the_sims_public_step(scene):
     X = torch.as_tensor(np.c_[t, minimum_jerk(W, [0.3], 0.01)])
     fr = tg.Frames(torch.eye(5, dtype=torch.float64)[None], torch.zeros(1, 5, dtype=torch.float64))
     model = tg.TPGMM(2, 1, 5, dtype=torch.float64, init="kbins", max_iter=200, reg_covar=1e-5).fit(X, fr)
+    import gc
     lean = reproduce(scene, model, fr, 0.3)
+    assert gc.isenabled()                       # the loop pauses the cyclic collector and turns it back on
     scene.sim.pushes.append(Push(scene.sim.robot.end_links[0], [0.0, 0.0, 0.0], 1e9, 2e9))
     try:
         public = reproduce(scene, model, fr, 0.3)
@@ -209,6 +211,34 @@ def test_loose_bodies_sleep_until_the_tool_comes_near(scene):
     assert np.linalg.norm(d) < 0.007
     scene.clear()
     assert not scene._asleep
+
+
+def test_update_loose_wake_zone_is_the_head_footprint_grown_by_the_margin(scene):
+    """The wake zone of Scene.update_loose is the broom head's rectangle (width along the head's axis,
+    head depth across it, centred on the tool point) grown by wake_margin on every side, not a disc:
+    a grain 7.5 cm in front of the head (inside the 12.6 cm disc) stays asleep, grains 4.5 cm in front
+    and 11 cm along the head wake; with wake_radius given the disc applies."""
+    scene.clear()
+    x0, yaw = np.array([0.55, 0.0, 0.012]), np.pi / 2          # the head along world y, sweeping along x
+    q0 = start_posture(scene, x0, yaw)
+    scene.sim.reset(q0)
+    scene.sync_tool()
+    half_width, half_depth = scene.tool.width / 2, scene.tool.head[0] / 2
+    margin = 0.04
+    points = {"front_in": (0.045, 0.0), "front_out": (0.075, 0.0), "along_in": (0.0, 0.11)}
+    assert points["front_in"][0] < half_depth + margin < points["front_out"][0] < 0.126
+    assert points["along_in"][1] < half_width + margin
+    rng = np.random.default_rng(0)
+    ids = {}
+    for name, (dx, dy) in points.items():
+        scene.add_ellipse(name, x0[0] + dx, x0[1] + dy, 0.0, 0.002, 0.002)
+        ids[name] = scene.add_loose_bodies(name, 1, rng, size=0.007)[0]
+    scene.update_loose(wake_margin=margin)
+    awake = {name: scene._asleep[i] is None for name, i in ids.items()}
+    assert awake == {"front_in": True, "front_out": False, "along_in": True}
+    scene.update_loose(wake_radius=0.126)                      # the disc: the grain in front wakes too
+    assert scene._asleep[ids["front_out"]] is None
+    scene.clear()
 
 
 def test_held_broom_is_a_dynamic_body_on_the_tool_link():
