@@ -24,6 +24,12 @@ PyBullet (tool sync + torques + ``stepSimulation`` + the loose bodies' sleep man
 real-time factor with per-step TP-GMR. With ``--metrics`` it also prints the main job's split
 (recording, fitting, reproduction, rendering) from a run's metrics.json. Shared, oversubscribed
 2-core machine: quote the medians as such.
+
+Measured (``python bench/bench_tasks.py --repeats 3`` twice and ``--repeats 5`` twice, 16 whole
+reproductions per configuration, loaded machine, load average 2.6-4.1): sweeping with 2 x 20 grains
+2.73x real time (median; runs 2.27-3.44x), without grains 5.8x, pizza 7.5x; the grains' contacts cost
+~190 us per step (median of the 4 runs' differences), ~13 us per awake grain per step, 14.9 of the 40
+awake on average; instrumented, PyBullet's step with grains 236 us, the impedance law 104 us per step.
 """
 from __future__ import annotations
 

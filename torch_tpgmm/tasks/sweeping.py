@@ -66,7 +66,10 @@ HEAD_FRICTION = 0.5
 TILT = -0.35
 # PyBullet's contact solver passes per step (default 50, see Scene): measured on one reproduction with 40
 # grains (loaded machine, medians of 3): 50 -> 10 -> 5 passes 780 -> 430 -> 350 us per step, the grains
-# collected and the tracking (3.2 mm RMS) the same
+# collected and the tracking (3.2 mm RMS) the same; 5 -> 3 passes: the same grains collected in 8
+# reproductions (4 interpolated situations x 2 grain placements, bench/bench_tasks.py's model: the smallest
+# area fraction 0.969 on average with both), ~10 % less CPU per reproduction (loaded machine); the seeds'
+# results in docs/sweeping.md are with 3
 SOLVER_ITERATIONS = 3
 # dust grains (Scene.add_loose_bodies, shape "flat")
 N_GRAINS = 20
