@@ -145,11 +145,14 @@ class Scene:
 
     sim: an existing :class:`~torch_tpgmm.sim.RobotSim` (default: a new WAM, ``dt`` s, ``seed``).
     table_z: height of the table top (m). reach: (r_min, r_max) radii (m) from the base axis
-    within which objects must lie (:meth:`check_reachable`).
+    within which objects must lie (:meth:`check_reachable`). solver_iterations: passes of PyBullet's
+    contact solver per step (default: PyBullet's 50). friction_cone: Coulomb's friction cone (True,
+    PyBullet's default) or its pyramid approximation (False: cheaper per contact point).
     """
 
     def __init__(self, sim: RobotSim | None = None, dt: float = 1e-3, seed: int = 0, table_z: float = 0.0,
-                 reach: Tuple[float, float] = (0.35, 0.85), solver_iterations: int | None = None):
+                 reach: Tuple[float, float] = (0.35, 0.85), solver_iterations: int | None = None,
+                 friction_cone: bool = True):
         self.sim = RobotSim("wam", dt=dt, seed=seed) if sim is None else sim
         self.p, self.cid = self.sim.p, self.sim.cid
         self.table_z = float(table_z)
@@ -166,6 +169,10 @@ class Scene:
             if int(solver_iterations) < 1:
                 raise ValueError(f"solver_iterations: expected >= 1, got {solver_iterations}")
             self.p.setPhysicsEngineParameter(numSolverIterations=int(solver_iterations), physicsClientId=self.cid)
+        if not friction_cone:
+            # Coulomb's cone replaced by its pyramid (two friction directions solved independently, as
+            # MuJoCo's default pyramidal cone and ODE do): cheaper per contact point
+            self.p.setPhysicsEngineParameter(enableConeFriction=0, physicsClientId=self.cid)
         self.table = self._make_table()
 
     # ------------------------------------------------------------------------------ helpers
