@@ -71,10 +71,10 @@ TILT = -0.35
 # area fraction 0.969 on average with both), ~10 % less CPU per reproduction (loaded machine); the seeds'
 # results in docs/sweeping.md are with 3
 SOLVER_ITERATIONS = 3
-# Coulomb friction by its pyramid (PyBullet's enableConeFriction=0), as MuJoCo and ODE do by default:
-# measured with bench/bench_tasks.py (quiet machine, medians of 3): the grains' contacts 195 -> 138 us per
-# step; the seeds' results in docs/sweeping.md are with the pyramid
-FRICTION_CONE = False
+# friction stays Coulomb's cone: its pyramid (Scene(friction_cone=False)) made the grains' contacts ~30 %
+# cheaper per step (bench/bench_tasks.py, quiet machine) but the teacher's sweeps lost grains (seed 0: 15
+# demonstration attempts redone, 3 situations replaced) and the reproductions succeeded less (new all
+# frames 14/20 instead of 17/20)
 # dust grains (Scene.add_loose_bodies, shape "flat")
 N_GRAINS = 20
 GRAIN_SIZE, GRAIN_THICKNESS, GRAIN_MASS, GRAIN_FRICTION = 0.007, 0.003, 3e-4, 0.4
@@ -413,7 +413,7 @@ class SweepingTask:
         if scene is None:
             # the robot's links need no collision shapes: only the held broom touches anything
             scene = Scene(sim=RobotSim("wam", seed=seed, collision=False), table_z=TABLE_Z,
-                          solver_iterations=SOLVER_ITERATIONS, friction_cone=FRICTION_CONE)
+                          solver_iterations=SOLVER_ITERATIONS)
         self.scene = scene
         if self.scene.tool is None:
             self.scene.add_tool("broom", length=0.15, width=HEAD_WIDTH, tilt=TILT, tilt_axis="x", held=True,
