@@ -58,7 +58,7 @@ clock = time.process_time
 
 
 def _sweeping(tiny: bool):
-    task = SweepingTask(seed=0)
+    task = SweepingTask(random_state=0)
     demos = task.sample_demonstrations(6, 2)
     Xs, frs, lengths = [], [], []
     rng = np.random.default_rng(0)
@@ -77,7 +77,7 @@ def _sweeping(tiny: bool):
 
     def make(grains: bool):
         def run():
-            task.build(sit, grains=grains, grain_seed=7)    # the same grains every run
+            task.build(sit, grains=grains, grain_random_state=7)    # the same grains every run
             fr = task.frames(sit.observed)
             return lambda: ex.reproduce(task.scene, model, fr, duration, kP_range=KP_RANGE, k_rot=K_ROT)
         return run

@@ -82,7 +82,7 @@ def obstacle_of(sit, radius, table_z=0.0, gap=0.005):
     from torch_tpgmm.tasks.sweeping import teacher_waypoints
     if not np.all(np.isfinite(sit.dust[0])):
         return None
-    W = teacher_waypoints(sit)
+    W = teacher_waypoints(sit, vary=False)
     centre = (1.0 - BALL_AT) * W[0, :3] + BALL_AT * W[2, :3]
     centre[2] += radius - INTRUSION
     if centre[2] - radius < table_z + gap:
@@ -127,7 +127,7 @@ def _run(out, quick, seed, radius, steps, plot):
     t_start = time.perf_counter()
     torch.manual_seed(seed)
     out = C.output_folder(out)
-    task = SweepingTask(seed=seed)
+    task = SweepingTask(random_state=seed)
 
     # 1. demonstrations (each checked by the dust-in-pan test) and the task's TP-GMM, as experiments.sweeping
     t0 = time.perf_counter()
@@ -207,7 +207,7 @@ def _run(out, quick, seed, radius, steps, plot):
         if sum(r == region for _, _, r in tested) == want[region]:
             continue
         for key, m in (("before", before), ("after", model)):
-            task.build(sit, grain_seed=[seed, 77])                 # the same grains before and after
+            task.build(sit, grain_random_state=np.random.default_rng([seed, 77]))                 # the same grains before and after
             rep = reproduce(task.scene, m, fr, task.duration, kP_range=KP_RANGE, k_rot=K_ROT)
             if key == "before" and not rep.followed:
                 # the robot cannot execute the original skill here (e.g. a wrist joint limit near the

@@ -42,7 +42,7 @@ from torch_tpgmm.experiments.sweeping import (COLORS, K_ROT, KP_RANGE, _draw_obj
                                               case_frames, fit_model, record_demonstrations)
 
 torch.set_num_threads(1)
-task = SweepingTask(seed=0)"""),
+task = SweepingTask(random_state=0)"""),
     ("md", """## Demonstrations, checked by the dust-in-pan test and recorded through FK
 The teacher's hand guides the gravity-compensated robot along minimum-jerk segments (timing and
 amplitude varied per demonstration, small tremor), pressing the broom lightly onto the table; the data
@@ -69,7 +69,7 @@ back from PyBullet before and after."""),
 t_grid = torch.as_tensor(recs[0]["t"])[:, None]
 fig, axes = plt.subplots(2, 2, figsize=(10, 8), gridspec_kw={"height_ratios": [2, 1]})
 for c, sit in enumerate([new, new.without(0)]):
-    frames = case_frames(task, "new_all_frames", sit, grain_seed=[0, 5])
+    frames = case_frames(task, "new_all_frames", sit, grain_random_state=np.random.default_rng([0, 5]))
     g0, area = task.grains()
     rep = reproduce(task.scene, model, frames, task.duration, kP_range=KP_RANGE, k_rot=K_ROT)
     g1, _ = task.grains()

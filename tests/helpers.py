@@ -662,7 +662,7 @@ def planned_sweeping_demonstrations(seed=3, dt=0.04):
     from torch_tpgmm.tasks.sweeping import DURATIONS, SweepingTask, teacher_waypoints
     from torch_tpgmm.tasks.teacher import minimum_jerk, smooth_noise, vary_timing
 
-    task = SweepingTask(seed=seed, n_grains=0)
+    task = SweepingTask(random_state=seed, n_grains=0)
     try:
         sits = task.sample_demonstrations(6, 2)
     finally:

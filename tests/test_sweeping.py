@@ -15,7 +15,7 @@ from torch_tpgmm.tasks.teacher import minimum_jerk, record_kinesthetic, start_po
 
 @pytest.fixture(scope="module")
 def task():
-    t = SweepingTask(seed=3, n_grains=20)
+    t = SweepingTask(random_state=3, n_grains=20)
     yield t
     t.scene.close()
 
@@ -154,7 +154,7 @@ def test_scripted_sweep_collects_a_pile_and_leaves_other_grains_alone(task):
     behind dust 2 across it into the pan collects its grains; dust 1's grains, which the broom never
     touches, stay exactly where they were put (asleep); the table holds them at grain height."""
     sit = _sit()
-    task.build(sit, grain_seed=[3, 7])
+    task.build(sit, grain_random_state=np.random.default_rng([3, 7]))
     start, area = task.grains()
     assert start.shape == (40, 3) and np.allclose(start[:, 2], TABLE_Z + 0.0016, atol=2e-4)
     n = sweep_direction(sit.pan[2])
@@ -251,7 +251,7 @@ def test_a_situation_the_teacher_cannot_sweep_is_replaced(monkeypatch):
                     rejected=[] if ok else [np.array([0.5, 1.0])] * ex.MAX_DEMO_ATTEMPTS, cpu_s=0.0)
 
     monkeypatch.setattr(ex, "record_demo", fake_record)
-    task = SweepingTask(seed=4, n_grains=0)
+    task = SweepingTask(random_state=4, n_grains=0)
     try:
         first = task.sample_demonstrations(6, 2)
         task.rng = np.random.default_rng(4)      # the same draws again inside record_demonstrations

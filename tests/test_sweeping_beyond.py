@@ -83,7 +83,7 @@ def test_the_teacher_stays_put_without_dust():
     W = teacher_waypoints(sit, np.random.default_rng(0))
     assert W.shape == (11, 4) and np.all(W == W[0])
     assert np.abs(W[0, :3] - START[:3]).max() < 0.05
-    np.testing.assert_array_equal(teacher_waypoints(sit), np.repeat(START[None], 11, 0))
+    np.testing.assert_array_equal(teacher_waypoints(sit, vary=False), np.repeat(START[None], 11, 0))
 
 
 def test_reproduce_passes_the_missing_frame_strategy_to_tp_gmr():

@@ -27,7 +27,7 @@ from torch_tpgmm.tasks.tool_orientation import (flange_target_quaternion, head_q
 
 @pytest.fixture(scope="module")
 def task():
-    t = SweepingTask(seed=0, n_grains=0)
+    t = SweepingTask(random_state=0, n_grains=0)
     yield t
     t.scene.close()
 

@@ -10,7 +10,7 @@ from torch_tpgmm.tasks import (Camera, Scene, minimum_jerk, record_kinesthetic, 
 
 @pytest.fixture(scope="module")
 def scene():
-    sc = Scene(seed=0)
+    sc = Scene(random_state=0)
     sc.add_tool("broom")
     yield sc
     sc.close()
@@ -279,7 +279,7 @@ def test_recessed_pan_is_a_hole_in_the_table_with_three_walls():
     """A recessed pan: a grain dropped over its inner footprint falls to the floor (depth below the
     table top), one dropped on the table beside it rests at table level; the hole closes when the pan
     is removed; a footprint beyond reach is refused."""
-    sc = Scene(seed=0)
+    sc = Scene(random_state=0)
     try:
         p, cid = sc.p, sc.cid
         pan = sc.add_recessed_pan("pan", 0.55, 0.1, 0.3, inner=(0.25, 0.28), depth=0.025, rim=0.015)
@@ -307,7 +307,7 @@ def test_recessed_pan_is_a_hole_in_the_table_with_three_walls():
 
 
 def test_flat_grains_lie_flat_inside_their_area():
-    sc = Scene(seed=0)
+    sc = Scene(random_state=0)
     try:
         sc.add_ellipse("dust", 0.55, 0.0, 0.4, 0.14, 0.06)
         rng = np.random.default_rng(3)

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     if args.command == "demo":
         if args.task == "reaching":
 
-            metrics = run(args.out, n_demos=args.demos, n_components=args.components, seed=args.seed, quick=args.quick)
+            metrics = run(args.out, n_demos=args.demos, n_components=args.components, random_state=args.seed, quick=args.quick)
             print(json.dumps(metrics, indent=2))
             print(f"figures and metrics.json written to {args.out}/")
         else:

@@ -30,7 +30,7 @@ from torch import Tensor
 __all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_float",
            "check_positive_float", "check_tensor", "check_arguments", "validating", "trusted", "check_data", "check_lengths", "check_sequences", "check_x_in",
            "check_sample_weight", "check_model_dtype", "check_parameters", "check_batch_shape", "check_choice", "check_bool",
-           "check_random_state", "as_generator", "torch_generator", "numpy_rng", "renamed_keyword", "UNSET",
+           "check_random_state", "as_generator", "torch_generator", "numpy_rng", "int_seed",
            "outside_stacklevel", "progress_bar"]
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
@@ -887,50 +887,45 @@ def numpy_rng(random_state, name: str = "random_state"):
     return np.random.default_rng(int(seed))
 
 
-def renamed_keyword(old_name: str, old_value, new_name: str, new_value, default, who: str):
-    """The value of a keyword renamed to ``new_name`` (the randomness convention): ``new_value``,
-    or ``old_value`` when only the old keyword was given, with a ``DeprecationWarning`` when the
-    call comes from outside the package (the package's own remaining callers are migrated
-    separately). ``UNSET`` marks a keyword that was not given.
+def int_seed(random_state, name: str = "random_state") -> int:
+    """One integer seed from a ``random_state``, for the experiments and tasks that derive several
+    independent NumPy streams from one seed (``numpy.random.default_rng([seed, k])``) or hand it to
+    worker processes and record it:
+
+    - an int ``>= 0``: the int itself (so an int gives the streams it always gave);
+    - ``None``: one draw from torch's global generator (``torch.manual_seed`` fixes it);
+    - a ``torch.Generator``: one draw from it (it advances);
+    - a ``numpy.random.Generator``: one draw from it (it advances).
 
     Parameters
     ----------
-    old_name, new_name : str
-        The keywords' names.
-    old_value, new_value
-        What was passed (``UNSET`` when not given).
-    default
-        The value when neither was given.
-    who : str
-        The callable, for the message.
+    random_state : None, int, torch.Generator or numpy.random.Generator
+        The value given.
+    name : str, default "random_state"
+        The argument's name, for the message.
 
     Returns
     -------
-    object
-        The value to use.
+    int
+        A seed in ``[0, 2**63 - 1)``.
 
     Raises
     ------
     ArgumentTypeError
-        (a ``ValueError``) naming both keywords when both were given.
+        (a ``ValueError``) naming the argument, for anything else.
     """
-    import warnings
+    import numpy as np
 
-    if old_value is UNSET:
-        return default if new_value is UNSET else new_value
-    if new_value is not UNSET:
-        raise ArgumentTypeError(f"{new_name}: give {new_name} or {old_name} (deprecated), not both")
-    import sys
-
-    caller = sys._getframe(2)  # 0: here, 1: the renamed callable, 2: its caller
-    if not _in_package(caller):
-        warnings.warn(f"{who}: {old_name}= is deprecated, use {new_name}= (the same meaning)", DeprecationWarning,
-                      stacklevel=3)
-    return old_value
-
-
-#: marks a keyword that was not given (:func:`renamed_keyword`)
-UNSET = object()
+    if isinstance(random_state, np.random.Generator):
+        return int(random_state.integers(0, 2**63 - 1))
+    try:
+        value = check_random_state(random_state, name)
+    except ArgumentTypeError:
+        raise ArgumentTypeError(f"{name}: expected None, an int >= 0, a torch.Generator or a numpy.random.Generator, "
+                                f"got {random_state!r}") from None
+    if isinstance(value, int):
+        return value
+    return int(torch.randint(0, 2**63 - 1, (), generator=value, dtype=torch.int64))
 
 
 def _in_package(frame) -> bool:

@@ -56,6 +56,7 @@ from ..baselines.parametric_hmm import ParametricHMM
 from ..baselines.style_hmm import StyleHMM
 from ..mixtures.tpgmm import TPGMM
 from ..mixtures.frames import Frames
+from ..core.validation import torch_generator
 from ..core import gaussian as G
 from ..datasets.pbdlib import load_pbdlib
 
@@ -733,7 +734,7 @@ def run_data02(folder: Path, n_components: int = 3, n_timing: int = 5,
 
 
 def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components: int = 3, T: int = 200,
-                        M: int = 4, n_timing: int = 7, seed: int = 0, dtype=torch.float64) -> list:
+                        M: int = 4, n_timing: int = 7, random_state=0, dtype=torch.float64) -> list:
     """Time per reproduction step of TP-GMM and multi-streams GMR against the number of frames.
 
     Synthetic time-driven demonstrations (D = 3: time and a 2-D position) with P random
@@ -752,8 +753,9 @@ def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components:
         Number of demonstrations.
     n_timing : int, default 7
         Timed runs (after one warm-up) per measure.
-    seed : int, default 0
-        Seed of the synthetic frames and noise.
+    random_state : None, int or torch.Generator, default 0
+        The synthetic frames and noise (:func:`~torch_tpgmm.core.validation.torch_generator`: an int
+        draws the same data at every call, a generator is used as it is and advances).
     dtype : torch.dtype, default torch.float64
 
     Returns
@@ -761,9 +763,13 @@ def step_time_vs_frames(n_frames: Sequence[int] = (2, 3, 4, 5, 6), n_components:
     list of dict
         One row per ``P``: ``{"P", "tpgmm_us", "multistream_us", "ratio"}`` (microseconds per
         step; ratio = TP-GMM / multi-streams).
-    """
 
-    g = torch.Generator().manual_seed(seed)
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
+    """
+    g = torch_generator(random_state)
     t = torch.linspace(0, 1, T, dtype=dtype)
     rows = []
     for P in n_frames:

@@ -36,6 +36,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..core.validation import int_seed
 from ..mixtures.frames import Frames
 from ..mixtures.tpgmm import TPGMM
 from ..tasks import pizza as pz
@@ -74,7 +75,7 @@ def _summary(runs: list) -> dict:
     return out
 
 
-def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None = None, verbose: bool = True,
+def run_pizza(out: Path, quick: bool = False, random_state=0, n_new: int | None = None, verbose: bool = True,
               r_scales: Sequence[float] = (1.0, 0.1, 0.01)) -> dict:
     """The pizza-dough task (thesis 3.2): 4 demonstrations, TP-GMM with K = 6, P = 2, D = 3 + t.
 
@@ -85,9 +86,10 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
         paths at 100 Hz, one per situation and gains) is written into it.
     quick : bool, default False
         Short movements (3 s) and one new situation per region.
-    seed : int, default 0
-        Seed of the situations (``seed``, ``seed + 1``, ``seed + 2``), the scene and the teacher
-        (``seed + 100``).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        One integer seed (:func:`~torch_tpgmm.core.validation.int_seed`: an int is used as it is) of
+        the situations (``seed``, ``seed + 1``, ``seed + 2``), the scene and the teacher (``seed + 100``);
+        the metrics' ``seed``.
     n_new : int or None, default None
         New situations per region (default 1 quick, 5 otherwise).
     verbose : bool, default True
@@ -101,7 +103,13 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
         The metrics: the settings, ``"gains"`` (the variants' labels), ``"runs"`` (one row per
         situation and gains) and ``"summary"`` (means per gains and region); :func:`run` adds
         ``"wall_s"`` and writes them to ``out / "metrics.json"``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
     """
+    seed = int_seed(random_state)
     log = print if verbose else (lambda *a, **k: None)
     n_new = (1 if quick else 5) if n_new is None else int(n_new)
     duration = 3.0 if quick else pz.DURATION
@@ -147,7 +155,7 @@ def run_pizza(out: Path, quick: bool = False, seed: int = 0, n_new: int | None =
     return metrics
 
 
-def run_sweeping(out: Path, quick: bool = False, seed: int = 0, n_new: int | None = None, verbose: bool = True,
+def run_sweeping(out: Path, quick: bool = False, random_state=0, n_new: int | None = None, verbose: bool = True,
                  r_scales: Sequence[float] = (1.0, 0.1, 0.01), workers: int = 1) -> dict:
     """The dust-sweeping task (thesis 4.2, the main job's): its demonstrations and TP-GMM
     (:func:`torch_tpgmm.experiments.sweeping.record_demonstrations`, ``fit_model``), then new
@@ -160,8 +168,9 @@ def run_sweeping(out: Path, quick: bool = False, seed: int = 0, n_new: int | Non
         Output folder (``paths.npz``).
     quick : bool, default False
         Two new situations.
-    seed : int, default 0
-        The sweeping task's seed (its demonstrations and situations as the main job's).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The sweeping task's randomness, one integer seed (:func:`~torch_tpgmm.core.validation.int_seed`;
+        its demonstrations and situations as the main job's with the same int); the metrics' ``seed``.
     n_new : int or None, default None
         New situations (default 2 quick, 10 otherwise).
     verbose : bool, default True
@@ -175,10 +184,16 @@ def run_sweeping(out: Path, quick: bool = False, seed: int = 0, n_new: int | Non
     -------
     dict
         The metrics (``run`` writes them).
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
     """
+    seed = int_seed(random_state)
     log = print if verbose else (lambda *a, **k: None)
     n_new = (2 if quick else 10) if n_new is None else int(n_new)
-    task = SweepingTask(seed=seed)
+    task = SweepingTask(random_state=seed)
     t0 = time.perf_counter()
     demos, recs = sw.record_demonstrations(task, workers)
     model, _, _ = sw.fit_model(task, recs)
@@ -245,7 +260,7 @@ def _figure(metrics: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int | None = None,
+def run(out, task: str = "pizza", quick: bool = False, random_state=0, n_new: int | None = None,
         verbose: bool = True, r_scales: Sequence[float] = (1.0, 0.1, 0.01), workers: int = 1) -> dict:
     """Run the comparison on ``task`` and write ``metrics.json``, ``comparison.png``, ``paths.npz``.
 
@@ -257,7 +272,8 @@ def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int
         One of :data:`TASKS`.
     quick : bool, default False
         Short movements, one new situation per region.
-    seed : int, default 0
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The run's randomness (:func:`run_pizza`, :func:`run_sweeping`); the CLI's ``--seed``.
     n_new : int or None, default None
         New situations per region.
     verbose : bool, default True
@@ -274,7 +290,7 @@ def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int
     Raises
     ------
     ValueError
-        On an unknown task.
+        On an unknown task; naming ``random_state`` when not one of the above.
     """
     if task not in TASKS:
         raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
@@ -282,8 +298,8 @@ def run(out, task: str = "pizza", quick: bool = False, seed: int = 0, n_new: int
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    metrics = (run_pizza(out, quick, seed, n_new, verbose, r_scales) if task == "pizza"
-               else run_sweeping(out, quick, seed, n_new, verbose, r_scales, workers))
+    metrics = (run_pizza(out, quick, random_state, n_new, verbose, r_scales) if task == "pizza"
+               else run_sweeping(out, quick, random_state, n_new, verbose, r_scales, workers))
     metrics["wall_s"] = time.perf_counter() - t0
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     _figure(metrics, out / "comparison.png")

@@ -75,6 +75,7 @@ from typing import Callable, Dict, List, Sequence
 import numpy as np
 import torch
 
+from ..core.validation import int_seed
 from ..mixtures.frames import Frames
 from ..tasks import pizza as pz
 from .. import baselines
@@ -401,7 +402,7 @@ def evaluate_method(job: dict) -> dict:
     return dict(row=row, records=records, track_sq=all_track_sq, track_n=all_track_n, exec_s=t_exec_total)
 
 
-def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None = None,
+def run(out, quick: bool = False, random_state=0, methods: Sequence[str] | None = None,
         n_new: int | None = None, n_timing: int = 5, snapshots: bool = True, verbose: bool = True,
         workers: int = 1, backend: str = "process") -> dict:
     """Run the experiment, write every output into ``out``; return the metrics dict.
@@ -418,8 +419,11 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
         Output folder (created if missing).
     quick : bool, default False
         Short movements (3 s), one new situation per region, the four Fig. 3.6 methods.
-    seed : int, default 0
-        Seed of the situations, the scene and the teacher's variations.
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The run's randomness, one integer seed (:func:`~torch_tpgmm.core.validation.int_seed`: an int
+        is used as it is, a generator gives one draw) of the situations (``seed``, ``seed + 1``,
+        ``seed + 2``), the scenes and the teacher's variations (``seed + 100``); the metrics'
+        ``settings.seed`` and the CLI's ``--seed``.
     methods : sequence of str, optional
         Names of registered methods (:data:`METHODS`); :func:`default_method_names` if None.
     n_new : int, optional
@@ -447,8 +451,10 @@ def run(out, quick: bool = False, seed: int = 0, methods: Sequence[str] | None =
     Raises
     ------
     ValueError
-        If ``methods`` is empty or names a method that is not registered.
+        If ``methods`` is empty or names a method that is not registered; naming ``random_state``
+        when not one of the above.
     """
+    seed = int_seed(random_state)
     names = default_method_names(quick) if methods is None else list(methods)
     unknown = [m for m in names if m not in METHODS]
     if unknown or not names:
@@ -716,7 +722,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--backend", choices=BACKENDS, default="process",
                     help="where the workers run: local processes, or Ray tasks (pip install 'torch_tpgmm[ray]')")
     args = ap.parse_args(argv)
-    metrics = run(args.out, quick=args.quick, seed=args.seed, methods=args.methods, workers=max(1, args.workers),
+    metrics = run(args.out, quick=args.quick, random_state=args.seed, methods=args.methods, workers=max(1, args.workers),
                   backend=args.backend)
     print(table(metrics))
     print(f"timings (s): {json.dumps({k: round(v, 1) for k, v in metrics['timings_s'].items()})}")

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import torch
 
+from ..core.validation import int_seed
 from ..datasets.synthetic import reaching_ground_truth, reaching_task, sample_reaching_situations
 from ..mixtures.frames import Frames
 from ..mixtures.gmm import GMM
@@ -64,11 +65,11 @@ def _median_ms(fn, repeats: int = 7) -> float:
     return 1e3 * sorted(times)[len(times) // 2]
 
 
-def run(out: str | Path = "results", n_demos: int = 8, n_components: int = 8, seed: int = 0, quick: bool = False) -> dict:
+def run(out: str | Path = "results", n_demos: int = 8, n_components: int = 8, random_state=0, quick: bool = False) -> dict:
     """Run the demo; write figures and ``metrics.json`` into ``out``; return the metrics.
 
     Also saves the EM model's ``state_dict`` as ``tpgmm_reaching.pt``. Seeds torch's global
-    generator with ``seed`` (``torch.manual_seed``). The new situations are 20 interpolation
+    generator with the run's integer seed (``torch.manual_seed``). The new situations are 20 interpolation
     and 20 extrapolation ones; the target frame is occluded for the first 60 % of the movement
     (:func:`OCCLUDED_UNTIL`) in the occlusion case.
 
@@ -80,8 +81,10 @@ def run(out: str | Path = "results", n_demos: int = 8, n_components: int = 8, se
         Number of demonstrations.
     n_components : int, default 8
         Components of the TP-GMM and of the plain GMM.
-    seed : int, default 0
-        Seed of the demonstrations (``seed``) and of the new situations (``seed + 1``).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The run's randomness, one integer seed (:func:`~torch_tpgmm.core.validation.int_seed`: an int
+        is used as it is, a generator gives one draw) of the demonstrations (``seed``) and of the new
+        situations (``seed + 1``); the CLI's ``--seed``.
     quick : bool, default False
         100 time steps per movement instead of 200, 30 refinement steps instead of 100.
 
@@ -91,7 +94,13 @@ def run(out: str | Path = "results", n_demos: int = 8, n_components: int = 8, se
         The metrics written to ``metrics.json``: the settings, EM's iterations, convergence, fit
         time and log-likelihoods (EM and refined), ``"reproduction"`` (per case: RMS, goal and
         step errors, m), ``"frame_importance"`` and ``"timing_ms"``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
     """
+    seed = int_seed(random_state)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.validation import int_seed
 from ..mixtures.frames import Frames
 from ..tasks.execute import reproduce
 from ..tasks.render import Camera, save_strip, save_video
@@ -110,10 +111,10 @@ def record_demo(job: dict) -> dict:
     sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
     rejected = []
     for attempt in range(MAX_DEMO_ATTEMPTS):
-        task = SweepingTask(seed=job["seed"], n_grains=job["n_grains"])
+        task = SweepingTask(random_state=job["seed"], n_grains=job["n_grains"])
         try:
             rec, frac = task.demonstrate(sit, np.random.default_rng([job["seed"], 100 + job["index"], attempt]),
-                                         grain_seed=[job["seed"], 200 + job["index"]])
+                                         grain_random_state=np.random.default_rng([job["seed"], 200 + job["index"]]))
             frames = task.frames(sit.observed)
         finally:
             task.scene.close()
@@ -130,7 +131,7 @@ def _model_from(params) -> TPGMM:
     return TPGMM.from_parameters(w, mu, cov)
 
 
-def case_frames(task: SweepingTask, kind: str, sit: Situation, grains: bool = True, grain_seed=None) -> Frames:
+def case_frames(task: SweepingTask, kind: str, sit: Situation, grains: bool = True, grain_random_state=0) -> Frames:
     """Build the scene of one case (:meth:`SweepingTask.build`) and return the frames the reproduction is
     given, read from the PyBullet poses: (4, 5, 5) / (4, 5); only the robot frame for
     ``new_robot_frame_only`` (the dust areas and the pan are in the scene, not given to the model).
@@ -143,14 +144,19 @@ def case_frames(task: SweepingTask, kind: str, sit: Situation, grains: bool = Tr
     sit : Situation
     grains : bool, default True
         Put the dust grains down.
-    grain_seed : optional
-        Seed of the grains' positions (``numpy.random.default_rng`` seed).
+    grain_random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The grains' positions (:meth:`SweepingTask.build`).
 
     Returns
     -------
     Frames
+
+    Raises
+    ------
+    ValueError
+        As :meth:`SweepingTask.build`.
     """
-    task.build(sit, grains=grains, grain_seed=grain_seed)
+    task.build(sit, grains=grains, grain_random_state=grain_random_state)
     frames = task.frames(sit.observed)
     return _robot_only(frames) if kind == "new_robot_frame_only" else frames
 
@@ -161,8 +167,8 @@ def run_case(job: dict) -> dict:
     ``K_ROT``), read the grains back. job: seed, index, kind, pan, dust, n_grains, params (the model's
     weights, means, covariances), duration, render (bool), optionally gains / lqt_r_scale
     (:func:`reproduce`'s, default the stiffness map), missing (:func:`reproduce`'s), model (a fitted model
-    object used instead of params), build (a module-level ``f(task, kind, sit, grains, grain_seed) ->
-    Frames`` used instead of :func:`case_frames`). Returns a dict with x (T, 4) 1 kHz, attractor,
+    object used instead of params), build (a module-level ``f(task, kind, sit, grains, grain_random_state)
+    -> Frames`` used instead of :func:`case_frames`, or a ``functools.partial`` of one). Returns a dict with x (T, 4) 1 kHz, attractor,
     error (T,), followed, reason, message, timings, frames arrays, grains_start / grains_end (G, 3),
     grain_area (G,), collected (2,), images / image_times when rendered.
 
@@ -177,10 +183,11 @@ def run_case(job: dict) -> dict:
     """
     cpu0 = time.process_time()
     sit = Situation(np.asarray(job["pan"]), np.asarray(job["dust"]))
-    task = SweepingTask(seed=job["seed"], n_grains=job["n_grains"])
+    task = SweepingTask(random_state=job["seed"], n_grains=job["n_grains"])
     try:
         build = job.get("build", case_frames)
-        frames = build(task, job["kind"], sit, grains=True, grain_seed=[job["seed"], 1000 + job["index"]])
+        frames = build(task, job["kind"], sit, grains=True,
+                       grain_random_state=np.random.default_rng([job["seed"], 1000 + job["index"]]))
         g0, area = task.grains()
         quaternion = job.get("orientation", "yaw") == "quaternion"
         if quaternion:                    # the head's full orientation on S^3 (run(orientation="quaternion"))
@@ -457,7 +464,7 @@ def reproduction_cases(task: SweepingTask, demos, n_new: int, quick: bool = Fals
 
 
 # ---------------------------------------------------------------------------------------- the run
-def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = None, render: bool = True,
+def run(out="results", quick: bool = False, random_state=0, n_new: int | None = None, render: bool = True,
         progress: bool = False, workers: int | None = None, backend: str = "process", orientation: str = "yaw") -> dict:
     """Run the experiment (module docstring); write everything into ``out``; return the metrics.
     workers: processes for the demonstrations and the reproductions (default :func:`default_workers`;
@@ -469,8 +476,11 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
         Output folder.
     quick : bool, default False
         Fewer reproductions (for the tests).
-    seed : int, default 0
-        The experiment's seed (``SweepingTask(seed=...)``).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The experiment's randomness, one integer seed (:func:`~torch_tpgmm.core.validation.int_seed`:
+        an int is used as it is, a generator gives one draw) that every stream derives from
+        (``SweepingTask(random_state=seed)``, the jobs' ``[seed, ...]`` generators); the CLI's
+        ``--seed``.
     n_new : int, optional
         New situations (default ``N_NEW``, ``N_NEW_QUICK`` when quick).
     render : bool, default True
@@ -495,9 +505,11 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     ------
     ValueError
         If ``backend`` is not one of ``BACKENDS`` (or Ray is not installed for ``"ray"``), or
-        ``orientation`` is not one of ``ORIENTATIONS``.
+        ``orientation`` is not one of ``ORIENTATIONS``; naming ``random_state`` when not one of the
+        above.
     """
     check_backend(backend)
+    seed = int_seed(random_state)
     if orientation not in ORIENTATIONS:
         raise ValueError(f"orientation: expected one of {ORIENTATIONS}, got {orientation!r}")
     quaternion = orientation == "quaternion"
@@ -507,7 +519,7 @@ def run(out="results", quick: bool = False, seed: int = 0, n_new: int | None = N
     timings = {}
     wall0, cpu0 = time.perf_counter(), time.process_time()
     say = print if progress else (lambda *a, **k: None)
-    task = SweepingTask(seed=seed)
+    task = SweepingTask(random_state=seed)
     n_new = (N_NEW_QUICK if quick else N_NEW) if n_new is None else n_new
 
     # 1. demonstrations ----------------------------------------------------------------------------
@@ -1048,7 +1060,7 @@ def main(argv=None) -> int:
     parser.add_argument("--backend", choices=BACKENDS, default="process",
                         help="where the workers run: local processes, or Ray tasks (pip install 'torch_tpgmm[ray]')")
     args = parser.parse_args(argv)
-    metrics = run(args.out, quick=args.quick, seed=args.seed, render=not args.no_render, progress=True,
+    metrics = run(args.out, quick=args.quick, random_state=args.seed, render=not args.no_render, progress=True,
                   workers=args.workers, backend=args.backend, orientation=args.orientation)
     keys = ("success_rate", "dust_collected_mean", "n_reproductions", "visit_rate", "demonstrations_dust_collected",
             "demonstrations_redone", "tracking_rms_m", "n_not_followed", "importance_peak_order",

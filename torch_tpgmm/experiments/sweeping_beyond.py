@@ -49,6 +49,7 @@ figures ``stay_put_vs_thesis.png``, ``third_area.png``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -58,6 +59,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.validation import int_seed, numpy_rng
 from ..mixtures.frame_inference import impute_missing_demonstration_frames
 from ..mixtures.frame_roles import repeat_role, role_instance_frames
 from ..mixtures.frame_selection import select_frames
@@ -143,7 +145,7 @@ def situation_frames(sit: Situation, dtype=torch.float64) -> Frames:
     return Frames(torch.as_tensor(A, dtype=dtype), torch.as_tensor(b, dtype=dtype), torch.as_tensor(sit.observed))
 
 
-def distractor_frames(frames: Frames, rng: np.random.Generator) -> Frames:
+def distractor_frames(frames: Frames, random_state=0) -> Frames:
     """``frames`` (M demonstrations, P frames) with one more frame: a random fixed planar pose per
     demonstration (origin uniform over x in [0.4, 0.7] m, y in [-0.35, 0.35] m on the table, yaw uniform
     over the circle), observed everywhere; (M, P + 1, 5, 5).
@@ -152,14 +154,20 @@ def distractor_frames(frames: Frames, rng: np.random.Generator) -> Frames:
     ----------
     frames : Frames
         Leading dim (M,), P frames of dimension 5.
-    rng : numpy.random.Generator
-        Draws the distractor poses.
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        Draws the distractor poses (:func:`~torch_tpgmm.core.validation.numpy_rng`).
 
     Returns
     -------
     Frames
         Leading dim (M,), P + 1 frames (the distractor last).
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
     """
+    rng = numpy_rng(random_state)
     M = frames.batch_shape[0]
     A, b = torch.zeros(M, 1, 5, 5, dtype=frames.dtype), torch.zeros(M, 1, 5, dtype=frames.dtype)
     for m in range(M):
@@ -286,9 +294,10 @@ def infer_dust_frames(model, x, frames: Frames, dt: float):
     return b[2:, 1:3], b[2:, 4], sec
 
 
-def third_area_situations(task: SweepingTask, n: int, seed: int):
+def third_area_situations(task: SweepingTask, n: int, random_state=0):
     """``n`` layouts with three dust areas on one line (``THIRD_ALONG``: dust 1, dust 2, dust 3, pan;
-    ``THIRD_RANGE``), drawn from ``numpy.random.default_rng([seed, 7])``: Situations with dust (3, 5),
+    ``THIRD_RANGE``), drawn from ``numpy.random.default_rng([seed, 7])`` with ``seed`` the integer of
+    ``random_state`` (:func:`~torch_tpgmm.core.validation.int_seed`): Situations with dust (3, 5),
     every pair of objects checked as the main job checks two (:func:`situation_error`), and every object
     reachable.
 
@@ -297,13 +306,19 @@ def third_area_situations(task: SweepingTask, n: int, seed: int):
     task : SweepingTask
     n : int
         Number of layouts.
-    seed : int
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The experiment's randomness (an int: its seed).
 
     Returns
     -------
     list of Situation
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
     """
-    rng = np.random.default_rng([seed, 7])
+    rng = np.random.default_rng([int_seed(random_state), 7])
     out = []
     while len(out) < n:
         u = lambda s, k=4: rng.uniform(-s, s, k)
@@ -325,7 +340,8 @@ def third_area_situations(task: SweepingTask, n: int, seed: int):
     return out
 
 
-def third_area_frames(task: SweepingTask, kind: str, sit: Situation, grains: bool = True, grain_seed=None) -> Frames:
+def third_area_frames(task: SweepingTask, kind: str, sit: Situation, grains: bool = True, grain_random_state=0,
+                      third_random_state=0) -> Frames:
     """Scene builder for :func:`run_case` (the ``build`` hook): the main job's scene of dust 1, dust 2 and the
     pan (:func:`case_frames`), plus a third area ``sit.dust[2]`` (its decal and ``task.n_grains`` grains,
     appended to ``task.grain_ids`` as area 2). Returns the frames of the role-repeated model
@@ -340,22 +356,30 @@ def third_area_frames(task: SweepingTask, kind: str, sit: Situation, grains: boo
         With three dust areas, dust (3, 5).
     grains : bool, default True
         Put the grains in the scene.
-    grain_seed : optional
-        Seed of the grains' placement.
+    grain_random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The placement of dust 1's and dust 2's grains (:meth:`SweepingTask.build`).
+    third_random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The placement of dust 3's grains (:func:`~torch_tpgmm.core.validation.numpy_rng`; :func:`run`
+        gives ``numpy.random.default_rng([seed, 1000 + index, 3])``).
 
     Returns
     -------
     Frames
+
+    Raises
+    ------
+    ValueError
+        As :func:`case_frames`; naming ``third_random_state``.
     """
+    rng3 = numpy_rng(third_random_state, "third_random_state")
     two = Situation(sit.pan, sit.dust[:2])
-    frames = case_frames(task, "new_all_frames", two, grains=grains, grain_seed=grain_seed)
+    frames = case_frames(task, "new_all_frames", two, grains=grains, grain_random_state=grain_random_state)
     sc = task.scene
     d3 = sit.dust[2]
     sc.add_ellipse("dust3", *d3, color=(0.55, 0.45, 0.33, 1.0))
     ids = []
     if grains and task.n_grains:
-        rng = np.random.default_rng(list(np.atleast_1d(grain_seed)) + [3])
-        ids = sc.add_loose_bodies("dust3", task.n_grains, rng, size=GRAIN_SIZE, thickness=GRAIN_THICKNESS, mass=GRAIN_MASS,
+        ids = sc.add_loose_bodies("dust3", task.n_grains, rng3, size=GRAIN_SIZE, thickness=GRAIN_THICKNESS, mass=GRAIN_MASS,
                                   friction=GRAIN_FRICTION, shape="flat", color=(0.12, 0.12, 0.12, 1.0), maximal=True,
                                   fill=GRAIN_FILL)
     task.grain_ids.append(ids)
@@ -377,7 +401,7 @@ def _params(model):
 
 
 # ---------------------------------------------------------------------------------------- the run
-def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, render: bool = True,
+def run(out="results/sweeping_beyond", quick: bool = False, random_state=0, render: bool = True,
         progress: bool = False, workers: int | None = None) -> dict:
     """Run the experiment (module docstring); write everything into ``out``; return the metrics.
 
@@ -387,8 +411,10 @@ def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, rende
         Output folder.
     quick : bool, default False
         Fewer demonstrations and reproductions (for the tests).
-    seed : int, default 0
-        The experiment's seed (the main job's with the same seed draws the same situations).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The experiment's randomness, one integer seed (:func:`~torch_tpgmm.core.validation.int_seed`)
+        that every stream derives from (the main job's run with the same int draws the same
+        situations); the CLI's ``--seed``.
     render : bool, default True
         Write the figures.
     progress : bool, default False
@@ -400,14 +426,20 @@ def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, rende
     -------
     dict
         The metrics (also written to ``metrics.json``).
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
     """
+    seed = int_seed(random_state)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = default_workers() if workers is None else max(1, int(workers))
     say = print if progress else (lambda *a, **k: None)
     wall0 = time.perf_counter()
     timings = {}
-    task = SweepingTask(seed=seed)
+    task = SweepingTask(random_state=seed)
     if quick:    # the test's run: 4 demonstrations recorded without grains (none redone), in this process; 1 new situation
         task.n_demos, task.n_grains = N_DEMOS_QUICK, 0
     n_new = 1 if quick else main_job.N_NEW
@@ -460,7 +492,9 @@ def run(out="results/sweeping_beyond", quick: bool = False, seed: int = 0, rende
     for k, sit in enumerate(third):
         plan.append(("third_area", "third_area", 5000 + k, "thesis_repeated_role", None))
         jobs.append(dict(seed=seed, index=5000 + k, kind="third_area", pan=sit.pan, dust=sit.dust, n_grains=task.n_grains,
-                         duration=rep.duration, render=False, params=_params(rep.model), build=third_area_frames))
+                         duration=rep.duration, render=False, params=_params(rep.model),
+                         build=functools.partial(third_area_frames,   # run_case's grains: [seed, 1000 + index]
+                                                 third_random_state=np.random.default_rng([seed, 1000 + 5000 + k, 3]))))
     task.scene.close()
     say(f"{len(jobs)} reproductions on {workers} worker(s) ...", flush=True)
     t0 = time.perf_counter()
@@ -782,7 +816,7 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=None,
                         help=f"worker processes (default {default_workers()}; results do not depend on it)")
     args = parser.parse_args(argv)
-    m = run(args.out, quick=args.quick, seed=args.seed, render=not args.no_render, progress=True, workers=args.workers)
+    m = run(args.out, quick=args.quick, random_state=args.seed, render=not args.no_render, progress=True, workers=args.workers)
     keys = ("success_rate", "n_reproductions", "thesis_model_both_missing", "missing_frame_strategies",
             "missing_frame_strategies_regress_ms", "third_area", "timings_s")
     short = {k: m[k] for k in keys}

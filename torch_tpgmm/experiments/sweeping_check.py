@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from ..core.validation import int_seed
 from ..tasks.execute import attractor
 from ..tasks.sweeping import SweepingTask, visit_test
 from .parallel import BACKENDS, default_workers
@@ -67,7 +68,7 @@ def yaw_excess(sit, demos) -> float:
     return float(out)
 
 
-def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt: float = 1e-3, close: bool = True,
+def check_seed(random_state=0, quick: bool = False, n_new: int | None = None, dt: float = 1e-3, close: bool = True,
                workers: int = 1, backend: str = "process") -> dict:
     """Attractor check of one seed (module docstring); ``workers`` processes (or Ray tasks, ``backend="ray"``)
     record the demonstrations.
@@ -79,8 +80,10 @@ def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt:
 
     Parameters
     ----------
-    seed : int, default 0
-        The experiment's seed.
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The experiment's randomness, one integer seed (:func:`~torch_tpgmm.core.validation.int_seed`:
+        an int is used as it is) as ``python -m torch_tpgmm.experiments.sweeping --seed`` takes it;
+        the result's ``seed``.
     quick : bool, default False
         The experiment's quick cases.
     n_new : int, optional
@@ -100,12 +103,13 @@ def check_seed(seed: int = 0, quick: bool = False, n_new: int | None = None, dt:
     Raises
     ------
     ValueError
-        Naming ``dt`` when not positive.
+        Naming ``dt`` when not positive, ``random_state`` when not one of the above.
     """
     if dt <= 0:
         raise ValueError(f"dt: expected > 0, got {dt}")
+    seed = int_seed(random_state)
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    task = SweepingTask(seed=seed)
+    task = SweepingTask(random_state=seed)
     n_new = (N_NEW_QUICK if quick else N_NEW) if n_new is None else int(n_new)
     try:
         demos, recs = record_demonstrations(task, workers, backend)

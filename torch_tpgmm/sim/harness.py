@@ -33,7 +33,7 @@ from .impedance import impedance_gains, impedance_torque, task_error, task_vecto
 from ..robot.kinematics import Robot, load_robot
 from ..robot.ik import orientation_error
 from .records import Demonstration, Execution, Push, resample
-from ..core.validation import numpy_rng, renamed_keyword, UNSET
+from ..core.validation import numpy_rng
 
 __all__ = ["RobotSim"]
 
@@ -86,26 +86,24 @@ class RobotSim:
         Give the robot's links their URDF collision shapes. ``False`` loads the URDF without
         them: nothing can touch the robot (constraints, e.g. a held tool, still act), the dynamics
         are unchanged and a step skips the robot's collision detection.
-    seed : int, optional
-        Deprecated name of ``random_state`` (a ``DeprecationWarning`` when given from outside the
-        package; ``tasks.scene`` and ``tasks.sweeping`` still pass it).
 
     Raises
     ------
     ValueError
-        If ``dt`` is not positive or the robot is unknown.
+        If ``dt`` is not positive or the robot is unknown; naming ``random_state`` for anything but
+        None, an int >= 0, a ``torch.Generator`` or a ``numpy.random.Generator``.
     """
 
     def __init__(self, robot: str | Robot = "wam", dt: float = 1e-3, gui: bool = False,
-                 random_state=UNSET, gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0,
-                 collision: bool = True, *, seed=UNSET):
+                 random_state=0, gravity: Sequence[float] = (0.0, 0.0, -9.81), torque_noise: float = 0.0,
+                 collision: bool = True):
         p = _pb()
         self.p = p
         self.robot = load_robot(robot) if isinstance(robot, str) else robot
         if not (dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt}")
         self.dt = float(dt)
-        self.rng = numpy_rng(renamed_keyword("seed", seed, "random_state", random_state, 0, "RobotSim"))
+        self.rng = numpy_rng(random_state)
         self.torque_noise = float(torque_noise)
         self.cid = p.connect(p.GUI if gui else p.DIRECT)
         p.resetSimulation(physicsClientId=self.cid)

@@ -393,7 +393,7 @@ class PizzaScene:
 
     def __init__(self, random_state=0, dt: float = 1e-3):
         # the Scene's own reach check (bounding circles) is looser than check_dough's
-        self.scene = Scene(dt=dt, seed=numpy_rng(random_state), table_z=TABLE_Z, reach=(0.2, REACH_RADIUS[1] + 0.1))
+        self.scene = Scene(dt=dt, random_state=numpy_rng(random_state), table_z=TABLE_Z, reach=(0.2, REACH_RADIUS[1] + 0.1))
         # handle along the flange axis (tilt 0): with the pin horizontal the forearm then leans
         # over the dough and joint 6 stays away from 0 (joints 5 and 7 aligned) in this workspace
         self.scene.add_tool("rolling_pin", length=TOOL_LENGTH, width=PIN_LENGTH, tilt=0.0)

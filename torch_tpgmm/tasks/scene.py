@@ -37,6 +37,7 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
+from ..core.validation import numpy_rng
 from ..sim.harness import RobotSim
 
 __all__ = ["Scene", "SceneObject", "Tool", "tool_rotation", "tool_yaw", "rot_z", "yaw_of", "rect_reach"]
@@ -212,11 +213,14 @@ class Scene:
     Parameters
     ----------
     sim : RobotSim, optional
-        An existing :class:`~torch_tpgmm.sim.RobotSim` (default: a new WAM with ``dt`` and ``seed``).
+        An existing :class:`~torch_tpgmm.sim.RobotSim` (default: a new WAM with ``dt`` and
+        ``random_state``).
     dt : float, default 1e-3
         Simulation step (s) of a new simulator.
-    seed : int, default 0
-        Randomness of a new simulator (passed on as its ``seed``).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        Randomness of a new simulator (passed on as its ``random_state``,
+        :func:`~torch_tpgmm.core.validation.numpy_rng`: an int draws the same numbers in every scene
+        built with it); unused when ``sim`` is given.
     table_z : float, default 0.0
         Height of the table top (m).
     reach : (float, float), default (0.35, 0.85)
@@ -233,13 +237,13 @@ class Scene:
     Raises
     ------
     ValueError
-        Naming ``solver_iterations`` when below 1.
+        Naming ``solver_iterations`` when below 1, ``random_state`` when not one of the above.
     """
 
-    def __init__(self, sim: RobotSim | None = None, dt: float = 1e-3, seed: int = 0, table_z: float = 0.0,
+    def __init__(self, sim: RobotSim | None = None, dt: float = 1e-3, random_state=0, table_z: float = 0.0,
                  reach: Tuple[float, float] = (0.35, 0.85), solver_iterations: int | None = None,
                  friction_cone: bool = True):
-        self.sim = RobotSim("wam", dt=dt, seed=seed) if sim is None else sim
+        self.sim = RobotSim("wam", dt=dt, random_state=random_state) if sim is None else sim
         self.p, self.cid = self.sim.p, self.sim.cid
         self.table_z = float(table_z)
         self.reach = (float(reach[0]), float(reach[1]))
@@ -556,7 +560,7 @@ class Scene:
                     raise ValueError(f"situation: objects {a!r} and {b!r} overlap ({d:.3f} m apart)")
 
     # ------------------------------------------------------------------------------ loose bodies
-    def add_loose_bodies(self, name: str, n: int, rng: np.random.Generator, size: float = 0.01,
+    def add_loose_bodies(self, name: str, n: int, random_state, size: float = 0.01,
                          mass: float = 0.002, color=(0.2, 0.2, 0.2, 1.0), shape: str = "sphere",
                          collide_each_other: bool = False, sleep: bool = True, thickness: float = 0.003,
                          friction: float = 0.4, maximal: bool = False, fill: float = 0.85) -> List[int]:
@@ -580,8 +584,9 @@ class Scene:
             An ellipse of the scene.
         n : int
             Number of bodies (>= 1).
-        rng : numpy.random.Generator
-            Draws their positions (and yaws).
+        random_state : None, int, torch.Generator or numpy.random.Generator
+            Draws their positions (and yaws) (:func:`~torch_tpgmm.core.validation.numpy_rng`: an
+            int gives the same bodies at every call; a NumPy generator is used as it is and advances).
         size : float, default 0.01
         mass : float, default 0.002
         color : (float, float, float, float), default (0.2, 0.2, 0.2, 1.0)
@@ -603,7 +608,7 @@ class Scene:
         Raises
         ------
         ValueError
-            Naming ``shape``, ``n`` (also when they do not fit apart) or ``fill``.
+            Naming ``shape``, ``n`` (also when they do not fit apart), ``fill`` or ``random_state``.
         """
         if shape not in ("sphere", "box", "flat"):
             raise ValueError(f"shape: expected 'sphere', 'box' or 'flat', got {shape!r}")
@@ -611,6 +616,7 @@ class Scene:
             raise ValueError(f"n: expected >= 1 bodies, got {n}")
         if not 0 < fill <= 1:
             raise ValueError(f"fill: expected 0 < fill <= 1, got {fill}")
+        rng = numpy_rng(random_state)
         obj = self.objects[name]
         R, c = self.object_pose(name)
         a, b = 0.5 * obj.size[0], 0.5 * obj.size[1]

@@ -38,6 +38,7 @@ from typing import List, Sequence, Tuple
 import numpy as np
 import torch
 
+from ..core.validation import check_bool, check_random_state, int_seed, numpy_rng
 from ..mixtures.frames import Frames
 from ..sim.harness import RobotSim
 from .scene import Scene, rect_reach, rot_z, yaw_of
@@ -283,7 +284,7 @@ def situation_error(sit: Situation, reach=(0.35, 0.85), margin: float = 0.01,
             if _polygon_gap(A, B) < margin:
                 return f"situation: objects {na!r} and {nb!r} overlap"
     if path_reach is not None and np.isfinite(dust[:, 0]).any():   # where the broom goes on the table
-        W = teacher_waypoints(Situation(pan, dust))
+        W = teacher_waypoints(Situation(pan, dust), vary=False)
         r = np.hypot(W[2:-2, 0], W[2:-2, 1])
         if r.min() < path_reach[0] or r.max() > path_reach[1]:
             return (f"situation: the sweep reaches {r.min():.3f}..{r.max():.3f} m from the base axis, outside "
@@ -342,19 +343,47 @@ def visit_test(x, sit: Situation, radius: float = 0.5 * MINOR_RANGE[0],
     return {"visited": bool(order_ok and in_pan), "visits": visits, "in_pan": in_pan, "order_ok": bool(order_ok)}
 
 
-def teacher_waypoints(sit: Situation, rng: np.random.Generator | None = None) -> np.ndarray:
+def teacher_waypoints(sit: Situation, random_state=0, vary: bool = True) -> np.ndarray:
     """The teacher's tool-point waypoints (11, 4) ``[x1, x2, x3, yaw]`` for ``sit``, one per end of
     the segments of ``DURATIONS``: start, hold; above dust 1's sweep start; down onto the table
     (``PRESS`` below its top) ``LAND_MARGIN`` behind dust 1; across its minor axis (head along its
     major axis) to ``SWEEP_MARGIN`` after the ellipse; on the table to dust 2's sweep start (carrying
     dust 1's pile); across dust 2; on, across the pan's lip, until the head is ``PAST_LIP`` past it
-    (head across the pan's width, its yaw); on to ``STOP_PAST_LIP`` past it; up by ``H_UP``; hold. An absent area's sweep is done where the area would be
-    relative to its neighbours: dust 1 0.25 m before dust 2 along dust 2's sweep direction, dust 2
-    half way between dust 1 and the pan's lip (the path stays the same line). ``rng``: the teacher's
-    amplitude variation (start, heights, sweep offsets, margins, yaws); None: the nominal plan. With
-    both areas absent the teacher stays put: every waypoint is the (varied) start (beyond the thesis,
-    its Ch. 6: "it would be desirable for the system not to do anything and stay put")."""
-    g = (lambda s: rng.normal(0.0, s)) if rng is not None else (lambda s: 0.0)
+    (head across the pan's width, its yaw); on to ``STOP_PAST_LIP`` past it; up by ``H_UP``; hold. An
+    absent area's sweep is done where the area would be relative to its neighbours: dust 1 0.25 m
+    before dust 2 along dust 2's sweep direction, dust 2 half way between dust 1 and the pan's lip (the
+    path stays the same line). With both areas absent the teacher stays put: every waypoint is the
+    (varied) start (beyond the thesis, its Ch. 6: "it would be desirable for the system not to do
+    anything and stay put").
+
+    Parameters
+    ----------
+    sit : Situation
+        The layout (pan (3,), dust (2, 5), observed (4,)).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The teacher's amplitude variation (start, heights, sweep offsets, margins, yaws;
+        :func:`~torch_tpgmm.core.validation.numpy_rng`: an int draws the same variation at every call,
+        a NumPy generator is used as it is and advances, so one stream can be threaded through the
+        teacher's helpers).
+    vary : bool, default True
+        Vary the plan; ``False``: the nominal plan (``random_state`` is checked, nothing is drawn).
+
+    Returns
+    -------
+    numpy.ndarray (11, 4)
+        The waypoints, float64.
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` or ``vary`` when not one of the above.
+    """
+    vary = check_bool(vary, "vary")
+    if vary:
+        rng = numpy_rng(random_state)
+    elif not isinstance(random_state, np.random.Generator):
+        check_random_state(random_state)
+    g = (lambda s: rng.normal(0.0, s)) if vary else (lambda s: 0.0)
     start = START + np.r_[g(0.008), g(0.008), g(0.004), g(0.02)]
     pan = np.asarray(sit.pan, dtype=np.float64)
     n_p = sweep_direction(pan[2])
@@ -401,18 +430,39 @@ def teacher_waypoints(sit: Situation, rng: np.random.Generator | None = None) ->
 # ---------------------------------------------------------------------------------------- the task
 class SweepingTask:
     """The dust-sweeping task on a :class:`Scene` (module docstring): sampler, scene building with
-    the grains, the scripted teacher, frames. ``seed`` drives the situation sampler (``self.rng``);
-    the grains' placement and the teacher's variations take their own generators
-    (:meth:`build`, :meth:`demonstrate`), so that any reproduction or demonstration can be run alone,
-    in any order or process, with the same result."""
+    the grains, the scripted teacher, frames. ``random_state`` drives the situation sampler
+    (``self.rng``) and a new scene's simulator; the grains' placement and the teacher's variations take
+    their own ``random_state`` (:meth:`build`, :meth:`demonstrate`), so that any reproduction or
+    demonstration can be run alone, in any order or process, with the same result.
+
+    Parameters
+    ----------
+    scene : Scene, optional
+        The scene to work in (default: a new WAM scene without robot collision shapes, the task's
+        table height, solver passes and friction model).
+    random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+        The task's randomness, reduced to one integer ``self.seed``
+        (:func:`~torch_tpgmm.core.validation.int_seed`: an int is used as it is; a generator gives one
+        draw): the situation sampler is ``numpy.random.default_rng(self.seed)``, a new scene's
+        simulator gets ``random_state=self.seed``, and the experiments derive their per-job streams from
+        ``self.seed`` (``[seed, 100 + index, attempt]`` and the like).
+    n_grains : int, default N_GRAINS
+        Grains per dust area (0: none).
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when not one of the above.
+    """
 
     n_frames, n_features, n_components, n_demos = 4, 5, 6, 6
     frame_names = FRAME_NAMES
 
-    def __init__(self, scene: Scene | None = None, seed: int = 0, n_grains: int = N_GRAINS):
+    def __init__(self, scene: Scene | None = None, random_state=0, n_grains: int = N_GRAINS):
+        seed = int_seed(random_state)
         if scene is None:
             # the robot's links need no collision shapes: only the held broom touches anything
-            scene = Scene(sim=RobotSim("wam", seed=seed, collision=False), table_z=TABLE_Z,
+            scene = Scene(sim=RobotSim("wam", random_state=seed, collision=False), table_z=TABLE_Z,
                           solver_iterations=SOLVER_ITERATIONS, friction_cone=FRICTION_CONE)
         self.scene = scene
         if self.scene.tool is None:
@@ -421,7 +471,7 @@ class SweepingTask:
                                 head_mass=HEAD_MASS, contact_stiffness=CONTACT_STIFFNESS,
                                 contact_damping=CONTACT_DAMPING, friction=HEAD_FRICTION)
         self.rng = np.random.default_rng(seed)
-        self.seed = int(seed)
+        self.seed = seed
         self.n_grains = int(n_grains)
         self.durations = DURATIONS.copy()
         self.duration = float(self.durations.sum())
@@ -523,12 +573,28 @@ class SweepingTask:
         return out
 
     # ------------------------------------------------------------------------------ scene
-    def build(self, sit: Situation, grains: bool = True, grain_seed=None) -> None:
+    def build(self, sit: Situation, grains: bool = True, grain_random_state=0) -> None:
         """Put the situation's objects on the table: the recessed pan, each present dust area (a decal,
-        no collision) and, with ``grains``, its ``n_grains`` loose flat grains (placed with
-        ``numpy.random.default_rng(grain_seed)``, default ``[seed, 1]``), asleep until the broom comes
-        near (:meth:`Scene.update_loose`). ValueError naming the problem for overlapping or
-        unreachable objects."""
+        no collision) and, with ``grains``, its ``n_grains`` loose flat grains, asleep until the broom
+        comes near (:meth:`Scene.update_loose`).
+
+        Parameters
+        ----------
+        sit : Situation
+            The layout.
+        grains : bool, default True
+            Put the grains down.
+        grain_random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+            The grains' placement, dust 1's then dust 2's (:func:`~torch_tpgmm.core.validation.numpy_rng`:
+            an int places the same grains at every build; a NumPy generator is used as it is, e.g.
+            ``numpy.random.default_rng([seed, 200 + index])`` as the experiments derive it).
+
+        Raises
+        ------
+        ValueError
+            Naming the problem for overlapping or unreachable objects; naming ``grain_random_state``
+            when not one of the above.
+        """
         err = situation_error(sit, self.scene.reach)
         if err is not None:
             raise ValueError(err)
@@ -536,7 +602,7 @@ class SweepingTask:
         sc.clear()
         sc.add_recessed_pan("pan", *sit.pan, inner=PAN_INNER, depth=PAN_DEPTH, rim=PAN_RIM, wall=PAN_WALL,
                             color=(0.72, 0.76, 0.82, 1.0))
-        rng = np.random.default_rng([self.seed, 1] if grain_seed is None else grain_seed)
+        rng = numpy_rng(grain_random_state, "grain_random_state")
         self.grain_ids = [[], []]
         for j in range(2):
             if sit.observed[2 + j]:
@@ -565,18 +631,62 @@ class SweepingTask:
         return frames_from_scene(self.scene, observed)
 
     # ------------------------------------------------------------------------------ teacher
-    def waypoints(self, sit: Situation, rng: np.random.Generator, vary: bool = True) -> np.ndarray:
-        """The teacher's waypoints (11, 4) for ``sit`` (:func:`teacher_waypoints`)."""
-        return teacher_waypoints(sit, rng if vary else None)
+    def waypoints(self, sit: Situation, random_state=0, vary: bool = True) -> np.ndarray:
+        """The teacher's waypoints (11, 4) for ``sit`` (:func:`teacher_waypoints`).
 
-    def demonstrate(self, sit: Situation, rng: np.random.Generator, grains: bool = True, grain_seed=None):
+        Parameters
+        ----------
+        sit : Situation
+            The layout.
+        random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+            The teacher's variation (:func:`teacher_waypoints`).
+        vary : bool, default True
+            ``False``: the nominal plan.
+
+        Returns
+        -------
+        numpy.ndarray (11, 4)
+
+        Raises
+        ------
+        ValueError
+            Naming ``random_state`` or ``vary``.
+        """
+        return teacher_waypoints(sit, random_state, vary)
+
+    def demonstrate(self, sit: Situation, random_state=0, grains: bool = True, grain_random_state=0):
         """One kinesthetic demonstration in ``sit``: builds the scene (with the grains), varies timing
         (:func:`vary_timing`, 10 %) and amplitude (:meth:`waypoints`), adds a smooth tremor
         (1.5 mm, 0.01 rad), guides the gravity-compensated robot along the minimum-jerk hand path
         (:func:`record_kinesthetic`, recorded through FK at 100 Hz) while the scene's grains are
-        managed (:meth:`Scene.update_loose` every 10 ms). Returns (Recording, collected (2,)
-        fractions of :func:`collected_fractions`, NaN for an absent area)."""
-        self.build(sit, grains=grains, grain_seed=grain_seed)
+        managed (:meth:`Scene.update_loose` every 10 ms).
+
+        Parameters
+        ----------
+        sit : Situation
+            The layout.
+        random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+            The teacher's variations and tremor, one stream through :meth:`waypoints`,
+            :func:`vary_timing` and :func:`smooth_noise` (:func:`~torch_tpgmm.core.validation.numpy_rng`).
+        grains : bool, default True
+            Put the grains down.
+        grain_random_state : None, int, torch.Generator or numpy.random.Generator, default 0
+            The grains' placement (:meth:`build`).
+
+        Returns
+        -------
+        rec : Recording
+            The demonstration (100 Hz, through FK).
+        collected : numpy.ndarray (2,)
+            :func:`collected_fractions`, NaN for an absent area.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`build`; naming ``random_state``.
+        """
+        rng = numpy_rng(random_state)
+        self.build(sit, grains=grains, grain_random_state=grain_random_state)
         W = self.waypoints(sit, rng)
         dur = vary_timing(self.durations, rng, 0.1)
         dt = self.scene.sim.dt

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..core.validation import numpy_rng
 from .scene import Scene
 
 __all__ = ["minimum_jerk", "vary_timing", "smooth_noise", "Recording", "record_kinesthetic", "start_posture"]
@@ -62,7 +63,7 @@ def minimum_jerk(waypoints, durations, dt: float) -> np.ndarray:
     return W[seg] + (W[seg + 1] - W[seg]) * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5)
 
 
-def vary_timing(durations, rng: np.random.Generator, spread: float = 0.1, keep_total: bool = True) -> np.ndarray:
+def vary_timing(durations, random_state, spread: float = 0.1, keep_total: bool = True) -> np.ndarray:
     """Per-demonstration timing: each segment scaled by ``1 + spread N(0, 1)`` (clipped to
     [0.6, 1.4]); with ``keep_total`` renormalised to the same total duration.
 
@@ -70,8 +71,9 @@ def vary_timing(durations, rng: np.random.Generator, spread: float = 0.1, keep_t
     ----------
     durations : array_like (M-1,)
         Segment durations (s).
-    rng : numpy.random.Generator
-        Source of the normal draws (one per segment).
+    random_state : None, int, torch.Generator or numpy.random.Generator
+        Source of the normal draws (one per segment; :func:`~torch_tpgmm.core.validation.numpy_rng`:
+        an int draws the same numbers at every call, a NumPy generator is used as it is and advances).
     spread : float, default 0.1
         Standard deviation of the relative scaling.
     keep_total : bool, default True
@@ -81,13 +83,19 @@ def vary_timing(durations, rng: np.random.Generator, spread: float = 0.1, keep_t
     -------
     numpy.ndarray (M-1,)
         The varied durations (s), float64.
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when it is not one of the above.
     """
+    rng = numpy_rng(random_state)
     d = np.asarray(durations, dtype=np.float64)
     v = d * np.clip(1.0 + spread * rng.standard_normal(d.shape), 0.6, 1.4)
     return v * d.sum() / v.sum() if keep_total else v
 
 
-def smooth_noise(n: int, dim: int, rng: np.random.Generator, std: float, dt: float, cutoff_hz: float = 2.0) -> np.ndarray:
+def smooth_noise(n: int, dim: int, random_state, std: float, dt: float, cutoff_hz: float = 2.0) -> np.ndarray:
     """Smooth tremor: white noise through a 2nd-order low-pass (zero-phase, FFT), scaled to
     standard deviation ``std`` per dimension.
 
@@ -99,8 +107,10 @@ def smooth_noise(n: int, dim: int, rng: np.random.Generator, std: float, dt: flo
         Number of samples.
     dim : int
         Number of dimensions.
-    rng : numpy.random.Generator
-        Source of the white noise.
+    random_state : None, int, torch.Generator or numpy.random.Generator
+        Source of the white noise (:func:`~torch_tpgmm.core.validation.numpy_rng`: an int draws the
+        same noise at every call, a NumPy generator is used as it is and advances; nothing is drawn
+        when ``std == 0`` or ``n < 2``).
     std : float
         Standard deviation of the result per dimension (its units).
     dt : float
@@ -112,7 +122,13 @@ def smooth_noise(n: int, dim: int, rng: np.random.Generator, std: float, dt: flo
     -------
     numpy.ndarray (n, dim)
         The tremor, float64; zeros if ``std == 0`` or ``n < 2``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``random_state`` when it is not one of the above.
     """
+    rng = numpy_rng(random_state)
     if std == 0 or n < 2:
         return np.zeros((n, dim))
     w = rng.standard_normal((n, dim))
