@@ -25,10 +25,11 @@ from ..core import gaussian as G
 from ..core.estimator import Estimator
 from ..core.validation import ArgumentTypeError, check_bool, check_choice, check_data, check_int, check_x_in
 from ..mixtures.base import data_range
+from ..mixtures.frames import Frames
 from ..mixtures.em import EM_PARAMS, MAX_ITER, N_ITER_NO_CHANGE, check_em_params
 from ..mixtures.gmm import COVARIANCE_TYPES, GMM
 from ..mixtures.gmr import check_covariance, check_extrapolation, regress as gmr_regress
-from .pgmm import check_frames, project
+from .pgmm import check_frames
 from .hmm import TOPOLOGIES, HMM
 
 __all__ = ["MultiStreamGMR"]
@@ -160,7 +161,7 @@ class MultiStreamGMR(Estimator, nn.Module):
         if A.shape[-1] != A.shape[-2]:
             raise ValueError("frames.A: multi-streams GMR needs square frames (GMR in each frame)")
         A, b = A.to(X.dtype), b.to(X.dtype)
-        Z = project(A, b, X).transpose(0, 1)  # (P, N, D)
+        Z = Frames(A, b).project(X).transpose(0, 1)  # (P, N, D), ValueError naming A for a singular frame
         opts = {k: getattr(self, k) for k in EM_PARAMS}
         fk = dict(dtype=X.dtype, device=X.device)
         P, K, D = self.n_frames, max(self.components_per_frame), self.n_features
@@ -214,7 +215,7 @@ class MultiStreamGMR(Estimator, nn.Module):
         self._check_fitted("score_frames")
         X = check_data(X, self.n_features)
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        Z = project(A.to(X.dtype), b.to(X.dtype), X)  # (N, P, D)
+        Z = Frames(A.to(X.dtype), b.to(X.dtype)).project(X)  # (N, P, D)
         L = torch.linalg.cholesky(self.covariances)
         lp = G.log_prob(Z.unsqueeze(-2), self.means, L) + self.log_weights  # (N, P, K)
         return torch.logsumexp(lp, -1).mean(0)

@@ -79,20 +79,6 @@ def task_parameter_vector(A: Tensor, b: Tensor) -> Tensor:
     return torch.cat([A.flatten(-2), b], -1).flatten(-2)
 
 
-def project(A: Tensor, b: Tensor, X: Tensor) -> Tensor:
-    """Local coordinates ``A^{-1} (x - b)`` (a solve, or least squares for non-square ``A``).
-
-    A (..., P, D, Dj), b (..., P, D), X (..., D) -> (..., P, Dj).
-    """
-    diff = (X.unsqueeze(-2) - b).unsqueeze(-1)
-    if A.shape[-1] == A.shape[-2]:
-        z, info = torch.linalg.solve_ex(A, diff)
-        if bool((info != 0).any()) or not bool(torch.isfinite(z).all()):
-            raise ValueError("frames.A: a frame is singular (cannot project into it)")
-        return z.squeeze(-1)
-    return torch.linalg.lstsq(A, diff).solution.squeeze(-1)
-
-
 class _Features(nn.Module):
     """Affine map of task-parameter vectors to features: ``f = (Q - center) @ W`` (q -> r)."""
 

@@ -277,7 +277,8 @@ class Frames:
         return A_inv, (A_inv @ b.unsqueeze(-1)).squeeze(-1)
 
     def project(self, x: Tensor) -> Tensor:
-        """Data seen from every frame, ``z_j = A_j^{-1} (x - b_j)`` (the projection of (3.4)).
+        """Data seen from every frame, ``z_j = A_j^{-1} (x - b_j)`` (the projection of (3.4)): an LU
+        solve for square frames, the pseudo-inverse for rectangular ones.
 
         Parameters
         ----------
@@ -292,13 +293,17 @@ class Frames:
         Raises
         ------
         ValueError
-            Naming ``x`` on a last dimension other than D or NaN/Inf.
+            Naming ``x`` on a last dimension other than D or NaN/Inf; naming ``A`` when an observed
+            square frame is singular (possible with ``validate=False``).
         """
         x = check_tensor(x, "x").to(dtype=self.dtype, device=self.device)
         if x.dim() < 1 or x.shape[-1] != self.n_features:
             raise ValueError(f"x: last dimension {x.shape[-1]} != frames' D={self.n_features}")
-        diff = x.unsqueeze(-2) - self.safe_b()
-        z = (self.inverse() @ diff.unsqueeze(-1)).squeeze(-1)
+        diff = (x.unsqueeze(-2) - self.safe_b()).unsqueeze(-1)
+        if self.n_features == self.local_features:          # an LU solve, not an explicit inverse
+            z = _solve(self.safe_A(), diff).squeeze(-1)
+        else:
+            z = (self.inverse() @ diff).squeeze(-1)
         return torch.where(self.mask[..., None], z, torch.zeros((), dtype=self.dtype, device=self.device))
 
     def to_global(self, z: Tensor) -> Tensor:
