@@ -258,10 +258,12 @@ class ConditionalMixture:
         dtype, dev = x_in.dtype, x_in.device
         xT = x_in.t()  # (Di, Q)
         if Di == 1:  # scalar input (time): whitening is a scaling
-            inv_sigma = self.scale_tril_in.reshape(K, 1).reciprocal()
-            r = torch.addcmul(-self.mean_in * inv_sigma, xT, inv_sigma).square_()  # ((x - mu) / sigma)^2, (K, Q)
-            half_logdet = -inv_sigma.log().squeeze(-1)
-            c = self.mean_out - self.gain[..., 0] * self.mean_in  # (K, Do)
+            inv_sigma = self.scale_tril_in.reshape(K, 1).reciprocal()  # (K, 1)
+            # mu/sigma - x/sigma: the whitened query up to its sign, which the square drops
+            z = torch.addcmul(self.mean_in * inv_sigma, xT, inv_sigma, value=-1.0)  # (K, Q)
+            const = self.log_weights.unsqueeze(-1) + inv_sigma.log()  # log pi_k - log sigma_k; 2 pi cancels in h
+            logits = torch.addcmul(const, z, z, value=-0.5)  # (K, Q)
+            c = torch.addcmul(self.mean_out, self.gain[..., 0], self.mean_in, value=-1.0)  # (K, Do)
         else:
             half_logdet = G.half_log_det(self.scale_tril_in)
             c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)  # (K, Do)
@@ -269,25 +271,35 @@ class ConditionalMixture:
             W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)
             offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
             y = torch.addmm(-offset, W.reshape(K * Di, Di), xT).square_()  # (K Di, Q)
-            r = y.view(K, Di, -1).sum(1)
-        const = (self.log_weights - half_logdet).unsqueeze(-1)  # (K, 1); 2 pi cancels in h
-        logits = torch.add(const, r, alpha=-0.5)  # (K, Q)
-        # exponents floored 700 below the max (see gaussian.logsumexp), then one softmax
-        h = torch.softmax(torch.maximum(logits, logits.amax(0) - 700.0), 0)  # (K, Q)
+            const = (self.log_weights - half_logdet).unsqueeze(-1)  # (K, 1); 2 pi cancels in h
+            logits = torch.add(const, y.view(K, Di, -1).sum(1), alpha=-0.5)  # (K, Q)
+        # in place where autograd records nothing (inference: fewer allocations), else out of place
+        inplace = not G.records_autograd(x_in, self.log_weights, self.mean_in, self.scale_tril_in, self.mean_out,
+                                         self.gain, self.covariance)
+        # softmax over the components with the exponents floored 700 below the max (see gaussian.logsumexp)
+        if inplace:
+            logits -= logits.amax(0)
+            h = logits.clamp_min_(-700.0).exp_()
+            h /= h.sum(0)  # (K, Q)
+        else:
+            h = (logits - logits.amax(0)).clamp_min(-700.0).exp()
+            h = h / h.sum(0)
         mu_k = torch.addmm(c.reshape(K * Do, 1), self.gain.reshape(K * Do, Di), xT).view(K, Do, -1)  # (K, Do, Q)
         mean = (h.unsqueeze(1) * mu_k).sum(0)  # (Do, Q)
         cov_t = self.covariance.reshape(K, Do * Do).t()  # (Do*Do, K), symmetric blocks
         if covariance == "moment_matching":
-            s = (mu_k - mean) * h.sqrt().unsqueeze(1)  # sqrt(h_k) (mu_k - mean): exactly symmetric outer products
-            second = (s.unsqueeze(2) * s.unsqueeze(1)).sum(0)  # (Do, Do, Q)
-            cov = torch.addmm(second.view(Do * Do, -1), cov_t, h)
+            dev_k = mu_k.sub_(mean) if inplace else mu_k - mean  # law of total covariance on deviations
+            second = ((dev_k * h.unsqueeze(1)).unsqueeze(2) * dev_k.unsqueeze(1)).sum(0)  # (Do, Do, Q)
+            cov = torch.addmm(second.view(Do * Do, -1), cov_t, h).view(Do, Do, -1)
+            # symmetrised: (h d_a) d_b and (h d_b) d_a differ by rounding
+            cov = (cov + cov.transpose(0, 1)).mul_(0.5) if inplace else (cov + cov.transpose(0, 1)) * 0.5
+            cov = cov.view(Do * Do, -1).t().reshape(-1, Do, Do)
         elif covariance == "weighted":
-            cov = cov_t @ h
+            cov = (cov_t @ h).t().reshape(-1, Do, Do)
         elif covariance == "weighted_squared":
-            cov = cov_t @ (h * h)
+            cov = (cov_t @ (h * h)).t().reshape(-1, Do, Do)
         else:
             raise ValueError(f"covariance: expected one of {GMR_COVARIANCES}, got {covariance!r}")
-        cov = cov.t().reshape(-1, Do, Do)
         if return_weights:
             return mean.t(), cov, h.t()
         return mean.t(), cov
@@ -381,7 +393,7 @@ def conditional_mixture(
         L_ii = S_ii.sqrt()
         gain_t = S_oi.transpose(-1, -2) / S_ii
         v = S_oi / L_ii
-        cond_cov = S_oo - v @ v.transpose(-1, -2)  # v v^T: exactly symmetric
+        cond_cov = S_oo - v * v.transpose(-1, -2)  # v v^T (an outer product of columns): exactly symmetric
     else:
         L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
         gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)  # (*B, K, Di, Do)
