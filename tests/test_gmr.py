@@ -232,16 +232,17 @@ def _spd(A):
 
 
 @pytest.mark.parametrize("ctype", ["moment_matching", "weighted", "weighted_squared"])
-def test_gradcheck_regress_inputs_and_parameters(ctype):
+@pytest.mark.parametrize("inputs,outputs", [([0], [1, 2]), ([2, 0], [1])])
+def test_gradcheck_regress_inputs_and_parameters(ctype, inputs, outputs):
     g = torch.Generator().manual_seed(14)
     K, D = 3, 3
     logits = torch.randn(K, generator=g, dtype=torch.float64, requires_grad=True)
     mu = torch.randn(K, D, generator=g, dtype=torch.float64, requires_grad=True)
     A = (0.6 * torch.randn(K, D, D, generator=g, dtype=torch.float64)).requires_grad_()
-    x = torch.randn(4, 1, generator=g, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(4, len(inputs), generator=g, dtype=torch.float64, requires_grad=True)
 
     def f(logits, mu, A, x):
-        return regress(torch.softmax(logits, -1), mu, _spd(A), x, [0], [1, 2], covariance=ctype)
+        return regress(torch.softmax(logits, -1), mu, _spd(A), x, inputs, outputs, covariance=ctype)
 
     assert gradcheck(f, (logits, mu, A, x))
 
@@ -289,3 +290,49 @@ def test_regress_without_autograd_returns_normal_tensors():
     ((mean - mean0) ** 2 + mean).sum().backward()
     assert mu_g.grad is not None and bool(torch.isfinite(mu_g.grad).all())
     torch.testing.assert_close(mean.detach(), mean0)
+
+
+# ---------------------------------------------------------------- the memo of the conditioning terms
+@pytest.mark.parametrize("inputs", [[0], [0, 2]])
+def test_regress_follows_parameters_changed_in_place(inputs):
+    """regress without autograd reuses the conditioning terms of an unchanged mixture: every way of
+    changing the parameters in place (an in-place op, ``.data``, a NumPy view) must be seen."""
+    w, mu, cov = t(*random_mixture(4, 4, seed=21))
+    outputs = complement(inputs, 4)
+    x = torch.linspace(-2, 2, 9, dtype=torch.float64)[:, None].expand(9, len(inputs)).contiguous()
+
+    def check():
+        mean, covar = regress(w, mu, cov, x, inputs, outputs)
+        ref_m, ref_c = numpy_gmr(w.numpy(), mu.numpy(), cov.numpy(), x.numpy(), inputs, outputs)
+        np.testing.assert_allclose(mean.numpy(), ref_m, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(covar.numpy(), ref_c, rtol=1e-9, atol=1e-10)
+
+    check()
+    check()  # the same mixture again
+    mu.add_(0.5)
+    check()
+    cov.data[1] *= 1.7
+    check()
+    w.numpy()[:] = np.array([0.1, 0.2, 0.3, 0.4])
+    check()
+    mu.numpy()[2, inputs[0]] += 1.0
+    check()
+    cov[0, inputs[0], inputs[0]] = float("nan")
+    with pytest.raises(ValueError, match="covariances"):
+        regress(w, mu, cov, x, inputs, outputs)
+
+
+def test_regress_memo_keeps_mixtures_and_dims_apart():
+    """Two mixtures queried in turn and one mixture with other dims: each result is its own."""
+    a, b = t(*random_mixture(3, 3, seed=22)), t(*random_mixture(3, 3, seed=23))
+    x = torch.linspace(-1, 1, 5, dtype=torch.float64)[:, None]
+    for _ in range(2):
+        for m in (a, b):
+            for i, o in (([0], [1, 2]), ([1], [2, 0]), ([2], [1])):
+                mean, covar = regress(*m, x, i, o)
+                ref_m, ref_c = numpy_gmr(*(p.numpy() for p in m), x.numpy(), i, o)
+                np.testing.assert_allclose(mean.numpy(), ref_m, rtol=1e-9, atol=1e-10)
+                np.testing.assert_allclose(covar.numpy(), ref_c, rtol=1e-9, atol=1e-10)
+    # float32 copies of the same values are another mixture (their own dtype out)
+    mean32, _ = regress(*(p.float() for p in a), x.float(), [0], [1, 2])
+    assert mean32.dtype == torch.float32

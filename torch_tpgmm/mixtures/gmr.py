@@ -35,7 +35,7 @@ from torch import Tensor
 import warnings
 
 from ..core import gaussian as G
-from ..core.validation import check_choice, check_tensor, outside_stacklevel
+from ..core.validation import check_choice, check_finite, check_tensor, outside_stacklevel
 from ..exceptions import ExtrapolationWarning
 
 #: the output-covariance estimators of GMR (module docstring): the ``covariance`` argument of every ``regress``
@@ -243,7 +243,36 @@ class ConditionalMixture:
         return combine(h, self.component_means(x_in), self.covariance, covariance)
 
 
-    def _call_gemm(self, x_in: Tensor, covariance: str, return_weights: bool):
+    def _gemm_terms(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The query-independent terms of :meth:`_call_gemm` (one mixture, no batch dims).
+
+        Returns
+        -------
+        W : Tensor (K Di, Di)
+            The whitening ``L_k^{-1}`` of the input marginals, stacked (``1 / sigma_k`` when Di = 1).
+        offset : Tensor (K Di, 1)
+            ``L_k^{-1} mu_k^I``.
+        const : Tensor (K, 1)
+            ``log pi_k - log |L_k|`` (the ``2 pi`` term cancels in ``h``).
+        c : Tensor (K Do, 1)
+            ``mu_k^O - G_k mu_k^I``, the intercepts of ``mu_k(x) = c_k + G_k x`` (2.30).
+        """
+        K, Di = self.mean_in.shape
+        Do = self.mean_out.shape[-1]
+        if Di == 1:  # scalar input (time): whitening is a scaling
+            W = self.scale_tril_in.reshape(K, 1).reciprocal()
+            const = self.log_weights.unsqueeze(-1) + W.log()
+            c = torch.addcmul(self.mean_out, self.gain[..., 0], self.mean_in, value=-1.0)
+            return W, self.mean_in * W, const, c.reshape(K * Do, 1)
+        # several inputs: whitening by the inverse factors (triangular solves)
+        eye = torch.eye(Di, dtype=self.mean_in.dtype, device=self.mean_in.device)
+        W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)
+        const = (self.log_weights - G.half_log_det(self.scale_tril_in)).unsqueeze(-1)
+        c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)
+        offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
+        return W.reshape(K * Di, Di), offset, const, c.reshape(K * Do, 1)
+
+    def _call_gemm(self, x_in: Tensor, covariance: str, return_weights: bool, terms=None):
         """GMR of one mixture (no batch dims) at many queries x_in (Q, Di), by GEMMs.
 
         Works in a query-last layout (the Q queries are the contiguous innermost dimension,
@@ -252,27 +281,22 @@ class ConditionalMixture:
         all components in one product (``y = W^T (x - mu_I)``, ``W = L^{-T}``); the
         per-component conditional means ``mu_k(x) = c_k + G_k x`` (2.30) from a second;
         the moment matching works on deviations from the mean (law of total covariance).
+        ``terms``: :meth:`_gemm_terms`, when already computed.
         """
         K, Di = self.mean_in.shape
         Do = self.mean_out.shape[-1]
-        dtype, dev = x_in.dtype, x_in.device
+        W, offset, const, c = self._gemm_terms() if terms is None else terms
         xT = x_in.t()  # (Di, Q)
-        if Di == 1:  # scalar input (time): whitening is a scaling
-            inv_sigma = self.scale_tril_in.reshape(K, 1).reciprocal()  # (K, 1)
+        if Di == 1:  # scalar input (time): one multiply-add each
             # mu/sigma - x/sigma: the whitened query up to its sign, which the square drops
-            z = torch.addcmul(self.mean_in * inv_sigma, xT, inv_sigma, value=-1.0)  # (K, Q)
-            const = self.log_weights.unsqueeze(-1) + inv_sigma.log()  # log pi_k - log sigma_k; 2 pi cancels in h
+            z = torch.addcmul(offset, xT, W, value=-1.0)  # (K, Q)
             logits = torch.addcmul(const, z, z, value=-0.5)  # (K, Q)
-            c = torch.addcmul(self.mean_out, self.gain[..., 0], self.mean_in, value=-1.0)  # (K, Do)
+            mu_k = torch.addcmul(c, self.gain.reshape(K * Do, 1), xT)  # (K Do, Q)
         else:
-            half_logdet = G.half_log_det(self.scale_tril_in)
-            c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)  # (K, Do)
-            eye = torch.eye(Di, dtype=dtype, device=dev)
-            W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)
-            offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
-            y = torch.addmm(-offset, W.reshape(K * Di, Di), xT).square_()  # (K Di, Q)
-            const = (self.log_weights - half_logdet).unsqueeze(-1)  # (K, 1); 2 pi cancels in h
+            y = torch.addmm(-offset, W, xT).square_()  # (K Di, Q)
             logits = torch.add(const, y.view(K, Di, -1).sum(1), alpha=-0.5)  # (K, Q)
+            mu_k = torch.addmm(c, self.gain.reshape(K * Do, Di), xT)  # (K Do, Q)
+        mu_k = mu_k.view(K, Do, -1)
         # in place where autograd records nothing (inference: fewer allocations), else out of place
         inplace = not G.records_autograd(x_in, self.log_weights, self.mean_in, self.scale_tril_in, self.mean_out,
                                          self.gain, self.covariance)
@@ -284,7 +308,6 @@ class ConditionalMixture:
         else:
             h = (logits - logits.amax(0)).clamp_min(-700.0).exp()
             h = h / h.sum(0)
-        mu_k = torch.addmm(c.reshape(K * Do, 1), self.gain.reshape(K * Do, Di), xT).view(K, Do, -1)  # (K, Do, Q)
         mean = (h.unsqueeze(1) * mu_k).sum(0)  # (Do, Q)
         cov_t = self.covariance.reshape(K, Do * Do).t()  # (Do*Do, K), symmetric blocks
         if covariance == "moment_matching":
@@ -293,7 +316,7 @@ class ConditionalMixture:
             cov = torch.addmm(second.view(Do * Do, -1), cov_t, h).view(Do, Do, -1)
             # symmetrised: (h d_a) d_b and (h d_b) d_a differ by rounding
             cov = (cov + cov.transpose(0, 1)).mul_(0.5) if inplace else (cov + cov.transpose(0, 1)) * 0.5
-            cov = cov.view(Do * Do, -1).t().reshape(-1, Do, Do)
+            cov = cov.reshape(Do * Do, -1).t().reshape(-1, Do, Do)
         elif covariance == "weighted":
             cov = (cov_t @ h).t().reshape(-1, Do, Do)
         elif covariance == "weighted_squared":
@@ -465,24 +488,101 @@ def regress(
     """
     check_covariance(covariance)
     x_in = check_tensor(x_in, "x_in")
-    means = check_tensor(means, "means")
-    covariances = check_tensor(covariances, "covariances")
-    weights = check_tensor(weights, "weights")
-    if bool((weights < 0).any()) or (weights.numel() and not bool((weights > 0).any(-1).all())):
-        raise ValueError("weights: must be >= 0 with at least one positive weight per mixture")
+    means = check_tensor(means, "means", finite=False)  # finiteness: _check_parameters (or equal to a memo)
+    covariances = check_tensor(covariances, "covariances", finite=False)
+    weights = check_tensor(weights, "weights", finite=False)
     if not G.records_autograd(weights, means, covariances, x_in):
         # nothing to differentiate: inference mode (less dispatch per operation), normal tensors out
         with torch.inference_mode():
-            out = _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance,
-                           return_weights)
+            cm, terms = _memoised_conditional_mixture(weights, means, covariances, input_dims, output_dims)
+            out = _regress_conditional(cm, x_in, covariance, return_weights, terms)
         return tuple(t.clone() for t in out)
-    return _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance, return_weights)
-
-
-def _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance, return_weights):
+    _check_parameters(weights, means, covariances)
     cm = conditional_mixture(weights, means, covariances, input_dims, output_dims)
+    return _regress_conditional(cm, x_in, covariance, return_weights)
+
+
+def _check_parameters(weights: Tensor, means: Tensor, covariances: Tensor) -> None:
+    """The value checks of :func:`regress`'s mixture (finite, weights >= 0 with one positive per mixture)."""
+    check_finite(means, "means")
+    check_finite(covariances, "covariances")
+    check_finite(weights, "weights")
+    if bool((weights < 0).any()) or (weights.numel() and not bool((weights > 0).any(-1).all())):
+        raise ValueError("weights: must be >= 0 with at least one positive weight per mixture")
+
+
+#: the conditioning terms of the last few unbatched mixtures regressed without autograd, with copies of
+#: their parameters: (dims, dtypes, devices, shapes) -> (weights, means, covariances, ConditionalMixture)
+_MEMO: dict = {}
+#: at most this many mixtures are remembered (the oldest is dropped)
+MEMO_SIZE = 4
+
+
+def _memoised_conditional_mixture(weights, means, covariances, input_dims, output_dims):
+    """:func:`conditional_mixture` of checked parameters, remembered across calls for one mixture.
+
+    GMR at a fixed model (a controller querying it at every step, a benchmark) rebuilds the
+    query-independent terms of (2.30) (``Sigma_II`` factor, ``Sigma_OI Sigma_II^{-1}``, the conditional
+    covariances) for nothing. For one mixture without batch dims this returns the terms built by an
+    earlier call when ``weights``, ``means`` and ``covariances`` equal (``torch.equal``, values compared,
+    so an in-place change, a ``.data`` or NumPy write all count) the copies kept then; the parameters
+    are then also already checked (a NaN never equals, so it always reaches the checks). Otherwise the
+    parameters are checked (:func:`_check_parameters`), the terms built and, for one mixture, kept
+    (:data:`MEMO_SIZE`). Runs under inference mode (the kept tensors are inference tensors, never
+    returned).
+
+    Parameters
+    ----------
+    weights : Tensor (*B, K)
+    means : Tensor (*B, K, D)
+    covariances : Tensor (*B, K, D, D)
+    input_dims, output_dims : sequence of int
+
+    Returns
+    -------
+    cm : ConditionalMixture
+    terms : tuple of Tensor or None
+        ``cm._gemm_terms()`` for one mixture (kept with it), else None.
+
+    Raises
+    ------
+    ValueError
+        As :func:`regress` for the parameters and the dims.
+    """
+    one = weights.dim() == 1 and means.dim() == 2 and covariances.dim() == 3
+    if one:  # the dims as given (a hit means they were checked when kept)
+        key = (_dims_key(input_dims), _dims_key(output_dims)) + tuple(
+            (t.dtype, t.device, t.shape) for t in (weights, means, covariances))
+        hit = _MEMO.get(key)
+        if hit is not None and torch.equal(hit[0], weights) and torch.equal(hit[1], means) and torch.equal(
+                hit[2], covariances):
+            return hit[3], hit[4]
+        one = key[0] is not None and key[1] is not None
+    _check_parameters(weights, means, covariances)
+    cm = conditional_mixture(weights, means, covariances, input_dims, output_dims)
+    if not one:
+        return cm, None
+    terms = cm._gemm_terms()
+    while len(_MEMO) >= MEMO_SIZE:
+        _MEMO.pop(next(iter(_MEMO)))
+    _MEMO[key] = (weights.clone(), means.clone(), covariances.clone(), cm, terms)
+    return cm, terms
+
+
+def _dims_key(dims):
+    """``dims`` as a tuple when it is a list or tuple of Python ints (a memo key), else None."""
+    if isinstance(dims, (list, tuple)) and all(type(d) is int for d in dims):
+        return tuple(dims)
+    return None
+
+
+def _regress_conditional(cm: ConditionalMixture, x_in: Tensor, covariance: str, return_weights: bool,
+                         terms=None):
+    """``cm(x_in)`` after checking the query's width; ``terms``: its GEMM terms, kept by the memo."""
     if x_in.shape[-1] != cm.mean_in.shape[-1]:
         raise ValueError(
             f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={cm.mean_in.shape[-1]}"
         )
+    if terms is not None and x_in.dim() == 2:
+        return cm._call_gemm(x_in, covariance, return_weights, terms)
     return cm(x_in, covariance=covariance, return_weights=return_weights)
