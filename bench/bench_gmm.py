@@ -17,6 +17,10 @@ EM time per iteration is reported two ways, for both libraries:
 Every time is the median of ``--repeats`` runs. GMR uses one fixed, precomputed model
 (the EM result) and 1000 query times; ours returns mean and covariance, gmr's ``predict``
 the mean only (its covariance needs ``condition(...).to_mvn()`` per query, also timed).
+Our ``regress`` keeps the query-independent conditioning terms of an unchanged mixture
+between calls (``torch_tpgmm.mixtures.gmr``, memo checked by ``torch.equal`` on the
+parameters); the row "memo cleared before each call" is the cost when the parameters change
+between calls (gmr rebuilds its coefficients in every ``predict``).
 """
 from __future__ import annotations
 
@@ -38,6 +42,7 @@ from torch_tpgmm.exceptions import ConvergenceWarning  # noqa: E402
 
 # timings run a fixed number of iterations: reaching max_iter is intended
 warnings.simplefilter("ignore", ConvergenceWarning)
+from torch_tpgmm.mixtures import gmr as gmr_module  # noqa: E402
 from torch_tpgmm.mixtures.gmr import conditional_mixture, regress  # noqa: E402
 
 
@@ -161,6 +166,11 @@ def bench_gmr(model, n_query, repeats, with_condition_loop=True, inner=20):
     out = {}
     out["ours_regress"] = median_time(lambda: regress(w, mu, cov, tq, [0], [1, 2]), repeats, inner=inner)
     out["ours_regress_best"], out["ours_regress_cpu"] = MIN_TIMES[-1], CPU_TIMES[-1]
+
+    def regress_unmemoised():  # as if the parameters changed before every call
+        gmr_module._MEMO.clear()
+        return regress(w, mu, cov, tq, [0], [1, 2])
+    out["ours_regress_nomemo"] = median_time(regress_unmemoised, repeats, inner=inner)
     cm = conditional_mixture(w, mu, cov, [0], [1, 2])
     out["ours_precomputed"] = median_time(lambda: cm(tq), repeats, inner=inner)
     with torch.no_grad():
@@ -248,7 +258,9 @@ def main(argv=None):
     n_query = 100 if tiny else 1000
     gm = bench_gmr(em["model"], n_query, repeats, with_condition_loop=not tiny, inner=2 if tiny else 20)
     print(f"\n== GMR: {n_query} queries, K={K}, 1 input, 2 outputs, fixed model ==")
-    print(f"ours regress() (mean + covariance, from raw parameters): {gm['ours_regress']:.3f} ms (best {gm['ours_regress_best']:.3f}, CPU {gm['ours_regress_cpu']:.3f})")
+    print(f"ours regress() (mean + covariance, from raw parameters; memo): {gm['ours_regress']:.3f} ms (best {gm['ours_regress_best']:.3f}, CPU {gm['ours_regress_cpu']:.3f})")
+    print(f"ours regress(), memo cleared before each call:            {gm['ours_regress_nomemo']:.3f} ms "
+          f"(ratio to gmr {_ratio(gm['ours_regress_nomemo'], gm['gmr_predict']):.3f}; parameters changing every call)")
     print(f"ours ConditionalMixture (precomputed, mean + covariance): {gm['ours_precomputed']:.3f} ms")
     print(f"ours GMM.regress under no_grad:                           {gm['ours_module_nograd']:.3f} ms")
     print(f"gmr GMM.predict (mean only):                              {gm['gmr_predict']:.3f} ms (best {gm['gmr_predict_best']:.3f}, CPU {gm['gmr_predict_cpu']:.3f})")

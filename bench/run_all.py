@@ -12,7 +12,8 @@ Writes to ``--out`` (default ``bench/results/``):
   the fitted slope ``d log t / d log n`` in its legend.
 
 Rows: GMM EM per iteration against scikit-learn ``GaussianMixture`` (the same start); GMR of
-1000 queries without autograd against the ``gmr`` package's ``predict``; TP-GMM EM per iteration
+1000 queries without autograd against the ``gmr`` package's ``predict`` (a fixed model, and with
+our memo of its conditioning terms cleared before every call); TP-GMM EM per iteration
 against ``bench/numpy_tpgmm.py``; and, when their scripts are present, the data-parallel EM
 (``bench/bench_distributed.py --json``: 2 gloo processes against 1) and the streaming EM
 (``bench/bench_streaming.py --json``: peak memory and time per pass), run as subprocesses, and a
@@ -44,6 +45,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import torch_tpgmm as tg  # noqa: E402
+from torch_tpgmm.mixtures import gmr as gmr_module  # noqa: E402
 from torch_tpgmm.mixtures.gmr import regress as gmr_regress  # noqa: E402
 
 
@@ -123,11 +125,16 @@ def gmr_queries(n_query: int, K: int, repeats: int) -> dict:
         for _ in range(inner):
             gmr_regress(w, mu, cov, tq, [0], [1, 2])
 
+    def ours_nomemo():  # the memo of the conditioning terms cleared: parameters changing every call
+        for _ in range(inner):
+            gmr_module._MEMO.clear()
+            gmr_regress(w, mu, cov, tq, [0], [1, 2])
+
     def theirs():
         for _ in range(inner):
             ref.predict(idx, tq_np)
     return {"ours_s": median_time(ours, repeats) / inner, "peer_s": median_time(theirs, repeats) / inner,
-            "n_query": n_query, "K": K}
+            "ours_nomemo_s": median_time(ours_nomemo, repeats) / inner, "n_query": n_query, "K": K}
 
 
 def tpgmm_iteration(P: int, repeats: int, peer: bool = True, T: int = 200) -> dict:
@@ -272,6 +279,9 @@ def run(quick: bool, repeats: int, out: Path) -> dict:
     rows.append({"name": "GMR of 1000 queries, no autograd (K = 10, 1 input, 2 outputs)", "ours": _ms(m["ours_s"]),
                  "peer_name": "gmr GMM.predict (mean only)", "peer": _ms(m["peer_s"]),
                  "ratio": m["ours_s"] / m["peer_s"], "target": "<= 0.2"})
+    rows.append({"name": "GMR as above, parameters changed before every call (memo cleared)",
+                 "ours": _ms(m["ours_nomemo_s"]), "peer_name": "gmr GMM.predict (mean only)", "peer": _ms(m["peer_s"]),
+                 "ratio": m["ours_nomemo_s"] / m["peer_s"]})
     t = tpgmm_iteration(4, repeats, T=50 if quick else 200)
     rows.append({"name": f"TP-GMM EM iteration (P = 4 moving frames, N = {t['N']}, K = 6)", "ours": _ms(t["ours_s"]),
                  "peer_name": "NumPy transcription (3.4)-(3.7)", "peer": _ms(t["peer_s"]),

@@ -333,6 +333,13 @@ def test_regress_memo_keeps_mixtures_and_dims_apart():
                 ref_m, ref_c = numpy_gmr(*(p.numpy() for p in m), x.numpy(), i, o)
                 np.testing.assert_allclose(mean.numpy(), ref_m, rtol=1e-9, atol=1e-10)
                 np.testing.assert_allclose(covar.numpy(), ref_c, rtol=1e-9, atol=1e-10)
+    # the kept terms are not views of the caller's tensors: change them, then query equal values
+    old = tuple(p.clone() for p in a)
+    regress(*a, x, [0], [1, 2])
+    a[1].add_(3.0)
+    mean, _ = regress(*old, x, [0], [1, 2])
+    np.testing.assert_allclose(mean.numpy(), numpy_gmr(*(p.numpy() for p in old), x.numpy(), [0], [1, 2])[0],
+                               rtol=1e-9, atol=1e-10)
     # float32 copies of the same values are another mixture (their own dtype out)
     mean32, _ = regress(*(p.float() for p in a), x.float(), [0], [1, 2])
     assert mean32.dtype == torch.float32

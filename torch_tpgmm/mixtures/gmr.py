@@ -559,13 +559,15 @@ def _memoised_conditional_mixture(weights, means, covariances, input_dims, outpu
             return hit[3], hit[4]
         one = key[0] is not None and key[1] is not None
     _check_parameters(weights, means, covariances)
-    cm = conditional_mixture(weights, means, covariances, input_dims, output_dims)
     if not one:
-        return cm, None
+        return conditional_mixture(weights, means, covariances, input_dims, output_dims), None
+    # built from the kept copies: the terms must not be views of the caller's tensors (changed later)
+    kept = (weights.clone(), means.clone(), covariances.clone())
+    cm = conditional_mixture(*kept, input_dims, output_dims)
     terms = cm._gemm_terms()
     while len(_MEMO) >= MEMO_SIZE:
         _MEMO.pop(next(iter(_MEMO)))
-    _MEMO[key] = (weights.clone(), means.clone(), covariances.clone(), cm, terms)
+    _MEMO[key] = (*kept, cm, terms)
     return cm, terms
 
 
