@@ -20,6 +20,12 @@ data per feature (``data_range_``); a ``regress`` query outside it, widened on e
 :class:`~torch_tpgmm.exceptions.ExtrapolationWarning` naming the input dimensions; a model built by
 ``from_parameters`` has no range and never warns.
 
+Memo: :func:`regress` without autograd keeps the query-independent terms of (2.30) of the last
+:data:`MEMO_SIZE` mixtures without batch dims, with copies of their parameters, and reuses them
+while the parameters it is given equal those copies (``torch.equal``: values compared, so any
+change, in place or through ``.data`` or NumPy, rebuilds them). GMR at a fixed model (a controller
+querying it at every step) then costs the query-dependent part only.
+
 Everything is batched: mixture parameters carry leading dims ``*B``, queries ``*Q``, and
 the two broadcast to ``*S``. With ``*B = (T,)`` and ``x_in (T, Di)`` this is the per-time-step
 GMR of TP-GMM; with ``*B = ()`` and ``x_in (T, Di)`` plain GMR of one model.
@@ -457,7 +463,8 @@ def regress(
 ):
     """GMR (2.29)-(2.31), (3.9): ``p(x_O | x_I)`` summarised by one Gaussian per query.
 
-    Differentiable w.r.t. ``x_in`` and every parameter.
+    Differentiable w.r.t. ``x_in`` and every parameter. Without autograd the conditioning terms of
+    an unchanged mixture without batch dims are reused across calls (the memo, module docstring).
 
     Parameters
     ----------
