@@ -333,6 +333,13 @@ def test_regress_memo_keeps_mixtures_and_dims_apart():
                 ref_m, ref_c = numpy_gmr(*(p.numpy() for p in m), x.numpy(), i, o)
                 np.testing.assert_allclose(mean.numpy(), ref_m, rtol=1e-9, atol=1e-10)
                 np.testing.assert_allclose(covar.numpy(), ref_c, rtol=1e-9, atol=1e-10)
+    # two mixtures of the same shapes queried in turn are both kept (no rebuild on every call)
+    from torch_tpgmm.mixtures import gmr as gmr_module
+
+    gmr_module._MEMO.clear()
+    for m in (a, b, a, b):
+        regress(*m, x, [0], [1, 2])
+    assert len(gmr_module._MEMO) == 2
     # the kept terms are not views of the caller's tensors: change them, then query equal values
     old = tuple(p.clone() for p in a)
     regress(*a, x, [0], [1, 2])

@@ -518,9 +518,10 @@ def _check_parameters(weights: Tensor, means: Tensor, covariances: Tensor) -> No
         raise ValueError("weights: must be >= 0 with at least one positive weight per mixture")
 
 
-#: the conditioning terms of the last few unbatched mixtures regressed without autograd, with copies of
-#: their parameters: (dims, dtypes, devices, shapes) -> (weights, means, covariances, ConditionalMixture)
-_MEMO: dict = {}
+#: the conditioning terms of the last few unbatched mixtures regressed without autograd, oldest first, with
+#: copies of their parameters: (key, weights, means, covariances, ConditionalMixture, GEMM terms), where
+#: key = (input dims, output dims, (dtype, device, shape) of each parameter)
+_MEMO: list = []
 #: at most this many mixtures are remembered (the oldest is dropped)
 MEMO_SIZE = 4
 
@@ -560,10 +561,10 @@ def _memoised_conditional_mixture(weights, means, covariances, input_dims, outpu
     if one:  # the dims as given (a hit means they were checked when kept)
         key = (_dims_key(input_dims), _dims_key(output_dims)) + tuple(
             (t.dtype, t.device, t.shape) for t in (weights, means, covariances))
-        hit = _MEMO.get(key)
-        if hit is not None and torch.equal(hit[0], weights) and torch.equal(hit[1], means) and torch.equal(
-                hit[2], covariances):
-            return hit[3], hit[4]
+        for hit in list(_MEMO):
+            if hit[0] == key and torch.equal(hit[1], weights) and torch.equal(hit[2], means) and torch.equal(
+                    hit[3], covariances):
+                return hit[4], hit[5]
         one = key[0] is not None and key[1] is not None
     _check_parameters(weights, means, covariances)
     if not one:
@@ -572,9 +573,8 @@ def _memoised_conditional_mixture(weights, means, covariances, input_dims, outpu
     kept = (weights.clone(), means.clone(), covariances.clone())
     cm = conditional_mixture(*kept, input_dims, output_dims)
     terms = cm._gemm_terms()
-    while len(_MEMO) >= MEMO_SIZE:
-        _MEMO.pop(next(iter(_MEMO)))
-    _MEMO[key] = (*kept, cm, terms)
+    _MEMO.append((key, *kept, cm, terms))
+    del _MEMO[:-MEMO_SIZE]  # the oldest beyond MEMO_SIZE
     return cm, terms
 
 
