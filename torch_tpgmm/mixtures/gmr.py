@@ -32,6 +32,7 @@ GMR of TP-GMM; with ``*B = ()`` and ``x_in (T, Di)`` plain GMR of one model.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -41,7 +42,7 @@ from torch import Tensor
 import warnings
 
 from ..core import gaussian as G
-from ..core.validation import check_choice, check_finite, check_tensor, outside_stacklevel
+from ..core.validation import check_choice, check_finite, check_tensor, max_abs, outside_stacklevel
 from ..exceptions import ExtrapolationWarning
 
 #: the output-covariance estimators of GMR (module docstring): the ``covariance`` argument of every ``regress``
@@ -420,19 +421,20 @@ def conditional_mixture(
         if not bool((S_ii > 0).all()):
             raise ValueError("covariances[input_dims, input_dims]: not positive")
         L_ii = S_ii.sqrt()
-        gain_t = S_oi.transpose(-1, -2) / S_ii
+        gain = S_oi / S_ii  # (*B, K, Do, 1)
         v = S_oi / L_ii
         cond_cov = S_oo - v * v.transpose(-1, -2)  # v v^T (an outer product of columns): exactly symmetric
     else:
         L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
         gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)  # (*B, K, Di, Do)
         cond_cov = G.symmetrize(S_oo - S_oi @ gain_t)
+        gain = gain_t.transpose(-1, -2)
     return ConditionalMixture(
         log_weights=log_weights,
         mean_in=means[..., si],
         scale_tril_in=L_ii,
         mean_out=means[..., so],
-        gain=gain_t.transpose(-1, -2),
+        gain=gain,
         covariance=cond_cov,
     )
 
@@ -518,6 +520,21 @@ def _check_parameters(weights: Tensor, means: Tensor, covariances: Tensor) -> No
         raise ValueError("weights: must be >= 0 with at least one positive weight per mixture")
 
 
+def _parameters_pass(weights: Tensor, means: Tensor, covariances: Tensor) -> bool:
+    """Whether :func:`_check_parameters` would pass, by one synchronisation (max-norms, which
+    propagate NaN, and the weights' extremes stacked); False also when unsure (empty tensors, mixed
+    dtypes): the caller then runs :func:`_check_parameters` for the error naming the argument."""
+    if not (weights.numel() and means.numel() and covariances.numel()
+            and weights.dtype == means.dtype == covariances.dtype):
+        return False
+    inf = float("inf")
+    big_m, big_c, big_w, w_min, w_max_min = torch.stack([
+        torch.linalg.vector_norm(means, inf), torch.linalg.vector_norm(covariances, inf),
+        torch.linalg.vector_norm(weights, inf), weights.amin(), weights.amax(-1).amin()]).tolist()
+    big = max(big_m, big_c, big_w)
+    return math.isfinite(big) and big <= max_abs(means.dtype) and w_min >= 0 and w_max_min > 0
+
+
 #: the conditioning terms of the last few unbatched mixtures regressed without autograd, oldest first, with
 #: copies of their parameters: (key, weights, means, covariances, ConditionalMixture, GEMM terms), where
 #: key = (input dims, output dims, (dtype, device, shape) of each parameter)
@@ -566,7 +583,8 @@ def _memoised_conditional_mixture(weights, means, covariances, input_dims, outpu
                     hit[3], covariances):
                 return hit[4], hit[5]
         one = key[0] is not None and key[1] is not None
-    _check_parameters(weights, means, covariances)
+    if not _parameters_pass(weights, means, covariances):
+        _check_parameters(weights, means, covariances)
     if not one:
         return conditional_mixture(weights, means, covariances, input_dims, output_dims), None
     # built from the kept copies: the terms must not be views of the caller's tensors (changed later)
