@@ -171,6 +171,7 @@ def bench_gmr(model, n_query, repeats, with_condition_loop=True, inner=20):
         gmr_module._MEMO.clear()
         return regress(w, mu, cov, tq, [0], [1, 2])
     out["ours_regress_nomemo"] = median_time(regress_unmemoised, repeats, inner=inner)
+    out["ours_regress_nomemo_cpu"] = CPU_TIMES[-1]
     cm = conditional_mixture(w, mu, cov, [0], [1, 2])
     out["ours_precomputed"] = median_time(lambda: cm(tq), repeats, inner=inner)
     with torch.no_grad():
@@ -260,14 +261,16 @@ def main(argv=None):
     print(f"\n== GMR: {n_query} queries, K={K}, 1 input, 2 outputs, fixed model ==")
     print(f"ours regress() (mean + covariance, from raw parameters; memo): {gm['ours_regress']:.3f} ms (best {gm['ours_regress_best']:.3f}, CPU {gm['ours_regress_cpu']:.3f})")
     print(f"ours regress(), memo cleared before each call:            {gm['ours_regress_nomemo']:.3f} ms "
-          f"(ratio to gmr {_ratio(gm['ours_regress_nomemo'], gm['gmr_predict']):.3f}; parameters changing every call)")
+          f"(CPU {gm['ours_regress_nomemo_cpu']:.3f}; ratio to gmr {_ratio(gm['ours_regress_nomemo'], gm['gmr_predict']):.3f}, "
+          f"CPU {_ratio(gm['ours_regress_nomemo_cpu'], gm['gmr_predict_cpu']):.3f}; parameters changing every call)")
     print(f"ours ConditionalMixture (precomputed, mean + covariance): {gm['ours_precomputed']:.3f} ms")
     print(f"ours GMM.regress under no_grad:                           {gm['ours_module_nograd']:.3f} ms")
     print(f"gmr GMM.predict (mean only):                              {gm['gmr_predict']:.3f} ms (best {gm['gmr_predict_best']:.3f}, CPU {gm['gmr_predict_cpu']:.3f})")
     if "gmr_condition_loop" in gm:
         print(f"gmr condition().to_mvn() per query (mean + covariance):   {gm['gmr_condition_loop']:.1f} ms")
     speed = _ratio(gm["gmr_predict"], gm["ours_regress"])
-    print(f"speed-up gmr.predict / ours regress(): {speed:.1f}x (ratio ours/theirs {_ratio(1, speed):.3f}); "
+    print(f"speed-up gmr.predict / ours regress(): {speed:.1f}x (ratio ours/theirs {_ratio(1, speed):.3f}, "
+          f"CPU-time ratio {_ratio(gm['ours_regress_cpu'], gm['gmr_predict_cpu']):.3f}); "
           f"target >= 5x -> {'OK' if speed >= 5 else 'MISSED'}; max |mean diff| {gm['max_mean_diff']:.1e}")
     speed_pre = _ratio(gm["gmr_predict"], gm["ours_precomputed"])
     print(f"speed-up gmr.predict / ours precomputed ConditionalMixture: {speed_pre:.1f}x "
