@@ -21,10 +21,11 @@ data per feature (``data_range_``); a ``regress`` query outside it, widened on e
 ``from_parameters`` has no range and never warns.
 
 Memo: :func:`regress` without autograd keeps the query-independent terms of (2.30) of the last
-:data:`MEMO_SIZE` mixtures without batch dims, with copies of their parameters, and reuses them
-while the parameters it is given equal those copies (``torch.equal``: values compared, so any
-change, in place or through ``.data`` or NumPy, rebuilds them). GMR at a fixed model (a controller
-querying it at every step) then costs the query-dependent part only.
+:data:`MEMO_SIZE` mixtures without batch dims (up to :data:`MEMO_MAX_NUMEL` covariance entries),
+with copies of their parameters, and reuses them while the parameters it is given equal those
+copies (``torch.equal``: values compared, so any change, in place or through ``.data`` or NumPy,
+rebuilds them). GMR at a fixed model (a controller querying it at every step) then costs the
+query-dependent part only.
 
 Everything is batched: mixture parameters carry leading dims ``*B``, queries ``*Q``, and
 the two broadcast to ``*S``. With ``*B = (T,)`` and ``x_in (T, Di)`` this is the per-time-step
@@ -541,6 +542,8 @@ def _parameters_pass(weights: Tensor, means: Tensor, covariances: Tensor) -> boo
 _MEMO: list = []
 #: at most this many mixtures are remembered (the oldest is dropped)
 MEMO_SIZE = 4
+#: mixtures with more covariance entries than this are not remembered (memory)
+MEMO_MAX_NUMEL = 1 << 20
 
 
 def _memoised_conditional_mixture(weights, means, covariances, input_dims, output_dims):
@@ -574,7 +577,8 @@ def _memoised_conditional_mixture(weights, means, covariances, input_dims, outpu
     ValueError
         As :func:`regress` for the parameters and the dims.
     """
-    one = weights.dim() == 1 and means.dim() == 2 and covariances.dim() == 3
+    one = (weights.dim() == 1 and means.dim() == 2 and covariances.dim() == 3
+           and covariances.numel() <= MEMO_MAX_NUMEL)
     if one:  # the dims as given (a hit means they were checked when kept)
         key = (_dims_key(input_dims), _dims_key(output_dims)) + tuple(
             (t.dtype, t.device, t.shape) for t in (weights, means, covariances))
