@@ -20,12 +20,20 @@ data per feature (``data_range_``); a ``regress`` query outside it, widened on e
 :class:`~torch_tpgmm.exceptions.ExtrapolationWarning` naming the input dimensions; a model built by
 ``from_parameters`` has no range and never warns.
 
+Memo: :func:`regress` without autograd keeps the query-independent terms of (2.30) of the last
+:data:`MEMO_SIZE` mixtures without batch dims (up to :data:`MEMO_MAX_NUMEL` covariance entries),
+with copies of their parameters, and reuses them while the parameters it is given equal those
+copies (``torch.equal``: values compared, so any change, in place or through ``.data`` or NumPy,
+rebuilds them). GMR at a fixed model (a controller querying it at every step) then costs the
+query-dependent part only.
+
 Everything is batched: mixture parameters carry leading dims ``*B``, queries ``*Q``, and
 the two broadcast to ``*S``. With ``*B = (T,)`` and ``x_in (T, Di)`` this is the per-time-step
 GMR of TP-GMM; with ``*B = ()`` and ``x_in (T, Di)`` plain GMR of one model.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -35,7 +43,7 @@ from torch import Tensor
 import warnings
 
 from ..core import gaussian as G
-from ..core.validation import check_choice, check_tensor, outside_stacklevel
+from ..core.validation import check_choice, check_finite, check_tensor, max_abs, outside_stacklevel
 from ..exceptions import ExtrapolationWarning
 
 #: the output-covariance estimators of GMR (module docstring): the ``covariance`` argument of every ``regress``
@@ -243,7 +251,36 @@ class ConditionalMixture:
         return combine(h, self.component_means(x_in), self.covariance, covariance)
 
 
-    def _call_gemm(self, x_in: Tensor, covariance: str, return_weights: bool):
+    def _gemm_terms(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The query-independent terms of :meth:`_call_gemm` (one mixture, no batch dims).
+
+        Returns
+        -------
+        W : Tensor (K Di, Di)
+            The whitening ``L_k^{-1}`` of the input marginals, stacked (``1 / sigma_k`` when Di = 1).
+        offset : Tensor (K Di, 1)
+            ``L_k^{-1} mu_k^I``.
+        const : Tensor (K, 1)
+            ``log pi_k - log |L_k|`` (the ``2 pi`` term cancels in ``h``).
+        c : Tensor (K Do, 1)
+            ``mu_k^O - G_k mu_k^I``, the intercepts of ``mu_k(x) = c_k + G_k x`` (2.30).
+        """
+        K, Di = self.mean_in.shape
+        Do = self.mean_out.shape[-1]
+        if Di == 1:  # scalar input (time): whitening is a scaling
+            W = self.scale_tril_in.reshape(K, 1).reciprocal()
+            const = self.log_weights.unsqueeze(-1) + W.log()
+            c = torch.addcmul(self.mean_out, self.gain[..., 0], self.mean_in, value=-1.0)
+            return W, self.mean_in * W, const, c.reshape(K * Do, 1)
+        # several inputs: whitening by the inverse factors (triangular solves)
+        eye = torch.eye(Di, dtype=self.mean_in.dtype, device=self.mean_in.device)
+        W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)
+        const = (self.log_weights - G.half_log_det(self.scale_tril_in)).unsqueeze(-1)
+        c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)
+        offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
+        return W.reshape(K * Di, Di), offset, const, c.reshape(K * Do, 1)
+
+    def _call_gemm(self, x_in: Tensor, covariance: str, return_weights: bool, terms=None):
         """GMR of one mixture (no batch dims) at many queries x_in (Q, Di), by GEMMs.
 
         Works in a query-last layout (the Q queries are the contiguous innermost dimension,
@@ -252,42 +289,48 @@ class ConditionalMixture:
         all components in one product (``y = W^T (x - mu_I)``, ``W = L^{-T}``); the
         per-component conditional means ``mu_k(x) = c_k + G_k x`` (2.30) from a second;
         the moment matching works on deviations from the mean (law of total covariance).
+        ``terms``: :meth:`_gemm_terms`, when already computed.
         """
         K, Di = self.mean_in.shape
         Do = self.mean_out.shape[-1]
-        dtype, dev = x_in.dtype, x_in.device
+        W, offset, const, c = self._gemm_terms() if terms is None else terms
         xT = x_in.t()  # (Di, Q)
-        if Di == 1:  # scalar input (time): whitening is a scaling
-            inv_sigma = self.scale_tril_in.reshape(K, 1).reciprocal()
-            r = torch.addcmul(-self.mean_in * inv_sigma, xT, inv_sigma).square_()  # ((x - mu) / sigma)^2, (K, Q)
-            half_logdet = -inv_sigma.log().squeeze(-1)
-            c = self.mean_out - self.gain[..., 0] * self.mean_in  # (K, Do)
+        if Di == 1:  # scalar input (time): one multiply-add each
+            # mu/sigma - x/sigma: the whitened query up to its sign, which the square drops
+            z = torch.addcmul(offset, xT, W, value=-1.0)  # (K, Q)
+            logits = torch.addcmul(const, z, z, value=-0.5)  # (K, Q)
+            mu_k = torch.addcmul(c, self.gain.reshape(K * Do, 1), xT)  # (K Do, Q)
         else:
-            half_logdet = G.half_log_det(self.scale_tril_in)
-            c = self.mean_out - (self.gain @ self.mean_in.unsqueeze(-1)).squeeze(-1)  # (K, Do)
-            eye = torch.eye(Di, dtype=dtype, device=dev)
-            W = torch.linalg.solve_triangular(self.scale_tril_in, eye.expand_as(self.scale_tril_in), upper=False)
-            offset = (W @ self.mean_in.unsqueeze(-1)).reshape(K * Di, 1)
-            y = torch.addmm(-offset, W.reshape(K * Di, Di), xT).square_()  # (K Di, Q)
-            r = y.view(K, Di, -1).sum(1)
-        const = (self.log_weights - half_logdet).unsqueeze(-1)  # (K, 1); 2 pi cancels in h
-        logits = torch.add(const, r, alpha=-0.5)  # (K, Q)
-        # exponents floored 700 below the max (see gaussian.logsumexp), then one softmax
-        h = torch.softmax(torch.maximum(logits, logits.amax(0) - 700.0), 0)  # (K, Q)
-        mu_k = torch.addmm(c.reshape(K * Do, 1), self.gain.reshape(K * Do, Di), xT).view(K, Do, -1)  # (K, Do, Q)
+            y = torch.addmm(-offset, W, xT).square_()  # (K Di, Q)
+            logits = torch.add(const, y.view(K, Di, -1).sum(1), alpha=-0.5)  # (K, Q)
+            mu_k = torch.addmm(c, self.gain.reshape(K * Do, Di), xT)  # (K Do, Q)
+        mu_k = mu_k.view(K, Do, -1)
+        # in place where autograd records nothing (inference: fewer allocations), else out of place
+        inplace = not G.records_autograd(x_in, self.log_weights, self.mean_in, self.scale_tril_in, self.mean_out,
+                                         self.gain, self.covariance)
+        # softmax over the components with the exponents floored 700 below the max (see gaussian.logsumexp)
+        if inplace:
+            logits -= logits.amax(0)
+            h = logits.clamp_min_(-700.0).exp_()
+            h /= h.sum(0)  # (K, Q)
+        else:
+            h = (logits - logits.amax(0)).clamp_min(-700.0).exp()
+            h = h / h.sum(0)
         mean = (h.unsqueeze(1) * mu_k).sum(0)  # (Do, Q)
         cov_t = self.covariance.reshape(K, Do * Do).t()  # (Do*Do, K), symmetric blocks
         if covariance == "moment_matching":
-            s = (mu_k - mean) * h.sqrt().unsqueeze(1)  # sqrt(h_k) (mu_k - mean): exactly symmetric outer products
-            second = (s.unsqueeze(2) * s.unsqueeze(1)).sum(0)  # (Do, Do, Q)
-            cov = torch.addmm(second.view(Do * Do, -1), cov_t, h)
+            dev_k = mu_k.sub_(mean) if inplace else mu_k - mean  # law of total covariance on deviations
+            second = ((dev_k * h.unsqueeze(1)).unsqueeze(2) * dev_k.unsqueeze(1)).sum(0)  # (Do, Do, Q)
+            cov = torch.addmm(second.view(Do * Do, -1), cov_t, h).view(Do, Do, -1)
+            # symmetrised: (h d_a) d_b and (h d_b) d_a differ by rounding
+            cov = (cov + cov.transpose(0, 1)).mul_(0.5) if inplace else (cov + cov.transpose(0, 1)) * 0.5
+            cov = cov.reshape(Do * Do, -1).t().reshape(-1, Do, Do)
         elif covariance == "weighted":
-            cov = cov_t @ h
+            cov = (cov_t @ h).t().reshape(-1, Do, Do)
         elif covariance == "weighted_squared":
-            cov = cov_t @ (h * h)
+            cov = (cov_t @ (h * h)).t().reshape(-1, Do, Do)
         else:
             raise ValueError(f"covariance: expected one of {GMR_COVARIANCES}, got {covariance!r}")
-        cov = cov.t().reshape(-1, Do, Do)
         if return_weights:
             return mean.t(), cov, h.t()
         return mean.t(), cov
@@ -379,19 +422,20 @@ def conditional_mixture(
         if not bool((S_ii > 0).all()):
             raise ValueError("covariances[input_dims, input_dims]: not positive")
         L_ii = S_ii.sqrt()
-        gain_t = S_oi.transpose(-1, -2) / S_ii
+        gain = S_oi / S_ii  # (*B, K, Do, 1)
         v = S_oi / L_ii
-        cond_cov = S_oo - v @ v.transpose(-1, -2)  # v v^T: exactly symmetric
+        cond_cov = S_oo - v * v.transpose(-1, -2)  # v v^T (an outer product of columns): exactly symmetric
     else:
         L_ii = G.cholesky(S_ii, "covariances[input_dims, input_dims]")
         gain_t = torch.cholesky_solve(S_oi.transpose(-1, -2), L_ii)  # (*B, K, Di, Do)
         cond_cov = G.symmetrize(S_oo - S_oi @ gain_t)
+        gain = gain_t.transpose(-1, -2)
     return ConditionalMixture(
         log_weights=log_weights,
         mean_in=means[..., si],
         scale_tril_in=L_ii,
         mean_out=means[..., so],
-        gain=gain_t.transpose(-1, -2),
+        gain=gain,
         covariance=cond_cov,
     )
 
@@ -422,7 +466,8 @@ def regress(
 ):
     """GMR (2.29)-(2.31), (3.9): ``p(x_O | x_I)`` summarised by one Gaussian per query.
 
-    Differentiable w.r.t. ``x_in`` and every parameter.
+    Differentiable w.r.t. ``x_in`` and every parameter. Without autograd the conditioning terms of
+    an unchanged mixture without batch dims are reused across calls (the memo, module docstring).
 
     Parameters
     ----------
@@ -453,24 +498,122 @@ def regress(
     """
     check_covariance(covariance)
     x_in = check_tensor(x_in, "x_in")
-    means = check_tensor(means, "means")
-    covariances = check_tensor(covariances, "covariances")
-    weights = check_tensor(weights, "weights")
-    if bool((weights < 0).any()) or (weights.numel() and not bool((weights > 0).any(-1).all())):
-        raise ValueError("weights: must be >= 0 with at least one positive weight per mixture")
+    means = check_tensor(means, "means", finite=False)  # finiteness: _check_parameters (or equal to a memo)
+    covariances = check_tensor(covariances, "covariances", finite=False)
+    weights = check_tensor(weights, "weights", finite=False)
     if not G.records_autograd(weights, means, covariances, x_in):
         # nothing to differentiate: inference mode (less dispatch per operation), normal tensors out
         with torch.inference_mode():
-            out = _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance,
-                           return_weights)
+            cm, terms = _memoised_conditional_mixture(weights, means, covariances, input_dims, output_dims)
+            out = _regress_conditional(cm, x_in, covariance, return_weights, terms)
         return tuple(t.clone() for t in out)
-    return _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance, return_weights)
-
-
-def _regress(weights, means, covariances, x_in, input_dims, output_dims, covariance, return_weights):
+    _check_parameters(weights, means, covariances)
     cm = conditional_mixture(weights, means, covariances, input_dims, output_dims)
+    return _regress_conditional(cm, x_in, covariance, return_weights)
+
+
+def _check_parameters(weights: Tensor, means: Tensor, covariances: Tensor) -> None:
+    """The value checks of :func:`regress`'s mixture (finite, weights >= 0 with one positive per mixture)."""
+    check_finite(means, "means")
+    check_finite(covariances, "covariances")
+    check_finite(weights, "weights")
+    if bool((weights < 0).any()) or (weights.numel() and not bool((weights > 0).any(-1).all())):
+        raise ValueError("weights: must be >= 0 with at least one positive weight per mixture")
+
+
+def _parameters_pass(weights: Tensor, means: Tensor, covariances: Tensor) -> bool:
+    """Whether :func:`_check_parameters` would pass, by one synchronisation (max-norms, which
+    propagate NaN, and the weights' extremes stacked); False also when unsure (empty tensors, mixed
+    dtypes): the caller then runs :func:`_check_parameters` for the error naming the argument."""
+    if not (weights.numel() and means.numel() and covariances.numel()
+            and weights.dtype == means.dtype == covariances.dtype):
+        return False
+    inf = float("inf")
+    big_m, big_c, big_w, w_min, w_max_min = torch.stack([
+        torch.linalg.vector_norm(means, inf), torch.linalg.vector_norm(covariances, inf),
+        torch.linalg.vector_norm(weights, inf), weights.amin(), weights.amax(-1).amin()]).tolist()
+    big = max(big_m, big_c, big_w)
+    return math.isfinite(big) and big <= max_abs(means.dtype) and w_min >= 0 and w_max_min > 0
+
+
+#: the conditioning terms of the last few unbatched mixtures regressed without autograd, oldest first, with
+#: copies of their parameters: (key, weights, means, covariances, ConditionalMixture, GEMM terms), where
+#: key = (input dims, output dims, (dtype, device, shape) of each parameter)
+_MEMO: list = []
+#: at most this many mixtures are remembered (the oldest is dropped)
+MEMO_SIZE = 4
+#: mixtures with more covariance entries than this are not remembered (memory)
+MEMO_MAX_NUMEL = 1 << 20
+
+
+def _memoised_conditional_mixture(weights, means, covariances, input_dims, output_dims):
+    """:func:`conditional_mixture` of checked parameters, remembered across calls for one mixture.
+
+    GMR at a fixed model (a controller querying it at every step, a benchmark) rebuilds the
+    query-independent terms of (2.30) (``Sigma_II`` factor, ``Sigma_OI Sigma_II^{-1}``, the conditional
+    covariances) for nothing. For one mixture without batch dims this returns the terms built by an
+    earlier call when ``weights``, ``means`` and ``covariances`` equal (``torch.equal``, values compared,
+    so an in-place change, a ``.data`` or NumPy write all count) the copies kept then; the parameters
+    are then also already checked (a NaN never equals, so it always reaches the checks). Otherwise the
+    parameters are checked (:func:`_check_parameters`), the terms built and, for one mixture, kept
+    (:data:`MEMO_SIZE`). Runs under inference mode (the kept tensors are inference tensors, never
+    returned).
+
+    Parameters
+    ----------
+    weights : Tensor (*B, K)
+    means : Tensor (*B, K, D)
+    covariances : Tensor (*B, K, D, D)
+    input_dims, output_dims : sequence of int
+
+    Returns
+    -------
+    cm : ConditionalMixture
+    terms : tuple of Tensor or None
+        ``cm._gemm_terms()`` for one mixture (kept with it), else None.
+
+    Raises
+    ------
+    ValueError
+        As :func:`regress` for the parameters and the dims.
+    """
+    one = (weights.dim() == 1 and means.dim() == 2 and covariances.dim() == 3
+           and covariances.numel() <= MEMO_MAX_NUMEL)
+    if one:  # the dims as given (a hit means they were checked when kept)
+        key = (_dims_key(input_dims), _dims_key(output_dims)) + tuple(
+            (t.dtype, t.device, t.shape) for t in (weights, means, covariances))
+        for hit in list(_MEMO):
+            if hit[0] == key and torch.equal(hit[1], weights) and torch.equal(hit[2], means) and torch.equal(
+                    hit[3], covariances):
+                return hit[4], hit[5]
+        one = key[0] is not None and key[1] is not None
+    if not _parameters_pass(weights, means, covariances):
+        _check_parameters(weights, means, covariances)
+    if not one:
+        return conditional_mixture(weights, means, covariances, input_dims, output_dims), None
+    # built from the kept copies: the terms must not be views of the caller's tensors (changed later)
+    kept = (weights.clone(), means.clone(), covariances.clone())
+    cm = conditional_mixture(*kept, input_dims, output_dims)
+    terms = cm._gemm_terms()
+    _MEMO.append((key, *kept, cm, terms))
+    del _MEMO[:-MEMO_SIZE]  # the oldest beyond MEMO_SIZE
+    return cm, terms
+
+
+def _dims_key(dims):
+    """``dims`` as a tuple when it is a list or tuple of Python ints (a memo key), else None."""
+    if isinstance(dims, (list, tuple)) and all(type(d) is int for d in dims):
+        return tuple(dims)
+    return None
+
+
+def _regress_conditional(cm: ConditionalMixture, x_in: Tensor, covariance: str, return_weights: bool,
+                         terms=None):
+    """``cm(x_in)`` after checking the query's width; ``terms``: its GEMM terms, kept by the memo."""
     if x_in.shape[-1] != cm.mean_in.shape[-1]:
         raise ValueError(
             f"x_in: last dimension {x_in.shape[-1]} != len(input_dims)={cm.mean_in.shape[-1]}"
         )
+    if terms is not None and x_in.dim() == 2:
+        return cm._call_gemm(x_in, covariance, return_weights, terms)
     return cm(x_in, covariance=covariance, return_weights=return_weights)
