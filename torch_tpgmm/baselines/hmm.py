@@ -20,6 +20,13 @@ the topology is preserved.
 Shapes: sequences are given as rows ``X (N, D)`` with ``lengths`` (M demonstrations,
 ``sum(lengths) = N``), as everywhere in the library, or as a batch ``X (M, T, D)`` of
 equal-length sequences.
+
+A batch of independent HMMs (``HMM(K, D, batch_shape=b)``, as :class:`~torch_tpgmm.GMM`'s
+``batch_shape``) holds ``init_probs (*b, K)``, ``transitions (*b, K, K)``, ``means (*b, K, D)`` and
+``covariances (*b, K, D, D)`` and is fitted in one call on ``X (*b, N, D)`` with ``lengths`` shared
+by the members (or ``X (*b, M, T, D)``): the recursions run over time once for every member and
+sequence at a time, the M-step is one batched computation, and each member stops on its own (the
+EM driver freezes it), so member ``i`` equals the fit of ``X[i]`` alone.
 """
 from __future__ import annotations
 
@@ -30,7 +37,8 @@ import torch
 from torch import Tensor, nn
 
 from ..core import gaussian as G
-from ..core.validation import as_generator, check_choice, check_int, check_random_state, check_sequences, check_x_in
+from ..core.validation import (as_generator, check_batch_shape, check_choice, check_int, check_random_state,
+                               check_sequences, check_tensor, check_x_in)
 from ..mixtures import initialisation as initialisers
 from ..mixtures.base import BaseMixture, scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
@@ -42,18 +50,31 @@ __all__ = ["HMM", "e_step", "transition_m_step", "floored"]
 TOPOLOGIES = ("left-right", "ergodic")
 
 
-def _pad_sequences(X: Tensor, lengths: Sequence[int] | None, n_features: int):
-    """X (N, D) + lengths, or X (M, T, D) -> padded (M, T, D), mask (M, T) bool, lengths list.
+def _pad_sequences(X: Tensor, lengths: Sequence[int] | None, n_features: int, batch_shape: Sequence[int] = ()):
+    """X (*b, N, D) + lengths, or X (*b, M, T, D) -> padded (*b, M, T, D), mask (M, T) bool (shared by
+    the members of a batch ``b``), lengths list.
 
-    The checks are :func:`torch_tpgmm.core.validation.check_sequences`'s."""
-    X, lens = check_sequences(X, n_features, lengths=lengths)
-    if X.dim() == 3:
-        return X, torch.ones(X.shape[:2], dtype=torch.bool, device=X.device), lens
+    The checks are :func:`torch_tpgmm.core.validation.check_sequences`'s (on every member's shape)."""
+    b = torch.Size(batch_shape)
+    if b:
+        X = check_tensor(X, "X")
+        if X.shape[:len(b)] != b:
+            raise ValueError(f"X: a batch of HMMs (batch_shape={tuple(b)}) takes (*batch_shape, N, {n_features}) "
+                             f"or (*batch_shape, M, T, {n_features}), got {tuple(X.shape)}")
+        member = X.reshape(-1, *X.shape[len(b):])[0] if X.dim() > len(b) else X
+        try:
+            _, lens = check_sequences(member, n_features, lengths=lengths)
+        except ValueError as e:
+            raise ValueError(f"{e} (each member of the batch_shape={tuple(b)} batch)") from None
+    else:
+        X, lens = check_sequences(X, n_features, lengths=lengths)
+    if X.dim() == len(b) + 3:
+        return X, torch.ones(X.shape[-3:-1], dtype=torch.bool, device=X.device), lens
     M, T = len(lens), max(lens)
     L = torch.as_tensor(lens, device=X.device)
     mask = torch.arange(T, device=X.device) < L.unsqueeze(-1)  # (M, T)
-    padded = X.new_zeros(M, T, X.shape[-1])
-    padded[mask] = X  # row-major order of mask matches concatenation order
+    padded = X.new_zeros(*b, M, T, X.shape[-1])
+    padded[..., mask, :] = X  # row-major order of mask matches concatenation order
     return padded, mask, lens
 
 
@@ -80,51 +101,58 @@ def _forward(log_init: Tensor, log_trans: Tensor, log_b: Tensor, mask: Tensor | 
 
 
 def _backward(log_trans: Tensor, log_b: Tensor, mask: Tensor) -> Tensor:
-    """Backward variable in log space (2.5): -> log_beta (M, T, K), 0 at and after each end."""
-    M, T, K = log_b.shape
-    zero = log_b.new_zeros(M, K)
+    """Backward variable in log space (2.5): log_trans (K, K) or (*b, 1, K, K), log_b (*b, M, T, K),
+    mask (M, T) -> log_beta (*b, M, T, K), 0 at and after each end."""
+    T = log_b.shape[-2]
+    zero = log_b.new_zeros(log_b.shape[:-2] + log_b.shape[-1:])
     out = [zero]
     for t in range(T - 2, -1, -1):
-        b = torch.logsumexp(log_trans + (log_b[:, t + 1] + out[-1]).unsqueeze(-2), dim=-1)
+        b = torch.logsumexp(log_trans + (log_b[..., t + 1, :] + out[-1]).unsqueeze(-2), dim=-1)
         out.append(torch.where(mask[:, t + 1, None], b, zero))
-    return torch.stack(out[::-1], 1)
+    return torch.stack(out[::-1], -2)
 
 
 def e_step(log_init: Tensor, log_trans: Tensor, log_b: Tensor, mask: Tensor):
     """Forward-backward E-step (2.4)-(2.7) with any emission log-densities (the one of every HMM
     in the library: :class:`HMM`, the parametric HMM, the style machine, the distributed statistics).
 
+    With leading dims ``*b`` (a batch of independent HMMs, :class:`HMM`'s ``batch_shape``) every
+    input and output carries them; the recursions run once over time for all members and
+    sequences.
+
     Parameters
     ----------
-    log_init : Tensor (K,)
+    log_init : Tensor (*b, K)
         ``log Pi``.
-    log_trans : Tensor (K, K)
+    log_trans : Tensor (*b, K, K)
         ``log A`` [from, to].
-    log_b : Tensor (M, T, K)
+    log_b : Tensor (*b, M, T, K)
         Emission log-densities.
     mask : Tensor (M, T) of bool
-        False on padding.
+        False on padding (shared by the members).
 
     Returns
     -------
-    gamma : Tensor (M, T, K)
+    gamma : Tensor (*b, M, T, K)
         State posteriors (2.7), zero on padding.
-    log_C : Tensor (K, K)
+    log_C : Tensor (*b, K, K)
         Log expected transition counts (2.6) (``-inf`` when every sequence has one step).
-    log_gamma0 : Tensor (M, K)
+    log_gamma0 : Tensor (*b, M, K)
         Log posterior of the first state.
-    ll : Tensor (M,)
+    ll : Tensor (*b, M)
         Log-likelihood (2.3) of every sequence.
     """
-    la = _forward(log_init, log_trans, log_b, mask)
-    lb = _backward(log_trans, log_b, mask)
-    ll = torch.logsumexp(la[:, -1], -1)  # (M,)
-    log_gamma = la + lb - ll[:, None, None]
+    li, lt = log_init.unsqueeze(-2), log_trans.unsqueeze(-3)  # (*b, 1, K), (*b, 1, K, K): over the sequences
+    la = _forward(li, lt, log_b, mask)
+    lb = _backward(lt, log_b, mask)
+    ll = torch.logsumexp(la[..., -1, :], -1)  # (*b, M)
+    log_gamma = la + lb - ll[..., None, None]
     gamma = log_gamma.exp() * mask.unsqueeze(-1)
-    log_xi = la[:, :-1, :, None] + log_trans + (log_b[:, 1:] + lb[:, 1:]).unsqueeze(-2) - ll[:, None, None, None]
+    log_xi = (la[..., :-1, :, None] + lt.unsqueeze(-3) + (log_b[..., 1:, :] + lb[..., 1:, :]).unsqueeze(-2)
+              - ll[..., None, None, None])
     log_xi = torch.where(mask[:, 1:, None, None], log_xi, log_xi.new_tensor(-math.inf))
-    log_C = torch.logsumexp(log_xi.flatten(0, 1), 0)  # (K, K); -inf when every sequence has one step
-    return gamma, log_C, log_gamma[:, 0], ll
+    log_C = torch.logsumexp(log_xi.flatten(-4, -3), -3)  # (*b, K, K); -inf when every sequence has one step
+    return gamma, log_C, log_gamma[..., 0, :], ll
 
 
 def transition_m_step(log_C: Tensor, old_log_trans: Tensor, allowed: Tensor) -> Tensor:
@@ -133,14 +161,14 @@ def transition_m_step(log_C: Tensor, old_log_trans: Tensor, allowed: Tensor) -> 
 
     Parameters
     ----------
-    log_C : Tensor (K, K)
+    log_C : Tensor (*b, K, K)
         Log expected transition counts.
-    old_log_trans : Tensor (K, K)
+    old_log_trans : Tensor (*b, K, K)
     allowed : Tensor (K, K) of bool
 
     Returns
     -------
-    Tensor (K, K)
+    Tensor (*b, K, K)
     """
     row = torch.logsumexp(log_C, -1, keepdim=True)
     new = torch.where(torch.isfinite(row), log_C - row, old_log_trans)
@@ -189,7 +217,14 @@ class HMM(BaseMixture, nn.Module):
         (bounded to [0.5, 0.99]) within the topology.
     max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
         The EM hyperparameters of :class:`torch_tpgmm.GMM` (``reg_covar * I`` is added to every
-        covariance after each M-step (2.10)).
+        covariance after each M-step (2.10)). With a ``batch_shape`` an int ``random_state`` seeds
+        every member's own generator (each member starts as its fit alone would).
+    batch_shape : sequence of int, default ()
+        Leading dims of independent HMMs (the module docstring): ``fit`` then takes
+        ``X (*batch_shape, N, D)`` with ``lengths`` shared by the members, or
+        ``X (*batch_shape, M, T, D)``; each member stops on its own, so a batched fit equals
+        separate fits. ``log_likelihood``, ``score`` and ``predict_proba`` take batched data too;
+        ``regress``, ``forward_weights``, ``sample`` and distributed or streaming fits take one model.
     dtype : torch.dtype, optional
     device : torch.device or str, optional
         Of the parameters; ``fit`` moves the module to the data's.
@@ -200,7 +235,7 @@ class HMM(BaseMixture, nn.Module):
         Naming the hyperparameter that is invalid.
     """
 
-    _structural_params = ("n_states", "n_features", "topology", "max_jump")
+    _structural_params = ("n_states", "n_features", "topology", "max_jump", "batch_shape")
     _em_desc = "Baum-Welch"
 
     def __init__(
@@ -218,6 +253,7 @@ class HMM(BaseMixture, nn.Module):
         keep: str = "best",
         random_state: int | torch.Generator | None = None,
         progress: bool = False,
+        batch_shape: Sequence[int] = (),
         dtype: torch.dtype | None = None,
         device=None,
     ) -> None:
@@ -231,17 +267,24 @@ class HMM(BaseMixture, nn.Module):
         params["n_features"] = check_int(params["n_features"], "n_features")
         params["topology"] = check_choice(params["topology"], "topology", TOPOLOGIES)
         params["max_jump"] = check_int(params["max_jump"], "max_jump")
+        params["batch_shape"] = check_batch_shape(params["batch_shape"])
         return params
 
     def _build(self, dtype, device) -> None:
-        K, D = self.n_states, self.n_features
+        K, D, b = self.n_states, self.n_features, self.batch_shape
         fk = dict(dtype=dtype, device=device)
-        self.register_buffer("log_init", torch.full((K,), -math.log(K), **fk))
-        self.register_buffer("log_transitions", self._initial_log_transitions(self.topology, 0.5, fk))
-        self.register_buffer("means", torch.zeros(K, D, **fk))
-        self.register_buffer("scale_tril", torch.eye(D, **fk).expand(K, D, D).clone())
-        if self.topology == "left-right":
-            self.log_init.copy_(self._left_right_init(fk))
+        log_init = self._left_right_init(fk) if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
+        self.register_buffer("log_init", log_init.expand(*b, K).clone())
+        self.register_buffer("log_transitions", self._initial_log_transitions(self.topology, 0.5, fk).expand(*b, K, K).clone())
+        self.register_buffer("means", torch.zeros(*b, K, D, **fk))
+        self.register_buffer("scale_tril", torch.eye(D, **fk).expand(*b, K, D, D).clone())
+
+    def _chain(self) -> tuple[Tensor, Tensor]:
+        """``log Pi``, ``log A`` broadcastable over the sequences: (K,), (K, K), or (*b, 1, K),
+        (*b, 1, K, K) for a batch."""
+        if self.batch_shape:
+            return self.log_init.unsqueeze(-2), self.log_transitions.unsqueeze(-3)
+        return self.log_init, self.log_transitions
 
     # ------------------------------------------------------------------ parameters
     def _left_right_init(self, fk) -> Tensor:
@@ -353,16 +396,22 @@ class HMM(BaseMixture, nn.Module):
         return model._mark_fitted()
 
     # ------------------------------------------------------------------ inference
-    def _emission(self, Xp: Tensor) -> Tensor:
-        """Output log-densities ``log p_i(x_t)``: Xp (M, T, D) -> (M, T, K)."""
-        self._check_fitted("log_likelihood")
-        return G.component_log_prob(Xp, self.means, self.scale_tril)
+    def _emission(self, Xp: Tensor, means: Tensor | None = None, scale_tril: Tensor | None = None) -> Tensor:
+        """Output log-densities ``log p_i(x_t)``: Xp (*b, M, T, D) -> (*b, M, T, K); ``means`` (*b, K, D)
+        and ``scale_tril`` (*b, K, D, D) default to the model's."""
+        if means is None:
+            self._check_fitted("log_likelihood")
+            means, scale_tril = self.means, self.scale_tril
+        if self.batch_shape:  # the members' components broadcast over their sequences
+            means, scale_tril = means.unsqueeze(-3), scale_tril.unsqueeze(-4)
+        return G.component_log_prob(Xp, means, scale_tril)
 
     def _posteriors(self, Xp: Tensor, mask: Tensor):
         log_b = self._emission(Xp)
-        la = _forward(self.log_init, self.log_transitions, log_b, mask)
-        lb = _backward(self.log_transitions, log_b, mask)
-        ll = torch.logsumexp(la[:, -1], -1)  # (M,) (2.3)
+        log_init, log_trans = self._chain()
+        la = _forward(log_init, log_trans, log_b, mask)
+        lb = _backward(log_trans, log_b, mask)
+        ll = torch.logsumexp(la[..., -1, :], -1)  # (*b, M) (2.3)
         return log_b, la, lb, ll
 
     def log_likelihood(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> Tensor:
@@ -370,63 +419,75 @@ class HMM(BaseMixture, nn.Module):
 
         Parameters
         ----------
-        X : Tensor (N, D) or (M, T, D)
+        X : Tensor (*b, N, D) or (*b, M, T, D)
             Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
-            model's dtype.
+            model's dtype; ``b`` is the model's ``batch_shape``.
         lengths : sequence of int, optional
             Sequence lengths summing to N (one sequence if None).
 
         Returns
         -------
-        Tensor (M,)
+        Tensor (*b, M)
 
         Raises
         ------
         ValueError
             Naming ``X`` or ``lengths``.
         """
-        Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
+        Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features, self.batch_shape)
         log_b = self._emission(Xp)
-        return torch.logsumexp(_forward(self.log_init, self.log_transitions, log_b, mask)[:, -1], -1)
+        log_init, log_trans = self._chain()
+        return torch.logsumexp(_forward(log_init, log_trans, log_b, mask)[..., -1, :], -1)
 
     def score(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> float:
         """Mean log-likelihood per datapoint.
 
         Parameters
         ----------
-        X : Tensor (N, D) or (M, T, D)
+        X : Tensor (*b, N, D) or (*b, M, T, D)
             Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
-            model's dtype.
+            model's dtype; ``b`` is the model's ``batch_shape``.
         lengths : sequence of int, optional
             Sequence lengths summing to N (one sequence if None).
 
         Returns
         -------
-        float
+        float or Tensor (*b,)
+            A detached tensor for a batch of HMMs.
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` or ``lengths``.
         """
-        Xp, mask, lens = _pad_sequences(self._cast(X), lengths, self.n_features)
-        return scores(self.log_likelihood(X, lengths=lengths).sum() / sum(lens))
+        Xp, mask, lens = _pad_sequences(self._cast(X), lengths, self.n_features, self.batch_shape)
+        return scores(self.log_likelihood(X, lengths=lengths).sum(-1) / sum(lens))
 
     def predict_proba(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> Tensor:
         """State posteriors ``gamma_{t,i}`` (2.7) of every datapoint (forward-backward (2.4)-(2.5)).
 
         Parameters
         ----------
-        X : Tensor (N, D) or (M, T, D)
+        X : Tensor (*b, N, D) or (*b, M, T, D)
             Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
-            model's dtype.
+            model's dtype; ``b`` is the model's ``batch_shape``.
         lengths : sequence of int, optional
             Sequence lengths summing to N (one sequence if None).
 
         Returns
         -------
-        Tensor (N, K) or (M, T, K)
-            (M, T, K) for a batched X.
+        Tensor (*b, N, K) or (*b, M, T, K)
+            (*b, M, T, K) for equal-length sequences X.
+
+        Raises
+        ------
+        ValueError
+            Naming ``X`` or ``lengths``.
         """
-        Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features)
+        Xp, mask, _ = _pad_sequences(self._cast(X), lengths, self.n_features, self.batch_shape)
         _, la, lb, ll = self._posteriors(Xp, mask)
-        gamma = (la + lb - ll[:, None, None]).exp()
-        return gamma if X.dim() == 3 else gamma[mask]
+        gamma = (la + lb - ll[..., None, None]).exp()
+        return gamma if X.dim() == len(self.batch_shape) + 3 else gamma[..., mask, :]
 
     def _cast(self, X: Tensor) -> Tensor:
         if torch.is_tensor(X) and X.is_floating_point() and X.dtype != self.dtype:
@@ -443,14 +504,14 @@ class HMM(BaseMixture, nn.Module):
 
         Parameters
         ----------
-        X : Tensor (N, D) or (M, T, D)
+        X : Tensor (*b, N, D) or (*b, M, T, D)
             Rows of the M sequences (with ``lengths``), or a batch of equal-length sequences, of the
-            model's dtype.
+            model's dtype; ``b`` is the model's ``batch_shape`` (the members share ``lengths``).
         lengths : sequence of int, optional
             Sequence lengths summing to N (one sequence if None).
         distributed : bool, default False
             X holds this rank's sequences (rank order is data order) and the statistics are
-            all-reduced (:mod:`torch_tpgmm.baselines.hmm_statistics`).
+            all-reduced (:mod:`torch_tpgmm.baselines.hmm_statistics`); one model only.
 
         Returns
         -------
@@ -459,46 +520,57 @@ class HMM(BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``X`` (fewer datapoints than states, bad shape) or ``lengths``.
+            Naming ``X`` (fewer datapoints than states, bad shape or leading dims other than
+            ``batch_shape``), ``lengths`` or ``distributed`` (with a batch of HMMs).
         """
         if distributed is not False:
+            if self.batch_shape:
+                raise ValueError("distributed: distributed and streaming fits take one HMM (batch_shape=())")
             from ..mixtures.streaming import fit_chunks
             return fit_chunks(self, [(X, lengths)], distributed=distributed, cache=True)
-        Xp, mask, lens = _pad_sequences(X, lengths, self.n_features)
+        Xp, mask, lens = _pad_sequences(X, lengths, self.n_features, self.batch_shape)
         K = self.n_states
         if int(mask.sum()) < K:
             raise ValueError(f"X: {int(mask.sum())} datapoints are fewer than n_states={K}")
-        Xflat = Xp[mask]  # (N, D)
+        Xflat = Xp[..., mask, :]  # (*b, N, D)
         return self._fit_em((Xp, mask, lens, Xflat), Xflat)
 
     def _em_prepare(self, data):
         Xp, mask, lens, Xflat = data
         neg_inf = torch.tensor(-math.inf, dtype=Xp.dtype, device=Xp.device)
-        return Xp, mask, lens, Xflat, self._allowed(Xp.device), neg_inf
+        generators = initialisers.member_generators(self.random_state, self.batch_shape.numel()) \
+            if self.batch_shape else None
+        return Xp, mask, lens, Xflat, self._allowed(Xp.device), neg_inf, generators
 
     def _em_initial(self, state, generator):
-        Xp, mask, lens, Xflat, _, _ = state
-        R = initialisers.responsibilities(self.init, Xflat, self.n_states, lengths=lens, random_state=generator)
+        Xp, mask, lens, Xflat, _, _, generators = state
+        b, K = self.batch_shape, self.n_states
+        if b:  # each member as its fit alone (its own generator for an int random_state)
+            R = initialisers.member_responsibilities(self.init, Xflat, K, lengths=lens, generators=generators,
+                                                     random_state=generator)
+        else:
+            R = initialisers.responsibilities(self.init, Xflat, K, lengths=lens, random_state=generator)
         _, mu, L = em_m_step(Xflat, R, self.reg_covar)
-        return (*self._initial_chain(Xflat.shape[0], len(lens), dict(dtype=Xp.dtype, device=Xp.device)), mu, L)
+        log_pi, log_T = self._initial_chain(Xflat.shape[-2], len(lens), dict(dtype=Xp.dtype, device=Xp.device))
+        return log_pi.expand(*b, K), log_T.expand(*b, K, K), mu, L
 
     def _em_current(self, state):
         kw = dict(dtype=state[0].dtype, device=state[0].device)
         return tuple(t.to(**kw).clone() for t in (self.log_init, self.log_transitions, self.means, self.scale_tril))
 
-    def _em_e_step(self, state, params):  # (2.4)-(2.7)
+    def _em_e_step(self, state, params):  # (2.4)-(2.7), every member of a batch at once
         Xp, mask = state[0], state[1]
         log_pi, log_T, mu, L = params
-        gamma, log_C, _, ll = e_step(log_pi, log_T, G.component_log_prob(Xp, mu, L), mask)
-        return ll.sum() / state[3].shape[0], (log_T, gamma, log_C)
+        gamma, log_C, _, ll = e_step(log_pi, log_T, self._emission(Xp, mu, L), mask)
+        return ll.sum(-1) / state[3].shape[-2], (log_T, gamma, log_C)
 
     def _em_m_step(self, state, stats):
-        Xp, mask, lens, Xflat, allowed, neg_inf = state
+        Xp, mask, lens, Xflat, allowed, neg_inf, _ = state
         log_T, gamma, log_C = stats
         new_T = transition_m_step(log_C, log_T, allowed)  # (2.8)
-        log_pi = (gamma[:, 0].sum(0) / len(lens)).log()
+        log_pi = (gamma[..., 0, :].sum(-2) / len(lens)).log()
         # (2.9)-(2.10) via the shared weighted M-step
-        _, mu, L = em_m_step(Xflat, gamma[mask], self.reg_covar)
+        _, mu, L = em_m_step(Xflat, gamma[..., mask, :], self.reg_covar)
         return log_pi, new_T, mu, L
 
     def _em_store(self, state, params) -> None:
@@ -507,6 +579,7 @@ class HMM(BaseMixture, nn.Module):
 
     def _em_statistics_steps(self, source, reducer, cache):
         """Baum-Welch from summed statistics (distributed and streaming fits)."""
+        self._single("a distributed or streaming fit")
         from .hmm_statistics import HMMStatistics
         return HMMStatistics(self, source, reducer, cache)
 
@@ -529,9 +602,10 @@ class HMM(BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``n_sequences``, ``length`` or ``random_state``.
+            Naming ``n_sequences``, ``length``, ``random_state`` or ``batch_shape`` (a batch of HMMs).
         """
         self._check_fitted("sample")
+        self._single("sample")
         check_int(n_sequences, "n_sequences")
         check_int(length, "length")
         generator = as_generator(check_random_state(random_state))
@@ -566,8 +640,14 @@ class HMM(BaseMixture, nn.Module):
         -------
         Tensor (..., T, K)
             Rows sum to one.
+
+        Raises
+        ------
+        ValueError
+            Naming ``x_in``, ``input_dims`` or ``batch_shape`` (a batch of HMMs).
         """
         self._check_fitted("regress")
+        self._single("forward_weights")
         D = self.n_features
         i = G.as_index(input_dims, D, "input_dims")
         x_in = check_x_in(x_in, len(i)).to(self.dtype)
@@ -614,10 +694,11 @@ class HMM(BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``x_in``, the dims or ``covariance``.
+            Naming ``x_in``, the dims, ``covariance`` or ``batch_shape`` (a batch of HMMs).
         """
         check_covariance(covariance)
         self._check_fitted("regress")
+        self._single("regress")
         i, _ = G.split_dims(input_dims, output_dims, self.n_features)  # both checked before any warning
         x_in = check_x_in(x_in, len(i)).to(self.dtype)
         check_extrapolation(x_in, getattr(self, "data_range_", None), i, "HMM.regress")
@@ -633,4 +714,5 @@ class HMM(BaseMixture, nn.Module):
         -------
         str
         """
-        return f"n_states={self.n_states}, n_features={self.n_features}, topology={self.topology!r}"
+        b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
+        return f"n_states={self.n_states}, n_features={self.n_features}, topology={self.topology!r}{b}"

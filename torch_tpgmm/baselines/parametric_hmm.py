@@ -148,7 +148,8 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         Naming the hyperparameter that is invalid.
     """
 
-    _structural_params = PGMM._structural_params + ("topology", "max_jump", "transition_model")
+    # one model: no batch_shape (PGMM's batch of models is not offered here)
+    _structural_params = ("n_components", "n_frames", "n_features", "topology", "max_jump", "transition_model")
     _free_shape_keys = PGMM._free_shape_keys + ("demo_features_",)  # (M, r): set by fit
     _em_desc = "extended Baum-Welch"
 

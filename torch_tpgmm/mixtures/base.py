@@ -135,6 +135,13 @@ class BaseMixture(Estimator):
         self._mark_fitted()
         return self
 
+    def _single(self, what: str) -> None:
+        """Refuse ``what`` on a batch of models (the methods that take one model): a ``ValueError``
+        naming ``batch_shape``."""
+        if self._em_batch_shape:
+            raise ValueError(f"batch_shape: {what} takes one model (batch_shape=()), this {type(self).__name__} has "
+                             f"batch_shape={tuple(self._em_batch_shape)}")
+
     def _em_prepare(self, data):
         return data
 

@@ -20,7 +20,7 @@ from ..core.linalg import chunk_slices, get_max_memory
 from ..core.validation import check_lengths, torch_generator
 
 __all__ = ["INITS", "WARM_START", "check_init", "kbins", "kmeans", "kmeans_plusplus", "random_responsibilities",
-           "responsibilities"]
+           "responsibilities", "member_generators", "member_responsibilities"]
 
 #: the initialisers every EM fit offers (``init=``)
 INITS = ("kbins", "kmeans", "random")
@@ -385,3 +385,60 @@ def random_responsibilities(
     R = torch.rand(*shape, n_components, generator=torch_generator(random_state), dtype=dtype or torch.get_default_dtype(),
                    device="cpu")
     return (R / R.sum(-1, keepdim=True)).to(device)
+
+
+def member_generators(random_state, n_members: int) -> list | None:
+    """The randomness of a batch of independent models fitted in one call: an int ``random_state``
+    gives every member its own generator seeded with it, so member ``b`` draws what the fit of its
+    data alone with the same ``random_state`` draws (a batched fit equals separate fits).
+
+    Parameters
+    ----------
+    random_state : None, int or torch.Generator
+        A checked value (:func:`~torch_tpgmm.core.validation.check_random_state`).
+    n_members : int
+        Members of the batch (the product of ``batch_shape``).
+
+    Returns
+    -------
+    list of torch.Generator or None
+        ``n_members`` generators for an int; None otherwise (the members then draw one after the
+        other from the one generator, or from torch's global one).
+    """
+    if isinstance(random_state, int) and not isinstance(random_state, bool):
+        return [torch.Generator().manual_seed(int(random_state)) for _ in range(n_members)]
+    return None
+
+
+def member_responsibilities(init: str, X: Tensor, n_components: int, *, lengths: Sequence[int] | None,
+                            generators: list | None, random_state: torch.Generator | None) -> Tensor:
+    """Initial responsibilities (:func:`responsibilities`) of every member of a batch of models,
+    each drawn as the fit of its data alone would draw them (once per EM run, not per iteration).
+
+    Parameters
+    ----------
+    init : {"kbins", "kmeans", "random"}
+        A checked ``init``.
+    X : Tensor (*b, N, D)
+        Every member's data.
+    n_components : int
+        K.
+    lengths : sequence of int or None
+        Demonstration lengths for ``"kbins"`` (shared by the members).
+    generators : list of torch.Generator or None
+        One per member (:func:`member_generators`), or None.
+    random_state : torch.Generator or None
+        Used by every member in turn when ``generators`` is None.
+
+    Returns
+    -------
+    Tensor (*b, N, K)
+    """
+    b, N = X.shape[:-2], X.shape[-2]
+    if init == "kbins":  # the same slices for every member
+        return kbins(N, n_components, lengths=lengths, dtype=X.dtype, device=X.device).expand(*b, N, n_components)
+    flat = X.reshape(-1, N, X.shape[-1])
+    R = [responsibilities(init, flat[i], n_components, lengths=lengths,
+                          random_state=generators[i] if generators is not None else random_state)
+         for i in range(flat.shape[0])]
+    return torch.stack(R).reshape(*b, N, n_components)

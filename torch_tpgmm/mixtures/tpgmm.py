@@ -771,12 +771,6 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         obs = tpgmm_batch.prepare(self, X, frames, lengths=lengths)
         return self._fit_em((obs, lengths, frames), X, steps=tpgmm_batch.BatchedSteps(self))
 
-    def _single(self, what: str) -> None:
-        """Refuse ``what`` on a batch of skills (the methods that take one model)."""
-        if self.batch_shape:
-            raise ValueError(f"batch_shape: {what} takes one TP-GMM (batch_shape=()), this model has "
-                             f"batch_shape={tuple(self.batch_shape)}")
-
     def _em_prepare(self, data):
         obs, lengths, frames = data  # obs: _em_observations (centred local data and moments)
         return obs, lengths, obs.shift.transpose(0, 1), frames  # the loop works with local means centred by (P, 1, Dj)

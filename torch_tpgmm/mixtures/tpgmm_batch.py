@@ -39,11 +39,10 @@ from torch import Tensor
 
 from ..core import gaussian as G
 from ..core.linalg import cholesky_unit_corner, logdet_and_residual, product_features, product_weights
-from ..core.validation import as_generator
 from .frames import Frames
 from .gmm import em_m_step
 from .gmr import conditional_mixture
-from . import missing_frames
+from . import initialisation as initialisers, missing_frames
 
 __all__ = ["BatchedObservations", "BatchedSteps", "skill_frames", "prepare", "component_log_prob", "m_step",
            "product_parameters", "regress"]
@@ -208,10 +207,7 @@ class BatchedSteps:
         bo = data[0]
         m = self.model
         # an int random_state: each skill draws from its own generator seeded with it (as B separate fits)
-        gens = None
-        if isinstance(m.random_state, int) and not isinstance(m.random_state, bool):
-            gens = [as_generator(m.random_state) for _ in range(bo.X.shape[0])]
-        return bo, gens
+        return bo, initialisers.member_generators(m.random_state, bo.X.shape[0])
 
     def _em_initial(self, state, generator):
         bo, gens = state
