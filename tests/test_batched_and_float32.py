@@ -6,9 +6,9 @@ must equal the fit of its data alone: same ``n_iter_``, ``converged_``, history 
 parameters (to 1e-10: the batched and the single fit run the same arithmetic on differently
 shaped tensors, measured <= 1e-13). The mixtures with a batch dimension are ``GMM`` (full and
 diagonal covariances), ``WrappedGMM`` and ``TPGMM`` (a batch of skills, tested in
-``tests/test_tpgmm_batch.py``), ``HMM`` and ``PGMM`` (tested in ``tests/test_batched_baselines.py``);
-``RiemannianGMM`` refuses to fit a batch (tested), and ``ParametricHMM`` and ``StyleHMM`` have no
-batch dimension.
+``tests/test_tpgmm_batch.py``), ``HMM``, ``PGMM`` and ``ParametricHMM`` (tested in
+``tests/test_batched_baselines.py``); ``RiemannianGMM`` refuses to fit a batch (tested), and
+``StyleHMM`` has no batch dimension.
 
 **float32.** Each mixture is fitted in both precisions from the same data and the same
 k-bins start for a fixed number of iterations (within the range where the float64 history

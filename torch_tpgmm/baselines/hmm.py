@@ -45,7 +45,7 @@ from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
 from ..mixtures.gmm import em_m_step
 from ..mixtures.gmr import check_covariance, check_extrapolation, conditional_mixture
 
-__all__ = ["HMM", "e_step", "transition_m_step", "floored"]
+__all__ = ["HMM", "e_step", "transition_m_step", "floored", "over_sequences"]
 
 TOPOLOGIES = ("left-right", "ergodic")
 
@@ -175,6 +175,27 @@ def transition_m_step(log_C: Tensor, old_log_trans: Tensor, allowed: Tensor) -> 
     return torch.where(allowed, new, new.new_tensor(-math.inf))
 
 
+def over_sequences(log_init: Tensor, log_trans: Tensor, batched: bool) -> tuple[Tensor, Tensor]:
+    """``log Pi`` and ``log A`` in the layout the forward recursion broadcasts over the sequences.
+
+    Parameters
+    ----------
+    log_init : Tensor (K,) or (*b, K)
+    log_trans : Tensor (K, K) or (*b, K, K)
+    batched : bool
+        Whether the leading dims ``*b`` are a batch of independent models (whose sequences are
+        ``(*b, M, T, ...)``).
+
+    Returns
+    -------
+    log_init : Tensor (K,) or (*b, 1, K)
+    log_trans : Tensor (K, K) or (*b, 1, K, K)
+    """
+    if batched:
+        return log_init.unsqueeze(-2), log_trans.unsqueeze(-3)
+    return log_init, log_trans
+
+
 def floored(log_p: Tensor) -> Tensor:
     """Forbidden transitions / initial states (``-inf``) as a very negative finite value: the same
     likelihood (exp underflows to 0) and a finite gradient where a whole column is ``-inf``
@@ -280,11 +301,8 @@ class HMM(BaseMixture, nn.Module):
         self.register_buffer("scale_tril", torch.eye(D, **fk).expand(*b, K, D, D).clone())
 
     def _chain(self) -> tuple[Tensor, Tensor]:
-        """``log Pi``, ``log A`` broadcastable over the sequences: (K,), (K, K), or (*b, 1, K),
-        (*b, 1, K, K) for a batch."""
-        if self.batch_shape:
-            return self.log_init.unsqueeze(-2), self.log_transitions.unsqueeze(-3)
-        return self.log_init, self.log_transitions
+        """``log Pi``, ``log A`` broadcastable over the sequences (:func:`over_sequences`)."""
+        return over_sequences(self.log_init, self.log_transitions, bool(self.batch_shape))
 
     # ------------------------------------------------------------------ parameters
     def _left_right_init(self, fk) -> Tensor:

@@ -22,6 +22,12 @@ The reverse problem (estimating ``phi`` from an observed movement, which the the
 PGMM/PHMM solve more directly than TP-GMM, 3.4) is maximum likelihood by EM:
 :meth:`ParametricHMM.estimate_task_parameters`; its M-step is a linear solve.
 
+A batch of independent parametric HMMs (``batch_shape``, the convention of
+:class:`~torch_tpgmm.baselines.HMM` and :class:`~torch_tpgmm.baselines.PGMM`) is fitted in one
+call: ``X (*b, N, D)``, frames of leading dims ``(*b, N)`` or ``b``, ``lengths`` shared; one
+feature map per member, the recursions over time once for all members and sequences, the M-step
+batched, each member stopped on its own, so member ``i`` equals the fit of its data alone.
+
 Shared with :mod:`~torch_tpgmm.baselines.style_hmm`: :func:`forward_gmr` (HMM-GMR (2.29)-(2.33) with
 emission means that may vary per step); the E-step and the transitions' M-step are
 :mod:`~torch_tpgmm.baselines.hmm`'s :func:`~torch_tpgmm.baselines.hmm.e_step` and
@@ -36,7 +42,7 @@ import torch
 from torch import Tensor
 
 from ..core import gaussian as G
-from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences, e_step, floored, transition_m_step
+from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences, e_step, floored, over_sequences, transition_m_step
 from torch import nn
 
 from ..mixtures.base import scores
@@ -90,8 +96,8 @@ class _ResizingStateDict:
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         key = prefix + "_feat.W"
         if key in state_dict:
-            W = state_dict[key]
-            feat = _Features(W.shape[0], dtype=W.dtype, device=W.device)
+            W = state_dict[key]  # (*b, q, r)
+            feat = _Features(W.shape[-2], dtype=W.dtype, device=W.device, batch_shape=W.shape[:-2])
             feat.W = torch.empty_like(W)
             self._feat = feat
         for name, buf in list(self._buffers.items()):
@@ -101,11 +107,12 @@ class _ResizingStateDict:
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
-def _sequences(X: Tensor, lengths, n_features: int, Om: Tensor):
-    """Pad rows and their ``Omega`` the same way: -> Xp (M, T, D), Omp (M, T, r1), mask (M, T), lengths."""
-    Xp, mask, lens = _pad_sequences(X, lengths, n_features)
-    Omp = Om.new_zeros(*mask.shape, Om.shape[-1])
-    Omp[mask] = Om
+def _sequences(X: Tensor, lengths, n_features: int, Om: Tensor, batch_shape=()):
+    """Pad rows and their ``Omega`` the same way: X (*b, N, D), Om (*b, N, r1) -> Xp (*b, M, T, D),
+    Omp (*b, M, T, r1), mask (M, T), lengths."""
+    Xp, mask, lens = _pad_sequences(X, lengths, n_features, batch_shape)
+    Omp = Om.new_zeros(*Xp.shape[:-1], Om.shape[-1])
+    Omp[..., mask, :] = Om
     return Xp, Omp, mask, lens
 
 
@@ -113,10 +120,11 @@ class ParametricHMM(_ResizingStateDict, PGMM):
     """Parametric HMM (Wilson and Bobick 1999; thesis 2.2.5): ``mu_i = mu_bar_i + W_i phi`` (2.36),
     constant ``Sigma_i``, transitions.
 
-    Attributes after fit: ``coefficients (K, D, r + 1)`` (``[W_i, mu_bar_i]`` on the task-parameter
-    features), ``covariances (K, D, D)``, ``init_probs (K,)``, ``transitions (K, K)``, ``weights (K,)``
-    (state occupancies), ``log_likelihood_history_`` (never decreases with ``ridge=0``),
-    ``n_iter_``, ``converged_``, ``best_log_likelihood_``.
+    Attributes after fit: ``coefficients (*b, K, D, r + 1)`` (``[W_i, mu_bar_i]`` on the task-parameter
+    features), ``covariances (*b, K, D, D)``, ``init_probs (*b, K)``, ``transitions (*b, K, K)``,
+    ``weights (*b, K)`` (state occupancies), ``log_likelihood_history_`` (never decreases with
+    ``ridge=0``), ``n_iter_``, ``converged_``, ``best_log_likelihood_`` (``b`` the ``batch_shape``,
+    empty for one model).
 
     Parameters
     ----------
@@ -138,7 +146,14 @@ class ParametricHMM(_ResizingStateDict, PGMM):
     ridge : float, default 1e-8
         As :class:`~torch_tpgmm.baselines.PGMM`.
     init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
-        As :class:`torch_tpgmm.GMM` (``init`` in ``"kbins"``, ``"kmeans"``, ``"random"``).
+        As :class:`torch_tpgmm.GMM` (``init`` in ``"kbins"``, ``"kmeans"``, ``"random"``). With a
+        ``batch_shape`` an int ``random_state`` seeds every member's own generator.
+    batch_shape : sequence of int, default ()
+        Leading dims of independent models (the module docstring): ``fit`` then takes
+        ``X (*batch_shape, N, D)`` and frames of leading dims ``batch_shape`` or ``(*batch_shape, N)``;
+        each member stops on its own, so a batched fit equals separate fits. ``log_likelihood``,
+        ``score`` and ``centres`` serve a batch too; ``regress`` and ``estimate_task_parameters``
+        take one model.
     dtype : torch.dtype, optional
     device : torch.device or str, optional
 
@@ -148,9 +163,8 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         Naming the hyperparameter that is invalid.
     """
 
-    # one model: no batch_shape (PGMM's batch of models is not offered here)
-    _structural_params = ("n_components", "n_frames", "n_features", "topology", "max_jump", "transition_model")
-    _free_shape_keys = PGMM._free_shape_keys + ("demo_features_",)  # (M, r): set by fit
+    _structural_params = PGMM._structural_params + ("topology", "max_jump", "transition_model")
+    _free_shape_keys = PGMM._free_shape_keys + ("demo_features_",)  # (*b, M, r): set by fit
     _em_desc = "extended Baum-Welch"
 
     def __init__(self, n_components: int, n_frames: int, n_features: int, topology: str = "left-right",
@@ -158,7 +172,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
                  init: str = "kbins", max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6,
                  n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, keep: str = "best",
                  random_state: int | torch.Generator | None = None, progress: bool = False,
-                 dtype: torch.dtype | None = None, device=None) -> None:
+                 batch_shape: Sequence[int] = (), dtype: torch.dtype | None = None, device=None) -> None:
         nn.Module.__init__(self)  # the parent PGMM.__init__ would configure with its own arguments
         self._configure(locals())
 
@@ -172,10 +186,10 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     def _build(self, dtype, device) -> None:
         super()._build(dtype, device)
-        shape = self._shape_hmm(dtype, device)
-        self.register_buffer("log_init", shape.log_init.clone())
-        self.register_buffer("log_transitions", shape.log_transitions.clone())
-        self.register_buffer("demo_features_", torch.zeros(0, 0, dtype=dtype, device=device))
+        shape, b, K = self._shape_hmm(dtype, device), self.batch_shape, self.n_components
+        self.register_buffer("log_init", shape.log_init.expand(*b, K).clone())
+        self.register_buffer("log_transitions", shape.log_transitions.expand(*b, K, K).clone())
+        self.register_buffer("demo_features_", torch.zeros(*b, 0, 0, dtype=dtype, device=device))
 
     def _shape_hmm(self, dtype, device) -> HMM:
         """An HMM of the same topology: its initial transitions and allowed-transition mask."""
@@ -183,50 +197,57 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
     @property
     def init_probs(self) -> Tensor:
-        """Initial state probabilities ``Pi`` (K,)."""
+        """Initial state probabilities ``Pi`` (*b, K)."""
         return self.log_init.exp()
 
     @property
     def transitions(self) -> Tensor:
-        """(K, K), ``transitions[i, j] = P_{i -> j}``."""
+        """(*b, K, K), ``transitions[..., i, j] = P_{i -> j}``."""
         return self.log_transitions.exp()
 
     # ------------------------------------------------------------------ inputs
-    def _omega_of(self, frames, N: int | None = None) -> Tensor:
-        """``Omega = [phi; 1]`` of every datapoint: -> (N, r + 1) (or (..., r + 1) for N=None)."""
+    def _omega_of(self, frames, N: int) -> Tensor:
+        """``Omega = [phi; 1]`` of every datapoint: -> (*b, N, r + 1)."""
         if self._feat is None:
             raise ValueError("frames: the model is not fitted; call fit first")
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
+        bs = self.batch_shape
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
         Om = self._omega(task_parameter_vector(A, b).to(self.dtype))
-        return Om if N is None else Om.expand(N, -1)
+        if bs and Om.dim() == len(bs) + 1:  # fixed frames per member
+            Om = Om.unsqueeze(-2)
+        return Om.expand(*bs, N, -1)
 
     def _emission(self, Xp: Tensor, Omp: Tensor, coefficients: Tensor | None = None,
                   scale_tril: Tensor | None = None) -> Tensor:
-        """``log N(x_t | Z~_i Omega_t, Sigma_i)`` (2.36): Xp (M, T, D), Omp (M, T, r1) -> (M, T, K).
+        """``log N(x_t | Z~_i Omega_t, Sigma_i)`` (2.36): Xp (*b, M, T, D), Omp (*b, M, T, r1) -> (*b, M, T, K).
 
-        ``coefficients (K, D, r1)`` and ``scale_tril (K, D, D)`` default to the model's."""
+        ``coefficients (*b, K, D, r1)`` and ``scale_tril (*b, K, D, D)`` default to the model's."""
         Z = self.coefficients if coefficients is None else coefficients
+        L = self.scale_tril if scale_tril is None else scale_tril
+        if self.batch_shape:  # the members' states broadcast over their sequences and steps
+            return G.log_prob(Xp.unsqueeze(-2), torch.einsum("...kdr,...mtr->...mtkd", Z, Omp),
+                              L.unsqueeze(-4).unsqueeze(-4))
         mu = torch.einsum("kdr,mtr->mtkd", Z, Omp)
-        return G.log_prob(Xp.unsqueeze(-2), mu, self.scale_tril if scale_tril is None else scale_tril)
+        return G.log_prob(Xp.unsqueeze(-2), mu, L)
 
     # ------------------------------------------------------------------ extended Baum-Welch
     def _tied(self, log_w: Tensor):
         """``transition_model="independent"``: every row and the initial distribution = the priors."""
         K = self.n_components
-        return log_w.clone(), log_w.expand(K, K).clone()
+        return log_w.clone(), log_w.unsqueeze(-2).expand(*log_w.shape[:-1], K, K).clone()
 
     def _m_step_all(self, Xflat, Omflat, gamma_flat, log_C, log_g0, old_log_trans, reg_covar, allowed):
         """Closed-form M-step: ``[W_i, mu_bar_i]`` by weighted least squares, ``Sigma_i`` (PGMM's
         M-step with the HMM posteriors), transitions (2.8), initial probabilities.
 
-        -> ``(log_weights (K,), coefficients (K, D, r1), scale_tril (K, D, D), log_init (K,),
-        log_transitions (K, K))``, the parameters of the EM driver."""
+        -> ``(log_weights (*b, K), coefficients (*b, K, D, r1), scale_tril (*b, K, D, D), log_init (*b, K),
+        log_transitions (*b, K, K))``, the parameters of the EM driver."""
         log_w, Z, L = self._m_step(Xflat, Omflat, gamma_flat, reg_covar)
         if self.transition_model == "independent":
             log_init, log_trans = self._tied(log_w)
         else:
             log_trans = transition_m_step(log_C, old_log_trans, allowed)
-            log_init = torch.logsumexp(log_g0, 0) - math.log(log_g0.shape[0])
+            log_init = torch.logsumexp(log_g0, -2) - math.log(log_g0.shape[-2])
         return log_w, Z, L, log_init, log_trans
 
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> "ParametricHMM":
@@ -239,11 +260,12 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
         Parameters
         ----------
-        X : Tensor (N, D)
+        X : Tensor (*b, N, D)
+            ``b`` the model's ``batch_shape`` (empty for one model).
         frames : Frames
-            Every frame observed; leading dims (N,) or ().
+            Every frame observed; leading dims ``(*b, N)`` or ``b``.
         lengths : sequence of int, optional
-            Sequence lengths summing to N (one sequence if None).
+            Sequence lengths summing to N (one sequence if None; shared by the members of a batch).
 
         Returns
         -------
@@ -254,39 +276,46 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         ValueError
             Naming ``X``, ``frames`` or ``lengths``.
         """
-        X = check_data(X, self.n_features, min_points=self.n_components)
-        N = X.shape[0]
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
-        Q = task_parameter_vector(A, b).to(X.dtype).expand(N, -1)
+        bs = self.batch_shape
+        X = check_data(X, self.n_features, bs, min_points=self.n_components)
+        N = X.shape[-2]
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
         lens = check_lengths(lengths, N)
+        feat, Om = self._task_features(task_parameter_vector(A, b).to(X.dtype), N)
         with torch.no_grad():
-            feat = _Features(Q.shape[-1], dtype=X.dtype, device=X.device).fit(Q, self.features)
-            Om = torch.cat([feat(Q), Q.new_ones(N, 1)], -1)
-            Xp, Omp, mask, lens = _sequences(X, lens, self.n_features, Om)
+            Xp, Omp, mask, lens = _sequences(X, lens, self.n_features, Om, bs)
             # mean task-parameter features of every demonstration (starts for the reverse problem)
-            demo_features = (Omp[..., :-1].sum(1) / mask.sum(1, keepdim=True)).clone()
+            demo_features = (Omp[..., :-1].sum(-2) / mask.sum(1, keepdim=True)).clone()
         shape = self._shape_hmm(X.dtype, X.device)
-        return self._fit_em((X, Om, lens, feat, Xp, Omp, mask, demo_features, shape), X)
+        generators = initialisers.member_generators(self.random_state, bs.numel()) if bs else None
+        return self._fit_em((X, Om, lens, feat, Xp, Omp, mask, demo_features, shape, generators), X)
 
     def _em_initial(self, state, generator):
-        X, Om, lens, _, _, _, _, _, shape = state
-        N = X.shape[0]
-        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lens, random_state=generator)
+        X, Om, lens, _, _, _, _, _, shape, generators = state
+        N, K, bs = X.shape[-2], self.n_components, self.batch_shape
+        if bs:  # each member as its fit alone (its own generator for an int random_state)
+            R = initialisers.member_responsibilities(self.init, X, K, lengths=lens, generators=generators,
+                                                     random_state=generator)
+        else:
+            R = initialisers.responsibilities(self.init, X, K, lengths=lens, random_state=generator)
         log_w, Z, L = self._m_step(X, Om, R, self.reg_covar)
-        log_init, log_trans = self._tied(log_w) if self.transition_model == "independent" else \
-            shape._initial_chain(N, len(lens), dict(dtype=X.dtype, device=X.device))
+        if self.transition_model == "independent":
+            log_init, log_trans = self._tied(log_w)
+        else:
+            log_init, log_trans = shape._initial_chain(N, len(lens), dict(dtype=X.dtype, device=X.device))
+            log_init, log_trans = log_init.expand(*bs, K), log_trans.expand(*bs, K, K)
         return log_w, Z, L, log_init, log_trans
 
-    def _em_e_step(self, state, params):
+    def _em_e_step(self, state, params):  # (2.4)-(2.7) on (2.36), every member of a batch at once
         _, Z, L, log_init, log_trans = params
         Xp, Omp, mask = state[4], state[5], state[6]
         gamma, log_C, log_g0, ll = e_step(log_init, log_trans, self._emission(Xp, Omp, Z, L), mask)
-        return ll.sum() / state[0].shape[0], (gamma, log_C, log_g0, log_trans)
+        return ll.sum(-1) / state[0].shape[-2], (gamma, log_C, log_g0, log_trans)
 
     def _em_m_step(self, state, stats):
         X, Om, mask, shape = state[0], state[1], state[6], state[8]
         gamma, log_C, log_g0, log_trans = stats
-        return self._m_step_all(X, Om, gamma[mask], log_C, log_g0, log_trans, self.reg_covar,
+        return self._m_step_all(X, Om, gamma[..., mask, :], log_C, log_g0, log_trans, self.reg_covar,
                                 shape._allowed(X.device))
 
     def _em_store(self, state, params) -> None:
@@ -302,44 +331,54 @@ class ParametricHMM(_ResizingStateDict, PGMM):
 
         Parameters
         ----------
-        X : Tensor (N, D)
+        X : Tensor (*b, N, D)
+            ``b`` the model's ``batch_shape``.
         frames : Frames
-            Every frame observed; leading dims (N,) or ().
+            Every frame observed; leading dims ``(*b, N)`` or ``b``.
         lengths : sequence of int, optional
             Sequence lengths summing to N (one sequence if None).
 
         Returns
         -------
-        Tensor (M,)
+        Tensor (*b, M)
 
         Raises
         ------
         ValueError
             Naming ``X`` (dtype, shape), ``frames`` (not fitted, shape) or ``lengths``.
         """
-        X = check_data(X, self.n_features)
+        bs = self.batch_shape
+        X = check_data(X, self.n_features, bs)
         if X.dtype != self.dtype:
             raise ValueError(f"X: dtype {X.dtype} differs from the model's {self.dtype}")
-        Xp, Omp, mask, _ = _sequences(X, lengths, self.n_features, self._omega_of(frames, X.shape[0]))
-        la = _forward(floored(self.log_init), floored(self.log_transitions), self._emission(Xp, Omp), mask)
-        return torch.logsumexp(la[:, -1], -1)
+        Xp, Omp, mask, _ = _sequences(X, lengths, self.n_features, self._omega_of(frames, X.shape[-2]), bs)
+        log_init, log_trans = over_sequences(floored(self.log_init), floored(self.log_transitions), bool(bs))
+        la = _forward(log_init, log_trans, self._emission(Xp, Omp), mask)
+        return torch.logsumexp(la[..., -1, :], -1)
 
     def score(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None) -> float:
         """Mean log-likelihood per datapoint.
 
         Parameters
         ----------
-        X : Tensor (N, D)
+        X : Tensor (*b, N, D)
+            ``b`` the model's ``batch_shape``.
         frames : Frames
-            Every frame observed; leading dims (N,) or ().
+            Every frame observed; leading dims ``(*b, N)`` or ``b``.
         lengths : sequence of int, optional
             Sequence lengths summing to N (one sequence if None).
 
         Returns
         -------
-        float
+        float or Tensor (*b,)
+            A detached tensor for a batch of models.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`log_likelihood`.
         """
-        return scores(self.log_likelihood(X, frames, lengths=lengths).sum() / X.shape[0])
+        return scores(self.log_likelihood(X, frames, lengths=lengths).sum(-1) / X.shape[-2])
 
     def log_prob(self, X: Tensor, frames) -> Tensor:
         """Not defined datapoint by datapoint for an HMM: use :meth:`log_likelihood`.
@@ -388,10 +427,11 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         Raises
         ------
         ValueError
-            Naming ``X`` (not fitted, bad data), ``lengths`` or ``max_iter``.
+            Naming ``X`` (not fitted, bad data), ``lengths``, ``max_iter`` or ``batch_shape`` (a batch of models).
         """
         if self._feat is None:
             raise ValueError("X: the model is not fitted; call fit first")
+        self._single("estimate_task_parameters")
         X = check_data(X, self.n_features)
         _check_int(max_iter, "max_iter", minimum=1)
         Xp, mask, lens = _pad_sequences(X.to(self.dtype), lengths, self.n_features)
@@ -453,8 +493,10 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         Raises
         ------
         ValueError
-            Naming ``x_in``, ``frames`` (steps not matching), the dims or ``covariance``.
+            Naming ``x_in``, ``frames`` (steps not matching), the dims, ``covariance`` or ``batch_shape``
+            (a batch of models).
         """
+        self._single("regress")
         check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
         if torch.is_tensor(x_in) and x_in.is_floating_point() and x_in.dim() >= 1:
@@ -472,4 +514,5 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         str
         """
         return (f"n_components={self.n_components}, n_frames={self.n_frames}, n_features={self.n_features}, "
-                f"topology={self.topology!r}, transition_model={self.transition_model!r}, features={self.features!r}")
+                f"topology={self.topology!r}, transition_model={self.transition_model!r}, features={self.features!r}"
+                + (f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""))

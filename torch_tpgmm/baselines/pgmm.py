@@ -223,7 +223,6 @@ class PGMM(BaseMixture, nn.Module):
 
     _structural_params = ("n_components", "n_frames", "n_features", "batch_shape")
     _free_shape_keys = ("coefficients", "W")  # (*b, K, D, r + 1) and (*b, q, r): r is set by fit
-    batch_shape = torch.Size()  # subclasses without the argument (ParametricHMM) hold one model
     _warm_start = False  # the feature map of the task parameters is refitted with every fit
     _em_desc = "PGMM EM"
 
@@ -242,8 +241,7 @@ class PGMM(BaseMixture, nn.Module):
             params[k] = check_int(params[k], k)
         params["features"] = check_choice(params["features"], "features", ("pca", "raw"))
         params["ridge"] = check_float(params["ridge"], "ridge", minimum=0.0)
-        if "batch_shape" in params:  # not in the subclasses that hold one model
-            params["batch_shape"] = check_batch_shape(params["batch_shape"])
+        params["batch_shape"] = check_batch_shape(params["batch_shape"])
         return params
 
     def _build(self, dtype, device) -> None:
@@ -394,17 +392,24 @@ class PGMM(BaseMixture, nn.Module):
         N = X.shape[-2]
         A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
         lengths = check_lengths(lengths, N)
-        Q = task_parameter_vector(A, b).to(X.dtype)
+        feat, Om = self._task_features(task_parameter_vector(A, b).to(X.dtype), N)
+        generators = initialisers.member_generators(self.random_state, bs.numel()) if bs else None
+        return self._fit_em((X, Om, lengths, feat, generators), X)
+
+    def _task_features(self, Q: Tensor, N: int) -> tuple[_Features, Tensor]:
+        """The feature map fitted on the training vectors ``Q`` ((*b, N, q) or (*b, q), the task
+        parameters of every row or of every member) and ``Omega = [features(Q); 1]`` (*b, N, r + 1)
+        of every row; one map per member of a batch, each fitted as the member's fit alone."""
+        bs = self.batch_shape
         with torch.no_grad():
-            if bs:  # one feature map per member, each fitted as its fit alone
+            if bs:
                 Q = (Q if Q.dim() == len(bs) + 2 else Q.unsqueeze(-2)).expand(*bs, N, -1)
                 feat = _Features.fit_members(Q, self.features)
             else:
                 Q = Q.expand(N, -1)
-                feat = _Features(Q.shape[-1], dtype=X.dtype, device=X.device).fit(Q, self.features)
+                feat = _Features(Q.shape[-1], dtype=Q.dtype, device=Q.device).fit(Q, self.features)
             Om = torch.cat([feat(Q), Q.new_ones(*bs, N, 1)], -1)
-        generators = initialisers.member_generators(self.random_state, bs.numel()) if bs else None
-        return self._fit_em((X, Om, lengths, feat, generators), X)
+        return feat, Om
 
     def _em_initial(self, state, generator):
         X, Om, lengths, _, generators = state
