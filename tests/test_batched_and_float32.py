@@ -4,7 +4,10 @@
 stops on its own and is frozen from then on (``torch_tpgmm.mixtures.em``), so every member
 must equal the fit of its data alone: same ``n_iter_``, ``converged_``, history and
 parameters (to 1e-10: the batched and the single fit run the same arithmetic on differently
-shaped tensors, measured <= 1e-13). The mixtures with a batch dimension are ``GMM`` (full and
+shaped tensors, measured <= 1e-13), from the k-bins start and from seeded k-means++ and random
+starts with restarts (an int ``random_state`` seeds every member's own generator; measured
+largest absolute difference of the parameters 0 for full covariances and WrappedGMM, 1.8e-15 for
+diagonal ones). The mixtures with a batch dimension are ``GMM`` (full and
 diagonal covariances), ``WrappedGMM`` and ``TPGMM`` (a batch of skills, tested in
 ``tests/test_tpgmm_batch.py``), ``HMM``, ``PGMM`` and ``ParametricHMM`` (tested in
 ``tests/test_batched_baselines.py``); ``RiemannianGMM`` refuses to fit a batch (tested), and
@@ -67,18 +70,16 @@ BATCHED = {
 }
 
 
-@pytest.mark.parametrize("case", list(BATCHED))
-def test_batched_fit_equals_separate_fits(case):
-    """Members converge at different iterations (tol 1e-7, max_iter 80); each equals its own fit."""
+def _check_batched_equals_separate(case, kw, mixed_stops):
     make_data, fit = BATCHED[case]
     Xb = make_data()
     bshape = Xb.shape[:-2]
-    kw = dict(init="kbins", max_iter=80, tol=1e-7)
     with quiet_max_iter():
         batched = fit(Xb, batch_shape=bshape, **kw)
     n_iter = batched.n_iter_.reshape(-1)
     assert batched.means.shape[:len(bshape)] == bshape
-    assert len(set(n_iter.tolist())) > 1, "the case should mix members stopping at different iterations"
+    if mixed_stops:
+        assert len(set(n_iter.tolist())) > 1, "the case should mix members stopping at different iterations"
     flat = Xb.reshape(-1, *Xb.shape[-2:])
     H = batched.log_likelihood_history_.reshape(len(batched.log_likelihood_history_), -1)
     for i in range(flat.shape[0]):
@@ -90,6 +91,22 @@ def test_batched_fit_equals_separate_fits(case):
             torch.testing.assert_close(got, getattr(single, name), atol=1e-10, rtol=1e-10, msg=f"{case} {name} {i}")
         n = single.n_iter_ + 1
         torch.testing.assert_close(H[:n, i], single.log_likelihood_history_, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("case", list(BATCHED))
+def test_batched_fit_equals_separate_fits(case):
+    """Members converge at different iterations (tol 1e-7, max_iter 80); each equals its own fit."""
+    _check_batched_equals_separate(case, dict(init="kbins", max_iter=80, tol=1e-7), mixed_stops=True)
+
+
+@pytest.mark.parametrize("init, n_init", [("kmeans", 1), ("random", 2)])
+@pytest.mark.parametrize("case", list(BATCHED))
+def test_batched_random_starts_equal_separate_fits(case, init, n_init):
+    """An int ``random_state`` seeds every member's own generator: with k-means++ or random
+    responsibilities (and restarts) each member starts, and so ends, as the fit of its data alone
+    with that ``random_state`` (fewer iterations: the start is what is tested)."""
+    _check_batched_equals_separate(case, dict(init=init, n_init=n_init, random_state=3, max_iter=15, tol=1e-7),
+                                   mixed_stops=False)
 
 
 def test_riemannian_gmm_refuses_a_batched_fit():

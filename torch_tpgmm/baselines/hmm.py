@@ -563,11 +563,9 @@ class HMM(BaseMixture, nn.Module):
     def _em_initial(self, state, generator):
         Xp, mask, lens, Xflat, _, _, generators = state
         b, K = self.batch_shape, self.n_states
-        if b:  # each member as its fit alone (its own generator for an int random_state)
-            R = initialisers.member_responsibilities(self.init, Xflat, K, lengths=lens, generators=generators,
-                                                     random_state=generator)
-        else:
-            R = initialisers.responsibilities(self.init, Xflat, K, lengths=lens, random_state=generator)
+        # each member as its fit alone (its own generator for an int random_state)
+        R = initialisers.member_responsibilities(self.init, Xflat, K, lengths=lens, generators=generators,
+                                                 random_state=generator)
         _, mu, L = em_m_step(Xflat, R, self.reg_covar)
         log_pi, log_T = self._initial_chain(Xflat.shape[-2], len(lens), dict(dtype=Xp.dtype, device=Xp.device))
         return log_pi.expand(*b, K), log_T.expand(*b, K, K), mu, L

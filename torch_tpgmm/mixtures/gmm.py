@@ -41,7 +41,8 @@ class _EMData(NamedTuple):
     the data's mean ``shift (*b, 1, D)`` and the centred data ``Xc``; in float64 with full
     covariances the centred second moments (*b, N, D*D) and, for D <= 8, the quadratic features
     of the one-GEMM E-step (:func:`quadratic_features`) with ``x_sq_max (*b,)``; ``streamed``: row
-    chunks for N > :data:`EM_CHUNK`."""
+    chunks for N > :data:`EM_CHUNK`; ``generators``: every member's own generator for an int
+    ``random_state`` and a batch (:func:`~torch_tpgmm.mixtures.initialisation.member_generators`)."""
 
     X: Tensor
     lengths: list
@@ -51,6 +52,7 @@ class _EMData(NamedTuple):
     features: Tensor | None
     x_sq_max: Tensor | None
     streamed: bool
+    generators: list | None
 
 
 def em_m_step(
@@ -325,12 +327,16 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         Which iterate ``fit`` returns (the rule of :mod:`torch_tpgmm.mixtures.em`).
     random_state : None, int or torch.Generator, default None
         The initialiser's randomness (:func:`~torch_tpgmm.core.validation.check_random_state`).
+        With a ``batch_shape`` an int seeds every member's own generator
+        (:func:`~torch_tpgmm.mixtures.initialisation.member_generators`); a generator (or None,
+        torch's global one) is drawn from by the members in turn.
     progress : bool, default False
         A tqdm progress bar during EM.
     batch_shape : sequence of int, default ()
         Leading dims of independent models (e.g. ``(64,)``): data for ``fit`` then has shape
-        ``(*batch_shape, N, D)``; each member stops on its own (its parameters are frozen once
-        converged), so a batched fit equals separate fits.
+        ``(*batch_shape, N, D)``; each member starts as its fit alone would (every ``init``,
+        restarts included, with an int ``random_state``) and stops on its own (its parameters
+        are frozen once converged), so a batched fit equals separate fits.
     dtype : torch.dtype, optional
         Of the parameters (default: torch's default); ``fit`` moves the module to the data's dtype.
     device : torch.device or str, optional
@@ -609,12 +615,14 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
                 features = quadratic_features(Xc)
                 x_sq_max = Xc.pow(2).sum(-1).amax(-1)
         streamed = features is not None and X.shape[-2] > EM_CHUNK
-        return _EMData(X, lengths, shift, Xc, moments, features, x_sq_max, streamed)
+        generators = initialisers.member_generators(self.random_state, self.batch_shape.numel()) \
+            if self.batch_shape else None
+        return _EMData(X, lengths, shift, Xc, moments, features, x_sq_max, streamed, generators)
 
     def _em_initial(self, d: _EMData, generator):
-        R = initialisers.responsibilities(self.init, d.X, self.n_components, lengths=d.lengths, random_state=generator)
-        if self.init == "kbins":
-            R = R.expand(*self.batch_shape, *R.shape)
+        # each member of a batch starts as its fit alone would (its own generator for an int random_state)
+        R = initialisers.member_responsibilities(self.init, d.X, self.n_components, lengths=d.lengths,
+                                                 generators=d.generators, random_state=generator)
         return em_m_step(d.Xc, R, self.reg_covar, self.covariance_type, d.moments)
 
     def _em_current(self, d: _EMData):

@@ -420,7 +420,7 @@ def member_responsibilities(init: str, X: Tensor, n_components: int, *, lengths:
     init : {"kbins", "kmeans", "random"}
         A checked ``init``.
     X : Tensor (*b, N, D)
-        Every member's data.
+        Every member's data (``b`` may be empty: one model).
     n_components : int
         K.
     lengths : sequence of int or None
@@ -433,8 +433,11 @@ def member_responsibilities(init: str, X: Tensor, n_components: int, *, lengths:
     Returns
     -------
     Tensor (*b, N, K)
+        (N, K) of :func:`responsibilities` itself for one model (``b = ()``).
     """
     b, N = X.shape[:-2], X.shape[-2]
+    if not b:  # one model: the initialiser as it is
+        return responsibilities(init, X, n_components, lengths=lengths, random_state=random_state)
     if init == "kbins":  # the same slices for every member
         return kbins(N, n_components, lengths=lengths, dtype=X.dtype, device=X.device).expand(*b, N, n_components)
     flat = X.reshape(-1, N, X.shape[-1])

@@ -313,7 +313,9 @@ class WrappedGMM(GMM):
         X, lengths = data
         N, D = X.shape[-2], X.shape[-1]
         Xr = (X.unsqueeze(-2) - lattice(self._periods(X), self.n_offsets)).reshape(*X.shape[:-2], N * self.n_lattice, D)
-        return X, lengths, Xr  # Xr: the replicated data
+        generators = initialisers.member_generators(self.random_state, self.batch_shape.numel()) \
+            if self.batch_shape else None
+        return X, lengths, Xr, generators  # Xr: the replicated data; every member's generator (as GMM)
 
     # the loop's parameters are kept in the module's stored form (logits, wrapped means,
     # unconstrained factors), as the module would hold them after each M-step
@@ -323,10 +325,10 @@ class WrappedGMM(GMM):
         return lw, wrap(mu, self._periods(X)), G.unconstrained_from_cholesky(L)
 
     def _em_initial(self, state, generator):
-        X, lengths, _ = state
-        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lengths, random_state=generator)
-        if self.init == "kbins":
-            R = R.expand(*self.batch_shape, *R.shape)
+        X, lengths, _, generators = state
+        # each member of a batch starts as its fit alone would (its own generator for an int random_state)
+        R = initialisers.member_responsibilities(self.init, X, self.n_components, lengths=lengths,
+                                                 generators=generators, random_state=generator)
         return self._stored(X, *em_m_step(X, R, self.reg_covar, self.covariance_type))
 
     def _em_current(self, state):
@@ -341,7 +343,7 @@ class WrappedGMM(GMM):
         return ll_n.mean(-1), (lp, ll_n)
 
     def _em_m_step(self, state, stats):
-        X, _, Xr = state
+        X, _, Xr, _ = state
         lp, ll_n = stats
         N, K = X.shape[-2], self.n_components
         resp = (lp - ll_n[..., None, None]).exp().reshape(*X.shape[:-2], N * self.n_lattice, K)
