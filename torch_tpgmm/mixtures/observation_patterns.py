@@ -154,16 +154,20 @@ class PatternTPGMM(TPGMM):
         the data by ``fit``).
     e_step, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress, dtype, device
         As :class:`TPGMM` (``init``: ``"kbins"``, ``"kmeans"`` or ``"random"``; no warm start).
+    batch_shape : sequence of int, default ()
+        Only ``()``: a PatternTPGMM is one model. Its gate's shape ``(S, K)`` is the number of
+        observation patterns its demonstrations show, which differs between skills, so there is
+        no batch of them; fit one PatternTPGMM per skill (or ``TPGMM(..., batch_shape=(B,))``).
 
     Raises
     ------
     ValueError
-        Naming ``pattern_prior``, ``unseen``, ``components_per_pattern`` or a TP-GMM
-        hyperparameter.
+        Naming ``pattern_prior``, ``unseen``, ``components_per_pattern``, ``batch_shape`` (not
+        empty) or a TP-GMM hyperparameter.
     """
 
     _free_shape_keys = ("patterns", "pattern_log_weights", "pattern_counts")
-    _structural_params = ("n_components", "n_frames", "n_features", "local_features")  # one model: no batch_shape
+    _structural_params = ("n_components", "n_frames", "n_features", "local_features")  # one model: batch_shape ()
     _warm_start = False
     _em_desc = "pattern TP-GMM EM"
 
@@ -172,13 +176,18 @@ class PatternTPGMM(TPGMM):
                  components_per_pattern: Mapping[tuple, int] | None = None, e_step: str = "thesis",
                  init: str = "kbins", max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6,
                  n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, keep: str = "best", random_state=None,
-                 progress: bool = False, dtype: torch.dtype | None = None, device=None):
+                 progress: bool = False, batch_shape: Sequence[int] = (), dtype: torch.dtype | None = None,
+                 device=None):
         nn.Module.__init__(self)  # the parent TPGMM.__init__ would configure with its own arguments
         self._configure(locals())
 
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
+        if len(params["batch_shape"]) > 0:
+            raise ValueError(f"batch_shape: a PatternTPGMM is one model (its gate has one row per observation "
+                             f"pattern of its own demonstrations), got {tuple(params['batch_shape'])}; fit one "
+                             "PatternTPGMM per skill, or TPGMM(..., batch_shape=(B,)) without the gate")
         params["pattern_prior"] = check_float(params["pattern_prior"], "pattern_prior", minimum=0.0)
         params["unseen"] = check_choice(params["unseen"], "unseen", UNSEEN_RULES)
         given = params["components_per_pattern"]

@@ -222,7 +222,6 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     """
 
     _structural_params = ("n_components", "n_frames", "n_features", "local_features", "batch_shape")
-    batch_shape = torch.Size()  # subclasses without the argument hold one model
     _em_desc = "TP-GMM EM"
     _fitted_attrs = BaseMixture._fitted_attrs + ("reference_A", "reference_b", "reference_b_std", "reference_count")
 
@@ -259,8 +258,6 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         if params["local_features"] > params["n_features"]:
             raise ValueError("local_features: must be <= n_features (frames are D x Dj with Dj <= D)")
         params["e_step"] = check_choice(params["e_step"], "e_step", E_STEPS)
-        if "batch_shape" not in params:  # a subclass without a batch of skills (PatternTPGMM)
-            return params
         params["batch_shape"] = check_batch_shape(params["batch_shape"])
         if len(params["batch_shape"]) > 1:
             raise ValueError(f"batch_shape: a TP-GMM takes () or (B,), got {tuple(params['batch_shape'])}")
