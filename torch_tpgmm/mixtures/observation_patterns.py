@@ -156,8 +156,9 @@ class PatternTPGMM(TPGMM):
         As :class:`TPGMM` (``init``: ``"kbins"``, ``"kmeans"`` or ``"random"``; no warm start).
     batch_shape : sequence of int, default ()
         Only ``()``: a PatternTPGMM is one model. Its gate's shape ``(S, K)`` is the number of
-        observation patterns its demonstrations show, which differs between skills, so there is
-        no batch of them; fit one PatternTPGMM per skill (or ``TPGMM(..., batch_shape=(B,))``).
+        observation patterns its demonstrations show, which differs between skills, so no batch is
+        offered (it would need the gates padded to the largest ``S``); fit one PatternTPGMM per
+        skill (or ``TPGMM(..., batch_shape=(B,))``).
 
     Raises
     ------
