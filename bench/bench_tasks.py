@@ -17,7 +17,10 @@ is run exactly as the experiments run it, in a new situation, in process CPU tim
 
 In every configuration the TP-GMR of all control steps is one batched call before the loop
 (``reproduce``; the time input is open loop, the same numbers as one call per step). Real-time
-factor = simulated time / CPU time of the whole ``reproduce`` call. Then one instrumented run per
+factor = simulated time / CPU time of the whole ``reproduce`` call (with its preparation: the batched
+TP-GMR, the gains, the start posture, the records), and of its 1 kHz control loop alone
+(``Reproduction.timings["loop_cpu_s"]``: joint-state reads, impedance law, PyBullet steps, the loose
+bodies' sleep management). Then one instrumented run per
 configuration splits a step: TP-GMR (the per-step :class:`OnlineTPGMR` call an online controller
 would make, and the batched call's share per step), impedance (joint-state read + torque),
 PyBullet (tool sync + torques + ``stepSimulation`` + the loose bodies' sleep management), and the
@@ -195,15 +198,17 @@ def _split(name, scene, model, frames_of, run, whole_rtf, collected=None):
 
 
 def _whole(run, repeats):
-    """Median CPU real-time factor of whole reproductions (a warm-up run first)."""
-    rtf = []
+    """CPU real-time factors of whole reproductions (a warm-up run first): the median and the runs,
+    and of their 1 kHz control loops alone (``Reproduction.timings["loop_cpu_s"]``): the median."""
+    rtf, loop = [], []
     for r in range(repeats + 1):
         go = run()
         c = clock()
         rep = go()
         if r:
             rtf.append(rep.timings["steps"] * 1e-3 / (clock() - c))
-    return statistics.median(rtf), rtf
+            loop.append(rep.timings["steps"] * 1e-3 / rep.timings["loop_cpu_s"])
+    return statistics.median(rtf), rtf, statistics.median(loop), loop
 
 
 def main() -> int:
@@ -214,20 +219,24 @@ def main() -> int:
     task, model, frames_of, run_clean, run_dust, collected = _sweeping(tiny)
     meds, awake = {}, 0.0
     for name, run in (("sweeping, no grains (new_both_missing)", run_clean), ("sweeping, 2 x 20 grains (every other kind)", run_dust)):
-        med, all_ = _whole(run, repeats)
+        med, all_, loop_med, loops = _whole(run, repeats)
         meds[name] = med
         awake = _split(name, task.scene, model, frames_of, run, med, collected)
         print(f"   whole-reproduction runs: {', '.join(f'{x:.2f}x' for x in all_)}")
+        print(f"   the 1 kHz control loop alone (reproduce's timings['loop_cpu_s']): {loop_med:5.2f}x "
+              f"(runs {', '.join(f'{x:.2f}x' for x in loops)})")
     a, b = meds.values()
     cost = 1e6 * 1e-3 * (1 / b - 1 / a)
     print(f"   the grains' contacts cost {cost:.0f} us per 1 kHz step on average over the movement "
-          f"({1e3 / a:.0f} -> {1e3 / b:.0f} us per step), {cost / max(awake, 1e-9):.1f} us per awake grain per step "
-          f"({awake:.1f} awake on average)")
+          f"({1e3 / a:.0f} -> {1e3 / b:.0f} us per step), "
+          + (f"{cost / awake:.1f} us per awake grain per step ({awake:.1f} awake on average)" if awake > 0
+             else "no grain awake (the broom did not reach them)"))
     task.scene.close()
     psc, pmodel, pframes, prun = _pizza(tiny)
-    med, all_ = _whole(prun, repeats)
+    med, all_, loop_med, loops = _whole(prun, repeats)
     _split("pizza (PizzaScene.execute)", psc, pmodel, pframes, prun, med)
     print(f"   whole-reproduction runs: {', '.join(f'{x:.2f}x' for x in all_)}")
+    print(f"   the 1 kHz control loop alone: {loop_med:5.2f}x (runs {', '.join(f'{x:.2f}x' for x in loops)})")
     psc.close()
     if "--metrics" in sys.argv[:-1]:
         m = json.loads(Path(sys.argv[sys.argv.index("--metrics") + 1]).read_text())

@@ -143,7 +143,8 @@ class Reproduction:
         Time of each snapshot (s).
     timings : dict
         Wall-clock time of the preparation (``"prepare_s"``) and of the control loop (``"loop_s"``),
-        s; the number of executed steps (``"steps"``); with LQT gains also ``"lqt_r"``.
+        s; the process CPU time of the control loop (``"loop_cpu_s"``, s); the number of executed
+        steps (``"steps"``); with LQT gains also ``"lqt_r"``.
     reason : str
         One of ``REASONS`` if not followed, ``""`` otherwise.
     gains : str
@@ -690,7 +691,7 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     snaps = sorted(int(round(s / sim.dt)) for s in snapshot_times)
     images, image_times = [], []
     manage_loose = bool(getattr(scene, "_asleep", None))   # sleeping loose bodies (Scene.update_loose)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     k = 0
     # the loop allocates only short-lived objects: Python's cyclic garbage collector, which would
     # otherwise traverse every tracked object of the process (~3e5 with torch loaded) every few
@@ -717,7 +718,7 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
     finally:
         if gc_was_enabled:
             gc.enable()
-    t_loop = time.perf_counter() - t1
+    t_loop, c_loop = time.perf_counter() - t1, time.process_time() - c1
     m = max(k, 1)
     pose = sim.robot.forward_kinematics(torch.as_tensor(Q[:m]), limits="clamp").numpy().reshape(m, 4, 4)
     xt, yw = scene.tool_point(pose)
@@ -732,7 +733,7 @@ def reproduce(scene: Scene, model: TPGMM, frames: Frames, duration: float, q0=No
         message = _join(message, f"tracking error {err.max():.3g} m above follow_tol {follow_tol} m at "
                                  f"t = {int(err.argmax()) * sim.dt:.3f} s" + (f" ({limit})" if limit else ""))
         followed, reason = False, reason or ("joint_limit" if limit else "tracking_error")
-    timings = {"prepare_s": t_prep, "loop_s": t_loop, "steps": m}
+    timings = {"prepare_s": t_prep, "loop_s": t_loop, "loop_cpu_s": c_loop, "steps": m}
     if gains == "lqt":
         timings["lqt_r"] = lqt_r
     rep = Reproduction(t[:m], Q[:m], x, mean[:m], cov[:m], K[:m], err, followed, message, images, image_times,
