@@ -1,7 +1,8 @@
 """Issue 14: the humanoid's bimanual skills (thesis 3.3) on the simulated COMAN.
 
-One ``--quick`` run of ``python -m torch_tpgmm.experiments.humanoid`` (module-scoped) checks the
-output contract and the acceptance points; small unit tests check the per-step TP-GMR
+One ``--quick`` run of ``python -m torch_tpgmm.experiments.humanoid --workers 2`` (module-scoped)
+checks the output contract and the acceptance points, and two of its skills run again serially
+check that the workers do not change the numbers; small unit tests check the per-step TP-GMR
 against ``TPGMM.regress``, the per-direction frame importance, and the bad-input errors.
 """
 from __future__ import annotations
@@ -24,13 +25,14 @@ from torch_tpgmm.tasks.humanoid_control import BimanualController, Broom, Simula
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
-    """One ``--quick`` run of the experiment's command line, in this process (its ``main``: the
-    flags and the output contract are the same; no second interpreter and imports)."""
+    """One ``--quick`` run of the experiment's command line from this process (its ``main``: the
+    flags and the output contract are the same), its three skills in two worker processes
+    (``--workers 2``; :func:`test_two_workers_equal_the_serial_run` checks them against a serial run)."""
     from torch_tpgmm.experiments.humanoid import main
     out = tmp_path_factory.mktemp("humanoid")
     threads = torch.get_num_threads()
     try:
-        assert main(["--out", str(out), "--quick"]) == 0
+        assert main(["--out", str(out), "--quick", "--workers", "2"]) == 0
     finally:
         torch.set_num_threads(threads)
     return out, json.loads((out / "metrics.json").read_text())
@@ -139,6 +141,42 @@ def test_tracking_importance_and_pattern(quick_run):
     # the measured pattern on the sides (quick run, seed 0): box frame for the pointing hand, torso for the resting one
     assert imp["box_right"]["right_hand"]["box"] > 0.5 and imp["box_right"]["left_hand"]["torso"] > 0.5
     assert imp["box_left"]["left_hand"]["box"] > 0.5 and imp["box_left"]["right_hand"]["torso"] > 0.5
+
+
+#: measured times in metrics.json besides "timing": every other number is the same with any workers
+TIMED_SWEEPING = ("real_time_factor",)
+
+
+def test_two_workers_equal_the_serial_run(quick_run, tmp_path):
+    """Issue 24 item 5: the skills run in two workers (``quick_run``: one job per skill, each in its own
+    PyBullet world, two of them one after the other in one worker) give the numbers of the same skills
+    run serially in this process, tracking then sweeping, apart from the measured times."""
+    from torch_tpgmm.experiments.humanoid import evaluate_skill
+    _, par = quick_run
+    assert par["timing"]["workers"] == 2
+    threads = torch.get_num_threads()
+    try:
+        serial = [evaluate_skill(dict(skill=name, out=str(tmp_path), config=par["config"],
+                                      random_state=par["config"]["seed"])) for name in ("tracking", "sweeping")]
+    finally:
+        torch.set_num_threads(threads)
+    serial = {r["skill"]: json.loads(json.dumps(r["metrics"])) for r in serial}   # as metrics.json holds them
+    assert serial["tracking"] == par["tracking"]
+    untimed = [k for k in par["sweeping"] if k not in TIMED_SWEEPING]
+    assert untimed and {k: serial["sweeping"][k] for k in untimed} == {k: par["sweeping"][k] for k in untimed}
+    assert set(serial["sweeping"]) == set(par["sweeping"])
+
+
+def test_run_bad_input(tmp_path):
+    from torch_tpgmm.experiments.humanoid import evaluate_skill, run
+    with pytest.raises(ValueError, match="random_state"):
+        run(tmp_path, quick=True, random_state=0.5)
+    with pytest.raises(ValueError, match="workers"):
+        run(tmp_path, quick=True, workers=0)
+    with pytest.raises(ValueError, match="backend"):
+        run(tmp_path, quick=True, backend="threads")
+    with pytest.raises(ValueError, match="skill"):
+        evaluate_skill(dict(skill="juggling", out=str(tmp_path), config={}, random_state=0))
 
 
 # ---------------------------------------------------------------------------- units

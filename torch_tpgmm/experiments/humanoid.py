@@ -1,12 +1,18 @@
 """The humanoid's bimanual skills (thesis 3.3) on the simulated COMAN: clapping with a push,
 box tracking with hand switching, floor sweeping with a broom on the floor.
 
-    python -m torch_tpgmm.experiments.humanoid --out DIR [--quick] [--seed 0]
+    python -m torch_tpgmm.experiments.humanoid --out DIR [--quick] [--seed 0] [--workers N] [--backend process|ray]
 
 writes ``DIR/metrics.json`` (contract below), figures (PNG) and rendered, titled PyBullet
 snapshots cropped to the robot (TinyRenderer, headless). The robot is the COMAN upper body on a
 **fixed base** (the legs are drawn, not simulated: a push only moves the arm, there is no
 balance, Fig. 3.11 is not reproduced). Everything runs at 1 kHz.
+
+The three skills are independent evaluation units (:func:`evaluate_skill`): each builds its own
+PyBullet world and its own random generators from the run's ``random_state``, so ``--workers N``
+(:func:`~torch_tpgmm.experiments.parallel.pool_map`: spawned processes, or Ray tasks with
+``--backend ray``) writes the serial run's ``metrics.json`` apart from the measured times
+(``timing``, ``sweeping.real_time_factor``).
 
 ``metrics.json``:
 
@@ -42,7 +48,8 @@ balance, Fig. 3.11 is not reproduced). Everything runs at 1 kHz.
   ``box_importance_max``, ``real_time_factor`` of the reproduction (with the contacts);
 * ``tracking_rms_m``: RMS distance between executed hands and their impedance attractors
   (the virtual spring-damper states (3.15)) over the unpushed reproductions of all tasks;
-* ``timing``: seconds per part.
+* ``timing``: seconds per skill (``clapping_s``, ``tracking_s``, ``sweeping_s``, each measured in
+  the process that ran it), ``wall_s`` (the whole run), ``workers`` and ``backend``.
 """
 from __future__ import annotations
 
@@ -55,15 +62,18 @@ import numpy as np
 import torch
 
 from ..sim.harness import RobotSim
+from .parallel import BACKENDS, check_backend, pool_map
 from ..tasks import humanoid as H
 from ..tasks import render
 from ..tasks.humanoid_control import Broom, add_floor
 
-__all__ = ["run", "snapshot", "main"]
+__all__ = ["SKILLS", "evaluate_skill", "run", "snapshot", "main"]
 
 PUSH_FORCE = 30.0       # N
 PUSH_DURATION = 0.2     # s
 CONTACT_HEIGHT = 0.005  # the broom head "in contact": its lowest point at most this far above the floor (m)
+#: the experiment's skills, in the order of ``metrics.json`` and of :func:`run`'s jobs
+SKILLS = ("clapping", "tracking", "sweeping")
 
 
 def snapshot(sim: RobotSim, path, title: str, width: int = 480, height: int = 480, target=(0.2, 0.0, -0.25),
@@ -189,9 +199,9 @@ def _clap_executed(sim, task, box, demos, dur, n_claps, contact_per_clap, t_push
                 rotation_per_position_deg_per_cm=float(gain["rotation_per_position_deg_per_cm"].max()))
 
 
-def _clapping(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", random_state=seed, collision=False)    # nothing touches the robot
-    rng = np.random.default_rng(seed)
+def _clapping(out: Path, cfg: dict, random_state: int) -> tuple:
+    sim = RobotSim("coman", random_state=random_state, collision=False)    # nothing touches the robot
+    rng = np.random.default_rng(random_state)
     dur = cfg["clap_duration"]
     n = int(round(dur / sim.dt))
     n_claps = cfg["claps"]
@@ -302,11 +312,11 @@ def _thesis_tracking_pattern(imp: dict) -> list:
     return claims
 
 
-def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", random_state=seed, collision=False)    # nothing touches the robot
-    rng = np.random.default_rng(seed + 1)
+def _tracking(out: Path, cfg: dict, random_state: int) -> tuple:
+    sim = RobotSim("coman", random_state=random_state, collision=False)    # nothing touches the robot
+    rng = np.random.default_rng(random_state + 1)
     demo_box = H.tracking_demo_box(rng, n_visits=cfg["track_visits"])
-    systems, demo = H.learn_tracking(sim, demo_box, random_state=seed)
+    systems, demo = H.learn_tracking(sim, demo_box, random_state=random_state)
     n = int(round(cfg["track_duration"] / sim.dt))
     path = H.s_path(n, y_start=-0.28, y_end=0.28, x0=0.46, amplitude=0.04)
     run = H.reproduce_tracking(sim, systems, path)
@@ -337,7 +347,7 @@ def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
     imp, imp_cond, imp_series, t_imp = _tracking_importance(systems, path, run)
     pattern = _thesis_tracking_pattern(imp)
     # the same skill with the other hand's executed rotation in its frame (3.17)/(3.19), learned and reproduced so
-    systems_r, _ = H.learn_tracking(sim, demo_box, random_state=seed, rotation=True)
+    systems_r, _ = H.learn_tracking(sim, demo_box, random_state=random_state, rotation=True)
     run_r = H.reproduce_tracking(sim, systems_r, path, rotation="executed")
     m = dict(
         hand_selection_accuracy=accuracy,
@@ -373,9 +383,9 @@ def _tracking(out: Path, cfg: dict, seed: int) -> tuple:
     return m, run
 
 
-def _sweeping(out: Path, cfg: dict, seed: int) -> tuple:
-    sim = RobotSim("coman", random_state=seed, collision=False)    # the robot touches nothing; the broom touches the floor
-    rng = np.random.default_rng(seed + 1)
+def _sweeping(out: Path, cfg: dict, random_state: int) -> tuple:
+    sim = RobotSim("coman", random_state=random_state, collision=False)    # the robot touches nothing; the broom touches the floor
+    rng = np.random.default_rng(random_state + 1)
     dur = cfg["sweep_duration"]
     n = int(round(dur / sim.dt))
     floor = (add_floor(sim, H.FLOOR_Z), H.FLOOR_Z)
@@ -529,10 +539,62 @@ def _plot_sweeping(out, run, imp):
 
 
 # ----------------------------------------------------------------------------------------
-def run(out="results/humanoid", quick: bool = False, seed: int = 0) -> dict:
+_SKILL_FUNCTIONS = {"clapping": _clapping, "tracking": _tracking, "sweeping": _sweeping}
+
+
+def _config(quick: bool) -> dict:
+    if quick:
+        return dict(clap_demos=4, clap_duration=3.0, claps=1, track_visits=6, track_duration=6.0, sweep_demos=4,
+                    sweep_duration=3.0)
+    return dict(clap_demos=5, clap_duration=4.0, claps=1, track_visits=6, track_duration=10.0, sweep_demos=5,
+                sweep_duration=4.0)
+
+
+def evaluate_skill(job: dict) -> dict:
+    """One skill of the experiment (a :func:`~torch_tpgmm.experiments.parallel.pool_map` job): record
+    its demonstrations, learn it, reproduce it, write its figure and snapshot into ``job["out"]``.
+
+    The skill builds its own PyBullet world (``RobotSim(random_state=job["random_state"])``) and its
+    own NumPy generators from ``job["random_state"]``, so its numbers do not depend on the process it
+    runs in or on what ran before it there. Sets torch to one thread.
+
+    Parameters
+    ----------
+    job : dict
+        ``skill`` (one of :data:`SKILLS`), ``out`` (the output folder, str or path-like, existing),
+        ``config`` (the settings of :func:`run`: demonstrations, durations, visits) and
+        ``random_state`` (int).
+
+    Returns
+    -------
+    dict
+        ``skill``; ``metrics`` (the skill's entry of ``metrics.json``); ``hand_tracking_sq_m2``,
+        numpy.ndarray (T * 2,): squared distances between the executed hands and their impedance
+        attractors over the skill's unpushed reproduction (the terms of ``tracking_rms_m``);
+        ``seconds`` (wall time of the skill in its process).
+
+    Raises
+    ------
+    ValueError
+        If ``job["skill"]`` is not one of :data:`SKILLS`.
+    """
+    skill = job["skill"]
+    if skill not in _SKILL_FUNCTIONS:
+        raise ValueError(f"job: skill must be one of {SKILLS}, got {skill!r}")
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    m, r = _SKILL_FUNCTIONS[skill](Path(job["out"]), dict(job["config"]), int(job["random_state"]))
+    sq = np.linalg.norm(r.x - r.x_ref, axis=-1).ravel() ** 2
+    return dict(skill=skill, metrics=m, hand_tracking_sq_m2=sq, seconds=time.perf_counter() - t0)
+
+
+def run(out="results/humanoid", quick: bool = False, random_state: int = 0, workers: int = 1,
+        backend: str = "process") -> dict:
     """Run the three skills; write figures, snapshots and ``metrics.json`` into ``out``.
 
-    Sets torch to one thread (``torch.set_num_threads(1)``) for the run.
+    The skills (:data:`SKILLS`) are independent jobs (:func:`evaluate_skill`), run one after the
+    other or in ``workers`` parallel workers; ``metrics.json`` is the same either way apart from
+    the measured times (``timing``, ``sweeping.real_time_factor``). Sets torch to one thread (``torch.set_num_threads(1)``) for the run.
 
     Parameters
     ----------
@@ -541,39 +603,55 @@ def run(out="results/humanoid", quick: bool = False, seed: int = 0) -> dict:
     quick : bool, default False
         Fewer, shorter demonstrations and reproductions (4 demonstrations of 3 s for clapping and
         sweeping, 6 s of tracking, instead of 5 of 4 s and 10 s).
-    seed : int, default 0
-        Seed of the simulations and of the demonstrations' random variations.
+    random_state : int, default 0
+        Seed of the simulations and of the demonstrations' random variations (``config.seed`` in
+        ``metrics.json``; ``--seed`` on the command line).
+    workers : int, default 1
+        Parallel workers, one skill per job; ``1`` runs the skills in this process. With 2 workers
+        the wall time is about that of the longest skill (clapping) plus the workers' start-up.
+    backend : {"process", "ray"}, default "process"
+        Where the workers run (:func:`~torch_tpgmm.experiments.parallel.pool_map`): spawned local
+        processes, or Ray tasks (``pip install "torch_tpgmm[ray]"``).
 
     Returns
     -------
     dict
         The metrics written to ``metrics.json`` (the contract of the module docstring), with
         ``"config"``: the settings, ``quick``, ``seed``, ``control_rate_hz`` and ``fixed_base``.
+
+    Raises
+    ------
+    ValueError
+        If ``random_state`` is not an int, ``workers`` is not a positive int, or ``backend`` is not
+        one of :data:`~torch_tpgmm.experiments.parallel.BACKENDS` (or Ray is not installed for
+        ``"ray"``).
     """
+    if isinstance(random_state, bool) or not isinstance(random_state, (int, np.integer)):
+        raise ValueError(f"random_state: expected an int, got {random_state!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers: expected a positive int, got {workers!r}")
+    check_backend(backend)
+    random_state, workers = int(random_state), int(workers)
+    t_run = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
-    cfg = dict(clap_demos=5, clap_duration=4.0, claps=1, track_visits=6, track_duration=10.0, sweep_demos=5, sweep_duration=4.0)
-    if quick:
-        cfg = dict(clap_demos=4, clap_duration=3.0, claps=1, track_visits=6, track_duration=6.0, sweep_demos=4,
-                   sweep_duration=3.0)
-    metrics, runs, timing = {}, [], {}
-    for name, fn in (("clapping", _clapping), ("tracking", _tracking), ("sweeping", _sweeping)):
-        t0 = time.perf_counter()
-        m, r = fn(out, cfg, seed)
-        timing[f"{name}_s"] = time.perf_counter() - t0
-        metrics[name] = m
-        runs.append(r)
-    err2 = np.concatenate([np.linalg.norm(r.x - r.x_ref, axis=-1).ravel() ** 2 for r in runs])
+    cfg = _config(quick)
+    jobs = [dict(skill=name, out=str(out.resolve()), config=cfg, random_state=random_state) for name in SKILLS]
+    results = pool_map(evaluate_skill, jobs, workers, backend)
+    metrics = {r["skill"]: r["metrics"] for r in results}
+    timing = {f"{r['skill']}_s": r["seconds"] for r in results}
+    err2 = np.concatenate([r["hand_tracking_sq_m2"] for r in results])
     metrics["tracking_rms_m"] = float(np.sqrt(err2.mean()))
-    metrics["timing"] = timing
-    metrics["config"] = dict(cfg, quick=quick, seed=seed, control_rate_hz=1000, fixed_base=True)
+    metrics["timing"] = dict(timing, wall_s=time.perf_counter() - t_run, workers=workers, backend=backend)
+    metrics["config"] = dict(cfg, quick=quick, seed=random_state, control_rate_hz=1000, fixed_base=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
 
 def main(argv=None) -> int:
-    """The command line: :func:`run` with ``--out``, ``--quick``, ``--seed``; prints the metrics as JSON.
+    """The command line: :func:`run` with ``--out``, ``--quick``, ``--seed`` (its ``random_state``),
+    ``--workers``, ``--backend``; prints the metrics as JSON.
 
     Parameters
     ----------
@@ -588,9 +666,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="results/humanoid")
     ap.add_argument("--quick", action="store_true", help="fewer, shorter demonstrations and reproductions")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the simulations and demonstrations (random_state)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="parallel workers, one skill each (results do not depend on it, timings do)")
+    ap.add_argument("--backend", choices=BACKENDS, default="process",
+                    help="where the workers run: local processes, or Ray tasks (pip install 'torch_tpgmm[ray]')")
     a = ap.parse_args(argv)
-    m = run(a.out, quick=a.quick, seed=a.seed)
+    m = run(a.out, quick=a.quick, random_state=a.seed, workers=max(1, a.workers), backend=a.backend)
     print(json.dumps({k: v for k, v in m.items() if k != "config"}, indent=2))
     return 0
 
