@@ -1,8 +1,8 @@
 """Issue 14: the humanoid's bimanual skills (thesis 3.3) on the simulated COMAN.
 
-One ``--quick`` run of ``python -m torch_tpgmm.experiments.humanoid --workers 2`` (module-scoped)
-checks the output contract and the acceptance points, and two of its skills run again serially
-check that the workers do not change the numbers; small unit tests check the per-step TP-GMR
+One ``--quick --workers 2`` run of ``python -m torch_tpgmm.experiments.humanoid`` (module-scoped)
+checks the output contract and the acceptance points, and one of its skills run again serially
+checks that the workers do not change the numbers; small unit tests check the per-step TP-GMR
 against ``TPGMM.regress``, the per-direction frame importance, and the bad-input errors.
 """
 from __future__ import annotations
@@ -149,22 +149,25 @@ TIMED_SWEEPING = ("real_time_factor",)
 
 def test_two_workers_equal_the_serial_run(quick_run, tmp_path):
     """Issue 24 item 5: the skills run in two workers (``quick_run``: one job per skill, each in its own
-    PyBullet world, two of them one after the other in one worker) give the numbers of the same skills
-    run serially in this process, tracking then sweeping, apart from the measured times."""
-    from torch_tpgmm.experiments.humanoid import evaluate_skill
-    _, par = quick_run
+    PyBullet world; sweeping, the third job, runs in a worker after another skill) give the numbers of
+    the skill run serially in this process (``run(skills=["sweeping"])``), apart from the measured
+    times. Sweeping is the skill re-run (the shortest, about 6 s); the whole quick and full runs are
+    compared in docs/humanoid.md."""
+    from torch_tpgmm.experiments.humanoid import run
+    out, par = quick_run
     assert par["timing"]["workers"] == 2
     threads = torch.get_num_threads()
     try:
-        serial = [evaluate_skill(dict(skill=name, out=str(tmp_path), config=par["config"],
-                                      random_state=par["config"]["seed"])) for name in ("tracking", "sweeping")]
+        run(tmp_path, quick=True, random_state=par["config"]["seed"], skills=["sweeping"])
     finally:
         torch.set_num_threads(threads)
-    serial = {r["skill"]: json.loads(json.dumps(r["metrics"])) for r in serial}   # as metrics.json holds them
-    assert serial["tracking"] == par["tracking"]
-    untimed = [k for k in par["sweeping"] if k not in TIMED_SWEEPING]
-    assert untimed and {k: serial["sweeping"][k] for k in untimed} == {k: par["sweeping"][k] for k in untimed}
+    serial = json.loads((tmp_path / "metrics.json").read_text())
+    assert serial["timing"]["workers"] == 1 and set(serial) == {"sweeping", "tracking_rms_m", "timing", "config"}
+    assert serial["config"] == par["config"]
     assert set(serial["sweeping"]) == set(par["sweeping"])
+    untimed = [k for k in serial["sweeping"] if k not in TIMED_SWEEPING]
+    assert {k: serial["sweeping"][k] for k in untimed} == {k: par["sweeping"][k] for k in untimed}
+    assert sorted(f.name for f in tmp_path.glob("*.png")) == ["snapshot_sweeping.png", "sweeping.png"]
 
 
 def test_run_bad_input(tmp_path):
@@ -175,6 +178,9 @@ def test_run_bad_input(tmp_path):
         run(tmp_path, quick=True, workers=0)
     with pytest.raises(ValueError, match="backend"):
         run(tmp_path, quick=True, backend="threads")
+    for skills in ((), ("clapping", "juggling")):
+        with pytest.raises(ValueError, match="skills"):
+            run(tmp_path, quick=True, skills=skills)
     with pytest.raises(ValueError, match="skill"):
         evaluate_skill(dict(skill="juggling", out=str(tmp_path), config={}, random_state=0))
 

@@ -2,6 +2,7 @@
 box tracking with hand switching, floor sweeping with a broom on the floor.
 
     python -m torch_tpgmm.experiments.humanoid --out DIR [--quick] [--seed 0] [--workers N] [--backend process|ray]
+        [--skills clapping tracking sweeping]
 
 writes ``DIR/metrics.json`` (contract below), figures (PNG) and rendered, titled PyBullet
 snapshots cropped to the robot (TinyRenderer, headless). The robot is the COMAN upper body on a
@@ -47,7 +48,8 @@ PyBullet world and its own random generators from the run's ``random_state``, so
   larger of x, y), ``other_hand_importance_horizontal``, ``importance_per_direction``,
   ``box_importance_max``, ``real_time_factor`` of the reproduction (with the contacts);
 * ``tracking_rms_m``: RMS distance between executed hands and their impedance attractors
-  (the virtual spring-damper states (3.15)) over the unpushed reproductions of all tasks;
+  (the virtual spring-damper states (3.15)) over the unpushed reproductions of the skills run (all
+  three by default);
 * ``timing``: seconds per skill (``clapping_s``, ``tracking_s``, ``sweeping_s``, each measured in
   the process that ran it), ``wall_s`` (the whole run), ``workers`` and ``backend``.
 """
@@ -57,6 +59,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -589,8 +592,8 @@ def evaluate_skill(job: dict) -> dict:
 
 
 def run(out="results/humanoid", quick: bool = False, random_state: int = 0, workers: int = 1,
-        backend: str = "process") -> dict:
-    """Run the three skills; write figures, snapshots and ``metrics.json`` into ``out``.
+        backend: str = "process", skills: Sequence[str] | None = None) -> dict:
+    """Run the three skills (or ``skills``); write figures, snapshots and ``metrics.json`` into ``out``.
 
     The skills (:data:`SKILLS`) are independent jobs (:func:`evaluate_skill`), run one after the
     other or in ``workers`` parallel workers; ``metrics.json`` is the same either way apart from
@@ -612,6 +615,9 @@ def run(out="results/humanoid", quick: bool = False, random_state: int = 0, work
     backend : {"process", "ray"}, default "process"
         Where the workers run (:func:`~torch_tpgmm.experiments.parallel.pool_map`): spawned local
         processes, or Ray tasks (``pip install "torch_tpgmm[ray]"``).
+    skills : sequence of str, optional
+        The skills run, a subset of :data:`SKILLS` (run and written in that order); all if None.
+        A skill's numbers do not depend on which others run.
 
     Returns
     -------
@@ -622,22 +628,26 @@ def run(out="results/humanoid", quick: bool = False, random_state: int = 0, work
     Raises
     ------
     ValueError
-        If ``random_state`` is not an int, ``workers`` is not a positive int, or ``backend`` is not
+        If ``random_state`` is not an int, ``workers`` is not a positive int, ``backend`` is not
         one of :data:`~torch_tpgmm.experiments.parallel.BACKENDS` (or Ray is not installed for
-        ``"ray"``).
+        ``"ray"``), or ``skills`` is empty or names a skill not in :data:`SKILLS`.
     """
     if isinstance(random_state, bool) or not isinstance(random_state, (int, np.integer)):
         raise ValueError(f"random_state: expected an int, got {random_state!r}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers: expected a positive int, got {workers!r}")
     check_backend(backend)
+    names = SKILLS if skills is None else tuple(skills)
+    if not names or any(n not in SKILLS for n in names):
+        raise ValueError(f"skills: expected a non-empty subset of {SKILLS}, got {skills!r}")
+    names = tuple(n for n in SKILLS if n in names)
     random_state, workers = int(random_state), int(workers)
     t_run = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     cfg = _config(quick)
-    jobs = [dict(skill=name, out=str(out.resolve()), config=cfg, random_state=random_state) for name in SKILLS]
+    jobs = [dict(skill=name, out=str(out.resolve()), config=cfg, random_state=random_state) for name in names]
     results = pool_map(evaluate_skill, jobs, workers, backend)
     metrics = {r["skill"]: r["metrics"] for r in results}
     timing = {f"{r['skill']}_s": r["seconds"] for r in results}
@@ -651,7 +661,7 @@ def run(out="results/humanoid", quick: bool = False, random_state: int = 0, work
 
 def main(argv=None) -> int:
     """The command line: :func:`run` with ``--out``, ``--quick``, ``--seed`` (its ``random_state``),
-    ``--workers``, ``--backend``; prints the metrics as JSON.
+    ``--workers``, ``--backend``, ``--skills``; prints the metrics as JSON.
 
     Parameters
     ----------
@@ -671,8 +681,9 @@ def main(argv=None) -> int:
                     help="parallel workers, one skill each (results do not depend on it, timings do)")
     ap.add_argument("--backend", choices=BACKENDS, default="process",
                     help="where the workers run: local processes, or Ray tasks (pip install 'torch_tpgmm[ray]')")
+    ap.add_argument("--skills", nargs="+", choices=SKILLS, default=None, help="the skills run (default: all three)")
     a = ap.parse_args(argv)
-    m = run(a.out, quick=a.quick, random_state=a.seed, workers=max(1, a.workers), backend=a.backend)
+    m = run(a.out, quick=a.quick, random_state=a.seed, workers=max(1, a.workers), backend=a.backend, skills=a.skills)
     print(json.dumps({k: v for k, v in m.items() if k != "config"}, indent=2))
     return 0
 

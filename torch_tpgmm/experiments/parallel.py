@@ -10,8 +10,9 @@ computes the same numbers wherever it runs: the experiments build each case from
 apart from the timings they measure.
 
 Used by :mod:`~torch_tpgmm.experiments.sweeping` (recording and reproduction cases),
-:mod:`~torch_tpgmm.experiments.sweeping_check`, :mod:`~torch_tpgmm.experiments.lqt_comparison` and
-:mod:`~torch_tpgmm.experiments.pizza` (one job per method: fit and every situation).
+:mod:`~torch_tpgmm.experiments.sweeping_check`, :mod:`~torch_tpgmm.experiments.lqt_comparison`,
+:mod:`~torch_tpgmm.experiments.pizza` (one job per method: fit and every situation) and
+:mod:`~torch_tpgmm.experiments.humanoid` (one job per skill: its demonstrations, fit and reproductions).
 """
 from __future__ import annotations
 
