@@ -1,7 +1,7 @@
 """Issue 14: the humanoid's bimanual skills (thesis 3.3) on the simulated COMAN.
 
-One ``--quick --workers 2`` run of ``python -m torch_tpgmm.experiments.humanoid`` (module-scoped)
-checks the output contract and the acceptance points, and one of its skills run again serially
+One ``--quick`` run of ``python -m torch_tpgmm.experiments.humanoid`` (module-scoped) checks the
+output contract and the acceptance points, and one of its skills run again in two worker processes
 checks that the workers do not change the numbers; small unit tests check the per-step TP-GMR
 against ``TPGMM.regress``, the per-direction frame importance, and the bad-input errors.
 """
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,14 +26,13 @@ from torch_tpgmm.tasks.humanoid_control import BimanualController, Broom, Simula
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
-    """One ``--quick`` run of the experiment's command line from this process (its ``main``: the
-    flags and the output contract are the same), its three skills in two worker processes
-    (``--workers 2``; :func:`test_two_workers_equal_the_serial_run` checks them against a serial run)."""
+    """One ``--quick`` run of the experiment's command line, in this process (its ``main``: the
+    flags and the output contract are the same; no second interpreter and imports)."""
     from torch_tpgmm.experiments.humanoid import main
     out = tmp_path_factory.mktemp("humanoid")
     threads = torch.get_num_threads()
     try:
-        assert main(["--out", str(out), "--quick", "--workers", "2"]) == 0
+        assert main(["--out", str(out), "--quick"]) == 0
     finally:
         torch.set_num_threads(threads)
     return out, json.loads((out / "metrics.json").read_text())
@@ -148,26 +148,25 @@ TIMED_SWEEPING = ("real_time_factor",)
 
 
 def test_two_workers_equal_the_serial_run(quick_run, tmp_path):
-    """Issue 24 item 5: the skills run in two workers (``quick_run``: one job per skill, each in its own
-    PyBullet world; sweeping, the third job, runs in a worker after another skill) give the numbers of
-    the skill run serially in this process (``run(skills=["sweeping"])``), apart from the measured
-    times. Sweeping is the skill re-run (the shortest, about 6 s); the whole quick and full runs are
+    """Issue 24 item 5: a skill of the quick run as a job in two spawned workers at once
+    (``pool_map(evaluate_skill, ..., workers=2)``, the jobs of ``run(workers=2)``, each in its own
+    PyBullet world) gives the numbers of the serial run, apart from the measured times. Sweeping is
+    the skill (the shortest, about 6 s); the whole quick and full runs with ``--workers 2`` are
     compared in docs/humanoid.md."""
-    from torch_tpgmm.experiments.humanoid import run
-    out, par = quick_run
-    assert par["timing"]["workers"] == 2
-    threads = torch.get_num_threads()
-    try:
-        run(tmp_path, quick=True, random_state=par["config"]["seed"], skills=["sweeping"])
-    finally:
-        torch.set_num_threads(threads)
-    serial = json.loads((tmp_path / "metrics.json").read_text())
-    assert serial["timing"]["workers"] == 1 and set(serial) == {"sweeping", "tracking_rms_m", "timing", "config"}
-    assert serial["config"] == par["config"]
-    assert set(serial["sweeping"]) == set(par["sweeping"])
+    from torch_tpgmm.experiments.humanoid import evaluate_skill
+    from torch_tpgmm.experiments.parallel import pool_map
+    _, serial = quick_run
+    jobs = [dict(skill="sweeping", out=str(tmp_path / f"w{i}"), config=serial["config"],
+                 random_state=serial["config"]["seed"]) for i in range(2)]
+    for job in jobs:
+        Path(job["out"]).mkdir()
+    par = [json.loads(json.dumps(r["metrics"])) for r in pool_map(evaluate_skill, jobs, workers=2)]
     untimed = [k for k in serial["sweeping"] if k not in TIMED_SWEEPING]
-    assert {k: serial["sweeping"][k] for k in untimed} == {k: par["sweeping"][k] for k in untimed}
-    assert sorted(f.name for f in tmp_path.glob("*.png")) == ["snapshot_sweeping.png", "sweeping.png"]
+    for m in par:
+        assert set(m) == set(serial["sweeping"])
+        assert {k: m[k] for k in untimed} == {k: serial["sweeping"][k] for k in untimed}
+    for job in jobs:
+        assert sorted(f.name for f in Path(job["out"]).glob("*.png")) == ["snapshot_sweeping.png", "sweeping.png"]
 
 
 def test_run_bad_input(tmp_path):
