@@ -65,10 +65,10 @@ import numpy as np
 import torch
 
 from ..sim.harness import RobotSim
-from .parallel import BACKENDS, check_backend, pool_map
 from ..tasks import humanoid as H
 from ..tasks import render
 from ..tasks.humanoid_control import Broom, add_floor
+from .parallel import BACKENDS, check_backend, pool_map
 
 __all__ = ["SKILLS", "evaluate_skill", "run", "snapshot", "main"]
 
