@@ -1,13 +1,15 @@
 """Issue 14: the humanoid's bimanual skills (thesis 3.3) on the simulated COMAN.
 
 One ``--quick`` run of ``python -m torch_tpgmm.experiments.humanoid`` (module-scoped) checks the
-output contract and the acceptance points; small unit tests check the per-step TP-GMR
+output contract and the acceptance points, and one of its skills run again in two worker processes
+checks that the workers do not change the numbers; small unit tests check the per-step TP-GMR
 against ``TPGMM.regress``, the per-direction frame importance, and the bad-input errors.
 """
 from __future__ import annotations
 
 import functools
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -139,6 +141,47 @@ def test_tracking_importance_and_pattern(quick_run):
     # the measured pattern on the sides (quick run, seed 0): box frame for the pointing hand, torso for the resting one
     assert imp["box_right"]["right_hand"]["box"] > 0.5 and imp["box_right"]["left_hand"]["torso"] > 0.5
     assert imp["box_left"]["left_hand"]["box"] > 0.5 and imp["box_left"]["right_hand"]["torso"] > 0.5
+
+
+#: measured times in metrics.json besides "timing": every other number is the same with any workers
+TIMED_SWEEPING = ("real_time_factor",)
+
+
+def test_two_workers_equal_the_serial_run(quick_run, tmp_path):
+    """Issue 24 item 5: a skill of the quick run as a job in two spawned workers at once
+    (``pool_map(evaluate_skill, ..., workers=2)``, the jobs of ``run(workers=2)``, each in its own
+    PyBullet world) gives the numbers of the serial run, apart from the measured times. Sweeping is
+    the skill (the shortest, about 6 s); the whole quick and full runs with ``--workers 2`` are
+    compared in docs/humanoid.md."""
+    from torch_tpgmm.experiments.humanoid import evaluate_skill
+    from torch_tpgmm.experiments.parallel import pool_map
+    _, serial = quick_run
+    jobs = [dict(skill="sweeping", out=str(tmp_path / f"w{i}"), config=serial["config"],
+                 random_state=serial["config"]["seed"]) for i in range(2)]
+    for job in jobs:
+        Path(job["out"]).mkdir()
+    par = [json.loads(json.dumps(r["metrics"])) for r in pool_map(evaluate_skill, jobs, workers=2)]
+    untimed = [k for k in serial["sweeping"] if k not in TIMED_SWEEPING]
+    for m in par:
+        assert set(m) == set(serial["sweeping"])
+        assert {k: m[k] for k in untimed} == {k: serial["sweeping"][k] for k in untimed}
+    for job in jobs:
+        assert sorted(f.name for f in Path(job["out"]).glob("*.png")) == ["snapshot_sweeping.png", "sweeping.png"]
+
+
+def test_run_bad_input(tmp_path):
+    from torch_tpgmm.experiments.humanoid import evaluate_skill, run
+    with pytest.raises(ValueError, match="random_state"):
+        run(tmp_path, quick=True, random_state=0.5)
+    with pytest.raises(ValueError, match="workers"):
+        run(tmp_path, quick=True, workers=0)
+    with pytest.raises(ValueError, match="backend"):
+        run(tmp_path, quick=True, backend="threads")
+    for skills in ((), ("clapping", "juggling")):
+        with pytest.raises(ValueError, match="skills"):
+            run(tmp_path, quick=True, skills=skills)
+    with pytest.raises(ValueError, match="skill"):
+        evaluate_skill(dict(skill="juggling", out=str(tmp_path), config={}, random_state=0))
 
 
 # ---------------------------------------------------------------------------- units
