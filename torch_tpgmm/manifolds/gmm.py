@@ -120,7 +120,9 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     keep : {"best", "last"}, default "best"
         Which EM iterate the fit returns (the rule of :mod:`torch_tpgmm.mixtures.em`).
     random_state : None, int or torch.Generator, default None
-        The initialiser's randomness.
+        The initialiser's randomness. With a ``batch_shape`` an int seeds every member's own
+        generator (:func:`~torch_tpgmm.mixtures.initialisation.member_generators`), so member ``b``
+        starts as the fit of ``X[b]`` alone would.
     progress : bool, default False
         Show a progress bar.
     mean_max_iter : int, default 100
@@ -128,8 +130,11 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     mean_tol : float or None, default None
         Their stopping threshold (default ``64 eps``).
     batch_shape : sequence of int, default ()
-        Leading dimensions of independent models (built by ``from_parameters``, e.g. the
-        per-step products of a task-parameterized model); ``fit`` needs ``()``.
+        Leading dimensions ``b`` of independent models (also built by ``from_parameters``, e.g.
+        the per-step products of a task-parameterized model). ``fit`` takes ``X (*b, N, n)`` and
+        fits every member in one call: the E-step, the Karcher means and the covariances are
+        batched over the members, each member stops on its own (EM and the Karcher iterations;
+        frozen once converged), so a batched fit equals separate fits. ``sample`` takes one model.
     dtype : torch.dtype or None, default None
         Of the parameters (torch's default when None).
     device : torch.device or None, default None
@@ -312,15 +317,39 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
 
     # ------------------------------------------------------------------ EM
     def _m_step(self, X: Tensor, RT: Tensor, previous: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        """M-step (module docstring): X (N, n), RT (K, N) responsibilities -> log_weights (K,),
-        means (K, n), scale_tril (K, d, d)."""
-        M, N = self._manifold, X.shape[0]
+        """M-step (module docstring) of every member at once.
+
+        ``N_k = sum_n gamma_nk + 10 eps``, ``log pi_k = log N_k - log N``; ``mu_k`` the Karcher
+        mean of ``X`` weighted by ``gamma_nk / N_k`` (Zeestraten et al. 2017), each member's
+        iteration stopping on its own; ``Sigma_k = sum_n (gamma_nk / N_k) u_nk u_nk^T + reg_covar I``
+        with ``u_nk = Log_{mu_k}(x_n)`` (its diagonal for ``"diag"``).
+
+        Parameters
+        ----------
+        X : Tensor (*b, N, n)
+            Points.
+        RT : Tensor (*b, K, N)
+            Responsibilities, transposed.
+        previous : Tensor (*b, K, n) or None
+            Start of the Karcher iterations (the previous means), or None.
+
+        Returns
+        -------
+        log_weights : Tensor (*b, K)
+        means : Tensor (*b, K, n)
+        scale_tril : Tensor (*b, K, d, d)
+        """
+        M, N, members = self._manifold, X.shape[-2], X.dim() - 2
         eps = torch.finfo(X.dtype).eps
         nk = RT.sum(-1) + 10 * eps
-        w = RT / nk.unsqueeze(-1)  # (K, N)
+        w = RT / nk.unsqueeze(-1)  # (*b, K, N)
         tol = default_tol(X.dtype) if self.mean_tol is None else self.mean_tol
-        means = M._mean(X.unsqueeze(0), w, previous, self.mean_max_iter, tol)  # (K, n)
-        U = M.log(X.unsqueeze(0), means.unsqueeze(1))  # (K, N, d)
+        if members:
+            means = M._mean(X.unsqueeze(-3), w, previous, self.mean_max_iter, tol, members)  # (*b, K, n)
+            U = M.log(X.unsqueeze(-3), means.unsqueeze(-2))  # (*b, K, N, d)
+        else:
+            means = M._mean(X.unsqueeze(0), w, previous, self.mean_max_iter, tol)  # (K, n)
+            U = M.log(X.unsqueeze(0), means.unsqueeze(1))  # (K, N, d)
         if self.covariance_type == "full":
             cov = (U * w.unsqueeze(-1)).transpose(-1, -2) @ U
             cov = cov + self.reg_covar * torch.eye(M.dim, dtype=X.dtype, device=X.device)
@@ -330,11 +359,13 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
             L = torch.diag_embed(var.sqrt())
         return nk.log() - math.log(N), means, L
 
-    def _initial_responsibilities(self, X: Tensor, lengths, generator) -> Tensor:
+    def _initial_responsibilities(self, X: Tensor, lengths, generator, generators=None) -> Tensor:
         # k-means on the manifold's embedding (the coordinates for R^d: the same as GMM's init;
-        # vec(q q^T) / sqrt(2) for quaternions: sign-invariant, distances follow the geodesic ones)
+        # vec(q q^T) / sqrt(2) for quaternions: sign-invariant, distances follow the geodesic ones);
+        # each member of a batch as its fit alone would (its own generator for an int random_state)
         data = self._manifold.embed(X) if self.init == "kmeans" else X
-        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, random_state=generator)
+        return initialisers.member_responsibilities(self.init, data, self.n_components, lengths=lengths,
+                                                    generators=generators, random_state=generator)
 
     def fit(self, X: Tensor, *, lengths: Sequence[int] | None = None) -> "RiemannianGMM":
         """Fit by EM (module docstring).
@@ -342,12 +373,18 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         Sets ``n_iter_``, ``converged_``, ``log_likelihood_history_`` (``(n_iter_ + 1,)``),
         ``best_log_likelihood_``, ``lower_bound_`` (the rules of :mod:`torch_tpgmm.mixtures.em`).
 
+        With ``batch_shape = b`` every member ``X[b]`` gets its own model, fitted in the same call
+        (batched E- and M-steps; each member stops on its own and is frozen once converged), equal
+        to the fit of ``X[b]`` alone (same ``init``, an int ``random_state`` or ``kbins``). Then
+        ``n_iter_`` and ``converged_`` are ``(*b,)`` tensors and the history ``(n_iter + 1, *b)``.
+
         Parameters
         ----------
-        X : Tensor (N, n)
-            Points of the manifold.
+        X : Tensor (*b, N, n)
+            Points of the manifold; ``b`` is the model's ``batch_shape``.
         lengths : sequence of int or None, default None
-            Demonstration lengths for ``init="kbins"`` (one demonstration when None).
+            Demonstration lengths for ``init="kbins"`` (one demonstration when None; shared by
+            the members of a batch).
 
         Returns
         -------
@@ -356,23 +393,30 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         Raises
         ------
         ValueError
-            Naming the argument: points off the manifold, a batched model, fewer points than K, ...
+            Naming the argument: points off the manifold, ``X``'s leading dimensions not the
+            model's ``batch_shape``, fewer points than K, ...
         """
-        if self.batch_shape:
-            raise ValueError("batch_shape: fit needs a model with batch_shape == (); build one model per data set")
         X = self._manifold.check_points(X, "X")
-        if X.dim() != 2:
-            raise ValueError(f"X: expected (N, {self._manifold.ambient_dim}), got {tuple(X.shape)}")
-        N, K = X.shape[0], self.n_components
+        b, n = tuple(self.batch_shape), self._manifold.ambient_dim
+        if X.dim() != len(b) + 2 or tuple(X.shape[:-2]) != b:
+            raise ValueError(f"X: expected shape ({', '.join(map(str, b)) + ', ' if b else ''}N, {n}) for "
+                             f"batch_shape={b}, got {tuple(X.shape)}")
+        N, K = X.shape[-2], self.n_components
         if N < K:
             raise ValueError(f"X: {N} datapoints, need at least n_components={K}")
         lengths = initialisers.check_lengths(lengths, N)
         return self._fit_em((X, lengths), X)
 
+    def _em_prepare(self, data):
+        X, lengths = data
+        generators = initialisers.member_generators(self.random_state, self.batch_shape.numel()) \
+            if self.batch_shape else None
+        return X, lengths, generators
+
     def _em_initial(self, state, generator):
-        X, lengths = state
-        R = self._initial_responsibilities(X, lengths, generator)
-        return self._m_step(X, R.transpose(0, 1).contiguous(), None)
+        X, lengths, generators = state
+        R = self._initial_responsibilities(X, lengths, generator, generators)
+        return self._m_step(X, R.transpose(-2, -1).contiguous(), None)
 
     def _em_current(self, state):
         kw = dict(dtype=state[0].dtype, device=state[0].device)
@@ -381,6 +425,11 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     def _em_e_step(self, state, params):
         X = state[0]
         lw, mu, L = params
+        if X.dim() > 2:  # a batch: log-densities in the tangent spaces at each member's means
+            lp = lw.unsqueeze(-2) + MG.component_log_prob(self._manifold, X, mu, L)  # (*b, N, K)
+            ll = G.logsumexp(lp, -1, keepdim=True)
+            resp = (lp - ll).clamp_min(G._EXP_FLOOR).exp()
+            return ll.squeeze(-1).mean(-1), (resp.transpose(-2, -1).contiguous(), mu)
         lp = lw + MG.component_log_prob(self._manifold, X, mu, L)  # (N, K)
         ll = G.logsumexp(lp, -1, keepdim=True)
         resp = (lp - ll).clamp_min(G._EXP_FLOOR).exp()

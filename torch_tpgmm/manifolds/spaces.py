@@ -272,21 +272,68 @@ class Manifold:
             init = self.check_points(init, "init", dtype=x.dtype, device=x.device)
         return self._mean(x, w, init, max_iter, default_tol(x.dtype) if tol is None else float(tol))
 
-    def _mean(self, x: Tensor, w: Tensor, init: Tensor | None, max_iter: int, tol: float) -> Tensor:
-        """:meth:`mean` on checked inputs (the EM's M-step calls it directly)."""
+    def _mean(self, x: Tensor, w: Tensor, init: Tensor | None, max_iter: int, tol: float,
+              members: int = 0) -> Tensor:
+        """:meth:`mean` on checked inputs (the EM's M-step calls it directly).
+
+        The Karcher iteration ``u = sum_n w_n Log_m(x_n)``, ``m <- Exp_m(u)`` (Zeestraten et al.
+        2017), stopped once ``max |u| <= tol``. With ``members > 0`` the leading ``members``
+        dimensions are independent problems (the members of a batch of mixtures): each stops on
+        its own (its ``m`` frozen once the maximum over its other dimensions is ``<= tol``), so it
+        gets the iterate it would get alone.
+
+        Parameters
+        ----------
+        x : Tensor (..., N, n)
+            Points (checked).
+        w : Tensor (..., N)
+            Non-negative weights, broadcast with ``x``'s leading dimensions.
+        init : Tensor (..., n) or None
+            Start of the iteration (:meth:`_initial_mean` when None).
+        max_iter : int
+            Iterations at most.
+        tol : float
+            Stopping threshold on the update's tangent norm.
+        members : int, default 0
+            Leading dimensions of independent problems that stop separately.
+
+        Returns
+        -------
+        Tensor (..., n)
+        """
         batch = torch.broadcast_shapes(x.shape[:-2], w.shape[:-1])
         w = w.expand(*batch, w.shape[-1])
         w = w / w.sum(-1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
         m = self._initial_mean(x, w) if init is None else init.expand(*batch, self.ambient_dim)
+        if members:
+            return self._mean_members(x, w, m, max_iter, tol, members)
         for _ in range(max_iter):
             u = (w.unsqueeze(-1) * self.log(x, m.unsqueeze(-2))).sum(-2)  # (..., d)
             m = self.exp(u, m)
             if float(u.detach().norm(dim=-1).max()) <= tol if u.numel() else True:
                 return m
+        self._warn_mean(tol, max_iter)
+        return m
+
+    def _mean_members(self, x: Tensor, w: Tensor, m: Tensor, max_iter: int, tol: float, members: int) -> Tensor:
+        """The Karcher iteration of :meth:`_mean` from ``m (*b, ..., n)``, each of the leading
+        ``members`` dimensions ``*b`` stopping on its own (frozen once converged)."""
+        b = m.shape[:members]
+        active = torch.ones(b, dtype=torch.bool, device=m.device)
+        for _ in range(max_iter):
+            u = (w.unsqueeze(-1) * self.log(x, m.unsqueeze(-2))).sum(-2)  # (*b, ..., d)
+            step = u.detach().norm(dim=-1).reshape(*b, -1).amax(-1) if u.numel() else torch.zeros(b, device=m.device)
+            m = torch.where(active.view(*b, *([1] * (m.dim() - members))), self.exp(u, m), m)
+            active = active & (step > tol)
+            if not bool(active.any()):
+                return m
+        self._warn_mean(tol, max_iter)
+        return m
+
+    def _warn_mean(self, tol: float, max_iter: int) -> None:
         warnings.warn(f"{type(self).__name__}.mean: the Karcher iteration did not reach tol={tol:g} in "
                       f"max_iter={max_iter} iterations (points spread near the cut locus?)", ConvergenceWarning,
-                      stacklevel=3)
-        return m
+                      stacklevel=4)
 
     def submanifold(self, dims) -> tuple["Manifold", list[int]]:
         """The manifold of the ambient coordinates ``dims`` and their tangent indices.
@@ -406,7 +453,7 @@ class Euclidean(Manifold):
         """
         return x
 
-    def _mean(self, x, w, init, max_iter, tol):
+    def _mean(self, x, w, init, max_iter, tol, members=0):
         w = w / w.sum(-1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
         return (w.unsqueeze(-2) @ x).squeeze(-2)
 
@@ -621,9 +668,9 @@ class Product(Manifold):
     def embed(self, x: Tensor) -> Tensor:
         return torch.cat([a.embed(xi) for (a, _, _), xi in zip(self._atoms, self._split(x, False))], -1)
 
-    def _mean(self, x, w, init, max_iter, tol):
+    def _mean(self, x, w, init, max_iter, tol, members=0):
         inits = self._split(init, False) if init is not None else [None] * len(self._atoms)
-        parts = [a._mean(xi, w, ii, max_iter, tol) for (a, _, _), xi, ii in zip(self._atoms, self._split(x, False), inits)]
+        parts = [a._mean(xi, w, ii, max_iter, tol, members) for (a, _, _), xi, ii in zip(self._atoms, self._split(x, False), inits)]
         batch = torch.broadcast_shapes(*(p.shape[:-1] for p in parts))
         return torch.cat([p.expand(*batch, p.shape[-1]) for p in parts], -1)
 
