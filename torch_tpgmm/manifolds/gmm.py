@@ -304,7 +304,7 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
 
         Parameters
         ----------
-        X : Tensor (N, n)
+        X : Tensor (*b, N, n)
             Points.
 
         Returns
