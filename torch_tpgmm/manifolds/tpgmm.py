@@ -41,7 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from ..core import gaussian as G
-from ..core.validation import check_parameters, check_positive_int, check_tensor
+from ..core.validation import check_batch_shape, check_parameters, check_positive_int, check_tensor
 from ..mixtures import initialisation as initialisers
 from ..mixtures.base import scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
@@ -352,8 +352,8 @@ def _as_frames(manifold: Manifold, frames, name: str = "frames") -> ManifoldFram
 class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     """Task-parameterized GMM on a manifold (module docstring).
 
-    Parameters of the module: ``logits (K,)``, local ``means (P, K, n)`` (points),
-    ``raw_scale_tril (P, K, d, d)``.
+    Parameters of the module: ``logits (*b, K)``, local ``means (*b, P, K, n)`` (points),
+    ``raw_scale_tril (*b, P, K, d, d)``.
 
     Parameters
     ----------
@@ -381,13 +381,21 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     keep : {"best", "last"}, default "best"
         Which EM iterate the fit returns (the rule of :mod:`torch_tpgmm.mixtures.em`).
     random_state : None, int or torch.Generator, default None
-        The initialiser's randomness.
+        The initialiser's randomness. With a ``batch_shape`` an int seeds every member's own
+        generator (:func:`~torch_tpgmm.mixtures.initialisation.member_generators`).
     progress : bool, default False
         Show a progress bar.
     mean_max_iter : int, default 100
         Karcher iterations.
     mean_tol : float or None, default None
         Their stopping threshold (default ``64 eps``).
+    batch_shape : sequence of int, default ()
+        Leading dimensions ``b`` of independent models, fitted in one call by ``fit(X (*b, N, n),
+        frames (*b, ...))``: batched E-step (the products or the local densities of every
+        member), Karcher means that stop per member, batched covariances; each member stops on
+        its own (frozen once converged), so a batched fit equals separate fits. ``log_prob`` and
+        ``score`` take a batch; ``product_parameters``, ``product``, ``regress`` and
+        ``from_parameters`` take one model (a ``ValueError`` naming ``batch_shape``).
     dtype : torch.dtype or None, default None
     device : torch.device or None, default None
 
@@ -397,14 +405,14 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         Naming the argument, on an invalid hyperparameter.
     """
 
-    _structural_params = ("n_components", "n_frames", "manifold")
+    _structural_params = ("n_components", "n_frames", "manifold", "batch_shape")
     _em_desc = "Riemannian TP-GMM EM"
 
     def __init__(self, n_components: int, n_frames: int, manifold, *, e_step: str = "thesis", init: str = "kbins",
                  max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6, n_init: int = 1,
                  n_iter_no_change: int = N_ITER_NO_CHANGE, keep: str = "best", random_state=None,
                  progress: bool = False, mean_max_iter: int = MEAN_MAX_ITER, mean_tol: float | None = None,
-                 dtype=None, device=None):
+                 batch_shape: Sequence[int] = (), dtype=None, device=None):
         super().__init__()
         self._configure(locals())
 
@@ -412,10 +420,12 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
         params["n_frames"] = check_positive_int(params["n_frames"], "n_frames")
+        params["batch_shape"] = check_batch_shape(params["batch_shape"])
         return params
 
     def _build(self, dtype, device) -> None:
-        self._register_parameters((self.n_components,), (self.n_frames, self.n_components), dtype, device)
+        b = self.batch_shape
+        self._register_parameters((*b, self.n_components), (*b, self.n_frames, self.n_components), dtype, device)
 
     @classmethod
     def from_parameters(cls, manifold, weights: Tensor, means: Tensor, covariances: Tensor, **hyperparameters
@@ -473,8 +483,11 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
 
     def _products(self, frames: ManifoldFrames, means: Tensor, scale_tril: Tensor) -> tuple[Tensor, Tensor]:
         """Per entry of ``frames`` (*T) and component: the product over the observed frames,
-        means (*T, K, n), covariances (*T, K, d, d)."""
+        means (*T, K, n), covariances (*T, K, d, d). For a batch, ``means (*b, P, K, n)`` and
+        frames ``(*b, G)`` give ``(*b, G, K, ...)``."""
         L = scale_tril
+        if means.dim() > 3:  # a batch of models: one product per member and entry of its frames
+            means, L = means.unsqueeze(-4), L.unsqueeze(-5)
         mu_g, cov_g = frames.transform(means, L @ L.transpose(-1, -2))  # (*T, P, K, ...)
         mu_g, cov_g = mu_g.transpose(-2, -3), cov_g.transpose(-3, -4)  # (*T, K, P, ...)
         mask = frames.mask.unsqueeze(-2).expand(*mu_g.shape[:-1])  # (*T, K, P)
@@ -495,6 +508,7 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         covariances : Tensor (*T, K, d, d)
         """
         self._check_fitted("product")
+        self._single("product_parameters")
         frames = self._check_frames(frames)
         mean, cov = self._products(frames, self.means, self.scale_tril)
         return self.weights, mean, cov
@@ -548,6 +562,7 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
             If ``x_in`` does not match the frames' leading shape.
         """
         self._check_fitted("regress")
+        self._single("regress")
         check_covariance(covariance)
         frames = self._check_frames(frames)
         x_in = check_tensor(x_in, "x_in", self.dtype, self.means.device)
@@ -569,36 +584,74 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
 
     # ------------------------------------------------------------------ data
     def _observations(self, X: Tensor, frames: ManifoldFrames, lengths):
-        """Per-datapoint frames index, projections Z (N, P, n) and mask (N, P)."""
+        """Per-datapoint frames index (N,), the frames (*b, G), projections Z (*b, N, P, n) and
+        mask (*b, N, P); ``b`` the model's ``batch_shape``, the frames' leading dimensions
+        ``(*b, ...)`` with ``...`` one of ``()``, ``(N,)``, ``(M,)`` (the index is shared by the
+        members)."""
+        nb = len(self.batch_shape)
+        if nb:
+            lead = (slice(None),) * nb
+            if tuple(frames.batch_shape[:nb]) != tuple(self.batch_shape):
+                raise ValueError(f"frames: leading shape {tuple(frames.batch_shape)} does not start with the model's "
+                                 f"batch_shape={tuple(self.batch_shape)}")
+            if len(frames.batch_shape) == nb:  # fixed frames per member
+                frames = frames[lead + (None,)]
+                group = torch.zeros(X.shape[-2], dtype=torch.long, device=X.device)
+                point = frames[lead + (group,)]
+                return group, frames, point.project(X), point.mask
+            group = self._frame_index(X.shape[-2], frames.batch_shape[nb:], lengths, X.device)
+            point = frames[lead + (group,)]
+            return group, frames, point.project(X), point.mask
         N = X.shape[0]
-        fb = frames.batch_shape
-        if len(fb) == 0:
+        if len(frames.batch_shape) == 0:
             group, fr = torch.zeros(N, dtype=torch.long, device=X.device), frames.expand(1)
-        elif len(fb) == 1 and fb[0] == N:
-            group, fr = torch.arange(N, device=X.device), frames
-        elif len(fb) == 1 and lengths is not None and fb[0] == len(lengths):
-            group, fr = initialisers.demo_index(lengths, X.device), frames
         else:
-            raise ValueError(f"frames: leading shape {tuple(fb)} matches neither () nor N={N} datapoints nor the "
-                             f"{len(lengths) if lengths is not None else 'unknown'} demonstrations in lengths")
+            group, fr = self._frame_index(N, frames.batch_shape, lengths, X.device), frames
         point = fr[group]  # (N,) frames of every datapoint
         return group, fr, point.project(X), point.mask
+
+    @staticmethod
+    def _frame_index(N: int, fb, lengths, device):
+        """The frames of each of ``N`` datapoints, from frames of leading shape ``fb`` ``(N,)`` or
+        ``(M,)`` (one per demonstration of ``lengths``): the index (N,) into them."""
+        if len(fb) == 1 and fb[0] == N:
+            return torch.arange(N, device=device)
+        if len(fb) == 1 and lengths is not None and fb[0] == len(lengths):
+            return initialisers.demo_index(lengths, device)
+        raise ValueError(f"frames: leading shape {tuple(fb)} matches neither () nor N={N} datapoints nor the "
+                         f"{len(lengths) if lengths is not None else 'unknown'} demonstrations in lengths")
 
     def _prepare(self, X, frames, lengths):
         self._check_fitted("log_prob")
         X = self._manifold.check_points(X, "X", dtype=self.dtype, device=self.means.device)
-        if X.dim() != 2:
-            raise ValueError(f"X: expected (N, {self._manifold.ambient_dim}), got {tuple(X.shape)}")
+        self._check_x_shape(X)
         frames = self._check_frames(frames)
         if lengths is not None:
-            lengths = initialisers.check_lengths(lengths, X.shape[0])
+            lengths = initialisers.check_lengths(lengths, X.shape[-2])
         return X, self._observations(X, frames, lengths)
 
+    def _check_x_shape(self, X: Tensor) -> None:
+        """``X (*b, N, n)`` with ``b`` the model's ``batch_shape``, else a ValueError naming ``X``."""
+        b, n = tuple(self.batch_shape), self._manifold.ambient_dim
+        if X.dim() != len(b) + 2 or tuple(X.shape[:-2]) != b:
+            raise ValueError(f"X: expected shape ({', '.join(map(str, b)) + ', ' if b else ''}N, {n}) for "
+                             f"batch_shape={b}, got {tuple(X.shape)}")
+
     def _component_log_prob(self, X, obs, e_step: str, params) -> Tensor:
-        """``log pi_k + log p_k(x_n)`` (N, K) under the thesis's product or the tensor E-step."""
+        """``log pi_k + log p_k(x_n)`` (*b, N, K) under the thesis's product (3.4) or the tensor E-step."""
         lw, mu, L = params
         group, fr, Z, mask = obs
         M = self._manifold
+        if X.dim() > 2:  # a batch of models: the same steps with the members' leading dims
+            lw = lw.unsqueeze(-2)
+            if e_step == "tensor":
+                lp = MG.component_log_prob(M, Z.transpose(-3, -2), mu, L)  # (*b, P, N, K)
+                return lw + (lp * mask.transpose(-2, -1).unsqueeze(-1).to(lp.dtype)).sum(-3)
+            prod_mu, prod_cov = self._products(fr, mu, L)  # (*b, G, K, n), (*b, G, K, d, d)
+            L_g = G.cholesky(prod_cov, "product covariance")
+            if prod_mu.shape[-3] == 1:
+                return lw + MG.component_log_prob(M, X, prod_mu[..., 0, :, :], L_g[..., 0, :, :, :])
+            return lw + MG.log_prob(M, X.unsqueeze(-2), prod_mu[..., group, :, :], L_g[..., group, :, :, :])
         if e_step == "tensor":
             lp = MG.component_log_prob(M, Z.transpose(0, 1), mu, L)  # (P, N, K)
             return lw + (lp * mask.transpose(0, 1).unsqueeze(-1).to(lp.dtype)).sum(0)
@@ -622,7 +675,7 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
 
         Returns
         -------
-        Tensor (N,)
+        Tensor (*b, N)
         """
         X, obs = self._prepare(X, frames, lengths)
         return G.logsumexp(self._component_log_prob(X, obs, "thesis", (self.log_weights, self.means, self.scale_tril)),
@@ -660,22 +713,52 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
 
         Returns
         -------
-        float
-            Detached (differentiate :meth:`log_prob` instead).
+        float or Tensor (*b,)
+            Detached (differentiate :meth:`log_prob` instead); a tensor for a batch of models.
         """
-        return scores(self.log_prob(X, frames, lengths=lengths).mean())
+        lp = self.log_prob(X, frames, lengths=lengths)
+        return scores(lp.mean(-1) if lp.dim() > 1 else lp.mean())
 
     # ------------------------------------------------------------------ EM
     def _m_step(self, Zt: Tensor, mask_t: Tensor, RT: Tensor, previous):
-        """(3.5)-(3.6) / (4.5)-(4.6) on the manifold: Zt (P, N, n) local projections,
-        mask_t (P, N) float, RT (K, N) -> log_weights (K,), means (P, K, n), scale_tril (P, K, d, d)."""
-        M, N = self._manifold, RT.shape[-1]
+        """(3.5)-(3.6) / (4.5)-(4.6) on the manifold, every member of a batch at once.
+
+        ``w_{jkn} = m_{nj} gamma_nk / N_{jk}``, ``N_{jk} = sum_n m_{nj} gamma_nk + 10 eps``;
+        ``Z^mu_{jk}`` the ``w``-weighted Karcher mean of the local projections (each member's
+        iteration stopping on its own), ``Z^Sigma_{jk} = sum_n w_{jkn} u u^T + reg_covar I`` with
+        ``u = Log_{Z^mu_{jk}}(z_{nj})``; ``log pi_k = log(sum_n gamma_nk + 10 eps) - log N``.
+
+        Parameters
+        ----------
+        Zt : Tensor (*b, P, N, n)
+            Local projections.
+        mask_t : Tensor (*b, P, N)
+            Observed frames, as floats.
+        RT : Tensor (*b, K, N)
+            Responsibilities, transposed.
+        previous : Tensor (*b, P, K, n) or None
+            Start of the Karcher iterations.
+
+        Returns
+        -------
+        log_weights : Tensor (*b, K)
+        means : Tensor (*b, P, K, n)
+        scale_tril : Tensor (*b, P, K, d, d)
+        """
+        M, N, members = self._manifold, RT.shape[-1], RT.dim() - 2
         eps = torch.finfo(RT.dtype).eps
-        w = RT.unsqueeze(0) * mask_t.unsqueeze(1)  # (P, K, N): restricted to W_j
-        nk = w.sum(-1) + 10 * eps
-        w = w / nk.unsqueeze(-1)
-        means = M._mean(Zt.unsqueeze(1), w, previous, self.mean_max_iter, self._tol(RT.dtype))  # (P, K, n)
-        U = M.log(Zt.unsqueeze(1), means.unsqueeze(2))  # (P, K, N, d)
+        if members:
+            w = RT.unsqueeze(-3) * mask_t.unsqueeze(-2)  # (*b, P, K, N): restricted to W_j
+            nk = w.sum(-1) + 10 * eps
+            w = w / nk.unsqueeze(-1)
+            means = M._mean(Zt.unsqueeze(-3), w, previous, self.mean_max_iter, self._tol(RT.dtype), members)
+            U = M.log(Zt.unsqueeze(-3), means.unsqueeze(-2))  # (*b, P, K, N, d)
+        else:
+            w = RT.unsqueeze(0) * mask_t.unsqueeze(1)  # (P, K, N): restricted to W_j
+            nk = w.sum(-1) + 10 * eps
+            w = w / nk.unsqueeze(-1)
+            means = M._mean(Zt.unsqueeze(1), w, previous, self.mean_max_iter, self._tol(RT.dtype))  # (P, K, n)
+            U = M.log(Zt.unsqueeze(1), means.unsqueeze(2))  # (P, K, N, d)
         cov = (U * w.unsqueeze(-1)).transpose(-1, -2) @ U + self.reg_covar * torch.eye(M.dim, dtype=RT.dtype,
                                                                                      device=RT.device)
         L = G.cholesky(cov, "covariances (increase reg_covar)")
@@ -687,14 +770,19 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         Sets ``n_iter_``, ``converged_``, ``log_likelihood_history_``, ``best_log_likelihood_``,
         ``lower_bound_``.
 
+        With ``batch_shape = b`` every member gets its own model from ``X[b]`` and ``frames[b]``,
+        fitted in the same call and equal to the fit of its data alone (``n_iter_``,
+        ``converged_`` then ``(*b,)`` tensors, the history ``(n_iter + 1, *b)``).
+
         Parameters
         ----------
-        X : Tensor (N, n)
-            Points of the manifold.
+        X : Tensor (*b, N, n)
+            Points of the manifold; ``b`` is the model's ``batch_shape``.
         frames : ManifoldFrames or Frames
-            Leading dimensions ``()``, ``(N,)`` or ``(M,)`` (one per demonstration, with ``lengths``).
+            Leading dimensions ``(*b,)``, ``(*b, N)`` or ``(*b, M)`` (one per demonstration, with
+            ``lengths``).
         lengths : sequence of int or None, default None
-            Demonstration lengths.
+            Demonstration lengths (shared by the members).
 
         Returns
         -------
@@ -703,49 +791,53 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         Raises
         ------
         ValueError
-            Naming the argument: points off the manifold, frames that do not match, ...
+            Naming the argument: points off the manifold, ``X`` or ``frames`` whose leading
+            dimensions are not ``batch_shape``, frames that do not match, ...
         """
         M = self._manifold
         X = M.check_points(X, "X")
-        if X.dim() != 2:
-            raise ValueError(f"X: expected (N, {M.ambient_dim}), got {tuple(X.shape)}")
+        self._check_x_shape(X)
         frames = _as_frames(M, frames)
         if frames.n_frames != self.n_frames:
             raise ValueError(f"frames: has {frames.n_frames} frames, the model {self.n_frames}")
         if frames.dtype != X.dtype:
             raise ValueError(f"frames: dtype {frames.dtype} does not match X's {X.dtype}")
-        N, K = X.shape[0], self.n_components
+        N, K = X.shape[-2], self.n_components
         if N < K:
             raise ValueError(f"X: {N} datapoints, need at least n_components={K}")
         if lengths is not None:
             lengths = initialisers.check_lengths(lengths, N)
         with torch.no_grad():
             obs = self._observations(X, frames, lengths)
-        seen = obs[3].sum(0)
+        seen = obs[3].sum(-2).reshape(-1, self.n_frames).amin(0)  # (P,): the fewest observations over members
         if bool((seen == 0).any()):
             raise ValueError(f"frames: frame(s) {[j for j in range(self.n_frames) if int(seen[j]) == 0]} are never "
-                             "observed in the demonstrations")
+                             "observed in the demonstrations" + (" of some member" if self.batch_shape else ""))
         return self._fit_em((X, obs, lengths), X)
 
     def _em_prepare(self, data):
         X, obs, lengths = data
         _, _, Z, mask = obs
-        Zt = Z.transpose(0, 1).contiguous()  # (P, N, n)
-        return X, obs, lengths, Zt, mask.transpose(0, 1).to(X.dtype)
+        Zt = Z.transpose(-3, -2).contiguous()  # (*b, P, N, n)
+        generators = initialisers.member_generators(self.random_state, self.batch_shape.numel()) \
+            if self.batch_shape else None
+        return X, obs, lengths, Zt, mask.transpose(-2, -1).to(X.dtype), generators
 
     def _em_initial(self, state, generator):
-        X, obs, lengths, Zt, mask_t = state
-        R = self._initial_responsibilities(Zt, obs[3], lengths, generator)
-        return self._m_step(Zt, mask_t, R.transpose(0, 1).contiguous(), None)
+        X, obs, lengths, Zt, mask_t, generators = state
+        R = self._initial_responsibilities(Zt, obs[3], lengths, generator, generators)
+        return self._m_step(Zt, mask_t, R.transpose(-2, -1).contiguous(), None)
 
     def _em_current(self, state):
         kw = dict(dtype=state[0].dtype, device=state[0].device)
         return self.log_weights.detach().to(**kw), self.means.detach().to(**kw), self.scale_tril.detach().to(**kw)
 
     def _em_e_step(self, state, params):
-        lp = self._component_log_prob(state[0], state[1], self.e_step, params)  # (N, K)
+        lp = self._component_log_prob(state[0], state[1], self.e_step, params)  # (*b, N, K)
         ll = G.logsumexp(lp, -1, keepdim=True)
         resp = (lp - ll).clamp_min(G._EXP_FLOOR).exp()
+        if lp.dim() > 2:
+            return ll.squeeze(-1).mean(-1), (resp.transpose(-2, -1).contiguous(), params[1])
         return ll.mean(), (resp.transpose(0, 1).contiguous(), params[1])
 
     def _em_m_step(self, state, stats):
@@ -755,15 +847,17 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
     def _em_store(self, state, params) -> None:
         self.set_parameters(*params)
 
-    def _initial_responsibilities(self, Zt: Tensor, mask: Tensor, lengths, generator) -> Tensor:
-        data = Zt[0]
+    def _initial_responsibilities(self, Zt: Tensor, mask: Tensor, lengths, generator, generators=None) -> Tensor:
+        # Zt (*b, P, N, n), mask (*b, N, P) -> (*b, N, K); each member as its fit alone would
+        data = Zt[..., 0, :, :]
         if self.init == "kmeans":  # the stacked local embeddings (as TPGMM's stacked projections), standardised
-            E = self._manifold.embed(Zt).transpose(0, 1)  # (N, P, k)
+            E = self._manifold.embed(Zt).transpose(-3, -2)  # (*b, N, P, k)
             m = mask.unsqueeze(-1)
-            mean = (E * m).sum(0) / m.sum(0).clamp_min(1)
-            E = torch.where(m, E, mean).reshape(E.shape[0], -1)  # unobserved entries: the frame's mean
-            data = E / E.std(0).clamp_min(torch.finfo(E.dtype).eps)
-        return initialisers.responsibilities(self.init, data, self.n_components, lengths=lengths, random_state=generator)
+            mean = (E * m).sum(-3, keepdim=True) / m.sum(-3, keepdim=True).clamp_min(1)
+            E = torch.where(m, E, mean).flatten(-2)  # unobserved entries: the frame's mean
+            data = E / E.std(-2, keepdim=True).clamp_min(torch.finfo(E.dtype).eps)
+        return initialisers.member_responsibilities(self.init, data, self.n_components, lengths=lengths,
+                                                    generators=generators, random_state=generator)
 
     def extra_repr(self) -> str:
         """The structure, for ``repr``.
@@ -772,4 +866,5 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         -------
         str
         """
-        return f"n_components={self.n_components}, n_frames={self.n_frames}, manifold={self._manifold!r}"
+        b = f", batch_shape={tuple(self.batch_shape)}" if self.batch_shape else ""
+        return f"n_components={self.n_components}, n_frames={self.n_frames}, manifold={self._manifold!r}{b}"
