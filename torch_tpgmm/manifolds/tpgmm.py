@@ -394,8 +394,8 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
         frames (*b, ...))``: batched E-step (the products or the local densities of every
         member), Karcher means that stop per member, batched covariances; each member stops on
         its own (frozen once converged), so a batched fit equals separate fits. ``log_prob`` and
-        ``score`` take a batch; ``product_parameters``, ``product``, ``regress`` and
-        ``from_parameters`` take one model (a ``ValueError`` naming ``batch_shape``).
+        ``score`` take a batch; ``product_parameters``, ``product`` and ``regress`` take one
+        model (a ``ValueError`` naming ``batch_shape``), ``from_parameters`` builds one.
     dtype : torch.dtype or None, default None
     device : torch.device or None, default None
 
