@@ -594,13 +594,12 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
             if tuple(frames.batch_shape[:nb]) != tuple(self.batch_shape):
                 raise ValueError(f"frames: leading shape {tuple(frames.batch_shape)} does not start with the model's "
                                  f"batch_shape={tuple(self.batch_shape)}")
-            if len(frames.batch_shape) == nb:  # fixed frames per member
+            if len(frames.batch_shape) == nb:  # fixed frames per member: one entry each
                 frames = frames[lead + (None,)]
                 group = torch.zeros(X.shape[-2], dtype=torch.long, device=X.device)
-                point = frames[lead + (group,)]
-                return group, frames, point.project(X), point.mask
-            group = self._frame_index(X.shape[-2], frames.batch_shape[nb:], lengths, X.device)
-            point = frames[lead + (group,)]
+            else:
+                group = self._frame_index(X.shape[-2], frames.batch_shape[nb:], lengths, X.device)
+            point = frames[lead + (group,)]  # (*b, N) frames of every datapoint
             return group, frames, point.project(X), point.mask
         N = X.shape[0]
         if len(frames.batch_shape) == 0:
