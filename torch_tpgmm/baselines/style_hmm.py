@@ -52,6 +52,14 @@ from the training styles. Every covariance the model uses is therefore clipped: 
 eigenvalues are floored at ``min_eig_ratio * lambda_min(Sigma_i)`` (the smallest
 eigenvalue of the style-free covariance), which leaves any covariance that is already
 above that floor exactly unchanged.
+
+A batch of independent style machines (``StyleHMM(K, P, D, batch_shape=b)``, the convention of
+:class:`~torch_tpgmm.baselines.HMM`) is fitted in one call on ``X (*b, N, D)`` with frames of
+leading dims ``(*b, N)`` or ``b`` and ``lengths`` and ``styles`` shared by the members: stage 1 runs
+the EM driver on the batch (each member stops on its own), stages 2-3 and the adaptation every member
+at once. Each member finds its own style dimension d; the batch holds the largest and a member's
+directions beyond its own d are zero (as are its styles' coordinates and style-map rows there), so
+member ``i`` is the fit of its data alone. Reproduction and style estimation take one model.
 """
 from __future__ import annotations
 
@@ -67,7 +75,7 @@ from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
 from ..mixtures.base import BaseMixture
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
-from ..core.validation import as_tensor, check_choice, check_data, check_float, check_int as _check_int
+from ..core.validation import as_tensor, check_batch_shape, check_choice, check_data, check_float, check_int as _check_int
 from ..mixtures.gmr import check_covariance, check_extrapolation
 from .pgmm import _Features, check_frames, task_parameter_vector
 
@@ -106,12 +114,13 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     """Style machine (Brand and Hertzmann 2000; thesis 2.2.1): output densities
     ``N(mu_i + U_i v, Sigma_i + W_i v)`` (2.11), trained with the priors of (2.12)-(2.13).
 
-    Attributes after fit: ``means (K, D)``, ``covariances (K, D, D)`` (the style-free centre
-    ``{mu_i, Sigma_i}``), ``U (K, D, d)``, ``W (K, D, D, d)``, ``styles_ (S, d)`` (the learned style
-    of every training style), ``init_probs (K,)``, ``transitions (K, K)``, ``generic_means (K, D)``,
-    ``generic_covariances (K, D, D)`` (stage 1), ``style_map (d, r + 1)`` (task-parameter features ->
-    style), ``log_likelihood_history_`` (stage 1), ``n_iter_``, ``converged_``,
-    ``best_log_likelihood_``.
+    Attributes after fit: ``means (*b, K, D)``, ``covariances (*b, K, D, D)`` (the style-free centre
+    ``{mu_i, Sigma_i}``), ``U (*b, K, D, d)``, ``W (*b, K, D, D, d)``, ``styles_ (*b, S, d)`` (the learned
+    style of every training style), ``init_probs (*b, K)``, ``transitions (*b, K, K)``,
+    ``generic_means (*b, K, D)``, ``generic_covariances (*b, K, D, D)`` (stage 1),
+    ``style_map (*b, d, r + 1)`` (task-parameter features -> style), ``style_means_ (*b, S, K, D)``,
+    ``style_covariances_ (*b, S, K, D, D)`` (stage 2), ``log_likelihood_history_`` (stage 1),
+    ``n_iter_``, ``converged_``, ``best_log_likelihood_`` (``b`` the ``batch_shape``, empty for one model).
 
     Parameters
     ----------
@@ -143,7 +152,14 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     style_iter : int, default 30
         Iterations of the style-specific re-estimation (stage 2).
     init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
-        The EM hyperparameters of the generic Baum-Welch of stage 1, as :class:`torch_tpgmm.GMM`.
+        The EM hyperparameters of the generic Baum-Welch of stage 1, as :class:`torch_tpgmm.GMM`. With a
+        ``batch_shape`` an int ``random_state`` seeds every member's own generator.
+    batch_shape : sequence of int, default ()
+        Leading dims of independent style machines (the module docstring): ``fit`` then takes
+        ``X (*batch_shape, N, D)`` and frames of leading dims ``batch_shape`` or ``(*batch_shape, N)``;
+        each member stops on its own, so a batched fit equals separate fits. ``regress``,
+        ``style_of``, ``hmm``, ``style_parameters``, ``log_likelihood`` and ``estimate_style`` take
+        one model (``batch_shape=()``).
     dtype : torch.dtype, optional
     device : torch.device or str, optional
 
@@ -155,7 +171,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
     # saving / loading (PersistentModel): the constructor's arguments, the fitted plain
     # attributes and the state_dict; the sizes of U, W, the styles and the style map are set by fit
-    _structural_params = ("n_components", "n_frames", "n_features", "topology", "max_jump")
+    _structural_params = ("n_components", "n_frames", "n_features", "topology", "max_jump", "batch_shape")
     _free_shape_keys = ("U", "W", "styles_", "style_map", "center")
     _warm_start = False  # stage 1 starts from the initialiser, stages 2-3 from stage 1
     _em_desc = "style machine (generic)"
@@ -171,7 +187,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     def _before_load(self, state_dict) -> None:
         if self._feat is None and "_feat.center" in state_dict:  # the feature map is built by fit
             c = state_dict["_feat.center"]
-            self._feat = _Features(c.shape[-1], dtype=c.dtype, device=c.device)
+            self._feat = _Features(c.shape[-1], dtype=c.dtype, device=c.device, batch_shape=c.shape[:-1])
         super()._before_load(state_dict)
 
     def __init__(self, n_components: int, n_frames: int, n_features: int, n_style_dims: int | None = None,
@@ -181,7 +197,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
                  init: str = "kbins", max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6,
                  n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, keep: str = "best",
                  random_state: int | torch.Generator | None = None, progress: bool = False,
-                 dtype: torch.dtype | None = None, device=None) -> None:
+                 batch_shape: Sequence[int] = (), dtype: torch.dtype | None = None, device=None) -> None:
         super().__init__()
         self._feat: _Features | None = None
         self._configure(locals())
@@ -203,22 +219,23 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
                                               strict_minimum=True)
         params["features"] = check_choice(params["features"], "features", ("pca", "raw"))
         params["style_iter"] = _check_int(params["style_iter"], "style_iter", minimum=0)
+        params["batch_shape"] = check_batch_shape(params["batch_shape"])
         return params
 
     def _build(self, dtype, device) -> None:
-        K, D = self.n_components, self.n_features
+        K, D, bs = self.n_components, self.n_features, self.batch_shape
         fk = dict(dtype=dtype, device=device)
         shape = self._shape_hmm(dtype, device)
-        self.register_buffer("log_init", shape.log_init.clone())
-        self.register_buffer("log_transitions", shape.log_transitions.clone())
-        self.register_buffer("means", torch.zeros(K, D, **fk))
-        self.register_buffer("scale_tril", torch.eye(D, **fk).expand(K, D, D).clone())
-        self.register_buffer("U", torch.zeros(K, D, 0, **fk))
-        self.register_buffer("W", torch.zeros(K, D, D, 0, **fk))
-        self.register_buffer("styles_", torch.zeros(0, 0, **fk))
-        self.register_buffer("style_map", torch.zeros(0, 1, **fk))
-        self.register_buffer("generic_means", torch.zeros(K, D, **fk))
-        self.register_buffer("generic_scale_tril", torch.eye(D, **fk).expand(K, D, D).clone())
+        self.register_buffer("log_init", shape.log_init.expand(*bs, K).clone())
+        self.register_buffer("log_transitions", shape.log_transitions.expand(*bs, K, K).clone())
+        self.register_buffer("means", torch.zeros(*bs, K, D, **fk))
+        self.register_buffer("scale_tril", torch.eye(D, **fk).expand(*bs, K, D, D).clone())
+        self.register_buffer("U", torch.zeros(*bs, K, D, 0, **fk))
+        self.register_buffer("W", torch.zeros(*bs, K, D, D, 0, **fk))
+        self.register_buffer("styles_", torch.zeros(*bs, 0, 0, **fk))
+        self.register_buffer("style_map", torch.zeros(*bs, 0, 1, **fk))
+        self.register_buffer("generic_means", torch.zeros(*bs, K, D, **fk))
+        self.register_buffer("generic_scale_tril", torch.eye(D, **fk).expand(*bs, K, D, D).clone())
         self._feat = None
 
     def _shape_hmm(self, dtype, device) -> HMM:
@@ -281,7 +298,13 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         -------
         means : Tensor (..., K, D)
         covariances : Tensor (..., K, D, D)
+
+        Raises
+        ------
+        ValueError
+            Naming ``batch_shape`` (a batch of models).
         """
+        self._single("style_parameters")
         mu = self.means + torch.einsum("kde,...e->...kd", self.U, v)
         base = self.covariances
         S = G.symmetrize(base + torch.einsum("kdfe,...e->...kdf", self.W, v))
@@ -323,12 +346,13 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``X`` (not floating point, dtype) or ``style`` (shape, NaN/Inf).
+            Naming ``X`` (not floating point, dtype) or ``style`` (shape, NaN/Inf) (or ``batch_shape``: a batch of models).
         """
         if not torch.is_tensor(X) or not X.is_floating_point():
             raise ValueError("X: expected a floating-point tensor")
         if X.dtype != self.dtype:
             raise ValueError(f"X: dtype {X.dtype} differs from the model's {self.dtype}")
+        self._single("log_likelihood")
         Xp, mask, lens = _pad_sequences(X, lengths, self.n_features)
         M = len(lens)
         v = X.new_zeros(self.n_style_dims_) if style is None else self._check_style(style, M)
@@ -365,8 +389,9 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``X`` (dtype), ``lengths``, ``steps`` or ``n_starts``.
+            Naming ``X`` (dtype), ``lengths``, ``steps`` or ``n_starts`` (or ``batch_shape``: a batch of models).
         """
+        self._single("estimate_style")
         _check_int(steps, "steps")
         _check_int(n_starts, "n_starts")
         Xp, mask, lens = _pad_sequences(X, lengths, self.n_features)
@@ -410,53 +435,79 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
             return v.view(n, M, d)[best, torch.arange(M, device=v.device)]
 
     # ------------------------------------------------------------------ training
-    @staticmethod
-    def _generic_e_step(Xp, mask, log_init, log_trans, means, covs):
-        """E-step of the generic model (2.4)-(2.7): -> gamma (M, T, K), log_C (K, K), log_gamma0 (M, K), ll (M,)."""
-        log_b = G.component_log_prob(Xp, means, G.cholesky(covs, "covariances (increase reg_covar)"))
-        return e_step(log_init, log_trans, log_b, mask)
+    def _generic_e_step(self, Xp, mask, log_init, log_trans, means, covs):
+        """E-step of the generic model (2.4)-(2.7): Xp (*b, M, T, D), means (*b, K, D), covs (*b, K, D, D)
+        -> gamma (*b, M, T, K), log_C (*b, K, K), log_gamma0 (*b, M, K), ll (*b, M)."""
+        L = G.cholesky(covs, "covariances (increase reg_covar)")
+        if self.batch_shape:  # the members' states broadcast over their sequences
+            means, L = means.unsqueeze(-3), L.unsqueeze(-4)
+        return e_step(log_init, log_trans, G.component_log_prob(Xp, means, L), mask)
 
     def _style_specific(self, Xp, mask, Xflat, seq_style, n_styles, iters, reg_covar):
         """Stage 2: per-style output densities with the priors (2.12)-(2.13), generic transitions.
 
-        -> means (S, K, D), covariances (S, K, D, D)."""
+        Xp (*b, M, T, D), Xflat (*b, N, D) -> means (*b, S, K, D), covariances (*b, S, K, D, D); every
+        member of a batch at once (``style_iter`` iterations each, no stopping rule)."""
         gm, gS = self.generic_means, self.generic_covariances
-        means = gm.expand(n_styles, -1, -1).clone()
-        covs = gS.expand(n_styles, -1, -1, -1).clone()
+        bs = self.batch_shape
+        means = gm.unsqueeze(-3).expand(*bs, n_styles, -1, -1).clone()
+        covs = gS.unsqueeze(-4).expand(*bs, n_styles, -1, -1, -1).clone()
         onehot = torch.nn.functional.one_hot(seq_style, n_styles).to(Xflat.dtype)  # (M, S)
         point_onehot = onehot.unsqueeze(1).expand(-1, mask.shape[1], -1)[mask]  # (N, S)
+        if bs:  # the styles broadcast against the members' data and generic Gaussians
+            Xs, gms, gSs = Xflat.unsqueeze(-3), gm.unsqueeze(-3), gS.unsqueeze(-4)
+        else:
+            Xs, gms, gSs = Xflat, gm, gS
         for k in range(iters):
-            log_b = self._emission_styles(Xp, means[seq_style], covs[seq_style])
+            log_b = self._emission_styles(Xp, means[..., seq_style, :, :], covs[..., seq_style, :, :, :])
             gamma, _, _, _ = e_step(self.log_init, self.log_transitions, log_b, mask)
-            R = point_onehot.t().unsqueeze(-1) * gamma[mask].unsqueeze(0)  # (S, N, K)
+            R = point_onehot.t().unsqueeze(-1) * gamma[..., mask, :].unsqueeze(-3)  # (*b, S, N, K)
             a = self.anneal ** k
-            means, covs = prior_m_step(Xflat, R, self.entropy_prior * a, self.cross_entropy_prior * a, reg_covar,
-                                       gm, gS)
+            means, covs = prior_m_step(Xs, R, self.entropy_prior * a, self.cross_entropy_prior * a, reg_covar,
+                                       gms, gSs)
         return means, covs
 
-    def _pca(self, means: Tensor, covs: Tensor):
-        """Stage 3: PCA of ``theta_s = [vec mu_s, vec Sigma_s]`` -> centre, U (K, D, d), W (K, D, D, d), v (S, d)."""
-        S_, K, D = means.shape
-        theta = torch.cat([means.reshape(S_, -1), covs.reshape(S_, -1)], -1)  # (S, K D + K D D)
-        centre = theta.mean(0)
-        _, sv, Vh = torch.linalg.svd(theta - centre, full_matrices=False)
-        var = sv.square()
+    def _style_dims(self, var: Tensor) -> int:
+        """d of one model from the squared singular values ``var`` (r,) of its styles (stage 3)."""
         tiny = var > 1e-20 * max(float(var.max()) if var.numel() else 0.0, 1e-300)
         rank = int(tiny.sum())
         if self.n_style_dims is not None:
-            d = min(self.n_style_dims, rank)
-        elif rank == 0:
-            d = 0
+            return min(self.n_style_dims, rank)
+        if rank == 0:
+            return 0
+        frac = torch.cumsum(var[:rank], 0) / var[:rank].sum()
+        return int((frac < self.style_variance - 1e-12).sum()) + 1
+
+    def _pca(self, means: Tensor, covs: Tensor):
+        """Stage 3: PCA of ``theta_s = [vec mu_s, vec Sigma_s]``: means (*b, S, K, D), covs (*b, S, K, D, D)
+        -> centre means (*b, K, D) and covariances (*b, K, D, D), U (*b, K, D, d), W (*b, K, D, D, d),
+        v (*b, S, d).
+
+        In a batch every member has its own d; the batch holds the largest, a member's directions beyond
+        its own d are zero (so are its styles' coordinates there: the same model)."""
+        bs = means.shape[:-3]
+        S_, K, D = means.shape[-3:]
+        theta = torch.cat([means.reshape(*bs, S_, -1), covs.reshape(*bs, S_, -1)], -1)  # (*b, S, K D + K D D)
+        centre = theta.mean(-2)
+        _, sv, Vh = torch.linalg.svd(theta - centre.unsqueeze(-2), full_matrices=False)
+        var = sv.square()
+        if bs:
+            dims = torch.tensor([self._style_dims(vi) for vi in var.reshape(-1, var.shape[-1])],
+                                device=theta.device).reshape(bs)
+            d = int(dims.max()) if dims.numel() else 0
+            keep = torch.arange(d, device=theta.device) < dims.unsqueeze(-1)  # (*b, d)
+            B = Vh[..., :d, :] * keep.unsqueeze(-1)  # (*b, d, p)
         else:
-            frac = torch.cumsum(var[:rank], 0) / var[:rank].sum()
-            d = int((frac < self.style_variance - 1e-12).sum()) + 1
-        B = Vh[:d]  # (d, p)
-        v = (theta - centre) @ B.t()  # (S, d)
+            d = self._style_dims(var)
+            B = Vh[:d]  # (d, p)
+        v = (theta - centre.unsqueeze(-2)) @ B.transpose(-1, -2)  # (*b, S, d)
         KD = K * D
-        U = B[:, :KD].reshape(d, K, D).permute(1, 2, 0)
-        W = B[:, KD:].reshape(d, K, D, D)
-        W = (0.5 * (W + W.transpose(-1, -2))).permute(1, 2, 3, 0)
-        return centre[:KD].reshape(K, D), centre[KD:].reshape(K, D, D), U.contiguous(), W.contiguous(), v
+        nb = len(bs)
+        U = B[..., :KD].reshape(*bs, d, K, D).movedim(nb, -1)
+        W = B[..., KD:].reshape(*bs, d, K, D, D)
+        W = (0.5 * (W + W.transpose(-1, -2))).movedim(nb, -1)
+        return (centre[..., :KD].reshape(*bs, K, D), centre[..., KD:].reshape(*bs, K, D, D), U.contiguous(),
+                W.contiguous(), v)
 
     def fit(self, X: Tensor, frames, *, lengths: Sequence[int] | None = None,
             styles: Sequence[int] | None = None) -> "StyleHMM":
@@ -469,14 +520,15 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
 
         Parameters
         ----------
-        X : Tensor (N, D)
+        X : Tensor (*b, N, D)
+            ``b`` the model's ``batch_shape`` (empty for one model).
         frames : Frames
-            Every frame observed; leading dims (N,) or ().
+            Every frame observed; leading dims ``(*b, N)`` or ``b``.
         lengths : sequence of int, optional
-            M sequence lengths.
+            M sequence lengths (shared by the members of a batch).
         styles : sequence of int, optional
             One integer label per sequence (sequences with the same label share a style; default:
-            every sequence is its own style).
+            every sequence is its own style; shared by the members of a batch).
 
         Returns
         -------
@@ -485,12 +537,13 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``X``, ``frames``, ``lengths`` or ``styles``.
+            Naming ``X`` (also: leading dims other than ``batch_shape``), ``frames``, ``lengths`` or ``styles``.
         """
-        X = check_data(X, self.n_features, min_points=self.n_components)
-        N = X.shape[0]
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
-        Xp, mask, lens = _pad_sequences(X, lengths, self.n_features)
+        bs = self.batch_shape
+        X = check_data(X, self.n_features, bs, min_points=self.n_components)
+        N = X.shape[-2]
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
+        Xp, mask, lens = _pad_sequences(X, lengths, self.n_features, bs)
         M = len(lens)
         if styles is None:
             seq_style = torch.arange(M, device=X.device)
@@ -502,37 +555,49 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
             if len(labels) != M:
                 raise ValueError(f"styles: expected {M} labels (one per sequence), got {len(labels)}")
             _, seq_style = torch.unique(torch.tensor(labels, device=X.device), return_inverse=True)
-        Q = task_parameter_vector(A, b).to(X.dtype).expand(N, -1)
+        Q = task_parameter_vector(A, b).to(X.dtype)
+        if bs and Q.dim() == len(bs) + 1:  # fixed frames per member
+            Q = Q.unsqueeze(-2)
+        Q = Q.expand(*bs, N, -1)
         shape = self._shape_hmm(X.dtype, X.device)
-        return self._fit_em((X, Xp, mask, lens, seq_style, Q, shape), X)
+        generators = initialisers.member_generators(self.random_state, bs.numel()) if bs else None
+        return self._fit_em((X, Xp, mask, lens, seq_style, Q, shape, generators), X)
 
     # ---- stage 1: generic model, Baum-Welch with the entropy prior (annealed: the k-th
     # M-step uses Z anneal^k, so the parameters carry k, the number of M-steps so far)
     def _em_initial(self, state, generator):
-        X, Xp, mask, lens, _, _, shape = state
-        R = initialisers.responsibilities(self.init, X, self.n_components, lengths=lens, random_state=generator)
+        X, Xp, mask, lens, _, _, shape, generators = state
+        bs, K = self.batch_shape, self.n_components
+        # each member of a batch as its fit alone (its own generator for an int random_state)
+        R = initialisers.member_responsibilities(self.init, X, K, lengths=lens, generators=generators,
+                                                 random_state=generator)
         means, covs = prior_m_step(X, R, self.entropy_prior, 0.0, self.reg_covar)
-        log_init, log_trans = shape._initial_chain(X.shape[0], len(lens), dict(dtype=X.dtype, device=X.device))
-        return log_init, log_trans, means, covs, torch.zeros((), dtype=torch.long, device=X.device)
+        log_init, log_trans = shape._initial_chain(X.shape[-2], len(lens), dict(dtype=X.dtype, device=X.device))
+        return (log_init.expand(*bs, K), log_trans.expand(*bs, K, K), means, covs,
+                torch.zeros(bs, dtype=torch.long, device=X.device))
 
-    def _em_e_step(self, state, params):
+    def _em_e_step(self, state, params):  # (2.4)-(2.7), every member of a batch at once
         X, Xp, mask = state[0], state[1], state[2]
         log_init, log_trans, means, covs, k = params
         gamma, log_C, log_g0, ll = self._generic_e_step(Xp, mask, log_init, log_trans, means, covs)
-        return ll.sum() / X.shape[0], (gamma, log_C, log_g0, log_trans, k)
+        return ll.sum(-1) / X.shape[-2], (gamma, log_C, log_g0, log_trans, k)
 
     def _em_m_step(self, state, stats):
         X, mask, lens, shape = state[0], state[2], state[3], state[6]
         gamma, log_C, log_g0, log_trans, k = stats
         new_trans = transition_m_step(log_C, log_trans, shape._allowed(X.device))
-        log_init = torch.logsumexp(log_g0, 0) - math.log(len(lens))
-        means, covs = prior_m_step(X, gamma[mask], self.entropy_prior * self.anneal ** (int(k) + 1), 0.0,
+        log_init = torch.logsumexp(log_g0, -2) - math.log(len(lens))
+        # the members still running have all taken the same number of M-steps, the largest k; the
+        # stopped ones (smaller k) are frozen by the EM driver, so their M-step is discarded
+        n_steps = int(k.max()) if k.dim() else int(k)
+        means, covs = prior_m_step(X, gamma[..., mask, :], self.entropy_prior * self.anneal ** (n_steps + 1), 0.0,
                                    self.reg_covar)
         return log_init, new_trans, means, covs, k + 1
 
     def _em_store(self, state, params) -> None:
         """Stage 1's result, then stages 2-3 and the adaptation (module docstring)."""
-        X, Xp, mask, lens, seq_style, Q, _ = state
+        X, Xp, mask, lens, seq_style, Q, _, _ = state
+        bs = self.batch_shape
         fk = dict(dtype=X.dtype, device=X.device)
         n_styles = int(seq_style.max()) + 1
         log_init, log_transitions, means, covs, _ = params
@@ -546,15 +611,17 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         self.U, self.W, self.styles_ = U, W, v
         self.style_means_, self.style_covariances_ = s_means, s_covs
         # ---- adaptation: task-parameter features -> style (least squares over the styles)
-        feat = _Features(Q.shape[-1], **fk).fit(Q, self.features)
-        f = feat(Q)  # (N, r)
+        # (a batch: one feature map per member, zero columns up to the largest r, as PGMM's)
+        feat = _Features.fit_members(Q, self.features) if bs else _Features(Q.shape[-1], **fk).fit(Q, self.features)
+        f = feat(Q)  # (*b, N, r)
         point_style = seq_style.unsqueeze(1).expand(-1, mask.shape[1])[mask]  # (N,)
         counts = torch.bincount(point_style, minlength=n_styles).to(X.dtype)
-        fs = torch.zeros(n_styles, f.shape[-1], **fk).index_add_(0, point_style, f) / counts[:, None]
-        Om = torch.cat([fs, fs.new_ones(n_styles, 1)], -1)  # (S, r + 1)
+        fs = torch.zeros(*bs, n_styles, f.shape[-1], **fk).index_add_(-2, point_style, f) / counts[:, None]
+        Om = torch.cat([fs, fs.new_ones(*bs, n_styles, 1)], -1)  # (*b, S, r + 1)
         reg = self.ridge * n_styles * torch.eye(Om.shape[-1], **fk)
         reg[-1, -1] = 0.0
-        self.style_map = (torch.linalg.pinv(Om.t() @ Om + reg, hermitian=True) @ Om.t() @ v).t()  # (d, r + 1)
+        OmT = Om.transpose(-1, -2)
+        self.style_map = (torch.linalg.pinv(OmT @ Om + reg, hermitian=True) @ OmT @ v).transpose(-1, -2)  # (*b, d, r + 1)
         self._feat = feat
 
     # ------------------------------------------------------------------ reproduction
@@ -573,10 +640,11 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``frames`` (not fitted, shape).
+            Naming ``frames`` (not fitted, shape) (or ``batch_shape``: a batch of models).
         """
         if self._feat is None:
             raise ValueError("frames: the model is not fitted; call fit first")
+        self._single("style_of")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
         f = self._feat(task_parameter_vector(A, b).to(self.dtype))
         f = f.flatten(0, -2).mean(0) if f.dim() > 1 else f  # the mean over the steps
@@ -596,8 +664,9 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``style``.
+            Naming ``style`` or ``batch_shape`` (a batch of models).
         """
+        self._single("hmm")
         v = self._check_style(style)
         mu, S = self.style_parameters(v)
         P0, P = self.init_probs, self.transitions
@@ -632,8 +701,9 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``x_in``, ``frames``, ``style``, the dims or ``covariance``.
+            Naming ``x_in``, ``frames``, ``style``, the dims or ``covariance`` (or ``batch_shape``: a batch of models).
         """
+        self._single("regress")
         check_covariance(covariance)  # every argument checked before the extrapolation warning
         x_in = as_tensor(x_in, "x_in")
         if x_in.is_floating_point() and x_in.dim() >= 1:

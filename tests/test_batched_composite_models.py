@@ -1,0 +1,120 @@
+"""A batch of style machines, phase TP-GMMs or multi-stream GMRs (``batch_shape``) fitted in one
+call equals the separate fits; the methods that take one model refuse a batch naming ``batch_shape``.
+
+**StyleHMM.** Stage 1 (the generic Baum-Welch) runs the EM driver on the batch (each member stops
+on its own, an int ``random_state`` seeds every member's own generator); stages 2-3 and the
+task-parameter map follow for every member at once. Each member has its own style dimension d;
+the batch holds the largest and a member's directions beyond its own are zero. So member ``i``
+must equal the fit of its data alone: the same ``n_iter_``, history and parameters to 1e-10
+(the same arithmetic on differently shaped tensors). Measured (``max_relative_difference``,
+recorded as a test property): 1e-13. The style map's intercept is compared as part of the
+whole map: it is zero to rounding (the styles are centred), so its own relative error is
+meaningless. With ``features="raw"`` and frames whose ``A`` never changes the task-parameter
+features have constant columns whose least squares is determined by the ridge alone (condition
+number ~1/ridge), where a batched product's rounding (1e-15) grows to 1e-7 in the map: not a
+batching error, so not a case here (as PGMM's note in ``tests/test_batched_baselines.py``).
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torch_tpgmm as tg
+from torch_tpgmm.baselines import StyleHMM
+
+from helpers import make_demos_txy, quiet_max_iter, rel_err
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+F64 = torch.float64
+B = 3
+
+
+def _style_data(B=B, M=5, T=20):
+    """X (B, M T, 3) (seeds 0 .. B-1), frames (B, N, 2) constant per demonstration, lengths."""
+    X = torch.stack([make_demos_txy(M, T, seed=s)[0] for s in range(B)])
+    g = torch.Generator().manual_seed(0)
+    b = torch.randn(B, M, 2, 3, generator=g, dtype=F64).repeat_interleave(T, 1)
+    A = torch.eye(3, dtype=F64).expand(B, M * T, 2, 3, 3).clone()
+    return X, tg.Frames(A, b), [T] * M
+
+
+def _member_frames(fr, i):
+    return tg.Frames(fr.A[i], fr.b[i])
+
+
+STYLE_CASES = {
+    "kbins-left-right-own-style-dims": dict(style_variance=0.9),
+    "kmeans-seeded-two-style-dims": dict(init="kmeans", random_state=3, n_style_dims=2),
+    "random-n_init-ergodic-labels": dict(init="random", random_state=1, n_init=2, topology="ergodic"),
+}
+STYLE_PARAMS = ("init_probs", "transitions", "means", "covariances", "generic_means", "generic_covariances",
+                "style_means_", "style_covariances_")
+
+
+@pytest.mark.parametrize("case", list(STYLE_CASES))
+def test_batched_style_hmm_equals_separate_fits(case, record_property):
+    X, fr, L = _style_data()
+    styles = [0, 0, 1, 1, 2] if case.endswith("labels") else None
+    kw = dict(max_iter=30, tol=1e-6, dtype=F64, **STYLE_CASES[case])
+    with quiet_max_iter():
+        batch = StyleHMM(3, 2, 3, batch_shape=(B,), **kw).fit(X, fr, lengths=L, styles=styles)
+    assert batch.means.shape == (B, 3, 3) and batch.n_iter_.shape == (B,)
+    assert len(set(batch.n_iter_.tolist())) > 1, "the case should mix members stopping at different iterations"
+    worst, dims = 0.0, []
+    for i in range(B):
+        with quiet_max_iter():
+            single = StyleHMM(3, 2, 3, **kw).fit(X[i], _member_frames(fr, i), lengths=L, styles=styles)
+        assert single.n_iter_ == int(batch.n_iter_[i]) and single.converged_ == bool(batch.converged_[i])
+        torch.testing.assert_close(batch.log_likelihood_history_[:single.n_iter_ + 1, i],
+                                   single.log_likelihood_history_, atol=1e-10, rtol=0)
+        d = single.n_style_dims_
+        dims.append(d)
+        for name in STYLE_PARAMS:
+            worst = max(worst, rel_err(getattr(batch, name)[i], getattr(single, name)))
+        worst = max(worst, rel_err(batch.U[i][..., :d], single.U), rel_err(batch.W[i][..., :d], single.W),
+                    rel_err(batch.styles_[i][:, :d], single.styles_),
+                    rel_err(batch.style_map[i][:d], single.style_map))
+        # beyond the member's own style dimension: zero directions, zero coordinates
+        assert bool((batch.U[i][..., d:] == 0).all() and (batch.W[i][..., d:] == 0).all())
+        assert bool((batch.styles_[i][:, d:] == 0).all() and (batch.style_map[i][d:] == 0).all())
+    record_property("n_iter", batch.n_iter_.tolist())
+    record_property("style_dims", dims)
+    record_property("max_relative_difference", worst)
+    assert batch.n_style_dims_ == max(dims)
+    if case.endswith("own-style-dims"):
+        assert len(set(dims)) > 1, "the case should mix members of different style dimensions"
+    assert worst < 1e-10
+
+
+def test_batched_style_hmm_refuses_bad_input_and_single_model_methods():
+    X, fr, L = _style_data(B=2, M=4, T=20)
+    for bad in ("2", (0,)):
+        with pytest.raises(ValueError, match="batch_shape"):
+            StyleHMM(3, 2, 3, batch_shape=bad)
+    m = StyleHMM(3, 2, 3, batch_shape=(2,), dtype=F64, max_iter=3)
+    with pytest.raises(ValueError, match="^X"):
+        m.fit(X[0], _member_frames(fr, 0), lengths=L)
+    with pytest.raises(ValueError, match="^frames"):
+        m.fit(X, _member_frames(fr, 0), lengths=L)
+    with pytest.raises(ValueError, match="lengths"):
+        m.fit(X, fr, lengths=[7])
+    with quiet_max_iter():
+        m.fit(X, fr, lengths=L)
+    one = _member_frames(fr, 0)
+    v = torch.zeros(m.n_style_dims_, dtype=F64)
+    for call in (lambda: m.regress(X[0, :20, :1], one[:20], [0], [1, 2]), lambda: m.style_of(one),
+                 lambda: m.hmm(v), lambda: m.log_likelihood(X[0], lengths=L), lambda: m.style_parameters(v),
+                 lambda: m.estimate_style(X[0], lengths=L)):
+        with pytest.raises(ValueError, match="batch_shape"):
+            call()
+
+
+def test_batched_style_hmm_state_round_trip():
+    X, fr, L = _style_data(B=2, M=4, T=20)
+    with quiet_max_iter():
+        m = StyleHMM(3, 2, 3, batch_shape=(2,), dtype=F64, max_iter=3).fit(X, fr, lengths=L)
+    fresh = StyleHMM(3, 2, 3, batch_shape=(2,), dtype=F64)
+    fresh.load_state_dict(m.state_dict())
+    for k, v in m.state_dict().items():
+        if torch.is_tensor(v):
+            assert torch.equal(fresh.state_dict()[k], v), k
