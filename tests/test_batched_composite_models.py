@@ -118,3 +118,77 @@ def test_batched_style_hmm_state_round_trip():
     for k, v in m.state_dict().items():
         if torch.is_tensor(v):
             assert torch.equal(fresh.state_dict()[k], v), k
+
+
+# ====================================================================== PhaseTPGMM
+def _reach(start, goal, T):
+    """A minimum-jerk reach from start to goal with a sideways bump: (T, 2)."""
+    s = torch.linspace(0, 1, T, dtype=F64)[:, None]
+    d = goal - start
+    n = torch.stack([-d[1], d[0]]) / d.norm()
+    return start + (10 * s**3 - 15 * s**4 + 6 * s**5) * d + 0.3 * torch.sin(torch.pi * s) * n
+
+
+def _phase_member(seed, M=4):
+    """One member's M noisy reaches of lengths 30, 40, ... and their start and goal frames."""
+    g = torch.Generator().manual_seed(seed)
+    demos, A, b = [], [], []
+    for m in range(M):
+        st = torch.randn(2, generator=g, dtype=F64)
+        gl = st + torch.tensor([2.0, 0.5], dtype=F64) + 0.5 * torch.randn(2, generator=g, dtype=F64)
+        T = 30 + 10 * m
+        demos.append(_reach(st, gl, T) + 0.02 * torch.randn(T, 2, generator=g, dtype=F64))
+        v = (gl - st) / (gl - st).norm()
+        R = torch.stack([v, torch.stack([-v[1], v[0]])], -1)
+        A.append(torch.stack([R, R]))
+        b.append(torch.stack([st, gl]))
+    return demos, torch.stack(A), torch.stack(b)
+
+
+PHASE_CASES = {
+    "kbins-thesis": dict(),
+    "kmeans-seeded-tensor": dict(init="kmeans", random_state=2, e_step="tensor"),
+    "random-n_init": dict(init="random", random_state=1, n_init=2),
+}
+
+
+@pytest.mark.parametrize("case", list(PHASE_CASES))
+def test_batched_phase_tpgmm_equals_separate_fits(case, record_property):
+    from torch_tpgmm.dmp.tp import PhaseTPGMM
+
+    members = [_phase_member(s) for s in range(B)]
+    demos = [torch.stack([mem[0][m] for mem in members]) for m in range(4)]  # (B, T_m, 2)
+    A, b = torch.stack([mem[1] for mem in members]), torch.stack([mem[2] for mem in members])
+    kw = dict(max_iter=60, dtype=F64, **PHASE_CASES[case])
+    batch = PhaseTPGMM(3, 2, 2, batch_shape=(B,), **kw).fit(demos, A, b, dt=0.01)
+    mean, cov = batch.reproduce(A[:, 0], b[:, 0], 25, 0.01)
+    assert mean.shape == (B, 25, 2) and cov.shape == (B, 25, 2, 2)
+    assert len(set(batch.tp.n_iter_.tolist())) > 1, "the case should mix members stopping at different iterations"
+    worst = 0.0
+    for i, (d_i, A_i, b_i) in enumerate(members):
+        single = PhaseTPGMM(3, 2, 2, **kw).fit(d_i, A_i, b_i, dt=0.01)
+        assert single.tp.n_iter_ == int(batch.tp.n_iter_[i])
+        torch.testing.assert_close(batch.tp.log_likelihood_history_[:single.tp.n_iter_ + 1, i],
+                                   single.tp.log_likelihood_history_, atol=1e-10, rtol=0)
+        assert float(single.tau) == float(batch.tau)
+        m1, c1 = single.reproduce(A_i[0], b_i[0], 25, 0.01)
+        worst = max([worst, rel_err(mean[i], m1), rel_err(cov[i], c1)]
+                    + [rel_err(getattr(batch.tp, n)[i], getattr(single.tp, n)) for n in ("weights", "means",
+                                                                                         "covariances")])
+    record_property("n_iter", batch.tp.n_iter_.tolist())
+    record_property("max_relative_difference", worst)
+    assert worst < 1e-10
+
+
+def test_batched_phase_tpgmm_refuses_bad_input():
+    from torch_tpgmm.dmp.tp import PhaseTPGMM
+
+    d0, A0, b0 = _phase_member(0, M=2)
+    with pytest.raises(ValueError, match="batch_shape"):
+        PhaseTPGMM(3, 2, 2, batch_shape=(2, 2))
+    m = PhaseTPGMM(3, 2, 2, batch_shape=(2,), dtype=F64, max_iter=2)
+    with pytest.raises(ValueError, match="demos"):
+        m.fit(d0, A0.expand(2, -1, -1, -1, -1), b0.expand(2, -1, -1, -1), dt=0.01)  # a member's demos
+    demos = [y.expand(2, -1, -1) for y in d0]
+    with pytest.raises(ValueError, match="^A"):
+        m.fit(demos, A0, b0, dt=0.01)  # one member's frames

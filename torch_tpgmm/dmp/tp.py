@@ -15,6 +15,14 @@ reproductions". :class:`PhaseTPGMM` does exactly that with :class:`torch_tpgmm.T
   and returns TP-GMR's ``P(y | s)`` (3.8)-(3.9): mean (T, D) and covariance (T, D, D).
 
 Shapes: ``P`` frames, ``D`` dimension of ``y``, ``M`` demonstrations.
+
+A batch of B independent phase TP-GMMs (``PhaseTPGMM(K, P, D, batch_shape=(B,))``, on
+:class:`~torch_tpgmm.TPGMM`'s batch of skills, :mod:`torch_tpgmm.mixtures.tpgmm_batch`) is fitted
+in one call on demonstrations ``(B, T_m, D)`` whose lengths and sampling steps the members share
+(so they share the phase of every datapoint and the mean duration ``tau``), with frames
+``A (B, M, P, D, D)``, ``b (B, M, P, D)``; each member stops on its own, so member ``i`` equals the
+fit of its demonstrations alone; :meth:`PhaseTPGMM.reproduce` then returns every member's
+``P(y | s)``.
 """
 from __future__ import annotations
 
@@ -79,6 +87,9 @@ class PhaseTPGMM(Estimator, nn.Module):
         Decay of the canonical system (5.2), as :class:`DMP`; > 0.
     e_step, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
         The hyperparameters of the TP-GMM (:class:`torch_tpgmm.TPGMM`).
+    batch_shape : tuple, default ()
+        ``()`` (one model) or ``(B,)``: B independent models fitted in one call (the module
+        docstring), as :class:`~torch_tpgmm.TPGMM`'s ``batch_shape``.
     dtype : torch.dtype, optional
     device : torch.device or str, optional
 
@@ -88,13 +99,13 @@ class PhaseTPGMM(Estimator, nn.Module):
         Naming the hyperparameter that is invalid.
     """
 
-    _structural_params = ("n_components", "n_frames", "n_dims")
+    _structural_params = ("n_components", "n_frames", "n_dims", "batch_shape")
 
     def __init__(self, n_components: int, n_frames: int, n_dims: int, alpha_x: float = 25.0 / 3,
                  e_step: str = "thesis", init: str = "kbins", max_iter: int = MAX_ITER, tol: float = 1e-6,
                  reg_covar: float = 1e-6, n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE,
                  keep: str = "best", random_state=None, progress: bool = False,
-                 dtype: torch.dtype | None = None, device=None):
+                 batch_shape: Sequence[int] = (), dtype: torch.dtype | None = None, device=None):
         super().__init__()
         self._configure(locals())
 
@@ -109,13 +120,13 @@ class PhaseTPGMM(Estimator, nn.Module):
         # the TP-GMM's own checks (one place): n_components, n_frames and its hyperparameters
         tp = TPGMM._check_params(dict(
             n_components=params["n_components"], n_frames=params["n_frames"], n_features=1 + params["n_dims"],
-            local_features=None, **{k: params[k] for k in ("e_step",) + EM_PARAMS}))
-        params.update({k: tp[k] for k in ("n_components", "n_frames", "e_step") + EM_PARAMS})
+            local_features=None, batch_shape=params["batch_shape"], **{k: params[k] for k in ("e_step",) + EM_PARAMS}))
+        params.update({k: tp[k] for k in ("n_components", "n_frames", "e_step", "batch_shape") + EM_PARAMS})
         return params
 
     def _build(self, dtype, device) -> None:
-        self.tp = TPGMM(self.n_components, self.n_frames, 1 + self.n_dims, **self._tpgmm_params(), dtype=dtype,
-                        device=device)
+        self.tp = TPGMM(self.n_components, self.n_frames, 1 + self.n_dims, **self._tpgmm_params(),
+                        batch_shape=self.batch_shape, dtype=dtype, device=device)
         self.register_buffer("tau", torch.ones((), dtype=dtype, device=device))
 
     def set_params(self, **params) -> "PhaseTPGMM":
@@ -152,25 +163,27 @@ class PhaseTPGMM(Estimator, nn.Module):
 
         Parameters
         ----------
-        demos : sequence of Tensor (T_m, D), or Tensor (M, T, D) or (T, D)
-            At least 2 samples each, finite.
+        demos : sequence of Tensor (*b, T_m, D), or Tensor (*b, M, T, D) or (*b, T, D)
+            At least 2 samples each, finite; ``b`` the model's ``batch_shape`` (the members share
+            the lengths).
         dt : float or sequence of float
-            Sampling step: one value or one per demonstration, > 0.
+            Sampling step: one value or one per demonstration, > 0 (shared by the members).
 
         Returns
         -------
-        X : Tensor (N, 1 + D)
+        X : Tensor (*b, N, 1 + D)
         lengths : list of int
         taus : Tensor (M,)
-            The durations.
+            The durations (shared by the members).
 
         Raises
         ------
         ValueError
             Naming ``demos`` or ``dt``.
         """
+        nb = len(self.batch_shape)
         if isinstance(demos, Tensor):
-            demos = list(demos) if demos.dim() == 3 else [demos]
+            demos = list(demos.unbind(nb)) if demos.dim() == nb + 3 else [demos]
         if len(demos) == 0:
             raise ValueError("demos: empty")
         dts = torch.as_tensor(dt, dtype=demos[0].dtype).reshape(-1)
@@ -180,31 +193,36 @@ class PhaseTPGMM(Estimator, nn.Module):
             raise ValueError("dt: must be finite and > 0")
         rows, lengths, taus = [], [], []
         for m, y in enumerate(demos):
-            if y.dim() != 2 or y.shape[-1] != self.n_dims:
-                raise ValueError(f"demos: demonstration {m} must be (T, {self.n_dims}), got {tuple(y.shape)}")
-            if y.shape[0] < 2:
+            if not torch.is_tensor(y) or y.dim() != nb + 2 or y.shape[:nb] != self.batch_shape \
+                    or y.shape[-1] != self.n_dims:
+                want = "(" + "".join(f"{n}, " for n in self.batch_shape) + f"T, {self.n_dims})"
+                got = tuple(y.shape) if torch.is_tensor(y) else type(y).__name__
+                raise ValueError(f"demos: demonstration {m} must be {want}, got {got}")
+            if y.shape[-2] < 2:
                 raise ValueError(f"demos: demonstration {m} has fewer than 2 samples")
             if not bool(torch.isfinite(y).all()):
                 raise ValueError(f"demos: demonstration {m} contains NaN or Inf")
             h = dts[m if dts.numel() > 1 else 0].to(y)
-            tau = (y.shape[0] - 1) * h
-            s = discrete_phase(time_grid(y.shape[0], h), tau, self.alpha_x)
-            rows.append(torch.cat([s.unsqueeze(-1), y], -1))
-            lengths.append(y.shape[0])
+            T = y.shape[-2]
+            tau = (T - 1) * h
+            s = discrete_phase(time_grid(T, h), tau, self.alpha_x)
+            rows.append(torch.cat([s.unsqueeze(-1).expand(*y.shape[:-1], 1), y], -1))
+            lengths.append(T)
             taus.append(tau)
-        return torch.cat(rows), lengths, torch.stack(taus)
+        return torch.cat(rows, -2), lengths, torch.stack(taus)
 
     def fit(self, demos: Sequence[Tensor], A: Tensor, b: Tensor, mask: Tensor | None = None, *, dt) -> "PhaseTPGMM":
         """Fit the TP-GMM on the phase-indexed demonstrations with per-demonstration frames on ``y``.
 
         Parameters
         ----------
-        demos : sequence of Tensor (T_m, D)
-        A : Tensor (M, P, D, D)
-        b : Tensor (M, P, D)
-        mask : Tensor (M, P) of bool, optional
+        demos : sequence of Tensor (*b, T_m, D)
+            ``b`` the model's ``batch_shape`` (empty for one model; the members share the lengths).
+        A : Tensor (*b, M, P, D, D)
+        b : Tensor (*b, M, P, D)
+        mask : Tensor (*b, M, P) of bool, optional
         dt : float or sequence of float
-            Sampling step(s).
+            Sampling step(s), shared by the members.
 
         Returns
         -------
@@ -218,8 +236,8 @@ class PhaseTPGMM(Estimator, nn.Module):
         """
         X, lengths, taus = self.phase_data(demos, dt)
         frames = phase_frames(A, b, mask)
-        if frames.batch_shape != (len(lengths),):
-            raise ValueError(f"A: expected frames per demonstration, leading dim {len(lengths)}, "
+        if frames.batch_shape != (*self.batch_shape, len(lengths)):
+            raise ValueError(f"A: expected frames per demonstration, leading dims {(*self.batch_shape, len(lengths))}, "
                              f"got batch shape {tuple(frames.batch_shape)}")
         self.tp.fit(X, frames, lengths=lengths)
         with torch.no_grad():
@@ -249,22 +267,22 @@ class PhaseTPGMM(Estimator, nn.Module):
 
         Parameters
         ----------
-        A : Tensor (P, D, D) or (T, P, D, D)
-            Fixed or moving frames on ``y``.
-        b : Tensor (P, D) or (T, P, D)
+        A : Tensor (*b, P, D, D) or (*b, T, P, D, D)
+            Fixed or moving frames on ``y``; ``b`` the model's ``batch_shape``.
+        b : Tensor (*b, P, D) or (*b, T, P, D)
         n_steps : int
             T, positive.
         dt : float
             Time step.
         tau : float, optional
             Sets the reproduction's duration through the phase (default the mean demonstration duration).
-        mask : Tensor (P,) or (T, P) of bool, optional
+        mask : Tensor (*b, P) or (*b, T, P) of bool, optional
         covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
 
         Returns
         -------
-        mean : Tensor (T, D)
-        covariance : Tensor (T, D, D)
+        mean : Tensor (*b, T, D)
+        covariance : Tensor (*b, T, D, D)
 
         Raises
         ------
