@@ -192,3 +192,71 @@ def test_batched_phase_tpgmm_refuses_bad_input():
     demos = [y.expand(2, -1, -1) for y in d0]
     with pytest.raises(ValueError, match="^A"):
         m.fit(demos, A0, b0, dt=0.01)  # one member's frames
+
+
+# ====================================================================== MultiStreamGMR
+def _multistream_data(per_point=True):
+    """X (B, N, 3), frames (B, N, 2) (moving) or (B,) (each member's first step), lengths."""
+    from torch_tpgmm.datasets.synthetic import reaching_task
+
+    ds = [reaching_task(n_demos=3, n_steps=25, moving=True, random_state=s) for s in range(B)]
+    A, b = torch.stack([d.frames.A for d in ds]), torch.stack([d.frames.b for d in ds])
+    fr = tg.Frames(A, b) if per_point else tg.Frames(A[:, 0], b[:, 0])
+    return torch.stack([d.X for d in ds]), fr, ds[0].lengths
+
+
+MULTISTREAM_CASES = {
+    # name: (K, per-point frames, hyperparameters)
+    "kbins-moving-frames": (3, True, dict()),
+    "kmeans-seeded-fixed-frames": (3, False, dict(init="kmeans", random_state=3)),
+    "components-per-frame-random-diag": ((2, 3), True, dict(init="random", random_state=1,
+                                                            covariance_type="diag")),
+    "temporal-hmm": (3, True, dict(temporal=True)),
+}
+
+
+@pytest.mark.parametrize("case", list(MULTISTREAM_CASES))
+def test_batched_multistream_equals_separate_fits(case, record_property):
+    from torch_tpgmm.baselines import MultiStreamGMR
+
+    K, per_point, options = MULTISTREAM_CASES[case]
+    X, fr, L = _multistream_data(per_point)
+    kw = dict(max_iter=40, tol=1e-4, dtype=F64, **options)
+    with quiet_max_iter():
+        batch = MultiStreamGMR(K, 2, 3, batch_shape=(B,), **kw).fit(X, fr, lengths=L)
+    Kmax = K if isinstance(K, int) else max(K)
+    assert batch.means.shape == (B, 2, Kmax, 3)
+    n_iter = torch.stack([m.n_iter_.reshape(B, -1) for m in batch.gmms], -1).reshape(B, -1)  # (B, P)
+    assert len(set(n_iter.reshape(-1).tolist())) > 1, "the case should mix mixtures stopping at different iterations"
+    worst = 0.0
+    for i in range(B):
+        fi = _member_frames(fr, i)
+        with quiet_max_iter():
+            single = MultiStreamGMR(K, 2, 3, **kw).fit(X[i], fi, lengths=L)
+        n_single = torch.tensor([n for m in single.gmms for n in torch.as_tensor(m.n_iter_).reshape(-1).tolist()])
+        assert torch.equal(n_iter[i], n_single)
+        for name in ("weights", "means", "covariances"):
+            worst = max(worst, rel_err(getattr(batch, name)[i], getattr(single, name)))
+        torch.testing.assert_close(batch.data_range_[i], single.data_range_, atol=0, rtol=0)
+    record_property("n_iter", n_iter.tolist())
+    record_property("max_relative_difference", worst)
+    assert worst < 1e-10
+
+
+def test_batched_multistream_refuses_bad_input_and_single_model_methods():
+    from torch_tpgmm.baselines import MultiStreamGMR
+
+    X, fr, L = _multistream_data()
+    with pytest.raises(ValueError, match="batch_shape"):
+        MultiStreamGMR(3, 2, 3, batch_shape=(0,))
+    m = MultiStreamGMR(3, 2, 3, batch_shape=(B,), dtype=F64, max_iter=3)
+    with pytest.raises(ValueError, match="^X"):
+        m.fit(X[0], _member_frames(fr, 0), lengths=L)
+    with pytest.raises(ValueError, match="^frames"):
+        m.fit(X, _member_frames(fr, 0), lengths=L)
+    with quiet_max_iter():
+        m.fit(X, fr, lengths=L)
+    one = _member_frames(fr, 0)
+    for call in (lambda: m.regress(X[0, :25, :1], one[:25], [0], [1, 2]), lambda: m.score_frames(X[0], one)):
+        with pytest.raises(ValueError, match="batch_shape"):
+            call()

@@ -13,6 +13,14 @@ as for the thesis's time-driven frames ``A = blockdiag(1, R)``); this is checked
 All frames are handled at once: the per-frame mixtures are stacked into tensors
 ``(P, K_max, ...)`` (a frame with fewer components gets zero-weight padding components),
 so reproduction is one batched GMR over ``(T, P)`` and one batched product.
+
+A batch of independent models (``MultiStreamGMR(K, P, D, batch_shape=b)``, the convention of
+:class:`torch_tpgmm.GMM`) is fitted in one call on ``X (*b, N, D)`` with frames of leading dims
+``(*b, N)`` or ``b`` and ``lengths`` shared: with one ``K`` for every frame the ``b x P`` mixtures
+are one ``tg.GMM`` of ``batch_shape=(*b, P)``, otherwise (``K_j`` per frame, or the HMMs of
+``temporal``) one model of ``batch_shape=b`` per frame; each mixture stops on its own and, for an
+int ``random_state``, draws its own start, so member ``i`` equals the fit of its data alone.
+``regress`` and ``score_frames`` take one model.
 """
 from __future__ import annotations
 
@@ -23,7 +31,8 @@ from torch import Tensor, nn
 
 from ..core import gaussian as G
 from ..core.estimator import Estimator
-from ..core.validation import ArgumentTypeError, check_bool, check_choice, check_data, check_int, check_x_in
+from ..core.validation import (ArgumentTypeError, check_batch_shape, check_bool, check_choice, check_data, check_int,
+                               check_x_in)
 from ..mixtures.base import data_range
 from ..mixtures.frames import Frames
 from ..mixtures.em import EM_PARAMS, MAX_ITER, N_ITER_NO_CHANGE, check_em_params
@@ -39,9 +48,10 @@ class MultiStreamGMR(Estimator, nn.Module):
     """Multi-streams GMR: one GMM per frame, GMR in each frame, product of the results (thesis
     2.2.4, Table 3.2, (2.34)-(2.35); Calinon et al. 2007).
 
-    After ``fit``: ``weights (P, K_max)``, ``means (P, K_max, Dj)``, ``covariances
-    (P, K_max, Dj, Dj)`` (local parameters; padding components have weight 0), ``gmms`` (the
-    fitted per-frame ``tg.GMM`` modules), ``data_range_``.
+    After ``fit``: ``weights (*b, P, K_max)``, ``means (*b, P, K_max, Dj)``, ``covariances
+    (*b, P, K_max, Dj, Dj)`` (local parameters; padding components have weight 0), ``gmms`` (the
+    fitted per-frame ``tg.GMM`` modules), ``data_range_`` (``b`` the ``batch_shape``, empty for one
+    model).
 
     Parameters
     ----------
@@ -61,7 +71,12 @@ class MultiStreamGMR(Estimator, nn.Module):
         Of the per-frame GMMs (full only with ``temporal``).
     init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress
         The EM hyperparameters of the per-frame GMMs (or HMMs), as :class:`torch_tpgmm.GMM`
-        (``init="kbins"`` uses the demonstration ``lengths`` given to ``fit``; no warm start).
+        (``init="kbins"`` uses the demonstration ``lengths`` given to ``fit``; no warm start). With a
+        ``batch_shape`` an int ``random_state`` seeds every member's own generators.
+    batch_shape : sequence of int, default ()
+        Leading dims of independent models (the module docstring): ``fit`` then takes
+        ``X (*batch_shape, N, D)`` and frames of leading dims ``batch_shape`` or ``(*batch_shape, N)``;
+        a batched fit equals separate fits. ``regress`` and ``score_frames`` take one model.
     dtype : torch.dtype, optional
     device : torch.device or str, optional
 
@@ -71,7 +86,7 @@ class MultiStreamGMR(Estimator, nn.Module):
         Naming the hyperparameter that is invalid.
     """
 
-    _structural_params = ("n_components", "n_frames", "n_features", "temporal", "topology")
+    _structural_params = ("n_components", "n_frames", "n_features", "temporal", "topology", "batch_shape")
     _fitted_attrs = ("data_range_",)
 
     def __init__(self, n_components: int | Sequence[int], n_frames: int, n_features: int,
@@ -79,7 +94,7 @@ class MultiStreamGMR(Estimator, nn.Module):
                  init: str = "kbins", max_iter: int = MAX_ITER, tol: float = 1e-6, reg_covar: float = 1e-6,
                  n_init: int = 1, n_iter_no_change: int = N_ITER_NO_CHANGE, keep: str = "best",
                  random_state: int | torch.Generator | None = None, progress: bool = False,
-                 dtype: torch.dtype | None = None, device=None) -> None:
+                 batch_shape: Sequence[int] = (), dtype: torch.dtype | None = None, device=None) -> None:
         super().__init__()
         self._configure(locals())
 
@@ -104,14 +119,15 @@ class MultiStreamGMR(Estimator, nn.Module):
         else:
             params["n_components"] = check_int(K, "n_components")
         params.update(check_em_params({k: params[k] for k in EM_PARAMS}, warm_start=False))
+        params["batch_shape"] = check_batch_shape(params["batch_shape"])
         return params
 
     def _build(self, dtype, device) -> None:
         fk = dict(dtype=dtype, device=device)
-        P, K, D = self.n_frames, max(self.components_per_frame), self.n_features
-        self.register_buffer("log_weights", torch.zeros(P, K, **fk))
-        self.register_buffer("means", torch.zeros(P, K, D, **fk))
-        self.register_buffer("covariances", torch.eye(D, **fk).expand(P, K, D, D).clone())
+        P, K, D, bs = self.n_frames, max(self.components_per_frame), self.n_features, self.batch_shape
+        self.register_buffer("log_weights", torch.zeros(*bs, P, K, **fk))
+        self.register_buffer("means", torch.zeros(*bs, P, K, D, **fk))
+        self.register_buffer("covariances", torch.eye(D, **fk).expand(*bs, P, K, D, D).clone())
         self.gmms = nn.ModuleList()
         self._fitted = False
 
@@ -123,7 +139,7 @@ class MultiStreamGMR(Estimator, nn.Module):
 
     @property
     def weights(self) -> Tensor:
-        """(P, K_max) priors of each frame's GMM (0 for padding)."""
+        """(*b, P, K_max) priors of each frame's GMM (0 for padding)."""
         return self.log_weights.exp()
 
     @property
@@ -140,11 +156,12 @@ class MultiStreamGMR(Estimator, nn.Module):
 
         Parameters
         ----------
-        X : Tensor (N, D)
+        X : Tensor (*b, N, D)
+            ``b`` the model's ``batch_shape`` (empty for one model).
         frames : Frames
-            Square, leading dims (N,) or ().
+            Square, leading dims ``(*b, N)`` or ``b``.
         lengths : sequence of int, optional
-            Demonstration lengths (for ``init="kbins"`` and the HMMs).
+            Demonstration lengths (for ``init="kbins"`` and the HMMs; shared by the members of a batch).
 
         Returns
         -------
@@ -153,44 +170,51 @@ class MultiStreamGMR(Estimator, nn.Module):
         Raises
         ------
         ValueError
-            Naming ``X``, ``frames`` (not square, shape) or ``lengths``.
+            Naming ``X`` (also: leading dims other than ``batch_shape``), ``frames`` (not square, shape)
+            or ``lengths``.
         """
-        X = check_data(X, self.n_features, min_points=max(self.components_per_frame))
-        N = X.shape[0]
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N)
+        bs = self.batch_shape
+        X = check_data(X, self.n_features, bs, min_points=max(self.components_per_frame))
+        N = X.shape[-2]
+        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
         if A.shape[-1] != A.shape[-2]:
             raise ValueError("frames.A: multi-streams GMR needs square frames (GMR in each frame)")
         A, b = A.to(X.dtype), b.to(X.dtype)
-        Z = Frames(A, b).project(X).transpose(0, 1)  # (P, N, D), ValueError naming A for a singular frame
+        if bs and A.dim() == len(bs) + 3:  # fixed frames per member: the same for all its rows
+            A, b = A.unsqueeze(-4), b.unsqueeze(-3)
+        Z = Frames(A, b).project(X).transpose(-3, -2)  # (*b, P, N, D), ValueError naming A for a singular frame
         opts = {k: getattr(self, k) for k in EM_PARAMS}
         fk = dict(dtype=X.dtype, device=X.device)
         P, K, D = self.n_frames, max(self.components_per_frame), self.n_features
         gmms = []
         if not self.temporal and len(set(self.components_per_frame)) == 1:
-            gmm = GMM(K, D, covariance_type=self.covariance_type, batch_shape=(P,), **opts, **fk).fit(
+            gmm = GMM(K, D, covariance_type=self.covariance_type, batch_shape=(*bs, P), **opts, **fk).fit(
                 Z, lengths=lengths)
             gmms.append(gmm)
             with torch.no_grad():
                 lw = gmm.log_weights.detach().clone()
                 mu = gmm.means.detach().clone()
                 cov = gmm.covariances.detach().clone()
-        else:  # one model per frame, padded to K components (a loop over frames, not datapoints)
-            lw = torch.full((P, K), -float("inf"), **fk)
-            mu = torch.zeros(P, K, D, **fk)
-            cov = torch.eye(D, **fk).expand(P, K, D, D).clone()
+        else:  # one model per frame (a batch of b), padded to K components (a loop over frames, not datapoints)
+            lw = torch.full((*bs, P, K), -float("inf"), **fk)
+            mu = torch.zeros(*bs, P, K, D, **fk)
+            cov = torch.eye(D, **fk).expand(*bs, P, K, D, D).clone()
             for j, Kj in enumerate(self.components_per_frame):
+                Zj = Z[..., j, :, :]
                 if self.temporal:
-                    model = HMM(Kj, D, topology=self.topology, **opts, **fk).fit(Z[j], lengths=lengths)
+                    model = HMM(Kj, D, topology=self.topology, batch_shape=bs, **opts, **fk).fit(Zj, lengths=lengths)
                 else:
-                    model = GMM(Kj, D, covariance_type=self.covariance_type, **opts, **fk).fit(Z[j], lengths=lengths)
+                    model = GMM(Kj, D, covariance_type=self.covariance_type, batch_shape=bs, **opts, **fk).fit(
+                        Zj, lengths=lengths)
                 gmms.append(model)
                 with torch.no_grad():
                     if self.temporal:  # state occupancy as priors
-                        lw[j, :Kj] = model.predict_proba(Z[j], lengths=lengths).mean(0).clamp_min(1e-300).log()
+                        occupancy = model.predict_proba(Zj, lengths=lengths).mean(-2)
+                        lw[..., j, :Kj] = occupancy.clamp_min(1e-300).log()
                     else:
-                        lw[j, :Kj] = model.log_weights
-                    mu[j, :Kj] = model.means
-                    cov[j, :Kj] = model.covariances
+                        lw[..., j, :Kj] = model.log_weights
+                    mu[..., j, :Kj, :] = model.means
+                    cov[..., j, :Kj, :, :] = model.covariances
         if X.dtype != self.dtype or X.device != self.means.device:
             self.to(**fk)
         self.gmms = nn.ModuleList(gmms)
@@ -211,8 +235,14 @@ class MultiStreamGMR(Estimator, nn.Module):
         Returns
         -------
         Tensor (P,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``X``, ``frames`` or ``batch_shape`` (a batch of models).
         """
         self._check_fitted("score_frames")
+        self._single("score_frames")
         X = check_data(X, self.n_features)
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
         Z = Frames(A.to(X.dtype), b.to(X.dtype)).project(X)  # (N, P, D)
@@ -251,8 +281,9 @@ class MultiStreamGMR(Estimator, nn.Module):
         ------
         ValueError
             Naming ``x_in``, ``frames`` (mixing dims, singular on the inputs, steps not matching),
-            the dims or ``covariance``.
+            the dims, ``covariance`` or ``batch_shape`` (a batch of models).
         """
+        self._single("regress")
         params = [getattr(self, n, None) for n in ("weights", "means", "covariances")]
         if G.records_autograd(x_in, getattr(frames, "A", None), getattr(frames, "b", None), *params):
             return self._regress(x_in, frames, input_dims, output_dims, covariance, return_frames)
@@ -306,6 +337,12 @@ class MultiStreamGMR(Estimator, nn.Module):
         if return_frames:
             return mean, cov, mu_g, cov_g
         return mean, cov
+
+    def _single(self, what: str) -> None:
+        """Refuse ``what`` on a batch of models: a ``ValueError`` naming ``batch_shape``."""
+        if self.batch_shape:
+            raise ValueError(f"batch_shape: {what} takes one model (batch_shape=()), this MultiStreamGMR has "
+                             f"batch_shape={tuple(self.batch_shape)}")
 
     def extra_repr(self) -> str:
         """Returns
