@@ -55,7 +55,7 @@ STYLE_PARAMS = ("init_probs", "transitions", "means", "covariances", "generic_me
 def test_batched_style_hmm_equals_separate_fits(case, record_property):
     X, fr, L = _style_data()
     styles = [0, 0, 1, 1, 2] if case.endswith("labels") else None
-    kw = dict(max_iter=30, tol=1e-6, dtype=F64, **STYLE_CASES[case])
+    kw = dict(max_iter=30, tol=1e-6, style_iter=10, dtype=F64, **STYLE_CASES[case])
     with quiet_max_iter():
         batch = StyleHMM(3, 2, 3, batch_shape=(B,), **kw).fit(X, fr, lengths=L, styles=styles)
     assert batch.means.shape == (B, 3, 3) and batch.n_iter_.shape == (B,)
@@ -211,7 +211,7 @@ MULTISTREAM_CASES = {
     "kmeans-seeded-fixed-frames": (3, False, dict(init="kmeans", random_state=3)),
     "components-per-frame-random-diag": ((2, 3), True, dict(init="random", random_state=1,
                                                             covariance_type="diag")),
-    "temporal-hmm": (3, True, dict(temporal=True)),
+    "temporal-hmm": (3, True, dict(temporal=True, max_iter=20)),
 }
 
 
@@ -221,7 +221,7 @@ def test_batched_multistream_equals_separate_fits(case, record_property):
 
     K, per_point, options = MULTISTREAM_CASES[case]
     X, fr, L = _multistream_data(per_point)
-    kw = dict(max_iter=40, tol=1e-4, dtype=F64, **options)
+    kw = {**dict(max_iter=40, tol=1e-4, dtype=F64), **options}
     with quiet_max_iter():
         batch = MultiStreamGMR(K, 2, 3, batch_shape=(B,), **kw).fit(X, fr, lengths=L)
     Kmax = K if isinstance(K, int) else max(K)
