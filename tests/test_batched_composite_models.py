@@ -228,11 +228,22 @@ def test_batched_multistream_equals_separate_fits(case, record_property):
     assert batch.means.shape == (B, 2, Kmax, 3)
     n_iter = torch.stack([m.n_iter_.reshape(B, -1) for m in batch.gmms], -1).reshape(B, -1)  # (B, P)
     assert len(set(n_iter.reshape(-1).tolist())) > 1, "the case should mix mixtures stopping at different iterations"
+    x_in = X[0, :25, :1]  # shared query; the first demonstration's frames (moving) or the fixed ones
+    query = tg.Frames(fr.A[:, :25], fr.b[:, :25]) if per_point else fr
+    if options.get("temporal"):
+        with pytest.raises(ValueError, match="batch_shape"):
+            batch.regress(x_in, query, [0], [1, 2])
+    else:
+        mean, cov, mu_g, cov_g = batch.regress(x_in, query, [0], [1, 2], return_frames=True)
+        assert mean.shape == (B, 25, 2) and mu_g.shape == (B, 25, 2, 2)
     worst = 0.0
     for i in range(B):
         fi = _member_frames(fr, i)
         with quiet_max_iter():
             single = MultiStreamGMR(K, 2, 3, **kw).fit(X[i], fi, lengths=L)
+        if not options.get("temporal"):
+            ref = single.regress(x_in, _member_frames(query, i), [0], [1, 2], return_frames=True)
+            worst = max([worst] + [rel_err(got[i], want) for got, want in zip((mean, cov, mu_g, cov_g), ref)])
         n_single = torch.tensor([n for m in single.gmms for n in torch.as_tensor(m.n_iter_).reshape(-1).tolist()])
         assert torch.equal(n_iter[i], n_single)
         for name in ("weights", "means", "covariances"):
@@ -257,6 +268,8 @@ def test_batched_multistream_refuses_bad_input_and_single_model_methods():
     with quiet_max_iter():
         m.fit(X, fr, lengths=L)
     one = _member_frames(fr, 0)
-    for call in (lambda: m.regress(X[0, :25, :1], one[:25], [0], [1, 2]), lambda: m.score_frames(X[0], one)):
-        with pytest.raises(ValueError, match="batch_shape"):
-            call()
+    with pytest.raises(ValueError, match="batch_shape"):
+        m.score_frames(X[0], one)
+    for bad in (one[:25], tg.Frames(fr.A[:2, :25], fr.b[:2, :25])):  # one member's frames, too few members
+        with pytest.raises(ValueError, match="^frames"):
+            m.regress(X[0, :25, :1], bad, [0], [1, 2])

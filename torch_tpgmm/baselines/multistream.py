@@ -20,7 +20,9 @@ A batch of independent models (``MultiStreamGMR(K, P, D, batch_shape=b)``, the c
 are one ``tg.GMM`` of ``batch_shape=(*b, P)``, otherwise (``K_j`` per frame, or the HMMs of
 ``temporal``) one model of ``batch_shape=b`` per frame; each mixture stops on its own and, for an
 int ``random_state``, draws its own start, so member ``i`` equals the fit of its data alone.
-``regress`` and ``score_frames`` take one model.
+``regress`` serves a batch (the GMR of every member and frame at once, the frames of leading dims
+``b`` or ``(*b, T)``, the query shared); ``score_frames`` and the temporal variant's ``regress``
+take one model.
 """
 from __future__ import annotations
 
@@ -76,7 +78,8 @@ class MultiStreamGMR(Estimator, nn.Module):
     batch_shape : sequence of int, default ()
         Leading dims of independent models (the module docstring): ``fit`` then takes
         ``X (*batch_shape, N, D)`` and frames of leading dims ``batch_shape`` or ``(*batch_shape, N)``;
-        a batched fit equals separate fits. ``regress`` and ``score_frames`` take one model.
+        a batched fit equals separate fits. ``regress`` serves a batch (frames of leading dims ``b`` or
+        ``(*b, T)``); ``score_frames`` and ``regress`` with ``temporal`` take one model.
     dtype : torch.dtype, optional
     device : torch.device or str, optional
 
@@ -260,8 +263,10 @@ class MultiStreamGMR(Estimator, nn.Module):
         Parameters
         ----------
         x_in : Tensor (T, Di) or (Di,)
+            Shared by the members of a batch.
         frames : Frames
-            Leading dims (T,) or (); ``A`` must not mix input and output dims.
+            Leading dims ``(*b, T)`` or ``b`` (``b`` the model's ``batch_shape``); ``A`` must not mix
+            input and output dims.
         input_dims, output_dims : sequence of int
         covariance : {"moment_matching", "weighted", "weighted_squared"}, default "moment_matching"
             The output covariance estimator of the per-frame GMRs.
@@ -270,20 +275,19 @@ class MultiStreamGMR(Estimator, nn.Module):
 
         Returns
         -------
-        mean : Tensor (T, Do)
-        covariance : Tensor (T, Do, Do)
-        frame_means : Tensor (T, P, Do)
+        mean : Tensor (*b, T, Do)
+        covariance : Tensor (*b, T, Do, Do)
+        frame_means : Tensor (*b, T, P, Do)
             Only with ``return_frames``.
-        frame_covariances : Tensor (T, P, Do, Do)
+        frame_covariances : Tensor (*b, T, P, Do, Do)
             Only with ``return_frames``.
 
         Raises
         ------
         ValueError
             Naming ``x_in``, ``frames`` (mixing dims, singular on the inputs, steps not matching),
-            the dims, ``covariance`` or ``batch_shape`` (a batch of models).
+            the dims, ``covariance`` or ``batch_shape`` (``temporal`` on a batch of models).
         """
-        self._single("regress")
         params = [getattr(self, n, None) for n in ("weights", "means", "covariances")]
         if G.records_autograd(x_in, getattr(frames, "A", None), getattr(frames, "b", None), *params):
             return self._regress(x_in, frames, input_dims, output_dims, covariance, return_frames)
@@ -301,11 +305,20 @@ class MultiStreamGMR(Estimator, nn.Module):
         x_in = check_x_in(x_in, len(i), min_dim=1)
         check_extrapolation(x_in, getattr(self, "data_range_", None), i, "MultiStreamGMR.regress")
         A, b, _ = check_frames(frames, self.n_frames, self.n_features)
-        if A.dim() > 4:
+        bs, nb = self.batch_shape, len(self.batch_shape)
+        if bs:
+            if self.temporal:
+                self._single("the temporal (HMM) regress")
+            if A.shape[:nb] != bs or A.dim() > nb + 4:
+                raise ValueError(f"frames: batch shape must be {tuple(bs)} or {tuple(bs) + ('T',)} for a batch of "
+                                 f"models, got {tuple(A.shape[:-3])}")
+        if A.dim() > nb + 4:
             raise ValueError(f"frames: batch shape must be () or (T,), got {tuple(A.shape[:-3])}")
-        if A.dim() == 4 and x_in.dim() >= 2 and A.shape[0] != x_in.shape[-2]:
+        if A.dim() == nb + 4 and x_in.dim() >= 2 and A.shape[nb] != x_in.shape[-2]:
             raise ValueError(f"frames: batch shape {tuple(A.shape[:-3])} does not match the {x_in.shape[-2]} "
                              "steps of x_in (give one frame set per step, or fixed frames with batch ())")
+        if bs and A.dim() == nb + 3 and x_in.dim() >= 2:  # fixed frames per member, shared by the steps
+            A, b = A.unsqueeze(-4), b.unsqueeze(-3)
         x = x_in.to(self.dtype)
         A, b = A.to(self.dtype), b.to(self.dtype)
         A_ii = A[..., i, :][..., :, i]
@@ -329,8 +342,10 @@ class MultiStreamGMR(Estimator, nn.Module):
             cov_l = torch.stack([r[1] for r in res], -3)
         else:
             # GMR in every frame at once: mixture batch (P,), queries (T, P)
-            mu_l, cov_l = gmr_regress(self.weights, self.means, self.covariances, z_in, i, o,
-                                      covariance=covariance)
+            w, mu, cov = self.weights, self.means, self.covariances
+            if bs and z_in.dim() == nb + 3:  # queries (*b, T, P): the members' mixtures broadcast over T
+                w, mu, cov = w.unsqueeze(nb), mu.unsqueeze(nb), cov.unsqueeze(nb)
+            mu_l, cov_l = gmr_regress(w, mu, cov, z_in, i, o, covariance=covariance)
         # back to global coordinates (linear transformation property), then the product
         mu_g, cov_g = G.linear_transform(mu_l, cov_l, A_oo, b[..., o])
         mean, cov = G.product(mu_g, cov_g)
