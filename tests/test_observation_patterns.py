@@ -144,12 +144,3 @@ def test_bad_arguments(demos):
         fit_pattern_tpgmm(demos.X, demos.frames, demos.lengths, 6, components_per_pattern={(0, 1, 2): 6})
     with pytest.raises(ValueError, match="n_components"):
         fit_pattern_tpgmm(demos.X, demos.frames, demos.lengths, 2)
-
-
-def test_a_batch_of_pattern_tpgmms_is_refused_naming_batch_shape():
-    """The gate (S, K) has one row per observation pattern of a model's own demonstrations: no batch."""
-    assert tg.PatternTPGMM(3, 2, 3, batch_shape=()).batch_shape == ()
-    with pytest.raises(ValueError, match="batch_shape"):
-        tg.PatternTPGMM(3, 2, 3, batch_shape=(2,))
-    with pytest.raises(ValueError, match="batch_shape"):
-        tg.PatternTPGMM(3, 2, 3).set_params(batch_shape=(2,))

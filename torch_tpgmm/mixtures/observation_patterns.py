@@ -61,7 +61,7 @@ from torch import nn
 
 from ..core import gaussian as G
 from ..core.validation import check_choice, check_data, check_float, check_lengths
-from . import initialisation as initialisers, tpgmr
+from . import initialisation as initialisers, tpgmm_batch, tpgmr
 from .em import MAX_ITER, N_ITER_NO_CHANGE
 from .frames import Frames
 from .tpgmm import TPGMM
@@ -155,20 +155,25 @@ class PatternTPGMM(TPGMM):
     e_step, init, max_iter, tol, reg_covar, n_init, n_iter_no_change, keep, random_state, progress, dtype, device
         As :class:`TPGMM` (``init``: ``"kbins"``, ``"kmeans"`` or ``"random"``; no warm start).
     batch_shape : sequence of int, default ()
-        Only ``()``: a PatternTPGMM is one model. Its gate's shape ``(S, K)`` is the number of
-        observation patterns its demonstrations show, which differs between skills, so no batch is
-        offered (it would need the gates padded to the largest ``S``); fit one PatternTPGMM per
-        skill (or ``TPGMM(..., batch_shape=(B,))``).
+        ``()`` (one model) or ``(B,)``: B independent PatternTPGMMs fitted in one call whose
+        demonstrations show the same set of observation patterns (the same ``S``; which datapoints
+        show which pattern, and ``N_s``, may differ): ``fit`` takes X (B, N, D) and frames with
+        leading dims (B,), (B, M) or (B, N) as a batch of :class:`TPGMM`; ``patterns (S, P)`` is
+        shared, ``pattern_log_weights (B, S, K)``, ``pattern_counts (B, S)`` and the parameters get
+        the leading B; each member stops on its own (member b equals the fit of its data alone; an
+        int ``random_state`` seeds each member's own generator). ``log_prob``, ``score``,
+        ``regress``, ``product_parameters``, ``mixing_log_weights``, ``pattern_given_component``
+        and the other one-model methods refuse a batch (``ValueError`` naming ``batch_shape``).
 
     Raises
     ------
     ValueError
         Naming ``pattern_prior``, ``unseen``, ``components_per_pattern``, ``batch_shape`` (not
-        empty) or a TP-GMM hyperparameter.
+        ``()`` or ``(B,)``) or a TP-GMM hyperparameter.
     """
 
     _free_shape_keys = ("patterns", "pattern_log_weights", "pattern_counts")
-    _structural_params = ("n_components", "n_frames", "n_features", "local_features")  # one model: batch_shape ()
+    _structural_params = ("n_components", "n_frames", "n_features", "local_features", "batch_shape")
     _warm_start = False
     _em_desc = "pattern TP-GMM EM"
 
@@ -184,11 +189,7 @@ class PatternTPGMM(TPGMM):
 
     @classmethod
     def _check_params(cls, params: dict) -> dict:
-        params = super()._check_params(params)
-        if len(params["batch_shape"]) > 0:
-            raise ValueError(f"batch_shape: a PatternTPGMM is one model (its gate has one row per observation "
-                             f"pattern of its own demonstrations), got {tuple(params['batch_shape'])}; fit one "
-                             "PatternTPGMM per skill, or TPGMM(..., batch_shape=(B,)) without the gate")
+        params = super()._check_params(params)  # batch_shape () or (B,)
         params["pattern_prior"] = check_float(params["pattern_prior"], "pattern_prior", minimum=0.0)
         params["unseen"] = check_choice(params["unseen"], "unseen", UNSEEN_RULES)
         given = params["components_per_pattern"]
@@ -205,14 +206,16 @@ class PatternTPGMM(TPGMM):
         super()._build(dtype, device)
         kw = dict(dtype=dtype, device=device)
         self.register_buffer("patterns", torch.zeros(0, self.n_frames, dtype=torch.bool, device=device))
-        self.register_buffer("pattern_log_weights", torch.zeros(0, self.n_components, **kw))
-        self.register_buffer("pattern_counts", torch.zeros(0, **kw))
+        b = self.batch_shape
+        self.register_buffer("pattern_log_weights", torch.zeros(*b, 0, self.n_components, **kw))
+        self.register_buffer("pattern_counts", torch.zeros(*b, 0, **kw))
 
     # ------------------------------------------------------------------ the gate
     def _gate(self, counts: Tensor, log_w: Tensor, n_s: Tensor) -> Tensor:
-        """(P3): counts (K, S) ``n_{i,s}``, pooled log weights (K,), N_s (S,) -> log pi_{i|s} (S, K)."""
+        """(P3): counts (*b, K, S) ``n_{i,s}``, pooled log weights (*b, K), N_s (*b, S) -> log pi_{i|s}
+        (*b, S, K)."""
         a = self.pattern_prior
-        num = counts.t() + a * log_w.exp()  # (S, K)
+        num = counts.transpose(-1, -2) + a * log_w.exp().unsqueeze(-2)  # (*b, S, K)
         return (num.clamp_min(torch.finfo(num.dtype).tiny).log() - (n_s + a).log().unsqueeze(-1))
 
     def mixing_log_weights(self, mask: Tensor) -> Tensor:
@@ -227,6 +230,7 @@ class PatternTPGMM(TPGMM):
         -------
         Tensor (..., K)
         """
+        self._single("mixing_log_weights")
         self._check_fitted("mixing_log_weights")
         P, K = self.n_frames, self.n_components
         flat = torch.as_tensor(mask, dtype=torch.bool, device=self.means.device).reshape(-1, P)
@@ -256,6 +260,7 @@ class PatternTPGMM(TPGMM):
         -------
         Tensor (K, S)
         """
+        self._single("pattern_given_component")
         self._check_fitted("pattern_given_component")
         joint = self.pattern_log_weights + self.pattern_counts.log().unsqueeze(-1)  # (S, K): log N_s pi_{i|s}
         return torch.softmax(joint, 0).t()
@@ -267,6 +272,29 @@ class PatternTPGMM(TPGMM):
         return super().n_parameters + (S - 1) * (self.n_components - 1)
 
     # ------------------------------------------------------------------ likelihoods and products
+    def log_prob(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
+        """Exact log-density (P1) of each datapoint under its product model with its pattern's gated
+        weights. Differentiable. One model only (``score``, ``bic``, ``aic`` and ``forward`` too).
+
+        Parameters
+        ----------
+        X : Tensor (N, D)
+        frames : Frames
+            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
+        lengths : sequence of int, optional
+
+        Returns
+        -------
+        Tensor (N,)
+
+        Raises
+        ------
+        ValueError
+            Naming ``batch_shape`` on a batch, or ``X``, ``frames``, ``lengths``.
+        """
+        self._single("log_prob")
+        return super().log_prob(X, frames, lengths=lengths)
+
     def _component_log_prob(self, obs, e_step: str, params=None) -> Tensor:
         if params is not None:
             return super()._component_log_prob(obs, e_step, params)
@@ -288,12 +316,14 @@ class PatternTPGMM(TPGMM):
         means : Tensor (*T, K, D)
         covariances : Tensor (*T, K, D, D)
         """
+        self._single("product_parameters")
         _, mean, cov = super().product_parameters(frames)
         return self.mixing_log_weights(frames.mask).exp(), mean, cov
 
     def _regress(self, x_in, frames, input_dims, output_dims, covariance, return_weights):
         """TP-GMR (3.8)-(3.9) with the gated weights: the steps are grouped by pattern, each group
-        regressed with its weights (:func:`torch_tpgmm.mixtures.tpgmr.regress`)."""
+        regressed with its weights (:func:`torch_tpgmm.mixtures.tpgmr.regress`). One model only."""
+        self._single("regress")
         x_in, frames, i, o = self._regress_arguments(x_in, frames, input_dims, output_dims, covariance)
         T = frames.batch_shape
         if len(T) == 0 or x_in.dim() != 2 or T[0] != x_in.shape[0]:
@@ -335,6 +365,8 @@ class PatternTPGMM(TPGMM):
             Naming ``X``, ``frames``, ``lengths``, ``components_per_pattern`` (not matching the
             demonstrated patterns) or ``n_components`` (fewer than the patterns, with k-bins).
         """
+        if self.batch_shape:
+            return self._fit_batch(X, frames, lengths, False)
         X = check_data(X, self.n_features, name="X", min_points=self.n_components)
         frames = self._check_frames(frames, dtype=X.dtype)
         if lengths is not None:
@@ -343,6 +375,30 @@ class PatternTPGMM(TPGMM):
         pats, pattern = torch.unique(obs.mask, dim=0, return_inverse=True)  # (S, P), (N,)
         allocation = self._allocation(pats, pattern, self.components_per_pattern) if self.init == "kbins" else None
         return self._fit_em((obs, lengths, frames, pats, pattern, allocation), X)
+
+    def _fit_batch(self, X, frames, lengths, distributed) -> "PatternTPGMM":
+        """``fit`` of a batch (``batch_shape=(B,)``): X (B, N, D), frames with leading dims (B,),
+        (B, M) or (B, N) (:func:`~torch_tpgmm.mixtures.tpgmm_batch.prepare`); the members must show
+        the same set of observation patterns (else ``ValueError`` naming ``frames``)."""
+        X = check_data(X, self.n_features, self.batch_shape, name="X", min_points=self.n_components)
+        frames = self._check_frames(frames, dtype=X.dtype)
+        if lengths is not None:
+            lengths = check_lengths(lengths, X.shape[-2])
+        bo = tpgmm_batch.prepare(self, X, frames, lengths=lengths)
+        mask = bo.mask_f[..., 0].transpose(1, 2) > 0  # (B, N, P)
+        pats, pattern = torch.unique(mask.reshape(-1, self.n_frames), dim=0, return_inverse=True)
+        pattern = pattern.view(mask.shape[:2])  # (B, N) index into the union of the members' patterns
+        S = pats.shape[0]
+        shown = torch.nn.functional.one_hot(pattern, S).sum(1) > 0  # (B, S)
+        if not bool(shown.all()):
+            keys = [tuple(int(j) for j in torch.nonzero(p).flatten()) for p in pats]
+            sets = [[keys[s] for s in range(S) if bool(shown[b, s])] for b in range(X.shape[0])]
+            raise ValueError("frames: the members of a PatternTPGMM batch must show the same set of observation "
+                             f"patterns (observed frame indices), got {sets}; fit those members separately")
+        allocation = None
+        if self.init == "kbins":  # per member: the default allocation follows each member's N_s
+            allocation = [self._allocation(pats, pattern[b], self.components_per_pattern) for b in range(X.shape[0])]
+        return self._fit_em((bo, lengths, frames, pats, pattern, allocation), X, steps=_PatternBatchedSteps(self))
 
     def _em_prepare(self, data):
         obs, lengths, frames, pats, pattern, allocation = data
@@ -410,3 +466,57 @@ class PatternTPGMM(TPGMM):
         order = torch.argsort(share - base, descending=True)
         base[order[:rest]] += 1
         return (base + 1).tolist()
+
+
+class _PatternBatchedSteps(tpgmm_batch.BatchedSteps):
+    """The EM steps (P2)-(P3) of a batch of PatternTPGMMs (``batch_shape == (B,)``) on the batched
+    TP-GMM pieces of :mod:`torch_tpgmm.mixtures.tpgmm_batch`; ``data = (BatchedObservations,
+    lengths, frames, patterns (S, P), pattern (B, N), allocation)``. Parameters
+    ``(gate (B, S, K), centred local means (B, P, K, Dj), scale_tril (B, P, K, Dj, Dj))``."""
+
+    def _em_prepare(self, data):
+        bo, lengths, frames, pats, pattern, allocation = data
+        m = self.model
+        onehot = torch.nn.functional.one_hot(pattern, pats.shape[0]).to(bo.X.dtype)  # (B, N, S)
+        B, N = pattern.shape
+        return dict(bo=bo, gens=initialisers.member_generators(m.random_state, B), lengths=lengths, pats=pats,
+                    pattern_k=pattern.unsqueeze(1).expand(B, m.n_components, N), pattern=pattern,
+                    allocation=allocation, onehot=onehot, n_s=onehot.sum(1), zeros=bo.X.new_zeros(B, m.n_components))
+
+    def _em_initial(self, st, generator):
+        bo, gens, m = st["bo"], st["gens"], self.model
+        R = []
+        for b in range(bo.X.shape[0]):  # the initialiser per member (once per run)
+            if m.init == "kbins":
+                R.append(pattern_kbins(st["pattern"][b], st["allocation"][b], lengths=st["lengths"]).to(bo.X.dtype))
+            else:
+                R.append(m._initial_responsibilities(tpgmm_batch._SkillView(bo, b), st["lengths"],
+                                                     gens[b] if gens else generator))
+        resp = torch.stack(R).transpose(-1, -2)  # (B, K, N)
+        log_w, mu, L = tpgmm_batch.m_step(m, bo, resp, m.reg_covar)
+        return m._gate(resp @ st["onehot"], log_w, st["n_s"]), mu, L
+
+    def _em_e_step(self, st, params):  # (P2) of every member
+        gate, mu, L = params
+        bo = st["bo"]
+        lp = tpgmm_batch.component_log_prob(self.model, bo, self.model.e_step, (st["zeros"], mu + bo.shift, L))
+        lp = lp + torch.gather(gate.transpose(-1, -2), -1, st["pattern_k"])  # (B, K, N)
+        top = lp.amax(-2, keepdim=True)
+        e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()
+        tot = e.sum(-2, keepdim=True)
+        return (tot.log() + top).mean((-2, -1)), (e, tot)
+
+    def _em_m_step(self, st, stats):  # (4.5)-(4.6) and (P3) of every member
+        e, tot = stats
+        resp = e.div_(tot)
+        log_w, mu, L = tpgmm_batch.m_step(self.model, st["bo"], resp, self.model.reg_covar)
+        return self.model._gate(resp @ st["onehot"], log_w, st["n_s"]), mu, L
+
+    def _em_store(self, st, params) -> None:
+        gate, mu, L = params
+        m, n_s, N = self.model, st["n_s"], st["bo"].X.shape[-2]
+        pooled = G.logsumexp(gate + n_s.log().unsqueeze(-1), -2) - math.log(N)  # (B, K)
+        super()._em_store((st["bo"],), (pooled, mu, L))
+        for name, value in (("patterns", st["pats"]), ("pattern_log_weights", gate), ("pattern_counts", n_s)):
+            m._resize(name, value)
+            getattr(m, name).copy_(value)
