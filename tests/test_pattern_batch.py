@@ -70,13 +70,32 @@ def test_members_with_different_pattern_sets_are_refused_naming_frames(data):
         _fit(X2, fr2, lengths, batch_shape=(2,))
 
 
+def test_batched_log_prob_score_and_gate_equal_each_members(data):
+    X, fr, lengths = data
+    batch = _fit(X, fr, lengths, batch_shape=(B,))
+    singles = [_fit(X[b], fr[b], lengths) for b in range(B)]
+    Xq, frq = X.flip(0), tg.Frames(fr.A.flip(0), fr.b.flip(0), fr.mask.flip(0))  # each member scores another's data
+    lp, sc = batch.log_prob(Xq, frq), batch.score(Xq, frq)
+    masks = torch.tensor([[(i >> j) & 1 for j in range(3)] for i in range(8)], dtype=torch.bool)  # seen and unseen
+    mlw = batch.mixing_log_weights(masks.expand(B, 8, 3))
+    assert lp.shape == (B, X.shape[1]) and sc.shape == (B,) and mlw.shape == (B, 8, 6)
+    for b, s in enumerate(singles):
+        ref = s.log_prob(Xq[b], frq[b])
+        assert torch.allclose(lp[b], ref, rtol=0, atol=1e-10)
+        assert abs(float(sc[b]) - s.score(Xq[b], frq[b])) < 1e-10
+        assert torch.allclose(mlw[b], s.mixing_log_weights(masks), rtol=0, atol=1e-10)
+        assert torch.allclose(batch.pattern_given_component()[b], s.pattern_given_component(), rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="mask"):
+        batch.mixing_log_weights(masks)
+
+
 def test_batch_refuses_the_one_model_methods_naming_batch_shape(data):
     X, fr, lengths = data
     batch = _fit(X, fr, lengths, batch_shape=(B,))
-    calls = [lambda: batch.log_prob(X, fr), lambda: batch.score(X, fr),
-             lambda: batch.regress(X[:, :5, :1], fr[:, :5], [0], [1, 2]),
-             lambda: batch.product_parameters(fr[:, :5]), lambda: batch.mixing_log_weights(fr.mask),
-             lambda: batch.pattern_given_component()]
+    calls = [lambda: batch.regress(X[:, :5, :1], fr[:, :5], [0], [1, 2]),
+             lambda: batch.product_parameters(fr[:, :5]), lambda: batch.product(fr[:, :5]),
+             lambda: batch.predict_proba(X, fr), lambda: batch.refine(X, fr),
+             lambda: batch.frame_importance(X[:, :5, :1], fr[:, :5], [0], [1, 2])]
     for call in calls:
         with pytest.raises(ValueError, match="batch_shape"):
             call()

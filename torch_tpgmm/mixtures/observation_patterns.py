@@ -161,9 +161,11 @@ class PatternTPGMM(TPGMM):
         leading dims (B,), (B, M) or (B, N) as a batch of :class:`TPGMM`; ``patterns (S, P)`` is
         shared, ``pattern_log_weights (B, S, K)``, ``pattern_counts (B, S)`` and the parameters get
         the leading B; each member stops on its own (member b equals the fit of its data alone; an
-        int ``random_state`` seeds each member's own generator). ``log_prob``, ``score``,
-        ``regress``, ``product_parameters``, ``mixing_log_weights``, ``pattern_given_component``
-        and the other one-model methods refuse a batch (``ValueError`` naming ``batch_shape``).
+        int ``random_state`` seeds each member's own generator). ``log_prob`` / ``score`` (X
+        (B, N, D), frames as for ``fit``: (B, N) / (B,)), ``mixing_log_weights`` (mask (B, ..., P))
+        and ``pattern_given_component`` serve the batch; ``regress``, ``product_parameters``,
+        ``product``, ``frame_importance``, ``infer_frames``, ``predict_proba``, ``refine`` refuse
+        it (``ValueError`` naming ``batch_shape``).
 
     Raises
     ------
@@ -224,32 +226,40 @@ class PatternTPGMM(TPGMM):
 
         Parameters
         ----------
-        mask : Tensor (..., P) of bool
+        mask : Tensor (*b, ..., P) of bool
+            With the model's leading ``batch_shape`` ``*b`` (member b's rows read member b's gate).
 
         Returns
         -------
-        Tensor (..., K)
+        Tensor (*b, ..., K)
+
+        Raises
+        ------
+        ValueError
+            Naming ``mask`` when a batch's mask does not lead with ``batch_shape``.
         """
-        self._single("mixing_log_weights")
         self._check_fitted("mixing_log_weights")
-        P, K = self.n_frames, self.n_components
-        flat = torch.as_tensor(mask, dtype=torch.bool, device=self.means.device).reshape(-1, P)
-        pooled = self.log_weights.expand(flat.shape[0], K)
+        P, K, b = self.n_frames, self.n_components, tuple(self.batch_shape)
+        mask = torch.as_tensor(mask, dtype=torch.bool, device=self.means.device)
+        if b and (mask.dim() < len(b) + 1 or tuple(mask.shape[:len(b)]) != b):
+            raise ValueError(f"mask: a batch of {b} models takes (*{b}, ..., P), got {tuple(mask.shape)}")
+        flat = mask.reshape(*b, -1, P)  # (*b, E, P)
+        pooled = self.log_weights.unsqueeze(-2).expand(*b, flat.shape[-2], K)
         if self.patterns.shape[0] == 0:
             return pooled.reshape(*mask.shape[:-1], K)
-        pats = self.patterns
-        exact = (flat.unsqueeze(1) == pats.unsqueeze(0)).all(-1)  # (E, S)
-        gate = self.pattern_log_weights
+        pats = self.patterns  # (S, P): shared by a batch's members
+        exact = (flat.unsqueeze(-2) == pats).all(-1)  # (*b, E, S)
+        gate = self.pattern_log_weights  # (*b, S, K)
         if self.unseen == "superset":
-            sup = (~flat.unsqueeze(1) | pats.unsqueeze(0)).all(-1)  # observed subset of s: (E, S)
+            sup = (~flat.unsqueeze(-2) | pats).all(-1)  # observed subset of s: (*b, E, S)
             size = pats.sum(-1).to(self.dtype)  # (S,)
             big = torch.full_like(size, math.inf)
-            smallest = torch.where(sup, size, big).amin(-1, keepdim=True)  # (E, 1)
+            smallest = torch.where(sup, size, big).amin(-1, keepdim=True)  # (*b, E, 1)
             pick = exact | (~exact.any(-1, keepdim=True) & sup & (torch.where(sup, size, big) == smallest))
         else:
             pick = exact
-        logc = torch.where(pick, self.pattern_counts.log().unsqueeze(0), torch.full_like(pick, -math.inf, dtype=self.dtype))
-        mixed = G.logsumexp(logc.unsqueeze(-1) + gate.unsqueeze(0), 1) - G.logsumexp(logc, -1).unsqueeze(-1)
+        logc = torch.where(pick, self.pattern_counts.log().unsqueeze(-2), torch.full_like(pick, -math.inf, dtype=self.dtype))
+        mixed = G.logsumexp(logc.unsqueeze(-1) + gate.unsqueeze(-3), -2) - G.logsumexp(logc, -1).unsqueeze(-1)
         out = torch.where(pick.any(-1, keepdim=True), mixed, pooled)
         return out.reshape(*mask.shape[:-1], K)
 
@@ -258,12 +268,11 @@ class PatternTPGMM(TPGMM):
 
         Returns
         -------
-        Tensor (K, S)
+        Tensor (*b, K, S)
         """
-        self._single("pattern_given_component")
         self._check_fitted("pattern_given_component")
-        joint = self.pattern_log_weights + self.pattern_counts.log().unsqueeze(-1)  # (S, K): log N_s pi_{i|s}
-        return torch.softmax(joint, 0).t()
+        joint = self.pattern_log_weights + self.pattern_counts.log().unsqueeze(-1)  # (*b, S, K): log N_s pi_{i|s}
+        return torch.softmax(joint, -2).transpose(-1, -2)
 
     @property
     def n_parameters(self) -> int:
@@ -272,28 +281,12 @@ class PatternTPGMM(TPGMM):
         return super().n_parameters + (S - 1) * (self.n_components - 1)
 
     # ------------------------------------------------------------------ likelihoods and products
-    def log_prob(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
-        """Exact log-density (P1) of each datapoint under its product model with its pattern's gated
-        weights. Differentiable. One model only (``score``, ``bic``, ``aic`` and ``forward`` too).
-
-        Parameters
-        ----------
-        X : Tensor (N, D)
-        frames : Frames
-            Leading dims (), (N,) or (M,) (per demonstration, with ``lengths``).
-        lengths : sequence of int, optional
-
-        Returns
-        -------
-        Tensor (N,)
-
-        Raises
-        ------
-        ValueError
-            Naming ``batch_shape`` on a batch, or ``X``, ``frames``, ``lengths``.
-        """
-        self._single("log_prob")
-        return super().log_prob(X, frames, lengths=lengths)
+    def _batch_component_log_prob(self, bo) -> Tensor:
+        """(P1) of a batch's members: the product densities of :func:`~torch_tpgmm.mixtures.tpgmm_batch.component_log_prob`
+        with each datapoint's gated weights: bo (B skills, N datapoints) -> (B, K, N)."""
+        zeros = self.logits.new_zeros(self.logits.shape)
+        lp = tpgmm_batch.component_log_prob(self, bo, "thesis", (zeros, self.means, self.scale_tril))
+        return lp + self.mixing_log_weights(bo.mask_f[..., 0].transpose(1, 2) > 0).transpose(-1, -2)
 
     def _component_log_prob(self, obs, e_step: str, params=None) -> Tensor:
         if params is not None:

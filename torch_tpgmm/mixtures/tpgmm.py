@@ -552,10 +552,14 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             X = check_data(X, self.n_features, self.batch_shape, name="X", dtype=self.dtype, device=self.means.device)
             lengths = None if lengths is None else check_lengths(lengths, X.shape[-2])
             bo = tpgmm_batch.prepare(self, X, self._check_frames(frames), lengths=lengths)
-            lp = tpgmm_batch.component_log_prob(self, bo, "thesis", (self.log_weights, self.means, self.scale_tril))
-            return G.logsumexp(lp, -2)
+            return G.logsumexp(self._batch_component_log_prob(bo), -2)
         obs = self._prepare(X, frames, lengths)
         return G.logsumexp(self._component_log_prob(obs, "thesis"), -1)
+
+    def _batch_component_log_prob(self, bo) -> Tensor:
+        """``log pi_i + log p(x_n | i)`` (3.4) of a batch's skills: bo
+        (:class:`~torch_tpgmm.mixtures.tpgmm_batch.BatchedObservations`) -> (B, K, N)."""
+        return tpgmm_batch.component_log_prob(self, bo, "thesis", (self.log_weights, self.means, self.scale_tril))
 
     def forward(self, X: Tensor, frames: Frames, *, lengths: Sequence[int] | None = None) -> Tensor:
         """The module's forward: :meth:`log_prob`.
