@@ -145,16 +145,8 @@ def quadratic_features(Xc: Tensor) -> Tensor:
 _QUADRATIC_TOL = 1e-8
 
 
-def em_e_step_quadratic(features: Tensor, x_sq_max: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor):
-    """E-step in component-major layout from :func:`quadratic_features` (the fast path of EM).
-
-    features (*b, D^2+D+1, N), x_sq_max (*b,) = max_n |x_n|^2 -> responsibilities
-    (*b, K, N) and mean log-likelihood (*b,), or ``None`` when the rounding bound
-    ``eps (|x|^2 + |mu|^2) tr(P)`` of the expanded quadratic form exceeds ``_QUADRATIC_TOL``
-    (tight components far from the data's centre): the caller then uses :func:`em_e_step`.
-    One GEMM replaces the whitening of every datapoint; reductions run over the leading
-    component dimension, which is contiguous.
-    """
+def _quadratic_weights(x_sq_max: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor):
+    """GEMM weights (*b, K, D^2+D+1) of the expanded log-density against :func:`quadratic_features`, or ``None`` past the rounding bound ``_QUADRATIC_TOL``."""
     D = means.shape[-1]
     eps = torch.finfo(means.dtype).eps
     P = torch.cholesky_inverse(scale_tril)  # (*b, K, D, D)
@@ -166,7 +158,22 @@ def em_e_step_quadratic(features: Tensor, x_sq_max: Tensor, log_weights: Tensor,
     const = log_weights - 0.5 * D * G.LOG_2PI - G.half_log_det(scale_tril)  # (*b, K)
     # log pi_i + log N(x_n | i) = const_i - maha_ni / 2, all in one GEMM (the constant
     # rides on the feature row of ones)
-    weights = torch.cat([-0.5 * P.flatten(-2), Pm, const.unsqueeze(-1) - 0.5 * c], -1)  # (*b, K, D^2+D+1)
+    return torch.cat([-0.5 * P.flatten(-2), Pm, const.unsqueeze(-1) - 0.5 * c], -1)
+
+
+def em_e_step_quadratic(features: Tensor, x_sq_max: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor):
+    """E-step in component-major layout from :func:`quadratic_features` (the fast path of EM).
+
+    features (*b, D^2+D+1, N), x_sq_max (*b,) = max_n |x_n|^2 -> responsibilities
+    (*b, K, N) and mean log-likelihood (*b,), or ``None`` when the rounding bound
+    ``eps (|x|^2 + |mu|^2) tr(P)`` of the expanded quadratic form exceeds ``_QUADRATIC_TOL``
+    (tight components far from the data's centre): the caller then uses :func:`em_e_step`.
+    One GEMM replaces the whitening of every datapoint; reductions run over the leading
+    component dimension, which is contiguous.
+    """
+    weights = _quadratic_weights(x_sq_max, log_weights, means, scale_tril)
+    if weights is None:
+        return None
     lp = weights @ features  # (*b, K, N)
     # logsumexp and responsibilities from one set of exponentials
     m = lp.amax(-2, keepdim=True)  # (*b, 1, N)
@@ -196,14 +203,9 @@ def em_iteration_streamed(
     """
     N, D = Xc.shape[-2], Xc.shape[-1]
     eps = torch.finfo(Xc.dtype).eps
-    P = torch.cholesky_inverse(scale_tril)
-    bound = eps * (x_sq_max.unsqueeze(-1) + means.pow(2).sum(-1)) * P.diagonal(dim1=-2, dim2=-1).sum(-1)
-    if not bool((bound < _QUADRATIC_TOL).all()):
+    weights = _quadratic_weights(x_sq_max, log_weights, means, scale_tril)  # (*b, K, F)
+    if weights is None:
         return None
-    Pm = (P @ means.unsqueeze(-1)).squeeze(-1)
-    c = (Pm * means).sum(-1, keepdim=True)
-    const = log_weights - 0.5 * D * G.LOG_2PI - G.half_log_det(scale_tril)
-    weights = torch.cat([-0.5 * P.flatten(-2), Pm, const.unsqueeze(-1) - 0.5 * c], -1)  # (*b, K, F)
     nk = S1 = S2 = ll_sum = 0
     for start in range(0, N, chunk):
         sl = slice(start, start + chunk)
