@@ -212,7 +212,26 @@ def floored(log_p: Tensor) -> Tensor:
     return log_p.clamp_min(torch.finfo(log_p.dtype).min / 8)
 
 
-class HMM(BaseMixture, nn.Module):
+class _HMMParameterViews:
+    """Views ``init_probs``, ``transitions``, ``covariances`` of the ``log_init``, ``log_transitions``, ``scale_tril`` of every HMM."""
+
+    @property
+    def init_probs(self) -> Tensor:
+        """Initial state probabilities ``Pi`` (*b, K) (2.1)."""
+        return self.log_init.exp()
+
+    @property
+    def transitions(self) -> Tensor:
+        """(*b, K, K), ``transitions[..., i, j] = P_{i -> j}`` (2.1)."""
+        return self.log_transitions.exp()
+
+    @property
+    def covariances(self) -> Tensor:
+        """Output covariances ``Sigma_k = L_k L_k^T`` (*b, K, D, D) (2.1)."""
+        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
+
+
+class HMM(_HMMParameterViews, BaseMixture, nn.Module):
     """Gaussian HMM ``lambda = {Pi, A_T, mu_k, Sigma_k}`` (2.1), trained by Baum-Welch (2.4)-(2.10).
 
     Attributes (tensors): ``init_probs (K,)``, ``transitions (K, K)`` (row = from state, rows sum
@@ -342,21 +361,6 @@ class HMM(BaseMixture, nn.Module):
         log_T = self._initial_log_transitions(self.topology, stay, fk)
         log_pi = self._left_right_init(fk) if self.topology == "left-right" else torch.full((K,), -math.log(K), **fk)
         return log_pi, log_T
-
-    @property
-    def init_probs(self) -> Tensor:
-        """Initial state probabilities ``Pi`` (K,) (2.1)."""
-        return self.log_init.exp()
-
-    @property
-    def transitions(self) -> Tensor:
-        """(K, K), ``transitions[i, j] = P_{i -> j}``."""
-        return self.log_transitions.exp()
-
-    @property
-    def covariances(self) -> Tensor:
-        """Output covariances ``Sigma_k = L_k L_k^T`` (K, D, D) (2.1)."""
-        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
     @property
     def dtype(self) -> torch.dtype:

@@ -42,7 +42,7 @@ import torch
 from torch import Tensor
 
 from ..core import gaussian as G
-from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences, e_step, floored, over_sequences, transition_m_step
+from .hmm import HMM, TOPOLOGIES, _HMMParameterViews, _forward, _pad_sequences, e_step, floored, over_sequences, transition_m_step
 from torch import nn
 
 from ..mixtures.base import scores
@@ -116,7 +116,7 @@ def _sequences(X: Tensor, lengths, n_features: int, Om: Tensor, batch_shape=()):
     return Xp, Omp, mask, lens
 
 
-class ParametricHMM(_ResizingStateDict, PGMM):
+class ParametricHMM(_ResizingStateDict, _HMMParameterViews, PGMM):
     """Parametric HMM (Wilson and Bobick 1999; thesis 2.2.5): ``mu_i = mu_bar_i + W_i phi`` (2.36),
     constant ``Sigma_i``, transitions.
 
@@ -194,16 +194,6 @@ class ParametricHMM(_ResizingStateDict, PGMM):
     def _shape_hmm(self, dtype, device) -> HMM:
         """An HMM of the same topology: its initial transitions and allowed-transition mask."""
         return HMM(self.n_components, self.n_features, self.topology, self.max_jump, dtype=dtype, device=device)
-
-    @property
-    def init_probs(self) -> Tensor:
-        """Initial state probabilities ``Pi`` (*b, K)."""
-        return self.log_init.exp()
-
-    @property
-    def transitions(self) -> Tensor:
-        """(*b, K, K), ``transitions[..., i, j] = P_{i -> j}``."""
-        return self.log_transitions.exp()
 
     # ------------------------------------------------------------------ inputs
     def _omega_of(self, frames, N: int) -> Tensor:

@@ -71,7 +71,7 @@ from torch import Tensor, nn
 
 from ..core import gaussian as G
 from ..mixtures import initialisation as initialisers
-from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences
+from .hmm import HMM, TOPOLOGIES, _HMMParameterViews, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
 from ..mixtures.base import BaseMixture
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
@@ -110,7 +110,7 @@ def prior_m_step(X: Tensor, R: Tensor, entropy: float, cross_entropy: float, reg
     return mu, cov + reg_covar * torch.eye(D, dtype=X.dtype, device=X.device)
 
 
-class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
+class StyleHMM(_ResizingStateDict, _HMMParameterViews, BaseMixture, nn.Module):
     """Style machine (Brand and Hertzmann 2000; thesis 2.2.1): output densities
     ``N(mu_i + U_i v, Sigma_i + W_i v)`` (2.11), trained with the priors of (2.12)-(2.13).
 
@@ -251,21 +251,6 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     def n_style_dims_(self) -> int:
         """d, the dimension of the style variable after fit."""
         return self.U.shape[-1]
-
-    @property
-    def init_probs(self) -> Tensor:
-        """Initial state probabilities ``Pi`` (K,)."""
-        return self.log_init.exp()
-
-    @property
-    def transitions(self) -> Tensor:
-        """(K, K), ``transitions[i, j] = P_{i -> j}`` (shared by every style)."""
-        return self.log_transitions.exp()
-
-    @property
-    def covariances(self) -> Tensor:
-        """Style-free ``Sigma_i`` (K, D, D)."""
-        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
     @property
     def generic_covariances(self) -> Tensor:
