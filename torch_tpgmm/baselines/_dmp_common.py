@@ -24,7 +24,8 @@ from torch import Tensor
 from torch import nn
 
 from ..core.estimator import Estimator
-from ..core.validation import check_data, check_float, check_int, check_lengths, check_positive_float, check_positive_int
+from ..core.validation import (check_data, check_float, check_lengths, check_positive_float, check_positive_int,
+                               check_positive_ints)
 from ..dmp.model import DMP
 from ._query_gp import QueryGPMixin, check_query_gp_params, query_points
 
@@ -137,8 +138,7 @@ class GPDMPBase(QueryGPMixin, Estimator, nn.Module):
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
-        for k in ("n_frames", "n_features", "n_basis"):
-            params[k] = check_int(params[k], k)
+        params.update(check_positive_ints(params, ("n_frames", "n_features", "n_basis")))
         params["alpha_z"] = check_float(params["alpha_z"], "alpha_z", minimum=0.0, strict_minimum=True)
         for k in ("beta_z", "alpha_x"):
             if params[k] is not None:

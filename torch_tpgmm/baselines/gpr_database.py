@@ -36,7 +36,7 @@ from ..mixtures.base import data_range
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE, check_em_params
 from ._query_gp import QueryGPMixin, check_query_gp_params, query_points
 from .gpr import GaussianProcess
-from ..core.validation import as_tensor, check_data, check_int, check_lengths
+from ..core.validation import as_tensor, check_data, check_lengths, check_positive_ints
 from ..mixtures.gmm import GMM
 from ..mixtures.gmr import check_covariance, check_extrapolation, regress as gmr_regress
 
@@ -118,8 +118,7 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
-        for k in ("n_components", "n_frames", "n_features"):
-            params[k] = check_int(params[k], k)
+        params.update(check_positive_ints(params, ("n_components", "n_frames", "n_features")))
         params.update(check_query_gp_params(params))
         params.update(check_em_params({k: params[k] for k in GMM_PARAMS}))
         if params["hyperparameters"] not in ("marginal_likelihood", "leave_one_out"):

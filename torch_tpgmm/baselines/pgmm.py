@@ -41,8 +41,8 @@ import torch
 from torch import Tensor, nn
 
 from ..core import gaussian as G
-from ..core.validation import (check_batch_shape, check_choice, check_data, check_float, check_int, check_lengths,
-                               check_x_in)
+from ..core.validation import (check_batch_shape, check_choice, check_data, check_float, check_lengths,
+                               check_positive_ints, check_x_in)
 from ..mixtures import initialisation as initialisers
 from ..mixtures.base import BaseMixture, scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
@@ -223,8 +223,7 @@ class PGMM(BaseMixture, nn.Module):
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
-        for k in ("n_components", "n_frames", "n_features"):
-            params[k] = check_int(params[k], k)
+        params.update(check_positive_ints(params, ("n_components", "n_frames", "n_features")))
         params["features"] = check_choice(params["features"], "features", ("pca", "raw"))
         params["ridge"] = check_float(params["ridge"], "ridge", minimum=0.0)
         params["batch_shape"] = check_batch_shape(params["batch_shape"])

@@ -75,7 +75,8 @@ from .hmm import HMM, TOPOLOGIES, _HMMParameterViews, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
 from ..mixtures.base import BaseMixture
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
-from ..core.validation import as_tensor, check_batch_shape, check_choice, check_data, check_float, check_int as _check_int
+from ..core.validation import (as_tensor, check_batch_shape, check_choice, check_data, check_float, check_int as _check_int,
+                               check_positive_ints)
 from ..mixtures.gmr import check_covariance, check_extrapolation
 from .pgmm import _Features, check_frames, task_parameter_vector
 
@@ -205,8 +206,7 @@ class StyleHMM(_ResizingStateDict, _HMMParameterViews, BaseMixture, nn.Module):
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
-        for k in ("n_components", "n_frames", "n_features", "max_jump"):
-            params[k] = _check_int(params[k], k)
+        params.update(check_positive_ints(params, ("n_components", "n_frames", "n_features", "max_jump")))
         if params["n_style_dims"] is not None:
             params["n_style_dims"] = _check_int(params["n_style_dims"], "n_style_dims", minimum=0)
         params["topology"] = check_choice(params["topology"], "topology", TOPOLOGIES)

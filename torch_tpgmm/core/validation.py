@@ -27,7 +27,7 @@ from typing import Iterable, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_float",
+__all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_positive_ints", "check_float",
            "check_positive_float", "check_tensor", "check_arguments", "validating", "trusted", "check_data", "check_lengths", "check_sequences", "check_x_in",
            "check_sample_weight", "check_model_dtype", "check_parameters", "check_batch_shape", "check_choice", "check_bool",
            "check_random_state", "as_generator", "torch_generator", "numpy_rng", "int_seed",
@@ -116,6 +116,33 @@ def check_positive_int(value, name: str, allow_zero: bool = False) -> int:
         If it is negative (or zero without ``allow_zero``).
     """
     return check_int(value, name, minimum=0 if allow_zero else 1)
+
+
+def check_positive_ints(params: dict, names: Sequence[str]) -> dict:
+    """The entries ``names`` of ``params`` (model sizes such as ``n_components``, ``n_frames``,
+    ``n_features``) as ints > 0, each checked by :func:`check_positive_int`.
+
+    Parameters
+    ----------
+    params : dict
+        Constructor parameters by name; must hold every entry of ``names``.
+    names : sequence of str
+        The entries to check, in the order their errors are raised.
+
+    Returns
+    -------
+    dict
+        ``{name: int}`` for every entry of ``names`` (``params`` is not modified), to
+        ``params.update`` with.
+
+    Raises
+    ------
+    ArgumentTypeError
+        If an entry is not an integer.
+    ValueError
+        If an entry is < 1, naming it.
+    """
+    return {k: check_positive_int(params[k], k) for k in names}
 
 
 def check_float(value, name: str, minimum: float | None = None, maximum: float | None = None,

@@ -61,7 +61,7 @@ from ..core.linalg import (augmented_product_cholesky, augmented_product_precisi
                            logdet_and_residual, product_features, product_weights, shifted_product_features,
                            thesis_log_prob_soa)
 from ..core.validation import (check_batch_shape, check_choice, check_data, check_float, check_lengths, check_parameters,
-                               check_positive_int, check_tensor)
+                               check_positive_int, check_positive_ints, check_tensor)
 from . import frame_inference, initialisation as initialisers, missing_frames, tpgmr, tpgmm_batch
 from .base import BaseMixture, scores
 from .em import MAX_ITER, N_ITER_NO_CHANGE, run_refinement
@@ -251,8 +251,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
-        for k in ("n_components", "n_frames", "n_features"):
-            params[k] = check_positive_int(params[k], k)
+        params.update(check_positive_ints(params, ("n_components", "n_frames", "n_features")))
         Dj = params["local_features"]
         params["local_features"] = params["n_features"] if Dj is None else check_positive_int(Dj, "local_features")
         if params["local_features"] > params["n_features"]:
