@@ -146,7 +146,7 @@ _QUADRATIC_TOL = 1e-8
 
 
 def _quadratic_weights(x_sq_max: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor):
-    """GEMM weights (*b, K, D^2+D+1) of the expanded log-density against :func:`quadratic_features`, or ``None`` past the rounding bound ``_QUADRATIC_TOL``."""
+    """GEMM weights (*b, K, D^2+D+1) of the log-densities against :func:`quadratic_features` (``None`` past ``_QUADRATIC_TOL``)."""
     D = means.shape[-1]
     eps = torch.finfo(means.dtype).eps
     P = torch.cholesky_inverse(scale_tril)  # (*b, K, D, D)
