@@ -127,14 +127,6 @@ class GPDMPBase(QueryGPMixin, Estimator, nn.Module):
     _fitted_attrs = ("time_dim_", "n_dims", "dt_")
     _free_shape_keys = ("database", "queries", "W", "center")
 
-    @property
-    def _fitted(self) -> bool:  # fitted once the GP from task parameters exists
-        return self.gp is not None
-
-    @_fitted.setter
-    def _fitted(self, value) -> None:
-        pass
-
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)

@@ -75,6 +75,15 @@ class QueryGPMixin:
     after :meth:`_fit_query_gp`: ``queries (M, q)``, ``_feat``, ``_constant_query`` and ``gp``.
     """
 
+    @property
+    def _fitted(self) -> bool:
+        """Fitted once the GP from the query points exists (set by :meth:`_fit_query_gp`)."""
+        return self.gp is not None
+
+    @_fitted.setter
+    def _fitted(self, value) -> None:
+        pass
+
     def _reset_query_gp(self) -> None:
         self.gp: GaussianProcess | None = None
         self._feat: _Features | None = None

@@ -97,14 +97,6 @@ class GPRTrajectoryDatabase(QueryGPMixin, Estimator, nn.Module):
     _free_shape_keys = ("database", "queries", "W")
     _fitted_attrs = ("data_range_",)
 
-    @property
-    def _fitted(self) -> bool:  # fitted once the GP over the database exists
-        return self.gp is not None
-
-    @_fitted.setter
-    def _fitted(self, value) -> None:
-        pass
-
     def __init__(self, n_components: int, n_frames: int, n_features: int, features: str = "pca",
                  ard: bool = False, noise_std: float | None = None, optimize_noise: bool = True,
                  normalize_y: bool = True, gp_steps: int = 100, hyperparameters: str = "marginal_likelihood",

@@ -47,7 +47,7 @@ from torch import nn
 
 from ..mixtures.base import scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
-from ..core.validation import as_tensor, check_choice, check_data, check_int as _check_int, check_x_in, check_lengths
+from ..core.validation import as_tensor, check_choice, check_data, check_int as _check_int, check_x_in
 from .pgmm import PGMM, _Features, check_frames, task_parameter_vector
 from ..mixtures.gmr import check_covariance, check_extrapolation, combine, conditional_mixture
 from ..mixtures import initialisation as initialisers
@@ -267,11 +267,7 @@ class ParametricHMM(_ResizingStateDict, _HMMParameterViews, PGMM):
             Naming ``X``, ``frames`` or ``lengths``.
         """
         bs = self.batch_shape
-        X = check_data(X, self.n_features, bs, min_points=self.n_components)
-        N = X.shape[-2]
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
-        lens = check_lengths(lengths, N)
-        feat, Om = self._task_features(task_parameter_vector(A, b).to(X.dtype), N)
+        X, lens, feat, Om = self._checked_fit_inputs(X, frames, lengths)
         with torch.no_grad():
             Xp, Omp, mask, lens = _sequences(X, lens, self.n_features, Om, bs)
             # mean task-parameter features of every demonstration (starts for the reverse problem)

@@ -373,13 +373,19 @@ class PGMM(BaseMixture, nn.Module):
             Naming ``X``, ``frames`` or ``lengths``.
         """
         bs = self.batch_shape
+        X, lengths, feat, Om = self._checked_fit_inputs(X, frames, lengths)
+        generators = initialisers.member_generators(self.random_state, bs.numel()) if bs else None
+        return self._fit_em((X, Om, lengths, feat, generators), X)
+
+    def _checked_fit_inputs(self, X: Tensor, frames, lengths) -> tuple[Tensor, list, _Features, Tensor]:
+        """``fit``'s X (*b, N, D), frames and lengths checked -> X, lengths, feature map, ``Omega`` (*b, N, r + 1)."""
+        bs = self.batch_shape
         X = check_data(X, self.n_features, bs, min_points=self.n_components)
         N = X.shape[-2]
         A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
         lengths = check_lengths(lengths, N)
         feat, Om = self._task_features(task_parameter_vector(A, b).to(X.dtype), N)
-        generators = initialisers.member_generators(self.random_state, bs.numel()) if bs else None
-        return self._fit_em((X, Om, lengths, feat, generators), X)
+        return X, lengths, feat, Om
 
     def _task_features(self, Q: Tensor, N: int) -> tuple[_Features, Tensor]:
         """The feature map fitted on the training vectors ``Q`` ((*b, N, q) or (*b, q), the task
