@@ -38,6 +38,17 @@ def _top(ax, title):
     ax.grid(alpha=0.3)
 
 
+def _finish_panels(plt, fig, axes, n: int, title: str, path) -> None:
+    """Blank the panels past the ``n`` methods, legend on the first, title, save at 90 dpi and close."""
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=6, loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def fig_same(path, demos, records, names):
     """Fig. 3.4: demonstrations (dashed) and reproductions (executed, solid) in the demonstrated
     situations, one panel per method; start points as dots, doughs as ellipses."""
@@ -56,13 +67,7 @@ def fig_same(path, demos, records, names):
                 ax.plot(r["exec"][:, 0], r["exec"][:, 1], "-", color=c, lw=1.3,
                         label="reproduction (executed)" if r["situation"] == 0 else None)
         _top(ax, name)
-    for ax in axes.flat[len(names):]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=6, loc="upper left")
-    fig.suptitle("Demonstrations and reproductions in the demonstrated situations (top view of the worktop)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    _finish_panels(plt, fig, axes, len(names), "Demonstrations and reproductions in the demonstrated situations (top view of the worktop)", path)
 
 
 def fig_new(path, demos, records, names):
@@ -85,13 +90,7 @@ def fig_new(path, demos, records, names):
             ax.plot(*r["exec"][0, :2], "o", color=c, ms=3)
         ax.plot(dp[:, 0], dp[:, 1], "+", color="k", ms=9, mew=1.5, label="demonstrated dough positions")
         _top(ax, name)
-    for ax in axes.flat[len(names):]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=6, loc="upper left")
-    fig.suptitle("Reproductions in new situations (executed on the simulated WAM)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    _finish_panels(plt, fig, axes, len(names), "Reproductions in new situations (executed on the simulated WAM)", path)
 
 
 def _ordered(metrics, names):
