@@ -27,9 +27,10 @@ from typing import Iterable, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int", "check_positive_ints", "check_float",
-           "check_positive_float", "check_tensor", "check_arguments", "validating", "trusted", "check_data", "check_lengths", "check_sequences", "check_x_in",
-           "check_sample_weight", "check_model_dtype", "check_parameters", "check_batch_shape", "check_choice", "check_bool",
+__all__ = ["FLOAT_DTYPES", "ArgumentTypeError", "as_tensor", "check_dtype", "check_int", "check_positive_int",
+           "check_positive_ints", "check_float", "check_positive_float", "check_tensor", "check_arguments", "validating", "trusted", "check_data", "check_lengths", "check_sequences", "check_x_in",
+           "check_sample_weight", "check_model_dtype", "check_parameters", "check_parameter_shapes", "check_batch_shape",
+           "check_choice", "check_bool",
            "check_random_state", "as_generator", "torch_generator", "numpy_rng", "int_seed",
            "outside_stacklevel", "progress_bar"]
 
@@ -714,6 +715,38 @@ def check_parameters(weights, means, covariances) -> tuple[Tensor, Tensor, Tenso
     weights = check_tensor(weights, "weights").to(dtype=means.dtype, device=means.device)
     covariances = check_tensor(covariances, "covariances").to(dtype=means.dtype, device=means.device)
     return weights, means, covariances
+
+
+def check_parameter_shapes(weights: Tensor, covariances: Tensor, weights_shape: Sequence[int],
+                           covariances_shape: Sequence[int]) -> None:
+    """Shapes of the weights and covariances given to ``from_parameters``, and positive weights.
+
+    The values themselves (dtype, NaN/Inf) are :func:`check_parameters`'s; positive
+    definiteness of the covariances is checked by their Cholesky factorisation.
+
+    Parameters
+    ----------
+    weights : Tensor (*weights_shape)
+        Mixture weights, typically (*b, K).
+    covariances : Tensor (*covariances_shape)
+        Component covariances, typically (*b, K, D, D) or (*b, P, K, Dj, Dj).
+    weights_shape : sequence of int
+        The expected shape of ``weights``.
+    covariances_shape : sequence of int
+        The expected shape of ``covariances``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``weights`` or ``covariances`` on a wrong shape, ``weights`` if one is <= 0.
+    """
+    weights_shape, covariances_shape = tuple(weights_shape), tuple(covariances_shape)
+    if weights.shape != weights_shape:
+        raise ValueError(f"weights: expected shape {weights_shape}, got {tuple(weights.shape)}")
+    if covariances.shape != covariances_shape:
+        raise ValueError(f"covariances: expected shape {covariances_shape}, got {tuple(covariances.shape)}")
+    if bool((weights <= 0).any()):
+        raise ValueError("weights: must be positive")
 
 
 def check_batch_shape(value, name: str = "batch_shape") -> torch.Size:

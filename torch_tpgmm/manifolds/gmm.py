@@ -34,7 +34,7 @@ from torch import Tensor, nn
 from ..core import gaussian as G
 from ..core.persistence import _plain
 from ..core.validation import (as_generator, check_batch_shape, check_choice, check_float, check_parameters,
-                               check_positive_int, check_random_state, check_tensor)
+                               check_parameter_shapes, check_positive_int, check_random_state, check_tensor)
 from ..mixtures import initialisation as initialisers
 from ..mixtures.base import BaseMixture, scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
@@ -201,12 +201,7 @@ class RiemannianGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
             raise ValueError(f"means: expected (*b, K, {manifold.ambient_dim}), got {tuple(means.shape)}")
         means = manifold.check_points(means, "means")
         b, K, d = means.shape[:-2], means.shape[-2], manifold.dim
-        if weights.shape != (*b, K):
-            raise ValueError(f"weights: expected shape {(*b, K)}, got {tuple(weights.shape)}")
-        if covariances.shape != (*b, K, d, d):
-            raise ValueError(f"covariances: expected shape {(*b, K, d, d)}, got {tuple(covariances.shape)}")
-        if bool((weights <= 0).any()):
-            raise ValueError("weights: must be positive")
+        check_parameter_shapes(weights, covariances, (*b, K), (*b, K, d, d))
         L = G.cholesky(covariances, "covariances")
         model = cls(K, manifold, batch_shape=b, dtype=means.dtype, device=means.device, **hyperparameters)
         return model.set_parameters(weights.log(), means, L)

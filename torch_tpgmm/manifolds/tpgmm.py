@@ -41,7 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from ..core import gaussian as G
-from ..core.validation import check_batch_shape, check_parameters, check_positive_int, check_tensor
+from ..core.validation import check_batch_shape, check_parameter_shapes, check_parameters, check_positive_int, check_tensor
 from ..mixtures import initialisation as initialisers
 from ..mixtures.base import scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
@@ -460,12 +460,7 @@ class RiemannianTPGMM(ManifoldMixture, CholeskyMixtureParameters, nn.Module):
             raise ValueError(f"means: expected (P, K, {manifold.ambient_dim}), got {tuple(means.shape)}")
         means = manifold.check_points(means, "means")
         P, K, d = means.shape[0], means.shape[1], manifold.dim
-        if weights.shape != (K,):
-            raise ValueError(f"weights: expected ({K},), got {tuple(weights.shape)}")
-        if covariances.shape != (P, K, d, d):
-            raise ValueError(f"covariances: expected {(P, K, d, d)}, got {tuple(covariances.shape)}")
-        if bool((weights <= 0).any()):
-            raise ValueError("weights: must be positive")
+        check_parameter_shapes(weights, covariances, (K,), (P, K, d, d))
         model = cls(K, P, manifold, dtype=means.dtype, device=means.device, **hyperparameters)
         return model.set_parameters(weights.log(), means, G.cholesky(covariances, "covariances"))
 

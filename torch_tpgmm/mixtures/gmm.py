@@ -23,7 +23,8 @@ from torch import Tensor, nn
 
 from ..core import gaussian as G
 from ..core.validation import (as_generator, check_batch_shape, check_choice, check_data, check_parameters,
-                               check_positive_int, check_random_state, check_sample_weight, check_x_in, check_lengths)
+                               check_parameter_shapes, check_positive_int, check_random_state, check_sample_weight,
+                               check_x_in, check_lengths)
 from . import initialisation as initialisers
 from .base import BaseMixture, scores
 from .em import MAX_ITER, N_ITER_NO_CHANGE, run_refinement
@@ -420,15 +421,7 @@ class GMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
             raise ValueError(f"means: expected (*b, K, D), got {tuple(means.shape)}")
         K, D = means.shape[-2:]
         b = means.shape[:-2]
-        if weights.shape != (*b, K):
-            raise ValueError(f"weights: expected shape {(*b, K)}, got {tuple(weights.shape)}")
-        if covariances.shape != (*b, K, D, D):
-            raise ValueError(f"covariances: expected shape {(*b, K, D, D)}, got {tuple(covariances.shape)}")
-        for name, t in (("weights", weights), ("means", means), ("covariances", covariances)):
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"{name}: contains NaN or Inf")
-        if bool((weights <= 0).any()):
-            raise ValueError("weights: must be positive")
+        check_parameter_shapes(weights, covariances, (*b, K), (*b, K, D, D))
         L = G.cholesky(covariances, "covariances")
         model = cls(K, D, batch_shape=b, dtype=means.dtype, device=means.device, **hyperparameters)
         return model.set_parameters(weights.log(), means, L)

@@ -61,7 +61,7 @@ from ..core.linalg import (augmented_product_cholesky, augmented_product_precisi
                            logdet_and_residual, product_features, product_weights, shifted_product_features,
                            thesis_log_prob_soa)
 from ..core.validation import (check_batch_shape, check_choice, check_data, check_float, check_lengths, check_parameters,
-                               check_positive_int, check_positive_ints, check_tensor)
+                               check_parameter_shapes, check_positive_int, check_positive_ints, check_tensor)
 from . import frame_inference, initialisation as initialisers, missing_frames, tpgmr, tpgmm_batch
 from .base import BaseMixture, scores
 from .em import MAX_ITER, N_ITER_NO_CHANGE, run_refinement
@@ -304,15 +304,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         if means.dim() not in (3, 4):
             raise ValueError(f"means: expected (P, K, Dj) or (B, P, K, Dj), got {tuple(means.shape)}")
         *b, P, K, Dj = means.shape
-        if weights.shape != (*b, K):
-            raise ValueError(f"weights: expected {(*b, K)}, got {tuple(weights.shape)}")
-        if covariances.shape != (*b, P, K, Dj, Dj):
-            raise ValueError(f"covariances: expected {(*b, P, K, Dj, Dj)}, got {tuple(covariances.shape)}")
-        for name, t in (("weights", weights), ("means", means), ("covariances", covariances)):
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"{name}: contains NaN or Inf")
-        if bool((weights <= 0).any()):
-            raise ValueError("weights: must be positive")
+        check_parameter_shapes(weights, covariances, (*b, K), (*b, P, K, Dj, Dj))
         if b:
             hyperparameters = {**hyperparameters, "batch_shape": tuple(b)}
         model = cls(K, P, Dj, dtype=means.dtype, device=means.device, **hyperparameters)
