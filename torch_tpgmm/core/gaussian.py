@@ -22,6 +22,7 @@ LOG_2PI = math.log(2.0 * math.pi)
 __all__ = [
     "logsumexp",
     "softmax",
+    "shifted_exp",
     "cholesky",
     "log_prob",
     "component_log_prob",
@@ -154,6 +155,38 @@ def softmax(x: Tensor, dim: int) -> Tensor:
     """
     e = (x - x.amax(dim, keepdim=True).detach()).clamp_min(_EXP_FLOOR).exp()
     return e / e.sum(dim, keepdim=True)
+
+
+def shifted_exp(x: Tensor, dim: int, inplace: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """Exponentials of ``x`` shifted by its maximum along ``dim``, with their sum and the shift:
+    the one set of exponentials an E-step needs for both ``logsumexp`` and the responsibilities.
+
+    ``log sum exp x = log(total) + top`` and ``softmax(x) = e / total`` along ``dim``, with the
+    exponent floor of :func:`logsumexp` (terms below ``exp(-700)`` relative to the largest are
+    dropped). No autograd through the shift and no checks: for the EM hot paths, on finite
+    log-values.
+
+    Parameters
+    ----------
+    x : Tensor
+        Log-values.
+    dim : int
+        Dimension reduced.
+    inplace : bool, default False
+        Overwrite ``x`` with the exponentials (no temporary of ``x``'s size).
+
+    Returns
+    -------
+    e : Tensor
+        ``exp(max(x - top, -700))``, ``x``'s shape (``x`` itself when ``inplace``).
+    total : Tensor
+        ``e.sum(dim, keepdim=True)``, size 1 along ``dim``.
+    top : Tensor
+        ``x.amax(dim, keepdim=True)``.
+    """
+    top = x.amax(dim, keepdim=True)
+    e = (x.sub_(top) if inplace else x - top).clamp_min_(_EXP_FLOOR).exp_()
+    return e, e.sum(dim, keepdim=True), top
 
 
 def cholesky(covariance: Tensor, name: str = "covariance") -> Tensor:

@@ -177,9 +177,7 @@ def em_e_step_quadratic(features: Tensor, x_sq_max: Tensor, log_weights: Tensor,
         return None
     lp = weights @ features  # (*b, K, N)
     # logsumexp and responsibilities from one set of exponentials
-    m = lp.amax(-2, keepdim=True)  # (*b, 1, N)
-    e = lp.sub_(m).clamp_min_(G._EXP_FLOOR).exp_()
-    total = e.sum(-2, keepdim=True)
+    e, total, m = G.shifted_exp(lp, -2, inplace=True)  # total, m (*b, 1, N)
     ll = (total.log() + m).squeeze(-2)  # (*b, N)
     return e.div_(total), ll.mean(-1)
 
@@ -211,9 +209,7 @@ def em_iteration_streamed(
     for start in range(0, N, chunk):
         sl = slice(start, start + chunk)
         lp = weights @ features[..., sl]  # (*b, K, n)
-        m = lp.amax(-2, keepdim=True)
-        e = lp.sub_(m).clamp_min_(G._EXP_FLOOR).exp_()
-        total = e.sum(-2, keepdim=True)
+        e, total, m = G.shifted_exp(lp, -2, inplace=True)
         ll_sum = ll_sum + (total.log() + m).sum((-2, -1))
         R = e.div_(total)
         nk = nk + R.sum(-1)

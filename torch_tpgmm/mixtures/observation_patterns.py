@@ -364,9 +364,7 @@ class PatternTPGMM(TPGMM):
         gate, mu, L = params
         lp = self._component_log_prob_t(st["obs"], self.e_step, (st["zeros"], mu, L), check=False, centred=True)
         lp = lp + gate.t()[:, st["pattern"]]  # (K, N)
-        top = lp.amax(0, keepdim=True)
-        e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()
-        tot = e.sum(0, keepdim=True)
+        e, tot, top = G.shifted_exp(lp, 0)
         return (tot.log() + top).mean(), (e, tot)
 
     def _em_m_step(self, st, stats):  # (4.5)-(4.6) and (P3)

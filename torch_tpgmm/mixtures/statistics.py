@@ -645,9 +645,7 @@ class TPGMMStatistics(_Steps):
         lw, mu, L = params
         lp = self.model._component_log_prob_t(c.obs, self.model.e_step, (lw, mu + self.shift.transpose(0, 1), L),
                                               check=False, centred=False)  # (K, n)
-        top = lp.amax(0, keepdim=True)
-        e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()
-        tot = e.sum(0, keepdim=True)
+        e, tot, top = G.shifted_exp(lp, 0)
         return e.div_(tot), (tot.log() + top).sum()
 
     def _m_step(self, resp_fn, stats):

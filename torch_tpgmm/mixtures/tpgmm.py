@@ -775,9 +775,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     def _em_e_step(self, state, params):  # (3.4) / (4.4), or the tensor E-step
         lp = self._component_log_prob_t(state[0], self.e_step, params, check=False, centred=True)  # (K, N)
-        top = lp.amax(0, keepdim=True)
-        e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()  # floored as in gaussian.logsumexp
-        tot = e.sum(0, keepdim=True)
+        e, tot, top = G.shifted_exp(lp, 0)
         return (tot.log() + top).mean(), (e, tot)
 
     def _em_m_step(self, state, stats):

@@ -228,9 +228,7 @@ class BatchedSteps:
         bo = state[0]
         lw, mu, L = params
         lp = component_log_prob(self.model, bo, self.model.e_step, (lw, mu + bo.shift, L))  # (B, K, N)
-        top = lp.amax(-2, keepdim=True)
-        e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()
-        tot = e.sum(-2, keepdim=True)
+        e, tot, top = G.shifted_exp(lp, -2)
         return (tot.log() + top).mean((-2, -1)), (e, tot)
 
     def _em_m_step(self, state, stats):
