@@ -596,6 +596,12 @@ def compare(
         with torch.no_grad():
             return model.regress(x_in, _make_frames(Am, bm), i, o)
 
+    def demo_scores(model, m):
+        """RMS error and Gaussian log-likelihood of ``model``'s reproduction of demonstration ``m``."""
+        X = demos[m]
+        mean, cov = reproduce(model, A[m], b[m], X.shape[0], X[:, i])
+        return float((mean - X[:, o]).pow(2).sum(-1).mean().sqrt()), _gauss_loglik(X[:, o], mean, cov)
+
     for name, factory in methods.items():
         row = {"method": name, "errors": []}
         t0 = time.perf_counter()
@@ -604,11 +610,9 @@ def compare(
         if leave_one_out:
             for m in range(M):
                 try:
-                    model = fit(factory, [k for k in range(M) if k != m])
-                    X = demos[m]
-                    mean, cov = reproduce(model, A[m], b[m], X.shape[0], X[:, i])
-                    rms.append(float((mean - X[:, o]).pow(2).sum(-1).mean().sqrt()))
-                    ll.append(_gauss_loglik(X[:, o], mean, cov))
+                    r, lg = demo_scores(fit(factory, [k for k in range(M) if k != m]), m)
+                    rms.append(r)
+                    ll.append(lg)
                 except Exception as exc:  # a method failing is a result, not a crash
                     row["errors"].append(f"LOO fold {m}: {type(exc).__name__}: {exc}")
                     rms.append(float("nan"))
@@ -625,10 +629,9 @@ def compare(
         if model is not None:
             for m in range(M):
                 try:
-                    X = demos[m]
-                    mean, cov = reproduce(model, A[m], b[m], X.shape[0], X[:, i])
-                    rt.append(float((mean - X[:, o]).pow(2).sum(-1).mean().sqrt()))
-                    lt.append(_gauss_loglik(X[:, o], mean, cov))
+                    r, lg = demo_scores(model, m)
+                    rt.append(r)
+                    lt.append(lg)
                 except Exception as exc:
                     row["errors"].append(f"train situation {m}: {type(exc).__name__}: {exc}")
             # 3: timing
