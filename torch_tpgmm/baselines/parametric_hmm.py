@@ -42,12 +42,12 @@ import torch
 from torch import Tensor
 
 from ..core import gaussian as G
-from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences, e_step, floored, over_sequences, transition_m_step
+from .hmm import HMM, TOPOLOGIES, _HMMParameterViews, _forward, _pad_sequences, e_step, floored, over_sequences, transition_m_step
 from torch import nn
 
 from ..mixtures.base import scores
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
-from ..core.validation import as_tensor, check_choice, check_data, check_int as _check_int, check_x_in, check_lengths
+from ..core.validation import as_tensor, check_choice, check_data, check_int as _check_int, check_x_in
 from .pgmm import PGMM, _Features, check_frames, task_parameter_vector
 from ..mixtures.gmr import check_covariance, check_extrapolation, combine, conditional_mixture
 from ..mixtures import initialisation as initialisers
@@ -116,7 +116,7 @@ def _sequences(X: Tensor, lengths, n_features: int, Om: Tensor, batch_shape=()):
     return Xp, Omp, mask, lens
 
 
-class ParametricHMM(_ResizingStateDict, PGMM):
+class ParametricHMM(_ResizingStateDict, _HMMParameterViews, PGMM):
     """Parametric HMM (Wilson and Bobick 1999; thesis 2.2.5): ``mu_i = mu_bar_i + W_i phi`` (2.36),
     constant ``Sigma_i``, transitions.
 
@@ -195,16 +195,6 @@ class ParametricHMM(_ResizingStateDict, PGMM):
         """An HMM of the same topology: its initial transitions and allowed-transition mask."""
         return HMM(self.n_components, self.n_features, self.topology, self.max_jump, dtype=dtype, device=device)
 
-    @property
-    def init_probs(self) -> Tensor:
-        """Initial state probabilities ``Pi`` (*b, K)."""
-        return self.log_init.exp()
-
-    @property
-    def transitions(self) -> Tensor:
-        """(*b, K, K), ``transitions[..., i, j] = P_{i -> j}``."""
-        return self.log_transitions.exp()
-
     # ------------------------------------------------------------------ inputs
     def _omega_of(self, frames, N: int) -> Tensor:
         """``Omega = [phi; 1]`` of every datapoint: -> (*b, N, r + 1)."""
@@ -277,11 +267,7 @@ class ParametricHMM(_ResizingStateDict, PGMM):
             Naming ``X``, ``frames`` or ``lengths``.
         """
         bs = self.batch_shape
-        X = check_data(X, self.n_features, bs, min_points=self.n_components)
-        N = X.shape[-2]
-        A, b, _ = check_frames(frames, self.n_frames, self.n_features, n_rows=N, batch_shape=bs)
-        lens = check_lengths(lengths, N)
-        feat, Om = self._task_features(task_parameter_vector(A, b).to(X.dtype), N)
+        X, lens, feat, Om = self._checked_fit_inputs(X, frames, lengths)
         with torch.no_grad():
             Xp, Omp, mask, lens = _sequences(X, lens, self.n_features, Om, bs)
             # mean task-parameter features of every demonstration (starts for the reverse problem)

@@ -71,11 +71,12 @@ from torch import Tensor, nn
 
 from ..core import gaussian as G
 from ..mixtures import initialisation as initialisers
-from .hmm import HMM, TOPOLOGIES, _forward, _pad_sequences
+from .hmm import HMM, TOPOLOGIES, _HMMParameterViews, _forward, _pad_sequences
 from .parametric_hmm import _ResizingStateDict, e_step, floored, transition_m_step
 from ..mixtures.base import BaseMixture
 from ..mixtures.em import MAX_ITER, N_ITER_NO_CHANGE
-from ..core.validation import as_tensor, check_batch_shape, check_choice, check_data, check_float, check_int as _check_int
+from ..core.validation import (as_tensor, check_batch_shape, check_choice, check_data, check_float, check_int as _check_int,
+                               check_positive_ints)
 from ..mixtures.gmr import check_covariance, check_extrapolation
 from .pgmm import _Features, check_frames, task_parameter_vector
 
@@ -110,7 +111,7 @@ def prior_m_step(X: Tensor, R: Tensor, entropy: float, cross_entropy: float, reg
     return mu, cov + reg_covar * torch.eye(D, dtype=X.dtype, device=X.device)
 
 
-class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
+class StyleHMM(_ResizingStateDict, _HMMParameterViews, BaseMixture, nn.Module):
     """Style machine (Brand and Hertzmann 2000; thesis 2.2.1): output densities
     ``N(mu_i + U_i v, Sigma_i + W_i v)`` (2.11), trained with the priors of (2.12)-(2.13).
 
@@ -205,8 +206,7 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
-        for k in ("n_components", "n_frames", "n_features", "max_jump"):
-            params[k] = _check_int(params[k], k)
+        params.update(check_positive_ints(params, ("n_components", "n_frames", "n_features", "max_jump")))
         if params["n_style_dims"] is not None:
             params["n_style_dims"] = _check_int(params["n_style_dims"], "n_style_dims", minimum=0)
         params["topology"] = check_choice(params["topology"], "topology", TOPOLOGIES)
@@ -251,21 +251,6 @@ class StyleHMM(_ResizingStateDict, BaseMixture, nn.Module):
     def n_style_dims_(self) -> int:
         """d, the dimension of the style variable after fit."""
         return self.U.shape[-1]
-
-    @property
-    def init_probs(self) -> Tensor:
-        """Initial state probabilities ``Pi`` (K,)."""
-        return self.log_init.exp()
-
-    @property
-    def transitions(self) -> Tensor:
-        """(K, K), ``transitions[i, j] = P_{i -> j}`` (shared by every style)."""
-        return self.log_transitions.exp()
-
-    @property
-    def covariances(self) -> Tensor:
-        """Style-free ``Sigma_i`` (K, D, D)."""
-        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
     @property
     def generic_covariances(self) -> Tensor:

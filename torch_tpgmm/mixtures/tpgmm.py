@@ -61,7 +61,7 @@ from ..core.linalg import (augmented_product_cholesky, augmented_product_precisi
                            logdet_and_residual, product_features, product_weights, shifted_product_features,
                            thesis_log_prob_soa)
 from ..core.validation import (check_batch_shape, check_choice, check_data, check_float, check_lengths, check_parameters,
-                               check_positive_int, check_tensor)
+                               check_parameter_shapes, check_positive_int, check_positive_ints, check_tensor)
 from . import frame_inference, initialisation as initialisers, missing_frames, tpgmr, tpgmm_batch
 from .base import BaseMixture, scores
 from .em import MAX_ITER, N_ITER_NO_CHANGE, run_refinement
@@ -251,8 +251,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
     @classmethod
     def _check_params(cls, params: dict) -> dict:
         params = super()._check_params(params)
-        for k in ("n_components", "n_frames", "n_features"):
-            params[k] = check_positive_int(params[k], k)
+        params.update(check_positive_ints(params, ("n_components", "n_frames", "n_features")))
         Dj = params["local_features"]
         params["local_features"] = params["n_features"] if Dj is None else check_positive_int(Dj, "local_features")
         if params["local_features"] > params["n_features"]:
@@ -305,15 +304,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
         if means.dim() not in (3, 4):
             raise ValueError(f"means: expected (P, K, Dj) or (B, P, K, Dj), got {tuple(means.shape)}")
         *b, P, K, Dj = means.shape
-        if weights.shape != (*b, K):
-            raise ValueError(f"weights: expected {(*b, K)}, got {tuple(weights.shape)}")
-        if covariances.shape != (*b, P, K, Dj, Dj):
-            raise ValueError(f"covariances: expected {(*b, P, K, Dj, Dj)}, got {tuple(covariances.shape)}")
-        for name, t in (("weights", weights), ("means", means), ("covariances", covariances)):
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"{name}: contains NaN or Inf")
-        if bool((weights <= 0).any()):
-            raise ValueError("weights: must be positive")
+        check_parameter_shapes(weights, covariances, (*b, K), (*b, P, K, Dj, Dj))
         if b:
             hyperparameters = {**hyperparameters, "batch_shape": tuple(b)}
         model = cls(K, P, Dj, dtype=means.dtype, device=means.device, **hyperparameters)
@@ -788,9 +779,7 @@ class TPGMM(BaseMixture, CholeskyMixtureParameters, nn.Module):
 
     def _em_e_step(self, state, params):  # (3.4) / (4.4), or the tensor E-step
         lp = self._component_log_prob_t(state[0], self.e_step, params, check=False, centred=True)  # (K, N)
-        top = lp.amax(0, keepdim=True)
-        e = (lp - top).clamp_min_(G._EXP_FLOOR).exp_()  # floored as in gaussian.logsumexp
-        tot = e.sum(0, keepdim=True)
+        e, tot, top = G.shifted_exp(lp, 0)
         return (tot.log() + top).mean(), (e, tot)
 
     def _em_m_step(self, state, stats):
