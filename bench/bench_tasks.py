@@ -28,11 +28,11 @@ real-time factor with per-step TP-GMR. With ``--metrics`` it also prints the mai
 (recording, fitting, reproduction, rendering) from a run's metrics.json. Shared, oversubscribed
 2-core machine: quote the medians as such.
 
-Measured (``python bench/bench_tasks.py --repeats 3`` twice and ``--repeats 5`` twice, 16 whole
-reproductions per configuration, loaded machine, load average 2.6-4.1): sweeping with 2 x 20 grains
-2.73x real time (median; runs 2.27-3.44x), without grains 5.8x, pizza 7.5x; the grains' contacts cost
-~190 us per step (median of the 4 runs' differences), ~13 us per awake grain per step, 14.9 of the 40
-awake on average; instrumented, PyBullet's step with grains 236 us, the impedance law 104 us per step.
+Measured (``python bench/bench_tasks.py --repeats 5`` twice, quiet machine, load average 0.5-0.8):
+sweeping with 2 x 20 grains, the 1 kHz control loop 3.57x and 3.67x real time (medians; runs
+2.70-3.79x), the whole ``reproduce`` call 3.34x and 3.16x; without grains 5.9x, pizza 7.4x; the grains'
+contacts cost 128-178 us per step, 9-12 us per awake grain per step, 14.9 of the 40 awake on average;
+instrumented, PyBullet's step with grains 210 us, the impedance law 86 us per step (``docs/sweeping.md``).
 """
 from __future__ import annotations
 
